@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Creates .venv (or $SITCOMS3D_VENV) and installs sitcoms3d with everything it needs, offline-safe models included.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+venv="${SITCOMS3D_VENV:-.venv}"
+[[ -x "$venv/bin/python" ]] || python3.11 -m venv "$venv"
+"$venv/bin/python" -m pip install -q --upgrade pip
+"$venv/bin/python" -m pip install -q -e ".[dev]"
+"$venv/bin/python" -m pip install -q --no-deps -r scripts/no-deps-requirements.txt
+"$venv/bin/python" -c "import torch, cv2, pycolmap, scenedetect, celery, fastapi; print('sitcoms3d environment ready:', 'torch', torch.__version__, 'cv2', cv2.__version__, 'pycolmap', pycolmap.__version__)"
