@@ -12,6 +12,7 @@ class ErrorCode(str, Enum):
     FILE_TOO_LARGE = "file_too_large"
     PATH_NOT_ALLOWED = "path_not_allowed"  # outside the configured allowed roots
     NOT_FOUND = "not_found"
+    UNAUTHORIZED = "unauthorized"  # missing or unknown API key
     INVALID_INPUT = "invalid_input"  # malformed manifest, cameras file, keypoints, request body
     STAGE_NOT_AVAILABLE = "stage_not_available"  # a stage that is not built yet
     MISSING_ARTIFACT = "missing_artifact"  # a stage's input from an earlier stage is absent

@@ -38,3 +38,19 @@ class SilentContext:
 
     def cancelled(self) -> bool:
         return False
+
+
+class ScaledContext:
+    """Maps a sub-step's progress 0..1 onto [start, end] of the enclosing stage's progress."""
+
+    def __init__(self, inner: StageContext, start: float, end: float) -> None:
+        self.inner, self.start, self.end = inner, start, end
+
+    def progress(self, fraction: float, message: str) -> None:
+        self.inner.progress(self.start + (self.end - self.start) * min(max(fraction, 0.0), 1.0), message)
+
+    def warn(self, message: str) -> None:
+        self.inner.warn(message)
+
+    def cancelled(self) -> bool:
+        return self.inner.cancelled()

@@ -1,0 +1,38 @@
+"""Per-app dependencies: built once in create_app and reached through request.app.state, never globals."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from celery import Celery
+from fastapi import Depends, Header, Request
+
+from shared.config import Settings
+from shared.errors import ErrorCode, Sitcoms3dError
+from shared.jobs.repository import JobRepository
+from shared.store.base import ObjectStore
+
+
+class Unauthorized(Sitcoms3dError):
+    code = ErrorCode.UNAUTHORIZED
+
+
+@dataclass
+class AppServices:
+    settings: Settings
+    repo: JobRepository
+    store: ObjectStore
+    celery: Celery
+    tenants_by_key: dict[str, str]
+
+
+def get_services(request: Request) -> AppServices:
+    return request.app.state.services
+
+
+def get_tenant(x_api_key: str | None = Header(None, alias="X-API-Key"),
+               services: AppServices = Depends(get_services)) -> str:
+    tenant = services.tenants_by_key.get(x_api_key or "")
+    if tenant is None:
+        raise Unauthorized("missing or unknown API key (header X-API-Key)")
+    return tenant

@@ -1,0 +1,112 @@
+from __future__ import annotations
+
+import json
+
+from fastapi import APIRouter, Depends, Header, Request
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from services.api.deps import AppServices, get_services, get_tenant
+from services.api.schemas import EpisodeCreate, EpisodeCreated, EpisodeOut, ErrorResponse, Page
+from services.api.services import episodes as episode_service
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.jobs import EpisodeRecord, Stage
+from shared.errors import ErrorCode, InputError, Sitcoms3dError
+from shared.store.base import PrefixedStore
+
+router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
+
+_ERRORS = {code: {"model": ErrorResponse} for code in (401, 403, 404, 413, 422)}
+
+_CREATE_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/EpisodeCreate"}},
+            "multipart/form-data": {"schema": {
+                "type": "object", "required": ["files"],
+                "properties": {
+                    "files": {"type": "array", "items": {"type": "string", "format": "binary"},
+                              "description": "the episode's files; each part's filename is its relative path"},
+                    "stages": {"type": "string", "description": "comma-separated stages, default 'sfm'"},
+                    "options": {"type": "string", "description": "JSON object of per-stage overrides"},
+                    "cameras": {"type": "string", "format": "binary", "description": "known cameras.json"},
+                },
+            }},
+        },
+    }
+}
+
+
+def _episode_out(ep: EpisodeRecord) -> EpisodeOut:
+    return EpisodeOut(id=ep.id, source_kind=ep.source.kind, stages=ep.stages, pipeline_job_id=ep.pipeline_job_id,
+                      stage_job_ids=ep.stage_job_ids, created_at=ep.created_at)
+
+
+def _parse_json_field(raw: str | None, what: str) -> dict:
+    if not raw:
+        return {}
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{what} is not valid JSON: {exc}") from exc
+    if not isinstance(value, dict):
+        raise InputError(f"{what} must be a JSON object")
+    return value
+
+
+@router.post("", status_code=202, response_model=EpisodeCreated, responses=_ERRORS, openapi_extra=_CREATE_BODY)
+async def create_episode(request: Request, tenant: str = Depends(get_tenant),
+                         svc: AppServices = Depends(get_services),
+                         idempotency_key: str | None = Header(None, alias="Idempotency-Key")) -> EpisodeCreated:
+    """Submit an episode: a server folder or S3 prefix (JSON body) or the files themselves (multipart)."""
+    content_type = request.headers.get("content-type", "")
+    if content_type.startswith("multipart/form-data"):
+        form = await request.form(max_files=100_000, max_fields=100)
+        files = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
+        stages = [s.strip() for s in str(form.get("stages") or "sfm").split(",") if s.strip()]
+        options = _parse_json_field(form.get("options"), "options")  # type: ignore[arg-type]
+        cameras = None
+        cam_part = form.get("cameras")
+        if isinstance(cam_part, UploadFile):
+            try:
+                cameras = CamerasFile.model_validate_json(await cam_part.read())
+            except ValidationError as exc:
+                raise InputError(f"cameras file is not a valid sitcoms3d.cameras/v1 document: {exc}") from exc
+        return episode_service.create_from_upload(svc, tenant, files, stages, options, cameras, idempotency_key)
+    if not content_type.startswith("application/json"):
+        raise InputError("send application/json (folder or S3 source) or multipart/form-data (files)")
+    try:
+        body = EpisodeCreate.model_validate_json(await request.body())
+    except ValidationError as exc:
+        raise InputError(f"invalid request body: {exc}") from exc
+    return episode_service.create_from_source(svc, tenant, body, idempotency_key)
+
+
+@router.get("", response_model=Page[EpisodeOut], responses=_ERRORS)
+def list_episodes(offset: int = 0, limit: int = 50, tenant: str = Depends(get_tenant),
+                  svc: AppServices = Depends(get_services)) -> Page[EpisodeOut]:
+    limit = max(1, min(limit, 500))
+    items, total = svc.repo.list_episodes(tenant, max(0, offset), limit)
+    return Page[EpisodeOut](items=[_episode_out(e) for e in items], total=total, offset=offset, limit=limit)
+
+
+@router.get("/{episode_id}", response_model=EpisodeOut, responses=_ERRORS)
+def get_episode(episode_id: str, tenant: str = Depends(get_tenant),
+                svc: AppServices = Depends(get_services)) -> EpisodeOut:
+    return _episode_out(svc.repo.get_episode(episode_id, tenant))
+
+
+@router.get("/{episode_id}/cameras", response_model=CamerasFile, response_model_by_alias=True,
+            responses={**_ERRORS, 409: {"model": ErrorResponse}})
+def get_cameras(episode_id: str, tenant: str = Depends(get_tenant),
+                svc: AppServices = Depends(get_services)) -> CamerasFile:
+    """The calibrated cameras of every frame, once the SfM stage has succeeded."""
+    episode = svc.repo.get_episode(episode_id, tenant)
+    store = PrefixedStore(svc.store, episode.artifact_prefix())
+    if not store.exists(keys.CAMERAS):
+        sfm_job = svc.repo.get_job(episode.stage_job_ids[Stage.SFM]) if Stage.SFM in episode.stage_job_ids else None
+        state = sfm_job.state.value if sfm_job else "not requested"
+        raise Sitcoms3dError(f"cameras are not available yet (SfM job: {state})", ErrorCode.MISSING_ARTIFACT)
+    return store.get_model(keys.CAMERAS, CamerasFile)

@@ -1,0 +1,142 @@
+"""Creating episodes and their jobs, cancelling jobs: the API's business logic, free of HTTP details."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path, PurePosixPath
+
+from fastapi import UploadFile
+
+from services.api.deps import AppServices
+from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source
+from services.ingest.config import IngestConfig
+from services.pipeline.registry import parse_stages
+from services.worker.inputs import parse_s3_url
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, JobState, Stage, episode_prefix
+from shared.errors import ErrorCode, InputError, Sitcoms3dError
+from shared.jobs.queue import enqueue, revoke
+from shared.jobs.repository import new_id
+from shared.store.base import PrefixedStore
+
+
+def resolve_allowed_folder(path: str, allowed_roots: list[Path]) -> Path:
+    """The real path of a server-side folder, refused unless it lies under an allowed root (symlinks resolved)."""
+    real = Path(os.path.realpath(path))
+    roots = [Path(os.path.realpath(r)) for r in allowed_roots]
+    if not any(real == r or r in real.parents for r in roots):
+        raise Sitcoms3dError(f"path {path!r} is outside the allowed roots", ErrorCode.PATH_NOT_ALLOWED)
+    if not real.is_dir():
+        raise Sitcoms3dError(f"no folder {path!r}", ErrorCode.NOT_FOUND)
+    if not any(p.is_file() for p in real.rglob("*")):
+        raise Sitcoms3dError(f"folder {path!r} is empty", ErrorCode.EMPTY_EPISODE)
+    return real
+
+
+def _supported_suffixes() -> set[str]:
+    conf = IngestConfig()
+    return conf.image_suffixes() | conf.video_suffixes()
+
+
+def safe_upload_name(name: str) -> str:
+    """A client-sent relative path, normalised; refuses absolute paths and '..' segments."""
+    parts = PurePosixPath(name.replace("\\", "/")).parts
+    if not parts or name.startswith("/") or any(p in ("..", "") for p in parts):
+        raise InputError(f"invalid upload file name {name!r}")
+    return "/".join(p for p in parts if p != ".")
+
+
+def _new_records(tenant: str, source: EpisodeSource, stages: list[Stage], options: dict
+                 ) -> tuple[EpisodeRecord, list[JobRecord]]:
+    episode_id, pipeline_id = new_id("ep"), new_id("job")
+    stage_jobs = [JobRecord(id=new_id("job"), tenant=tenant, episode_id=episode_id, kind="stage", stage=s,
+                            parent_id=pipeline_id) for s in stages]
+    pipeline = JobRecord(id=pipeline_id, tenant=tenant, episode_id=episode_id, kind="pipeline",
+                         children=[j.id for j in stage_jobs])
+    episode = EpisodeRecord(id=episode_id, tenant=tenant, source=source, stages=stages, pipeline_job_id=pipeline_id,
+                            stage_job_ids={j.stage: j.id for j in stage_jobs}, options=options)
+    return episode, [pipeline, *stage_jobs]
+
+
+def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[JobRecord],
+                        idempotency_key: str | None, cameras: CamerasFile | None) -> EpisodeCreated:
+    if cameras is not None:
+        PrefixedStore(svc.store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, cameras)
+    stored, created = svc.repo.create_episode(episode, jobs, idempotency_key)
+    if created:
+        enqueue(svc.celery, jobs[1])  # the first stage; each stage enqueues the next when it succeeds
+    return EpisodeCreated(episode_id=stored.id, pipeline_job_id=stored.pipeline_job_id,
+                          stage_job_ids=stored.stage_job_ids, created=created)
+
+
+def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idempotency_key: str | None
+                       ) -> EpisodeCreated:
+    stages = parse_stages(body.stages)
+    if isinstance(body.source, FolderSource):
+        folder = resolve_allowed_folder(body.source.path, svc.settings.allowed_roots)
+        if not any(p.suffix.lower() in _supported_suffixes() for p in folder.rglob("*") if p.is_file()):
+            raise Sitcoms3dError(f"folder {body.source.path!r} holds no image or video file", ErrorCode.UNSUPPORTED_TYPE)
+        source = EpisodeSource(kind="folder", location=str(folder))
+    else:
+        assert isinstance(body.source, S3Source)
+        parse_s3_url(body.source.url)
+        source = EpisodeSource(kind="s3", location=body.source.url)
+    episode, jobs = _new_records(tenant, source, stages, body.options)
+    return _register_and_start(svc, episode, jobs, idempotency_key, body.cameras)
+
+
+def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], stages: list[Stage],
+                       options: dict, cameras: CamerasFile | None, idempotency_key: str | None) -> EpisodeCreated:
+    stages = parse_stages(stages)
+    if not files:
+        raise Sitcoms3dError("the upload holds no file", ErrorCode.EMPTY_EPISODE)
+    names = [safe_upload_name(f.filename or "") for f in files]
+    if len(set(names)) != len(names):
+        raise InputError("the upload names the same file twice")
+    episode, jobs = _new_records(tenant, EpisodeSource(kind="upload", location=""), stages, options)
+    prefix = episode_prefix(tenant, episode.id)
+    episode.source.location = f"{prefix}/{keys.INPUT_PREFIX}"
+    store = PrefixedStore(svc.store, prefix)
+    total = 0
+    try:
+        for name, upload in zip(names, files):
+            total += _store_upload(store, keys.INPUT_PREFIX + name, upload, svc.settings.max_upload_file_bytes)
+            if total > svc.settings.max_upload_bytes:
+                raise Sitcoms3dError(f"the upload exceeds {svc.settings.max_upload_bytes} bytes",
+                                     ErrorCode.FILE_TOO_LARGE)
+    except Exception:
+        store.delete_prefix(keys.INPUT_PREFIX)
+        raise
+    return _register_and_start(svc, episode, jobs, idempotency_key, cameras)
+
+
+def _store_upload(store: PrefixedStore, key: str, upload: UploadFile, limit: int) -> int:
+    size = 0
+    with tempfile.NamedTemporaryFile(prefix="sitcoms3d-upload-") as tmp:
+        while chunk := upload.file.read(1 << 20):
+            size += len(chunk)
+            if size > limit:
+                raise Sitcoms3dError(f"file {upload.filename!r} exceeds {limit} bytes", ErrorCode.FILE_TOO_LARGE)
+            tmp.write(chunk)
+        tmp.flush()
+        store.put_file(key, Path(tmp.name))
+    return size
+
+
+def cancel(svc: AppServices, job: JobRecord) -> JobRecord:
+    """Cancel a job (a pipeline cancels its stages). Running stages stop at their next check (within a second)."""
+    targets = [svc.repo.get_job(c) for c in job.children] if job.kind == "pipeline" else []
+    for target in [*targets, job]:
+        if target.state.terminal:
+            continue
+        svc.repo.request_cancel(target.id)
+        if target.state == JobState.QUEUED and target.kind == "stage":
+            revoke(svc.celery, target.id)
+        svc.repo.finish(target.id, JobState.CANCELLED, "cancelled by the user")
+    if job.parent_id:
+        parent = svc.repo.get_job(job.parent_id)
+        if not parent.state.terminal:
+            cancel(svc, parent)
+    return svc.repo.get_job(job.id)

@@ -1,0 +1,104 @@
+"""`sitcoms3d` command line: run (embedded, no Redis), demo, serve, worker, openapi."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from shared.contracts.jobs import Stage
+from shared.errors import Sitcoms3dError
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from services.pipeline.embedded import run_embedded
+
+    options = json.loads(args.options) if args.options else {}
+    written = run_embedded(Path(args.episode_dir), Path(args.out), args.stages.split(","),
+                           Path(args.cameras) if args.cameras else None, options, progress=not args.quiet)
+    for stage, keys in written.items():
+        print(f"{stage}: {len(keys)} artifacts under {args.out}")
+    print(f"cameras: {Path(args.out) / 'cameras.json'}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from services.cli.demo import run_demo
+
+    return run_demo(Path(args.out), seed=args.seed, progress=not args.quiet)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    uvicorn.run("services.api.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers)
+    return 0
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    queues = args.queue.split(",")
+    for q in queues:
+        Stage(q)
+    argv = [sys.executable, "-m", "celery", "-A", "services.worker.celery_worker", "worker", "-Q", ",".join(queues),
+            "--concurrency", str(args.concurrency), "--loglevel", args.loglevel, "-n", f"{'+'.join(queues)}@%h"]
+    os.execv(sys.executable, argv)
+
+
+def _cmd_openapi(args: argparse.Namespace) -> int:
+    from services.api.openapi import write_spec
+
+    path = write_spec(Path(args.out))
+    print(f"wrote {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sitcoms3d", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run stages on an episode folder in this process (no Redis)")
+    run.add_argument("episode_dir")
+    run.add_argument("--out", required=True, help="output folder; cameras.json lands at OUT/cameras.json")
+    run.add_argument("--stages", default="sfm", help="comma-separated stages (default: sfm)")
+    run.add_argument("--cameras", help="known cameras.json (sitcoms3d.cameras/v1): skip reconstruction")
+    run.add_argument("--options", help='JSON of per-stage overrides, e.g. \'{"sfm": {"sfm": {"max_image_size": 1200}}}\'')
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=_cmd_run)
+
+    demo = sub.add_parser("demo", help="generate a synthetic episode with ground truth and reconstruct it")
+    demo.add_argument("--out", default="out/demo")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--quiet", action="store_true")
+    demo.set_defaults(func=_cmd_demo)
+
+    serve = sub.add_parser("serve", help="start the HTTP API (configuration from SITCOMS3D_* variables)")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, default=1)
+    serve.set_defaults(func=_cmd_serve)
+
+    worker = sub.add_parser("worker", help="start a Celery worker for one or more stage queues")
+    worker.add_argument("--queue", required=True, help="sfm, nerf or humans (comma-separated for several)")
+    worker.add_argument("--concurrency", type=int, default=1)
+    worker.add_argument("--loglevel", default="INFO")
+    worker.set_defaults(func=_cmd_worker)
+
+    spec = sub.add_parser("openapi", help="write the served OpenAPI document")
+    spec.add_argument("--out", default="api-spec/openapi.json")
+    spec.set_defaults(func=_cmd_openapi)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except Sitcoms3dError as exc:
+        print(f"error [{exc.code.value}]: {exc.message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""Configuration of the structure-from-motion stage."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+
+class MatchingConfig(BaseModel):
+    # "auto": exhaustive up to `exhaustive_max_images` keyframes, else retrieval (VLAD) + sequential neighbours.
+    strategy: Literal["auto", "exhaustive", "retrieval"] = "auto"
+    exhaustive_max_images: int = Field(150, ge=2)
+    retrieval_neighbours: int = Field(20, ge=1)
+    sequential_overlap: int = Field(5, ge=0)
+    # Each inside-shot sample is matched to this many keyframes (its own shot's first, then by retrieval rank).
+    registration_neighbours: int = Field(8, ge=1)
+    max_ratio: float = 0.8
+    max_num_matches: int = 32768
+
+
+class SfmConfig(BaseModel):
+    max_image_size: int = Field(1600, ge=64)  # SIFT runs on images downscaled to this long side
+    max_num_features: int = Field(8192, ge=256)
+    use_masks: bool = True
+    matching: MatchingConfig = MatchingConfig()
+    min_model_size: int = Field(3, ge=2)
+    num_threads: int = -1  # -1: all cores
+    # A frame whose mean reprojection error exceeds this is reported, not dropped.
+    max_mean_reprojection_px: float = 4.0
+    random_seed: int = 0

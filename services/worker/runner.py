@@ -1,0 +1,111 @@
+"""Runs one stage job from its record: the part of a worker that knows about jobs but not about Celery."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import tempfile
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import redis
+
+from services.pipeline.registry import StageRun, run_stage
+from services.worker.context import LeaseHeartbeat, RedisStageContext
+from services.worker.inputs import known_cameras, materialize_episode
+from shared.config import Settings
+from shared.contracts.jobs import JobError, JobRecord, JobState
+from shared.errors import Cancelled, ErrorCode, Sitcoms3dError, TransientError
+from shared.jobs.repository import JobRepository
+from shared.store.base import ObjectStore, PrefixedStore
+
+log = logging.getLogger(__name__)
+
+LEASE_TTL_S = 60
+TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (TransientError, redis.ConnectionError, redis.TimeoutError,
+                                                      ConnectionError)
+
+Enqueue = Callable[[JobRecord], None]
+
+
+def worker_identity() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def _finish_pipeline(repo: JobRepository, parent_id: str, enqueue: Enqueue) -> None:
+    """After a child ends: start the next stage, or settle the pipeline's own state."""
+    parent = repo.get_job(parent_id)
+    children = [repo.get_job(c) for c in parent.children]
+    failed = next((c for c in children if c.state in (JobState.FAILED, JobState.CANCELLED)), None)
+    if failed is not None:
+        for c in children:
+            if not c.state.terminal:
+                repo.request_cancel(c.id)
+                repo.finish(c.id, JobState.CANCELLED, f"skipped: stage {failed.stage.value} {failed.state.value}")
+        repo.finish(parent_id, failed.state, f"stage {failed.stage.value} {failed.state.value}", error=failed.error)
+        return
+    pending = next((c for c in children if c.state == JobState.QUEUED), None)
+    done = sum(c.state == JobState.SUCCEEDED for c in children)
+    if pending is None and done == len(children):
+        artifacts = sorted({a for c in children for a in c.artifacts})
+        repo.finish(parent_id, JobState.SUCCEEDED, "all stages succeeded", artifacts=artifacts)
+        return
+    repo.report_progress(parent_id, done / len(children), f"{done}/{len(children)} stages done")
+    if pending is not None:
+        enqueue(pending)
+
+
+def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue) -> JobState:
+    """Run a stage job to a terminal state. Re-raises transient errors so the task is retried with back-off."""
+    job = repo.get_job(job_id)
+    if job.state.terminal:
+        log.info("job %s already %s: nothing to do (re-delivered task)", job_id, job.state.value)
+        return job.state
+    if repo.cancel_requested(job_id):
+        repo.finish(job_id, JobState.CANCELLED, "cancelled before it started")
+        return JobState.CANCELLED
+    owner = worker_identity()
+    if not repo.acquire_lease(job_id, owner, LEASE_TTL_S):
+        log.warning("job %s is running on another worker: standing back", job_id)
+        return JobState.RUNNING
+    try:
+        return _run_leased(job, settings, repo, store, enqueue, owner)
+    finally:
+        repo.release_lease(job_id, owner)
+
+
+def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue,
+                owner: str) -> JobState:
+    repo.mark_running(job.id, f"running on {owner}")
+    if job.parent_id:
+        repo.update_job(job.parent_id, lambda p: setattr(p, "state", JobState.RUNNING))
+    episode = repo.get_episode(job.episode_id)
+    episode_store = PrefixedStore(store, episode.artifact_prefix())
+    ctx = RedisStageContext(repo, job.id)
+    state, message, error, artifacts = JobState.FAILED, "", None, None
+    try:
+        with LeaseHeartbeat(repo, job.id, owner, LEASE_TTL_S), \
+                tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
+            episode_dir = materialize_episode(episode, episode_store, Path(scratch), settings.s3_endpoint_url)
+            run = StageRun(episode_dir=episode_dir, store=episode_store, ctx=ctx, options=episode.options,
+                           known_cameras=known_cameras(episode_store), work_dir=Path(scratch))
+            artifacts = run_stage(job.stage, run)
+        state, message = JobState.SUCCEEDED, f"stage {job.stage.value} succeeded"
+    except Cancelled:
+        state, message = JobState.CANCELLED, "cancelled by the user"
+    except TRANSIENT_ERRORS:
+        repo.report_progress(job.id, 0.0, "transient failure: retrying")
+        raise
+    except Sitcoms3dError as exc:
+        error = JobError(code=exc.code, message=exc.message)
+        message = exc.message
+    except Exception as exc:  # noqa: BLE001 - recorded on the job, never lost in a worker log only
+        log.exception("job %s failed", job.id)
+        error = JobError(code=ErrorCode.INTERNAL, message=f"{type(exc).__name__}: {exc}")
+        message = "internal error"
+    repo.finish(job.id, state, message, error=error, artifacts=artifacts)
+    if job.parent_id:
+        _finish_pipeline(repo, job.parent_id, enqueue)
+    return state

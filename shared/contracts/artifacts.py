@@ -1,0 +1,14 @@
+"""Artifact keys, relative to an episode's prefix in the store (or to OUT_DIR on the command line)."""
+
+INPUT_PREFIX = "input/"  # uploaded episode files
+KNOWN_CAMERAS = "known_cameras.json"  # user-supplied cameras: SfM is skipped
+FRAMES_INDEX = "frames.json"  # sitcoms3d.frames/v1
+FRAMES_PREFIX = "frames/"  # the frames every stage works on, keyed by image_name
+MASKS_PREFIX = "masks/"  # person masks, uint8 PNG, 255 = person
+CAMERAS = "cameras.json"  # sitcoms3d.cameras/v1
+SFM_REPORT = "sfm/report.json"
+SFM_MODEL_BINARY = "sfm/model/binary/"
+SFM_MODEL_TEXT = "sfm/model/text/"
+SPARSE_POINTS = "sfm/points3d.ply"
+EXPORT_SITCOMS3D = "exports/sitcoms3d/cameras.json"
+EXPORT_NERFSTUDIO = "exports/nerfstudio/transforms.json"

@@ -1,0 +1,85 @@
+"""Job and episode records, as kept in Redis and served by the API."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from enum import Enum
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from shared.errors import ErrorCode
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class Stage(str, Enum):
+    SFM = "sfm"
+    NERF = "nerf"
+    HUMANS = "humans"
+
+
+STAGE_ORDER: tuple[Stage, ...] = (Stage.SFM, Stage.NERF, Stage.HUMANS)
+
+
+class JobState(str, Enum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+    @property
+    def terminal(self) -> bool:
+        return self in (JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED)
+
+
+class JobError(BaseModel):
+    code: ErrorCode
+    message: str
+
+
+class JobRecord(BaseModel):
+    id: str
+    tenant: str
+    episode_id: str
+    kind: Literal["pipeline", "stage"]
+    stage: Stage | None = None
+    parent_id: str | None = None
+    children: list[str] = []
+    state: JobState = JobState.QUEUED
+    progress: float = Field(0.0, ge=0.0, le=1.0)
+    message: str = ""
+    warnings: list[str] = []
+    error: JobError | None = None
+    artifacts: list[str] = []  # keys relative to the episode's prefix in the store
+    attempts: int = 0
+    created_at: datetime = Field(default_factory=utcnow)
+    updated_at: datetime = Field(default_factory=utcnow)
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+
+
+class EpisodeSource(BaseModel):
+    kind: Literal["folder", "s3", "upload"]
+    location: str  # server path, s3://bucket/prefix, or the store prefix holding the upload
+
+
+class EpisodeRecord(BaseModel):
+    id: str
+    tenant: str
+    source: EpisodeSource
+    stages: list[Stage]
+    pipeline_job_id: str
+    stage_job_ids: dict[Stage, str]
+    options: dict = {}
+    created_at: datetime = Field(default_factory=utcnow)
+
+    def artifact_prefix(self) -> str:
+        return episode_prefix(self.tenant, self.id)
+
+
+def episode_prefix(tenant: str, episode_id: str) -> str:
+    return f"tenants/{tenant}/episodes/{episode_id}"

@@ -1,0 +1,3 @@
+from shared.jobs.repository import JobRepository
+
+__all__ = ["JobRepository"]

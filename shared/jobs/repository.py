@@ -1,0 +1,177 @@
+"""Job and episode records in Redis: they outlive any worker or API process.
+
+Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it;
+`episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
+`tenant:<t>:idem:<key>` idempotency key → episode id.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable
+
+import redis
+
+from shared.contracts.jobs import EpisodeRecord, JobError, JobRecord, JobState, utcnow
+from shared.errors import ErrorCode, Sitcoms3dError
+
+
+class JobNotFound(Sitcoms3dError):
+    code = ErrorCode.NOT_FOUND
+
+
+def new_id(kind: str) -> str:
+    return f"{kind}_{uuid.uuid4().hex[:20]}"
+
+
+class JobRepository:
+    def __init__(self, client: redis.Redis, namespace: str = "s3d") -> None:
+        self.r = client
+        self.ns = namespace
+
+    @classmethod
+    def from_url(cls, url: str, namespace: str = "s3d") -> "JobRepository":
+        return cls(redis.Redis.from_url(url, socket_timeout=10, socket_connect_timeout=5), namespace)
+
+    def _key(self, *parts: str) -> str:
+        return ":".join((self.ns, *parts))
+
+    def ping(self) -> None:
+        self.r.ping()
+
+    # ---- episodes -------------------------------------------------------------------------------------
+    def create_episode(self, episode: EpisodeRecord, jobs: list[JobRecord], idempotency_key: str | None = None
+                       ) -> tuple[EpisodeRecord, bool]:
+        """Store an episode with its jobs. With an idempotency key already used, returns the first episode."""
+        if idempotency_key:
+            idem = self._key("tenant", episode.tenant, "idem", idempotency_key)
+            if not self.r.set(idem, episode.id, nx=True):
+                existing = self.r.get(idem).decode()
+                return self.get_episode(existing, episode.tenant), False
+        score = episode.created_at.timestamp()
+        pipe = self.r.pipeline(transaction=True)
+        pipe.set(self._key("episode", episode.id), episode.model_dump_json())
+        pipe.zadd(self._key("tenant", episode.tenant, "episodes"), {episode.id: score})
+        for i, job in enumerate(jobs):
+            pipe.set(self._key("job", job.id), job.model_dump_json())
+            pipe.zadd(self._key("episode", episode.id, "jobs"), {job.id: score + i * 1e-3})
+        pipe.execute()
+        return episode, True
+
+    def get_episode(self, episode_id: str, tenant: str | None = None) -> EpisodeRecord:
+        raw = self.r.get(self._key("episode", episode_id))
+        if raw is None:
+            raise JobNotFound(f"no episode {episode_id!r}")
+        ep = EpisodeRecord.model_validate_json(raw)
+        if tenant is not None and ep.tenant != tenant:
+            raise JobNotFound(f"no episode {episode_id!r}")  # never reveal another tenant's ids
+        return ep
+
+    def list_episodes(self, tenant: str, offset: int = 0, limit: int = 50) -> tuple[list[EpisodeRecord], int]:
+        key = self._key("tenant", tenant, "episodes")
+        ids = [i.decode() for i in self.r.zrevrange(key, offset, offset + limit - 1)]
+        return [self.get_episode(i) for i in ids], int(self.r.zcard(key))
+
+    # ---- jobs -----------------------------------------------------------------------------------------
+    def get_job(self, job_id: str, tenant: str | None = None) -> JobRecord:
+        raw = self.r.get(self._key("job", job_id))
+        if raw is None:
+            raise JobNotFound(f"no job {job_id!r}")
+        job = JobRecord.model_validate_json(raw)
+        if tenant is not None and job.tenant != tenant:
+            raise JobNotFound(f"no job {job_id!r}")
+        return job
+
+    def list_jobs(self, episode_id: str, offset: int = 0, limit: int = 50) -> tuple[list[JobRecord], int]:
+        key = self._key("episode", episode_id, "jobs")
+        ids = [i.decode() for i in self.r.zrange(key, offset, offset + limit - 1)]
+        return [self.get_job(i) for i in ids], int(self.r.zcard(key))
+
+    def update_job(self, job_id: str, change: Callable[[JobRecord], None]) -> JobRecord:
+        """Read-modify-write under WATCH, so concurrent updates (worker progress, API cancel) never get lost.
+
+        A job in a terminal state is not changed again: a late progress report cannot revive a cancelled job.
+        """
+        key = self._key("job", job_id)
+        while True:
+            with self.r.pipeline() as pipe:
+                try:
+                    pipe.watch(key)
+                    raw = pipe.get(key)
+                    if raw is None:
+                        raise JobNotFound(f"no job {job_id!r}")
+                    job = JobRecord.model_validate_json(raw)
+                    if job.state.terminal:
+                        return job
+                    change(job)
+                    job.updated_at = utcnow()
+                    pipe.multi()
+                    pipe.set(key, job.model_dump_json())
+                    pipe.execute()
+                    return job
+                except redis.WatchError:
+                    continue
+
+    def mark_running(self, job_id: str, message: str = "started") -> JobRecord:
+        def change(job: JobRecord) -> None:
+            job.state = JobState.RUNNING
+            job.attempts += 1
+            job.message = message
+            job.started_at = job.started_at or utcnow()
+
+        return self.update_job(job_id, change)
+
+    def report_progress(self, job_id: str, fraction: float, message: str) -> JobRecord:
+        def change(job: JobRecord) -> None:
+            job.progress = min(1.0, max(job.progress if job.state == JobState.RUNNING else 0.0, fraction))
+            job.message = message
+
+        return self.update_job(job_id, change)
+
+    def add_warning(self, job_id: str, warning: str) -> JobRecord:
+        return self.update_job(job_id, lambda job: job.warnings.append(warning))
+
+    def finish(self, job_id: str, state: JobState, message: str = "", error: JobError | None = None,
+               artifacts: list[str] | None = None) -> JobRecord:
+        assert state.terminal
+
+        def change(job: JobRecord) -> None:
+            job.state = state
+            job.message = message or job.message
+            job.error = error
+            if state == JobState.SUCCEEDED:
+                job.progress = 1.0
+            if artifacts is not None:
+                job.artifacts = sorted(set(job.artifacts) | set(artifacts))
+            job.finished_at = utcnow()
+
+        return self.update_job(job_id, change)
+
+    # ---- cancellation and leases ----------------------------------------------------------------------
+    def request_cancel(self, job_id: str) -> None:
+        self.r.set(self._key("job", job_id, "cancel"), "1")
+
+    def cancel_requested(self, job_id: str) -> bool:
+        return bool(self.r.exists(self._key("job", job_id, "cancel")))
+
+    def acquire_lease(self, job_id: str, owner: str, ttl_s: int) -> bool:
+        """At most one worker runs a job: a re-delivered task finds the lease held and stands back."""
+        key = self._key("job", job_id, "lease")
+        if self.r.set(key, owner, nx=True, ex=ttl_s):
+            return True
+        return (self.r.get(key) or b"").decode() == owner
+
+    def refresh_lease(self, job_id: str, owner: str, ttl_s: int) -> bool:
+        key = self._key("job", job_id, "lease")
+        if (self.r.get(key) or b"").decode() != owner:
+            return False
+        self.r.expire(key, ttl_s)
+        return True
+
+    def release_lease(self, job_id: str, owner: str) -> None:
+        key = self._key("job", job_id, "lease")
+        if (self.r.get(key) or b"").decode() == owner:
+            self.r.delete(key)
+
+
+__all__ = ["JobRepository", "JobNotFound", "new_id"]

@@ -1,0 +1,163 @@
+"""The store interface. Keys are relative posix paths; writes are atomic (a reader never sees half an object)."""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TypeVar
+
+from pydantic import BaseModel
+
+from shared.errors import ErrorCode, InputError, Sitcoms3dError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class ObjectNotFound(Sitcoms3dError):
+    code = ErrorCode.NOT_FOUND
+
+
+class ObjectInfo(BaseModel):
+    key: str
+    size: int
+
+
+def validate_key(key: str) -> str:
+    parts = key.split("/")
+    if not key or key.startswith("/") or "\\" in key or any(p in ("", ".", "..") for p in parts):
+        raise InputError(f"invalid object key {key!r}")
+    return key
+
+
+def join_key(*parts: str) -> str:
+    return "/".join(p.strip("/") for p in parts if p.strip("/"))
+
+
+class ObjectStore(ABC):
+    @abstractmethod
+    def put_bytes(self, key: str, data: bytes) -> None: ...
+
+    @abstractmethod
+    def put_file(self, key: str, path: Path) -> None: ...
+
+    @abstractmethod
+    def get_bytes(self, key: str) -> bytes: ...
+
+    @abstractmethod
+    def get_file(self, key: str, dest: Path) -> Path: ...
+
+    @abstractmethod
+    def iter_chunks(self, key: str, chunk_size: int = 1 << 20) -> Iterator[bytes]: ...
+
+    @abstractmethod
+    def size(self, key: str) -> int:
+        """Size in bytes; raises ObjectNotFound."""
+
+    @abstractmethod
+    def list(self, prefix: str = "") -> list[ObjectInfo]:
+        """Objects whose key starts with `prefix` (a folder-like prefix ending in '/' or empty), sorted."""
+
+    @abstractmethod
+    def delete(self, key: str) -> None: ...
+
+    @abstractmethod
+    def ping(self) -> None:
+        """Raise if the store cannot be reached."""
+
+    def exists(self, key: str) -> bool:
+        try:
+            self.size(key)
+            return True
+        except ObjectNotFound:
+            return False
+
+    def put_json(self, key: str, obj: BaseModel | dict | list) -> None:
+        if isinstance(obj, BaseModel):
+            text = obj.model_dump_json(by_alias=True, indent=1)
+        else:
+            text = json.dumps(obj, indent=1)
+        self.put_bytes(key, text.encode())
+
+    def get_json(self, key: str) -> dict | list:
+        return json.loads(self.get_bytes(key))
+
+    def get_model(self, key: str, model: type[M]) -> M:
+        return model.model_validate_json(self.get_bytes(key))
+
+    def put_tree(self, prefix: str, folder: Path) -> list[str]:
+        """Upload every file under `folder` to `prefix/<relative path>`; returns the keys written."""
+        keys = []
+        for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+            key = join_key(prefix, path.relative_to(folder).as_posix())
+            self.put_file(key, path)
+            keys.append(key)
+        return keys
+
+    def get_tree(self, prefix: str, folder: Path) -> list[Path]:
+        """Download every object under `prefix/` into `folder`, keeping relative paths."""
+        prefix = prefix.rstrip("/") + "/" if prefix else ""
+        out = []
+        for info in self.list(prefix):
+            out.append(self.get_file(info.key, folder / info.key[len(prefix):]))
+        return out
+
+    def delete_prefix(self, prefix: str) -> int:
+        items = self.list(prefix)
+        for info in items:
+            self.delete(info.key)
+        return len(items)
+
+
+class PrefixedStore(ObjectStore):
+    """A view of another store under a key prefix, so stage code writes relative keys (`cameras.json`)."""
+
+    def __init__(self, inner: ObjectStore, prefix: str) -> None:
+        self.inner = inner
+        self.prefix = prefix.strip("/")
+
+    def _k(self, key: str) -> str:
+        return join_key(self.prefix, validate_key(key)) if self.prefix else validate_key(key)
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        self.inner.put_bytes(self._k(key), data)
+
+    def put_file(self, key: str, path: Path) -> None:
+        self.inner.put_file(self._k(key), path)
+
+    def get_bytes(self, key: str) -> bytes:
+        return self.inner.get_bytes(self._k(key))
+
+    def get_file(self, key: str, dest: Path) -> Path:
+        return self.inner.get_file(self._k(key), dest)
+
+    def iter_chunks(self, key: str, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+        return self.inner.iter_chunks(self._k(key), chunk_size)
+
+    def size(self, key: str) -> int:
+        return self.inner.size(self._k(key))
+
+    def list(self, prefix: str = "") -> list[ObjectInfo]:
+        base = self.prefix + "/" if self.prefix else ""
+        full = base + prefix
+        return [ObjectInfo(key=i.key[len(base):], size=i.size) for i in self.inner.list(full)]
+
+    def delete(self, key: str) -> None:
+        self.inner.delete(self._k(key))
+
+    def ping(self) -> None:
+        self.inner.ping()
+
+
+def copy_stream_to_file(chunks: Iterator[bytes], dest: Path) -> Path:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".part")
+    with open(tmp, "wb") as fh:
+        for chunk in chunks:
+            fh.write(chunk)
+    tmp.replace(dest)
+    return dest
+
+
+__all__ = ["ObjectStore", "PrefixedStore", "ObjectInfo", "ObjectNotFound", "validate_key", "join_key"]

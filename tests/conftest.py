@@ -1,0 +1,57 @@
+"""Shared fixtures. Tests talk to the real Redis on 127.0.0.1:6379 (db 15, cleaned) and real worker processes."""
+
+from __future__ import annotations
+
+import os
+import socket
+import uuid
+from pathlib import Path
+
+import pytest
+import redis
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+TEST_REDIS_URL = os.environ.get("SITCOMS3D_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+
+
+def shared_data(*parts: str) -> Path:
+    """A data set from ../shared/data, or skip the test saying what is missing."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} is not present (reference data lives in ../shared/data beside the repository)")
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def redis_client() -> redis.Redis:
+    client = redis.Redis.from_url(TEST_REDIS_URL)
+    try:
+        client.ping()
+    except redis.ConnectionError as exc:  # a hard failure: the suite needs the real Redis
+        raise RuntimeError(f"Redis is not reachable at {TEST_REDIS_URL}; .ci/run starts it") from exc
+    client.flushdb()
+    yield client
+    client.flushdb()
+
+
+@pytest.fixture
+def namespace(redis_client) -> str:
+    ns = f"t{uuid.uuid4().hex[:8]}"
+    yield ns
+    for key in redis_client.scan_iter(f"{ns}:*"):
+        redis_client.delete(key)
+
+
+@pytest.fixture(scope="session")
+def synthetic_episode(tmp_path_factory):
+    """One small synthetic episode with ground truth, shared by the tests that only read it."""
+    from shared.synthetic import SyntheticEpisodeConfig, generate_episode
+
+    return generate_episode(tmp_path_factory.mktemp("synthetic") / "episode", SyntheticEpisodeConfig(seed=3))

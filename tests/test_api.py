@@ -1,0 +1,188 @@
+"""HTTP API against the real Redis (db 14: records and broker queue; no worker consumes here)."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import redis
+from fastapi.testclient import TestClient
+
+from services.api.main import create_app
+from services.api.openapi import render, spec_document
+from shared.config import Settings
+from tests.conftest import REPO_ROOT
+
+API_REDIS = "redis://127.0.0.1:6379/14"
+ACME = {"X-API-Key": "key-acme"}
+GLOBEX = {"X-API-Key": "key-globex"}
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    redis.Redis.from_url(API_REDIS).flushdb()
+    (tmp_path / "episodes").mkdir()
+    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+                    api_keys="key-acme:acme,key-globex:globex", max_upload_file_bytes=200_000,
+                    max_upload_bytes=400_000)
+
+
+@pytest.fixture
+def client(settings) -> TestClient:
+    with TestClient(create_app(settings)) as c:
+        yield c
+    redis.Redis.from_url(API_REDIS).flushdb()
+
+
+def jpeg_bytes(seed: int = 0) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+def make_folder(root: Path, name: str = "ep1", n: int = 3) -> Path:
+    folder = root / "episodes" / name
+    folder.mkdir(parents=True)
+    for i in range(n):
+        (folder / f"{i:03d}.jpg").write_bytes(jpeg_bytes(i))
+    return folder
+
+
+def post_folder(client, path, headers=ACME, **extra):
+    return client.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(path)}, **extra},
+                       headers=headers)
+
+
+def queued_task_ids() -> list[str]:
+    r = redis.Redis.from_url(API_REDIS)
+    return [json.loads(m)["headers"]["id"] for m in r.lrange("sfm", 0, -1)]
+
+
+def test_auth_required(client, settings, tmp_path):
+    folder = make_folder(tmp_path)
+    assert post_folder(client, folder, headers={}).status_code == 401
+    r = post_folder(client, folder, headers={"X-API-Key": "wrong"})
+    assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+
+
+def test_submit_folder_creates_jobs_and_enqueues_the_first_stage(client, tmp_path):
+    r = post_folder(client, make_folder(tmp_path))
+    assert r.status_code == 202, r.text
+    body = r.json()
+    assert body["created"] and set(body["stage_job_ids"]) == {"sfm"}
+    assert queued_task_ids() == [body["stage_job_ids"]["sfm"]]
+    job = client.get(f"/v1/jobs/{body['stage_job_ids']['sfm']}", headers=ACME).json()
+    assert job["state"] == "queued" and job["parent_id"] == body["pipeline_job_id"]
+    page = client.get("/v1/jobs", params={"episode": body["episode_id"]}, headers=ACME).json()
+    assert page["total"] == 2 and {j["kind"] for j in page["items"]} == {"pipeline", "stage"}
+
+
+def test_idempotency_key_returns_same_ids(client, tmp_path):
+    folder = make_folder(tmp_path)
+    h = {**ACME, "Idempotency-Key": "req-1"}
+    a = post_folder(client, folder, headers=h).json()
+    b = post_folder(client, folder, headers=h).json()
+    assert a["episode_id"] == b["episode_id"] and a["stage_job_ids"] == b["stage_job_ids"]
+    assert a["created"] and not b["created"]
+    assert len(queued_task_ids()) == 1
+
+
+def test_other_tenant_sees_nothing(client, tmp_path):
+    body = post_folder(client, make_folder(tmp_path)).json()
+    assert client.get(f"/v1/jobs/{body['pipeline_job_id']}", headers=GLOBEX).status_code == 404
+    assert client.get(f"/v1/episodes/{body['episode_id']}", headers=GLOBEX).status_code == 404
+    assert client.get("/v1/jobs", params={"episode": body["episode_id"]}, headers=GLOBEX).status_code == 404
+    assert client.post(f"/v1/jobs/{body['pipeline_job_id']}/cancel", headers=GLOBEX).status_code == 404
+    assert client.get("/v1/episodes", headers=GLOBEX).json()["total"] == 0
+
+
+@pytest.mark.parametrize("case,status,code", [
+    ("outside", 403, "path_not_allowed"),
+    ("symlink_escape", 403, "path_not_allowed"),
+    ("missing", 404, "not_found"),
+    ("empty", 422, "empty_episode"),
+    ("only_text", 422, "unsupported_type"),
+])
+def test_bad_folders_are_refused_with_typed_errors(client, tmp_path, case, status, code):
+    root = tmp_path / "episodes"
+    if case == "outside":
+        path = tmp_path
+    elif case == "symlink_escape":
+        (tmp_path / "secret").mkdir()
+        (tmp_path / "secret" / "a.jpg").write_bytes(jpeg_bytes())
+        path = root / "link"
+        path.symlink_to(tmp_path / "secret")
+    elif case == "missing":
+        path = root / "nope"
+    elif case == "empty":
+        path = root / "empty"
+        path.mkdir()
+    else:
+        path = root / "txt"
+        path.mkdir()
+        (path / "notes.txt").write_text("hi")
+    r = post_folder(client, path)
+    assert r.status_code == status, r.text
+    assert r.json()["error"]["code"] == code
+    assert queued_task_ids() == []
+
+
+def test_unbuilt_stage_is_refused(client, tmp_path):
+    r = post_folder(client, make_folder(tmp_path), stages=["sfm", "nerf"])
+    assert r.status_code == 422 and r.json()["error"]["code"] == "stage_not_available"
+    assert "nerf" in r.json()["error"]["message"]
+
+
+def test_multipart_upload_is_stored_under_the_episode(client, settings):
+    files = [("files", ("shot1/a.jpg", jpeg_bytes(1), "image/jpeg")),
+             ("files", ("shot1/b.jpg", jpeg_bytes(2), "image/jpeg"))]
+    r = client.post("/v1/episodes", files=files, data={"stages": "sfm"}, headers=ACME)
+    assert r.status_code == 202, r.text
+    ep = r.json()["episode_id"]
+    stored = sorted(p.relative_to(settings.store_root).as_posix() for p in settings.store_root.rglob("*.jpg"))
+    assert stored == [f"tenants/acme/episodes/{ep}/input/shot1/a.jpg", f"tenants/acme/episodes/{ep}/input/shot1/b.jpg"]
+    assert client.get(f"/v1/episodes/{ep}", headers=ACME).json()["source_kind"] == "upload"
+
+
+@pytest.mark.parametrize("name", ["../evil.jpg", "/etc/x.jpg", "a/../../b.jpg"])
+def test_upload_names_cannot_escape(client, name):
+    r = client.post("/v1/episodes", files=[("files", (name, jpeg_bytes(), "image/jpeg"))], headers=ACME)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_input"
+
+
+def test_upload_too_large_is_refused_and_nothing_is_kept(client, settings):
+    big = io.BytesIO(b"\0" * 300_000)
+    r = client.post("/v1/episodes", files=[("files", ("a.mp4", big, "video/mp4"))], headers=ACME)
+    assert r.status_code == 413 and r.json()["error"]["code"] == "file_too_large"
+    assert not list(settings.store_root.rglob("*.mp4"))
+    assert queued_task_ids() == []
+
+
+def test_cancel_a_queued_pipeline(client, tmp_path):
+    body = post_folder(client, make_folder(tmp_path)).json()
+    r = client.post(f"/v1/jobs/{body['pipeline_job_id']}/cancel", headers=ACME)
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    assert client.get(f"/v1/jobs/{body['stage_job_ids']['sfm']}", headers=ACME).json()["state"] == "cancelled"
+
+
+def test_cameras_not_ready_is_a_conflict(client, tmp_path):
+    body = post_folder(client, make_folder(tmp_path)).json()
+    r = client.get(f"/v1/episodes/{body['episode_id']}/cameras", headers=ACME)
+    assert r.status_code == 409 and "queued" in r.json()["error"]["message"]
+
+
+def test_healthz(client, settings):
+    r = client.get("/healthz")
+    assert r.status_code == 200 and r.json() == {"status": "ok", "redis": "ok", "store": "ok"}
+    down = settings.model_copy(update={"redis_url": "redis://127.0.0.1:1/0"})
+    with TestClient(create_app(down)) as c:
+        r = c.get("/healthz")
+    assert r.status_code == 503 and r.json()["redis"].startswith("error")
+
+
+def test_committed_openapi_matches_the_served_one():
+    committed = (REPO_ROOT / "api-spec" / "openapi.json").read_text()
+    assert committed == render(spec_document()), "api-spec/openapi.json is stale: run `sitcoms3d openapi`"

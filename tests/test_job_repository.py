@@ -1,0 +1,111 @@
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, JobState, Stage
+from shared.jobs.repository import JobNotFound, JobRepository, new_id
+from tests.conftest import TEST_REDIS_URL
+
+
+@pytest.fixture
+def repo(redis_client, namespace) -> JobRepository:
+    return JobRepository.from_url(TEST_REDIS_URL, namespace)
+
+
+def make_episode(tenant: str = "acme") -> tuple[EpisodeRecord, list[JobRecord]]:
+    ep_id, pipe_id, sfm_id = new_id("ep"), new_id("job"), new_id("job")
+    sfm = JobRecord(id=sfm_id, tenant=tenant, episode_id=ep_id, kind="stage", stage=Stage.SFM, parent_id=pipe_id)
+    pipe = JobRecord(id=pipe_id, tenant=tenant, episode_id=ep_id, kind="pipeline", children=[sfm_id])
+    ep = EpisodeRecord(id=ep_id, tenant=tenant, source=EpisodeSource(kind="folder", location="/x"),
+                       stages=[Stage.SFM], pipeline_job_id=pipe_id, stage_job_ids={Stage.SFM: sfm_id})
+    return ep, [pipe, sfm]
+
+
+def test_records_survive_a_new_client(repo, namespace):
+    ep, jobs = make_episode()
+    repo.create_episode(ep, jobs)
+    fresh = JobRepository.from_url(TEST_REDIS_URL, namespace)  # as after an API restart
+    assert fresh.get_episode(ep.id).stage_job_ids[Stage.SFM] == jobs[1].id
+    assert fresh.get_job(jobs[1].id).state == JobState.QUEUED
+    page, total = fresh.list_jobs(ep.id)
+    assert total == 2 and [j.id for j in page] == [jobs[0].id, jobs[1].id]
+
+
+def test_idempotency_key_returns_the_first_episode(repo):
+    first, jobs1 = make_episode()
+    second, jobs2 = make_episode()
+    got1, created1 = repo.create_episode(first, jobs1, idempotency_key="abc")
+    got2, created2 = repo.create_episode(second, jobs2, idempotency_key="abc")
+    assert created1 and not created2
+    assert got2.id == first.id
+    with pytest.raises(JobNotFound):
+        repo.get_job(jobs2[1].id)  # nothing of the duplicate was stored
+
+
+def test_tenants_do_not_see_each_other(repo):
+    ep, jobs = make_episode("acme")
+    repo.create_episode(ep, jobs)
+    with pytest.raises(JobNotFound):
+        repo.get_episode(ep.id, tenant="globex")
+    with pytest.raises(JobNotFound):
+        repo.get_job(jobs[1].id, tenant="globex")
+    assert repo.list_episodes("globex") == ([], 0)
+
+
+def test_lifecycle_and_terminal_states_are_final(repo):
+    ep, jobs = make_episode()
+    repo.create_episode(ep, jobs)
+    jid = jobs[1].id
+    running = repo.mark_running(jid)
+    assert running.state == JobState.RUNNING and running.attempts == 1 and running.started_at
+    repo.report_progress(jid, 0.4, "matching")
+    repo.add_warning(jid, "frame x skipped")
+    done = repo.finish(jid, JobState.CANCELLED, "cancelled by the user")
+    late = repo.report_progress(jid, 0.9, "late report from a slow worker")
+    assert late.state == JobState.CANCELLED and late.progress == done.progress
+    assert late.warnings == ["frame x skipped"] and late.finished_at is not None
+
+
+def test_concurrent_updates_are_not_lost(repo):
+    ep, jobs = make_episode()
+    repo.create_episode(ep, jobs)
+    jid = jobs[1].id
+    repo.mark_running(jid)
+
+    def add(i: int) -> None:
+        for k in range(10):
+            repo.add_warning(jid, f"w{i}-{k}")
+
+    threads = [threading.Thread(target=add, args=(i,)) for i in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(repo.get_job(jid).warnings) == 50
+
+
+def test_lease_is_exclusive_until_released(repo):
+    jid = new_id("job")
+    assert repo.acquire_lease(jid, "w1", 30)
+    assert not repo.acquire_lease(jid, "w2", 30)
+    assert repo.refresh_lease(jid, "w1", 30) and not repo.refresh_lease(jid, "w2", 30)
+    repo.release_lease(jid, "w2")  # not the owner: no effect
+    assert not repo.acquire_lease(jid, "w2", 30)
+    repo.release_lease(jid, "w1")
+    assert repo.acquire_lease(jid, "w2", 30)
+
+
+def test_pagination_of_episodes(repo):
+    ids = []
+    for _ in range(5):
+        time.sleep(0.002)  # distinct creation times: the listing is ordered by them
+        ep, jobs = make_episode("pager")
+        repo.create_episode(ep, jobs)
+        ids.append(ep.id)
+    page1, total = repo.list_episodes("pager", 0, 2)
+    page2, _ = repo.list_episodes("pager", 2, 2)
+    assert total == 5
+    assert [e.id for e in page1 + page2] == list(reversed(ids))[:4]  # newest first

@@ -1,0 +1,117 @@
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+
+from shared.errors import InputError
+from shared.store.base import ObjectNotFound, PrefixedStore
+from shared.store.local import LocalStore
+from tests.conftest import free_port
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint():
+    from moto.server import ThreadedMotoServer
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port)
+    server.start()
+    yield f"http://127.0.0.1:{port}"
+    server.stop()
+
+
+@pytest.fixture
+def s3_store(s3_endpoint, monkeypatch):
+    import boto3
+
+    from shared.store.s3 import S3Store
+
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+    bucket = f"b{threading.get_ident() % 100000}x{id(monkeypatch) % 10000}"
+    boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1").create_bucket(Bucket=bucket)
+    return S3Store(bucket, prefix="root", endpoint_url=s3_endpoint)
+
+
+@pytest.fixture(params=["local", "s3"])
+def store(request, tmp_path):
+    if request.param == "local":
+        return LocalStore(tmp_path / "store")
+    return request.getfixturevalue("s3_store")
+
+
+def test_roundtrip_list_delete(store, tmp_path: Path):
+    store.put_bytes("ep/a.txt", b"hello")
+    src = tmp_path / "big.bin"
+    src.write_bytes(bytes(range(256)) * 40_000)
+    store.put_file("ep/sub/big.bin", src)
+    assert store.get_bytes("ep/a.txt") == b"hello"
+    assert store.size("ep/sub/big.bin") == src.stat().st_size
+    assert b"".join(store.iter_chunks("ep/sub/big.bin", 4096)) == src.read_bytes()
+    assert [i.key for i in store.list("ep/")] == ["ep/a.txt", "ep/sub/big.bin"]
+    got = store.get_file("ep/sub/big.bin", tmp_path / "out" / "big.bin")
+    assert got.read_bytes() == src.read_bytes()
+    store.delete("ep/a.txt")
+    assert not store.exists("ep/a.txt")
+    with pytest.raises(ObjectNotFound):
+        store.get_bytes("ep/a.txt")
+    store.ping()
+
+
+def test_prefixed_view_and_trees(store, tmp_path: Path):
+    folder = tmp_path / "tree"
+    (folder / "x").mkdir(parents=True)
+    (folder / "x" / "1.txt").write_text("one")
+    (folder / "2.txt").write_text("two")
+    view = PrefixedStore(store, "tenants/a/episodes/e1")
+    assert view.put_tree("frames", folder) == ["frames/2.txt", "frames/x/1.txt"]
+    assert [i.key for i in store.list("tenants/a/")] == ["tenants/a/episodes/e1/frames/2.txt",
+                                                         "tenants/a/episodes/e1/frames/x/1.txt"]
+    view.get_tree("frames", tmp_path / "back")
+    assert (tmp_path / "back" / "x" / "1.txt").read_text() == "one"
+    assert PrefixedStore(store, "tenants/b").list("") == []
+
+
+@pytest.mark.parametrize("key", ["", "/abs", "a/../b", "a//b", "a\\b", "./a"])
+def test_bad_keys_refused(store, key):
+    with pytest.raises(InputError):
+        store.put_bytes(key, b"x")
+
+
+def test_local_write_is_atomic_when_the_writer_fails(tmp_path: Path):
+    store = LocalStore(tmp_path)
+    store.put_bytes("k.bin", b"old")
+
+    def failing_writer(fh):
+        fh.write(b"half")
+        raise OSError("disk gone")
+
+    with pytest.raises(OSError):
+        store._atomic_write("k.bin", failing_writer)
+    assert store.get_bytes("k.bin") == b"old"
+    assert [i.key for i in store.list("")] == ["k.bin"]  # no temp file left behind or listed
+
+
+def test_local_readers_never_see_partial_objects(tmp_path: Path):
+    store = LocalStore(tmp_path)
+    versions = [bytes([i]) * 2_000_000 for i in range(1, 6)]
+    store.put_bytes("obj", versions[0])
+    seen: list[bytes] = []
+    stop = threading.Event()
+
+    def reader():
+        while not stop.is_set():
+            data = store.get_bytes("obj")
+            seen.append(data[:1] + data[-1:] + len(data).to_bytes(4, "big"))
+
+    t = threading.Thread(target=reader)
+    t.start()
+    for v in versions[1:]:
+        store.put_bytes("obj", v)
+    stop.set()
+    t.join()
+    assert seen, "reader never ran"
+    for sig in seen:
+        assert sig[0] == sig[1] and int.from_bytes(sig[2:], "big") == 2_000_000
