@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -16,6 +17,9 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     episode = generate_episode(out / "episode", SyntheticEpisodeConfig(seed=seed))
+    # keep the ground truth beside the episode, not in it: the pipeline must not see it
+    shutil.rmtree(out / "ground_truth", ignore_errors=True)
+    shutil.move(str(episode.root / "ground_truth"), str(out / "ground_truth"))
     t_gen = time.perf_counter() - t0
     print(f"generated {len(episode.images)} frames in {t_gen:.1f} s under {episode.root}")
     t0 = time.perf_counter()
@@ -38,5 +42,5 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True) -> int:
     report = {"registered": registered, "frames": len(estimated.frames), "sfm_seconds": t_sfm,
               "errors": errors.model_dump(exclude={"per_frame"})}
     (out / "demo_report.json").write_text(json.dumps(report, indent=1))
-    print(f"\nartifacts: {out / 'result'}  report: {out / 'demo_report.json'}")
+    print(f"\nartifacts: {out / 'result'}  ground truth: {out / 'ground_truth'}  report: {out / 'demo_report.json'}")
     return 0 if registered >= 3 else 1

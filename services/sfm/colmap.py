@@ -93,7 +93,7 @@ def _extract(pycolmap, db_path: Path, job: ColmapJob, names: list[str]) -> None:
 def _descriptors_by_name(pycolmap, db_path: Path) -> dict[str, np.ndarray]:
     db = pycolmap.Database.open(str(db_path))
     try:
-        return {im.name: np.asarray(db.read_descriptors(im.image_id)) for im in db.read_all_images()}
+        return {im.name: np.asarray(db.read_descriptors(im.image_id).data) for im in db.read_all_images()}
     finally:
         db.close()
 
@@ -161,7 +161,7 @@ def _largest(recs: dict):
     return max(recs.values(), key=lambda r: r.num_reg_images())
 
 
-def _image_results(rec, names: list[str]) -> list[ImageResult]:
+def image_results(rec, names: list[str]) -> list[ImageResult]:
     by_name = {im.name: im for im in rec.images.values()} if rec is not None else {}
     out = []
     for name in names:
@@ -240,7 +240,7 @@ def reconstruct(job: ColmapJob, report: Report) -> ColmapResult:
     rec.export_PLY(str(ply))
     return ColmapResult(
         model_dir=model_dir, text_dir=text_dir, points_ply=ply,
-        images=_image_results(rec, job.keyframes + job.samples), num_points3d=rec.num_points3D(),
+        images=image_results(rec, job.keyframes + job.samples), num_points3d=rec.num_points3D(),
         mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()),
         matching_strategy=strategy, timings_s=timings,
     )

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.sfm.colmap import ColmapResult
+from services.sfm.colmap import ColmapResult, ImageResult
 from shared.contracts.cameras import CamerasFile, CameraFrame
 from shared.contracts.frames import FrameIndex
 from shared.geometry.conventions import c2w_from_cam_from_world, opencv_to_opengl_c2w
 
 
 def cameras_from_result(result: ColmapResult, index: FrameIndex) -> CamerasFile:
-    by_name = {im.name: im for im in result.images}
+    return cameras_from_images(result.images, index)
+
+
+def cameras_from_images(images: list[ImageResult], index: FrameIndex) -> CamerasFile:
+    by_name = {im.name: im for im in images}
     frames = []
     for rec in index.frames:
         im = by_name.get(rec.image_name)
