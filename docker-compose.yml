@@ -1,0 +1,36 @@
+# Redis, the API and the SfM worker sharing one store volume (local-folder backend).
+# Episodes to process by server path go under ./data/episodes (mounted read-only at /data/episodes).
+x-env: &env
+  SITCOMS3D_REDIS_URL: redis://redis:6379/0
+  SITCOMS3D_STORE_BACKEND: local
+  SITCOMS3D_STORE_ROOT: /data/store
+  SITCOMS3D_ALLOWED_ROOTS: '["/data/episodes"]'
+  SITCOMS3D_API_KEYS: ${SITCOMS3D_API_KEYS:-dev-key:dev}
+
+services:
+  redis:
+    image: redis:7
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes: [redis-data:/data]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+
+  api:
+    build: {context: ., dockerfile: deploy/Dockerfile}
+    command: ["sitcoms3d", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    environment: *env
+    ports: ["8000:8000"]
+    volumes: [store:/data/store, ./data/episodes:/data/episodes:ro]
+    depends_on: {redis: {condition: service_healthy}}
+
+  worker-sfm:
+    build: {context: ., dockerfile: deploy/Dockerfile}
+    command: ["sitcoms3d", "worker", "--queue", "sfm", "--concurrency", "1"]
+    environment: *env
+    volumes: [store:/data/store, ./data/episodes:/data/episodes:ro]
+    depends_on: {redis: {condition: service_healthy}}
+
+volumes:
+  store:
+  redis-data:

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Sets up the environment (scripts/setup.sh) and runs the whole test suite against the local Redis.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+if ! redis-cli -h 127.0.0.1 -p 6379 ping >/dev/null 2>&1; then
+  echo "Redis is not answering on 127.0.0.1:6379: starting it"
+  mkdir -p /var/lib/redis /var/log/redis
+  redis-server --daemonize yes --bind 127.0.0.1 -::1 --port 6379 --save "" --appendonly no \
+    --dir /var/lib/redis --logfile /var/log/redis/ci.log
+  for _ in $(seq 50); do redis-cli ping >/dev/null 2>&1 && break; sleep 0.2; done
+fi
+venv="${SITCOMS3D_VENV:-.venv}"
+exec "$venv/bin/python" -m pytest "$@"

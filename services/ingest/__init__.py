@@ -1,0 +1,1 @@
+"""Ingest: an episode folder (images and/or videos, optional episode.json) into frames, person masks and frames.json."""
