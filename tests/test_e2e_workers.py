@@ -109,10 +109,12 @@ class Stack:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory, redis_client):
     s = Stack(tmp_path_factory.mktemp("e2e"))
-    s.start_api()
-    s.start_worker()
-    yield s
-    s.stop()
+    try:
+        s.start_api()
+        s.start_worker()
+        yield s
+    finally:
+        s.stop()
 
 
 def colmap_children() -> list[str]:
