@@ -55,3 +55,27 @@ def synthetic_episode(tmp_path_factory):
     from shared.synthetic import SyntheticEpisodeConfig, generate_episode
 
     return generate_episode(tmp_path_factory.mktemp("synthetic") / "episode", SyntheticEpisodeConfig(seed=3))
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint():
+    from moto.server import ThreadedMotoServer
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port)
+    server.start()
+    yield f"http://127.0.0.1:{port}"
+    server.stop()
+
+
+@pytest.fixture
+def s3_store(s3_endpoint, monkeypatch):
+    import boto3
+
+    from shared.store.s3 import S3Store
+
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+    bucket = f"bucket-{uuid.uuid4().hex[:12]}"
+    boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1").create_bucket(Bucket=bucket)
+    return S3Store(bucket, prefix="root", endpoint_url=s3_endpoint)

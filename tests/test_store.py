@@ -8,31 +8,6 @@ import pytest
 from shared.errors import InputError
 from shared.store.base import ObjectNotFound, PrefixedStore
 from shared.store.local import LocalStore
-from tests.conftest import free_port
-
-
-@pytest.fixture(scope="module")
-def s3_endpoint():
-    from moto.server import ThreadedMotoServer
-
-    port = free_port()
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port)
-    server.start()
-    yield f"http://127.0.0.1:{port}"
-    server.stop()
-
-
-@pytest.fixture
-def s3_store(s3_endpoint, monkeypatch):
-    import boto3
-
-    from shared.store.s3 import S3Store
-
-    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
-    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
-    bucket = f"b{threading.get_ident() % 100000}x{id(monkeypatch) % 10000}"
-    boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1").create_bucket(Bucket=bucket)
-    return S3Store(bucket, prefix="root", endpoint_url=s3_endpoint)
 
 
 @pytest.fixture(params=["local", "s3"])

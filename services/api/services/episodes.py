@@ -48,7 +48,7 @@ def safe_upload_name(name: str) -> str:
     return "/".join(p for p in parts if p != ".")
 
 
-def _new_records(tenant: str, source: EpisodeSource, stages: list[Stage], options: dict
+def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage], options: dict
                  ) -> tuple[EpisodeRecord, list[JobRecord]]:
     episode_id, pipeline_id = new_id("ep"), new_id("job")
     stage_jobs = [JobRecord(id=new_id("job"), tenant=tenant, episode_id=episode_id, kind="stage", stage=s,
@@ -83,7 +83,7 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
         assert isinstance(body.source, S3Source)
         parse_s3_url(body.source.url)
         source = EpisodeSource(kind="s3", location=body.source.url)
-    episode, jobs = _new_records(tenant, source, stages, body.options)
+    episode, jobs = new_episode_records(tenant, source, stages, body.options)
     return _register_and_start(svc, episode, jobs, idempotency_key, body.cameras)
 
 
@@ -95,7 +95,7 @@ def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], s
     names = [safe_upload_name(f.filename or "") for f in files]
     if len(set(names)) != len(names):
         raise InputError("the upload names the same file twice")
-    episode, jobs = _new_records(tenant, EpisodeSource(kind="upload", location=""), stages, options)
+    episode, jobs = new_episode_records(tenant, EpisodeSource(kind="upload", location=""), stages, options)
     prefix = episode_prefix(tenant, episode.id)
     episode.source.location = f"{prefix}/{keys.INPUT_PREFIX}"
     store = PrefixedStore(svc.store, prefix)

@@ -1,0 +1,126 @@
+"""The worker's job runner (without Celery): failures are typed and recorded, transient ones re-raised,
+pipelines settle, stages work against the S3 backend, and the Celery app is configured for long jobs."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from services.api.services.episodes import new_episode_records
+from services.worker.runner import run_job
+from shared.config import Settings
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.jobs import EpisodeSource, JobState, Stage
+from shared.errors import ErrorCode, TransientError
+from shared.jobs.queue import make_celery
+from shared.jobs.repository import JobRepository
+from shared.store.base import PrefixedStore
+from shared.store.local import LocalStore
+from tests.conftest import TEST_REDIS_URL
+
+
+@pytest.fixture
+def repo(redis_client, namespace) -> JobRepository:
+    return JobRepository.from_url(TEST_REDIS_URL, namespace)
+
+
+def submit(repo: JobRepository, folder: Path, stages=(Stage.SFM,), options=None):
+    episode, jobs = new_episode_records("acme", EpisodeSource(kind="folder", location=str(folder)), list(stages),
+                                        options or {})
+    repo.create_episode(episode, jobs)
+    return episode, jobs
+
+
+def small_episode(src, dest: Path, n: int = 4) -> Path:
+    """A few frames of the synthetic episode, no manifest (each image its own shot), plus a corrupt file."""
+    (dest / "images").mkdir(parents=True)
+    for p in sorted((src.root / "images").glob("*.png"))[:n]:
+        shutil.copy(p, dest / "images" / p.name)
+    (dest / "images" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    return dest
+
+
+def test_bad_input_fails_the_job_and_the_pipeline_with_a_typed_error(repo, tmp_path):
+    (tmp_path / "ep").mkdir()
+    (tmp_path / "ep" / "notes.txt").write_text("no media here")
+    episode, (pipeline, sfm) = submit(repo, tmp_path / "ep")
+    enqueued = []
+    state = run_job(sfm.id, Settings(), repo, LocalStore(tmp_path / "store"), enqueued.append)
+    assert state == JobState.FAILED
+    job = repo.get_job(sfm.id)
+    assert job.error.code == ErrorCode.UNSUPPORTED_TYPE and "notes.txt" in job.error.message
+    assert repo.get_job(pipeline.id).state == JobState.FAILED and enqueued == []
+
+
+def test_corrupt_files_become_warnings_and_known_cameras_skip_sfm(repo, tmp_path, synthetic_episode):
+    folder = small_episode(synthetic_episode, tmp_path / "ep")
+    episode, (pipeline, sfm) = submit(repo, folder)
+    store = LocalStore(tmp_path / "store")
+    PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
+    assert run_job(sfm.id, Settings(), repo, store, lambda j: None) == JobState.SUCCEEDED
+    job = repo.get_job(sfm.id)
+    assert any("broken.png" in w for w in job.warnings)
+    assert keys.CAMERAS in job.artifacts and job.progress == 1.0
+    cams = PrefixedStore(store, episode.artifact_prefix()).get_model(keys.CAMERAS, CamerasFile)
+    assert len(cams.registered()) == 4
+    assert repo.get_job(pipeline.id).state == JobState.SUCCEEDED
+
+
+class FlakyStore(LocalStore):
+    """A store whose writes fail as if the network were down."""
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        raise TransientError("store unreachable")
+
+    def put_file(self, key: str, path: Path) -> None:
+        raise TransientError("store unreachable")
+
+
+def test_transient_errors_are_re_raised_for_retry_and_leave_the_job_open(repo, tmp_path, synthetic_episode):
+    folder = small_episode(synthetic_episode, tmp_path / "ep")
+    episode, (pipeline, sfm) = submit(repo, folder)
+    with pytest.raises(TransientError):
+        run_job(sfm.id, Settings(), repo, FlakyStore(tmp_path / "store"), lambda j: None)
+    job = repo.get_job(sfm.id)
+    assert job.state == JobState.RUNNING and "retrying" in job.message
+    # the retry (a later delivery of the same task) runs it through
+    store = LocalStore(tmp_path / "store")
+    PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
+    assert run_job(sfm.id, Settings(), repo, store, lambda j: None) == JobState.SUCCEEDED
+    assert repo.get_job(sfm.id).attempts == 2
+
+
+def test_stage_writes_through_the_s3_backend(repo, tmp_path, s3_store, synthetic_episode):
+    folder = small_episode(synthetic_episode, tmp_path / "ep")
+    episode, (pipeline, sfm) = submit(repo, folder)
+    PrefixedStore(s3_store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
+    assert run_job(sfm.id, Settings(), repo, s3_store, lambda j: None) == JobState.SUCCEEDED
+    listed = {i.key for i in PrefixedStore(s3_store, episode.artifact_prefix()).list("")}
+    assert {keys.CAMERAS, keys.FRAMES_INDEX} <= listed and "frames/images/broken.png" not in listed
+    assert any(k.startswith(keys.MASKS_PREFIX) for k in listed)
+
+
+def test_s3_episode_source_is_downloaded_for_the_stage(repo, tmp_path, s3_store, s3_endpoint, synthetic_episode):
+    folder = small_episode(synthetic_episode, tmp_path / "ep")
+    s3_store.put_tree("episodes/ep1", folder)
+    url = f"s3://{s3_store.bucket}/{s3_store.prefix}/episodes/ep1"
+    episode, jobs = new_episode_records("acme", EpisodeSource(kind="s3", location=url), [Stage.SFM], {})
+    repo.create_episode(episode, jobs)
+    store = LocalStore(tmp_path / "store")
+    PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
+    settings = Settings(s3_endpoint_url=s3_endpoint)
+    assert run_job(jobs[1].id, settings, repo, store, lambda j: None) == JobState.SUCCEEDED
+    index = PrefixedStore(store, episode.artifact_prefix()).get_json(keys.FRAMES_INDEX)
+    assert len(index["frames"]) == 4
+
+
+def test_celery_is_configured_for_long_idempotent_jobs():
+    settings = Settings()
+    conf = make_celery(settings).conf
+    assert conf.task_serializer == "json" and conf.accept_content == ["json"]
+    assert conf.task_acks_late and conf.worker_prefetch_multiplier == 1 and conf.task_reject_on_worker_lost
+    assert conf.broker_transport_options["visibility_timeout"] > conf.task_time_limit
+    assert {r["queue"] for r in conf.task_routes.values()} == {"sfm", "nerf", "humans"}
