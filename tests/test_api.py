@@ -186,3 +186,24 @@ def test_healthz(client, settings):
 def test_committed_openapi_matches_the_served_one():
     committed = (REPO_ROOT / "api-spec" / "openapi.json").read_text()
     assert committed == render(spec_document()), "api-spec/openapi.json is stale: run `sitcoms3d openapi`"
+
+
+def test_s3_sources_are_checked_before_queueing(settings, s3_store, s3_endpoint):
+    s3_store.put_bytes("episodes/ep1/a.jpg", jpeg_bytes())
+    app_settings = settings.model_copy(update={"s3_endpoint_url": s3_endpoint})
+    with TestClient(create_app(app_settings)) as c:
+        ok = c.post("/v1/episodes", json={"source": {"kind": "s3",
+                    "url": f"s3://{s3_store.bucket}/root/episodes/ep1"}}, headers=ACME)
+        empty = c.post("/v1/episodes", json={"source": {"kind": "s3",
+                       "url": f"s3://{s3_store.bucket}/root/episodes/none"}}, headers=ACME)
+        bad = c.post("/v1/episodes", json={"source": {"kind": "s3", "url": "http://x/y"}}, headers=ACME)
+    assert ok.status_code == 202, ok.text
+    assert empty.status_code == 422 and empty.json()["error"]["code"] == "empty_episode"
+    assert bad.status_code == 422 and bad.json()["error"]["code"] == "invalid_input"
+    assert len(queued_task_ids()) == 1
+
+
+def test_declared_upload_size_is_checked_first(client):
+    big = io.BytesIO(b"\0" * 500_000)
+    r = client.post("/v1/episodes", files=[("files", ("a.mp4", big, "video/mp4"))], headers=ACME)
+    assert r.status_code == 413 and "exceeds 400000" in r.json()["error"]["message"]

@@ -15,7 +15,6 @@ from shared.synthetic import (Box, PersonPose, PersonShape, PinholeCamera, Scene
                               SyntheticEpisode, SyntheticEpisodeConfig, generate_episode, load_scene_file,
                               load_static_scene, look_at)
 
-cv2.setNumThreads(1)
 
 SMALL = SyntheticEpisodeConfig(seed=3, width=320, height=240, n_shots=3, frames_per_shot=2, texels_per_m=128)
 

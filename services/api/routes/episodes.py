@@ -63,6 +63,10 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
     """Submit an episode: a server folder or S3 prefix (JSON body) or the files themselves (multipart)."""
     content_type = request.headers.get("content-type", "")
     if content_type.startswith("multipart/form-data"):
+        declared = int(request.headers.get("content-length") or 0)
+        if declared > svc.settings.max_upload_bytes:
+            raise Sitcoms3dError(f"the upload ({declared} bytes) exceeds {svc.settings.max_upload_bytes} bytes",
+                                 ErrorCode.FILE_TOO_LARGE)
         form = await request.form(max_files=100_000, max_fields=100)
         files = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
         stages = [s.strip() for s in str(form.get("stages") or "sfm").split(",") if s.strip()]

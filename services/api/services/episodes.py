@@ -35,6 +35,19 @@ def resolve_allowed_folder(path: str, allowed_roots: list[Path]) -> Path:
     return real
 
 
+def check_s3_prefix(url: str, endpoint_url: str | None) -> None:
+    """Refuse an S3 prefix that holds nothing, before any job is queued."""
+    from shared.store.s3 import S3Store
+
+    bucket, prefix = parse_s3_url(url)
+    try:
+        found = S3Store(bucket, prefix, endpoint_url=endpoint_url).list("")
+    except Exception as exc:  # noqa: BLE001 - any S3 failure here means the source cannot be read
+        raise Sitcoms3dError(f"cannot list {url}: {exc}", ErrorCode.NOT_FOUND) from exc
+    if not found:
+        raise Sitcoms3dError(f"{url} holds no file", ErrorCode.EMPTY_EPISODE)
+
+
 def _supported_suffixes() -> set[str]:
     conf = IngestConfig()
     return conf.image_suffixes() | conf.video_suffixes()
@@ -81,7 +94,7 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
         source = EpisodeSource(kind="folder", location=str(folder))
     else:
         assert isinstance(body.source, S3Source)
-        parse_s3_url(body.source.url)
+        check_s3_prefix(body.source.url, svc.settings.s3_endpoint_url)
         source = EpisodeSource(kind="s3", location=body.source.url)
     episode, jobs = new_episode_records(tenant, source, stages, body.options)
     return _register_and_start(svc, episode, jobs, idempotency_key, body.cameras)
