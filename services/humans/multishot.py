@@ -1,0 +1,249 @@
+"""Multi-shot fitting across a shot change t -> t+1, for every candidate pair (person i at t, person j at t+1).
+
+All M x N candidate pairs are fitted in one batch. Modes:
+
+* ``calibrated``: both cameras known (K and extrinsics, one world). Each pair is two bodies sharing
+  one shape, each reprojected into its own camera, tied by E_glob (world joints agree).
+  Initialised from DLT triangulation of the pair's joints.
+* ``partial``: intrinsics known, extrinsics unknown. The two bodies share shape *and* pose, each has
+  its own root (orientation + translation) in its own camera frame; no E_glob.
+* ``uncalibrated``: no calibration; focal = focal_factor * max(width, height). Every detection is
+  fitted on its own, then each pair's joints are aligned by a similarity and compared.
+
+A pair's cost = mean over both views of the normalised reprojection error (mean joint error / person
+size, each joint capped) + glob_cost_weight * joint disagreement / body height (world distance for
+``calibrated``, after alignment for ``uncalibrated``, none for ``partial``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from services.humans import fitting, skeleton
+from services.humans.body_model import BodyModel, BodyParams
+from services.humans.cameras import Camera, triangulate_dlt
+from services.humans.keypoints_io import PersonKeypoints, stack
+
+Mode = Literal["calibrated", "partial", "uncalibrated"]
+
+
+def _default_fit() -> fitting.FitConfig:
+    return fitting.FitConfig(stages=(fitting.FitStage(iters=6, free=("root",)), fitting.FitStage(iters=30)))
+
+
+class MultiShotConfig(BaseModel):
+    mode: Mode = "calibrated"
+    fit: fitting.FitConfig = Field(default_factory=_default_fit)
+    hypothesis_iters: int = Field(6, ge=1)  # root-only iterations to rank the monocular headings
+    n_yaw: int = Field(4, ge=1)
+    focal_factor: float = Field(1.0, gt=0.0)  # uncalibrated: focal = factor * max(width, height)
+    glob_cost_weight: float = Field(1.0, ge=0.0)
+    reproj_cap: float = Field(0.5, gt=0.0)  # per-joint error cap (fraction of person size) in the cost
+    min_common_joints: int = Field(4, ge=1)  # pairs seeing fewer joints in both views cost inf
+    # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
+    # (E_glob's limit: no motion between t and t+1).
+    calibrated_bodies: Literal["glob", "shared"] = "glob"
+
+
+@dataclasses.dataclass
+class PairFit:
+    i: int
+    j: int
+    cost: float
+    reproj_norm: tuple[float, float]  # view a, view b
+    reproj_px: tuple[float, float]
+    agreement_m: float  # calibrated: world joint distance; uncalibrated: after similarity alignment; partial: 0
+    height_m: float
+    params_a: BodyParams  # batch 1
+    params_b: BodyParams
+    joints_a: np.ndarray  # [23,3] in `frame`
+    joints_b: np.ndarray
+    frame: Literal["world", "camera"]  # camera: each body in its own view's camera frame
+
+
+@dataclasses.dataclass
+class MultiShotResult:
+    mode: Mode
+    cost: np.ndarray  # [M,N], inf where a pair could not be fitted
+    pairs: list[list[PairFit | None]]
+    seconds: float
+
+    def pair(self, i: int, j: int) -> PairFit | None:
+        return self.pairs[i][j]
+
+
+def fit_shot_change(
+    model: BodyModel,
+    cam_a: Camera,
+    people_a: Sequence[PersonKeypoints],
+    cam_b: Camera,
+    people_b: Sequence[PersonKeypoints],
+    config: MultiShotConfig | None = None,
+) -> MultiShotResult:
+    """Fit all M x N candidate pairs between two shots' frames (see module docstring)."""
+    cfg = config or MultiShotConfig()
+    t0 = time.perf_counter()
+    M, N = len(people_a), len(people_b)
+    empty = MultiShotResult(cfg.mode, np.full((M, N), np.inf), [[None] * N for _ in range(M)], 0.0)
+    if M == 0 or N == 0:
+        return empty
+    if cfg.mode == "calibrated":
+        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg)
+    elif cfg.mode == "partial":
+        result = _partial(model, Camera.intrinsics_only(cam_a.K, cam_a.width, cam_a.height), people_a,
+                          Camera.intrinsics_only(cam_b.K, cam_b.width, cam_b.height), people_b, cfg)
+    else:
+        result = _uncalibrated(model, Camera.heuristic(cam_a.width, cam_a.height, cfg.focal_factor), people_a,
+                               Camera.heuristic(cam_b.width, cam_b.height, cfg.focal_factor), people_b, cfg)
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _pairs_arrays(people_a, people_b):
+    ka, ca, sa = stack(people_a)
+    kb, cb, sb = stack(people_b)
+    M, N = len(ka), len(kb)
+    ii, jj = np.meshgrid(np.arange(M), np.arange(N), indexing="ij")
+    ii, jj = ii.reshape(-1), jj.reshape(-1)
+    kp = np.stack([ka[ii], kb[jj]], 1)
+    cf = np.stack([ca[ii], cb[jj]], 1)
+    sc = np.stack([sa[ii], sb[jj]], 1)
+    return ii, jj, kp, cf, sc
+
+
+def _quick_pick(model: BodyModel, cams: Sequence[Camera], kp: np.ndarray, cf: np.ndarray, sc: np.ndarray, orients: np.ndarray, transls: np.ndarray) -> int:
+    """The candidate root whose canonical body reprojects best in the given views (no optimisation)."""
+    canon = model.canonical_joints(model.default_shape(1))[0].double().numpy()
+    best, best_err = 0, np.inf
+    for h, (R, t) in enumerate(zip(orients, transls)):
+        pts = canon @ R.T + t
+        err = 0.0
+        for cam, k, c, s in zip(cams, kp, cf, sc):
+            depth = cam.to_camera(pts)[:, 2]
+            e = np.minimum(np.linalg.norm(cam.project(pts) - k, axis=-1) / s, 1.0)
+            e = np.where(depth > 0, e, 1.0)
+            err += float((c * e).sum() / max(c.sum(), 1e-6))
+        if err < best_err:
+            best, best_err = h, err
+    return best
+
+
+def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> MultiShotResult:
+    M, N = len(people_a), len(people_b)
+    ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b)
+    C = len(ii)
+    P = np.stack([cam_a.P, cam_b.P])
+    orient = np.zeros((C, 2, 3, 3))
+    transl = np.zeros((C, 2, 3))
+    heights = np.zeros(C)
+    common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
+    for c in range(C):
+        w = cf[c, 0] * cf[c, 1]
+        pts = triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), kp[c].transpose(1, 0, 2), cf[c].T)
+        in_front = (cam_a.to_camera(np.nan_to_num(pts))[:, 2] > 0) & (cam_b.to_camera(np.nan_to_num(pts))[:, 2] > 0)
+        init = fitting.init_from_points(model, np.where(in_front[:, None], pts, np.nan), w)
+        if init is None:
+            o, t = fitting.monocular_hypotheses(model, cam_a, kp[c, 0], cf[c, 0], n_yaw=cfg.n_yaw)
+            h = _quick_pick(model, [cam_a, cam_b], kp[c], cf[c], sc[c], o, t)
+            init = fitting.RootInit(o[h], t[h], cfg.fit.prior.height_mean_m)
+        orient[c] = init.orient
+        transl[c] = init.transl
+        heights[c] = init.height
+    shape = model.shape_for_height(heights).reshape(C, 1, -1)
+    shared = cfg.calibrated_bodies == "shared"
+    layout = fitting.ONE_BODY_TWO_VIEWS if shared else fitting.PAIR_GLOB
+    roots = (orient[:, :1], transl[:, :1]) if shared else (orient, transl)
+    prob = fitting.Problem.build(layout, [[cam_a, cam_b]] * C, kp, cf, sc, *roots, shape, model.num_pose, dtype=model.dtype)
+    res = fitting.fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+    agreement = np.zeros(C) if shared else res.glob_m[:, 0].numpy()
+    return _collect(res, ii, jj, M, N, agreement, common, cfg, "world")
+
+
+def _best_single_roots(model, cams: Sequence[Camera], people: Sequence[PersonKeypoints], cfg: MultiShotConfig):
+    ks, cs, ss = stack(people)
+    shape = model.default_shape(len(people)).reshape(len(people), 1, -1)
+    return fitting.best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+
+
+def _partial(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> MultiShotResult:
+    M, N = len(people_a), len(people_b)
+    o_a, t_a = _best_single_roots(model, [cam_a] * M, people_a, cfg)
+    o_b, t_b = _best_single_roots(model, [cam_b] * N, people_b, cfg)
+    ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b)
+    C = len(ii)
+    orient = np.stack([o_a[ii], o_b[jj]], 1)
+    transl = np.stack([t_a[ii], t_b[jj]], 1)
+    common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
+    prob = fitting.Problem.build(
+        fitting.PAIR_SHARED_POSE, [[cam_a, cam_b]] * C, kp, cf, sc, orient, transl,
+        model.default_shape(C).reshape(C, 1, -1), model.num_pose, dtype=model.dtype,
+    )
+    res = fitting.fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+    return _collect(res, ii, jj, M, N, np.zeros(C), common, cfg, "camera")
+
+
+def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> MultiShotResult:
+    M, N = len(people_a), len(people_b)
+    cams = [cam_a] * M + [cam_b] * N
+    people = list(people_a) + list(people_b)
+    o, t = _best_single_roots(model, cams, people, cfg)
+    ks, cs, ss = stack(people)
+    n = M + N
+    prob = fitting.Problem.build(
+        fitting.SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], o[:, None], t[:, None],
+        model.default_shape(n).reshape(n, 1, -1), model.num_pose, dtype=model.dtype,
+    )
+    single = fitting.fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+    ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b)
+    C = len(ii)
+    common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
+    joints = single.joints[:, 0].double().numpy()
+    agreement = np.zeros(C)
+    aligned_b = np.zeros((C, skeleton.NUM_JOINTS, 3))
+    for c, (i, j) in enumerate(zip(ii, jj)):
+        ja, jb = joints[i], joints[M + j]
+        wgt = np.minimum(cf[c, 0], cf[c, 1]) + 1e-3
+        s, R, tt = fitting.umeyama(jb, ja, wgt)
+        aligned_b[c] = s * jb @ R.T + tt
+        agreement[c] = float(np.linalg.norm(aligned_b[c] - ja, axis=-1).mean())
+    costs = np.full((M, N), np.inf)
+    pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
+    for c, (i, j) in enumerate(zip(ii, jj)):
+        ra, rb = float(single.reproj_norm[i, 0]), float(single.reproj_norm[M + j, 0])
+        height = float(single.height[i, 0])
+        cost = 0.5 * (ra + rb) + cfg.glob_cost_weight * agreement[c] / max(height, 1e-3)
+        if common[c] < cfg.min_common_joints:
+            cost = np.inf
+        costs[i, j] = cost
+        pairs[i][j] = PairFit(
+            int(i), int(j), float(cost), (ra, rb),
+            (float(single.reproj_px[i, 0]), float(single.reproj_px[M + j, 0])), float(agreement[c]), height,
+            single.params.index([i]), single.params.index([M + j]), joints[i], joints[M + j], "camera",
+        )
+    return MultiShotResult("uncalibrated", costs, pairs, 0.0)
+
+
+def _collect(res: fitting.FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConfig, frame) -> MultiShotResult:
+    costs = np.full((M, N), np.inf)
+    pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
+    joints = res.joints.double().numpy()
+    nb = joints.shape[1]
+    second = 1 if nb > 1 else 0  # one shared body: both views' body is the same
+    for c, (i, j) in enumerate(zip(ii, jj)):
+        ra, rb = float(res.reproj_norm[c, 0]), float(res.reproj_norm[c, 1])
+        height = float(res.height[c, 0])
+        cost = 0.5 * (ra + rb) + cfg.glob_cost_weight * float(agreement[c]) / max(height, 1e-3)
+        if common[c] < cfg.min_common_joints or not np.isfinite(cost):
+            cost = np.inf
+        costs[i, j] = cost
+        pairs[i][j] = PairFit(
+            int(i), int(j), float(cost), (ra, rb), (float(res.reproj_px[c, 0]), float(res.reproj_px[c, 1])),
+            float(agreement[c]), height, res.params.index([nb * c]), res.params.index([nb * c + second]),
+            joints[c, 0], joints[c, second], frame,
+        )
+    return MultiShotResult(cfg.mode, costs, pairs, 0.0)

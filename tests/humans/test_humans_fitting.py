@@ -1,0 +1,77 @@
+"""Multi-shot fitting recovers known bodies; Hungarian re-ID recovers a known permutation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from humans_synth import look_at, person_from_joints, random_bodies
+from services.humans import metrics, multishot, reid
+from services.humans.keypoints_io import PersonKeypoints
+
+
+@pytest.fixture(scope="module")
+def scene(body):
+    """Three people side by side, seen by two calibrated cameras (the two sides of a shot change)."""
+    truth = random_bodies(body, 3, seed=3)
+    joints = body(truth).joints.double().numpy()
+    cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
+    cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+    perm = [2, 0, 1]  # detection k of shot b is person perm[k]
+    people_a = [person_from_joints(cam_a, j) for j in joints]
+    people_b = [person_from_joints(cam_b, joints[p]) for p in perm]
+    return dict(truth=truth, joints=joints, cam_a=cam_a, cam_b=cam_b, perm=perm, people_a=people_a, people_b=people_b)
+
+
+def _expected(perm):
+    return {(p, k) for k, p in enumerate(perm)}
+
+
+def test_calibrated_recovers_bodies_and_identities(body, scene):
+    res = multishot.fit_shot_change(body, scene["cam_a"], scene["people_a"], scene["cam_b"], scene["people_b"])
+    assert res.cost.shape == (3, 3)
+    matches = reid.match(res.cost, threshold=0.05)
+    assert {(m.i, m.j) for m in matches} == _expected(scene["perm"])
+    for m in matches:
+        pair = res.pair(m.i, m.j)
+        truth = scene["joints"][m.i]
+        assert metrics.mpjpe(pair.joints_a, truth) < 0.02  # metres
+        assert metrics.mpjpe(pair.joints_b, truth) < 0.02
+        assert max(pair.reproj_px) < 2.0
+        assert abs(pair.height_m - float(body(scene["truth"].index([m.i])).height)) < 0.03
+    wrong = [res.cost[i, j] for i in range(3) for j in range(3) if (i, j) not in _expected(scene["perm"])]
+    assert min(wrong) > 5 * max(m.cost for m in matches)
+
+
+def test_partial_and_uncalibrated_recover_identities(body, scene):
+    for mode in ("partial", "uncalibrated"):
+        res = multishot.fit_shot_change(
+            body, scene["cam_a"], scene["people_a"], scene["cam_b"], scene["people_b"], multishot.MultiShotConfig(mode=mode)
+        )
+        assert {(m.i, m.j) for m in reid.match(res.cost, threshold=0.2)} == _expected(scene["perm"]), mode
+        pair = res.pair(0, 1)
+        assert pair.frame == "camera"
+        # Up to a similarity (unknown extrinsics / focal), the body is right.
+        assert metrics.pa_mpjpe(pair.joints_a, scene["joints"][0]) < (0.02 if mode == "partial" else 0.08)
+
+
+def test_triangulation_baseline_and_threshold(scene):
+    cost = reid.triangulation_cost(scene["cam_a"], scene["people_a"], scene["cam_b"], scene["people_b"])
+    assert {(m.i, m.j) for m in reid.match(cost, threshold=0.01)} == _expected(scene["perm"])
+    # A threshold below every cost leaves everyone unmatched; inf never matches.
+    assert reid.match(cost + 1.0, threshold=0.5) == []
+    inf = np.full((2, 2), np.inf)
+    inf[0, 1] = 0.1
+    assert [(m.i, m.j) for m in reid.match(inf, threshold=1.0)] == [(0, 1)]
+
+
+def test_degenerate_detections_do_not_crash(body, scene):
+    legs_only = np.zeros(23)
+    legs_only[[13, 14, 15, 16]] = 1.0
+    sparse = person_from_joints(scene["cam_b"], scene["joints"][0], legs_only)
+    res = multishot.fit_shot_change(body, scene["cam_a"], scene["people_a"][:1], scene["cam_b"], [sparse])
+    assert res.cost.shape == (1, 1)
+    assert np.isinf(res.cost[0, 0]) or res.cost[0, 0] >= 0
+    empty = multishot.fit_shot_change(body, scene["cam_a"], [], scene["cam_b"], scene["people_b"])
+    assert empty.cost.shape == (0, 3) and reid.match(empty.cost, 1.0) == []
+    assert isinstance(sparse, PersonKeypoints)

@@ -1,0 +1,40 @@
+"""BlazePose on real person crops (pose2sim_lab video frame), boxes from the OpenPose detections."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from humans_synth import POSE2SIM_TRIAL
+from services.humans import skeleton
+from services.humans.keypoints_io import parse_openpose
+from shared.errors import InputError
+
+
+def test_blazepose_on_pose2sim_frame():
+    pytest.importorskip("mediapipe")
+    import cv2
+
+    video = POSE2SIM_TRIAL / "videos" / "cam01.mp4"
+    detections = POSE2SIM_TRIAL / "pose" / "cam01_json" / "cam01.0000.json"
+    if not video.is_file() or not detections.is_file():
+        pytest.skip(f"pose2sim_lab data absent ({video})")
+    from services.humans.keypoints_mediapipe import BlazePoseEstimator
+
+    ok, bgr = cv2.VideoCapture(str(video)).read()
+    assert ok
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    openpose = max(parse_openpose(detections).people, key=lambda p: p.box.height)
+    with BlazePoseEstimator() as est:
+        frame = est.estimate(rgb, [openpose.box, (0, 0, 3, 3)])
+        with pytest.raises(InputError):
+            est.estimate(rgb[..., 0], [openpose.box])
+    assert len(frame.people) == 1 and frame.skipped[0].index == 1
+    person = frame.people[0]
+    assert person.source == "blazepose33"
+    assert person.confidence[skeleton.JOINT_INDEX["left_small_toe"]] == 0.0
+    both = (person.conf() > 0.5) & (openpose.conf() > 0.3)
+    assert both.sum() >= 10
+    err = np.linalg.norm(person.xy()[both] - openpose.xy()[both], axis=-1)
+    # Two detectors on the same body agree to a small fraction of its ~900 px height.
+    assert np.median(err) < 0.05 * openpose.box.height
