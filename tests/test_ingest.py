@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import shared_data
+from tests.conftest import shared_data
 
 from services.ingest.config import IngestConfig
 from services.ingest.frames import plan_frames, video_shot_frames

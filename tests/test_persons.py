@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import shared_data
+from tests.conftest import shared_data
 
 from services.persons import (
     BoxMasker,

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from humans_synth import POSE2SIM_TRIAL
+from tests.humans.humans_synth import POSE2SIM_TRIAL
 from services.humans import skeleton
 from services.humans.keypoints_io import (
     Box, ParseConfig, PersonKeypoints, detect_openpose_layout, parse_coco, parse_coco_dict, parse_openpose,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from humans_synth import POSE2SIM_TRIAL
+from tests.humans.humans_synth import POSE2SIM_TRIAL
 from services.humans import skeleton
 from services.humans.keypoints_io import parse_openpose
 from shared.errors import InputError
