@@ -1,16 +1,29 @@
 """Benchmark the human fitting on pose2sim_lab: two calibrated cameras at one instant as a shot change.
 
-For each instant and camera pair, every candidate pair of detections is fitted (multishot, one batch),
-the Hungarian match is checked, and the main person's fitted joints are compared with the
-Pose2Sim-triangulated .trc markers (world = (trcZ, trcX, trcY)), and projected into the two held-out
-cameras for cross-view PCK@0.5 (torso diameter) against their OpenPose detections. Then monocular
-fits (shape fixed to the track's shape from the first shot change) are timed and scored per camera.
+Multi-shot rows: for each instant and camera pair (a, b), every candidate pair of detections is fitted
+in one batch (calibrated / partial: intrinsics only / uncalibrated: heuristic focal), the Hungarian
+match is checked, and the main person's fitted joints (camera-frame fits are put in the world with
+a's true extrinsics) are compared with the Pose2Sim-triangulated .trc markers (world = (trcZ, trcX,
+trcY)): MPJPE, root-relative MPJPE (mid-hips subtracted: the fair comparison for the modes that
+cannot know absolute depth) and PA-MPJPE, and PCK@0.5 (torso diameter) of the body projected into the two held-out
+cameras against their OpenPose detections. `2-view DLT` is the direct triangulation of the same two
+detections, the reference a body model has to beat.
 
-The .trc markers are themselves triangulated OpenPose BODY_25B detections, not marker truth.
+Monocular rows (the contextual ablation): instant f in camera a fitted alone (shape from the
+calibrated pair fit at the previous evaluated instant), projected into camera b at the same instant
+(the frame after the shot change): cross-shot PCK@0.5 against b's detection. Rows: full context,
+no camera (heuristic focal, camera frame; scored through a's true extrinsics), no shape (free),
+no structure, no context. pose2sim has no NeRF: the structure rows use a density grid made solid
+below the lab floor (z < 0, Qualisys world) — the one piece of scene geometry known here.
+
+The .trc markers are themselves triangulated OpenPose BODY_25B detections (4 views, Pose2Sim's
+outlier rejection: views with reprojection error > 15 px or likelihood < 0.3 are dropped), not marker
+truth: even plain 4-view DLT of the same detections is ~30 mm from them, 2-view DLT 44-108 mm.
 Markers used (19): nose, shoulders, elbows, wrists, hips, knees, ankles, big toes, small toes, heels.
 The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left out.
 
-    python bench/humans/pose2sim.py --frames 20 --pairs 1-2,3-4,1-3,2-4 --out /tmp/pose2sim.json
+    python bench/humans/pose2sim.py --frames 20 --out bench/results/humans_pose2sim.json
+    python bench/humans/pose2sim.py --modes calibrated --monocular '' --pairs 1-2,3-4   # quicker
 """
 
 from __future__ import annotations
@@ -29,9 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from services.humans import metrics, multishot, reid, skeleton  # noqa: E402
 from services.humans.body_model import AnnyBody, AnnyConfig  # noqa: E402
-from services.humans.cameras import Camera, undistort_points  # noqa: E402
+from services.humans.cameras import Camera, triangulate_dlt, undistort_points  # noqa: E402
 from services.humans.keypoints_io import KeypointFrame, PersonKeypoints, parse_openpose  # noqa: E402
 from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
+from services.humans.structure import DensityGrid, StructureTerm  # noqa: E402
 
 DEFAULT_ROOT = Path("/work/shared/data/pose2sim_lab/Pose2Sim/S00_Demo_Session")
 TRIAL = "S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial"
@@ -99,6 +113,40 @@ def to_world(joints: np.ndarray, frame: str, cam: Camera) -> np.ndarray:
     return joints if frame == "world" else cam.to_world(joints)
 
 
+def floor_grid(z_floor: float = 0.0, voxel_m: float = 0.05) -> DensityGrid:
+    """A density grid that is solid below the lab floor (z < z_floor, Qualisys world Z up) and free above:
+    pose2sim has no NeRF, so the structure term is exercised against the one surface known to exist."""
+    grid = DensityGrid.from_box(np.array([-4.0, -4.0, -0.5]), np.array([4.0, 4.0, 2.5]), voxel_m)
+    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
+    return DensityGrid.create(np.where(z < z_floor, 200.0, 0.0).astype(np.float32), grid.world_to_grid)
+
+
+def triangulated(cam_a: Camera, pa: PersonKeypoints, cam_b: Camera, pb: PersonKeypoints) -> np.ndarray:
+    """The two detections' joints triangulated by DLT [23,3]: the no-model reference."""
+    P = np.stack([cam_a.P, cam_b.P])
+    return triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), np.stack([pa.xy(), pb.xy()], 1),
+                           np.stack([pa.conf(), pb.conf()], 1))
+
+
+def root_relative(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
+    """MPJPE after subtracting each skeleton's mid-hip (the usual protocol when absolute depth is unknown)."""
+    hips = [skeleton.JOINT_INDEX["left_hip"], skeleton.JOINT_INDEX["right_hip"]]
+    return float(metrics.mpjpe(pred - pred[hips].mean(0), truth - truth[hips].mean(0), mask))
+
+
+def heldout_pck(joints_world: np.ndarray, cams: dict, held: list[int], people: dict, f: int, truth, mask) -> float | None:
+    hits = total = 0
+    for c in held:
+        ph = people[(c, f)]
+        ih = main_person(ph, cams[c][0], truth, mask)
+        if ih is None:
+            continue
+        acc, n = metrics.pck(cams[c][0].project(joints_world)[None], ph[ih].xy()[None], ph[ih].conf()[None], 0.5)
+        hits += acc * n
+        total += n
+    return hits / total if total else None
+
+
 def run(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     root = Path(args.root)
@@ -111,11 +159,12 @@ def run(args: argparse.Namespace) -> dict:
     people = {
         (c, f): undistorted(parse_openpose(root / TRIAL / "pose" / f"cam{c:02d}_json" / f"cam{c:02d}.{f:04d}.json"), *cams[c])
         for c in cams
-        for f in instants
+        for f in range(n_frames)
     }
     rows = []
-    track_shape = None
-    for mode in args.modes.split(","):
+    shapes: dict[tuple[int, int], torch.Tensor] = {}  # (pair, instant) -> calibrated shape (for the monocular rows)
+    modes = [m for m in args.modes.split(",") if m]
+    for mode in modes:
         cfg = multishot.MultiShotConfig(mode=mode, calibrated_bodies=args.calibrated_bodies)
         for a, b in pairs:
             held = [c for c in cams if c not in (a, b)]
@@ -134,96 +183,137 @@ def run(args: argparse.Namespace) -> dict:
                     "seconds": res.seconds, "seconds_per_pair": res.seconds / (len(pa) * len(pb)),
                     "mpjpe_mm": 1000 * float(metrics.mpjpe(joints, truth, mask)),
                     "pa_mpjpe_mm": 1000 * float(metrics.pa_mpjpe(joints, truth, mask)),
+                    "root_mpjpe_mm": 1000 * root_relative(joints, truth, mask),
                     "cost": pf.cost, "height_m": pf.height_m,
                     "reid_correct": any(m.i == ia and m.j == ib for m in matches),
                     "matches": [(m.i, m.j, round(m.cost, 4)) for m in matches],
                     "cost_matrix": np.round(res.cost, 4).tolist(),
+                    "pck_heldout": heldout_pck(joints, cams, held, people, f, truth, mask),
                 }
                 if mode == "calibrated":
                     tri = reid.triangulation_cost(cams[a][0], pa, cams[b][0], pb)
                     row["tri_cost_matrix"] = np.round(tri, 4).tolist()
                     row["tri_reid_correct"] = any(m.i == ia and m.j == ib for m in reid.match(tri, args.tri_threshold))
-                if mode == "calibrated":
-                    hits = total = 0
-                    for c in held:
-                        ph = people[(c, f)]
-                        ih = main_person(ph, cams[c][0], truth, mask)
-                        if ih is None:
-                            continue
-                        acc, n = metrics.pck(cams[c][0].project(pf.joints_a)[None], ph[ih].xy()[None], ph[ih].conf()[None], 0.5)
-                        hits += acc * n
-                        total += n
-                    row["pck_heldout"] = hits / total if total else None
-                    if track_shape is None:
-                        track_shape = pf.params_a.shape.clone()
+                    dlt = triangulated(cams[a][0], pa[ia], cams[b][0], pb[ib])
+                    row["tri2_mpjpe_mm"] = 1000 * float(metrics.mpjpe(dlt, truth, mask & np.isfinite(dlt).all(-1)))
+                    shapes[((a, b), f)] = pf.params_a.shape[0].clone()
                 rows.append(row)
-                print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
-    mono = []
-    if track_shape is not None and args.monocular:
-        for ablation in args.monocular.split(","):
-            for c in cams:
-                sel = [(f, main_person(people[(c, f)], cams[c][0], truth_all[f], mask)) for f in instants]
-                sel = [(f, k) for f, k in sel if k is not None]
-                batch = [people[(c, f)][k] for f, k in sel]
-                mcfg = MonocularConfig.ablation(ablation)
-                fit = fit_monocular(model, [cams[c][0]] * len(batch), batch, track_shape.expand(len(batch), -1), mcfg)
-                world = np.stack([to_world(j, fit.frame, cams[c][0]) for j in fit.joints])
-                truth = truth_all[[f for f, _ in sel]]
-                mono.append({
-                    "ablation": ablation, "camera": c, "person_frames": len(batch),
-                    "seconds_per_person_frame": fit.seconds / max(len(batch), 1),
-                    "mpjpe_mm": 1000 * float(np.nanmean(metrics.mpjpe(world, truth, np.broadcast_to(mask, truth.shape[:2])))),
-                    "pa_mpjpe_mm": 1000 * float(np.nanmean(metrics.pa_mpjpe(world, truth, np.broadcast_to(mask, truth.shape[:2])))),
-                    "reproj_px": float(np.mean(fit.reproj_px)),
-                })
-                print(json.dumps(mono[-1]), flush=True)
+                print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
+                                  if k not in ("cost_matrix", "tri_cost_matrix")}), flush=True)
+    mono = monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes)
     return {"rows": rows, "monocular": mono, "summary": summarise(rows, mono)}
 
 
+def monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes) -> list[dict]:
+    """Contextual monocular ablation: fit instant f in camera a alone, project into camera b (the other side
+    of the shot change, same instant) and score PCK@0.5 against b's detection. The track shape is the
+    calibrated pair fit of (a, b) at the *previous* evaluated instant (the nearest other shot change);
+    without camera the camera-frame body is put in the world with a's true extrinsics for scoring."""
+    if not args.monocular or not shapes:
+        return []
+    structure = StructureTerm(floor_grid())  # used by the rows whose config keeps structure and camera on
+    out = []
+    for ablation in args.monocular.split(","):
+        mcfg = MonocularConfig.ablation(ablation)
+        for a, b in pairs:
+            sel = []
+            for n, f in enumerate(instants):
+                ia = main_person(people[(a, f)], cams[a][0], truth_all[f], mask)
+                ib = main_person(people[(b, f)], cams[b][0], truth_all[f], mask)
+                prev = instants[n - 1] if n > 0 else instants[1]
+                if ia is not None and ib is not None and ((a, b), prev) in shapes:
+                    sel.append((f, ia, ib, shapes[((a, b), prev)]))
+            if not sel:
+                continue
+            batch = [people[(a, f)][ia] for f, ia, _, _ in sel]
+            shape = torch.stack([s for *_, s in sel])
+            fit = fit_monocular(model, [cams[a][0]] * len(batch), batch, shape, mcfg, structure=structure)
+            world = np.stack([to_world(j, fit.frame, cams[a][0]) for j in fit.joints])
+            truth = truth_all[[f for f, *_ in sel]]
+            m = np.broadcast_to(mask, truth.shape[:2])
+            proj = np.stack([cams[b][0].project(w) for w in world])
+            gt = [people[(b, f)][ib] for f, _, ib, _ in sel]
+            pck, n_joints = metrics.pck(proj, np.stack([g.xy() for g in gt]), np.stack([g.conf() for g in gt]), 0.5)
+            out.append({
+                "ablation": ablation, "pair": f"{a}-{b}", "person_frames": len(batch),
+                "seconds_per_person_frame": fit.seconds / max(len(batch), 1),
+                "cross_shot_pck": pck, "pck_joints": n_joints,
+                "mpjpe_mm": 1000 * float(np.nanmean(metrics.mpjpe(world, truth, m))),
+                "pa_mpjpe_mm": 1000 * float(np.nanmean(metrics.pa_mpjpe(world, truth, m))),
+                "reproj_px": float(np.mean(fit.reproj_px)),
+                "structure_inside": None if fit.structure_inside is None else float(np.mean(fit.structure_inside)),
+            })
+            print(json.dumps(out[-1]), flush=True)
+    return out
+
+
+def _mean(values) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
 def summarise(rows: list[dict], mono: list[dict]) -> dict:
-    out: dict = {}
-    for mode in sorted({r["mode"] for r in rows}):
+    out: dict = {"multishot": {}, "multishot_by_pair": {}, "monocular": {}}
+    for mode in dict.fromkeys(r["mode"] for r in rows):
         sel = [r for r in rows if r["mode"] == mode]
-        pck = [r["pck_heldout"] for r in sel if r.get("pck_heldout") is not None]
-        out[mode] = {
+        out["multishot"][mode] = {
             "n": len(sel),
-            "mpjpe_mm": float(np.mean([r["mpjpe_mm"] for r in sel])),
-            "pa_mpjpe_mm": float(np.mean([r["pa_mpjpe_mm"] for r in sel])),
-            "reid_accuracy": float(np.mean([r["reid_correct"] for r in sel])),
-            "tri_reid_accuracy": float(np.mean([r["tri_reid_correct"] for r in sel])) if mode == "calibrated" else None,
-            "seconds_per_pair": float(np.mean([r["seconds_per_pair"] for r in sel])),
-            "pck_heldout": float(np.mean(pck)) if pck else None,
+            "mpjpe_mm": _mean(r["mpjpe_mm"] for r in sel),
+            "pa_mpjpe_mm": _mean(r["pa_mpjpe_mm"] for r in sel),
+            "root_mpjpe_mm": _mean(r["root_mpjpe_mm"] for r in sel),
+            "pck_heldout": _mean(r.get("pck_heldout") for r in sel),
+            "reid_accuracy": _mean(r["reid_correct"] for r in sel),
+            "tri_reid_accuracy": _mean(r.get("tri_reid_correct") for r in sel),
+            "tri2_mpjpe_mm": _mean(r.get("tri2_mpjpe_mm") for r in sel),
+            "seconds_per_pair": _mean(r["seconds_per_pair"] for r in sel),
         }
-    for ablation in sorted({m["ablation"] for m in mono}):
+        for pair in dict.fromkeys(r["pair"] for r in sel):
+            ps = [r for r in sel if r["pair"] == pair]
+            out["multishot_by_pair"][f"{mode} {pair}"] = {
+                "n": len(ps), "mpjpe_mm": _mean(r["mpjpe_mm"] for r in ps), "pa_mpjpe_mm": _mean(r["pa_mpjpe_mm"] for r in ps),
+                "root_mpjpe_mm": _mean(r["root_mpjpe_mm"] for r in ps),
+                "pck_heldout": _mean(r.get("pck_heldout") for r in ps), "tri2_mpjpe_mm": _mean(r.get("tri2_mpjpe_mm") for r in ps),
+            }
+    for ablation in dict.fromkeys(m["ablation"] for m in mono):
         sel = [m for m in mono if m["ablation"] == ablation]
-        out[f"monocular/{ablation}"] = {
-            "mpjpe_mm": float(np.mean([m["mpjpe_mm"] for m in sel])),
-            "pa_mpjpe_mm": float(np.mean([m["pa_mpjpe_mm"] for m in sel])),
-            "seconds_per_person_frame": float(np.mean([m["seconds_per_person_frame"] for m in sel])),
+        hits = sum(m["cross_shot_pck"] * m["pck_joints"] for m in sel)
+        out["monocular"][ablation] = {
+            "person_frames": sum(m["person_frames"] for m in sel),
+            "cross_shot_pck": hits / max(sum(m["pck_joints"] for m in sel), 1),
+            "mpjpe_mm": _mean(m["mpjpe_mm"] for m in sel),
+            "pa_mpjpe_mm": _mean(m["pa_mpjpe_mm"] for m in sel),
+            "seconds_per_person_frame": _mean(m["seconds_per_person_frame"] for m in sel),
         }
     return out
 
 
+def _fmt(v, spec: str, scale: float = 1.0) -> str:
+    return "-" if v is None else format(scale * v, spec)
+
+
 def print_table(summary: dict) -> None:
-    print(f"{'mode':<24}{'MPJPE mm':>10}{'PA-MPJPE':>10}{'PCK@0.5':>9}{'re-ID':>7}{'s/item':>8}")
-    for key, s in summary.items():
-        pck = s.get("pck_heldout")
-        reid_acc = s.get("reid_accuracy")
-        per = s.get("seconds_per_pair", s.get("seconds_per_person_frame"))
-        print(
-            f"{key:<24}{s['mpjpe_mm']:>10.1f}{s['pa_mpjpe_mm']:>10.1f}"
-            f"{(f'{100 * pck:.1f}%' if pck is not None else '-'):>9}{(f'{100 * reid_acc:.0f}%' if reid_acc is not None else '-'):>7}{per:>8.3f}"
-        )
+    print(f"\n{'multi-shot (world joints vs .trc)':<34}{'n':>4}{'MPJPE':>8}{'root-rel':>10}{'PA-MPJPE':>10}{'PCK@0.5 held-out':>18}"
+          f"{'2-view DLT':>12}{'s/pair':>8}")
+    for key, s in {**summary["multishot"], **summary["multishot_by_pair"]}.items():
+        print(f"{key:<34}{s['n']:>4}{_fmt(s['mpjpe_mm'], '.1f'):>8}{_fmt(s['root_mpjpe_mm'], '.1f'):>10}{_fmt(s['pa_mpjpe_mm'], '.1f'):>10}"
+              f"{_fmt(s['pck_heldout'], '.1f', 100):>17}%{_fmt(s.get('tri2_mpjpe_mm'), '.1f'):>12}"
+              f"{_fmt(s.get('seconds_per_pair'), '.3f'):>8}")
+    if summary["monocular"]:
+        print(f"\n{'monocular ablation':<20}{'n':>5}{'cross-shot PCK@0.5':>20}{'MPJPE':>8}{'PA-MPJPE':>10}{'s/person-frame':>16}")
+        for key, s in summary["monocular"].items():
+            print(f"{key:<20}{s['person_frames']:>5}{_fmt(s['cross_shot_pck'], '.1f', 100):>19}%{_fmt(s['mpjpe_mm'], '.1f'):>8}"
+                  f"{_fmt(s['pa_mpjpe_mm'], '.1f'):>10}{_fmt(s['seconds_per_person_frame'], '.3f'):>16}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default=str(DEFAULT_ROOT))
     ap.add_argument("--frames", type=int, default=20)
-    ap.add_argument("--pairs", default="1-2,3-4,1-3,2-4")
+    ap.add_argument("--pairs", default="1-2,1-3,1-4,2-3,2-4,3-4")
     ap.add_argument("--modes", default="calibrated,partial,uncalibrated")
-    ap.add_argument("--monocular", default="full,no_shape,no_camera", help="ablations to run ('' for none)")
-    ap.add_argument("--threshold", type=float, default=0.15, help="no-match threshold on the pair cost")
+    ap.add_argument("--monocular", default="full,no_camera,no_shape,no_structure,no_context",
+                    help="monocular ablation rows ('' for none); needs the calibrated mode")
+    ap.add_argument("--threshold", type=float, default=0.1, help="no-match threshold on the pair cost (the stage default)")
     ap.add_argument("--tri-threshold", type=float, default=0.1, help="no-match threshold, triangulation baseline")
     ap.add_argument("--calibrated-bodies", choices=["glob", "shared"], default="glob")
     ap.add_argument("--threads", type=int, default=1)

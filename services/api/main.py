@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from services.api.deps import AppServices
-from services.api.routes import episodes, health, jobs
+from services.api.routes import episodes, health, humans, jobs
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -50,4 +50,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(episodes.router)
     app.include_router(jobs.router)
+    app.include_router(humans.router)
     return app

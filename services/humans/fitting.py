@@ -41,6 +41,7 @@ class FitStage(BaseModel):
     iters: int = Field(ge=0)
     free: tuple[Free, ...] = ("root", "pose", "shape")
     lr: float = Field(0.03, gt=0.0)  # Adam only
+    structure: bool = True  # E_structure in this stage (when the problem has a structure term)
 
 
 class FitWeights(BaseModel):
@@ -562,7 +563,7 @@ def fit(model: BodyModel, prob: Problem, config: FitConfig | None = None, cap: f
     for stage in cfg.stages:
         if stage.iters == 0:
             continue
-        v, n = (_lm if solver == "lm" else _adam)(model, prob, v, cfg, fixed, stage, use_structure)
+        v, n = (_lm if solver == "lm" else _adam)(model, prob, v, cfg, fixed, stage, use_structure and stage.structure)
         iterations += n
     with torch.no_grad():
         ev = _evaluate(model, prob, v, cfg, fixed, prob.structure is not None)

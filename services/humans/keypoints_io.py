@@ -331,3 +331,22 @@ def stack(people: Iterable[PersonKeypoints]) -> tuple[np.ndarray, np.ndarray, np
         np.stack([p.conf() for p in items]),
         np.array([p.scale() for p in items]),
     )
+
+
+def rescaled(person: PersonKeypoints, sx: float, sy: float) -> PersonKeypoints:
+    """The same detection in an image resized by (sx, sy)."""
+    xy = person.xy() * np.array([sx, sy])
+    b = person.box
+    box = Box(x0=b.x0 * sx, y0=b.y0 * sy, x1=b.x1 * sx, y1=b.y1 * sy)
+    return person.model_copy(update={"joints": np.where(person.conf()[:, None] > 0, xy, 0.0).tolist(), "box": box})
+
+
+class KeypointsFile(BaseModel):
+    """`humans/keypoints.json` (schema sitcoms3d.keypoints/v1): the 2D detections of every registered frame."""
+
+    schema_: Literal["sitcoms3d.keypoints/v1"] = Field("sitcoms3d.keypoints/v1", alias="schema")
+    source: str  # detect | openpose | coco
+    joint_names: list[str] = Field(default_factory=lambda: list(skeleton.JOINT_NAMES))
+    frames: list[KeypointFrame]
+
+    model_config = {"populate_by_name": True}

@@ -41,8 +41,11 @@ class MonocularConfig(BaseModel):
     use_structure: bool = True
     fit: fitting.FitConfig = Field(default_factory=_default_fit)
     structure_weight: float = Field(5.0, ge=0.0)
+    # E_structure refines a fit made without it: switched on from the start, it can trap the first
+    # (root-only) iterations in a worse minimum (seen on pose2sim: feet grazing the blurred floor).
+    structure_iters: int = Field(10, ge=1)
     focal_factor: float = Field(1.0, gt=0.0)
-    n_yaw: int = Field(4, ge=1)
+    n_yaw: int = Field(8, ge=1)  # headings tried; 8 rather than 4 fixed a back-to-front fit on H36M S1
     hypothesis_iters: int = Field(5, ge=1)
 
     @staticmethod
@@ -67,6 +70,7 @@ class MonocularFit:
     frame: Literal["world", "camera"]
     structure_inside: np.ndarray | None  # [N] structure-subset vertices inside matter
     seconds: float
+    energy: np.ndarray | None = None  # [N] final fitting energy (comparable between fits of one problem)
 
 
 def fit_monocular(
@@ -108,7 +112,10 @@ def fit_monocular(
     term = structure if (cfg.use_structure and cfg.use_camera and structure is not None) else None
     fit_cfg = cfg.fit
     if term is not None:
-        fit_cfg = fit_cfg.model_copy(update={"weights": fit_cfg.weights.model_copy(update={"structure": cfg.structure_weight})})
+        stages = tuple(st.model_copy(update={"structure": False}) for st in fit_cfg.stages) + (fitting.FitStage(iters=cfg.structure_iters),)
+        fit_cfg = fit_cfg.model_copy(update={
+            "weights": fit_cfg.weights.model_copy(update={"structure": cfg.structure_weight}), "stages": stages,
+        })
     prob = fitting.Problem.build(
         fitting.SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], orient[:, None], transl[:, None],
         shape, model.num_pose, pose=pose, dtype=model.dtype, shape_fixed=shape_fixed, structure=term,
@@ -118,4 +125,5 @@ def fit_monocular(
     return MonocularFit(
         res.params, res.joints[:, 0].double().numpy(), res.reproj_px[:, 0].numpy(), res.reproj_norm[:, 0].numpy(),
         res.height[:, 0].numpy(), "world" if cfg.use_camera else "camera", inside, time.perf_counter() - t0,
+        res.energy.numpy(),
     )

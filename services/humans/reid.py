@@ -29,14 +29,30 @@ class Match:
 
 
 def match(cost: np.ndarray, threshold: float) -> list[Match]:
-    """Minimum-cost one-to-one assignment; pairs costing more than `threshold` (or inf/NaN) stay unmatched."""
+    """Minimum-cost one-to-one assignment with a no-match option; pairs costing more than `threshold`
+    (or inf/NaN) are never matched.
+
+    Leaving a detection unmatched costs threshold / 2 on each side, so a pair is matched exactly when
+    that beats leaving both alone, and the assignment is optimal with unmatched detections included:
+    a plain assignment thresholded afterwards can trade a good pair for two mediocre ones (costs
+    [[0.02, 0.15], [0.06, 0.20]] at threshold 0.15: (0,1)+(1,0) = 0.21 beats (0,0)+(1,1), but
+    (0,0) alone, 0.02 + 0.15, is better still).
+    """
     cost = np.asarray(cost, dtype=float)
     if cost.size == 0:
         return []
-    finite = np.where(np.isfinite(cost), cost, np.inf)
-    big = (np.nanmax(finite[np.isfinite(finite)]) if np.isfinite(finite).any() else 0.0) + threshold + 1.0
-    rows, cols = linear_sum_assignment(np.where(np.isfinite(finite), finite, big))
-    return [Match(int(i), int(j), float(cost[i, j])) for i, j in zip(rows, cols) if np.isfinite(cost[i, j]) and cost[i, j] <= threshold]
+    M, N = cost.shape
+    finite = np.isfinite(cost)
+    big = (float(cost[finite].max()) if finite.any() else 0.0) + 2.0 * threshold + 1.0
+    half = 0.5 * threshold
+    full = np.full((M + N, N + M), big)
+    full[:M, :N] = np.where(finite, cost, big)
+    full[:M, N:] = np.where(np.eye(M, dtype=bool), half, big)  # row i left unmatched
+    full[M:, :N] = np.where(np.eye(N, dtype=bool), half, big)  # column j left unmatched
+    full[M:, N:] = 0.0
+    rows, cols = linear_sum_assignment(full)
+    return [Match(int(i), int(j), float(cost[i, j])) for i, j in zip(rows, cols)
+            if i < M and j < N and finite[i, j] and cost[i, j] <= threshold]
 
 
 def triangulation_cost(

@@ -165,3 +165,21 @@ def remap(points: np.ndarray, confidence: np.ndarray, table: tuple[int, ...]) ->
     out_xy[have] = points[idx[have], :2]
     out_c[have] = confidence[idx[have]]
     return out_xy, out_c
+
+
+def to_body25(points: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Skeleton keypoints [23,2] and confidences [23] in OpenPose BODY_25 order: ([25,2], [25]).
+
+    Neck and MidHip, which the skeleton lacks, are the midpoints of the shoulders and of the hips
+    (confidence: the smaller of the two; 0 when either is unseen).
+    """
+    xy = np.zeros((25, 2), dtype=np.float64)
+    conf = np.zeros(25, dtype=np.float64)
+    for j, src in enumerate(FROM_BODY25):
+        if src >= 0:
+            xy[src], conf[src] = points[j], confidence[j]
+    for target, (a, b) in ((1, (5, 6)), (8, (11, 12))):
+        c = min(confidence[a], confidence[b])
+        if c > 0:
+            xy[target], conf[target] = 0.5 * (points[a] + points[b]), c
+    return xy, conf

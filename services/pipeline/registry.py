@@ -13,7 +13,7 @@ from shared.stage_context import StageContext
 from shared.store.base import ObjectStore
 
 # Stages that are built. Others are refused with a clear error, never faked.
-AVAILABLE_STAGES: tuple[Stage, ...] = (Stage.SFM,)
+AVAILABLE_STAGES: tuple[Stage, ...] = (Stage.SFM, Stage.HUMANS)
 
 
 @dataclass
@@ -55,4 +55,9 @@ def run_stage(stage: Stage, run: StageRun) -> list[str]:
         summary = main(conf, SfmInputs(episode_dir=run.episode_dir, known_cameras=run.known_cameras),
                        run.store, run.ctx, run.work_dir)
         return summary.artifacts
+    if stage == Stage.HUMANS:
+        from services.humans.stage import HumansInputs, HumansStageConfig, main as humans_main
+
+        conf = HumansStageConfig.model_validate(run.options.get("humans", {}))
+        return humans_main(conf, HumansInputs(episode_dir=run.episode_dir), run.store, run.ctx).artifacts
     raise StageNotAvailable(f"stage {stage.value!r} is not available yet in this build")

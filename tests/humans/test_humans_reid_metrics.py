@@ -67,3 +67,14 @@ def test_pck_and_prf():
     prf = metrics.reid_prf([(0, 1), (1, 0), (2, 2)], [(0, 1), (1, 0), (3, 3)])
     assert prf.precision == pytest.approx(2 / 3) and prf.recall == pytest.approx(2 / 3) and prf.true_positives == 2
     assert metrics.reid_prf([], []).f1 == 1.0
+
+
+def test_match_counts_the_no_match_option():
+    from services.humans import reid
+
+    # A plain assignment thresholded afterwards picks (0,1)+(1,0) (sum 0.21 < 0.22); with leaving a
+    # detection unmatched priced at threshold/2 per side, (0,0) alone is optimal.
+    cost = np.array([[0.02, 0.15], [0.06, 0.20]])
+    assert [(m.i, m.j) for m in reid.match(cost, 0.15)] == [(0, 0)]
+    assert sorted((m.i, m.j) for m in reid.match(cost, 0.5)) == [(0, 1), (1, 0)]
+    assert sorted((m.i, m.j) for m in reid.match(np.array([[0.01, 0.9], [0.9, 0.02], [0.5, 0.5]]), 0.1)) == [(0, 0), (1, 1)]

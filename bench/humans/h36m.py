@@ -1,0 +1,168 @@
+"""Benchmark monocular fitting with the known camera on the 4 Human3.6M frames of h36m_coco_shelf.
+
+Each frame (S1, S5, S7, S8; one camera each) is fitted on its own by the stage's monocular fit with
+the frame's calibrated camera (cameras.pkl: f, c; the fit runs in the camera frame, R = I, t = 0),
+shape free (a single frame has no shot change to give the person's shape), no structure term.
+Ground truth: the camera-frame 3D joints `S` of test_h36m_body3d.npz (metres, 17-joint H36M order).
+
+Joints compared (12, the H36M joints the 23-joint skeleton shares): shoulders, elbows, wrists, hips,
+knees, ankles (H36M "Foot" is the ankle). H36M hips are hip-joint centres from mocap, the skeleton's
+hips are anny's COCO-regressed hips: part of any error is that definition gap, which root-relative
+and PA alignment do not remove.
+
+2D inputs, two rows per frame:
+* `gt2d`: the dataset's 2D joints `part` (the projection of `S`), on the 12 joints;
+* `detected`: the stage's own detector (person boxes + BlazePose) on the image, the detection nearest
+  the ground-truth 2D, undistorted with the camera's k1 k2 k3 p1 p2.
+Metrics (mm): MPJPE in the camera frame (absolute: depth from one view counts), root-relative MPJPE
+(pelvis = mid-hips of each skeleton subtracted), PA-MPJPE, and the pelvis depth error. With the shape
+free, the absolute error is dominated by depth: one view gives a body's distance only through its
+assumed size (height prior 1.72 +- 0.11 m), which is what the stage's shot-change shape removes.
+
+    python bench/humans/h36m.py --out bench/results/humans_h36m.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from services.humans import metrics, skeleton  # noqa: E402
+from services.humans.body_model import AnnyBody, AnnyConfig  # noqa: E402
+from services.humans.cameras import Camera, undistort_points  # noqa: E402
+from services.humans.config import HumansStageConfig  # noqa: E402
+from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
+from services.humans.keypoints_io import ParseConfig, PersonKeypoints, make_person  # noqa: E402
+from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
+
+H36M = Path(__file__).resolve().parents[3] / "shared/data/h36m_coco_shelf/tests/data/h36m"
+# H36M 17: 0 pelvis 1 RHip 2 RKnee 3 RFoot 4 LHip 5 LKnee 6 LFoot 7 spine 8 thorax 9 neck/nose 10 head
+# 11 LShoulder 12 LElbow 13 LWrist 14 RShoulder 15 RElbow 16 RWrist.
+FROM_H36M = {
+    "left_shoulder": 11, "right_shoulder": 14, "left_elbow": 12, "right_elbow": 15, "left_wrist": 13, "right_wrist": 16,
+    "left_hip": 4, "right_hip": 1, "left_knee": 5, "right_knee": 2, "left_ankle": 6, "right_ankle": 3,
+}
+OURS = [skeleton.JOINT_INDEX[n] for n in FROM_H36M]
+THEIRS = list(FROM_H36M.values())
+
+
+def camera_of(cams: dict, imgname: str) -> tuple[Camera, np.ndarray]:
+    subject = imgname.split("/")[0]
+    cam_id = imgname.split(".")[1].split("/")[0]
+    c = cams[(subject, cam_id)]
+    f, cc = np.asarray(c["f"], float).ravel(), np.asarray(c["c"], float).ravel()
+    K = np.array([[f[0], 0, cc[0]], [0, f[1], cc[1]], [0, 0, 1.0]])
+    k, p = np.asarray(c["k"], float).ravel(), np.asarray(c["p"], float).ravel()
+    dist = np.array([k[0], k[1], p[0], p[1], k[2]])
+    return Camera(K, np.eye(3), np.zeros(3), int(c["w"]), int(c["h"]), cam_id), dist
+
+
+def gt_person(part: np.ndarray) -> PersonKeypoints:
+    xy = np.zeros((skeleton.NUM_JOINTS, 2))
+    conf = np.zeros(skeleton.NUM_JOINTS)
+    xy[OURS], conf[OURS] = part[THEIRS, :2], 1.0
+    item = make_person(xy, conf, tuple(range(skeleton.NUM_JOINTS)), source="h36m", image=None, index=0, config=ParseConfig())
+    assert isinstance(item, PersonKeypoints)
+    return item
+
+
+def nearest(people: list[PersonKeypoints], ref: PersonKeypoints) -> PersonKeypoints | None:
+    best, best_err = None, np.inf
+    for p in people:
+        both = (p.conf() > 0) & (ref.conf() > 0)
+        if both.sum() < 4:
+            continue
+        err = float(np.median(np.linalg.norm(p.xy()[both] - ref.xy()[both], axis=-1)))
+        if err < best_err:
+            best, best_err = p, err
+    return best
+
+
+def errors(pred: np.ndarray, gt17: np.ndarray) -> dict:
+    p, g = pred[OURS], gt17[THEIRS]
+    hips_p = pred[[skeleton.JOINT_INDEX["left_hip"], skeleton.JOINT_INDEX["right_hip"]]].mean(0)
+    hips_g = gt17[[1, 4]].mean(0)
+    return {
+        "mpjpe_mm": 1000 * float(metrics.mpjpe(p, g)),
+        "root_mpjpe_mm": 1000 * float(metrics.mpjpe(p - hips_p, g - hips_g)),
+        "pa_mpjpe_mm": 1000 * float(metrics.pa_mpjpe(p, g)),
+        "depth_error_mm": 1000 * float(hips_p[2] - hips_g[2]),
+    }
+
+
+def run(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(args.threads)
+    data = np.load(H36M / "test_h36m_body3d.npz")
+    with open(H36M / "cameras.pkl", "rb") as fh:
+        cams = pickle.load(fh)
+    model = AnnyBody(AnnyConfig(cache_dir=Path(args.anny_cache) if args.anny_cache else None))
+    mcfg = MonocularConfig(use_shape=False, use_structure=False)
+    rows = []
+    with KeypointDetector(HumansStageConfig()) as kd:
+        for n, imgname in enumerate(data["imgname"]):
+            cam, dist = camera_of(cams, str(imgname))
+            gt3d = data["S"][n, :, :3]
+            ref = gt_person(data["part"][n])
+            rgb = cv2.cvtColor(cv2.imread(str(H36M / str(imgname))), cv2.COLOR_BGR2RGB)
+            t0 = time.perf_counter()
+            found = kd.detect(rgb, str(imgname))
+            det_s = time.perf_counter() - t0
+            det = nearest(found.people, ref)
+            inputs = {"gt2d": ref}
+            if det is not None:
+                xy, seen = det.xy(), det.conf() > 0
+                xy[seen] = undistort_points(xy[seen], cam.K, dist)
+                inputs["detected"] = det.model_copy(update={"joints": xy.tolist()})
+            for name, person in inputs.items():
+                fit = fit_monocular(model, [cam], [person], None, mcfg)
+                row = {"frame": str(imgname).split("/")[1], "input": name, **errors(fit.joints[0], gt3d),
+                       "height_m": float(fit.height_m[0]), "reproj_px": float(fit.reproj_px[0]), "seconds": fit.seconds}
+                if name == "detected":
+                    row["detection_s"] = det_s
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    summary = {}
+    for name in ("gt2d", "detected"):
+        sel = [r for r in rows if r["input"] == name]
+        if sel:
+            summary[name] = {k: float(np.mean([r[k] for r in sel])) for k in ("mpjpe_mm", "root_mpjpe_mm", "pa_mpjpe_mm")}
+            summary[name]["frames"] = len(sel)
+    return {"rows": rows, "summary": summary}
+
+
+def print_table(result: dict) -> None:
+    print(f"\n{'frame':<34}{'2D input':<12}{'MPJPE':>8}{'root-rel':>10}{'PA-MPJPE':>10}{'depth err':>11}{'height':>8}")
+    for r in result["rows"]:
+        print(f"{r['frame']:<34}{r['input']:<12}{r['mpjpe_mm']:>8.1f}{r['root_mpjpe_mm']:>10.1f}{r['pa_mpjpe_mm']:>10.1f}"
+              f"{r['depth_error_mm']:>11.1f}{r['height_m']:>8.2f}")
+    for name, s in result["summary"].items():
+        print(f"{'mean (' + str(s['frames']) + ' frames)':<34}{name:<12}{s['mpjpe_mm']:>8.1f}{s['root_mpjpe_mm']:>10.1f}{s['pa_mpjpe_mm']:>10.1f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--anny-cache", default=None)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if not H36M.is_dir():
+        sys.exit(f"h36m data not found at {H36M}")
+    result = run(args)
+    result["args"] = vars(args)
+    print_table(result)
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

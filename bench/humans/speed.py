@@ -1,0 +1,134 @@
+"""Speed of the human fitting on this CPU (one thread): multi-shot per candidate pair, monocular per
+person-frame, on synthetic people (anny bodies with random poses) seen by two calibrated cameras.
+
+* multi-shot: one shot change with M x N candidate pairs, fitted in one batch (calibrated mode);
+* monocular: a batch of person-frames with the shape fixed (the stage's contextual fit), with and
+  without a structure term (a floor density grid), and from scratch vs started from a neighbour's fit
+  (how the stage propagates fits along a shot).
+Each is timed after one warm-up call; the median of `--repeats` runs is reported.
+Keypoint detection time per frame is measured on real frames by keypoints.py.
+
+    python bench/humans/speed.py --out bench/results/humans_speed.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from services.humans import multishot  # noqa: E402
+from services.humans.body_model import AnnyBody, AnnyConfig, BodyParams  # noqa: E402
+from services.humans.cameras import Camera  # noqa: E402
+from services.humans.keypoints_io import Box, PersonKeypoints  # noqa: E402
+from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
+from services.humans.structure import DensityGrid, StructureTerm  # noqa: E402
+
+
+def look_at(eye, target, focal: float = 1400.0, size: tuple[int, int] = (1920, 1080)) -> Camera:
+    eye = np.asarray(eye, float)
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    w, h = size
+    return Camera(np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]]), R, -R @ eye, w, h)
+
+
+def bodies(model, n: int, seed: int) -> BodyParams:
+    g = torch.Generator().manual_seed(seed)
+    p = model.zero_params(n)
+    p.pose = 0.2 * torch.randn(n, model.num_pose, 3, generator=g)
+    for h in model.hinges:
+        p.pose[:, h.pose_index] = torch.tensor(h.axis) * (0.2 + 0.8 * torch.rand(n, 1, generator=g))
+    p.shape = 0.35 + 0.3 * torch.rand(n, model.num_shape, generator=g)
+    p.orient = torch.zeros(n, 3)
+    p.orient[:, 2] = 2 * np.pi * torch.rand(n, generator=g) - np.pi
+    p.transl = torch.stack([torch.linspace(-1.5, 1.5, n), 0.5 * torch.rand(n, generator=g), torch.full((n,), 0.95)], 1)
+    return p
+
+
+def keypoints(cam: Camera, joints: np.ndarray, rng: np.random.Generator, noise_px: float) -> PersonKeypoints:
+    xy = cam.project(joints) + rng.normal(0, noise_px, (len(joints), 2))
+    lo, hi = xy.min(0), xy.max(0)
+    return PersonKeypoints(joints=xy.tolist(), confidence=[0.9] * len(xy), box=Box(x0=lo[0], y0=lo[1], x1=hi[0], y1=hi[1]), score=0.9)
+
+
+def timed(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def run(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(args.threads)
+    model = AnnyBody(AnnyConfig(cache_dir=Path(args.anny_cache) if args.anny_cache else None))
+    rng = np.random.default_rng(0)
+    cam_a, cam_b = look_at([0.0, -5.0, 1.5], [0.0, 0.0, 0.9]), look_at([4.0, -3.5, 1.7], [0.0, 0.0, 0.9])
+    out: dict = {"multishot": [], "monocular": []}
+    for n in [int(x) for x in args.people.split(",")]:
+        truth = bodies(model, n, seed=n)
+        joints = model(truth).joints.double().numpy()
+        pa = [keypoints(cam_a, j, rng, args.noise_px) for j in joints]
+        pb = [keypoints(cam_b, j, rng, args.noise_px) for j in joints[::-1]]
+        s = timed(lambda: multishot.fit_shot_change(model, cam_a, pa, cam_b, pb), args.repeats)
+        out["multishot"].append({"people": n, "pairs": n * n, "seconds": s, "seconds_per_pair": s / (n * n)})
+        print(json.dumps(out["multishot"][-1]), flush=True)
+    grid = DensityGrid.from_box(np.array([-3.0, -3.0, -0.3]), np.array([3.0, 3.0, 2.2]), 0.05)
+    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
+    floor = StructureTerm(DensityGrid.create(np.where(z < 0, 200.0, 0.0), grid.world_to_grid))
+    n = args.batch
+    truth = bodies(model, n, seed=7)
+    joints = model(truth).joints.double().numpy()
+    people = [keypoints(cam_a, j, rng, args.noise_px) for j in joints]
+    near = truth.detach()
+    near.transl = near.transl + 0.03
+    for name, structure, init in (("from scratch", None, None), ("from scratch + structure", floor, None),
+                                  ("from a neighbour's fit", None, near), ("from a neighbour's fit + structure", floor, near)):
+        s = timed(lambda: fit_monocular(model, [cam_a] * n, people, truth.shape, MonocularConfig(), structure=structure, init=init),
+                  args.repeats)
+        out["monocular"].append({"variant": name, "person_frames": n, "seconds": s, "seconds_per_person_frame": s / n})
+        print(json.dumps(out["monocular"][-1]), flush=True)
+    return out
+
+
+def print_table(result: dict) -> None:
+    print(f"\n{'multi-shot (calibrated, one batch)':<40}{'pairs':>6}{'s total':>9}{'s/pair':>8}")
+    for r in result["multishot"]:
+        print(f"{str(r['people']) + ' x ' + str(r['people']) + ' people':<40}{r['pairs']:>6}{r['seconds']:>9.2f}{r['seconds_per_pair']:>8.3f}")
+    print(f"\n{'monocular (shape fixed)':<40}{'n':>6}{'s total':>9}{'s/person-frame':>16}")
+    for r in result["monocular"]:
+        print(f"{r['variant']:<40}{r['person_frames']:>6}{r['seconds']:>9.2f}{r['seconds_per_person_frame']:>16.3f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--people", default="1,2,4,6", help="people per shot side (M = N)")
+    ap.add_argument("--batch", type=int, default=32, help="monocular person-frames per batch")
+    ap.add_argument("--noise-px", type=float, default=2.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--anny-cache", default=None)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    result = run(args)
+    result["args"] = vars(args)
+    print_table(result)
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""Exports of the fitted people: the sitcoms3D data-release form and OBJ meshes.
+
+`human_data.json` follows the release's `human_data/<room>.json`: for every image, the list of its
+detections, each with `openpose_keypoints` (BODY_25, 75 numbers x, y, confidence) and, where fitted,
+the body fit. The release stores SMPL fits under `smpl`; ours are anny fits, stored under `anny` in
+the same spirit: `global_orient` (axis-angle) and `camera_translation` (metres) of the body root in
+that image's camera frame (OpenCV axes), `body_pose` (axis-angle per posed bone, flattened),
+`phenotype` (anny's six shape sliders), plus the world-frame `world_orient` / `world_translation`,
+`track_id` and `method`. `human_pairs.json` rows are `[img_a, idx_a, img_b, idx_b]`: detection idx_a
+of img_a and idx_b of img_b are the same person across a shot change.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import torch
+
+from services.humans import skeleton
+from services.humans.body_model import BodyModel, BodyParams, rotmat_to_rotvec, rotvec_to_rotmat
+from services.humans.cameras import Camera
+from services.humans.keypoints_io import KeypointFrame
+from shared.contracts.humans import FrameHumans, PersonFit, ReidFile
+
+
+def openpose_body25(xy: np.ndarray, conf: np.ndarray) -> list[float]:
+    b_xy, b_c = skeleton.to_body25(xy, conf)
+    return np.concatenate([b_xy, b_c[:, None]], 1).reshape(-1).round(3).tolist()
+
+
+def camera_frame_root(fit: PersonFit, cam: Camera) -> tuple[list[float], list[float]]:
+    """(global_orient, camera_translation) of the body root in the camera frame."""
+    R = rotvec_to_rotmat(torch.tensor(fit.params.orient, dtype=torch.float64)[None])[0].numpy()
+    orient = rotmat_to_rotvec(torch.as_tensor(cam.R @ R)[None])[0].numpy()
+    transl = cam.R @ np.asarray(fit.params.transl) + cam.t
+    return orient.round(6).tolist(), transl.round(6).tolist()
+
+
+def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], cameras: dict[str, Camera]) -> dict:
+    out: dict[str, list[dict]] = {}
+    for fh in frames:
+        kp = keypoints.get(fh.image_name)
+        dets = [] if kp is None else kp.people
+        fits = {p.detection: p for p in fh.people}
+        rows = []
+        for d, person in enumerate(dets):
+            row: dict = {"openpose_keypoints": openpose_body25(person.xy(), person.conf())}
+            fit = fits.get(d)
+            if fit is not None:
+                orient, transl = camera_frame_root(fit, cameras[fh.image_name])
+                row["anny"] = {
+                    "global_orient": orient,
+                    "camera_translation": transl,
+                    "body_pose": np.asarray(fit.params.pose).reshape(-1).round(6).tolist(),
+                    "phenotype": fit.params.shape,
+                    "world_orient": fit.params.orient,
+                    "world_translation": fit.params.transl,
+                    "track_id": fit.track_id,
+                    "method": fit.method,
+                }
+            rows.append(row)
+        out[fh.image_name] = rows
+    return out
+
+
+def human_pairs(reid: ReidFile) -> list[list]:
+    return [[sc.frame_a, m.detection_a, sc.frame_b, m.detection_b] for sc in reid.shot_changes for m in sc.matches]
+
+
+def params_of(fits: list[PersonFit], dtype: torch.dtype) -> BodyParams:
+    t = lambda rows: torch.tensor(np.asarray(rows, dtype=np.float64), dtype=dtype)  # noqa: E731
+    return BodyParams(
+        t([f.params.pose for f in fits]), t([f.params.orient for f in fits]), t([f.params.transl for f in fits]),
+        t([f.params.shape for f in fits]),
+    )
+
+
+def mesh_vertices(model: BodyModel, fits: list[PersonFit]) -> np.ndarray:
+    """World vertices [N,V,3] of the fitted bodies."""
+    with torch.no_grad():
+        return model(params_of(fits, model.dtype), "full").vertices.double().numpy()
+
+
+def obj_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    buf = io.StringIO()
+    np.savetxt(buf, vertices, fmt="v %.5f %.5f %.5f")
+    faces = np.asarray(faces, dtype=np.int64)
+    np.savetxt(buf, faces + 1, fmt="f " + " ".join(["%d"] * faces.shape[1]))
+    return buf.getvalue().encode()

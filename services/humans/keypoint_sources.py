@@ -1,0 +1,203 @@
+"""2D keypoints for the frames of an episode: detected on the stored frames, or precomputed files.
+
+`detect`: person boxes from the SSDLite detector, plus (optionally) the box of the one person
+BlazePose finds on the whole frame when no detector box covers it (the detector misses people in
+unusual poses), then BlazePose per box. Duplicate detections of one person (two boxes on the same
+body) are merged by keypoint similarity.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path, PurePosixPath
+
+import cv2
+import numpy as np
+from pydantic import BaseModel
+
+from services.humans.config import HumansStageConfig
+from services.humans.keypoints_io import (
+    KeypointFrame,
+    PersonKeypoints,
+    _box_from_joints,
+    parse_coco,
+    parse_openpose,
+    rescaled,
+)
+from services.humans.reid import keypoint_similarity
+from shared.contracts.boxes import Box
+from shared.errors import InputError, MissingArtifact
+
+FrameCheck = Callable[[int, str], None]  # called before each frame (index, image name): may raise to stop
+
+
+class SourceFrame(BaseModel):
+    """What is needed to find a frame's precomputed keypoints and put them in the frame's pixels."""
+
+    image_name: str
+    width: int
+    height: int
+    source: str | None = None  # the file in the episode folder the frame came from, when known
+    is_image: bool = True
+
+
+def openpose_candidates(root: Path, image_name: str) -> list[Path]:
+    stem = PurePosixPath(image_name).with_suffix("")
+    return [root / f"{stem}_keypoints.json", root / f"{stem}.json"]
+
+
+def _source_scale(episode_dir: Path, frame: SourceFrame) -> tuple[float, float]:
+    """Frame pixels per source-image pixel (ingest downscales large images); 1 when unknown."""
+    if not frame.is_image or frame.source is None:
+        return 1.0, 1.0
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(episode_dir / frame.source) as im:
+            w, h = im.size
+    except (OSError, UnidentifiedImageError):
+        return 1.0, 1.0
+    return frame.width / w, frame.height / h
+
+
+def _tagged(frame: KeypointFrame, image_name: str, sx: float, sy: float) -> KeypointFrame:
+    people = [p if (sx, sy) == (1.0, 1.0) else rescaled(p, sx, sy) for p in frame.people]
+    people = [p.model_copy(update={"image": image_name}) for p in people]
+    skipped = [s.model_copy(update={"image": image_name}) for s in frame.skipped]
+    return KeypointFrame(image=image_name, people=people, skipped=skipped)
+
+
+def precomputed_keypoints(
+    conf: HumansStageConfig, episode_dir: Path | None, frames: Sequence[SourceFrame], warn: Callable[[str], None],
+    check: FrameCheck | None = None,
+) -> dict[str, KeypointFrame]:
+    """OpenPose or COCO detections for `frames`, from the episode folder (see HumansStageConfig)."""
+    if episode_dir is None:
+        raise InputError(f"keypoints '{conf.keypoints}' are read from the episode folder, which this run does not have")
+    out: dict[str, KeypointFrame] = {}
+    if conf.keypoints == "openpose":
+        root = episode_dir / conf.openpose_dir
+        if not root.is_dir():
+            raise MissingArtifact(f"no OpenPose folder '{conf.openpose_dir}' in the episode folder")
+        for k, frame in enumerate(frames):
+            if check is not None:
+                check(k, frame.image_name)
+            path = next((p for p in openpose_candidates(root, frame.image_name) if p.is_file()), None)
+            if path is None:
+                warn(f"no OpenPose file for frame {frame.image_name}: no people there")
+                out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                continue
+            try:
+                parsed = parse_openpose(path, layout=conf.openpose_layout, config=conf.parse, image=frame.image_name)
+            except InputError as exc:
+                warn(f"frame {frame.image_name}: {exc.message}; no people there")
+                out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                continue
+            out[frame.image_name] = _tagged(parsed, frame.image_name, *_source_scale(episode_dir, frame))
+        return out
+    path = episode_dir / conf.coco_file
+    if not path.is_file():
+        raise MissingArtifact(f"no COCO keypoint file '{conf.coco_file}' in the episode folder")
+    parsed_frames = parse_coco(path, config=conf.parse)
+    by_name = {f.image: f for f in parsed_frames}
+    by_base: dict[str, list[KeypointFrame]] = {}
+    for f in parsed_frames:
+        by_base.setdefault(PurePosixPath(f.image).name, []).append(f)
+    for k, frame in enumerate(frames):
+        if check is not None:
+            check(k, frame.image_name)
+        found = by_name.get(frame.image_name)
+        if found is None:
+            same = by_base.get(PurePosixPath(frame.image_name).name, [])
+            found = same[0] if len(same) == 1 else None
+        if found is None:
+            warn(f"the COCO file has no image for frame {frame.image_name}: no people there")
+            out[frame.image_name] = KeypointFrame(image=frame.image_name)
+            continue
+        out[frame.image_name] = _tagged(found, frame.image_name, *_source_scale(episode_dir, frame))
+    return out
+
+
+class DetectionTiming(BaseModel):
+    frames: int = 0
+    boxes_s: float = 0.0
+    pose_s: float = 0.0
+    detector_boxes: int = 0
+    blazepose_boxes: int = 0  # boxes added by the whole-frame BlazePose pass
+
+    @property
+    def per_frame_s(self) -> float:
+        return (self.boxes_s + self.pose_s) / max(self.frames, 1)
+
+
+class KeypointDetector:
+    """Person boxes + BlazePose per box (see the module docstring). Close it, or use `with`."""
+
+    def __init__(self, conf: HumansStageConfig) -> None:
+        from services.humans.keypoints_mediapipe import BlazePoseEstimator
+        from services.persons.detector import PersonDetector
+
+        self.conf = conf
+        self.detector = PersonDetector(conf.detector)
+        self.pose = BlazePoseEstimator(conf.blazepose)
+        self.timing = DetectionTiming()
+
+    def __enter__(self) -> "KeypointDetector":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.pose.close()
+
+    def boxes(self, rgb: np.ndarray) -> tuple[list[Box], int, list[PersonKeypoints]]:
+        """Detector boxes, plus the box of the whole-frame BlazePose person where no detector box covers
+        it; how many of the boxes (the first ones) came from the detector; the whole-frame people
+        behind the added boxes."""
+        h, w = rgb.shape[:2]
+        boxes: list[Box] = [Box.of(b) for b in self.detector.detect(rgb)]
+        n_detector = len(boxes)
+        added: list[PersonKeypoints] = []
+        if self.conf.blazepose_boxes:
+            whole = self.pose.estimate(rgb, [Box(x0=0, y0=0, x1=w, y1=h)])
+            for p in whole.people:
+                box = _box_from_joints(p.xy(), p.conf(), self.conf.parse.min_confidence, 0.1)
+                box = Box(x0=max(box.x0, 0), y0=max(box.y0, 0), x1=min(box.x1, w), y1=min(box.y1, h))
+                if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes):
+                    boxes.append(box)
+                    added.append(p.model_copy(update={"box": box, "index": len(boxes) - 1}))
+        return boxes, n_detector, added
+
+    def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
+        """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first,
+        then the BlazePose box: see `timing`)."""
+        t0 = time.perf_counter()
+        boxes, n_detector, added = self.boxes(rgb)
+        t1 = time.perf_counter()
+        if self.conf.blazepose_box_keypoints == "whole_frame":
+            frame = self.pose.estimate(rgb, boxes[:n_detector], image=image_name)
+            frame.people += [p.model_copy(update={"image": image_name}) for p in added]
+        else:
+            frame = self.pose.estimate(rgb, boxes, image=image_name)
+        self.timing.frames += 1
+        self.timing.boxes_s += t1 - t0
+        self.timing.pose_s += time.perf_counter() - t1
+        self.timing.detector_boxes += n_detector
+        self.timing.blazepose_boxes += len(boxes) - n_detector
+        return dedupe(frame)
+
+
+def dedupe(frame: KeypointFrame, similarity: float = 0.7) -> KeypointFrame:
+    """Drop a detection whose keypoints match a higher-scoring one's (two boxes on one body)."""
+    kept: list[PersonKeypoints] = []
+    for p in sorted(frame.people, key=lambda q: -q.score):
+        if all(keypoint_similarity(p, q) < similarity for q in kept):
+            kept.append(p)
+    kept.sort(key=lambda q: q.index)
+    return frame.model_copy(update={"people": kept})
+
+
+def decode_rgb(data: bytes, image_name: str) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None:
+        raise InputError(f"frame {image_name} could not be decoded")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

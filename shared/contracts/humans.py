@@ -1,0 +1,154 @@
+"""The humans stage's documents: `humans/humans.json`, `humans/reid.json`, `humans/people.json`.
+
+Schemas `sitcoms3d.humans/v1`, `sitcoms3d.reid/v1`, `sitcoms3d.people/v1`. Units: pixels for 2D, metres
+for 3D. World coordinates are those of `cameras.json`; camera coordinates are OpenCV axes (x right,
+y down, z forward) of the frame's own camera. Joints are the 23-joint skeleton named in `joint_names`
+(COCO-17 order, then big toe, small toe, heel for each foot; "left" is the person's left).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field, field_validator
+
+from shared.contracts.boxes import Box
+
+HUMANS_SCHEMA = "sitcoms3d.humans/v1"
+REID_SCHEMA = "sitcoms3d.reid/v1"
+PEOPLE_SCHEMA = "sitcoms3d.people/v1"
+
+FitMethod = Literal["multishot", "monocular"]
+
+
+def _rows(value: list[list[float]], cols: int, name: str) -> list[list[float]]:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != cols:
+        raise ValueError(f"{name} must be a list of {cols}-vectors, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} has non-finite entries")
+    return arr.tolist()
+
+
+class BodyParameters(BaseModel):
+    """The fitted body-model parameters (anny by default; see `body_model`).
+
+    `orient` (axis-angle) and `transl` (metres) place the body root in the world; `pose` is one
+    axis-angle per posed bone (`pose_bones` of the document), `shape` the model's shape vector
+    (anny: six phenotype sliders in [0, 1], `shape_names` of the document).
+    """
+
+    orient: list[float] = Field(min_length=3, max_length=3)
+    transl: list[float] = Field(min_length=3, max_length=3)
+    pose: list[list[float]]
+    shape: list[float]
+
+    @field_validator("pose")
+    @classmethod
+    def _pose(cls, v: list[list[float]]) -> list[list[float]]:
+        return _rows(v, 3, "pose")
+
+
+class PersonFit(BaseModel):
+    """One person in one frame."""
+
+    track_id: int = Field(ge=0, description="the person's identity over the whole episode (people.json)")
+    detection: int = Field(ge=0, description="index of the detection in this frame's keypoints")
+    box: Box
+    keypoints: list[list[float]] = Field(description="[23][x, y, confidence], pixels; confidence 0 = not seen")
+    params: BodyParameters
+    joints_world: list[list[float]] = Field(description="[23][x, y, z] metres, world")
+    joints_camera: list[list[float]] = Field(description="[23][x, y, z] metres, this frame's camera")
+    height_m: float = Field(gt=0.0, description="standing height of the fitted shape")
+    reprojection_error_px: float = Field(ge=0.0, description="confidence-weighted mean joint error")
+    cost: float = Field(ge=0.0, description="multishot: the matched pair's cost; monocular: normalised reprojection error")
+    method: FitMethod
+    shape_from: Literal["shot_change", "free"] = Field(
+        description="shot_change: shape fixed to the track's estimate from a shot change (or fitted there)")
+
+    @field_validator("keypoints")
+    @classmethod
+    def _keypoints(cls, v: list[list[float]]) -> list[list[float]]:
+        return _rows(v, 3, "keypoints")
+
+    @field_validator("joints_world", "joints_camera")
+    @classmethod
+    def _joints(cls, v: list[list[float]]) -> list[list[float]]:
+        return _rows(v, 3, "joints")
+
+
+class FrameHumans(BaseModel):
+    image_name: str
+    shot: str | None = None
+    time_s: float | None = None
+    people: list[PersonFit] = []
+    skipped: list[str] = Field(default_factory=list, description="detections not fitted, with the reason")
+
+
+class HumansFile(BaseModel):
+    """`humans/humans.json`: every registered frame, in time order, with its fitted people."""
+
+    schema_: Literal["sitcoms3d.humans/v1"] = Field(HUMANS_SCHEMA, alias="schema")
+    body_model: str
+    joint_names: list[str]
+    pose_bones: list[str]
+    shape_names: list[str]
+    structure_term: bool = Field(description="whether E_structure (NeRF density grid) was used")
+    frames: list[FrameHumans]
+
+    model_config = {"populate_by_name": True}
+
+    def frame(self, image_name: str) -> FrameHumans | None:
+        return next((f for f in self.frames if f.image_name == image_name), None)
+
+
+class ReidMatch(BaseModel):
+    detection_a: int
+    detection_b: int
+    cost: float
+    track_id: int
+
+
+class ShotChange(BaseModel):
+    """One shot change t -> t+1 and the Hungarian matching of its detections."""
+
+    frame_a: str
+    frame_b: str
+    shot_a: str | None
+    shot_b: str | None
+    cost: list[list[float | None]] = Field(description="[M][N] pair costs (null: pair could not be fitted)")
+    matches: list[ReidMatch]
+    unmatched_a: list[int]
+    unmatched_b: list[int]
+    seconds: float
+
+
+class ReidFile(BaseModel):
+    schema_: Literal["sitcoms3d.reid/v1"] = Field(REID_SCHEMA, alias="schema")
+    mode: str
+    threshold: float
+    shot_changes: list[ShotChange]
+
+    model_config = {"populate_by_name": True}
+
+
+class Person(BaseModel):
+    """One track: a person followed within shots and across shot changes."""
+
+    track_id: int
+    frames: int
+    first_frame: str
+    last_frame: str
+    shots: list[str | None]
+    height_m: float | None = Field(description="median height over the shot changes where the person was matched, else over the fits")
+    height_source: Literal["shot_change", "monocular"] | None
+    shape: list[float] | None = Field(description="the shape used for this person's monocular fits")
+    shot_changes_matched: int
+
+
+class PeopleFile(BaseModel):
+    schema_: Literal["sitcoms3d.people/v1"] = Field(PEOPLE_SCHEMA, alias="schema")
+    people: list[Person]
+
+    model_config = {"populate_by_name": True}
