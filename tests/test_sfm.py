@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from services.pipeline.embedded import run_embedded
-from services.sfm.export import nerfstudio_transforms, sitcoms3d_release
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import EpisodeManifest, FrameIndex, FrameRole
 from shared.geometry.camera_metrics import compare_camera_files

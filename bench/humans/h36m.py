@@ -44,6 +44,7 @@ from services.humans.config import HumansStageConfig  # noqa: E402
 from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
 from services.humans.keypoints_io import ParseConfig, PersonKeypoints, make_person  # noqa: E402
 from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
+from bench.common import write_result
 
 H36M = Path(__file__).resolve().parents[3] / "shared/data/h36m_coco_shelf/tests/data/h36m"
 # H36M 17: 0 pelvis 1 RHip 2 RKnee 3 RFoot 4 LHip 5 LKnee 6 LFoot 7 spine 8 thorax 9 neck/nose 10 head
@@ -160,8 +161,7 @@ def main() -> None:
     result = run(args)
     result["args"] = vars(args)
     print_table(result)
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(result, args.out, "humans_h36m")
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ from services.humans import metrics  # noqa: E402
 from services.humans.config import HumansStageConfig  # noqa: E402
 from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
 from services.humans.keypoints_io import PersonKeypoints, parse_openpose  # noqa: E402
+from bench.common import write_result
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 POSE2SIM_TRIAL = DATA / "pose2sim_lab/Pose2Sim/S00_Demo_Session/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial"
@@ -137,8 +138,7 @@ def main() -> None:
     result = run(args)
     result["args"] = vars(args)
     print_table(result)
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(result, args.out, "humans_keypoints")
 
 
 if __name__ == "__main__":

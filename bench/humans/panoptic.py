@@ -49,6 +49,7 @@ from services.humans.cameras import Camera, triangulate_dlt, undistort_points  #
 from services.humans.config import HumansStageConfig  # noqa: E402
 from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
 from services.humans.keypoints_io import KeypointFrame, PersonKeypoints  # noqa: E402
+from bench.common import write_result
 
 DEMO = Path(__file__).resolve().parents[3] / "shared/data/panoptic_5view/tests/data/panoptic_body3d/demo"
 CAMERAS = ("00_03", "00_06", "00_12", "00_13", "00_23")
@@ -234,8 +235,7 @@ def main() -> None:
     result["seconds_total"] = time.perf_counter() - t0
     result["args"] = vars(args)
     print_table(result)
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(result, args.out, "humans_panoptic")
 
 
 if __name__ == "__main__":

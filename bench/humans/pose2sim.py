@@ -46,6 +46,7 @@ from services.humans.cameras import Camera, triangulate_dlt, undistort_points  #
 from services.humans.keypoints_io import KeypointFrame, PersonKeypoints, parse_openpose  # noqa: E402
 from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
 from services.humans.structure import DensityGrid, StructureTerm  # noqa: E402
+from bench.common import write_result
 
 DEFAULT_ROOT = Path("/work/shared/data/pose2sim_lab/Pose2Sim/S00_Demo_Session")
 TRIAL = "S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial"
@@ -327,8 +328,7 @@ def main() -> None:
     result["seconds_total"] = time.perf_counter() - t0
     result["args"] = vars(args)
     print_table(result["summary"])
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(result, args.out, "humans_pose2sim")
 
 
 if __name__ == "__main__":

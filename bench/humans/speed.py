@@ -30,6 +30,7 @@ from services.humans.cameras import Camera  # noqa: E402
 from services.humans.keypoints_io import Box, PersonKeypoints  # noqa: E402
 from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
 from services.humans.structure import DensityGrid, StructureTerm  # noqa: E402
+from bench.common import write_result
 
 
 def look_at(eye, target, focal: float = 1400.0, size: tuple[int, int] = (1920, 1080)) -> Camera:
@@ -126,8 +127,7 @@ def main() -> None:
     result = run(args)
     result["args"] = vars(args)
     print_table(result)
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(result, args.out, "humans_speed")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.common import write_result
+
 REPO = Path(__file__).resolve().parents[2]
 FOX = REPO.parent / "shared" / "data" / "fox" / "data" / "nerf" / "fox"
 FOX_FOCAL = 1375.5
@@ -136,7 +138,7 @@ def main() -> int:
         VARIANTS[sys.argv[2]](Path(sys.argv[3]), Path(sys.argv[4]), sys.argv[5])
         return 0
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="bench/results/sfm.json")
+    ap.add_argument("--out", default=None, help="default bench/results/sfm.json")
     ap.add_argument("--scale", type=float, default=0.5, help="fox image scale (0.5: 540x960)")
     ap.add_argument("--skip-plain", action="store_true")
     ap.add_argument("--skip-fox", action="store_true")
@@ -171,9 +173,7 @@ def main() -> int:
     if "ours" in fox_rows and "plain" in fox_rows:
         result["fox_wall_ratio_ours_over_plain"] = fox_rows["ours"]["wall_s"] / fox_rows["plain"]["wall_s"]
         print(f"\nfox wall time ours/plain: {result['fox_wall_ratio_ours_over_plain']:.2f}x (goal <= 1.2x)")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
+    write_result(result, args.out, "sfm")
     return 0
 
 

@@ -9,12 +9,11 @@ Policy for bad input: a file that cannot be read or is not the expected structur
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any, Iterable, Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator
 
 from services.humans import skeleton
 from shared.contracts.boxes import Box
