@@ -1,4 +1,4 @@
-"""A tiny analytic scene: coloured boxes inside a room with coloured walls, seen by a ring of cameras."""
+"""Test kit for the NeRF tests. A tiny analytic scene: coloured boxes inside a room with coloured walls, seen by a ring of cameras."""
 
 from __future__ import annotations
 
@@ -7,6 +7,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.contracts.cameras import CameraFrame, CamerasFile
+from services.nerf.data import RayDataset
+from services.nerf.encodings import HashGridConfig
+from services.nerf.fields import FieldConfig
+from services.nerf.models import HashModelConfig
+from services.nerf.occupancy import OccupancyConfig
+from services.nerf.scene_box import SceneBox
+from services.nerf.trainer import TrainerConfig
 
 # The scene lives off the origin and at a scale other than 1, so normalisation is exercised.
 WORLD_CENTER = np.array([2.0, -1.0, 3.0])
@@ -117,3 +124,34 @@ def make_scene(num_train: int = 8, size: int = 40, seed: int = 0) -> SyntheticSc
     outliers = rng.normal(0, 30, (4, 3))
     points = to_world(np.concatenate([surf, outliers]))
     return SyntheticScene(CamerasFile(frames=frames), images, depths, points, train, held)
+
+
+def dataset_of(scene: SyntheticScene, names: list[str], box: SceneBox, masks=None) -> RayDataset:
+    frames = scene.cameras.by_name()
+    return RayDataset(
+        [scene.images[n] for n in names],
+        np.stack([frames[n].K() for n in names]),
+        np.stack([frames[n].c2w() for n in names]),
+        names,
+        box,
+        masks,
+    )
+
+
+def small_trainer_config(**overrides) -> TrainerConfig:
+    """A model small enough to learn the synthetic set in seconds on one CPU thread."""
+    model = HashModelConfig(
+        field=FieldConfig(
+            hash_grid=HashGridConfig(num_levels=8, log2_table_size=14, base_resolution=8, max_resolution=128),
+            density_hidden=32,
+            color_hidden=32,
+            appearance_dim=4,
+        ),
+        occupancy=OccupancyConfig(resolution=32, warmup_steps=64, update_every=8),
+        steps_per_diagonal=128,
+        train_background="black",
+        transient_start_step=100,
+    )
+    base = dict(model=model, max_steps=300, batch_rays=256, lr=2e-2, eval_interval=100, checkpoint_interval=100, seed=0)
+    base.update(overrides)
+    return TrainerConfig(**base)

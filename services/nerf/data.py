@@ -1,0 +1,240 @@
+"""Ray dataset: images (optionally downscaled), per-pixel rays in the OpenCV convention, person masks dropped."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from pydantic import BaseModel, Field
+
+from services.nerf.scene_box import SceneBox
+from shared.contracts.cameras import CamerasFile
+from shared.errors import InputError, MissingArtifact
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
+
+
+class DataConfig(BaseModel):
+    downscale: float = Field(1.0, ge=1.0)
+    use_masks: bool = True
+    mask_dilate_px: int = Field(0, ge=0)  # at the downscaled resolution
+
+
+@dataclass
+class RayBundle:
+    """Rays in model space (unit directions), the image each comes from, and its colour when known."""
+
+    origins: torch.Tensor  # [R, 3]
+    dirs: torch.Tensor  # [R, 3]
+    image_idx: torch.Tensor  # [R] int64
+    rgb: torch.Tensor | None = None  # [R, 3] in [0, 1]
+
+    def __len__(self) -> int:
+        return int(self.origins.shape[0])
+
+    def slice(self, sl: slice) -> "RayBundle":
+        return RayBundle(
+            self.origins[sl], self.dirs[sl], self.image_idx[sl], None if self.rgb is None else self.rgb[sl]
+        )
+
+    def select(self, idx: torch.Tensor) -> "RayBundle":
+        return RayBundle(
+            self.origins[idx], self.dirs[idx], self.image_idx[idx], None if self.rgb is None else self.rgb[idx]
+        )
+
+
+def downscale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
+    """K for a resized image; pixel centres at integer coordinates (OpenCV), so c' = (c + 0.5) s - 0.5."""
+    sx, sy = dst_wh[0] / src_wh[0], dst_wh[1] / src_wh[1]
+    out = np.asarray(K, dtype=float).copy()
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+class RayDataset:
+    """All pixels of a set of calibrated images; the not-masked ones are the training rays."""
+
+    def __init__(
+        self,
+        images: Sequence[np.ndarray],
+        intrinsics: np.ndarray,
+        camtoworld: np.ndarray,
+        names: Sequence[str],
+        scene_box: SceneBox,
+        masks: Sequence[np.ndarray | None] | None = None,
+    ) -> None:
+        if not (len(images) == len(intrinsics) == len(camtoworld) == len(names)) or len(images) == 0:
+            raise InputError("ray dataset needs one K, one camtoworld and one name per image, and at least one image")
+        self.names = list(names)
+        self.scene_box = scene_box
+        self.sizes = [(int(im.shape[0]), int(im.shape[1])) for im in images]  # (H, W)
+        self.device = torch.device("cpu")
+        self.K = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32)
+        self.K_inv = torch.linalg.inv(self.K)
+        self.c2w = torch.as_tensor(np.asarray(camtoworld), dtype=torch.float32)
+        counts = [h * w for h, w in self.sizes]
+        self.image_start = torch.as_tensor(np.concatenate([[0], np.cumsum(counts)[:-1]]), dtype=torch.int64)
+        self.widths = torch.as_tensor([w for _, w in self.sizes], dtype=torch.int64)
+        self.pixels = torch.as_tensor(np.concatenate([_as_rgb8(im).reshape(-1, 3) for im in images]))
+        keep = []
+        for i, (h, w) in enumerate(self.sizes):
+            m = None if masks is None else masks[i]
+            if m is not None and m.shape[:2] != (h, w):
+                raise InputError(f"mask of {self.names[i]} is {m.shape[:2]}, image is {(h, w)}")
+            k = np.ones(h * w, dtype=bool) if m is None else ~np.asarray(m, dtype=bool).reshape(-1)
+            keep.append(np.nonzero(k)[0] + int(self.image_start[i]))
+        self.valid = torch.as_tensor(np.concatenate(keep), dtype=torch.int64)
+        if len(self.valid) == 0:
+            raise InputError("every pixel of every image is masked: no rays to train on")
+
+    @property
+    def num_images(self) -> int:
+        return len(self.names)
+
+    @property
+    def num_rays(self) -> int:
+        return int(self.valid.shape[0])
+
+    def to(self, device: torch.device | str) -> "RayDataset":
+        device = torch.device(device)
+        for attr in ("K", "K_inv", "c2w", "image_start", "widths", "pixels", "valid"):
+            setattr(self, attr, getattr(self, attr).to(device))
+        self.device = device
+        return self
+
+    def rays_at(self, flat: torch.Tensor) -> RayBundle:
+        """Rays of flat pixel indices into the concatenated images."""
+        img = torch.searchsorted(self.image_start, flat, right=True) - 1
+        local = flat - self.image_start[img]
+        w = self.widths[img]
+        u, v = (local % w).float(), (local // w).float()
+        pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)
+        d_cam = torch.einsum("rij,rj->ri", self.K_inv[img], pix)
+        c2w = self.c2w[img]
+        d_world = torch.einsum("rij,rj->ri", c2w[:, :3, :3], d_cam)
+        dirs = d_world / d_world.norm(dim=-1, keepdim=True)
+        origins = self.scene_box.world_to_model(c2w[:, :3, 3])
+        rgb = self.pixels[flat].float() / 255.0
+        return RayBundle(origins=origins, dirs=dirs, image_idx=img, rgb=rgb)
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> RayBundle:
+        pick = torch.randint(self.num_rays, (batch_size,), generator=generator).to(self.device)
+        return self.rays_at(self.valid[pick])
+
+    def image_rays(self, index: int, columns: slice | None = None) -> RayBundle:
+        """Every pixel of image `index` (masked ones included), row-major; optionally a column range."""
+        h, w = self.sizes[index]
+        grid = torch.arange(h * w, device=self.device).view(h, w)
+        if columns is not None:
+            grid = grid[:, columns]
+        return self.rays_at(grid.reshape(-1) + self.image_start[index])
+
+    def image(self, index: int) -> torch.Tensor:
+        h, w = self.sizes[index]
+        start = int(self.image_start[index])
+        return self.pixels[start : start + h * w].view(h, w, 3).float() / 255.0
+
+    def valid_mask(self, index: int) -> torch.Tensor:
+        """[H, W] True where the pixel is a training ray (not a person)."""
+        h, w = self.sizes[index]
+        start = int(self.image_start[index])
+        sel = self.valid[(self.valid >= start) & (self.valid < start + h * w)] - start
+        m = torch.zeros(h * w, dtype=torch.bool, device=self.device)
+        m[sel] = True
+        return m.view(h, w)
+
+
+def _as_rgb8(im: np.ndarray) -> np.ndarray:
+    if im.dtype != np.uint8:
+        im = np.clip(np.asarray(im, dtype=np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if im.ndim != 3 or im.shape[2] != 3:
+        raise InputError(f"images must be HxWx3, got {im.shape}")
+    return np.ascontiguousarray(im)
+
+
+def find_image(folder: Path, name: str) -> Path | None:
+    """`name` itself, or a file with the same stem and a known image suffix."""
+    direct = folder / name
+    if direct.is_file():
+        return direct
+    stem = Path(name).stem
+    for suffix in IMAGE_SUFFIXES:
+        cand = (folder / name).with_name(stem + suffix)
+        if cand.is_file():
+            return cand
+    return None
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if im is None:
+        raise InputError(f"cannot decode image {path}")
+    return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: Path, size_wh: tuple[int, int], dilate_px: int) -> np.ndarray:
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError(f"cannot decode mask {path}")
+    # Area resampling then `> 0`: a pixel touched by a person at full resolution is dropped.
+    m = cv2.resize((m > 127).astype(np.float32), size_wh, interpolation=cv2.INTER_AREA) > 0
+    if dilate_px > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        m = cv2.dilate(m.astype(np.uint8), kernel) > 0
+    return m
+
+
+def load_dataset(
+    cameras: CamerasFile,
+    image_dir: Path,
+    scene_box: SceneBox,
+    names: Sequence[str] | None = None,
+    mask_dir: Path | None = None,
+    mask_names: Mapping[str, str | None] | None = None,
+    config: DataConfig | None = None,
+) -> RayDataset:
+    """Registered frames (or `names`, in that order) from disk; masks keyed by `mask_names` or the image stem."""
+    cfg = config or DataConfig()
+    frames = cameras.by_name()
+    wanted = list(names) if names is not None else [f.image_name for f in cameras.registered()]
+    images, Ks, c2ws, masks = [], [], [], []
+    for name in wanted:
+        frame = frames.get(name)
+        if frame is None or not frame.registered or frame.camtoworld is None:
+            raise InputError(f"frame {name} is not a registered camera")
+        path = find_image(Path(image_dir), name)
+        if path is None:
+            raise MissingArtifact(f"image {name} not found in {image_dir}")
+        im = read_rgb(path)
+        h0, w0 = im.shape[:2]
+        dst = (max(1, round(w0 / cfg.downscale)), max(1, round(h0 / cfg.downscale)))
+        if dst != (w0, h0):
+            im = cv2.resize(im, dst, interpolation=cv2.INTER_AREA)
+        # K belongs to the frame's stated size, which need not be the file's.
+        Ks.append(downscale_intrinsics(frame.K(), (frame.width, frame.height), dst))
+        c2ws.append(frame.c2w())
+        images.append(im)
+        masks.append(_mask_for(name, mask_dir, mask_names, dst, cfg) if cfg.use_masks else None)
+    return RayDataset(images, np.stack(Ks), np.stack(c2ws), wanted, scene_box, masks)
+
+
+def _mask_for(
+    name: str,
+    mask_dir: Path | None,
+    mask_names: Mapping[str, str | None] | None,
+    size_wh: tuple[int, int],
+    cfg: DataConfig,
+) -> np.ndarray | None:
+    if mask_dir is None:
+        return None
+    key = (mask_names or {}).get(name) or Path(name).stem + ".png"
+    path = find_image(Path(mask_dir), key)
+    return None if path is None else read_mask(path, size_wh, cfg.mask_dilate_px)

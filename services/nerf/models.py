@@ -1,0 +1,210 @@
+"""Models: the common interface the trainer drives, and the hash-grid NeRF-W with occupancy-grid sampling."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, Field
+from torch import nn
+
+from services.nerf.data import RayBundle
+from services.nerf.fields import FieldConfig, NerfWField
+from services.nerf.occupancy import OccupancyConfig, OccupancyGrid, PackedSamples, march_rays
+from services.nerf.renderer import RenderOutput, background_color, composite, transmittance
+from services.nerf.scene_box import SceneBox, ray_aabb
+
+Background = Literal["black", "white", "gray", "random"]
+
+
+class NerfModel(nn.Module):
+    """What the trainer, the appearance protocol and the exporters need from a model."""
+
+    scene_box: SceneBox
+    train_background: str = "random"
+    eval_background: str = "black"
+
+    def forward(  # type: ignore[override]
+        self,
+        rays: RayBundle,
+        *,
+        perturb: bool = False,
+        background: torch.Tensor | None = None,
+        appearance: torch.Tensor | None = None,
+        with_transient: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> RenderOutput:
+        """Render rays. `appearance` ([A] or [R, A]) replaces the per-image embedding (held-out views)."""
+        raise NotImplementedError
+
+    def on_train_step(self, step: int, generator: torch.Generator | None = None) -> None:
+        """Called before every training step (occupancy-grid updates)."""
+
+    def param_groups(self, lr: float) -> list[dict]:
+        raise NotImplementedError
+
+    def static_density(self, x_model: torch.Tensor) -> torch.Tensor:
+        """Static σ (per model unit) at model-space points [N, 3]."""
+        raise NotImplementedError
+
+    def appearance_embedding(self) -> nn.Embedding | None:
+        raise NotImplementedError
+
+    def mean_appearance(self) -> torch.Tensor | None:
+        emb = self.appearance_embedding()
+        return None if emb is None else emb.weight.detach().mean(dim=0)
+
+    def box_tensors(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        lo, hi = self.scene_box.model_aabb()
+        return (
+            torch.as_tensor(lo, dtype=torch.float32, device=device),
+            torch.as_tensor(hi, dtype=torch.float32, device=device),
+        )
+
+    def near_far(self, rays: RayBundle, near_min: float) -> tuple[torch.Tensor, torch.Tensor]:
+        lo, hi = self.box_tensors(rays.origins.device)
+        near, far, _ = ray_aabb(rays.origins, rays.dirs, lo, hi, near_min)
+        return near, far
+
+
+class HashModelConfig(BaseModel):
+    kind: Literal["nerfw-hash"] = "nerfw-hash"
+    field: FieldConfig = FieldConfig()
+    occupancy: OccupancyConfig = OccupancyConfig()
+    steps_per_diagonal: int = Field(128, ge=16)  # marching step = box diagonal (2√3) / this
+    early_stop_eps: float = Field(1e-4, ge=0.0)  # samples behind this transmittance are dropped
+    prune_alpha: float = Field(1e-3, ge=0.0)  # samples whose static opacity is below this are dropped
+    # Find those two with a gradient-free density pass. "auto" runs it only while it pays: it is
+    # skipped (and re-tried every `prepass_retry` steps) once it keeps over `prepass_max_keep`.
+    density_prepass: Literal["auto", "on", "off"] = "auto"
+    prepass_max_keep: float = Field(0.6, gt=0.0, le=1.0)
+    prepass_retry: int = Field(16, ge=1)
+    transient_start_step: int = Field(500, ge=0)  # static-only (plain MSE) before: β would swallow everything
+    near_min: float = Field(0.02, ge=0.0)  # model units in front of the camera centre
+    embedding_lr_factor: float = Field(0.1, gt=0.0)
+    train_background: Background = "random"
+    eval_background: Background = "black"
+
+
+class NerfWHashModel(NerfModel):
+    """NeRF-W on a hash grid; samples come from an occupancy-grid marcher (Instant-NGP style)."""
+
+    def __init__(self, config: HashModelConfig, num_images: int, scene_box: SceneBox) -> None:
+        super().__init__()
+        self.config = config
+        self.scene_box = scene_box
+        self.train_background = config.train_background
+        self.eval_background = config.eval_background
+        self.field = NerfWField(config.field, num_images)
+        self.step_size = 2.0 * math.sqrt(3.0) / config.steps_per_diagonal
+        lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in scene_box.model_aabb())
+        self.grid = OccupancyGrid(config.occupancy, lo, hi, self.step_size)
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.int64))
+        self._prepass_skip_until = -1
+
+    @property
+    def transient_active(self) -> bool:
+        return self.field.transient is not None and int(self.train_step) >= self.config.transient_start_step
+
+    def static_density(self, x_model: torch.Tensor) -> torch.Tensor:
+        return self.field.static.density(x_model)[0]
+
+    def appearance_embedding(self) -> nn.Embedding | None:
+        return self.field.appearance if self.config.field.appearance_dim > 0 else None
+
+    def on_train_step(self, step: int, generator: torch.Generator | None = None) -> None:
+        self.train_step.fill_(step)
+        self.grid.update(step, self.static_density, generator)
+
+    def param_groups(self, lr: float) -> list[dict]:
+        enc = list(self.field.static.encoding.parameters())
+        emb = [self.field.appearance.weight]
+        if self.field.transient_codes is not None:
+            emb.append(self.field.transient_codes.weight)
+        taken = {id(p) for p in enc + emb}
+        nets = [p for p in self.field.parameters() if id(p) not in taken]
+        return [
+            {"params": enc, "lr": lr, "weight_decay": 0.0, "name": "encoding"},
+            {"params": nets, "lr": lr, "weight_decay": 1e-6, "name": "networks"},
+            # Slow embeddings: fast ones soak up per-image detail the 3D field should explain.
+            {"params": emb, "lr": lr * self.config.embedding_lr_factor, "weight_decay": 0.0, "name": "embeddings"},
+        ]
+
+    def forward(  # type: ignore[override]
+        self,
+        rays: RayBundle,
+        *,
+        perturb: bool = False,
+        background: torch.Tensor | None = None,
+        appearance: torch.Tensor | None = None,
+        with_transient: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> RenderOutput:
+        n_rays = len(rays)
+        device = rays.origins.device
+        if background is None:
+            background = background_color(
+                self.train_background if perturb else self.eval_background, n_rays, device, generator
+            )
+        near, far = self.near_far(rays, self.config.near_min)
+        samples = march_rays(rays.origins, rays.dirs, near, far, self.step_size, self.grid, perturb, generator)
+        if self._prepass_due() and samples.num_samples > 0:
+            keep = self._prepass_keep(samples, n_rays)
+            if keep.shape[0] > self.config.prepass_max_keep * samples.num_samples and self.training:
+                self._prepass_skip_until = int(self.train_step) + self.config.prepass_retry
+            samples = samples.select(keep)
+        ridx = samples.ray_indices
+        sigma, geo = self.field.static.density(samples.positions)
+        use_transient = with_transient and appearance is None and self.transient_active
+        transient = None
+        sd = sigma * samples.deltas
+        trans_static = transmittance(sd, ridx, n_rays)
+        trans_full = None
+        if use_transient:
+            assert self.field.transient is not None and self.field.transient_codes is not None
+            transient = self.field.transient(geo, self.field.transient_codes(rays.image_idx[ridx]))
+            trans_full = transmittance(sd + transient[0] * samples.deltas, ridx, n_rays)
+        # Early ray termination: the static colour net only runs where light still arrives.
+        alive = torch.nonzero(trans_static.detach() > self.config.early_stop_eps).squeeze(-1)
+        app = self._appearance(rays, ridx[alive], appearance)
+        colors = self.field.static.color(geo[alive], samples.directions[alive], app)
+        rgb = colors.new_zeros(samples.num_samples, 3).index_copy(0, alive, colors)
+        return composite(
+            sigma,
+            rgb,
+            samples.deltas,
+            samples.t_mid,
+            ridx,
+            n_rays,
+            background,
+            transient=transient,
+            beta_min=self.config.field.beta_min,
+            trans_static=trans_static,
+            trans_full=trans_full,
+        )
+
+    def _prepass_due(self) -> bool:
+        mode = self.config.density_prepass
+        if mode == "auto" and self.training:
+            return int(self.train_step) >= self._prepass_skip_until
+        return mode != "off"
+
+    @torch.no_grad()
+    def _prepass_keep(self, samples: PackedSamples, n_rays: int) -> torch.Tensor:
+        """Samples that matter: light still arrives (T > eps) and the static field is not empty there."""
+        sd = torch.cat([self.static_density(c) for c in samples.positions.split(1 << 18)]) * samples.deltas
+        trans = transmittance(sd, samples.ray_indices, n_rays)
+        alpha = 1.0 - torch.exp(-sd)
+        return torch.nonzero((trans > self.config.early_stop_eps) & (alpha > self.config.prune_alpha)).squeeze(-1)
+
+    def _appearance(
+        self, rays: RayBundle, sample_rays: torch.Tensor, override: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        if self.config.field.appearance_dim == 0:
+            return None
+        if override is None:
+            return self.field.appearance(rays.image_idx[sample_rays])
+        if override.dim() == 1:
+            return override[None].expand(sample_rays.shape[0], -1)
+        return override[sample_rays]

@@ -1,0 +1,265 @@
+"""Training loop shared by the hash-grid NeRF-W and the baseline: budget, progress, cancel, checkpoints, resume."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Callable, Literal, Union
+
+import torch
+from pydantic import BaseModel, Field, model_validator
+
+from services.nerf.baseline import BaselineModelConfig, NerfWBaseline
+from services.nerf.data import RayBundle, RayDataset
+from services.nerf.losses import LossConfig, mse_to_psnr, nerfw_loss
+from services.nerf.models import HashModelConfig, NerfModel, NerfWHashModel
+from services.nerf.renderer import render_chunked
+from services.nerf.scene_box import SceneBox
+from shared.errors import InputError
+from shared.stage_context import StageContext, raise_if_cancelled
+
+CHECKPOINT_VERSION = 1
+
+ModelConfig = Annotated[Union[HashModelConfig, BaselineModelConfig], Field(discriminator="kind")]
+
+
+class TrainerConfig(BaseModel):
+    model: ModelConfig = HashModelConfig()
+    loss: LossConfig = LossConfig()
+    max_steps: int = Field(30000, ge=1)
+    # CPU-tuned: many small steps beat few big ones (fox, 1 thread: 256 rays/step, lr 2e-2 was best).
+    batch_rays: int = Field(256, ge=1)
+    lr: float = Field(2e-2, gt=0.0)
+    lr_final_ratio: float = Field(0.1, gt=0.0, le=1.0)  # exponential decay over the run (steps or budget)
+    warmup_steps: int = Field(20, ge=0)
+    time_budget_s: float | None = Field(None, gt=0.0)  # training compute time; evaluation is not counted
+    checkpoint_interval: int = Field(500, ge=1)  # steps
+    eval_interval: int = Field(250, ge=1)  # steps between curve points
+    eval_every_s: float | None = Field(None, gt=0.0)  # or: training seconds between curve points
+    eval_rays: int = Field(4096, ge=1)  # fixed training rays for the default curve metric
+    log_interval: int = Field(10, ge=1)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = 0
+    flush_denormal: bool = True  # CPU: denormal floats (tiny grads) made steps ~3x slower; process-wide flag
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_model_kind(cls, data: Any) -> Any:
+        model = data.get("model") if isinstance(data, dict) else None
+        if isinstance(model, dict) and "kind" not in model:
+            data = {**data, "model": {**model, "kind": "nerfw-hash"}}
+        return data
+
+
+class CurvePoint(BaseModel):
+    step: int
+    time_s: float  # training seconds so far
+    psnr: float
+    loss: float  # mean training loss over the steps since the previous point
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    wall_time_s: float  # training seconds (over all resumed runs)
+    final_loss: float
+    final_psnr: float
+    curve: list[CurvePoint]
+    checkpoint_path: Path
+    resumed_from_step: int = 0
+    stopped_by: str = "max_steps"  # "max_steps" or "time_budget"
+    extras: dict = field(default_factory=dict)
+
+
+# A curve metric: model -> PSNR (the benchmark passes a held-out evaluation; default: fixed train rays).
+EvalFn = Callable[[NerfModel], float]
+
+
+def resolve_device(kind: str) -> torch.device:
+    if kind == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise InputError("device 'cuda' asked for, but CUDA is not available")
+    return torch.device(kind)
+
+
+def build_model(config: HashModelConfig | BaselineModelConfig, num_images: int, scene_box: SceneBox) -> NerfModel:
+    if isinstance(config, HashModelConfig):
+        return NerfWHashModel(config, num_images, scene_box)
+    return NerfWBaseline(config, num_images, scene_box)
+
+
+def make_optimizer(model: NerfModel, lr: float) -> torch.optim.Optimizer:
+    groups = model.param_groups(lr)
+    for g in groups:
+        g["base_lr"] = g["lr"]
+    kwargs: dict = {"betas": (0.9, 0.99), "eps": 1e-15}
+    try:
+        return torch.optim.Adam(groups, fused=True, **kwargs)
+    except (RuntimeError, TypeError):  # fused Adam unsupported for this device / dtype
+        return torch.optim.Adam(groups, **kwargs)
+
+
+def _set_lr(opt: torch.optim.Optimizer, config: TrainerConfig, step: int, elapsed: float) -> None:
+    progress = step / config.max_steps
+    if config.time_budget_s is not None:
+        progress = max(progress, elapsed / config.time_budget_s)
+    factor = config.lr_final_ratio ** min(progress, 1.0)
+    if config.warmup_steps > 0:
+        factor *= min(1.0, (step + 1) / config.warmup_steps)
+    for g in opt.param_groups:
+        g["lr"] = g["base_lr"] * factor
+
+
+@torch.no_grad()
+def eval_psnr_on_rays(model: NerfModel, rays: RayBundle, chunk: int = 8192) -> float:
+    was_training = model.training
+    model.eval()
+    out = render_chunked(lambda sl: model(rays.slice(sl), with_transient=False), len(rays), chunk)
+    model.train(was_training)
+    assert rays.rgb is not None
+    return mse_to_psnr(float((out.rgb_static.clamp(0, 1) - rays.rgb).square().mean().item()))
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    box = payload.get("scene_box")
+    if box is not None:
+        SceneBox(**box).save(path.with_name("scene_box.json"))
+
+
+def load_model(checkpoint_path: Path, device: str = "auto") -> tuple[NerfModel, TrainerConfig]:
+    """Model (eval mode) and trainer config from a checkpoint written by `train`."""
+    ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    config = TrainerConfig.model_validate(ckpt["config"])
+    model = build_model(config.model, len(ckpt["image_names"]), SceneBox(**ckpt["scene_box"]))
+    model.load_state_dict(ckpt["model"])
+    return model.to(resolve_device(device)).eval(), config
+
+
+def train(
+    config: TrainerConfig,
+    dataset: RayDataset,
+    ctx: StageContext,
+    checkpoint_path: Path,
+    eval_fn: EvalFn | None = None,
+) -> TrainResult:
+    """Train (or resume from `checkpoint_path`) until max_steps or the time budget; checkpoint on the way."""
+    checkpoint_path = Path(checkpoint_path)
+    device = resolve_device(config.device)
+    if config.flush_denormal:
+        torch.set_flush_denormal(True)
+    dataset.to(device)
+    model = build_model(config.model, dataset.num_images, dataset.scene_box).to(device)
+    opt = make_optimizer(model, config.lr)
+    step, elapsed, curve = 0, 0.0, []
+    if checkpoint_path.exists():
+        step, elapsed, curve = _resume(checkpoint_path, model, opt, dataset)
+        ctx.progress(_fraction(config, step, elapsed), f"resumed at step {step}")
+    start_step = step
+    gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
+    metric = eval_fn or _train_rays_metric(dataset, config)
+
+    def payload() -> dict:
+        return {
+            "version": CHECKPOINT_VERSION,
+            "config": config.model_dump(),
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "elapsed_s": elapsed,
+            "curve": [p.model_dump() for p in curve],
+            "scene_box": dataset.scene_box.model_dump(),
+            "image_names": dataset.names,
+        }
+
+    loss_window: list[float] = []
+
+    def record() -> None:
+        loss = sum(loss_window) / len(loss_window) if loss_window else float("nan")
+        loss_window.clear()
+        curve.append(CurvePoint(step=step, time_s=elapsed, psnr=metric(model), loss=loss))
+
+    model.train()
+    loss_value, last_eval_t, stopped_by = float("nan"), elapsed, "max_steps"
+    if step == 0:
+        record()
+    while step < config.max_steps:
+        if config.time_budget_s is not None and elapsed >= config.time_budget_s:
+            stopped_by = "time_budget"
+            break
+        if ctx.cancelled():
+            save_checkpoint(checkpoint_path, payload())
+            raise_if_cancelled(ctx)
+        t0 = time.perf_counter()
+        _set_lr(opt, config, step, elapsed)
+        model.on_train_step(step, gen)
+        batch = dataset.sample(config.batch_rays, gen)
+        out = model(batch, perturb=True, generator=gen)
+        assert batch.rgb is not None
+        terms = nerfw_loss(out, batch.rgb, config.loss)
+        opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        opt.step()
+        step += 1
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        elapsed += time.perf_counter() - t0
+        loss_value = float(terms.total.item())
+        loss_window.append(loss_value)
+        if step % config.log_interval == 0:
+            ctx.progress(
+                _fraction(config, step, elapsed),
+                f"step {step}/{config.max_steps} loss {loss_value:.4f} psnr {mse_to_psnr(terms.mse_static):.2f}"
+                f" samples/ray {out.num_samples / max(1, len(batch)):.1f}",
+            )
+        due_time = config.eval_every_s is not None and elapsed - last_eval_t >= config.eval_every_s
+        if step % config.eval_interval == 0 or due_time:
+            record()
+            last_eval_t = elapsed
+        if step % config.checkpoint_interval == 0:
+            save_checkpoint(checkpoint_path, payload())
+    if not curve or curve[-1].step != step:
+        record()
+    save_checkpoint(checkpoint_path, payload())
+    ctx.progress(1.0, f"done: step {step} psnr {curve[-1].psnr:.2f} in {elapsed:.0f}s")
+    return TrainResult(
+        steps=step,
+        wall_time_s=elapsed,
+        final_loss=loss_value,
+        final_psnr=curve[-1].psnr,
+        curve=curve,
+        checkpoint_path=checkpoint_path,
+        resumed_from_step=start_step,
+        stopped_by=stopped_by,
+    )
+
+
+def _fraction(config: TrainerConfig, step: int, elapsed: float) -> float:
+    f = step / config.max_steps
+    if config.time_budget_s is not None:
+        f = max(f, elapsed / config.time_budget_s)
+    return min(1.0, f)
+
+
+def _resume(path: Path, model: NerfModel, opt: torch.optim.Optimizer, dataset: RayDataset) -> tuple[int, float, list[CurvePoint]]:
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise InputError(f"checkpoint {path} has version {ckpt.get('version')}, expected {CHECKPOINT_VERSION}")
+    if ckpt["image_names"] != dataset.names:
+        raise InputError(f"checkpoint {path} was trained on other images: delete it to start over")
+    if SceneBox(**ckpt["scene_box"]) != dataset.scene_box:
+        raise InputError(f"checkpoint {path} has another scene box: delete it to start over")
+    model.load_state_dict(ckpt["model"])
+    opt.load_state_dict(ckpt["optimizer"])
+    return int(ckpt["step"]), float(ckpt["elapsed_s"]), [CurvePoint(**p) for p in ckpt["curve"]]
+
+
+def _train_rays_metric(dataset: RayDataset, config: TrainerConfig) -> EvalFn:
+    rays = dataset.sample(config.eval_rays, torch.Generator().manual_seed(config.seed + 12345))
+    return lambda model: eval_psnr_on_rays(model, rays)

@@ -1,0 +1,45 @@
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from services.nerf.scene_box import SceneBox, SceneBoxConfig, ray_aabb
+
+
+def test_world_model_round_trip_and_matrices() -> None:
+    box = SceneBox(aabb_min=(1.0, -2.0, 0.5), aabb_max=(5.0, 0.0, 2.5))
+    pts = np.random.default_rng(0).uniform(-10, 10, (50, 3))
+    model = box.world_to_model(pts)
+    assert np.allclose(box.model_to_world(model), pts)
+    m = box.world_to_model_matrix()
+    assert np.allclose(pts @ m[:3, :3].T + m[:3, 3], model)
+    assert np.allclose(m @ box.model_to_world_matrix(), np.eye(4))
+    t = torch.as_tensor(pts, dtype=torch.float64)
+    assert torch.allclose(box.model_to_world(box.world_to_model(t)), t)
+    lo, hi = box.model_aabb()
+    assert np.allclose(lo, [-1, -0.5, -0.5]) and np.allclose(hi, [1, 0.5, 0.5])  # isotropic: longest side -> [-1, 1]
+
+
+def test_json_round_trip(tmp_path) -> None:
+    box = SceneBox(aabb_min=(1.0, -2.0, 0.5), aabb_max=(5.0, 0.0, 2.5))
+    box.save(tmp_path / "box.json")
+    assert SceneBox.load(tmp_path / "box.json") == box
+
+
+def test_percentile_box_ignores_outliers() -> None:
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([rng.uniform(-1, 1, (2000, 3)), [[1e4, 0, 0], [0, -1e4, 0]]])
+    box = SceneBox.from_points(pts, config=SceneBoxConfig(percentile_low=1, percentile_high=99, margin=0.1))
+    assert np.all(np.abs(box.aabb_min) < 1.5) and np.all(np.abs(box.aabb_max) < 1.5)
+    cams = np.array([[0.0, 0.0, -5.0]])
+    with_cams = SceneBox.from_points(pts, cams, SceneBoxConfig(include_cameras=True))
+    assert with_cams.aabb_min[2] < -5.0
+
+
+def test_ray_aabb_near_far() -> None:
+    lo, hi = -torch.ones(3), torch.ones(3)
+    o = torch.tensor([[-3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    near, far, hit = ray_aabb(o, d, lo, hi)
+    assert torch.allclose(near[:2], torch.tensor([2.0, 0.0])) and torch.allclose(far[:2], torch.tensor([4.0, 1.0]))
+    assert hit.tolist() == [True, True, False] and far[2] == near[2]
