@@ -130,10 +130,20 @@ def test_bad_folders_are_refused_with_typed_errors(client, tmp_path, case, statu
     assert queued_task_ids() == []
 
 
-def test_unbuilt_stage_is_refused(client, tmp_path):
-    r = post_folder(client, make_folder(tmp_path), stages=["sfm", "nerf"])
+def test_unknown_stage_is_refused(client, tmp_path):
+    r = post_folder(client, make_folder(tmp_path), stages=["sfm", "gaze"])
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_input"
+    assert "gaze" in r.json()["error"]["message"]
+    files = [("files", ("a.jpg", jpeg_bytes(), "image/jpeg"))]
+    r = client.post("/v1/episodes", files=files, data={"stages": "sfm,gaze"}, headers=ACME)
     assert r.status_code == 422 and r.json()["error"]["code"] == "stage_not_available"
-    assert "nerf" in r.json()["error"]["message"]
+    assert queued_task_ids() == []
+
+
+def test_pipeline_of_all_stages_is_queued_in_order(client, tmp_path):
+    body = post_folder(client, make_folder(tmp_path), stages=["humans", "sfm", "nerf"]).json()
+    assert list(body["stage_job_ids"]) == ["sfm", "nerf", "humans"]
+    assert queued_task_ids() == [body["stage_job_ids"]["sfm"]]  # the next ones follow as each succeeds
 
 
 def test_multipart_upload_is_stored_under_the_episode(client, settings):

@@ -14,6 +14,7 @@ from services.humans.multishot import MultiShotConfig
 from services.humans.reid import TrackerConfig
 from services.humans.structure import StructureConfig
 from services.persons.detector import DetectorConfig
+from shared.contracts import artifacts
 
 KeypointSource = Literal["detect", "openpose", "coco"]
 
@@ -60,7 +61,7 @@ class HumansStageConfig(BaseModel):
     # One view alone often settles in a limb-flip minimum that a nearby fit avoids.
     monocular_propagate: bool = True
     structure: StructureConfig = Field(default_factory=StructureConfig)
-    density_grid_key: str = "nerf/density_grid.npz"
+    density_grid_key: str = artifacts.NERF_DENSITY_GRID
 
     # Torch threads while the stage runs (restored after). The fits are many small batched solves: on
     # this 2-core machine one thread ran the synthetic stage test 5x faster than torch's default two.

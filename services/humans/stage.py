@@ -41,7 +41,8 @@ from services.humans.keypoint_sources import KeypointDetector, SourceFrame, deco
 from services.humans.keypoints_io import KeypointFrame, KeypointsFile, PersonKeypoints
 from services.humans.monocular import fit_monocular
 from services.humans.multishot import MultiShotResult, fit_shot_change
-from services.humans.structure import DensityGrid, StructureTerm
+from services.humans.structure import StructureTerm
+from shared.geometry.density_grid import DensityGrid
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex

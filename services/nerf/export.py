@@ -5,14 +5,13 @@
                    indexed sigma[i, j, k] with i along world x, j along world y, k along world z
     world_to_grid  4x4: world point -> continuous voxel index (i, j, k); voxel centres are integers
     grid_to_world  4x4: its inverse
-    aabb_min, aabb_max  the world box the grid covers
+(the file format and its sampler live in shared/geometry/density_grid.py)
 The opacity of a segment of length L (world units) through density σ is 1 - exp(-σ L).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -23,37 +22,10 @@ from services.nerf.data import RayDataset
 from services.nerf.models import NerfModel
 from services.nerf.renderer import render_chunked
 from services.nerf.scene_box import SceneBox
+from shared.geometry.density_grid import DensityGrid
 from shared.errors import InputError, StageNotAvailable
 
 DENSITY_GRID_FILE = "density_grid.npz"
-
-
-@dataclass
-class DensityGrid:
-    sigma: np.ndarray  # [X, Y, Z] float32
-    world_to_grid: np.ndarray  # [4, 4]
-    grid_to_world: np.ndarray  # [4, 4]
-    aabb_min: np.ndarray
-    aabb_max: np.ndarray
-
-    def save(self, path: Path) -> None:
-        np.savez_compressed(
-            path,
-            sigma=self.sigma.astype(np.float32),
-            world_to_grid=self.world_to_grid,
-            grid_to_world=self.grid_to_world,
-            aabb_min=self.aabb_min,
-            aabb_max=self.aabb_max,
-        )
-
-    @classmethod
-    def load(cls, path: Path) -> "DensityGrid":
-        with np.load(path) as z:
-            return cls(z["sigma"], z["world_to_grid"], z["grid_to_world"], z["aabb_min"], z["aabb_max"])
-
-    @property
-    def voxel_size(self) -> np.ndarray:
-        return (self.aabb_max - self.aabb_min) / np.asarray(self.sigma.shape)
 
 
 def grid_transforms(box: SceneBox, shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +56,7 @@ def density_grid(model: NerfModel, resolution: int | tuple[int, int, int] = 128,
     model.train(was_training)
     # σ is per model unit; a world length is `scale` model lengths shorter.
     sigma = (sigma / box.scale).reshape(shape).astype(np.float32)
-    return DensityGrid(sigma, w2g, g2w, np.asarray(box.aabb_min), np.asarray(box.aabb_max))
+    return DensityGrid.create(sigma, w2g, g2w)
 
 
 def export_density_grid(model: NerfModel, out_dir: Path, resolution: int = 128) -> Path:
@@ -94,51 +66,6 @@ def export_density_grid(model: NerfModel, out_dir: Path, resolution: int = 128) 
     return path
 
 
-def sample_density(grid: DensityGrid, world_points: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-    """Trilinear static density (per world unit) at world points [..., 3]; 0 outside the grid's box.
-
-    Exact at voxel centres, linear between them, constant (border value) over the half voxel
-    between the outermost centres and the box faces. Torch input gives a torch output that is
-    differentiable with respect to the points (for penetration losses in body fitting).
-    """
-    if isinstance(world_points, torch.Tensor):
-        return _sample_torch(grid, world_points)
-    p = np.asarray(world_points, dtype=np.float64)
-    idx = p @ grid.world_to_grid[:3, :3].T + grid.world_to_grid[:3, 3]
-    shape = np.asarray(grid.sigma.shape)
-    inside = np.all((idx >= -0.5) & (idx <= shape - 0.5), axis=-1)
-    idx = np.clip(idx, 0.0, shape - 1)
-    i0 = np.minimum(np.floor(idx).astype(np.int64), np.maximum(shape - 2, 0))
-    f = idx - i0
-    out = np.zeros(idx.shape[:-1])
-    for corner in np.ndindex(2, 2, 2):
-        c = np.asarray(corner)
-        w = np.prod(np.where(c == 1, f, 1.0 - f), axis=-1)
-        j = np.minimum(i0 + c, shape - 1)
-        out += w * grid.sigma[j[..., 0], j[..., 1], j[..., 2]]
-    return np.where(inside, out, 0.0).astype(np.float32)
-
-
-def _sample_torch(grid: DensityGrid, pts: torch.Tensor) -> torch.Tensor:
-    w2g = torch.as_tensor(grid.world_to_grid, dtype=pts.dtype, device=pts.device)
-    sigma = torch.as_tensor(grid.sigma, dtype=pts.dtype, device=pts.device)
-    shape = torch.as_tensor(grid.sigma.shape, dtype=pts.dtype, device=pts.device)
-    idx = pts @ w2g[:3, :3].T + w2g[:3, 3]
-    inside = ((idx >= -0.5) & (idx <= shape - 0.5)).all(dim=-1)
-    idx = torch.minimum(idx.clamp_min(0.0), shape - 1)
-    i0 = torch.minimum(idx.detach().floor(), (shape - 2).clamp_min(0)).long()
-    f = idx - i0
-    out = torch.zeros(idx.shape[:-1], dtype=pts.dtype, device=pts.device)
-    upper = (shape - 1).long()
-    for corner in np.ndindex(2, 2, 2):
-        c = torch.as_tensor(corner, device=pts.device)
-        w = torch.where(c == 1, f, 1.0 - f).prod(dim=-1)
-        j = torch.minimum(i0 + c, upper)
-        out = out + w * sigma[j[..., 0], j[..., 1], j[..., 2]]
-    return torch.where(inside, out, torch.zeros_like(out))
-
-
-@torch.no_grad()
 def render_views(
     model: NerfModel,
     data: RayDataset,

@@ -13,7 +13,7 @@ from shared.stage_context import StageContext
 from shared.store.base import ObjectStore
 
 # Stages that are built. Others are refused with a clear error, never faked.
-AVAILABLE_STAGES: tuple[Stage, ...] = (Stage.SFM, Stage.HUMANS)
+AVAILABLE_STAGES: tuple[Stage, ...] = (Stage.SFM, Stage.NERF, Stage.HUMANS)
 
 
 @dataclass
@@ -55,6 +55,11 @@ def run_stage(stage: Stage, run: StageRun) -> list[str]:
         summary = main(conf, SfmInputs(episode_dir=run.episode_dir, known_cameras=run.known_cameras),
                        run.store, run.ctx, run.work_dir)
         return summary.artifacts
+    if stage == Stage.NERF:
+        from services.nerf.stage import NerfStageConfig, main as nerf_main
+
+        conf = NerfStageConfig.model_validate(run.options.get("nerf", {}))
+        return nerf_main(conf, run.store, run.ctx, run.work_dir).artifacts
     if stage == Stage.HUMANS:
         from services.humans.stage import HumansInputs, HumansStageConfig, main as humans_main
 

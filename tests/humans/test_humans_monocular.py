@@ -9,7 +9,8 @@ import torch
 from tests.humans.humans_synth import look_at, person_from_joints, random_bodies
 from services.humans import fitting, metrics
 from services.humans.monocular import MonocularConfig, fit_monocular
-from services.humans.structure import DensityGrid, StructureConfig, StructureTerm, trilinear
+from services.humans.structure import StructureConfig, StructureTerm
+from shared.geometry.density_grid import DensityGrid, trilinear
 from shared.errors import InputError
 
 

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from services.humans import metrics, skeleton
 from services.humans.config import HumansStageConfig
 from services.humans.stage import HumansInputs, main
-from services.humans.structure import DensityGrid
+from shared.geometry.density_grid import DensityGrid
 from shared.config import Settings
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile

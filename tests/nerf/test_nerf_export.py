@@ -5,7 +5,8 @@ import pytest
 import torch
 from torch import nn
 
-from services.nerf.export import DensityGrid, density_grid, export_density_grid, export_mesh, grid_transforms, sample_density
+from services.nerf.export import density_grid, export_density_grid, export_mesh, grid_transforms
+from shared.geometry.density_grid import DensityGrid, sample_density
 from services.nerf.models import NerfModel
 from services.nerf.scene_box import SceneBox
 from shared.errors import StageNotAvailable
@@ -16,7 +17,7 @@ BOX = SceneBox(aabb_min=(-1.0, 0.0, 2.0), aabb_max=(3.0, 2.0, 3.0))
 def _grid(shape=(5, 4, 3)) -> DensityGrid:
     w2g, g2w = grid_transforms(BOX, shape)
     sigma = np.random.default_rng(0).uniform(0, 10, shape).astype(np.float32)
-    return DensityGrid(sigma, w2g, g2w, np.asarray(BOX.aabb_min), np.asarray(BOX.aabb_max))
+    return DensityGrid.create(sigma, w2g, g2w)
 
 
 def _centres(grid: DensityGrid) -> tuple[np.ndarray, np.ndarray]:
