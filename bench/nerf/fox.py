@@ -29,10 +29,8 @@ from services.nerf.models import HashModelConfig
 from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import CurvePoint, TrainerConfig, eval_psnr_on_rays, train
 from shared.contracts.cameras import CameraFrame, CamerasFile
+from shared.geometry.conventions import opengl_to_opencv_c2w
 from shared.stage_context import SilentContext
-
-GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
-
 
 class PrintContext(SilentContext):
     """Prints progress at most every `every_s` seconds."""
@@ -70,7 +68,7 @@ def cameras_from_transforms(path: Path, downscale: float, work: Path, undistort:
             im = cv2.undistort(im, K, dist)
         name = Path(f["file_path"]).stem + ".png"
         cv2.imwrite(str(out_dir / name), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
-        c2w = np.asarray(f["transform_matrix"], dtype=float) @ GL_TO_CV
+        c2w = opengl_to_opencv_c2w(np.asarray(f["transform_matrix"], dtype=float))
         frames.append(
             CameraFrame(image_name=name, width=size[0], height=size[1], intrinsics=K.tolist(), camtoworld=c2w.tolist(), registered=True)
         )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable, Literal, Union
@@ -142,6 +144,20 @@ def load_model(checkpoint_path: Path, device: str = "auto") -> tuple[NerfModel, 
     return model.to(resolve_device(device)).eval(), config
 
 
+@contextmanager
+def flush_denormals(enabled: bool) -> Iterator[None]:
+    """Flush denormal floats to zero while training only: the flag is process-wide, and left on it breaks
+    other native libraries in the same process (MediaPipe's XNNPack delegate fails to prepare)."""
+    if not enabled:
+        yield
+        return
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def train(
     config: TrainerConfig,
     dataset: RayDataset,
@@ -150,10 +166,13 @@ def train(
     eval_fn: EvalFn | None = None,
 ) -> TrainResult:
     """Train (or resume from `checkpoint_path`) until max_steps or the time budget; checkpoint on the way."""
-    checkpoint_path = Path(checkpoint_path)
+    with flush_denormals(config.flush_denormal):
+        return _train(config, dataset, ctx, Path(checkpoint_path), eval_fn)
+
+
+def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkpoint_path: Path,
+           eval_fn: EvalFn | None) -> TrainResult:
     device = resolve_device(config.device)
-    if config.flush_denormal:
-        torch.set_flush_denormal(True)
     dataset.to(device)
     model = build_model(config.model, dataset.num_images, dataset.scene_box).to(device)
     opt = make_optimizer(model, config.lr)

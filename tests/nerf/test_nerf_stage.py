@@ -78,3 +78,10 @@ def test_rerun_resumes_from_the_stored_checkpoint(nerf_out, synthetic_episode):
     training = json.loads((out / keys.NERF_TRAINING).read_text())
     assert training["resumed_from_step"] == before and training["steps"] > before
 
+
+
+def test_training_leaves_denormal_floats_alone_afterwards(nerf_out):
+    """Flush-to-zero is process-wide; left on, it broke MediaPipe later in the same process."""
+    import torch
+
+    assert float(torch.tensor([1e-40], dtype=torch.float32) * 1.0) > 0.0
