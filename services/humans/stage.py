@@ -42,7 +42,6 @@ from services.humans.keypoints_io import KeypointFrame, KeypointsFile, PersonKey
 from services.humans.monocular import fit_monocular
 from services.humans.multishot import MultiShotResult, fit_shot_change
 from services.humans.structure import StructureTerm
-from shared.geometry.density_grid import DensityGrid
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex
@@ -58,6 +57,7 @@ from shared.contracts.humans import (
     ShotChange,
 )
 from shared.errors import InputError, MissingArtifact
+from shared.geometry.density_grid import DensityGrid
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
 
