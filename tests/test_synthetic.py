@@ -11,9 +11,10 @@ import pytest
 
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import EpisodeManifest
+from shared.geometry.conventions import look_at
 from shared.synthetic import (Box, PersonPose, PersonShape, PinholeCamera, SceneRenderer, StaticScene,
                               SyntheticEpisode, SyntheticEpisodeConfig, generate_episode, load_scene_file,
-                              load_static_scene, look_at)
+                              load_static_scene)
 
 
 SMALL = SyntheticEpisodeConfig(seed=3, width=320, height=240, n_shots=3, frames_per_shot=2, texels_per_m=128)

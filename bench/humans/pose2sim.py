@@ -45,7 +45,8 @@ from services.humans.body_model import AnnyBody, AnnyConfig  # noqa: E402
 from services.humans.cameras import Camera, triangulate_dlt, undistort_points  # noqa: E402
 from services.humans.keypoints_io import KeypointFrame, PersonKeypoints, parse_openpose  # noqa: E402
 from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
-from services.humans.structure import DensityGrid, StructureTerm  # noqa: E402
+from services.humans.structure import StructureTerm  # noqa: E402
+from shared.geometry.density_grid import DensityGrid  # noqa: E402
 from bench.common import write_result
 
 DEFAULT_ROOT = Path("/work/shared/data/pose2sim_lab/Pose2Sim/S00_Demo_Session")

@@ -27,40 +27,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from services.humans import multishot  # noqa: E402
 from services.humans.body_model import AnnyBody, AnnyConfig, BodyParams  # noqa: E402
 from services.humans.cameras import Camera  # noqa: E402
-from services.humans.keypoints_io import Box, PersonKeypoints  # noqa: E402
+from services.humans.keypoints_io import PersonKeypoints  # noqa: E402
 from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
-from services.humans.structure import DensityGrid, StructureTerm  # noqa: E402
+from services.humans.structure import StructureTerm  # noqa: E402
+from services.humans.synthetic import look_at_camera, person_from_joints, random_bodies  # noqa: E402
+from shared.geometry.density_grid import DensityGrid  # noqa: E402
 from bench.common import write_result
 
 
-def look_at(eye, target, focal: float = 1400.0, size: tuple[int, int] = (1920, 1080)) -> Camera:
-    eye = np.asarray(eye, float)
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    w, h = size
-    return Camera(np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]]), R, -R @ eye, w, h)
+def look_at(eye, target) -> Camera:
+    return look_at_camera(eye, target, focal=1400.0, size=(1920, 1080))
 
 
 def bodies(model, n: int, seed: int) -> BodyParams:
-    g = torch.Generator().manual_seed(seed)
-    p = model.zero_params(n)
-    p.pose = 0.2 * torch.randn(n, model.num_pose, 3, generator=g)
-    for h in model.hinges:
-        p.pose[:, h.pose_index] = torch.tensor(h.axis) * (0.2 + 0.8 * torch.rand(n, 1, generator=g))
-    p.shape = 0.35 + 0.3 * torch.rand(n, model.num_shape, generator=g)
-    p.orient = torch.zeros(n, 3)
-    p.orient[:, 2] = 2 * np.pi * torch.rand(n, generator=g) - np.pi
-    p.transl = torch.stack([torch.linspace(-1.5, 1.5, n), 0.5 * torch.rand(n, generator=g), torch.full((n,), 0.95)], 1)
-    return p
+    return random_bodies(model, n, seed, spread=1.5, depth_jitter=0.5)
 
 
 def keypoints(cam: Camera, joints: np.ndarray, rng: np.random.Generator, noise_px: float) -> PersonKeypoints:
-    xy = cam.project(joints) + rng.normal(0, noise_px, (len(joints), 2))
-    lo, hi = xy.min(0), xy.max(0)
-    return PersonKeypoints(joints=xy.tolist(), confidence=[0.9] * len(xy), box=Box(x0=lo[0], y0=lo[1], x1=hi[0], y1=hi[1]), score=0.9)
+    return person_from_joints(cam, joints, np.full(len(joints), 0.9), noise_px, rng, score=0.9)
 
 
 def timed(fn, repeats: int) -> float:

@@ -19,6 +19,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import EpisodeManifest, ManifestFrame
+from shared.geometry.conventions import look_at
 from shared.synthetic.occluders import FOOTPRINT_RADIUS_M, PersonPose, PersonShape
 from shared.synthetic.render import CoverageProbe, PinholeCamera, SceneRenderer
 from shared.synthetic.scene import StaticScene, make_living_room
@@ -97,21 +98,6 @@ class ShotPlan:
     shot: str
     K: np.ndarray
     camtoworlds: list[np.ndarray]
-
-
-def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """Camera-to-world 4x4 (OpenCV axes: x right, y down, z forward) for a world with z up."""
-    z = target - position
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll), np.sin(roll)
-    x, y = c * x + s * y, -s * x + c * y
-    m = np.eye(4)
-    m[:3, :3] = np.stack([x, y, z], axis=1)
-    m[:3, 3] = position
-    return m
 
 
 def _rotate_about(axis: np.ndarray, angle: float) -> np.ndarray:

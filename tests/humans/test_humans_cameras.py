@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.humans.humans_synth import look_at, person_from_joints, random_bodies
+from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
 from services.humans import fitting, metrics
 from services.humans.cameras import Camera, heuristic_K, relative_pose, triangulate_dlt
 from services.humans.monocular import MonocularConfig, fit_monocular

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.humans.humans_synth import look_at, person_from_joints, random_bodies
+from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
 from services.humans import metrics, multishot, reid
 from services.humans.keypoints_io import PersonKeypoints
 

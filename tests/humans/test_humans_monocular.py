@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.humans.humans_synth import look_at, person_from_joints, random_bodies
+from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
 from services.humans import fitting, metrics
 from services.humans.monocular import MonocularConfig, fit_monocular
 from services.humans.structure import StructureConfig, StructureTerm

@@ -23,7 +23,7 @@ from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile, ReidFile
 from shared.stage_context import SilentContext
 from shared.store.local import LocalStore
-from tests.humans.humans_synth import look_at, random_bodies
+from services.humans.synthetic import look_at_camera as look_at, random_bodies
 
 API_REDIS = "redis://127.0.0.1:6379/13"
 ACME = {"X-API-Key": "key-acme"}

@@ -14,6 +14,7 @@ from services.nerf.models import HashModelConfig
 from services.nerf.occupancy import OccupancyConfig
 from services.nerf.scene_box import SceneBox
 from services.nerf.trainer import TrainerConfig
+from shared.geometry.conventions import look_at as geometry_look_at
 
 # The scene lives off the origin and at a scale other than 1, so normalisation is exercised.
 WORLD_CENTER = np.array([2.0, -1.0, 3.0])
@@ -60,16 +61,9 @@ def shade(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.clip(color, 0.0, 1.0), best_t
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, -1.0, 0.0])) -> np.ndarray:
-    """OpenCV camtoworld (x right, y down, z forward)."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(-up, z)  # y is down, so "up" is -y
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, eye
-    return m
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """OpenCV camtoworld in this scene's world, whose up is -y."""
+    return geometry_look_at(eye, target, up=np.array([0.0, -1.0, 0.0]))
 
 
 @dataclass
