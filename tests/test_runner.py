@@ -124,3 +124,14 @@ def test_celery_is_configured_for_long_idempotent_jobs():
     assert conf.task_acks_late and conf.worker_prefetch_multiplier == 1 and conf.task_reject_on_worker_lost
     assert conf.broker_transport_options["visibility_timeout"] > conf.task_time_limit
     assert {r["queue"] for r in conf.task_routes.values()} == {"sfm", "nerf", "humans"}
+
+
+def test_stages_working_from_the_store_do_not_fetch_the_episode_media(repo, tmp_path):
+    """A NeRF job of an S3 episode never touches the S3 source: it reads the SfM artifacts from the store."""
+    source = EpisodeSource(kind="s3", location="s3://no-such-bucket-anywhere/episode")
+    episode, jobs = new_episode_records("acme", source, [Stage.NERF], {})
+    repo.create_episode(episode, jobs)
+    settings = Settings(s3_endpoint_url="http://127.0.0.1:1")  # nothing listens: any S3 call would fail
+    assert run_job(jobs[1].id, settings, repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.FAILED
+    error = repo.get_job(jobs[1].id).error
+    assert error.code == ErrorCode.MISSING_ARTIFACT and "cameras.json" in error.message

@@ -14,6 +14,9 @@ from shared.store.base import ObjectStore
 
 # Stages that are built. Others are refused with a clear error, never faked.
 AVAILABLE_STAGES: tuple[Stage, ...] = (Stage.SFM, Stage.NERF, Stage.HUMANS)
+# Stages that read the episode's media folder (humans only for precomputed detections); the others work from the
+# store alone, so a worker need not download an uploaded or S3 episode for them.
+STAGES_READING_MEDIA: frozenset[Stage] = frozenset({Stage.SFM, Stage.HUMANS})
 
 
 @dataclass

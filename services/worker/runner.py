@@ -12,7 +12,7 @@ from pathlib import Path
 
 import redis
 
-from services.pipeline.registry import StageRun, run_stage
+from services.pipeline.registry import STAGES_READING_MEDIA, StageRun, run_stage
 from services.worker.context import LeaseHeartbeat, RedisStageContext
 from services.worker.inputs import known_cameras, materialize_episode
 from shared.config import Settings
@@ -88,7 +88,8 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
     try:
         with LeaseHeartbeat(repo, job.id, owner, LEASE_TTL_S), \
                 tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
-            episode_dir = materialize_episode(episode, episode_store, Path(scratch), settings.s3_endpoint_url)
+            episode_dir = (materialize_episode(episode, episode_store, Path(scratch), settings.s3_endpoint_url)
+                           if job.stage in STAGES_READING_MEDIA else None)
             run = StageRun(episode_dir=episode_dir, store=episode_store, ctx=ctx, options=episode.options,
                            known_cameras=known_cameras(episode_store), work_dir=Path(scratch))
             artifacts = run_stage(job.stage, run)
