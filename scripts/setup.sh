@@ -5,6 +5,8 @@ cd "$(dirname "$0")/.."
 venv="${SITCOMS3D_VENV:-.venv}"
 [[ -x "$venv/bin/python" ]] || python3.11 -m venv "$venv"
 "$venv/bin/python" -m pip install -q --upgrade pip
-"$venv/bin/python" -m pip install -q -e ".[dev]"
+extras="dev"
+[[ "${SITCOMS3D_WITH_SMPL:-0}" == "1" ]] && extras="dev,smpl"  # smplx: non-commercial licence, see pyproject.toml
+"$venv/bin/python" -m pip install -q -e ".[$extras]"
 "$venv/bin/python" -m pip install -q --no-deps -r scripts/no-deps-requirements.txt
 "$venv/bin/python" -c "import torch, cv2, pycolmap, scenedetect, celery, fastapi; print('sitcoms3d environment ready:', 'torch', torch.__version__, 'cv2', cv2.__version__, 'pycolmap', pycolmap.__version__)"

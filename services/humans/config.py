@@ -66,8 +66,15 @@ class HumansStageConfig(BaseModel):
     # Torch threads while the stage runs (restored after). The fits are many small batched solves: on
     # this 2-core machine one thread ran the synthetic stage test 5x faster than torch's default two.
     torch_threads: int | None = Field(1, ge=1)  # None: leave torch's setting alone
-    export_meshes: bool = False  # one OBJ per person per frame under humans/meshes/
+    export_meshes: bool = False  # one mesh per person per frame under humans/meshes/
+    mesh_format: Literal["glb", "obj"] = "glb"
+    # "anny" (default, CC0 assets, fetched by the anny package) or "smpl": SMPL through the optional
+    # smplx package (pip install 'sitcoms3d[smpl]') with the user's own licence-gated model files.
+    body_model: Literal["anny", "smpl"] = "anny"
     anny_cache_dir: Path | None = None  # None: $SITCOMS3D_ANNY_CACHE_DIR or the user cache
+    # An SMPL .npz or chumpy-free .pkl, or a folder holding SMPL_<GENDER>.npz|.pkl (smplx's naming).
+    smpl_model_path: Path | None = None
+    smpl_gender: Literal["neutral", "female", "male"] = "neutral"
 
     @field_validator("openpose_dir", "coco_file")
     @classmethod

@@ -1,4 +1,4 @@
-"""Exports of the fitted people: the sitcoms3D data-release form and OBJ meshes.
+"""Exports of the fitted people: the sitcoms3D data-release form and GLB / OBJ meshes.
 
 `human_data.json` follows the release's `human_data/<room>.json`: for every image, the list of its
 detections, each with `openpose_keypoints` (BODY_25, 75 numbers x, y, confidence) and, where fitted,
@@ -22,6 +22,7 @@ from services.humans.body_model import BodyModel, BodyParams, rotmat_to_rotvec, 
 from services.humans.cameras import Camera
 from services.humans.keypoints_io import KeypointFrame
 from shared.contracts.humans import FrameHumans, PersonFit, ReidFile
+from shared.geometry import glb
 
 
 def openpose_body25(xy: np.ndarray, conf: np.ndarray) -> list[float]:
@@ -88,3 +89,8 @@ def obj_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
     faces = np.asarray(faces, dtype=np.int64)
     np.savetxt(buf, faces + 1, fmt="f " + " ".join(["%d"] * faces.shape[1]))
     return buf.getvalue().encode()
+
+
+def glb_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """Binary glTF of one body, smooth-shaded (per-vertex normals)."""
+    return glb.glb_bytes(vertices, faces, normals=glb.vertex_normals(vertices, faces))

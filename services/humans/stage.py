@@ -17,7 +17,7 @@ and, for precomputed detections only, the episode folder. Steps:
 5. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
    from the nearest shot change where the track was matched (free shape when there is none), and
    E_structure from the density grid when there is one.
-6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, OBJ meshes on request,
+6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/report.json`, and `humans/humans.json` last (its presence means the stage finished).
 """
 
@@ -34,7 +34,7 @@ import torch
 from pydantic import BaseModel
 
 from services.humans import exports, reid, skeleton
-from services.humans.body_model import AnnyBody, AnnyConfig, BodyModel, BodyParams
+from services.humans.body_model import AnnyBody, AnnyConfig, BodyModel, BodyParams, SmplBody, SmplConfig
 from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
 from services.humans.keypoint_sources import KeypointDetector, SourceFrame, decode_rgb, precomputed_keypoints
@@ -403,9 +403,21 @@ def _people_file(frames_out: list[FrameHumans], shapes: dict[int, list]) -> Peop
     return PeopleFile(people=people)
 
 
-def _write_meshes(model: BodyModel, outputs: ObjectStore, frames_out: list[FrameHumans], ctx: StageContext) -> list[str]:
+def build_body_model(conf: HumansStageConfig) -> BodyModel:
+    """The body model the config selects; InputError when SMPL is chosen without usable model files."""
+    if conf.body_model == "smpl":
+        if conf.smpl_model_path is None:
+            raise InputError('body_model "smpl" needs smpl_model_path: the SMPL model files you are licensed to use '
+                             "(smpl.is.tue.mpg.de); the default body model \"anny\" needs none")
+        return SmplBody(conf.smpl_model_path, SmplConfig(gender=conf.smpl_gender))
+    return AnnyBody(AnnyConfig(cache_dir=conf.anny_cache_dir))
+
+
+def _write_meshes(model: BodyModel, conf: HumansStageConfig, outputs: ObjectStore, frames_out: list[FrameHumans],
+                  ctx: StageContext) -> list[str]:
     written = []
     faces = model.faces
+    encode = exports.glb_bytes if conf.mesh_format == "glb" else exports.obj_bytes
     for k, fh in enumerate(frames_out):
         raise_if_cancelled(ctx)
         if not fh.people:
@@ -413,8 +425,9 @@ def _write_meshes(model: BodyModel, outputs: ObjectStore, frames_out: list[Frame
         ctx.progress(k / len(frames_out), f"meshes of {fh.image_name}")
         verts = exports.mesh_vertices(model, fh.people)
         for fit, v in zip(fh.people, verts):
-            key = f"{keys.HUMANS_MESHES_PREFIX}{fh.image_name}/person_{fit.track_id:03d}_det{fit.detection}.obj"
-            outputs.put_bytes(key, exports.obj_bytes(v, faces))
+            name = f"person_{fit.track_id:03d}_det{fit.detection}"
+            key = f"{keys.HUMANS_MESHES_PREFIX}{fh.image_name}/{name}.{conf.mesh_format}"
+            outputs.put_bytes(key, encode(v, faces))
             written.append(key)
     return written
 
@@ -436,6 +449,11 @@ def main(conf: HumansStageConfig, inputs: HumansInputs, outputs: ObjectStore, ct
 def _run(conf: HumansStageConfig, inputs: HumansInputs, outputs: ObjectStore, ctx: StageContext,
          body: BodyModel | None, tmp: Path) -> HumansSummary:
     timings: dict[str, float] = {}
+    # The body model first: a wrong SMPL path fails before the keypoints are detected.
+    ctx.progress(0.0, "loading the body model")
+    t0 = time.perf_counter()
+    model = body if body is not None else build_body_model(conf)
+    timings["body_model_s"] = time.perf_counter() - t0
     cameras = _load_cameras(outputs)
     frames = episode_frames(cameras)
     if not frames:
@@ -452,10 +470,6 @@ def _run(conf: HumansStageConfig, inputs: HumansInputs, outputs: ObjectStore, ct
     people = [f.people for f in kp_frames]
 
     raise_if_cancelled(ctx)
-    ctx.progress(0.3, "loading the body model")
-    t0 = time.perf_counter()
-    model = body if body is not None else AnnyBody(AnnyConfig(cache_dir=conf.anny_cache_dir))
-    timings["body_model_s"] = time.perf_counter() - t0
 
     segments = shot_segments(frames)
     times = _frame_times(frames)
@@ -523,7 +537,7 @@ def _run(conf: HumansStageConfig, inputs: HumansInputs, outputs: ObjectStore, ct
     outputs.put_json(keys.EXPORT_HUMAN_PAIRS, exports.human_pairs(reid_doc))
     written = [keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.EXPORT_HUMAN_DATA, keys.EXPORT_HUMAN_PAIRS]
     if conf.export_meshes:
-        written += _write_meshes(model, outputs, frames_out, ScaledContext(ctx, 0.93, 0.99))
+        written += _write_meshes(model, conf, outputs, frames_out, ScaledContext(ctx, 0.93, 0.99))
 
     multishot_fits = sum(p.method == "multishot" for f in frames_out for p in f.people)
     summary = HumansSummary(

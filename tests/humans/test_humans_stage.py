@@ -24,6 +24,7 @@ from shared.contracts.humans import HumansFile, PeopleFile, ReidFile
 from shared.stage_context import SilentContext
 from shared.store.local import LocalStore
 from services.humans.synthetic import look_at_camera as look_at, random_bodies
+from tests.humans.test_glb import read_glb
 
 API_REDIS = "redis://127.0.0.1:6379/13"
 ACME = {"X-API-Key": "key-acme"}
@@ -143,10 +144,10 @@ def test_outputs_validate_and_warn(staged):
     pairs = json.loads((out / keys.EXPORT_HUMAN_PAIRS).read_text())
     assert sorted(pairs) == sorted([[image_name("s1", 2), 0, image_name("s2", 3), 1],
                                     [image_name("s1", 2), 1, image_name("s2", 3), 0]])
-    meshes = sorted((out / keys.HUMANS_MESHES_PREFIX).rglob("*.obj"))
+    meshes = sorted((out / keys.HUMANS_MESHES_PREFIX).rglob("*.glb"))
     assert len(meshes) == 10
-    text = meshes[0].read_text().splitlines()
-    assert sum(line.startswith("v ") for line in text) == 13718 and text[-1].startswith("f ")
+    _, mesh = read_glb(meshes[0].read_bytes())
+    assert mesh["POSITION"].shape == (13718, 3) and mesh["indices"].size % 3 == 0 and mesh["indices"].max() < 13718
     assert set(summary.artifacts) >= {keys.HUMANS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.HUMANS_KEYPOINTS}
 
 
