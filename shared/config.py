@@ -36,6 +36,11 @@ class Settings(BaseSettings):
     stage_time_limit_s: int = 10 * 3600
     work_dir: Path | None = None  # scratch space for stages; default: system temp
 
+    # POST /v1/episodes/{id}/render: largest image, loaded NeRFs kept in memory, torch device.
+    render_max_pixels: int = Field(1024 * 1024, gt=0)
+    render_model_cache_size: int = Field(2, ge=1)
+    render_device: Literal["auto", "cpu", "cuda"] = "auto"
+
     def tenants_by_key(self) -> dict[str, str]:
         pairs = [p.strip() for p in self.api_keys.split(",") if p.strip()]
         out: dict[str, str] = {}

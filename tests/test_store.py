@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,18 @@ def test_prefixed_view_and_trees(store, tmp_path: Path):
     view.get_tree("frames", tmp_path / "back")
     assert (tmp_path / "back" / "x" / "1.txt").read_text() == "one"
     assert PrefixedStore(store, "tenants/b").list("") == []
+
+
+def test_version_changes_when_an_object_is_rewritten_with_the_same_size(store):
+    view = PrefixedStore(store, "tenants/a")
+    view.put_bytes("ckpt.pt", b"first")
+    before = view.version("ckpt.pt")
+    assert view.version("ckpt.pt") == before
+    time.sleep(0.01)  # mtime resolution of the local backend
+    view.put_bytes("ckpt.pt", b"other")
+    assert view.version("ckpt.pt") != before
+    with pytest.raises(ObjectNotFound):
+        view.version("none.pt")
 
 
 @pytest.mark.parametrize("key", ["", "/abs", "a/../b", "a//b", "a\\b", "./a"])

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from celery import Celery
 from fastapi import Depends, Header, Request
 
+from services.api.cache import LruCache
+from services.nerf.trainer import LoadedModel
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.repository import JobRepository
@@ -24,6 +26,7 @@ class AppServices:
     store: ObjectStore
     celery: Celery
     tenants_by_key: dict[str, str]
+    models: LruCache[tuple[str, str], LoadedModel]  # (episode prefix, checkpoint version) -> loaded NeRF
 
 
 def get_services(request: Request) -> AppServices:

@@ -8,8 +8,9 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from services.api.cache import LruCache
 from services.api.deps import AppServices
-from services.api.routes import episodes, health, humans, jobs
+from services.api.routes import episodes, health, humans, jobs, scene
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -37,7 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.warning("SITCOMS3D_API_KEYS is empty: every request will be refused")
     app.state.services = AppServices(settings=settings, repo=JobRepository.from_url(settings.redis_url),
                                      store=build_store(settings), celery=make_celery(settings),
-                                     tenants_by_key=tenants)
+                                     tenants_by_key=tenants, models=LruCache(settings.render_model_cache_size))
 
     @app.exception_handler(Sitcoms3dError)
     async def _product_error(request: Request, exc: Sitcoms3dError) -> JSONResponse:
@@ -51,4 +52,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(episodes.router)
     app.include_router(jobs.router)
     app.include_router(humans.router)
+    app.include_router(scene.router)
     return app

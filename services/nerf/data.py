@@ -59,6 +59,28 @@ def downscale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[i
     return out
 
 
+def pixel_ray_dirs(K_inv: torch.Tensor, rotation: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Unit world directions through pixels (u, v); K_inv and the camera-to-world rotation broadcast ([..., 3, 3])."""
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)
+    d_cam = torch.einsum("...ij,...j->...i", K_inv, pix)
+    d_world = torch.einsum("...ij,...j->...i", rotation, d_cam)
+    return d_world / d_world.norm(dim=-1, keepdim=True)
+
+
+def camera_rays(K: np.ndarray | torch.Tensor, c2w: np.ndarray | torch.Tensor, width: int, height: int,
+                scene_box: SceneBox, device: torch.device | str = "cpu") -> RayBundle:
+    """Every pixel's ray (row-major, model space) of one pinhole camera with OpenCV axes; image_idx is 0."""
+    K_t = torch.as_tensor(np.asarray(K, dtype=np.float32) if isinstance(K, np.ndarray) else K,
+                          dtype=torch.float32, device=device)
+    c2w_t = torch.as_tensor(np.asarray(c2w, dtype=np.float32) if isinstance(c2w, np.ndarray) else c2w,
+                            dtype=torch.float32, device=device)
+    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=torch.float32),
+                          torch.arange(width, device=device, dtype=torch.float32), indexing="ij")
+    dirs = pixel_ray_dirs(torch.linalg.inv(K_t), c2w_t[:3, :3], u.reshape(-1), v.reshape(-1))
+    origins = scene_box.world_to_model(c2w_t[:3, 3]).expand_as(dirs).contiguous()
+    return RayBundle(origins=origins, dirs=dirs, image_idx=torch.zeros(len(dirs), dtype=torch.int64, device=device))
+
+
 class RayDataset:
     """All pixels of a set of calibrated images; the not-masked ones are the training rays."""
 
@@ -116,11 +138,8 @@ class RayDataset:
         local = flat - self.image_start[img]
         w = self.widths[img]
         u, v = (local % w).float(), (local // w).float()
-        pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)
-        d_cam = torch.einsum("rij,rj->ri", self.K_inv[img], pix)
         c2w = self.c2w[img]
-        d_world = torch.einsum("rij,rj->ri", c2w[:, :3, :3], d_cam)
-        dirs = d_world / d_world.norm(dim=-1, keepdim=True)
+        dirs = pixel_ray_dirs(self.K_inv[img], c2w[:, :3, :3], u, v)
         origins = self.scene_box.world_to_model(c2w[:, :3, 3])
         rgb = self.pixels[flat].float() / 255.0
         return RayBundle(origins=origins, dirs=dirs, image_idx=img, rgb=rgb)

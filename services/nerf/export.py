@@ -1,4 +1,5 @@
-"""Exports of a trained model: the static density grid (occupancy proxy for body fitting), views, a mesh.
+"""Exports of a trained model: the static density grid (occupancy proxy for body fitting), views, a mesh, an
+orbit video.
 
 `density_grid.npz`:
     sigma          float32 [X, Y, Z], static density at voxel centres, per WORLD unit of length,
@@ -12,18 +13,22 @@ The opacity of a segment of length L (world units) through density σ is 1 - exp
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from services.nerf.data import RayDataset
+from services.nerf.data import RayDataset, camera_rays
 from services.nerf.models import NerfModel
 from services.nerf.renderer import render_chunked
 from services.nerf.scene_box import SceneBox
-from shared.geometry.density_grid import DensityGrid
+from shared.contracts.cameras import CamerasFile
 from shared.errors import InputError, StageNotAvailable
+from shared.geometry.conventions import look_at
+from shared.geometry.density_grid import DensityGrid
 
 DENSITY_GRID_FILE = "density_grid.npz"
 
@@ -66,6 +71,44 @@ def export_density_grid(model: NerfModel, out_dir: Path, resolution: int = 128) 
     return path
 
 
+@dataclass
+class CameraRender:
+    rgb: np.ndarray  # uint8 [H, W, 3], static colour over black
+    depth: np.ndarray  # float32 [H, W] z-depth in world units, 0 where the static opacity is below 0.5
+
+
+def appearance_of(model: NerfModel, image_index: int | None) -> torch.Tensor | None:
+    """The appearance embedding of a trained image (its index in the checkpoint's image_names), or the mean."""
+    emb = model.appearance_embedding()
+    if image_index is None or emb is None:
+        return model.mean_appearance()
+    return emb.weight.detach()[image_index]
+
+
+@torch.no_grad()
+def render_camera(model: NerfModel, K: np.ndarray | torch.Tensor, c2w: np.ndarray | torch.Tensor, width: int,
+                  height: int, appearance: torch.Tensor | None = None, chunk: int = 8192) -> CameraRender:
+    """Static render of one pinhole camera (OpenCV axes, world units) with `appearance` (default: the mean)."""
+    device = next(model.parameters()).device
+    rays = camera_rays(K, c2w, width, height, model.scene_box, device)
+    app = model.mean_appearance() if appearance is None else appearance.to(device)
+    was_training = model.training
+    model.eval()
+    out = render_chunked(lambda sl: model(rays.slice(sl), appearance=app, with_transient=False), len(rays), chunk)
+    model.train(was_training)
+    rgb = (out.rgb_static.clamp(0, 1).view(height, width, 3).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    cam_z = torch.as_tensor(np.asarray(c2w, dtype=np.float32) if isinstance(c2w, np.ndarray) else c2w,
+                            dtype=torch.float32, device=device)[:3, 2]
+    zdepth = (out.depth * (rays.dirs @ cam_z) * model.scene_box.scale).view(height, width).cpu().numpy()
+    opaque = out.accumulation_static.view(height, width).cpu().numpy() > 0.5
+    return CameraRender(rgb=rgb, depth=np.where(opaque, zdepth, 0.0).astype(np.float32))
+
+
+def depth_png16(depth: np.ndarray, scale: float = 1000.0) -> np.ndarray:
+    """uint16 image of depth × scale (world units → mm by default), clipped to 65535; 0 stays "no surface"."""
+    return np.clip(np.asarray(depth) * scale + 0.5, 0, 65535).astype(np.uint16)
+
+
 def render_views(
     model: NerfModel,
     data: RayDataset,
@@ -77,25 +120,106 @@ def render_views(
     """Static RGB PNG, 16-bit z-depth PNG (world units × `depth_png_scale`) and float depth .npy per image."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    was_training = model.training
-    model.eval()
     written = []
     for i, name in enumerate(data.names):
         h, w = data.sizes[i]
-        rays = data.image_rays(i)
-        app = (appearance or {}).get(name, model.mean_appearance())
-        out = render_chunked(lambda sl: model(rays.slice(sl), appearance=app, with_transient=False), len(rays), chunk)
-        rgb = (out.rgb_static.clamp(0, 1).view(h, w, 3).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-        cam_z = data.c2w[i, :3, 2].to(rays.dirs.device)
-        zdepth = (out.depth * (rays.dirs @ cam_z) * model.scene_box.scale).view(h, w).cpu().numpy()
-        zdepth = np.where(out.accumulation_static.view(h, w).cpu().numpy() > 0.5, zdepth, 0.0)
+        view = render_camera(model, data.K[i], data.c2w[i], w, h, (appearance or {}).get(name), chunk)
         stem = Path(name).stem
-        cv2.imwrite(str(out_dir / f"{stem}_rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(out_dir / f"{stem}_depth.png"), np.clip(zdepth * depth_png_scale, 0, 65535).astype(np.uint16))
-        np.save(out_dir / f"{stem}_depth.npy", zdepth.astype(np.float32))
+        cv2.imwrite(str(out_dir / f"{stem}_rgb.png"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(out_dir / f"{stem}_depth.png"), depth_png16(view.depth, depth_png_scale))
+        np.save(out_dir / f"{stem}_depth.npy", view.depth)
         written += [out_dir / f"{stem}_rgb.png", out_dir / f"{stem}_depth.png"]
-    model.train(was_training)
     return written
+
+
+def orbit_target(cameras: CamerasFile, fallback: np.ndarray) -> np.ndarray:
+    """The point nearest (least squares) to every registered camera's optical axis; `fallback` steadies the
+    solve where the axes are (near) parallel."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for f in cameras.registered():
+        c2w = f.c2w()
+        d = c2w[:3, 2] / np.linalg.norm(c2w[:3, 2])
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c2w[:3, 3]
+    eps = 1e-6 * max(np.trace(A), 1e-12)
+    return np.linalg.solve(A + eps * np.eye(3), b + eps * np.asarray(fallback, dtype=float))
+
+
+def orbit_path(cameras: CamerasFile, target: np.ndarray, frames: int, full_turn_above_deg: float = 270.0,
+               min_sweep_deg: float = 30.0) -> list[np.ndarray]:
+    """Smooth closed path of OpenCV camtoworlds around `target` at the cameras' mean height and distance.
+
+    Up is the cameras' mean up (-y). Where the cameras surround the target (their azimuths leave no gap wider
+    than 360° - `full_turn_above_deg`) the path turns once around it; else it sweeps the azimuths the cameras
+    cover and back (cosine easing), so it stays where the set was filmed from.
+    """
+    regs = cameras.registered()
+    if not regs:
+        raise InputError("an orbit needs at least one registered camera")
+    c2ws = np.stack([f.c2w() for f in regs])
+    up = -c2ws[:, :3, 1].mean(axis=0)
+    up /= np.linalg.norm(up)
+    offsets = c2ws[:, :3, 3] - target
+    heights = offsets @ up
+    flat = offsets - heights[:, None] * up
+    radius = float(np.mean(np.linalg.norm(flat, axis=1)))
+    e1 = flat[np.argmax(np.linalg.norm(flat, axis=1))]
+    if radius < 1e-9 or np.linalg.norm(e1) < 1e-9:
+        raise InputError("the cameras sit on the vertical through their target: no orbit around it")
+    e1 = e1 / np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    az = np.sort(np.mod(np.arctan2(flat @ e2, flat @ e1), 2 * np.pi))
+    gaps = np.diff(np.concatenate([az, [az[0] + 2 * np.pi]]))
+    widest = int(np.argmax(gaps))
+    start = az[(widest + 1) % len(az)]
+    sweep = 2 * np.pi - gaps[widest]
+    t = np.arange(frames) / frames
+    if np.degrees(sweep) >= full_turn_above_deg:
+        angles = start + 2 * np.pi * t
+    else:
+        sweep = max(sweep, np.radians(min_sweep_deg))
+        middle = start + (2 * np.pi - gaps[widest]) / 2
+        angles = middle + sweep / 2 * -np.cos(2 * np.pi * t)
+    height = float(np.mean(heights))
+    eyes = [target + height * up + radius * (np.cos(a) * e1 + np.sin(a) * e2) for a in angles]
+    return [look_at(eye, target, up=up) for eye in eyes]
+
+
+def orbit_intrinsics(cameras: CamerasFile, width: int) -> tuple[np.ndarray, int]:
+    """K of the median registered camera scaled to `width` (height even, for video codecs), and the height."""
+    regs = cameras.registered()
+    fx = float(np.median([f.K()[0, 0] / f.width for f in regs])) * width
+    fy = float(np.median([f.K()[1, 1] / f.width for f in regs])) * width
+    height = max(2, 2 * round(width * float(np.median([f.height / f.width for f in regs])) / 2))
+    K = np.array([[fx, 0.0, (width - 1) / 2], [0.0, fy, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return K, height
+
+
+def render_orbit_video(model: NerfModel, cameras: CamerasFile, out_path: Path, frames: int = 48, width: int = 320,
+                       fps: float = 24.0, on_frame: Callable[[int, int], None] | None = None) -> Path:
+    """MP4 (MPEG-4 part 2, 'mp4v') of the static set seen from `orbit_path`, mean appearance.
+
+    `on_frame(done, total)` is called after each frame (progress, cancellation).
+    """
+    if frames < 2 or width < 16:
+        raise InputError("an orbit video needs at least 2 frames and 16 pixels of width")
+    target = orbit_target(cameras, model.scene_box.center)
+    K, height = orbit_intrinsics(cameras, width)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+    if not writer.isOpened():
+        raise StageNotAvailable("this OpenCV build cannot write MP4 ('mp4v') video")
+    try:
+        for i, c2w in enumerate(orbit_path(cameras, target, frames)):
+            view = render_camera(model, K, c2w, width, height)
+            writer.write(cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+            if on_frame is not None:
+                on_frame(i + 1, frames)
+    finally:
+        writer.release()
+    return out_path
 
 
 def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Path:

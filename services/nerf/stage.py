@@ -1,4 +1,5 @@
-"""The NeRF stage: registered frames + cameras → NeRF-W of the static set, its density grid, renders, mesh.
+"""The NeRF stage: registered frames + cameras → NeRF-W of the static set, its density grid, renders, an orbit
+video, a mesh.
 
 `main(conf, outputs, ctx)` reads the SfM artifacts from the episode's store view and writes its own there.
 Training checkpoints go to the store as they are written, so a re-delivered or restarted task resumes.
@@ -14,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from services.nerf.data import DataConfig, load_dataset
-from services.nerf.export import density_grid, export_mesh, render_views
+from services.nerf.export import density_grid, export_mesh, render_orbit_video, render_views
 from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import TrainerConfig, load_model, train
 from services.nerf.views import ViewSelectionConfig, count_mask_pixels, select_views
@@ -22,6 +23,7 @@ from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
+from shared.contracts.scene import NerfTraining, SelectedViews, TrainingCurvePoint
 from shared.errors import InputError, MissingArtifact, Sitcoms3dError
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
@@ -35,6 +37,9 @@ class NerfStageConfig(BaseModel):
     grid_resolution: int = Field(128, ge=2)
     heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True
+    video: bool = True  # orbit video of the set (nerf/orbit.mp4)
+    video_frames: int = Field(48, ge=2)
+    video_width: int = Field(320, ge=16)  # pixels; height from the median camera's aspect
     checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
 
 
@@ -109,7 +114,7 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
     names = [f.image_name for f in registered]
     mask_pixels = count_mask_pixels(tmp / "masks", names, mask_names)
     views = select_views(cameras, mask_pixels, conf.views)
-    outputs.put_json(keys.NERF_VIEWS, {"views": views, "person_pixels": {n: mask_pixels[n] for n in views}})
+    outputs.put_json(keys.NERF_VIEWS, SelectedViews(views=views, person_pixels={n: mask_pixels[n] for n in views}))
     centres = np.array([f.c2w()[:3, 3] for f in registered])
     box = SceneBox.from_points(points, centres, conf.scene_box)
     outputs.put_bytes(keys.NERF_SCENE_BOX, box.to_json().encode())
@@ -127,10 +132,10 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
     finally:
         sync.sync(force=True)  # a cancelled or failed run keeps what it learnt
     written = [keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT]
-    outputs.put_json(keys.NERF_TRAINING, {
-        "steps": result.steps, "train_seconds": result.wall_time_s, "final_psnr": result.final_psnr,
-        "final_loss": result.final_loss, "stopped_by": result.stopped_by,
-        "resumed_from_step": result.resumed_from_step, "curve": [p.model_dump() for p in result.curve]})
+    outputs.put_json(keys.NERF_TRAINING, NerfTraining(
+        steps=result.steps, train_seconds=result.wall_time_s, final_psnr=result.final_psnr,
+        final_loss=result.final_loss, stopped_by=result.stopped_by, resumed_from_step=result.resumed_from_step,
+        curve=[TrainingCurvePoint(**p.model_dump()) for p in result.curve]))
     written.append(keys.NERF_TRAINING)
 
     raise_if_cancelled(ctx)
@@ -149,6 +154,16 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
             update={"use_masks": False}))
         render_views(model, data, tmp / "renders")
         written += outputs.put_tree(keys.NERF_RENDERS_PREFIX.rstrip("/"), tmp / "renders")
+    if conf.video:
+        raise_if_cancelled(ctx)
+
+        def on_frame(done: int, total: int) -> None:
+            ctx.progress(0.95 + 0.04 * done / total, f"orbit video: frame {done}/{total}")
+            raise_if_cancelled(ctx)
+
+        render_orbit_video(model, cameras, tmp / "orbit.mp4", conf.video_frames, conf.video_width, on_frame=on_frame)
+        outputs.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
+        written.append(keys.NERF_VIDEO)
     if conf.mesh:
         try:
             export_mesh(grid, tmp / "mesh.ply")

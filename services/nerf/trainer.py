@@ -40,6 +40,7 @@ class TrainerConfig(BaseModel):
     checkpoint_interval: int = Field(500, ge=1)  # steps
     eval_interval: int = Field(250, ge=1)  # steps between curve points
     eval_every_s: float | None = Field(None, gt=0.0)  # or: training seconds between curve points
+    eval_at_s: list[float] = []  # and: curve points when training time passes these (early, dense points)
     eval_rays: int = Field(4096, ge=1)  # fixed training rays for the default curve metric
     log_interval: int = Field(10, ge=1)
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -135,13 +136,28 @@ def save_checkpoint(path: Path, payload: dict) -> None:
         SceneBox(**box).save(path.with_name("scene_box.json"))
 
 
-def load_model(checkpoint_path: Path, device: str = "auto") -> tuple[NerfModel, TrainerConfig]:
-    """Model (eval mode) and trainer config from a checkpoint written by `train`."""
+@dataclass
+class LoadedModel:
+    model: NerfModel  # eval mode
+    config: TrainerConfig
+    image_names: list[str]  # image_names[i] is the image of appearance embedding i
+    step: int
+
+
+def load_checkpoint(checkpoint_path: Path, device: str = "auto") -> LoadedModel:
+    """Model, trainer config and the trained images' names from a checkpoint written by `train`."""
     ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
     config = TrainerConfig.model_validate(ckpt["config"])
-    model = build_model(config.model, len(ckpt["image_names"]), SceneBox(**ckpt["scene_box"]))
+    names = list(ckpt["image_names"])
+    model = build_model(config.model, len(names), SceneBox(**ckpt["scene_box"]))
     model.load_state_dict(ckpt["model"])
-    return model.to(resolve_device(device)).eval(), config
+    return LoadedModel(model.to(resolve_device(device)).eval(), config, names, int(ckpt.get("step", 0)))
+
+
+def load_model(checkpoint_path: Path, device: str = "auto") -> tuple[NerfModel, TrainerConfig]:
+    """Model (eval mode) and trainer config from a checkpoint written by `train`."""
+    loaded = load_checkpoint(checkpoint_path, device)
+    return loaded.model, loaded.config
 
 
 @contextmanager
@@ -206,6 +222,7 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
 
     model.train()
     loss_value, last_eval_t, stopped_by = float("nan"), elapsed, "max_steps"
+    pending_at = sorted(t for t in config.eval_at_s if t > elapsed)
     if step == 0:
         record()
     while step < config.max_steps:
@@ -238,6 +255,9 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
                 f" samples/ray {out.num_samples / max(1, len(batch)):.1f}",
             )
         due_time = config.eval_every_s is not None and elapsed - last_eval_t >= config.eval_every_s
+        while pending_at and elapsed >= pending_at[0]:
+            pending_at.pop(0)
+            due_time = True
         if step % config.eval_interval == 0 or due_time:
             record()
             last_eval_t = elapsed

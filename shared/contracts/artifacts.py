@@ -27,3 +27,4 @@ NERF_DENSITY_GRID = "nerf/density_grid.npz"  # shared.geometry.density_grid.Dens
 NERF_TRAINING = "nerf/training.json"  # PSNR against training time, steps, how training stopped
 NERF_RENDERS_PREFIX = "nerf/renders/"  # held-out views: <stem>_rgb.png, <stem>_depth.png (mm), <stem>_depth.npy
 NERF_MESH = "nerf/mesh.ply"  # marching cubes on the density grid (world units)
+NERF_VIDEO = "nerf/orbit.mp4"  # orbit of the set around the point the cameras look at, mean appearance

@@ -12,7 +12,7 @@ CAMERAS_SCHEMA = "sitcoms3d.cameras/v1"
 Matrix = list[list[float]]
 
 
-def _check_shape(value: Matrix | None, rows: int, cols: int, name: str) -> Matrix | None:
+def check_matrix(value: Matrix | None, rows: int, cols: int, name: str) -> Matrix | None:
     if value is None:
         return None
     arr = np.asarray(value, dtype=float)
@@ -39,12 +39,12 @@ class CameraFrame(BaseModel):
     @field_validator("intrinsics")
     @classmethod
     def _intrinsics_3x3(cls, v: Matrix | None) -> Matrix | None:
-        return _check_shape(v, 3, 3, "intrinsics")
+        return check_matrix(v, 3, 3, "intrinsics")
 
     @field_validator("camtoworld")
     @classmethod
     def _camtoworld_4x4(cls, v: Matrix | None) -> Matrix | None:
-        return _check_shape(v, 4, 4, "camtoworld")
+        return check_matrix(v, 4, 4, "camtoworld")
 
     def K(self) -> np.ndarray:
         if self.intrinsics is None:

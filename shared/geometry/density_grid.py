@@ -7,8 +7,10 @@ maps a world point to continuous voxel index coordinates (`sigma[i,j,k]` sits ex
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import torch
@@ -70,6 +72,21 @@ class DensityGrid:
     def voxel_centers_world(self) -> np.ndarray:
         idx = np.stack(np.meshgrid(*[np.arange(n) for n in self.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
         return idx @ self.grid_to_world[:3, :3].T + self.grid_to_world[:3, 3]
+
+
+def read_grid_header(source: Path | str | BinaryIO) -> tuple[tuple[int, ...], np.ndarray]:
+    """sigma's shape and world_to_grid of a saved grid, without decompressing sigma."""
+    try:
+        with zipfile.ZipFile(source) as zf:
+            with zf.open("sigma.npy") as fh:
+                version = np.lib.format.read_magic(fh)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, _ = read(fh)
+            with zf.open("world_to_grid.npy") as fh:
+                w2g = np.lib.format.read_array(fh, allow_pickle=False)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise InputError(f"density grid is not a readable .npz with sigma and world_to_grid: {exc}") from exc
+    return tuple(int(n) for n in shape), np.asarray(w2g, dtype=np.float64)
 
 
 def trilinear(volume: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:

@@ -56,6 +56,10 @@ class ObjectStore(ABC):
         """Size in bytes; raises ObjectNotFound."""
 
     @abstractmethod
+    def version(self, key: str) -> str:
+        """A token that changes whenever the object is rewritten (ETag, or mtime and size); raises ObjectNotFound."""
+
+    @abstractmethod
     def list(self, prefix: str = "") -> list[ObjectInfo]:
         """Objects whose key starts with `prefix` (a folder-like prefix ending in '/' or empty), sorted."""
 
@@ -137,6 +141,9 @@ class PrefixedStore(ObjectStore):
 
     def size(self, key: str) -> int:
         return self.inner.size(self._k(key))
+
+    def version(self, key: str) -> str:
+        return self.inner.version(self._k(key))
 
     def list(self, prefix: str = "") -> list[ObjectInfo]:
         base = self.prefix + "/" if self.prefix else ""

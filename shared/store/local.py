@@ -75,6 +75,13 @@ class LocalStore(ObjectStore):
             raise ObjectNotFound(f"no object {key!r}")
         return path.stat().st_size
 
+    def version(self, key: str) -> str:
+        path = self._path(key)
+        if not path.is_file():
+            raise ObjectNotFound(f"no object {key!r}")
+        st = path.stat()
+        return f"{st.st_mtime_ns}-{st.st_size}"
+
     def list(self, prefix: str = "") -> list[ObjectInfo]:
         # Walk only the deepest folder the prefix names, then filter by the full prefix.
         folder_part = prefix.rsplit("/", 1)[0] if "/" in prefix else ""

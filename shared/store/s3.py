@@ -63,6 +63,14 @@ class S3Store(ObjectStore):
                 raise ObjectNotFound(f"no object {key!r}") from exc
             raise
 
+    def version(self, key: str) -> str:
+        try:
+            return str(self.client.head_object(Bucket=self.bucket, Key=self._k(key))["ETag"])
+        except self.client.exceptions.ClientError as exc:
+            if self._not_found(exc):
+                raise ObjectNotFound(f"no object {key!r}") from exc
+            raise
+
     def list(self, prefix: str = "") -> list[ObjectInfo]:
         base = self.prefix + "/" if self.prefix else ""
         out = []

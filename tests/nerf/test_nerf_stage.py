@@ -13,9 +13,11 @@ from services.pipeline.embedded import run_embedded
 from shared.contracts import artifacts as keys
 from shared.geometry.density_grid import DensityGrid, sample_density
 
-TINY = {"nerf": {"data": {"downscale": 8}, "grid_resolution": 48, "heldout_renders": 2,
+TINY = {"nerf": {"data": {"downscale": 8}, "grid_resolution": 48, "heldout_renders": 2, "video_frames": 4,
+                 "video_width": 32,
                  "views": {"max_views": 14}, "checkpoint_sync_s": 0,
-                 "trainer": {"time_budget_s": 25, "checkpoint_interval": 100}}}
+                 "trainer": {"max_steps": 300, "time_budget_s": 600, "checkpoint_interval": 100}}}
+# Steps, not seconds, bound the run: a loaded CI machine must not change what is tested.
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +38,12 @@ def nerf_out(synthetic_episode, tmp_path_factory):
 def test_artifacts_and_training_record(nerf_out):
     out, written = nerf_out
     for key in (keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT, keys.NERF_DENSITY_GRID,
-                keys.NERF_TRAINING, keys.NERF_MESH):
+                keys.NERF_TRAINING, keys.NERF_MESH, keys.NERF_VIDEO):
         assert key in written and (out / key).is_file()
     views = json.loads((out / keys.NERF_VIEWS).read_text())["views"]
     assert len(views) == 14
     training = json.loads((out / keys.NERF_TRAINING).read_text())
-    assert training["steps"] > 50 and training["stopped_by"] == "time_budget"
+    assert training["steps"] == 300 and training["stopped_by"] == "max_steps"
     assert training["curve"][-1]["psnr"] > training["curve"][0]["psnr"] + 3
     renders = sorted(k for k in written if k.startswith(keys.NERF_RENDERS_PREFIX) and k.endswith("_rgb.png"))
     assert len(renders) == 2
@@ -73,7 +75,7 @@ def test_rerun_resumes_from_the_stored_checkpoint(nerf_out, synthetic_episode):
     out, _ = nerf_out
     before = json.loads((out / keys.NERF_TRAINING).read_text())["steps"]
     options = json.loads(json.dumps(TINY))
-    options["nerf"]["trainer"]["time_budget_s"] = 30
+    options["nerf"]["trainer"]["max_steps"] = 350
     run_embedded(synthetic_episode.root, out, ["nerf"], options=options, progress=False)
     training = json.loads((out / keys.NERF_TRAINING).read_text())
     assert training["resumed_from_step"] == before and training["steps"] > before

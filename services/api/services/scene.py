@@ -1,0 +1,109 @@
+"""The trained NeRF of an episode: its scene summary, and renders of new cameras from its checkpoint."""
+
+from __future__ import annotations
+
+import io
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.api.deps import AppServices
+from services.nerf.export import appearance_of, depth_png16, render_camera
+from services.nerf.scene_box import SceneBox
+from services.nerf.trainer import LoadedModel, load_checkpoint
+from shared.contracts import artifacts as keys
+from shared.contracts.jobs import EpisodeRecord, Stage
+from shared.contracts.scene import (DensityGridInfo, NerfArtifacts, NerfTraining, RenderRequest, SceneBoxOut,
+                                    SceneInfo, SelectedViews, TrainingSummary)
+from shared.errors import InputError, MissingArtifact
+from shared.geometry.density_grid import read_grid_header
+from shared.store.base import PrefixedStore
+
+SCENE_KEYS = (keys.NERF_SCENE_BOX, keys.NERF_TRAINING, keys.NERF_VIEWS, keys.NERF_CHECKPOINT)
+
+
+def _episode_store(svc: AppServices, episode_id: str, tenant: str) -> tuple[EpisodeRecord, PrefixedStore]:
+    episode = svc.repo.get_episode(episode_id, tenant)  # another tenant's episode: not found
+    return episode, PrefixedStore(svc.store, episode.artifact_prefix())
+
+
+def _require(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore, needed: tuple[str, ...]) -> None:
+    absent = [k for k in needed if not store.exists(k)]
+    if absent:
+        job_id = episode.stage_job_ids.get(Stage.NERF)
+        state = svc.repo.get_job(job_id).state.value if job_id else "not requested"
+        raise MissingArtifact(f"the trained NeRF is not available yet (nerf job: {state}; missing {', '.join(absent)})")
+
+
+def _optional(store: PrefixedStore, key: str) -> str | None:
+    return key if store.exists(key) else None
+
+
+def _grid_info(store: PrefixedStore) -> DensityGridInfo | None:
+    if not store.exists(keys.NERF_DENSITY_GRID):
+        return None
+    shape, w2g = read_grid_header(io.BytesIO(store.get_bytes(keys.NERF_DENSITY_GRID)))
+    voxel = np.linalg.norm(np.linalg.inv(w2g)[:3, :3], axis=0)
+    return DensityGridInfo(key=keys.NERF_DENSITY_GRID, shape=shape, world_to_grid=w2g.tolist(),  # type: ignore[arg-type]
+                           voxel_size=tuple(float(v) for v in voxel))  # type: ignore[arg-type]
+
+
+def scene_info(svc: AppServices, episode_id: str, tenant: str) -> SceneInfo:
+    episode, store = _episode_store(svc, episode_id, tenant)
+    _require(svc, episode, store, SCENE_KEYS)
+    box = store.get_model(keys.NERF_SCENE_BOX, SceneBox)
+    training = store.get_model(keys.NERF_TRAINING, NerfTraining)
+    views = store.get_model(keys.NERF_VIEWS, SelectedViews)
+    artifacts = NerfArtifacts(
+        checkpoint=keys.NERF_CHECKPOINT, density_grid=_optional(store, keys.NERF_DENSITY_GRID),
+        mesh=_optional(store, keys.NERF_MESH), video=_optional(store, keys.NERF_VIDEO),
+        renders=[i.key for i in store.list(keys.NERF_RENDERS_PREFIX)])
+    return SceneInfo(
+        episode_id=episode.id,
+        scene_box=SceneBoxOut(aabb_min=box.aabb_min, aabb_max=box.aabb_max, center=tuple(box.center.tolist()),
+                              scale=box.scale, world_to_model=box.world_to_model_matrix().tolist(),
+                              model_to_world=box.model_to_world_matrix().tolist()),
+        training=TrainingSummary(steps=training.steps, train_seconds=training.train_seconds,
+                                 final_psnr=training.final_psnr, stopped_by=training.stopped_by),
+        views=views.views,
+        # The stage trains on the selected views in this order: embedding i belongs to views[i].
+        appearance_frames=views.views,
+        density_grid=_grid_info(store),
+        artifacts=artifacts,
+    )
+
+
+def _loaded_model(svc: AppServices, store: PrefixedStore) -> LoadedModel:
+    version = store.version(keys.NERF_CHECKPOINT)
+
+    def load() -> LoadedModel:
+        with tempfile.TemporaryDirectory(prefix="sitcoms3d-render-", dir=svc.settings.work_dir) as tmp:
+            path = store.get_file(keys.NERF_CHECKPOINT, Path(tmp) / "checkpoint.pt")
+            return load_checkpoint(path, svc.settings.render_device)
+
+    return svc.models.get_or_load((store.prefix, version), load)
+
+
+def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRequest) -> bytes:
+    """PNG of the static set seen by the requested camera: 8-bit RGB, or 16-bit z-depth (world units x 1000)."""
+    pixels = request.width * request.height
+    if pixels > svc.settings.render_max_pixels:
+        raise InputError(f"{request.width}x{request.height} is {pixels} pixels, more than the "
+                         f"{svc.settings.render_max_pixels} this server renders")
+    episode, store = _episode_store(svc, episode_id, tenant)
+    _require(svc, episode, store, (keys.NERF_CHECKPOINT,))
+    loaded = _loaded_model(svc, store)
+    index = None
+    if request.appearance_frame is not None:
+        if request.appearance_frame not in loaded.image_names:
+            raise InputError(f"appearance_frame {request.appearance_frame!r} is not a frame this NeRF trained on "
+                             f"(GET /v1/episodes/{episode_id}/scene lists appearance_frames)")
+        index = loaded.image_names.index(request.appearance_frame)
+    view = render_camera(loaded.model, request.K(), request.c2w(), request.width, request.height,
+                         appearance_of(loaded.model, index))
+    image = depth_png16(view.depth) if request.output == "depth" else cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
+    ok, png = cv2.imencode(".png", image)
+    assert ok, "PNG encoding failed"
+    return png.tobytes()
