@@ -84,6 +84,15 @@ def split_names(names: list[str], every: int) -> tuple[list[str], list[str]]:
     return [n for n in names if n not in held], held
 
 
+def early_eval_times(budget_s: float, every_s: float) -> list[float]:
+    """Doubling times from 2 s up to the first regular point: the time to reach a PSNR is read off the curve."""
+    times, t = [], 2.0
+    while t < min(every_s, budget_s):
+        times.append(t)
+        t *= 2.0
+    return times
+
+
 def time_to_reach(curve: list[CurvePoint], target: float) -> float | None:
     for p in curve:
         if p.psnr >= target:
@@ -208,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(train_names)} training / {len(held_names)} held-out images at {w}x{h}, box {box.aabb_min}..{box.aabb_max}")
 
     every_s = args.budget_s / args.curve_points
+    early_s = early_eval_times(args.budget_s, every_s)
     appearance = AppearanceConfig(steps=args.appearance_steps, batch_rays=args.appearance_batch)
     results: dict = {
         "budget_s": args.budget_s,
@@ -222,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_ours:
         cfg = TrainerConfig(
             model=HashModelConfig(), batch_rays=args.batch_rays, time_budget_s=args.budget_s, max_steps=10**9,
-            eval_interval=10**9, eval_every_s=every_s, checkpoint_interval=10**9, device=args.device,
+            eval_interval=10**9, eval_every_s=every_s, eval_at_s=early_s, checkpoint_interval=10**9,
+            device=args.device,
         )
         runs.append(("ours", cfg))
     if not args.skip_baseline:
@@ -232,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
                 num_coarse=args.baseline_samples, num_fine=args.baseline_samples,
             ),
             batch_rays=args.baseline_batch_rays, lr=5e-4, lr_final_ratio=0.1, time_budget_s=args.budget_s,
-            max_steps=10**9, eval_interval=10**9, eval_every_s=every_s, checkpoint_interval=10**9, device=args.device,
+            max_steps=10**9, eval_interval=10**9, eval_every_s=every_s, eval_at_s=early_s, checkpoint_interval=10**9,
+            device=args.device,
         )
         runs.append(("baseline", bcfg))
     for label, cfg in runs:
@@ -251,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     if "ours" in results and "baseline" in results:
         target = results["baseline"]["curve"][-1]["psnr"]
         t_ours = time_to_reach([CurvePoint(**p) for p in results["ours"]["curve"] if p["step"] > 0], target)
-        t_base = results["baseline"]["train_time_s"]
+        # The baseline's own first time at its final value (its best may come before the end).
+        t_base = time_to_reach([CurvePoint(**p) for p in results["baseline"]["curve"]], target)
         results["baseline_final_quick_psnr"] = target
         results["ours_time_to_baseline_final_s"] = t_ours
         results["speedup_to_baseline_final"] = (t_base / max(t_ours, 1e-9)) if t_ours is not None else None
