@@ -29,6 +29,7 @@ from shared.contracts.cameras import CamerasFile
 from shared.errors import InputError, StageNotAvailable
 from shared.geometry.conventions import look_at
 from shared.geometry.density_grid import DensityGrid
+from shared.geometry.glb import glb_bytes, vertex_normals
 
 DENSITY_GRID_FILE = "density_grid.npz"
 
@@ -223,7 +224,7 @@ def render_orbit_video(model: NerfModel, cameras: CamerasFile, out_path: Path, f
 
 
 def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Path:
-    """Marching-cubes surface of the density grid as a binary PLY (world units). Needs scikit-image.
+    """Marching-cubes surface of the density grid, binary PLY or (suffix .glb) GLB, world units. Needs scikit-image.
 
     `level` defaults to the density at which one voxel of material is 50 % opaque.
     """
@@ -238,9 +239,14 @@ def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Pa
     if not (grid.sigma.min() < level < grid.sigma.max()):
         raise InputError(f"mesh level {level:.3g} is outside the density range of the grid: nothing to mesh")
     verts, faces, _, _ = marching_cubes(grid.sigma, level=level)
-    world = verts @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
-    write_ply(Path(path), world.astype(np.float32), faces.astype(np.int32))
-    return Path(path)
+    world = (verts @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).astype(np.float32)
+    path = Path(path)
+    if path.suffix == ".glb":
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(glb_bytes(world, faces.astype(np.uint32), vertex_normals(world, faces), name="scene"))
+    else:
+        write_ply(path, world, faces.astype(np.int32))
+    return path
 
 
 def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:

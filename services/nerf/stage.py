@@ -166,9 +166,9 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
         written.append(keys.NERF_VIDEO)
     if conf.mesh:
         try:
-            export_mesh(grid, tmp / "mesh.ply")
-            outputs.put_file(keys.NERF_MESH, tmp / "mesh.ply")
-            written.append(keys.NERF_MESH)
+            for key in (keys.NERF_MESH, keys.NERF_MESH_GLB):
+                outputs.put_file(key, export_mesh(grid, tmp / Path(key).name))
+                written.append(key)
         except Sitcoms3dError as exc:
             ctx.warn(f"no scene mesh: {exc.message}")
     ctx.progress(1.0, f"trained {result.steps} steps, PSNR {result.final_psnr:.2f} dB")

@@ -70,7 +70,8 @@ class NerfArtifacts(BaseModel):
 
     checkpoint: str | None = None
     density_grid: str | None = None
-    mesh: str | None = None
+    mesh: str | None = None  # PLY
+    mesh_glb: str | None = None
     video: str | None = None
     renders: list[str] = Field(default_factory=list)
 

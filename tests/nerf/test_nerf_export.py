@@ -91,3 +91,17 @@ def test_mesh_export_needs_scikit_image(tmp_path) -> None:
     else:
         path = export_mesh(grid, tmp_path / "mesh.ply", level=5.0)
         assert path.read_bytes().startswith(b"ply\n")
+
+
+def test_mesh_glb_holds_the_same_surface_as_the_ply(tmp_path) -> None:
+    pytest.importorskip("skimage")
+    from services.sfm.ply import read_ply_points
+    from tests.humans.test_glb import read_glb
+
+    grid = _grid((8, 8, 8))
+    ply = read_ply_points(export_mesh(grid, tmp_path / "mesh.ply", level=5.0))
+    _, arrays = read_glb(export_mesh(grid, tmp_path / "mesh.glb", level=5.0).read_bytes())
+    assert np.array_equal(arrays["POSITION"], ply.astype(np.float32))
+    assert arrays["indices"].size % 3 == 0 and arrays["indices"].max() < len(ply)
+    normals = arrays["NORMAL"]
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)

@@ -58,7 +58,8 @@ def scene_info(svc: AppServices, episode_id: str, tenant: str) -> SceneInfo:
     views = store.get_model(keys.NERF_VIEWS, SelectedViews)
     artifacts = NerfArtifacts(
         checkpoint=keys.NERF_CHECKPOINT, density_grid=_optional(store, keys.NERF_DENSITY_GRID),
-        mesh=_optional(store, keys.NERF_MESH), video=_optional(store, keys.NERF_VIDEO),
+        mesh=_optional(store, keys.NERF_MESH), mesh_glb=_optional(store, keys.NERF_MESH_GLB),
+        video=_optional(store, keys.NERF_VIDEO),
         renders=[i.key for i in store.list(keys.NERF_RENDERS_PREFIX)])
     return SceneInfo(
         episode_id=episode.id,
