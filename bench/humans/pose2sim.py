@@ -19,6 +19,13 @@ below the lab floor (z < 0, Qualisys world) — the one piece of scene geometry 
 The .trc markers are themselves triangulated OpenPose BODY_25B detections (4 views, Pose2Sim's
 outlier rejection: views with reprojection error > 15 px or likelihood < 0.3 are dropped), not marker
 truth: even plain 4-view DLT of the same detections is ~30 mm from them, 2-view DLT 44-108 mm.
+The cameras do not agree exactly with each other: over all 100 frames each camera's detections sit a
+constant few pixels off the .trc projections (median per frame; cam 1 (+8.5, 0) px, cam 2 (-3, -3),
+cam 3 (+9, +9), cam 4 (+2.5, -1.5), std 2-3 px across frames). The .trc is the 4-view compromise, so
+any two-view estimate carries a constant whole-body offset per pair, the same for the body fit and
+for 2-view DLT: `pair bias` (|mean over instants of the mean joint error vector|), 14-74 mm, largest
+for 1-3, whose depth axes are 48 degrees from anti-parallel. It is most of the gap between a pair's
+MPJPE and the 4-view floor; no per-frame method can remove it without the held-out views.
 Markers used (19): nose, shoulders, elbows, wrists, hips, knees, ankles, big toes, small toes, heels.
 The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left out.
 
@@ -186,6 +193,7 @@ def run(args: argparse.Namespace) -> dict:
                     "mpjpe_mm": 1000 * float(metrics.mpjpe(joints, truth, mask)),
                     "pa_mpjpe_mm": 1000 * float(metrics.pa_mpjpe(joints, truth, mask)),
                     "root_mpjpe_mm": 1000 * root_relative(joints, truth, mask),
+                    "mean_error_mm": (1000 * (joints - truth)[mask].mean(0)).tolist(),  # world xyz, for the pair bias
                     "cost": pf.cost, "height_m": pf.height_m,
                     "reid_correct": any(m.i == ia and m.j == ib for m in matches),
                     "matches": [(m.i, m.j, round(m.cost, 4)) for m in matches],
@@ -275,6 +283,9 @@ def summarise(rows: list[dict], mono: list[dict]) -> dict:
                 "n": len(ps), "mpjpe_mm": _mean(r["mpjpe_mm"] for r in ps), "pa_mpjpe_mm": _mean(r["pa_mpjpe_mm"] for r in ps),
                 "root_mpjpe_mm": _mean(r["root_mpjpe_mm"] for r in ps),
                 "pck_heldout": _mean(r.get("pck_heldout") for r in ps), "tri2_mpjpe_mm": _mean(r.get("tri2_mpjpe_mm") for r in ps),
+                # |mean over instants of the mean joint error|: the part of the error that is one
+                # constant offset of the whole body for this camera pair (calibration / detector bias).
+                "pair_bias_mm": float(np.linalg.norm(np.mean([r["mean_error_mm"] for r in ps], 0))),
             }
     for ablation in dict.fromkeys(m["ablation"] for m in mono):
         sel = [m for m in mono if m["ablation"] == ablation]
@@ -295,11 +306,11 @@ def _fmt(v, spec: str, scale: float = 1.0) -> str:
 
 def print_table(summary: dict) -> None:
     print(f"\n{'multi-shot (world joints vs .trc)':<34}{'n':>4}{'MPJPE':>8}{'root-rel':>10}{'PA-MPJPE':>10}{'PCK@0.5 held-out':>18}"
-          f"{'2-view DLT':>12}{'s/pair':>8}")
+          f"{'2-view DLT':>12}{'s/pair':>8}{'pair bias':>11}")
     for key, s in {**summary["multishot"], **summary["multishot_by_pair"]}.items():
         print(f"{key:<34}{s['n']:>4}{_fmt(s['mpjpe_mm'], '.1f'):>8}{_fmt(s['root_mpjpe_mm'], '.1f'):>10}{_fmt(s['pa_mpjpe_mm'], '.1f'):>10}"
               f"{_fmt(s['pck_heldout'], '.1f', 100):>17}%{_fmt(s.get('tri2_mpjpe_mm'), '.1f'):>12}"
-              f"{_fmt(s.get('seconds_per_pair'), '.3f'):>8}")
+              f"{_fmt(s.get('seconds_per_pair'), '.3f'):>8}{_fmt(s.get('pair_bias_mm'), '.1f'):>11}")
     if summary["monocular"]:
         print(f"\n{'monocular ablation':<20}{'n':>5}{'cross-shot PCK@0.5':>20}{'MPJPE':>8}{'PA-MPJPE':>10}{'s/person-frame':>16}")
         for key, s in summary["monocular"].items():

@@ -725,6 +725,25 @@ def best_headings(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per detection (cameras[n] sees keypoints [n,23,2]), the best of `n_yaw` monocular headings after
     a short root-only fit with the shape [n,1,S] fixed. Returns orient [n,3,3], transl [n,3] (world)."""
+    orient, transl, energy = heading_candidates(model, cameras, keypoints, conf, scale, shape, config, n_yaw, iters)
+    pick = energy.argmin(1)
+    rows = np.arange(len(cameras))
+    return orient[rows, pick], transl[rows, pick]
+
+
+def heading_candidates(
+    model: BodyModel,
+    cameras: Sequence[Camera],
+    keypoints: np.ndarray,
+    conf: np.ndarray,
+    scale: np.ndarray,
+    shape: torch.Tensor,
+    config: FitConfig,
+    n_yaw: int = 4,
+    iters: int = 5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All `n_yaw` headings of each detection after the short root-only fit: orient [n,H,3,3],
+    transl [n,H,3] (world) and the root-only fit's energy [n,H] (lower is better)."""
     n, H = len(cameras), n_yaw
     orient = np.zeros((n * H, 1, 3, 3))
     transl = np.zeros((n * H, 1, 3))
@@ -738,5 +757,5 @@ def best_headings(
         shape.repeat_interleave(H, 0), model.num_pose, dtype=model.dtype, shape_fixed=True,
     )
     res = fit(model, prob, config.model_copy(update={"stages": (FitStage(iters=iters, free=("root",)),)}))
-    pick = np.arange(n) * H + res.energy.reshape(n, H).argmin(1).numpy()
-    return rotvec_to_rotmat(res.params.orient[pick]).double().numpy(), res.params.transl[pick].double().numpy()
+    orient_out = rotvec_to_rotmat(res.params.orient).double().numpy().reshape(n, H, 3, 3)
+    return orient_out, res.params.transl.double().numpy().reshape(n, H, 3), res.energy.double().numpy().reshape(n, H)

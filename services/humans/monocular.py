@@ -45,8 +45,21 @@ class MonocularConfig(BaseModel):
     # (root-only) iterations in a worse minimum (seen on pose2sim: feet grazing the blurred floor).
     structure_iters: int = Field(10, ge=1)
     focal_factor: float = Field(1.0, gt=0.0)
+    # Shape free (no shot-change shape) with the calibrated camera: scale and depth are exactly
+    # ambiguous in one view, so the height prior must carry the scale. At the fit's own height weight
+    # (0.01) the sliders' proportion cues set it instead (H36M gt2d: heights 1.64, depth errors -0.19
+    # and -0.62 m); at 1.0 a 1-std height costs what a 1 % reprojection error does (H36M gt2d MPJPE
+    # S1 215 -> 96, S7 181 -> 82, S8 685 -> 550 mm; pose2sim no_shape cross-shot PCK 77.9 -> 92.1 %).
+    # Not applied without the camera: there the focal is a guess (focal_factor), and a held height
+    # turns its error straight into depth (pose2sim no_context PCK 43 -> 23 %). None: the fit's weight.
+    free_shape_height_weight: float | None = Field(1.0, ge=0.0)
     n_yaw: int = Field(8, ge=1)  # headings tried; 8 rather than 4 fixed a back-to-front fit on H36M S1
     hypothesis_iters: int = Field(5, ge=1)
+    # Headings (best root-only energies first) carried through the full fit; the lowest final energy
+    # wins. The root-only ranking is made with the rest pose, which misranks bent poses (sitting).
+    # Off by default: on H36M (gt2d, shape free) 8 full fits mended S5's sitting pose (PA-MPJPE 268 ->
+    # 172 mm) but the lowest energy picked a worse S8 (37 -> 62 mm): one view's energy ranks poorly.
+    full_fit_headings: int = Field(1, ge=1)
 
     @staticmethod
     def ablation(name: Ablation, **overrides) -> "MonocularConfig":
@@ -102,10 +115,29 @@ def fit_monocular(
     else:
         shape = model.default_shape(n).reshape(n, 1, -1)
     ks, cs, ss = stack(people)
+    if not shape_fixed and cfg.use_camera and cfg.free_shape_height_weight is not None:
+        w = cfg.fit.weights.model_copy(update={"height": cfg.free_shape_height_weight})
+        cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"weights": w}), "free_shape_height_weight": None})
     if init is not None:
         orient = rotvec_to_rotmat(init.orient.to(model.dtype)).double().numpy()
         transl = init.transl.double().numpy()
         pose = init.pose.double().numpy()[:, None]
+    elif cfg.full_fit_headings > 1:
+        o_all, t_all, e_all = fitting.heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+        k = min(cfg.full_fit_headings, cfg.n_yaw)
+        top = np.argsort(e_all, 1)[:, :k]  # [n,k]
+        rows = np.arange(n)[:, None]
+        single = cfg.model_copy(update={"full_fit_headings": 1})
+        fits = []
+        for h in range(k):
+            init_h = BodyParams(
+                torch.zeros(n, model.num_pose, 3, dtype=model.dtype),
+                fitting.rotmat_to_rotvec(torch.as_tensor(o_all[rows[:, 0], top[:, h]], dtype=model.dtype)),
+                torch.as_tensor(t_all[rows[:, 0], top[:, h]], dtype=model.dtype), shape[:, 0],
+            )
+            fits.append(fit_monocular(model, cameras, people, shapes, single, structure, init_h))
+        best = np.stack([f.energy for f in fits], 1).argmin(1)  # [n]
+        return _pick_fits(fits, best, time.perf_counter() - t0)
     else:
         orient, transl = fitting.best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
         pose = None
@@ -127,3 +159,12 @@ def fit_monocular(
         res.height[:, 0].numpy(), "world" if cfg.use_camera else "camera", inside, time.perf_counter() - t0,
         res.energy.numpy(),
     )
+
+
+def _pick_fits(fits: list[MonocularFit], best: np.ndarray, seconds: float) -> MonocularFit:
+    """Per person-frame n, fits[best[n]]'s result."""
+    pick = lambda name: np.stack([getattr(fits[int(b)], name)[i] for i, b in enumerate(best)])  # noqa: E731
+    params = BodyParams.cat([fits[int(b)].params.index([i]) for i, b in enumerate(best)])
+    inside = None if fits[0].structure_inside is None else pick("structure_inside")
+    return MonocularFit(params, pick("joints"), pick("reproj_px"), pick("reproj_norm"), pick("height_m"), fits[0].frame, inside,
+                        seconds, pick("energy"))

@@ -80,3 +80,16 @@ def test_structure_pushes_body_out_of_an_occupied_box(body):
     assert pushed.structure_inside[0] < 0.1 * start
     assert pushed.reproj_px[0] < 5.0
     assert pushed.params.transl[0, 1] < truth.transl[0, 1] - 0.05  # moved towards the camera, off the sofa
+
+
+def test_monocular_full_fit_headings_keeps_lowest_energy(body):
+    truth = random_bodies(body, 2, seed=7, spread=0.5)
+    joints = body(truth).joints.double().numpy()
+    cam = look_at([0.5, -4.0, 1.3], [0.0, 0.0, 0.9])
+    people = [person_from_joints(cam, j) for j in joints]
+    one = fit_monocular(body, [cam, cam], people, truth.shape, MonocularConfig(use_structure=False))
+    three = fit_monocular(body, [cam, cam], people, truth.shape, MonocularConfig(use_structure=False, full_fit_headings=3))
+    assert three.joints.shape == one.joints.shape and three.params.batch_size == 2
+    # The best of three full fits (the root-only favourite among them) is never worse in energy.
+    assert np.all(three.energy <= one.energy + 1e-4)
+    assert np.all(three.reproj_px < 5.0)
