@@ -48,20 +48,19 @@ class RayBundle:
 
 
 def downscale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
-    """K for a resized image; pixel centres at integer coordinates (OpenCV), so c' = (c + 0.5) s - 0.5."""
+    """K for a resized image. cameras.json follows COLMAP: pixel (u, v) spans [u, u+1) x [v, v+1), its centre
+    at (u + 0.5, v + 0.5), so resizing scales the whole first two rows."""
     sx, sy = dst_wh[0] / src_wh[0], dst_wh[1] / src_wh[1]
     out = np.asarray(K, dtype=float).copy()
-    out[0, 0] *= sx
-    out[0, 1] *= sx
-    out[1, 1] *= sy
-    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
-    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    out[0] *= sx
+    out[1] *= sy
     return out
 
 
 def pixel_ray_dirs(K_inv: torch.Tensor, rotation: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Unit world directions through pixels (u, v); K_inv and the camera-to-world rotation broadcast ([..., 3, 3])."""
-    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)
+    """Unit world directions through the centres of pixels (u, v) (integer indices; centres at +0.5 as in COLMAP);
+    K_inv and the camera-to-world rotation broadcast ([..., 3, 3])."""
+    pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u)], dim=-1)
     d_cam = torch.einsum("...ij,...j->...i", K_inv, pix)
     d_world = torch.einsum("...ij,...j->...i", rotation, d_cam)
     return d_world / d_world.norm(dim=-1, keepdim=True)

@@ -81,7 +81,7 @@ def to_world(p: np.ndarray) -> np.ndarray:
 
 
 def render_view(c2w_scene: np.ndarray, K: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    v, u = np.mgrid[0:size, 0:size].astype(float)
+    v, u = np.mgrid[0:size, 0:size].astype(float) + 0.5  # pixel centres, as COLMAP and cameras.json
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
     d = pix @ np.linalg.inv(K).T @ c2w_scene[:3, :3].T
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
@@ -93,7 +93,7 @@ def render_view(c2w_scene: np.ndarray, K: np.ndarray, size: int) -> tuple[np.nda
 def make_scene(num_train: int = 8, size: int = 40, seed: int = 0) -> SyntheticScene:
     rng = np.random.default_rng(seed)
     focal = 0.9 * size
-    K = np.array([[focal, 0, (size - 1) / 2], [0, focal, (size - 1) / 2], [0, 0, 1.0]])
+    K = np.array([[focal, 0, size / 2], [0, focal, size / 2], [0, 0, 1.0]])
     frames, images, depths = [], {}, {}
     train, held = [], []
     n_total = num_train + 2

@@ -10,15 +10,15 @@ from services.nerf.data import DataConfig, downscale_intrinsics, load_dataset
 from shared.errors import InputError
 
 
-def test_rays_follow_the_opencv_convention(scene, scene_box) -> None:
+def test_rays_follow_the_colmap_pixel_convention(scene, scene_box) -> None:
     data = dataset_of(scene, scene.train_names[:2], scene_box)
     frame = scene.cameras.by_name()[scene.train_names[0]]
     K, c2w = frame.K(), frame.c2w()
     rays = data.image_rays(0)
     h, w = data.sizes[0]
-    # principal point (39/2 here) lies between pixels; check a pixel's ray against K^-1 by hand
+    # OpenCV axes, pixel centres at +0.5: check a pixel's ray against K^-1 by hand
     v, u = 5, 30
-    d_cam = np.linalg.inv(K) @ np.array([u, v, 1.0])
+    d_cam = np.linalg.inv(K) @ np.array([u + 0.5, v + 0.5, 1.0])
     d_world = c2w[:3, :3] @ d_cam
     d_world /= np.linalg.norm(d_world)
     assert np.allclose(rays.dirs[v * w + u].numpy(), d_world, atol=1e-5)
@@ -43,17 +43,29 @@ def test_masked_pixels_are_not_training_rays(scene, scene_box) -> None:
     sel = batch.image_idx == 0
     d_cam = batch.dirs[sel].double().numpy() @ R
     pix = d_cam @ K.T
-    u, v = np.rint(pix[:, 0] / pix[:, 2]).astype(int), np.rint(pix[:, 1] / pix[:, 2]).astype(int)
+    u, v = np.floor(pix[:, 0] / pix[:, 2]).astype(int), np.floor(pix[:, 1] / pix[:, 2]).astype(int)
     assert sel.sum() > 1000 and not mask[v, u].any()
     with pytest.raises(InputError):
         dataset_of(scene, names[:1], scene_box, masks=[np.ones((40, 40), bool)])
     assert w == 40
 
 
-def test_downscale_intrinsics_keeps_pixel_centres() -> None:
-    K = np.array([[100.0, 0, 49.5], [0, 100.0, 29.5], [0, 0, 1]])
+def test_downscale_intrinsics_keeps_the_image_centre() -> None:
+    K = np.array([[100.0, 0, 50.0], [0, 100.0, 30.0], [0, 0, 1]])  # COLMAP: the centre of a 100x60 image
     K2 = downscale_intrinsics(K, (100, 60), (50, 30))
-    assert np.allclose(K2, [[50, 0, 24.5], [0, 50, 14.5], [0, 0, 1]])
+    assert np.allclose(K2, [[50, 0, 25], [0, 50, 15], [0, 0, 1]])
+
+
+def test_rays_pass_through_pixel_centres(scene, scene_box) -> None:
+    """The principal-point pixel's ray is the optical axis only with centres at +0.5 (COLMAP, the synthetic renderer)."""
+    from services.nerf.data import camera_rays
+
+    K = np.array([[40.0, 0, 10.0], [0, 40.0, 8.0], [0, 0, 1]])  # 20x16 image: centre between pixels 9 and 10
+    rays = camera_rays(K, np.eye(4), 20, 16, scene_box)
+    d = rays.dirs.reshape(16, 20, 3).numpy()
+    mid = (d[7, 9] + d[8, 10] + d[7, 10] + d[8, 9]) / 4
+    assert np.allclose(mid / np.linalg.norm(mid), [0, 0, 1], atol=1e-6)
+    assert np.allclose(d[7, 9], -d[8, 10] * [1, 1, -1], atol=1e-6)  # symmetric about the axis
 
 
 def test_load_dataset_from_disk_with_masks(tmp_path, scene, scene_box) -> None:
