@@ -1,4 +1,7 @@
-"""`cameras.json` (schema sitcoms3d.cameras/v1): one calibrated pinhole camera per frame, OpenCV axes."""
+"""`cameras.json` (schema sitcoms3d.cameras/v1): one calibrated pinhole camera per frame, OpenCV axes.
+
+Pixel coordinates follow COLMAP: pixel (u, v) covers [u, u+1) x [v, v+1), so its centre is (u + 0.5, v + 0.5)
+and a principal point of (width/2, height/2) is the image centre."""
 
 from __future__ import annotations
 
