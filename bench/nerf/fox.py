@@ -7,6 +7,7 @@ training a quick held-out PSNR (mean appearance, fixed random pixels) gives the 
     python -m bench.nerf.fox --cameras-from-transforms /work/shared/data/fox/data/nerf/fox/transforms.json \\
         --budget-s 120 --threads 1 --downscale 4 --out results.json
     python -m bench.nerf.fox --cameras cameras.json --images frames/ --points points.npy --budget-s 600
+    python -m bench.nerf.fox --own-sfm bench/results/fox_sfm --downscale 2 --budget-s 600   # our SfM cameras
 """
 
 from __future__ import annotations
@@ -76,6 +77,23 @@ def cameras_from_transforms(path: Path, downscale: float, work: Path, undistort:
     half = float(doc.get("aabb_scale", 1)) / 2.0 / 0.33
     box = SceneBox(aabb_min=(-half,) * 3, aabb_max=(half,) * 3)
     return CamerasFile(frames=frames), out_dir, box
+
+
+def own_sfm_cameras(work: Path) -> tuple[Path, Path, Path]:
+    """Our SfM stage on fox at half resolution (540x960), once: cameras.json, frames folder, sparse points."""
+    from bench.sfm.benchmark import prepare_fox
+    from services.pipeline.embedded import run_embedded
+    from services.sfm.ply import read_ply_points
+    from shared.contracts import artifacts as keys
+
+    out = work / "out"
+    if not (out / keys.CAMERAS).is_file():
+        episode = prepare_fox(work / "episode", 0.5)
+        print(f"running our SfM stage on {episode} -> {out}", flush=True)
+        run_embedded(episode, out, ["sfm"], progress=False)
+    points = work / "points3d.npy"
+    np.save(points, read_ply_points(out / keys.SPARSE_POINTS))
+    return out / keys.CAMERAS, out / keys.FRAMES_PREFIX.rstrip("/"), points
 
 
 def split_names(names: list[str], every: int) -> tuple[list[str], list[str]]:
@@ -162,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--cameras", type=Path, help="cameras.json (sitcoms3d.cameras/v1)")
     src.add_argument("--cameras-from-transforms", type=Path, help="instant-ngp transforms.json (e.g. fox)")
+    src.add_argument("--own-sfm", type=Path, metavar="DIR",
+                     help="run our SfM stage on fox at half resolution into DIR (kept: reruns reuse it)")
     ap.add_argument("--images", type=Path, help="image folder for --cameras")
     ap.add_argument("--points", type=Path, help=".npy Nx3 sparse points for the scene box (--cameras)")
     ap.add_argument("--budget-s", type=float, default=600.0)
@@ -195,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         for stale in ("ours.pt", "baseline.pt"):
             (work / stale).unlink(missing_ok=True)  # a benchmark starts from scratch
 
+    if args.own_sfm is not None:
+        args.cameras, args.images, args.points = own_sfm_cameras(args.own_sfm)
     if args.cameras_from_transforms is not None:
         cameras, image_dir, box = cameras_from_transforms(
             args.cameras_from_transforms, args.downscale, work, not args.no_undistort
