@@ -193,7 +193,7 @@ def orbit_intrinsics(cameras: CamerasFile, width: int) -> tuple[np.ndarray, int]
     fx = float(np.median([f.K()[0, 0] / f.width for f in regs])) * width
     fy = float(np.median([f.K()[1, 1] / f.width for f in regs])) * width
     height = max(2, 2 * round(width * float(np.median([f.height / f.width for f in regs])) / 2))
-    K = np.array([[fx, 0.0, (width - 1) / 2], [0.0, fy, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    K = np.array([[fx, 0.0, width / 2], [0.0, fy, height / 2], [0.0, 0.0, 1.0]])  # centre, COLMAP pixel convention
     return K, height
 
 
