@@ -25,7 +25,7 @@ import torch
 from bench.common import write_result
 from services.nerf.appearance import AppearanceConfig, evaluate_heldout
 from services.nerf.baseline import BaselineModelConfig
-from services.nerf.data import DataConfig, RayDataset, downscale_intrinsics, load_dataset, read_rgb
+from services.nerf.data import DataConfig, RayBundle, RayDataset, downscale_intrinsics, load_dataset, read_rgb
 from services.nerf.models import HashModelConfig
 from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import CurvePoint, TrainerConfig, eval_psnr_on_rays, train
@@ -156,23 +156,11 @@ def run_model(
     return out
 
 
-def eval_psnr_on_rays_mean_app(model, rays) -> float:
+def eval_psnr_on_rays_mean_app(model, rays: RayBundle) -> float:
     """Held-out PSNR with the mean training appearance (what the curve tracks)."""
-    from services.nerf.data import RayBundle
-
-    app = model.mean_appearance()
-    if app is None:
-        return eval_psnr_on_rays(model, rays)
-    was = model.training
-    model.eval()
-    from services.nerf.renderer import render_chunked
-
-    with torch.no_grad():
-        dev = next(model.parameters()).device
-        r = RayBundle(rays.origins.to(dev), rays.dirs.to(dev), rays.image_idx.to(dev), rays.rgb.to(dev))
-        out = render_chunked(lambda sl: model(r.slice(sl), appearance=app, with_transient=False), len(r), 8192)
-    model.train(was)
-    return float(-10 * torch.log10((out.rgb_static.clamp(0, 1) - r.rgb).square().mean()).item())
+    dev = next(model.parameters()).device
+    on_dev = RayBundle(rays.origins.to(dev), rays.dirs.to(dev), rays.image_idx.to(dev), rays.rgb.to(dev))
+    return eval_psnr_on_rays(model, on_dev, appearance=model.mean_appearance())
 
 
 def main(argv: list[str] | None = None) -> int:

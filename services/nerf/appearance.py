@@ -14,7 +14,7 @@ from pydantic import BaseModel, Field
 
 from services.nerf.data import RayDataset
 from services.nerf.losses import psnr
-from services.nerf.models import NerfModel
+from services.nerf.models import NerfModel, evaluating
 from services.nerf.renderer import render_chunked
 
 
@@ -110,10 +110,8 @@ def evaluate_heldout(
 ) -> list[AppearanceResult]:
     """The NeRF-W protocol on every image of `data` (images the model was not trained on)."""
     cfg = config or AppearanceConfig()
-    was_training = model.training
-    model.eval()
     results = []
-    try:
+    with evaluating(model):
         for i, name in enumerate(data.names):
             h, w = data.sizes[i]
             left, right = slice(0, w // 2), slice(w // 2, w)
@@ -126,6 +124,4 @@ def evaluate_heldout(
             app = optimise_appearance(model, data, i, left, cfg)
             pred = _render_half(model, data, i, right, app, cfg.chunk_rays)
             results.append(AppearanceResult(name, psnr(pred[keep], gt[keep]), ssim(pred, gt), before))
-    finally:
-        model.train(was_training)
     return results

@@ -16,7 +16,7 @@ from torch import nn
 from services.nerf.data import RayBundle
 from services.nerf.encodings import FourierEncoding
 from services.nerf.models import Background, NerfModel
-from services.nerf.renderer import RenderOutput, background_color, composite
+from services.nerf.renderer import RenderOutput, composite
 from services.nerf.scene_box import SceneBox
 
 
@@ -170,16 +170,15 @@ class NerfWBaseline(NerfModel):
         n_rays = len(rays)
         device = rays.origins.device
         if background is None:
-            background = background_color(
-                self.train_background if perturb else self.eval_background, n_rays, device, generator
-            )
+            background = self.default_background(n_rays, device, perturb, generator)
         near, far = self.near_far(rays, self.config.near_min)
         t_c = stratified_t(near, far, self.config.num_coarse, perturb, generator)
         coarse = self._render(self.coarse, rays, t_c, far, background, None, False)
         t_all = t_c
         if self.config.num_fine > 0:
             with torch.no_grad():
-                w = coarse.extras["weights"].view(n_rays, -1)
+                assert coarse.samples is not None
+                w = coarse.samples.weights.view(n_rays, -1)  # T_i α_i of the coarse samples
                 mids = 0.5 * (t_c[:, 1:] + t_c[:, :-1])
                 t_f = sample_pdf(mids, w[:, 1:-1], self.config.num_fine, perturb, generator)
             t_all = torch.sort(torch.cat([t_c, t_f.detach()], dim=-1), dim=-1).values
@@ -208,26 +207,14 @@ class NerfWBaseline(NerfModel):
         pos = (rays.origins[:, None] + rays.dirs[:, None] * t[..., None]).reshape(-1, 3)
         dirs = rays.dirs[ridx]
         sigma, h = net.trunk_features(pos)
-        app = None
-        if net.app_dim > 0:
-            if appearance is None:
-                app = self.appearance(rays.image_idx[ridx])
-            else:
-                app = appearance[None].expand(len(ridx), -1) if appearance.dim() == 1 else appearance[ridx]
+        app = self.appearance_codes(rays.image_idx, ridx, appearance) if net.app_dim > 0 else None
         rgb = net.color(h, dirs, app)
         transient = None
         if use_transient:
             assert self.transient_codes is not None
             transient = net.transient_outputs(h, self.transient_codes(rays.image_idx[ridx]))
         deltas = _deltas(t, far).reshape(-1)
-        out = composite(
+        return composite(
             sigma, rgb, deltas, t.reshape(-1), ridx, n_rays, background, transient=transient, beta_min=self.config.beta_min
         )
-        if net is self.coarse:
-            with torch.no_grad():
-                sd = sigma * deltas
-                alpha = 1.0 - torch.exp(-sd.view(n_rays, n))
-                trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-10], dim=-1), dim=-1)[:, :-1]
-                out.extras = {"weights": (alpha * trans).reshape(-1)}
-        return out
 

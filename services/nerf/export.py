@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from services.nerf.data import RayDataset, camera_rays
-from services.nerf.models import NerfModel
+from services.nerf.models import NerfModel, evaluating
 from services.nerf.renderer import render_chunked
 from services.nerf.scene_box import SceneBox
 from shared.contracts.cameras import CamerasFile
@@ -56,10 +56,8 @@ def density_grid(model: NerfModel, resolution: int | tuple[int, int, int] = 128,
     world = idx @ g2w[:3, :3].T + g2w[:3, 3]
     device = next(model.parameters()).device
     pts = torch.as_tensor(box.world_to_model(world), dtype=torch.float32, device=device)
-    was_training = model.training
-    model.eval()
-    sigma = torch.cat([model.static_density(c) for c in pts.split(chunk)]).float().cpu().numpy()
-    model.train(was_training)
+    with evaluating(model):
+        sigma = torch.cat([model.static_density(c) for c in pts.split(chunk)]).float().cpu().numpy()
     # σ is per model unit; a world length is `scale` model lengths shorter.
     sigma = (sigma / box.scale).reshape(shape).astype(np.float32)
     return DensityGrid.create(sigma, w2g, g2w)
@@ -93,10 +91,8 @@ def render_camera(model: NerfModel, K: np.ndarray | torch.Tensor, c2w: np.ndarra
     device = next(model.parameters()).device
     rays = camera_rays(K, c2w, width, height, model.scene_box, device)
     app = model.mean_appearance() if appearance is None else appearance.to(device)
-    was_training = model.training
-    model.eval()
-    out = render_chunked(lambda sl: model(rays.slice(sl), appearance=app, with_transient=False), len(rays), chunk)
-    model.train(was_training)
+    with evaluating(model):
+        out = render_chunked(lambda sl: model(rays.slice(sl), appearance=app, with_transient=False), len(rays), chunk)
     rgb = (out.rgb_static.clamp(0, 1).view(height, width, 3).cpu().numpy() * 255 + 0.5).astype(np.uint8)
     cam_z = torch.as_tensor(np.asarray(c2w, dtype=np.float32) if isinstance(c2w, np.ndarray) else c2w,
                             dtype=torch.float32, device=device)[:3, 2]

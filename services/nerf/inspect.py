@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from services.nerf.data import RayDataset
 from services.nerf.export import appearance_of
-from services.nerf.models import NerfModel
+from services.nerf.models import NerfModel, evaluating
 from services.nerf.renderer import render_chunked
 from shared.geometry.density_grid import DensityGrid
 
@@ -51,15 +51,11 @@ def render_layers(
     device = next(model.parameters()).device
     data.to(device)
     rays = data.image_rays(index)
-    was_training = model.training
-    model.eval()
-    try:
-        app = None if appearance is None else appearance.to(device)
+    app = None if appearance is None else appearance.to(device)
+    with evaluating(model):
         out = render_chunked(
             lambda sl: model(rays.slice(sl), appearance=app, with_transient=with_transient), len(rays), chunk
         )
-    finally:
-        model.train(was_training)
 
     def img(t: torch.Tensor | None, channels: int = 1) -> np.ndarray | None:
         if t is None:

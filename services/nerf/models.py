@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Literal
 
 import torch
@@ -66,6 +68,34 @@ class NerfModel(nn.Module):
         lo, hi = self.box_tensors(rays.origins.device)
         near, far, _ = ray_aabb(rays.origins, rays.dirs, lo, hi, near_min)
         return near, far
+
+    def default_background(self, n_rays: int, device: torch.device, perturb: bool,
+                           generator: torch.Generator | None) -> torch.Tensor:
+        """The training background while sampling is perturbed (training), the evaluation one otherwise."""
+        return background_color(self.train_background if perturb else self.eval_background, n_rays, device, generator)
+
+    def appearance_codes(self, image_idx: torch.Tensor, sample_rays: torch.Tensor,
+                         override: torch.Tensor | None) -> torch.Tensor | None:
+        """Per-sample appearance: each ray's image embedding, or `override` ([A], or [R, A] per ray)."""
+        emb = self.appearance_embedding()
+        if emb is None:
+            return None
+        if override is None:
+            return emb(image_idx[sample_rays])
+        if override.dim() == 1:
+            return override[None].expand(sample_rays.shape[0], -1)
+        return override[sample_rays]
+
+
+@contextmanager
+def evaluating(model: nn.Module) -> Iterator[nn.Module]:
+    """`model` in eval mode for the block, then back in the mode it was in."""
+    was_training = model.training
+    model.eval()
+    try:
+        yield model
+    finally:
+        model.train(was_training)
 
 
 class HashModelConfig(BaseModel):
@@ -144,9 +174,7 @@ class NerfWHashModel(NerfModel):
         n_rays = len(rays)
         device = rays.origins.device
         if background is None:
-            background = background_color(
-                self.train_background if perturb else self.eval_background, n_rays, device, generator
-            )
+            background = self.default_background(n_rays, device, perturb, generator)
         near, far = self.near_far(rays, self.config.near_min)
         samples = march_rays(rays.origins, rays.dirs, near, far, self.step_size, self.grid, perturb, generator)
         if self._prepass_due() and samples.num_samples > 0:
@@ -167,7 +195,7 @@ class NerfWHashModel(NerfModel):
             trans_full = transmittance(sd + transient[0] * samples.deltas, ridx, n_rays)
         # Early ray termination: the static colour net only runs where light still arrives.
         alive = torch.nonzero(trans_static.detach() > self.config.early_stop_eps).squeeze(-1)
-        app = self._appearance(rays, ridx[alive], appearance)
+        app = self.appearance_codes(rays.image_idx, ridx[alive], appearance)
         colors = self.field.static.color(geo[alive], samples.directions[alive], app)
         rgb = colors.new_zeros(samples.num_samples, 3).index_copy(0, alive, colors)
         return composite(
@@ -197,14 +225,3 @@ class NerfWHashModel(NerfModel):
         trans = transmittance(sd, samples.ray_indices, n_rays)
         alpha = 1.0 - torch.exp(-sd)
         return torch.nonzero((trans > self.config.early_stop_eps) & (alpha > self.config.prune_alpha)).squeeze(-1)
-
-    def _appearance(
-        self, rays: RayBundle, sample_rays: torch.Tensor, override: torch.Tensor | None
-    ) -> torch.Tensor | None:
-        if self.config.field.appearance_dim == 0:
-            return None
-        if override is None:
-            return self.field.appearance(rays.image_idx[sample_rays])
-        if override.dim() == 1:
-            return override[None].expand(sample_rays.shape[0], -1)
-        return override[sample_rays]

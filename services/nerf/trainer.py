@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field, model_validator
 from services.nerf.baseline import BaselineModelConfig, NerfWBaseline
 from services.nerf.data import RayBundle, RayDataset
 from services.nerf.losses import LossConfig, mse_to_psnr, nerfw_loss
-from services.nerf.models import HashModelConfig, NerfModel, NerfWHashModel
+from services.nerf.models import HashModelConfig, NerfModel, NerfWHashModel, evaluating
 from services.nerf.renderer import render_chunked
 from services.nerf.scene_box import SceneBox
 from shared.errors import InputError
@@ -117,11 +117,12 @@ def _set_lr(opt: torch.optim.Optimizer, config: TrainerConfig, step: int, elapse
 
 
 @torch.no_grad()
-def eval_psnr_on_rays(model: NerfModel, rays: RayBundle, chunk: int = 8192) -> float:
-    was_training = model.training
-    model.eval()
-    out = render_chunked(lambda sl: model(rays.slice(sl), with_transient=False), len(rays), chunk)
-    model.train(was_training)
+def eval_psnr_on_rays(model: NerfModel, rays: RayBundle, chunk: int = 8192,
+                      appearance: torch.Tensor | None = None) -> float:
+    """Static-colour PSNR on `rays`, each with its image's appearance or the given one (e.g. the mean)."""
+    with evaluating(model):
+        out = render_chunked(lambda sl: model(rays.slice(sl), appearance=appearance, with_transient=False),
+                             len(rays), chunk)
     assert rays.rgb is not None
     return mse_to_psnr(float((out.rgb_static.clamp(0, 1) - rays.rgb).square().mean().item()))
 
