@@ -13,7 +13,6 @@ from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import EpisodeRecord, Stage
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
-from shared.store.base import PrefixedStore
 
 router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
 
@@ -107,10 +106,8 @@ def get_episode(episode_id: str, tenant: str = Depends(get_tenant),
 def get_cameras(episode_id: str, tenant: str = Depends(get_tenant),
                 svc: AppServices = Depends(get_services)) -> CamerasFile:
     """The calibrated cameras of every frame, once the SfM stage has succeeded."""
-    episode = svc.repo.get_episode(episode_id, tenant)
-    store = PrefixedStore(svc.store, episode.artifact_prefix())
+    episode, store = episode_service.episode_store(svc, episode_id, tenant)
     if not store.exists(keys.CAMERAS):
-        sfm_job = svc.repo.get_job(episode.stage_job_ids[Stage.SFM]) if Stage.SFM in episode.stage_job_ids else None
-        state = sfm_job.state.value if sfm_job else "not requested"
+        state = episode_service.stage_state(svc, episode, Stage.SFM)
         raise Sitcoms3dError(f"cameras are not available yet (SfM job: {state})", ErrorCode.MISSING_ARTIFACT)
     return store.get_model(keys.CAMERAS, CamerasFile)

@@ -6,11 +6,11 @@ from fastapi import APIRouter, Depends
 
 from services.api.deps import AppServices, get_services, get_tenant
 from services.api.schemas import ErrorResponse
+from services.api.services.episodes import episode_store, stage_state
 from shared.contracts import artifacts as keys
 from shared.contracts.humans import FrameHumans, HumansFile, PeopleFile
 from shared.contracts.jobs import EpisodeRecord, Stage
 from shared.errors import ErrorCode, Sitcoms3dError
-from shared.store.base import ObjectStore, PrefixedStore
 
 router = APIRouter(prefix="/v1/episodes", tags=["humans"])
 
@@ -18,20 +18,14 @@ _ERRORS = {code: {"model": ErrorResponse} for code in (401, 404, 409)}
 
 
 def _missing(svc: AppServices, episode: EpisodeRecord, what: str) -> Sitcoms3dError:
-    job_id = episode.stage_job_ids.get(Stage.HUMANS)
-    state = svc.repo.get_job(job_id).state.value if job_id else "not requested"
+    state = stage_state(svc, episode, Stage.HUMANS)
     return Sitcoms3dError(f"{what} are not available yet (humans job: {state})", ErrorCode.MISSING_ARTIFACT)
-
-
-def _episode_store(svc: AppServices, episode_id: str, tenant: str) -> tuple[EpisodeRecord, ObjectStore]:
-    episode = svc.repo.get_episode(episode_id, tenant)
-    return episode, PrefixedStore(svc.store, episode.artifact_prefix())
 
 
 @router.get("/{episode_id}/people", response_model=PeopleFile, response_model_by_alias=True, responses=_ERRORS)
 def get_people(episode_id: str, tenant: str = Depends(get_tenant), svc: AppServices = Depends(get_services)) -> PeopleFile:
     """Every person of the episode: one track id across shots, frames seen, height estimate."""
-    episode, store = _episode_store(svc, episode_id, tenant)
+    episode, store = episode_store(svc, episode_id, tenant)
     if not store.exists(keys.HUMANS_PEOPLE):
         raise _missing(svc, episode, "people")
     return store.get_model(keys.HUMANS_PEOPLE, PeopleFile)
@@ -41,7 +35,7 @@ def get_people(episode_id: str, tenant: str = Depends(get_tenant), svc: AppServi
 def get_frame_humans(episode_id: str, frame: str, tenant: str = Depends(get_tenant),
                      svc: AppServices = Depends(get_services)) -> FrameHumans:
     """The fitted people of one frame (`frame` is its image_name, which may contain '/')."""
-    episode, store = _episode_store(svc, episode_id, tenant)
+    episode, store = episode_store(svc, episode_id, tenant)
     if not store.exists(keys.HUMANS):
         raise _missing(svc, episode, "fitted humans")
     found = store.get_model(keys.HUMANS, HumansFile).frame(frame)

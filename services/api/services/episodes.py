@@ -153,3 +153,16 @@ def cancel(svc: AppServices, job: JobRecord) -> JobRecord:
         if not parent.state.terminal:
             cancel(svc, parent)
     return svc.repo.get_job(job.id)
+
+
+def episode_store(svc: AppServices, episode_id: str, tenant: str) -> tuple[EpisodeRecord, PrefixedStore]:
+    """The tenant's episode (another tenant's is not found) and the store view of its artifacts."""
+    episode = svc.repo.get_episode(episode_id, tenant)
+    return episode, PrefixedStore(svc.store, episode.artifact_prefix())
+
+
+def stage_state(svc: AppServices, episode: EpisodeRecord, stage: Stage) -> str:
+    """The state of the episode's job for `stage`, or "not requested" (for "not available yet" errors)."""
+    job_id = episode.stage_job_ids.get(stage)
+    return svc.repo.get_job(job_id).state.value if job_id else "not requested"
+

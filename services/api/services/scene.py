@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from services.api.deps import AppServices
+from services.api.services.episodes import episode_store, stage_state
 from services.nerf.export import appearance_of, depth_png16, render_camera
 from services.nerf.scene_box import SceneBox
 from services.nerf.trainer import LoadedModel, load_checkpoint
@@ -24,17 +25,11 @@ from shared.store.base import PrefixedStore
 SCENE_KEYS = (keys.NERF_SCENE_BOX, keys.NERF_TRAINING, keys.NERF_VIEWS, keys.NERF_CHECKPOINT)
 
 
-def _episode_store(svc: AppServices, episode_id: str, tenant: str) -> tuple[EpisodeRecord, PrefixedStore]:
-    episode = svc.repo.get_episode(episode_id, tenant)  # another tenant's episode: not found
-    return episode, PrefixedStore(svc.store, episode.artifact_prefix())
-
-
 def _require(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore, needed: tuple[str, ...]) -> None:
     absent = [k for k in needed if not store.exists(k)]
     if absent:
-        job_id = episode.stage_job_ids.get(Stage.NERF)
-        state = svc.repo.get_job(job_id).state.value if job_id else "not requested"
-        raise MissingArtifact(f"the trained NeRF is not available yet (nerf job: {state}; missing {', '.join(absent)})")
+        raise MissingArtifact(f"the trained NeRF is not available yet (nerf job: "
+                              f"{stage_state(svc, episode, Stage.NERF)}; missing {', '.join(absent)})")
 
 
 def _optional(store: PrefixedStore, key: str) -> str | None:
@@ -51,7 +46,7 @@ def _grid_info(store: PrefixedStore) -> DensityGridInfo | None:
 
 
 def scene_info(svc: AppServices, episode_id: str, tenant: str) -> SceneInfo:
-    episode, store = _episode_store(svc, episode_id, tenant)
+    episode, store = episode_store(svc, episode_id, tenant)
     _require(svc, episode, store, SCENE_KEYS)
     box = store.get_model(keys.NERF_SCENE_BOX, SceneBox)
     training = store.get_model(keys.NERF_TRAINING, NerfTraining)
@@ -93,7 +88,7 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
     if pixels > svc.settings.render_max_pixels:
         raise InputError(f"{request.width}x{request.height} is {pixels} pixels, more than the "
                          f"{svc.settings.render_max_pixels} this server renders")
-    episode, store = _episode_store(svc, episode_id, tenant)
+    episode, store = episode_store(svc, episode_id, tenant)
     _require(svc, episode, store, (keys.NERF_CHECKPOINT,))
     loaded = _loaded_model(svc, store)
     index = None
