@@ -146,6 +146,11 @@ class BodyModel(Protocol):
 
     def shape_for_height(self, height_m: torch.Tensor) -> torch.Tensor: ...
 
+    @property
+    def shape_range(self) -> tuple[float, float]:
+        """Bounds of every shape parameter; `default_shape` is the average body the shape prior pulls to."""
+        ...
+
     def shape_bounds_penalty(self, shape: torch.Tensor) -> torch.Tensor: ...
 
     def subset_vertices(self, state: "ShapeState", pose_rot: torch.Tensor) -> torch.Tensor:
@@ -627,9 +632,14 @@ class AnnyBody(torch.nn.Module):
         shape[:, 4] = torch.as_tensor(h, dtype=self.dtype)
         return shape
 
+    @property
+    def shape_range(self) -> tuple[float, float]:
+        return (0.0, 1.0)
+
     def shape_bounds_penalty(self, shape: torch.Tensor) -> torch.Tensor:
         """[B] squared distance of the sliders outside [0, 1]."""
-        return ((shape - shape.clamp(0.0, 1.0)) ** 2).sum(-1)
+        lo, hi = self.shape_range
+        return ((shape - shape.clamp(lo, hi)) ** 2).sum(-1)
 
     def reference_anny(self):
         """The wrapped anny model (for checks and exports)."""
@@ -896,7 +906,11 @@ class SmplBody(torch.nn.Module):
             betas = (betas + step[:, None] * grad).clamp(-self.config.beta_bound, self.config.beta_bound)
         return betas
 
+    @property
+    def shape_range(self) -> tuple[float, float]:
+        return (-self.config.beta_bound, self.config.beta_bound)
+
     def shape_bounds_penalty(self, shape: torch.Tensor) -> torch.Tensor:
         """[B] squared distance of the betas outside [-beta_bound, beta_bound]."""
-        b = self.config.beta_bound
-        return ((shape - shape.clamp(-b, b)) ** 2).sum(-1)
+        lo, hi = self.shape_range
+        return ((shape - shape.clamp(lo, hi)) ** 2).sum(-1)

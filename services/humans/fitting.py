@@ -249,7 +249,7 @@ def _evaluate(model: BodyModel, prob: Problem, v: _Vars, cfg: FitConfig, fixed: 
     height = state.height.reshape(C, L.n_shapes)
     if not prob.shape_fixed:
         hidx = model.shape_names.index("height") if "height" in model.shape_names else None
-        shape_e = w.shape_bounds * model.shape_bounds_penalty(shape_flat) + w.shape_l2 * priors.shape_l2(shape_flat, hidx, cfg.prior)
+        shape_e = w.shape_bounds * model.shape_bounds_penalty(shape_flat) + w.shape_l2 * priors.shape_l2(shape_flat, model.default_shape(shape_flat.shape[0]), hidx)
         shape_e = shape_e + w.height * priors.height_prior(state.height, cfg.prior)
         energy = energy + shape_e.reshape(C, -1).sum(-1)
     verts = None
@@ -400,12 +400,14 @@ def _linearize(model: BodyModel, prob: Problem, v: _Vars, cfg: FitConfig, fixed:
         for s in range(ns):
             cols[:, s, :, off_shape + s * S : off_shape + (s + 1) * S] = torch.eye(S, dtype=dtype)
         sbnd = math.sqrt(w.shape_bounds)
-        outside = ((shape < 0) | (shape > 1)).to(dtype)
-        rs.append((sbnd * (shape - shape.clamp(0, 1))).reshape(C, -1))
+        lo, hi = model.shape_range
+        outside = ((shape < lo) | (shape > hi)).to(dtype)
+        rs.append((sbnd * (shape - shape.clamp(lo, hi))).reshape(C, -1))
         js.append((sbnd * outside[..., None] * cols).reshape(C, -1, n_par))
         keep = [i for i, name in enumerate(model.shape_names) if name != "height"]
         sl2 = math.sqrt(w.shape_l2)
-        rs.append((sl2 * (shape[..., keep] - cfg.prior.shape_center)).reshape(C, -1))
+        average = model.default_shape(1).to(dtype)[0, keep]
+        rs.append((sl2 * (shape[..., keep] - average)).reshape(C, -1))
         js.append((sl2 * cols[:, :, keep]).reshape(C, -1, n_par))
         sh = math.sqrt(w.height) / cfg.prior.height_std_m
         dh = dh_shape.reshape(C, ns, S)

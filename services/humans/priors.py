@@ -11,7 +11,6 @@ from services.humans.body_model import Hinge
 class PriorConfig(BaseModel):
     height_mean_m: float = 1.72  # 1.5-1.95 m is mean +- 2 std
     height_std_m: float = Field(0.1125, gt=0.0)
-    shape_center: float = 0.5  # sliders other than height are pulled weakly towards the average body
     hinge_off_axis_weight: float = 1.0  # a hinge rotating about another axis (knee twist/side bend)
 
 
@@ -55,9 +54,9 @@ def height_prior(height: torch.Tensor, config: PriorConfig) -> torch.Tensor:
     return ((height - config.height_mean_m) / config.height_std_m) ** 2
 
 
-def shape_l2(shape: torch.Tensor, height_index: int | None, config: PriorConfig) -> torch.Tensor:
-    """Weak pull of the non-height sliders towards the average (height has its own prior)."""
-    d = shape - config.shape_center
+def shape_l2(shape: torch.Tensor, average: torch.Tensor, height_index: int | None) -> torch.Tensor:
+    """Weak pull of the non-height shape parameters towards the model's average body (height has its own prior)."""
+    d = shape - average
     if height_index is not None:
         d = torch.cat([d[:, :height_index], d[:, height_index + 1 :]], 1)
     return (d * d).sum(-1)

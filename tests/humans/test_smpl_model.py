@@ -204,6 +204,16 @@ def test_height_and_shape_bounds(smpl, model_files):
     assert smpl.shape_bounds_penalty(torch.tensor([[0.0] * 9 + [3.5], [-4.0] + [0.0] * 9])).tolist() == pytest.approx([0.25, 1.0])
 
 
+def test_the_shape_prior_pulls_betas_to_zero_not_to_anny_s_average(smpl):
+    """The prior's centre is the model's own average body: betas 0 for SMPL (anny's sliders centre at 0.5)."""
+    from services.humans import priors
+
+    betas = torch.tensor([[0.0] * 10, [0.5] * 10])
+    energy = priors.shape_l2(betas, smpl.default_shape(2), None)
+    assert energy.tolist() == pytest.approx([0.0, 2.5])
+    assert smpl.shape_range == (-3.0, 3.0)
+
+
 def test_the_monocular_fitter_accepts_it(smpl):
     """fit_monocular end to end (Adam: SmplBody has no analytic Jacobian) lowers the reprojection error."""
     truth = smpl.zero_params(2)
