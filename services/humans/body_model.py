@@ -878,6 +878,21 @@ class SmplBody(torch.nn.Module):
     def forward(self, params: BodyParams, vertices: VertexSet = "none") -> BodyOutput:  # type: ignore[override]
         return self.posed(self.shape_state(params.shape), params, vertices)
 
+    def smpl_parameters(self, params: BodyParams, R: torch.Tensor, t: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The same bodies as SMPL's own parameters (smplx.SMPL's global_orient, body_pose [B,69], betas,
+        transl), expressed in the frame x' = R x + t of our world (the camera frame, for the release).
+
+        SMPL poses its mesh as g (p - J0) + J0 + transl (J0: the shaped rest pelvis, native Y-up axes);
+        ours is orient C (p - J0) + transl with C the native-to-canonical rotation.
+        """
+        R, t = R.to(self.dtype), t.to(self.dtype)
+        j0 = torch.einsum("jv,bvd->bjd", self._j_regressor, self._rest_vertices(params.shape))[:, 0]
+        orient = R @ _rotvec_to_rotmat(params.orient) @ self._to_canonical
+        body_pose = params.pose.new_zeros(params.batch_size, len(SMPL_JOINT_NAMES) - 1, 3)
+        body_pose[:, self._pose_joint_idx - 1] = params.pose
+        return {"global_orient": rotmat_to_rotvec(orient), "body_pose": body_pose.reshape(params.batch_size, -1),
+                "betas": params.shape, "transl": params.transl @ R.T + t - j0}
+
     def subset_vertices(self, state: ShapeState, pose_rot: torch.Tensor) -> torch.Tensor:
         """Canonical-frame structure-subset vertices [B,S,3] for pose rotations [B,P,3,3]."""
         state = state.expand(pose_rot.shape[0])

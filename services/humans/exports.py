@@ -2,11 +2,13 @@
 
 `human_data.json` follows the release's `human_data/<room>.json`: for every image, the list of its
 detections, each with `openpose_keypoints` (BODY_25, 75 numbers x, y, confidence) and, where fitted,
-the body fit. The release stores SMPL fits under `smpl`; ours are anny fits, stored under `anny` in
-the same spirit: `global_orient` (axis-angle) and `camera_translation` (metres) of the body root in
-that image's camera frame (OpenCV axes), `body_pose` (axis-angle per posed bone, flattened),
-`phenotype` (anny's six shape sliders), plus the world-frame `world_orient` / `world_translation`,
-`track_id` and `method`. `human_pairs.json` rows are `[img_a, idx_a, img_b, idx_b]`: detection idx_a
+the body fit. With the SMPL body model the fit is under `smpl` as the release has it: smplx.SMPL's
+`global_orient`, `body_pose` (69: 23 joints, the unposed ones at rest), `betas` and
+`camera_translation` (its `transl`) in that image's camera frame (OpenCV axes). With anny (the
+default) it is under `anny` in the same spirit: `global_orient` (axis-angle) and `camera_translation`
+(metres) of the body root in the camera frame, `body_pose` (axis-angle per posed bone, flattened),
+`phenotype` (anny's six shape sliders). Both add the world-frame `world_orient` / `world_translation`
+of our parameters, `track_id` and `method`. `human_pairs.json` rows are `[img_a, idx_a, img_b, idx_b]`: detection idx_a
 of img_a and idx_b of img_b are the same person across a shot change.
 """
 
@@ -18,7 +20,7 @@ import numpy as np
 import torch
 
 from services.humans import skeleton
-from services.humans.body_model import BodyModel, BodyParams, rotmat_to_rotvec, rotvec_to_rotmat
+from services.humans.body_model import BodyModel, BodyParams, SmplBody, rotmat_to_rotvec, rotvec_to_rotmat
 from services.humans.cameras import Camera
 from services.humans.keypoints_io import KeypointFrame
 from shared.contracts.humans import FrameHumans, PersonFit, ReidFile
@@ -38,7 +40,23 @@ def camera_frame_root(fit: PersonFit, cam: Camera) -> tuple[list[float], list[fl
     return orient.round(6).tolist(), transl.round(6).tolist()
 
 
-def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], cameras: dict[str, Camera]) -> dict:
+def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel) -> tuple[str, dict]:
+    """(block name, fitted body) of one detection in the release form."""
+    common = {"world_orient": fit.params.orient, "world_translation": fit.params.transl,
+              "track_id": fit.track_id, "method": fit.method}
+    if isinstance(model, SmplBody):
+        smpl = model.smpl_parameters(params_of([fit], model.dtype), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
+        v = {k: x[0].double().numpy().round(6).tolist() for k, x in smpl.items()}
+        return "smpl", {"global_orient": v["global_orient"], "camera_translation": v["transl"],
+                        "body_pose": v["body_pose"], "betas": v["betas"], **common}
+    orient, transl = camera_frame_root(fit, cam)
+    return "anny", {"global_orient": orient, "camera_translation": transl,
+                    "body_pose": np.asarray(fit.params.pose).reshape(-1).round(6).tolist(),
+                    "phenotype": fit.params.shape, **common}
+
+
+def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], cameras: dict[str, Camera],
+               model: BodyModel) -> dict:
     out: dict[str, list[dict]] = {}
     for fh in frames:
         kp = keypoints.get(fh.image_name)
@@ -49,17 +67,8 @@ def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], c
             row: dict = {"openpose_keypoints": openpose_body25(person.xy(), person.conf())}
             fit = fits.get(d)
             if fit is not None:
-                orient, transl = camera_frame_root(fit, cameras[fh.image_name])
-                row["anny"] = {
-                    "global_orient": orient,
-                    "camera_translation": transl,
-                    "body_pose": np.asarray(fit.params.pose).reshape(-1).round(6).tolist(),
-                    "phenotype": fit.params.shape,
-                    "world_orient": fit.params.orient,
-                    "world_translation": fit.params.transl,
-                    "track_id": fit.track_id,
-                    "method": fit.method,
-                }
+                block, entry = body_fit_entry(fit, cameras[fh.image_name], model)
+                row[block] = entry
             rows.append(row)
         out[fh.image_name] = rows
     return out

@@ -533,7 +533,7 @@ def _run(conf: HumansStageConfig, inputs: HumansInputs, outputs: ObjectStore, ct
     cam_by_name = {f.image_name: c for f, c in zip(frames, cams)}
     outputs.put_json(keys.HUMANS_REID, reid_doc)
     outputs.put_json(keys.HUMANS_PEOPLE, people_doc)
-    outputs.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name))
+    outputs.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name, model))
     outputs.put_json(keys.EXPORT_HUMAN_PAIRS, exports.human_pairs(reid_doc))
     written = [keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.EXPORT_HUMAN_DATA, keys.EXPORT_HUMAN_PAIRS]
     if conf.export_meshes:

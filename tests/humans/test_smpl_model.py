@@ -135,6 +135,36 @@ def test_matches_smplx_own_layer(smplx, model_files, smpl):
     assert torch.allclose(ours.vertices, (out.vertices - pelvis) @ to_canonical.T, atol=1e-5)
 
 
+def test_smpl_parameters_pose_smplx_own_layer_like_our_body_in_that_frame(smplx, model_files, smpl):
+    """The release export's SMPL parameters, fed to smplx.SMPL, give our world mesh in the camera frame."""
+    arrays = model_files["arrays"]
+    layer = smplx.SMPL(str(model_files["npz"]), data_struct=smplx.utils.Struct(**arrays), num_betas=10)
+    p = random_params(smpl, 2, 5)
+    R = rotvec_to_rotmat(torch.tensor([[0.3, -1.2, 0.5]]))[0]
+    t = torch.tensor([0.2, -0.4, 3.0])
+    out = layer(**smpl.smpl_parameters(p, R, t))
+    assert torch.allclose(out.vertices, smpl(p, "full").vertices @ R.T + t, atol=1e-5)
+
+
+def test_the_release_export_writes_an_smpl_block(smplx, model_files, smpl):
+    from services.humans.cameras import Camera
+    from services.humans.exports import body_fit_entry
+    from shared.contracts.humans import BodyParameters, PersonFit
+
+    p = random_params(smpl, 1, 6)
+    fit = PersonFit.model_construct(track_id=2, method="monocular", params=BodyParameters(
+        orient=p.orient[0].tolist(), transl=p.transl[0].tolist(), pose=p.pose[0].tolist(), shape=p.shape[0].tolist()))
+    R = rotvec_to_rotmat(torch.tensor([[-0.2, 0.4, 1.1]]))[0].double().numpy()
+    cam = Camera(np.eye(3), R, np.array([0.1, 0.0, 2.0]), 640, 480)
+    block, entry = body_fit_entry(fit, cam, smpl)
+    assert block == "smpl" and len(entry["body_pose"]) == 69 and len(entry["betas"]) == 10 and entry["track_id"] == 2
+    layer = smplx.SMPL(str(model_files["npz"]), data_struct=smplx.utils.Struct(**model_files["arrays"]), num_betas=10)
+    out = layer(**{k: torch.tensor([entry[src]], dtype=torch.float32) for k, src in
+                   (("global_orient", "global_orient"), ("body_pose", "body_pose"), ("betas", "betas"), ("transl", "camera_translation"))})
+    world = smpl(p, "full").vertices[0].double().numpy()
+    assert np.allclose(out.vertices[0].double().numpy(), world @ R.T + cam.t, atol=1e-4)
+
+
 def test_translation_moves_joints_exactly_and_orientation_rotates_them(smpl):
     p = random_params(smpl, 2, 3)
     p.transl.zero_()
