@@ -193,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-ours", action="store_true")
     ap.add_argument("--resume", action="store_true", help="keep checkpoints in --work-dir (continue / re-evaluate)")
     ap.add_argument("--no-eval", action="store_true", help="skip the appearance-protocol evaluation")
+    ap.add_argument("--model", type=HashModelConfig.model_validate_json, default=HashModelConfig(), metavar="JSON",
+                    help='our model\'s config (HashModelConfig as JSON), e.g. \'{"steps_per_diagonal": 256}\'')
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -241,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     if not args.skip_ours:
         cfg = TrainerConfig(
-            model=HashModelConfig(), batch_rays=args.batch_rays, time_budget_s=args.budget_s, max_steps=10**9,
+            model=args.model, batch_rays=args.batch_rays, time_budget_s=args.budget_s, max_steps=10**9,
             eval_interval=10**9, eval_every_s=every_s, eval_at_s=early_s, checkpoint_interval=10**9,
             device=args.device,
         )

@@ -102,7 +102,9 @@ class HashModelConfig(BaseModel):
     kind: Literal["nerfw-hash"] = "nerfw-hash"
     field: FieldConfig = FieldConfig()
     occupancy: OccupancyConfig = OccupancyConfig()
-    steps_per_diagonal: int = Field(128, ge=16)  # marching step = box diagonal (2√3) / this
+    # Marching step = box diagonal (2√3) / this. Fox, 300 s on one CPU thread: 256 gave +0.5 dB held-out
+    # over 128 (coarse steps blur surfaces); 512 lost it again to slower steps.
+    steps_per_diagonal: int = Field(256, ge=16)
     early_stop_eps: float = Field(1e-4, ge=0.0)  # samples behind this transmittance are dropped
     prune_alpha: float = Field(1e-3, ge=0.0)  # samples whose static opacity is below this are dropped
     # Find those two with a gradient-free density pass. "auto" runs it only while it pays: it is
