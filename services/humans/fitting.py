@@ -249,7 +249,8 @@ def _evaluate(model: BodyModel, prob: Problem, v: _Vars, cfg: FitConfig, fixed: 
     height = state.height.reshape(C, L.n_shapes)
     if not prob.shape_fixed:
         hidx = model.shape_names.index("height") if "height" in model.shape_names else None
-        shape_e = w.shape_bounds * model.shape_bounds_penalty(shape_flat) + w.shape_l2 * priors.shape_l2(shape_flat, model.default_shape(shape_flat.shape[0]), hidx)
+        average = model.default_shape(shape_flat.shape[0])
+        shape_e = w.shape_bounds * model.shape_bounds_penalty(shape_flat) + w.shape_l2 * priors.shape_l2(shape_flat, average, hidx)
         shape_e = shape_e + w.height * priors.height_prior(state.height, cfg.prior)
         energy = energy + shape_e.reshape(C, -1).sum(-1)
     verts = None
