@@ -21,7 +21,8 @@ outlier rejection: views with reprojection error > 15 px or likelihood < 0.3 are
 truth: even plain 4-view DLT of the same detections is ~30 mm from them, 2-view DLT 44-108 mm.
 The cameras do not agree exactly with each other: over all 100 frames each camera's detections sit a
 constant few pixels off the .trc projections (median per frame; cam 1 (+8.5, 0) px, cam 2 (-3, -3),
-cam 3 (+9, +9), cam 4 (+2.5, -1.5), std 2-3 px across frames). The .trc is the 4-view compromise, so
+cam 3 (+9, +9), cam 4 (+2.5, -1.5), std 2-3 px across frames; the `camera agreement` table gives the same
+check against a plain 4-view DLT of all the detections). The .trc is the 4-view compromise, so
 any two-view estimate carries a constant whole-body offset per pair, the same for the body fit and
 for 2-view DLT: `pair bias` (|mean over instants of the mean joint error vector|), 14-74 mm, largest
 for 1-3, whose depth axes are 48 degrees from anti-parallel. It is most of the gap between a pair's
@@ -130,11 +131,28 @@ def floor_grid(z_floor: float = 0.0, voxel_m: float = 0.05) -> DensityGrid:
     return DensityGrid.create(np.where(z < z_floor, 200.0, 0.0).astype(np.float32), grid.world_to_grid)
 
 
-def triangulated(cam_a: Camera, pa: PersonKeypoints, cam_b: Camera, pb: PersonKeypoints) -> np.ndarray:
-    """The two detections' joints triangulated by DLT [23,3]: the no-model reference."""
-    P = np.stack([cam_a.P, cam_b.P])
-    return triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), np.stack([pa.xy(), pb.xy()], 1),
-                           np.stack([pa.conf(), pb.conf()], 1))
+def triangulated(views: list[tuple[Camera, PersonKeypoints]]) -> np.ndarray:
+    """The detections' joints triangulated by DLT [23,3] (two views: the no-model reference)."""
+    P = np.stack([cam.P for cam, _ in views])
+    return triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, *P.shape)), np.stack([p.xy() for _, p in views], 1),
+                           np.stack([p.conf() for _, p in views], 1))
+
+
+def camera_agreement(cams: dict, people: dict, truth_all: np.ndarray, mask: np.ndarray, n_frames: int) -> dict[int, list[float]]:
+    """Per camera, the median over frames of its detections' median offset (pixels) from the 4-view DLT of
+    all cameras' detections, projected: cameras that agree with each other leave ~0; a constant offset is
+    what any two-view estimate inherits and a 4-view compromise such as the .trc spreads over the views."""
+    offsets: dict[int, list[np.ndarray]] = {c: [] for c in cams}
+    for f in range(n_frames):
+        views = {c: people[(c, f)][i] for c in cams
+                 if (i := main_person(people[(c, f)], cams[c][0], truth_all[f], mask)) is not None}
+        if len(views) < len(cams):
+            continue
+        X = triangulated([(cams[c][0], p) for c, p in views.items()])
+        for c, p in views.items():
+            good = mask & np.isfinite(X).all(-1) & (p.conf() > 0.3)
+            offsets[c].append(np.median(p.xy()[good] - cams[c][0].project(X[good]), 0))
+    return {c: np.median(np.array(v), 0).round(1).tolist() for c, v in offsets.items() if v}
 
 
 def root_relative(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
@@ -204,14 +222,16 @@ def run(args: argparse.Namespace) -> dict:
                     tri = reid.triangulation_cost(cams[a][0], pa, cams[b][0], pb)
                     row["tri_cost_matrix"] = np.round(tri, 4).tolist()
                     row["tri_reid_correct"] = any(m.i == ia and m.j == ib for m in reid.match(tri, args.tri_threshold))
-                    dlt = triangulated(cams[a][0], pa[ia], cams[b][0], pb[ib])
+                    dlt = triangulated([(cams[a][0], pa[ia]), (cams[b][0], pb[ib])])
                     row["tri2_mpjpe_mm"] = 1000 * float(metrics.mpjpe(dlt, truth, mask & np.isfinite(dlt).all(-1)))
                     shapes[((a, b), f)] = pf.params_a.shape[0].clone()
                 rows.append(row)
                 print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
                                   if k not in ("cost_matrix", "tri_cost_matrix")}), flush=True)
     mono = monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes)
-    return {"rows": rows, "monocular": mono, "summary": summarise(rows, mono)}
+    summary = summarise(rows, mono)
+    summary["camera_offset_px"] = camera_agreement(cams, people, truth_all, mask, n_frames)
+    return {"rows": rows, "monocular": mono, "summary": summary}
 
 
 def monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes) -> list[dict]:
@@ -311,6 +331,9 @@ def print_table(summary: dict) -> None:
         print(f"{key:<34}{s['n']:>4}{_fmt(s['mpjpe_mm'], '.1f'):>8}{_fmt(s['root_mpjpe_mm'], '.1f'):>10}{_fmt(s['pa_mpjpe_mm'], '.1f'):>10}"
               f"{_fmt(s['pck_heldout'], '.1f', 100):>17}%{_fmt(s.get('tri2_mpjpe_mm'), '.1f'):>12}"
               f"{_fmt(s.get('seconds_per_pair'), '.3f'):>8}{_fmt(s.get('pair_bias_mm'), '.1f'):>11}")
+    print("\ncamera agreement: median offset (px) of each camera's detections from the 4-view DLT of all of them")
+    for c, (du, dv) in summary["camera_offset_px"].items():
+        print(f"  cam {c}: ({du:+.1f}, {dv:+.1f})")
     if summary["monocular"]:
         print(f"\n{'monocular ablation':<20}{'n':>5}{'cross-shot PCK@0.5':>20}{'MPJPE':>8}{'PA-MPJPE':>10}{'s/person-frame':>16}")
         for key, s in summary["monocular"].items():
