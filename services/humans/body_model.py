@@ -151,7 +151,6 @@ class BodyModel(Protocol):
         """Bounds of every shape parameter; `default_shape` is the average body the shape prior pulls to."""
         ...
 
-    def shape_bounds_penalty(self, shape: torch.Tensor) -> torch.Tensor: ...
 
     def subset_vertices(self, state: "ShapeState", pose_rot: torch.Tensor) -> torch.Tensor:
         """Canonical-frame vertices for the structure term, pose as rotation matrices [B,P,3,3]."""
@@ -636,11 +635,6 @@ class AnnyBody(torch.nn.Module):
     def shape_range(self) -> tuple[float, float]:
         return (0.0, 1.0)
 
-    def shape_bounds_penalty(self, shape: torch.Tensor) -> torch.Tensor:
-        """[B] squared distance of the sliders outside [0, 1]."""
-        lo, hi = self.shape_range
-        return ((shape - shape.clamp(lo, hi)) ** 2).sum(-1)
-
     def reference_anny(self):
         """The wrapped anny model (for checks and exports)."""
         return self._anny
@@ -924,8 +918,3 @@ class SmplBody(torch.nn.Module):
     @property
     def shape_range(self) -> tuple[float, float]:
         return (-self.config.beta_bound, self.config.beta_bound)
-
-    def shape_bounds_penalty(self, shape: torch.Tensor) -> torch.Tensor:
-        """[B] squared distance of the betas outside [-beta_bound, beta_bound]."""
-        lo, hi = self.shape_range
-        return ((shape - shape.clamp(lo, hi)) ** 2).sum(-1)

@@ -249,8 +249,8 @@ def _evaluate(model: BodyModel, prob: Problem, v: _Vars, cfg: FitConfig, fixed: 
     height = state.height.reshape(C, L.n_shapes)
     if not prob.shape_fixed:
         hidx = model.shape_names.index("height") if "height" in model.shape_names else None
-        average = model.default_shape(shape_flat.shape[0])
-        shape_e = w.shape_bounds * model.shape_bounds_penalty(shape_flat) + w.shape_l2 * priors.shape_l2(shape_flat, average, hidx)
+        average = model.default_shape(1)
+        shape_e = w.shape_bounds * priors.shape_bounds(shape_flat, model.shape_range) + w.shape_l2 * priors.shape_l2(shape_flat, average, hidx)
         shape_e = shape_e + w.height * priors.height_prior(state.height, cfg.prior)
         energy = energy + shape_e.reshape(C, -1).sum(-1)
     verts = None
@@ -401,9 +401,9 @@ def _linearize(model: BodyModel, prob: Problem, v: _Vars, cfg: FitConfig, fixed:
         for s in range(ns):
             cols[:, s, :, off_shape + s * S : off_shape + (s + 1) * S] = torch.eye(S, dtype=dtype)
         sbnd = math.sqrt(w.shape_bounds)
-        lo, hi = model.shape_range
-        outside = ((shape < lo) | (shape > hi)).to(dtype)
-        rs.append((sbnd * (shape - shape.clamp(lo, hi))).reshape(C, -1))
+        beyond = priors.shape_outside(shape, model.shape_range)
+        outside = (beyond != 0).to(dtype)
+        rs.append((sbnd * beyond).reshape(C, -1))
         js.append((sbnd * outside[..., None] * cols).reshape(C, -1, n_par))
         keep = [i for i, name in enumerate(model.shape_names) if name != "height"]
         sl2 = math.sqrt(w.shape_l2)

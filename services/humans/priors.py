@@ -54,6 +54,16 @@ def height_prior(height: torch.Tensor, config: PriorConfig) -> torch.Tensor:
     return ((height - config.height_mean_m) / config.height_std_m) ** 2
 
 
+def shape_outside(shape: torch.Tensor, shape_range: tuple[float, float]) -> torch.Tensor:
+    """[..., S] how far each shape parameter lies outside the model's range (0 inside)."""
+    return shape - shape.clamp(*shape_range)
+
+
+def shape_bounds(shape: torch.Tensor, shape_range: tuple[float, float]) -> torch.Tensor:
+    """[B] squared distance of the shape parameters [B,S] outside the model's range."""
+    return (shape_outside(shape, shape_range) ** 2).sum(-1)
+
+
 def shape_l2(shape: torch.Tensor, average: torch.Tensor, height_index: int | None) -> torch.Tensor:
     """Weak pull of the non-height shape parameters towards the model's average body (height has its own prior)."""
     d = shape - average

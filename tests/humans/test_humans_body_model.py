@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.humans import skeleton
+from services.humans import priors, skeleton
 from services.humans.body_model import BodyParams, SmplBody, rotvec_to_rotmat
 from shared.errors import StageNotAvailable
 
@@ -82,7 +82,7 @@ def test_hinges_bend_the_right_way(body):
 def test_height_follows_the_slider(body):
     heights = body.shape_state(body.shape_for_height(np.array([1.5, 1.7, 1.9]))).height
     assert torch.allclose(heights, torch.tensor([1.5, 1.7, 1.9]), atol=0.01)
-    assert body.shape_bounds_penalty(torch.tensor([[0.5, 1.2, -0.1, 0.5, 0.5, 0.5]])).item() == pytest.approx(0.05)
+    assert priors.shape_bounds(torch.tensor([[0.5, 1.2, -0.1, 0.5, 0.5, 0.5]]), body.shape_range).item() == pytest.approx(0.05)
 
 
 def test_smpl_needs_smplx_and_files(tmp_path):

@@ -15,7 +15,7 @@ import pytest
 import scipy.sparse
 import torch
 
-from services.humans import fitting, skeleton
+from services.humans import fitting, priors, skeleton
 from services.humans.body_model import SMPL_JOINT_NAMES, SmplBody, SmplConfig, load_smpl_arrays, rotvec_to_rotmat
 from services.humans.config import HumansStageConfig
 from services.humans.monocular import MonocularConfig, fit_monocular
@@ -183,6 +183,8 @@ def test_translation_moves_joints_exactly_and_orientation_rotates_them(smpl):
     assert torch.allclose(out.vertices, base.vertices @ rot.transpose(1, 2), atol=1e-5)
     # A quarter turn about Z sends the body's left (+X) to +Y.
     assert not torch.allclose(out.joints[1], base.joints[1], atol=1e-2)
+    left = out.joints[1, skeleton.JOINT_INDEX["left_hip"]] - out.joints[1, skeleton.JOINT_INDEX["right_hip"]]
+    assert left[1] > 0.95 * left.norm() and abs(float(left[0])) < 0.1 * float(left.norm())
 
 
 def test_canonical_frame_matches_anny(smpl):
@@ -231,17 +233,25 @@ def test_height_and_shape_bounds(smpl, model_files):
     target = np.array([h0 - 0.03, h0, h0 + 0.04])
     shape = smpl.shape_for_height(target)
     assert np.allclose(smpl.shape_state(shape).height.numpy(), target, atol=1e-3)
-    assert smpl.shape_bounds_penalty(torch.tensor([[0.0] * 9 + [3.5], [-4.0] + [0.0] * 9])).tolist() == pytest.approx([0.25, 1.0])
+    assert priors.shape_bounds(torch.tensor([[0.0] * 9 + [3.5], [-4.0] + [0.0] * 9]), smpl.shape_range).tolist() == pytest.approx([0.25, 1.0])
 
 
 def test_the_shape_prior_pulls_betas_to_zero_not_to_anny_s_average(smpl):
     """The prior's centre is the model's own average body: betas 0 for SMPL (anny's sliders centre at 0.5)."""
-    from services.humans import priors
-
     betas = torch.tensor([[0.0] * 10, [0.5] * 10])
     energy = priors.shape_l2(betas, smpl.default_shape(2), None)
     assert energy.tolist() == pytest.approx([0.0, 2.5])
     assert smpl.shape_range == (-3.0, 3.0)
+    # The fitter itself: with nothing observed and no height prior, a free shape settles at the prior's centre.
+    layout = fitting.Layout(root_of=(0,), pose_of=(0,), shape_of=(0,), obs_body=(0,))
+    prob = fitting.Problem.build(
+        layout, [[look_at_camera([0.0, -4.0, 1.5], [0.0, 0.0, 1.0])]], np.zeros((1, 1, skeleton.NUM_JOINTS, 2)),
+        np.zeros((1, 1, skeleton.NUM_JOINTS)), np.full((1, 1), 100.0), np.eye(3)[None, None], np.array([[[0.0, 0.0, 1.0]]]),
+        torch.full((1, 1, 10), 0.8), smpl.num_pose, dtype=smpl.dtype,
+    )
+    cfg = fitting.FitConfig(solver="adam", stages=(fitting.FitStage(iters=200, free=("shape",), lr=0.05),),
+                            weights=fitting.FitWeights(height=0.0))
+    assert fitting.fit(smpl, prob, cfg).params.shape.abs().max() < 0.01
 
 
 def test_the_monocular_fitter_accepts_it(smpl):
