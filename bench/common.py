@@ -1,8 +1,9 @@
-"""What every benchmark does at the end: write its JSON (default bench/results/<name>.json) and say where."""
+"""What the benchmarks share: writing their JSON (default bench/results/<name>.json) and a cached SfM run."""
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -14,3 +15,16 @@ def write_result(result: dict, out: str | None, name: str) -> Path:
     path.write_text(json.dumps(result, indent=1, default=str))
     print(f"wrote {path}")
     return path
+
+
+def ensure_sfm(episode: Path, sfm_out: Path, options: dict) -> float | None:
+    """Run the sfm stage on `episode` into `sfm_out` (stage `options`) unless it finished there before;
+    returns its wall time (None: cached)."""
+    from services.pipeline.embedded import run_embedded
+    from shared.contracts import artifacts as keys
+
+    if (sfm_out / keys.CAMERAS).is_file():
+        return None
+    t0 = time.perf_counter()
+    run_embedded(episode, sfm_out, ["sfm"], options=options, progress=False)
+    return time.perf_counter() - t0

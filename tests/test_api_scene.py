@@ -156,7 +156,7 @@ def test_depth_output_is_16_bit_millimetres(staged):
     assert depth.dtype == np.uint16 and depth.shape == (40, 40)
     frame = scene.cameras.by_name()[name]
     v, u = np.mgrid[0:40, 0:40]
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(frame.K()).T
+    rays = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1) @ np.linalg.inv(frame.K()).T  # pixel centres
     true_z = scene.depths[name] / np.linalg.norm(rays, axis=-1)  # ray length -> z
     hit = np.isfinite(true_z)  # rays that meet the set
     seen = (depth > 0) & hit

@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from bench.common import RESULTS, write_result
+from bench.common import RESULTS, ensure_sfm, write_result
 from bench.nerf.fox import PrintContext
 from services.nerf.data import DataConfig, RayDataset, load_dataset
 from services.nerf.inspect import ImageLayers, inside_outside_mean, render_appearance_swap, render_layers
@@ -37,7 +36,6 @@ from services.nerf.trainer import TrainerConfig, load_model, train
 from services.nerf.views import count_mask_pixels
 from services.persons.detector import DetectorConfig, PersonDetector
 from services.persons.segmentation import PersonSegmenter, SegmentationConfig, segments_to_mask
-from services.pipeline.embedded import run_embedded
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -45,16 +43,6 @@ from shared.contracts.frames import FrameIndex
 
 REPO = Path(__file__).resolve().parents[2]
 IMAGES = REPO.parent / "shared" / "data" / "sacre_coeur" / "datasets" / "sacre_coeur" / "mapping"
-
-
-def ensure_sfm(images: Path, sfm_out: Path, max_long_side: int, threads: int) -> float | None:
-    """Run the sfm stage into `sfm_out` unless it finished there before; returns its wall time (None: cached)."""
-    if (sfm_out / keys.CAMERAS).is_file():
-        return None
-    options = {"sfm": {"ingest": {"max_long_side": max_long_side}, "sfm": {"num_threads": threads}}}
-    t0 = time.perf_counter()
-    run_embedded(images, sfm_out, ["sfm"], options=options, progress=False)
-    return time.perf_counter() - t0
 
 
 def mask_names_of(sfm_out: Path) -> dict[str, str | None]:
@@ -145,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     sfm_out = args.work / "sfm"
-    sfm_seconds = ensure_sfm(args.images, sfm_out, args.max_long_side, args.threads)
+    sfm_seconds = ensure_sfm(args.images, sfm_out, {"sfm": {"ingest": {"max_long_side": args.max_long_side}, "sfm": {"num_threads": args.threads}}})
     cameras = CamerasFile.model_validate_json((sfm_out / keys.CAMERAS).read_text())
     names = [f.image_name for f in cameras.registered()]
     masks = mask_names_of(sfm_out)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -38,16 +37,15 @@ import cv2
 import numpy as np
 import torch
 
-from bench.common import RESULTS, write_result
+from bench.common import RESULTS, ensure_sfm, write_result
 from bench.nerf.fox import PrintContext
 from services.nerf.data import load_dataset
 from services.nerf.export import density_grid
-from services.nerf.inspect import (distance_summary, inside_grid, nearest_distances, occupied_mask, opacity_level,
+from services.nerf.inspect import (distance_summary, inside_grid, nearest_distances, occupied_mask,
                                    surface_mask, voxel_points)
 from services.nerf.scene_box import SceneBox
 from services.nerf.stage import NerfStageConfig
 from services.nerf.trainer import load_model, train
-from services.pipeline.embedded import run_embedded
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -65,22 +63,8 @@ def ensure_episode(root: Path, seed: int) -> None:
         generate_episode(root, SyntheticEpisodeConfig(seed=seed))
 
 
-def ensure_sfm(episode: Path, sfm_out: Path, threads: int) -> float | None:
-    """The sfm stage on the episode unless it finished in `sfm_out` before; its wall time (None: cached)."""
-    if (sfm_out / keys.CAMERAS).is_file():
-        return None
-    t0 = time.perf_counter()
-    run_embedded(episode, sfm_out, ["sfm"], options={"sfm": {"sfm": {"num_threads": threads}}}, progress=False)
-    return time.perf_counter() - t0
-
-
 def identity() -> Similarity:
     return Similarity(1.0, np.eye(3), np.zeros(3))
-
-
-def inverse_apply(sim: Similarity, points: np.ndarray) -> np.ndarray:
-    """sim⁻¹(points): from the similarity's target frame back to its source frame."""
-    return (np.asarray(points) - sim.translation) @ sim.rotation / sim.scale
 
 
 def seen_points(episode: Path, cameras: CamerasFile, names: list[str], stride: int) -> np.ndarray:
@@ -185,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown variants {variants}")
     episode, sfm_out = args.work / "episode", args.work / "sfm"
     ensure_episode(episode, args.seed)
-    sfm_seconds = ensure_sfm(episode, sfm_out, args.threads)
+    sfm_seconds = ensure_sfm(episode, sfm_out, {"sfm": {"sfm": {"num_threads": args.threads}}})
 
     gt_cams = CamerasFile.model_validate_json((episode / "ground_truth" / "cameras.json").read_text())
     est_cams = CamerasFile.model_validate_json((sfm_out / keys.CAMERAS).read_text())
@@ -240,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
 
         entry = {"steps": result.steps, "train_seconds": result.wall_time_s, "final_train_psnr": result.final_psnr,
                  "resumed_from_step": result.resumed_from_step, "voxel_m": voxel_m,
-                 "sigma_level_per_m": opacity_level(grid, args.opacity), "box_in_own_frame": box.model_dump(),
+                 "sigma_level_per_m": grid.opacity_level(args.opacity), "box_in_own_frame": box.model_dump(),
                  "model": score_grid(grid, occupied, scene, seen_gt, visible),
                  "perfect": score_grid(grid, perfect_occupancy(grid, scene), scene, seen_gt, visible)}
         out = args.grid_out.with_name(args.grid_out.stem + ("" if variant == "gt" else "_sfm") + suffix + ".npz")

@@ -30,7 +30,3 @@ class LruCache(Generic[K, V]):
             while len(self._items) > self.size:
                 self._items.popitem(last=False)
         return value
-
-    def keys(self) -> list[K]:
-        with self._lock:
-            return list(self._items)

@@ -12,7 +12,6 @@ The opacity of a segment of length L (world units) through density σ is 1 - exp
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -219,8 +218,8 @@ def render_orbit_video(model: NerfModel, cameras: CamerasFile, out_path: Path, f
     return out_path
 
 
-def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Path:
-    """Marching-cubes surface of the density grid, binary PLY or (suffix .glb) GLB, world units. Needs scikit-image.
+def mesh_surface(grid: DensityGrid, level: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes surface of the density grid: world vertices [V, 3] float32, faces [F, 3]. Needs scikit-image.
 
     `level` defaults to the density at which one voxel of material is 50 % opaque.
     """
@@ -231,18 +230,27 @@ def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Pa
             "mesh export needs scikit-image (pip install scikit-image); the density grid export works without it"
         ) from exc
     if level is None:
-        level = math.log(2.0) / float(np.min(grid.voxel_size))
+        level = grid.opacity_level(0.5)
     if not (grid.sigma.min() < level < grid.sigma.max()):
         raise InputError(f"mesh level {level:.3g} is outside the density range of the grid: nothing to mesh")
     verts, faces, _, _ = marching_cubes(grid.sigma, level=level)
-    world = (verts @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).astype(np.float32)
+    return grid.index_to_world(verts).astype(np.float32), faces
+
+
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
+    """A mesh as binary PLY or (suffix .glb) GLB with normals."""
     path = Path(path)
     if path.suffix == ".glb":
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(glb_bytes(world, faces.astype(np.uint32), vertex_normals(world, faces), name="scene"))
+        path.write_bytes(glb_bytes(vertices, faces.astype(np.uint32), vertex_normals(vertices, faces), name="scene"))
     else:
-        write_ply(path, world, faces.astype(np.int32))
+        write_ply(path, vertices, faces.astype(np.int32))
     return path
+
+
+def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Path:
+    """The density grid's surface (`mesh_surface`) written to `path` (`write_mesh`)."""
+    return write_mesh(path, *mesh_surface(grid, level))
 
 
 def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:

@@ -92,16 +92,9 @@ def inside_outside_mean(values: np.ndarray, mask: np.ndarray) -> tuple[float, fl
     return inside, outside
 
 
-def opacity_level(grid: DensityGrid, opacity: float = 0.5) -> float:
-    """The density (per world unit) at which one voxel length is `opacity` opaque."""
-    if not 0.0 < opacity < 1.0:
-        raise ValueError(f"opacity must be in (0, 1), got {opacity}")
-    return -math.log(1.0 - opacity) / float(np.min(grid.voxel_size))
-
-
 def occupied_mask(grid: DensityGrid, opacity: float = 0.5) -> np.ndarray:
-    """[X, Y, Z] bool: voxels whose density reaches `opacity_level`."""
-    return grid.sigma >= opacity_level(grid, opacity)
+    """[X, Y, Z] bool: voxels whose density reaches `DensityGrid.opacity_level`."""
+    return grid.sigma >= grid.opacity_level(opacity)
 
 
 def surface_mask(occupied: np.ndarray) -> np.ndarray:
@@ -119,8 +112,7 @@ def surface_mask(occupied: np.ndarray) -> np.ndarray:
 
 def voxel_points(grid: DensityGrid, mask: np.ndarray) -> np.ndarray:
     """World coordinates [N, 3] of the centres of the voxels selected by `mask`."""
-    idx = np.argwhere(mask).astype(np.float64)
-    return idx @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
+    return grid.index_to_world(np.argwhere(mask))
 
 
 def nearest_distances(queries: np.ndarray, reference: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from services.nerf.data import DataConfig, load_dataset
-from services.nerf.export import density_grid, export_mesh, render_orbit_video, render_views
+from services.nerf.export import density_grid, mesh_surface, render_orbit_video, render_views, write_mesh
 from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import TrainerConfig, load_model, train
 from services.nerf.views import ViewSelectionConfig, count_mask_pixels, select_views
@@ -166,8 +166,9 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
         written.append(keys.NERF_VIDEO)
     if conf.mesh:
         try:
+            surface = mesh_surface(grid)
             for key in (keys.NERF_MESH, keys.NERF_MESH_GLB):
-                outputs.put_file(key, export_mesh(grid, tmp / Path(key).name))
+                outputs.put_file(key, write_mesh(tmp / Path(key).name, *surface))
                 written.append(key)
         except Sitcoms3dError as exc:
             ctx.warn(f"no scene mesh: {exc.message}")

@@ -7,6 +7,7 @@ maps a world point to continuous voxel index coordinates (`sigma[i,j,k]` sits ex
 
 from __future__ import annotations
 
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,9 +70,21 @@ class DensityGrid:
     def voxel_size(self) -> np.ndarray:
         return np.linalg.norm(self.grid_to_world[:3, :3], axis=0)
 
+    def index_to_world(self, idx: np.ndarray) -> np.ndarray:
+        """World coordinates [N, 3] of (fractional) voxel indices [N, 3]."""
+        idx = np.asarray(idx, dtype=np.float64)
+        return idx @ self.grid_to_world[:3, :3].T + self.grid_to_world[:3, 3]
+
     def voxel_centers_world(self) -> np.ndarray:
         idx = np.stack(np.meshgrid(*[np.arange(n) for n in self.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
-        return idx @ self.grid_to_world[:3, :3].T + self.grid_to_world[:3, 3]
+        return self.index_to_world(idx)
+
+    def opacity_level(self, opacity: float = 0.5) -> float:
+        """The density (per world unit) at which one voxel length (the smallest side) is `opacity` opaque:
+        1 - exp(-sigma L) = opacity."""
+        if not 0.0 < opacity < 1.0:
+            raise ValueError(f"opacity must be in (0, 1), got {opacity}")
+        return -math.log(1.0 - opacity) / float(np.min(self.voxel_size))
 
 
 def read_grid_header(source: Path | str | BinaryIO) -> tuple[tuple[int, ...], np.ndarray]:

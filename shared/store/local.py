@@ -80,7 +80,7 @@ class LocalStore(ObjectStore):
         if not path.is_file():
             raise ObjectNotFound(f"no object {key!r}")
         st = path.stat()
-        return f"{st.st_mtime_ns}-{st.st_size}"
+        return f"{st.st_ino}-{st.st_mtime_ns}-{st.st_size}"  # an atomic replace gives a new inode even within one mtime tick
 
     def list(self, prefix: str = "") -> list[ObjectInfo]:
         # Walk only the deepest folder the prefix names, then filter by the full prefix.

@@ -13,7 +13,6 @@ from services.nerf.inspect import (
     inside_outside_mean,
     nearest_distances,
     occupied_mask,
-    opacity_level,
     render_appearance_swap,
     render_layers,
     surface_mask,
@@ -34,11 +33,11 @@ def _grid(sigma: np.ndarray) -> DensityGrid:
 
 def test_opacity_level_makes_one_voxel_that_opaque() -> None:
     grid = _grid(np.zeros((8, 4, 4), np.float32))  # voxels of 0.25 world units
-    level = opacity_level(grid, 0.5)
+    level = grid.opacity_level(0.5)
     assert level == pytest.approx(math.log(2.0) / 0.25)
     assert 1.0 - math.exp(-level * 0.25) == pytest.approx(0.5)
     with pytest.raises(ValueError):
-        opacity_level(grid, 1.0)
+        grid.opacity_level(1.0)
 
 
 def test_occupied_and_surface_voxels_of_a_solid_block() -> None:
