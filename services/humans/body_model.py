@@ -100,6 +100,9 @@ class BodyParams:
     def detach(self) -> "BodyParams":
         return BodyParams(*(t.detach().clone() for t in (self.pose, self.orient, self.transl, self.shape)))
 
+    def to(self, dtype: torch.dtype) -> "BodyParams":
+        return BodyParams(*(t.to(dtype) for t in (self.pose, self.orient, self.transl, self.shape)))
+
     def index(self, idx: torch.Tensor | list[int] | slice) -> "BodyParams":
         return BodyParams(self.pose[idx], self.orient[idx], self.transl[idx], self.shape[idx])
 
@@ -143,6 +146,11 @@ class BodyModel(Protocol):
     def forward(self, params: BodyParams, vertices: VertexSet = "none") -> BodyOutput: ...
 
     def canonical_joints(self, shape: torch.Tensor) -> torch.Tensor: ...
+
+    def release_parameters(self, params: BodyParams, R: torch.Tensor, t: torch.Tensor) -> tuple[str, dict[str, torch.Tensor]]:
+        """(block name, parameters) of the bodies in the sitcoms3D release form (`human_data.json`), expressed
+        in the frame x' = R x + t of the world (the image's camera frame)."""
+        ...
 
     def shape_for_height(self, height_m: torch.Tensor) -> torch.Tensor: ...
 
@@ -631,6 +639,13 @@ class AnnyBody(torch.nn.Module):
         shape[:, 4] = torch.as_tensor(h, dtype=self.dtype)
         return shape
 
+    def release_parameters(self, params: BodyParams, R: torch.Tensor, t: torch.Tensor) -> tuple[str, dict[str, torch.Tensor]]:
+        """`anny`: root rotation and translation in that frame, the posed bones' axis-angles, the phenotype."""
+        R, t = R.to(params.orient.dtype), t.to(params.orient.dtype)
+        return "anny", {"global_orient": rotmat_to_rotvec(R @ _rotvec_to_rotmat(params.orient)),
+                        "camera_translation": params.transl @ R.T + t,
+                        "body_pose": params.pose.reshape(params.batch_size, -1), "phenotype": params.shape}
+
     @property
     def shape_range(self) -> tuple[float, float]:
         return (0.0, 1.0)
@@ -879,13 +894,19 @@ class SmplBody(torch.nn.Module):
         SMPL poses its mesh as g (p - J0) + J0 + transl (J0: the shaped rest pelvis, native Y-up axes);
         ours is orient C (p - J0) + transl with C the native-to-canonical rotation.
         """
-        R, t = R.to(self.dtype), t.to(self.dtype)
+        params, R, t = params.to(self.dtype), R.to(self.dtype), t.to(self.dtype)
         j0 = torch.einsum("jv,bvd->bjd", self._j_regressor, self._rest_vertices(params.shape))[:, 0]
         orient = R @ _rotvec_to_rotmat(params.orient) @ self._to_canonical
         body_pose = params.pose.new_zeros(params.batch_size, len(SMPL_JOINT_NAMES) - 1, 3)
         body_pose[:, self._pose_joint_idx - 1] = params.pose
         return {"global_orient": rotmat_to_rotvec(orient), "body_pose": body_pose.reshape(params.batch_size, -1),
                 "betas": params.shape, "transl": params.transl @ R.T + t - j0}
+
+    def release_parameters(self, params: BodyParams, R: torch.Tensor, t: torch.Tensor) -> tuple[str, dict[str, torch.Tensor]]:
+        """`smpl`, as the release has it: smplx.SMPL's parameters in that frame, `transl` as `camera_translation`."""
+        p = self.smpl_parameters(params, R, t)
+        return "smpl", {"global_orient": p["global_orient"], "camera_translation": p["transl"],
+                        "body_pose": p["body_pose"], "betas": p["betas"]}
 
     def subset_vertices(self, state: ShapeState, pose_rot: torch.Tensor) -> torch.Tensor:
         """Canonical-frame structure-subset vertices [B,S,3] for pose rotations [B,P,3,3]."""

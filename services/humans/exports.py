@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from services.humans import skeleton
-from services.humans.body_model import BodyModel, BodyParams, SmplBody, rotmat_to_rotvec, rotvec_to_rotmat
+from services.humans.body_model import BodyModel, BodyParams
 from services.humans.cameras import Camera
 from services.humans.keypoints_io import KeypointFrame
 from shared.contracts.humans import FrameHumans, PersonFit, ReidFile
@@ -32,27 +32,12 @@ def openpose_body25(xy: np.ndarray, conf: np.ndarray) -> list[float]:
     return np.concatenate([b_xy, b_c[:, None]], 1).reshape(-1).round(3).tolist()
 
 
-def camera_frame_root(fit: PersonFit, cam: Camera) -> tuple[list[float], list[float]]:
-    """(global_orient, camera_translation) of the body root in the camera frame."""
-    R = rotvec_to_rotmat(torch.tensor(fit.params.orient, dtype=torch.float64)[None])[0].numpy()
-    orient = rotmat_to_rotvec(torch.as_tensor(cam.R @ R)[None])[0].numpy()
-    transl = cam.R @ np.asarray(fit.params.transl) + cam.t
-    return orient.round(6).tolist(), transl.round(6).tolist()
-
-
 def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel) -> tuple[str, dict]:
     """(block name, fitted body) of one detection in the release form."""
-    common = {"world_orient": fit.params.orient, "world_translation": fit.params.transl,
-              "track_id": fit.track_id, "method": fit.method}
-    if isinstance(model, SmplBody):
-        smpl = model.smpl_parameters(params_of([fit], model.dtype), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
-        v = {k: x[0].double().numpy().round(6).tolist() for k, x in smpl.items()}
-        return "smpl", {"global_orient": v["global_orient"], "camera_translation": v["transl"],
-                        "body_pose": v["body_pose"], "betas": v["betas"], **common}
-    orient, transl = camera_frame_root(fit, cam)
-    return "anny", {"global_orient": orient, "camera_translation": transl,
-                    "body_pose": np.asarray(fit.params.pose).reshape(-1).round(6).tolist(),
-                    "phenotype": fit.params.shape, **common}
+    block, values = model.release_parameters(params_of([fit], torch.float64), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
+    entry = {k: v[0].double().numpy().round(6).tolist() for k, v in values.items()}
+    return block, {**entry, "world_orient": fit.params.orient, "world_translation": fit.params.transl,
+                   "track_id": fit.track_id, "method": fit.method}
 
 
 def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], cameras: dict[str, Camera],
