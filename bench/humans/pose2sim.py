@@ -16,17 +16,18 @@ no camera (heuristic focal, camera frame; scored through a's true extrinsics), n
 no structure, no context. pose2sim has no NeRF: the structure rows use a density grid made solid
 below the lab floor (z < 0, Qualisys world) — the one piece of scene geometry known here.
 
-The .trc markers are themselves triangulated OpenPose BODY_25B detections (4 views, Pose2Sim's
-outlier rejection: views with reprojection error > 15 px or likelihood < 0.3 are dropped), not marker
-truth: even plain 4-view DLT of the same detections is ~30 mm from them, 2-view DLT 44-108 mm.
-The cameras do not agree exactly with each other: over all 100 frames each camera's detections sit a
-constant few pixels off the .trc projections (median per frame; cam 1 (+8.5, 0) px, cam 2 (-3, -3),
-cam 3 (+9, +9), cam 4 (+2.5, -1.5), std 2-3 px across frames; the `camera agreement` table gives the same
-check against a plain 4-view DLT of all the detections). The .trc is the 4-view compromise, so
-any two-view estimate carries a constant whole-body offset per pair, the same for the body fit and
-for 2-view DLT: `pair bias` (|mean over instants of the mean joint error vector|), 14-74 mm, largest
-for 1-3, whose depth axes are 48 degrees from anti-parallel. It is most of the gap between a pair's
-MPJPE and the 4-view floor; no per-frame method can remove it without the held-out views.
+What the reference is: the .trc is Pose2Sim's triangulation of these same OpenPose BODY_25B detections
+from all 4 views, with its outlier rejection (per joint: views with likelihood < 0.3 left out, then
+views dropped while the mean reprojection error is above 15 px; raw, distorted pixels), not marker
+truth. `reference_check` re-does that triangulation and prints how close it comes to the .trc (it is
+the same to float precision wherever it defines a point) and how often each camera's detection was
+dropped (cam 3 about one in four). A two-view fit only has the pair's detections, including the ones
+the 4-view reference dropped as more than 15 px off; the `split by the reference` table gives the
+MPJPE separately over the joints whose detections in both views the reference kept and over the
+ones it rebuilt from the held-out views (an oracle split for diagnosis, not a method). `pair bias`
+(|mean over instants of the mean joint error vector|) is the part of a pair's error that is one
+constant offset of the whole body; `camera agreement` gives each camera's median pixel offset from
+a plain 4-view DLT of all the detections (the cameras do not agree exactly with each other).
 Markers used (19): nose, shoulders, elbows, wrists, hips, knees, ankles, big toes, small toes, heels.
 The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left out.
 
@@ -37,6 +38,7 @@ The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -138,6 +140,68 @@ def triangulated(views: list[tuple[Camera, PersonKeypoints]]) -> np.ndarray:
                            np.stack([p.conf() for _, p in views], 1))
 
 
+def pose2sim_triangulation(
+    views: dict[int, tuple[Camera, PersonKeypoints]],
+    threshold_px: float = 15.0,
+    min_likelihood: float = 0.3,
+    min_cameras: int = 2,
+) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+    """Pose2Sim's triangulation of one person (the .trc's Config.toml settings), re-implemented to check
+    what the reference is: per joint, likelihood-weighted DLT over the views with likelihood >=
+    `min_likelihood`; while the mean reprojection error is above `threshold_px`, the best subset with one
+    view fewer; NaN when `min_cameras` views still miss it (the .trc interpolates those instants).
+    Returns the joints [23,3] and, per joint, the views kept."""
+    out = np.full((skeleton.NUM_JOINTS, 3), np.nan)
+    kept: list[tuple[int, ...]] = [()] * skeleton.NUM_JOINTS
+    for j in range(skeleton.NUM_JOINTS):
+        usable = [c for c, (_, p) in views.items() if p.conf()[j] >= min_likelihood]
+        for k in range(len(usable), min_cameras - 1, -1):
+            subsets = itertools.combinations(usable, k)
+            err, X, sub = min((_subset_triangulation(views, sub, j) for sub in subsets), key=lambda t: t[0])
+            if err <= threshold_px:
+                out[j], kept[j] = X, sub
+                break
+    return out, kept
+
+
+def _subset_triangulation(views: dict[int, tuple[Camera, PersonKeypoints]], sub: tuple[int, ...], j: int):
+    P = np.stack([views[c][0].P for c in sub])
+    xy = np.stack([views[c][1].xy()[j] for c in sub])
+    X = triangulate_dlt(P, xy, np.array([views[c][1].conf()[j] for c in sub]), normalise_rows=False)
+    err = float(np.mean([np.linalg.norm(views[c][0].project(X) - x) for c, x in zip(sub, xy)]))
+    return err, X, sub
+
+
+def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarray) -> tuple[dict, dict]:
+    """Re-triangulate every frame as Pose2Sim does, from the raw (distorted) detections as its config
+    says (undistort_points = false), and compare with the .trc. Returns the comparison and, per
+    (frame, camera), the joints whose detection the reference kept."""
+    dists, undefined = [], 0
+    kept_by: dict[tuple[int, int], np.ndarray] = {}
+    dropped = {c: [0, 0] for c in cams}  # camera -> [dropped, usable detections]
+    for f in range(truth_all.shape[0]):
+        views = {c: (cams[c][0], raw[(c, f)][i]) for c in cams
+                 if (i := main_person(raw[(c, f)], cams[c][0], truth_all[f], mask)) is not None}
+        X, kept = pose2sim_triangulation(views)
+        for c in cams:
+            kept_by[(f, c)] = np.array([c in kept[j] for j in range(skeleton.NUM_JOINTS)])
+        for j in np.flatnonzero(mask):
+            if np.isfinite(X[j]).all():
+                dists.append(float(np.linalg.norm(X[j] - truth_all[f, j])))
+            else:
+                undefined += 1
+            for c, (_, p) in views.items():
+                if p.conf()[j] >= 0.3:
+                    dropped[c][1] += 1
+                    dropped[c][0] += int(c not in kept[j])
+    d = 1000 * np.array(dists)
+    return {
+        "median_mm": float(np.median(d)), "p99_mm": float(np.percentile(d, 99)), "max_mm": float(d.max()),
+        "joint_instants": len(d), "over_1mm": int((d > 1.0).sum()), "undefined": undefined,
+        "dropped_share_by_camera": {c: n / max(total, 1) for c, (n, total) in dropped.items()},
+    }, kept_by
+
+
 def camera_agreement(cams: dict, people: dict, truth_all: np.ndarray, mask: np.ndarray, n_frames: int) -> dict[int, list[float]]:
     """Per camera, the median over frames of its detections' median offset (pixels) from the 4-view DLT of
     all cameras' detections, projected: cameras that agree with each other leave ~0; a constant offset is
@@ -183,11 +247,10 @@ def run(args: argparse.Namespace) -> dict:
     instants = np.linspace(0, n_frames - 1, args.frames).round().astype(int).tolist()
     pairs = [tuple(int(x) for x in p.split("-")) for p in args.pairs.split(",")]
     model = AnnyBody(AnnyConfig(cache_dir=Path(args.anny_cache) if args.anny_cache else None))
-    people = {
-        (c, f): undistorted(parse_openpose(root / TRIAL / "pose" / f"cam{c:02d}_json" / f"cam{c:02d}.{f:04d}.json"), *cams[c])
-        for c in cams
-        for f in range(n_frames)
-    }
+    frames = {(c, f): parse_openpose(root / TRIAL / "pose" / f"cam{c:02d}_json" / f"cam{c:02d}.{f:04d}.json")
+              for c in cams for f in range(n_frames)}
+    people = {key: undistorted(frame, *cams[key[0]]) for key, frame in frames.items()}
+    reference, kept_by = reference_check(cams, {key: frame.people for key, frame in frames.items()}, truth_all, mask)
     rows = []
     shapes: dict[tuple[int, int], torch.Tensor] = {}  # (pair, instant) -> calibrated shape (for the monocular rows)
     modes = [m for m in args.modes.split(",") if m]
@@ -224,6 +287,15 @@ def run(args: argparse.Namespace) -> dict:
                     row["tri_reid_correct"] = any(m.i == ia and m.j == ib for m in reid.match(tri, args.tri_threshold))
                     dlt = triangulated([(cams[a][0], pa[ia]), (cams[b][0], pb[ib])])
                     row["tri2_mpjpe_mm"] = 1000 * float(metrics.mpjpe(dlt, truth, mask & np.isfinite(dlt).all(-1)))
+                    # The joints whose detections in *both* views the reference kept (the rest it built from the
+                    # held-out views): an oracle split, to show where the two-view error comes from.
+                    both = mask & kept_by[(f, a)] & kept_by[(f, b)]
+                    row["kept_joints"], row["dropped_joints"] = int(both.sum()), int((mask & ~both).sum())
+                    if both.any():
+                        row["kept_mpjpe_mm"] = 1000 * float(metrics.mpjpe(joints, truth, both))
+                        row["tri2_kept_mpjpe_mm"] = 1000 * float(metrics.mpjpe(dlt, truth, both & np.isfinite(dlt).all(-1)))
+                    if (dropped := mask & ~both).any():
+                        row["dropped_mpjpe_mm"] = 1000 * float(metrics.mpjpe(joints, truth, dropped))
                     shapes[((a, b), f)] = pf.params_a.shape[0].clone()
                 rows.append(row)
                 print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
@@ -231,6 +303,7 @@ def run(args: argparse.Namespace) -> dict:
     mono = monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes)
     summary = summarise(rows, mono)
     summary["camera_offset_px"] = camera_agreement(cams, people, truth_all, mask, n_frames)
+    summary["reference"] = reference
     return {"rows": rows, "monocular": mono, "summary": summary}
 
 
@@ -282,8 +355,30 @@ def _mean(values) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
+def _joint_weighted(rows: list[dict], key: str, weight: str) -> float | None:
+    """A per-row MPJPE averaged over all the rows' joints (rows weigh by their number of joints)."""
+    pairs = [(r[key], r[weight]) for r in rows if r.get(key) is not None]
+    total = sum(w for _, w in pairs)
+    return sum(v * w for v, w in pairs) / total if total else None
+
+
+def reference_split(rows: list[dict]) -> dict:
+    kept, dropped = sum(r["kept_joints"] for r in rows), sum(r["dropped_joints"] for r in rows)
+    return {
+        "kept_share": kept / max(kept + dropped, 1),
+        "kept_mpjpe_mm": _joint_weighted(rows, "kept_mpjpe_mm", "kept_joints"),
+        "tri2_kept_mpjpe_mm": _joint_weighted(rows, "tri2_kept_mpjpe_mm", "kept_joints"),
+        "dropped_mpjpe_mm": _joint_weighted(rows, "dropped_mpjpe_mm", "dropped_joints"),
+    }
+
+
 def summarise(rows: list[dict], mono: list[dict]) -> dict:
-    out: dict = {"multishot": {}, "multishot_by_pair": {}, "monocular": {}}
+    out: dict = {"multishot": {}, "multishot_by_pair": {}, "monocular": {}, "reference_split": {}}
+    calibrated = [r for r in rows if r["mode"] == "calibrated"]
+    for pair in dict.fromkeys(r["pair"] for r in calibrated):
+        out["reference_split"][pair] = reference_split([r for r in calibrated if r["pair"] == pair])
+    if calibrated:
+        out["reference_split"]["all"] = reference_split(calibrated)
     for mode in dict.fromkeys(r["mode"] for r in rows):
         sel = [r for r in rows if r["mode"] == mode]
         out["multishot"][mode] = {
@@ -331,6 +426,19 @@ def print_table(summary: dict) -> None:
         print(f"{key:<34}{s['n']:>4}{_fmt(s['mpjpe_mm'], '.1f'):>8}{_fmt(s['root_mpjpe_mm'], '.1f'):>10}{_fmt(s['pa_mpjpe_mm'], '.1f'):>10}"
               f"{_fmt(s['pck_heldout'], '.1f', 100):>17}%{_fmt(s.get('tri2_mpjpe_mm'), '.1f'):>12}"
               f"{_fmt(s.get('seconds_per_pair'), '.3f'):>8}{_fmt(s.get('pair_bias_mm'), '.1f'):>11}")
+    ref = summary.get("reference")
+    if ref:
+        print(f"\n.trc vs Pose2Sim's triangulation re-done here: median {ref['median_mm']:.4f} mm, "
+              f"p99 {ref['p99_mm']:.2f} mm, max {ref['max_mm']:.1f} mm over {ref['joint_instants']} joint-instants, "
+              f"{ref['over_1mm']} over 1 mm "
+              f"({ref['undefined']} undefined: interpolated in the .trc)")
+        print("  share of each camera's detections (likelihood >= 0.3) the reference dropped: "
+              + ", ".join(f"cam {c} {100 * v:.0f}%" for c, v in ref["dropped_share_by_camera"].items()))
+    if summary.get("reference_split"):
+        print(f"\n{'calibrated, split by the reference':<36}{'kept share':>11}{'MPJPE kept':>12}{'2-view DLT kept':>17}{'MPJPE dropped':>15}")
+        for key, s in summary["reference_split"].items():
+            print(f"{key:<36}{_fmt(s['kept_share'], '.1f', 100):>10}%{_fmt(s['kept_mpjpe_mm'], '.1f'):>12}"
+                  f"{_fmt(s['tri2_kept_mpjpe_mm'], '.1f'):>17}{_fmt(s['dropped_mpjpe_mm'], '.1f'):>15}")
     print("\ncamera agreement: median offset (px) of each camera's detections from the 4-view DLT of all of them")
     for c, (du, dv) in summary["camera_offset_px"].items():
         print(f"  cam {c}: ({du:+.1f}, {dv:+.1f})")

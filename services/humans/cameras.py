@@ -88,11 +88,14 @@ def project_torch(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: tor
     return pix, depth
 
 
-def triangulate_dlt(projections: np.ndarray, points: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+def triangulate_dlt(
+    projections: np.ndarray, points: np.ndarray, weights: np.ndarray | None = None, normalise_rows: bool = True
+) -> np.ndarray:
     """Weighted DLT triangulation, batched.
 
     projections [..., V, 3, 4], points [..., V, 2], weights [..., V] (0 drops a view) -> [..., 3].
-    Rows where fewer than two views have weight get NaN.
+    Rows where fewer than two views have weight get NaN. `normalise_rows=False` keeps the textbook
+    rows (x P3 - P1) unscaled, as Pose2Sim writes them: only to reproduce its triangulation.
     """
     P = np.asarray(projections, float)
     x = np.asarray(points, float)
@@ -100,8 +103,9 @@ def triangulate_dlt(projections: np.ndarray, points: np.ndarray, weights: np.nda
     rows_a = x[..., 0:1] * P[..., 2, :] - P[..., 0, :]
     rows_b = x[..., 1:2] * P[..., 2, :] - P[..., 1, :]
     A = np.stack([rows_a, rows_b], axis=-2)  # [...,V,2,4]
-    # Normalise each row so that views weigh by `w`, not by their pixel scale.
-    A = A / np.maximum(np.linalg.norm(A, axis=-1, keepdims=True), 1e-12) * w[..., None, None]
+    if normalise_rows:  # views then weigh by `w`, not by their pixel scale
+        A = A / np.maximum(np.linalg.norm(A, axis=-1, keepdims=True), 1e-12)
+    A = A * w[..., None, None]
     A = A.reshape(*A.shape[:-3], -1, 4)
     _, _, vt = np.linalg.svd(A)
     X = vt[..., -1, :]

@@ -37,6 +37,8 @@ def test_triangulate_dlt():
     x = np.stack([c.project(X) for c in cams], 1)  # [2,V,2]
     out = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), x, np.ones((2, 3)))
     assert np.allclose(out, X, atol=1e-6)
+    unscaled = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), x, np.ones((2, 3)), normalise_rows=False)
+    assert np.allclose(unscaled, X, atol=1e-6)
     one_view = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), x, np.array([[1, 0, 0], [1, 1, 0]]))
     assert np.isnan(one_view[0]).all() and np.allclose(one_view[1], X[1], atol=1e-6)
 
