@@ -20,7 +20,7 @@ import torch
 from pydantic import BaseModel, Field
 
 from services.humans import fitting
-from services.humans.body_model import BodyModel, BodyParams, rotvec_to_rotmat
+from services.humans.body_model import BodyModel, BodyParams, rotmat_to_rotvec, rotvec_to_rotmat
 from services.humans.cameras import Camera
 from services.humans.keypoints_io import PersonKeypoints, stack
 from services.humans.structure import StructureTerm
@@ -123,21 +123,7 @@ def fit_monocular(
         transl = init.transl.double().numpy()
         pose = init.pose.double().numpy()[:, None]
     elif cfg.full_fit_headings > 1:
-        o_all, t_all, e_all = fitting.heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
-        k = min(cfg.full_fit_headings, cfg.n_yaw)
-        top = np.argsort(e_all, 1)[:, :k]  # [n,k]
-        rows = np.arange(n)[:, None]
-        single = cfg.model_copy(update={"full_fit_headings": 1})
-        fits = []
-        for h in range(k):
-            init_h = BodyParams(
-                torch.zeros(n, model.num_pose, 3, dtype=model.dtype),
-                fitting.rotmat_to_rotvec(torch.as_tensor(o_all[rows[:, 0], top[:, h]], dtype=model.dtype)),
-                torch.as_tensor(t_all[rows[:, 0], top[:, h]], dtype=model.dtype), shape[:, 0],
-            )
-            fits.append(fit_monocular(model, cameras, people, shapes, single, structure, init_h))
-        best = np.stack([f.energy for f in fits], 1).argmin(1)  # [n]
-        return _pick_fits(fits, best, time.perf_counter() - t0)
+        return _fit_best_headings(model, cameras, people, shapes, shape, cfg, structure, cams, t0)
     else:
         orient, transl = fitting.best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
         pose = None
@@ -161,10 +147,31 @@ def fit_monocular(
     )
 
 
-def _pick_fits(fits: list[MonocularFit], best: np.ndarray, seconds: float) -> MonocularFit:
-    """Per person-frame n, fits[best[n]]'s result."""
-    pick = lambda name: np.stack([getattr(fits[int(b)], name)[i] for i, b in enumerate(best)])  # noqa: E731
-    params = BodyParams.cat([fits[int(b)].params.index([i]) for i, b in enumerate(best)])
-    inside = None if fits[0].structure_inside is None else pick("structure_inside")
-    return MonocularFit(params, pick("joints"), pick("reproj_px"), pick("reproj_norm"), pick("height_m"), fits[0].frame, inside,
-                        seconds, pick("energy"))
+def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConfig, structure, cams, t0: float) -> MonocularFit:
+    """The `full_fit_headings` best root-only headings of each person-frame, fully fitted in one batch;
+    the lowest final energy wins."""
+    n = len(people)
+    ks, cs, ss = stack(people)
+    o_all, t_all, e_all = fitting.heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+    k = min(cfg.full_fit_headings, cfg.n_yaw)
+    top = np.argsort(e_all, 1)[:, :k]  # [n,k]
+    rows = np.arange(n)[:, None]
+    init = BodyParams(
+        torch.zeros(n * k, model.num_pose, 3, dtype=model.dtype),
+        rotmat_to_rotvec(torch.as_tensor(o_all[rows, top].reshape(n * k, 3, 3), dtype=model.dtype)),
+        torch.as_tensor(t_all[rows, top].reshape(n * k, 3), dtype=model.dtype), shape[:, 0].repeat_interleave(k, 0),
+    )
+    repeat = lambda items: [x for x in items for _ in range(k)]  # noqa: E731
+    single = cfg.model_copy(update={"full_fit_headings": 1})
+    fits = fit_monocular(model, repeat(cameras), repeat(people), None if shapes is None else shapes.repeat_interleave(k, 0),
+                         single, structure, init)
+    assert fits.energy is not None
+    best = np.arange(n) * k + fits.energy.reshape(n, k).argmin(1)
+    return _select(fits, best, time.perf_counter() - t0)
+
+
+def _select(fit: MonocularFit, idx: np.ndarray, seconds: float) -> MonocularFit:
+    """The person-frames `idx` of a fit."""
+    opt = lambda a: None if a is None else a[idx]  # noqa: E731
+    return MonocularFit(fit.params.index(torch.as_tensor(idx)), fit.joints[idx], fit.reproj_px[idx], fit.reproj_norm[idx],
+                        fit.height_m[idx], fit.frame, opt(fit.structure_inside), seconds, opt(fit.energy))
