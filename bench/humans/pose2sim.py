@@ -24,7 +24,8 @@ the same to float precision wherever it defines a point) and how often each came
 dropped (cam 3 about one in four). A two-view fit only has the pair's detections, including the ones
 the 4-view reference dropped as more than 15 px off; the `split by the reference` table gives the
 MPJPE separately over the joints whose detections in both views the reference kept and over the
-ones it rebuilt from the held-out views (an oracle split for diagnosis, not a method). `pair bias`
+ones it rebuilt from the held-out views (an oracle split for diagnosis, not a method), and
+`--reference-inliers` fits with the dropped detections hidden (the same oracle as an input). `pair bias`
 (|mean over instants of the mean joint error vector|) is the part of a pair's error that is one
 constant offset of the whole body; `camera agreement` gives each camera's median pixel offset from
 a plain 4-view DLT of all the detections (the cameras do not agree exactly with each other).
@@ -33,6 +34,7 @@ The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left
 
     python bench/humans/pose2sim.py --frames 20 --out bench/results/humans_pose2sim.json
     python bench/humans/pose2sim.py --modes calibrated --monocular '' --pairs 1-2,3-4   # quicker
+    python bench/humans/pose2sim.py --modes calibrated --monocular '' --reference-inliers --out /tmp/inliers.json
 """
 
 from __future__ import annotations
@@ -202,6 +204,17 @@ def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarr
     }, kept_by
 
 
+def reference_inliers(people: list[PersonKeypoints], cam: Camera, kept: np.ndarray, truth: np.ndarray, mask: np.ndarray
+                      ) -> list[PersonKeypoints]:
+    """The detections with the main person's joints that the reference dropped unseen (confidence 0):
+    the diagnostic `--reference-inliers`, which tells the fit what only the held-out views reveal."""
+    i = main_person(people, cam, truth, mask)
+    if i is None:
+        return people
+    conf = np.where(mask & ~kept, 0.0, people[i].conf())
+    return [p.model_copy(update={"confidence": conf.tolist()}) if k == i else p for k, p in enumerate(people)]
+
+
 def camera_agreement(cams: dict, people: dict, truth_all: np.ndarray, mask: np.ndarray, n_frames: int) -> dict[int, list[float]]:
     """Per camera, the median over frames of its detections' median offset (pixels) from the 4-view DLT of
     all cameras' detections, projected: cameras that agree with each other leave ~0; a constant offset is
@@ -251,6 +264,9 @@ def run(args: argparse.Namespace) -> dict:
               for c in cams for f in range(n_frames)}
     people = {key: undistorted(frame, *cams[key[0]]) for key, frame in frames.items()}
     reference, kept_by = reference_check(cams, {key: frame.people for key, frame in frames.items()}, truth_all, mask)
+    inputs = people  # what the fits see; held-out PCK is always scored against all detections
+    if args.reference_inliers:
+        inputs = {(c, f): reference_inliers(ppl, cams[c][0], kept_by[(f, c)], truth_all[f], mask) for (c, f), ppl in people.items()}
     rows = []
     shapes: dict[tuple[int, int], torch.Tensor] = {}  # (pair, instant) -> calibrated shape (for the monocular rows)
     modes = [m for m in args.modes.split(",") if m]
@@ -260,7 +276,7 @@ def run(args: argparse.Namespace) -> dict:
             held = [c for c in cams if c not in (a, b)]
             for f in instants:
                 truth = truth_all[f]
-                pa, pb = people[(a, f)], people[(b, f)]
+                pa, pb = inputs[(a, f)], inputs[(b, f)]
                 ia, ib = main_person(pa, cams[a][0], truth, mask), main_person(pb, cams[b][0], truth, mask)
                 if ia is None or ib is None:
                     continue
@@ -300,14 +316,14 @@ def run(args: argparse.Namespace) -> dict:
                 rows.append(row)
                 print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
                                   if k not in ("cost_matrix", "tri_cost_matrix")}), flush=True)
-    mono = monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes)
+    mono = monocular_rows(args, model, cams, inputs, people, truth_all, mask, instants, pairs, shapes)
     summary = summarise(rows, mono)
     summary["camera_offset_px"] = camera_agreement(cams, people, truth_all, mask, n_frames)
     summary["reference"] = reference
     return {"rows": rows, "monocular": mono, "summary": summary}
 
 
-def monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, shapes) -> list[dict]:
+def monocular_rows(args, model, cams, inputs, people, truth_all, mask, instants, pairs, shapes) -> list[dict]:
     """Contextual monocular ablation: fit instant f in camera a alone, project into camera b (the other side
     of the shot change, same instant) and score PCK@0.5 against b's detection. The track shape is the
     calibrated pair fit of (a, b) at the *previous* evaluated instant (the nearest other shot change);
@@ -328,7 +344,7 @@ def monocular_rows(args, model, cams, people, truth_all, mask, instants, pairs, 
                     sel.append((f, ia, ib, shapes[((a, b), prev)]))
             if not sel:
                 continue
-            batch = [people[(a, f)][ia] for f, ia, _, _ in sel]
+            batch = [inputs[(a, f)][ia] for f, ia, _, _ in sel]
             shape = torch.stack([s for *_, s in sel])
             fit = fit_monocular(model, [cams[a][0]] * len(batch), batch, shape, mcfg, structure=structure)
             world = np.stack([to_world(j, fit.frame, cams[a][0]) for j in fit.joints])
@@ -460,6 +476,8 @@ def main() -> None:
     ap.add_argument("--threshold", type=float, default=0.1, help="no-match threshold on the pair cost (the stage default)")
     ap.add_argument("--tri-threshold", type=float, default=0.1, help="no-match threshold, triangulation baseline")
     ap.add_argument("--calibrated-bodies", choices=["glob", "shared"], default="glob")
+    ap.add_argument("--reference-inliers", action="store_true",
+                    help="diagnostic: hide the detections the .trc's own triangulation dropped (uses the held-out views)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--anny-cache", default=None)
     ap.add_argument("--out", default=None, help="write the rows and summary as JSON here")
