@@ -1,12 +1,15 @@
 from __future__ import annotations
 
+import io
 import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from shared.errors import InputError
+from shared.geometry.density_grid import DensityGrid, read_grid_header
 from shared.store.base import ObjectNotFound, PrefixedStore
 from shared.store.local import LocalStore
 
@@ -60,6 +63,41 @@ def test_version_changes_when_an_object_is_rewritten_with_the_same_size(store):
     assert view.version("ckpt.pt") != before
     with pytest.raises(ObjectNotFound):
         view.version("none.pt")
+
+
+def test_ranged_reads_fetch_only_what_is_read(store, tmp_path: Path):
+    data = bytes(range(256)) * 4000
+    view = PrefixedStore(store, "tenants/a")
+    view.put_bytes("blob.bin", data)
+    assert view.get_range("blob.bin", 10, 5) == data[10:15]
+    assert view.get_range("blob.bin", len(data) - 3, 100) == data[-3:]
+    assert view.get_range("blob.bin", len(data) + 10, 4) == b""
+    with view.open("blob.bin", buffer_size=64) as fh:
+        fh.seek(-7, io.SEEK_END)
+        assert fh.read() == data[-7:]
+        fh.seek(1000)
+        assert fh.read(3) == data[1000:1003] and fh.tell() == 1003
+    with pytest.raises(ObjectNotFound):
+        view.open("none.bin")
+
+    # A density grid's header (shape, world_to_grid) through open(): a few ranges, not the whole object.
+    rng = np.random.default_rng(0)
+    grid = DensityGrid.create(rng.random((96, 80, 64)).astype(np.float32), np.eye(4))
+    grid.save(tmp_path / "grid.npz")
+    view.put_file("grid.npz", tmp_path / "grid.npz")
+    fetched: list[int] = []
+    original = store.get_range
+
+    def counting(key: str, start: int, length: int) -> bytes:
+        out = original(key, start, length)
+        fetched.append(len(out))
+        return out
+
+    store.get_range = counting  # type: ignore[method-assign]
+    with view.open("grid.npz") as fh:
+        shape, w2g = read_grid_header(fh)
+    assert shape == (96, 80, 64) and np.allclose(w2g, np.eye(4))
+    assert 0 < sum(fetched) < 0.1 * view.size("grid.npz")
 
 
 @pytest.mark.parametrize("key", ["", "/abs", "a/../b", "a//b", "a\\b", "./a"])

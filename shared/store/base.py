@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import json
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TypeVar
+from typing import BinaryIO, TypeVar
 
 from pydantic import BaseModel
 
@@ -52,6 +53,10 @@ class ObjectStore(ABC):
     def iter_chunks(self, key: str, chunk_size: int = 1 << 20) -> Iterator[bytes]: ...
 
     @abstractmethod
+    def get_range(self, key: str, start: int, length: int) -> bytes:
+        """Bytes [start, start + length) of the object (fewer at its end); raises ObjectNotFound."""
+
+    @abstractmethod
     def size(self, key: str) -> int:
         """Size in bytes; raises ObjectNotFound."""
 
@@ -69,6 +74,11 @@ class ObjectStore(ABC):
     @abstractmethod
     def ping(self) -> None:
         """Raise if the store cannot be reached."""
+
+    def open(self, key: str, buffer_size: int = 1 << 16) -> BinaryIO:
+        """A seekable read-only file over the object that fetches only the ranges read (e.g. a zip's
+        directory and one member's first bytes); raises ObjectNotFound."""
+        return io.BufferedReader(RangeReader(self, key), buffer_size)  # type: ignore[return-value]
 
     def exists(self, key: str) -> bool:
         try:
@@ -139,6 +149,9 @@ class PrefixedStore(ObjectStore):
     def iter_chunks(self, key: str, chunk_size: int = 1 << 20) -> Iterator[bytes]:
         return self.inner.iter_chunks(self._k(key), chunk_size)
 
+    def get_range(self, key: str, start: int, length: int) -> bytes:
+        return self.inner.get_range(self._k(key), start, length)
+
     def size(self, key: str) -> int:
         return self.inner.size(self._k(key))
 
@@ -155,6 +168,40 @@ class PrefixedStore(ObjectStore):
 
     def ping(self) -> None:
         self.inner.ping()
+
+
+class RangeReader(io.RawIOBase):
+    """Raw seekable reads of one stored object through `get_range` (wrap in a BufferedReader)."""
+
+    def __init__(self, store: ObjectStore, key: str) -> None:
+        self._store, self._key = store, key
+        self._size = store.size(key)
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        if base + offset < 0:
+            raise ValueError("negative seek position")
+        self._pos = base + offset
+        return self._pos
+
+    def readinto(self, buffer) -> int:
+        n = min(len(buffer), max(self._size - self._pos, 0))
+        if n == 0:
+            return 0
+        data = self._store.get_range(self._key, self._pos, n)
+        buffer[: len(data)] = data
+        self._pos += len(data)
+        return len(data)
 
 
 def copy_stream_to_file(chunks: Iterator[bytes], dest: Path) -> Path:

@@ -69,6 +69,14 @@ class LocalStore(ObjectStore):
 
         return gen()
 
+    def get_range(self, key: str, start: int, length: int) -> bytes:
+        try:
+            with open(self._path(key), "rb") as fh:
+                fh.seek(start)
+                return fh.read(length)
+        except (FileNotFoundError, IsADirectoryError) as exc:
+            raise ObjectNotFound(f"no object {key!r}") from exc
+
     def size(self, key: str) -> int:
         path = self._path(key)
         if not path.is_file():

@@ -55,6 +55,19 @@ class S3Store(ObjectStore):
             raise
         return body.iter_chunks(chunk_size)
 
+    def get_range(self, key: str, start: int, length: int) -> bytes:
+        if length <= 0:
+            return b""
+        try:
+            resp = self.client.get_object(Bucket=self.bucket, Key=self._k(key), Range=f"bytes={start}-{start + length - 1}")
+        except self.client.exceptions.ClientError as exc:
+            if self._not_found(exc):
+                raise ObjectNotFound(f"no object {key!r}") from exc
+            if getattr(exc, "response", {}).get("Error", {}).get("Code", "") == "InvalidRange":
+                return b""  # start at or past the end
+            raise
+        return resp["Body"].read()
+
     def size(self, key: str) -> int:
         try:
             return int(self.client.head_object(Bucket=self.bucket, Key=self._k(key))["ContentLength"])
