@@ -19,7 +19,7 @@ from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import load_model, train
 from shared.config import Settings
 from shared.contracts import artifacts as keys
-from shared.contracts.scene import NerfTraining, SceneInfo, SelectedViews, TrainingCurvePoint
+from shared.contracts.scene import NerfTraining, SceneInfo, SelectedViews
 from shared.stage_context import SilentContext
 from tests.nerf.nerf_testkit import dataset_of, make_scene, small_trainer_config
 
@@ -47,7 +47,7 @@ def trained(tmp_path_factory):
     (out / keys.NERF_TRAINING).write_text(NerfTraining(
         steps=result.steps, train_seconds=result.wall_time_s, final_psnr=result.final_psnr,
         final_loss=result.final_loss, stopped_by=result.stopped_by,
-        curve=[TrainingCurvePoint(**p.model_dump()) for p in result.curve]).model_dump_json())
+        curve=result.curve).model_dump_json())
     density_grid(load_model(out / keys.NERF_CHECKPOINT, "cpu")[0], 16).save(out / keys.NERF_DENSITY_GRID)
     return scene, out
 

@@ -28,8 +28,9 @@ from services.nerf.baseline import BaselineModelConfig
 from services.nerf.data import DataConfig, RayBundle, RayDataset, downscale_intrinsics, load_dataset, read_rgb
 from services.nerf.models import HashModelConfig
 from services.nerf.scene_box import SceneBox, SceneBoxConfig
-from services.nerf.trainer import CurvePoint, TrainerConfig, eval_psnr_on_rays, train
+from services.nerf.trainer import TrainerConfig, eval_psnr_on_rays, train
 from shared.contracts.cameras import CameraFrame, CamerasFile
+from shared.contracts.scene import TrainingCurvePoint
 from shared.geometry.conventions import opengl_to_opencv_c2w
 from shared.stage_context import SilentContext
 
@@ -111,7 +112,7 @@ def early_eval_times(budget_s: float, every_s: float) -> list[float]:
     return times
 
 
-def time_to_reach(curve: list[CurvePoint], target: float) -> float | None:
+def time_to_reach(curve: list[TrainingCurvePoint], target: float) -> float | None:
     for p in curve:
         if p.psnr >= target:
             return p.time_s
@@ -274,9 +275,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {p['time_s']:7.1f}s  step {p['step']:6d}  {p['psnr']:6.2f} dB")
     if "ours" in results and "baseline" in results:
         target = results["baseline"]["curve"][-1]["psnr"]
-        t_ours = time_to_reach([CurvePoint(**p) for p in results["ours"]["curve"] if p["step"] > 0], target)
+        t_ours = time_to_reach([TrainingCurvePoint(**p) for p in results["ours"]["curve"] if p["step"] > 0], target)
         # The baseline's own first time at its final value (its best may come before the end).
-        t_base = time_to_reach([CurvePoint(**p) for p in results["baseline"]["curve"]], target)
+        t_base = time_to_reach([TrainingCurvePoint(**p) for p in results["baseline"]["curve"]], target)
         results["baseline_final_quick_psnr"] = target
         results["ours_time_to_baseline_final_s"] = t_ours
         results["speedup_to_baseline_final"] = (t_base / max(t_ours, 1e-9)) if t_ours is not None else None

@@ -23,7 +23,7 @@ from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
-from shared.contracts.scene import NerfTraining, SelectedViews, TrainingCurvePoint
+from shared.contracts.scene import NerfTraining, SelectedViews
 from shared.errors import InputError, MissingArtifact, Sitcoms3dError
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
@@ -135,7 +135,7 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
     outputs.put_json(keys.NERF_TRAINING, NerfTraining(
         steps=result.steps, train_seconds=result.wall_time_s, final_psnr=result.final_psnr,
         final_loss=result.final_loss, stopped_by=result.stopped_by, resumed_from_step=result.resumed_from_step,
-        curve=[TrainingCurvePoint(**p.model_dump()) for p in result.curve]))
+        curve=result.curve))
     written.append(keys.NERF_TRAINING)
 
     raise_if_cancelled(ctx)

@@ -19,6 +19,7 @@ from services.nerf.losses import LossConfig, mse_to_psnr, nerfw_loss
 from services.nerf.models import HashModelConfig, NerfModel, NerfWHashModel, evaluating
 from services.nerf.renderer import render_chunked
 from services.nerf.scene_box import SceneBox
+from shared.contracts.scene import TrainingCurvePoint
 from shared.errors import InputError
 from shared.stage_context import StageContext, raise_if_cancelled
 
@@ -56,20 +57,13 @@ class TrainerConfig(BaseModel):
         return data
 
 
-class CurvePoint(BaseModel):
-    step: int
-    time_s: float  # training seconds so far
-    psnr: float
-    loss: float  # mean training loss over the steps since the previous point
-
-
 @dataclass
 class TrainResult:
     steps: int
     wall_time_s: float  # training seconds (over all resumed runs)
     final_loss: float
     final_psnr: float
-    curve: list[CurvePoint]
+    curve: list[TrainingCurvePoint]
     checkpoint_path: Path
     resumed_from_step: int = 0
     stopped_by: str = "max_steps"  # "max_steps" or "time_budget"
@@ -217,9 +211,9 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
     loss_window: list[float] = []
 
     def record() -> None:
-        loss = sum(loss_window) / len(loss_window) if loss_window else float("nan")
+        loss = sum(loss_window) / len(loss_window) if loss_window else None
         loss_window.clear()
-        curve.append(CurvePoint(step=step, time_s=elapsed, psnr=metric(model), loss=loss))
+        curve.append(TrainingCurvePoint(step=step, time_s=elapsed, psnr=metric(model), loss=loss))
 
     model.train()
     loss_value, last_eval_t, stopped_by = float("nan"), elapsed, "max_steps"
@@ -287,7 +281,7 @@ def _fraction(config: TrainerConfig, step: int, elapsed: float) -> float:
     return min(1.0, f)
 
 
-def _resume(path: Path, model: NerfModel, opt: torch.optim.Optimizer, dataset: RayDataset) -> tuple[int, float, list[CurvePoint]]:
+def _resume(path: Path, model: NerfModel, opt: torch.optim.Optimizer, dataset: RayDataset) -> tuple[int, float, list[TrainingCurvePoint]]:
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     if ckpt.get("version") != CHECKPOINT_VERSION:
         raise InputError(f"checkpoint {path} has version {ckpt.get('version')}, expected {CHECKPOINT_VERSION}")
@@ -297,7 +291,7 @@ def _resume(path: Path, model: NerfModel, opt: torch.optim.Optimizer, dataset: R
         raise InputError(f"checkpoint {path} has another scene box: delete it to start over")
     model.load_state_dict(ckpt["model"])
     opt.load_state_dict(ckpt["optimizer"])
-    return int(ckpt["step"]), float(ckpt["elapsed_s"]), [CurvePoint(**p) for p in ckpt["curve"]]
+    return int(ckpt["step"]), float(ckpt["elapsed_s"]), [TrainingCurvePoint(**p) for p in ckpt["curve"]]
 
 
 def _train_rays_metric(dataset: RayDataset, config: TrainerConfig) -> EvalFn:
