@@ -19,16 +19,20 @@ from shared.contracts.scene import (DensityGridInfo, NerfArtifacts, NerfTraining
                                     SceneInfo, SelectedViews, TrainingSummary)
 from shared.errors import InputError, MissingArtifact
 from shared.geometry.density_grid import read_grid_header
-from shared.store.base import PrefixedStore
+from shared.store.base import ObjectNotFound, PrefixedStore
 
 SCENE_KEYS = (keys.NERF_SCENE_BOX, keys.NERF_TRAINING, keys.NERF_VIEWS, keys.NERF_CHECKPOINT)
+
+
+def _missing(svc: AppServices, episode: EpisodeRecord, absent: list[str]) -> MissingArtifact:
+    return MissingArtifact(f"the trained NeRF is not available yet (nerf job: "
+                           f"{stage_state(svc, episode, Stage.NERF)}; missing {', '.join(absent)})")
 
 
 def _require(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore, needed: tuple[str, ...]) -> None:
     absent = [k for k in needed if not store.exists(k)]
     if absent:
-        raise MissingArtifact(f"the trained NeRF is not available yet (nerf job: "
-                              f"{stage_state(svc, episode, Stage.NERF)}; missing {', '.join(absent)})")
+        raise _missing(svc, episode, absent)
 
 
 def _optional(store: PrefixedStore, key: str) -> str | None:
@@ -71,8 +75,11 @@ def scene_info(svc: AppServices, episode_id: str, tenant: str) -> SceneInfo:
     )
 
 
-def _loaded_model(svc: AppServices, store: PrefixedStore) -> LoadedModel:
-    version = store.version(keys.NERF_CHECKPOINT)
+def _loaded_model(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore) -> LoadedModel:
+    try:
+        version = store.version(keys.NERF_CHECKPOINT)  # one HEAD: existence and the cache key
+    except ObjectNotFound:
+        raise _missing(svc, episode, [keys.NERF_CHECKPOINT]) from None
 
     def load() -> LoadedModel:
         with tempfile.TemporaryDirectory(prefix="sitcoms3d-render-", dir=svc.settings.work_dir) as tmp:
@@ -89,8 +96,7 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
         raise InputError(f"{request.width}x{request.height} is {pixels} pixels, more than the "
                          f"{svc.settings.render_max_pixels} this server renders")
     episode, store = episode_store(svc, episode_id, tenant)
-    _require(svc, episode, store, (keys.NERF_CHECKPOINT,))
-    loaded = _loaded_model(svc, store)
+    loaded = _loaded_model(svc, episode, store)
     index = None
     if request.appearance_frame is not None:
         if request.appearance_frame not in loaded.image_names:
