@@ -46,6 +46,12 @@ class RayBundle:
             self.origins[idx], self.dirs[idx], self.image_idx[idx], None if self.rgb is None else self.rgb[idx]
         )
 
+    def to(self, device: torch.device | str) -> "RayBundle":
+        return RayBundle(
+            self.origins.to(device), self.dirs.to(device), self.image_idx.to(device),
+            None if self.rgb is None else self.rgb.to(device),
+        )
+
 
 def downscale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
     """K for a resized image. cameras.json follows COLMAP: pixel (u, v) spans [u, u+1) x [v, v+1), its centre

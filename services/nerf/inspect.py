@@ -49,8 +49,7 @@ def render_layers(
     ([A]) replaces the appearance embedding and renders the static scene only."""
     h, w = data.sizes[index]
     device = next(model.parameters()).device
-    data.to(device)
-    rays = data.image_rays(index)
+    rays = data.image_rays(index).to(device)  # the caller's dataset stays where it is
     app = None if appearance is None else appearance.to(device)
     with evaluating(model):
         out = render_chunked(
