@@ -797,6 +797,10 @@ class SmplBody(torch.nn.Module):
         self.register_buffer("_shapedirs", f32(arrays["shapedirs"][:, :, :nb]))
         self.register_buffer("_posedirs", f32(arrays["posedirs"].reshape(-1, arrays["posedirs"].shape[-1]).T))
         self.register_buffer("_j_regressor", f32(arrays["J_regressor"]))
+        # J_regressor applied to the template and the shape directions once: the shaped rest joints
+        # are then J_t + J_dirs . betas without shaping all 6890 vertices.
+        self.register_buffer("_j_template", self._j_regressor @ self._v_template)
+        self.register_buffer("_j_shapedirs", torch.einsum("jv,vdl->jdl", self._j_regressor, self._shapedirs))
         self.register_buffer("_lbs_weights", f32(arrays["weights"]))
         parents = torch.as_tensor(arrays["kintree_table"][0].astype(np.int64))
         parents[0] = -1
@@ -857,31 +861,48 @@ class SmplBody(torch.nn.Module):
         empty = shape.new_zeros(shape.shape[0], 0)
         return ShapeState(shape, empty, empty, empty, y.amax(1) - y.amin(1))
 
-    def _canonical(self, betas: torch.Tensor, pose_rot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(skeleton joints [B,23,3], vertices [B,V,3]) in the canonical frame, pelvis at the origin."""
-        from smplx.lbs import lbs
+    def _skin(self, betas: torch.Tensor, pose_rot: torch.Tensor, idx: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """smplx.lbs.lbs restricted to the vertices `idx` (None: all): posed joints [B,24,3], vertices [B,n,3]
+        (SMPL's frame, pelvis where SMPL puts it). Skinning only the keypoint vertices is what makes a
+        joints-only evaluation cheap."""
+        from smplx.lbs import batch_rigid_transform
 
         batch = pose_rot.shape[0]
         full = torch.eye(3, dtype=pose_rot.dtype).repeat(batch, len(SMPL_JOINT_NAMES), 1, 1)
         full = full.index_copy(1, self._pose_joint_idx, pose_rot)
-        verts, joints = lbs(betas, full, self._v_template, self._shapedirs, self._posedirs, self._j_regressor,
-                            self._parents, self._lbs_weights, pose2rot=False)
+        rest_joints = self._j_template + torch.einsum("bl,jdl->bjd", betas, self._j_shapedirs)
+        joints, transforms = batch_rigid_transform(full, rest_joints, self._parents, dtype=pose_rot.dtype)
+        take = (lambda a: a) if idx is None else (lambda a: a[idx])  # noqa: E731
+        shaped = take(self._v_template) + torch.einsum("bl,vdl->bvd", betas, take(self._shapedirs))
+        pose_feature = (full[:, 1:] - torch.eye(3, dtype=pose_rot.dtype)).reshape(batch, -1)  # [B,207]
+        posedirs = self._posedirs.reshape(pose_feature.shape[1], -1, 3)  # [207,V,3]
+        posed = shaped + torch.einsum("bp,pvd->bvd", pose_feature, posedirs if idx is None else posedirs[:, idx])
+        T = (take(self._lbs_weights) @ transforms.reshape(batch, -1, 16)).reshape(batch, -1, 4, 4)
+        verts = (T[..., :3, :3] @ posed[..., None])[..., 0] + T[..., :3, 3]
+        return joints, verts
+
+    def _canonical(self, betas: torch.Tensor, pose_rot: torch.Tensor, vertices: VertexSet) -> tuple[torch.Tensor, torch.Tensor]:
+        """(skeleton joints [B,23,3], vertices [B,n,3] of `vertices`: none gives [B,0,3]) in the canonical
+        frame, pelvis at the origin."""
+        n_key = self._keypoint_vertices.numel()
+        idx = {"none": self._keypoint_vertices, "subset": torch.cat([self._keypoint_vertices, self._subset_idx]),
+               "full": None}[vertices]
+        joints, verts = self._skin(betas, pose_rot, idx)
+        key = verts[:, self._keypoint_vertices] if idx is None else verts[:, :n_key]
+        chosen = verts if vertices == "full" else verts[:, n_key:]
         # Without a global rotation the pelvis stays at its shaped rest position.
         pelvis = joints[:, :1]
-        points = torch.cat([joints, verts[:, self._keypoint_vertices]], 1)[:, self._skeleton_idx]
+        points = torch.cat([joints, key], 1)[:, self._skeleton_idx]
         rot = self._to_canonical.T
-        return (points - pelvis) @ rot, (verts - pelvis) @ rot
+        return (points - pelvis) @ rot, (chosen - pelvis) @ rot
 
     def posed(self, state: ShapeState, params: BodyParams, vertices: VertexSet = "none") -> BodyOutput:
         batch = params.batch_size
         state = state.expand(batch)
-        joints, verts = self._canonical(state.shape, _rotvec_to_rotmat(params.pose))
+        joints, verts = self._canonical(state.shape, _rotvec_to_rotmat(params.pose), vertices)
         rot = _rotvec_to_rotmat(params.orient).transpose(1, 2)
         joints = joints @ rot + params.transl[:, None]
-        out_verts = None
-        if vertices != "none":
-            chosen = verts[:, self._subset_idx] if vertices == "subset" else verts
-            out_verts = chosen @ rot + params.transl[:, None]
+        out_verts = None if vertices == "none" else verts @ rot + params.transl[:, None]
         return BodyOutput(joints, out_verts, state.height)
 
     def forward(self, params: BodyParams, vertices: VertexSet = "none") -> BodyOutput:  # type: ignore[override]
@@ -911,7 +932,7 @@ class SmplBody(torch.nn.Module):
     def subset_vertices(self, state: ShapeState, pose_rot: torch.Tensor) -> torch.Tensor:
         """Canonical-frame structure-subset vertices [B,S,3] for pose rotations [B,P,3,3]."""
         state = state.expand(pose_rot.shape[0])
-        return self._canonical(state.shape, pose_rot)[1][:, self._subset_idx]
+        return self._canonical(state.shape, pose_rot, "subset")[1]
 
     def canonical_joints(self, shape: torch.Tensor) -> torch.Tensor:
         """Joints [B,23,3] at the rest pose, identity orientation, zero translation."""

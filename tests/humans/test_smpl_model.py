@@ -133,6 +133,11 @@ def test_matches_smplx_own_layer(smplx, model_files, smpl):
     expect_joints = (out.joints[:, list(SMPLX_JOINT_OF_SKELETON)] - pelvis) @ to_canonical.T
     assert torch.allclose(ours.joints, expect_joints, atol=1e-5)
     assert torch.allclose(ours.vertices, (out.vertices - pelvis) @ to_canonical.T, atol=1e-5)
+    # Joints-only and subset evaluations skin only the vertices they need: the same numbers.
+    assert torch.allclose(smpl(p).joints, expect_joints, atol=1e-5)
+    subset = smpl(p, "subset")
+    assert torch.allclose(subset.joints, expect_joints, atol=1e-5)
+    assert torch.allclose(subset.vertices, ours.vertices[:, smpl._subset_idx], atol=1e-6)
 
 
 def test_smpl_parameters_pose_smplx_own_layer_like_our_body_in_that_frame(smplx, model_files, smpl):
