@@ -18,7 +18,8 @@ below the lab floor (z < 0, Qualisys world) — the one piece of scene geometry 
 
 What the reference is: the .trc is Pose2Sim's triangulation of these same OpenPose BODY_25B detections
 from all 4 views, with its outlier rejection (per joint: views with likelihood < 0.3 left out, then
-views dropped while the mean reprojection error is above 15 px; raw, distorted pixels), not marker
+views dropped while the mean reprojection error is above 15 px, as the session's Config.toml says;
+raw, distorted pixels), not marker
 truth. `reference_check` re-does that triangulation and prints how close it comes to the .trc (it is
 the same to float precision wherever it defines a point) and how often each camera's detection was
 dropped (cam 3 about one in four). A two-view fit only has the pair's detections, including the ones
@@ -40,6 +41,7 @@ The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import sys
@@ -142,25 +144,37 @@ def triangulated(views: list[tuple[Camera, PersonKeypoints]]) -> np.ndarray:
                            np.stack([p.conf() for _, p in views], 1))
 
 
+@dataclasses.dataclass(frozen=True)
+class TriangulationSettings:
+    """The [triangulation] settings the .trc was made with (the session's Config.toml)."""
+
+    threshold_px: float
+    min_likelihood: float
+    min_cameras: int
+
+    @staticmethod
+    def load(config_toml: Path) -> "TriangulationSettings":
+        t = tomllib.loads(config_toml.read_text())["triangulation"]
+        return TriangulationSettings(float(t["reproj_error_threshold_triangulation"]),
+                                     float(t["likelihood_threshold_triangulation"]), int(t["min_cameras_for_triangulation"]))
+
+
 def pose2sim_triangulation(
-    views: dict[int, tuple[Camera, PersonKeypoints]],
-    threshold_px: float = 15.0,
-    min_likelihood: float = 0.3,
-    min_cameras: int = 2,
+    views: dict[int, tuple[Camera, PersonKeypoints]], settings: TriangulationSettings
 ) -> tuple[np.ndarray, list[tuple[int, ...]]]:
-    """Pose2Sim's triangulation of one person (the .trc's Config.toml settings), re-implemented to check
-    what the reference is: per joint, likelihood-weighted DLT over the views with likelihood >=
-    `min_likelihood`; while the mean reprojection error is above `threshold_px`, the best subset with one
-    view fewer; NaN when `min_cameras` views still miss it (the .trc interpolates those instants).
+    """Pose2Sim's triangulation of one person, re-implemented to check what the reference is: per joint,
+    likelihood-weighted DLT over the views with likelihood >= `min_likelihood`; while the mean
+    reprojection error is above `threshold_px`, the best subset with one view fewer; NaN when
+    `min_cameras` views still miss it (the .trc interpolates those instants).
     Returns the joints [23,3] and, per joint, the views kept."""
     out = np.full((skeleton.NUM_JOINTS, 3), np.nan)
     kept: list[tuple[int, ...]] = [()] * skeleton.NUM_JOINTS
     for j in range(skeleton.NUM_JOINTS):
-        usable = [c for c, (_, p) in views.items() if p.conf()[j] >= min_likelihood]
-        for k in range(len(usable), min_cameras - 1, -1):
+        usable = [c for c, (_, p) in views.items() if p.conf()[j] >= settings.min_likelihood]
+        for k in range(len(usable), settings.min_cameras - 1, -1):
             subsets = itertools.combinations(usable, k)
             err, X, sub = min((_subset_triangulation(views, sub, j) for sub in subsets), key=lambda t: t[0])
-            if err <= threshold_px:
+            if err <= settings.threshold_px:
                 out[j], kept[j] = X, sub
                 break
     return out, kept
@@ -174,7 +188,8 @@ def _subset_triangulation(views: dict[int, tuple[Camera, PersonKeypoints]], sub:
     return err, X, sub
 
 
-def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarray) -> tuple[dict, dict]:
+def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarray, settings: TriangulationSettings
+                    ) -> tuple[dict, dict]:
     """Re-triangulate every frame as Pose2Sim does, from the raw (distorted) detections as its config
     says (undistort_points = false), and compare with the .trc. Returns the comparison and, per
     (frame, camera), the joints whose detection the reference kept."""
@@ -184,7 +199,7 @@ def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarr
     for f in range(truth_all.shape[0]):
         views = {c: (cams[c][0], raw[(c, f)][i]) for c in cams
                  if (i := main_person(raw[(c, f)], cams[c][0], truth_all[f], mask)) is not None}
-        X, kept = pose2sim_triangulation(views)
+        X, kept = pose2sim_triangulation(views, settings)
         for c in cams:
             kept_by[(f, c)] = np.array([c in kept[j] for j in range(skeleton.NUM_JOINTS)])
         for j in np.flatnonzero(mask):
@@ -193,7 +208,7 @@ def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarr
             else:
                 undefined += 1
             for c, (_, p) in views.items():
-                if p.conf()[j] >= 0.3:
+                if p.conf()[j] >= settings.min_likelihood:
                     dropped[c][1] += 1
                     dropped[c][0] += int(c not in kept[j])
     d = 1000 * np.array(dists)
@@ -201,6 +216,7 @@ def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarr
         "median_mm": float(np.median(d)), "p99_mm": float(np.percentile(d, 99)), "max_mm": float(d.max()),
         "joint_instants": len(d), "over_1mm": int((d > 1.0).sum()), "undefined": undefined,
         "dropped_share_by_camera": {c: n / max(total, 1) for c, (n, total) in dropped.items()},
+        "settings": dataclasses.asdict(settings),
     }, kept_by
 
 
@@ -263,7 +279,8 @@ def run(args: argparse.Namespace) -> dict:
     frames = {(c, f): parse_openpose(root / TRIAL / "pose" / f"cam{c:02d}_json" / f"cam{c:02d}.{f:04d}.json")
               for c in cams for f in range(n_frames)}
     people = {key: undistorted(frame, *cams[key[0]]) for key, frame in frames.items()}
-    reference, kept_by = reference_check(cams, {key: frame.people for key, frame in frames.items()}, truth_all, mask)
+    settings = TriangulationSettings.load(root / "Config.toml")
+    reference, kept_by = reference_check(cams, {key: frame.people for key, frame in frames.items()}, truth_all, mask, settings)
     inputs = people  # what the fits see; held-out PCK is always scored against all detections
     if args.reference_inliers:
         inputs = {(c, f): reference_inliers(ppl, cams[c][0], kept_by[(f, c)], truth_all[f], mask) for (c, f), ppl in people.items()}
@@ -448,7 +465,7 @@ def print_table(summary: dict) -> None:
               f"p99 {ref['p99_mm']:.2f} mm, max {ref['max_mm']:.1f} mm over {ref['joint_instants']} joint-instants, "
               f"{ref['over_1mm']} over 1 mm "
               f"({ref['undefined']} undefined: interpolated in the .trc)")
-        print("  share of each camera's detections (likelihood >= 0.3) the reference dropped: "
+        print(f"  share of each camera's detections (likelihood >= {ref['settings']['min_likelihood']}) the reference dropped: "
               + ", ".join(f"cam {c} {100 * v:.0f}%" for c, v in ref["dropped_share_by_camera"].items()))
     if summary.get("reference_split"):
         print(f"\n{'calibrated, split by the reference':<36}{'kept share':>11}{'MPJPE kept':>12}{'2-view DLT kept':>17}{'MPJPE dropped':>15}")
