@@ -19,8 +19,7 @@ below the lab floor (z < 0, Qualisys world) — the one piece of scene geometry 
 What the reference is: the .trc is Pose2Sim's triangulation of these same OpenPose BODY_25B detections
 from all 4 views, with its outlier rejection (per joint: views with likelihood < 0.3 left out, then
 views dropped while the mean reprojection error is above 15 px, as the session's Config.toml says;
-raw, distorted pixels), not marker
-truth. `reference_check` re-does that triangulation and prints how close it comes to the .trc (it is
+raw, distorted pixels), not marker truth. `reference_check` re-does that triangulation and prints how close it comes to the .trc (it is
 the same to float precision wherever it defines a point) and how often each camera's detection was
 dropped (cam 3 about one in four). A two-view fit only has the pair's detections, including the ones
 the 4-view reference dropped as more than 15 px off; the `split by the reference` table gives the
