@@ -79,6 +79,16 @@ def test_ranged_reads_fetch_only_what_is_read(store, tmp_path: Path):
         assert fh.read(3) == data[1000:1003] and fh.tell() == 1003
     with pytest.raises(ObjectNotFound):
         view.open("none.bin")
+    with pytest.raises(ObjectNotFound):
+        view.get_range("none.bin", 0, 0)
+    with pytest.raises(ValueError):
+        view.get_range("blob.bin", -3, 2)
+    with pytest.raises(ValueError):
+        view.get_range("blob.bin", 0, -1)
+    view.put_bytes("empty.bin", b"")
+    assert view.get_range("empty.bin", 0, 10) == b""
+    with view.open("empty.bin") as fh:
+        assert fh.read() == b""
 
     # A density grid's header (shape, world_to_grid) through open(): a few ranges, not the whole object.
     rng = np.random.default_rng(0)
@@ -94,6 +104,10 @@ def test_ranged_reads_fetch_only_what_is_read(store, tmp_path: Path):
         return out
 
     store.get_range = counting  # type: ignore[method-assign]
+    with view.open("blob.bin") as fh:
+        assert fh.read() == data
+    assert fetched == [len(data)]  # a whole read is one request
+    fetched.clear()
     with view.open("grid.npz") as fh:
         shape, w2g = read_grid_header(fh)
     assert shape == (96, 80, 64) and np.allclose(w2g, np.eye(4))

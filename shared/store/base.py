@@ -54,7 +54,8 @@ class ObjectStore(ABC):
 
     @abstractmethod
     def get_range(self, key: str, start: int, length: int) -> bytes:
-        """Bytes [start, start + length) of the object (fewer at its end); raises ObjectNotFound."""
+        """Bytes [start, start + length) of the object (fewer at its end, none past it); raises ObjectNotFound,
+        and ValueError for a negative start or length (see `check_range`)."""
 
     @abstractmethod
     def size(self, key: str) -> int:
@@ -194,14 +195,28 @@ class RangeReader(io.RawIOBase):
         self._pos = base + offset
         return self._pos
 
-    def readinto(self, buffer) -> int:
-        n = min(len(buffer), max(self._size - self._pos, 0))
+    def _read(self, n: int) -> bytes:
+        n = min(n, max(self._size - self._pos, 0))
         if n == 0:
-            return 0
-        data = self._store.get_range(self._key, self._pos, n)
-        buffer[: len(data)] = data
+            return b""
+        # A server that ignores the Range header sends the whole object: keep only what was asked for.
+        data = self._store.get_range(self._key, self._pos, n)[:n]
         self._pos += len(data)
+        return data
+
+    def readinto(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        data = self._read(len(view))
+        view[: len(data)] = data
         return len(data)
+
+    def readall(self) -> bytes:
+        return self._read(self._size - self._pos)  # one request, not one per default-sized chunk
+
+
+def check_range(start: int, length: int) -> None:
+    if start < 0 or length < 0:
+        raise ValueError(f"byte range needs start >= 0 and length >= 0, got start={start}, length={length}")
 
 
 def copy_stream_to_file(chunks: Iterator[bytes], dest: Path) -> Path:

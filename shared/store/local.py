@@ -8,7 +8,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, validate_key
+from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, check_range, validate_key
 
 
 class LocalStore(ObjectStore):
@@ -70,6 +70,7 @@ class LocalStore(ObjectStore):
         return gen()
 
     def get_range(self, key: str, start: int, length: int) -> bytes:
+        check_range(start, length)
         try:
             with open(self._path(key), "rb") as fh:
                 fh.seek(start)

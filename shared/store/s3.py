@@ -5,7 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, copy_stream_to_file, join_key, validate_key
+from shared.store.base import (ObjectInfo, ObjectNotFound, ObjectStore, check_range, copy_stream_to_file, join_key,
+                               validate_key)
 from shared.errors import TransientError
 
 
@@ -56,7 +57,9 @@ class S3Store(ObjectStore):
         return body.iter_chunks(chunk_size)
 
     def get_range(self, key: str, start: int, length: int) -> bytes:
-        if length <= 0:
+        check_range(start, length)
+        if length == 0:
+            self.size(key)  # no such thing as an empty Range; still ObjectNotFound for a missing key
             return b""
         try:
             resp = self.client.get_object(Bucket=self.bucket, Key=self._k(key), Range=f"bytes={start}-{start + length - 1}")

@@ -40,10 +40,11 @@ def _optional(store: PrefixedStore, key: str) -> str | None:
 
 
 def _grid_info(store: PrefixedStore) -> DensityGridInfo | None:
-    if not store.exists(keys.NERF_DENSITY_GRID):
+    try:
+        with store.open(keys.NERF_DENSITY_GRID) as fh:  # reads the zip directory and the arrays' headers only
+            shape, w2g = read_grid_header(fh)
+    except ObjectNotFound:
         return None
-    with store.open(keys.NERF_DENSITY_GRID) as fh:  # reads the zip directory and the arrays' headers only
-        shape, w2g = read_grid_header(fh)
     voxel = np.linalg.norm(np.linalg.inv(w2g)[:3, :3], axis=0)
     return DensityGridInfo(key=keys.NERF_DENSITY_GRID, shape=shape, world_to_grid=w2g.tolist(),  # type: ignore[arg-type]
                            voxel_size=tuple(float(v) for v in voxel))  # type: ignore[arg-type]
