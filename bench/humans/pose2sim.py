@@ -18,17 +18,17 @@ below the lab floor (z < 0, Qualisys world) — the one piece of scene geometry 
 
 What the reference is: the .trc is Pose2Sim's triangulation of these same OpenPose BODY_25B detections
 from all 4 views, with its outlier rejection (per joint: views with likelihood < 0.3 left out, then
-views dropped while the mean reprojection error is above 15 px, as the session's Config.toml says;
-raw, distorted pixels), not marker truth. `reference_check` re-does that triangulation and prints how close it comes to the .trc (it is
-the same to float precision wherever it defines a point) and how often each camera's detection was
-dropped (cam 3 about one in four). A two-view fit only has the pair's detections, including the ones
-the 4-view reference dropped as more than 15 px off; the `split by the reference` table gives the
-MPJPE separately over the joints whose detections in both views the reference kept and over the
-ones it rebuilt from the held-out views (an oracle split for diagnosis, not a method), and
-`--reference-inliers` fits with the dropped detections hidden (the same oracle as an input). `pair bias`
-(|mean over instants of the mean joint error vector|) is the part of a pair's error that is one
-constant offset of the whole body; `camera agreement` gives each camera's median pixel offset from
-a plain 4-view DLT of all the detections (the cameras do not agree exactly with each other).
+views dropped while the mean reprojection error is above 15 px; raw, distorted pixels; all as the
+session's Config.toml says), not marker truth. `reference_check` re-does that triangulation and prints
+how close it comes to the .trc (the same to float precision in all but one frame) and how often each
+camera's detection was dropped (cam 3 about one in four). A two-view fit only has the pair's
+detections, including the ones the 4-view reference dropped as more than 15 px off; the `split by the
+reference` table gives the MPJPE separately over the joints whose detections in both views the
+reference kept and over the others (rebuilt from the held-out views, or interpolated): an oracle split
+for diagnosis, not a method. `--reference-inliers` fits with the dropped detections hidden (the same
+oracle as an input). `pair bias` (|mean over instants of the mean joint error vector|) is the part of
+a pair's error that is one constant offset of the whole body; `camera agreement` gives each camera's
+median pixel offset from a plain 4-view DLT of all the detections (the cameras do not agree exactly).
 Markers used (19): nose, shoulders, elbows, wrists, hips, knees, ankles, big toes, small toes, heels.
 The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left out.
 
@@ -150,12 +150,14 @@ class TriangulationSettings:
     threshold_px: float
     min_likelihood: float
     min_cameras: int
+    undistort_points: bool
 
     @staticmethod
     def load(config_toml: Path) -> "TriangulationSettings":
         t = tomllib.loads(config_toml.read_text())["triangulation"]
         return TriangulationSettings(float(t["reproj_error_threshold_triangulation"]),
-                                     float(t["likelihood_threshold_triangulation"]), int(t["min_cameras_for_triangulation"]))
+                                     float(t["likelihood_threshold_triangulation"]), int(t["min_cameras_for_triangulation"]),
+                                     bool(t.get("undistort_points", False)))
 
 
 def pose2sim_triangulation(
@@ -170,7 +172,7 @@ def pose2sim_triangulation(
     kept: list[tuple[int, ...]] = [()] * skeleton.NUM_JOINTS
     for j in range(skeleton.NUM_JOINTS):
         usable = [c for c, (_, p) in views.items() if p.conf()[j] >= settings.min_likelihood]
-        for k in range(len(usable), settings.min_cameras - 1, -1):
+        for k in range(len(usable), max(settings.min_cameras, 2) - 1, -1):
             subsets = itertools.combinations(usable, k)
             err, X, sub = min((_subset_triangulation(views, sub, j) for sub in subsets), key=lambda t: t[0])
             if err <= settings.threshold_px:
@@ -187,17 +189,17 @@ def _subset_triangulation(views: dict[int, tuple[Camera, PersonKeypoints]], sub:
     return err, X, sub
 
 
-def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarray, settings: TriangulationSettings
+def reference_check(cams: dict, detections: dict, truth_all: np.ndarray, mask: np.ndarray, settings: TriangulationSettings
                     ) -> tuple[dict, dict]:
-    """Re-triangulate every frame as Pose2Sim does, from the raw (distorted) detections as its config
-    says (undistort_points = false), and compare with the .trc. Returns the comparison and, per
+    """Re-triangulate every frame as Pose2Sim does (from `detections`: raw or undistorted pixels, as
+    `settings.undistort_points` says) and compare with the .trc. Returns the comparison and, per
     (frame, camera), the joints whose detection the reference kept."""
     dists, undefined = [], 0
     kept_by: dict[tuple[int, int], np.ndarray] = {}
     dropped = {c: [0, 0] for c in cams}  # camera -> [dropped, usable detections]
     for f in range(truth_all.shape[0]):
-        views = {c: (cams[c][0], raw[(c, f)][i]) for c in cams
-                 if (i := main_person(raw[(c, f)], cams[c][0], truth_all[f], mask)) is not None}
+        views = {c: (cams[c][0], detections[(c, f)][i]) for c in cams
+                 if (i := main_person(detections[(c, f)], cams[c][0], truth_all[f], mask)) is not None}
         X, kept = pose2sim_triangulation(views, settings)
         for c in cams:
             kept_by[(f, c)] = np.array([c in kept[j] for j in range(skeleton.NUM_JOINTS)])
@@ -211,6 +213,8 @@ def reference_check(cams: dict, raw: dict, truth_all: np.ndarray, mask: np.ndarr
                     dropped[c][1] += 1
                     dropped[c][0] += int(c not in kept[j])
     d = 1000 * np.array(dists)
+    if not len(d):
+        raise SystemExit("the re-done triangulation defines no point: is the .trc from these detections?")
     return {
         "median_mm": float(np.median(d)), "p99_mm": float(np.percentile(d, 99)), "max_mm": float(d.max()),
         "joint_instants": len(d), "over_1mm": int((d > 1.0).sum()), "undefined": undefined,
@@ -226,8 +230,10 @@ def reference_inliers(people: list[PersonKeypoints], cam: Camera, kept: np.ndarr
     i = main_person(people, cam, truth, mask)
     if i is None:
         return people
-    conf = np.where(mask & ~kept, 0.0, people[i].conf())
-    return [p.model_copy(update={"confidence": conf.tolist()}) if k == i else p for k, p in enumerate(people)]
+    hide = mask & ~kept
+    update = {"confidence": np.where(hide, 0.0, people[i].conf()).tolist(),
+              "joints": np.where(hide[:, None], 0.0, people[i].xy()).tolist()}  # unseen joints are 0, as parsed ones
+    return [p.model_copy(update=update) if k == i else p for k, p in enumerate(people)]
 
 
 def camera_agreement(cams: dict, people: dict, truth_all: np.ndarray, mask: np.ndarray, n_frames: int) -> dict[int, list[float]]:
@@ -279,7 +285,8 @@ def run(args: argparse.Namespace) -> dict:
               for c in cams for f in range(n_frames)}
     people = {key: undistorted(frame, *cams[key[0]]) for key, frame in frames.items()}
     settings = TriangulationSettings.load(root / "Config.toml")
-    reference, kept_by = reference_check(cams, {key: frame.people for key, frame in frames.items()}, truth_all, mask, settings)
+    detections = people if settings.undistort_points else {key: frame.people for key, frame in frames.items()}
+    reference, kept_by = reference_check(cams, detections, truth_all, mask, settings)
     inputs = people  # what the fits see; held-out PCK is always scored against all detections
     if args.reference_inliers:
         inputs = {(c, f): reference_inliers(ppl, cams[c][0], kept_by[(f, c)], truth_all[f], mask) for (c, f), ppl in people.items()}

@@ -792,13 +792,13 @@ class SmplBody(torch.nn.Module):
         self.pose_names = tuple(self.config.pose_bones)
         self.shape_names = tuple(f"beta{i}" for i in range(nb))
         f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
-        # The buffers as smplx's SMPL layer lays them out for smplx.lbs.lbs.
+        # The buffers as smplx's SMPL layer lays them out (posedirs [207, V*3]); `_skin` is smplx.lbs.lbs on them.
         self.register_buffer("_v_template", f32(arrays["v_template"]))
         self.register_buffer("_shapedirs", f32(arrays["shapedirs"][:, :, :nb]))
         self.register_buffer("_posedirs", f32(arrays["posedirs"].reshape(-1, arrays["posedirs"].shape[-1]).T))
         self.register_buffer("_j_regressor", f32(arrays["J_regressor"]))
-        # J_regressor applied to the template and the shape directions once: the shaped rest joints
-        # are then J_t + J_dirs . betas without shaping all 6890 vertices.
+        # J_regressor applied to the template and the shape directions once: a pose evaluation gets the
+        # shaped rest joints as J_t + J_dirs . betas and shapes only the vertices it skins.
         self.register_buffer("_j_template", self._j_regressor @ self._v_template)
         self.register_buffer("_j_shapedirs", torch.einsum("jv,vdl->jdl", self._j_regressor, self._shapedirs))
         self.register_buffer("_lbs_weights", f32(arrays["weights"]))
@@ -916,7 +916,7 @@ class SmplBody(torch.nn.Module):
         ours is orient C (p - J0) + transl with C the native-to-canonical rotation.
         """
         params, R, t = params.to(self.dtype), R.to(self.dtype), t.to(self.dtype)
-        j0 = torch.einsum("jv,bvd->bjd", self._j_regressor, self._rest_vertices(params.shape))[:, 0]
+        j0 = self._j_template[0] + params.shape @ self._j_shapedirs[0].T
         orient = R @ _rotvec_to_rotmat(params.orient) @ self._to_canonical
         body_pose = params.pose.new_zeros(params.batch_size, len(SMPL_JOINT_NAMES) - 1, 3)
         body_pose[:, self._pose_joint_idx - 1] = params.pose

@@ -37,8 +37,16 @@ def test_triangulate_dlt():
     x = np.stack([c.project(X) for c in cams], 1)  # [2,V,2]
     out = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), x, np.ones((2, 3)))
     assert np.allclose(out, X, atol=1e-6)
-    unscaled = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), x, np.ones((2, 3)), normalise_rows=False)
-    assert np.allclose(unscaled, X, atol=1e-6)
+    # With noise the row scaling matters: unscaled rows are the textbook system (x P3 - P1, y P3 - P2).
+    noisy = x + np.random.default_rng(0).normal(0, 3.0, x.shape)
+    w = np.array([[1.0, 0.5, 0.8], [0.3, 1.0, 1.0]])
+    unscaled = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), noisy, w, normalise_rows=False)
+    for j in range(2):
+        A = np.concatenate([wv * np.stack([u * Pv[2] - Pv[0], v * Pv[2] - Pv[1]]) for Pv, (u, v), wv in zip(P, noisy[j], w[j])])
+        h = np.linalg.svd(A)[2][-1]
+        assert np.allclose(unscaled[j], h[:3] / h[3], atol=1e-9)
+    scaled = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), noisy, w)
+    assert not np.allclose(scaled, unscaled, atol=1e-9)
     one_view = triangulate_dlt(np.broadcast_to(P, (2, 3, 3, 4)), x, np.array([[1, 0, 0], [1, 1, 0]]))
     assert np.isnan(one_view[0]).all() and np.allclose(one_view[1], X[1], atol=1e-6)
 
