@@ -12,6 +12,7 @@ from shared.errors import InputError
 from shared.geometry.density_grid import DensityGrid, read_grid_header
 from shared.store.base import ObjectNotFound, PrefixedStore
 from shared.store.local import LocalStore
+from shared.store.s3 import S3Store
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -112,6 +113,24 @@ def test_ranged_reads_fetch_only_what_is_read(store, tmp_path: Path):
         shape, w2g = read_grid_header(fh)
     assert shape == (96, 80, 64) and np.allclose(w2g, np.eye(4))
     assert 0 < sum(fetched) < 0.1 * view.size("grid.npz")
+
+
+def test_s3_ranges_from_a_server_that_ignores_range_headers():
+    """Some S3-compatible servers answer a ranged GET with the whole object (200, no Content-Range)."""
+    data = bytes(range(256)) * 10
+
+    class WholeObjectClient:
+        def get_object(self, Bucket, Key, Range=None):
+            return {"Body": io.BytesIO(data)}
+
+        def head_object(self, Bucket, Key):
+            return {"ContentLength": len(data), "ETag": '"x"'}
+
+    store = S3Store("bucket", client=WholeObjectClient())
+    assert store.get_range("k", 1000, 5) == data[1000:1005]
+    with store.open("k", buffer_size=16) as fh:
+        fh.seek(2000)
+        assert fh.read(7) == data[2000:2007]
 
 
 @pytest.mark.parametrize("key", ["", "/abs", "a/../b", "a//b", "a\\b", "./a"])

@@ -199,8 +199,9 @@ class RangeReader(io.RawIOBase):
         n = min(n, max(self._size - self._pos, 0))
         if n == 0:
             return b""
-        # A server that ignores the Range header sends the whole object: keep only what was asked for.
-        data = self._store.get_range(self._key, self._pos, n)[:n]
+        data = self._store.get_range(self._key, self._pos, n)
+        if len(data) > n:
+            raise OSError(f"asked for {n} bytes of {self._key!r}, got {len(data)}")
         self._pos += len(data)
         return data
 

@@ -69,7 +69,10 @@ class S3Store(ObjectStore):
             if getattr(exc, "response", {}).get("Error", {}).get("Code", "") == "InvalidRange":
                 return b""  # start at or past the end
             raise
-        return resp["Body"].read()
+        body = resp["Body"].read()
+        if not resp.get("ContentRange"):  # a server that ignores Range sends the whole object (200, not 206)
+            body = body[start:start + length]
+        return body
 
     def size(self, key: str) -> int:
         try:
