@@ -78,6 +78,8 @@ def test_ranged_reads_fetch_only_what_is_read(store, tmp_path: Path):
         assert fh.read() == data[-7:]
         fh.seek(1000)
         assert fh.read(3) == data[1000:1003] and fh.tell() == 1003
+        fh.seek(len(data) + 50)
+        assert fh.read() == b"" and fh.read(4) == b""
     with pytest.raises(ObjectNotFound):
         view.open("none.bin")
     with pytest.raises(ObjectNotFound):

@@ -196,7 +196,7 @@ class RangeReader(io.RawIOBase):
         return self._pos
 
     def _read(self, n: int) -> bytes:
-        n = min(n, max(self._size - self._pos, 0))
+        n = max(min(n, self._size - self._pos), 0)  # nothing past the end
         if n == 0:
             return b""
         data = self._store.get_range(self._key, self._pos, n)
