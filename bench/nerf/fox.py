@@ -159,9 +159,7 @@ def run_model(
 
 def eval_psnr_on_rays_mean_app(model, rays: RayBundle) -> float:
     """Held-out PSNR with the mean training appearance (what the curve tracks)."""
-    dev = next(model.parameters()).device
-    on_dev = RayBundle(rays.origins.to(dev), rays.dirs.to(dev), rays.image_idx.to(dev), rays.rgb.to(dev))
-    return eval_psnr_on_rays(model, on_dev, appearance=model.mean_appearance())
+    return eval_psnr_on_rays(model, rays.to(next(model.parameters()).device), appearance=model.mean_appearance())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -133,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     sfm_out = args.work / "sfm"
-    sfm_seconds = ensure_sfm(args.images, sfm_out, {"sfm": {"ingest": {"max_long_side": args.max_long_side}, "sfm": {"num_threads": args.threads}}})
+    options = {"sfm": {"ingest": {"max_long_side": args.max_long_side}, "sfm": {"num_threads": args.threads}}}
+    sfm_seconds = ensure_sfm(args.images, sfm_out, options)
     cameras = CamerasFile.model_validate_json((sfm_out / keys.CAMERAS).read_text())
     names = [f.image_name for f in cameras.registered()]
     masks = mask_names_of(sfm_out)
