@@ -27,10 +27,9 @@ from services.nerf.appearance import AppearanceConfig, evaluate_heldout
 from services.nerf.baseline import BaselineModelConfig
 from services.nerf.data import DataConfig, RayBundle, RayDataset, downscale_intrinsics, load_dataset, read_rgb
 from services.nerf.models import HashModelConfig
-from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import TrainerConfig, eval_psnr_on_rays, train
 from shared.contracts.cameras import CameraFrame, CamerasFile
-from shared.contracts.scene import TrainingCurvePoint
+from shared.contracts.scene import SceneBox, SceneBoxConfig, TrainingCurvePoint
 from shared.geometry.conventions import opengl_to_opencv_c2w
 from shared.stage_context import SilentContext
 

@@ -10,22 +10,12 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, Field
 
+from services.nerf.config import AppearanceConfig
 from services.nerf.data import RayDataset
 from services.nerf.losses import psnr
 from services.nerf.models import NerfModel, evaluating
 from services.nerf.renderer import render_chunked
-
-
-class AppearanceConfig(BaseModel):
-    steps: int = Field(40, ge=0)
-    batch_rays: int = Field(2048, ge=1)
-    lr: float = Field(5e-2, gt=0.0)
-    init: str = Field("mean", pattern="^(mean|zero)$")  # start from the mean training embedding, or zeros
-    chunk_rays: int = Field(8192, ge=1)
-    score_initial: bool = False  # also score the right half before optimisation (one more render)
-    seed: int = 0
 
 
 @dataclass

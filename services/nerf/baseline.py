@@ -6,38 +6,16 @@ so a benchmark can run both side by side.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, Field
 from torch import nn
 
+from services.nerf.config import BaselineModelConfig
 from services.nerf.data import RayBundle
 from services.nerf.encodings import FourierEncoding
-from services.nerf.models import Background, NerfModel
+from services.nerf.models import NerfModel
 from services.nerf.renderer import RenderOutput, composite
-from services.nerf.scene_box import SceneBox
-
-
-class BaselineModelConfig(BaseModel):
-    kind: Literal["nerfw-baseline"] = "nerfw-baseline"
-    depth: int = Field(8, ge=2)
-    width: int = Field(256, ge=8)
-    skip_layer: int = 4
-    pos_frequencies: int = Field(10, ge=0)
-    dir_frequencies: int = Field(4, ge=0)
-    num_coarse: int = Field(64, ge=2)
-    num_fine: int = Field(64, ge=0)
-    appearance_dim: int = Field(48, ge=0)
-    use_transient: bool = True
-    transient_dim: int = Field(16, ge=1)
-    transient_layers: int = Field(4, ge=1)
-    beta_min: float = Field(0.1, gt=0.0)
-    transient_start_step: int = Field(500, ge=0)  # as the hash model: static-only (plain MSE) before
-    near_min: float = Field(0.02, ge=0.0)
-    train_background: Background = "random"
-    eval_background: Background = "black"
+from shared.contracts.scene import SceneBox
 
 
 class NerfMLP(nn.Module):

@@ -9,19 +9,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from pydantic import BaseModel, Field
 
-from services.nerf.scene_box import SceneBox
+from services.nerf.config import DataConfig
 from shared.contracts.cameras import CamerasFile
+from shared.contracts.scene import SceneBox
 from shared.errors import InputError, MissingArtifact
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
-
-
-class DataConfig(BaseModel):
-    downscale: float = Field(1.0, ge=1.0)
-    use_masks: bool = True
-    mask_dilate_px: int = Field(0, ge=0)  # at the downscaled resolution
 
 
 @dataclass

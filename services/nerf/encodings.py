@@ -14,19 +14,11 @@ import math
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, Field
 from torch import nn
 
+from services.nerf.config import HashGridConfig
+
 HASH_PRIMES = (1, 2654435761, 805459861)
-
-
-class HashGridConfig(BaseModel):
-    num_levels: int = Field(16, ge=1)
-    features_per_level: int = Field(2, ge=1)
-    log2_table_size: int = Field(19, ge=4, le=26)
-    base_resolution: int = Field(16, ge=1)
-    max_resolution: int = Field(2048, ge=1)
-    init_scale: float = 1e-4
 
 
 def level_resolutions(num_levels: int, base_resolution: int, max_resolution: int) -> list[int]:

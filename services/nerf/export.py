@@ -23,8 +23,8 @@ import torch
 from services.nerf.data import RayDataset, camera_rays
 from services.nerf.models import NerfModel, evaluating
 from services.nerf.renderer import render_chunked
-from services.nerf.scene_box import SceneBox
 from shared.contracts.cameras import CamerasFile
+from shared.contracts.scene import SceneBox
 from shared.errors import InputError, StageNotAvailable
 from shared.geometry.conventions import look_at
 from shared.geometry.density_grid import DensityGrid

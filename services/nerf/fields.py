@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, Field
 from torch import nn
 
-from services.nerf.encodings import HashGridConfig, HashGridEncoding, SphericalHarmonics
+from services.nerf.config import FieldConfig
+from services.nerf.encodings import HashGridEncoding, SphericalHarmonics
 
 
 class _TruncExp(torch.autograd.Function):
@@ -37,27 +37,6 @@ def mlp(in_dim: int, hidden: int, layers: int, out_dim: int) -> nn.Sequential:
         d = hidden
     mods.append(nn.Linear(d, out_dim))
     return nn.Sequential(*mods)
-
-
-# CPU-sized default (Instant-NGP uses 16 levels, 2^19 rows, 2048): 4 dense + 8 hashed levels.
-CPU_HASH_GRID = HashGridConfig(num_levels=12, log2_table_size=17, base_resolution=16, max_resolution=1024)
-
-
-class FieldConfig(BaseModel):
-    hash_grid: HashGridConfig = CPU_HASH_GRID
-    density_hidden: int = Field(64, ge=1)
-    density_layers: int = Field(1, ge=0)
-    geo_feat_dim: int = Field(15, ge=1)
-    color_hidden: int = Field(64, ge=1)
-    color_layers: int = Field(2, ge=1)
-    sh_degree: int = Field(4, ge=1, le=4)
-    appearance_dim: int = Field(16, ge=0)  # 0: no per-image appearance
-    use_transient: bool = True
-    transient_dim: int = Field(16, ge=1)
-    transient_hidden: int = Field(32, ge=1)
-    transient_layers: int = Field(1, ge=0)
-    beta_min: float = Field(0.1, gt=0.0)
-    density_bias: float = 0.0  # pre-activation shift of σ = exp(·); initial σ ~ 1 per model unit
 
 
 class StaticField(nn.Module):

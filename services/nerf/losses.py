@@ -6,16 +6,9 @@ import math
 from dataclasses import dataclass
 
 import torch
-from pydantic import BaseModel, Field
 
+from services.nerf.config import LossConfig
 from services.nerf.renderer import RenderOutput, distortion_loss
-
-
-class LossConfig(BaseModel):
-    lambda_u: float = Field(0.01, ge=0.0)  # weight of the mean transient density
-    beta_log_offset: float = 3.0  # NeRF-W (nerf_pl) adds 3 so the log β term stays positive: no effect on grads
-    coarse_weight: float = Field(1.0, ge=0.0)  # the baseline's coarse render, plain MSE
-    distortion_weight: float = Field(0.0, ge=0.0)  # mip-NeRF 360 distortion: turns early fog into surfaces
 
 
 @dataclass

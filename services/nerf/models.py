@@ -5,19 +5,16 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Literal
-
 import torch
-from pydantic import BaseModel, Field
 from torch import nn
 
+from services.nerf.config import HashModelConfig
 from services.nerf.data import RayBundle
-from services.nerf.fields import FieldConfig, NerfWField
-from services.nerf.occupancy import OccupancyConfig, OccupancyGrid, PackedSamples, march_rays
+from services.nerf.fields import NerfWField
+from services.nerf.occupancy import OccupancyGrid, PackedSamples, march_rays
 from services.nerf.renderer import RenderOutput, background_color, composite, transmittance
-from services.nerf.scene_box import SceneBox, ray_aabb
-
-Background = Literal["black", "white", "gray", "random"]
+from services.nerf.scene_box import ray_aabb
+from shared.contracts.scene import SceneBox
 
 
 class NerfModel(nn.Module):
@@ -96,27 +93,6 @@ def evaluating(model: nn.Module) -> Iterator[nn.Module]:
         yield model
     finally:
         model.train(was_training)
-
-
-class HashModelConfig(BaseModel):
-    kind: Literal["nerfw-hash"] = "nerfw-hash"
-    field: FieldConfig = FieldConfig()
-    occupancy: OccupancyConfig = OccupancyConfig()
-    # Marching step = box diagonal (2√3) / this. Fox, 300 s on one CPU thread: 256 gave +0.5 dB held-out
-    # over 128 (coarse steps blur surfaces); 512 lost it again to slower steps.
-    steps_per_diagonal: int = Field(256, ge=16)
-    early_stop_eps: float = Field(1e-4, ge=0.0)  # samples behind this transmittance are dropped
-    prune_alpha: float = Field(1e-3, ge=0.0)  # samples whose static opacity is below this are dropped
-    # Find those two with a gradient-free density pass. "auto" runs it only while it pays: it is
-    # skipped (and re-tried every `prepass_retry` steps) once it keeps over `prepass_max_keep`.
-    density_prepass: Literal["auto", "on", "off"] = "auto"
-    prepass_max_keep: float = Field(0.6, gt=0.0, le=1.0)
-    prepass_retry: int = Field(16, ge=1)
-    transient_start_step: int = Field(500, ge=0)  # static-only (plain MSE) before: β would swallow everything
-    near_min: float = Field(0.02, ge=0.0)  # model units in front of the camera centre
-    embedding_lr_factor: float = Field(0.1, gt=0.0)
-    train_background: Background = "random"
-    eval_background: Background = "black"
 
 
 class NerfWHashModel(NerfModel):

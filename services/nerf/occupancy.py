@@ -7,22 +7,11 @@ from dataclasses import dataclass
 from typing import Callable
 
 import torch
-from pydantic import BaseModel, Field
 from torch import nn
 
+from services.nerf.config import OccupancyConfig
+
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
-
-
-class OccupancyConfig(BaseModel):
-    resolution: int = Field(64, ge=4)
-    # 32 and a 10 % subset (plus the occupied cells): fox, 1 thread, the update cost 15.6 -> 6.5 ms of a 106 ms step.
-    update_every: int = Field(32, ge=1)
-    start_step: int = Field(16, ge=0)  # no update before: the untrained field says nothing about space
-    warmup_steps: int = Field(256, ge=0)  # every cell is re-evaluated during warm-up; a subset after
-    subset_fraction: float = Field(0.1, gt=0.0, le=1.0)
-    ema_decay: float = Field(0.95, gt=0.0, lt=1.0)
-    opacity_threshold: float = Field(0.01, gt=0.0)  # a cell is empty if one step through it is this transparent
-    eval_chunk: int = Field(65536, ge=1024)
 
 
 class OccupancyGrid(nn.Module):

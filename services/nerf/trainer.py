@@ -8,53 +8,21 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, Union
+from typing import Callable
 
 import torch
-from pydantic import BaseModel, Field, model_validator
 
-from services.nerf.baseline import BaselineModelConfig, NerfWBaseline
+from services.nerf.baseline import NerfWBaseline
+from services.nerf.config import BaselineModelConfig, HashModelConfig, TrainerConfig
 from services.nerf.data import RayBundle, RayDataset
-from services.nerf.losses import LossConfig, mse_to_psnr, nerfw_loss
-from services.nerf.models import HashModelConfig, NerfModel, NerfWHashModel, evaluating
+from services.nerf.losses import mse_to_psnr, nerfw_loss
+from services.nerf.models import NerfModel, NerfWHashModel, evaluating
 from services.nerf.renderer import render_chunked
-from services.nerf.scene_box import SceneBox
-from shared.contracts.scene import TrainingCurvePoint
+from shared.contracts.scene import SceneBox, TrainingCurvePoint
 from shared.errors import InputError
 from shared.stage_context import StageContext, raise_if_cancelled
 
 CHECKPOINT_VERSION = 1
-
-ModelConfig = Annotated[Union[HashModelConfig, BaselineModelConfig], Field(discriminator="kind")]
-
-
-class TrainerConfig(BaseModel):
-    model: ModelConfig = HashModelConfig()
-    loss: LossConfig = LossConfig()
-    max_steps: int = Field(30000, ge=1)
-    # CPU-tuned: many small steps beat few big ones (fox, 1 thread: 256 rays/step, lr 2e-2 was best).
-    batch_rays: int = Field(256, ge=1)
-    lr: float = Field(2e-2, gt=0.0)
-    lr_final_ratio: float = Field(0.1, gt=0.0, le=1.0)  # exponential decay over the run (steps or budget)
-    warmup_steps: int = Field(20, ge=0)
-    time_budget_s: float | None = Field(None, gt=0.0)  # training compute time; evaluation is not counted
-    checkpoint_interval: int = Field(500, ge=1)  # steps
-    eval_interval: int = Field(250, ge=1)  # steps between curve points
-    eval_every_s: float | None = Field(None, gt=0.0)  # or: training seconds between curve points
-    eval_at_s: list[float] = []  # and: curve points when training time passes these (early, dense points)
-    eval_rays: int = Field(4096, ge=1)  # fixed training rays for the default curve metric
-    log_interval: int = Field(10, ge=1)
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    seed: int = 0
-    flush_denormal: bool = True  # CPU: denormal floats (tiny grads) made steps ~3x slower; process-wide flag
-
-    @model_validator(mode="before")
-    @classmethod
-    def _default_model_kind(cls, data: Any) -> Any:
-        model = data.get("model") if isinstance(data, dict) else None
-        if isinstance(model, dict) and "kind" not in model:
-            data = {**data, "model": {**model, "kind": "nerfw-hash"}}
-        return data
 
 
 @dataclass

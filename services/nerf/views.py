@@ -12,19 +12,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, Field
 
+from services.nerf.config import ViewSelectionConfig
 from services.nerf.data import find_image
 from shared.contracts.cameras import CamerasFile
 from shared.errors import InputError
-
-
-class ViewSelectionConfig(BaseModel):
-    num_views: int | None = Field(None, ge=1)  # None: min(number of registered frames, max_views)
-    max_views: int = Field(100, ge=1)
-    direction_weight: float = Field(1.0, ge=0.0)  # λ: a unit of direction vs a unit of normalised position
-    kmeans_iters: int = Field(50, ge=1)
-    seed: int = 0
 
 
 def camera_features(centers: np.ndarray, directions: np.ndarray, direction_weight: float) -> np.ndarray:

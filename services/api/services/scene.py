@@ -11,12 +11,11 @@ import numpy as np
 from services.api.deps import AppServices
 from services.api.services.episodes import episode_store, stage_state
 from services.nerf.export import appearance_of, depth_png16, render_camera
-from services.nerf.scene_box import SceneBox
 from services.nerf.trainer import LoadedModel, load_checkpoint
 from shared.contracts import artifacts as keys
 from shared.contracts.jobs import EpisodeRecord, Stage
-from shared.contracts.scene import (DensityGridInfo, NerfArtifacts, NerfTraining, RenderRequest, SceneBoxOut,
-                                    SceneInfo, SelectedViews, TrainingSummary)
+from shared.contracts.scene import (DensityGridInfo, NerfArtifacts, NerfTraining, RenderRequest, SceneBox,
+                                    SceneBoxOut, SceneInfo, SelectedViews, TrainingSummary)
 from shared.errors import InputError, MissingArtifact
 from shared.geometry.density_grid import read_grid_header
 from shared.store.base import ObjectNotFound, PrefixedStore

@@ -1,0 +1,173 @@
+"""Settings of the NeRF stage (episode option key "nerf") and of its parts: importable without torch, so the
+API validates options without loading the trainer."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import Field, model_validator
+
+from shared.contracts.scene import SceneBoxConfig
+from shared.stage_contract import StrictModel
+
+Background = Literal["black", "white", "gray", "random"]
+
+
+class HashGridConfig(StrictModel):
+    num_levels: int = Field(16, ge=1)
+    features_per_level: int = Field(2, ge=1)
+    log2_table_size: int = Field(19, ge=4, le=26)
+    base_resolution: int = Field(16, ge=1)
+    max_resolution: int = Field(2048, ge=1)
+    init_scale: float = 1e-4
+
+
+# CPU-sized default (Instant-NGP uses 16 levels, 2^19 rows, 2048): 4 dense + 8 hashed levels.
+CPU_HASH_GRID = HashGridConfig(num_levels=12, log2_table_size=17, base_resolution=16, max_resolution=1024)
+
+
+class FieldConfig(StrictModel):
+    hash_grid: HashGridConfig = CPU_HASH_GRID
+    density_hidden: int = Field(64, ge=1)
+    density_layers: int = Field(1, ge=0)
+    geo_feat_dim: int = Field(15, ge=1)
+    color_hidden: int = Field(64, ge=1)
+    color_layers: int = Field(2, ge=1)
+    sh_degree: int = Field(4, ge=1, le=4)
+    appearance_dim: int = Field(16, ge=0)  # 0: no per-image appearance
+    use_transient: bool = True
+    transient_dim: int = Field(16, ge=1)
+    transient_hidden: int = Field(32, ge=1)
+    transient_layers: int = Field(1, ge=0)
+    beta_min: float = Field(0.1, gt=0.0)
+    density_bias: float = 0.0  # pre-activation shift of σ = exp(·); initial σ ~ 1 per model unit
+
+
+class OccupancyConfig(StrictModel):
+    resolution: int = Field(64, ge=4)
+    # 32 and a 10 % subset (plus the occupied cells): fox, 1 thread, the update cost 15.6 -> 6.5 ms of a 106 ms step.
+    update_every: int = Field(32, ge=1)
+    start_step: int = Field(16, ge=0)  # no update before: the untrained field says nothing about space
+    warmup_steps: int = Field(256, ge=0)  # every cell is re-evaluated during warm-up; a subset after
+    subset_fraction: float = Field(0.1, gt=0.0, le=1.0)
+    ema_decay: float = Field(0.95, gt=0.0, lt=1.0)
+    opacity_threshold: float = Field(0.01, gt=0.0)  # a cell is empty if one step through it is this transparent
+    eval_chunk: int = Field(65536, ge=1024)
+
+
+class HashModelConfig(StrictModel):
+    kind: Literal["nerfw-hash"] = "nerfw-hash"
+    field: FieldConfig = FieldConfig()
+    occupancy: OccupancyConfig = OccupancyConfig()
+    # Marching step = box diagonal (2√3) / this. Fox, 300 s on one CPU thread: 256 gave +0.5 dB held-out
+    # over 128 (coarse steps blur surfaces); 512 lost it again to slower steps.
+    steps_per_diagonal: int = Field(256, ge=16)
+    early_stop_eps: float = Field(1e-4, ge=0.0)  # samples behind this transmittance are dropped
+    prune_alpha: float = Field(1e-3, ge=0.0)  # samples whose static opacity is below this are dropped
+    # Find those two with a gradient-free density pass. "auto" runs it only while it pays: it is
+    # skipped (and re-tried every `prepass_retry` steps) once it keeps over `prepass_max_keep`.
+    density_prepass: Literal["auto", "on", "off"] = "auto"
+    prepass_max_keep: float = Field(0.6, gt=0.0, le=1.0)
+    prepass_retry: int = Field(16, ge=1)
+    transient_start_step: int = Field(500, ge=0)  # static-only (plain MSE) before: β would swallow everything
+    near_min: float = Field(0.02, ge=0.0)  # model units in front of the camera centre
+    embedding_lr_factor: float = Field(0.1, gt=0.0)
+    train_background: Background = "random"
+    eval_background: Background = "black"
+
+
+class BaselineModelConfig(StrictModel):
+    kind: Literal["nerfw-baseline"] = "nerfw-baseline"
+    depth: int = Field(8, ge=2)
+    width: int = Field(256, ge=8)
+    skip_layer: int = 4
+    pos_frequencies: int = Field(10, ge=0)
+    dir_frequencies: int = Field(4, ge=0)
+    num_coarse: int = Field(64, ge=2)
+    num_fine: int = Field(64, ge=0)
+    appearance_dim: int = Field(48, ge=0)
+    use_transient: bool = True
+    transient_dim: int = Field(16, ge=1)
+    transient_layers: int = Field(4, ge=1)
+    beta_min: float = Field(0.1, gt=0.0)
+    transient_start_step: int = Field(500, ge=0)  # as the hash model: static-only (plain MSE) before
+    near_min: float = Field(0.02, ge=0.0)
+    train_background: Background = "random"
+    eval_background: Background = "black"
+
+
+ModelConfig = Annotated[Union[HashModelConfig, BaselineModelConfig], Field(discriminator="kind")]
+
+
+class LossConfig(StrictModel):
+    lambda_u: float = Field(0.01, ge=0.0)  # weight of the mean transient density
+    beta_log_offset: float = 3.0  # NeRF-W (nerf_pl) adds 3 so the log β term stays positive: no effect on grads
+    coarse_weight: float = Field(1.0, ge=0.0)  # the baseline's coarse render, plain MSE
+    distortion_weight: float = Field(0.0, ge=0.0)  # mip-NeRF 360 distortion: turns early fog into surfaces
+
+
+class TrainerConfig(StrictModel):
+    model: ModelConfig = HashModelConfig()
+    loss: LossConfig = LossConfig()
+    max_steps: int = Field(30000, ge=1)
+    # CPU-tuned: many small steps beat few big ones (fox, 1 thread: 256 rays/step, lr 2e-2 was best).
+    batch_rays: int = Field(256, ge=1)
+    lr: float = Field(2e-2, gt=0.0)
+    lr_final_ratio: float = Field(0.1, gt=0.0, le=1.0)  # exponential decay over the run (steps or budget)
+    warmup_steps: int = Field(20, ge=0)
+    time_budget_s: float | None = Field(None, gt=0.0)  # training compute time; evaluation is not counted
+    checkpoint_interval: int = Field(500, ge=1)  # steps
+    eval_interval: int = Field(250, ge=1)  # steps between curve points
+    eval_every_s: float | None = Field(None, gt=0.0)  # or: training seconds between curve points
+    eval_at_s: list[float] = []  # and: curve points when training time passes these (early, dense points)
+    eval_rays: int = Field(4096, ge=1)  # fixed training rays for the default curve metric
+    log_interval: int = Field(10, ge=1)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = 0
+    flush_denormal: bool = True  # CPU: denormal floats (tiny grads) made steps ~3x slower; process-wide flag
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_model_kind(cls, data: Any) -> Any:
+        model = data.get("model") if isinstance(data, dict) else None
+        if isinstance(model, dict) and "kind" not in model:
+            data = {**data, "model": {**model, "kind": "nerfw-hash"}}
+        return data
+
+
+class DataConfig(StrictModel):
+    downscale: float = Field(1.0, ge=1.0)
+    use_masks: bool = True
+    mask_dilate_px: int = Field(0, ge=0)  # at the downscaled resolution
+
+
+class ViewSelectionConfig(StrictModel):
+    num_views: int | None = Field(None, ge=1)  # None: min(number of registered frames, max_views)
+    max_views: int = Field(100, ge=1)
+    direction_weight: float = Field(1.0, ge=0.0)  # λ: a unit of direction vs a unit of normalised position
+    kmeans_iters: int = Field(50, ge=1)
+    seed: int = 0
+
+
+class AppearanceConfig(StrictModel):
+    steps: int = Field(40, ge=0)
+    batch_rays: int = Field(2048, ge=1)
+    lr: float = Field(5e-2, gt=0.0)
+    init: str = Field("mean", pattern="^(mean|zero)$")  # start from the mean training embedding, or zeros
+    chunk_rays: int = Field(8192, ge=1)
+    score_initial: bool = False  # also score the right half before optimisation (one more render)
+    seed: int = 0
+
+
+class NerfStageConfig(StrictModel):
+    views: ViewSelectionConfig = ViewSelectionConfig()
+    data: DataConfig = DataConfig(downscale=4.0)
+    scene_box: SceneBoxConfig = SceneBoxConfig()
+    trainer: TrainerConfig = TrainerConfig(time_budget_s=600.0)
+    grid_resolution: int = Field(128, ge=2)
+    heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
+    mesh: bool = True
+    video: bool = True  # orbit video of the set (nerf/orbit.mp4)
+    video_frames: int = Field(48, ge=2)
+    video_width: int = Field(320, ge=16)  # pixels; height from the median camera's aspect
+    checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
