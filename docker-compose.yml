@@ -1,4 +1,4 @@
-# Redis, the API and the stage workers (sfm, nerf, humans) sharing one store volume (local-folder backend).
+# Redis, the API and the stage workers (ingest+sfm, nerf, humans) sharing one store volume (local-folder backend).
 # Episodes to process by server path go under ./data/episodes (mounted read-only at /data/episodes).
 x-env: &env
   SITCOMS3D_REDIS_URL: redis://redis:6379/0
@@ -24,9 +24,9 @@ services:
     volumes: [store:/data/store, ./data/episodes:/data/episodes:ro]
     depends_on: {redis: {condition: service_healthy}}
 
-  worker-sfm:
+  worker-sfm:  # ingest (reads the episode's media) and sfm; a comma list of queues is one worker
     build: {context: ., dockerfile: deploy/Dockerfile}
-    command: ["sitcoms3d", "worker", "--queue", "sfm", "--concurrency", "1"]
+    command: ["sitcoms3d", "worker", "--queue", "ingest,sfm", "--concurrency", "1"]
     environment: *env
     volumes: [store:/data/store, ./data/episodes:/data/episodes:ro]
     depends_on: {redis: {condition: service_healthy}}

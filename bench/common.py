@@ -18,8 +18,9 @@ def write_result(result: dict, out: str | None, name: str) -> Path:
 
 
 def ensure_sfm(episode: Path, sfm_out: Path, options: dict) -> float | None:
-    """Run the sfm stage on `episode` into `sfm_out` (stage `options`) unless it finished there before;
-    returns its wall time (None: cached)."""
+    """Run the sfm stage (and ingest, which it requires) on `episode` into `sfm_out` unless it finished there
+    before; `options` as `sitcoms3d run --options` takes them (services.pipeline.options.PipelineOptions: a preset
+    and per-stage overrides). Returns its wall time (None: cached)."""
     from services.pipeline.embedded import run_embedded
     from shared.contracts import artifacts as keys
 

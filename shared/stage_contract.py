@@ -60,6 +60,9 @@ class StageSpec(Generic[C]):
     writes: tuple[str, ...] = ()  # artifact keys (or prefixes) it may write
     requires: tuple[Stage, ...] = ()  # stages that must have run before it (added to a request that omits them)
     reads_media: bool = False  # needs StageRun.episode_dir
+    # The artifact the stage writes last: where the store holds it, the stage finished there, and a request that
+    # needs the stage only as a dependency skips it (the command line over an existing output folder).
+    done_key: str | None = None
     presets: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # name -> partial overrides
 
     def make_config(self, overrides: Mapping[str, Any] | None = None, preset: str = "default") -> C:

@@ -15,6 +15,8 @@ from fastapi.testclient import TestClient
 from services.api.main import create_app
 from services.api.openapi import render, spec_document
 from shared.config import Settings
+from shared.contracts.jobs import Stage
+from shared.jobs.repository import JobRepository
 from tests.conftest import REPO_ROOT
 
 API_REDIS = "redis://127.0.0.1:6379/14"
@@ -57,8 +59,9 @@ def post_folder(client, path, headers=ACME, **extra):
 
 
 def queued_task_ids() -> list[str]:
+    """Task ids waiting in any stage queue."""
     r = redis.Redis.from_url(API_REDIS)
-    return [json.loads(m)["headers"]["id"] for m in r.lrange("sfm", 0, -1)]
+    return [json.loads(m)["headers"]["id"] for s in Stage for m in r.lrange(s.value, 0, -1)]
 
 
 def test_auth_required(client, settings, tmp_path):
@@ -72,12 +75,13 @@ def test_submit_folder_creates_jobs_and_enqueues_the_first_stage(client, tmp_pat
     r = post_folder(client, make_folder(tmp_path))
     assert r.status_code == 202, r.text
     body = r.json()
-    assert body["created"] and set(body["stage_job_ids"]) == {"sfm"}
-    assert queued_task_ids() == [body["stage_job_ids"]["sfm"]]
+    assert body["created"] and list(body["stage_job_ids"]) == ["ingest", "sfm"]  # sfm requires ingest
+    assert queued_task_ids() == [body["stage_job_ids"]["ingest"]]
     job = client.get(f"/v1/jobs/{body['stage_job_ids']['sfm']}", headers=ACME).json()
     assert job["state"] == "queued" and job["parent_id"] == body["pipeline_job_id"]
+    assert "tenant" not in job
     page = client.get("/v1/jobs", params={"episode": body["episode_id"]}, headers=ACME).json()
-    assert page["total"] == 2 and {j["kind"] for j in page["items"]} == {"pipeline", "stage"}
+    assert page["total"] == 3 and {j["kind"] for j in page["items"]} == {"pipeline", "stage"}
 
 
 def test_idempotency_key_returns_same_ids(client, tmp_path):
@@ -142,8 +146,14 @@ def test_unknown_stage_is_refused(client, tmp_path):
 
 def test_pipeline_of_all_stages_is_queued_in_order(client, tmp_path):
     body = post_folder(client, make_folder(tmp_path), stages=["humans", "sfm", "nerf"]).json()
-    assert list(body["stage_job_ids"]) == ["sfm", "nerf", "humans"]
-    assert queued_task_ids() == [body["stage_job_ids"]["sfm"]]  # the next ones follow as each succeeds
+    assert list(body["stage_job_ids"]) == ["ingest", "sfm", "nerf", "humans"]
+    assert queued_task_ids() == [body["stage_job_ids"]["ingest"]]  # the next ones follow as each succeeds
+
+
+def test_a_new_episode_runs_the_stages_its_request_needs(client, tmp_path):
+    body = post_folder(client, make_folder(tmp_path), stages=["nerf"]).json()
+    assert list(body["stage_job_ids"]) == ["ingest", "sfm", "nerf"]
+    assert client.get(f"/v1/episodes/{body['episode_id']}", headers=ACME).json()["stages"] == ["ingest", "sfm", "nerf"]
 
 
 def test_multipart_upload_is_stored_under_the_episode(client, settings):
@@ -217,3 +227,55 @@ def test_declared_upload_size_is_checked_first(client):
     big = io.BytesIO(b"\0" * 500_000)
     r = client.post("/v1/episodes", files=[("files", ("a.mp4", big, "video/mp4"))], headers=ACME)
     assert r.status_code == 413 and "exceeds 400000" in r.json()["error"]["message"]
+
+
+def stored_options(episode_id: str) -> dict:
+    return JobRepository.from_url(API_REDIS).get_episode(episode_id, "acme").options
+
+
+@pytest.mark.parametrize("options,key", [
+    ({"ingest": {"sample_fpz": 1}}, "options.ingest.sample_fpz"),
+    ({"ingest": {"sample_fps": -1}}, "options.ingest.sample_fps"),
+    ({"sfm": {"sfm": {"max_image_size": 1200}}}, "options.sfm.sfm"),  # the old nested shape
+    ({"sfm": {"max_image_size": "big"}}, "options.sfm.max_image_size"),
+    ({"nerf": {"trainer": {"max_stepz": 10}}}, "options.nerf.trainer.max_stepz"),
+    ({"nerf": {"grid_resolution": 1}}, "options.nerf.grid_resolution"),
+    ({"humans": {"keypoints": "guess"}}, "options.humans.keypoints"),
+    ({"gaze": {}}, "options.gaze"),
+    ({"preset": "fastest"}, "options.preset"),
+])
+def test_a_wrong_option_is_refused_at_submit_naming_its_key(client, tmp_path, options, key):
+    r = post_folder(client, make_folder(tmp_path), stages=["humans", "nerf"], options=options)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_input"
+    assert key in r.json()["error"]["message"]
+    files = [("files", ("a.jpg", jpeg_bytes(), "image/jpeg"))]
+    r = client.post("/v1/episodes", files=files, data={"stages": "nerf", "options": json.dumps(options)}, headers=ACME)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_input"
+    assert key in r.json()["error"]["message"]
+    assert queued_task_ids() == []
+
+
+@pytest.mark.xfail(strict=True, reason="TODO(merge): HumansStageConfig becomes a StrictModel in the humans branch")
+def test_an_unknown_humans_option_is_refused(client, tmp_path):
+    r = post_folder(client, make_folder(tmp_path), stages=["humans"], options={"humans": {"keypoint": "detect"}})
+    assert r.status_code == 422 and "options.humans.keypoint" in r.json()["error"]["message"]
+
+
+def test_options_are_stored_as_the_user_set_them(client, tmp_path):
+    options = {"preset": "quick", "sfm": {"max_image_size": 1200}, "nerf": {"trainer": {"max_steps": 50}}}
+    body = post_folder(client, make_folder(tmp_path), stages=["nerf"], options=options).json()
+    assert stored_options(body["episode_id"]) == options  # not the defaults: the preset still applies later
+    files = [("files", ("a.jpg", jpeg_bytes(), "image/jpeg"))]
+    r = client.post("/v1/episodes", files=files, data={"options": json.dumps({"sfm": {"use_masks": False}})},
+                    headers=ACME)
+    assert r.status_code == 202, r.text
+    assert stored_options(r.json()["episode_id"]) == {"sfm": {"use_masks": False}}
+
+
+def test_the_spec_lists_every_stage_option():
+    schemas = spec_document()["components"]["schemas"]
+    options = schemas["PipelineOptions"]
+    assert options["additionalProperties"] is False
+    assert set(options["properties"]) == {"preset"} | {s.value for s in Stage}
+    assert schemas["SfmConfig"]["properties"]["max_image_size"]["default"] == 1600
+    assert schemas["EpisodeCreate"]["properties"]["options"]["$ref"] == "#/components/schemas/PipelineOptions"

@@ -24,7 +24,7 @@ from shared.store.local import LocalStore
 from tests.conftest import REPO_ROOT, TEST_REDIS_URL, free_port, shared_data
 
 HEADERS = {"X-API-Key": "e2e-key"}
-FAST_SFM = {"sfm": {"sfm": {"max_num_features": 4096}}}
+FAST_SFM = {"preset": "quick"}
 
 
 class Stack:
@@ -57,7 +57,7 @@ class Stack:
     def start_worker(self) -> None:
         log = open(self.root / "worker.log", "ab")
         self.worker = subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "services.worker.celery_worker", "worker", "-Q", "sfm",
+            [sys.executable, "-m", "celery", "-A", "services.worker.celery_worker", "worker", "-Q", "ingest,sfm",
              "--concurrency", "1", "--loglevel", "INFO", "-n", f"sfm-e2e-{self.port}@%h", "--without-gossip",
              "--without-mingle", "--without-heartbeat"],
             cwd=REPO_ROOT, env=self.env, stdout=log, stderr=log)
@@ -179,7 +179,7 @@ def test_fox_subset_uploaded_end_to_end(stack: Stack, tmp_path):
 def test_cancel_stops_the_running_reconstruction(stack: Stack, synthetic_episode):
     folder = stack.episodes / "to_cancel"
     shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
-    slow = {"sfm": {"sfm": {"max_num_features": 16000, "max_image_size": 3200}}}
+    slow = {"sfm": {"max_num_features": 16000, "max_image_size": 3200}}
     ids = stack.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)}, "options": slow}).json()
     sfm_id = ids["stage_job_ids"]["sfm"]
     deadline = time.time() + 120

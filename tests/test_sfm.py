@@ -15,7 +15,7 @@ from shared.contracts.frames import EpisodeManifest, FrameIndex, FrameRole
 from shared.geometry.camera_metrics import compare_camera_files
 from shared.geometry.conventions import opengl_to_opencv_c2w
 
-FAST = {"sfm": {"sfm": {"max_num_features": 4096}}}
+QUICK = {"preset": "quick"}
 
 
 def copy_episode(src: Path, dest: Path) -> Path:
@@ -36,7 +36,7 @@ def reconstructed(synthetic_episode, tmp_path_factory):
                                                    "time_s": (last.time_s or 0) + 1, "mask": None}))
     (episode / "episode.json").write_text(manifest.model_dump_json())
     out = root / "out"
-    written = run_embedded(episode, out, ["sfm"], options=FAST, progress=False)
+    written = run_embedded(episode, out, ["sfm"], options=QUICK, progress=False)
     return out, written
 
 
@@ -77,7 +77,7 @@ def test_artifacts_written(reconstructed):
         assert (out / "sfm" / "model" / "binary" / name).is_file()
     assert (out / "sfm" / "model" / "text" / "images.txt").is_file()
     assert (out / "sfm" / "points3d.ply").stat().st_size > 1000
-    assert "cameras.json" in written["sfm"]
+    assert "cameras.json" in written["sfm"] and "frames.json" in written["ingest"]  # sfm required ingest
 
 
 def test_exports_agree_with_cameras(reconstructed):
@@ -119,8 +119,7 @@ def test_known_cameras_skip_reconstruction(synthetic_episode, tmp_path):
 def test_retrieval_matching_on_a_larger_budget(synthetic_episode, tmp_path):
     """The scalable strategy (VLAD retrieval + sequential neighbours) registers the episode too."""
     episode = copy_episode(synthetic_episode.root, tmp_path / "episode")
-    options = {"sfm": {"sfm": {"max_num_features": 4096,
-                               "matching": {"strategy": "retrieval", "retrieval_neighbours": 5}}}}
+    options = {"preset": "quick", "sfm": {"matching": {"strategy": "retrieval", "retrieval_neighbours": 5}}}
     out = tmp_path / "out"
     run_embedded(episode, out, ["sfm"], options=options, progress=False)
     cams = CamerasFile.model_validate_json((out / "cameras.json").read_text())

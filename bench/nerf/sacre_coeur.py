@@ -28,10 +28,9 @@ import torch
 
 from bench.common import RESULTS, ensure_sfm, write_result
 from bench.nerf.fox import PrintContext
+from services.nerf.config import NerfStageConfig
 from services.nerf.data import DataConfig, RayDataset, load_dataset
 from services.nerf.inspect import ImageLayers, inside_outside_mean, render_appearance_swap, render_layers
-from services.nerf.scene_box import SceneBox
-from services.nerf.stage import NerfStageConfig
 from services.nerf.trainer import TrainerConfig, load_model, train
 from services.nerf.views import count_mask_pixels
 from services.persons.detector import DetectorConfig, PersonDetector
@@ -40,6 +39,7 @@ from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
+from shared.contracts.scene import SceneBox
 
 REPO = Path(__file__).resolve().parents[2]
 IMAGES = REPO.parent / "shared" / "data" / "sacre_coeur" / "datasets" / "sacre_coeur" / "mapping"
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     sfm_out = args.work / "sfm"
-    options = {"sfm": {"ingest": {"max_long_side": args.max_long_side}, "sfm": {"num_threads": args.threads}}}
+    options = {"ingest": {"max_long_side": args.max_long_side}, "sfm": {"num_threads": args.threads}}
     sfm_seconds = ensure_sfm(args.images, sfm_out, options)
     cameras = CamerasFile.model_validate_json((sfm_out / keys.CAMERAS).read_text())
     names = [f.image_name for f in cameras.registered()]

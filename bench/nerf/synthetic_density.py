@@ -39,17 +39,17 @@ import torch
 
 from bench.common import RESULTS, ensure_sfm, write_result
 from bench.nerf.fox import PrintContext
+from services.nerf.config import NerfStageConfig
 from services.nerf.data import load_dataset
 from services.nerf.export import density_grid
 from services.nerf.inspect import (distance_summary, inside_grid, nearest_distances, occupied_mask,
                                    surface_mask, voxel_points)
-from services.nerf.scene_box import SceneBox
-from services.nerf.stage import NerfStageConfig
 from services.nerf.trainer import load_model, train
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
+from shared.contracts.scene import SceneBox
 from shared.geometry.camera_metrics import compare_camera_files
 from shared.geometry.density_grid import DensityGrid
 from shared.geometry.similarity import Similarity
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown variants {variants}")
     episode, sfm_out = args.work / "episode", args.work / "sfm"
     ensure_episode(episode, args.seed)
-    sfm_seconds = ensure_sfm(episode, sfm_out, {"sfm": {"sfm": {"num_threads": args.threads}}})
+    sfm_seconds = ensure_sfm(episode, sfm_out, {"sfm": {"num_threads": args.threads}})
 
     gt_cams = CamerasFile.model_validate_json((episode / "ground_truth" / "cameras.json").read_text())
     est_cams = CamerasFile.model_validate_json((sfm_out / keys.CAMERAS).read_text())

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import write_result
+from shared.stage_contract import PRESET_NAMES
 
 REPO = Path(__file__).resolve().parents[2]
 FOX = REPO.parent / "shared" / "data" / "fox" / "data" / "nerf" / "fox"
@@ -143,6 +144,7 @@ def main() -> int:
     ap.add_argument("--skip-plain", action="store_true")
     ap.add_argument("--skip-fox", action="store_true")
     ap.add_argument("--seed", type=int, default=0, help="synthetic episode seed")
+    ap.add_argument("--preset", default="default", choices=list(PRESET_NAMES), help="our stages' preset")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="sitcoms3d-bench-") as tmp:
@@ -157,17 +159,18 @@ def main() -> int:
                 for v in variants:
                     out = tmp / f"fox_{v}"
                     # fox has no people: the masker still runs (as in production) but finds nothing to mask
-                    stats = run_child(v, episode, out, {})
+                    stats = run_child(v, episode, out, {"preset": args.preset})
                     rows.append({"dataset": f"fox@{args.scale:g}", "variant": v, **stats, **score(out, reference)})
         from shared.synthetic import SyntheticEpisodeConfig, generate_episode
 
         synth = generate_episode(tmp / "synthetic", SyntheticEpisodeConfig(seed=args.seed))
-        for v, options in (("ours", {}), ("ours-unmasked", {"sfm": {"sfm": {"use_masks": False}}})):
+        for v, options in (("ours", {"preset": args.preset}),
+                           ("ours-unmasked", {"preset": args.preset, "sfm": {"use_masks": False}})):
             out = tmp / f"synthetic_{v}"
             stats = run_child("ours", synth.root, out, options)
             rows.append({"dataset": "synthetic", "variant": v, **stats, **score(out, synth.cameras)})
     print_table(rows)
-    result = {"rows": rows, "scale": args.scale, "cpu_count": os.cpu_count(),
+    result = {"rows": rows, "scale": args.scale, "preset": args.preset, "cpu_count": os.cpu_count(),
               "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     fox_rows = {r["variant"]: r for r in rows if r["dataset"].startswith("fox")}
     if "ours" in fox_rows and "plain" in fox_rows:

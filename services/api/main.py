@@ -10,7 +10,9 @@ from fastapi.responses import JSONResponse
 
 from services.api.cache import LruCache
 from services.api.deps import AppServices
+from services.api.openapi import add_body_schemas
 from services.api.routes import episodes, health, humans, jobs, scene
+from services.api.schemas import EpisodeCreate
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -53,4 +55,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(humans.router)
     app.include_router(scene.router)
+    add_body_schemas(app, EpisodeCreate)
     return app

@@ -6,6 +6,25 @@ import json
 from pathlib import Path
 
 from fastapi import FastAPI
+from pydantic import BaseModel
+
+
+def add_body_schemas(app: FastAPI, *models: type[BaseModel]) -> None:
+    """Bodies a route parses itself (JSON or multipart, see routes/episodes.py) are invisible to FastAPI: put their
+    schemas, and those they refer to, into the spec's components so that its $refs resolve."""
+    generate = app.openapi
+
+    def openapi() -> dict:
+        spec = generate()  # cached by FastAPI after the first call; the additions below are idempotent
+        components = spec.setdefault("components", {}).setdefault("schemas", {})
+        for model in models:
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in schema.pop("$defs", {}).items():
+                components.setdefault(name, sub)
+            components.setdefault(model.__name__, schema)
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def spec_document(app: FastAPI | None = None) -> dict:

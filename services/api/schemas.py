@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Annotated, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, Field
 
+from services.pipeline.options import PipelineOptions
 from shared.contracts.cameras import CamerasFile
-from shared.contracts.jobs import JobError, JobState, Stage
+from shared.contracts.jobs import EpisodeView, JobView, Stage
 from shared.errors import ErrorCode
 
 T = TypeVar("T")
@@ -27,7 +27,10 @@ class S3Source(BaseModel):
 class EpisodeCreate(BaseModel):
     source: Annotated[FolderSource | S3Source, Field(discriminator="kind")]
     stages: list[Stage] = [Stage.SFM]
-    options: dict = Field(default_factory=dict, description='per-stage overrides, e.g. {"sfm": {"sfm": {...}}}')
+    options: PipelineOptions = Field(
+        default_factory=PipelineOptions,
+        description='a preset and per-stage overrides, e.g. {"preset": "quick", "sfm": {"max_image_size": 1200}}; '
+                    'an unknown key or a wrong value is refused (422)')
     cameras: CamerasFile | None = Field(None, description="known cameras: the SfM stage skips reconstruction")
 
 
@@ -38,33 +41,12 @@ class EpisodeCreated(BaseModel):
     created: bool = Field(description="false when an earlier request with the same Idempotency-Key made it")
 
 
-class EpisodeOut(BaseModel):
-    id: str
+class EpisodeOut(EpisodeView):
     source_kind: str
-    stages: list[Stage]
-    pipeline_job_id: str
-    stage_job_ids: dict[Stage, str]
-    created_at: datetime
 
 
-class JobOut(BaseModel):
-    id: str
-    episode_id: str
-    kind: Literal["pipeline", "stage"]
-    stage: Stage | None
-    parent_id: str | None
-    children: list[str]
-    state: JobState
-    progress: float
-    message: str
-    warnings: list[str]
-    error: JobError | None
-    artifacts: list[str]
-    attempts: int
-    created_at: datetime
-    updated_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
+class JobOut(JobView):
+    """A job as the API serves it: the record without its tenant."""
 
 
 class Page(BaseModel, Generic[T]):

@@ -23,6 +23,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True) -> int:
     t_gen = time.perf_counter() - t0
     print(f"generated {len(episode.images)} frames in {t_gen:.1f} s under {episode.root}")
     t0 = time.perf_counter()
+    shutil.rmtree(out / "result", ignore_errors=True)  # a fresh episode: nothing of an earlier run is reused
     run_embedded(episode.root, out / "result", ["sfm"], progress=progress)
     t_sfm = time.perf_counter() - t0
     estimated = CamerasFile.model_validate_json((out / "result" / "cameras.json").read_text())
@@ -33,7 +34,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True) -> int:
         ("median rotation error", f"{errors.median_rotation_deg:.3f} deg"),
         ("median centre error", f"{errors.median_center_error_pct_of_spread:.3f} % of camera spread"),
         ("median focal error", f"{errors.median_focal_error_pct:.3f} %"),
-        ("SfM stage wall time", f"{t_sfm:.1f} s"),
+        ("ingest + SfM wall time", f"{t_sfm:.1f} s"),
     ]
     width = max(len(r[0]) for r in rows)
     print("\nsitcoms3d demo: cameras against ground truth (after a similarity alignment)")

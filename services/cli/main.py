@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -14,8 +13,9 @@ from shared.errors import Sitcoms3dError
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from services.pipeline.embedded import run_embedded
+    from services.pipeline.options import parse_options
 
-    options = json.loads(args.options) if args.options else {}
+    options = parse_options(args.options)  # before any stage runs: a bad key exits 2, naming it
     written = run_embedded(Path(args.episode_dir), Path(args.out), args.stages.split(","),
                            Path(args.cameras) if args.cameras else None, options, progress=not args.quiet)
     for stage, keys in written.items():
@@ -38,9 +38,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_worker(args: argparse.Namespace) -> int:
-    queues = args.queue.split(",")
-    for q in queues:
-        Stage(q)
+    from services.pipeline.registry import parse_stages
+
+    queues = [s.value for s in parse_stages(q.strip() for q in args.queue.split(",") if q.strip())]
     argv = [sys.executable, "-m", "celery", "-A", "services.worker.celery_worker", "worker", "-Q", ",".join(queues),
             "--concurrency", str(args.concurrency), "--loglevel", args.loglevel, "-n", f"{'+'.join(queues)}@%h"]
     os.execv(sys.executable, argv)
@@ -61,9 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run stages on an episode folder in this process (no Redis)")
     run.add_argument("episode_dir")
     run.add_argument("--out", required=True, help="output folder; cameras.json lands at OUT/cameras.json")
-    run.add_argument("--stages", default="sfm", help="comma-separated stages (default: sfm)")
-    run.add_argument("--cameras", help="known cameras.json (sitcoms3d.cameras/v1): skip reconstruction")
-    run.add_argument("--options", help='JSON of per-stage overrides, e.g. \'{"sfm": {"sfm": {"max_image_size": 1200}}}\'')
+    run.add_argument("--stages", default="sfm",
+                     help="comma-separated stages (default: sfm); the stages they require run too, unless OUT "
+                          "already holds their output")
+    run.add_argument("--cameras", help="known cameras.json (sitcoms3d.cameras/v1): the sfm stage uses them instead "
+                                       "of reconstructing")
+    run.add_argument("--options", help='JSON: a preset and per-stage overrides, e.g. '
+                                       '\'{"preset": "quick", "sfm": {"max_image_size": 1200}}\'')
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
 
@@ -80,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(func=_cmd_serve)
 
     worker = sub.add_parser("worker", help="start a Celery worker for one or more stage queues")
-    worker.add_argument("--queue", required=True, help="sfm, nerf or humans (comma-separated for several)")
+    worker.add_argument("--queue", required=True, help=f"{', '.join(s.value for s in Stage)} (comma-separated for several)")
     worker.add_argument("--concurrency", type=int, default=1)
     worker.add_argument("--loglevel", default="INFO")
     worker.set_defaults(func=_cmd_worker)

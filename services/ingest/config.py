@@ -4,18 +4,21 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import Field, field_validator
 
 from services.persons.detector import DetectorConfig
 from services.persons.masker import MaskerConfig, MaskerName
 from services.persons.segmentation import SegmentationConfig
+from shared.stage_contract import StrictModel
 
 
 def _normalise_extensions(values: list[str]) -> list[str]:
     return sorted({v.lower().lstrip(".") for v in values if v.strip(".")})
 
 
-class IngestConfig(BaseModel):
+class IngestConfig(StrictModel):
+    """The ingest stage's options (episode option key "ingest")."""
+
     # extensions without the dot, matched case-insensitively
     image_extensions: list[str] = Field(default_factory=lambda: ["jpg", "jpeg", "png"], validate_default=True)
     video_extensions: list[str] = Field(default_factory=lambda: ["mp4", "mkv", "avi", "mov"], validate_default=True)

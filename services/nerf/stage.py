@@ -1,56 +1,40 @@
 """The NeRF stage: registered frames + cameras → NeRF-W of the static set, its density grid, renders, an orbit
 video, a mesh.
 
-`main(conf, outputs, ctx)` reads the SfM artifacts from the episode's store view and writes its own there.
+`main(conf, run)` reads the SfM artifacts from the run's store and writes its own there.
 Training checkpoints go to the store as they are written, so a re-delivered or restarted task resumes.
 """
 
 from __future__ import annotations
 
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, Field
-
-from services.nerf.data import DataConfig, load_dataset
+from services.nerf.config import NerfStageConfig
+from services.nerf.data import load_dataset
 from services.nerf.export import density_grid, mesh_surface, render_orbit_video, render_views, write_mesh
-from services.nerf.scene_box import SceneBox, SceneBoxConfig
-from services.nerf.trainer import TrainerConfig, load_model, train
-from services.nerf.views import ViewSelectionConfig, count_mask_pixels, select_views
+from services.nerf.trainer import load_model, train
+from services.nerf.views import count_mask_pixels, select_views
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
-from shared.contracts.scene import NerfTraining, SelectedViews
+from shared.contracts.jobs import Stage
+from shared.contracts.scene import NerfTraining, SceneBox, SelectedViews
 from shared.errors import InputError, MissingArtifact, Sitcoms3dError
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
+from shared.stage_contract import StageRun, StageSpec, StageSummary
 from shared.store.base import ObjectStore
 
 
-class NerfStageConfig(BaseModel):
-    views: ViewSelectionConfig = ViewSelectionConfig()
-    data: DataConfig = DataConfig(downscale=4.0)
-    scene_box: SceneBoxConfig = SceneBoxConfig()
-    trainer: TrainerConfig = TrainerConfig(time_budget_s=600.0)
-    grid_resolution: int = Field(128, ge=2)
-    heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
-    mesh: bool = True
-    video: bool = True  # orbit video of the set (nerf/orbit.mp4)
-    video_frames: int = Field(48, ge=2)
-    video_width: int = Field(320, ge=16)  # pixels; height from the median camera's aspect
-    checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
-
-
-class NerfSummary(BaseModel):
+class NerfSummary(StageSummary):
     views: int
     steps: int
     train_seconds: float
     final_psnr: float
     stopped_by: str
     resumed_from_step: int
-    artifacts: list[str]
 
 
 class CheckpointSync:
@@ -80,59 +64,54 @@ class CheckpointSync:
         return self.inner.cancelled()
 
 
-def _fetch_inputs(outputs: ObjectStore, tmp: Path) -> tuple[CamerasFile, dict[str, str | None], np.ndarray | None]:
-    if not outputs.exists(keys.CAMERAS):
+def _fetch_inputs(store: ObjectStore, tmp: Path) -> tuple[CamerasFile, dict[str, str | None], np.ndarray | None]:
+    if not store.exists(keys.CAMERAS):
         raise MissingArtifact("the NeRF stage needs cameras.json: run the sfm stage first (or supply cameras)")
-    cameras = outputs.get_model(keys.CAMERAS, CamerasFile)
+    cameras = store.get_model(keys.CAMERAS, CamerasFile)
     if len(cameras.registered()) < 2:
         raise InputError(f"the NeRF stage needs at least 2 registered frames, cameras.json has "
                          f"{len(cameras.registered())}")
-    index = outputs.get_model(keys.FRAMES_INDEX, FrameIndex) if outputs.exists(keys.FRAMES_INDEX) else None
+    index = store.get_model(keys.FRAMES_INDEX, FrameIndex) if store.exists(keys.FRAMES_INDEX) else None
     mask_names = {f.image_name: f.mask_name for f in index.frames} if index else {}
     for f in cameras.registered():
-        outputs.get_file(keys.FRAMES_PREFIX + f.image_name, tmp / "frames" / f.image_name)
+        store.get_file(keys.FRAMES_PREFIX + f.image_name, tmp / "frames" / f.image_name)
         mask = mask_names.get(f.image_name)
-        if mask and outputs.exists(keys.MASKS_PREFIX + mask):
-            outputs.get_file(keys.MASKS_PREFIX + mask, tmp / "masks" / mask)
+        if mask and store.exists(keys.MASKS_PREFIX + mask):
+            store.get_file(keys.MASKS_PREFIX + mask, tmp / "masks" / mask)
     points = None
-    if outputs.exists(keys.SPARSE_POINTS):
-        outputs.get_file(keys.SPARSE_POINTS, tmp / "points3d.ply")
+    if store.exists(keys.SPARSE_POINTS):
+        store.get_file(keys.SPARSE_POINTS, tmp / "points3d.ply")
         points = read_ply_points(tmp / "points3d.ply")
     return cameras, mask_names, points
 
 
-def main(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path | None = None
-         ) -> NerfSummary:
-    with tempfile.TemporaryDirectory(prefix="sitcoms3d-nerf-", dir=work_dir) as tmp:
-        return _run(conf, outputs, ctx, Path(tmp))
-
-
-def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Path) -> NerfSummary:
+def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
+    store, ctx, tmp = run.store, run.ctx, run.work_dir
     ctx.progress(0.0, "fetching frames and cameras")
-    cameras, mask_names, points = _fetch_inputs(outputs, tmp)
+    cameras, mask_names, points = _fetch_inputs(store, tmp)
     registered = cameras.registered()
     names = [f.image_name for f in registered]
     mask_pixels = count_mask_pixels(tmp / "masks", names, mask_names)
     views = select_views(cameras, mask_pixels, conf.views)
-    outputs.put_json(keys.NERF_VIEWS, SelectedViews(views=views, person_pixels={n: mask_pixels[n] for n in views}))
+    store.put_json(keys.NERF_VIEWS, SelectedViews(views=views, person_pixels={n: mask_pixels[n] for n in views}))
     centres = np.array([f.c2w()[:3, 3] for f in registered])
     box = SceneBox.from_points(points, centres, conf.scene_box)
-    outputs.put_bytes(keys.NERF_SCENE_BOX, box.to_json().encode())
+    store.put_bytes(keys.NERF_SCENE_BOX, box.to_json().encode())
     raise_if_cancelled(ctx)
 
     ctx.progress(0.03, f"loading {len(views)} training views")
     dataset = load_dataset(cameras, tmp / "frames", box, names=views, mask_dir=tmp / "masks",
                            mask_names=mask_names, config=conf.data)
     checkpoint = tmp / "checkpoint.pt"
-    if outputs.exists(keys.NERF_CHECKPOINT):
-        outputs.get_file(keys.NERF_CHECKPOINT, checkpoint)
-    sync = CheckpointSync(ctx, checkpoint, outputs, conf.checkpoint_sync_s)
+    if store.exists(keys.NERF_CHECKPOINT):
+        store.get_file(keys.NERF_CHECKPOINT, checkpoint)
+    sync = CheckpointSync(ctx, checkpoint, store, conf.checkpoint_sync_s)
     try:
         result = train(conf.trainer, dataset, ScaledContext(sync, 0.05, 0.85), checkpoint)
     finally:
         sync.sync(force=True)  # a cancelled or failed run keeps what it learnt
     written = [keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT]
-    outputs.put_json(keys.NERF_TRAINING, NerfTraining(
+    store.put_json(keys.NERF_TRAINING, NerfTraining(
         steps=result.steps, train_seconds=result.wall_time_s, final_psnr=result.final_psnr,
         final_loss=result.final_loss, stopped_by=result.stopped_by, resumed_from_step=result.resumed_from_step,
         curve=result.curve))
@@ -143,7 +122,7 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
     model, _ = load_model(checkpoint, conf.trainer.device)
     grid = density_grid(model, conf.grid_resolution)
     grid.save(tmp / "density_grid.npz")
-    outputs.put_file(keys.NERF_DENSITY_GRID, tmp / "density_grid.npz")
+    store.put_file(keys.NERF_DENSITY_GRID, tmp / "density_grid.npz")
     written.append(keys.NERF_DENSITY_GRID)
 
     heldout = [n for n in names if n not in set(views)][: conf.heldout_renders]
@@ -153,7 +132,7 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
         data = load_dataset(cameras, tmp / "frames", box, names=heldout, config=conf.data.model_copy(
             update={"use_masks": False}))
         render_views(model, data, tmp / "renders")
-        written += outputs.put_tree(keys.NERF_RENDERS_PREFIX.rstrip("/"), tmp / "renders")
+        written += store.put_tree(keys.NERF_RENDERS_PREFIX.rstrip("/"), tmp / "renders")
     if conf.video:
         raise_if_cancelled(ctx)
 
@@ -162,13 +141,13 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
             raise_if_cancelled(ctx)
 
         render_orbit_video(model, cameras, tmp / "orbit.mp4", conf.video_frames, conf.video_width, on_frame=on_frame)
-        outputs.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
+        store.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
         written.append(keys.NERF_VIDEO)
     if conf.mesh:
         try:
             surface = mesh_surface(grid)
             for key in (keys.NERF_MESH, keys.NERF_MESH_GLB):
-                outputs.put_file(key, write_mesh(tmp / Path(key).name, *surface))
+                store.put_file(key, write_mesh(tmp / Path(key).name, *surface))
                 written.append(key)
         except Sitcoms3dError as exc:
             ctx.warn(f"no scene mesh: {exc.message}")
@@ -177,3 +156,23 @@ def _run(conf: NerfStageConfig, outputs: ObjectStore, ctx: StageContext, tmp: Pa
                        final_psnr=result.final_psnr, stopped_by=result.stopped_by,
                        resumed_from_step=result.resumed_from_step, artifacts=sorted(written))
 
+
+
+# Budgets in training seconds (steps cap them); quick is for trying an episode out, quality for a final set.
+# "default" repeats NerfStageConfig's own nested defaults so that an override of another key of `data` or
+# `trainer` keeps them (a nested dict replaces the whole default sub-model when validated).
+PRESETS = {
+    "quick": {"data": {"downscale": 8.0}, "grid_resolution": 64, "heldout_renders": 1, "video_frames": 12,
+              "video_width": 160, "trainer": {"time_budget_s": 120.0}},
+    "default": {"data": {"downscale": 4.0}, "trainer": {"time_budget_s": 600.0}},
+    "quality": {"data": {"downscale": 2.0}, "grid_resolution": 192, "trainer": {"time_budget_s": 3600.0}},
+}
+
+SPEC = StageSpec(
+    name=Stage.NERF, config=NerfStageConfig, main=main,
+    reads=(keys.CAMERAS, keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.SPARSE_POINTS,
+           keys.NERF_CHECKPOINT),
+    writes=(keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT, keys.NERF_TRAINING, keys.NERF_DENSITY_GRID,
+            keys.NERF_RENDERS_PREFIX, keys.NERF_VIDEO, keys.NERF_MESH, keys.NERF_MESH_GLB),
+    requires=(Stage.SFM,), presets=PRESETS,
+)

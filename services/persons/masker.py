@@ -8,15 +8,16 @@ from typing import Literal, Protocol
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from services.persons.detector import DetectorConfig, PersonBox, PersonDetector
 from services.persons.segmentation import PersonSegmenter, SegmentationConfig, fill_box, segments_to_mask
+from shared.stage_contract import StrictModel
 
 MaskerName = Literal["none", "boxes", "segmentation"]
 
 
-class MaskerConfig(BaseModel):
+class MaskerConfig(StrictModel):
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     dilation_px: int | None = Field(None, ge=0)  # fixed dilation; None: dilation_fraction of the diagonal

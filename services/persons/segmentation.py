@@ -8,9 +8,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.persons.detector import PersonBox
+from shared.stage_contract import StrictModel
 
 
-class SegmentationConfig(BaseModel):
+class SegmentationConfig(StrictModel):
     threshold: float = Field(0.5, gt=0.0, lt=1.0)  # on the soft mask
     # The crop is the box grown by this fraction of its size on each side, so arms and feet just
     # outside the box are kept; person pixels are only accepted inside this crop.

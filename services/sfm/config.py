@@ -1,13 +1,15 @@
-"""Configuration of the structure-from-motion stage."""
+"""Configuration of the structure-from-motion stage (light: the API validates options with it)."""
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import Field
+
+from shared.stage_contract import StrictModel
 
 
-class MatchingConfig(BaseModel):
+class MatchingConfig(StrictModel):
     # "auto": exhaustive up to `exhaustive_max_images` keyframes, else retrieval (VLAD) + sequential neighbours.
     strategy: Literal["auto", "exhaustive", "retrieval"] = "auto"
     exhaustive_max_images: int = Field(150, ge=2)
@@ -19,7 +21,9 @@ class MatchingConfig(BaseModel):
     max_num_matches: int = 32768
 
 
-class SfmConfig(BaseModel):
+class SfmConfig(StrictModel):
+    """The sfm stage's options (episode option key "sfm")."""
+
     max_image_size: int = Field(1600, ge=64)  # SIFT runs on images downscaled to this long side
     max_num_features: int = Field(8192, ge=256)
     use_masks: bool = True

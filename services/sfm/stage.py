@@ -1,20 +1,16 @@
-"""The SfM stage: episode folder → frames, person masks, calibrated cameras. Knows nothing of Celery or HTTP.
+"""The SfM stage: the ingested frames and person masks → calibrated cameras. Knows nothing of Celery or HTTP.
 
-`main(conf, inputs, outputs, ctx)`: reads the episode from a local folder, writes every artifact through the
-object store `outputs` (keys in shared.contracts.artifacts), reports through `ctx`.
+`main(conf, run)` reads frames.json, frames/ and masks/ from the run's store (the ingest stage wrote them) and,
+where the store holds `known_cameras.json` (supplied by the user), turns those into cameras.json instead of
+reconstructing. Every artifact goes through the store (keys in shared.contracts.artifacts).
 """
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
-from pydantic import BaseModel
-
-from services.ingest.config import IngestConfig
-from services.ingest.run import ingest_episode
 from services.sfm.colmap import ColmapJob, ColmapResult
 from services.sfm.config import SfmConfig
 from services.sfm.export import cameras_from_result, nerfstudio_transforms, sitcoms3d_release
@@ -23,32 +19,12 @@ from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile, CameraFrame
 from shared.contracts.frames import FrameIndex, FrameRole
-from shared.errors import InputError
+from shared.contracts.jobs import Stage
+from shared.contracts.sfm import SfmSummary
+from shared.errors import InputError, MissingArtifact
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
+from shared.stage_contract import StageRun, StageSpec
 from shared.store.base import ObjectStore
-
-
-class SfmStageConfig(BaseModel):
-    ingest: IngestConfig = IngestConfig()
-    sfm: SfmConfig = SfmConfig()
-
-
-class SfmInputs(BaseModel):
-    episode_dir: Path
-    known_cameras: CamerasFile | None = None
-
-
-class SfmSummary(BaseModel):
-    frames: int
-    keyframes: int
-    registered: int
-    unregistered: list[str]
-    points3d: int
-    mean_reprojection_error_px: float | None
-    matching_strategy: str | None
-    used_known_cameras: bool
-    timings_s: dict[str, float] = {}
-    artifacts: list[str]
 
 
 def write_colmap_masks(index: FrameIndex, masks_dir: Path, out_dir: Path) -> Path:
@@ -84,44 +60,45 @@ def align_known_cameras(known: CamerasFile, index: FrameIndex, ctx: StageContext
     return CamerasFile(frames=frames)
 
 
-def _upload_model(outputs: ObjectStore, result: ColmapResult) -> list[str]:
-    written = outputs.put_tree(keys.SFM_MODEL_BINARY.rstrip("/"), result.model_dir)
-    written += outputs.put_tree(keys.SFM_MODEL_TEXT.rstrip("/"), result.text_dir)
-    outputs.put_file(keys.SPARSE_POINTS, result.points_ply)
+def _upload_model(store: ObjectStore, result: ColmapResult) -> list[str]:
+    written = store.put_tree(keys.SFM_MODEL_BINARY.rstrip("/"), result.model_dir)
+    written += store.put_tree(keys.SFM_MODEL_TEXT.rstrip("/"), result.text_dir)
+    store.put_file(keys.SPARSE_POINTS, result.points_ply)
     return written + [keys.SPARSE_POINTS]
 
 
-def main(conf: SfmStageConfig, inputs: SfmInputs, outputs: ObjectStore, ctx: StageContext,
-         work_dir: Path | None = None) -> SfmSummary:
-    with tempfile.TemporaryDirectory(prefix="sitcoms3d-sfm-", dir=work_dir) as tmp:
-        return _run(conf, inputs, outputs, ctx, Path(tmp))
+def load_frame_index(store: ObjectStore) -> FrameIndex:
+    if not store.exists(keys.FRAMES_INDEX):
+        raise MissingArtifact("the SfM stage needs frames.json: run the ingest stage first")
+    return store.get_model(keys.FRAMES_INDEX, FrameIndex)
 
 
-def _run(conf: SfmStageConfig, inputs: SfmInputs, outputs: ObjectStore, ctx: StageContext, tmp: Path) -> SfmSummary:
-    frames_dir, masks_dir = tmp / "frames", tmp / "masks"
-    index = ingest_episode(inputs.episode_dir, conf.ingest, frames_dir, masks_dir, ScaledContext(ctx, 0.0, 0.2))
-    raise_if_cancelled(ctx)
-    ctx.progress(0.2, f"storing {len(index.frames)} frames and masks")
-    written = outputs.put_tree(keys.FRAMES_PREFIX.rstrip("/"), frames_dir)
-    written += outputs.put_tree(keys.MASKS_PREFIX.rstrip("/"), masks_dir)
-    outputs.put_json(keys.FRAMES_INDEX, index)
-    written.append(keys.FRAMES_INDEX)
-
+def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
+    store, ctx, tmp = run.store, run.ctx, run.work_dir
+    index = load_frame_index(store)
+    known = store.get_model(keys.KNOWN_CAMERAS, CamerasFile) if store.exists(keys.KNOWN_CAMERAS) else None
+    written: list[str] = []
     result: ColmapResult | None = None
-    if inputs.known_cameras is not None:
-        cameras = align_known_cameras(inputs.known_cameras, index, ctx)
+    if known is not None:
+        cameras = align_known_cameras(known, index, ctx)
         points = np.zeros((0, 3))
     else:
         keyframes = [f.image_name for f in index.frames if f.role == FrameRole.KEYFRAME]
         samples = [f.image_name for f in index.frames if f.role == FrameRole.SAMPLE]
         if len(keyframes) < 2:
             raise InputError(f"structure-from-motion needs at least 2 keyframes, the episode gave {len(keyframes)}")
-        mask_dir = write_colmap_masks(index, masks_dir, tmp / "colmap_masks") if conf.sfm.use_masks else None
+        ctx.progress(0.0, f"fetching {len(index.frames)} frames and masks")
+        frames_dir, masks_dir = tmp / "frames", tmp / "masks"
+        store.get_tree(keys.FRAMES_PREFIX.rstrip("/"), frames_dir)
+        if conf.use_masks:
+            store.get_tree(keys.MASKS_PREFIX.rstrip("/"), masks_dir)
+        raise_if_cancelled(ctx)
+        mask_dir = write_colmap_masks(index, masks_dir, tmp / "colmap_masks") if conf.use_masks else None
         job = ColmapJob(image_dir=frames_dir, mask_dir=mask_dir, keyframes=keyframes, samples=samples,
-                        work_dir=tmp / "colmap", config=conf.sfm)
-        result = run_isolated(job, ScaledContext(ctx, 0.25, 0.92))
+                        work_dir=tmp / "colmap", config=conf)
+        result = run_isolated(job, ScaledContext(ctx, 0.1, 0.92))
         cameras = cameras_from_result(result, index)
-        written += _upload_model(outputs, result)
+        written += _upload_model(store, result)
         points = read_ply_points(result.points_ply)
 
     raise_if_cancelled(ctx)
@@ -131,19 +108,34 @@ def _run(conf: SfmStageConfig, inputs: SfmInputs, outputs: ObjectStore, ctx: Sta
         ctx.warn(f"frame {name} could not be registered")
     registered = cameras.registered()
     if len(registered) >= 1:
-        outputs.put_json(keys.EXPORT_NERFSTUDIO, nerfstudio_transforms(cameras))
-        outputs.put_json(keys.EXPORT_SITCOMS3D, sitcoms3d_release(cameras, points))
+        store.put_json(keys.EXPORT_NERFSTUDIO, nerfstudio_transforms(cameras))
+        store.put_json(keys.EXPORT_SITCOMS3D, sitcoms3d_release(cameras, points))
         written += [keys.EXPORT_NERFSTUDIO, keys.EXPORT_SITCOMS3D]
     summary = SfmSummary(
         frames=len(index.frames), keyframes=sum(f.role == FrameRole.KEYFRAME for f in index.frames),
         registered=len(registered), unregistered=unregistered, points3d=len(points),
         mean_reprojection_error_px=result.mean_reprojection_error_px if result else None,
         matching_strategy=result.matching_strategy if result else None,
-        used_known_cameras=inputs.known_cameras is not None, timings_s=result.timings_s if result else {},
+        used_known_cameras=known is not None, timings_s=result.timings_s if result else {},
         artifacts=[],
     )
-    outputs.put_json(keys.SFM_REPORT, summary)
+    store.put_json(keys.SFM_REPORT, summary)
     # cameras.json last: its presence means the stage finished.
-    outputs.put_bytes(keys.CAMERAS, cameras.to_json().encode())
+    store.put_bytes(keys.CAMERAS, cameras.to_json().encode())
     summary.artifacts = sorted(written + [keys.SFM_REPORT, keys.CAMERAS])
     return summary
+
+
+PRESETS = {
+    "quick": {"max_image_size": 1024, "max_num_features": 4096},
+    "default": {},
+    "quality": {"max_image_size": 3200, "max_num_features": 16384},
+}
+
+SPEC = StageSpec(
+    name=Stage.SFM, config=SfmConfig, main=main,
+    reads=(keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.KNOWN_CAMERAS),
+    writes=(keys.SFM_MODEL_BINARY, keys.SFM_MODEL_TEXT, keys.SPARSE_POINTS, keys.EXPORT_NERFSTUDIO,
+            keys.EXPORT_SITCOMS3D, keys.SFM_REPORT, keys.CAMERAS),
+    requires=(Stage.INGEST,), done_key=keys.CAMERAS, presets=PRESETS,
+)

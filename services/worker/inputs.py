@@ -1,11 +1,11 @@
-"""Puts an episode's media where the SfM stage can read it: a server folder as is, else a local copy."""
+"""Puts an episode's media where the stages reading it (ingest; humans' precomputed detections) can: a server
+folder as is, else a local copy."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from shared.contracts import artifacts as keys
-from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import EpisodeRecord
 from shared.errors import InputError
 from shared.store.base import ObjectStore
@@ -34,9 +34,3 @@ def materialize_episode(episode: EpisodeRecord, episode_store: ObjectStore, scra
     bucket, prefix = parse_s3_url(source.location)
     S3Store(bucket, prefix, endpoint_url=s3_endpoint_url).get_tree("", target)
     return target
-
-
-def known_cameras(episode_store: ObjectStore) -> CamerasFile | None:
-    if not episode_store.exists(keys.KNOWN_CAMERAS):
-        return None
-    return episode_store.get_model(keys.KNOWN_CAMERAS, CamerasFile)

@@ -12,13 +12,15 @@ from pathlib import Path
 
 import redis
 
-from services.pipeline.registry import STAGES_READING_MEDIA, StageRun, run_stage
+from services.pipeline.options import parse_options
+from services.pipeline.registry import reads_media, run_stage
 from services.worker.context import LeaseHeartbeat, RedisStageContext
-from services.worker.inputs import known_cameras, materialize_episode
+from services.worker.inputs import materialize_episode
 from shared.config import Settings
 from shared.contracts.jobs import JobError, JobRecord, JobState
 from shared.errors import Cancelled, ErrorCode, Sitcoms3dError, TransientError
 from shared.jobs.repository import JobRepository
+from shared.stage_contract import StageRun
 from shared.store.base import ObjectStore, PrefixedStore
 
 log = logging.getLogger(__name__)
@@ -88,11 +90,13 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
     try:
         with LeaseHeartbeat(repo, job.id, owner, LEASE_TTL_S), \
                 tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
+            options = parse_options(episode.options)  # validated at submit; again here, as stored
             episode_dir = (materialize_episode(episode, episode_store, Path(scratch), settings.s3_endpoint_url)
-                           if job.stage in STAGES_READING_MEDIA else None)
-            run = StageRun(episode_dir=episode_dir, store=episode_store, ctx=ctx, options=episode.options,
-                           known_cameras=known_cameras(episode_store), work_dir=Path(scratch))
-            artifacts = run_stage(job.stage, run)
+                           if reads_media(job.stage) else None)
+            work_dir = Path(scratch) / "work"
+            work_dir.mkdir()
+            run = StageRun(store=episode_store, ctx=ctx, work_dir=work_dir, episode_dir=episode_dir)
+            artifacts = run_stage(job.stage, run, options)
         state, message = JobState.SUCCEEDED, f"stage {job.stage.value} succeeded"
     except Cancelled:
         state, message = JobState.CANCELLED, "cancelled by the user"

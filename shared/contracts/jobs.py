@@ -16,12 +16,13 @@ def utcnow() -> datetime:
 
 
 class Stage(str, Enum):
+    INGEST = "ingest"
     SFM = "sfm"
     NERF = "nerf"
     HUMANS = "humans"
 
 
-STAGE_ORDER: tuple[Stage, ...] = (Stage.SFM, Stage.NERF, Stage.HUMANS)
+STAGE_ORDER: tuple[Stage, ...] = (Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS)
 
 
 class JobState(str, Enum):
@@ -41,9 +42,10 @@ class JobError(BaseModel):
     message: str
 
 
-class JobRecord(BaseModel):
+class JobView(BaseModel):
+    """A job as its tenant sees it (the API's JobOut); the stored record adds what only the service needs."""
+
     id: str
-    tenant: str
     episode_id: str
     kind: Literal["pipeline", "stage"]
     stage: Stage | None = None
@@ -62,20 +64,35 @@ class JobRecord(BaseModel):
     finished_at: datetime | None = None
 
 
+class JobRecord(JobView):
+    """A job as kept in Redis."""
+
+    tenant: str
+
+
 class EpisodeSource(BaseModel):
     kind: Literal["folder", "s3", "upload"]
     location: str  # server path, s3://bucket/prefix, or the store prefix holding the upload
 
 
-class EpisodeRecord(BaseModel):
+class EpisodeView(BaseModel):
+    """An episode as its tenant sees it (the API's EpisodeOut adds the source's kind)."""
+
     id: str
-    tenant: str
-    source: EpisodeSource
     stages: list[Stage]
     pipeline_job_id: str
     stage_job_ids: dict[Stage, str]
-    options: dict = {}
     created_at: datetime = Field(default_factory=utcnow)
+
+
+class EpisodeRecord(EpisodeView):
+    """An episode as kept in Redis."""
+
+    tenant: str
+    source: EpisodeSource
+    # The user's explicit options (services.pipeline.options.PipelineOptions dumped with exclude_unset, so the
+    # preset still supplies everything the user left out); validated again by the worker.
+    options: dict = {}
 
     def artifact_prefix(self) -> str:
         return episode_prefix(self.tenant, self.id)

@@ -13,8 +13,8 @@ from services.pipeline.embedded import run_embedded
 from shared.contracts import artifacts as keys
 from shared.geometry.density_grid import DensityGrid, sample_density
 
-TINY = {"nerf": {"data": {"downscale": 8}, "grid_resolution": 48, "heldout_renders": 2, "video_frames": 4,
-                 "video_width": 32,
+TINY = {"preset": "quick",
+        "nerf": {"grid_resolution": 48, "heldout_renders": 2, "video_frames": 4, "video_width": 32,
                  "views": {"max_views": 14}, "checkpoint_sync_s": 0,
                  "trainer": {"max_steps": 300, "time_budget_s": 600, "checkpoint_interval": 100}}}
 # Steps, not seconds, bound the run: a loaded CI machine must not change what is tested.
@@ -32,6 +32,7 @@ def nerf_out(synthetic_episode, tmp_path_factory):
     pts = synthetic_episode.scene.sample_surface(4000, np.random.default_rng(0))
     write_ply(out / keys.SPARSE_POINTS, pts, np.zeros((0, 3), dtype=np.int32))
     written = run_embedded(episode, out, ["nerf"], options=TINY, progress=False)
+    assert list(written) == ["nerf"]  # ingest and sfm had finished in `out`: not run again
     return out, written["nerf"]
 
 

@@ -1,7 +1,5 @@
 from __future__ import annotations
 
-import json
-
 from fastapi import APIRouter, Depends, Header, Request
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
@@ -9,9 +7,10 @@ from starlette.datastructures import UploadFile
 from services.api.deps import AppServices, get_services, get_tenant
 from services.api.schemas import EpisodeCreate, EpisodeCreated, EpisodeOut, ErrorResponse, Page
 from services.api.services import episodes as episode_service
+from services.pipeline.options import describe_validation_error, parse_options
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
-from shared.contracts.jobs import EpisodeRecord, Stage
+from shared.contracts.jobs import EpisodeRecord, EpisodeView, Stage
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
 
 router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
@@ -29,30 +28,17 @@ _CREATE_BODY = {
                     "files": {"type": "array", "items": {"type": "string", "format": "binary"},
                               "description": "the episode's files; each part's filename is its relative path"},
                     "stages": {"type": "string", "description": "comma-separated stages, default 'sfm'"},
-                    "options": {"type": "string", "description": "JSON object of per-stage overrides"},
+                    "options": {"$ref": "#/components/schemas/PipelineOptions"},
                     "cameras": {"type": "string", "format": "binary", "description": "known cameras.json"},
                 },
-            }},
+            }, "encoding": {"options": {"contentType": "application/json"}}},
         },
     }
 }
 
 
 def _episode_out(ep: EpisodeRecord) -> EpisodeOut:
-    return EpisodeOut(id=ep.id, source_kind=ep.source.kind, stages=ep.stages, pipeline_job_id=ep.pipeline_job_id,
-                      stage_job_ids=ep.stage_job_ids, created_at=ep.created_at)
-
-
-def _parse_json_field(raw: str | None, what: str) -> dict:
-    if not raw:
-        return {}
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{what} is not valid JSON: {exc}") from exc
-    if not isinstance(value, dict):
-        raise InputError(f"{what} must be a JSON object")
-    return value
+    return EpisodeOut(**ep.model_dump(include=set(EpisodeView.model_fields)), source_kind=ep.source.kind)
 
 
 @router.post("", status_code=202, response_model=EpisodeCreated, responses=_ERRORS, openapi_extra=_CREATE_BODY)
@@ -69,7 +55,7 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
         form = await request.form(max_files=100_000, max_fields=100)
         files = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
         stages = [s.strip() for s in str(form.get("stages") or "sfm").split(",") if s.strip()]
-        options = _parse_json_field(form.get("options"), "options")  # type: ignore[arg-type]
+        options = parse_options(form.get("options"))  # type: ignore[arg-type]
         cameras = None
         cam_part = form.get("cameras")
         if isinstance(cam_part, UploadFile):
@@ -83,7 +69,7 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
     try:
         body = EpisodeCreate.model_validate_json(await request.body())
     except ValidationError as exc:
-        raise InputError(f"invalid request body: {exc}") from exc
+        raise InputError(f"invalid request body: {describe_validation_error(exc)}") from exc
     return episode_service.create_from_source(svc, tenant, body, idempotency_key)
 
 

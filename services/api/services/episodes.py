@@ -11,7 +11,8 @@ from fastapi import UploadFile
 from services.api.deps import AppServices
 from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source
 from services.ingest.config import IngestConfig
-from services.pipeline.registry import parse_stages
+from services.pipeline.options import PipelineOptions
+from services.pipeline.registry import plan_stages
 from services.worker.inputs import parse_s3_url
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -61,15 +62,17 @@ def safe_upload_name(name: str) -> str:
     return "/".join(p for p in parts if p != ".")
 
 
-def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage], options: dict
-                 ) -> tuple[EpisodeRecord, list[JobRecord]]:
+def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage], options: PipelineOptions
+                        ) -> tuple[EpisodeRecord, list[JobRecord]]:
+    """The records of a new episode: one job per stage (run in this order) under a pipeline job. The episode
+    keeps only the options the user set (`PipelineOptions.explicit`)."""
     episode_id, pipeline_id = new_id("ep"), new_id("job")
     stage_jobs = [JobRecord(id=new_id("job"), tenant=tenant, episode_id=episode_id, kind="stage", stage=s,
                             parent_id=pipeline_id) for s in stages]
     pipeline = JobRecord(id=pipeline_id, tenant=tenant, episode_id=episode_id, kind="pipeline",
                          children=[j.id for j in stage_jobs])
     episode = EpisodeRecord(id=episode_id, tenant=tenant, source=source, stages=stages, pipeline_job_id=pipeline_id,
-                            stage_job_ids={j.stage: j.id for j in stage_jobs}, options=options)
+                            stage_job_ids={j.stage: j.id for j in stage_jobs}, options=options.explicit())
     return episode, [pipeline, *stage_jobs]
 
 
@@ -86,7 +89,7 @@ def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[Job
 
 def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idempotency_key: str | None
                        ) -> EpisodeCreated:
-    stages = parse_stages(body.stages)
+    stages = plan_stages(body.stages)  # a new episode runs every stage the requested ones need
     if isinstance(body.source, FolderSource):
         folder = resolve_allowed_folder(body.source.path, svc.settings.allowed_roots)
         if not any(p.suffix.lower() in _supported_suffixes() for p in folder.rglob("*") if p.is_file()):
@@ -100,9 +103,10 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
     return _register_and_start(svc, episode, jobs, idempotency_key, body.cameras)
 
 
-def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], stages: list[Stage],
-                       options: dict, cameras: CamerasFile | None, idempotency_key: str | None) -> EpisodeCreated:
-    stages = parse_stages(stages)
+def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], stages: list[str],
+                       options: PipelineOptions, cameras: CamerasFile | None, idempotency_key: str | None
+                       ) -> EpisodeCreated:
+    stages = plan_stages(stages)
     if not files:
         raise Sitcoms3dError("the upload holds no file", ErrorCode.EMPTY_EPISODE)
     names = [safe_upload_name(f.filename or "") for f in files]
