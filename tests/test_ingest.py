@@ -378,3 +378,33 @@ def test_links_out_of_the_folder_are_not_read(tmp_path):
     scan = scan_episode(folder, fast_config())
     assert [m.name for m in scan.media] == ["inside.jpg"]
     assert any("link.jpg" in w and "outside" in w for w in scan.warnings)
+
+
+def test_the_ingest_stage_writes_frames_masks_and_index_to_the_store(tmp_path):
+    """The stage as the registry runs it: the media folder in, frames/, masks/ and frames.json (last) in the store."""
+    from services.pipeline.options import parse_options
+    from services.pipeline.registry import run_stage
+    from shared.contracts import artifacts as keys
+    from shared.contracts.jobs import Stage
+    from shared.errors import StageNotAvailable
+    from shared.stage_contract import StageRun
+    from shared.store.local import LocalStore
+
+    folder = tmp_path / "ep"
+    for name in ("a.jpg", "b.jpg"):
+        write_image(folder / name)
+    (folder / "masks").mkdir()
+    cv2.imwrite(str(folder / "masks/b.png"), np.full((48, 64), 255, np.uint8))
+    (folder / "episode.json").write_text(json.dumps({"frames": [
+        {"image": "a.jpg", "shot": "s1"}, {"image": "b.jpg", "shot": "s1", "mask": "masks/b.png"}]}))
+    store = LocalStore(tmp_path / "store")
+    (tmp_path / "work").mkdir()
+    run = StageRun(store=store, ctx=SilentContext(), work_dir=tmp_path / "work", episode_dir=folder)
+    written = run_stage(Stage.INGEST, run, parse_options({"ingest": {"masker": "none"}}))
+    assert written == sorted(["frames/a.jpg", "frames/b.jpg", "masks/b.jpg.png", keys.FRAMES_INDEX])
+    index = store.get_model(keys.FRAMES_INDEX, FrameIndex)
+    assert [(f.image_name, f.role, f.mask_name) for f in index.frames] == [
+        ("a.jpg", FrameRole.KEYFRAME, None), ("b.jpg", FrameRole.KEYFRAME, "b.jpg.png")]
+    with pytest.raises(StageNotAvailable, match="media folder"):
+        run_stage(Stage.INGEST, StageRun(store=store, ctx=SilentContext(), work_dir=tmp_path / "work"),
+                  parse_options(None))
