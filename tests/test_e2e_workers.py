@@ -144,7 +144,8 @@ def test_synthetic_folder_end_to_end(stack: Stack, synthetic_episode):
     assert cams["schema"] == "sitcoms3d.cameras/v1"
     registered = [f for f in cams["frames"] if f["registered"]]
     assert len(registered) >= len(cams["frames"]) - 1 >= 16
-    listed = {a["key"]: a for a in stack.get(f"/v1/jobs/{ids['stage_job_ids']['sfm']}/artifacts").json()}
+    # the pipeline's artifacts: frames.json and masks/ come from the ingest stage, the rest from sfm
+    listed = {a["key"]: a for a in stack.get(f"/v1/jobs/{ids['pipeline_job_id']}/artifacts").json()}
     assert {"cameras.json", "frames.json", "sfm/points3d.ply", "exports/nerfstudio/transforms.json",
             "exports/sitcoms3d/cameras.json"} <= set(listed)
     assert any(k.startswith("masks/") for k in listed) and any(k.startswith("sfm/model/text/") for k in listed)

@@ -9,7 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.pipeline.options import PipelineOptions, parse_options
-from services.pipeline.registry import plan_stages, run_stage
+from services.pipeline.registry import plan_stages, reads_media, run_stage
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import Stage
@@ -50,26 +50,25 @@ def load_cameras_file(path: Path) -> CamerasFile:
         raise InputError(f"{path} is not a sitcoms3d.cameras/v1 document: {exc}") from exc
 
 
-def run_embedded(episode_dir: Path, out_dir: Path, stages: list[str], cameras: Path | None = None,
+def run_embedded(episode_dir: Path, out_dir: Path, stages: list[str | Stage], cameras: Path | None = None,
                  options: PipelineOptions | dict | str | None = None, progress: bool = True) -> dict[str, list[str]]:
     """Runs the requested stages and those they require, in order, over the local store `out_dir`; a required
     stage whose output is already there is not run again. `cameras`: known cameras, stored as known_cameras.json
     for the sfm stage (which then runs). Returns the artifacts each stage wrote (keys relative to out_dir)."""
     opts = options if isinstance(options, PipelineOptions) else parse_options(options)
     store = LocalStore(out_dir)
-    requested = list(stages)
+    plan = plan_stages([*stages, Stage.SFM] if cameras is not None else stages, done_in=store)
     if cameras is not None:
         store.put_json(keys.KNOWN_CAMERAS, load_cameras_file(cameras))
-        requested.append(Stage.SFM.value)
-    plan = plan_stages(requested, done_in=store)
-    if cameras is None and Stage.SFM in plan and store.exists(keys.KNOWN_CAMERAS):
+    elif Stage.SFM in plan and store.exists(keys.KNOWN_CAMERAS):
         store.delete(keys.KNOWN_CAMERAS)  # an earlier run's --cameras: this run reconstructs
     written: dict[str, list[str]] = {}
     for stage in plan:
         ctx = ProgressBarContext(stage, progress)
         try:
             with tempfile.TemporaryDirectory(prefix=f"sitcoms3d-{stage.value}-") as work:
-                run = StageRun(store=store, ctx=ctx, work_dir=Path(work), episode_dir=Path(episode_dir))
+                run = StageRun(store=store, ctx=ctx, work_dir=Path(work),
+                               episode_dir=Path(episode_dir) if reads_media(stage) else None)
                 written[stage.value] = run_stage(stage, run, opts)
             ctx.progress(1.0, "done")
         finally:
