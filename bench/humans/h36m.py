@@ -37,13 +37,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.humans import metrics, skeleton  # noqa: E402
-from services.humans.body_model import AnnyBody, AnnyConfig  # noqa: E402
+from evaluation.humans import metrics  # noqa: E402
+from services.humans import skeleton  # noqa: E402
+from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
 from services.humans.cameras import Camera, undistort_points  # noqa: E402
 from services.humans.config import HumansStageConfig  # noqa: E402
-from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
-from services.humans.keypoints_io import ParseConfig, PersonKeypoints, make_person  # noqa: E402
-from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
+from services.humans.keypoints.sources import KeypointDetector  # noqa: E402
+from services.humans.keypoints.config import ParseConfig  # noqa: E402
+from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
+from services.humans.keypoints.io import make_person  # noqa: E402
+from services.humans.fit.config import MonocularConfig  # noqa: E402
+from services.humans.fit.monocular import fit_monocular  # noqa: E402
 from bench.common import write_result
 
 H36M = Path(__file__).resolve().parents[3] / "shared/data/h36m_coco_shelf/tests/data/h36m"

@@ -29,10 +29,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.humans import metrics  # noqa: E402
+from evaluation.humans import metrics  # noqa: E402
 from services.humans.config import HumansStageConfig  # noqa: E402
-from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
-from services.humans.keypoints_io import PersonKeypoints, parse_openpose  # noqa: E402
+from services.humans.keypoints.sources import KeypointDetector  # noqa: E402
+from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
+from services.humans.keypoints.io import parse_openpose  # noqa: E402
 from bench.common import write_result
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"

@@ -43,12 +43,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.humans import multishot, reid, skeleton  # noqa: E402
-from services.humans.body_model import AnnyBody, AnnyConfig  # noqa: E402
+from services.humans.fit import multishot  # noqa: E402
+from services.humans import reid, skeleton  # noqa: E402
+from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
 from services.humans.cameras import Camera, triangulate_dlt, undistort_points  # noqa: E402
 from services.humans.config import HumansStageConfig  # noqa: E402
-from services.humans.keypoint_sources import KeypointDetector  # noqa: E402
-from services.humans.keypoints_io import KeypointFrame, PersonKeypoints  # noqa: E402
+from services.humans.keypoints.sources import KeypointDetector  # noqa: E402
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints  # noqa: E402
 from bench.common import write_result
 
 DEMO = Path(__file__).resolve().parents[3] / "shared/data/panoptic_5view/tests/data/panoptic_body3d/demo"

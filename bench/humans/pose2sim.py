@@ -53,12 +53,16 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.humans import metrics, multishot, reid, skeleton  # noqa: E402
-from services.humans.body_model import AnnyBody, AnnyConfig  # noqa: E402
+from evaluation.humans import metrics  # noqa: E402
+from services.humans.fit import multishot  # noqa: E402
+from services.humans import reid, skeleton  # noqa: E402
+from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
 from services.humans.cameras import Camera, triangulate_dlt, undistort_points  # noqa: E402
-from services.humans.keypoints_io import KeypointFrame, PersonKeypoints, parse_openpose  # noqa: E402
-from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
-from services.humans.structure import StructureTerm  # noqa: E402
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints  # noqa: E402
+from services.humans.keypoints.io import parse_openpose  # noqa: E402
+from services.humans.fit.config import MonocularConfig  # noqa: E402
+from services.humans.fit.monocular import fit_monocular  # noqa: E402
+from services.humans.fit.structure import StructureTerm  # noqa: E402
 from shared.geometry.density_grid import DensityGrid  # noqa: E402
 from bench.common import write_result
 

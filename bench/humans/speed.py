@@ -24,13 +24,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.humans import multishot  # noqa: E402
-from services.humans.body_model import AnnyBody, AnnyConfig, BodyParams  # noqa: E402
+from services.humans.fit import multishot  # noqa: E402
+from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
+from services.humans.body.interface import BodyParams  # noqa: E402
 from services.humans.cameras import Camera  # noqa: E402
-from services.humans.keypoints_io import PersonKeypoints  # noqa: E402
-from services.humans.monocular import MonocularConfig, fit_monocular  # noqa: E402
-from services.humans.structure import StructureTerm  # noqa: E402
-from services.humans.synthetic import look_at_camera, person_from_joints, random_bodies  # noqa: E402
+from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
+from services.humans.fit.config import MonocularConfig  # noqa: E402
+from services.humans.fit.monocular import fit_monocular  # noqa: E402
+from services.humans.fit.structure import StructureTerm  # noqa: E402
+from evaluation.humans.synthetic import look_at_camera, person_from_joints, random_bodies  # noqa: E402
 from shared.geometry.density_grid import DensityGrid  # noqa: E402
 from bench.common import write_result
 

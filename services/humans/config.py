@@ -1,53 +1,36 @@
-"""Settings of the humans stage (episode option key "humans")."""
+"""Settings of the humans stage (episode option key "humans") and its presets.
+
+Every section refuses unknown keys (`StrictModel`). The sections: `keypoints` (keypoints/config.py),
+`multishot`, `monocular` and `structure` (fit/config.py), `tracker` (within-shot tracking). Importing
+this module pulls pydantic, numpy and (through the person detector's settings) cv2, not torch.
+"""
 
 from __future__ import annotations
 
-from pathlib import Path, PurePosixPath
-from typing import Literal
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import Field, field_validator
 
-from services.humans.keypoints_io import OpenPoseLayout, ParseConfig
-from services.humans.keypoints_mediapipe import MediapipeConfig
-from services.humans.monocular import MonocularConfig
-from services.humans.multishot import MultiShotConfig
-from services.humans.reid import TrackerConfig
-from services.humans.structure import StructureConfig
-from services.persons.detector import DetectorConfig
+from services.humans.fit.config import MonocularConfig, MultiShotConfig, StructureConfig
+from services.humans.keypoints.config import KeypointsConfig
 from shared.contracts import artifacts
-
-KeypointSource = Literal["detect", "openpose", "coco"]
-
-
-def _relative(value: str) -> str:
-    path = PurePosixPath(value)
-    if path.is_absolute() or ".." in path.parts or "\\" in value:
-        raise ValueError(f"{value!r} must be a relative path inside the episode folder")
-    return value
+from shared.stage_contract import StrictModel
 
 
-class HumansStageConfig(BaseModel):
-    # Where 2D keypoints come from: "detect" (person boxes, then BlazePose per box, on the stored
-    # frames), or precomputed detections in the episode folder: "openpose" (one OpenPose JSON per
-    # frame under `openpose_dir`, named after the frame: `<image stem>_keypoints.json` as OpenPose
-    # writes it, or `<image stem>.json`; sub-folders of the image name kept), "coco" (one COCO
-    # keypoint file `coco_file` whose image file_name is the frame's image name or its basename).
-    # Precomputed keypoints are in the source image's pixels; frames downscaled at ingest are rescaled.
-    keypoints: KeypointSource = "detect"
-    openpose_dir: str = "openpose"
-    openpose_layout: OpenPoseLayout = "auto"
-    coco_file: str = "keypoints.json"
-    parse: ParseConfig = Field(default_factory=ParseConfig)
+class TrackerConfig(StrictModel):
+    """Within-shot tracking (reid.track_shot)."""
 
-    detector: DetectorConfig = Field(default_factory=DetectorConfig)
-    blazepose: MediapipeConfig = Field(default_factory=MediapipeConfig)
-    # Second box source: BlazePose on the whole frame finds one person the box detector may miss
-    # (unusual poses); its landmarks' box is added when no detector box covers it.
-    blazepose_boxes: bool = True
-    box_overlap_iou: float = Field(0.3, ge=0.0, le=1.0)  # a BlazePose box overlapping a detector box this much is the same person
-    # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
-    # on a crop around them (see bench/humans/keypoints.py for the comparison).
-    blazepose_box_keypoints: Literal["whole_frame", "crop"] = "whole_frame"
+    min_similarity: float = Field(0.3, ge=0.0, le=1.0)  # below: not the same person
+    keypoint_weight: float = Field(0.5, ge=0.0, le=1.0)  # blend of keypoint similarity vs box IoU
+    max_gap: int = Field(5, ge=0)  # frames a track may go unseen and still be continued
+    oks_kappa: float = Field(0.1, gt=0.0)  # keypoint similarity falloff, fraction of person size
+
+
+class HumansStageConfig(StrictModel):
+    # `{"keypoints": "openpose"}` is short for `{"keypoints": {"source": "openpose"}}`.
+    keypoints: KeypointsConfig = Field(default_factory=KeypointsConfig)
 
     multishot: MultiShotConfig = Field(default_factory=MultiShotConfig)
     # Pair cost above which two detections are different people. pose2sim_lab: true pairs cost <= 0.03,
@@ -76,7 +59,26 @@ class HumansStageConfig(BaseModel):
     smpl_model_path: Path | None = None
     smpl_gender: Literal["neutral", "female", "male"] = "neutral"
 
-    @field_validator("openpose_dir", "coco_file")
+    @field_validator("keypoints", mode="before")
     @classmethod
-    def _inside_episode(cls, v: str) -> str:
-        return _relative(v)
+    def _source_name(cls, v: Any) -> Any:
+        return {"source": v} if isinstance(v, str) else v
+
+
+def _stages(root_iters: int, full_iters: int) -> list[dict[str, Any]]:
+    return [{"iters": root_iters, "free": ["root"]}, {"iters": full_iters}]
+
+
+# Partial overrides of the defaults (StageSpec.presets). quick: what the fast tests use (fewer
+# iterations and headings); quality: more of both, for a final run.
+HUMANS_PRESETS: Mapping[str, Mapping[str, Any]] = {
+    "quick": {
+        "multishot": {"n_yaw": 2, "hypothesis_iters": 4, "fit": {"stages": _stages(4, 20)}},
+        "monocular": {"n_yaw": 4, "hypothesis_iters": 4, "structure_iters": 6, "fit": {"stages": _stages(4, 12)}},
+    },
+    "default": {},
+    "quality": {
+        "multishot": {"n_yaw": 8, "hypothesis_iters": 8, "fit": {"stages": _stages(10, 60)}},
+        "monocular": {"n_yaw": 12, "hypothesis_iters": 8, "structure_iters": 20, "fit": {"stages": _stages(8, 40)}},
+    },
+}

@@ -20,9 +20,9 @@ import numpy as np
 import torch
 
 from services.humans import skeleton
-from services.humans.body_model import BodyModel, BodyParams
+from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera
-from services.humans.keypoints_io import KeypointFrame
+from shared.contracts.keypoints import KeypointFrame
 from shared.contracts.humans import FrameHumans, PersonFit, ReidFile
 from shared.geometry import glb
 

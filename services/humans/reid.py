@@ -13,12 +13,13 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
-from pydantic import BaseModel, Field
 from scipy.optimize import linear_sum_assignment
 
 from services.humans import skeleton
 from services.humans.cameras import Camera, triangulate_dlt
-from services.humans.keypoints_io import PersonKeypoints, stack
+from services.humans.config import TrackerConfig
+from shared.contracts.keypoints import PersonKeypoints
+from services.humans.keypoints.io import stack
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,13 +93,6 @@ def triangulation_cost(
 
 
 # ----------------------------------------------------------------------------- within-shot tracking
-class TrackerConfig(BaseModel):
-    min_similarity: float = Field(0.3, ge=0.0, le=1.0)  # below: not the same person
-    keypoint_weight: float = Field(0.5, ge=0.0, le=1.0)  # blend of keypoint similarity vs box IoU
-    max_gap: int = Field(5, ge=0)  # frames a track may go unseen and still be continued
-    oks_kappa: float = Field(0.1, gt=0.0)  # keypoint similarity falloff, fraction of person size
-
-
 def keypoint_similarity(a: PersonKeypoints, b: PersonKeypoints, kappa: float = 0.1) -> float:
     """OKS-like similarity in [0,1]: mean exp(-d^2 / (2 (kappa * size)^2)) over joints both see."""
     both = (a.conf() > 0) & (b.conf() > 0)

@@ -28,32 +28,8 @@ from typing import Final
 
 import numpy as np
 
-JOINT_NAMES: Final[tuple[str, ...]] = (
-    "nose",
-    "left_eye",
-    "right_eye",
-    "left_ear",
-    "right_ear",
-    "left_shoulder",
-    "right_shoulder",
-    "left_elbow",
-    "right_elbow",
-    "left_wrist",
-    "right_wrist",
-    "left_hip",
-    "right_hip",
-    "left_knee",
-    "right_knee",
-    "left_ankle",
-    "right_ankle",
-    "left_big_toe",
-    "right_big_toe",
-    "left_small_toe",
-    "right_small_toe",
-    "left_heel",
-    "right_heel",
-)
-NUM_JOINTS: Final[int] = len(JOINT_NAMES)
+from shared.contracts.keypoints import JOINT_NAMES, NUM_JOINTS  # the stored schema's joint order
+
 JOINT_INDEX: Final[dict[str, int]] = {name: i for i, name in enumerate(JOINT_NAMES)}
 
 

@@ -30,22 +30,24 @@ class Similarity:
         return m
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray) -> Similarity:
-    """The similarity minimising sum ||dst_i - (s R src_i + t)||^2."""
+def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> Similarity:
+    """The similarity minimising sum w_i ||dst_i - (s R src_i + t)||^2 (w_i = 1 without `weights`)."""
     src = np.asarray(src, dtype=float)
     dst = np.asarray(dst, dtype=float)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
         raise ValueError(f"need matching Nx3 point sets with N >= 3, got {src.shape} and {dst.shape}")
-    mu_s, mu_d = src.mean(0), dst.mean(0)
+    w = np.full(len(src), 1.0 / len(src)) if weights is None else np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
     xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
+    cov = (xd * w[:, None]).T @ xs
     u, d, vt = np.linalg.svd(cov)
-    sign = np.eye(3)
+    sign = np.ones(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        sign[2, 2] = -1
-    rot = u @ sign @ vt
-    var_s = (xs**2).sum() / len(src)
-    scale = float(np.trace(np.diag(d) @ sign) / var_s) if var_s > 0 else 1.0
+        sign[-1] = -1
+    rot = u @ np.diag(sign) @ vt
+    var_s = float((w * (xs * xs).sum(1)).sum())
+    scale = float((d * sign).sum() / var_s) if var_s > 0 else 1.0
     return Similarity(scale=scale, rotation=rot, translation=mu_d - scale * rot @ mu_s)
 
 

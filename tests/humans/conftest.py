@@ -19,6 +19,6 @@ def _one_thread():
 def body():
     pytest.importorskip("anny")
     pytest.importorskip("roma")
-    from services.humans.body_model import AnnyBody
+    from services.humans.body.anny import AnnyBody
 
     return AnnyBody()

@@ -1,4 +1,4 @@
-"""Reference data paths for the human-fitting tests (synthetic bodies live in services.humans.synthetic)."""
+"""Reference data paths for the human-fitting tests (synthetic bodies live in evaluation.humans.synthetic)."""
 
 from __future__ import annotations
 

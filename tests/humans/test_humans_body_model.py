@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from services.humans import priors, skeleton
-from services.humans.body_model import BodyParams, SmplBody, rotvec_to_rotmat
+from services.humans.fit import priors
+from services.humans import skeleton
+from services.humans.body.interface import BodyParams
+from services.humans.body.smpl import SmplBody
+from services.humans.body.so3 import rotvec_to_rotmat
 from shared.errors import StageNotAvailable
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
-from services.humans import fitting, metrics
+from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
+from evaluation.humans import metrics
+from services.humans.fit.config import FitConfig, FitStage, MonocularConfig
 from services.humans.cameras import Camera, heuristic_K, relative_pose, triangulate_dlt
-from services.humans.monocular import MonocularConfig, fit_monocular
+from services.humans.fit.monocular import fit_monocular
 from shared.contracts.cameras import CameraFrame
 from shared.errors import InputError
 
@@ -56,8 +57,8 @@ def test_adam_solver_runs(body):
     truth = random_bodies(body, 1, seed=9)
     joints = body(truth).joints.double().numpy()
     cam = look_at([0.0, -4.0, 1.3], [0.0, 0.0, 0.9])
-    stages = (fitting.FitStage(iters=20, free=("root",), lr=0.05), fitting.FitStage(iters=40, lr=0.02))
-    cfg = MonocularConfig(fit=fitting.FitConfig(solver="adam", stages=stages))
+    stages = (FitStage(iters=20, free=("root",), lr=0.05), FitStage(iters=40, lr=0.02))
+    cfg = MonocularConfig(fit=FitConfig(solver="adam", stages=stages))
     fit = fit_monocular(body, [cam], [person_from_joints(cam, joints[0])], truth.shape, cfg)
     assert np.isfinite(fit.joints).all()
     assert fit.reproj_px[0] < 20.0 and metrics.pa_mpjpe(fit.joints[0], joints[0]) < 0.25

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
-from services.humans import metrics, multishot, reid
-from services.humans.keypoints_io import PersonKeypoints
+from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
+from evaluation.humans import metrics
+from services.humans.fit import multishot
+from services.humans import reid
+from shared.contracts.keypoints import PersonKeypoints
 
 
 @pytest.fixture(scope="module")

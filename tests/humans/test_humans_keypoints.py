@@ -9,10 +9,10 @@ import pytest
 
 from tests.humans.humans_synth import POSE2SIM_TRIAL
 from services.humans import skeleton
-from services.humans.keypoints_io import (
-    Box, ParseConfig, PersonKeypoints, detect_openpose_layout, parse_coco, parse_coco_dict, parse_openpose,
-    parse_openpose_dict, parse_openpose_folder,
-)
+from shared.contracts.boxes import Box
+from services.humans.keypoints.config import ParseConfig
+from shared.contracts.keypoints import PersonKeypoints
+from services.humans.keypoints.io import detect_openpose_layout, parse_coco, parse_coco_dict, parse_openpose, parse_openpose_dict, parse_openpose_folder
 from shared.errors import InputError
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from tests.humans.humans_synth import POSE2SIM_TRIAL
 from services.humans import skeleton
-from services.humans.keypoints_io import parse_openpose
+from services.humans.keypoints.io import parse_openpose
 from shared.errors import InputError
 
 
@@ -19,7 +19,7 @@ def test_blazepose_on_pose2sim_frame():
     detections = POSE2SIM_TRIAL / "pose" / "cam01_json" / "cam01.0000.json"
     if not video.is_file() or not detections.is_file():
         pytest.skip(f"pose2sim_lab data absent ({video})")
-    from services.humans.keypoints_mediapipe import BlazePoseEstimator
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
 
     ok, bgr = cv2.VideoCapture(str(video)).read()
     assert ok

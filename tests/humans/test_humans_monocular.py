@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
-from services.humans import fitting, metrics
-from services.humans.monocular import MonocularConfig, fit_monocular
-from services.humans.structure import StructureConfig, StructureTerm
+from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
+from evaluation.humans import metrics
+from services.humans.fit.config import FitStage, FitWeights, MonocularConfig, StructureConfig
+from services.humans.fit.monocular import fit_monocular
+from services.humans.fit.structure import StructureTerm
 from shared.geometry.density_grid import DensityGrid, trilinear
 from shared.errors import InputError
 
@@ -27,7 +28,7 @@ def test_monocular_with_camera_and_shape(body):
     # explained almost exactly.
     assert np.all(metrics.pa_mpjpe(fit.joints, joints) < 0.09)
     assert np.all(metrics.mpjpe(fit.joints, joints) < 0.15)
-    weak = MonocularConfig().fit.model_copy(update={"weights": fitting.FitWeights(), "stages": (fitting.FitStage(iters=5, free=("root",)), fitting.FitStage(iters=40))})
+    weak = MonocularConfig().fit.model_copy(update={"weights": FitWeights(), "stages": (FitStage(iters=5, free=("root",)), FitStage(iters=40))})
     close = fit_monocular(body, [cam, cam], people, truth.shape, MonocularConfig(fit=weak))
     assert np.all(close.reproj_px < 0.5)
     assert np.all(metrics.pa_mpjpe(close.joints, joints) < 0.06)

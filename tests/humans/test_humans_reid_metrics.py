@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.humans import metrics, reid
-from services.humans.keypoints_io import Box, PersonKeypoints
+from evaluation.humans import metrics
+from services.humans import reid
+from shared.contracts.boxes import Box
+from shared.contracts.keypoints import PersonKeypoints
 
 
 def _person(x: float, y: float = 0.0) -> PersonKeypoints:

@@ -13,17 +13,19 @@ import redis
 import torch
 from fastapi.testclient import TestClient
 
-from services.humans import metrics, skeleton
+from evaluation.humans import metrics
+from services.humans import skeleton
 from services.humans.config import HumansStageConfig
-from services.humans.stage import HumansInputs, main
+from services.humans.stage import SPEC, main
 from shared.geometry.density_grid import DensityGrid
 from shared.config import Settings
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile, ReidFile
 from shared.stage_context import SilentContext
+from shared.stage_contract import StageRun
 from shared.store.local import LocalStore
-from services.humans.synthetic import look_at_camera as look_at, random_bodies
+from evaluation.humans.synthetic import look_at_camera as look_at, random_bodies
 from tests.humans.test_glb import read_glb
 
 API_REDIS = "redis://127.0.0.1:6379/13"
@@ -33,6 +35,13 @@ GLOBEX = {"X-API-Key": "key-globex"}
 # Shot s1 (camera A) then shot s2 (camera B); the bodies drift 1 cm per frame along x.
 SHOTS = [("s1", "a", 0), ("s1", "a", 1), ("s1", "a", 2), ("s2", "b", 3), ("s2", "b", 4)]
 CAMS = {"a": look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9]), "b": look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])}
+
+
+def stage_run(out: Path, ctx: SilentContext | None = None, episode: Path | None = None) -> StageRun:
+    """A run over the store folder `out`, scratch space beside it."""
+    work = out.parent / f"{out.name}_work"
+    work.mkdir(exist_ok=True)
+    return StageRun(store=LocalStore(out), ctx=ctx or SilentContext(), work_dir=work, episode_dir=episode)
 
 
 def image_name(shot: str, t: int) -> str:
@@ -82,7 +91,7 @@ def staged(body, tmp_path_factory):
     scene = build_scene(tmp_path_factory.mktemp("humans_stage"), body)
     ctx = SilentContext()
     conf = HumansStageConfig(keypoints="openpose", export_meshes=True)
-    summary = main(conf, HumansInputs(episode_dir=scene["episode"]), LocalStore(scene["out"]), ctx, body=body)
+    summary = main(conf, stage_run(scene["out"], ctx, scene["episode"]), body=body)
     return {**scene, "summary": summary, "ctx": ctx}
 
 
@@ -157,13 +166,11 @@ def test_missing_openpose_folder_and_cameras_are_typed_errors(body, tmp_path, st
     empty = tmp_path / "out"
     empty.mkdir()
     with pytest.raises(MissingArtifact):
-        main(HumansStageConfig(keypoints="openpose"), HumansInputs(episode_dir=staged["episode"]), LocalStore(empty),
-             SilentContext(), body=body)
+        main(HumansStageConfig(keypoints="openpose"), stage_run(empty, SilentContext(), staged["episode"]), body=body)
     with pytest.raises(MissingArtifact):
-        main(HumansStageConfig(keypoints="openpose", openpose_dir="nowhere"), HumansInputs(episode_dir=staged["episode"]),
-             LocalStore(staged["out"]), SilentContext(), body=body)
-    with pytest.raises(ValueError):
-        HumansStageConfig(openpose_dir="../elsewhere")
+        main(HumansStageConfig(keypoints={"source": "openpose", "openpose_dir": "nowhere"}), stage_run(staged["out"], SilentContext(), staged["episode"]), body=body)
+    with pytest.raises(ValueError, match="relative path inside the episode folder"):
+        HumansStageConfig(keypoints={"source": "openpose", "openpose_dir": "../elsewhere"})
 
 
 # ----------------------------------------------------------------------------- API
@@ -265,7 +272,7 @@ def test_detect_path_on_two_pose2sim_cameras(body, tmp_path):
                                   time_s=instant / 60 + (0.001 if cam == 2 else 0.0)))
     (out / keys.CAMERAS).write_text(CamerasFile(frames=frames).to_json())
     ctx = SilentContext()
-    summary = main(HumansStageConfig(keypoints="detect"), HumansInputs(), LocalStore(out), ctx, body=body)
+    summary = main(HumansStageConfig(keypoints="detect"), stage_run(out, ctx, None), body=body)
     assert summary.keypoint_source == "detect" and summary.timings_s["keypoints_per_frame_s"] > 0
     doc = _humans(out)
     # cam01 also sees the experimenter at the back of the room: a second person, never matched.
@@ -292,7 +299,7 @@ def test_precomputed_keypoints_are_rescaled_and_matched_by_name(tmp_path):
     images match frames by name or basename; frames without detections get none, with a warning."""
     import cv2
 
-    from services.humans.keypoint_sources import SourceFrame, precomputed_keypoints
+    from services.humans.keypoints.sources import SourceFrame, precomputed_keypoints
 
     episode = tmp_path / "ep"
     (episode / "shot1").mkdir(parents=True)
@@ -305,7 +312,7 @@ def test_precomputed_keypoints_are_rescaled_and_matched_by_name(tmp_path):
     frames = [SourceFrame(image_name="shot1/a.jpg", width=100, height=50, source="shot1/a.jpg"),
               SourceFrame(image_name="shot1/b.jpg", width=100, height=50, source="shot1/b.jpg")]
     warnings: list[str] = []
-    found = precomputed_keypoints(HumansStageConfig(keypoints="coco"), episode, frames, warnings.append)
+    found = precomputed_keypoints(HumansStageConfig(keypoints="coco").keypoints, episode, frames, warnings.append)
     (person,) = found["shot1/a.jpg"].people
     assert np.allclose(person.xy()[0], [50.0, 10.0]) and np.isclose(person.box.x0, 40.0)
     assert person.image == "shot1/a.jpg" and found["shot1/b.jpg"].people == []
@@ -329,6 +336,5 @@ def test_cancellation_stops_the_stage(body, staged, tmp_path):
     shutil.copy(staged["out"] / keys.CAMERAS, out / keys.CAMERAS)
     for after in (0, 8):
         with pytest.raises(Cancelled):
-            main(HumansStageConfig(keypoints="openpose"), HumansInputs(episode_dir=staged["episode"]), LocalStore(out),
-                 CancelLater(after), body=body)
+            main(HumansStageConfig(keypoints="openpose"), stage_run(out, CancelLater(after), staged["episode"]), body=body)
         assert not (out / keys.HUMANS).exists()

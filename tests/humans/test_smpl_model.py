@@ -15,12 +15,18 @@ import pytest
 import scipy.sparse
 import torch
 
-from services.humans import fitting, priors, skeleton
-from services.humans.body_model import SMPL_JOINT_NAMES, SmplBody, SmplConfig, load_smpl_arrays, rotvec_to_rotmat
+from services.humans.fit import priors
+from services.humans import skeleton
+from services.humans.fit.init import canonical_frame
+from services.humans.fit.config import FitConfig, FitStage, FitWeights, MonocularConfig
+from services.humans.fit.problem import Layout, Problem
+from services.humans.fit.solvers import fit
+from services.humans.body.smpl import SMPL_JOINT_NAMES, SmplBody, SmplConfig, load_smpl_arrays
+from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.config import HumansStageConfig
-from services.humans.monocular import MonocularConfig, fit_monocular
+from services.humans.fit.monocular import fit_monocular
 from services.humans.stage import build_body_model
-from services.humans.synthetic import look_at_camera, person_from_joints
+from evaluation.humans.synthetic import look_at_camera, person_from_joints
 from shared.errors import InputError
 
 V = 6890
@@ -194,7 +200,7 @@ def test_translation_moves_joints_exactly_and_orientation_rotates_them(smpl):
 
 def test_canonical_frame_matches_anny(smpl):
     """Z up, facing -Y, the person's left +X; pelvis at the origin."""
-    frame = fitting.canonical_frame(smpl.canonical_joints(smpl.default_shape(1))[0])
+    frame = canonical_frame(smpl.canonical_joints(smpl.default_shape(1))[0])
     left, up, forward = frame.T
     assert torch.allclose(left, torch.tensor([1.0, 0, 0]), atol=0.05)
     assert torch.allclose(up, torch.tensor([0.0, 0, 1]), atol=0.05)
@@ -248,15 +254,15 @@ def test_the_shape_prior_pulls_betas_to_zero_not_to_anny_s_average(smpl):
     assert energy.tolist() == pytest.approx([0.0, 2.5])
     assert smpl.shape_range == (-3.0, 3.0)
     # The fitter itself: with nothing observed and no height prior, a free shape settles at the prior's centre.
-    layout = fitting.Layout(root_of=(0,), pose_of=(0,), shape_of=(0,), obs_body=(0,))
-    prob = fitting.Problem.build(
+    layout = Layout(root_of=(0,), pose_of=(0,), shape_of=(0,), obs_body=(0,))
+    prob = Problem.build(
         layout, [[look_at_camera([0.0, -4.0, 1.5], [0.0, 0.0, 1.0])]], np.zeros((1, 1, skeleton.NUM_JOINTS, 2)),
         np.zeros((1, 1, skeleton.NUM_JOINTS)), np.full((1, 1), 100.0), np.eye(3)[None, None], np.array([[[0.0, 0.0, 1.0]]]),
         torch.full((1, 1, 10), 0.8), smpl.num_pose, dtype=smpl.dtype,
     )
-    cfg = fitting.FitConfig(solver="adam", stages=(fitting.FitStage(iters=200, free=("shape",), lr=0.05),),
-                            weights=fitting.FitWeights(height=0.0))
-    assert fitting.fit(smpl, prob, cfg).params.shape.abs().max() < 0.01
+    cfg = FitConfig(solver="adam", stages=(FitStage(iters=200, free=("shape",), lr=0.05),),
+                            weights=FitWeights(height=0.0))
+    assert fit(smpl, prob, cfg).params.shape.abs().max() < 0.01
 
 
 def test_the_monocular_fitter_accepts_it(smpl):
@@ -270,11 +276,11 @@ def test_the_monocular_fitter_accepts_it(smpl):
     cam = look_at_camera([0.0, -4.0, 1.5], [0.0, 0.0, 1.0])
     joints = smpl(truth).joints.double().numpy()
     people = [person_from_joints(cam, j) for j in joints]
-    fit = fitting.FitConfig(solver="adam", stages=(fitting.FitStage(iters=30, free=("root",), lr=0.05),
-                                                   fitting.FitStage(iters=60, lr=0.02)))
+    fit = FitConfig(solver="adam", stages=(FitStage(iters=30, free=("root",), lr=0.05),
+                                                   FitStage(iters=60, lr=0.02)))
     cfg = MonocularConfig(fit=fit, n_yaw=4, hypothesis_iters=10)
     start = fit_monocular(smpl, [cam, cam], people, shapes=truth.shape,
-                          config=cfg.model_copy(update={"fit": fit.model_copy(update={"stages": (fitting.FitStage(iters=1, free=("root",), lr=1e-6),)})}))
+                          config=cfg.model_copy(update={"fit": fit.model_copy(update={"stages": (FitStage(iters=1, free=("root",), lr=1e-6),)})}))
     res = fit_monocular(smpl, [cam, cam], people, shapes=truth.shape, config=cfg)
     assert res.params.pose.shape == (2, 17, 3) and np.isfinite(res.joints).all()
     assert (res.reproj_px < 0.5 * start.reproj_px).all() and (res.reproj_px < 10.0).all(), (start.reproj_px, res.reproj_px)

@@ -1,4 +1,5 @@
-"""Typed 2D person keypoints and parsers for precomputed detections (OpenPose JSON, COCO keypoint JSON).
+"""Parsers for precomputed detections (OpenPose JSON, COCO keypoint JSON) into the stored keypoint models
+(shared/contracts/keypoints.py).
 
 Policy for bad input: a file that cannot be read or is not the expected structure raises
 `InputError`; a single bad detection inside a good file is skipped with a reason; a single bad joint
@@ -10,79 +11,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Iterable, Literal, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
-from pydantic import BaseModel, Field, field_validator
 
 from services.humans import skeleton
+from services.humans.keypoints.config import OpenPoseLayout, ParseConfig
 from shared.contracts.boxes import Box
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
 from shared.errors import InputError
 
-OpenPoseLayout = Literal["auto", "body25", "body25b", "openpose_coco18"]
 
-
-class PersonKeypoints(BaseModel):
-    """One person's 2D keypoints on the 23-joint skeleton (`services.humans.skeleton`)."""
-
-    joints: list[list[float]]  # [23,2] pixels; 0 where confidence is 0
-    confidence: list[float]  # [23] in [0,1]
-    box: Box
-    score: float = Field(ge=0.0, le=1.0)  # mean confidence of the usable joints
-    source: str = ""  # layout it came from: body25, body25b, coco17, blazepose33, ...
-    image: str | None = None
-    index: int = 0  # position of the detection in its source file
-
-    @field_validator("joints")
-    @classmethod
-    def _joints_shape(cls, v: list[list[float]]) -> list[list[float]]:
-        arr = np.asarray(v, dtype=float)
-        if arr.shape != (skeleton.NUM_JOINTS, 2):
-            raise ValueError(f"joints must be [{skeleton.NUM_JOINTS},2], got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("joints have non-finite values")
-        return arr.tolist()
-
-    @field_validator("confidence")
-    @classmethod
-    def _conf_shape(cls, v: list[float]) -> list[float]:
-        arr = np.asarray(v, dtype=float)
-        if arr.shape != (skeleton.NUM_JOINTS,):
-            raise ValueError(f"confidence must be [{skeleton.NUM_JOINTS}], got {arr.shape}")
-        if not np.all(np.isfinite(arr)) or np.any(arr < 0) or np.any(arr > 1):
-            raise ValueError("confidence must be finite and in [0, 1]")
-        return arr.tolist()
-
-    def xy(self) -> np.ndarray:
-        return np.asarray(self.joints, dtype=float)
-
-    def conf(self) -> np.ndarray:
-        return np.asarray(self.confidence, dtype=float)
-
-    def scale(self) -> float:
-        """Person size in pixels for normalising residuals: the larger side of the box."""
-        return max(self.box.width, self.box.height, 1.0)
-
-
-class SkippedDetection(BaseModel):
-    image: str | None
-    index: int
-    reason: str
-
-
-class KeypointFrame(BaseModel):
-    """The detections of one image: kept people and skipped ones with reasons."""
-
-    image: str
-    people: list[PersonKeypoints] = Field(default_factory=list)
-    skipped: list[SkippedDetection] = Field(default_factory=list)
-
-
-class ParseConfig(BaseModel):
-    min_confidence: float = Field(0.05, ge=0.0, le=1.0)  # joints below count as missing
-    min_joints: int = Field(4, ge=1)  # detections with fewer usable joints are skipped
-    coco_occluded_confidence: float = Field(0.5, ge=0.0, le=1.0)  # COCO v=1 (labelled, not visible)
-    box_margin: float = Field(0.1, ge=0.0)  # box from joints grown by this fraction per side
 
 
 def _box_from_joints(xy: np.ndarray, conf: np.ndarray, min_conf: float, margin: float) -> Box:
@@ -338,14 +277,3 @@ def rescaled(person: PersonKeypoints, sx: float, sy: float) -> PersonKeypoints:
     b = person.box
     box = Box(x0=b.x0 * sx, y0=b.y0 * sy, x1=b.x1 * sx, y1=b.y1 * sy)
     return person.model_copy(update={"joints": np.where(person.conf()[:, None] > 0, xy, 0.0).tolist(), "box": box})
-
-
-class KeypointsFile(BaseModel):
-    """`humans/keypoints.json` (schema sitcoms3d.keypoints/v1): the 2D detections of every registered frame."""
-
-    schema_: Literal["sitcoms3d.keypoints/v1"] = Field("sitcoms3d.keypoints/v1", alias="schema")
-    source: str  # detect | openpose | coco
-    joint_names: list[str] = Field(default_factory=lambda: list(skeleton.JOINT_NAMES))
-    frames: list[KeypointFrame]
-
-    model_config = {"populate_by_name": True}

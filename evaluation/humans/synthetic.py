@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.humans.body_model import BodyModel, BodyParams
+from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera
-from services.humans.keypoints_io import PersonKeypoints
+from shared.contracts.keypoints import PersonKeypoints
 from shared.contracts.boxes import Box
 from shared.geometry.conventions import look_at
 

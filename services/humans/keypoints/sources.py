@@ -16,15 +16,9 @@ import cv2
 import numpy as np
 from pydantic import BaseModel
 
-from services.humans.config import HumansStageConfig
-from services.humans.keypoints_io import (
-    KeypointFrame,
-    PersonKeypoints,
-    _box_from_joints,
-    parse_coco,
-    parse_openpose,
-    rescaled,
-)
+from services.humans.keypoints.config import KeypointsConfig
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
+from services.humans.keypoints.io import _box_from_joints, parse_coco, parse_openpose, rescaled
 from services.humans.reid import keypoint_similarity
 from shared.contracts.boxes import Box
 from shared.errors import InputError, MissingArtifact
@@ -69,14 +63,14 @@ def _tagged(frame: KeypointFrame, image_name: str, sx: float, sy: float) -> Keyp
 
 
 def precomputed_keypoints(
-    conf: HumansStageConfig, episode_dir: Path | None, frames: Sequence[SourceFrame], warn: Callable[[str], None],
+    conf: KeypointsConfig, episode_dir: Path | None, frames: Sequence[SourceFrame], warn: Callable[[str], None],
     check: FrameCheck | None = None,
 ) -> dict[str, KeypointFrame]:
     """OpenPose or COCO detections for `frames`, from the episode folder (see HumansStageConfig)."""
     if episode_dir is None:
-        raise InputError(f"keypoints '{conf.keypoints}' are read from the episode folder, which this run does not have")
+        raise InputError(f"keypoints '{conf.source}' are read from the episode folder, which this run does not have")
     out: dict[str, KeypointFrame] = {}
-    if conf.keypoints == "openpose":
+    if conf.source == "openpose":
         root = episode_dir / conf.openpose_dir
         if not root.is_dir():
             raise MissingArtifact(f"no OpenPose folder '{conf.openpose_dir}' in the episode folder")
@@ -134,8 +128,8 @@ class DetectionTiming(BaseModel):
 class KeypointDetector:
     """Person boxes + BlazePose per box (see the module docstring). Close it, or use `with`."""
 
-    def __init__(self, conf: HumansStageConfig) -> None:
-        from services.humans.keypoints_mediapipe import BlazePoseEstimator
+    def __init__(self, conf: KeypointsConfig) -> None:
+        from services.humans.keypoints.mediapipe import BlazePoseEstimator
         from services.persons.detector import PersonDetector
 
         self.conf = conf

@@ -12,18 +12,13 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
-from pydantic import BaseModel, Field
 
 from services.humans import skeleton
-from services.humans.keypoints_io import Box, KeypointFrame, ParseConfig, PersonKeypoints, SkippedDetection, make_person
+from services.humans.keypoints.config import MediapipeConfig
+from shared.contracts.boxes import Box
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
+from services.humans.keypoints.io import make_person
 from shared.errors import InputError, StageNotAvailable
-
-
-class MediapipeConfig(BaseModel):
-    crop_margin: float = Field(0.15, ge=0.0)  # box grown by this fraction of its larger side
-    min_detection_confidence: float = Field(0.3, ge=0.0, le=1.0)
-    min_box_side_px: float = Field(16.0, ge=1.0)
-    parse: ParseConfig = Field(default_factory=ParseConfig)
 
 
 class BlazePoseEstimator:

@@ -1,23 +1,28 @@
-"""Anthropometric priors and robust penalties. Every energy returns one value per body, [B]."""
+"""Anthropometric priors and robust penalties, the one place the fitter's robust kernel and hinge limits are
+defined. Every energy returns one value per body, [B]; `gmof_irls_weight` and `joint_limit_rows` are the
+same penalties in the form the least-squares solver takes (terms.py)."""
 
 from __future__ import annotations
 
+import math
+
 import torch
-from pydantic import BaseModel, Field
 
-from services.humans.body_model import Hinge
-
-
-class PriorConfig(BaseModel):
-    height_mean_m: float = 1.72  # 1.5-1.95 m is mean +- 2 std
-    height_std_m: float = Field(0.1125, gt=0.0)
-    hinge_off_axis_weight: float = 1.0  # a hinge rotating about another axis (knee twist/side bend)
+from services.humans.body.interface import Hinge
+from services.humans.fit.config import PriorConfig
 
 
 def gmof(squared: torch.Tensor, sigma: float) -> torch.Tensor:
     """Geman-McClure on a squared residual: sigma^2 x^2 / (sigma^2 + x^2); ~x^2 near 0, saturates at sigma^2."""
     s2 = sigma * sigma
     return s2 * squared / (s2 + squared)
+
+
+def gmof_irls_weight(squared: torch.Tensor, sigma: float) -> torch.Tensor:
+    """d gmof / d squared = sigma^4 / (sigma^2 + x^2)^2: the IRLS weight that turns `gmof` into a
+    weighted sum of squares at the current residuals."""
+    s2 = sigma * sigma
+    return s2 * s2 / (s2 + squared) ** 2
 
 
 def geman_mcclure(x: torch.Tensor, rho: float) -> torch.Tensor:
@@ -47,6 +52,29 @@ def joint_limits(pose: torch.Tensor, hinges: tuple[Hinge, ...], off_axis_weight:
     off = rot - flex[..., None] * axes
     bad = torch.relu(-flex) ** 2 + torch.relu(flex - limits) ** 2
     return (bad + off_axis_weight * (off * off).sum(-1)).sum(-1)
+
+
+def joint_limit_rows(phi: torch.Tensor, d_phi: torch.Tensor, hinges: tuple[Hinge, ...], weight: float,
+                     off_axis_weight: float = 1.0) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """`weight * joint_limits` as least-squares rows: per hinge the residuals (negative flexion, flexion
+    past the limit, off-axis rotation) and their Jacobians, from pose axis-angles phi [C,np,P,3] and
+    d phi / d parameters [C,np,P,3,n_par]."""
+    C, n_par, dtype = phi.shape[0], d_phi.shape[-1], phi.dtype
+    sl = math.sqrt(weight)
+    so = math.sqrt(weight * off_axis_weight)
+    rows = []
+    for h in hinges:
+        a = torch.tensor(h.axis, dtype=dtype)
+        ph = phi[:, :, h.pose_index]  # [C,np,3]
+        blk = d_phi[:, :, h.pose_index]  # [C,np,3,n_par]
+        theta = ph @ a
+        dtheta = torch.einsum("d,cpdn->cpn", a, blk)
+        under, over = (theta < 0).to(dtype), (theta > h.max_angle).to(dtype)
+        rows.append((sl * torch.relu(-theta), -sl * under[..., None] * dtheta))
+        rows.append((sl * torch.relu(theta - h.max_angle), sl * over[..., None] * dtheta))
+        proj = torch.eye(3, dtype=dtype) - torch.outer(a, a)
+        rows.append(((so * ph @ proj.T).reshape(C, -1), (so * torch.einsum("de,cpen->cpdn", proj, blk)).reshape(C, -1, n_par)))
+    return rows
 
 
 def height_prior(height: torch.Tensor, config: PriorConfig) -> torch.Tensor:

@@ -16,16 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from pydantic import BaseModel, Field
 
-from services.humans.priors import geman_mcclure
+from services.humans.fit.config import StructureConfig
+from services.humans.fit.priors import geman_mcclure
 from shared.geometry.density_grid import DensityGrid, trilinear
-
-
-class StructureConfig(BaseModel):
-    step_m: float = Field(0.02, gt=0.0)  # opacity step length
-    rho_vertices: float = Field(20.0, gt=0.0)  # Geman-McClure scale, in vertices fully inside matter
-    blur_voxels: float = Field(1.0, ge=0.0)  # Gaussian blur of the opacity grid (std, voxels); 0 = none
 
 
 def _gaussian_blur3d(volume: np.ndarray, std: float) -> np.ndarray:

@@ -22,33 +22,17 @@ import time
 from typing import Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, Field
 
-from services.humans import fitting, skeleton
-from services.humans.body_model import BodyModel, BodyParams
+from services.humans import skeleton
+from services.humans.fit.init import RootInit, best_headings, init_from_points, monocular_hypotheses
+from services.humans.fit.config import Mode, MultiShotConfig
+from services.humans.fit.problem import ONE_BODY_TWO_VIEWS, PAIR_GLOB, PAIR_SHARED_POSE, SINGLE, FitResult, Problem
+from services.humans.fit.solvers import fit
+from shared.geometry.similarity import umeyama
+from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera, triangulate_dlt
-from services.humans.keypoints_io import PersonKeypoints, stack
-
-Mode = Literal["calibrated", "partial", "uncalibrated"]
-
-
-def _default_fit() -> fitting.FitConfig:
-    return fitting.FitConfig(stages=(fitting.FitStage(iters=6, free=("root",)), fitting.FitStage(iters=30)))
-
-
-class MultiShotConfig(BaseModel):
-    mode: Mode = "calibrated"
-    fit: fitting.FitConfig = Field(default_factory=_default_fit)
-    hypothesis_iters: int = Field(6, ge=1)  # root-only iterations to rank the monocular headings
-    n_yaw: int = Field(4, ge=1)
-    focal_factor: float = Field(1.0, gt=0.0)  # uncalibrated: focal = factor * max(width, height)
-    glob_cost_weight: float = Field(1.0, ge=0.0)
-    reproj_cap: float = Field(0.5, gt=0.0)  # per-joint error cap (fraction of person size) in the cost
-    min_common_joints: int = Field(4, ge=1)  # pairs seeing fewer joints in both views cost inf
-    # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
-    # (E_glob's limit: no motion between t and t+1).
-    calibrated_bodies: Literal["glob", "shared"] = "glob"
-
+from shared.contracts.keypoints import PersonKeypoints
+from services.humans.keypoints.io import stack
 
 @dataclasses.dataclass
 class PairFit:
@@ -146,20 +130,20 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -
         w = cf[c, 0] * cf[c, 1]
         pts = triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), kp[c].transpose(1, 0, 2), cf[c].T)
         in_front = (cam_a.to_camera(np.nan_to_num(pts))[:, 2] > 0) & (cam_b.to_camera(np.nan_to_num(pts))[:, 2] > 0)
-        init = fitting.init_from_points(model, np.where(in_front[:, None], pts, np.nan), w)
+        init = init_from_points(model, np.where(in_front[:, None], pts, np.nan), w)
         if init is None:
-            o, t = fitting.monocular_hypotheses(model, cam_a, kp[c, 0], cf[c, 0], n_yaw=cfg.n_yaw)
+            o, t = monocular_hypotheses(model, cam_a, kp[c, 0], cf[c, 0], n_yaw=cfg.n_yaw)
             h = _quick_pick(model, [cam_a, cam_b], kp[c], cf[c], sc[c], o, t)
-            init = fitting.RootInit(o[h], t[h], cfg.fit.prior.height_mean_m)
+            init = RootInit(o[h], t[h], cfg.fit.prior.height_mean_m)
         orient[c] = init.orient
         transl[c] = init.transl
         heights[c] = init.height
     shape = model.shape_for_height(heights).reshape(C, 1, -1)
     shared = cfg.calibrated_bodies == "shared"
-    layout = fitting.ONE_BODY_TWO_VIEWS if shared else fitting.PAIR_GLOB
+    layout = ONE_BODY_TWO_VIEWS if shared else PAIR_GLOB
     roots = (orient[:, :1], transl[:, :1]) if shared else (orient, transl)
-    prob = fitting.Problem.build(layout, [[cam_a, cam_b]] * C, kp, cf, sc, *roots, shape, model.num_pose, dtype=model.dtype)
-    res = fitting.fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+    prob = Problem.build(layout, [[cam_a, cam_b]] * C, kp, cf, sc, *roots, shape, model.num_pose, dtype=model.dtype)
+    res = fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
     agreement = np.zeros(C) if shared else res.glob_m[:, 0].numpy()
     return _collect(res, ii, jj, M, N, agreement, common, cfg, "world")
 
@@ -167,7 +151,7 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -
 def _best_single_roots(model, cams: Sequence[Camera], people: Sequence[PersonKeypoints], cfg: MultiShotConfig):
     ks, cs, ss = stack(people)
     shape = model.default_shape(len(people)).reshape(len(people), 1, -1)
-    return fitting.best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+    return best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
 
 
 def _partial(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> MultiShotResult:
@@ -179,11 +163,11 @@ def _partial(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> M
     orient = np.stack([o_a[ii], o_b[jj]], 1)
     transl = np.stack([t_a[ii], t_b[jj]], 1)
     common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
-    prob = fitting.Problem.build(
-        fitting.PAIR_SHARED_POSE, [[cam_a, cam_b]] * C, kp, cf, sc, orient, transl,
+    prob = Problem.build(
+        PAIR_SHARED_POSE, [[cam_a, cam_b]] * C, kp, cf, sc, orient, transl,
         model.default_shape(C).reshape(C, 1, -1), model.num_pose, dtype=model.dtype,
     )
-    res = fitting.fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+    res = fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
     return _collect(res, ii, jj, M, N, np.zeros(C), common, cfg, "camera")
 
 
@@ -194,11 +178,11 @@ def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig)
     o, t = _best_single_roots(model, cams, people, cfg)
     ks, cs, ss = stack(people)
     n = M + N
-    prob = fitting.Problem.build(
-        fitting.SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], o[:, None], t[:, None],
+    prob = Problem.build(
+        SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], o[:, None], t[:, None],
         model.default_shape(n).reshape(n, 1, -1), model.num_pose, dtype=model.dtype,
     )
-    single = fitting.fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+    single = fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b)
     C = len(ii)
     common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
@@ -208,8 +192,7 @@ def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig)
     for c, (i, j) in enumerate(zip(ii, jj)):
         ja, jb = joints[i], joints[M + j]
         wgt = np.minimum(cf[c, 0], cf[c, 1]) + 1e-3
-        s, R, tt = fitting.umeyama(jb, ja, wgt)
-        aligned_b[c] = s * jb @ R.T + tt
+        aligned_b[c] = umeyama(jb, ja, wgt).apply(jb)
         agreement[c] = float(np.linalg.norm(aligned_b[c] - ja, axis=-1).mean())
     costs = np.full((M, N), np.inf)
     pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
@@ -228,7 +211,7 @@ def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig)
     return MultiShotResult("uncalibrated", costs, pairs, 0.0)
 
 
-def _collect(res: fitting.FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConfig, frame) -> MultiShotResult:
+def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConfig, frame) -> MultiShotResult:
     costs = np.full((M, N), np.inf)
     pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
     joints = res.joints.double().numpy()

@@ -1,0 +1,1 @@
+"""Evaluation-only code (metrics, synthetic ground truth) used by bench/ and tests/, not by the product."""

@@ -1,0 +1,1 @@
+"""Scores and synthetic ground truth for the humans benchmarks and tests."""

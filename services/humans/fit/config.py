@@ -1,0 +1,144 @@
+"""Settings of the fitter and of the fits built on it (multi-shot, monocular, E_structure). Plain pydantic,
+no torch: the API validates options with these before a job runs."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
+
+from shared.stage_contract import StrictModel, deep_merge
+
+class PriorConfig(StrictModel):
+    height_mean_m: float = 1.72  # 1.5-1.95 m is mean +- 2 std
+    height_std_m: float = Field(0.1125, gt=0.0)
+    hinge_off_axis_weight: float = 1.0  # a hinge rotating about another axis (knee twist/side bend)
+
+
+Free = Literal["root", "pose", "shape"]
+
+
+class FitStage(StrictModel):
+    iters: int = Field(ge=0)
+    free: tuple[Free, ...] = ("root", "pose", "shape")
+    lr: float = Field(0.03, gt=0.0)  # Adam only
+    structure: bool = True  # E_structure in this stage (when the problem has a structure term)
+
+
+class FitWeights(StrictModel):
+    reproj: float = 1.0
+    reproj_unit: float = Field(0.01, gt=0.0)  # residuals in units of this fraction of the person's size
+    reproj_gm_sigma: float = Field(0.1, gt=0.0)  # Geman-McClure scale, fraction of the person's size
+    glob: float = 1.0
+    glob_unit_m: float = Field(0.02, gt=0.0)
+    pose_l2: float = 0.02
+    limits: float = 5.0
+    shape_bounds: float = 100.0
+    height: float = 0.01
+    shape_l2: float = 0.05
+    structure: float = 0.0
+    behind_camera: float = 100.0
+
+
+class FitConfig(StrictModel):
+    stages: tuple[FitStage, ...] = (FitStage(iters=8, free=("root",)), FitStage(iters=30))
+    solver: Literal["lm", "adam"] = "lm"
+    weights: FitWeights = Field(default_factory=FitWeights)
+    prior: PriorConfig = Field(default_factory=PriorConfig)
+    min_depth_m: float = Field(0.1, gt=0.0)
+    lm_damping: float = Field(1e-3, gt=0.0)  # initial Marquardt lambda
+    lm_tolerance: float = Field(1e-3, ge=0.0)  # stop when no component improves by this relative amount
+    # The shape Jacobian (forward-mode AD over the sliders) dominates an iteration's cost and changes
+    # slowly: refresh it every k iterations, reuse it in between (accept/reject keeps LM monotone).
+    shape_jacobian_every: int = Field(4, ge=1)
+
+
+class StructureConfig(StrictModel):
+    step_m: float = Field(0.02, gt=0.0)  # opacity step length
+    rho_vertices: float = Field(20.0, gt=0.0)  # Geman-McClure scale, in vertices fully inside matter
+    blur_voxels: float = Field(1.0, ge=0.0)  # Gaussian blur of the opacity grid (std, voxels); 0 = none
+
+
+Mode = Literal["calibrated", "partial", "uncalibrated"]
+
+
+def _partial_fit(default: FitConfig, given: Any) -> Any:
+    """A partial `fit` section overrides this fit's own defaults key by key (not FitConfig's generic ones)."""
+    return deep_merge(default.model_dump(), given) if isinstance(given, Mapping) else given
+
+
+def _multishot_fit() -> FitConfig:
+    return FitConfig(stages=(FitStage(iters=6, free=("root",)), FitStage(iters=30)))
+
+
+class MultiShotConfig(StrictModel):
+    mode: Mode = "calibrated"
+    fit: FitConfig = Field(default_factory=_multishot_fit)
+    hypothesis_iters: int = Field(6, ge=1)  # root-only iterations to rank the monocular headings
+    n_yaw: int = Field(4, ge=1)
+    focal_factor: float = Field(1.0, gt=0.0)  # uncalibrated: focal = factor * max(width, height)
+    glob_cost_weight: float = Field(1.0, ge=0.0)
+    reproj_cap: float = Field(0.5, gt=0.0)  # per-joint error cap (fraction of person size) in the cost
+    min_common_joints: int = Field(4, ge=1)  # pairs seeing fewer joints in both views cost inf
+    # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
+    # (E_glob's limit: no motion between t and t+1).
+    calibrated_bodies: Literal["glob", "shared"] = "glob"
+
+    @field_validator("fit", mode="before")
+    @classmethod
+    def _over_default(cls, v: Any) -> Any:
+        return _partial_fit(_multishot_fit(), v)
+
+
+Ablation = Literal["full", "no_camera", "no_shape", "no_structure", "no_context"]
+
+
+def _monocular_fit() -> FitConfig:
+    # One view constrains depth only through body size and foreshortening: a stronger pose prior and
+    # a tighter robust scale than multi-shot fitting (tuned on pose2sim_lab: MPJPE 182 -> 123 mm).
+    weights = FitWeights(pose_l2=0.5, reproj_gm_sigma=0.05, limits=20.0)
+    return FitConfig(stages=(FitStage(iters=5, free=("root",)), FitStage(iters=20)), weights=weights)
+
+
+class MonocularConfig(StrictModel):
+    use_camera: bool = True
+    use_shape: bool = True
+    use_structure: bool = True
+    fit: FitConfig = Field(default_factory=_monocular_fit)
+    structure_weight: float = Field(5.0, ge=0.0)
+    # E_structure refines a fit made without it: switched on from the start, it can trap the first
+    # (root-only) iterations in a worse minimum (seen on pose2sim: feet grazing the blurred floor).
+    structure_iters: int = Field(10, ge=1)
+    focal_factor: float = Field(1.0, gt=0.0)
+    # Shape free (no shot-change shape) with the calibrated camera: scale and depth are exactly
+    # ambiguous in one view, so the height prior must carry the scale. At the fit's own height weight
+    # (0.01) the sliders' proportion cues set it instead (H36M gt2d: heights 1.64, depth errors -0.19
+    # and -0.62 m); at 1.0 a 1-std height costs what a 1 % reprojection error does (H36M gt2d MPJPE
+    # S1 215 -> 96, S7 181 -> 82, S8 685 -> 550 mm; pose2sim no_shape cross-shot PCK 77.9 -> 92.1 %).
+    # Not applied without the camera: there the focal is a guess (focal_factor), and a held height
+    # turns its error straight into depth (pose2sim no_context PCK 43 -> 23 %). None: the fit's weight.
+    free_shape_height_weight: float | None = Field(1.0, ge=0.0)
+    n_yaw: int = Field(8, ge=1)  # headings tried; 8 rather than 4 fixed a back-to-front fit on H36M S1
+    hypothesis_iters: int = Field(5, ge=1)
+    # Headings (best root-only energies first) carried through the full fit; the lowest final energy
+    # wins. The root-only ranking is made with the rest pose, which misranks bent poses (sitting).
+    # Off by default: on H36M (gt2d, shape free) 8 full fits mended S5's sitting pose (PA-MPJPE 268 ->
+    # 172 mm) but the lowest energy picked a worse S8 (37 -> 62 mm): one view's energy ranks poorly.
+    full_fit_headings: int = Field(1, ge=1)
+
+    @field_validator("fit", mode="before")
+    @classmethod
+    def _over_default(cls, v: Any) -> Any:
+        return _partial_fit(_monocular_fit(), v)
+
+    @staticmethod
+    def ablation(name: Ablation, **overrides) -> "MonocularConfig":
+        flags = {
+            "full": {},
+            "no_camera": {"use_camera": False},
+            "no_shape": {"use_shape": False},
+            "no_structure": {"use_structure": False},
+            "no_context": {"use_camera": False, "use_shape": False, "use_structure": False},
+        }[name]
+        return MonocularConfig(**{**flags, **overrides})

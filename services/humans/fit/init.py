@@ -1,0 +1,172 @@
+"""Initial roots: from 3D points (a similarity onto the average body), or from one view (depth from the
+torso's length, headings about the up axis), and the heading search that keeps the best of them
+after a short root-only fit."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from services.humans import skeleton
+from services.humans.body.interface import BodyModel
+from services.humans.body.so3 import rotvec_to_rotmat
+from services.humans.cameras import Camera
+from services.humans.fit.config import FitConfig, FitStage
+from services.humans.fit.problem import SINGLE, Problem
+from services.humans.fit.solvers import fit
+from shared.geometry.similarity import umeyama
+
+
+def canonical_frame(canonical_joints: torch.Tensor) -> torch.Tensor:
+    """[3,3] columns (left, up, forward) of the body's canonical frame, from its rest joints [23,3]."""
+    j = canonical_joints
+    lsho, rsho, lhip, rhip = (j[i] for i in skeleton.TORSO)
+    up = 0.5 * (lsho + rsho) - 0.5 * (lhip + rhip)
+    up = up / up.norm()
+    left = (lsho - rsho) + (lhip - rhip)
+    left = left - (left @ up) * up
+    left = left / left.norm()
+    fwd = torch.linalg.cross(left, up)
+    return torch.stack([left, up, fwd], 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class RootInit:
+    orient: np.ndarray  # [3,3]
+    transl: np.ndarray  # [3]
+    height: float
+
+
+def init_from_points(
+    model: BodyModel, points: np.ndarray, weights: np.ndarray, height_range: tuple[float, float] = (1.3, 2.05)
+) -> RootInit | None:
+    """Root orientation, translation and height from 3D joints [23,3] (NaN = unknown) of one person.
+
+    Aligns the canonical (average-shape) joints with a similarity; its scale gives the height.
+    None when fewer than 4 joints (including at least 3 torso joints) are usable.
+    """
+    ok = np.isfinite(points).all(-1) & (weights > 0)
+    if ok.sum() < 4 or ok[list(skeleton.TORSO)].sum() < 3:
+        return None
+    canon = model.canonical_joints(model.default_shape(1))[0].double().numpy()
+    w = weights[ok] * np.where(np.isin(np.flatnonzero(ok), skeleton.TORSO), 3.0, 1.0)
+    sim = umeyama(canon[ok], points[ok], w)
+    s = sim.scale
+    if not np.isfinite(s) or s <= 0:
+        return None
+    h0 = float(model.shape_state(model.default_shape(1)).height[0])
+    return RootInit(sim.rotation, sim.translation, float(np.clip(s * h0, *height_range)))
+
+
+def monocular_hypotheses(
+    model: BodyModel,
+    camera: Camera,
+    keypoints: np.ndarray,
+    conf: np.ndarray,
+    shape: torch.Tensor | None = None,
+    n_yaw: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate roots (orientations [H,3,3], translations [H,3], world) from one view.
+
+    Depth from the least foreshortened torso segment and the focal length; up from the 2D torso
+    (image up when the torso is not seen); `n_yaw` headings about that up axis, the first facing
+    the camera.
+    """
+    shape = model.default_shape(1) if shape is None else shape.reshape(1, -1)
+    canon_t = model.canonical_joints(shape)[0].double()
+    frame = canonical_frame(canon_t).numpy()
+    canon = canon_t.numpy()
+    ls, rs, lh, rh = skeleton.TORSO
+    f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    seen = conf > 0
+    depths = []
+    for a, b in ((ls, lh), (rs, rh), (ls, rs), (lh, rh), (ls, rh), (rs, lh)):
+        if seen[a] and seen[b]:
+            l2 = np.linalg.norm(keypoints[a] - keypoints[b])
+            if l2 > 2:
+                depths.append(f * np.linalg.norm(canon[a] - canon[b]) / l2)
+    if depths:
+        depth = float(min(depths))
+    else:
+        pts = keypoints[seen]
+        extent = float(np.ptp(pts[:, 1])) if len(pts) >= 2 else 0.0
+        height = float(model.shape_state(shape).height[0])
+        depth = f * height / max(extent, 10.0) if extent > 0 else 3.0
+    depth = float(np.clip(depth, 0.3, 200.0))
+    torso_seen = [i for i in skeleton.TORSO if seen[i]]
+    used = torso_seen if torso_seen else list(np.flatnonzero(seen))
+    centre_2d = keypoints[used].mean(0)
+    ray = np.linalg.solve(camera.K, np.array([centre_2d[0], centre_2d[1], 1.0]))
+    centre_cam = depth * ray / ray[2]
+    up = np.array([0.0, -1.0, 0.0])
+    if all(seen[i] for i in skeleton.TORSO):
+        vec = 0.5 * (keypoints[ls] + keypoints[rs]) - 0.5 * (keypoints[lh] + keypoints[rh])
+        if np.linalg.norm(vec) > 2:
+            up = np.array([vec[0], vec[1], 0.0]) / np.linalg.norm(vec)
+    toward = np.array([0.0, 0.0, -1.0])
+    toward = toward - (toward @ up) * up
+    toward /= np.linalg.norm(toward)
+    side = np.cross(up, toward)
+    c0 = canon[used].mean(0)
+    orients, transls = [], []
+    for k in range(n_yaw):
+        yaw = 2 * np.pi * k / n_yaw
+        fwd = np.cos(yaw) * toward + np.sin(yaw) * side
+        target = np.stack([np.cross(up, fwd), up, fwd], 1)
+        r_cam = target @ frame.T  # canonical -> camera
+        root_cam = centre_cam - r_cam @ c0
+        orients.append(camera.R.T @ r_cam)
+        transls.append(camera.R.T @ (root_cam - camera.t))
+    return np.stack(orients), np.stack(transls)
+
+
+def best_headings(
+    model: BodyModel,
+    cameras: Sequence[Camera],
+    keypoints: np.ndarray,
+    conf: np.ndarray,
+    scale: np.ndarray,
+    shape: torch.Tensor,
+    config: FitConfig,
+    n_yaw: int = 4,
+    iters: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per detection (cameras[n] sees keypoints [n,23,2]), the best of `n_yaw` monocular headings after
+    a short root-only fit with the shape [n,1,S] fixed. Returns orient [n,3,3], transl [n,3] (world)."""
+    orient, transl, energy = heading_candidates(model, cameras, keypoints, conf, scale, shape, config, n_yaw, iters)
+    pick = energy.argmin(1)
+    rows = np.arange(len(cameras))
+    return orient[rows, pick], transl[rows, pick]
+
+
+def heading_candidates(
+    model: BodyModel,
+    cameras: Sequence[Camera],
+    keypoints: np.ndarray,
+    conf: np.ndarray,
+    scale: np.ndarray,
+    shape: torch.Tensor,
+    config: FitConfig,
+    n_yaw: int = 4,
+    iters: int = 5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All `n_yaw` headings of each detection after the short root-only fit: orient [n,H,3,3],
+    transl [n,H,3] (world) and the root-only fit's energy [n,H] (lower is better)."""
+    n, H = len(cameras), n_yaw
+    orient = np.zeros((n * H, 1, 3, 3))
+    transl = np.zeros((n * H, 1, 3))
+    for p in range(n):
+        o, t = monocular_hypotheses(model, cameras[p], keypoints[p], conf[p], shape=shape[p, 0], n_yaw=H)
+        orient[p * H : (p + 1) * H, 0] = o
+        transl[p * H : (p + 1) * H, 0] = t
+    rep = lambda a: np.repeat(a, H, axis=0)[:, None]  # noqa: E731
+    prob = Problem.build(
+        SINGLE, [[cameras[p]] for p in range(n) for _ in range(H)], rep(keypoints), rep(conf), rep(scale), orient, transl,
+        shape.repeat_interleave(H, 0), model.num_pose, dtype=model.dtype, shape_fixed=True,
+    )
+    res = fit(model, prob, config.model_copy(update={"stages": (FitStage(iters=iters, free=("root",)),)}))
+    orient_out = rotvec_to_rotmat(res.params.orient).double().numpy().reshape(n, H, 3, 3)
+    return orient_out, res.params.transl.double().numpy().reshape(n, H, 3), res.energy.double().numpy().reshape(n, H)

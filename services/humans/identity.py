@@ -1,0 +1,96 @@
+"""Who is who: tracks within each shot, candidate pairs fitted and matched at each shot change
+(multi-shot fitting, Hungarian matching with a no-match threshold), and one id per person over the
+episode (reid.py holds the matching and tracking algorithms)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from services.humans import reid
+from services.humans.body.interface import BodyModel
+from services.humans.cameras import Camera
+from services.humans.config import HumansStageConfig, TrackerConfig
+from services.humans.fit.multishot import MultiShotResult, fit_shot_change
+from shared.contracts.cameras import CameraFrame
+from shared.contracts.keypoints import PersonKeypoints
+from shared.stage_context import StageContext, raise_if_cancelled
+
+Local = dict[tuple[int, int], tuple[int, int]]  # (frame, detection) -> (segment, track within the segment)
+
+
+@dataclasses.dataclass
+class ShotChangeFit:
+    segment: int  # the change is between segment and segment + 1
+    frame_a: int
+    frame_b: int
+    result: MultiShotResult
+    matches: list[reid.Match]
+
+
+def shot_segments(frames: Sequence[CameraFrame]) -> list[list[int]]:
+    """Runs of consecutive frames with the same shot id (indices into `frames`)."""
+    segments: list[list[int]] = []
+    for k, frame in enumerate(frames):
+        if segments and frames[segments[-1][-1]].shot == frame.shot:
+            segments[-1].append(k)
+        else:
+            segments.append([k])
+    return segments
+
+
+def track_within_segments(segments: list[list[int]], people: list[list[PersonKeypoints]], tracker: TrackerConfig) -> Local:
+    """(frame, detection) -> (segment, track within the segment)."""
+    local: dict[tuple[int, int], tuple[int, int]] = {}
+    for s, seg in enumerate(segments):
+        ids = reid.track_shot([people[k] for k in seg], tracker)
+        for k, frame_ids in zip(seg, ids):
+            for d, t in enumerate(frame_ids):
+                local[(k, d)] = (s, t)
+    return local
+
+
+def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[list[int]], people: list[list[PersonKeypoints]],
+                  cams: list[Camera], ctx: StageContext) -> list[ShotChangeFit]:
+    changes = []
+    total = max(len(segments) - 1, 1)
+    for s in range(len(segments) - 1):
+        raise_if_cancelled(ctx)
+        ka, kb = segments[s][-1], segments[s + 1][0]
+        ctx.progress(s / total, f"shot change {s + 1}/{total}: {len(people[ka])} x {len(people[kb])} candidate pairs")
+        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot)
+        changes.append(ShotChangeFit(s, ka, kb, res, reid.match(res.cost, conf.no_match_threshold)))
+    return changes
+
+
+def person_ids(changes: list[ShotChangeFit], local: Local) -> dict[tuple[int, int], int]:
+    """(segment, track) -> person id over the episode: tracks matched at a shot change are one person."""
+    links = [reid.ShotChangeLink(str(ch.segment), str(ch.segment + 1),
+                                 tuple((local[(ch.frame_a, m.i)][1], local[(ch.frame_b, m.j)][1]) for m in ch.matches))
+             for ch in changes]
+    shot_tracks: dict[str, set[int]] = {}
+    for s, t in local.values():
+        shot_tracks.setdefault(str(s), set()).add(t)
+    merged = reid.assign_identities(shot_tracks, links)
+    return {(s, t): merged[(str(s), t)] for s, t in local.values()}
+
+
+def track_shapes(changes: list[ShotChangeFit], local: dict, identity: dict, times: np.ndarray) -> dict[int, list[tuple[float, torch.Tensor, float]]]:
+    """Per person id: (time of the shot change, shape [S], height) of every change where it was matched."""
+    shapes: dict[int, list[tuple[float, torch.Tensor, float]]] = {}
+    for ch in changes:
+        t = 0.5 * (times[ch.frame_a] + times[ch.frame_b])
+        for m in ch.matches:
+            pair = ch.result.pair(m.i, m.j)
+            pid = identity[local[(ch.frame_a, m.i)]]
+            shapes.setdefault(pid, []).append((t, pair.params_a.shape[0].clone(), pair.height_m))
+    return shapes
+
+
+def nearest_shape(entries: list[tuple[float, torch.Tensor, float]] | None, t: float) -> torch.Tensor | None:
+    if not entries:
+        return None
+    return min(entries, key=lambda e: abs(e[0] - t))[1]

@@ -1,0 +1,116 @@
+"""What the humans stage reads: the registered frames in time order, the density grid (E_structure) and
+the 2D keypoints of every frame (detected on the stored frames, or precomputed in the episode folder)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from services.humans.config import HumansStageConfig
+from services.humans.fit.structure import StructureTerm
+from services.humans.keypoints.config import KeypointsConfig
+from services.humans.keypoints.sources import KeypointDetector, SourceFrame, decode_rgb, precomputed_keypoints
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CameraFrame, CamerasFile
+from shared.contracts.frames import FrameIndex
+from shared.contracts.keypoints import KeypointFrame
+from shared.errors import InputError, MissingArtifact
+from shared.geometry.density_grid import DensityGrid
+from shared.stage_context import StageContext, raise_if_cancelled
+from shared.store.base import ObjectStore
+
+MAX_DETAILED_WARNINGS = 20
+
+
+def episode_frames(cameras: CamerasFile) -> list[CameraFrame]:
+    """Registered frames in time order (`time_s` when every frame has one, else file order)."""
+    registered = cameras.registered()
+    if registered and all(f.time_s is not None for f in registered):
+        return sorted(registered, key=lambda f: f.time_s)
+    return registered
+
+
+def frame_times(frames: Sequence[CameraFrame]) -> np.ndarray:
+    if frames and all(f.time_s is not None for f in frames):
+        return np.array([f.time_s for f in frames], dtype=float)
+    return np.arange(len(frames), dtype=float)
+
+
+def load_cameras(outputs: ObjectStore) -> CamerasFile:
+    if not outputs.exists(keys.CAMERAS):
+        raise MissingArtifact("the humans stage needs cameras.json: run the sfm stage first (or supply cameras)")
+    return outputs.get_model(keys.CAMERAS, CamerasFile)
+
+
+def _source_frames(frames: Sequence[CameraFrame], index: FrameIndex | None) -> list[SourceFrame]:
+    records = {} if index is None else {r.image_name: r for r in index.frames}
+    out = []
+    for f in frames:
+        rec = records.get(f.image_name)
+        is_image = rec is not None and rec.source == rec.image_name
+        out.append(SourceFrame(image_name=f.image_name, width=f.width, height=f.height,
+                               source=rec.source if rec else None, is_image=is_image))
+    return out
+
+
+def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path) -> StructureTerm | None:
+    if not conf.monocular.use_structure:
+        return None
+    if not outputs.exists(conf.density_grid_key):
+        ctx.warn(f"no density grid ({conf.density_grid_key}): bodies are fitted without the structure term "
+                 "(E_structure off); run the nerf stage first to keep bodies out of the set's geometry")
+        return None
+    path = outputs.get_file(conf.density_grid_key, work_dir / "density_grid.npz")
+    try:
+        grid = DensityGrid.load(path)
+    except InputError as exc:
+        ctx.warn(f"the density grid could not be used ({exc.message}): structure term off")
+        return None
+    return StructureTerm(grid, conf.structure)
+
+
+def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: ObjectStore, frames: Sequence[CameraFrame],
+                      index: FrameIndex | None, ctx: StageContext) -> tuple[dict[str, KeypointFrame], dict[str, float]]:
+    n = len(frames)
+
+    def check(k: int, name: str) -> None:
+        raise_if_cancelled(ctx)
+        ctx.progress(k / max(n, 1), f"keypoints of {name}")
+
+    if conf.source != "detect":
+        t0 = time.perf_counter()
+        found = precomputed_keypoints(conf, episode_dir, _source_frames(frames, index), ctx.warn, check)
+        return found, {"keypoints_s": time.perf_counter() - t0}
+    out: dict[str, KeypointFrame] = {}
+    with KeypointDetector(conf) as detector:
+        for k, frame in enumerate(frames):
+            check(k, frame.image_name)
+            key = keys.FRAMES_PREFIX + frame.image_name
+            if not outputs.exists(key):
+                ctx.warn(f"frame {frame.image_name} is not in the store: no people there")
+                out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                continue
+            try:
+                rgb = decode_rgb(outputs.get_bytes(key), frame.image_name)
+            except InputError as exc:
+                ctx.warn(f"{exc.message}: no people there")
+                out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                continue
+            out[frame.image_name] = detector.detect(rgb, frame.image_name)
+        t = detector.timing
+        return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
+                     "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s}
+
+
+def warn_skipped(frames: Sequence[KeypointFrame], ctx: StageContext) -> int:
+    with_skips = [f for f in frames if f.skipped]
+    for f in with_skips[:MAX_DETAILED_WARNINGS]:
+        reasons = "; ".join(f"#{s.index}: {s.reason}" for s in f.skipped)
+        ctx.warn(f"frame {f.image}: {len(f.skipped)} detection(s) skipped ({reasons})")
+    if len(with_skips) > MAX_DETAILED_WARNINGS:
+        rest = sum(len(f.skipped) for f in with_skips[MAX_DETAILED_WARNINGS:])
+        ctx.warn(f"{rest} more detections skipped in {len(with_skips) - MAX_DETAILED_WARNINGS} more frames")
+    return sum(len(f.skipped) for f in frames)

@@ -1,0 +1,66 @@
+"""Settings of the 2D keypoints (option section `humans.keypoints`): where they come from, how detections are
+parsed, and the person-box detector and BlazePose behind `source="detect"`. No cv2/mediapipe/torch import
+here beyond the person detector's own settings module."""
+
+from __future__ import annotations
+
+from pathlib import PurePosixPath
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from services.persons.detector import DetectorConfig
+from shared.stage_contract import StrictModel
+
+KeypointSource = Literal["detect", "openpose", "coco"]
+OpenPoseLayout = Literal["auto", "body25", "body25b", "openpose_coco18"]
+
+
+class ParseConfig(StrictModel):
+    min_confidence: float = Field(0.05, ge=0.0, le=1.0)  # joints below count as missing
+    min_joints: int = Field(4, ge=1)  # detections with fewer usable joints are skipped
+    coco_occluded_confidence: float = Field(0.5, ge=0.0, le=1.0)  # COCO v=1 (labelled, not visible)
+    box_margin: float = Field(0.1, ge=0.0)  # box from joints grown by this fraction per side
+
+
+class MediapipeConfig(StrictModel):
+    crop_margin: float = Field(0.15, ge=0.0)  # box grown by this fraction of its larger side
+    min_detection_confidence: float = Field(0.3, ge=0.0, le=1.0)
+    min_box_side_px: float = Field(16.0, ge=1.0)
+    parse: ParseConfig = Field(default_factory=ParseConfig)
+
+
+def _relative(value: str) -> str:
+    path = PurePosixPath(value)
+    if path.is_absolute() or ".." in path.parts or "\\" in value:
+        raise ValueError(f"{value!r} must be a relative path inside the episode folder")
+    return value
+
+
+class KeypointsConfig(StrictModel):
+    # Where 2D keypoints come from: "detect" (person boxes, then BlazePose per box, on the stored
+    # frames), or precomputed detections in the episode folder: "openpose" (one OpenPose JSON per
+    # frame under `openpose_dir`, named after the frame: `<image stem>_keypoints.json` as OpenPose
+    # writes it, or `<image stem>.json`; sub-folders of the image name kept), "coco" (one COCO
+    # keypoint file `coco_file` whose image file_name is the frame's image name or its basename).
+    # Precomputed keypoints are in the source image's pixels; frames downscaled at ingest are rescaled.
+    source: KeypointSource = "detect"
+    openpose_dir: str = "openpose"
+    openpose_layout: OpenPoseLayout = "auto"
+    coco_file: str = "keypoints.json"
+    parse: ParseConfig = Field(default_factory=ParseConfig)
+
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    blazepose: MediapipeConfig = Field(default_factory=MediapipeConfig)
+    # Second box source: BlazePose on the whole frame finds one person the box detector may miss
+    # (unusual poses); its landmarks' box is added when no detector box covers it.
+    blazepose_boxes: bool = True
+    box_overlap_iou: float = Field(0.3, ge=0.0, le=1.0)  # a BlazePose box overlapping a detector box this much is the same person
+    # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
+    # on a crop around them (see bench/humans/keypoints.py for the comparison).
+    blazepose_box_keypoints: Literal["whole_frame", "crop"] = "whole_frame"
+
+    @field_validator("openpose_dir", "coco_file")
+    @classmethod
+    def _inside_episode(cls, v: str) -> str:
+        return _relative(v)

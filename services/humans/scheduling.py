@@ -1,0 +1,137 @@
+"""In what order and batches the detections are fitted: multi-shot fits at the matched shot changes,
+then monocular fits in rounds spreading out from the frames already fitted (each round batched by
+whether the person-frames have a track shape and a neighbour's fit to start from)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from services.humans.body.interface import BodyModel, BodyParams
+from services.humans.cameras import Camera
+from services.humans.config import HumansStageConfig
+from services.humans.fit.monocular import fit_monocular
+from services.humans.fit.structure import StructureTerm
+from services.humans.identity import ShotChangeFit, nearest_shape
+from shared.contracts.keypoints import PersonKeypoints
+from shared.stage_context import StageContext, raise_if_cancelled
+
+
+@dataclasses.dataclass
+class FittedDetection:
+    """One fitted detection, before its track id is known."""
+
+    params: BodyParams  # batch 1
+    joints: np.ndarray  # [23,3] world
+    height: float
+    reproj_px: float
+    cost: float
+    method: str
+    shape_from: str
+
+
+def multishot_fits(changes: list[ShotChangeFit]) -> dict[tuple[int, int], FittedDetection]:
+    """The fit of each matched detection; a detection matched at two changes keeps the cheaper."""
+    fits: dict[tuple[int, int], FittedDetection] = {}
+    for ch in changes:
+        for m in ch.matches:
+            pair = ch.result.pair(m.i, m.j)
+            for key, params, joints, px in (
+                ((ch.frame_a, m.i), pair.params_a, pair.joints_a, pair.reproj_px[0]),
+                ((ch.frame_b, m.j), pair.params_b, pair.joints_b, pair.reproj_px[1]),
+            ):
+                if key not in fits or m.cost < fits[key].cost:
+                    fits[key] = FittedDetection(params, np.asarray(joints, float), pair.height_m, float(px), m.cost, "multishot", "shot_change")
+    return fits
+
+
+@dataclasses.dataclass(frozen=True)
+class MonocularTodo:
+    frame: int
+    detection: int
+    shape: torch.Tensor | None  # the track's shape, None: free
+    init: BodyParams | None = None  # a neighbouring frame's fit of the same person
+
+
+def monocular_todo(conf: HumansStageConfig, people: list[list[PersonKeypoints]], fitted: dict[tuple[int, int], FittedDetection],
+                   person_of: dict[tuple[int, int], int], shapes: dict[int, list], times: np.ndarray, ctx: StageContext
+                   ) -> list[MonocularTodo]:
+    """Every detection without a multi-shot fit, with its track's shape from the nearest shot change."""
+    use_shape = conf.monocular.use_shape
+    todo = [MonocularTodo(k, d, nearest_shape(shapes.get(person_of[(k, d)]), times[k]) if use_shape else None)
+            for k in range(len(people)) for d in range(len(people[k])) if (k, d) not in fitted]
+    if use_shape and any(it.shape is None for it in todo):
+        free = sorted({person_of[(it.frame, it.detection)] for it in todo if it.shape is None})
+        ctx.warn(f"{len(free)} people were never matched at a shot change: their shape is fitted per frame, "
+                 f"so their scale in the set is less certain (ids {free[:10]})")
+    return todo
+
+
+def _one(params: BodyParams, n: int) -> BodyParams:
+    return params.index([n])
+
+
+def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularTodo], people, cams, structure) -> list[FittedDetection]:
+    """One batched monocular fit of items that all have, or all lack, a shape and an init."""
+    with_shape = items[0].shape is not None
+    cfg = conf.monocular if with_shape else conf.monocular.model_copy(update={"use_shape": False})
+    shapes = torch.stack([it.shape for it in items]) if with_shape else None
+    cams_b = [cams[it.frame] for it in items]
+    people_b = [people[it.frame][it.detection] for it in items]
+    fits = [fit_monocular(model, cams_b, people_b, shapes, cfg, structure)]
+    if items[0].init is not None:
+        fits.append(fit_monocular(model, cams_b, people_b, shapes, cfg, structure, init=BodyParams.cat([it.init for it in items])))
+    shape_from = "shot_change" if with_shape else "free"
+    out = []
+    for n in range(len(items)):
+        f = min(fits, key=lambda fit: float(fit.energy[n]))
+        out.append(FittedDetection(_one(f.params, n), f.joints[n], float(f.height_m[n]), float(f.reproj_px[n]), float(f.reproj_norm[n]),
+                        "monocular", shape_from))
+    return out
+
+
+def _ready(pending: dict[tuple[int, int], MonocularTodo], fitted: dict[tuple[int, int], FittedDetection], person_of: dict,
+           segment_of: list[int], conf: HumansStageConfig) -> list[MonocularTodo]:
+    """Pending detections with a fitted neighbour of the same person in the same shot (as their init);
+    when there is none, the earliest pending detection of each person (fitted from scratch)."""
+    where = {(k, person_of[(k, d)]): (k, d) for k, d in fitted}
+    ready = []
+    if conf.monocular_propagate:
+        for (k, d), item in pending.items():
+            for nk in (k - 1, k + 1):
+                if 0 <= nk < len(segment_of) and segment_of[nk] == segment_of[k] and (nk, person_of[(k, d)]) in where:
+                    ready.append(dataclasses.replace(item, init=fitted[where[(nk, person_of[(k, d)])]].params))
+                    break
+        if ready:
+            return ready
+    first: dict[int, MonocularTodo] = {}
+    for (k, d) in sorted(pending):
+        first.setdefault(person_of[(k, d)], pending[(k, d)])
+    return list(first.values()) if conf.monocular_propagate else list(pending.values())
+
+
+def monocular_rounds(model: BodyModel, conf: HumansStageConfig, todo: list[MonocularTodo], fitted: dict[tuple[int, int], FittedDetection],
+               person_of: dict, segment_of: list[int], people: list[list[PersonKeypoints]], cams: list[Camera],
+               structure: StructureTerm | None, ctx: StageContext) -> dict[tuple[int, int], FittedDetection]:
+    """Monocular fits of `todo`, in rounds spreading out from the frames already `fitted`."""
+    pending = {(it.frame, it.detection): it for it in todo}
+    fitted = dict(fitted)
+    out: dict[tuple[int, int], FittedDetection] = {}
+    while pending:
+        ready = _ready(pending, fitted, person_of, segment_of, conf)
+        groups: dict[tuple[bool, bool], list[MonocularTodo]] = {}
+        for it in sorted(ready, key=lambda it: (it.frame, it.detection)):
+            groups.setdefault((it.shape is not None, it.init is not None), []).append(it)
+        for items in groups.values():
+            for start in range(0, len(items), conf.monocular_batch):
+                raise_if_cancelled(ctx)
+                done = len(todo) - len(pending)
+                ctx.progress(done / max(len(todo), 1), f"monocular fits {done}/{len(todo)}")
+                chunk = items[start : start + conf.monocular_batch]
+                for it, fit in zip(chunk, _fit_batch(model, conf, chunk, people, cams, structure)):
+                    key = (it.frame, it.detection)
+                    out[key] = fitted[key] = fit
+                    del pending[key]
+    return out
