@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +13,7 @@ from services.humans import skeleton
 from services.humans.body.interface import BodyParams
 from services.humans.body.smpl import SmplBody
 from services.humans.body.so3 import rotvec_to_rotmat
-from shared.errors import StageNotAvailable
+from shared.errors import InputError, StageNotAvailable
 
 
 def test_matches_anny_reference(body):
@@ -88,10 +90,19 @@ def test_height_follows_the_slider(body):
     assert priors.shape_bounds(torch.tensor([[0.5, 1.2, -0.1, 0.5, 0.5, 0.5]]), body.shape_range).item() == pytest.approx(0.05)
 
 
-def test_smpl_needs_smplx_and_files(tmp_path):
-    with pytest.raises((StageNotAvailable, Exception)) as err:
-        SmplBody(tmp_path / "missing")
-    assert "smplx" in str(err.value) or "not found" in str(err.value)
+def test_smpl_needs_its_files_then_smplx(tmp_path):
+    from tests.humans.test_smpl_model import smpl_layout_arrays
+
+    with pytest.raises(InputError, match="not found"):
+        SmplBody(tmp_path / "missing.npz")
+    with pytest.raises(InputError, match="no SMPL_NEUTRAL.npz or .pkl"):
+        SmplBody(tmp_path)
+    np.savez(tmp_path / "model.npz", **smpl_layout_arrays())
+    if importlib.util.find_spec("smplx") is not None:
+        assert SmplBody(tmp_path / "model.npz").num_shape > 0
+    else:  # valid files: what is missing then is the package, a typed StageNotAvailable
+        with pytest.raises(StageNotAvailable, match="smplx"):
+            SmplBody(tmp_path / "model.npz")
 
 
 def test_params_helpers(body):

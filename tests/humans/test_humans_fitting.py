@@ -9,7 +9,6 @@ from evaluation.humans.synthetic import look_at_camera as look_at, person_from_j
 from evaluation.humans import metrics
 from services.humans.fit import multishot
 from services.humans import reid
-from shared.contracts.keypoints import PersonKeypoints
 
 
 @pytest.fixture(scope="module")
@@ -67,13 +66,21 @@ def test_triangulation_baseline_and_threshold(scene):
     assert [(m.i, m.j) for m in reid.match(inf, threshold=1.0)] == [(0, 1)]
 
 
-def test_degenerate_detections_do_not_crash(body, scene):
-    legs_only = np.zeros(23)
-    legs_only[[13, 14, 15, 16]] = 1.0
-    sparse = person_from_joints(scene["cam_b"], scene["joints"][0], legs_only)
-    res = multishot.fit_shot_change(body, scene["cam_a"], scene["people_a"][:1], scene["cam_b"], [sparse])
-    assert res.cost.shape == (1, 1)
-    assert np.isinf(res.cost[0, 0]) or res.cost[0, 0] >= 0
+def test_sparse_and_empty_detections(body, scene):
+    truth = scene["joints"][0]
+
+    def legs_only(n: int):
+        conf = np.zeros(23)
+        conf[[13, 14, 15, 16][:n]] = 1.0
+        sparse = person_from_joints(scene["cam_b"], truth, conf)
+        return multishot.fit_shot_change(body, scene["cam_a"], scene["people_a"][:1], scene["cam_b"], [sparse])
+
+    # Four leg joints seen in both views (min_common_joints): a small finite cost, the fit still the person.
+    four = legs_only(4)
+    assert four.cost.shape == (1, 1) and 0.0 <= four.cost[0, 0] < 0.02
+    assert float(metrics.mpjpe(four.pair(0, 0).joints_a, truth)) < 0.10
+    # Three: too few joints in common to judge the pair: inf, never matched.
+    three = legs_only(3)
+    assert np.isinf(three.cost[0, 0]) and reid.match(three.cost, 1.0) == []
     empty = multishot.fit_shot_change(body, scene["cam_a"], [], scene["cam_b"], scene["people_b"])
     assert empty.cost.shape == (0, 3) and reid.match(empty.cost, 1.0) == []
-    assert isinstance(sparse, PersonKeypoints)

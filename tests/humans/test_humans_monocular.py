@@ -77,7 +77,9 @@ def test_structure_pushes_body_out_of_an_occupied_box(body):
     person = person_from_joints(cam, joints)
     plain = fit_monocular(body, [cam], [person], truth.shape, MonocularConfig(use_structure=False), structure=term, init=truth)
     pushed = fit_monocular(body, [cam], [person], truth.shape, MonocularConfig(), structure=term, init=truth)
-    assert plain.structure_inside is None or plain.structure_inside[0] > 0.8 * start
+    # The control fit, E_structure off, stays in the sofa: counted with the same term.
+    assert plain.structure_inside is None
+    assert int(term.inside_count(body(plain.params, "subset").vertices)[0]) > 0.8 * start
     assert pushed.structure_inside[0] < 0.1 * start
     assert pushed.reproj_px[0] < 5.0
     assert pushed.params.transl[0, 1] < truth.transl[0, 1] - 0.05  # moved towards the camera, off the sofa

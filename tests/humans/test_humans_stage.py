@@ -240,6 +240,25 @@ def test_embedded_run_accepts_humans_after_cameras(body, staged, tmp_path):
     assert sum(len(f.people) for f in doc.frames) == 10
 
 
+def test_direct_run_reads_the_grid_into_its_work_dir(body, staged, tmp_path):
+    """The stage on the contract: main(conf, StageRun) with a density grid in the store turns E_structure on
+    and keeps its scratch copy of the grid in run.work_dir."""
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copy(staged["out"] / keys.CAMERAS, out / keys.CAMERAS)
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.2]), 0.1)
+    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
+    (out / "nerf").mkdir()
+    DensityGrid.create(np.where(z < 0.0, 100.0, 0.0), grid.world_to_grid).save(out / "nerf" / "density_grid.npz")
+    run = stage_run(out, SilentContext(), staged["episode"])
+    conf = SPEC.make_config({"keypoints": "openpose"}, preset="quick")
+    summary = SPEC.main(conf, run, body=body)
+    assert summary.structure_term is True and _humans(out).structure_term is True
+    assert (run.work_dir / "density_grid.npz").is_file()
+    assert sum(len(f.people) for f in _humans(out).frames) == 10
+    assert not any("density grid" in w for w in run.ctx.warnings)
+
+
 # ----------------------------------------------------------------------------- real frames, detected keypoints
 def test_detect_path_on_two_pose2sim_cameras(body, tmp_path):
     """Two synchronized pose2sim cameras as two shots: detected keypoints, one person, placed in the world."""
