@@ -220,19 +220,23 @@ def test_api_routes_serve_the_stage_outputs(client, staged):
 
 
 # ----------------------------------------------------------------------------- embedded runs
+def store_with_a_floor(staged: dict, out: Path) -> Path:
+    """A store holding the scene's cameras and a floor (z < 0) as the density grid: E_structure on, no warning."""
+    out.mkdir()
+    shutil.copy(staged["out"] / keys.CAMERAS, out / keys.CAMERAS)
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.2]), 0.1)
+    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
+    (out / "nerf").mkdir()
+    DensityGrid.create(np.where(z < 0.0, 100.0, 0.0), grid.world_to_grid).save(out / "nerf" / "density_grid.npz")
+    return out
+
+
 def test_embedded_run_accepts_humans_after_cameras(body, staged, tmp_path):
     from services.pipeline.embedded import run_embedded
     from services.pipeline.registry import parse_stages
 
     assert [s.value for s in parse_stages(["humans", "sfm"])] == ["sfm", "humans"]
-    out = tmp_path / "out"
-    out.mkdir()
-    shutil.copy(staged["out"] / keys.CAMERAS, out / keys.CAMERAS)
-    # A floor (z < 0) as the density grid: the structure term is on, and no warning about it.
-    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.2]), 0.1)
-    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
-    (out / "nerf").mkdir()
-    DensityGrid.create(np.where(z < 0.0, 100.0, 0.0), grid.world_to_grid).save(out / "nerf" / "density_grid.npz")
+    out = store_with_a_floor(staged, tmp_path / "out")
     written = run_embedded(staged["episode"], out, ["humans"], options={"humans": {"keypoints": "openpose"}}, progress=False)
     assert keys.HUMANS in written["humans"]
     doc = _humans(out)
@@ -243,13 +247,7 @@ def test_embedded_run_accepts_humans_after_cameras(body, staged, tmp_path):
 def test_direct_run_reads_the_grid_into_its_work_dir(body, staged, tmp_path):
     """The stage on the contract: main(conf, StageRun) with a density grid in the store turns E_structure on
     and keeps its scratch copy of the grid in run.work_dir."""
-    out = tmp_path / "out"
-    out.mkdir()
-    shutil.copy(staged["out"] / keys.CAMERAS, out / keys.CAMERAS)
-    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.2]), 0.1)
-    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
-    (out / "nerf").mkdir()
-    DensityGrid.create(np.where(z < 0.0, 100.0, 0.0), grid.world_to_grid).save(out / "nerf" / "density_grid.npz")
+    out = store_with_a_floor(staged, tmp_path / "out")
     run = stage_run(out, SilentContext(), staged["episode"])
     conf = SPEC.make_config({"keypoints": "openpose"}, preset="quick")
     summary = SPEC.main(conf, run, body=body)

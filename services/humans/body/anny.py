@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from services.humans import skeleton
-from services.humans.body.interface import BodyOutput, BodyParams, Hinge, PosedTerms, ShapeState, VertexSet
+from services.humans.body.interface import BodyCounts, BodyOutput, BodyParams, Hinge, PosedTerms, ShapeState, VertexSet
 from services.humans.body.so3 import homogeneous, rotmat_to_rotvec, rotvec_to_rotmat
 from shared.errors import StageNotAvailable
 
@@ -120,7 +120,7 @@ def even_subset(points: np.ndarray, cell: float) -> np.ndarray:
     return np.sort(order[first])
 
 
-class AnnyBody(torch.nn.Module):
+class AnnyBody(BodyCounts, torch.nn.Module):
     """The default body model (see module docstring). Build once per process and share it."""
 
     shape_names = ANNY_SHAPE_NAMES
@@ -287,22 +287,6 @@ class AnnyBody(torch.nn.Module):
         return tuple(hinges)
 
     # ---------------------------------------------------------------- interface
-    @property
-    def num_pose(self) -> int:
-        return len(self.pose_names)
-
-    @property
-    def num_shape(self) -> int:
-        return len(self.shape_names)
-
-    @property
-    def faces(self) -> np.ndarray:
-        return self._faces
-
-    @property
-    def subset_size(self) -> int:
-        return int(self._subset_idx.numel())
-
     def default_shape(self, batch: int) -> torch.Tensor:
         return torch.full((batch, self.num_shape), 0.5, dtype=self.dtype)
 

@@ -116,6 +116,27 @@ class BodyModel(Protocol):
     # Levenberg-Marquardt solver; models without it are fitted with Adam.
 
 
+class BodyCounts:
+    """The interface properties both body models derive alike from `pose_names`, `shape_names`, `_faces`
+    and `_subset_idx` (a mixin before torch.nn.Module)."""
+
+    @property
+    def num_pose(self) -> int:
+        return len(self.pose_names)
+
+    @property
+    def num_shape(self) -> int:
+        return len(self.shape_names)
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self._faces
+
+    @property
+    def subset_size(self) -> int:
+        return int(self._subset_idx.numel())
+
+
 @dataclasses.dataclass
 class ShapeState:
     """Everything that depends on shape only (batch B, or 1 to broadcast)."""

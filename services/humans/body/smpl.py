@@ -14,7 +14,7 @@ import torch
 
 from services.humans import skeleton
 from services.humans.body.anny import even_subset
-from services.humans.body.interface import BodyOutput, BodyParams, Hinge, ShapeState, VertexSet
+from services.humans.body.interface import BodyCounts, BodyOutput, BodyParams, Hinge, ShapeState, VertexSet
 from services.humans.body.so3 import rotmat_to_rotvec, rotvec_to_rotmat
 from shared.errors import InputError, StageNotAvailable
 
@@ -127,7 +127,7 @@ class SmplConfig:
     subset_cell_m: float = 0.045  # as anny's: voxel size of the structure-term vertex subset
 
 
-class SmplBody(torch.nn.Module):
+class SmplBody(BodyCounts, torch.nn.Module):
     """SMPL through `smplx` (its linear blend skinning and keypoint vertices), for users who point at
     their own licence-gated model files.
 
@@ -189,22 +189,6 @@ class SmplBody(torch.nn.Module):
         specs = (("left_knee", (1.0, 0.0, 0.0)), ("right_knee", (1.0, 0.0, 0.0)),
                  ("left_elbow", (0.0, -1.0, 0.0)), ("right_elbow", (0.0, 1.0, 0.0)))
         return tuple(Hinge(name, self.pose_names.index(name), axis, 2.6) for name, axis in specs if name in self.pose_names)
-
-    @property
-    def num_pose(self) -> int:
-        return len(self.pose_names)
-
-    @property
-    def num_shape(self) -> int:
-        return len(self.shape_names)
-
-    @property
-    def faces(self) -> np.ndarray:
-        return self._faces
-
-    @property
-    def subset_size(self) -> int:
-        return int(self._subset_idx.numel())
 
     def default_shape(self, batch: int) -> torch.Tensor:
         return torch.zeros(batch, self.num_shape, dtype=self.dtype)

@@ -123,22 +123,10 @@ def monocular_hypotheses(
     return np.stack(orients), np.stack(transls)
 
 
-def best_headings(
-    model: BodyModel,
-    cameras: Sequence[Camera],
-    keypoints: np.ndarray,
-    conf: np.ndarray,
-    scale: np.ndarray,
-    shape: torch.Tensor,
-    config: FitConfig,
-    n_yaw: int = 4,
-    iters: int = 5,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per detection (cameras[n] sees keypoints [n,23,2]), the best of `n_yaw` monocular headings after
-    a short root-only fit with the shape [n,1,S] fixed. Returns orient [n,3,3], transl [n,3] (world)."""
-    orient, transl, energy = heading_candidates(model, cameras, keypoints, conf, scale, shape, config, n_yaw, iters)
+def best_heading(orient: np.ndarray, transl: np.ndarray, energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest-energy heading of each detection from `heading_candidates`: orient [n,3,3], transl [n,3]."""
+    rows = np.arange(len(energy))
     pick = energy.argmin(1)
-    rows = np.arange(len(cameras))
     return orient[rows, pick], transl[rows, pick]
 
 
@@ -153,7 +141,8 @@ def heading_candidates(
     n_yaw: int = 4,
     iters: int = 5,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """All `n_yaw` headings of each detection after the short root-only fit: orient [n,H,3,3],
+    """All `n_yaw` monocular headings of each detection (cameras[n] sees keypoints [n,23,2]) after a short
+    root-only fit with the shape [n,1,S] fixed: orient [n,H,3,3],
     transl [n,H,3] (world) and the root-only fit's energy [n,H] (lower is better)."""
     n, H = len(cameras), n_yaw
     orient = np.zeros((n * H, 1, 3, 3))

@@ -18,7 +18,7 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from services.humans.fit.init import best_headings, heading_candidates
+from services.humans.fit.init import best_heading, heading_candidates
 from services.humans.fit.config import FitStage, MonocularConfig
 from services.humans.fit.problem import SINGLE, Problem
 from services.humans.fit.solvers import fit
@@ -81,7 +81,7 @@ def fit_monocular(
     elif cfg.full_fit_headings > 1:
         return _fit_best_headings(model, cameras, people, shapes, shape, cfg, structure, cams, t0)
     else:
-        orient, transl = best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+        orient, transl = best_heading(*heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters))
         pose = None
     term = structure if (cfg.use_structure and cfg.use_camera and structure is not None) else None
     fit_cfg = cfg.fit

@@ -24,7 +24,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 from services.humans import skeleton
-from services.humans.fit.init import RootInit, best_headings, init_from_points, monocular_hypotheses
+from services.humans.fit.init import RootInit, best_heading, heading_candidates, init_from_points, monocular_hypotheses
 from services.humans.fit.config import Mode, MultiShotConfig
 from services.humans.fit.problem import ONE_BODY_TWO_VIEWS, PAIR_GLOB, PAIR_SHARED_POSE, SINGLE, FitResult, Problem
 from services.humans.fit.solvers import fit
@@ -151,7 +151,7 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -
 def _best_single_roots(model, cams: Sequence[Camera], people: Sequence[PersonKeypoints], cfg: MultiShotConfig):
     ks, cs, ss = stack(people)
     shape = model.default_shape(len(people)).reshape(len(people), 1, -1)
-    return best_headings(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+    return best_heading(*heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters))
 
 
 def _partial(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> MultiShotResult:
