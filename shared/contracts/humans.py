@@ -1,7 +1,7 @@
 """The humans stage's documents: `humans/humans.json`, `humans/reid.json`, `humans/people.json`.
 
 Schemas `sitcoms3d.humans/v1`, `sitcoms3d.reid/v1`, `sitcoms3d.people/v1`. Units: pixels for 2D, metres
-for 3D. World coordinates are those of `cameras.json`; camera coordinates are OpenCV axes (x right,
+for 3D. Unknown keys are refused when a file is read back. World coordinates are those of `cameras.json`; camera coordinates are OpenCV axes (x right,
 y down, z forward) of the frame's own camera. Joints are the 23-joint skeleton named in `joint_names`
 (COCO-17 order, then big toe, small toe, heel for each foot; "left" is the person's left).
 """
@@ -11,9 +11,10 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, field_validator
+from pydantic import ConfigDict, Field, field_validator
 
 from shared.contracts.boxes import Box
+from shared.stage_contract import StrictModel
 
 HUMANS_SCHEMA = "sitcoms3d.humans/v1"
 REID_SCHEMA = "sitcoms3d.reid/v1"
@@ -31,7 +32,7 @@ def _rows(value: list[list[float]], cols: int, name: str) -> list[list[float]]:
     return arr.tolist()
 
 
-class BodyParameters(BaseModel):
+class BodyParameters(StrictModel):
     """The fitted body-model parameters (anny by default; see `body_model`).
 
     `orient` (axis-angle) and `transl` (metres) place the body root in the world; `pose` is one
@@ -50,7 +51,7 @@ class BodyParameters(BaseModel):
         return _rows(v, 3, "pose")
 
 
-class PersonFit(BaseModel):
+class PersonFit(StrictModel):
     """One person in one frame."""
 
     track_id: int = Field(ge=0, description="the person's identity over the whole episode (people.json)")
@@ -78,7 +79,7 @@ class PersonFit(BaseModel):
         return _rows(v, 3, "joints")
 
 
-class FrameHumans(BaseModel):
+class FrameHumans(StrictModel):
     image_name: str
     shot: str | None = None
     time_s: float | None = None
@@ -86,7 +87,7 @@ class FrameHumans(BaseModel):
     skipped: list[str] = Field(default_factory=list, description="detections not fitted, with the reason")
 
 
-class HumansFile(BaseModel):
+class HumansFile(StrictModel):
     """`humans/humans.json`: every registered frame, in time order, with its fitted people."""
 
     schema_: Literal["sitcoms3d.humans/v1"] = Field(HUMANS_SCHEMA, alias="schema")
@@ -97,20 +98,20 @@ class HumansFile(BaseModel):
     structure_term: bool = Field(description="whether E_structure (NeRF density grid) was used")
     frames: list[FrameHumans]
 
-    model_config = {"populate_by_name": True}
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
     def frame(self, image_name: str) -> FrameHumans | None:
         return next((f for f in self.frames if f.image_name == image_name), None)
 
 
-class ReidMatch(BaseModel):
+class ReidMatch(StrictModel):
     detection_a: int
     detection_b: int
     cost: float
     track_id: int
 
 
-class ShotChange(BaseModel):
+class ShotChange(StrictModel):
     """One shot change t -> t+1 and the Hungarian matching of its detections."""
 
     frame_a: str
@@ -124,16 +125,16 @@ class ShotChange(BaseModel):
     seconds: float
 
 
-class ReidFile(BaseModel):
+class ReidFile(StrictModel):
     schema_: Literal["sitcoms3d.reid/v1"] = Field(REID_SCHEMA, alias="schema")
     mode: str
     threshold: float
     shot_changes: list[ShotChange]
 
-    model_config = {"populate_by_name": True}
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
-class Person(BaseModel):
+class Person(StrictModel):
     """One track: a person followed within shots and across shot changes."""
 
     track_id: int
@@ -147,8 +148,8 @@ class Person(BaseModel):
     shot_changes_matched: int
 
 
-class PeopleFile(BaseModel):
+class PeopleFile(StrictModel):
     schema_: Literal["sitcoms3d.people/v1"] = Field(PEOPLE_SCHEMA, alias="schema")
     people: list[Person]
 
-    model_config = {"populate_by_name": True}
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)

@@ -11,9 +11,10 @@ from __future__ import annotations
 from typing import Final, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import ConfigDict, Field, field_validator
 
 from shared.contracts.boxes import Box
+from shared.stage_contract import StrictModel
 
 JOINT_NAMES: Final[tuple[str, ...]] = (
     "nose",
@@ -44,11 +45,11 @@ NUM_JOINTS: Final[int] = len(JOINT_NAMES)
 NUM_JOINTS: Final[int] = len(JOINT_NAMES)
 
 
-class StoredModel(BaseModel):
+class StoredModel(StrictModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class PersonKeypoints(StoredModel):
+class PersonKeypoints(StrictModel):
     """One person's 2D keypoints on the 23-joint skeleton (JOINT_NAMES)."""
 
     joints: list[list[float]]  # [23,2] pixels; 0 where confidence is 0
@@ -90,13 +91,13 @@ class PersonKeypoints(StoredModel):
         return max(self.box.width, self.box.height, 1.0)
 
 
-class SkippedDetection(StoredModel):
+class SkippedDetection(StrictModel):
     image: str | None
     index: int
     reason: str
 
 
-class KeypointFrame(StoredModel):
+class KeypointFrame(StrictModel):
     """The detections of one image: kept people and skipped ones with reasons."""
 
     image: str
@@ -104,7 +105,7 @@ class KeypointFrame(StoredModel):
     skipped: list[SkippedDetection] = Field(default_factory=list)
 
 
-class KeypointsFile(StoredModel):
+class KeypointsFile(StrictModel):
     """`humans/keypoints.json` (schema sitcoms3d.keypoints/v1): the 2D detections of every registered frame."""
 
     schema_: Literal["sitcoms3d.keypoints/v1"] = Field("sitcoms3d.keypoints/v1", alias="schema")
