@@ -41,7 +41,7 @@ from evaluation.humans import metrics  # noqa: E402
 from services.humans import skeleton  # noqa: E402
 from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
 from services.humans.cameras import Camera, undistort_points  # noqa: E402
-from services.humans.config import HumansStageConfig  # noqa: E402
+from services.humans.keypoints.config import KeypointsConfig  # noqa: E402
 from services.humans.keypoints.sources import KeypointDetector  # noqa: E402
 from services.humans.keypoints.config import ParseConfig  # noqa: E402
 from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> dict:
     model = AnnyBody(AnnyConfig(cache_dir=Path(args.anny_cache) if args.anny_cache else None))
     mcfg = MonocularConfig(use_shape=False, use_structure=False)
     rows = []
-    with KeypointDetector(HumansStageConfig()) as kd:
+    with KeypointDetector(KeypointsConfig()) as kd:
         for n, imgname in enumerate(data["imgname"]):
             cam, dist = camera_of(cams, str(imgname))
             gt3d = data["S"][n, :, :3]

@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from evaluation.humans import metrics  # noqa: E402
-from services.humans.config import HumansStageConfig  # noqa: E402
+from services.humans.keypoints.config import KeypointsConfig  # noqa: E402
 from services.humans.keypoints.sources import KeypointDetector  # noqa: E402
 from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
 from services.humans.keypoints.io import parse_openpose  # noqa: E402
@@ -80,9 +80,9 @@ def run(args: argparse.Namespace) -> dict:
 
     torch.set_num_threads(args.threads)
     sources = {
-        "detector": HumansStageConfig(blazepose_boxes=False),
-        "detector+blazepose": HumansStageConfig(),  # the stage default: whole-frame landmarks for the added box
-        "detector+blazepose, crop": HumansStageConfig(blazepose_box_keypoints="crop"),
+        "detector": KeypointsConfig(blazepose_boxes=False),
+        "detector+blazepose": KeypointsConfig(),  # the stage default: whole-frame landmarks for the added box
+        "detector+blazepose, crop": KeypointsConfig(blazepose_box_keypoints="crop"),
     }
     result: dict = {"pose2sim": {}, "panoptic": {}}
     frames = pose2sim_frames(args.frames) if POSE2SIM_TRIAL.is_dir() else []

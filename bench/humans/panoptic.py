@@ -69,7 +69,7 @@ def load_cameras(path: Path) -> dict[str, tuple[Camera, np.ndarray]]:
 
 
 def detect_all(cams: dict, threads: int) -> tuple[dict[tuple[str, str], KeypointFrame], dict]:
-    conf = HumansStageConfig()
+    conf = HumansStageConfig().keypoints
     conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": threads})})
     frames = {}
     with KeypointDetector(conf) as kd:
