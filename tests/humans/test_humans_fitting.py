@@ -84,3 +84,21 @@ def test_sparse_and_empty_detections(body, scene):
     assert np.isinf(three.cost[0, 0]) and reid.match(three.cost, 1.0) == []
     empty = multishot.fit_shot_change(body, scene["cam_a"], [], scene["cam_b"], scene["people_b"])
     assert empty.cost.shape == (0, 3) and reid.match(empty.cost, 1.0) == []
+
+
+def test_weighted_similarity_ignores_zero_weight_points():
+    """The one Umeyama (shared.geometry.similarity) with the weights the fitter's initialisation gives it."""
+    from shared.geometry.similarity import umeyama
+
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(12, 3))
+    angle = 0.7
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    dst = 1.8 * src @ rot.T + np.array([0.5, -1.0, 2.0])
+    dst[:3] += rng.normal(scale=5.0, size=(3, 3))  # three wild points
+    weights = np.r_[np.zeros(3), np.ones(9)]
+    sim = umeyama(src, dst, weights)
+    assert sim.scale == pytest.approx(1.8) and np.allclose(sim.rotation, rot) and np.allclose(sim.apply(src[3:]), dst[3:])
+    assert not np.isclose(umeyama(src, dst).scale, 1.8, atol=1e-3)  # unweighted, the outliers pull it off
+    uniform = umeyama(src, dst, np.full(12, 3.0))
+    assert np.allclose(uniform.matrix(), umeyama(src, dst).matrix())
