@@ -13,6 +13,7 @@ rows [C,n,n_par] with sum r^2 = energy at the current point (IRLS weights frozen
 | pose prior | small joint rotations, hinge limits (priors.joint_limits) | `PosePrior` |
 | shape prior | sliders inside their range, near the average body | `ShapePrior` |
 | height prior | a plausible standing height | `HeightPrior` |
+|  | (shape and height priors are added per shape row) | `ShapeRowPriors` |
 | E_structure | bodies out of the set's occupied space (structure.py) | `Structure` |
 """
 
@@ -165,13 +166,17 @@ class ShapePrior:
     def __init__(self, ctx: FitContext) -> None:
         self.ctx = ctx
 
-    def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+    def row_energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+        """[C,ns] per shape row."""
         model, w = self.ctx.model, self.ctx.cfg.weights
         C = v.shape.shape[0]
         shape_flat = v.shape.reshape(-1, v.shape.shape[-1])
         hidx = model.shape_names.index("height") if "height" in model.shape_names else None
         e = w.shape_bounds * priors.shape_bounds(shape_flat, model.shape_range) + w.shape_l2 * priors.shape_l2(shape_flat, model.default_shape(1), hidx)
-        return e.reshape(C, -1).sum(-1)
+        return e.reshape(C, -1)
+
+    def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+        return self.row_energy(bodies, v).sum(-1)
 
     def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
         if jac.shape is None:
@@ -196,9 +201,13 @@ class HeightPrior:
     def __init__(self, ctx: FitContext) -> None:
         self.ctx = ctx
 
-    def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+    def row_energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+        """[C,ns] per shape row."""
         cfg = self.ctx.cfg
-        return (cfg.weights.height * priors.height_prior(bodies.height, cfg.prior)).sum(-1)
+        return cfg.weights.height * priors.height_prior(bodies.height, cfg.prior)
+
+    def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+        return self.row_energy(bodies, v).sum(-1)
 
     def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
         if jac.shape is None or jac.height is None:
@@ -229,14 +238,29 @@ class Structure:
         return [structure_rows(self.ctx, v, jac.free, self.body_energy)]
 
 
-Term = Reprojection | BehindCamera | Glob | PosePrior | ShapePrior | HeightPrior | Structure
+class ShapeRowPriors:
+    """ShapePrior and HeightPrior together: their energies added per shape row, then summed per component
+    (the order the fitter has always summed them in, which keeps fits bit-identical); their rows stacked."""
+
+    def __init__(self, ctx: FitContext) -> None:
+        self.parts = (ShapePrior(ctx), HeightPrior(ctx))
+
+    def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+        shape, height = (part.row_energy(bodies, v) for part in self.parts)
+        return (shape + height).sum(-1)
+
+    def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
+        return [row for part in self.parts for row in part.rows(bodies, v, jac)]
+
+
+Term = Reprojection | BehindCamera | Glob | PosePrior | ShapeRowPriors | Structure
 
 
 def energy_terms(ctx: FitContext, with_structure: bool) -> list[Term]:
     """The terms of the problem, in the order their energies are summed and their rows stacked."""
     terms: list[Term] = [Reprojection(ctx), BehindCamera(ctx), Glob(ctx), PosePrior(ctx)]
     if not ctx.prob.shape_fixed:
-        terms += [ShapePrior(ctx), HeightPrior(ctx)]
+        terms.append(ShapeRowPriors(ctx))
     if with_structure and ctx.prob.structure is not None and ctx.cfg.weights.structure > 0:
         terms.append(Structure(ctx))
     return terms
