@@ -255,7 +255,6 @@ def test_a_wrong_option_is_refused_at_submit_naming_its_key(client, tmp_path, op
     assert queued_task_ids() == []
 
 
-@pytest.mark.xfail(strict=True, reason="TODO(merge): HumansStageConfig becomes a StrictModel in the humans branch")
 def test_an_unknown_humans_option_is_refused(client, tmp_path):
     r = post_folder(client, make_folder(tmp_path), stages=["humans"], options={"humans": {"keypoint": "detect"}})
     assert r.status_code == 422 and "options.humans.keypoint" in r.json()["error"]["message"]

@@ -33,8 +33,7 @@ def test_every_stage_is_in_the_table_and_declares_its_spec():
 
 
 @pytest.mark.parametrize("stage", [
-    INGEST, SFM, NERF,
-    pytest.param(HUMANS, marks=pytest.mark.xfail(strict=True, reason="TODO(merge): the humans branch's config")),
+    INGEST, SFM, NERF, HUMANS,
 ])
 def test_stage_configs_refuse_unknown_keys_all_the_way_down(stage):
     config = stage_spec(stage).config

@@ -20,7 +20,7 @@ STAGE_MODULES: dict[Stage, str] = {
     Stage.INGEST: "services.ingest.stage",
     Stage.SFM: "services.sfm.stage",
     Stage.NERF: "services.nerf.stage",
-    Stage.HUMANS: "services.pipeline.humans_adapter",  # TODO(merge): "services.humans.stage"
+    Stage.HUMANS: "services.humans.stage",
 }
 AVAILABLE_STAGES: tuple[Stage, ...] = tuple(s for s in STAGE_ORDER if s in STAGE_MODULES)
 

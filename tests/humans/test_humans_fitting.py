@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
-from services.humans import metrics, multishot, reid
-from services.humans.keypoints_io import PersonKeypoints
+from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
+from evaluation.humans import metrics
+from services.humans.fit import multishot
+from services.humans import reid
 
 
 @pytest.fixture(scope="module")
@@ -65,13 +66,39 @@ def test_triangulation_baseline_and_threshold(scene):
     assert [(m.i, m.j) for m in reid.match(inf, threshold=1.0)] == [(0, 1)]
 
 
-def test_degenerate_detections_do_not_crash(body, scene):
-    legs_only = np.zeros(23)
-    legs_only[[13, 14, 15, 16]] = 1.0
-    sparse = person_from_joints(scene["cam_b"], scene["joints"][0], legs_only)
-    res = multishot.fit_shot_change(body, scene["cam_a"], scene["people_a"][:1], scene["cam_b"], [sparse])
-    assert res.cost.shape == (1, 1)
-    assert np.isinf(res.cost[0, 0]) or res.cost[0, 0] >= 0
+def test_sparse_and_empty_detections(body, scene):
+    truth = scene["joints"][0]
+
+    def legs_only(n: int):
+        conf = np.zeros(23)
+        conf[[13, 14, 15, 16][:n]] = 1.0
+        sparse = person_from_joints(scene["cam_b"], truth, conf)
+        return multishot.fit_shot_change(body, scene["cam_a"], scene["people_a"][:1], scene["cam_b"], [sparse])
+
+    # Four leg joints seen in both views (min_common_joints): a small finite cost, the fit still the person.
+    four = legs_only(4)
+    assert four.cost.shape == (1, 1) and 0.0 <= four.cost[0, 0] < 0.02
+    assert float(metrics.mpjpe(four.pair(0, 0).joints_a, truth)) < 0.10
+    # Three: too few joints in common to judge the pair: inf, never matched.
+    three = legs_only(3)
+    assert np.isinf(three.cost[0, 0]) and reid.match(three.cost, 1.0) == []
     empty = multishot.fit_shot_change(body, scene["cam_a"], [], scene["cam_b"], scene["people_b"])
     assert empty.cost.shape == (0, 3) and reid.match(empty.cost, 1.0) == []
-    assert isinstance(sparse, PersonKeypoints)
+
+
+def test_weighted_similarity_ignores_zero_weight_points():
+    """The one Umeyama (shared.geometry.similarity) with the weights the fitter's initialisation gives it."""
+    from shared.geometry.similarity import umeyama
+
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(12, 3))
+    angle = 0.7
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    dst = 1.8 * src @ rot.T + np.array([0.5, -1.0, 2.0])
+    dst[:3] += rng.normal(scale=5.0, size=(3, 3))  # three wild points
+    weights = np.r_[np.zeros(3), np.ones(9)]
+    sim = umeyama(src, dst, weights)
+    assert sim.scale == pytest.approx(1.8) and np.allclose(sim.rotation, rot) and np.allclose(sim.apply(src[3:]), dst[3:])
+    assert not np.isclose(umeyama(src, dst).scale, 1.8, atol=1e-3)  # unweighted, the outliers pull it off
+    uniform = umeyama(src, dst, np.full(12, 3.0))
+    assert np.allclose(uniform.matrix(), umeyama(src, dst).matrix())
