@@ -240,6 +240,9 @@ def test_manifest_shots_keep_manifest_order_and_unlisted_images_follow(tmp_path)
         (json.dumps({"frames": "all of them"}), "frames"),
         (json.dumps({"frames": [{"image": "../outside.jpg"}]}), "relative path inside the episode folder"),
         (json.dumps({"frames": [{"image": "a.jpg"}, {"image": "a.jpg"}]}), "listed twice"),
+        (json.dumps({"frames": [{"image": "b" * 300 + ".jpg"}]}), "frames.0.image"),
+        (json.dumps({"frames": [{"image": "a.jpg", "mask": "m/" + "c" * 5000}]}), "frames.0.mask"),
+        (json.dumps({"frames": [{"image": "a\u0000.jpg"}]}), "NUL byte"),
     ],
 )
 def test_malformed_manifest_is_an_input_error_saying_what_is_wrong(tmp_path, content, expected):
@@ -275,6 +278,11 @@ def test_empty_folder(tmp_path):
 
 def test_missing_folder(tmp_path):
     expect_error(tmp_path / "nope", ErrorCode.NOT_FOUND)
+
+
+@pytest.mark.parametrize(("name", "expected"), [("d" * 300, "too long"), ("e\0f", "NUL byte")])
+def test_a_folder_name_no_file_system_can_hold_is_an_input_error(tmp_path, name, expected):
+    assert expected in expect_error(tmp_path / name, ErrorCode.INVALID_INPUT).message
 
 
 def test_folder_with_only_text_files_names_them(tmp_path):

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 from celery import Celery
-from fastapi import Depends, Header, Request
+from fastapi import Depends, Header, Query, Request
 
 from services.api.cache import LruCache
 from services.nerf.trainer import LoadedModel
@@ -13,6 +14,14 @@ from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.repository import JobRepository
 from shared.store.base import ObjectStore
+
+
+MAX_PAGE_OFFSET = 10**9
+MAX_PAGE_LIMIT = 500
+
+# Bounded so that offset + limit stays a Redis 64-bit index: anything else is a 422, not a server error.
+PageOffset = Annotated[int, Query(ge=0, le=MAX_PAGE_OFFSET, description="items to skip")]
+PageLimit = Annotated[int, Query(ge=1, le=MAX_PAGE_LIMIT, description="items to return at most")]
 
 
 class Unauthorized(Sitcoms3dError):

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import logging
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from kombu.exceptions import OperationalError as BrokerUnreachable
+from starlette.exceptions import HTTPException
 
 from services.api.cache import LruCache
 from services.api.deps import AppServices
 from services.api.routes import episodes, health, humans, jobs, scene
+from services.api.schemas import ErrorResponse
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -25,8 +29,23 @@ STATUS_BY_CODE = {
 }
 
 
-def _error(status: int, code: ErrorCode, message: str) -> JSONResponse:
-    return JSONResponse(status_code=status, content={"error": {"code": code.value, "message": message}})
+CODE_BY_HTTP_STATUS = {401: ErrorCode.UNAUTHORIZED, 404: ErrorCode.NOT_FOUND, 413: ErrorCode.FILE_TOO_LARGE,
+                       503: ErrorCode.TRANSIENT}
+RETRY_AFTER_S = 5  # told to clients on a 503: Redis or the broker restarting takes seconds
+
+# Answers every /v1 operation can give besides its own: bad parameters, and Redis or the broker unreachable.
+COMMON_RESPONSES: dict[int | str, dict] = {
+    422: {"model": ErrorResponse, "description": "invalid parameters or body"},
+    503: {"model": ErrorResponse, "description": "Redis, the broker or the store is unreachable: retry later",
+          "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}},
+}
+
+
+def _error(status: int, code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    if status == 503:
+        headers = {**(headers or {}), "Retry-After": str(RETRY_AFTER_S)}
+    return JSONResponse(status_code=status, content={"error": {"code": code.value, "message": message}},
+                        headers=headers)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -48,9 +67,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         return _error(422, ErrorCode.INVALID_INPUT, str(exc.errors()))
 
+    @app.exception_handler(HTTPException)
+    async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        """Starlette's own answers (unknown route, wrong method, unparsable multipart) in the error shape."""
+        default = ErrorCode.INVALID_INPUT if exc.status_code < 500 else ErrorCode.INTERNAL
+        return _error(exc.status_code, CODE_BY_HTTP_STATUS.get(exc.status_code, default), str(exc.detail),
+                      exc.headers)
+
+    @app.exception_handler(redis.ConnectionError)
+    @app.exception_handler(redis.TimeoutError)
+    @app.exception_handler(BrokerUnreachable)
+    async def _unreachable(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("%s %s: %s: %s", request.method, request.url.path, type(exc).__name__, exc)
+        return _error(503, ErrorCode.TRANSIENT, f"the job database or broker is unreachable ({type(exc).__name__})")
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("%s %s failed", request.method, request.url.path)
+        return _error(500, ErrorCode.INTERNAL, "internal error")
+
     app.include_router(health.router)
-    app.include_router(episodes.router)
-    app.include_router(jobs.router)
-    app.include_router(humans.router)
-    app.include_router(scene.router)
+    for router in (episodes.router, jobs.router, humans.router, scene.router):
+        app.include_router(router, responses=COMMON_RESPONSES)
     return app

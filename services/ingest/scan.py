@@ -14,6 +14,7 @@ from pydantic import BaseModel, ValidationError
 from services.ingest.config import IngestConfig
 from shared.contracts.frames import EpisodeManifest, ManifestFrame
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
+from shared.paths import check_path_text
 
 _MAX_NAMES_IN_MESSAGE = 20
 
@@ -76,8 +77,10 @@ def scan_episode(folder: Path, config: IngestConfig) -> EpisodeScan:
 
     Raises Sitcoms3dError with EMPTY_EPISODE (no files), UNSUPPORTED_TYPE (no image/video extension),
     FILE_TOO_LARGE (every candidate over its limit), NO_READABLE_MEDIA (nothing decodable), and
-    InputError for a malformed manifest. Skipped files and manifest problems become warnings.
+    InputError for a malformed manifest or a folder path no file system can hold. Skipped files and manifest
+    problems become warnings.
     """
+    check_path_text(str(folder), "episode folder")
     if not folder.is_dir():
         raise Sitcoms3dError(f"episode folder {folder} does not exist or is not a folder", ErrorCode.NOT_FOUND)
     warnings: list[str] = []
@@ -224,6 +227,8 @@ def read_manifest(path: Path) -> EpisodeManifest | None:
     seen: set[str] = set()
     for i, frame in enumerate(manifest.frames):
         for field, value in (("image", frame.image), ("mask", frame.mask)):
+            if value is not None:
+                check_path_text(value, f"{path.name}: frames.{i}.{field}")
             if value is not None and _clean_relative(value) is None:
                 raise InputError(f"{path.name}: frames.{i}.{field} {value!r} must be a relative path inside the episode folder")
         image = _clean_relative(frame.image)

@@ -12,6 +12,7 @@ from typing import BinaryIO, TypeVar
 from pydantic import BaseModel
 
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
+from shared.paths import check_path_text
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -25,11 +26,14 @@ class ObjectInfo(BaseModel):
     size: int
 
 
+MAX_KEY_BYTES = 1024  # S3's limit; keeps a local store's paths far below PATH_MAX
+
+
 def validate_key(key: str) -> str:
     parts = key.split("/")
     if not key or key.startswith("/") or "\\" in key or any(p in ("", ".", "..") for p in parts):
         raise InputError(f"invalid object key {key!r}")
-    return key
+    return check_path_text(key, "object key", MAX_KEY_BYTES)
 
 
 def join_key(*parts: str) -> str:

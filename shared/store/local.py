@@ -11,6 +11,11 @@ from pathlib import Path
 from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, check_range, validate_key
 
 
+def _temp_prefix(dest: Path) -> str:
+    """A temp file's name beside `dest`, short enough for a `dest` name of NAME_MAX bytes."""
+    return f".{dest.name[:64]}."
+
+
 class LocalStore(ObjectStore):
     def __init__(self, root: Path) -> None:
         self.root = Path(root).resolve()
@@ -22,7 +27,7 @@ class LocalStore(ObjectStore):
     def _atomic_write(self, key: str, write) -> None:
         dest = self._path(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=dest.parent)
+        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(dest), suffix=".part", dir=dest.parent)
         try:
             with os.fdopen(fd, "wb") as fh:
                 write(fh)
@@ -52,9 +57,14 @@ class LocalStore(ObjectStore):
         if not src.is_file():
             raise ObjectNotFound(f"no object {key!r}")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(dest.name + ".part")
-        shutil.copyfile(src, tmp)
-        tmp.replace(dest)
+        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(dest), suffix=".part", dir=dest.parent)
+        os.close(fd)
+        try:
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dest)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
         return dest
 
     def iter_chunks(self, key: str, chunk_size: int = 1 << 20) -> Iterator[bytes]:

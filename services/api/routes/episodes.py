@@ -6,7 +6,7 @@ from fastapi import APIRouter, Depends, Header, Request
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from services.api.deps import AppServices, get_services, get_tenant
+from services.api.deps import AppServices, PageLimit, PageOffset, get_services, get_tenant
 from services.api.schemas import EpisodeCreate, EpisodeCreated, EpisodeOut, ErrorResponse, Page
 from services.api.services import episodes as episode_service
 from shared.contracts import artifacts as keys
@@ -55,7 +55,8 @@ def _parse_json_field(raw: str | None, what: str) -> dict:
     return value
 
 
-@router.post("", status_code=202, response_model=EpisodeCreated, responses=_ERRORS, openapi_extra=_CREATE_BODY)
+@router.post("", status_code=202, response_model=EpisodeCreated, openapi_extra=_CREATE_BODY,
+             responses={**_ERRORS, 400: {"model": ErrorResponse, "description": "a multipart body that cannot be parsed"}})
 async def create_episode(request: Request, tenant: str = Depends(get_tenant),
                          svc: AppServices = Depends(get_services),
                          idempotency_key: str | None = Header(None, alias="Idempotency-Key")) -> EpisodeCreated:
@@ -88,10 +89,9 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
 
 
 @router.get("", response_model=Page[EpisodeOut], responses=_ERRORS)
-def list_episodes(offset: int = 0, limit: int = 50, tenant: str = Depends(get_tenant),
+def list_episodes(offset: PageOffset = 0, limit: PageLimit = 50, tenant: str = Depends(get_tenant),
                   svc: AppServices = Depends(get_services)) -> Page[EpisodeOut]:
-    limit = max(1, min(limit, 500))
-    items, total = svc.repo.list_episodes(tenant, max(0, offset), limit)
+    items, total = svc.repo.list_episodes(tenant, offset, limit)
     return Page[EpisodeOut](items=[_episode_out(e) for e in items], total=total, offset=offset, limit=limit)
 
 

@@ -6,7 +6,7 @@ from urllib.parse import quote
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import StreamingResponse
 
-from services.api.deps import AppServices, get_services, get_tenant
+from services.api.deps import AppServices, PageLimit, PageOffset, get_services, get_tenant
 from services.api.schemas import ArtifactOut, ErrorResponse, JobOut, Page
 from services.api.services import episodes as episode_service
 from shared.contracts.jobs import JobRecord
@@ -22,11 +22,10 @@ def _job_out(job: JobRecord) -> JobOut:
 
 
 @router.get("", response_model=Page[JobOut], responses=_ERRORS)
-def list_jobs(episode: str = Query(..., description="episode id"), offset: int = 0, limit: int = 50,
+def list_jobs(episode: str = Query(..., description="episode id"), offset: PageOffset = 0, limit: PageLimit = 50,
               tenant: str = Depends(get_tenant), svc: AppServices = Depends(get_services)) -> Page[JobOut]:
     svc.repo.get_episode(episode, tenant)
-    limit = max(1, min(limit, 500))
-    items, total = svc.repo.list_jobs(episode, max(0, offset), limit)
+    items, total = svc.repo.list_jobs(episode, offset, limit)
     return Page[JobOut](items=[_job_out(j) for j in items], total=total, offset=offset, limit=limit)
 
 

@@ -19,11 +19,13 @@ from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, JobSt
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
 from shared.jobs.queue import enqueue, revoke
 from shared.jobs.repository import new_id
+from shared.paths import check_path_text
 from shared.store.base import PrefixedStore
 
 
 def resolve_allowed_folder(path: str, allowed_roots: list[Path]) -> Path:
     """The real path of a server-side folder, refused unless it lies under an allowed root (symlinks resolved)."""
+    check_path_text(path, "folder path")
     real = Path(os.path.realpath(path))
     roots = [Path(os.path.realpath(r)) for r in allowed_roots]
     if not any(real == r or r in real.parents for r in roots):
@@ -55,6 +57,7 @@ def _supported_suffixes() -> set[str]:
 
 def safe_upload_name(name: str) -> str:
     """A client-sent relative path, normalised; refuses absolute paths and '..' segments."""
+    check_path_text(name, "upload file name")
     parts = PurePosixPath(name.replace("\\", "/")).parts
     if not parts or name.startswith("/") or any(p in ("..", "") for p in parts):
         raise InputError(f"invalid upload file name {name!r}")
