@@ -84,6 +84,17 @@ def test_inside_outside_mean() -> None:
     assert math.isnan(inside) and outside == 2.5
 
 
+def _set_transient_head(model, density_bias: float, rgb_bias: tuple[float, float, float]) -> None:
+    """Make the transient field the same everywhere: σ_τ = softplus(density_bias - 2), c_τ = sigmoid(rgb_bias),
+    β_τ = softplus(0)."""
+    last = model.field.transient.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias[0] = density_bias
+        last.bias[1:4] = torch.tensor(rgb_bias)
+        last.bias[4] = 0.0
+
+
 def test_render_layers_exposes_static_transient_and_beta(scene: SyntheticScene, scene_box: SceneBox) -> None:
     data = dataset_of(scene, scene.train_names[:3], scene_box)
     cfg = small_trainer_config()
@@ -93,17 +104,33 @@ def test_render_layers_exposes_static_transient_and_beta(scene: SyntheticScene, 
         model.field.appearance.weight[0].fill_(-3.0)
         model.field.appearance.weight[1].fill_(3.0)
     h, w = data.sizes[0]
-    layers = render_layers(model, data, 0)
-    assert layers.rgb.shape == (h, w, 3) and layers.rgb_static.shape == (h, w, 3)
-    assert layers.transient_alpha is not None and layers.transient_alpha.shape == (h, w)
-    assert layers.beta is not None and np.all(layers.beta >= cfg.model.field.beta_min - 1e-6)
-    assert layers.transient_rgb is not None and layers.transient_rgb.shape == (h, w, 3)
-    assert np.all((layers.transient_alpha >= 0) & (layers.transient_alpha <= 1 + 1e-5))
     static_only = render_layers(model, data, 0, with_transient=False)
-    assert static_only.beta is None and static_only.transient_alpha is None
-    assert np.allclose(static_only.rgb_static, layers.rgb_static, atol=1e-5)
+    assert static_only.beta is None and static_only.transient_alpha is None and static_only.transient_rgb is None
+
+    # an opaque red transient in front of everything: the composite is the transient, the static layer unchanged
+    _set_transient_head(model, 60.0, (12.0, -12.0, -12.0))
+    opaque = render_layers(model, data, 0)
+    assert opaque.rgb.shape == (h, w, 3) and opaque.transient_alpha.shape == (h, w)
+    hit = opaque.transient_alpha > 0.5  # rays with samples in the box; the others see the background only
+    assert hit.mean() > 0.5 and np.median(opaque.transient_alpha[hit]) > 0.98
+    assert np.allclose(opaque.transient_rgb, opaque.transient_alpha[..., None] * [1.0, 0.0, 0.0], atol=1e-4)
+    assert np.abs(opaque.rgb[hit] - [1.0, 0.0, 0.0]).mean() < 0.05
+    assert np.allclose(opaque.rgb[~hit], static_only.rgb_static[~hit], atol=1e-5)
+    assert np.allclose(opaque.rgb_static, static_only.rgb_static, atol=1e-5)
+    # β = beta_min + Σ w_τ β_τ, here with β_τ = softplus(0) at every sample; c_τ likewise
+    assert np.allclose(opaque.beta, cfg.model.field.beta_min + opaque.transient_alpha * math.log(2.0), atol=1e-4)
+
+    # an empty transient: the composite is the static render
+    _set_transient_head(model, -60.0, (12.0, -12.0, -12.0))
+    empty = render_layers(model, data, 0)
+    assert np.allclose(empty.transient_alpha, 0.0, atol=1e-6)
+    assert np.allclose(empty.rgb, static_only.rgb_static, atol=1e-5)
+    assert np.allclose(empty.beta, cfg.model.field.beta_min, atol=1e-6)
+
     own = appearance_of(model, 0)
-    assert own is not None
-    assert np.allclose(render_layers(model, data, 0, appearance=own).rgb_static, layers.rgb_static, atol=1e-5)
+    assert torch.equal(own, model.field.appearance.weight[0])
+    assert torch.allclose(appearance_of(model, None), model.field.appearance.weight.mean(0))
+    assert np.allclose(render_layers(model, data, 0, appearance=own).rgb_static, static_only.rgb_static, atol=1e-5)
     swapped = render_appearance_swap(model, data, 0, [0, 1])
     assert len(swapped) == 2 and np.abs(swapped[0] - swapped[1]).mean() > 1e-3
+    assert np.allclose(swapped[0], static_only.rgb_static, atol=1e-5)
