@@ -27,6 +27,7 @@ class Settings(BaseSettings):
     allowed_roots: list[Path] = Field(default_factory=lambda: [Path("./data/episodes")])
     max_upload_bytes: int = 2 * 1024**3
     max_upload_file_bytes: int = 512 * 1024**2
+    max_json_body_bytes: int = Field(1024**2, gt=0)  # JSON request bodies (an episode's options, a render)
 
     # "key:tenant" pairs, comma separated, e.g. "k1:acme,k2:globex".
     api_keys: str = ""

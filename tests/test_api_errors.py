@@ -16,7 +16,7 @@ from shared.config import Settings
 from tests.conftest import free_port
 from tests.test_api import jpeg_bytes, make_folder, post_folder
 
-API_REDIS = "redis://127.0.0.1:6379/13"
+API_REDIS = "redis://127.0.0.1:6379/11"
 ACME = {"X-API-Key": "key-acme"}
 BEYOND_64_BIT = str(2**64 + 1)
 RENDER = {"width": 8, "height": 8, "fx": 8.0, "fy": 8.0, "cx": 4.0, "cy": 4.0,
@@ -135,6 +135,29 @@ def test_every_endpoint_answers_503_with_retry_after_while_redis_is_down(setting
             for method, op in ops.items():
                 assert "503" in op["responses"], (method, path)
                 assert "Retry-After" in op["responses"]["503"].get("headers", {}), (method, path)
+
+
+# --- request bodies ----------------------------------------------------------------------------------------
+
+
+def test_a_json_body_over_the_cap_is_refused_while_it_is_read(settings, tmp_path):
+    small = settings.model_copy(update={"max_json_body_bytes": 50_000})
+    folder = make_folder(tmp_path)
+    body = json.dumps({"source": {"kind": "folder", "path": str(folder)}, "options": {"x": "y" * 60_000}}).encode()
+    with TestClient(create_app(small), raise_server_exceptions=False) as c:
+        headers = {**ACME, "Content-Type": "application/json"}
+        declared = c.post("/v1/episodes", content=body, headers=headers)
+        chunked = c.post("/v1/episodes", content=iter([body[i:i + 8192] for i in range(0, len(body), 8192)]),
+                         headers=headers)  # no Content-Length: counted while read
+        render = c.post("/v1/episodes/ep_x/render", content=iter([body]), headers=headers)
+        listed = c.get("/v1/episodes", headers=ACME).json()
+        fits = c.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)}}, headers=ACME)
+    assert "content-length" not in {k.lower() for k in chunked.request.headers}
+    for r in (declared, chunked, render):
+        err = error_of(r, 413)
+        assert err["code"] == "file_too_large" and "50000" in err["message"]
+    assert listed["total"] == 0, "nothing of a refused body is stored"
+    assert fits.status_code == 202
 
 
 # --- the documented error shape everywhere ------------------------------------------------------------------

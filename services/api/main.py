@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException
 
 from services.api.cache import LruCache
 from services.api.deps import AppServices
+from services.api.limits import JsonBodyLimit
 from services.api.routes import episodes, health, humans, jobs, scene
 from services.api.schemas import ErrorResponse
 from shared.config import Settings
@@ -33,8 +34,10 @@ CODE_BY_HTTP_STATUS = {401: ErrorCode.UNAUTHORIZED, 404: ErrorCode.NOT_FOUND, 41
                        503: ErrorCode.TRANSIENT}
 RETRY_AFTER_S = 5  # told to clients on a 503: Redis or the broker restarting takes seconds
 
-# Answers every /v1 operation can give besides its own: bad parameters, and Redis or the broker unreachable.
+# Answers every /v1 operation can give besides its own: bad parameters, a JSON body over the cap, and Redis or
+# the broker unreachable.
 COMMON_RESPONSES: dict[int | str, dict] = {
+    413: {"model": ErrorResponse, "description": "a JSON body over max_json_body_bytes"},
     422: {"model": ErrorResponse, "description": "invalid parameters or body"},
     503: {"model": ErrorResponse, "description": "Redis, the broker or the store is unreachable: retry later",
           "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}},
@@ -70,6 +73,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(HTTPException)
     async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:
         """Starlette's own answers (unknown route, wrong method, unparsable multipart) in the error shape."""
+        if isinstance(exc.__cause__, Sitcoms3dError):  # FastAPI's body reader wraps what the body limit raised
+            return await _product_error(request, exc.__cause__)
         default = ErrorCode.INVALID_INPUT if exc.status_code < 500 else ErrorCode.INTERNAL
         return _error(exc.status_code, CODE_BY_HTTP_STATUS.get(exc.status_code, default), str(exc.detail),
                       exc.headers)
@@ -86,6 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.exception("%s %s failed", request.method, request.url.path)
         return _error(500, ErrorCode.INTERNAL, "internal error")
 
+    app.add_middleware(JsonBodyLimit, max_bytes=settings.max_json_body_bytes)
     app.include_router(health.router)
     for router in (episodes.router, jobs.router, humans.router, scene.router):
         app.include_router(router, responses=COMMON_RESPONSES)
