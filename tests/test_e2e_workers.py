@@ -23,6 +23,8 @@ from shared.jobs.repository import JobRepository
 from shared.store.local import LocalStore
 from tests.conftest import REPO_ROOT, TEST_REDIS_URL, free_port, shared_data
 
+pytestmark = pytest.mark.slow
+
 HEADERS = {"X-API-Key": "e2e-key"}
 FAST_SFM = {"sfm": {"sfm": {"max_num_features": 4096}}}
 
@@ -54,11 +56,11 @@ class Stack:
                 time.sleep(0.3)
         raise RuntimeError((self.root / "api.log").read_text()[-3000:])
 
-    def start_worker(self) -> None:
+    def start_worker(self, queues: tuple[str, ...] = ("sfm",)) -> None:
         log = open(self.root / "worker.log", "ab")
         self.worker = subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "services.worker.celery_worker", "worker", "-Q", "sfm",
-             "--concurrency", "1", "--loglevel", "INFO", "-n", f"sfm-e2e-{self.port}@%h", "--without-gossip",
+            [sys.executable, "-m", "celery", "-A", "services.worker.celery_worker", "worker", "-Q", ",".join(queues),
+             "--concurrency", "1", "--loglevel", "INFO", "-n", f"e2e-{self.port}@%h", "--without-gossip",
              "--without-mingle", "--without-heartbeat"],
             cwd=REPO_ROOT, env=self.env, stdout=log, stderr=log)
         deadline = time.time() + 90
@@ -201,14 +203,24 @@ def test_cancel_stops_the_running_reconstruction(stack: Stack, synthetic_episode
     assert not store.exists(f"tenants/e2e/episodes/{ids['episode_id']}/cameras.json")
 
 
-def test_redelivered_task_of_a_finished_job_does_nothing(stack: Stack, tmp_path):
-    # a finished job from the earlier test, re-run as if Redis handed its task out again
+def test_redelivered_task_of_a_finished_job_does_nothing(stack: Stack, synthetic_episode):
+    # a job of its own, finished by the worker (known cameras: no reconstruction), then its task handed out again
+    folder = stack.episodes / "redelivered"
+    shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
+    cameras = json.loads(synthetic_episode.cameras.to_json())
+    r = stack.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)}, "cameras": cameras})
+    assert r.status_code == 202, r.text
+    sfm_id = r.json()["stage_job_ids"]["sfm"]
+    assert stack.wait_job(sfm_id, {"succeeded", "failed", "cancelled"})["state"] == "succeeded"
     repo = JobRepository(redis.Redis.from_url(TEST_REDIS_URL))
-    episodes, _ = repo.list_episodes("e2e")
-    done = next(j for e in episodes for j in repo.list_jobs(e.id)[0]
-                if j.kind == "stage" and j.state == JobState.SUCCEEDED)
+    done = repo.get_job(sfm_id)
+    store = LocalStore(stack.store_root)
+    cameras_key = f"tenants/e2e/episodes/{done.episode_id}/cameras.json"
+    version = store.version(cameras_key)
     calls = []
-    state = run_job(done.id, Settings(redis_url=TEST_REDIS_URL, store_root=stack.store_root), repo,
-                    LocalStore(stack.store_root), calls.append)
-    assert state == JobState.SUCCEEDED and calls == []
-    assert repo.get_job(done.id).attempts == done.attempts
+    state = run_job(done.id, Settings(redis_url=TEST_REDIS_URL, store_root=stack.store_root), repo, store,
+                    calls.append)
+    assert state == JobState.SUCCEEDED and calls == []  # nothing enqueued again
+    after = repo.get_job(done.id)
+    assert after.attempts == done.attempts == 1 and after.updated_at == done.updated_at
+    assert store.version(cameras_key) == version  # nothing rewritten
