@@ -100,7 +100,9 @@ class Stack:
     def wait_job(self, job_id: str, states: set[str], timeout: float = 420) -> dict:
         deadline = time.time() + timeout
         while time.time() < deadline:
-            job = self.get(f"/v1/jobs/{job_id}").json()
+            r = self.get(f"/v1/jobs/{job_id}")
+            assert r.status_code == 200, f"job {job_id}: {r.status_code} {r.text[:300]} (Redis db flushed by another run?)"
+            job = r.json()
             if job["state"] in states:
                 return job
             time.sleep(0.5)
