@@ -135,10 +135,19 @@ def test_s3_ranges_from_a_server_that_ignores_range_headers():
         assert fh.read(7) == data[2000:2007]
 
 
-@pytest.mark.parametrize("key", ["", "/abs", "a/../b", "a//b", "a\\b", "./a"])
+@pytest.mark.parametrize("key", ["", "/abs", "a/../b", "a//b", "a\\b", "./a", "a\0b", "x/" + "n" * 256,
+                                 "/".join(["d" * 200] * 6)])
 def test_bad_keys_refused(store, key):
     with pytest.raises(InputError):
         store.put_bytes(key, b"x")
+
+
+def test_names_up_to_the_file_system_limit_round_trip(store, tmp_path: Path):
+    key = "d/" + "n" * 251 + ".jpg"  # 255 bytes: the longest name a file system holds
+    store.put_bytes(key, b"abc")
+    assert store.get_bytes(key) == b"abc" and [i.key for i in store.list("d/")] == [key]
+    out = store.get_file(key, tmp_path / "out" / key)
+    assert out.read_bytes() == b"abc" and [p.name for p in out.parent.iterdir()] == [out.name]
 
 
 def test_local_write_is_atomic_when_the_writer_fails(tmp_path: Path):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import tempfile
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from pathlib import Path
@@ -224,13 +226,24 @@ def check_range(start: int, length: int) -> None:
         raise ValueError(f"byte range needs start >= 0 and length >= 0, got start={start}, length={length}")
 
 
+def temp_beside(dest: Path) -> Path:
+    """A new empty temp file in `dest`'s folder, named short enough for a `dest` name of NAME_MAX bytes."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name[:64]}.", suffix=".part", dir=dest.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
 def copy_stream_to_file(chunks: Iterator[bytes], dest: Path) -> Path:
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(dest.name + ".part")
-    with open(tmp, "wb") as fh:
-        for chunk in chunks:
-            fh.write(chunk)
-    tmp.replace(dest)
+    tmp = temp_beside(dest)
+    try:
+        with open(tmp, "wb") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+        tmp.replace(dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return dest
 
 

@@ -4,16 +4,10 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, check_range, validate_key
-
-
-def _temp_prefix(dest: Path) -> str:
-    """A temp file's name beside `dest`, short enough for a `dest` name of NAME_MAX bytes."""
-    return f".{dest.name[:64]}."
+from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, check_range, temp_beside, validate_key
 
 
 class LocalStore(ObjectStore):
@@ -27,13 +21,13 @@ class LocalStore(ObjectStore):
     def _atomic_write(self, key: str, write) -> None:
         dest = self._path(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(dest), suffix=".part", dir=dest.parent)
+        tmp = temp_beside(dest)
         try:
-            with os.fdopen(fd, "wb") as fh:
+            with open(tmp, "wb") as fh:
                 write(fh)
             os.replace(tmp, dest)
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise
 
     def put_bytes(self, key: str, data: bytes) -> None:
@@ -57,13 +51,12 @@ class LocalStore(ObjectStore):
         if not src.is_file():
             raise ObjectNotFound(f"no object {key!r}")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(dest), suffix=".part", dir=dest.parent)
-        os.close(fd)
+        tmp = temp_beside(dest)
         try:
             shutil.copyfile(src, tmp)
             os.replace(tmp, dest)
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise
         return dest
 
