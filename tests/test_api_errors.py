@@ -4,6 +4,7 @@ and the spec lists it. The real Redis (db 13) holds the records; no worker consu
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -66,8 +67,7 @@ def test_an_upload_name_with_a_nul_byte_is_refused(client):
             b"Content-Type: image/jpeg\r\n\r\n" + jpeg_bytes() + b"\r\n--zzz--\r\n")
     r = client.post("/v1/episodes", content=body,
                     headers={**ACME, "Content-Type": "multipart/form-data; boundary=zzz"})
-    assert r.status_code in (400, 422), r.text
-    assert error_of(r, r.status_code)["code"] == "invalid_input"
+    assert error_of(r, 422)["code"] == "invalid_input"
 
 
 @pytest.mark.parametrize("path", [
@@ -174,16 +174,20 @@ def test_body_parse_errors_answer_in_the_error_shape(client):
     assert error_of(client.post("/v1/episodes", content=b"{not json", headers=headers), 422)["code"] == "invalid_input"
     assert error_of(client.post("/v1/episodes", content=b"[]", headers=headers), 422)["code"] == "invalid_input"
     broken = {**ACME, "Content-Type": "multipart/form-data; boundary=zzz"}
-    err = error_of(client.post("/v1/episodes", content=b"--zzz\r\nnot a part", headers=broken), 400)
+    err = error_of(client.post("/v1/episodes", content=b"--zzz\r\nnot a part", headers=broken), 422)
     assert err["code"] == "invalid_input"
-    err = error_of(client.post("/v1/episodes/ep_x/render", content=b"{", headers=headers), 422)
-    assert err["code"] == "invalid_input"
+    for body in (b"{", b"\x0e\xff\xfe\t"):  # bad JSON, and not UTF-8 at all (FastAPI's own 400)
+        err = error_of(client.post("/v1/episodes/ep_x/render", content=body, headers=headers), 422)
+        assert err["code"] == "invalid_input"
 
 
 def test_the_spec_lists_the_error_answers():
     spec = spec_document()
     ops = spec["paths"]
-    assert "400" in ops["/v1/episodes"]["post"]["responses"]
+    schemas = spec["components"]["schemas"]
+    refs = set(re.findall(r'"#/components/schemas/([^"]+)"', json.dumps(spec)))
+    assert refs <= set(schemas), refs - set(schemas)  # no reference dangles (EpisodeCreate did)
+    assert "EpisodeCreate" in refs
     for path in ("/v1/episodes", "/v1/jobs"):
         params = {p["name"]: p["schema"] for p in ops[path]["get"]["parameters"]}
         assert params["offset"]["minimum"] == 0 and params["offset"]["maximum"] < 2**63

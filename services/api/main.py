@@ -14,8 +14,9 @@ from starlette.exceptions import HTTPException
 from services.api.cache import LruCache
 from services.api.deps import AppServices
 from services.api.limits import JsonBodyLimit
+from services.api.openapi import add_component_schemas
 from services.api.routes import episodes, health, humans, jobs, scene
-from services.api.schemas import ErrorResponse
+from services.api.schemas import EpisodeCreate, ErrorResponse
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -75,6 +76,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         """Starlette's own answers (unknown route, wrong method, unparsable multipart) in the error shape."""
         if isinstance(exc.__cause__, Sitcoms3dError):  # FastAPI's body reader wraps what the body limit raised
             return await _product_error(request, exc.__cause__)
+        if exc.status_code == 400:  # a body that cannot be parsed (not UTF-8, broken multipart): like bad JSON
+            return _error(422, ErrorCode.INVALID_INPUT, str(exc.detail))
         default = ErrorCode.INVALID_INPUT if exc.status_code < 500 else ErrorCode.INTERNAL
         return _error(exc.status_code, CODE_BY_HTTP_STATUS.get(exc.status_code, default), str(exc.detail),
                       exc.headers)
@@ -95,4 +98,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     for router in (episodes.router, jobs.router, humans.router, scene.router):
         app.include_router(router, responses=COMMON_RESPONSES)
+    add_component_schemas(app, [EpisodeCreate])  # POST /v1/episodes reads its JSON body itself
     return app

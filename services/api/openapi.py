@@ -6,6 +6,25 @@ import json
 from pathlib import Path
 
 from fastapi import FastAPI
+from pydantic import BaseModel
+
+
+def add_component_schemas(app: FastAPI, models: list[type[BaseModel]]) -> None:
+    """List `models` in the document's components: bodies that a route reads itself (its `openapi_extra` refers
+    to them) are otherwise missing, and the reference dangles."""
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schemas = generate().setdefault("components", {}).setdefault("schemas", {})
+            for model in models:
+                schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                for name, sub in schema.pop("$defs", {}).items():
+                    schemas.setdefault(name, sub)
+                schemas.setdefault(model.__name__, schema)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def spec_document(app: FastAPI | None = None) -> dict:

@@ -55,8 +55,7 @@ def _parse_json_field(raw: str | None, what: str) -> dict:
     return value
 
 
-@router.post("", status_code=202, response_model=EpisodeCreated, openapi_extra=_CREATE_BODY,
-             responses={**_ERRORS, 400: {"model": ErrorResponse, "description": "a multipart body that cannot be parsed"}})
+@router.post("", status_code=202, response_model=EpisodeCreated, responses=_ERRORS, openapi_extra=_CREATE_BODY)
 async def create_episode(request: Request, tenant: str = Depends(get_tenant),
                          svc: AppServices = Depends(get_services),
                          idempotency_key: str | None = Header(None, alias="Idempotency-Key")) -> EpisodeCreated:
