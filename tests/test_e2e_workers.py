@@ -121,7 +121,9 @@ def stack(tmp_path_factory, redis_client):
         s.stop()
 
 
-def colmap_children() -> list[str]:
+def colmap_children(root: Path) -> list[str]:
+    """The command lines of the isolated COLMAP processes working under `root` (this stack's work dir), not
+    those of another test run on the same machine."""
     out = []
     for proc in Path("/proc").iterdir():
         if proc.name.isdigit():
@@ -129,7 +131,7 @@ def colmap_children() -> list[str]:
                 cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
             except OSError:
                 continue
-            if "services.sfm.isolated" in cmd:
+            if "services.sfm.isolated" in cmd and str(root) in cmd:
                 out.append(cmd)
     return out
 
@@ -187,14 +189,14 @@ def test_cancel_stops_the_running_reconstruction(stack: Stack, synthetic_episode
     ids = stack.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)}, "options": slow}).json()
     sfm_id = ids["stage_job_ids"]["sfm"]
     deadline = time.time() + 120
-    while not colmap_children():
+    while not colmap_children(stack.root):
         assert time.time() < deadline, "the reconstruction never started"
         assert stack.get(f"/v1/jobs/{sfm_id}").json()["state"] in ("queued", "running")
         time.sleep(0.2)
     r = stack.post(f"/v1/jobs/{ids['pipeline_job_id']}/cancel")
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
     deadline = time.time() + 15
-    while colmap_children():
+    while colmap_children(stack.root):
         assert time.time() < deadline, "the COLMAP process still runs after cancel"
         time.sleep(0.2)
     time.sleep(1.0)
