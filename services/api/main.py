@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import logging
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from kombu.exceptions import OperationalError as BrokerUnreachable
+from starlette.exceptions import HTTPException
 
 from services.api.cache import LruCache
 from services.api.deps import AppServices
+from services.api.limits import JsonBodyLimit
 from services.api.openapi import add_body_schemas
 from services.api.routes import episodes, health, humans, jobs, scene
-from services.api.schemas import EpisodeCreate
+from services.api.schemas import EpisodeCreate, ErrorResponse
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -27,8 +31,25 @@ STATUS_BY_CODE = {
 }
 
 
-def _error(status: int, code: ErrorCode, message: str) -> JSONResponse:
-    return JSONResponse(status_code=status, content={"error": {"code": code.value, "message": message}})
+CODE_BY_HTTP_STATUS = {401: ErrorCode.UNAUTHORIZED, 404: ErrorCode.NOT_FOUND, 413: ErrorCode.FILE_TOO_LARGE,
+                       503: ErrorCode.TRANSIENT}
+RETRY_AFTER_S = 5  # told to clients on a 503: Redis or the broker restarting takes seconds
+
+# Answers every /v1 operation can give besides its own: bad parameters, a JSON body over the cap, and Redis or
+# the broker unreachable.
+COMMON_RESPONSES: dict[int | str, dict] = {
+    413: {"model": ErrorResponse, "description": "a JSON body over max_json_body_bytes"},
+    422: {"model": ErrorResponse, "description": "invalid parameters or body"},
+    503: {"model": ErrorResponse, "description": "Redis, the broker or the store is unreachable: retry later",
+          "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}},
+}
+
+
+def _error(status: int, code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    if status == 503:
+        headers = {**(headers or {}), "Retry-After": str(RETRY_AFTER_S)}
+    return JSONResponse(status_code=status, content={"error": {"code": code.value, "message": message}},
+                        headers=headers)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -50,10 +71,32 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         return _error(422, ErrorCode.INVALID_INPUT, str(exc.errors()))
 
+    @app.exception_handler(HTTPException)
+    async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        """Starlette's own answers (unknown route, wrong method, unparsable multipart) in the error shape."""
+        if isinstance(exc.__cause__, Sitcoms3dError):  # FastAPI's body reader wraps what the body limit raised
+            return await _product_error(request, exc.__cause__)
+        if exc.status_code == 400:  # a body that cannot be parsed (not UTF-8, broken multipart): like bad JSON
+            return _error(422, ErrorCode.INVALID_INPUT, str(exc.detail))
+        default = ErrorCode.INVALID_INPUT if exc.status_code < 500 else ErrorCode.INTERNAL
+        return _error(exc.status_code, CODE_BY_HTTP_STATUS.get(exc.status_code, default), str(exc.detail),
+                      exc.headers)
+
+    @app.exception_handler(redis.ConnectionError)
+    @app.exception_handler(redis.TimeoutError)
+    @app.exception_handler(BrokerUnreachable)
+    async def _unreachable(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("%s %s: %s: %s", request.method, request.url.path, type(exc).__name__, exc)
+        return _error(503, ErrorCode.TRANSIENT, f"the job database or broker is unreachable ({type(exc).__name__})")
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("%s %s failed", request.method, request.url.path)
+        return _error(500, ErrorCode.INTERNAL, "internal error")
+
+    app.add_middleware(JsonBodyLimit, max_bytes=settings.max_json_body_bytes)
     app.include_router(health.router)
-    app.include_router(episodes.router)
-    app.include_router(jobs.router)
-    app.include_router(humans.router)
-    app.include_router(scene.router)
-    add_body_schemas(app, EpisodeCreate)
+    for router in (episodes.router, jobs.router, humans.router, scene.router):
+        app.include_router(router, responses=COMMON_RESPONSES)
+    add_body_schemas(app, EpisodeCreate)  # POST /v1/episodes reads its JSON body itself
     return app

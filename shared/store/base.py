@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import tempfile
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,6 +14,7 @@ from typing import BinaryIO, TypeVar
 from pydantic import BaseModel
 
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
+from shared.paths import check_path_text
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -25,11 +28,14 @@ class ObjectInfo(BaseModel):
     size: int
 
 
+MAX_KEY_BYTES = 1024  # S3's limit; keeps a local store's paths far below PATH_MAX
+
+
 def validate_key(key: str) -> str:
     parts = key.split("/")
     if not key or key.startswith("/") or "\\" in key or any(p in ("", ".", "..") for p in parts):
         raise InputError(f"invalid object key {key!r}")
-    return key
+    return check_path_text(key, "object key", MAX_KEY_BYTES)
 
 
 def join_key(*parts: str) -> str:
@@ -220,13 +226,24 @@ def check_range(start: int, length: int) -> None:
         raise ValueError(f"byte range needs start >= 0 and length >= 0, got start={start}, length={length}")
 
 
+def temp_beside(dest: Path) -> Path:
+    """A new empty temp file in `dest`'s folder, named short enough for a `dest` name of NAME_MAX bytes."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name[:64]}.", suffix=".part", dir=dest.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
 def copy_stream_to_file(chunks: Iterator[bytes], dest: Path) -> Path:
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(dest.name + ".part")
-    with open(tmp, "wb") as fh:
-        for chunk in chunks:
-            fh.write(chunk)
-    tmp.replace(dest)
+    tmp = temp_beside(dest)
+    try:
+        with open(tmp, "wb") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+        tmp.replace(dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return dest
 
 

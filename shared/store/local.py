@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, check_range, validate_key
+from shared.store.base import ObjectInfo, ObjectNotFound, ObjectStore, check_range, temp_beside, validate_key
 
 
 class LocalStore(ObjectStore):
@@ -22,13 +21,13 @@ class LocalStore(ObjectStore):
     def _atomic_write(self, key: str, write) -> None:
         dest = self._path(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=dest.parent)
+        tmp = temp_beside(dest)
         try:
-            with os.fdopen(fd, "wb") as fh:
+            with open(tmp, "wb") as fh:
                 write(fh)
             os.replace(tmp, dest)
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise
 
     def put_bytes(self, key: str, data: bytes) -> None:
@@ -52,9 +51,13 @@ class LocalStore(ObjectStore):
         if not src.is_file():
             raise ObjectNotFound(f"no object {key!r}")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(dest.name + ".part")
-        shutil.copyfile(src, tmp)
-        tmp.replace(dest)
+        tmp = temp_beside(dest)
+        try:
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dest)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return dest
 
     def iter_chunks(self, key: str, chunk_size: int = 1 << 20) -> Iterator[bytes]:
