@@ -5,8 +5,26 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class TenantSources(BaseModel):
+    """Where one tenant may point a source. The service's own store is refused whatever is listed here."""
+
+    # shared.stage_contract.StrictModel's config; importing it here would be circular (it imports the store).
+    model_config = ConfigDict(extra="forbid")
+
+    s3: list[str] = []  # s3://bucket/prefix roots; a tenant with none may not submit S3 sources
+    folder: list[Path] | None = None  # server folder roots; None: the global `allowed_roots`
+
+    @field_validator("s3")
+    @classmethod
+    def _s3_urls(cls, urls: list[str]) -> list[str]:
+        for url in urls:
+            if not url.startswith("s3://") or not url[5:].partition("/")[0]:
+                raise ValueError(f"{url!r} is not an s3://bucket/prefix URL")
+        return urls
 
 
 class Settings(BaseSettings):
@@ -23,16 +41,29 @@ class Settings(BaseSettings):
     s3_endpoint_url: str | None = None
     s3_region: str = "us-east-1"
 
-    # Server-side episode folders must lie under one of these.
+    # Server-side episode folders must lie under one of these, for tenants without their own `folder` roots.
     allowed_roots: list[Path] = Field(default_factory=lambda: [Path("./data/episodes")])
+    # Per-tenant source roots, e.g. '{"ta": {"s3": ["s3://media-ta/"], "folder": ["/data/ta"]}}'. A tenant's own
+    # `folder` list wins over `allowed_roots`; S3 sources are accepted only under the tenant's `s3` roots.
+    tenant_sources: dict[str, TenantSources] = {}
     max_upload_bytes: int = 2 * 1024**3
     max_upload_file_bytes: int = 512 * 1024**2
 
     # "key:tenant" pairs, comma separated, e.g. "k1:acme,k2:globex".
     api_keys: str = ""
 
-    # Longest stage run (NeRF training on CPU) plus margin: Redis re-delivers unacknowledged tasks after this.
-    visibility_timeout_s: int = 12 * 3600
+    # A running job holds a lease that its worker renews every `heartbeat_interval_s()`; once a dead worker's lease
+    # expires, a re-delivered task or the reaper takes the job over.
+    lease_ttl_s: int = Field(30, ge=2)
+    # Redis re-delivers a task whose worker stopped renewing its claim for this long (a running task renews it).
+    visibility_timeout_s: int = Field(60, ge=2)
+    # Seconds between the broker's sweeps for expired claims, and between reaper passes in each worker.
+    unacked_restore_interval_s: int = Field(5, ge=1)
+    reap_interval_s: float = Field(15.0, gt=0)
+    # A job started this many times without reaching a terminal state is failed (error `attempts_exhausted`).
+    max_job_attempts: int = Field(3, ge=1)
+    # How long a worker's Redis calls keep retrying through a Redis outage before giving up.
+    redis_retry_s: float = Field(60.0, ge=0)
     stage_time_limit_s: int = 10 * 3600
     work_dir: Path | None = None  # scratch space for stages; default: system temp
 
@@ -53,3 +84,7 @@ class Settings(BaseSettings):
 
     def celery_broker(self) -> str:
         return self.broker_url or self.redis_url
+
+    def heartbeat_interval_s(self) -> float:
+        """How often a running job renews its lease and its broker claim: four beats before either lapses."""
+        return min(self.lease_ttl_s, self.visibility_timeout_s) / 4

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from services.api.main import create_app
 from services.api.openapi import render, spec_document
-from shared.config import Settings
+from shared.config import Settings, TenantSources
 from tests.conftest import REPO_ROOT
 
 API_REDIS = "redis://127.0.0.1:6379/14"
@@ -200,7 +200,8 @@ def test_committed_openapi_matches_the_served_one():
 
 def test_s3_sources_are_checked_before_queueing(settings, s3_store, s3_endpoint):
     s3_store.put_bytes("episodes/ep1/a.jpg", jpeg_bytes())
-    app_settings = settings.model_copy(update={"s3_endpoint_url": s3_endpoint})
+    app_settings = settings.model_copy(update={"s3_endpoint_url": s3_endpoint, "tenant_sources": {
+        "acme": TenantSources(s3=[f"s3://{s3_store.bucket}/root/episodes/"])}})
     with TestClient(create_app(app_settings)) as c:
         ok = c.post("/v1/episodes", json={"source": {"kind": "s3",
                     "url": f"s3://{s3_store.bucket}/root/episodes/ep1"}}, headers=ACME)

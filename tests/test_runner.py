@@ -10,7 +10,7 @@ import pytest
 
 from services.api.services.episodes import new_episode_records
 from services.worker.runner import run_job
-from shared.config import Settings
+from shared.config import Settings, TenantSources
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import EpisodeSource, JobState, Stage
@@ -48,7 +48,7 @@ def test_bad_input_fails_the_job_and_the_pipeline_with_a_typed_error(repo, tmp_p
     (tmp_path / "ep" / "notes.txt").write_text("no media here")
     episode, (pipeline, sfm) = submit(repo, tmp_path / "ep")
     enqueued = []
-    state = run_job(sfm.id, Settings(), repo, LocalStore(tmp_path / "store"), enqueued.append)
+    state = run_job(sfm.id, Settings(allowed_roots=[tmp_path]), repo, LocalStore(tmp_path / "store"), enqueued.append)
     assert state == JobState.FAILED
     job = repo.get_job(sfm.id)
     assert job.error.code == ErrorCode.UNSUPPORTED_TYPE and "notes.txt" in job.error.message
@@ -60,7 +60,7 @@ def test_corrupt_files_become_warnings_and_known_cameras_skip_sfm(repo, tmp_path
     episode, (pipeline, sfm) = submit(repo, folder)
     store = LocalStore(tmp_path / "store")
     PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_job(sfm.id, Settings(), repo, store, lambda j: None) == JobState.SUCCEEDED
+    assert run_job(sfm.id, Settings(allowed_roots=[tmp_path]), repo, store, lambda j: None) == JobState.SUCCEEDED
     job = repo.get_job(sfm.id)
     assert any("broken.png" in w for w in job.warnings)
     assert keys.CAMERAS in job.artifacts and job.progress == 1.0
@@ -83,13 +83,13 @@ def test_transient_errors_are_re_raised_for_retry_and_leave_the_job_open(repo, t
     folder = small_episode(synthetic_episode, tmp_path / "ep")
     episode, (pipeline, sfm) = submit(repo, folder)
     with pytest.raises(TransientError):
-        run_job(sfm.id, Settings(), repo, FlakyStore(tmp_path / "store"), lambda j: None)
+        run_job(sfm.id, Settings(allowed_roots=[tmp_path]), repo, FlakyStore(tmp_path / "store"), lambda j: None)
     job = repo.get_job(sfm.id)
     assert job.state == JobState.RUNNING and "retrying" in job.message
     # the retry (a later delivery of the same task) runs it through
     store = LocalStore(tmp_path / "store")
     PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_job(sfm.id, Settings(), repo, store, lambda j: None) == JobState.SUCCEEDED
+    assert run_job(sfm.id, Settings(allowed_roots=[tmp_path]), repo, store, lambda j: None) == JobState.SUCCEEDED
     assert repo.get_job(sfm.id).attempts == 2
 
 
@@ -97,7 +97,7 @@ def test_stage_writes_through_the_s3_backend(repo, tmp_path, s3_store, synthetic
     folder = small_episode(synthetic_episode, tmp_path / "ep")
     episode, (pipeline, sfm) = submit(repo, folder)
     PrefixedStore(s3_store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_job(sfm.id, Settings(), repo, s3_store, lambda j: None) == JobState.SUCCEEDED
+    assert run_job(sfm.id, Settings(allowed_roots=[tmp_path]), repo, s3_store, lambda j: None) == JobState.SUCCEEDED
     listed = {i.key for i in PrefixedStore(s3_store, episode.artifact_prefix()).list("")}
     assert {keys.CAMERAS, keys.FRAMES_INDEX} <= listed and "frames/images/broken.png" not in listed
     assert any(k.startswith(keys.MASKS_PREFIX) for k in listed)
@@ -111,7 +111,8 @@ def test_s3_episode_source_is_downloaded_for_the_stage(repo, tmp_path, s3_store,
     repo.create_episode(episode, jobs)
     store = LocalStore(tmp_path / "store")
     PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    settings = Settings(s3_endpoint_url=s3_endpoint)
+    settings = Settings(s3_endpoint_url=s3_endpoint,
+                        tenant_sources={"acme": TenantSources(s3=[f"s3://{s3_store.bucket}/{s3_store.prefix}/"])})
     assert run_job(jobs[1].id, settings, repo, store, lambda j: None) == JobState.SUCCEEDED
     index = PrefixedStore(store, episode.artifact_prefix()).get_json(keys.FRAMES_INDEX)
     assert len(index["frames"]) == 4
@@ -131,7 +132,8 @@ def test_stages_working_from_the_store_do_not_fetch_the_episode_media(repo, tmp_
     source = EpisodeSource(kind="s3", location="s3://no-such-bucket-anywhere/episode")
     episode, jobs = new_episode_records("acme", source, [Stage.NERF], {})
     repo.create_episode(episode, jobs)
-    settings = Settings(s3_endpoint_url="http://127.0.0.1:1")  # nothing listens: any S3 call would fail
+    settings = Settings(s3_endpoint_url="http://127.0.0.1:1",  # nothing listens: any S3 call would fail
+                        tenant_sources={"acme": TenantSources(s3=["s3://no-such-bucket-anywhere/"])})
     assert run_job(jobs[1].id, settings, repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.FAILED
     error = repo.get_job(jobs[1].id).error
     assert error.code == ErrorCode.MISSING_ARTIFACT and "cameras.json" in error.message

@@ -1,28 +1,125 @@
-"""Puts an episode's media where the SfM stage can read it: a server folder as is, else a local copy."""
+"""Puts an episode's media where the SfM stage can read it: a server folder as is, else a local copy.
+
+Sources are authorised per tenant (shared.config.TenantSources) at submit time and again here before any read, so
+a record edited in Redis or queued under an older configuration cannot read outside the tenant's roots.
+"""
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 
+from shared.config import Settings
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
-from shared.contracts.jobs import EpisodeRecord
-from shared.errors import InputError
+from shared.contracts.jobs import EpisodeRecord, EpisodeSource
+from shared.errors import ErrorCode, InputError, Sitcoms3dError
 from shared.store.base import ObjectStore
+
+_BUCKET = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")
+
+
+class SourceNotAllowed(Sitcoms3dError):
+    code = ErrorCode.PATH_NOT_ALLOWED
 
 
 def parse_s3_url(url: str) -> tuple[str, str]:
+    """(bucket, prefix) of an s3:// URL, normalised: bucket lower-cased, empty and '.' segments dropped, '..'
+    resolved (refused when it climbs above the bucket), no leading or trailing slash."""
     if not url.startswith("s3://"):
         raise InputError(f"not an s3:// URL: {url!r}")
-    bucket, _, prefix = url[5:].partition("/")
-    if not bucket:
-        raise InputError(f"no bucket in {url!r}")
-    return bucket, prefix.strip("/")
+    bucket, _, key = url[5:].partition("/")
+    bucket = bucket.lower()
+    if not _BUCKET.match(bucket):
+        raise InputError(f"no valid bucket name in {url!r}")
+    if "\0" in key:
+        raise InputError(f"a NUL byte in {url!r}")
+    parts: list[str] = []
+    for segment in key.split("/"):
+        if segment in ("", "."):
+            continue
+        if segment == "..":
+            if not parts:
+                raise SourceNotAllowed(f"{url!r} climbs above its bucket")
+            parts.pop()
+            continue
+        parts.append(segment)
+    return bucket, "/".join(parts)
+
+
+def s3_url(bucket: str, prefix: str) -> str:
+    return f"s3://{bucket}/{prefix}"
+
+
+def _key_within(key: str, root: str) -> bool:
+    """Whether `key` is `root` or lies under it, comparing whole segments (`a/b` is not under `a/bc`)."""
+    return not root or key == root or key.startswith(root + "/")
+
+
+def _path_within(path: Path, root: Path) -> bool:
+    return path == root or root in path.parents
+
+
+def _service_store_s3(settings: Settings) -> tuple[str, str] | None:
+    if settings.store_backend != "s3":
+        return None
+    return parse_s3_url(s3_url(settings.s3_bucket, settings.s3_prefix))
+
+
+def authorise_s3(tenant: str, url: str, settings: Settings) -> str:
+    """The normalised URL of an S3 source the tenant may read, or SourceNotAllowed."""
+    bucket, prefix = parse_s3_url(url)
+    store = _service_store_s3(settings)
+    # Overlap either way: a source inside the store reads its records, one above it (the bucket) reads them all.
+    if store is not None and bucket == store[0] and (_key_within(prefix, store[1]) or _key_within(store[1], prefix)):
+        raise SourceNotAllowed(f"{url!r} overlaps the service's own store")
+    roots = settings.tenant_sources.get(tenant)
+    for root in roots.s3 if roots else []:
+        root_bucket, root_prefix = parse_s3_url(root)
+        if bucket == root_bucket and _key_within(prefix, root_prefix):
+            return s3_url(bucket, prefix)
+    raise SourceNotAllowed(f"{url!r} is outside the S3 roots allowed for this tenant")
+
+
+def authorise_folder(tenant: str, path: str, settings: Settings) -> Path:
+    """The real path (symlinks resolved) of a server folder the tenant may read, or SourceNotAllowed."""
+    if "\0" in path:
+        raise InputError("a NUL byte in the folder path")
+    real = Path(os.path.realpath(path))
+    store_root = Path(os.path.realpath(settings.store_root))
+    if _path_within(real, store_root) or _path_within(store_root, real):
+        raise SourceNotAllowed(f"path {path!r} overlaps the service's own store")
+    own = settings.tenant_sources.get(tenant)
+    roots = own.folder if own is not None and own.folder is not None else settings.allowed_roots
+    if not any(_path_within(real, Path(os.path.realpath(r))) for r in roots):
+        raise SourceNotAllowed(f"path {path!r} is outside the allowed roots")
+    return real
+
+
+def authorise_upload(episode: EpisodeRecord) -> str:
+    """An upload is read only from its own episode's input prefix in the store."""
+    expected = f"{episode.artifact_prefix()}/{keys.INPUT_PREFIX}"
+    if episode.source.location != expected:
+        raise SourceNotAllowed(f"upload location {episode.source.location!r} is not this episode's input")
+    return expected
+
+
+def authorise_source(episode: EpisodeRecord, settings: Settings) -> EpisodeSource:
+    """The episode's source, normalised, if its tenant may read it under the current configuration."""
+    source = episode.source
+    if source.kind == "folder":
+        location = str(authorise_folder(episode.tenant, source.location, settings))
+    elif source.kind == "s3":
+        location = authorise_s3(episode.tenant, source.location, settings)
+    else:
+        location = authorise_upload(episode)
+    return EpisodeSource(kind=source.kind, location=location)
 
 
 def materialize_episode(episode: EpisodeRecord, episode_store: ObjectStore, scratch: Path,
-                        s3_endpoint_url: str | None = None) -> Path:
-    source = episode.source
+                        settings: Settings) -> Path:
+    source = authorise_source(episode, settings)
     if source.kind == "folder":
         return Path(source.location)
     target = scratch / "episode"
@@ -32,7 +129,7 @@ def materialize_episode(episode: EpisodeRecord, episode_store: ObjectStore, scra
     from shared.store.s3 import S3Store
 
     bucket, prefix = parse_s3_url(source.location)
-    S3Store(bucket, prefix, endpoint_url=s3_endpoint_url).get_tree("", target)
+    S3Store(bucket, prefix, endpoint_url=settings.s3_endpoint_url).get_tree("", target)
     return target
 
 

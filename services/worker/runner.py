@@ -88,7 +88,7 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
     try:
         with LeaseHeartbeat(repo, job.id, owner, LEASE_TTL_S), \
                 tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
-            episode_dir = (materialize_episode(episode, episode_store, Path(scratch), settings.s3_endpoint_url)
+            episode_dir = (materialize_episode(episode, episode_store, Path(scratch), settings)
                            if job.stage in STAGES_READING_MEDIA else None)
             run = StageRun(episode_dir=episode_dir, store=episode_store, ctx=ctx, options=episode.options,
                            known_cameras=known_cameras(episode_store), work_dir=Path(scratch))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path, PurePosixPath
 
@@ -12,7 +11,8 @@ from services.api.deps import AppServices
 from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source
 from services.ingest.config import IngestConfig
 from services.pipeline.registry import parse_stages
-from services.worker.inputs import parse_s3_url
+from services.worker.inputs import authorise_folder, authorise_s3, parse_s3_url
+from shared.config import Settings
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, JobState, Stage, episode_prefix
@@ -22,12 +22,9 @@ from shared.jobs.repository import new_id
 from shared.store.base import PrefixedStore
 
 
-def resolve_allowed_folder(path: str, allowed_roots: list[Path]) -> Path:
-    """The real path of a server-side folder, refused unless it lies under an allowed root (symlinks resolved)."""
-    real = Path(os.path.realpath(path))
-    roots = [Path(os.path.realpath(r)) for r in allowed_roots]
-    if not any(real == r or r in real.parents for r in roots):
-        raise Sitcoms3dError(f"path {path!r} is outside the allowed roots", ErrorCode.PATH_NOT_ALLOWED)
+def resolve_allowed_folder(tenant: str, path: str, settings: Settings) -> Path:
+    """The real path of a server-side folder the tenant may read (symlinks resolved), holding at least a file."""
+    real = authorise_folder(tenant, path, settings)
     if not real.is_dir():
         raise Sitcoms3dError(f"no folder {path!r}", ErrorCode.NOT_FOUND)
     if not any(p.is_file() for p in real.rglob("*")):
@@ -35,17 +32,19 @@ def resolve_allowed_folder(path: str, allowed_roots: list[Path]) -> Path:
     return real
 
 
-def check_s3_prefix(url: str, endpoint_url: str | None) -> None:
-    """Refuse an S3 prefix that holds nothing, before any job is queued."""
+def check_s3_prefix(tenant: str, url: str, settings: Settings) -> str:
+    """The normalised URL of an S3 prefix the tenant may read, refused if it holds nothing, before any job is queued."""
     from shared.store.s3 import S3Store
 
+    url = authorise_s3(tenant, url, settings)
     bucket, prefix = parse_s3_url(url)
     try:
-        found = S3Store(bucket, prefix, endpoint_url=endpoint_url).list("")
+        found = S3Store(bucket, prefix, endpoint_url=settings.s3_endpoint_url).list("")
     except Exception as exc:  # noqa: BLE001 - any S3 failure here means the source cannot be read
         raise Sitcoms3dError(f"cannot list {url}: {exc}", ErrorCode.NOT_FOUND) from exc
     if not found:
         raise Sitcoms3dError(f"{url} holds no file", ErrorCode.EMPTY_EPISODE)
+    return url
 
 
 def _supported_suffixes() -> set[str]:
@@ -88,14 +87,13 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
                        ) -> EpisodeCreated:
     stages = parse_stages(body.stages)
     if isinstance(body.source, FolderSource):
-        folder = resolve_allowed_folder(body.source.path, svc.settings.allowed_roots)
+        folder = resolve_allowed_folder(tenant, body.source.path, svc.settings)
         if not any(p.suffix.lower() in _supported_suffixes() for p in folder.rglob("*") if p.is_file()):
             raise Sitcoms3dError(f"folder {body.source.path!r} holds no image or video file", ErrorCode.UNSUPPORTED_TYPE)
         source = EpisodeSource(kind="folder", location=str(folder))
     else:
         assert isinstance(body.source, S3Source)
-        check_s3_prefix(body.source.url, svc.settings.s3_endpoint_url)
-        source = EpisodeSource(kind="s3", location=body.source.url)
+        source = EpisodeSource(kind="s3", location=check_s3_prefix(tenant, body.source.url, svc.settings))
     episode, jobs = new_episode_records(tenant, source, stages, body.options)
     return _register_and_start(svc, episode, jobs, idempotency_key, body.cameras)
 
