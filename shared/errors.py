@@ -19,6 +19,7 @@ class ErrorCode(str, Enum):
     RECONSTRUCTION_FAILED = "reconstruction_failed"  # SfM found no model
     CANCELLED = "cancelled"
     TRANSIENT = "transient"  # infrastructure hiccup (broker, store): retried
+    ATTEMPTS_EXHAUSTED = "attempts_exhausted"  # started too many times without finishing (its workers died)
     INTERNAL = "internal"
 
 

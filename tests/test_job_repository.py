@@ -91,7 +91,7 @@ def test_lease_is_exclusive_until_released(repo):
     jid = new_id("job")
     assert repo.acquire_lease(jid, "w1", 30)
     assert not repo.acquire_lease(jid, "w2", 30)
-    assert repo.refresh_lease(jid, "w1", 30) and not repo.refresh_lease(jid, "w2", 30)
+    assert repo.renew_lease(jid, "w1", 30) and not repo.renew_lease(jid, "w2", 30)
     repo.release_lease(jid, "w2")  # not the owner: no effect
     assert not repo.acquire_lease(jid, "w2", 30)
     repo.release_lease(jid, "w1")
@@ -109,3 +109,52 @@ def test_pagination_of_episodes(repo):
     page2, _ = repo.list_episodes("pager", 2, 2)
     assert total == 5
     assert [e.id for e in page1 + page2] == list(reversed(ids))[:4]  # newest first
+
+
+def test_a_lapsed_lease_is_renewed_by_its_owner_unless_another_took_it(repo):
+    jid = new_id("job")
+    assert repo.acquire_lease(jid, "w1", 1)
+    time.sleep(1.3)  # expired, as after a Redis outage longer than the TTL
+    assert repo.lease_holder(jid) is None
+    assert repo.renew_lease(jid, "w1", 30) and repo.lease_holder(jid) == "w1"
+    repo.r.delete(repo._key("job", jid, "lease"))
+    assert repo.acquire_lease(jid, "w2", 30)
+    assert not repo.renew_lease(jid, "w1", 30) and repo.lease_holder(jid) == "w2"
+
+
+def test_running_stage_jobs_are_indexed_and_an_orphan_is_requeued_once(repo):
+    ep, (pipe, sfm) = make_episode()
+    repo.create_episode(ep, [pipe, sfm])
+    assert repo.acquire_lease(sfm.id, "w1", 30)
+    repo.mark_running(sfm.id)
+    repo.update_job(pipe.id, lambda p: setattr(p, "state", JobState.RUNNING))
+    assert repo.running_job_ids() == [sfm.id]  # stage jobs only: a pipeline holds no lease
+    assert repo.requeue_orphan(sfm.id, "x") is None  # the lease lives
+    repo.release_lease(sfm.id, "w1")
+    got = [repo.requeue_orphan(sfm.id, "re-queued") for _ in range(3)]
+    assert [g is not None for g in got] == [True, False, False]
+    job = repo.get_job(sfm.id)
+    assert job.state == JobState.QUEUED and job.attempts == 1 and repo.running_job_ids() == []
+    repo.mark_running(sfm.id)
+    repo.finish(sfm.id, JobState.SUCCEEDED)
+    assert repo.running_job_ids() == []
+
+
+def test_a_worker_client_rides_out_a_redis_outage(tmp_path):
+    """The worker's repository retries through a Redis restart; the API's fails fast."""
+    from tests.redis_server import RedisServer
+
+    with RedisServer(tmp_path) as server:
+        worker = JobRepository.from_url(server.url, retry_s=20)
+        api = JobRepository.from_url(server.url)
+        ep, jobs = make_episode()
+        worker.create_episode(ep, jobs)
+        server.stop()
+        with pytest.raises(Exception):
+            api.get_job(jobs[1].id)
+        timer = threading.Timer(3.0, server.start)
+        timer.start()
+        t0 = time.monotonic()
+        assert worker.get_job(jobs[1].id).state == JobState.QUEUED
+        assert time.monotonic() - t0 > 2.0
+        timer.join()

@@ -123,7 +123,12 @@ def test_celery_is_configured_for_long_idempotent_jobs():
     conf = make_celery(settings).conf
     assert conf.task_serializer == "json" and conf.accept_content == ["json"]
     assert conf.task_acks_late and conf.worker_prefetch_multiplier == 1 and conf.task_reject_on_worker_lost
-    assert conf.broker_transport_options["visibility_timeout"] > conf.task_time_limit
+    # a dead worker's task comes back within minutes, not after the stage's time limit; a running task renews its
+    # claim (and its lease) four times per visibility timeout
+    opts = conf.broker_transport_options
+    assert opts["visibility_timeout"] <= 300 < conf.task_time_limit
+    assert 4 * settings.heartbeat_interval_s() <= min(opts["visibility_timeout"], settings.lease_ttl_s)
+    assert opts["unacked_restore_interval"] < opts["visibility_timeout"] and opts["unacked_restore_throttle"] == 1
     assert {r["queue"] for r in conf.task_routes.values()} == {"sfm", "nerf", "humans"}
 
 

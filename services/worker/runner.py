@@ -23,11 +23,19 @@ from shared.store.base import ObjectStore, PrefixedStore
 
 log = logging.getLogger(__name__)
 
-LEASE_TTL_S = 60
 TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (TransientError, redis.ConnectionError, redis.TimeoutError,
                                                       ConnectionError)
 
 Enqueue = Callable[[JobRecord], None]
+
+
+class LeaseHeld(Exception):
+    """Another live worker holds the job's lease: the task is retried later, never dropped while the job may
+    still need it (if that worker dies, its lease lapses and the retry takes the job over)."""
+
+    def __init__(self, job_id: str, holder: str | None) -> None:
+        super().__init__(f"job {job_id} is leased by {holder}")
+        self.job_id, self.holder = job_id, holder
 
 
 def worker_identity() -> str:
@@ -57,8 +65,20 @@ def _finish_pipeline(repo: JobRepository, parent_id: str, enqueue: Enqueue) -> N
         enqueue(pending)
 
 
-def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue) -> JobState:
-    """Run a stage job to a terminal state. Re-raises transient errors so the task is retried with back-off."""
+def give_up(repo: JobRepository, job: JobRecord, enqueue: Enqueue) -> None:
+    """Fail a job that was started `attempts` times without finishing (each time its worker died)."""
+    repo.finish(job.id, JobState.FAILED, "no attempt finished", error=JobError(
+        code=ErrorCode.ATTEMPTS_EXHAUSTED, message=f"started {job.attempts} times; each time its worker stopped "
+                                                   "renewing the lease (killed, out of memory, lost its host)"))
+    if job.parent_id:
+        _finish_pipeline(repo, job.parent_id, enqueue)
+
+
+def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue,
+            renew_claim: Callable[[], None] | None = None) -> JobState:
+    """Run a stage job to a terminal state. Re-raises transient errors so the task is retried with back-off, and
+    LeaseHeld while another live worker runs it. A job whose worker died (its lease lapsed) is taken over.
+    `renew_claim` extends the broker's claim on the task; it is called with each lease renewal."""
     job = repo.get_job(job_id)
     if job.state.terminal:
         log.info("job %s already %s: nothing to do (re-delivered task)", job_id, job.state.value)
@@ -67,27 +87,36 @@ def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectS
         repo.finish(job_id, JobState.CANCELLED, "cancelled before it started")
         return JobState.CANCELLED
     owner = worker_identity()
-    if not repo.acquire_lease(job_id, owner, LEASE_TTL_S):
-        log.warning("job %s is running on another worker: standing back", job_id)
-        return JobState.RUNNING
+    if not repo.acquire_lease(job_id, owner, settings.lease_ttl_s):
+        raise LeaseHeld(job_id, repo.lease_holder(job_id))
     try:
-        return _run_leased(job, settings, repo, store, enqueue, owner)
+        job = repo.get_job(job_id)  # as it is now that we hold the lease
+        if job.state.terminal:
+            return job.state
+        if job.state == JobState.RUNNING:
+            log.warning("job %s: taking over attempt %d from a worker that stopped renewing its lease",
+                        job_id, job.attempts)
+            if job.attempts >= settings.max_job_attempts:
+                give_up(repo, job, enqueue)
+                return JobState.FAILED
+        return _run_leased(job, settings, repo, store, enqueue, owner, renew_claim)
     finally:
         repo.release_lease(job_id, owner)
 
 
 def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue,
-                owner: str) -> JobState:
-    repo.mark_running(job.id, f"running on {owner}")
+                owner: str, renew_claim: Callable[[], None] | None) -> JobState:
+    job = repo.mark_running(job.id, f"running on {owner} (attempt {job.attempts + 1})")
     if job.parent_id:
         repo.update_job(job.parent_id, lambda p: setattr(p, "state", JobState.RUNNING))
     episode = repo.get_episode(job.episode_id)
     episode_store = PrefixedStore(store, episode.artifact_prefix())
-    ctx = RedisStageContext(repo, job.id)
+    heartbeat = LeaseHeartbeat(repo, job.id, owner, settings.lease_ttl_s, settings.heartbeat_interval_s(),
+                               renew_claim)
+    ctx = RedisStageContext(repo, job.id, heartbeat)
     state, message, error, artifacts = JobState.FAILED, "", None, None
     try:
-        with LeaseHeartbeat(repo, job.id, owner, LEASE_TTL_S), \
-                tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
+        with heartbeat, tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
             episode_dir = (materialize_episode(episode, episode_store, Path(scratch), settings)
                            if job.stage in STAGES_READING_MEDIA else None)
             run = StageRun(episode_dir=episode_dir, store=episode_store, ctx=ctx, options=episode.options,
@@ -97,7 +126,11 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
     except Cancelled:
         state, message = JobState.CANCELLED, "cancelled by the user"
     except TRANSIENT_ERRORS:
-        repo.report_progress(job.id, 0.0, "transient failure: retrying")
+        # The job stays running without a lease: the task's retry runs it again, or the reaper re-queues it.
+        try:
+            repo.report_progress(job.id, 0.0, "transient failure: retrying")
+        except TRANSIENT_ERRORS:
+            log.warning("job %s: could not record the transient failure", job.id)
         raise
     except Sitcoms3dError as exc:
         error = JobError(code=exc.code, message=exc.message)
@@ -106,6 +139,9 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
         log.exception("job %s failed", job.id)
         error = JobError(code=ErrorCode.INTERNAL, message=f"{type(exc).__name__}: {exc}")
         message = "internal error"
+    if heartbeat.lost.is_set():
+        log.warning("job %s: another worker took it over; leaving its record to that worker", job.id)
+        return JobState.RUNNING
     repo.finish(job.id, state, message, error=error, artifacts=artifacts)
     if job.parent_id:
         _finish_pipeline(repo, job.parent_id, enqueue)

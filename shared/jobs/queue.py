@@ -1,16 +1,22 @@
 """The Celery app shared by the API (which only sends tasks by name) and the stage workers.
 
-JSON only (never pickle), late acks with prefetch 1 so a crashed worker's task is re-delivered, and a
-visibility timeout longer than the longest stage so Redis does not hand a running task to a second worker
-(job leases in the repository guard that case too).
+JSON only (never pickle), late acks with prefetch 1 so a crashed worker's task is re-delivered. Redis re-delivers
+a task whose claim is older than `visibility_timeout_s`; a running task renews its claim with each lease heartbeat
+(`renew_claim`), so a long stage keeps it while a dead worker's task comes back within about a minute.
 """
 
 from __future__ import annotations
 
+import time
+
+import redis
 from celery import Celery
 
 from shared.config import Settings
 from shared.contracts.jobs import JobRecord, Stage
+
+# kombu's Redis transport: the sorted set of delivered, unacknowledged messages scored by delivery time.
+UNACKED_INDEX_KEY = "unacked_index"
 
 
 def task_name(stage: Stage) -> str:
@@ -29,12 +35,28 @@ def make_celery(settings: Settings) -> Celery:
         worker_prefetch_multiplier=1,
         task_time_limit=settings.stage_time_limit_s + 600,
         task_soft_time_limit=settings.stage_time_limit_s,
-        broker_transport_options={"visibility_timeout": settings.visibility_timeout_s},
+        broker_transport_options={
+            "visibility_timeout": settings.visibility_timeout_s,
+            "unacked_index_key": UNACKED_INDEX_KEY,
+            # sweep for expired claims every interval (kombu otherwise scans on every 10th of its 10 s ticks)
+            "unacked_restore_interval": settings.unacked_restore_interval_s,
+            "unacked_restore_throttle": 1,
+            # a worker killed during a sweep holds its mutex this long at most
+            "unacked_mutex_expire": max(10, 2 * settings.unacked_restore_interval_s),
+        },
         broker_connection_retry_on_startup=True,
+        broker_connection_max_retries=None,  # a worker outlives a Redis restart, however long
+        worker_cancel_long_running_tasks_on_connection_loss=False,  # the job's lease, not the connection, rules
         task_routes={task_name(s): {"queue": s.value} for s in Stage},
         worker_hijack_root_logger=False,
     )
     return app
+
+
+def renew_claim(broker: redis.Redis, delivery_tag: str) -> None:
+    """Push back the redelivery of a task still running: its unacked entry counts as delivered now. XX: an
+    acknowledged (removed) entry is never re-added."""
+    broker.zadd(UNACKED_INDEX_KEY, {delivery_tag: time.time()}, xx=True)
 
 
 def enqueue(app: Celery, job: JobRecord) -> None:

@@ -1,16 +1,21 @@
 """Job and episode records in Redis: they outlive any worker or API process.
 
-Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it;
+Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it
+(expires unless renewed); `running` the stage jobs in state running (sorted by when they entered it), for the reaper;
 `episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
 `tenant:<t>:idem:<key>` idempotency key → episode id.
 """
 
 from __future__ import annotations
 
+import math
+import time
 import uuid
 from collections.abc import Callable
 
 import redis
+from redis.backoff import ExponentialBackoff
+from redis.retry import Retry
 
 from shared.contracts.jobs import EpisodeRecord, JobError, JobRecord, JobState, utcnow
 from shared.errors import ErrorCode, Sitcoms3dError
@@ -30,8 +35,12 @@ class JobRepository:
         self.ns = namespace
 
     @classmethod
-    def from_url(cls, url: str, namespace: str = "s3d") -> "JobRepository":
-        return cls(redis.Redis.from_url(url, socket_timeout=10, socket_connect_timeout=5), namespace)
+    def from_url(cls, url: str, namespace: str = "s3d", retry_s: float = 0.0) -> "JobRepository":
+        """With `retry_s`, each call retries through a Redis outage of about that long (workers), else fails fast."""
+        retry = {} if not retry_s else {
+            "retry": Retry(ExponentialBackoff(cap=2.0, base=0.2), retries=math.ceil(retry_s / 2.0) + 3),
+            "retry_on_error": [redis.ConnectionError, redis.TimeoutError]}
+        return cls(redis.Redis.from_url(url, socket_timeout=10, socket_connect_timeout=5, **retry), namespace)
 
     def _key(self, *parts: str) -> str:
         return ":".join((self.ns, *parts))
@@ -107,6 +116,10 @@ class JobRepository:
                     job.updated_at = utcnow()
                     pipe.multi()
                     pipe.set(key, job.model_dump_json())
+                    if job.kind == "stage" and job.state == JobState.RUNNING:
+                        pipe.zadd(self._key("running"), {job.id: time.time()}, nx=True)
+                    else:
+                        pipe.zrem(self._key("running"), job.id)
                     pipe.execute()
                     return job
                 except redis.WatchError:
@@ -154,24 +167,65 @@ class JobRepository:
     def cancel_requested(self, job_id: str) -> bool:
         return bool(self.r.exists(self._key("job", job_id, "cancel")))
 
+    def _lease_key(self, job_id: str) -> str:
+        return self._key("job", job_id, "lease")
+
     def acquire_lease(self, job_id: str, owner: str, ttl_s: int) -> bool:
-        """At most one worker runs a job: a re-delivered task finds the lease held and stands back."""
-        key = self._key("job", job_id, "lease")
+        """At most one worker runs a job. False while another owner's lease lives; a dead worker's lease expires."""
+        key = self._lease_key(job_id)
         if self.r.set(key, owner, nx=True, ex=ttl_s):
             return True
         return (self.r.get(key) or b"").decode() == owner
 
-    def refresh_lease(self, job_id: str, owner: str, ttl_s: int) -> bool:
-        key = self._key("job", job_id, "lease")
-        if (self.r.get(key) or b"").decode() != owner:
-            return False
-        self.r.expire(key, ttl_s)
-        return True
+    # Renew our lease, or take it again if it lapsed (e.g. Redis restarted) and nobody else holds it.
+    _RENEW = """
+    local holder = redis.call('GET', KEYS[1])
+    if holder == ARGV[1] then return redis.call('EXPIRE', KEYS[1], ARGV[2]) end
+    if not holder then redis.call('SET', KEYS[1], ARGV[1], 'EX', ARGV[2]) return 1 end
+    return 0
+    """
+
+    def renew_lease(self, job_id: str, owner: str, ttl_s: int) -> bool:
+        """False once another worker holds the job: this one must stop and leave the record to it."""
+        return bool(self.r.eval(self._RENEW, 1, self._lease_key(job_id), owner, ttl_s))
+
+    def lease_holder(self, job_id: str) -> str | None:
+        holder = self.r.get(self._lease_key(job_id))
+        return holder.decode() if holder else None
 
     def release_lease(self, job_id: str, owner: str) -> None:
-        key = self._key("job", job_id, "lease")
+        key = self._lease_key(job_id)
         if (self.r.get(key) or b"").decode() == owner:
             self.r.delete(key)
+
+    # ---- the reaper's view --------------------------------------------------------------------------------
+    def running_job_ids(self) -> list[str]:
+        return [i.decode() for i in self.r.zrange(self._key("running"), 0, -1)]
+
+    def requeue_orphan(self, job_id: str, message: str) -> JobRecord | None:
+        """Put a running stage job with no live lease back to queued, atomically (one of several reapers wins).
+        Returns the job if this call re-queued it, None if it has a lease, is not running, or is gone."""
+        key, lease = self._key("job", job_id), self._lease_key(job_id)
+        with self.r.pipeline() as pipe:
+            try:
+                pipe.watch(key, lease)
+                raw = pipe.get(key)
+                if raw is None:
+                    pipe.multi()
+                    pipe.zrem(self._key("running"), job_id)
+                    pipe.execute()
+                    return None
+                job = JobRecord.model_validate_json(raw)
+                if job.state != JobState.RUNNING or pipe.exists(lease):
+                    return None
+                job.state, job.message, job.updated_at = JobState.QUEUED, message, utcnow()
+                pipe.multi()
+                pipe.set(key, job.model_dump_json())
+                pipe.zrem(self._key("running"), job_id)
+                pipe.execute()
+                return job
+            except redis.WatchError:
+                return None  # changed meanwhile (a worker took it, another reaper re-queued it)
 
 
 __all__ = ["JobRepository", "JobNotFound", "new_id"]

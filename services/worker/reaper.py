@@ -1,0 +1,73 @@
+"""The reaper: finds stage jobs left `running` with no live lease (their worker died, their task was lost) and
+re-queues them, or fails them with `attempts_exhausted` once they were started `max_job_attempts` times.
+
+Every worker process runs it in a background thread (`ReaperThread`, started by services.worker.celery_worker);
+several reapers at once are safe: each re-queue is one atomic transition, so a job is re-queued once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from pydantic import Field
+
+from services.worker.runner import Enqueue, give_up
+from shared.config import Settings
+from shared.contracts.jobs import JobState
+from shared.jobs.repository import JobNotFound, JobRepository
+from shared.stage_contract import StrictModel
+
+log = logging.getLogger(__name__)
+
+
+class ReapReport(StrictModel):
+    requeued: list[str] = Field(default_factory=list)
+    failed: list[str] = Field(default_factory=list)
+
+
+def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue) -> ReapReport:
+    report = ReapReport()
+    for job_id in repo.running_job_ids():
+        try:
+            job = repo.get_job(job_id)
+        except JobNotFound:
+            continue
+        if job.state != JobState.RUNNING or repo.lease_holder(job_id) is not None:
+            continue
+        if job.attempts >= settings.max_job_attempts:
+            give_up(repo, job, enqueue)
+            report.failed.append(job_id)
+            continue
+        requeued = repo.requeue_orphan(job_id, f"re-queued after attempt {job.attempts}: its worker stopped "
+                                               "renewing the lease")
+        if requeued is not None:
+            enqueue(requeued)
+            report.requeued.append(job_id)
+    if report.requeued or report.failed:
+        log.warning("reaper: re-queued %s, failed %s", report.requeued, report.failed)
+    return report
+
+
+class ReaperThread:
+    """Runs `reap` every `settings.reap_interval_s` until stopped; a failed pass (Redis down) is retried next time."""
+
+    def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue) -> None:
+        self.repo, self.settings, self.enqueue = repo, settings, enqueue
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sitcoms3d-reaper", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.settings.reap_interval_s):
+            try:
+                reap(self.repo, self.settings, self.enqueue)
+            except Exception:  # noqa: BLE001 - the next pass tries again
+                log.exception("reaper pass failed")
+
+    def start(self) -> "ReaperThread":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
