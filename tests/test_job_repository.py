@@ -158,3 +158,25 @@ def test_a_worker_client_rides_out_a_redis_outage(tmp_path):
         assert worker.get_job(jobs[1].id).state == JobState.QUEUED
         assert time.monotonic() - t0 > 2.0
         timer.join()
+
+
+def test_reaper_waits_a_lease_ttl_before_taking_an_orphan(repo):
+    from services.worker.reaper import reap
+    from shared.config import Settings
+
+    ep, (pipe, sfm) = make_episode()
+    repo.create_episode(ep, [pipe, sfm])
+    repo.mark_running(sfm.id)
+    settings, seen, enqueued = Settings(lease_ttl_s=2, max_job_attempts=3), {}, []
+    assert reap(repo, settings, enqueued.append, seen).requeued == []  # first seen without a lease
+    time.sleep(2.1)
+    assert reap(repo, settings, enqueued.append, seen).requeued == [sfm.id]
+    assert [j.id for j in enqueued] == [sfm.id] and repo.get_job(sfm.id).state == JobState.QUEUED
+    repo.mark_running(sfm.id)
+    repo.mark_running(sfm.id)  # a third start that never finished either
+    reap(repo, settings, enqueued.append, seen)
+    time.sleep(2.1)
+    report = reap(repo, settings, enqueued.append, seen)
+    job = repo.get_job(sfm.id)
+    assert report.failed == [sfm.id] and job.state == JobState.FAILED and job.error.code == "attempts_exhausted"
+    assert repo.get_job(pipe.id).state == JobState.FAILED and len(enqueued) == 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 from pydantic import Field
 
@@ -26,15 +27,26 @@ class ReapReport(StrictModel):
     failed: list[str] = Field(default_factory=list)
 
 
-def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue) -> ReapReport:
+def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_since: dict[str, float]
+         ) -> ReapReport:
+    """One pass. A job is taken only once it has been seen without a lease for `lease_ttl_s` (`orphaned_since`,
+    kept between passes): a live worker whose lease lapsed during a Redis outage takes it again meanwhile."""
     report = ReapReport()
-    for job_id in repo.running_job_ids():
+    now = time.monotonic()
+    running = repo.running_job_ids()
+    for gone in set(orphaned_since) - set(running):
+        del orphaned_since[gone]
+    for job_id in running:
         try:
             job = repo.get_job(job_id)
         except JobNotFound:
             continue
         if job.state != JobState.RUNNING or repo.lease_holder(job_id) is not None:
+            orphaned_since.pop(job_id, None)
             continue
+        if now - orphaned_since.setdefault(job_id, now) < settings.lease_ttl_s:
+            continue
+        del orphaned_since[job_id]
         if job.attempts >= settings.max_job_attempts:
             give_up(repo, job, enqueue)
             report.failed.append(job_id)
@@ -54,13 +66,14 @@ class ReaperThread:
 
     def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue) -> None:
         self.repo, self.settings, self.enqueue = repo, settings, enqueue
+        self._orphaned_since: dict[str, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sitcoms3d-reaper", daemon=True)
 
     def _run(self) -> None:
         while not self._stop.wait(self.settings.reap_interval_s):
             try:
-                reap(self.repo, self.settings, self.enqueue)
+                reap(self.repo, self.settings, self.enqueue, self._orphaned_since)
             except Exception:  # noqa: BLE001 - the next pass tries again
                 log.exception("reaper pass failed")
 

@@ -1,0 +1,117 @@
+"""Delivery that survives crashes, with real processes: Celery workers SIGKILLed mid-SfM, a Redis server killed and
+restarted mid-job, a job whose task was lost. Each against a private redis-server (tests/redis_server.py), short
+leases (seconds), and a small synthetic episode."""
+
+from __future__ import annotations
+
+import shutil
+import time
+
+import pytest
+
+from shared.contracts.jobs import JobState, Stage
+from shared.errors import ErrorCode
+from shared.synthetic import generate_episode
+from tests.worker_cluster import FAST_SFM, SMALL_EPISODE, TERMINAL, Cluster
+
+
+@pytest.fixture(scope="module")
+def small_episode(tmp_path_factory):
+    """12 frames of 320x240 in 4 shots: SfM registers them all in about 20 s on a loaded 2-core machine."""
+    return generate_episode(tmp_path_factory.mktemp("crash") / "episode", SMALL_EPISODE)
+
+
+@pytest.fixture
+def episode_folder(small_episode):
+    def make(cluster: Cluster, name: str = "ep"):
+        folder = cluster.episodes / name
+        shutil.copytree(small_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
+        return folder
+    return make
+
+
+def assert_clean_finish(cluster: Cluster, episode, sfm_id: str, attempts: int) -> None:
+    sfm = cluster.repo.get_job(sfm_id)
+    assert sfm.state == JobState.SUCCEEDED and sfm.attempts == attempts, sfm
+    assert cluster.repo.get_job(episode.pipeline_job_id).state == JobState.SUCCEEDED
+    assert cluster.repo.running_job_ids() == []
+    assert cluster.repo.lease_holder(sfm_id) is None
+    assert "cameras.json" in sfm.artifacts
+    assert cluster.leftovers(episode) == {"unlisted": [], "missing": []}
+
+
+def test_sigkilled_worker_is_replaced_after_its_lease_lapsed(tmp_path, episode_folder):
+    with Cluster(tmp_path) as cluster:
+        first = cluster.start_worker("sfm")
+        episode, (_, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
+        cluster.wait_running(sfm.id, 60, min_progress=0.05)
+        first.kill()
+        killed_at = time.time()
+        time.sleep(cluster.settings.lease_ttl_s + 1)
+        assert cluster.repo.get_job(sfm.id).state == JobState.RUNNING and cluster.repo.lease_holder(sfm.id) is None
+        second = cluster.start_worker("sfm")
+        cluster.wait(sfm.id, TERMINAL, 90)
+        # within the lease timeout (+ the visibility timeout, its claim) + the stage's own time
+        assert time.time() - killed_at < 90
+        assert_clean_finish(cluster, episode, sfm.id, attempts=2)
+        # the running task renewed its broker claim: its message was not handed out again while it ran
+        time.sleep(cluster.settings.visibility_timeout_s + 2)
+        assert "nothing to do" not in second.text() and "leased by" not in second.text()
+
+
+def test_new_worker_started_before_the_dead_lease_lapses_still_completes_the_job(tmp_path, episode_folder):
+    # The task comes back (visibility 3 s) while the dead worker's lease still lives (12 s): the new worker must
+    # neither run it twice nor stand back and drop it; it retries until the lease lapses, then takes over.
+    with Cluster(tmp_path, lease_ttl_s=12, visibility_timeout_s=3, reap_interval_s=60) as cluster:
+        first = cluster.start_worker("sfm")
+        second = cluster.start_worker("sfm")
+        episode, (_, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
+        cluster.wait_running(sfm.id, 60, min_progress=0.05)
+        holder = cluster.repo.lease_holder(sfm.id)
+        victim, survivor = (first, second) if cluster.holder_of(sfm.id) is first else (second, first)
+        victim.kill()
+        assert cluster.repo.lease_holder(sfm.id) == holder  # the dead worker's lease lives on for now
+        cluster.wait(sfm.id, TERMINAL, 90)
+        assert "leased by" in survivor.text()  # the re-delivered copy met the live lease and retried
+        assert_clean_finish(cluster, episode, sfm.id, attempts=2)
+
+
+def test_redis_restarted_mid_job_loses_no_record_and_the_job_completes(tmp_path, episode_folder):
+    with Cluster(tmp_path) as cluster:
+        cluster.start_worker("sfm")
+        episode, jobs = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
+        queued_episode, queued_jobs = cluster.submit(episode_folder(cluster, "ep2"), [Stage.SFM], FAST_SFM)
+        cluster.wait_running(jobs[1].id, 60, min_progress=0.05)
+        cluster.redis.restart(down_s=7)
+        cluster.wait(jobs[1].id, TERMINAL, 120)
+        cluster.wait(queued_jobs[1].id, TERMINAL, 120)
+        for ep, js in ((episode, jobs), (queued_episode, queued_jobs)):
+            assert cluster.repo.get_episode(ep.id).stage_job_ids == ep.stage_job_ids
+            assert [j.id for j in cluster.repo.list_jobs(ep.id)[0]] == [j.id for j in js]
+            sfm = cluster.repo.get_job(js[1].id)
+            # the running job rode out the outage: one attempt, not a re-run
+            assert sfm.state == JobState.SUCCEEDED and sfm.attempts == 1, sfm
+            assert cluster.leftovers(ep) == {"unlisted": [], "missing": []}
+        assert cluster.repo.running_job_ids() == []
+
+
+def test_reaper_requeues_a_running_job_whose_task_is_gone_and_fails_one_out_of_attempts(tmp_path, episode_folder):
+    with Cluster(tmp_path, max_job_attempts=2) as cluster:
+        # two jobs left running by a dead worker whose task vanished (no lease, no message): one on its first
+        # attempt, one that has used up its attempts
+        orphans = []
+        for name in ("ep1", "ep2"):
+            episode, jobs = cluster.submit(episode_folder(cluster, name), [Stage.SFM], FAST_SFM)
+            cluster.repo.r.delete("sfm")  # the queued task is lost
+            orphans.append((episode, jobs[1]))
+        for i, (_, job) in enumerate(orphans):
+            for _ in range(i + 1):
+                cluster.repo.mark_running(job.id, "running on a worker that died")
+        assert set(cluster.repo.running_job_ids()) == {j.id for _, j in orphans}
+        cluster.start_worker("sfm")
+        (ep1, job1), (ep2, job2) = orphans
+        failed = cluster.wait(job2.id, TERMINAL, 30)
+        assert failed.state == JobState.FAILED and failed.error.code == ErrorCode.ATTEMPTS_EXHAUSTED
+        assert cluster.wait(ep2.pipeline_job_id, TERMINAL, 10).state == JobState.FAILED
+        cluster.wait(job1.id, TERMINAL, 90)
+        assert_clean_finish(cluster, ep1, job1.id, attempts=2)
