@@ -61,7 +61,7 @@ class Settings(BaseSettings):
     unacked_restore_interval_s: int = Field(5, ge=1)
     reap_interval_s: float = Field(15.0, gt=0)
     # A job started this many times without reaching a terminal state is failed (error `attempts_exhausted`).
-    max_job_attempts: int = Field(3, ge=1)
+    max_job_attempts: int = Field(5, ge=1)
     # How long a worker's Redis calls keep retrying through a Redis outage before giving up.
     redis_retry_s: float = Field(60.0, ge=0)
     stage_time_limit_s: int = 10 * 3600
