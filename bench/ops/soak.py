@@ -56,16 +56,19 @@ class Soak:
         while len(self.live_workers()) < 2:
             self.cluster.start_worker(wait_ready=False)
 
-    def clean_durations(self, stages: list[Stage], timeout: float) -> dict[str, float]:
-        """One run of every stage without a kill: how long each takes here, to place the kills."""
-        episode, jobs = self.cluster.submit(self.folder(), stages, OPTIONS)
-        pipeline = self.cluster.wait(episode.pipeline_job_id, TERMINAL, timeout)
-        if pipeline.state != JobState.SUCCEEDED:
-            raise RuntimeError(f"the clean run did not succeed: {pipeline}")
-        out = {}
-        for job in jobs[1:]:
-            job = self.cluster.repo.get_job(job.id)
-            out[job.stage.value] = (job.finished_at - job.started_at).total_seconds()
+    def clean_durations(self, stages: list[Stage], timeout: float, runs: int = 2) -> dict[str, float]:
+        """Runs of every stage without a kill: the shortest time each takes here (a warm worker: the first run in
+        a process loads models), to place the kills inside the stage."""
+        out: dict[str, float] = {}
+        for _ in range(runs):
+            episode, jobs = self.cluster.submit(self.folder(), stages, OPTIONS)
+            pipeline = self.cluster.wait(episode.pipeline_job_id, TERMINAL, timeout)
+            if pipeline.state != JobState.SUCCEEDED:
+                raise RuntimeError(f"the clean run did not succeed: {pipeline}")
+            for job in jobs[1:]:
+                job = self.cluster.repo.get_job(job.id)
+                took = (job.finished_at - job.started_at).total_seconds()
+                out[job.stage.value] = min(out.get(job.stage.value, took), took)
         return out
 
     def kill_round(self, stage: Stage, duration_s: float, timeout: float) -> dict:
@@ -85,7 +88,8 @@ class Soak:
         recovery = time.time() - killed_at
         pipeline = self.cluster.wait(episode.pipeline_job_id, TERMINAL, 30)
         leftovers = self.cluster.leftovers(episode)
-        return {"stage": stage.value, "kill_after_s": round(delay, 1), "killed": killed, "state": job.state.value,
+        took = (job.finished_at - job.started_at).total_seconds() if job.finished_at and job.started_at else None
+        return {"stage": stage.value, "kill_after_s": round(delay, 1), "killed": killed, "took_s": took, "state": job.state.value,
                 "pipeline": pipeline.state.value, "attempts": job.attempts, "recovery_s": round(recovery, 1),
                 "clean_artifacts": leftovers == {"unlisted": [], "missing": []}, "leftovers": leftovers,
                 "error": job.error.model_dump() if job.error else None}
@@ -114,7 +118,7 @@ def summarise(rows: list[dict], left_running: int) -> list[dict]:
             continue
         ok = [r for r in group if r["state"] == "succeeded" and r["clean_artifacts"]
               and r.get("records_kept", True)]
-        recovery = [r["recovery_s"] for r in group if "recovery_s" in r]
+        recovery = [r["recovery_s"] for r in group if r.get("killed")]
         table.append({"case": f"SIGKILL mid-{name}" if name != "redis" else "Redis restart mid-sfm",
                       "rounds": len(group), "killed": sum(r.get("killed", True) for r in group),
                       "completed": len(ok), "attempts": sorted({r["attempts"] for r in group}),
@@ -173,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(kills[stage]):
                 row = soak.kill_round(stage, durations[stage.value], args.job_timeout_s)
                 rows.append(row)
+                if not row["killed"] and row.get("took_s"):
+                    durations[stage.value] = min(durations[stage.value], row["took_s"])
                 print(f"{stage.value} {i + 1}/{kills[stage]}: {row['state']} attempts={row['attempts']} "
                       f"killed={row['killed']} recovery={row['recovery_s']} s clean={row['clean_artifacts']}",
                       flush=True)
@@ -182,10 +188,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"redis {i + 1}/{args.redis_restarts}: {row['state']} attempts={row['attempts']} "
                   f"records_kept={row['records_kept']}", flush=True)
         left_running = len(cluster.repo.running_job_ids())
+        # what killed jobs leave outside the store's listing (sweeping them is the cleanup's job, not delivery's)
+        leftover_files = {"store_part_files": len(list(cluster.store_root.rglob("*.part"))),
+                          "scratch_folders": len(list(cluster.work.glob("sitcoms3d-job-*")))}
     table = summarise(rows, left_running)
     print()
     print_table(table)
-    write_result({"table": table, "rows": rows, "clean_durations_s": durations, "wall_s": round(time.time() - t0, 1),
+    print(f"left outside the store's listing: {leftover_files}")
+    write_result({"table": table, "rows": rows, "leftover_files": leftover_files, "clean_durations_s": durations, "wall_s": round(time.time() - t0, 1),
                   "settings": {"lease_ttl_s": args.lease_ttl_s, "visibility_timeout_s": args.visibility_timeout_s,
                                "kills": {k.value: v for k, v in kills.items()}, "redis_restarts": args.redis_restarts, "seed": args.seed}},
                  args.out, "soak")

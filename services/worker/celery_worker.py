@@ -61,9 +61,12 @@ def create_app(settings: Settings | None = None) -> Celery:
                 return run_job(job_id, svc.settings, svc.repo, svc.store, svc.enqueue,
                                _claim_renewer(svc.broker, self)).value
             except LeaseHeld as exc:
-                # Never acknowledged as done: this copy checks again after the holder's lease could have lapsed.
-                log.info("%s; retrying in %d s", exc, svc.settings.lease_ttl_s)
-                raise self.retry(exc=exc, countdown=svc.settings.lease_ttl_s, max_retries=self.request.retries + 1)
+                # Never acknowledged as done: this copy checks again once the holder's lease could have lapsed,
+                # and within half a visibility timeout (a waiting copy does not renew its claim, and one that
+                # waited longer would be handed out a second time).
+                countdown = min(svc.settings.lease_ttl_s, svc.settings.visibility_timeout_s / 2)
+                log.info("%s; retrying in %.1f s", exc, countdown)
+                raise self.retry(exc=exc, countdown=countdown, max_retries=self.request.retries + 1)
 
         app.task(run, name=task_name(stage), bind=True, autoretry_for=TRANSIENT_ERRORS, retry_backoff=5,
                  retry_backoff_max=300, retry_jitter=True, max_retries=5)
