@@ -12,7 +12,7 @@ from services.api.services.episodes import new_episode_records
 from services.pipeline.options import PipelineOptions, parse_options
 from services.pipeline.registry import plan_stages
 from services.worker.runner import run_job
-from shared.config import Settings
+from shared.config import Settings, TenantSources
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import EpisodeSource, JobState, Stage
@@ -56,7 +56,7 @@ def test_bad_input_fails_the_job_and_the_pipeline_with_a_typed_error(repo, tmp_p
     (tmp_path / "ep" / "notes.txt").write_text("no media here")
     episode, (pipeline, ingest, sfm) = submit(repo, tmp_path / "ep")
     enqueued = []
-    state = run_job(ingest.id, Settings(), repo, LocalStore(tmp_path / "store"), enqueued.append)
+    state = run_job(ingest.id, Settings(allowed_roots=[tmp_path]), repo, LocalStore(tmp_path / "store"), enqueued.append)
     assert state == JobState.FAILED
     job = repo.get_job(ingest.id)
     assert job.error.code == ErrorCode.UNSUPPORTED_TYPE and "notes.txt" in job.error.message
@@ -91,7 +91,7 @@ def test_corrupt_files_become_warnings_and_known_cameras_skip_sfm(repo, tmp_path
     pipeline, ingest, sfm = jobs
     store = LocalStore(tmp_path / "store")
     PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_in_order(repo, jobs, store) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
+    assert run_in_order(repo, jobs, store, Settings(allowed_roots=[tmp_path])) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
     assert any("broken.png" in w for w in repo.get_job(ingest.id).warnings)
     assert keys.FRAMES_INDEX in repo.get_job(ingest.id).artifacts
     job = repo.get_job(sfm.id)
@@ -116,11 +116,11 @@ def test_transient_errors_are_re_raised_for_retry_and_leave_the_job_open(repo, t
     folder = small_episode(synthetic_episode, tmp_path / "ep")
     episode, (pipeline, ingest, sfm) = submit(repo, folder)
     with pytest.raises(TransientError):
-        run_job(ingest.id, Settings(), repo, FlakyStore(tmp_path / "store"), lambda j: None)
+        run_job(ingest.id, Settings(allowed_roots=[tmp_path]), repo, FlakyStore(tmp_path / "store"), lambda j: None)
     job = repo.get_job(ingest.id)
     assert job.state == JobState.RUNNING and "retrying" in job.message
     # the retry (a later delivery of the same task) runs it through
-    assert run_job(ingest.id, Settings(), repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.SUCCEEDED
+    assert run_job(ingest.id, Settings(allowed_roots=[tmp_path]), repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.SUCCEEDED
     assert repo.get_job(ingest.id).attempts == 2
 
 
@@ -142,7 +142,8 @@ def test_s3_episode_source_is_downloaded_for_the_stage(repo, tmp_path, s3_store,
                                         PipelineOptions())
     repo.create_episode(episode, jobs)
     store = LocalStore(tmp_path / "store")
-    settings = Settings(s3_endpoint_url=s3_endpoint)
+    settings = Settings(s3_endpoint_url=s3_endpoint,
+                        tenant_sources={"acme": TenantSources(s3=[f"s3://{s3_store.bucket}/{s3_store.prefix}/"])})
     assert run_job(jobs[1].id, settings, repo, store, lambda j: None) == JobState.SUCCEEDED
     index = PrefixedStore(store, episode.artifact_prefix()).get_json(keys.FRAMES_INDEX)
     assert len(index["frames"]) == 4
@@ -153,7 +154,12 @@ def test_celery_is_configured_for_long_idempotent_jobs():
     conf = make_celery(settings).conf
     assert conf.task_serializer == "json" and conf.accept_content == ["json"]
     assert conf.task_acks_late and conf.worker_prefetch_multiplier == 1 and conf.task_reject_on_worker_lost
-    assert conf.broker_transport_options["visibility_timeout"] > conf.task_time_limit
+    # a dead worker's task comes back within minutes, not after the stage's time limit; a running task renews its
+    # claim (and its lease) four times per visibility timeout
+    opts = conf.broker_transport_options
+    assert opts["visibility_timeout"] <= 300 < conf.task_time_limit
+    assert 4 * settings.heartbeat_interval_s() <= min(opts["visibility_timeout"], settings.lease_ttl_s)
+    assert opts["unacked_restore_interval"] < opts["visibility_timeout"] and opts["unacked_restore_throttle"] == 1
     assert {r["queue"] for r in conf.task_routes.values()} == {"ingest", "sfm", "nerf", "humans"}
 
 
@@ -162,7 +168,8 @@ def test_stages_working_from_the_store_do_not_fetch_the_episode_media(repo, tmp_
     source = EpisodeSource(kind="s3", location="s3://no-such-bucket-anywhere/episode")
     episode, jobs = new_episode_records("acme", source, [Stage.NERF], PipelineOptions())
     repo.create_episode(episode, jobs)
-    settings = Settings(s3_endpoint_url="http://127.0.0.1:1")  # nothing listens: any S3 call would fail
+    settings = Settings(s3_endpoint_url="http://127.0.0.1:1",  # nothing listens: any S3 call would fail
+                        tenant_sources={"acme": TenantSources(s3=["s3://no-such-bucket-anywhere/"])})
     assert run_job(jobs[1].id, settings, repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.FAILED
     error = repo.get_job(jobs[1].id).error
     assert error.code == ErrorCode.MISSING_ARTIFACT and "cameras.json" in error.message
