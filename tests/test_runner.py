@@ -128,7 +128,7 @@ def test_stage_writes_through_the_s3_backend(repo, tmp_path, s3_store, synthetic
     folder = small_episode(synthetic_episode, tmp_path / "ep")
     episode, jobs = submit(repo, folder)
     PrefixedStore(s3_store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_in_order(repo, jobs, s3_store) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
+    assert run_in_order(repo, jobs, s3_store, Settings(allowed_roots=[tmp_path])) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
     listed = {i.key for i in PrefixedStore(s3_store, episode.artifact_prefix()).list("")}
     assert {keys.CAMERAS, keys.FRAMES_INDEX} <= listed and "frames/images/broken.png" not in listed
     assert any(k.startswith(keys.MASKS_PREFIX) for k in listed)

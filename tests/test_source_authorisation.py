@@ -173,9 +173,9 @@ def test_the_worker_refuses_a_source_edited_in_redis(world: World, tmp_path, kin
         materialize_episode(episode, PrefixedStore(store, episode.artifact_prefix()), scratch, settings)
     assert getattr(caught.value, "code", None) == ErrorCode.PATH_NOT_ALLOWED, caught.value
     assert not scratch.exists()
-    state = run_job(ids["stage_job_ids"]["sfm"], settings.model_copy(update={"work_dir": tmp_path}), repo, store,
+    state = run_job(ids["stage_job_ids"]["ingest"], settings.model_copy(update={"work_dir": tmp_path}), repo, store,
                     lambda job: None)
-    job = repo.get_job(ids["stage_job_ids"]["sfm"])
+    job = repo.get_job(ids["stage_job_ids"]["ingest"])
     assert state == JobState.FAILED and job.error.code == ErrorCode.PATH_NOT_ALLOWED, job
 
 

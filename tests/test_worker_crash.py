@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from shared.contracts import artifacts as keys
 from shared.contracts.jobs import JobState, Stage
 from shared.errors import ErrorCode
 from shared.synthetic import generate_episode
@@ -30,26 +31,26 @@ def episode_folder(small_episode):
     return make
 
 
-def assert_clean_finish(cluster: Cluster, episode, sfm_id: str, attempts: int) -> None:
+def assert_clean_finish(cluster: Cluster, episode, sfm_id: str, attempts: int, marker: str = keys.CAMERAS) -> None:
     sfm = cluster.repo.get_job(sfm_id)
     assert sfm.state == JobState.SUCCEEDED and sfm.attempts == attempts, sfm
     assert cluster.repo.get_job(episode.pipeline_job_id).state == JobState.SUCCEEDED
     assert cluster.repo.running_job_ids() == []
     assert cluster.repo.lease_holder(sfm_id) is None
-    assert "cameras.json" in sfm.artifacts
+    assert marker in sfm.artifacts
     assert cluster.leftovers(episode) == {"unlisted": [], "missing": []}
 
 
 def test_sigkilled_worker_is_replaced_after_its_lease_lapsed(tmp_path, episode_folder):
     with Cluster(tmp_path) as cluster:
-        first = cluster.start_worker("sfm")
-        episode, (_, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
+        first = cluster.start_worker("ingest,sfm")
+        episode, (_, _, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
         cluster.wait_running(sfm.id, 60, min_progress=0.05)
         first.kill()
         killed_at = time.time()
         time.sleep(cluster.settings.lease_ttl_s + 1)
         assert cluster.repo.get_job(sfm.id).state == JobState.RUNNING and cluster.repo.lease_holder(sfm.id) is None
-        second = cluster.start_worker("sfm")
+        second = cluster.start_worker("ingest,sfm")
         cluster.wait(sfm.id, TERMINAL, 90)
         # within the lease timeout (+ the visibility timeout, its claim) + the stage's own time
         assert time.time() - killed_at < 90
@@ -63,9 +64,9 @@ def test_new_worker_started_before_the_dead_lease_lapses_still_completes_the_job
     # The task comes back (visibility 3 s) while the dead worker's lease still lives (12 s): the new worker must
     # neither run it twice nor stand back and drop it; it retries until the lease lapses, then takes over.
     with Cluster(tmp_path, lease_ttl_s=12, visibility_timeout_s=3, reap_interval_s=60) as cluster:
-        first = cluster.start_worker("sfm")
-        second = cluster.start_worker("sfm")
-        episode, (_, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
+        first = cluster.start_worker("ingest,sfm")
+        second = cluster.start_worker("ingest,sfm")
+        episode, (_, _, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
         cluster.wait_running(sfm.id, 60, min_progress=0.05)
         holder = cluster.repo.lease_holder(sfm.id)
         victim, survivor = (first, second) if cluster.holder_of(sfm.id) is first else (second, first)
@@ -78,17 +79,17 @@ def test_new_worker_started_before_the_dead_lease_lapses_still_completes_the_job
 
 def test_redis_restarted_mid_job_loses_no_record_and_the_job_completes(tmp_path, episode_folder):
     with Cluster(tmp_path) as cluster:
-        cluster.start_worker("sfm")
+        cluster.start_worker("ingest,sfm")
         episode, jobs = cluster.submit(episode_folder(cluster), [Stage.SFM], FAST_SFM)
         queued_episode, queued_jobs = cluster.submit(episode_folder(cluster, "ep2"), [Stage.SFM], FAST_SFM)
-        cluster.wait_running(jobs[1].id, 60, min_progress=0.05)
+        cluster.wait_running(jobs[-1].id, 60, min_progress=0.05)
         cluster.redis.restart(down_s=7)
-        cluster.wait(jobs[1].id, TERMINAL, 120)
-        cluster.wait(queued_jobs[1].id, TERMINAL, 120)
+        cluster.wait(jobs[-1].id, TERMINAL, 120)
+        cluster.wait(queued_jobs[-1].id, TERMINAL, 120)
         for ep, js in ((episode, jobs), (queued_episode, queued_jobs)):
             assert cluster.repo.get_episode(ep.id).stage_job_ids == ep.stage_job_ids
             assert [j.id for j in cluster.repo.list_jobs(ep.id)[0]] == [j.id for j in js]
-            sfm = cluster.repo.get_job(js[1].id)
+            sfm = cluster.repo.get_job(js[-1].id)
             # the running job rode out the outage: one attempt, not a re-run
             assert sfm.state == JobState.SUCCEEDED and sfm.attempts == 1, sfm
             assert cluster.leftovers(ep) == {"unlisted": [], "missing": []}
@@ -101,17 +102,17 @@ def test_reaper_requeues_a_running_job_whose_task_is_gone_and_fails_one_out_of_a
         # attempt, one that has used up its attempts
         orphans = []
         for name in ("ep1", "ep2"):
-            episode, jobs = cluster.submit(episode_folder(cluster, name), [Stage.SFM], FAST_SFM)
-            cluster.repo.r.delete("sfm")  # the queued task is lost
+            episode, jobs = cluster.submit(episode_folder(cluster, name), [Stage.INGEST])
+            cluster.repo.r.delete("ingest")  # the queued task is lost
             orphans.append((episode, jobs[1]))
         for i, (_, job) in enumerate(orphans):
             for _ in range(i + 1):
                 cluster.repo.mark_running(job.id, "running on a worker that died")
         assert set(cluster.repo.running_job_ids()) == {j.id for _, j in orphans}
-        cluster.start_worker("sfm")
+        cluster.start_worker("ingest,sfm")
         (ep1, job1), (ep2, job2) = orphans
         failed = cluster.wait(job2.id, TERMINAL, 30)
         assert failed.state == JobState.FAILED and failed.error.code == ErrorCode.ATTEMPTS_EXHAUSTED
         assert cluster.wait(ep2.pipeline_job_id, TERMINAL, 10).state == JobState.FAILED
         cluster.wait(job1.id, TERMINAL, 90)
-        assert_clean_finish(cluster, ep1, job1.id, attempts=2)
+        assert_clean_finish(cluster, ep1, job1.id, attempts=2, marker=keys.FRAMES_INDEX)

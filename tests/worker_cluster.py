@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 
 from services.api.services.episodes import new_episode_records
+from services.pipeline.options import parse_options
+from services.pipeline.registry import plan_stages
 from shared.config import Settings
 from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, Stage
 from shared.jobs.queue import enqueue, make_celery
@@ -26,7 +28,7 @@ from tests.redis_server import RedisServer
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 SMALL_EPISODE = SyntheticEpisodeConfig(seed=3, width=320, height=240, n_shots=4, frames_per_shot=3, write_depth=False)
-FAST_SFM = {"sfm": {"sfm": {"max_num_features": 2048}}}
+FAST_SFM = {"sfm": {"max_num_features": 2048}}
 
 
 class Worker:
@@ -112,7 +114,7 @@ class Cluster:
     def store(self) -> LocalStore:
         return LocalStore(self.store_root)
 
-    def start_worker(self, queues: str = "sfm,nerf,humans", wait_ready: bool = True) -> Worker:
+    def start_worker(self, queues: str = ",".join(s.value for s in Stage), wait_ready: bool = True) -> Worker:
         n = len(self.workers)
         log = self.root / f"worker{n}.log"
         proc = subprocess.Popen(
@@ -132,8 +134,10 @@ class Cluster:
 
     def submit(self, folder: Path, stages: list[Stage], options: dict | None = None, tenant: str = "soak"
                ) -> tuple[EpisodeRecord, list[JobRecord]]:
-        episode, jobs = new_episode_records(tenant, EpisodeSource(kind="folder", location=str(folder)), stages,
-                                            options or {})
+        """Records and the first task of an episode running `stages` and those they require (ingest first), as the
+        API would; jobs are [pipeline, *stage jobs in order]."""
+        episode, jobs = new_episode_records(tenant, EpisodeSource(kind="folder", location=str(folder)),
+                                            plan_stages(stages), parse_options(options or {}))
         self.repo.create_episode(episode, jobs)
         if self._celery is None:
             self._celery = make_celery(self.settings)

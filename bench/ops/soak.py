@@ -97,11 +97,11 @@ class Soak:
     def redis_round(self, duration_s: float, timeout: float, down_s: float) -> dict:
         self.keep_two_workers()
         episode, jobs = self.cluster.submit(self.folder(), [Stage.SFM], OPTIONS)
-        self.cluster.wait_running(jobs[1].id, timeout)
+        self.cluster.wait_running(jobs[-1].id, timeout)
         delay = self.rng.uniform(0.05, 0.8) * duration_s
         time.sleep(delay)
         self.cluster.redis.restart(down_s)
-        job = self.cluster.wait(jobs[1].id, TERMINAL, timeout)
+        job = self.cluster.wait(jobs[-1].id, TERMINAL, timeout)
         repo = self.cluster.repo
         records_kept = (repo.get_episode(episode.id).model_dump() == episode.model_dump()
                         and [j.id for j in repo.list_jobs(episode.id)[0]] == [j.id for j in jobs])
