@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from services.humans import skeleton
-from services.humans.synthetic import random_bodies
+from evaluation.humans.synthetic import random_bodies
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.jobs import STAGE_ORDER, Stage
@@ -43,7 +43,7 @@ def write_openpose(episode, folder: Path) -> dict[str, list[int]]:
     """OpenPose BODY_25 files for every frame: an anny body at each person's place, projected with the frame's
     true camera. Returns the person ids written per frame, in detection order."""
     pytest.importorskip("anny")
-    from services.humans.body_model import AnnyBody
+    from services.humans.body.anny import AnnyBody
 
     body = AnnyBody()
     people = sorted({p.person_id for f in episode.occluders for p in f.people})
