@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from services.pipeline.embedded import run_embedded
+from services.sfm.export import NERFSTUDIO_APPLIED_TRANSFORM
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import EpisodeManifest, FrameIndex, FrameRole
 from shared.geometry.camera_metrics import compare_camera_files
@@ -80,6 +81,12 @@ def test_artifacts_written(reconstructed):
     assert "cameras.json" in written["sfm"] and "frames.json" in written["ingest"]  # sfm required ingest
 
 
+def to_colmap_world(transform_matrix: list) -> np.ndarray:
+    applied = np.eye(4)
+    applied[:3] = NERFSTUDIO_APPLIED_TRANSFORM
+    return np.linalg.inv(applied) @ np.asarray(transform_matrix)
+
+
 def test_exports_agree_with_cameras(reconstructed):
     out, _ = reconstructed
     import json
@@ -89,8 +96,8 @@ def test_exports_agree_with_cameras(reconstructed):
     release = json.loads((out / "exports" / "sitcoms3d" / "cameras.json").read_text())
     by_name = cams.by_name()
     for fr in ns["frames"]:
-        name = fr["file_path"].removeprefix("frames/")
-        np.testing.assert_allclose(opengl_to_opencv_c2w(np.array(fr["transform_matrix"])), by_name[name].c2w(),
+        name = fr["file_path"].removeprefix("../../frames/")
+        np.testing.assert_allclose(opengl_to_opencv_c2w(to_colmap_world(fr["transform_matrix"])), by_name[name].c2w(),
                                    atol=1e-9)
         assert fr["fl_x"] == pytest.approx(by_name[name].K()[0, 0])
     pct, scale = np.array(release["point_cloud_transform"]), release["scale_factor"]
@@ -98,7 +105,7 @@ def test_exports_agree_with_cameras(reconstructed):
         c2w = np.array(fr["camtoworld"])
         c2w[:3, 3] *= scale
         back = np.linalg.inv(pct) @ c2w
-        np.testing.assert_allclose(opengl_to_opencv_c2w(back), by_name[fr["image_name"]].c2w(), atol=1e-6)
+        np.testing.assert_allclose(opengl_to_opencv_c2w(back), by_name["images/" + fr["image_name"]].c2w(), atol=1e-4)
     box = np.array(release["bbox"])
     assert np.linalg.norm(box[1] - box[0]) == pytest.approx(5.0)
 

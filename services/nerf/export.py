@@ -26,7 +26,7 @@ from services.nerf.renderer import render_chunked
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.scene import SceneBox
 from shared.errors import InputError, StageNotAvailable
-from shared.geometry.conventions import look_at
+from shared.geometry.conventions import look_at, mean_camera_up, rotation_taking
 from shared.geometry.density_grid import DensityGrid
 from shared.geometry.glb import glb_bytes, vertex_normals
 
@@ -154,8 +154,7 @@ def orbit_path(cameras: CamerasFile, target: np.ndarray, frames: int, full_turn_
     if not regs:
         raise InputError("an orbit needs at least one registered camera")
     c2ws = np.stack([f.c2w() for f in regs])
-    up = -c2ws[:, :3, 1].mean(axis=0)
-    up /= np.linalg.norm(up)
+    up = mean_camera_up(c2ws)
     offsets = c2ws[:, :3, 3] - target
     heights = offsets @ up
     flat = offsets - heights[:, None] * up
@@ -192,29 +191,46 @@ def orbit_intrinsics(cameras: CamerasFile, width: int) -> tuple[np.ndarray, int]
     return K, height
 
 
+def h264_writer(path: Path, width: int, height: int, fps: float):
+    """A started imageio-ffmpeg generator writing browser-playable MP4: H.264 (libx264), yuv420p, moov atom
+    first (+faststart, so playback starts before the whole file arrives). Send it RGB uint8 [height, width, 3]."""
+    try:
+        import imageio_ffmpeg  # type: ignore[import-not-found]
+    except ImportError as exc:
+        raise StageNotAvailable("the orbit video needs imageio-ffmpeg (pip install imageio-ffmpeg)") from exc
+    if width % 2 or height % 2:
+        raise InputError(f"H.264 in yuv420p needs even dimensions, got {width}x{height}")
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (width, height), pix_fmt_in="rgb24", pix_fmt_out="yuv420p", fps=fps, codec="libx264",
+        quality=None, macro_block_size=2, output_params=["-movflags", "+faststart", "-crf", "20"],
+        ffmpeg_log_level="error")
+    writer.send(None)  # start ffmpeg
+    return writer
+
+
 def render_orbit_video(model: NerfModel, cameras: CamerasFile, out_path: Path, frames: int = 48, width: int = 320,
                        fps: float = 24.0, on_frame: Callable[[int, int], None] | None = None) -> Path:
-    """MP4 (MPEG-4 part 2, 'mp4v') of the static set seen from `orbit_path`, mean appearance.
+    """MP4 (H.264, yuv420p: plays in browsers) of the static set seen from `orbit_path`, mean appearance.
 
-    `on_frame(done, total)` is called after each frame (progress, cancellation).
+    `width` is rounded down to an even number (yuv420p). `on_frame(done, total)` is called after each frame
+    (progress, cancellation).
     """
     if frames < 2 or width < 16:
         raise InputError("an orbit video needs at least 2 frames and 16 pixels of width")
+    width -= width % 2
     target = orbit_target(cameras, model.scene_box.center)
     K, height = orbit_intrinsics(cameras, width)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-    if not writer.isOpened():
-        raise StageNotAvailable("this OpenCV build cannot write MP4 ('mp4v') video")
+    writer = h264_writer(out_path, width, height, fps)
     try:
         for i, c2w in enumerate(orbit_path(cameras, target, frames)):
             view = render_camera(model, K, c2w, width, height)
-            writer.write(cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+            writer.send(np.ascontiguousarray(view.rgb))
             if on_frame is not None:
                 on_frame(i + 1, frames)
     finally:
-        writer.release()
+        writer.close()
     return out_path
 
 
@@ -237,15 +253,38 @@ def mesh_surface(grid: DensityGrid, level: float | None = None) -> tuple[np.ndar
     return grid.index_to_world(verts).astype(np.float32), faces
 
 
-def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
-    """A mesh as binary PLY or (suffix .glb) GLB with normals."""
+def gltf_from_world(cameras: CamerasFile) -> np.ndarray:
+    """4x4 rotation taking the world (COLMAP's, or the supplied cameras') to glTF's +Y up: the cameras' mean up
+    vector turned onto +Y by the smallest rotation. No scale: lengths stay in world units."""
+    m = np.eye(4)
+    m[:3, :3] = rotation_taking(mean_camera_up(np.stack([f.c2w() for f in cameras.registered()])), [0.0, 1.0, 0.0])
+    return m
+
+
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, world_to_file: np.ndarray | None = None,
+               extras: dict | None = None) -> Path:
+    """A mesh as binary PLY or (suffix .glb) GLB with normals; a GLB's vertices are moved by `world_to_file`
+    (4x4 rigid, default none) and carry `extras` on their scene."""
     path = Path(path)
     if path.suffix == ".glb":
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(glb_bytes(vertices, faces.astype(np.uint32), vertex_normals(vertices, faces), name="scene"))
+        if world_to_file is not None:
+            vertices = (vertices @ world_to_file[:3, :3].T + world_to_file[:3, 3]).astype(np.float32)
+        path.write_bytes(glb_bytes(vertices, faces.astype(np.uint32), vertex_normals(vertices, faces), name="scene",
+                                   extras=extras))
     else:
         write_ply(path, vertices, faces.astype(np.int32))
     return path
+
+
+def viewer_mesh_extras(world_to_file: np.ndarray | None) -> dict:
+    """What a mesh GLB states about itself: its frame, unit, and the way back to the pipeline's world
+    (cameras.json's SfM world; `world_to_file` None: the file is in that world)."""
+    back = np.eye(4) if world_to_file is None else np.linalg.inv(world_to_file)
+    return {"frame": "SfM world of cameras.json (COLMAP axes)" if world_to_file is None else
+            "+Y up (the cameras' mean up), origin and lengths of the SfM world",
+            "unit": "sfm", "unit_note": "SfM units: no metric scale is known for this reconstruction",
+            "world_from_file": back.tolist()}
 
 
 def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Path:

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 from services.nerf.config import NerfStageConfig
 from services.nerf.data import load_dataset
-from services.nerf.export import density_grid, mesh_surface, render_orbit_video, render_views, write_mesh
+from services.nerf.export import (density_grid, gltf_from_world, mesh_surface, render_orbit_video, render_views,
+                                  viewer_mesh_extras, write_mesh)
 from services.nerf.trainer import load_model, train
 from services.nerf.views import count_mask_pixels, select_views
 from services.sfm.ply import read_ply_points
@@ -146,8 +147,11 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     if conf.mesh:
         try:
             surface = mesh_surface(grid)
-            for key in (keys.NERF_MESH, keys.NERF_MESH_GLB):
-                store.put_file(key, write_mesh(tmp / Path(key).name, *surface))
+            to_gltf = gltf_from_world(cameras)
+            meshes = {keys.NERF_MESH: {}, keys.NERF_MESH_GLB_COLMAP: {"extras": viewer_mesh_extras(None)},
+                      keys.NERF_MESH_GLB: {"world_to_file": to_gltf, "extras": viewer_mesh_extras(to_gltf)}}
+            for key, how in meshes.items():
+                store.put_file(key, write_mesh(tmp / Path(key).name, *surface, **how))
                 written.append(key)
         except Sitcoms3dError as exc:
             ctx.warn(f"no scene mesh: {exc.message}")
@@ -173,6 +177,7 @@ SPEC = StageSpec(
     reads=(keys.CAMERAS, keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.SPARSE_POINTS,
            keys.NERF_CHECKPOINT),
     writes=(keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT, keys.NERF_TRAINING, keys.NERF_DENSITY_GRID,
-            keys.NERF_RENDERS_PREFIX, keys.NERF_VIDEO, keys.NERF_MESH, keys.NERF_MESH_GLB),
+            keys.NERF_RENDERS_PREFIX, keys.NERF_VIDEO, keys.NERF_MESH, keys.NERF_MESH_GLB,
+            keys.NERF_MESH_GLB_COLMAP),
     requires=(Stage.SFM,), presets=PRESETS,
 )

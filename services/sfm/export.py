@@ -7,7 +7,8 @@ import numpy as np
 from services.sfm.colmap import ColmapResult, ImageResult
 from shared.contracts.cameras import CamerasFile, CameraFrame
 from shared.contracts.frames import FrameIndex
-from shared.geometry.conventions import c2w_from_cam_from_world, opencv_to_opengl_c2w
+from shared.geometry.conventions import (c2w_from_cam_from_world, mean_camera_up, opencv_to_opengl_c2w,
+                                         rotation_taking)
 
 
 def cameras_from_result(result: ColmapResult, index: FrameIndex) -> CamerasFile:
@@ -37,19 +38,29 @@ def robust_bbox(points: np.ndarray, percentile: float = 1.0) -> np.ndarray:
     return np.stack([np.percentile(points, percentile, axis=0), np.percentile(points, 100 - percentile, axis=0)])
 
 
+def float32_values(m: np.ndarray) -> list:
+    """Nested lists of the float32 nearest each entry: the release's loaders read float32, and compare equal."""
+    return np.asarray(m, dtype=np.float32).astype(float).tolist()
+
+
+def release_image_name(image_name: str) -> str:
+    """The release lists images by their name inside its `images/` folder."""
+    return image_name.removeprefix("images/")
+
+
 def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     """cameras.json of the sitcoms3D data release: NeRF cameras = (point_cloud_transform @ COLMAP cameras) / scale.
 
-    Their camtoworld is in OpenGL axes (right, up, back). Their point_cloud_transform was an axis-aligning rigid
-    transform made by hand; ours aligns the sparse cloud's principal axes and centres it. scale_factor makes the
-    bounding box diagonal 5, as theirs does ("farthest distance is 5").
+    Their camtoworld is in OpenGL axes (right, up, back), their world gravity-aligned with +y up. Ours rotates
+    the cameras' mean up vector onto +y (the smallest such rotation) about the sparse cloud's median.
+    scale_factor makes the bounding box diagonal 5, as theirs does ("farthest distance is 5"). Matrices are
+    float32 values (the release's loaders read float32). Each frame keeps its own intrinsics.
     """
     reg = cameras.registered()
     centres = np.array([f.c2w()[:3, 3] for f in reg])
     cloud = points if len(points) >= 10 else centres
     centre = np.median(cloud, axis=0)
-    _, _, vt = np.linalg.svd(cloud - centre, full_matrices=False)
-    rot = vt if np.linalg.det(vt) > 0 else vt * np.array([[1], [1], [-1]])
+    rot = rotation_taking(mean_camera_up(np.stack([f.c2w() for f in reg])), np.array([0.0, 1.0, 0.0]))
     transform = np.eye(4)
     transform[:3, :3] = rot
     transform[:3, 3] = -rot @ centre
@@ -62,18 +73,65 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     for f in reg:
         c2w = transform @ opencv_to_opengl_c2w(f.c2w())
         c2w[:3, 3] /= scale
-        frames.append({"image_name": f.image_name, "intrinsics": f.intrinsics, "camtoworld": c2w.tolist()})
-    return {"bbox": (box / scale).tolist(), "point_cloud_transform": transform.tolist(), "scale_factor": scale,
-            "frames": frames}
+        frames.append({"image_name": release_image_name(f.image_name), "intrinsics": float32_values(f.K()),
+                       "camtoworld": float32_values(c2w)})
+    return {"bbox": float32_values(box / scale), "point_cloud_transform": float32_values(transform),
+            "scale_factor": float(np.float32(scale)), "frames": frames}
 
 
-def nerfstudio_transforms(cameras: CamerasFile, image_prefix: str = "frames/") -> dict:
-    """nerfstudio / instant-ngp transforms.json (OpenGL axes), per-frame intrinsics, no distortion."""
+# ns-process-data's world change for COLMAP models (nerfstudio/process_data/colmap_utils.py): (x, y, z) ->
+# (x, z, -y), so COLMAP's y-down world becomes z-up. nerfstudio records it as `applied_transform`.
+NERFSTUDIO_APPLIED_TRANSFORM = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0]])
+
+# Keys under exports/: paths inside each transforms.json are relative to its own folder (nerfstudio and
+# instant-ngp resolve them there); the frames stay where the ingest stage stored them.
+FRAMES_FROM_EXPORT = "../../frames/"
+NERFSTUDIO_MASKS_DIR = "masks/"  # exports/nerfstudio/masks/<image_name>.png, 0 = ignore (people)
+NERFSTUDIO_POINTS_FILE = "sparse_pc.ply"  # exports/nerfstudio/sparse_pc.ply, in the transforms' world
+
+
+def to_nerfstudio_world(c2w_opencv: np.ndarray) -> np.ndarray:
+    """An OpenCV camtoworld (COLMAP world) as nerfstudio's transform_matrix: OpenGL axes, applied_transform world."""
+    applied = np.eye(4)
+    applied[:3] = NERFSTUDIO_APPLIED_TRANSFORM
+    return applied @ opencv_to_opengl_c2w(c2w_opencv)
+
+
+def nerfstudio_points(points: np.ndarray) -> np.ndarray:
+    """COLMAP-world points in the world of `to_nerfstudio_world`."""
+    return np.asarray(points, dtype=float) @ NERFSTUDIO_APPLIED_TRANSFORM[:, :3].T + NERFSTUDIO_APPLIED_TRANSFORM[:, 3]
+
+
+def _intrinsics_fields(f: CameraFrame) -> dict:
+    k = f.K()
+    return {"fl_x": k[0, 0], "fl_y": k[1, 1], "cx": k[0, 2], "cy": k[1, 2], "w": f.width, "h": f.height}
+
+
+def nerfstudio_transforms(cameras: CamerasFile, with_masks: bool, with_points: bool) -> dict:
+    """nerfstudio's transforms.json (its `nerfstudio-data` parser): OpenGL axes in ns-process-data's world,
+    per-frame intrinsics (nerfstudio lets top-level intrinsics override every frame's, so there are none),
+    no distortion, `mask_path` per frame where `with_masks`, `ply_file_path` where `with_points`."""
     frames = []
     for f in cameras.registered():
-        k = f.K()
-        frames.append({
-            "file_path": image_prefix + f.image_name, "transform_matrix": opencv_to_opengl_c2w(f.c2w()).tolist(),
-            "fl_x": k[0, 0], "fl_y": k[1, 1], "cx": k[0, 2], "cy": k[1, 2], "w": f.width, "h": f.height,
-        })
-    return {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
+        frame = {"file_path": FRAMES_FROM_EXPORT + f.image_name,
+                 "transform_matrix": to_nerfstudio_world(f.c2w()).tolist(), **_intrinsics_fields(f)}
+        if with_masks:
+            frame["mask_path"] = NERFSTUDIO_MASKS_DIR + f"{f.image_name}.png"
+        frames.append(frame)
+    out = {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+           "applied_transform": NERFSTUDIO_APPLIED_TRANSFORM.tolist(), "frames": frames}
+    if with_points:
+        out["ply_file_path"] = NERFSTUDIO_POINTS_FILE
+    return out
+
+
+def instant_ngp_transforms(cameras: CamerasFile, aabb_scale: int = 16) -> dict:
+    """instant-ngp's transforms.json: the nerfstudio frames plus the top-level camera instant-ngp needs
+    (`fl_x`, `fl_y`, `cx`, `cy`, `w`, `h` of the median-focal registered camera); instant-ngp itself also
+    reads the per-frame values kept on each frame."""
+    reg = cameras.registered()
+    if not reg:
+        raise ValueError("instant-ngp needs at least one registered camera")
+    median = sorted(reg, key=lambda f: f.K()[0, 0])[len(reg) // 2]
+    out = nerfstudio_transforms(cameras, with_masks=False, with_points=False)
+    return {**_intrinsics_fields(median), "aabb_scale": aabb_scale, **out}

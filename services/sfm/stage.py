@@ -13,9 +13,10 @@ import cv2
 import numpy as np
 from services.sfm.colmap import ColmapJob, ColmapResult
 from services.sfm.config import SfmConfig
-from services.sfm.export import cameras_from_result, nerfstudio_transforms, sitcoms3d_release
+from services.sfm.export import (cameras_from_result, instant_ngp_transforms, nerfstudio_points, nerfstudio_transforms,
+                                 sitcoms3d_release)
 from services.sfm.isolated import run_isolated
-from services.sfm.ply import read_ply_points
+from services.sfm.ply import point_ply_bytes, read_ply_vertices
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile, CameraFrame
 from shared.contracts.frames import FrameIndex, FrameRole
@@ -27,8 +28,13 @@ from shared.stage_contract import StageRun, StageSpec
 from shared.store.base import ObjectStore
 
 
+def keep_mask(person: np.ndarray) -> np.ndarray:
+    """Our masks are 255 on people; COLMAP and nerfstudio want 0 where a pixel is to be ignored, 255 elsewhere."""
+    return np.where(person > 127, 0, 255).astype(np.uint8)
+
+
 def write_colmap_masks(index: FrameIndex, masks_dir: Path, out_dir: Path) -> Path:
-    """COLMAP drops keypoints where its mask is 0: ours are 255 on people, so invert them."""
+    """COLMAP drops keypoints where its mask is 0: `<image_name>.png` per frame with a person mask."""
     for rec in index.frames:
         if rec.mask_name is None:
             continue
@@ -37,8 +43,43 @@ def write_colmap_masks(index: FrameIndex, masks_dir: Path, out_dir: Path) -> Pat
             continue
         dest = out_dir / f"{rec.image_name}.png"
         dest.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(dest), np.where(person > 127, 0, 255).astype(np.uint8))
+        cv2.imwrite(str(dest), keep_mask(person))
     return out_dir
+
+
+def write_nerfstudio_masks(index: FrameIndex, cameras: CamerasFile, masks_dir: Path, out_dir: Path) -> bool:
+    """`<image_name>.png` in nerfstudio's polarity for every registered frame (all-keep where a frame has no
+    person mask: nerfstudio wants a mask on every frame or none). False, writing nothing, where no frame has one."""
+    by_name = {rec.image_name: rec for rec in index.frames}
+    reg = cameras.registered()
+    person = {f.image_name: cv2.imread(str(masks_dir / by_name[f.image_name].mask_name), cv2.IMREAD_GRAYSCALE)
+              for f in reg if f.image_name in by_name and by_name[f.image_name].mask_name}
+    if not any(m is not None for m in person.values()):
+        return False
+    for f in reg:
+        mask = person.get(f.image_name)
+        keep = keep_mask(mask) if mask is not None else np.full((f.height, f.width), 255, np.uint8)
+        dest = out_dir / f"{f.image_name}.png"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(dest), keep)
+    return True
+
+
+def write_exports(store: ObjectStore, index: FrameIndex, cameras: CamerasFile, points: np.ndarray,
+                  colors: np.ndarray | None, masks_dir: Path, tmp: Path) -> list[str]:
+    """exports/: nerfstudio (transforms, masks, sparse points), instant-ngp, the sitcoms3D release form."""
+    if not masks_dir.is_dir() and any(f.mask_name for f in index.frames):
+        store.get_tree(keys.MASKS_PREFIX.rstrip("/"), masks_dir)
+    ns_masks = tmp / "nerfstudio_masks"
+    with_masks = write_nerfstudio_masks(index, cameras, masks_dir, ns_masks)
+    written = store.put_tree(keys.EXPORT_NERFSTUDIO_MASKS.rstrip("/"), ns_masks) if with_masks else []
+    if len(points):
+        store.put_bytes(keys.EXPORT_NERFSTUDIO_POINTS, point_ply_bytes(nerfstudio_points(points), colors))
+        written.append(keys.EXPORT_NERFSTUDIO_POINTS)
+    store.put_json(keys.EXPORT_NERFSTUDIO, nerfstudio_transforms(cameras, with_masks, with_points=len(points) > 0))
+    store.put_json(keys.EXPORT_INSTANT_NGP, instant_ngp_transforms(cameras))
+    store.put_json(keys.EXPORT_SITCOMS3D, sitcoms3d_release(cameras, points))
+    return written + [keys.EXPORT_NERFSTUDIO, keys.EXPORT_INSTANT_NGP, keys.EXPORT_SITCOMS3D]
 
 
 def align_known_cameras(known: CamerasFile, index: FrameIndex, ctx: StageContext) -> CamerasFile:
@@ -81,7 +122,7 @@ def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
     result: ColmapResult | None = None
     if known is not None:
         cameras = align_known_cameras(known, index, ctx)
-        points = np.zeros((0, 3))
+        points, colors = np.zeros((0, 3)), None
     else:
         keyframes = [f.image_name for f in index.frames if f.role == FrameRole.KEYFRAME]
         samples = [f.image_name for f in index.frames if f.role == FrameRole.SAMPLE]
@@ -99,7 +140,7 @@ def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
         result = run_isolated(job, ScaledContext(ctx, 0.1, 0.92))
         cameras = cameras_from_result(result, index)
         written += _upload_model(store, result)
-        points = read_ply_points(result.points_ply)
+        points, colors = read_ply_vertices(result.points_ply)
 
     raise_if_cancelled(ctx)
     ctx.progress(0.95, "writing cameras and exports")
@@ -108,9 +149,7 @@ def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
         ctx.warn(f"frame {name} could not be registered")
     registered = cameras.registered()
     if len(registered) >= 1:
-        store.put_json(keys.EXPORT_NERFSTUDIO, nerfstudio_transforms(cameras))
-        store.put_json(keys.EXPORT_SITCOMS3D, sitcoms3d_release(cameras, points))
-        written += [keys.EXPORT_NERFSTUDIO, keys.EXPORT_SITCOMS3D]
+        written += write_exports(store, index, cameras, points, colors, tmp / "masks", tmp)
     summary = SfmSummary(
         frames=len(index.frames), keyframes=sum(f.role == FrameRole.KEYFRAME for f in index.frames),
         registered=len(registered), unregistered=unregistered, points3d=len(points),
@@ -136,6 +175,7 @@ SPEC = StageSpec(
     name=Stage.SFM, config=SfmConfig, main=main,
     reads=(keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.KNOWN_CAMERAS),
     writes=(keys.SFM_MODEL_BINARY, keys.SFM_MODEL_TEXT, keys.SPARSE_POINTS, keys.EXPORT_NERFSTUDIO,
+            keys.EXPORT_NERFSTUDIO_MASKS, keys.EXPORT_NERFSTUDIO_POINTS, keys.EXPORT_INSTANT_NGP,
             keys.EXPORT_SITCOMS3D, keys.SFM_REPORT, keys.CAMERAS),
     requires=(Stage.INGEST,), done_key=keys.CAMERAS, presets=PRESETS,
 )

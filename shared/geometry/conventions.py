@@ -39,3 +39,25 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     m[:3, :3] = np.stack([x, y, z], axis=1)
     m[:3, 3] = eye
     return m
+
+
+def mean_camera_up(c2ws_opencv: np.ndarray) -> np.ndarray:
+    """World up as the mean of the cameras' up vectors (-y of each OpenCV camera) [N, 4, 4], unit length."""
+    up = -np.asarray(c2ws_opencv, dtype=float)[:, :3, 1].mean(axis=0)
+    norm = np.linalg.norm(up)
+    if norm < 1e-9:
+        raise ValueError("the cameras' up vectors cancel out: no up direction")
+    return up / norm
+
+
+def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3x3) taking direction `a` onto direction `b`."""
+    a = np.asarray(a, dtype=float) / np.linalg.norm(a)
+    b = np.asarray(b, dtype=float) / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-12:  # opposite: half a turn about any axis orthogonal to a
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)

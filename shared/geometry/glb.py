@@ -77,9 +77,10 @@ def glb_bytes(
     normals: np.ndarray | None = None,
     colors: np.ndarray | None = None,
     name: str | None = None,
+    extras: dict | None = None,
 ) -> bytes:
     """GLB of a triangle mesh: positions [N,3], faces [F,3] (vertex indices), optional per-vertex
-    normals [N,3] and colors [N,3|4]."""
+    normals [N,3] and colors [N,3|4]; `extras` (JSON) on the scene, e.g. its frame and unit."""
     pos = np.asarray(positions)
     if pos.ndim != 2 or pos.shape[1] != 3 or len(pos) == 0 or not np.isfinite(pos).all():
         raise ValueError(f"positions must be a non-empty finite [N, 3] array, got {pos.shape}")
@@ -124,10 +125,13 @@ def glb_bytes(
     node: dict = {"mesh": 0}
     if name:
         mesh["name"] = node["name"] = name
+    scene: dict = {"nodes": [0]}
+    if extras:
+        scene["extras"] = extras
     doc = {
         "asset": {"version": "2.0", "generator": "sitcoms3d"},
         "scene": 0,
-        "scenes": [{"nodes": [0]}],
+        "scenes": [scene],
         "nodes": [node],
         "meshes": [mesh],
         "accessors": accessors,

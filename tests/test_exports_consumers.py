@@ -1,0 +1,199 @@
+"""Each export handed to its consumer's parsing rules (taken from the consumer's source; named with its version).
+
+The rules are re-applied here, not the consumers' code: nerfstudio does not install in reasonable time on this
+machine (NOTES.md), so each checker below states which function of which release it follows.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path, PurePath
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from services.pipeline.embedded import run_embedded
+from services.sfm.ply import read_ply_points
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.frames import FrameIndex
+from shared.geometry.conventions import opengl_to_opencv_c2w
+
+
+@pytest.fixture(scope="module")
+def exported(synthetic_episode, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("exports")
+    episode = root / "episode"
+    shutil.copytree(synthetic_episode.root, episode, ignore=shutil.ignore_patterns("ground_truth"))
+    out = root / "out"
+    run_embedded(episode, out, ["sfm"], options={"preset": "quick"}, progress=False)
+    return out
+
+
+def project(K: np.ndarray, c2w_opencv: np.ndarray, points: np.ndarray) -> np.ndarray:
+    cam = (points - c2w_opencv[:3, 3]) @ c2w_opencv[:3, :3]
+    return (cam[:, :2] / cam[:, 2:]) * np.diag(K)[:2] + K[:2, 2]
+
+
+def nerfstudio_data_parser(transforms: Path) -> dict:
+    """nerfstudio 1.1.5, nerfstudio/data/dataparsers/nerfstudio_dataparser.py, Nerfstudio._generate_dataparser_outputs
+    with downscale_factor 1: data_dir is the JSON's folder; file_path, mask_path and ply_file_path resolve
+    against it; a top-level fl_x/fl_y/cx/cy/w/h replaces every frame's; mask_path on every frame or none; masks
+    are read as one-channel images, `bool` of a pixel = keep (get_image_mask_tensor_from_path); the ply's points
+    are in the transform_matrix world (_load_3D_points applies the same orientation transform to both)."""
+    meta = json.loads(transforms.read_text())
+    data_dir = transforms.parent
+    frames = []
+    for frame in meta["frames"]:
+        fname = data_dir / PurePath(frame["file_path"])
+        if not fname.exists():
+            raise FileNotFoundError(fname)  # nerfstudio opens the first one to pick a downscale factor
+        intr = {key: float(meta[key]) if key in meta else float(frame[key]) for key in ("fl_x", "fl_y", "cx", "cy")}
+        size = {key: int(meta[key]) if key in meta else int(frame[key]) for key in ("w", "h")}
+        mask = None
+        if "mask_path" in frame:
+            pil = Image.open(data_dir / PurePath(frame["mask_path"]))
+            arr = np.array(pil)
+            if arr.ndim != 2:
+                raise ValueError("The mask image should have 1 channel")
+            mask = arr.astype(bool)
+        frames.append({"image": fname, "K": np.array([[intr["fl_x"], 0, intr["cx"]], [0, intr["fl_y"], intr["cy"]],
+                                                      [0, 0, 1]]), **size, "mask": mask,
+                       "c2w_opengl": np.array(frame["transform_matrix"], dtype=float)})
+    with_mask = [f["mask"] is not None for f in frames]
+    assert all(with_mask) or not any(with_mask), "mask_path must be on every frame or none"
+    points = None
+    if "ply_file_path" in meta:
+        points = read_ply_points(data_dir / meta["ply_file_path"])
+    return {"frames": frames, "points": points, "meta": meta}
+
+
+def test_nerfstudio_1_1_5_parser_opens_images_masks_and_points(exported):
+    parsed = nerfstudio_data_parser(exported / "exports" / "nerfstudio" / "transforms.json")
+    cams = CamerasFile.model_validate_json((exported / "cameras.json").read_text())
+    index = {f.image_name: f for f in FrameIndex.model_validate_json((exported / "frames.json").read_text()).frames}
+    by_image = {Path(f.image_name).as_posix(): f for f in cams.registered()}
+    frames_dir = (exported / "frames").resolve()
+    assert len(parsed["frames"]) == len(by_image)
+    assert parsed["points"] is not None and len(parsed["points"]) > 50, "splatfacto would start from random points"
+    masked = 0
+    for fr in parsed["frames"]:
+        name = fr["image"].resolve().relative_to(frames_dir).as_posix()
+        cam = by_image[name]
+        np.testing.assert_allclose(fr["K"], cam.K(), rtol=1e-9)  # each frame its own intrinsics
+        assert (fr["w"], fr["h"]) == (cam.width, cam.height)
+        # The same sparse points land on the same pixels through the export and through cameras.json.
+        c2w_ns = opengl_to_opencv_c2w(fr["c2w_opengl"])
+        pts_ns = parsed["points"]
+        ours = read_ply_points(exported / "sfm" / "points3d.ply")
+        np.testing.assert_allclose(project(fr["K"], c2w_ns, pts_ns), project(cam.K(), cam.c2w(), ours), atol=1e-2)
+        # nerfstudio's masks: False (0) = ignore = where our mask marks a person.
+        assert fr["mask"] is not None and fr["mask"].shape == (cam.height, cam.width)
+        rec = index[name]
+        if rec.mask_name:
+            person = cv2.imread(str(exported / "masks" / rec.mask_name), cv2.IMREAD_GRAYSCALE) > 127
+            assert person.any()
+            np.testing.assert_array_equal(fr["mask"], ~person)
+            masked += 1
+        else:
+            assert fr["mask"].all()
+    assert masked > 0
+    # nerfstudio's own world for COLMAP data (ns-process-data): z up. The cameras' mean up is near +z.
+    ups = np.stack([fr["c2w_opengl"][:3, 1] for fr in parsed["frames"]])
+    assert ups.mean(0)[2] > 0.5
+
+
+def nerfstudio_instant_ngp_parser(transforms: Path) -> dict:
+    """nerfstudio 1.1.5, nerfstudio/data/dataparsers/instant_ngp_dataparser.py, InstantNGP._generate_dataparser_outputs:
+    images at data / file_path; k1, k2, p1, p2, aabb_scale, cx, cy, w, h read from the top level; fl_x (or x_fov,
+    camera_angle_x) and fl_y likewise (get_focal_lengths raises AttributeError without them)."""
+    meta = json.loads(transforms.read_text())
+    images = [transforms.parent / Path(f["file_path"]) for f in meta["frames"]]
+    distortion = [float(meta[k]) for k in ("k1", "k2", "p1", "p2")]
+    if "fl_x" not in meta or "fl_y" not in meta:
+        raise AttributeError("Focal length cannot be calculated from transforms.json (missing fields).")
+    return {"images": images, "distortion": distortion, "aabb_scale": meta["aabb_scale"], "fl_x": float(meta["fl_x"]),
+            "fl_y": float(meta["fl_y"]), "cx": float(meta["cx"]), "cy": float(meta["cy"]), "w": int(meta["w"]),
+            "h": int(meta["h"]), "frames": meta["frames"]}
+
+
+def test_instant_ngp_parser_of_nerfstudio_1_1_5_accepts_it(exported):
+    parsed = nerfstudio_instant_ngp_parser(exported / "exports" / "instant_ngp" / "transforms.json")
+    cams = CamerasFile.model_validate_json((exported / "cameras.json").read_text())
+    assert all(p.is_file() for p in parsed["images"]) and len(parsed["images"]) == len(cams.registered())
+    focals = sorted(f.K()[0, 0] for f in cams.registered())
+    assert parsed["fl_x"] == pytest.approx(focals[len(focals) // 2])
+    first = cams.registered()[0]
+    assert (parsed["w"], parsed["h"]) == (first.width, first.height)
+    # instant-ngp itself reads per-frame intrinsics: kept on every frame.
+    by_path = {fr["file_path"]: fr for fr in parsed["frames"]}
+    for f in cams.registered():
+        assert by_path["../../frames/" + f.image_name]["fl_x"] == pytest.approx(f.K()[0, 0])
+
+
+def test_sitcoms3d_release_loaders_get_each_frames_intrinsics_gravity_up_float32(exported):
+    """The sitcoms3D release (github.com/ethanweber/sitcoms3D, data_demo notebook and its utils): frames looked
+    up by `image_name` inside the room's images/ folder; intrinsics compared as float32 with the COLMAP
+    model's; the NeRF world gravity-aligned with +y up."""
+    release = json.loads((exported / "exports" / "sitcoms3d" / "cameras.json").read_text())
+    cams = CamerasFile.model_validate_json((exported / "cameras.json").read_text())
+    by_release_name = {f.image_name.removeprefix("images/"): f for f in cams.registered()}
+    assert len(release["frames"]) == len(by_release_name)
+    pct = np.array(release["point_cloud_transform"], dtype=np.float32)
+    scale = np.float32(release["scale_factor"])
+    ups = []
+    for fr in release["frames"]:
+        assert not fr["image_name"].startswith("images/")
+        cam = by_release_name[fr["image_name"]]
+        K32 = np.array(fr["intrinsics"], dtype=np.float32)
+        assert np.array_equal(K32, cam.K().astype(np.float32))  # the notebook's equality, in float32
+        assert np.array_equal(np.array(fr["intrinsics"]), K32.astype(float))  # values are float32 values
+        c2w = np.array(fr["camtoworld"], dtype=np.float32).astype(float)
+        c2w[:3, 3] *= scale
+        back = np.linalg.inv(pct.astype(float)) @ c2w  # the release: nerf camera = pct @ colmap camera / scale
+        np.testing.assert_allclose(opengl_to_opencv_c2w(back), cam.c2w(), atol=1e-4)
+        ups.append(c2w[:3, 1])  # OpenGL camera y = up
+    mean_up = np.mean(ups, axis=0)
+    angle = np.degrees(np.arccos(mean_up[1] / np.linalg.norm(mean_up)))
+    assert angle < 0.5, f"mean camera up is {angle:.1f} degrees off +y"
+
+
+def test_viewer_glb_is_y_up_in_trimesh_5_2_5_and_states_its_unit(tmp_path):
+    """trimesh 5.2.5 (a glTF 2.0 consumer, like every viewer: +Y up) loads nerf/mesh.glb's writer output with
+    the floor below the cameras; the scene's extras name the unit and the way back to the SfM world; the
+    COLMAP-frame GLB keeps the SfM coordinates."""
+    trimesh = pytest.importorskip("trimesh")
+    from services.nerf.export import gltf_from_world, viewer_mesh_extras, write_mesh
+    from shared.contracts.cameras import CameraFrame
+    from shared.geometry.conventions import look_at
+
+    # COLMAP-like world, tilted: gravity is not an axis. Cameras 1.5 above a floor, looking at its centre.
+    tilt = np.linalg.qr(np.array([[1.0, 0.3, 0.1], [-0.2, 1.0, 0.4], [0.1, -0.3, 1.0]]))[0]
+    tilt *= np.sign(np.linalg.det(tilt))
+    up_world = tilt @ np.array([0.0, 0.0, 1.0])
+    frames = []
+    for i, az in enumerate(np.linspace(0, 2 * np.pi, 6, endpoint=False)):
+        eye = tilt @ np.array([3 * np.cos(az), 3 * np.sin(az), 1.5])
+        frames.append(CameraFrame(image_name=f"f{i}.png", width=64, height=48, registered=True,
+                                  intrinsics=[[50, 0, 32], [0, 50, 24], [0, 0, 1]],
+                                  camtoworld=look_at(eye, tilt @ np.array([0.0, 0.0, 1.5]), up=up_world).tolist()))
+    cams = CamerasFile(frames=frames)
+    floor = (np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0.0]]) @ tilt.T).astype(np.float32)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    to_gltf = gltf_from_world(cams)
+    viewer = write_mesh(tmp_path / "mesh.glb", floor, faces, world_to_file=to_gltf, extras=viewer_mesh_extras(to_gltf))
+    colmap = write_mesh(tmp_path / "mesh_colmap.glb", floor, faces, extras=viewer_mesh_extras(None))
+
+    loaded = trimesh.load(viewer, force="mesh")
+    verts = np.asarray(loaded.vertices)
+    assert np.ptp(verts[:, 1]) < 1e-5  # the floor is horizontal in glTF's frame
+    eyes_gltf = np.stack([f.c2w()[:3, 3] for f in frames]) @ to_gltf[:3, :3].T + to_gltf[:3, 3]
+    np.testing.assert_allclose(eyes_gltf[:, 1] - verts[0, 1], 1.5, atol=1e-5)  # cameras 1.5 above it, +Y up
+    doc = json.loads(viewer.read_bytes()[20:20 + int.from_bytes(viewer.read_bytes()[12:16], "little")])
+    extras = doc["scenes"][0]["extras"]
+    assert extras["unit"] == "sfm"
+    back = np.array(extras["world_from_file"])
+    np.testing.assert_allclose(verts @ back[:3, :3].T + back[:3, 3], floor, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(trimesh.load(colmap, force="mesh").vertices), floor, atol=1e-6)
