@@ -197,3 +197,39 @@ def test_viewer_glb_is_y_up_in_trimesh_5_2_5_and_states_its_unit(tmp_path):
     back = np.array(extras["world_from_file"])
     np.testing.assert_allclose(verts @ back[:3, :3].T + back[:3, 3], floor, atol=1e-5)
     np.testing.assert_allclose(np.asarray(trimesh.load(colmap, force="mesh").vertices), floor, atol=1e-6)
+
+
+def release_colmap_intrinsics(colmap_dir: Path) -> dict[str, np.ndarray]:
+    """The sitcoms3D release's load_colmap_cameras_from_sitcom_location (its utils, reading COLMAP's binary
+    model with read_model.py): per image name, K from cameras_data[image id] (3 params: f, cx, cy), float32."""
+    import struct
+
+    data = (colmap_dir / "cameras.bin").read_bytes()
+    cameras, pos = {}, 8
+    for _ in range(struct.unpack_from("<Q", data, 0)[0]):
+        cam_id, model_id, _, _ = struct.unpack_from("<iiQQ", data, pos)
+        assert model_id == 0, "the release's loader takes SIMPLE_PINHOLE (3 parameters)"
+        cameras[cam_id] = struct.unpack_from("<3d", data, pos + 24)
+        pos += 24 + 24
+    data = (colmap_dir / "images.bin").read_bytes()
+    out, pos = {}, 8
+    for _ in range(struct.unpack_from("<Q", data, 0)[0]):
+        image_id = struct.unpack_from("<i", data, pos)[0]
+        end = data.index(b"\0", pos + 64)
+        name = data[pos + 64:end].decode()
+        n_points = struct.unpack_from("<Q", data, end + 1)[0]
+        pos = end + 9 + 24 * n_points
+        f, cx, cy = cameras[image_id]  # KeyError where no camera has the image's id
+        out[name] = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]], dtype=np.float32)
+    return out
+
+
+def test_sitcoms3d_release_colmap_model_gives_each_image_its_own_camera(exported):
+    ours = CamerasFile.model_validate_json((exported / "cameras.json").read_text())
+    release = json.loads((exported / "exports" / "sitcoms3d" / "cameras.json").read_text())
+    loaded = release_colmap_intrinsics(exported / "exports" / "sitcoms3d" / "colmap")
+    by_release_name = {f.image_name.removeprefix("images/"): f for f in ours.registered()}
+    assert set(loaded) == set(by_release_name) == {fr["image_name"] for fr in release["frames"]}
+    for fr in release["frames"]:
+        assert np.array_equal(loaded[fr["image_name"]], by_release_name[fr["image_name"]].K().astype(np.float32))
+        assert np.array_equal(loaded[fr["image_name"]], np.array(fr["intrinsics"], dtype=np.float32))

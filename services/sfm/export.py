@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
+import struct
+from pathlib import Path
+
 import numpy as np
 
 from services.sfm.colmap import ColmapResult, ImageResult
@@ -135,3 +139,42 @@ def instant_ngp_transforms(cameras: CamerasFile, aabb_scale: int = 16) -> dict:
     median = sorted(reg, key=lambda f: f.K()[0, 0])[len(reg) // 2]
     out = nerfstudio_transforms(cameras, with_masks=False, with_points=False)
     return {**_intrinsics_fields(median), "aabb_scale": aabb_scale, **out}
+
+
+# COLMAP binary model (src/colmap/scene/reconstruction_io.cc): parameters per camera model id.
+COLMAP_MODEL_PARAMS = {0: 3, 1: 4, 2: 4, 3: 5, 4: 8, 5: 8, 6: 12, 7: 5, 8: 4, 9: 5, 10: 12}
+
+
+def release_colmap_model(model_dir: Path, out_dir: Path) -> Path:
+    """The COLMAP binary model in the release's layout: the release's loaders look a frame's camera up by its
+    image id, so each image gets a camera of its own whose id is the image id (the parameters of the camera
+    COLMAP gave it), and image names lose the `images/` prefix like cameras.json's. points3D.bin is copied."""
+    model_dir, out_dir = Path(model_dir), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = (model_dir / "cameras.bin").read_bytes()
+    cameras, pos = {}, 8
+    for _ in range(struct.unpack_from("<Q", data, 0)[0]):
+        cam_id, model_id, width, height = struct.unpack_from("<iiQQ", data, pos)
+        n = COLMAP_MODEL_PARAMS[model_id]
+        cameras[cam_id] = data[pos + 4:pos + 24 + 8 * n]  # model, size, params: everything after the id
+        pos += 24 + 8 * n
+    data = (model_dir / "images.bin").read_bytes()
+    images_out, cameras_out = [], []
+    pos = 8
+    count = struct.unpack_from("<Q", data, 0)[0]
+    for _ in range(count):
+        image_id = struct.unpack_from("<i", data, pos)[0]
+        pose = data[pos + 4:pos + 60]  # qvec, tvec
+        cam_id = struct.unpack_from("<i", data, pos + 60)[0]
+        end = data.index(b"\0", pos + 64)
+        name = data[pos + 64:end].decode()
+        n_points = struct.unpack_from("<Q", data, end + 1)[0]
+        points = data[end + 1:end + 9 + 24 * n_points]
+        pos = end + 9 + 24 * n_points
+        images_out.append(struct.pack("<i", image_id) + pose + struct.pack("<i", image_id)
+                          + release_image_name(name).encode() + b"\0" + points)
+        cameras_out.append(struct.pack("<i", image_id) + cameras[cam_id])
+    (out_dir / "cameras.bin").write_bytes(struct.pack("<Q", len(cameras_out)) + b"".join(cameras_out))
+    (out_dir / "images.bin").write_bytes(struct.pack("<Q", count) + b"".join(images_out))
+    shutil.copyfile(model_dir / "points3D.bin", out_dir / "points3D.bin")
+    return out_dir

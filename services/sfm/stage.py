@@ -14,7 +14,7 @@ import numpy as np
 from services.sfm.colmap import ColmapJob, ColmapResult
 from services.sfm.config import SfmConfig
 from services.sfm.export import (cameras_from_result, instant_ngp_transforms, nerfstudio_points, nerfstudio_transforms,
-                                 sitcoms3d_release)
+                                 release_colmap_model, sitcoms3d_release)
 from services.sfm.isolated import run_isolated
 from services.sfm.ply import point_ply_bytes, read_ply_vertices
 from shared.contracts import artifacts as keys
@@ -150,6 +150,9 @@ def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
     registered = cameras.registered()
     if len(registered) >= 1:
         written += write_exports(store, index, cameras, points, colors, tmp / "masks", tmp)
+        if result is not None:
+            release_model = release_colmap_model(result.model_dir, tmp / "release_colmap")
+            written += store.put_tree(keys.EXPORT_SITCOMS3D_COLMAP.rstrip("/"), release_model)
     summary = SfmSummary(
         frames=len(index.frames), keyframes=sum(f.role == FrameRole.KEYFRAME for f in index.frames),
         registered=len(registered), unregistered=unregistered, points3d=len(points),
@@ -176,6 +179,6 @@ SPEC = StageSpec(
     reads=(keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.KNOWN_CAMERAS),
     writes=(keys.SFM_MODEL_BINARY, keys.SFM_MODEL_TEXT, keys.SPARSE_POINTS, keys.EXPORT_NERFSTUDIO,
             keys.EXPORT_NERFSTUDIO_MASKS, keys.EXPORT_NERFSTUDIO_POINTS, keys.EXPORT_INSTANT_NGP,
-            keys.EXPORT_SITCOMS3D, keys.SFM_REPORT, keys.CAMERAS),
+            keys.EXPORT_SITCOMS3D, keys.EXPORT_SITCOMS3D_COLMAP, keys.SFM_REPORT, keys.CAMERAS),
     requires=(Stage.INGEST,), done_key=keys.CAMERAS, presets=PRESETS,
 )

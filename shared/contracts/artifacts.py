@@ -11,6 +11,7 @@ SFM_MODEL_BINARY = "sfm/model/binary/"
 SFM_MODEL_TEXT = "sfm/model/text/"
 SPARSE_POINTS = "sfm/points3d.ply"
 EXPORT_SITCOMS3D = "exports/sitcoms3d/cameras.json"
+EXPORT_SITCOMS3D_COLMAP = "exports/sitcoms3d/colmap/"  # the release's layout: camera id = image id, names unprefixed
 EXPORT_NERFSTUDIO = "exports/nerfstudio/transforms.json"  # paths relative to its folder; no top-level intrinsics
 EXPORT_NERFSTUDIO_MASKS = "exports/nerfstudio/masks/"  # <image_name>.png, nerfstudio's polarity: 0 = ignore (people)
 EXPORT_NERFSTUDIO_POINTS = "exports/nerfstudio/sparse_pc.ply"  # sparse points in the transforms' world
