@@ -39,7 +39,7 @@ def nerf_out(synthetic_episode, tmp_path_factory):
 def test_artifacts_and_training_record(nerf_out):
     out, written = nerf_out
     for key in (keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT, keys.NERF_DENSITY_GRID,
-                keys.NERF_TRAINING, keys.NERF_MESH, keys.NERF_MESH_GLB, keys.NERF_VIDEO):
+                keys.NERF_TRAINING, keys.NERF_MESH, keys.NERF_MESH_GLB, keys.NERF_MESH_GLB_COLMAP, keys.NERF_VIDEO):
         assert key in written and (out / key).is_file()
     views = json.loads((out / keys.NERF_VIEWS).read_text())["views"]
     assert len(views) == 14
