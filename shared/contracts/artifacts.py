@@ -11,7 +11,11 @@ SFM_MODEL_BINARY = "sfm/model/binary/"
 SFM_MODEL_TEXT = "sfm/model/text/"
 SPARSE_POINTS = "sfm/points3d.ply"
 EXPORT_SITCOMS3D = "exports/sitcoms3d/cameras.json"
-EXPORT_NERFSTUDIO = "exports/nerfstudio/transforms.json"
+EXPORT_SITCOMS3D_COLMAP = "exports/sitcoms3d/colmap/"  # the release's layout: camera id = image id, names unprefixed
+EXPORT_NERFSTUDIO = "exports/nerfstudio/transforms.json"  # paths relative to its folder; no top-level intrinsics
+EXPORT_NERFSTUDIO_MASKS = "exports/nerfstudio/masks/"  # <image_name>.png, nerfstudio's polarity: 0 = ignore (people)
+EXPORT_NERFSTUDIO_POINTS = "exports/nerfstudio/sparse_pc.ply"  # sparse points in the transforms' world
+EXPORT_INSTANT_NGP = "exports/instant_ngp/transforms.json"  # top-level camera (instant-ngp) + per-frame intrinsics
 HUMANS_KEYPOINTS = "humans/keypoints.json"  # sitcoms3d.keypoints/v1: 2D detections per registered frame
 HUMANS = "humans/humans.json"  # sitcoms3d.humans/v1 (shared.contracts.humans.HumansFile)
 HUMANS_REID = "humans/reid.json"  # sitcoms3d.reid/v1: matches per shot change
@@ -27,5 +31,6 @@ NERF_DENSITY_GRID = "nerf/density_grid.npz"  # shared.geometry.density_grid.Dens
 NERF_TRAINING = "nerf/training.json"  # PSNR against training time, steps, how training stopped
 NERF_RENDERS_PREFIX = "nerf/renders/"  # held-out views: <stem>_rgb.png, <stem>_depth.png (mm), <stem>_depth.npy
 NERF_MESH = "nerf/mesh.ply"  # marching cubes on the density grid (world units)
-NERF_MESH_GLB = "nerf/mesh.glb"  # the same mesh as glTF binary, with normals, for viewers
+NERF_MESH_GLB = "nerf/mesh.glb"  # the same mesh as glTF binary for viewers: +Y up (cameras' mean up), SfM units
+NERF_MESH_GLB_COLMAP = "nerf/mesh_colmap.glb"  # the same mesh as glTF binary in the SfM (COLMAP) world
 NERF_VIDEO = "nerf/orbit.mp4"  # orbit of the set around the point the cameras look at, mean appearance
