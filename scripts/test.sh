@@ -10,5 +10,11 @@ if ! redis-cli -h 127.0.0.1 -p 6379 ping >/dev/null 2>&1; then
     --dir /var/lib/redis --logfile /var/log/redis/ci.log
   for _ in $(seq 50); do redis-cli ping >/dev/null 2>&1 && break; sleep 0.2; done
 fi
+# The browser test plays the orbit video in Debian's Chromium (it skips, saying so, where none can be installed).
+if ! command -v chromium >/dev/null 2>&1 && [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null 2>&1; then
+  echo "installing Debian's chromium for the browser test"
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null 2>&1 \
+    || echo "chromium could not be installed: the browser test will skip"
+fi
 venv="${SITCOMS3D_VENV:-.venv}"
 exec "$venv/bin/python" -m pytest "$@"
