@@ -108,6 +108,19 @@ def test_the_options_keep_only_what_the_user_set():
     assert conf.trainer.max_steps == 50 and conf.trainer.time_budget_s == 120.0  # the preset still applies
 
 
+def test_one_fit_key_keeps_the_presets_fit_and_only_it_is_stored():
+    """A stage model that fills a partial section with its defaults (humans' `fit`) must not turn them into
+    overrides: the preset's fit stages still apply, and the record stores only what the user wrote."""
+    written = {"preset": "quick", "humans": {"monocular": {"fit": {"solver": "adam"}}}}
+    for options in (parse_options(json.dumps(written)), parse_options(written)):
+        assert options.explicit() == written
+        assert parse_options(options.explicit()).explicit() == written  # as the worker reads the record back
+        conf = stage_spec(HUMANS).make_config(options.overrides(HUMANS), options.preset)
+        quick = stage_spec(HUMANS).make_config(preset="quick")
+        assert conf.monocular.fit.solver == "adam" and conf.monocular.fit.stages == quick.monocular.fit.stages
+        assert conf.monocular.fit.weights == quick.monocular.fit.weights and conf.multishot == quick.multishot
+
+
 def test_an_unknown_key_is_refused_naming_it():
     with pytest.raises(InputError, match=r"options\.nerf\.trainer\.max_stepz: Extra inputs"):
         parse_options({"nerf": {"trainer": {"max_stepz": 3}}})

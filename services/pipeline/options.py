@@ -4,9 +4,11 @@ own Config (unknown keys and wrong values refused). The API's request body, the 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, Literal
 
-from pydantic import ValidationError
+from pydantic import BaseModel, PrivateAttr, ValidationError, ValidatorFunctionWrapHandler, model_validator
+from pydantic_core import to_jsonable_python
 
 from services.humans.config import HumansStageConfig
 from services.ingest.config import IngestConfig
@@ -27,15 +29,32 @@ class PipelineOptions(StrictModel):
     sfm: SfmConfig | None = None
     nerf: NerfStageConfig | None = None
     humans: HumansStageConfig | None = None
+    # Each stage's section as the user wrote it (validated above by the stage's model). Kept raw because a
+    # stage model's before-validators may fill in defaults (humans' partial `fit`), which `exclude_unset`
+    # would then count as set: they would override the preset's values and be stored with the record.
+    _written: dict[str, Any] = PrivateAttr(default_factory=dict)
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _keep_what_was_written(cls, data: Any, handler: ValidatorFunctionWrapHandler) -> "PipelineOptions":
+        options = handler(data)
+        if isinstance(data, Mapping):
+            options._written = {s.value: _as_written(data[s.value]) for s in Stage if data.get(s.value) is not None}
+        return options
 
     def overrides(self, stage: Stage) -> dict[str, Any]:
         """The keys the user set for `stage` (nested), without the defaults their model filled in."""
-        conf = getattr(self, stage.value)
-        return conf.model_dump(exclude_unset=True) if conf is not None else {}
+        return dict(self._written.get(stage.value, {}))
 
     def explicit(self) -> dict[str, Any]:
         """What the job record stores: only what the user set, so a later preset or default still applies."""
-        return self.model_dump(mode="json", exclude_unset=True)
+        preset = {"preset": self.preset} if "preset" in self.model_fields_set else {}
+        return {**preset, **to_jsonable_python(self._written)}
+
+
+def _as_written(section: Any) -> dict[str, Any]:
+    """A stage section as given: a mapping as is, a config model (from Python callers) by the keys set on it."""
+    return section.model_dump(exclude_unset=True) if isinstance(section, BaseModel) else dict(section)
 
 
 def describe_validation_error(exc: ValidationError, prefix: str = "") -> str:
