@@ -160,6 +160,40 @@ def test_a_json_body_over_the_cap_is_refused_while_it_is_read(settings, tmp_path
     assert fits.status_code == 202
 
 
+@pytest.mark.parametrize("content_type", [None, "Application/JSON", "text/plain"])
+def test_a_body_over_the_cap_is_refused_whatever_its_content_type(settings, tmp_path, content_type):
+    small = settings.model_copy(update={"max_json_body_bytes": 50_000})
+    body = json.dumps({"source": {"kind": "folder", "path": str(make_folder(tmp_path))}, "x": "y" * 60_000}).encode()
+    headers = {**ACME, **({"Content-Type": content_type} if content_type else {})}
+    with TestClient(create_app(small), raise_server_exceptions=False) as c:
+        declared = c.post("/v1/episodes", content=body, headers=headers)
+        chunked = c.post("/v1/episodes/ep_x/render", content=iter([body]), headers=headers)  # a route reading it
+    assert content_type is not None or "content-type" not in {k.lower() for k in declared.request.headers}
+    for r in (declared, chunked):
+        err = error_of(r, 413)
+        assert err["code"] == "file_too_large" and "50000" in err["message"]
+
+
+def test_unknown_keys_in_request_bodies_are_refused_naming_the_key(client, tmp_path):
+    folder = make_folder(tmp_path)
+    bodies = {"stagez": {"source": {"kind": "folder", "path": str(folder)}, "stagez": ["sfm"]},
+              "source.folder.paht": {"source": {"kind": "folder", "path": str(folder), "paht": "x"}},
+              "source.s3.bukcet": {"source": {"kind": "s3", "url": "s3://b/p", "bukcet": "x"}}}
+    for key, body in bodies.items():
+        err = error_of(client.post("/v1/episodes", json=body, headers=ACME), 422)
+        assert err["code"] == "invalid_input" and f"{key}: Extra inputs are not permitted" in err["message"], err
+    err = error_of(client.post("/v1/episodes/ep_x/render", json={**RENDER, "stagez": 1}, headers=ACME), 422)
+    assert "body.stagez: Extra inputs are not permitted" in err["message"], err
+    assert client.get("/v1/episodes", headers=ACME).json()["total"] == 0
+
+
+def test_a_wrong_value_names_its_key_without_echoing_the_whole_body(client):
+    body = {**RENDER, "width": "wide", "camtoworld": [["s" * 200] * 4] * 4}
+    err = error_of(client.post("/v1/episodes/ep_x/render", json=body, headers=ACME), 422)
+    assert "body.width: Input should be a valid integer" in err["message"], err
+    assert "s" * 200 not in err["message"], err
+
+
 # --- the documented error shape everywhere ------------------------------------------------------------------
 
 

@@ -150,6 +150,14 @@ def test_names_up_to_the_file_system_limit_round_trip(store, tmp_path: Path):
     assert out.read_bytes() == b"abc" and [p.name for p in out.parent.iterdir()] == [out.name]
 
 
+def test_a_name_of_255_bytes_in_four_byte_characters_round_trips(store, tmp_path: Path):
+    key = "d/abc" + "\U0001F600" * 63  # 3 + 63 * 4 = 255 bytes but 66 characters: the temp name is cut by bytes
+    store.put_bytes(key, b"abc")
+    assert store.get_bytes(key) == b"abc"
+    out = store.get_file(key, tmp_path / "out" / key)
+    assert out.read_bytes() == b"abc" and [p.name for p in out.parent.iterdir()] == [out.name]
+
+
 def test_local_write_is_atomic_when_the_writer_fails(tmp_path: Path):
     store = LocalStore(tmp_path)
     store.put_bytes("k.bin", b"old")

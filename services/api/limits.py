@@ -1,5 +1,6 @@
-"""A cap on JSON request bodies, enforced while they are read (a declared Content-Length is refused at once,
-a chunked body once it passes the cap), so an oversized `options` object never reaches memory or Redis."""
+"""A cap on every request body but a multipart upload (JSON, whatever type it claims or none), enforced while it
+is read (a declared Content-Length is refused at once, a chunked body once it passes the cap), so an oversized
+`options` object never reaches memory or Redis."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ class JsonBodyLimit:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         headers = dict(scope.get("headers") or []) if scope["type"] == "http" else {}
-        if not headers.get(b"content-type", b"").startswith(b"application/json"):
+        # Every body but a multipart upload (capped per file by the upload path) is capped, whatever it claims to be.
+        if scope["type"] != "http" or headers.get(b"content-type", b"").lower().startswith(b"multipart/form-data"):
             await self.app(scope, receive, send)
             return
         declared = headers.get(b"content-length", b"")

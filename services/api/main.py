@@ -17,6 +17,7 @@ from services.api.limits import JsonBodyLimit
 from services.api.openapi import add_body_schemas
 from services.api.routes import episodes, health, humans, jobs, scene
 from services.api.schemas import EpisodeCreate, ErrorResponse
+from services.pipeline.options import describe_validation_error
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.jobs.queue import make_celery
@@ -69,7 +70,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-        return _error(422, ErrorCode.INVALID_INPUT, str(exc.errors()))
+        # Each problem names its key (`body.options.sfm.x: Extra inputs are not permitted`), never echoes the whole input.
+        return _error(422, ErrorCode.INVALID_INPUT, describe_validation_error(exc))  # type: ignore[arg-type]
 
     @app.exception_handler(HTTPException)
     async def _http_error(request: Request, exc: HTTPException) -> JSONResponse:

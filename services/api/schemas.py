@@ -10,21 +10,22 @@ from services.pipeline.options import PipelineOptions
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import EpisodeView, JobView, Stage
 from shared.errors import ErrorCode
+from shared.stage_contract import StrictModel
 
 T = TypeVar("T")
 
 
-class FolderSource(BaseModel):
+class FolderSource(StrictModel):
     kind: Literal["folder"] = "folder"
     path: str = Field(description="server-side folder under one of the configured allowed roots")
 
 
-class S3Source(BaseModel):
+class S3Source(StrictModel):
     kind: Literal["s3"] = "s3"
     url: str = Field(description="s3://bucket/prefix holding the episode's files")
 
 
-class EpisodeCreate(BaseModel):
+class EpisodeCreate(StrictModel):
     source: Annotated[FolderSource | S3Source, Field(discriminator="kind")]
     stages: list[Stage] = [Stage.SFM]
     options: PipelineOptions = Field(

@@ -196,7 +196,7 @@ class SceneInfo(BaseModel):
     model_config = {"populate_by_name": True}
 
 
-class RenderRequest(BaseModel):
+class RenderRequest(StrictModel):
     """A pinhole camera to render the static set from (OpenCV axes, like the frames of cameras.json)."""
 
     width: int = Field(gt=0)

@@ -228,7 +228,8 @@ def check_range(start: int, length: int) -> None:
 
 def temp_beside(dest: Path) -> Path:
     """A new empty temp file in `dest`'s folder, named short enough for a `dest` name of NAME_MAX bytes."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name[:64]}.", suffix=".part", dir=dest.parent)
+    short = dest.name.encode("utf-8", "surrogateescape")[:64].decode("utf-8", "ignore")  # bytes count, not characters
+    fd, tmp = tempfile.mkstemp(prefix=f".{short}.", suffix=".part", dir=dest.parent)
     os.close(fd)
     return Path(tmp)
 
