@@ -256,6 +256,19 @@ def test_a_wrong_option_is_refused_at_submit_naming_its_key(client, tmp_path, op
     assert queued_task_ids() == []
 
 
+@pytest.mark.parametrize("key", ["anny_cache_dir", "smpl_model_path"])
+def test_server_paths_in_the_options_are_refused_at_submit(client, tmp_path, key):
+    options = {"humans": {"body_model": "smpl", key: "/etc/passwd"}}
+    r = post_folder(client, make_folder(tmp_path), stages=["humans"], options=options)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_input"
+    assert f"options.humans.{key} is set by the server operator" in r.json()["error"]["message"]
+    files = [("files", ("a.jpg", jpeg_bytes(), "image/jpeg"))]
+    r = client.post("/v1/episodes", files=files, data={"stages": "humans", "options": json.dumps(options)},
+                    headers=ACME)
+    assert r.status_code == 422 and f"options.humans.{key} is set by the server operator" in r.json()["error"]["message"]
+    assert queued_task_ids() == [] and client.get("/v1/episodes", headers=ACME).json()["total"] == 0
+
+
 def test_an_unknown_humans_option_is_refused(client, tmp_path):
     r = post_folder(client, make_folder(tmp_path), stages=["humans"], options={"humans": {"keypoint": "detect"}})
     assert r.status_code == 422 and "options.humans.keypoint" in r.json()["error"]["message"]

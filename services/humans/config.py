@@ -54,15 +54,21 @@ class HumansStageConfig(StrictModel):
     # "anny" (default, CC0 assets, fetched by the anny package) or "smpl": SMPL through the optional
     # smplx package (pip install 'sitcoms3d[smpl]') with the user's own licence-gated model files.
     body_model: Literal["anny", "smpl"] = "anny"
+    # Server paths: the CLI may set them, the API refuses them (OPERATOR_KEYS); a server uses the environment.
     anny_cache_dir: Path | None = None  # None: $SITCOMS3D_ANNY_CACHE_DIR or the user cache
     # An SMPL .npz or chumpy-free .pkl, or a folder holding SMPL_<GENDER>.npz|.pkl (smplx's naming).
-    smpl_model_path: Path | None = None
+    smpl_model_path: Path | None = None  # None: $SITCOMS3D_SMPL_MODEL_PATH
     smpl_gender: Literal["neutral", "female", "male"] = "neutral"
 
     @field_validator("keypoints", mode="before")
     @classmethod
     def _source_name(cls, v: Any) -> Any:
         return {"source": v} if isinstance(v, str) else v
+
+
+# Keys naming server paths (where to write a ~790 MB cache, which file to read as a model): set by the server
+# operator, refused in a tenant's request (services.api.services.episodes).
+OPERATOR_KEYS = ("anny_cache_dir", "smpl_model_path")
 
 
 def _stages(root_iters: int, full_iters: int) -> list[dict[str, Any]]:

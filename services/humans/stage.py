@@ -24,7 +24,9 @@ scheduling.py, documents.py):
 
 from __future__ import annotations
 
+import os
 import time
+from pathlib import Path
 
 import torch
 
@@ -62,10 +64,13 @@ class HumansSummary(StageSummary):
 def build_body_model(conf: HumansStageConfig) -> BodyModel:
     """The body model the config selects; InputError when SMPL is chosen without usable model files."""
     if conf.body_model == "smpl":
-        if conf.smpl_model_path is None:
-            raise InputError('body_model "smpl" needs smpl_model_path: the SMPL model files you are licensed to use '
-                             "(smpl.is.tue.mpg.de); the default body model \"anny\" needs none")
-        return SmplBody(conf.smpl_model_path, SmplConfig(gender=conf.smpl_gender))
+        # The API refuses smpl_model_path (a server path): a server supplies its model through the environment.
+        path = conf.smpl_model_path or os.environ.get("SITCOMS3D_SMPL_MODEL_PATH")
+        if not path:
+            raise InputError('body_model "smpl" needs smpl_model_path (or $SITCOMS3D_SMPL_MODEL_PATH): the SMPL '
+                             "model files you are licensed to use (smpl.is.tue.mpg.de); the default body model "
+                             '"anny" needs none')
+        return SmplBody(Path(path), SmplConfig(gender=conf.smpl_gender))
     return AnnyBody(AnnyConfig(cache_dir=conf.anny_cache_dir))
 
 

@@ -317,8 +317,9 @@ def test_pickles_may_only_build_arrays(smplx, tmp_path):
         SmplBody(tmp_path, SmplConfig(gender="female"))
 
 
-def test_the_stage_config_selects_smpl_and_rejects_a_missing_path(tmp_path):
+def test_the_stage_config_selects_smpl_and_rejects_a_missing_path(tmp_path, monkeypatch):
     """Runs without smplx: the model path is checked first."""
+    monkeypatch.delenv("SITCOMS3D_SMPL_MODEL_PATH", raising=False)
     with pytest.raises(InputError, match="needs smpl_model_path"):
         build_body_model(HumansStageConfig(body_model="smpl"))
     with pytest.raises(InputError, match="not found"):
@@ -328,6 +329,18 @@ def test_the_stage_config_selects_smpl_and_rejects_a_missing_path(tmp_path):
     (tmp_path / "notes.txt").write_text("not a model")
     with pytest.raises(InputError, match="expected .npz or .pkl"):
         build_body_model(HumansStageConfig(body_model="smpl", smpl_model_path=tmp_path / "notes.txt"))
+    monkeypatch.setenv("SITCOMS3D_SMPL_MODEL_PATH", str(tmp_path))  # how a server supplies it: read when unset
+    with pytest.raises(InputError, match="no SMPL_MALE"):
+        build_body_model(HumansStageConfig(body_model="smpl", smpl_gender="male"))
+
+
+def test_a_server_supplies_the_smpl_model_through_the_environment(model_files, monkeypatch):
+    monkeypatch.setenv("SITCOMS3D_SMPL_MODEL_PATH", str(model_files["root"]))
+    model = build_body_model(HumansStageConfig(body_model="smpl"))
+    assert isinstance(model, SmplBody) and model.config.gender == "neutral"
+    monkeypatch.setenv("SITCOMS3D_SMPL_MODEL_PATH", str(model_files["root"] / "missing.npz"))
+    model = build_body_model(HumansStageConfig(body_model="smpl", smpl_model_path=model_files["npz"]))
+    assert isinstance(model, SmplBody), "a path in the options (the CLI) wins over the environment"
 
 
 def test_the_stage_config_builds_smpl(model_files):

@@ -9,6 +9,7 @@ from fastapi import UploadFile
 
 from services.api.deps import AppServices
 from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source
+from services.humans.config import OPERATOR_KEYS as HUMANS_OPERATOR_KEYS
 from services.ingest.config import IngestConfig
 from services.pipeline.options import PipelineOptions
 from services.pipeline.registry import plan_stages
@@ -48,6 +49,14 @@ def check_s3_prefix(tenant: str, url: str, settings: Settings) -> str:
     if not found:
         raise Sitcoms3dError(f"{url} holds no file", ErrorCode.EMPTY_EPISODE)
     return url
+
+
+def refuse_operator_options(options: PipelineOptions) -> None:
+    """InputError (422) for an option naming a server path, which only the server operator sets (the CLI may)."""
+    written = options.overrides(Stage.HUMANS)
+    for key in HUMANS_OPERATOR_KEYS:
+        if key in written:
+            raise InputError(f"options.humans.{key} is set by the server operator, not in a request")
 
 
 def _supported_suffixes() -> set[str]:
@@ -91,6 +100,7 @@ def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[Job
 
 def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idempotency_key: str | None
                        ) -> EpisodeCreated:
+    refuse_operator_options(body.options)
     stages = plan_stages(body.stages)  # a new episode runs every stage the requested ones need
     if isinstance(body.source, FolderSource):
         folder = resolve_allowed_folder(tenant, body.source.path, svc.settings)
@@ -107,6 +117,7 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
 def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], stages: list[str],
                        options: PipelineOptions, cameras: CamerasFile | None, idempotency_key: str | None
                        ) -> EpisodeCreated:
+    refuse_operator_options(options)
     stages = plan_stages(stages)
     if not files:
         raise Sitcoms3dError("the upload holds no file", ErrorCode.EMPTY_EPISODE)
