@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from shared.errors import InputError
 
 NAME_MAX = 255  # bytes in one path component (Linux and the common file systems)
@@ -22,3 +25,9 @@ def check_path_text(path: str, what: str = "path", max_bytes: int = PATH_MAX) ->
     if len(longest) > NAME_MAX:
         raise InputError(f"{what} {shown!r} has a name too long: {len(longest)} bytes, at most {NAME_MAX} per name")
     return path
+
+
+def resolves_inside(path: Path, root: Path) -> bool:
+    """Whether `path`, every symlink in it followed, is `root` (itself resolved) or lies under it: a link
+    inside an episode folder pointing at another tenant's folder does not."""
+    return Path(os.path.realpath(path)).is_relative_to(os.path.realpath(root))

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ValidationError
 from services.ingest.config import IngestConfig
 from shared.contracts.frames import EpisodeManifest, ManifestFrame
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
-from shared.paths import check_path_text
+from shared.paths import check_path_text, resolves_inside
 
 _MAX_NAMES_IN_MESSAGE = 20
 
@@ -149,7 +149,6 @@ def scan_episode(folder: Path, config: IngestConfig) -> EpisodeScan:
 def list_files(folder: Path) -> tuple[list[str], list[str]]:
     """Relative posix names of the regular files under `folder`, sorted, hidden files and folders left
     out; and, apart, the names of links that resolve outside the folder (never read)."""
-    real_folder = folder.resolve()
     names, outside = [], []
     for root, dirs, files in os.walk(folder):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
@@ -158,7 +157,7 @@ def list_files(folder: Path) -> tuple[list[str], list[str]]:
             if file.startswith(".") or not path.is_file():
                 continue
             name = path.relative_to(folder).as_posix()
-            if path.is_symlink() and not path.resolve().is_relative_to(real_folder):
+            if path.is_symlink() and not resolves_inside(path, folder):
                 outside.append(name)
             else:
                 names.append(name)
@@ -257,7 +256,7 @@ def _match_manifest(
         if frame.mask is not None:
             mask = _clean_relative(frame.mask) or frame.mask
             mask_path = folder / mask
-            if not mask_path.is_file() or not mask_path.resolve().is_relative_to(folder.resolve()):
+            if not mask_path.is_file() or not resolves_inside(mask_path, folder):
                 warnings.append(f"{manifest_name}: mask {frame.mask!r} of {name} does not exist in the folder; it will be computed")
                 frame = frame.model_copy(update={"mask": None})
             else:

@@ -336,6 +336,36 @@ def test_precomputed_keypoints_are_rescaled_and_matched_by_name(tmp_path):
     assert any("shot1/b.jpg" in w for w in warnings)
 
 
+def test_precomputed_keypoints_linking_outside_the_episode_folder_are_not_read(tmp_path):
+    """A symlink in the episode folder must not read another tenant's folder."""
+    from services.humans.keypoints.sources import SourceFrame, precomputed_keypoints
+    from shared.errors import InputError
+
+    other = tmp_path / "other_tenant"
+    (other / "openpose").mkdir(parents=True)
+    person = {"pose_keypoints_2d": [10.0, 10.0, 0.9] * 25}
+    (other / "openpose" / "a_keypoints.json").write_text(json.dumps({"people": [person]}))
+    (other / "keypoints.json").write_text(json.dumps({"images": [], "annotations": []}))
+    frames = [SourceFrame(image_name="a.jpg", width=100, height=50)]
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / "openpose").symlink_to(other / "openpose")
+    (linked / "keypoints.json").symlink_to(other / "keypoints.json")
+    for source in ("openpose", "coco"):
+        with pytest.raises(InputError, match="links outside the episode folder"):
+            precomputed_keypoints(HumansStageConfig(keypoints=source).keypoints, linked, frames, print)
+    one_file = tmp_path / "one_file"
+    (one_file / "openpose").mkdir(parents=True)
+    (one_file / "openpose" / "a_keypoints.json").symlink_to(other / "openpose" / "a_keypoints.json")
+    warnings: list[str] = []
+    found = precomputed_keypoints(HumansStageConfig(keypoints="openpose").keypoints, one_file, frames, warnings.append)
+    assert found["a.jpg"].people == [] and any("outside the episode folder" in w for w in warnings)
+    (one_file / "openpose" / "a_keypoints.json").unlink()
+    (one_file / "openpose" / "a_keypoints.json").write_text(json.dumps({"people": [person]}))
+    found = precomputed_keypoints(HumansStageConfig(keypoints="openpose").keypoints, one_file, frames, print)
+    assert len(found["a.jpg"].people) == 1, "the same file inside the folder is read"
+
+
 def test_cancellation_stops_the_stage(body, staged, tmp_path):
     from shared.errors import Cancelled
 

@@ -22,6 +22,7 @@ from services.humans.keypoints.io import _box_from_joints, parse_coco, parse_ope
 from services.humans.reid import keypoint_similarity
 from shared.contracts.boxes import Box
 from shared.errors import InputError, MissingArtifact
+from shared.paths import resolves_inside
 
 FrameCheck = Callable[[int, str], None]  # called before each frame (index, image name): may raise to stop
 
@@ -62,6 +63,11 @@ def _tagged(frame: KeypointFrame, image_name: str, sx: float, sy: float) -> Keyp
     return KeypointFrame(image=image_name, people=people, skipped=skipped)
 
 
+def _check_inside(path: Path, episode_dir: Path, what: str) -> None:
+    if not resolves_inside(path, episode_dir):
+        raise InputError(f"{what} links outside the episode folder: not read")
+
+
 def precomputed_keypoints(
     conf: KeypointsConfig, episode_dir: Path | None, frames: Sequence[SourceFrame], warn: Callable[[str], None],
     check: FrameCheck | None = None,
@@ -74,10 +80,14 @@ def precomputed_keypoints(
         root = episode_dir / conf.openpose_dir
         if not root.is_dir():
             raise MissingArtifact(f"no OpenPose folder '{conf.openpose_dir}' in the episode folder")
+        _check_inside(root, episode_dir, f"OpenPose folder '{conf.openpose_dir}'")
         for k, frame in enumerate(frames):
             if check is not None:
                 check(k, frame.image_name)
             path = next((p for p in openpose_candidates(root, frame.image_name) if p.is_file()), None)
+            if path is not None and not resolves_inside(path, episode_dir):
+                warn(f"the OpenPose file of frame {frame.image_name} links outside the episode folder: not read")
+                path = None
             if path is None:
                 warn(f"no OpenPose file for frame {frame.image_name}: no people there")
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
@@ -93,6 +103,7 @@ def precomputed_keypoints(
     path = episode_dir / conf.coco_file
     if not path.is_file():
         raise MissingArtifact(f"no COCO keypoint file '{conf.coco_file}' in the episode folder")
+    _check_inside(path, episode_dir, f"COCO keypoint file '{conf.coco_file}'")
     parsed_frames = parse_coco(path, config=conf.parse)
     by_name = {f.image: f for f in parsed_frames}
     by_base: dict[str, list[KeypointFrame]] = {}
