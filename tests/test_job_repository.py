@@ -180,3 +180,127 @@ def test_reaper_waits_a_lease_ttl_before_taking_an_orphan(repo):
     job = repo.get_job(sfm.id)
     assert report.failed == [sfm.id] and job.state == JobState.FAILED and job.error.code == "attempts_exhausted"
     assert repo.get_job(pipe.id).state == JobState.FAILED and len(enqueued) == 1
+
+
+def make_pipeline(repo: JobRepository, stages: tuple[Stage, ...]) -> tuple[JobRecord, list[JobRecord]]:
+    """A stored episode whose pipeline runs `stages` in order; its source is never read by these tests."""
+    ep_id, pipe_id = new_id("ep"), new_id("job")
+    jobs = [JobRecord(id=new_id("job"), tenant="acme", episode_id=ep_id, kind="stage", stage=s, parent_id=pipe_id)
+            for s in stages]
+    pipe = JobRecord(id=pipe_id, tenant="acme", episode_id=ep_id, kind="pipeline", children=[j.id for j in jobs])
+    ep = EpisodeRecord(id=ep_id, tenant="acme", source=EpisodeSource(kind="folder", location="/x"),
+                       stages=list(stages), pipeline_job_id=pipe_id, stage_job_ids={j.stage: j.id for j in jobs})
+    repo.create_episode(ep, [pipe, *jobs])
+    return pipe, jobs
+
+
+def test_a_redelivered_task_of_a_finished_stage_moves_the_pipeline_on(repo, tmp_path):
+    """The worker died between finishing a stage and enqueueing the next: the task comes back, finds the stage
+    done, and does what the dead worker did not; sending the next stage again is harmless, one running is not."""
+    from services.worker.runner import run_job
+    from shared.config import Settings
+    from shared.store.local import LocalStore
+
+    settings, store, enqueued = Settings(lease_ttl_s=30), LocalStore(tmp_path), []
+    pipe, (ingest, sfm, nerf) = make_pipeline(repo, (Stage.INGEST, Stage.SFM, Stage.NERF))
+    repo.mark_running(ingest.id)
+    repo.update_job(pipe.id, lambda p: setattr(p, "state", JobState.RUNNING))
+    repo.finish(ingest.id, JobState.SUCCEEDED, artifacts=["frames.json"])  # ... and the worker died here
+    assert run_job(ingest.id, settings, repo, store, enqueued.append) == JobState.SUCCEEDED
+    assert [j.id for j in enqueued] == [sfm.id] and repo.get_job(pipe.id).progress == 1 / 3
+    assert repo.acquire_lease(sfm.id, "w1", 30)
+    repo.mark_running(sfm.id)
+    run_job(ingest.id, settings, repo, store, enqueued.append)  # once more, while sfm runs: nerf must wait
+    assert [j.id for j in enqueued] == [sfm.id]
+    repo.finish(sfm.id, JobState.SUCCEEDED, artifacts=["cameras.json"])  # ... and that worker died too
+    repo.release_lease(sfm.id, "w1")
+    run_job(sfm.id, settings, repo, store, enqueued.append)
+    assert [j.id for j in enqueued] == [sfm.id, nerf.id]
+    repo.mark_running(nerf.id)
+    repo.finish(nerf.id, JobState.SUCCEEDED, artifacts=["nerf/model.ckpt"])
+    assert run_job(nerf.id, settings, repo, store, enqueued.append) == JobState.SUCCEEDED
+    done = repo.get_job(pipe.id)
+    assert done.state == JobState.SUCCEEDED and done.artifacts == ["cameras.json", "frames.json", "nerf/model.ckpt"]
+    assert len(enqueued) == 2
+
+
+class LeaseTakenAfterLook(JobRepository):
+    """A worker takes the job's lease just after the reaper saw it without one."""
+
+    def lease_holder(self, job_id: str) -> str | None:
+        holder = super().lease_holder(job_id)
+        assert self.acquire_lease(job_id, "w2", 30)
+        return holder
+
+
+def test_the_reaper_does_not_fail_a_job_a_worker_leased_after_it_looked(repo, namespace):
+    from services.worker.reaper import reap
+    from shared.config import Settings
+
+    racing = LeaseTakenAfterLook(repo.r, namespace)
+    pipe, (sfm,) = make_pipeline(repo, (Stage.SFM,))
+    for _ in range(2):
+        repo.mark_running(sfm.id)
+    settings, enqueued = Settings(lease_ttl_s=2, max_job_attempts=2), []
+    report = reap(racing, settings, enqueued.append, {sfm.id: time.monotonic() - 10})  # seen lease-less long ago
+    job = repo.get_job(sfm.id)
+    assert report.failed == [] and job.state == JobState.RUNNING and job.error is None
+    assert repo.running_job_ids() == [sfm.id] and repo.get_job(pipe.id).state == JobState.QUEUED
+    repo.release_lease(sfm.id, "w2")  # that worker died as well: now the give-up goes through, once
+    assert reap(repo, settings, enqueued.append, {sfm.id: time.monotonic() - 10}).failed == [sfm.id]
+    assert reap(repo, settings, enqueued.append, {sfm.id: time.monotonic() - 10}).failed == []
+    assert repo.get_job(sfm.id).error.code == "attempts_exhausted" and repo.running_job_ids() == []
+    assert repo.get_job(pipe.id).state == JobState.FAILED and enqueued == []
+
+
+class CancelledJustBeforeStart(JobRepository):
+    """The job is cancelled (finished) between the worker's last look and its `mark_running`."""
+
+    def mark_running(self, job_id: str, message: str = "started") -> JobRecord:
+        self.finish(job_id, JobState.CANCELLED, "cancelled by the user")
+        return super().mark_running(job_id, message)
+
+
+def test_a_worker_stands_down_when_its_job_is_already_terminal_as_it_starts(repo, namespace, tmp_path):
+    from services.worker.runner import run_job
+    from shared.config import Settings
+    from shared.store.local import LocalStore
+
+    pipe, (sfm,) = make_pipeline(repo, (Stage.SFM,))
+    racing, enqueued = CancelledJustBeforeStart(repo.r, namespace), []
+    state = run_job(sfm.id, Settings(lease_ttl_s=30), racing, LocalStore(tmp_path), enqueued.append)
+    job = repo.get_job(sfm.id)
+    assert state == JobState.CANCELLED and job.attempts == 0 and job.message == "cancelled by the user"
+    assert repo.get_job(pipe.id).state == JobState.QUEUED  # not revived as running by this worker
+    assert repo.lease_holder(sfm.id) is None and list(tmp_path.iterdir()) == []
+
+
+class SlowLeaseLook(JobRepository):
+    """One lease look takes `delay_s` (Redis retrying through an outage), as in the reaper's first pass."""
+
+    def __init__(self, client, namespace: str, slow_job: str, delay_s: float) -> None:
+        super().__init__(client, namespace)
+        self.slow_job, self.delay_s = slow_job, delay_s
+
+    def lease_holder(self, job_id: str) -> str | None:
+        if job_id == self.slow_job:
+            self.slow_job = ""
+            time.sleep(self.delay_s)
+        return super().lease_holder(job_id)
+
+
+def test_the_reaper_times_an_orphan_from_when_it_saw_it(repo, namespace):
+    from services.worker.reaper import reap
+    from shared.config import Settings
+
+    _, (first,) = make_pipeline(repo, (Stage.SFM,))
+    _, (second,) = make_pipeline(repo, (Stage.SFM,))
+    for job in (first, second):
+        repo.mark_running(job.id)
+    settings, seen, enqueued = Settings(lease_ttl_s=2, max_job_attempts=3), {}, []
+    slow = SlowLeaseLook(repo.r, namespace, slow_job=repo.running_job_ids()[0], delay_s=2.2)
+    assert reap(slow, settings, enqueued.append, seen).requeued == []
+    # both were seen lease-less only after the slow look returned, a moment ago: not orphans yet
+    assert reap(slow, settings, enqueued.append, seen).requeued == []
+    time.sleep(2.1)
+    assert sorted(reap(slow, settings, enqueued.append, seen).requeued) == sorted([first.id, second.id])

@@ -32,7 +32,6 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
     """One pass. A job is taken only once it has been seen without a lease for `lease_ttl_s` (`orphaned_since`,
     kept between passes): a live worker whose lease lapsed during a Redis outage takes it again meanwhile."""
     report = ReapReport()
-    now = time.monotonic()
     running = repo.running_job_ids()
     for gone in set(orphaned_since) - set(running):
         del orphaned_since[gone]
@@ -44,12 +43,13 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
         if job.state != JobState.RUNNING or repo.lease_holder(job_id) is not None:
             orphaned_since.pop(job_id, None)
             continue
+        now = time.monotonic()  # when this job was seen without a lease: the calls before may have retried long
         if now - orphaned_since.setdefault(job_id, now) < settings.lease_ttl_s:
             continue
         del orphaned_since[job_id]
         if job.attempts >= settings.max_job_attempts:
-            give_up(repo, job, enqueue)
-            report.failed.append(job_id)
+            if give_up(repo, job, enqueue):
+                report.failed.append(job_id)
             continue
         requeued = repo.requeue_orphan(job_id, f"re-queued after attempt {job.attempts}: its worker stopped "
                                                "renewing the lease")

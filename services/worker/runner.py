@@ -56,24 +56,38 @@ def _finish_pipeline(repo: JobRepository, parent_id: str, enqueue: Enqueue) -> N
                 repo.finish(c.id, JobState.CANCELLED, f"skipped: stage {failed.stage.value} {failed.state.value}")
         repo.finish(parent_id, failed.state, f"stage {failed.stage.value} {failed.state.value}", error=failed.error)
         return
-    pending = next((c for c in children if c.state == JobState.QUEUED), None)
+    current = next((c for c in children if not c.state.terminal), None)
     done = sum(c.state == JobState.SUCCEEDED for c in children)
-    if pending is None and done == len(children):
+    if current is None:
         artifacts = sorted({a for c in children for a in c.artifacts})
         repo.finish(parent_id, JobState.SUCCEEDED, "all stages succeeded", artifacts=artifacts)
         return
     repo.report_progress(parent_id, done / len(children), f"{done}/{len(children)} stages done")
-    if pending is not None:
-        enqueue(pending)
+    # Stages run in order: only the first unfinished one is started, and only if no worker has it yet. Sending
+    # it again is safe: a second task with its id stands down on its lease, or on its terminal state.
+    if current.state == JobState.QUEUED:
+        enqueue(current)
 
 
-def give_up(repo: JobRepository, job: JobRecord, enqueue: Enqueue) -> None:
-    """Fail a job that was started `attempts` times without finishing (each time its worker died)."""
-    repo.finish(job.id, JobState.FAILED, "no attempt finished", error=JobError(
-        code=ErrorCode.ATTEMPTS_EXHAUSTED, message=f"started {job.attempts} times; each time its worker stopped "
-                                                   "renewing the lease (killed, out of memory, lost its host)"))
-    if job.parent_id:
+def _settle_after_redelivery(repo: JobRepository, job: JobRecord, enqueue: Enqueue) -> JobState:
+    """A re-delivered task of a finished job: its worker may have died between `finish` and moving the pipeline
+    on (enqueueing the next stage, settling the pipeline), so that is done again here."""
+    log.info("job %s already %s: nothing to run (re-delivered task)", job.id, job.state.value)
+    if job.parent_id and not repo.get_job(job.parent_id).state.terminal:
         _finish_pipeline(repo, job.parent_id, enqueue)
+    return job.state
+
+
+def give_up(repo: JobRepository, job: JobRecord, enqueue: Enqueue, lease_owner: str | None = None) -> bool:
+    """Fail a job that was started `attempts` times without finishing (each time its worker died), unless a worker
+    other than `lease_owner` took its lease meanwhile. True if it was failed (and its pipeline moved on)."""
+    failed = repo.give_up_unfinished(job.id, "no attempt finished", JobError(
+        code=ErrorCode.ATTEMPTS_EXHAUSTED, message=f"started {job.attempts} times; each time its worker stopped "
+                                                   "renewing the lease (killed, out of memory, lost its host)"),
+        lease_owner=lease_owner)
+    if failed is not None and failed.parent_id:
+        _finish_pipeline(repo, failed.parent_id, enqueue)
+    return failed is not None
 
 
 def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue,
@@ -83,8 +97,7 @@ def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectS
     `renew_claim` extends the broker's claim on the task; it is called with each lease renewal."""
     job = repo.get_job(job_id)
     if job.state.terminal:
-        log.info("job %s already %s: nothing to do (re-delivered task)", job_id, job.state.value)
-        return job.state
+        return _settle_after_redelivery(repo, job, enqueue)
     if repo.cancel_requested(job_id):
         repo.finish(job_id, JobState.CANCELLED, "cancelled before it started")
         return JobState.CANCELLED
@@ -94,13 +107,12 @@ def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectS
     try:
         job = repo.get_job(job_id)  # as it is now that we hold the lease
         if job.state.terminal:
-            return job.state
+            return _settle_after_redelivery(repo, job, enqueue)
         if job.state == JobState.RUNNING:
             log.warning("job %s: taking over attempt %d from a worker that stopped renewing its lease",
                         job_id, job.attempts)
             if job.attempts >= settings.max_job_attempts:
-                give_up(repo, job, enqueue)
-                return JobState.FAILED
+                return JobState.FAILED if give_up(repo, job, enqueue, owner) else repo.get_job(job_id).state
         return _run_leased(job, settings, repo, store, enqueue, owner, renew_claim)
     finally:
         repo.release_lease(job_id, owner)
@@ -109,6 +121,9 @@ def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectS
 def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: ObjectStore, enqueue: Enqueue,
                 owner: str, renew_claim: Callable[[], None] | None) -> JobState:
     job = repo.mark_running(job.id, f"running on {owner} (attempt {job.attempts + 1})")
+    if job.state.terminal:  # failed by the reaper or cancelled just before we took the lease: not ours to run
+        log.info("job %s became %s before it started: standing down", job.id, job.state.value)
+        return job.state
     if job.parent_id:
         repo.update_job(job.parent_id, lambda p: setattr(p, "state", JobState.RUNNING))
     episode = repo.get_episode(job.episode_id)

@@ -228,4 +228,32 @@ class JobRepository:
                 return None  # changed meanwhile (a worker took it, another reaper re-queued it)
 
 
+    def give_up_unfinished(self, job_id: str, message: str, error: JobError, lease_owner: str | None = None
+                           ) -> JobRecord | None:
+        """Fail a running stage job out of attempts, atomically against its lease: only while no worker holds it
+        (or `lease_owner`, the caller, does), so a worker taking the job meanwhile keeps it. Returns the failed job,
+        or None if it was left alone (leased by another, no longer running, or gone)."""
+        key, lease = self._key("job", job_id), self._lease_key(job_id)
+        while True:
+            with self.r.pipeline() as pipe:
+                try:
+                    pipe.watch(key, lease)
+                    raw = pipe.get(key)
+                    if raw is None:
+                        return None
+                    job = JobRecord.model_validate_json(raw)
+                    holder = pipe.get(lease)
+                    if job.state != JobState.RUNNING or (holder is not None and holder.decode() != lease_owner):
+                        return None
+                    job.state, job.message, job.error = JobState.FAILED, message, error
+                    job.updated_at = job.finished_at = utcnow()
+                    pipe.multi()
+                    pipe.set(key, job.model_dump_json())
+                    pipe.zrem(self._key("running"), job_id)
+                    pipe.execute()
+                    return job
+                except redis.WatchError:
+                    continue  # changed meanwhile: decide again on what it is now
+
+
 __all__ = ["JobRepository", "JobNotFound", "new_id"]
