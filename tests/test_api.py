@@ -91,7 +91,32 @@ def test_idempotency_key_returns_same_ids(client, tmp_path):
     b = post_folder(client, folder, headers=h).json()
     assert a["episode_id"] == b["episode_id"] and a["stage_job_ids"] == b["stage_job_ids"]
     assert a["created"] and not b["created"]
-    assert len(queued_task_ids()) == 1
+    first = a["stage_job_ids"]["ingest"]
+    assert queued_task_ids() == [first, first], "a retry sends the unstarted first stage again, under its own id"
+
+
+def test_a_retry_enqueues_the_first_stage_the_first_request_failed_to(client, tmp_path, monkeypatch):
+    from kombu.exceptions import OperationalError
+
+    from services.api.services import episodes as episode_service
+
+    real_enqueue = episode_service.enqueue
+
+    def broker_down(app, job):
+        raise OperationalError("broker went away after the records were written")
+
+    folder = make_folder(tmp_path)
+    h = {**ACME, "Idempotency-Key": "req-2"}
+    monkeypatch.setattr(episode_service, "enqueue", broker_down)
+    assert post_folder(client, folder, headers=h).status_code == 503
+    assert queued_task_ids() == []
+    monkeypatch.setattr(episode_service, "enqueue", real_enqueue)
+    retry = post_folder(client, folder, headers=h).json()
+    assert not retry["created"] and queued_task_ids() == [retry["stage_job_ids"]["ingest"]]
+    repo = JobRepository.from_url(API_REDIS)
+    repo.mark_running(retry["stage_job_ids"]["ingest"])  # a worker took it: no further send
+    assert not post_folder(client, folder, headers=h).json()["created"]
+    assert queued_task_ids() == [retry["stage_job_ids"]["ingest"]]
 
 
 def test_other_tenant_sees_nothing(client, tmp_path):
@@ -232,6 +257,18 @@ def test_declared_upload_size_is_checked_first(client):
 
 def stored_options(episode_id: str) -> dict:
     return JobRepository.from_url(API_REDIS).get_episode(episode_id, "acme").options
+
+
+def test_the_request_s_ingest_options_decide_which_files_are_media(client, tmp_path):
+    folder = tmp_path / "episodes" / "webp"
+    folder.mkdir(parents=True)
+    (folder / "a.webp").write_bytes(jpeg_bytes())
+    refused = post_folder(client, folder)
+    assert refused.status_code == 422 and refused.json()["error"]["code"] == "unsupported_type"
+    accepted = post_folder(client, folder, options={"ingest": {"image_extensions": ["webp"]}})
+    assert accepted.status_code == 202, accepted.text
+    jpgs = post_folder(client, make_folder(tmp_path, "jpgs"), options={"ingest": {"image_extensions": ["webp"]}})
+    assert jpgs.status_code == 422 and jpgs.json()["error"]["code"] == "unsupported_type"
 
 
 @pytest.mark.parametrize("options,key", [

@@ -12,7 +12,7 @@ from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3
 from services.humans.config import OPERATOR_KEYS as HUMANS_OPERATOR_KEYS
 from services.ingest.config import IngestConfig
 from services.pipeline.options import PipelineOptions
-from services.pipeline.registry import plan_stages
+from services.pipeline.registry import plan_stages, stage_spec
 from services.worker.inputs import authorise_folder, authorise_s3, parse_s3_url
 from shared.config import Settings
 from shared.contracts import artifacts as keys
@@ -59,8 +59,9 @@ def refuse_operator_options(options: PipelineOptions) -> None:
             raise InputError(f"options.humans.{key} is set by the server operator, not in a request")
 
 
-def _supported_suffixes() -> set[str]:
-    conf = IngestConfig()
+def _supported_suffixes(options: PipelineOptions) -> set[str]:
+    """The media suffixes the episode's own ingest options (preset and overrides) accept."""
+    conf: IngestConfig = stage_spec(Stage.INGEST).make_config(options.overrides(Stage.INGEST), options.preset)
     return conf.image_suffixes() | conf.video_suffixes()
 
 
@@ -92,8 +93,12 @@ def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[Job
     if cameras is not None:
         PrefixedStore(svc.store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, cameras)
     stored, created = svc.repo.create_episode(episode, jobs, idempotency_key)
-    if created:
-        enqueue(svc.celery, jobs[1])  # the first stage; each stage enqueues the next when it succeeds
+    # The first stage; each stage enqueues the next when it succeeds. A retry with the same Idempotency-Key sends
+    # it again while it has not started: the first request may have failed between storing and enqueueing. A
+    # second task with the same id (enqueue uses the job's id) stands down on the job's lease or state.
+    first = jobs[1] if created else svc.repo.get_job(stored.stage_job_ids[stored.stages[0]])
+    if created or (first.state == JobState.QUEUED and first.started_at is None and first.progress == 0.0):
+        enqueue(svc.celery, first)
     return EpisodeCreated(episode_id=stored.id, pipeline_job_id=stored.pipeline_job_id,
                           stage_job_ids=stored.stage_job_ids, created=created)
 
@@ -104,7 +109,8 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
     stages = plan_stages(body.stages)  # a new episode runs every stage the requested ones need
     if isinstance(body.source, FolderSource):
         folder = resolve_allowed_folder(tenant, body.source.path, svc.settings)
-        if not any(p.suffix.lower() in _supported_suffixes() for p in folder.rglob("*") if p.is_file()):
+        suffixes = _supported_suffixes(body.options)
+        if not any(p.suffix.lower() in suffixes for p in folder.rglob("*") if p.is_file()):
             raise Sitcoms3dError(f"folder {body.source.path!r} holds no image or video file", ErrorCode.UNSUPPORTED_TYPE)
         source = EpisodeSource(kind="folder", location=str(folder))
     else:
