@@ -46,10 +46,14 @@ class World:
             (self.folders / tenant / "ep1" / "a.jpg").write_bytes(jpeg_bytes())
         (self.folders / "tb" / "link").symlink_to(self.folders / "ta" / "ep1")
         self.store_root = self.folders / "tb" / "store"  # inside tb's folder root: still never a source
+        self.work_dir = self.folders / "tb" / "work"  # likewise: it holds materialised episodes of every tenant
+        (self.work_dir / "sitcoms3d-job-x" / "episode").mkdir(parents=True)
+        (self.work_dir / "sitcoms3d-job-x" / "episode" / "a.jpg").write_bytes(jpeg_bytes())
         # tb's S3 roots name the whole service bucket: its store prefix stays refused whatever the config says
         self.settings = Settings(
             redis_url=SOURCES_REDIS, store_backend="s3", s3_bucket=self.svc, s3_prefix="store",
-            s3_endpoint_url=endpoint, store_root=self.store_root, api_keys="key-ta:ta,key-tb:tb,key-tc:tc",
+            s3_endpoint_url=endpoint, store_root=self.store_root, work_dir=self.work_dir,
+            api_keys="key-ta:ta,key-tb:tb,key-tc:tc",
             allowed_roots=[self.folders],
             tenant_sources={"ta": TenantSources(s3=[f"s3://{self.media_ta}/ok/"], folder=[self.folders / "ta"]),
                             "tb": TenantSources(s3=[f"s3://{self.media_tb}/", f"s3://{self.svc}/"],
@@ -141,6 +145,8 @@ def test_folder_sources_matrix(world: World):
                      "another tenant's upload in the store": (str(a_input), TB),
                      "own upload in the store": (str(a_input), TA),
                      "a folder above the store": (str(f / "tb"), TB),
+                     "the work dir, though under the tenant's root": (str(world.work_dir), TB),
+                     "a materialised episode in the work dir": (str(world.work_dir / "sitcoms3d-job-x" / "episode"), TB),
                      "root of the file system": ("/", TB)}
         results = {name: post_folder(c, path, headers) for name, (path, headers) in {**allowed, **forbidden}.items()}
     wrong = {n: (r.status_code, r.text[:160]) for n, r in results.items()

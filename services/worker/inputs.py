@@ -87,9 +87,15 @@ def authorise_folder(tenant: str, path: str, settings: Settings) -> Path:
     if "\0" in path:
         raise InputError("a NUL byte in the folder path")
     real = Path(os.path.realpath(path))
-    store_root = Path(os.path.realpath(settings.store_root))
-    if _path_within(real, store_root) or _path_within(store_root, real):
-        raise SourceNotAllowed(f"path {path!r} overlaps the service's own store")
+    # Overlap either way: the store holds every tenant's records and uploads, the work dir their materialised
+    # episodes; a folder above either reads them all.
+    own_dirs = {"store": settings.store_root, "work dir": settings.work_dir}
+    for what, own_dir in own_dirs.items():
+        if own_dir is None:
+            continue
+        own_real = Path(os.path.realpath(own_dir))
+        if _path_within(real, own_real) or _path_within(own_real, real):
+            raise SourceNotAllowed(f"path {path!r} overlaps the service's own {what}")
     own = settings.tenant_sources.get(tenant)
     roots = own.folder if own is not None and own.folder is not None else settings.allowed_roots
     if not any(_path_within(real, Path(os.path.realpath(r))) for r in roots):
