@@ -24,7 +24,7 @@ from pathlib import Path
 from bench.common import write_result
 from shared.contracts.jobs import STAGE_ORDER, JobState, Stage
 from shared.synthetic import generate_episode
-from tests.worker_cluster import FAST_SFM, SMALL_EPISODE, TERMINAL, Cluster, Worker
+from tests.worker.worker_cluster import FAST_SFM, SMALL_EPISODE, TERMINAL, Cluster, Worker
 
 # Small enough for a 2-core machine: NeRF bounded by steps, humans on the stored frames.
 OPTIONS = {**FAST_SFM,

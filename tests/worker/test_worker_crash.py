@@ -13,7 +13,7 @@ from shared.contracts import artifacts as keys
 from shared.contracts.jobs import JobState, Stage
 from shared.errors import ErrorCode
 from shared.synthetic import generate_episode
-from tests.worker_cluster import FAST_SFM, SMALL_EPISODE, TERMINAL, Cluster
+from tests.worker.worker_cluster import FAST_SFM, SMALL_EPISODE, TERMINAL, Cluster
 
 
 @pytest.fixture(scope="module")

@@ -142,7 +142,7 @@ def test_running_stage_jobs_are_indexed_and_an_orphan_is_requeued_once(repo):
 
 def test_a_worker_client_rides_out_a_redis_outage(tmp_path):
     """The worker's repository retries through a Redis restart; the API's fails fast."""
-    from tests.redis_server import RedisServer
+    from tests.worker.redis_server import RedisServer
 
     with RedisServer(tmp_path) as server:
         worker = JobRepository.from_url(server.url, retry_s=20)

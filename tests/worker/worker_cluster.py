@@ -24,7 +24,7 @@ from shared.jobs.repository import JobRepository
 from shared.store.local import LocalStore
 from shared.synthetic import SyntheticEpisodeConfig
 from tests.conftest import REPO_ROOT
-from tests.redis_server import RedisServer
+from tests.worker.redis_server import RedisServer
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 SMALL_EPISODE = SyntheticEpisodeConfig(seed=3, width=320, height=240, n_shots=4, frames_per_shot=3, write_depth=False)

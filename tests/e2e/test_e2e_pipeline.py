@@ -19,7 +19,7 @@ from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.jobs import STAGE_ORDER, Stage
 from shared.geometry.density_grid import DensityGrid
-from tests.test_e2e_workers import Stack
+from tests.e2e.test_e2e_workers import Stack
 
 pytestmark = pytest.mark.slow
 
