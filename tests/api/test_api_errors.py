@@ -15,7 +15,7 @@ from services.api.main import create_app
 from services.api.openapi import spec_document
 from shared.config import Settings
 from tests.conftest import free_port
-from tests.test_api import jpeg_bytes, make_folder, post_folder
+from tests.api.test_api import jpeg_bytes, make_folder, post_folder
 
 API_REDIS = "redis://127.0.0.1:6379/11"
 ACME = {"X-API-Key": "key-acme"}

@@ -20,7 +20,7 @@ from shared.errors import ErrorCode
 from shared.jobs.repository import JobRepository
 from shared.store import build_store
 from shared.store.base import PrefixedStore
-from tests.test_api import jpeg_bytes
+from tests.api.test_api import jpeg_bytes
 
 SOURCES_REDIS = "redis://127.0.0.1:6379/12"
 TA = {"X-API-Key": "key-ta"}
