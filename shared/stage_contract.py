@@ -65,6 +65,10 @@ class StageSpec(Generic[C]):
     done_key: str | None = None
     presets: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # name -> partial overrides
 
+    def undeclared(self, artifacts: list[str]) -> list[str]:
+        """The keys among `artifacts` that `writes` declares neither as a key nor under a prefix ending in "/"."""
+        return [a for a in artifacts if not any(a == w or (w.endswith("/") and a.startswith(w)) for w in self.writes)]
+
     def make_config(self, overrides: Mapping[str, Any] | None = None, preset: str = "default") -> C:
         """The preset's values with `overrides` merged on top (nested dicts merged key by key), validated."""
         if preset not in PRESET_NAMES:

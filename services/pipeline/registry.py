@@ -85,4 +85,8 @@ def run_stage(stage: Stage, run: StageRun, options: PipelineOptions) -> list[str
         conf = spec.make_config(options.overrides(stage), options.preset)
     except ValidationError as exc:
         raise InputError(describe_validation_error(exc, f"options.{stage.value}")) from exc
-    return spec.main(conf, run).artifacts
+    artifacts = spec.main(conf, run).artifacts
+    undeclared = spec.undeclared(artifacts)
+    if undeclared:  # a stage that writes what its SPEC does not say breaks the contract other stages rely on
+        raise RuntimeError(f"stage {stage.value} wrote artifacts its SPEC does not declare: {undeclared[:5]}")
+    return artifacts

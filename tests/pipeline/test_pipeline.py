@@ -3,8 +3,10 @@ options model."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
+import sys
 import typing
 
 import pytest
@@ -78,7 +80,8 @@ def probe_main(conf: ProbeConfig, run: StageRun) -> StageSummary:
     return StageSummary(artifacts=["probe.txt"])
 
 
-SPEC = StageSpec(name=Stage.NERF, config=ProbeConfig, main=probe_main, presets={"quick": {"size": 2}})
+SPEC = StageSpec(name=Stage.NERF, config=ProbeConfig, main=probe_main, writes=("probe.txt",),
+                 presets={"quick": {"size": 2}})
 
 
 def test_run_stage_runs_what_the_table_names_with_the_preset(tmp_path, monkeypatch):
@@ -88,6 +91,9 @@ def test_run_stage_runs_what_the_table_names_with_the_preset(tmp_path, monkeypat
     assert (tmp_path / "probe.txt").read_text() == "2 plain"
     assert run_stage(Stage.NERF, run, PipelineOptions()) == ["probe.txt"]
     assert (tmp_path / "probe.txt").read_text() == "1 plain"
+    monkeypatch.setattr(sys.modules[__name__], "SPEC", dataclasses.replace(SPEC, writes=("other/",)))
+    with pytest.raises(RuntimeError, match=r"does not declare: \['probe.txt'\]"):
+        run_stage(Stage.NERF, run, PipelineOptions())
     monkeypatch.setitem(registry.STAGE_MODULES, Stage.SFM, __name__)  # a module declaring another stage's spec
     with pytest.raises(RuntimeError, match="spec of 'nerf'"):
         stage_spec(Stage.SFM)
