@@ -34,7 +34,8 @@ def episode_folder(small_episode):
 def assert_clean_finish(cluster: Cluster, episode, sfm_id: str, attempts: int, marker: str = keys.CAMERAS) -> None:
     sfm = cluster.repo.get_job(sfm_id)
     assert sfm.state == JobState.SUCCEEDED and sfm.attempts == attempts, sfm
-    assert cluster.repo.get_job(episode.pipeline_job_id).state == JobState.SUCCEEDED
+    # the stage is settled first, then its worker settles the pipeline: wait for that second write
+    assert cluster.wait(episode.pipeline_job_id, TERMINAL, 30).state == JobState.SUCCEEDED
     assert cluster.repo.running_job_ids() == []
     assert cluster.repo.lease_holder(sfm_id) is None
     assert marker in sfm.artifacts
