@@ -205,34 +205,27 @@ class JobRepository:
     def requeue_orphan(self, job_id: str, message: str) -> JobRecord | None:
         """Put a running stage job with no live lease back to queued, atomically (one of several reapers wins).
         Returns the job if this call re-queued it, None if it has a lease, is not running, or is gone."""
-        key, lease = self._key("job", job_id), self._lease_key(job_id)
-        with self.r.pipeline() as pipe:
-            try:
-                pipe.watch(key, lease)
-                raw = pipe.get(key)
-                if raw is None:
-                    pipe.multi()
-                    pipe.zrem(self._key("running"), job_id)
-                    pipe.execute()
-                    return None
-                job = JobRecord.model_validate_json(raw)
-                if job.state != JobState.RUNNING or pipe.exists(lease):
-                    return None
-                job.state, job.message, job.updated_at = JobState.QUEUED, message, utcnow()
-                pipe.multi()
-                pipe.set(key, job.model_dump_json())
-                pipe.zrem(self._key("running"), job_id)
-                pipe.execute()
-                return job
-            except redis.WatchError:
-                return None  # changed meanwhile (a worker took it, another reaper re-queued it)
+        def requeue(job: JobRecord) -> None:
+            job.state, job.message, job.updated_at = JobState.QUEUED, message, utcnow()
 
+        return self._settle_unleased(job_id, requeue, lease_owner=None, retry_on_change=False)
 
     def give_up_unfinished(self, job_id: str, message: str, error: JobError, lease_owner: str | None = None
                            ) -> JobRecord | None:
         """Fail a running stage job out of attempts, atomically against its lease: only while no worker holds it
         (or `lease_owner`, the caller, does), so a worker taking the job meanwhile keeps it. Returns the failed job,
         or None if it was left alone (leased by another, no longer running, or gone)."""
+        def fail(job: JobRecord) -> None:
+            job.state, job.message, job.error = JobState.FAILED, message, error
+            job.updated_at = job.finished_at = utcnow()
+
+        return self._settle_unleased(job_id, fail, lease_owner, retry_on_change=True)
+
+    def _settle_unleased(self, job_id: str, update: Callable[[JobRecord], None], lease_owner: str | None,
+                         retry_on_change: bool) -> JobRecord | None:
+        """Apply `update` to a running job that no worker but `lease_owner` holds, watching the job and its lease so
+        that a worker taking it meanwhile wins; the job leaves the running index. A change seen meanwhile means
+        another actor settled it (`retry_on_change` False) or that it must be judged again (True)."""
         key, lease = self._key("job", job_id), self._lease_key(job_id)
         while True:
             with self.r.pipeline() as pipe:
@@ -240,20 +233,23 @@ class JobRepository:
                     pipe.watch(key, lease)
                     raw = pipe.get(key)
                     if raw is None:
+                        pipe.multi()
+                        pipe.zrem(self._key("running"), job_id)
+                        pipe.execute()
                         return None
                     job = JobRecord.model_validate_json(raw)
                     holder = pipe.get(lease)
                     if job.state != JobState.RUNNING or (holder is not None and holder.decode() != lease_owner):
                         return None
-                    job.state, job.message, job.error = JobState.FAILED, message, error
-                    job.updated_at = job.finished_at = utcnow()
+                    update(job)
                     pipe.multi()
                     pipe.set(key, job.model_dump_json())
                     pipe.zrem(self._key("running"), job_id)
                     pipe.execute()
                     return job
                 except redis.WatchError:
-                    continue  # changed meanwhile: decide again on what it is now
+                    if not retry_on_change:
+                        return None  # changed meanwhile (a worker took it, another reaper re-queued it)
 
 
 __all__ = ["JobRepository", "JobNotFound", "new_id"]
