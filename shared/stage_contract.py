@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Literal, TypeVar, get_args
 
 from pydantic import BaseModel, ConfigDict
 
@@ -23,7 +23,8 @@ from shared.contracts.jobs import Stage
 from shared.stage_context import StageContext
 from shared.store.base import ObjectStore
 
-PRESET_NAMES: tuple[str, ...] = ("quick", "default", "quality")
+PresetName = Literal["quick", "default", "quality"]
+PRESET_NAMES: tuple[str, ...] = get_args(PresetName)
 
 
 class StrictModel(BaseModel):

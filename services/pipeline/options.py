@@ -5,7 +5,7 @@ own Config (unknown keys and wrong values refused). The API's request body, the 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, PrivateAttr, ValidationError, ValidatorFunctionWrapHandler, model_validator
 from pydantic_core import to_jsonable_python
@@ -16,9 +16,8 @@ from services.nerf.config import NerfStageConfig
 from services.sfm.config import SfmConfig
 from shared.contracts.jobs import Stage
 from shared.errors import InputError
-from shared.stage_contract import StrictModel
+from shared.stage_contract import PresetName, StrictModel
 
-PresetName = Literal["quick", "default", "quality"]  # shared.stage_contract.PRESET_NAMES
 
 
 class PipelineOptions(StrictModel):
