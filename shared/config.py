@@ -50,7 +50,8 @@ class Settings(BaseSettings):
     max_upload_file_bytes: int = 512 * 1024**2
     max_json_body_bytes: int = Field(1024**2, gt=0)  # JSON request bodies (an episode's options, a render)
 
-    # "key:tenant" pairs, comma separated, e.g. "k1:acme,k2:globex".
+    # Comma-separated "key:tenant" or "sha256:<hex digest>:tenant" entries, several per tenant allowed, e.g.
+    # "k1:acme,sha256:9f…:globex" (services/api/keys.py; `sitcoms3d api-key KEY TENANT` prints the hashed form).
     api_keys: str = ""
 
     # A running job holds a lease that its worker renews every `heartbeat_interval_s()`; once a dead worker's lease
@@ -72,16 +73,6 @@ class Settings(BaseSettings):
     render_max_pixels: int = Field(1024 * 1024, gt=0)
     render_model_cache_size: int = Field(2, ge=1)
     render_device: Literal["auto", "cpu", "cuda"] = "auto"
-
-    def tenants_by_key(self) -> dict[str, str]:
-        pairs = [p.strip() for p in self.api_keys.split(",") if p.strip()]
-        out: dict[str, str] = {}
-        for pair in pairs:
-            key, sep, tenant = pair.partition(":")
-            if not sep or not key or not tenant:
-                raise ValueError(f"SITCOMS3D_API_KEYS entry {pair!r} is not 'key:tenant'")
-            out[key] = tenant
-        return out
 
     def celery_broker(self) -> str:
         return self.broker_url or self.redis_url

@@ -6,9 +6,11 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from celery import Celery
-from fastapi import Depends, Header, Query, Request
+from fastapi import Depends, Query, Request
+from fastapi.security import APIKeyHeader
 
 from services.api.cache import LruCache
+from services.api.keys import ApiKeyTable
 from services.nerf.trainer import LoadedModel
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
@@ -34,7 +36,7 @@ class AppServices:
     repo: JobRepository
     store: ObjectStore
     celery: Celery
-    tenants_by_key: dict[str, str]
+    api_keys: ApiKeyTable
     models: LruCache[tuple[str, str], LoadedModel]  # (episode prefix, checkpoint version) -> loaded NeRF
 
 
@@ -42,9 +44,13 @@ def get_services(request: Request) -> AppServices:
     return request.app.state.services
 
 
-def get_tenant(x_api_key: str | None = Header(None, alias="X-API-Key"),
+# Declared as a security scheme so the spec (and generated clients) carry it; checked below, not by FastAPI.
+api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="the tenant's API key")
+
+
+def get_tenant(x_api_key: str | None = Depends(api_key_header),
                services: AppServices = Depends(get_services)) -> str:
-    tenant = services.tenants_by_key.get(x_api_key or "")
+    tenant = services.api_keys.tenant_for(x_api_key)
     if tenant is None:
         raise Unauthorized("missing or unknown API key (header X-API-Key)")
     return tenant

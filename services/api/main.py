@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException
 
 from services.api.cache import LruCache
 from services.api.deps import AppServices
+from services.api.keys import ApiKeyTable
 from services.api.limits import JsonBodyLimit
 from services.api.openapi import add_body_schemas
 from services.api.routes import episodes, health, humans, jobs, scene
@@ -57,12 +58,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     app = FastAPI(title="sitcoms3d", version="0.1.0",
                   description="3D cameras, set structure and actor bodies from TV-show footage.")
-    tenants = settings.tenants_by_key()
-    if not tenants:
+    api_keys = ApiKeyTable.parse(settings.api_keys)
+    if not len(api_keys):
         log.warning("SITCOMS3D_API_KEYS is empty: every request will be refused")
     app.state.services = AppServices(settings=settings, repo=JobRepository.from_url(settings.redis_url),
                                      store=build_store(settings), celery=make_celery(settings),
-                                     tenants_by_key=tenants, models=LruCache(settings.render_model_cache_size))
+                                     api_keys=api_keys, models=LruCache(settings.render_model_cache_size))
 
     @app.exception_handler(Sitcoms3dError)
     async def _product_error(request: Request, exc: Sitcoms3dError) -> JSONResponse:

@@ -1,4 +1,4 @@
-"""`sitcoms3d` command line: run (embedded, no Redis), demo, serve, worker, openapi."""
+"""`sitcoms3d` command line: run (embedded, no Redis), demo, serve, worker, openapi, submit (to a server), api-key."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from services.cli.remote import add_remote_commands
 from shared.contracts.jobs import Stage
 from shared.errors import Sitcoms3dError
 
@@ -92,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     spec = sub.add_parser("openapi", help="write the served OpenAPI document")
     spec.add_argument("--out", default="api-spec/openapi.json")
     spec.set_defaults(func=_cmd_openapi)
+
+    add_remote_commands(sub)
     return parser
 
 

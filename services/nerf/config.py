@@ -107,7 +107,7 @@ class LossConfig(StrictModel):
 
 
 class TrainerConfig(StrictModel):
-    model: ModelConfig = HashModelConfig()
+    model: ModelConfig = Field(default_factory=HashModelConfig)  # a factory: no object default in the JSON schema, which client generators refuse
     loss: LossConfig = LossConfig()
     max_steps: int = Field(30000, ge=1)
     # CPU-tuned: many small steps beat few big ones (fox, 1 thread: 256 rays/step, lr 2e-2 was best).

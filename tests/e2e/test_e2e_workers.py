@@ -18,6 +18,7 @@ import redis
 
 from services.worker.runner import run_job
 from shared.config import Settings
+from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import JobState
 from shared.jobs.repository import JobRepository
 from shared.store.local import LocalStore
@@ -229,3 +230,71 @@ def test_redelivered_task_of_a_finished_job_does_nothing(stack: Stack, synthetic
     after = repo.get_job(done.id)
     assert after.attempts == done.attempts == 1 and after.updated_at == done.updated_at
     assert store.version(cameras_key) == version  # nothing rewritten
+
+
+def test_cli_submit_uploads_waits_with_progress_and_downloads(stack: Stack, synthetic_episode, tmp_path):
+    folder = tmp_path / "upload"
+    shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
+    out = tmp_path / "downloaded"
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli.main", "submit", str(folder), "--server", stack.url(""), "--stages", "sfm",
+         "--options", json.dumps(FAST_SFM), "--wait", "--poll-s", "0.5", "--timeout-s", "400", "--download", str(out)],
+        cwd=REPO_ROOT, env={**stack.env, "SITCOMS3D_API_KEY": HEADERS["X-API-Key"]}, capture_output=True, text=True,
+        timeout=460)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "pipeline succeeded" in done.stdout
+    assert any(line.split()[:2] == ["sfm", "running"] for line in done.stdout.splitlines()), done.stdout
+    cams = CamerasFile.model_validate_json((out / "cameras.json").read_bytes())
+    assert sum(f.registered for f in cams.frames) >= len(cams.frames) - 1 >= 16
+    assert (out / "frames.json").is_file() and (out / "exports" / "nerfstudio" / "transforms.json").is_file()
+
+
+def test_cli_submit_refuses_a_bad_option_before_uploading(stack: Stack, tmp_path):
+    (tmp_path / "ep").mkdir()
+    (tmp_path / "ep" / "a.jpg").write_bytes(b"x")
+    done = subprocess.run([sys.executable, "-m", "services.cli.main", "submit", str(tmp_path / "ep"), "--server",
+                           stack.url(""), "--api-key", "wrong", "--options", '{"sfm": {"max_image_sizee": 1}}'],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "options.sfm.max_image_sizee" in done.stderr
+    done = subprocess.run([sys.executable, "-m", "services.cli.main", "submit", str(tmp_path / "ep"), "--server",
+                           stack.url(""), "--api-key", "wrong"], cwd=REPO_ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "unauthorized" in done.stderr
+
+
+def test_a_generated_client_drives_submit_poll_fetch(stack: Stack, synthetic_episode, tmp_path):
+    from tests.api.test_openapi_consumers import generate_client
+
+    package, _ = generate_client(tmp_path)
+    sys.path.insert(0, str(package.parent))
+    try:
+        from sitcoms3d_generated.api.episodes import create_episode_v1_episodes_post, get_cameras_v1_episodes_episode_id_cameras_get
+        from sitcoms3d_generated.api.jobs import download_artifact_v1_jobs_job_id_artifacts_key_get, get_job_v1_jobs_job_id_get
+        from sitcoms3d_generated.client import AuthenticatedClient
+        from sitcoms3d_generated.models import EpisodeCreate, EpisodeCreated, JobOut
+
+        folder = stack.episodes / "generated_client"
+        shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
+        client = AuthenticatedClient(base_url=stack.url(""), token=HEADERS["X-API-Key"], prefix="",
+                                     auth_header_name="X-API-Key", timeout=httpx.Timeout(60))
+        body = EpisodeCreate.from_dict({"source": {"kind": "folder", "path": str(folder)}, "stages": ["sfm"],
+                                        "options": FAST_SFM})
+        created = create_episode_v1_episodes_post.sync(client=client, body=body)
+        assert isinstance(created, EpisodeCreated), created
+        deadline = time.time() + 400
+        while True:
+            job = get_job_v1_jobs_job_id_get.sync(job_id=created.pipeline_job_id, client=client)
+            assert isinstance(job, JobOut) and time.time() < deadline, job
+            if job.state.value in ("succeeded", "failed", "cancelled"):
+                break
+            time.sleep(0.5)
+        assert job.state.value == "succeeded", job.to_dict()
+        cams = get_cameras_v1_episodes_episode_id_cameras_get.sync(episode_id=created.episode_id, client=client)
+        assert cams.schema == "sitcoms3d.cameras/v1" and len(cams.frames) >= 16
+        raw = download_artifact_v1_jobs_job_id_artifacts_key_get.sync_detailed(
+            job_id=created.pipeline_job_id, key="cameras.json", client=client)
+        assert raw.status_code == 200 and json.loads(raw.content)["frames"][0]["image_name"] == cams.frames[0].image_name
+    finally:
+        sys.path.remove(str(package.parent))
+        for name in [m for m in sys.modules if m.startswith("sitcoms3d_generated")]:
+            del sys.modules[name]
