@@ -50,6 +50,9 @@ class Settings(BaseSettings):
     max_upload_file_bytes: int = 512 * 1024**2
     max_json_body_bytes: int = Field(1024**2, gt=0)  # JSON request bodies (an episode's options, a render)
 
+    # How long an Idempotency-Key stays bound to the episode (and the request) that first used it.
+    idempotency_ttl_s: int = Field(24 * 3600, ge=60)
+
     # Comma-separated "key:tenant" or "sha256:<hex digest>:tenant" entries, several per tenant allowed, e.g.
     # "k1:acme,sha256:9f…:globex" (services/api/keys.py; `sitcoms3d api-key KEY TENANT` prints the hashed form).
     api_keys: str = ""

@@ -12,6 +12,7 @@ class ErrorCode(str, Enum):
     FILE_TOO_LARGE = "file_too_large"
     PATH_NOT_ALLOWED = "path_not_allowed"  # outside the configured allowed roots
     NOT_FOUND = "not_found"
+    IDEMPOTENCY_CONFLICT = "idempotency_conflict"  # the key was used for another request, or that one is unfinished
     UNAUTHORIZED = "unauthorized"  # missing or unknown API key
     INVALID_INPUT = "invalid_input"  # malformed manifest, cameras file, keypoints, request body
     STAGE_NOT_AVAILABLE = "stage_not_available"  # a stage that is not built yet

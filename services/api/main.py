@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 STATUS_BY_CODE = {
     ErrorCode.NOT_FOUND: 404, ErrorCode.UNAUTHORIZED: 401, ErrorCode.PATH_NOT_ALLOWED: 403, ErrorCode.FILE_TOO_LARGE: 413,
-    ErrorCode.MISSING_ARTIFACT: 409, ErrorCode.TRANSIENT: 503, ErrorCode.INTERNAL: 500,
+    ErrorCode.MISSING_ARTIFACT: 409, ErrorCode.IDEMPOTENCY_CONFLICT: 409, ErrorCode.TRANSIENT: 503, ErrorCode.INTERNAL: 500,
 }
 
 

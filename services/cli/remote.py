@@ -45,7 +45,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
         print("error: give --api-key or set SITCOMS3D_API_KEY", file=sys.stderr)
         return EXIT_BAD_INPUT
     options = parse_options(args.options)  # refused here, naming the key, before any upload
-    cameras = CamerasFile.model_validate_json(Path(args.cameras).read_bytes()) if args.cameras else None
+    try:
+        cameras = CamerasFile.model_validate_json(Path(args.cameras).read_bytes()) if args.cameras else None
+    except (OSError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
+        print(f"error: cameras file {args.cameras}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     config = ClientConfig(base_url=args.server, api_key=api_key, retries=args.retries)
     try:
         with Sitcoms3dClient(config) as client:

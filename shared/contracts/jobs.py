@@ -37,6 +37,19 @@ class JobState(str, Enum):
         return self in (JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED)
 
 
+class IdempotencyClaim(BaseModel):
+    """What an Idempotency-Key is bound to: the episode its first request made and a digest of that request."""
+
+    episode_id: str
+    fingerprint: str
+
+    @classmethod
+    def parse_stored(cls, raw: bytes) -> "IdempotencyClaim":
+        if not raw.startswith(b"{"):  # written before claims carried a fingerprint: the bare episode id
+            return cls(episode_id=raw.decode(), fingerprint="")
+        return cls.model_validate_json(raw)
+
+
 class JobError(BaseModel):
     code: ErrorCode
     message: str

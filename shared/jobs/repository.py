@@ -3,7 +3,7 @@
 Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it
 (expires unless renewed); `running` the stage jobs in state running (sorted by when they entered it), for the reaper;
 `episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
-`tenant:<t>:idem:<key>` idempotency key → episode id.
+`tenant:<t>:idem:<key>` an Idempotency-Key's claim (episode id, request fingerprint), expiring.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import redis
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
-from shared.contracts.jobs import EpisodeRecord, JobError, JobRecord, JobState, utcnow
+from shared.contracts.jobs import EpisodeRecord, IdempotencyClaim, JobError, JobRecord, JobState, utcnow
 from shared.errors import ErrorCode, Sitcoms3dError
 
 
@@ -49,14 +49,37 @@ class JobRepository:
         self.r.ping()
 
     # ---- episodes -------------------------------------------------------------------------------------
-    def create_episode(self, episode: EpisodeRecord, jobs: list[JobRecord], idempotency_key: str | None = None
-                       ) -> tuple[EpisodeRecord, bool]:
-        """Store an episode with its jobs. With an idempotency key already used, returns the first episode."""
-        if idempotency_key:
-            idem = self._key("tenant", episode.tenant, "idem", idempotency_key)
-            if not self.r.set(idem, episode.id, nx=True):
-                existing = self.r.get(idem).decode()
-                return self.get_episode(existing, episode.tenant), False
+    def claim_idempotency_key(self, tenant: str, key: str, claim: IdempotencyClaim, ttl_s: int) -> IdempotencyClaim | None:
+        """Reserve `key` for `claim` (expiring after ttl_s); None when reserved, else the claim that holds it."""
+        idem = self._key("tenant", tenant, "idem", key)
+        if self.r.set(idem, claim.model_dump_json(), nx=True, ex=ttl_s):
+            return None
+        raw = self.r.get(idem)
+        if raw is None:  # expired between the two calls: try once more
+            return None if self.r.set(idem, claim.model_dump_json(), nx=True, ex=ttl_s) else self.claim_of(tenant, key)
+        return IdempotencyClaim.parse_stored(raw)
+
+    def claim_of(self, tenant: str, key: str) -> IdempotencyClaim | None:
+        raw = self.r.get(self._key("tenant", tenant, "idem", key))
+        return None if raw is None else IdempotencyClaim.parse_stored(raw)
+
+    def release_idempotency_key(self, tenant: str, key: str, claim: IdempotencyClaim) -> None:
+        """Drop the reservation if it is still `claim`'s (a request that failed before storing its episode)."""
+        idem = self._key("tenant", tenant, "idem", key)
+        with self.r.pipeline(transaction=True) as pipe:
+            try:
+                pipe.watch(idem)
+                raw = pipe.get(idem)
+                if raw is None or IdempotencyClaim.parse_stored(raw).episode_id != claim.episode_id:
+                    return
+                pipe.multi()
+                pipe.delete(idem)
+                pipe.execute()
+            except redis.WatchError:
+                return  # someone else changed it: theirs now
+
+    def create_episode(self, episode: EpisodeRecord, jobs: list[JobRecord]) -> None:
+        """Store an episode with its jobs."""
         score = episode.created_at.timestamp()
         pipe = self.r.pipeline(transaction=True)
         pipe.set(self._key("episode", episode.id), episode.model_dump_json())
@@ -65,7 +88,10 @@ class JobRepository:
             pipe.set(self._key("job", job.id), job.model_dump_json())
             pipe.zadd(self._key("episode", episode.id, "jobs"), {job.id: score + i * 1e-3})
         pipe.execute()
-        return episode, True
+
+    def find_episode(self, episode_id: str) -> EpisodeRecord | None:
+        raw = self.r.get(self._key("episode", episode_id))
+        return None if raw is None else EpisodeRecord.model_validate_json(raw)
 
     def get_episode(self, episode_id: str, tenant: str | None = None) -> EpisodeRecord:
         raw = self.r.get(self._key("episode", episode_id))

@@ -95,6 +95,33 @@ def test_idempotency_key_returns_same_ids(client, tmp_path):
     assert queued_task_ids() == [first, first], "a retry sends the unstarted first stage again, under its own id"
 
 
+def test_an_idempotency_key_reused_for_another_request_is_a_409(client, tmp_path):
+    h = {**ACME, "Idempotency-Key": "req-9"}
+    first = post_folder(client, make_folder(tmp_path, "a"), headers=h)
+    other_folder = post_folder(client, make_folder(tmp_path, "b"), headers=h)
+    other_options = post_folder(client, make_folder(tmp_path, "a2"), headers=h, options={"preset": "quick"})
+    assert first.status_code == 202
+    for r in (other_folder, other_options):
+        assert r.status_code == 409 and r.json()["error"]["code"] == "idempotency_conflict", r.text
+    assert post_folder(client, tmp_path / "episodes" / "a", headers=h).json()["episode_id"] == first.json()["episode_id"]
+
+
+def test_a_duplicate_upload_stores_nothing_and_a_failed_one_frees_its_key(client, settings, tmp_path):
+    h = {**ACME, "Idempotency-Key": "up-1"}
+    files = [("files", ("a.jpg", jpeg_bytes(1), "image/jpeg")), ("files", ("b.jpg", jpeg_bytes(2), "image/jpeg"))]
+    too_big = [("files", ("a.jpg", b"x" * (settings.max_upload_file_bytes + 1), "image/jpeg"))]
+    assert client.post("/v1/episodes", files=too_big, headers=h).status_code == 413
+    a = client.post("/v1/episodes", files=files, headers=h)
+    assert a.status_code == 202, a.text  # the refused upload did not keep the key
+    b = client.post("/v1/episodes", files=files, headers=h)
+    assert b.status_code == 202 and b.json()["episode_id"] == a.json()["episode_id"] and not b.json()["created"]
+    tenant_root = settings.store_root / "tenants" / "acme" / "episodes"
+    assert sorted(p.name for p in tenant_root.iterdir()) == [a.json()["episode_id"]]
+    changed = [("files", ("a.jpg", jpeg_bytes(1), "image/jpeg")), ("files", ("b.jpg", jpeg_bytes(3), "image/jpeg"))]
+    assert client.post("/v1/episodes", files=changed, headers=h).status_code == 409
+    assert sorted(p.name for p in tenant_root.iterdir()) == [a.json()["episode_id"]]
+
+
 def test_a_retry_enqueues_the_first_stage_the_first_request_failed_to(client, tmp_path, monkeypatch):
     from kombu.exceptions import OperationalError
 

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, JobState, Stage
+from shared.contracts.jobs import EpisodeRecord, EpisodeSource, IdempotencyClaim, JobRecord, JobState, Stage
 from shared.jobs.repository import JobNotFound, JobRepository, new_id
 from tests.conftest import TEST_REDIS_URL
 
@@ -34,15 +34,19 @@ def test_records_survive_a_new_client(repo, namespace):
     assert total == 2 and [j.id for j in page] == [jobs[0].id, jobs[1].id]
 
 
-def test_idempotency_key_returns_the_first_episode(repo):
-    first, jobs1 = make_episode()
-    second, jobs2 = make_episode()
-    got1, created1 = repo.create_episode(first, jobs1, idempotency_key="abc")
-    got2, created2 = repo.create_episode(second, jobs2, idempotency_key="abc")
-    assert created1 and not created2
-    assert got2.id == first.id
-    with pytest.raises(JobNotFound):
-        repo.get_job(jobs2[1].id)  # nothing of the duplicate was stored
+def test_an_idempotency_key_is_claimed_once_expires_and_is_released_only_by_its_owner(repo):
+    first = IdempotencyClaim(episode_id="ep_1", fingerprint="f1")
+    second = IdempotencyClaim(episode_id="ep_2", fingerprint="f2")
+    assert repo.claim_idempotency_key("acme", "abc", first, ttl_s=60) is None
+    assert repo.claim_idempotency_key("acme", "abc", second, ttl_s=60) == first
+    assert repo.claim_idempotency_key("globex", "abc", second, ttl_s=60) is None  # keys are per tenant
+    repo.release_idempotency_key("acme", "abc", second)  # not its claim: kept
+    assert repo.claim_of("acme", "abc") == first
+    assert 0 < repo.r.ttl(repo._key("tenant", "acme", "idem", "abc")) <= 60
+    repo.release_idempotency_key("acme", "abc", first)
+    assert repo.claim_of("acme", "abc") is None
+    repo.r.set(repo._key("tenant", "acme", "idem", "old"), "ep_legacy")  # stored before claims had fingerprints
+    assert repo.claim_of("acme", "old") == IdempotencyClaim(episode_id="ep_legacy", fingerprint="")
 
 
 def test_tenants_do_not_see_each_other(repo):

@@ -41,7 +41,9 @@ def _episode_out(ep: EpisodeRecord) -> EpisodeOut:
     return EpisodeOut(**ep.model_dump(include=set(EpisodeView.model_fields)), source_kind=ep.source.kind)
 
 
-@router.post("", status_code=202, response_model=EpisodeCreated, responses=_ERRORS, openapi_extra=_CREATE_BODY)
+@router.post("", status_code=202, response_model=EpisodeCreated, openapi_extra=_CREATE_BODY, responses={
+    **_ERRORS, 409: {"model": ErrorResponse, "description": "the Idempotency-Key was used for a different request, "
+                                                        "or its first request is still being processed"}})
 async def create_episode(request: Request, tenant: str = Depends(get_tenant),
                          svc: AppServices = Depends(get_services),
                          idempotency_key: str | None = Header(None, alias="Idempotency-Key")) -> EpisodeCreated:

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path, PurePosixPath
 
+import redis
 from fastapi import UploadFile
 
 from services.api.deps import AppServices
@@ -17,7 +22,8 @@ from services.worker.inputs import authorise_folder, authorise_s3, parse_s3_url
 from shared.config import Settings
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
-from shared.contracts.jobs import EpisodeRecord, EpisodeSource, JobRecord, JobState, Stage, episode_prefix
+from shared.contracts.jobs import (EpisodeRecord, EpisodeSource, IdempotencyClaim, JobRecord, JobState, Stage,
+                                  episode_prefix)
 from shared.errors import ErrorCode, InputError, Sitcoms3dError
 from shared.jobs.queue import enqueue, revoke
 from shared.jobs.repository import new_id
@@ -88,19 +94,69 @@ def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage],
     return episode, [pipeline, *stage_jobs]
 
 
-def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[JobRecord],
-                        idempotency_key: str | None, cameras: CamerasFile | None) -> EpisodeCreated:
-    if cameras is not None:
-        PrefixedStore(svc.store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, cameras)
-    stored, created = svc.repo.create_episode(episode, jobs, idempotency_key)
-    # The first stage; each stage enqueues the next when it succeeds. A retry with the same Idempotency-Key sends
-    # it again while it has not started: the first request may have failed between storing and enqueueing. A
-    # second task with the same id (enqueue uses the job's id) stands down on the job's lease or state.
-    first = jobs[1] if created else svc.repo.get_job(stored.stage_job_ids[stored.stages[0]])
-    if created or (first.state == JobState.QUEUED and first.started_at is None and first.progress == 0.0):
+def request_fingerprint(stages: list[Stage], options: PipelineOptions, cameras: CamerasFile | None,
+                        source: str, files: list[UploadFile] = ()) -> str:
+    """A digest of what a request asks for (uploaded bytes included): one Idempotency-Key, one request."""
+    digest = hashlib.sha256()
+    head = {"stages": [s.value for s in stages], "options": options.explicit(), "source": source,
+            "cameras": cameras.model_dump(mode="json") if cameras else None}
+    digest.update(json.dumps(head, sort_keys=True).encode())
+    for upload in files:
+        digest.update(b"\0file\0" + (upload.filename or "").encode())
+        upload.file.seek(0)
+        while chunk := upload.file.read(1 << 20):
+            digest.update(chunk)
+        upload.file.seek(0)
+    return digest.hexdigest()
+
+
+def _replay(svc: AppServices, tenant: str, key: str, held: IdempotencyClaim, fingerprint: str) -> EpisodeCreated:
+    """The answer to a repeated Idempotency-Key: the first request's episode, if this is the same request."""
+    if held.fingerprint and held.fingerprint != fingerprint:
+        raise Sitcoms3dError(f"Idempotency-Key {key!r} was used for a different request", ErrorCode.IDEMPOTENCY_CONFLICT)
+    stored = svc.repo.find_episode(held.episode_id)
+    if stored is None or stored.tenant != tenant:
+        raise Sitcoms3dError(f"the first request with Idempotency-Key {key!r} is still being processed: retry shortly",
+                             ErrorCode.IDEMPOTENCY_CONFLICT)
+    # The first request may have failed between storing and enqueueing: send its first stage again while it has not
+    # started. A second task with the same id (enqueue uses the job's id) stands down on the job's lease or state.
+    first = svc.repo.get_job(stored.stage_job_ids[stored.stages[0]])
+    if first.state == JobState.QUEUED and first.started_at is None and first.progress == 0.0:
         enqueue(svc.celery, first)
     return EpisodeCreated(episode_id=stored.id, pipeline_job_id=stored.pipeline_job_id,
-                          stage_job_ids=stored.stage_job_ids, created=created)
+                          stage_job_ids=stored.stage_job_ids, created=False)
+
+
+@contextmanager
+def _idempotent(svc: AppServices, tenant: str, key: str | None, episode_id: str, fingerprint: str
+                ) -> Iterator[EpisodeCreated | None]:
+    """Claim the key before any work (yields the replayed answer when it is taken); a failure releases the claim."""
+    if not key:
+        yield None
+        return
+    claim = IdempotencyClaim(episode_id=episode_id, fingerprint=fingerprint)
+    held = svc.repo.claim_idempotency_key(tenant, key, claim, svc.settings.idempotency_ttl_s)
+    if held is not None:
+        yield _replay(svc, tenant, key, held, fingerprint)
+        return
+    try:
+        yield None
+    except BaseException:
+        # Kept once the episode is stored (the broker failed after it): a retry then re-sends its first stage.
+        with suppress(redis.RedisError):
+            if svc.repo.find_episode(episode_id) is None:
+                svc.repo.release_idempotency_key(tenant, key, claim)
+        raise
+
+
+def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[JobRecord],
+                        cameras: CamerasFile | None) -> EpisodeCreated:
+    if cameras is not None:
+        PrefixedStore(svc.store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, cameras)
+    svc.repo.create_episode(episode, jobs)
+    enqueue(svc.celery, jobs[1])  # the first stage; each stage enqueues the next when it succeeds
+    return EpisodeCreated(episode_id=episode.id, pipeline_job_id=episode.pipeline_job_id,
+                          stage_job_ids=episode.stage_job_ids, created=True)
 
 
 def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idempotency_key: str | None
@@ -117,7 +173,9 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
         assert isinstance(body.source, S3Source)
         source = EpisodeSource(kind="s3", location=check_s3_prefix(tenant, body.source.url, svc.settings))
     episode, jobs = new_episode_records(tenant, source, stages, body.options)
-    return _register_and_start(svc, episode, jobs, idempotency_key, body.cameras)
+    fingerprint = request_fingerprint(stages, body.options, body.cameras, f"{source.kind}:{source.location}")
+    with _idempotent(svc, tenant, idempotency_key, episode.id, fingerprint) as replayed:
+        return replayed or _register_and_start(svc, episode, jobs, body.cameras)
 
 
 def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], stages: list[str],
@@ -133,18 +191,23 @@ def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], s
     episode, jobs = new_episode_records(tenant, EpisodeSource(kind="upload", location=""), stages, options)
     prefix = episode_prefix(tenant, episode.id)
     episode.source.location = f"{prefix}/{keys.INPUT_PREFIX}"
-    store = PrefixedStore(svc.store, prefix)
-    total = 0
-    try:
-        for name, upload in zip(names, files):
-            total += _store_upload(store, keys.INPUT_PREFIX + name, upload, svc.settings.max_upload_file_bytes)
-            if total > svc.settings.max_upload_bytes:
-                raise Sitcoms3dError(f"the upload exceeds {svc.settings.max_upload_bytes} bytes",
-                                     ErrorCode.FILE_TOO_LARGE)
-    except Exception:
-        store.delete_prefix(keys.INPUT_PREFIX)
-        raise
-    return _register_and_start(svc, episode, jobs, idempotency_key, cameras)
+    fingerprint = request_fingerprint(stages, options, cameras, "upload", files) if idempotency_key else ""
+    # Claimed before the files are stored: a duplicate of an upload stores nothing.
+    with _idempotent(svc, tenant, idempotency_key, episode.id, fingerprint) as replayed:
+        if replayed is not None:
+            return replayed
+        store = PrefixedStore(svc.store, prefix)
+        total = 0
+        try:
+            for name, upload in zip(names, files):
+                total += _store_upload(store, keys.INPUT_PREFIX + name, upload, svc.settings.max_upload_file_bytes)
+                if total > svc.settings.max_upload_bytes:
+                    raise Sitcoms3dError(f"the upload exceeds {svc.settings.max_upload_bytes} bytes",
+                                         ErrorCode.FILE_TOO_LARGE)
+        except Exception:
+            store.delete_prefix(keys.INPUT_PREFIX)
+            raise
+        return _register_and_start(svc, episode, jobs, cameras)
 
 
 def _store_upload(store: PrefixedStore, key: str, upload: UploadFile, limit: int) -> int:
