@@ -50,6 +50,8 @@ COMMON_RESPONSES: dict[int | str, dict] = {
 def _error(status: int, code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
     if status == 503:
         headers = {**(headers or {}), "Retry-After": str(RETRY_AFTER_S)}
+    if status == 413:  # the rest of an oversized body is not read: closing the connection stops the sender
+        headers = {**(headers or {}), "Connection": "close"}
     return JSONResponse(status_code=status, content={"error": {"code": code.value, "message": message}},
                         headers=headers)
 

@@ -2,11 +2,12 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Header, Request
 from pydantic import ValidationError
-from starlette.datastructures import UploadFile
+from starlette.concurrency import run_in_threadpool
 
 from services.api.deps import AppServices, PageLimit, PageOffset, get_services, get_tenant
 from services.api.schemas import EpisodeCreate, EpisodeCreated, EpisodeOut, ErrorResponse, Page
 from services.api.services import episodes as episode_service
+from services.api.uploads import ReceivedUpload, UploadLimits, receive_multipart, staging_dir
 from services.pipeline.options import describe_validation_error, parse_options
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -37,6 +38,18 @@ _CREATE_BODY = {
 }
 
 
+def _cameras_part(upload: ReceivedUpload) -> CamerasFile | None:
+    """The optional `cameras` part (a file or a field) as a validated cameras document."""
+    part = next((f for f in upload.files if f.field == "cameras"), None)
+    raw = part.path.read_bytes() if part is not None else upload.fields.get("cameras")
+    if raw is None:
+        return None
+    try:
+        return CamerasFile.model_validate_json(raw)
+    except ValidationError as exc:
+        raise InputError(f"cameras file is not a valid sitcoms3d.cameras/v1 document: {exc}") from exc
+
+
 def _episode_out(ep: EpisodeRecord) -> EpisodeOut:
     return EpisodeOut(**ep.model_dump(include=set(EpisodeView.model_fields)), source_kind=ep.source.kind)
 
@@ -54,18 +67,17 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
         if declared > svc.settings.max_upload_bytes:
             raise Sitcoms3dError(f"the upload ({declared} bytes) exceeds {svc.settings.max_upload_bytes} bytes",
                                  ErrorCode.FILE_TOO_LARGE)
-        form = await request.form(max_files=100_000, max_fields=100)
-        files = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
-        stages = [s.strip() for s in str(form.get("stages") or "sfm").split(",") if s.strip()]
-        options = parse_options(form.get("options"))  # type: ignore[arg-type]
-        cameras = None
-        cam_part = form.get("cameras")
-        if isinstance(cam_part, UploadFile):
-            try:
-                cameras = CamerasFile.model_validate_json(await cam_part.read())
-            except ValidationError as exc:
-                raise InputError(f"cameras file is not a valid sitcoms3d.cameras/v1 document: {exc}") from exc
-        return episode_service.create_from_upload(svc, tenant, files, stages, options, cameras, idempotency_key)
+        limits = UploadLimits(max_file_bytes=svc.settings.max_upload_file_bytes,
+                              max_total_bytes=svc.settings.max_upload_bytes,
+                              max_field_bytes=svc.settings.max_json_body_bytes)
+        with staging_dir(svc.settings.work_dir) as staging:
+            upload = await receive_multipart(request, limits, staging)
+            stages = [s.strip() for s in (upload.fields.get("stages") or b"sfm").decode().split(",") if s.strip()]
+            options = parse_options(upload.fields.get("options"))
+            cameras = _cameras_part(upload)
+            files = [f for f in upload.files if f.field == "files"]
+            return await run_in_threadpool(episode_service.create_from_upload, svc, tenant, files, stages, options,
+                                           cameras, idempotency_key)
     if not content_type.startswith("application/json"):
         raise InputError("send application/json (folder or S3 source) or multipart/form-data (files)")
     try:

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path, PurePosixPath
 
 import redis
-from fastapi import UploadFile
 
 from services.api.deps import AppServices
+from services.api.uploads import ReceivedFile
 from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source
 from services.humans.config import OPERATOR_KEYS as HUMANS_OPERATOR_KEYS
 from services.ingest.config import IngestConfig
@@ -95,18 +94,14 @@ def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage],
 
 
 def request_fingerprint(stages: list[Stage], options: PipelineOptions, cameras: CamerasFile | None,
-                        source: str, files: list[UploadFile] = ()) -> str:
+                        source: str, files: Sequence[ReceivedFile] = ()) -> str:
     """A digest of what a request asks for (uploaded bytes included): one Idempotency-Key, one request."""
     digest = hashlib.sha256()
     head = {"stages": [s.value for s in stages], "options": options.explicit(), "source": source,
             "cameras": cameras.model_dump(mode="json") if cameras else None}
     digest.update(json.dumps(head, sort_keys=True).encode())
     for upload in files:
-        digest.update(b"\0file\0" + (upload.filename or "").encode())
-        upload.file.seek(0)
-        while chunk := upload.file.read(1 << 20):
-            digest.update(chunk)
-        upload.file.seek(0)
+        digest.update(f"\0file\0{upload.name}\0{upload.sha256}".encode())
     return digest.hexdigest()
 
 
@@ -178,49 +173,33 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
         return replayed or _register_and_start(svc, episode, jobs, body.cameras)
 
 
-def create_from_upload(svc: AppServices, tenant: str, files: list[UploadFile], stages: list[str],
+def create_from_upload(svc: AppServices, tenant: str, files: list[ReceivedFile], stages: list[str],
                        options: PipelineOptions, cameras: CamerasFile | None, idempotency_key: str | None
                        ) -> EpisodeCreated:
+    """An episode from files received into a staging folder (services/api/uploads.py, limits already enforced)."""
     refuse_operator_options(options)
     stages = plan_stages(stages)
     if not files:
         raise Sitcoms3dError("the upload holds no file", ErrorCode.EMPTY_EPISODE)
-    names = [safe_upload_name(f.filename or "") for f in files]
+    names = [safe_upload_name(f.name) for f in files]
     if len(set(names)) != len(names):
         raise InputError("the upload names the same file twice")
     episode, jobs = new_episode_records(tenant, EpisodeSource(kind="upload", location=""), stages, options)
     prefix = episode_prefix(tenant, episode.id)
     episode.source.location = f"{prefix}/{keys.INPUT_PREFIX}"
-    fingerprint = request_fingerprint(stages, options, cameras, "upload", files) if idempotency_key else ""
+    fingerprint = request_fingerprint(stages, options, cameras, "upload", files)
     # Claimed before the files are stored: a duplicate of an upload stores nothing.
     with _idempotent(svc, tenant, idempotency_key, episode.id, fingerprint) as replayed:
         if replayed is not None:
             return replayed
         store = PrefixedStore(svc.store, prefix)
-        total = 0
         try:
             for name, upload in zip(names, files):
-                total += _store_upload(store, keys.INPUT_PREFIX + name, upload, svc.settings.max_upload_file_bytes)
-                if total > svc.settings.max_upload_bytes:
-                    raise Sitcoms3dError(f"the upload exceeds {svc.settings.max_upload_bytes} bytes",
-                                         ErrorCode.FILE_TOO_LARGE)
+                store.put_file(keys.INPUT_PREFIX + name, upload.path)
         except Exception:
             store.delete_prefix(keys.INPUT_PREFIX)
             raise
         return _register_and_start(svc, episode, jobs, cameras)
-
-
-def _store_upload(store: PrefixedStore, key: str, upload: UploadFile, limit: int) -> int:
-    size = 0
-    with tempfile.NamedTemporaryFile(prefix="sitcoms3d-upload-") as tmp:
-        while chunk := upload.file.read(1 << 20):
-            size += len(chunk)
-            if size > limit:
-                raise Sitcoms3dError(f"file {upload.filename!r} exceeds {limit} bytes", ErrorCode.FILE_TOO_LARGE)
-            tmp.write(chunk)
-        tmp.flush()
-        store.put_file(key, Path(tmp.name))
-    return size
 
 
 def cancel(svc: AppServices, job: JobRecord) -> JobRecord:
