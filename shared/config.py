@@ -27,6 +27,16 @@ class TenantSources(BaseModel):
         return urls
 
 
+class TenantLimits(BaseModel):
+    """What one tenant may use at once; None lifts a limit."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    requests_per_minute: int | None = Field(1200, gt=0)
+    max_active_pipelines: int | None = Field(20, gt=0)  # pipelines queued or running
+    max_upload_bytes: int | None = Field(None, gt=0)  # one upload; None: the service's max_upload_bytes
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SITCOMS3D_", env_nested_delimiter="__")
 
@@ -46,6 +56,9 @@ class Settings(BaseSettings):
     # Per-tenant source roots, e.g. '{"ta": {"s3": ["s3://media-ta/"], "folder": ["/data/ta"]}}'. A tenant's own
     # `folder` list wins over `allowed_roots`; S3 sources are accepted only under the tenant's `s3` roots.
     tenant_sources: dict[str, TenantSources] = {}
+    # Limits of a tenant without its own entry in `tenant_limits` (JSON, e.g. '{"ta": {"requests_per_minute": 60}}').
+    default_tenant_limits: TenantLimits = TenantLimits()
+    tenant_limits: dict[str, TenantLimits] = {}
     max_upload_bytes: int = 2 * 1024**3
     max_upload_file_bytes: int = 512 * 1024**2
     max_json_body_bytes: int = Field(1024**2, gt=0)  # JSON request bodies (an episode's options, a render)
@@ -76,6 +89,13 @@ class Settings(BaseSettings):
     render_max_pixels: int = Field(1024 * 1024, gt=0)
     render_model_cache_size: int = Field(2, ge=1)
     render_device: Literal["auto", "cpu", "cuda"] = "auto"
+
+    def limits_for(self, tenant: str) -> TenantLimits:
+        return self.tenant_limits.get(tenant, self.default_tenant_limits)
+
+    def upload_limit_for(self, tenant: str) -> int:
+        own = self.limits_for(tenant).max_upload_bytes
+        return min(own, self.max_upload_bytes) if own else self.max_upload_bytes
 
     def celery_broker(self) -> str:
         return self.broker_url or self.redis_url

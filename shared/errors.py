@@ -12,6 +12,7 @@ class ErrorCode(str, Enum):
     FILE_TOO_LARGE = "file_too_large"
     PATH_NOT_ALLOWED = "path_not_allowed"  # outside the configured allowed roots
     NOT_FOUND = "not_found"
+    RATE_LIMITED = "rate_limited"  # the tenant's request rate or number of unfinished pipelines is at its limit
     IDEMPOTENCY_CONFLICT = "idempotency_conflict"  # the key was used for another request, or that one is unfinished
     UNAUTHORIZED = "unauthorized"  # missing or unknown API key
     INVALID_INPUT = "invalid_input"  # malformed manifest, cameras file, keypoints, request body
@@ -64,3 +65,14 @@ class TransientError(Sitcoms3dError):
 
     code = ErrorCode.TRANSIENT
     retryable = True
+
+
+class RateLimited(Sitcoms3dError):
+    """Over a per-tenant limit: answered 429 with Retry-After."""
+
+    code = ErrorCode.RATE_LIMITED
+    retryable = True
+
+    def __init__(self, message: str, retry_after_s: int) -> None:
+        super().__init__(message)
+        self.retry_after_s = max(1, retry_after_s)

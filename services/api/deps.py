@@ -13,7 +13,7 @@ from services.api.cache import LruCache
 from services.api.keys import ApiKeyTable
 from services.nerf.trainer import LoadedModel
 from shared.config import Settings
-from shared.errors import ErrorCode, Sitcoms3dError
+from shared.errors import ErrorCode, RateLimited, Sitcoms3dError
 from shared.jobs.repository import JobRepository
 from shared.store.base import ObjectStore
 
@@ -53,4 +53,9 @@ def get_tenant(x_api_key: str | None = Depends(api_key_header),
     tenant = services.api_keys.tenant_for(x_api_key)
     if tenant is None:
         raise Unauthorized("missing or unknown API key (header X-API-Key)")
+    rpm = services.settings.limits_for(tenant).requests_per_minute
+    if rpm is not None:
+        count, window_left_s = services.repo.count_request(tenant)
+        if count > rpm:
+            raise RateLimited(f"more than {rpm} requests in a minute", retry_after_s=window_left_s)
     return tenant

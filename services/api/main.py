@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 STATUS_BY_CODE = {
     ErrorCode.NOT_FOUND: 404, ErrorCode.UNAUTHORIZED: 401, ErrorCode.PATH_NOT_ALLOWED: 403, ErrorCode.FILE_TOO_LARGE: 413,
-    ErrorCode.MISSING_ARTIFACT: 409, ErrorCode.IDEMPOTENCY_CONFLICT: 409, ErrorCode.TRANSIENT: 503, ErrorCode.INTERNAL: 500,
+    ErrorCode.MISSING_ARTIFACT: 409, ErrorCode.IDEMPOTENCY_CONFLICT: 409, ErrorCode.RATE_LIMITED: 429, ErrorCode.TRANSIENT: 503, ErrorCode.INTERNAL: 500,
 }
 
 
@@ -42,6 +42,8 @@ RETRY_AFTER_S = 5  # told to clients on a 503: Redis or the broker restarting ta
 COMMON_RESPONSES: dict[int | str, dict] = {
     413: {"model": ErrorResponse, "description": "a JSON body over max_json_body_bytes"},
     422: {"model": ErrorResponse, "description": "invalid parameters or body"},
+    429: {"model": ErrorResponse, "description": "over the tenant's request rate or unfinished-pipeline limit",
+          "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}},
     503: {"model": ErrorResponse, "description": "Redis, the broker or the store is unreachable: retry later",
           "headers": {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}},
 }
@@ -69,7 +71,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(Sitcoms3dError)
     async def _product_error(request: Request, exc: Sitcoms3dError) -> JSONResponse:
-        return _error(STATUS_BY_CODE.get(exc.code, 422), exc.code, exc.message)
+        retry_after = getattr(exc, "retry_after_s", None)
+        return _error(STATUS_BY_CODE.get(exc.code, 422), exc.code, exc.message,
+                      {"Retry-After": str(retry_after)} if retry_after else None)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

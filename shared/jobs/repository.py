@@ -3,6 +3,7 @@
 Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it
 (expires unless renewed); `running` the stage jobs in state running (sorted by when they entered it), for the reaper;
 `episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
+`tenant:<t>:active` its unfinished pipeline jobs; `tenant:<t>:rate:<minute>` its request count;
 `tenant:<t>:idem:<key>` an Idempotency-Key's claim (episode id, request fingerprint), expiring.
 """
 
@@ -84,10 +85,32 @@ class JobRepository:
         pipe = self.r.pipeline(transaction=True)
         pipe.set(self._key("episode", episode.id), episode.model_dump_json())
         pipe.zadd(self._key("tenant", episode.tenant, "episodes"), {episode.id: score})
+        pipe.sadd(self._key("tenant", episode.tenant, "active"), episode.pipeline_job_id)
         for i, job in enumerate(jobs):
             pipe.set(self._key("job", job.id), job.model_dump_json())
             pipe.zadd(self._key("episode", episode.id, "jobs"), {job.id: score + i * 1e-3})
         pipe.execute()
+
+    def active_pipelines(self, tenant: str) -> int:
+        """The tenant's pipelines not yet finished; finished (or vanished) ones leave the set as they are seen."""
+        key = self._key("tenant", tenant, "active")
+        ids = [i.decode() for i in self.r.smembers(key)]
+        raws = self.r.mget([self._key("job", i) for i in ids]) if ids else []
+        done = [i for i, raw in zip(ids, raws) if raw is None or JobRecord.model_validate_json(raw).state.terminal]
+        if done:
+            self.r.srem(key, *done)
+        return len(ids) - len(done)
+
+    def count_request(self, tenant: str, window_s: int = 60) -> tuple[int, int]:
+        """Count one request in the tenant's current window: (requests so far in it, seconds until it ends)."""
+        now = time.time()
+        window = int(now // window_s)
+        key = self._key("tenant", tenant, "rate", str(window))
+        pipe = self.r.pipeline(transaction=True)
+        pipe.incr(key)
+        pipe.expire(key, 2 * window_s)
+        count, _ = pipe.execute()
+        return int(count), int((window + 1) * window_s - now) + 1
 
     def find_episode(self, episode_id: str) -> EpisodeRecord | None:
         raw = self.r.get(self._key("episode", episode_id))

@@ -62,13 +62,13 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
                          idempotency_key: str | None = Header(None, alias="Idempotency-Key")) -> EpisodeCreated:
     """Submit an episode: a server folder or S3 prefix (JSON body) or the files themselves (multipart)."""
     content_type = request.headers.get("content-type", "")
+    episode_service.check_capacity(svc, tenant, idempotency_key)  # before reading any of the body
     if content_type.startswith("multipart/form-data"):
+        max_total = svc.settings.upload_limit_for(tenant)
         declared = int(request.headers.get("content-length") or 0)
-        if declared > svc.settings.max_upload_bytes:
-            raise Sitcoms3dError(f"the upload ({declared} bytes) exceeds {svc.settings.max_upload_bytes} bytes",
-                                 ErrorCode.FILE_TOO_LARGE)
-        limits = UploadLimits(max_file_bytes=svc.settings.max_upload_file_bytes,
-                              max_total_bytes=svc.settings.max_upload_bytes,
+        if declared > max_total:
+            raise Sitcoms3dError(f"the upload ({declared} bytes) exceeds {max_total} bytes", ErrorCode.FILE_TOO_LARGE)
+        limits = UploadLimits(max_file_bytes=svc.settings.max_upload_file_bytes, max_total_bytes=max_total,
                               max_field_bytes=svc.settings.max_json_body_bytes)
         with staging_dir(svc.settings.work_dir) as staging:
             upload = await receive_multipart(request, limits, staging)

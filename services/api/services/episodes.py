@@ -23,7 +23,7 @@ from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.jobs import (EpisodeRecord, EpisodeSource, IdempotencyClaim, JobRecord, JobState, Stage,
                                   episode_prefix)
-from shared.errors import ErrorCode, InputError, Sitcoms3dError
+from shared.errors import ErrorCode, InputError, RateLimited, Sitcoms3dError
 from shared.jobs.queue import enqueue, revoke
 from shared.jobs.repository import new_id
 from shared.paths import check_path_text
@@ -91,6 +91,17 @@ def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage],
     episode = EpisodeRecord(id=episode_id, tenant=tenant, source=source, stages=stages, pipeline_job_id=pipeline_id,
                             stage_job_ids={j.stage: j.id for j in stage_jobs}, options=options.explicit())
     return episode, [pipeline, *stage_jobs]
+
+
+def check_capacity(svc: AppServices, tenant: str, idempotency_key: str | None) -> None:
+    """Refuse (429) a new episode while the tenant has its limit of unfinished pipelines; a repeat of an accepted
+    request (its Idempotency-Key already claimed) is answered as before."""
+    limit = svc.settings.limits_for(tenant).max_active_pipelines
+    if limit is None or (idempotency_key and svc.repo.claim_of(tenant, idempotency_key) is not None):
+        return
+    if svc.repo.active_pipelines(tenant) >= limit:
+        raise RateLimited(f"{limit} pipelines of this tenant are queued or running: submit when one finishes",
+                          retry_after_s=30)
 
 
 def request_fingerprint(stages: list[Stage], options: PipelineOptions, cameras: CamerasFile | None,
