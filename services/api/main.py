@@ -10,6 +10,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from kombu.exceptions import OperationalError as BrokerUnreachable
 from starlette.exceptions import HTTPException
+from starlette.routing import Match
 
 from services.api.cache import LruCache
 from services.api.deps import AppServices
@@ -58,6 +59,15 @@ def _error(status: int, code: ErrorCode, message: str, headers: dict[str, str] |
                         headers=headers)
 
 
+def _methods_on_path(app: FastAPI, request: Request) -> list[str]:
+    methods: set[str] = set()
+    for route in app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "GET"})
+        if match != Match.NONE and getattr(route, "methods", None):
+            methods |= set(route.methods)
+    return sorted(methods)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     app = FastAPI(title="sitcoms3d", version="0.1.0",
@@ -88,8 +98,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if exc.status_code == 400:  # a body that cannot be parsed (not UTF-8, broken multipart): like bad JSON
             return _error(422, ErrorCode.INVALID_INPUT, str(exc.detail))
         default = ErrorCode.INVALID_INPUT if exc.status_code < 500 else ErrorCode.INTERNAL
-        return _error(exc.status_code, CODE_BY_HTTP_STATUS.get(exc.status_code, default), str(exc.detail),
-                      exc.headers)
+        headers = exc.headers
+        if exc.status_code == 405:  # Starlette names only the first route on the path: name every method served
+            headers = {**(headers or {}), "Allow": ", ".join(_methods_on_path(app, request))}
+        return _error(exc.status_code, CODE_BY_HTTP_STATUS.get(exc.status_code, default), str(exc.detail), headers)
 
     @app.exception_handler(redis.ConnectionError)
     @app.exception_handler(redis.TimeoutError)

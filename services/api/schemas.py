@@ -16,12 +16,12 @@ T = TypeVar("T")
 
 
 class FolderSource(StrictModel):
-    kind: Literal["folder"] = "folder"
+    kind: Literal["folder"]  # required: it picks the source type
     path: str = Field(description="server-side folder under one of the configured allowed roots")
 
 
 class S3Source(StrictModel):
-    kind: Literal["s3"] = "s3"
+    kind: Literal["s3"]
     url: str = Field(description="s3://bucket/prefix holding the episode's files")
 
 
