@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -83,12 +84,23 @@ class Settings(BaseSettings):
     # How long a worker's Redis calls keep retrying through a Redis outage before giving up.
     redis_retry_s: float = Field(60.0, ge=0)
     stage_time_limit_s: int = 10 * 3600
-    work_dir: Path | None = None  # scratch space for stages; default: system temp
+    work_dir: Path | None = None  # scratch space for stages and upload staging; default: system temp
+    # Left-overs of killed processes (upload staging, store files of episodes never recorded, `.part` writes) are
+    # swept once this old; a dead job's scratch folder once its lease has lapsed (services/worker/sweep.py).
+    sweep_grace_s: int = Field(3600, ge=60)
+    sweep_interval_s: float = Field(600.0, gt=0)
 
     # POST /v1/episodes/{id}/render: largest image, loaded NeRFs kept in memory, torch device.
     render_max_pixels: int = Field(1024 * 1024, gt=0)
     render_model_cache_size: int = Field(2, ge=1)
     render_device: Literal["auto", "cpu", "cuda"] = "auto"
+
+    def scratch_root(self) -> Path:
+        return self.work_dir or Path(tempfile.gettempdir())
+
+    def upload_staging_root(self) -> Path:
+        """Where the API receives multipart uploads (services/api/uploads.py); swept by services/worker/sweep.py."""
+        return self.scratch_root() / "sitcoms3d-uploads"
 
     def limits_for(self, tenant: str) -> TenantLimits:
         return self.tenant_limits.get(tenant, self.default_tenant_limits)

@@ -48,9 +48,8 @@ class ReceivedUpload:
 
 
 @contextmanager
-def staging_dir(work_dir: Path | None) -> Iterator[Path]:
-    """A private folder under the configured work dir (else the system temp dir), gone afterwards whatever happens."""
-    root = (work_dir / "uploads") if work_dir else Path(tempfile.gettempdir()) / "sitcoms3d-uploads"
+def staging_dir(root: Path) -> Iterator[Path]:
+    """A private folder under `root` (Settings.upload_staging_root()), gone afterwards whatever happens."""
     root.mkdir(parents=True, exist_ok=True)
     path = Path(tempfile.mkdtemp(prefix="upload-", dir=root))
     try:

@@ -1,4 +1,5 @@
-"""`sitcoms3d` command line: run (embedded, no Redis), demo, serve, worker, openapi, submit (to a server), api-key."""
+"""`sitcoms3d` command line: run (embedded, no Redis), demo, serve, worker, sweep, openapi, submit (to a server),
+api-key."""
 
 from __future__ import annotations
 
@@ -47,6 +48,18 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     os.execv(sys.executable, argv)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from services.worker.sweep import sweep
+    from shared.config import Settings
+    from shared.jobs.repository import JobRepository
+    from shared.store import build_store
+
+    settings = Settings()
+    report = sweep(settings, JobRepository.from_url(settings.redis_url), build_store(settings))
+    print(report.model_dump_json(indent=1))
+    return 0
+
+
 def _cmd_openapi(args: argparse.Namespace) -> int:
     from services.api.openapi import write_spec
 
@@ -89,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--concurrency", type=int, default=1)
     worker.add_argument("--loglevel", default="INFO")
     worker.set_defaults(func=_cmd_worker)
+
+    sweep = sub.add_parser("sweep", help="remove what killed workers and uploads left behind (one pass; workers run "
+                                         "it every SITCOMS3D_SWEEP_INTERVAL_S)")
+    sweep.set_defaults(func=_cmd_sweep)
 
     spec = sub.add_parser("openapi", help="write the served OpenAPI document")
     spec.add_argument("--out", default="api-spec/openapi.json")

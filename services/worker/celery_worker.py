@@ -76,7 +76,7 @@ def create_app(settings: Settings | None = None) -> Celery:
     @worker_ready.connect(weak=False)
     def start_reaper(**_) -> None:
         svc = services()
-        reapers.append(ReaperThread(svc.repo, svc.settings, svc.enqueue).start())
+        reapers.append(ReaperThread(svc.repo, svc.settings, svc.enqueue, svc.store).start())
 
     @worker_shutting_down.connect(weak=False)
     def stop_reaper(**_) -> None:

@@ -14,10 +14,12 @@ import time
 from pydantic import Field
 
 from services.worker.runner import Enqueue, give_up
+from services.worker.sweep import sweep
 from shared.config import Settings
 from shared.contracts.jobs import JobState
 from shared.jobs.repository import JobNotFound, JobRepository
 from shared.stage_contract import StrictModel
+from shared.store.base import ObjectStore
 
 log = logging.getLogger(__name__)
 
@@ -62,10 +64,13 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
 
 
 class ReaperThread:
-    """Runs `reap` every `settings.reap_interval_s` until stopped; a failed pass (Redis down) is retried next time."""
+    """Runs `reap` every `settings.reap_interval_s`, and the sweep of crash left-overs every `sweep_interval_s` (given
+    the store), until stopped; a failed pass (Redis down) is retried next time."""
 
-    def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue) -> None:
-        self.repo, self.settings, self.enqueue = repo, settings, enqueue
+    def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue, store: ObjectStore | None = None
+                 ) -> None:
+        self.repo, self.settings, self.enqueue, self.store = repo, settings, enqueue, store
+        self._next_sweep = time.monotonic() + settings.reap_interval_s
         self._orphaned_since: dict[str, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sitcoms3d-reaper", daemon=True)
@@ -76,6 +81,12 @@ class ReaperThread:
                 reap(self.repo, self.settings, self.enqueue, self._orphaned_since)
             except Exception:  # noqa: BLE001 - the next pass tries again
                 log.exception("reaper pass failed")
+            if self.store is not None and time.monotonic() >= self._next_sweep:
+                self._next_sweep = time.monotonic() + self.settings.sweep_interval_s
+                try:
+                    sweep(self.settings, self.repo, self.store)
+                except Exception:  # noqa: BLE001
+                    log.exception("sweep pass failed")
 
     def start(self) -> "ReaperThread":
         self._thread.start()

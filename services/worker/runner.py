@@ -40,6 +40,18 @@ class LeaseHeld(Exception):
         self.job_id, self.holder = job_id, holder
 
 
+SCRATCH_PREFIX = "sitcoms3d-job-"
+SCRATCH_OWNER_FILE = "LEASE_OWNER"
+
+
+def job_scratch(settings: Settings, job_id: str, owner: str) -> tempfile.TemporaryDirectory:
+    """The job's scratch folder, named by its job and holding its lease owner: if the worker is killed, the sweep
+    (services/worker/sweep.py) removes it once that owner's lease has lapsed."""
+    scratch = tempfile.TemporaryDirectory(prefix=f"{SCRATCH_PREFIX}{job_id}-", dir=settings.scratch_root())
+    (Path(scratch.name) / SCRATCH_OWNER_FILE).write_text(owner)
+    return scratch
+
+
 def worker_identity() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
@@ -133,7 +145,7 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
     ctx = RedisStageContext(repo, job.id, heartbeat)
     state, message, error, artifacts = JobState.FAILED, "", None, None
     try:
-        with heartbeat, tempfile.TemporaryDirectory(prefix="sitcoms3d-job-", dir=settings.work_dir) as scratch:
+        with heartbeat, job_scratch(settings, job.id, owner) as scratch:
             options = parse_options(episode.options)  # validated at submit; again here, as stored
             episode_dir = (materialize_episode(episode, episode_store, Path(scratch), settings)
                            if reads_media(job.stage) else None)

@@ -26,6 +26,7 @@ class ObjectNotFound(Sitcoms3dError):
 class ObjectInfo(BaseModel):
     key: str
     size: int
+    modified: float = 0.0  # unix time of the last write (0 where the store does not say)
 
 
 MAX_KEY_BYTES = 1024  # S3's limit; keeps a local store's paths far below PATH_MAX

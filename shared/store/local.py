@@ -106,11 +106,25 @@ class LocalStore(ObjectStore):
                 continue
             key = path.relative_to(self.root).as_posix()
             if key.startswith(prefix):
-                out.append(ObjectInfo(key=key, size=path.stat().st_size))
+                stat = path.stat()
+                out.append(ObjectInfo(key=key, size=stat.st_size, modified=stat.st_mtime))
         return sorted(out, key=lambda i: i.key)
 
     def delete(self, key: str) -> None:
         self._path(key).unlink(missing_ok=True)
+
+    def remove_stale_partials(self, before: float) -> int:
+        """Delete `.part` files (writes a killed process never finished) last touched before `before`; bytes freed."""
+        freed = 0
+        for path in self.root.rglob("*.part"):
+            try:
+                stat = path.stat()
+                if path.is_file() and stat.st_mtime < before:
+                    path.unlink()
+                    freed += stat.st_size
+            except FileNotFoundError:
+                continue
+        return freed
 
     def ping(self) -> None:
         if not os.access(self.root, os.W_OK):

@@ -96,7 +96,8 @@ class S3Store(ObjectStore):
         paginator = self.client.get_paginator("list_objects_v2")
         for page in paginator.paginate(Bucket=self.bucket, Prefix=base + prefix):
             for obj in page.get("Contents", []):
-                out.append(ObjectInfo(key=obj["Key"][len(base):], size=int(obj["Size"])))
+                out.append(ObjectInfo(key=obj["Key"][len(base):], size=int(obj["Size"]),
+                                      modified=obj["LastModified"].timestamp()))
         return sorted(out, key=lambda i: i.key)
 
     def delete(self, key: str) -> None:

@@ -77,7 +77,7 @@ def test_an_oversized_chunked_upload_is_refused_within_the_first_limit(server, t
     # refused after about one file limit (8 MiB) of bytes, plus what the sockets buffered: never the whole GiB
     assert body.sent <= settings.max_upload_file_bytes + 16 * MiB, body.sent
     assert time.perf_counter() - t0 < 30
-    assert list((tmp_path / "work" / "uploads").iterdir()) == []  # the staging folder is gone
+    assert list((tmp_path / "work" / "sitcoms3d-uploads").iterdir()) == []  # the staging folder is gone
     assert not (tmp_path / "store" / "tenants").exists()
 
 
@@ -97,7 +97,7 @@ def test_health_answers_while_a_large_upload_streams(server, tmp_path):
     upload.join()
     assert result["r"] is not None and result["r"].status_code == 202, result["r"] and result["r"].text
     assert float(np.percentile(latencies, 99)) < 0.25, sorted(latencies)[-5:]
-    assert list((tmp_path / "work" / "uploads").iterdir()) == []
+    assert list((tmp_path / "work" / "sitcoms3d-uploads").iterdir()) == []
     stored = list((tmp_path / "store" / "tenants" / "acme" / "episodes").glob("*/input/a.mp4"))
     assert len(stored) == 1 and stored[0].stat().st_size == body.sent
 
