@@ -92,6 +92,11 @@ class Settings(BaseSettings):
 
     # POST /v1/episodes/{id}/render: largest image, loaded NeRFs kept in memory, torch device.
     render_max_pixels: int = Field(1024 * 1024, gt=0)
+    # Renders at once per API process (more answer 503 at once), the time one may take (checked between bands of
+    # render_band_pixels: a bigger image is refused with 422, and memory stays bounded by a band).
+    render_concurrency: int = Field(1, ge=1)
+    render_time_limit_s: float = Field(60.0, gt=0)
+    render_band_pixels: int = Field(32768, gt=0)
     render_model_cache_size: int = Field(2, ge=1)
     render_device: Literal["auto", "cpu", "cuda"] = "auto"
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from celery import Celery
 from fastapi import Depends, Query, Request
@@ -12,6 +12,9 @@ from fastapi.security import APIKeyHeader
 from services.api.cache import LruCache
 from services.api.keys import ApiKeyTable
 from services.nerf.trainer import LoadedModel
+
+if TYPE_CHECKING:
+    from services.api.services.scene import RenderGate
 from shared.config import Settings
 from shared.errors import ErrorCode, RateLimited, Sitcoms3dError
 from shared.jobs.repository import JobRepository
@@ -38,6 +41,7 @@ class AppServices:
     celery: Celery
     api_keys: ApiKeyTable
     models: LruCache[tuple[str, str], LoadedModel]  # (episode prefix, checkpoint version) -> loaded NeRF
+    render_gate: "RenderGate"
 
 
 def get_services(request: Request) -> AppServices:

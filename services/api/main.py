@@ -19,6 +19,7 @@ from services.api.limits import JsonBodyLimit
 from services.api.openapi import add_body_schemas
 from services.api.routes import episodes, health, humans, jobs, scene
 from services.api.schemas import EpisodeCreate, ErrorResponse
+from services.api.services.scene import RenderGate
 from services.pipeline.options import describe_validation_error
 from shared.config import Settings
 from shared.errors import ErrorCode, Sitcoms3dError
@@ -77,7 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.warning("SITCOMS3D_API_KEYS is empty: every request will be refused")
     app.state.services = AppServices(settings=settings, repo=JobRepository.from_url(settings.redis_url),
                                      store=build_store(settings), celery=make_celery(settings),
-                                     api_keys=api_keys, models=LruCache(settings.render_model_cache_size))
+                                     api_keys=api_keys, models=LruCache(settings.render_model_cache_size),
+                                     render_gate=RenderGate(settings.render_concurrency))
 
     @app.exception_handler(Sitcoms3dError)
     async def _product_error(request: Request, exc: Sitcoms3dError) -> JSONResponse:

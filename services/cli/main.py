@@ -35,7 +35,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    uvicorn.run("services.api.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers)
+    # In-flight requests get this long after SIGTERM; a render checks its own time budget between bands.
+    uvicorn.run("services.api.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
+                timeout_graceful_shutdown=args.graceful_shutdown_s)
     return 0
 
 
@@ -95,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--workers", type=int, default=1)
+    serve.add_argument("--graceful-shutdown-s", type=int, default=15,
+                       help="after SIGTERM, how long in-flight requests may finish")
     serve.set_defaults(func=_cmd_serve)
 
     worker = sub.add_parser("worker", help="start a Celery worker for one or more stage queues")

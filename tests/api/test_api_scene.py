@@ -14,7 +14,7 @@ import torch
 from fastapi.testclient import TestClient
 
 from services.api.main import create_app
-from services.nerf.export import density_grid
+from services.nerf.export import density_grid, render_camera
 from services.nerf.scene_box import SceneBox, SceneBoxConfig
 from services.nerf.trainer import load_model, train
 from shared.config import Settings
@@ -177,3 +177,29 @@ def test_bad_render_requests_are_refused(staged):
     assert post_render(c, ep, {**camera_body(scene, name), "camtoworld": squashed}).status_code == 422
     assert post_render(c, ep, {**camera_body(scene, name), "fx": -1}).status_code == 422
     assert post_render(c, ep, camera_body(scene, name), headers=GLOBEX).status_code == 404
+
+
+def test_a_banded_render_equals_the_whole_image(trained):
+    from services.api.services.scene import render_bands
+
+    scene, out = trained
+    model = load_model(out / keys.NERF_CHECKPOINT, "cpu")[0]
+    frame = scene.cameras.by_name()[scene.train_names[1]]
+    whole = render_camera(model, frame.K(), frame.c2w(), 40, 40)
+    banded = render_bands(model, frame.K(), frame.c2w(), 40, 40, None, band_pixels=7 * 40, deadline=float("inf"))
+    assert banded.rgb.shape == (40, 40, 3)
+    assert np.abs(banded.rgb.astype(int) - whole.rgb.astype(int)).max() <= 1
+    assert np.allclose(banded.depth, whole.depth, atol=1e-3)
+
+
+def test_renders_are_bounded_in_concurrency_and_time(staged, monkeypatch):
+    c, ep, scene = staged
+    svc = c.app.state.services
+    body = camera_body(scene, scene.train_names[0])
+    with svc.render_gate.slot():  # another request holds the only slot
+        busy = post_render(c, ep, body)
+    assert busy.status_code == 503 and busy.json()["error"]["code"] == "transient" and "Retry-After" in busy.headers
+    assert post_render(c, ep, body).status_code == 200  # the slot is free again
+    monkeypatch.setattr(svc.settings, "render_time_limit_s", 1e-9)
+    slow = post_render(c, ep, body)
+    assert slow.status_code == 422 and "time budget" in slow.json()["error"]["message"], slow.text

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -10,13 +14,13 @@ import numpy as np
 
 from services.api.deps import AppServices
 from services.api.services.episodes import episode_store, stage_state
-from services.nerf.export import appearance_of, depth_png16, render_camera
+from services.nerf.export import CameraRender, appearance_of, depth_png16, render_camera
 from services.nerf.trainer import LoadedModel, load_checkpoint
 from shared.contracts import artifacts as keys
 from shared.contracts.jobs import EpisodeRecord, Stage
 from shared.contracts.scene import (DensityGridInfo, NerfArtifacts, NerfTraining, RenderRequest, SceneBox,
                                     SceneBoxOut, SceneInfo, SelectedViews, TrainingSummary)
-from shared.errors import InputError, MissingArtifact
+from shared.errors import InputError, MissingArtifact, TransientError
 from shared.geometry.density_grid import read_grid_header
 from shared.store.base import ObjectNotFound, PrefixedStore
 
@@ -89,6 +93,39 @@ def _loaded_model(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore
     return svc.models.get_or_load((store.prefix, version), load)
 
 
+class RenderGate:
+    """At most `slots` renders at once in this API process; a request finding none free is answered 503 at once
+    (never queued behind a long render)."""
+
+    def __init__(self, slots: int) -> None:
+        self._slots = threading.BoundedSemaphore(slots)
+
+    @contextmanager
+    def slot(self) -> Iterator[None]:
+        if not self._slots.acquire(blocking=False):
+            raise TransientError("every render slot of this server is busy: retry shortly")
+        try:
+            yield
+        finally:
+            self._slots.release()
+
+
+def render_bands(model, K: np.ndarray, c2w: np.ndarray, width: int, height: int, appearance,
+                 band_pixels: int, deadline: float) -> CameraRender:
+    """The image in horizontal bands (each a camera with shifted principal point), so memory stays bounded by a band
+    and the time budget is checked between bands: an image that cannot finish in time is refused, not ground out."""
+    rows = max(1, band_pixels // width)
+    parts = []
+    for top in range(0, height, rows):
+        if time.monotonic() > deadline:
+            raise InputError(f"the render would exceed this server's time budget after {top} of {height} rows: "
+                             "ask for fewer pixels")
+        band = np.array(K, dtype=np.float64)
+        band[1, 2] -= top
+        parts.append(render_camera(model, band, c2w, width, min(rows, height - top), appearance))
+    return CameraRender(rgb=np.concatenate([p.rgb for p in parts]), depth=np.concatenate([p.depth for p in parts]))
+
+
 def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRequest) -> bytes:
     """PNG of the static set seen by the requested camera: 8-bit RGB, or 16-bit z-depth (world units x 1000)."""
     pixels = request.width * request.height
@@ -96,15 +133,17 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
         raise InputError(f"{request.width}x{request.height} is {pixels} pixels, more than the "
                          f"{svc.settings.render_max_pixels} this server renders")
     episode, store = episode_store(svc, episode_id, tenant)
-    loaded = _loaded_model(svc, episode, store)
-    index = None
-    if request.appearance_frame is not None:
-        if request.appearance_frame not in loaded.image_names:
-            raise InputError(f"appearance_frame {request.appearance_frame!r} is not a frame this NeRF trained on "
-                             f"(GET /v1/episodes/{episode_id}/scene lists appearance_frames)")
-        index = loaded.image_names.index(request.appearance_frame)
-    view = render_camera(loaded.model, request.K(), request.c2w(), request.width, request.height,
-                         appearance_of(loaded.model, index))
+    with svc.render_gate.slot():
+        deadline = time.monotonic() + svc.settings.render_time_limit_s
+        loaded = _loaded_model(svc, episode, store)
+        index = None
+        if request.appearance_frame is not None:
+            if request.appearance_frame not in loaded.image_names:
+                raise InputError(f"appearance_frame {request.appearance_frame!r} is not a frame this NeRF trained on "
+                                 f"(GET /v1/episodes/{episode_id}/scene lists appearance_frames)")
+            index = loaded.image_names.index(request.appearance_frame)
+        view = render_bands(loaded.model, request.K(), request.c2w(), request.width, request.height,
+                            appearance_of(loaded.model, index), svc.settings.render_band_pixels, deadline)
     image = depth_png16(view.depth) if request.output == "depth" else cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
     ok, png = cv2.imencode(".png", image)
     assert ok, "PNG encoding failed"
