@@ -84,6 +84,7 @@ class Settings(BaseSettings):
     # How long a worker's Redis calls keep retrying through a Redis outage before giving up.
     redis_retry_s: float = Field(60.0, ge=0)
     stage_time_limit_s: int = 10 * 3600
+    log_format: Literal["text", "json"] = "text"  # json: one object per line with job_id, tenant, stage (shared/logs.py)
     work_dir: Path | None = None  # scratch space for stages and upload staging; default: system temp
     # Left-overs of killed processes (upload staging, store files of episodes never recorded, `.part` writes) are
     # swept once this old; a dead job's scratch folder once its lease has lapsed (services/worker/sweep.py).

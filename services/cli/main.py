@@ -35,9 +35,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from shared.config import Settings
+    from shared.logs import configure_logging
+
+    log_format = Settings().log_format
+    configure_logging(log_format)
+
     # In-flight requests get this long after SIGTERM; a render checks its own time budget between bands.
     uvicorn.run("services.api.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                timeout_graceful_shutdown=args.graceful_shutdown_s)
+                timeout_graceful_shutdown=args.graceful_shutdown_s,
+                log_config=None if log_format == "json" else uvicorn.config.LOGGING_CONFIG)
     return 0
 
 

@@ -10,7 +10,7 @@ from functools import lru_cache
 
 import redis
 from celery import Celery, Task
-from celery.signals import worker_ready, worker_shutting_down
+from celery.signals import after_setup_logger, after_setup_task_logger, worker_ready, worker_shutting_down
 
 from services.worker.reaper import ReaperThread
 from services.worker.runner import TRANSIENT_ERRORS, LeaseHeld, run_job
@@ -18,6 +18,7 @@ from shared.config import Settings
 from shared.contracts.jobs import JobRecord, Stage
 from shared.jobs.queue import enqueue, make_celery, renew_claim, task_name
 from shared.jobs.repository import JobRepository
+from shared.logs import apply_format
 from shared.store import build_store
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,12 @@ def create_app(settings: Settings | None = None) -> Celery:
                  retry_backoff_max=300, retry_jitter=True, max_retries=5)
 
     reapers: list[ReaperThread] = []
+
+    @after_setup_logger.connect(weak=False)
+    @after_setup_task_logger.connect(weak=False)
+    def format_logs(logger: logging.Logger, **_) -> None:
+        for handler in logger.handlers:
+            apply_format(handler, settings.log_format)
 
     @worker_ready.connect(weak=False)
     def start_reaper(**_) -> None:

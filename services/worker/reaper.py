@@ -52,12 +52,14 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
         if job.attempts >= settings.max_job_attempts:
             if give_up(repo, job, enqueue):
                 report.failed.append(job_id)
+                repo.count_event("reaper_gave_up")
             continue
         requeued = repo.requeue_orphan(job_id, f"re-queued after attempt {job.attempts}: its worker stopped "
                                                "renewing the lease")
         if requeued is not None:
             enqueue(requeued)
             report.requeued.append(job_id)
+            repo.count_event("reaper_requeue")
     if report.requeued or report.failed:
         log.warning("reaper: re-queued %s, failed %s", report.requeued, report.failed)
     return report

@@ -20,6 +20,7 @@ from shared.config import Settings
 from shared.contracts.jobs import JobError, JobRecord, JobState
 from shared.errors import Cancelled, ErrorCode, Sitcoms3dError, TransientError
 from shared.jobs.repository import JobRepository
+from shared.logs import job_log_context
 from shared.stage_contract import StageRun
 from shared.store.base import ObjectStore, PrefixedStore
 
@@ -123,9 +124,12 @@ def run_job(job_id: str, settings: Settings, repo: JobRepository, store: ObjectS
         if job.state == JobState.RUNNING:
             log.warning("job %s: taking over attempt %d from a worker that stopped renewing its lease",
                         job_id, job.attempts)
+            repo.count_event("lease_takeover")
             if job.attempts >= settings.max_job_attempts:
                 return JobState.FAILED if give_up(repo, job, enqueue, owner) else repo.get_job(job_id).state
-        return _run_leased(job, settings, repo, store, enqueue, owner, renew_claim)
+        with job_log_context(job_id=job.id, tenant=job.tenant, stage=job.stage.value if job.stage else None,
+                             episode_id=job.episode_id):
+            return _run_leased(job, settings, repo, store, enqueue, owner, renew_claim)
     finally:
         repo.release_lease(job_id, owner)
 

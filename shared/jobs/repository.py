@@ -165,6 +165,8 @@ class JobRepository:
                     job.updated_at = utcnow()
                     pipe.multi()
                     pipe.set(key, job.model_dump_json())
+                    if job.state.terminal:
+                        self._count_finish(pipe, job)
                     if job.kind == "stage" and job.state == JobState.RUNNING:
                         pipe.zadd(self._key("running"), {job.id: time.time()}, nx=True)
                     else:
@@ -173,6 +175,23 @@ class JobRepository:
                     return job
                 except redis.WatchError:
                     continue
+
+    # ---- counters for metrics (services/api/metrics.py) -----------------------------------------------
+    def _count_finish(self, pipe: redis.client.Pipeline, job: JobRecord) -> None:
+        stats = self._key("stats")
+        stage = job.stage.value if job.stage else "pipeline"
+        pipe.hincrby(stats, f"finished|{stage}|{job.state.value}", 1)
+        if job.error is not None:
+            pipe.hincrby(stats, f"error|{stage}|{job.error.code.value}", 1)
+        if job.started_at is not None and job.finished_at is not None:
+            pipe.hincrbyfloat(stats, f"seconds|{stage}", (job.finished_at - job.started_at).total_seconds())
+
+    def count_event(self, name: str) -> None:
+        """One more of a delivery event (lease_takeover, reaper_requeue, reaper_gave_up)."""
+        self.r.hincrby(self._key("stats"), f"event|{name}", 1)
+
+    def stats(self) -> dict[str, float]:
+        return {k.decode(): float(v) for k, v in self.r.hgetall(self._key("stats")).items()}
 
     def mark_running(self, job_id: str, message: str = "started") -> JobRecord:
         def change(job: JobRecord) -> None:
@@ -294,6 +313,8 @@ class JobRepository:
                     pipe.multi()
                     pipe.set(key, job.model_dump_json())
                     pipe.zrem(self._key("running"), job_id)
+                    if job.state.terminal:
+                        self._count_finish(pipe, job)
                     pipe.execute()
                     return job
                 except redis.WatchError:
