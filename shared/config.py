@@ -67,6 +67,14 @@ class Settings(BaseSettings):
     # How long an Idempotency-Key stays bound to the episode (and the request) that first used it.
     idempotency_ttl_s: int = Field(24 * 3600, ge=60)
 
+    # Webhooks (services/worker/webhooks.py): per-tenant HMAC secrets (JSON {"tenant": "secret"}); a tenant without
+    # one may not ask for a webhook. Failed deliveries are retried after 5 s, 10 s, 20 s … (at most an hour apart).
+    webhook_secrets: dict[str, str] = {}
+    webhook_timeout_s: float = Field(10.0, gt=0)
+    webhook_max_attempts: int = Field(8, ge=1)
+    webhook_backoff_s: float = Field(5.0, gt=0)
+    webhook_max_backoff_s: float = Field(3600.0, gt=0)
+
     # Comma-separated "key:tenant" or "sha256:<hex digest>:tenant" entries, several per tenant allowed, e.g.
     # "k1:acme,sha256:9f…:globex" (services/api/keys.py; `sitcoms3d api-key KEY TENANT` prints the hashed form).
     api_keys: str = ""

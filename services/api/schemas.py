@@ -15,6 +15,9 @@ from shared.stage_contract import StrictModel
 T = TypeVar("T")
 
 
+WebhookUrl = Annotated[str, Field(max_length=2048, pattern=r"^https?://[^\s/?#]+[^\s]*$")]
+
+
 class FolderSource(StrictModel):
     kind: Literal["folder"]  # required: it picks the source type
     path: str = Field(description="server-side folder under one of the configured allowed roots")
@@ -33,6 +36,8 @@ class EpisodeCreate(StrictModel):
         description='a preset and per-stage overrides, e.g. {"preset": "quick", "sfm": {"max_image_size": 1200}}; '
                     'an unknown key or a wrong value is refused (422)')
     cameras: CamerasFile | None = Field(None, description="known cameras: the SfM stage skips reconstruction")
+    webhook_url: WebhookUrl | None = Field(None, description="POSTed, HMAC-signed with the tenant's webhook secret, "
+                                                             "when the pipeline ends (README: Webhooks)")
 
 
 class EpisodeCreated(BaseModel):

@@ -15,6 +15,7 @@ from pydantic import Field
 
 from services.worker.runner import Enqueue, give_up
 from services.worker.sweep import sweep
+from services.worker.webhooks import deliver_due
 from shared.config import Settings
 from shared.contracts.jobs import JobState
 from shared.jobs.repository import JobNotFound, JobRepository
@@ -66,7 +67,7 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
 
 
 class ReaperThread:
-    """Runs `reap` every `settings.reap_interval_s`, and the sweep of crash left-overs every `sweep_interval_s` (given
+    """Runs `reap` and the due webhook deliveries every `settings.reap_interval_s`, and the sweep of crash left-overs every `sweep_interval_s` (given
     the store), until stopped; a failed pass (Redis down) is retried next time."""
 
     def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue, store: ObjectStore | None = None
@@ -83,6 +84,10 @@ class ReaperThread:
                 reap(self.repo, self.settings, self.enqueue, self._orphaned_since)
             except Exception:  # noqa: BLE001 - the next pass tries again
                 log.exception("reaper pass failed")
+            try:
+                deliver_due(self.repo, self.settings)
+            except Exception:  # noqa: BLE001
+                log.exception("webhook pass failed")
             if self.store is not None and time.monotonic() >= self._next_sweep:
                 self._next_sweep = time.monotonic() + self.settings.sweep_interval_s
                 try:

@@ -106,6 +106,7 @@ class EpisodeRecord(EpisodeView):
     # The user's explicit options (services.pipeline.options.PipelineOptions dumped with exclude_unset, so the
     # preset still supplies everything the user left out); validated again by the worker.
     options: dict = {}
+    webhook_url: str | None = None  # POSTed (HMAC-signed) when the pipeline ends: services/worker/webhooks.py
 
     def artifact_prefix(self) -> str:
         return episode_prefix(self.tenant, self.id)
@@ -113,3 +114,14 @@ class EpisodeRecord(EpisodeView):
 
 def episode_prefix(tenant: str, episode_id: str) -> str:
     return f"tenants/{tenant}/episodes/{episode_id}"
+
+
+class WebhookDelivery(BaseModel):
+    """One pending notification in the outbox (Redis): sent, and retried with back-off, by the workers' reapers."""
+
+    id: str
+    tenant: str
+    url: str
+    body: dict
+    attempts: int = 0
+    last_error: str = ""

@@ -3,6 +3,7 @@
 Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it
 (expires unless renewed); `running` the stage jobs in state running (sorted by when they entered it), for the reaper;
 `episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
+`webhooks` the outbox (sorted by when each is due), `webhook:<id>` a delivery;
 `tenant:<t>:active` its unfinished pipeline jobs; `tenant:<t>:rate:<minute>` its request count;
 `tenant:<t>:idem:<key>` an Idempotency-Key's claim (episode id, request fingerprint), expiring.
 """
@@ -18,7 +19,8 @@ import redis
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
-from shared.contracts.jobs import EpisodeRecord, IdempotencyClaim, JobError, JobRecord, JobState, utcnow
+from shared.contracts.jobs import (EpisodeRecord, IdempotencyClaim, JobError, JobRecord, JobState, WebhookDelivery,
+                                  utcnow)
 from shared.errors import ErrorCode, Sitcoms3dError
 
 
@@ -167,6 +169,7 @@ class JobRepository:
                     pipe.set(key, job.model_dump_json())
                     if job.state.terminal:
                         self._count_finish(pipe, job)
+                        self._notify_finish(pipe, job)
                     if job.kind == "stage" and job.state == JobState.RUNNING:
                         pipe.zadd(self._key("running"), {job.id: time.time()}, nx=True)
                     else:
@@ -185,6 +188,61 @@ class JobRepository:
             pipe.hincrby(stats, f"error|{stage}|{job.error.code.value}", 1)
         if job.started_at is not None and job.finished_at is not None:
             pipe.hincrbyfloat(stats, f"seconds|{stage}", (job.finished_at - job.started_at).total_seconds())
+
+    def _notify_finish(self, pipe: redis.client.Pipeline, job: JobRecord) -> None:
+        """A finished pipeline of an episode with a webhook: its notification joins the outbox in the same
+        transaction, so it is sent even if this process dies right after."""
+        if job.kind != "pipeline":
+            return
+        episode = self.find_episode(job.episode_id)
+        if episode is None or not episode.webhook_url:
+            return
+        body = {"event": "pipeline.finished", "episode_id": episode.id, "pipeline_job_id": job.id,
+                "state": job.state.value, "error": job.error.model_dump(mode="json") if job.error else None,
+                "stage_job_ids": {k.value: v for k, v in episode.stage_job_ids.items()},
+                "finished_at": job.finished_at.isoformat() if job.finished_at else None}
+        delivery = WebhookDelivery(id=new_id("hook"), tenant=episode.tenant, url=episode.webhook_url, body=body)
+        pipe.set(self._key("webhook", delivery.id), delivery.model_dump_json())
+        pipe.zadd(self._key("webhooks"), {delivery.id: time.time()})
+
+    # ---- webhook outbox -------------------------------------------------------------------------------
+    def claim_due_webhook(self, now: float, claim_s: float) -> WebhookDelivery | None:
+        """The next delivery due by `now`, moved `claim_s` into the future so no other worker sends it meanwhile
+        (if this one dies, it comes due again then)."""
+        outbox = self._key("webhooks")
+        for raw_id in self.r.zrangebyscore(outbox, "-inf", now, start=0, num=5):
+            with self.r.pipeline(transaction=True) as pipe:
+                try:
+                    pipe.watch(outbox)
+                    score = pipe.zscore(outbox, raw_id)
+                    if score is None or score > now:
+                        continue
+                    pipe.multi()
+                    pipe.zadd(outbox, {raw_id: now + claim_s})
+                    pipe.execute()
+                except redis.WatchError:
+                    continue
+            raw = self.r.get(self._key("webhook", raw_id.decode()))
+            if raw is None:
+                self.r.zrem(outbox, raw_id)
+                continue
+            return WebhookDelivery.model_validate_json(raw)
+        return None
+
+    def reschedule_webhook(self, delivery: WebhookDelivery, at: float) -> None:
+        pipe = self.r.pipeline(transaction=True)
+        pipe.set(self._key("webhook", delivery.id), delivery.model_dump_json())
+        pipe.zadd(self._key("webhooks"), {delivery.id: at})
+        pipe.execute()
+
+    def drop_webhook(self, delivery_id: str) -> None:
+        pipe = self.r.pipeline(transaction=True)
+        pipe.zrem(self._key("webhooks"), delivery_id)
+        pipe.delete(self._key("webhook", delivery_id))
+        pipe.execute()
+
+    def pending_webhooks(self) -> int:
+        return int(self.r.zcard(self._key("webhooks")))
 
     def count_event(self, name: str) -> None:
         """One more of a delivery event (lease_takeover, reaper_requeue, reaper_gave_up)."""
@@ -315,6 +373,7 @@ class JobRepository:
                     pipe.zrem(self._key("running"), job_id)
                     if job.state.terminal:
                         self._count_finish(pipe, job)
+                        self._notify_finish(pipe, job)
                     pipe.execute()
                     return job
                 except redis.WatchError:

@@ -30,6 +30,8 @@ _CREATE_BODY = {
                               "description": "the episode's files; each part's filename is its relative path"},
                     "stages": {"type": "string", "description": "comma-separated stages, default 'sfm'"},
                     "options": {"$ref": "#/components/schemas/PipelineOptions"},
+                    "webhook_url": {"type": "string", "maxLength": 2048,
+                                    "description": "POSTed, signed, when the pipeline ends"},
                     "cameras": {"type": "string", "format": "binary", "description": "known cameras.json"},
                 },
             }, "encoding": {"options": {"contentType": "application/json"}}},
@@ -76,8 +78,9 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
             options = parse_options(upload.fields.get("options"))
             cameras = _cameras_part(upload)
             files = [f for f in upload.files if f.field == "files"]
+            webhook = upload.fields["webhook_url"].decode() if "webhook_url" in upload.fields else None
             return await run_in_threadpool(episode_service.create_from_upload, svc, tenant, files, stages, options,
-                                           cameras, idempotency_key)
+                                           cameras, idempotency_key, webhook)
     if not content_type.startswith("application/json"):
         raise InputError("send application/json (folder or S3 source) or multipart/form-data (files)")
     try:

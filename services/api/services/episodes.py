@@ -9,10 +9,11 @@ from contextlib import contextmanager, suppress
 from pathlib import Path, PurePosixPath
 
 import redis
+from pydantic import TypeAdapter, ValidationError
 
 from services.api.deps import AppServices
 from services.api.uploads import ReceivedFile
-from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source
+from services.api.schemas import EpisodeCreate, EpisodeCreated, FolderSource, S3Source, WebhookUrl
 from services.humans.config import OPERATOR_KEYS as HUMANS_OPERATOR_KEYS
 from services.ingest.config import IngestConfig
 from services.pipeline.options import PipelineOptions
@@ -93,6 +94,19 @@ def new_episode_records(tenant: str, source: EpisodeSource, stages: list[Stage],
     return episode, [pipeline, *stage_jobs]
 
 
+def checked_webhook(svc: AppServices, tenant: str, url: str | None) -> str | None:
+    """A webhook URL the tenant may ask for: it needs a signing secret configured for it."""
+    if url is None:
+        return None
+    try:
+        TypeAdapter(WebhookUrl).validate_python(url)  # a multipart field is not typed by the JSON schema
+    except ValidationError as exc:
+        raise InputError(f"webhook_url is not an http(s) URL of at most 2048 characters: {url[:80]!r}") from exc
+    if tenant not in svc.settings.webhook_secrets:
+        raise InputError("webhooks need a signing secret for this tenant (SITCOMS3D_WEBHOOK_SECRETS): none is set")
+    return url
+
+
 def check_capacity(svc: AppServices, tenant: str, idempotency_key: str | None) -> None:
     """Refuse (429) a new episode while the tenant has its limit of unfinished pipelines; a repeat of an accepted
     request (its Idempotency-Key already claimed) is answered as before."""
@@ -105,10 +119,10 @@ def check_capacity(svc: AppServices, tenant: str, idempotency_key: str | None) -
 
 
 def request_fingerprint(stages: list[Stage], options: PipelineOptions, cameras: CamerasFile | None,
-                        source: str, files: Sequence[ReceivedFile] = ()) -> str:
+                        source: str, webhook_url: str | None, files: Sequence[ReceivedFile] = ()) -> str:
     """A digest of what a request asks for (uploaded bytes included): one Idempotency-Key, one request."""
     digest = hashlib.sha256()
-    head = {"stages": [s.value for s in stages], "options": options.explicit(), "source": source,
+    head = {"stages": [s.value for s in stages], "options": options.explicit(), "source": source, "webhook": webhook_url,
             "cameras": cameras.model_dump(mode="json") if cameras else None}
     digest.update(json.dumps(head, sort_keys=True).encode())
     for upload in files:
@@ -179,14 +193,16 @@ def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idemp
         assert isinstance(body.source, S3Source)
         source = EpisodeSource(kind="s3", location=check_s3_prefix(tenant, body.source.url, svc.settings))
     episode, jobs = new_episode_records(tenant, source, stages, body.options)
-    fingerprint = request_fingerprint(stages, body.options, body.cameras, f"{source.kind}:{source.location}")
+    episode.webhook_url = checked_webhook(svc, tenant, body.webhook_url)
+    fingerprint = request_fingerprint(stages, body.options, body.cameras, f"{source.kind}:{source.location}",
+                                      episode.webhook_url)
     with _idempotent(svc, tenant, idempotency_key, episode.id, fingerprint) as replayed:
         return replayed or _register_and_start(svc, episode, jobs, body.cameras)
 
 
 def create_from_upload(svc: AppServices, tenant: str, files: list[ReceivedFile], stages: list[str],
-                       options: PipelineOptions, cameras: CamerasFile | None, idempotency_key: str | None
-                       ) -> EpisodeCreated:
+                       options: PipelineOptions, cameras: CamerasFile | None, idempotency_key: str | None,
+                       webhook_url: str | None = None) -> EpisodeCreated:
     """An episode from files received into a staging folder (services/api/uploads.py, limits already enforced)."""
     refuse_operator_options(options)
     stages = plan_stages(stages)
@@ -198,7 +214,8 @@ def create_from_upload(svc: AppServices, tenant: str, files: list[ReceivedFile],
     episode, jobs = new_episode_records(tenant, EpisodeSource(kind="upload", location=""), stages, options)
     prefix = episode_prefix(tenant, episode.id)
     episode.source.location = f"{prefix}/{keys.INPUT_PREFIX}"
-    fingerprint = request_fingerprint(stages, options, cameras, "upload", files)
+    episode.webhook_url = checked_webhook(svc, tenant, webhook_url)
+    fingerprint = request_fingerprint(stages, options, cameras, "upload", episode.webhook_url, files)
     # Claimed before the files are stored: a duplicate of an upload stores nothing.
     with _idempotent(svc, tenant, idempotency_key, episode.id, fingerprint) as replayed:
         if replayed is not None:
