@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
 
 from shared.contracts.cameras import CameraFrame
+from shared.geometry.distortion import undistort_points  # noqa: F401  (the benchmarks' import path)
 from shared.errors import InputError
 
 
@@ -67,6 +70,51 @@ class Camera:
         return dataclasses.replace(self, R=np.asarray(R, float), t=np.asarray(t, float))
 
 
+FocalSource = Literal["cameras", "shot", "default_fov"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameView:
+    """The camera a frame's people are fitted in. Calibrated: its registered camera (world = cameras.json's).
+    Uncalibrated (no registered camera): intrinsics only, the world is the frame's own camera, and the focal is
+    the frame's own intrinsics ("cameras"), its shot's registered frames' median ("shot"), or the default
+    field of view ("default_fov": focal_factor * max(width, height))."""
+
+    camera: Camera
+    calibrated: bool
+    focal_source: FocalSource
+
+    @property
+    def focal_px(self) -> float:
+        return float(self.camera.K[0, 0])
+
+
+def shot_focal_factors(frames: Sequence[CameraFrame]) -> dict[str | None, float]:
+    """Per shot: the median of focal / max(width, height) over its registered frames."""
+    by_shot: dict[str | None, list[float]] = {}
+    for f in frames:
+        if f.registered and f.camtoworld is not None and f.intrinsics is not None:
+            by_shot.setdefault(f.shot, []).append(float(f.K()[0, 0]) / max(f.width, f.height))
+    return {shot: float(np.median(v)) for shot, v in by_shot.items()}
+
+
+def frame_views(frames: Sequence[CameraFrame], default_focal_factor: float) -> list[FrameView]:
+    """The camera of every frame: registered ones as they are, the others uncalibrated (FrameView)."""
+    factors = shot_focal_factors(frames)
+    out = []
+    for f in frames:
+        if f.registered and f.camtoworld is not None:
+            out.append(FrameView(Camera.from_frame(f), True, "cameras"))
+        elif f.intrinsics is not None:
+            out.append(FrameView(Camera.intrinsics_only(f.K(), f.width, f.height, f.image_name), False, "cameras"))
+        elif f.shot in factors:
+            out.append(FrameView(Camera.heuristic(f.width, f.height, factors[f.shot], f.image_name), False, "shot"))
+        else:
+            out.append(FrameView(Camera.heuristic(f.width, f.height, default_focal_factor, f.image_name), False,
+                                 "default_fov"))
+    return out
+
+
 def heuristic_K(width: int, height: int, focal_factor: float = 1.0) -> np.ndarray:
     f = focal_factor * float(max(width, height))
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
@@ -113,12 +161,3 @@ def triangulate_dlt(
     enough = (w > 0).sum(-1) >= 2
     out[~enough] = np.nan
     return out
-
-
-def undistort_points(points: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Remove OpenCV lens distortion from pixel coordinates [N,2] (returns pixels for the same K)."""
-    import cv2
-
-    pts = np.asarray(points, np.float64).reshape(-1, 1, 2)
-    out = cv2.undistortPoints(pts, np.asarray(K, float), np.asarray(dist, float), P=np.asarray(K, float))
-    return out.reshape(-1, 2)

@@ -8,7 +8,7 @@ import torch
 
 from services.humans import exports
 from services.humans.body.interface import BodyModel
-from services.humans.cameras import Camera
+from services.humans.cameras import Camera, FrameView
 from services.humans.config import HumansStageConfig
 from services.humans.identity import Local, ShotChangeFit
 from services.humans.scheduling import FittedDetection
@@ -20,7 +20,8 @@ from shared.stage_context import StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
 
 
-def person_fit(fit: FittedDetection, track_id: int, detection: int, person: PersonKeypoints, cam: Camera) -> PersonFit | None:
+def person_fit(fit: FittedDetection, track_id: int, detection: int, person: PersonKeypoints, cam: Camera,
+               calibrated: bool = True) -> PersonFit | None:
     p = fit.params
     values = [fit.joints, p.pose.numpy(), p.orient.numpy(), p.transl.numpy(), p.shape.numpy()]
     if not all(np.all(np.isfinite(v)) for v in values) or not np.isfinite(fit.reproj_px) or not fit.height > 0:
@@ -32,20 +33,23 @@ def person_fit(fit: FittedDetection, track_id: int, detection: int, person: Pers
                               shape=p.shape[0].tolist()),
         joints_world=fit.joints.round(5).tolist(), joints_camera=cam.to_camera(fit.joints).round(5).tolist(),
         height_m=fit.height, reprojection_error_px=max(fit.reproj_px, 0.0), cost=max(fit.cost, 0.0),
-        method=fit.method, shape_from=fit.shape_from,
+        method=fit.method, shape_from=fit.shape_from, calibrated=calibrated,
     )
 
 
 def frame_documents(frames: list[CameraFrame], kp_frames: list[KeypointFrame], fits: dict[tuple[int, int], FittedDetection],
-                    person_id: dict[tuple[int, int], int], cams: list[Camera], ctx: StageContext) -> tuple[list[FrameHumans], int]:
+                    person_id: dict[tuple[int, int], int], views: list[FrameView], ctx: StageContext
+                    ) -> tuple[list[FrameHumans], int]:
     """The people of every frame (humans.json's frames) and how many detections had no usable fit."""
     frames_out: list[FrameHumans] = []
     unfitted = 0
     for k, frame in enumerate(frames):
-        fh = FrameHumans(image_name=frame.image_name, shot=frame.shot, time_s=frame.time_s,
+        view = views[k]
+        fh = FrameHumans(image_name=frame.image_name, shot=frame.shot, time_s=frame.time_s, calibrated=view.calibrated,
+                         focal_px=view.focal_px, focal_source=view.focal_source,
                          skipped=[f"#{s.index}: {s.reason}" for s in kp_frames[k].skipped])
         for d, person in enumerate(kp_frames[k].people):
-            pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, cams[k])
+            pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, view.camera, view.calibrated)
             if pf is None:
                 unfitted += 1
                 fh.skipped.append(f"detection {d}: the fit did not converge to finite values")

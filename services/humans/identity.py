@@ -54,12 +54,16 @@ def track_within_segments(segments: list[list[int]], people: list[list[PersonKey
 
 
 def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[list[int]], people: list[list[PersonKeypoints]],
-                  cams: list[Camera], ctx: StageContext) -> list[ShotChangeFit]:
+                  cams: list[Camera], ctx: StageContext, calibrated: Sequence[bool] | None = None) -> list[ShotChangeFit]:
+    """The fitted and matched shot changes; one where either frame is uncalibrated (`calibrated[k]` False) is
+    left out: without both cameras there is no evidence to link the shots' people."""
     changes = []
     total = max(len(segments) - 1, 1)
     for s in range(len(segments) - 1):
         raise_if_cancelled(ctx)
         ka, kb = segments[s][-1], segments[s + 1][0]
+        if calibrated is not None and not (calibrated[ka] and calibrated[kb]):
+            continue
         ctx.progress(s / total, f"shot change {s + 1}/{total}: {len(people[ka])} x {len(people[kb])} candidate pairs")
         res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot)
         changes.append(ShotChangeFit(s, ka, kb, res, reid.match(res.cost, conf.no_match_threshold)))

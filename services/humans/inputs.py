@@ -1,5 +1,6 @@
-"""What the humans stage reads: the registered frames in time order, the density grid (E_structure) and
-the 2D keypoints of every frame (detected on the stored frames, or precomputed in the episode folder)."""
+"""What the humans stage reads: every frame of cameras.json in time order (registered or not), the density grid
+(E_structure) and the 2D keypoints of every frame (detected on the stored frames, or precomputed in the episode
+folder), with lens distortion removed where the frame's camera has one."""
 
 from __future__ import annotations
 
@@ -17,7 +18,10 @@ from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.keypoints import KeypointFrame
+from shared.contracts.boxes import Box
+from shared.contracts.keypoints import PersonKeypoints
 from shared.errors import InputError, MissingArtifact
+from shared.geometry.distortion import undistort_points
 from shared.geometry.density_grid import DensityGrid
 from shared.stage_context import StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
@@ -26,11 +30,11 @@ MAX_DETAILED_WARNINGS = 20
 
 
 def episode_frames(cameras: CamerasFile) -> list[CameraFrame]:
-    """Registered frames in time order (`time_s` when every frame has one, else file order)."""
-    registered = cameras.registered()
-    if registered and all(f.time_s is not None for f in registered):
-        return sorted(registered, key=lambda f: f.time_s)
-    return registered
+    """Every frame, registered or not, in time order (`time_s` when every frame has one, else file order)."""
+    frames = list(cameras.frames)
+    if frames and all(f.time_s is not None for f in frames):
+        return sorted(frames, key=lambda f: f.time_s)
+    return frames
 
 
 def frame_times(frames: Sequence[CameraFrame]) -> np.ndarray:
@@ -103,6 +107,27 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
         t = detector.timing
         return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
                      "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s}
+
+
+def pinhole_people(people: Sequence[PersonKeypoints], frame: CameraFrame) -> list[PersonKeypoints]:
+    """The detections as the pinhole camera of the frame's intrinsics sees them: lens distortion removed from
+    the seen joints and the box (its corners and edge midpoints undistorted, then bounded). Unchanged for a
+    pinhole camera."""
+    dist = frame.dist_coeffs()
+    if dist is None or frame.intrinsics is None:
+        return list(people)
+    K = frame.K()
+    out = []
+    for p in people:
+        xy, seen = p.xy(), p.conf() > 0
+        xy[seen] = undistort_points(xy[seen], K, dist)
+        b = p.box
+        xs, ys = [b.x0, 0.5 * (b.x0 + b.x1), b.x1], [b.y0, 0.5 * (b.y0 + b.y1), b.y1]
+        edge = np.array([(x, y) for x in xs for y in ys if x != xs[1] or y != ys[1]])
+        ub = undistort_points(edge, K, dist)
+        box = Box(x0=ub[:, 0].min(), y0=ub[:, 1].min(), x1=ub[:, 0].max(), y1=ub[:, 1].max())
+        out.append(p.model_copy(update={"joints": xy.tolist(), "box": box}))
+    return out
 
 
 def warn_skipped(frames: Sequence[KeypointFrame], ctx: StageContext) -> int:

@@ -1,10 +1,12 @@
 """In what order and batches the detections are fitted: multi-shot fits at the matched shot changes,
 then monocular fits in rounds spreading out from the frames already fitted (each round batched by
-whether the person-frames have a track shape and a neighbour's fit to start from)."""
+whether the person-frames have a track shape, a neighbour's fit to start from, and a calibrated camera:
+an uncalibrated frame is fitted in its own camera frame, without E_structure, from its own kind only)."""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Hashable, Sequence
 
 import numpy as np
 import torch
@@ -53,14 +55,17 @@ class MonocularTodo:
     detection: int
     shape: torch.Tensor | None  # the track's shape, None: free
     init: BodyParams | None = None  # a neighbouring frame's fit of the same person
+    calibrated: bool = True  # False: the frame's own camera frame, no structure term
 
 
 def monocular_todo(conf: HumansStageConfig, people: list[list[PersonKeypoints]], fitted: dict[tuple[int, int], FittedDetection],
-                   person_of: dict[tuple[int, int], int], shapes: dict[int, list], times: np.ndarray, ctx: StageContext
-                   ) -> list[MonocularTodo]:
-    """Every detection without a multi-shot fit, with its track's shape from the nearest shot change."""
+                   person_of: dict[tuple[int, int], int], shapes: dict[int, list], times: np.ndarray, ctx: StageContext,
+                   calibrated: Sequence[bool] | None = None) -> list[MonocularTodo]:
+    """Every detection without a multi-shot fit, with its track's shape from the nearest shot change;
+    `calibrated[k]`: whether frame k has a registered camera (all, when None)."""
     use_shape = conf.monocular.use_shape
-    todo = [MonocularTodo(k, d, nearest_shape(shapes.get(person_of[(k, d)]), times[k]) if use_shape else None)
+    todo = [MonocularTodo(k, d, nearest_shape(shapes.get(person_of[(k, d)]), times[k]) if use_shape else None,
+                          calibrated=True if calibrated is None else bool(calibrated[k]))
             for k in range(len(people)) for d in range(len(people[k])) if (k, d) not in fitted]
     if use_shape and any(it.shape is None for it in todo):
         free = sorted({person_of[(it.frame, it.detection)] for it in todo if it.shape is None})
@@ -74,11 +79,12 @@ def _one(params: BodyParams, n: int) -> BodyParams:
 
 
 def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularTodo], people, cams, structure) -> list[FittedDetection]:
-    """One batched monocular fit of items that all have, or all lack, a shape and an init."""
+    """One batched monocular fit of items that all have, or all lack, a shape, an init and a calibrated camera."""
     with_shape = items[0].shape is not None
     cfg = conf.monocular if with_shape else conf.monocular.model_copy(update={"use_shape": False})
     shapes = torch.stack([it.shape for it in items]) if with_shape else None
     cams_b = [cams[it.frame] for it in items]
+    structure = structure if items[0].calibrated else None  # the grid is in the world, not in a frame's camera
     people_b = [people[it.frame][it.detection] for it in items]
     fits = [fit_monocular(model, cams_b, people_b, shapes, cfg, structure)]
     if items[0].init is not None:
@@ -93,7 +99,7 @@ def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularT
 
 
 def _ready(pending: dict[tuple[int, int], MonocularTodo], fitted: dict[tuple[int, int], FittedDetection], person_of: dict,
-           segment_of: list[int], conf: HumansStageConfig) -> list[MonocularTodo]:
+           segment_of: Sequence[Hashable], conf: HumansStageConfig) -> list[MonocularTodo]:
     """Pending detections with a fitted neighbour of the same person in the same shot (as their init);
     when there is none, the earliest pending detection of each person (fitted from scratch)."""
     where = {(k, person_of[(k, d)]): (k, d) for k, d in fitted}
@@ -113,17 +119,18 @@ def _ready(pending: dict[tuple[int, int], MonocularTodo], fitted: dict[tuple[int
 
 
 def monocular_rounds(model: BodyModel, conf: HumansStageConfig, todo: list[MonocularTodo], fitted: dict[tuple[int, int], FittedDetection],
-               person_of: dict, segment_of: list[int], people: list[list[PersonKeypoints]], cams: list[Camera],
+               person_of: dict, segment_of: Sequence[Hashable], people: list[list[PersonKeypoints]], cams: list[Camera],
                structure: StructureTerm | None, ctx: StageContext) -> dict[tuple[int, int], FittedDetection]:
-    """Monocular fits of `todo`, in rounds spreading out from the frames already `fitted`."""
+    """Monocular fits of `todo`, in rounds spreading out from the frames already `fitted`. A fit starts from a
+    neighbouring frame's only where `segment_of` is equal for both (same shot, same frame of reference)."""
     pending = {(it.frame, it.detection): it for it in todo}
     fitted = dict(fitted)
     out: dict[tuple[int, int], FittedDetection] = {}
     while pending:
         ready = _ready(pending, fitted, person_of, segment_of, conf)
-        groups: dict[tuple[bool, bool], list[MonocularTodo]] = {}
+        groups: dict[tuple[bool, bool, bool], list[MonocularTodo]] = {}
         for it in sorted(ready, key=lambda it: (it.frame, it.detection)):
-            groups.setdefault((it.shape is not None, it.init is not None), []).append(it)
+            groups.setdefault((it.shape is not None, it.init is not None, it.calibrated), []).append(it)
         for items in groups.values():
             for start in range(0, len(items), conf.monocular_batch):
                 raise_if_cancelled(ctx)

@@ -1,23 +1,26 @@
-"""The humans stage: 3D bodies of every person in every registered frame, with one identity per person.
+"""The humans stage: 3D bodies of every person in every frame, with one identity per person.
 
 `main(conf, run)` reads the episode's artifacts from `run.store` (`cameras.json`, `frames.json`, the frames,
 and `nerf/density_grid.npz` when the NeRF stage made one) and, for precomputed detections only, the
 episode folder `run.episode_dir`; scratch files go to `run.work_dir`. Steps (inputs.py, identity.py,
 scheduling.py, documents.py):
 
-1. 2D keypoints of every person in every registered frame (detected, or OpenPose / COCO files):
-   `humans/keypoints.json`.
+1. 2D keypoints of every person in every frame (detected, or OpenPose / COCO files): `humans/keypoints.json`
+   (image pixels); where cameras.json gives the frame a lens distortion, the fits see them undistorted.
+   A frame SfM did not register is fitted uncalibrated (cameras.frame_views): its own camera frame, its
+   intrinsics if supplied, else its shot's registered frames' focal, else the default field of view
+   (monocular.focal_factor * max(width, height): 53° across the long side at the default 1.0).
 2. Frames in time order (`time_s` when every frame has one, else the cameras.json order); a shot
    segment is a run of consecutive frames with the same shot id; a shot change is the last frame of
    one segment and the first of the next.
 3. Within each segment, detections are tracked frame to frame (`identity.track_within_segments`).
-4. At each shot change, every candidate pair is fitted by calibrated multi-shot fitting and matched
+4. At each shot change between calibrated frames, every candidate pair is fitted by multi-shot fitting and matched
    by the Hungarian algorithm with a no-match threshold (`humans/reid.json`); matches merge the
    segments' tracks into one id per person (`reid.assign_identities`). Matched detections keep their
    multi-shot fit; the pair's shape is the person's shape estimate there.
 5. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
    from the nearest shot change where the track was matched (free shape when there is none), and
-   E_structure from the density grid when there is one.
+   E_structure from the density grid when there is one (calibrated frames only).
 6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/report.json`, and `humans/humans.json` last (its presence means the stage finished).
 """
@@ -34,7 +37,7 @@ from services.humans import documents, exports, identity, inputs, scheduling, sk
 from services.humans.body.anny import AnnyBody, AnnyConfig
 from services.humans.body.interface import BodyModel
 from services.humans.body.smpl import SmplBody, SmplConfig
-from services.humans.cameras import Camera
+from services.humans.cameras import frame_views
 from services.humans.config import HUMANS_PRESETS, HumansStageConfig
 from shared.contracts import artifacts as keys
 from shared.contracts.frames import FrameIndex
@@ -47,7 +50,8 @@ from shared.stage_contract import StageRun, StageSpec, StageSummary
 
 
 class HumansSummary(StageSummary):
-    frames: int  # registered frames
+    frames: int  # every frame of cameras.json
+    uncalibrated_frames: int = 0  # of them, without a registered camera (fitted in their own camera frame)
     detections: int
     detections_skipped: int
     shot_changes: int
@@ -94,8 +98,14 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     timings["body_model_s"] = time.perf_counter() - t0
     frames = inputs.episode_frames(inputs.load_cameras(store))
     if not frames:
-        raise MissingArtifact("cameras.json has no registered frame: there is nothing to place people in")
-    cams = [Camera.from_frame(f) for f in frames]
+        raise MissingArtifact("cameras.json lists no frame: there is nothing to place people in")
+    views = frame_views(frames, conf.monocular.focal_factor)
+    cams = [v.camera for v in views]
+    calibrated = [v.calibrated for v in views]
+    if not all(calibrated):
+        sources = sorted({v.focal_source for v in views if not v.calibrated})
+        ctx.warn(f"{calibrated.count(False)} of {len(frames)} frames have no registered camera: their people are "
+                 f"fitted in their own camera frame (focal from: {', '.join(sources)}) and marked calibrated: false")
     index = store.get_model(keys.FRAMES_INDEX, FrameIndex) if store.exists(keys.FRAMES_INDEX) else None
     structure = inputs.load_structure(conf, store, ctx, run.work_dir)
 
@@ -104,7 +114,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     kp_frames = [found[f.image_name] for f in frames]
     skipped = inputs.warn_skipped(kp_frames, ctx)
     store.put_json(keys.HUMANS_KEYPOINTS, KeypointsFile(source=conf.keypoints.source, frames=kp_frames))
-    people = [f.people for f in kp_frames]
+    people = [inputs.pinhole_people(kp.people, f) for kp, f in zip(kp_frames, frames)]
     raise_if_cancelled(ctx)
 
     # Who is who: tracks within shots, matches at shot changes, one id per person.
@@ -112,7 +122,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     times = inputs.frame_times(frames)
     local = identity.track_within_segments(segments, people, conf.tracker)
     t0 = time.perf_counter()
-    changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55))
+    changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55), calibrated)
     timings["multishot_s"] = time.perf_counter() - t0
     n_pairs = sum(r.result.cost.size for r in changes)
     if n_pairs:
@@ -123,9 +133,9 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     # Bodies: the matched detections keep their multi-shot fit, the rest get monocular fits.
     fits = scheduling.multishot_fits(changes)
     shapes = identity.track_shapes(changes, local, ids, times)
-    todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx)
+    todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
     t0 = time.perf_counter()
-    segment_of = [s for s, seg in enumerate(segments) for _ in seg]
+    segment_of = [(s, calibrated[k]) for s, seg in enumerate(segments) for k in seg]  # fits start from their own kind
     fits.update(scheduling.monocular_rounds(model, conf, todo, fits, person_of, segment_of, people, cams, structure,
                                             ScaledContext(ctx, 0.55, 0.92)))
     timings["monocular_s"] = time.perf_counter() - t0
@@ -134,7 +144,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     raise_if_cancelled(ctx)
     ctx.progress(0.92, "writing the people")
-    frames_out, unfitted = documents.frame_documents(frames, kp_frames, fits, person_of, cams, ctx)
+    frames_out, unfitted = documents.frame_documents(frames, kp_frames, fits, person_of, views, ctx)
     reid_doc = documents.reid_file(conf, changes, frames, local, ids)
     people_doc = documents.people_file(frames_out, shapes)
     humans_doc = HumansFile(
@@ -153,7 +163,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     multishot_fits = sum(p.method == "multishot" for f in frames_out for p in f.people)
     summary = HumansSummary(
         artifacts=sorted(written + [keys.HUMANS_REPORT, keys.HUMANS]),
-        frames=len(frames), detections=sum(len(p) for p in people), detections_skipped=skipped,
+        frames=len(frames), uncalibrated_frames=calibrated.count(False), detections=sum(len(p) for p in people), detections_skipped=skipped,
         shot_changes=len(changes), matches=sum(len(c.matches) for c in changes), people=len(people_doc.people),
         multishot_fits=multishot_fits, monocular_fits=sum(len(f.people) for f in frames_out) - multishot_fits,
         unfitted=unfitted, structure_term=structure is not None, keypoint_source=conf.keypoints.source,

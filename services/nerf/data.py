@@ -14,6 +14,7 @@ from services.nerf.config import DataConfig
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.scene import SceneBox
 from shared.errors import InputError, MissingArtifact
+from shared.geometry.distortion import undistort_view
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 
@@ -237,10 +238,13 @@ def load_dataset(
         if dst != (w0, h0):
             im = cv2.resize(im, dst, interpolation=cv2.INTER_AREA)
         # K belongs to the frame's stated size, which need not be the file's.
-        Ks.append(downscale_intrinsics(frame.K(), (frame.width, frame.height), dst))
+        K = downscale_intrinsics(frame.K(), (frame.width, frame.height), dst)
+        mask = _mask_for(name, mask_dir, mask_names, dst, cfg) if cfg.use_masks else None
+        im, mask = undistort_view(im, mask, K, frame.dist_coeffs())  # lens distortion off: the rays are pinhole
+        Ks.append(K)
         c2ws.append(frame.c2w())
         images.append(im)
-        masks.append(_mask_for(name, mask_dir, mask_names, dst, cfg) if cfg.use_masks else None)
+        masks.append(mask)
     return RayDataset(images, np.stack(Ks), np.stack(c2ws), wanted, scene_box, masks)
 
 

@@ -1,7 +1,7 @@
 """The COLMAP part of the stage (pycolmap). Runs inside its own process (see process.py): pycolmap and OpenCV
 bundle clashing image libraries, and a process can be killed at once when the job is cancelled.
 
-1. SIFT on keyframes (one SIMPLE_PINHOLE camera per frame: TV cameras zoom), person pixels masked out.
+1. SIFT on keyframes (one camera per frame, SfmConfig.camera_model: TV cameras zoom), person pixels masked out.
 2. Matching chosen by keyframe count: exhaustive, or retrieval + sequential neighbours for large episodes.
 3. Incremental mapping on keyframes; the largest model is kept.
 4. Remaining frames (inside shots) matched to keyframes and registered with the keyframe poses fixed.
@@ -36,6 +36,7 @@ class ImageResult(BaseModel):
     registered: bool
     intrinsics: list[list[float]] | None = None
     cam_from_world: list[list[float]] | None = None  # 3x4, OpenCV axes
+    radial_k1: float | None = None  # SIMPLE_RADIAL's k (OpenCV's k1); None for SIMPLE_PINHOLE
     reprojection_error_px: float | None = None
     num_points: int = 0
 
@@ -60,7 +61,7 @@ def _pycolmap():
 
 def _reader_options(pycolmap, job: ColmapJob):
     opts = pycolmap.ImageReaderOptions()
-    opts.camera_model = "SIMPLE_PINHOLE"
+    opts.camera_model = job.config.camera_model
     if job.mask_dir is not None and job.config.use_masks:
         opts.mask_path = str(job.mask_dir)
     return opts
@@ -161,6 +162,11 @@ def _largest(recs: dict):
     return max(recs.values(), key=lambda r: r.num_reg_images())
 
 
+def radial_k1(cam) -> float | None:
+    """SIMPLE_RADIAL's parameters are f, cx, cy, k: its k is OpenCV's k1 on normalised coordinates."""
+    return float(cam.params[3]) if cam.model.name == "SIMPLE_RADIAL" else None
+
+
 def image_results(rec, names: list[str]) -> list[ImageResult]:
     by_name = {im.name: im for im in rec.images.values()} if rec is not None else {}
     out = []
@@ -179,7 +185,7 @@ def image_results(rec, names: list[str]) -> list[ImageResult]:
                 errors.append(float(np.linalg.norm(np.asarray(proj) - np.asarray(p2.xy))))
         out.append(ImageResult(
             name=name, registered=True, intrinsics=np.asarray(cam.calibration_matrix()).tolist(),
-            cam_from_world=np.asarray(cfw.matrix()).tolist(),
+            cam_from_world=np.asarray(cfw.matrix()).tolist(), radial_k1=radial_k1(cam),
             reprojection_error_px=float(np.mean(errors)) if errors else None, num_points=len(errors),
         ))
     return out

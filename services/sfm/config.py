@@ -21,8 +21,15 @@ class MatchingConfig(StrictModel):
     max_num_matches: int = 32768
 
 
+# COLMAP camera models offered (one camera per frame either way: TV cameras zoom). SIMPLE_RADIAL adds one
+# radial coefficient k1 (OpenCV's k1), written to cameras.json's `distortion`.
+CameraModel = Literal["SIMPLE_PINHOLE", "SIMPLE_RADIAL"]
+
+
 class SfmConfig(StrictModel):
     """The sfm stage's options (episode option key "sfm")."""
+
+    camera_model: CameraModel = "SIMPLE_PINHOLE"
 
     max_image_size: int = Field(1600, ge=64)  # SIFT runs on images downscaled to this long side
     max_num_features: int = Field(8192, ge=256)

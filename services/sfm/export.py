@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from services.sfm.colmap import ColmapResult, ImageResult
-from shared.contracts.cameras import CamerasFile, CameraFrame
+from shared.contracts.cameras import CamerasFile, CameraFrame, LensDistortion
 from shared.contracts.frames import FrameIndex
 from shared.geometry.conventions import (c2w_from_cam_from_world, mean_camera_up, opencv_to_opengl_c2w,
                                          rotation_taking)
@@ -29,6 +29,7 @@ def cameras_from_images(images: list[ImageResult], index: FrameIndex) -> Cameras
             image_name=rec.image_name, width=rec.width, height=rec.height,
             intrinsics=im.intrinsics if registered else None,
             camtoworld=c2w_from_cam_from_world(np.asarray(im.cam_from_world)).tolist() if registered else None,
+            distortion=LensDistortion(k1=im.radial_k1) if registered and im.radial_k1 is not None else None,
             registered=registered, shot=rec.shot, time_s=rec.time_s,
             reprojection_error_px=im.reprojection_error_px if registered else None,
         ))
@@ -77,8 +78,11 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     for f in reg:
         c2w = transform @ opencv_to_opengl_c2w(f.c2w())
         c2w[:3, 3] /= scale
-        frames.append({"image_name": release_image_name(f.image_name), "intrinsics": float32_values(f.K()),
-                       "camtoworld": float32_values(c2w)})
+        frame = {"image_name": release_image_name(f.image_name), "intrinsics": float32_values(f.K()),
+                 "camtoworld": float32_values(c2w)}
+        if f.dist_coeffs() is not None:  # not a field of the release (pinhole): an extra its loaders skip
+            frame["distortion"] = float32_values(f.dist_coeffs())
+        frames.append(frame)
     return {"bbox": float32_values(box / scale), "point_cloud_transform": float32_values(transform),
             "scale_factor": float(np.float32(scale)), "frames": frames}
 
@@ -111,19 +115,31 @@ def _intrinsics_fields(f: CameraFrame) -> dict:
     return {"fl_x": k[0, 0], "fl_y": k[1, 1], "cx": k[0, 2], "cy": k[1, 2], "w": f.width, "h": f.height}
 
 
+def _distortion_fields(f: CameraFrame) -> dict:
+    """OpenCV k1, k2, k3, p1, p2 under nerfstudio's / instant-ngp's names (all zero for a pinhole camera)."""
+    d = f.distortion or LensDistortion()
+    return {"k1": d.k1, "k2": d.k2, "k3": d.k3, "p1": d.p1, "p2": d.p2}
+
+
 def nerfstudio_transforms(cameras: CamerasFile, with_masks: bool, with_points: bool) -> dict:
     """nerfstudio's transforms.json (its `nerfstudio-data` parser): OpenGL axes in ns-process-data's world,
     per-frame intrinsics (nerfstudio lets top-level intrinsics override every frame's, so there are none),
-    no distortion, `mask_path` per frame where `with_masks`, `ply_file_path` where `with_points`."""
+    each frame's OpenCV distortion on the frame, and at the top level too where every frame has the same one
+    (a top-level coefficient makes nerfstudio ignore the frames'), `mask_path` per frame where `with_masks`,
+    `ply_file_path` where `with_points`."""
     frames = []
     for f in cameras.registered():
         frame = {"file_path": FRAMES_FROM_EXPORT + f.image_name,
-                 "transform_matrix": to_nerfstudio_world(f.c2w()).tolist(), **_intrinsics_fields(f)}
+                 "transform_matrix": to_nerfstudio_world(f.c2w()).tolist(), **_intrinsics_fields(f),
+                 **_distortion_fields(f)}
         if with_masks:
             frame["mask_path"] = NERFSTUDIO_MASKS_DIR + f"{f.image_name}.png"
         frames.append(frame)
-    out = {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-           "applied_transform": NERFSTUDIO_APPLIED_TRANSFORM.tolist(), "frames": frames}
+    shared = {json_key: frames[0][json_key] for json_key in ("k1", "k2", "k3", "p1", "p2")} if frames else {}
+    if any(fr[k] != v for fr in frames for k, v in shared.items()):
+        shared = {}
+    out = {"camera_model": "OPENCV", **shared, "applied_transform": NERFSTUDIO_APPLIED_TRANSFORM.tolist(),
+           "frames": frames}
     if with_points:
         out["ply_file_path"] = NERFSTUDIO_POINTS_FILE
     return out
@@ -131,14 +147,14 @@ def nerfstudio_transforms(cameras: CamerasFile, with_masks: bool, with_points: b
 
 def instant_ngp_transforms(cameras: CamerasFile, aabb_scale: int = 16) -> dict:
     """instant-ngp's transforms.json: the nerfstudio frames plus the top-level camera instant-ngp needs
-    (`fl_x`, `fl_y`, `cx`, `cy`, `w`, `h` of the median-focal registered camera); instant-ngp itself also
-    reads the per-frame values kept on each frame."""
+    (`fl_x`, `fl_y`, `cx`, `cy`, `w`, `h`, `k1` … `p2` of the median-focal registered camera); instant-ngp
+    itself also reads the per-frame values kept on each frame."""
     reg = cameras.registered()
     if not reg:
         raise ValueError("instant-ngp needs at least one registered camera")
     median = sorted(reg, key=lambda f: f.K()[0, 0])[len(reg) // 2]
     out = nerfstudio_transforms(cameras, with_masks=False, with_points=False)
-    return {**_intrinsics_fields(median), "aabb_scale": aabb_scale, **out}
+    return {**_intrinsics_fields(median), **_distortion_fields(median), "aabb_scale": aabb_scale, **out}
 
 
 # COLMAP binary model (src/colmap/scene/reconstruction_io.cc): parameters per camera model id.

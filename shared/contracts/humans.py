@@ -2,7 +2,11 @@
 
 Schemas `sitcoms3d.humans/v1`, `sitcoms3d.reid/v1`, `sitcoms3d.people/v1`. Units: pixels for 2D, metres
 for 3D. Unknown keys are refused when a file is read back. World coordinates are those of `cameras.json`; camera coordinates are OpenCV axes (x right,
-y down, z forward) of the frame's own camera. Joints are the 23-joint skeleton named in `joint_names`
+y down, z forward) of the frame's own camera. A frame with no registered camera (`calibrated: false`) is fitted
+in its own camera frame with an estimated focal (`focal_px`, `focal_source`): there `joints_world` are the
+camera coordinates, and its people are linked to other shots only through calibrated frames of their own shot.
+Keypoints are the detections in the image's pixels; with a distorted lens (cameras.json `distortion`) the fit
+used them undistorted to the pinhole camera of the frame's intrinsics. Joints are the 23-joint skeleton named in `joint_names`
 (COCO-17 order, then big toe, small toe, heel for each foot; "left" is the person's left).
 """
 
@@ -67,6 +71,8 @@ class PersonFit(StrictModel):
     method: FitMethod
     shape_from: Literal["shot_change", "free"] = Field(
         description="shot_change: shape fixed to the track's estimate from a shot change (or fitted there)")
+    calibrated: bool = Field(True, description="False: the frame has no registered camera; joints_world are in its "
+                                               "camera frame, depth from an estimated focal")
 
     @field_validator("keypoints")
     @classmethod
@@ -79,16 +85,24 @@ class PersonFit(StrictModel):
         return _rows(v, 3, "joints")
 
 
+FocalSource = Literal["cameras", "shot", "default_fov"]
+
+
 class FrameHumans(StrictModel):
     image_name: str
     shot: str | None = None
     time_s: float | None = None
+    calibrated: bool = Field(True, description="whether the frame has a registered camera (cameras.json)")
+    focal_px: float | None = Field(None, gt=0.0, description="the focal (pixels) the fits of this frame used")
+    focal_source: FocalSource | None = Field(
+        None, description="cameras: the frame's own intrinsics; shot: median focal of its shot's registered frames "
+                          "(relative to the image size); default_fov: the default field of view")
     people: list[PersonFit] = []
     skipped: list[str] = Field(default_factory=list, description="detections not fitted, with the reason")
 
 
 class HumansFile(StrictModel):
-    """`humans/humans.json`: every registered frame, in time order, with its fitted people."""
+    """`humans/humans.json`: every frame of cameras.json, in time order, with its fitted people."""
 
     schema_: Literal["sitcoms3d.humans/v1"] = Field(HUMANS_SCHEMA, alias="schema")
     body_model: str
