@@ -1,11 +1,13 @@
 """SfM benchmark: our stage against plain pycolmap defaults on real photos (fox), and on the synthetic episode.
 
     python -m bench.sfm.benchmark --out bench/results/sfm.json [--scale 0.5] [--skip-plain]
+        [--camera-models SIMPLE_PINHOLE,SIMPLE_RADIAL] [--skip-synthetic]
 
 Each variant runs in its own child process so its wall time and peak memory are measured apart (wait4).
 Accuracy: after a similarity alignment of camera centres to the reference (fox: transforms.json, OpenGL axes
 converted to OpenCV; synthetic: its ground truth): median rotation error, median centre error as a percentage of
-the largest distance between reference centres, median focal error.
+the largest distance between reference centres, median focal error; with SIMPLE_RADIAL, the median k1 (fox's
+reference: k1 0.0578, k2 -0.0805, p1 -0.00098, p2 0.00016 in transforms.json).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from shared.stage_contract import PRESET_NAMES
 REPO = Path(__file__).resolve().parents[2]
 FOX = REPO.parent / "shared" / "data" / "fox" / "data" / "nerf" / "fox"
 FOX_FOCAL = 1375.5
+DEFAULT_CAMERA_MODEL = "SIMPLE_PINHOLE"
 
 
 def prepare_fox(dest: Path, scale: float) -> Path:
@@ -113,7 +116,8 @@ def score(out: Path, reference) -> dict:
 
     est = CamerasFile.model_validate_json((out / "cameras.json").read_text())
     errors, _ = compare_camera_files(est, reference)
-    return {"registered": len(est.registered()), "frames": len(est.frames),
+    k1 = [f.distortion.k1 for f in est.registered() if f.distortion is not None]
+    return {"median_k1": float(np.median(k1)) if k1 else None,"registered": len(est.registered()), "frames": len(est.frames),
             "median_rotation_deg": errors.median_rotation_deg,
             "median_center_pct_of_spread": errors.median_center_error_pct_of_spread,
             "median_focal_error_pct": errors.median_focal_error_pct, "max_rotation_deg": errors.max_rotation_deg}
@@ -121,8 +125,9 @@ def score(out: Path, reference) -> dict:
 
 def print_table(rows: list[dict]) -> None:
     cols = ["dataset", "variant", "registered", "median_rotation_deg", "median_center_pct_of_spread",
-            "median_focal_error_pct", "wall_s", "peak_rss_mb"]
-    head = ["data", "variant", "reg", "rot° (med)", "centre % (med)", "focal % (med)", "wall s", "peak MB"]
+            "median_focal_error_pct", "median_k1", "wall_s", "peak_rss_mb"]
+    head = ["data", "variant", "reg", "rot° (med)", "centre % (med)", "focal % (med)", "k1 (med)", "wall s",
+            "peak MB"]
     print(" | ".join(f"{h:>14}" for h in head))
     for r in rows:
         cells = []
@@ -145,7 +150,11 @@ def main() -> int:
     ap.add_argument("--skip-fox", action="store_true")
     ap.add_argument("--seed", type=int, default=0, help="synthetic episode seed")
     ap.add_argument("--preset", default="default", choices=list(PRESET_NAMES), help="our stages' preset")
+    ap.add_argument("--camera-models", default=DEFAULT_CAMERA_MODEL,
+                    help="comma-separated sfm.camera_model values to run ours with (SIMPLE_PINHOLE, SIMPLE_RADIAL)")
+    ap.add_argument("--skip-synthetic", action="store_true")
     args = ap.parse_args()
+    models = [m.strip() for m in args.camera_models.split(",") if m.strip()]
     rows = []
     with tempfile.TemporaryDirectory(prefix="sitcoms3d-bench-") as tmp:
         tmp = Path(tmp)
@@ -155,22 +164,27 @@ def main() -> int:
             else:
                 episode = prepare_fox(tmp / "fox", args.scale)
                 reference = fox_reference(args.scale)
-                variants = ["ours"] + ([] if args.skip_plain else ["plain"])
-                for v in variants:
-                    out = tmp / f"fox_{v}"
+                variants = [("ours", m) for m in models] + ([] if args.skip_plain else [("plain", None)])
+                for v, model in variants:
+                    name = v if model in (None, DEFAULT_CAMERA_MODEL) else f"{v}-{model}"
+                    out = tmp / f"fox_{name}"
+                    options = {"preset": args.preset, **({"sfm": {"camera_model": model}} if model else {})}
                     # fox has no people: the masker still runs (as in production) but finds nothing to mask
-                    stats = run_child(v, episode, out, {"preset": args.preset})
-                    rows.append({"dataset": f"fox@{args.scale:g}", "variant": v, **stats, **score(out, reference)})
-        from shared.synthetic import SyntheticEpisodeConfig, generate_episode
+                    stats = run_child(v, episode, out, options)
+                    rows.append({"dataset": f"fox@{args.scale:g}", "variant": name, "camera_model": model, **stats,
+                                 **score(out, reference)})
+        if not args.skip_synthetic:
+            from shared.synthetic import SyntheticEpisodeConfig, generate_episode
 
-        synth = generate_episode(tmp / "synthetic", SyntheticEpisodeConfig(seed=args.seed))
-        for v, options in (("ours", {"preset": args.preset}),
-                           ("ours-unmasked", {"preset": args.preset, "sfm": {"use_masks": False}})):
-            out = tmp / f"synthetic_{v}"
-            stats = run_child("ours", synth.root, out, options)
-            rows.append({"dataset": "synthetic", "variant": v, **stats, **score(out, synth.cameras)})
+            synth = generate_episode(tmp / "synthetic", SyntheticEpisodeConfig(seed=args.seed))
+            for v, options in (("ours", {"preset": args.preset}),
+                               ("ours-unmasked", {"preset": args.preset, "sfm": {"use_masks": False}})):
+                out = tmp / f"synthetic_{v}"
+                stats = run_child("ours", synth.root, out, options)
+                rows.append({"dataset": "synthetic", "variant": v, **stats, **score(out, synth.cameras)})
     print_table(rows)
-    result = {"rows": rows, "scale": args.scale, "preset": args.preset, "cpu_count": os.cpu_count(),
+    result = {"rows": rows, "scale": args.scale, "preset": args.preset, "camera_models": models,
+              "cpu_count": os.cpu_count(),
               "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     fox_rows = {r["variant"]: r for r in rows if r["dataset"].startswith("fox")}
     if "ours" in fox_rows and "plain" in fox_rows:
