@@ -1,17 +1,19 @@
 """In what order and batches the detections are fitted: multi-shot fits at the matched shot changes,
 then monocular fits in rounds spreading out from the frames already fitted (each round batched by
 whether the person-frames have a track shape, a neighbour's fit to start from, and a calibrated camera:
-an uncalibrated frame is fitted in its own camera frame, without E_structure, from its own kind only)."""
+an uncalibrated frame is fitted in its own camera frame, without E_structure; a neighbour's fit of the other
+kind is carried across through the calibrated frame's camera)."""
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 
 from services.humans.body.interface import BodyModel, BodyParams
+from services.humans.body.so3 import rotmat_to_rotvec, rotvec_to_rotmat
 from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
 from services.humans.fit.monocular import fit_monocular
@@ -98,17 +100,50 @@ def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularT
     return out
 
 
+def rigidly_moved(model: BodyModel, params: BodyParams, R: np.ndarray, t: np.ndarray) -> BodyParams:
+    """The same bodies moved by x -> R x + t: the orientation turned by R, the translation set so the joints land
+    where the moved joints of `params` are (whatever pivot the model rotates its root about)."""
+    dtype = params.orient.dtype
+    Rt, tt = torch.as_tensor(R, dtype=dtype), torch.as_tensor(t, dtype=dtype)
+    orient = rotmat_to_rotvec(Rt @ rotvec_to_rotmat(params.orient))
+    moved = BodyParams(params.pose, orient, params.transl @ Rt.T + tt, params.shape)
+    with torch.no_grad():
+        want = (model(params.to(model.dtype)).joints.to(dtype) @ Rt.T + tt).mean(1)
+        got = model(moved.to(model.dtype)).joints.to(dtype).mean(1)
+    return BodyParams(params.pose, orient, moved.transl + want - got, params.shape)
+
+
+Carry = Callable[[BodyParams, int, int], BodyParams]
+
+
+def frame_carry(model: BodyModel, cams: Sequence[Camera], calibrated: Sequence[bool]) -> Carry:
+    """A fit of frame `src` as an init for frame `dst` of the same shot: as it is between frames of one kind;
+    between a calibrated frame (world) and an uncalibrated one (its own camera frame), through the calibrated
+    frame's camera (a shot's camera moves little from one frame to the next)."""
+
+    def carry(params: BodyParams, src: int, dst: int) -> BodyParams:
+        if calibrated[src] == calibrated[dst]:
+            return params
+        cam = cams[src] if calibrated[src] else cams[dst]
+        R, t = (cam.R, cam.t) if calibrated[src] else (cam.R.T, -cam.R.T @ cam.t)
+        return rigidly_moved(model, params, R, t)
+
+    return carry
+
+
 def _ready(pending: dict[tuple[int, int], MonocularTodo], fitted: dict[tuple[int, int], FittedDetection], person_of: dict,
-           segment_of: Sequence[Hashable], conf: HumansStageConfig) -> list[MonocularTodo]:
-    """Pending detections with a fitted neighbour of the same person in the same shot (as their init);
-    when there is none, the earliest pending detection of each person (fitted from scratch)."""
+           segment_of: Sequence[int], conf: HumansStageConfig, carry: Carry | None = None) -> list[MonocularTodo]:
+    """Pending detections with a fitted neighbour of the same person in the same shot (as their init, moved by
+    `carry` into the detection's frame of reference); when there is none, the earliest pending detection of
+    each person (fitted from scratch)."""
     where = {(k, person_of[(k, d)]): (k, d) for k, d in fitted}
     ready = []
     if conf.monocular_propagate:
         for (k, d), item in pending.items():
             for nk in (k - 1, k + 1):
                 if 0 <= nk < len(segment_of) and segment_of[nk] == segment_of[k] and (nk, person_of[(k, d)]) in where:
-                    ready.append(dataclasses.replace(item, init=fitted[where[(nk, person_of[(k, d)])]].params))
+                    init = fitted[where[(nk, person_of[(k, d)])]].params
+                    ready.append(dataclasses.replace(item, init=init if carry is None else carry(init, nk, k)))
                     break
         if ready:
             return ready
@@ -119,15 +154,17 @@ def _ready(pending: dict[tuple[int, int], MonocularTodo], fitted: dict[tuple[int
 
 
 def monocular_rounds(model: BodyModel, conf: HumansStageConfig, todo: list[MonocularTodo], fitted: dict[tuple[int, int], FittedDetection],
-               person_of: dict, segment_of: Sequence[Hashable], people: list[list[PersonKeypoints]], cams: list[Camera],
-               structure: StructureTerm | None, ctx: StageContext) -> dict[tuple[int, int], FittedDetection]:
-    """Monocular fits of `todo`, in rounds spreading out from the frames already `fitted`. A fit starts from a
-    neighbouring frame's only where `segment_of` is equal for both (same shot, same frame of reference)."""
+               person_of: dict, segment_of: Sequence[int], people: list[list[PersonKeypoints]], cams: list[Camera],
+               structure: StructureTerm | None, ctx: StageContext, calibrated: Sequence[bool] | None = None
+               ) -> dict[tuple[int, int], FittedDetection]:
+    """Monocular fits of `todo`, in rounds spreading out from the frames already `fitted`; `calibrated[k]`:
+    whether frame k has a registered camera (all, when None), see `frame_carry`."""
     pending = {(it.frame, it.detection): it for it in todo}
     fitted = dict(fitted)
     out: dict[tuple[int, int], FittedDetection] = {}
+    carry = None if calibrated is None or all(calibrated) else frame_carry(model, cams, calibrated)
     while pending:
-        ready = _ready(pending, fitted, person_of, segment_of, conf)
+        ready = _ready(pending, fitted, person_of, segment_of, conf, carry)
         groups: dict[tuple[bool, bool, bool], list[MonocularTodo]] = {}
         for it in sorted(ready, key=lambda it: (it.frame, it.detection)):
             groups.setdefault((it.shape is not None, it.init is not None, it.calibrated), []).append(it)

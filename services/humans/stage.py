@@ -135,9 +135,9 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     shapes = identity.track_shapes(changes, local, ids, times)
     todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
     t0 = time.perf_counter()
-    segment_of = [(s, calibrated[k]) for s, seg in enumerate(segments) for k in seg]  # fits start from their own kind
+    segment_of = [s for s, seg in enumerate(segments) for _ in seg]
     fits.update(scheduling.monocular_rounds(model, conf, todo, fits, person_of, segment_of, people, cams, structure,
-                                            ScaledContext(ctx, 0.55, 0.92)))
+                                            ScaledContext(ctx, 0.55, 0.92), calibrated))
     timings["monocular_s"] = time.perf_counter() - t0
     if todo:
         timings["monocular_per_person_frame_s"] = timings["monocular_s"] / len(todo)
