@@ -9,16 +9,18 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from evaluation.humans import metrics
 from evaluation.humans.synthetic import look_at_camera as look_at, random_bodies
+from services.humans import skeleton
 from services.humans.config import HumansStageConfig
 from services.humans.stage import main
 from shared.contracts import artifacts as keys
-from shared.contracts.cameras import CameraFrame, CamerasFile
+from shared.contracts.cameras import CameraFrame, CamerasFile, LensDistortion
 from shared.contracts.humans import HumansFile, ReidFile
 from shared.stage_context import SilentContext
 from tests.conftest import REPO_ROOT
@@ -121,7 +123,9 @@ def test_identities_join_the_shot_and_never_cross_without_cameras(staged):
 # ----------------------------------------------------------------------------- the generated room, from the CLI
 def test_cli_humans_with_cameras_missing_for_some_frames(body, tmp_path):
     """`sitcoms3d run EP --stages humans --cameras cameras.json` on the generated room, with the last shot's
-    cameras and one frame of the middle shot left out of cameras.json: every frame has its people."""
+    cameras and one frame of the middle shot left out of cameras.json: every frame has its people. The first
+    shot's camera has a barrel lens (the keypoints are where that lens puts the joints): its fits reproject
+    onto the undistorted keypoints."""
     from shared.synthetic import SyntheticEpisodeConfig, generate_episode
 
     ep = generate_episode(tmp_path / "episode", SyntheticEpisodeConfig(seed=3, n_shots=3, frames_per_shot=2,
@@ -130,16 +134,26 @@ def test_cli_humans_with_cameras_missing_for_some_frames(body, tmp_path):
     people_at = {o.image_name: {p.person_id: p for p in o.people} for o in ep.occluders}
     from services.humans.cameras import Camera
 
-    frames = ep.cameras.frames
+    lens = [-0.3, 0.05, 0.0, 0.0, 0.0]
+    frames = [f.model_copy(update={"distortion": LensDistortion.model_validate(lens)}) if f.shot == "shot00" else f
+              for f in ep.cameras.frames]
     for f in frames:  # anny bodies where the room's people stand, seen by the true cameras
         params = truth.detach()
         params.transl = torch.tensor([[people_at[f.image_name][i].x, people_at[f.image_name][i].y, 0.95]
                                       for i in (0, 1)], dtype=params.transl.dtype)
         joints = body(params).joints.double().numpy()
         cam = Camera.from_frame(f)
+        people = [openpose_person(cam, joints[i]) for i in (0, 1)]
+        if f.distortion is not None:  # through the lens: OpenCV's own projection with the distortion
+            for i, person in enumerate(people):
+                kp = np.asarray(person["pose_keypoints_2d"]).reshape(-1, 3)
+                lensed, _ = cv2.projectPoints(cam.to_camera(joints[i]), np.zeros(3), np.zeros(3), cam.K, np.array(lens))
+                body25 = skeleton.to_body25(lensed.reshape(-1, 2), np.ones(len(joints[i])))[0]
+                kp[:, :2] = np.where(kp[:, 2:] > 0, body25, 0.0)
+                person["pose_keypoints_2d"] = kp.reshape(-1).tolist()
         path = ep.root / "openpose" / f"{Path(f.image_name).with_suffix('')}_keypoints.json"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"people": [openpose_person(cam, joints[i]) for i in (0, 1)]}))
+        path.write_text(json.dumps({"people": people}))
     lost = {frames[3].image_name, frames[4].image_name, frames[5].image_name}
     known = CamerasFile(frames=[f for f in frames if f.image_name not in {frames[4].image_name, frames[5].image_name}]
                         + [unregistered(frames[3])])
@@ -156,3 +170,16 @@ def test_cli_humans_with_cameras_missing_for_some_frames(body, tmp_path):
     for f in doc.frames:
         assert f.calibrated is (f.image_name not in lost) and f.focal_px > 0
     assert {f.focal_source for f in doc.frames if f.image_name in lost} == {"shot", "default_fov"}
+    # The lensed shot's first frame (monocular fits, people well inside the image; its last frame is the shot
+    # change, where the next shot sees one person cut by the border): the fitted joints, through the pinhole
+    # camera, land on the keypoints with the lens taken out (OpenCV's undistortPoints), not on the raw ones.
+    first = frames[0]
+    cam = Camera.from_frame(first)
+    for p in doc.frame(first.image_name).people:
+        kp = np.asarray(p.keypoints)
+        seen = kp[:, 2] > 0
+        pinhole = cv2.undistortPoints(kp[seen, None, :2], cam.K, np.array(lens), P=cam.K).reshape(-1, 2)
+        fitted = cam.project(np.asarray(p.joints_world))[seen]
+        to_pinhole = np.linalg.norm(fitted - pinhole, axis=1).mean()
+        to_raw = np.linalg.norm(fitted - kp[seen, :2], axis=1).mean()
+        assert to_pinhole < 3.0 and to_pinhole < 0.5 * to_raw, (p.detection, to_pinhole, to_raw)
