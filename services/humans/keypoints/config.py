@@ -9,6 +9,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
+from services.humans.keypoints.laterality import LateralityConfig
 from services.persons.detector import DetectorConfig
 from shared.stage_contract import StrictModel
 
@@ -24,9 +25,19 @@ class ParseConfig(StrictModel):
 
 
 class MediapipeConfig(StrictModel):
-    crop_margin: float = Field(0.15, ge=0.0)  # box grown by this fraction of its larger side
+    # Crop margins tried in turn (fraction of the box's larger side per side) until BlazePose finds the
+    # box's own person: a tight crop first, a wider one where it found no one or someone else.
+    crop_margins: tuple[float, ...] = Field((0.15, 0.4), min_length=1)
+    # When more than this share of BlazePose's landmarks lie outside the crop (a box that covers only
+    # the legs, a body cut by the box), it is run again on the box grown to the landmarks' extent.
+    regrow_outside_share: float = Field(0.25, ge=0.0, le=1.0)
     min_detection_confidence: float = Field(0.3, ge=0.0, le=1.0)
     min_box_side_px: float = Field(16.0, ge=1.0)
+    # The other detected people's boxes (outside the own box) are filled grey in each crop.
+    mask_others: bool = True
+    # Ownership check: at least this share of the seen joints inside the own box grown by `own_box_margin`.
+    own_box_margin: float = Field(0.25, ge=0.0)
+    min_inside_share: float = Field(0.8, ge=0.0, le=1.0)
     parse: ParseConfig = Field(default_factory=ParseConfig)
 
 
@@ -59,6 +70,12 @@ class KeypointsConfig(StrictModel):
     # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
     # on a crop around them (see bench/humans/keypoints.py for the comparison).
     blazepose_box_keypoints: Literal["whole_frame", "crop"] = "whole_frame"
+    # Detector boxes scoring between this and `detector.score_threshold` are candidates: kept only when
+    # BlazePose finds a confident person in them (mean visibility >= candidate_min_score). People
+    # half hidden or small in crowded frames score low. None: no candidates.
+    candidate_score_threshold: float | None = Field(0.2, ge=0.0, le=1.0)
+    candidate_min_score: float = Field(0.6, ge=0.0, le=1.0)
+    laterality: LateralityConfig = Field(default_factory=LateralityConfig)
 
     @field_validator("openpose_dir", "coco_file")
     @classmethod

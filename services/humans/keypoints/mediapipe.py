@@ -1,7 +1,7 @@
 """2D keypoints with MediaPipe BlazePose, one person crop at a time, mapped to the 23-joint skeleton.
 
 BlazePose is single-person, so people are found first (any detector: pass its boxes) and each box,
-grown by a margin and squared, is run through `mp.solutions.pose` (model_complexity=1,
+grown by a margin and squared, with the other boxes masked out (crops.py), is run through `mp.solutions.pose` (model_complexity=1,
 static_image_mode=True: the variant whose model ships in the mediapipe 0.10.21 wheel, offline).
 Landmark visibility becomes the joint confidence; BlazePose has no small toe (confidence 0) and its
 foot_index stands for the big toe.
@@ -17,6 +17,7 @@ from services.humans import skeleton
 from services.humans.keypoints.config import MediapipeConfig
 from shared.contracts.boxes import Box
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
+from services.humans.keypoints.crops import Window, masked_crop, ownership_problem, square_window
 from services.humans.keypoints.io import make_person
 from shared.errors import InputError, StageNotAvailable
 
@@ -48,46 +49,85 @@ class BlazePoseEstimator:
             self._pose.close()
             self._pose = None
 
-    def estimate(self, image_rgb: np.ndarray, boxes: Sequence[Any], image: str = "") -> KeypointFrame:
+    def estimate(self, image_rgb: np.ndarray, boxes: Sequence[Any], image: str = "",
+                 others: Sequence[Any] = ()) -> KeypointFrame:
         """Keypoints for each box of an RGB uint8 image [H,W,3]. Boxes are `Box`, objects with
-        x0/y0/x1/y1 (e.g. services.persons' PersonBox) or (x0, y0, x1, y1) tuples."""
+        x0/y0/x1/y1 (e.g. services.persons' PersonBox) or (x0, y0, x1, y1) tuples. Each box's crop has
+        the other boxes (and `others`: people found but not asked for) masked out (see crops.py)."""
         if image_rgb is None or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
             raise InputError(f"expected an RGB image [H,W,3], got shape {getattr(image_rgb, 'shape', None)}")
         if self._pose is None:
             raise RuntimeError("BlazePoseEstimator is closed")
         img = np.ascontiguousarray(image_rgb, dtype=np.uint8)
-        h, w = img.shape[:2]
+        wanted = [Box.of(b) for b in boxes]
+        extra = [Box.of(b) for b in others]
         frame = KeypointFrame(image=image)
-        for index, raw in enumerate(boxes):
-            box = Box.of(raw)
-            crop = self._crop_window(box, w, h)
-            if crop is None:
-                frame.skipped.append(SkippedDetection(image=image, index=index, reason="box too small or outside the image"))
-                continue
-            x0, y0, x1, y1 = crop
-            result = self._pose.process(img[y0:y1, x0:x1])
-            if result.pose_landmarks is None:
-                frame.skipped.append(SkippedDetection(image=image, index=index, reason="BlazePose found no person in the box"))
-                continue
-            lm = result.pose_landmarks.landmark
-            xy = np.array([[p.x * (x1 - x0) + x0, p.y * (y1 - y0) + y0] for p in lm])
-            vis = np.array([p.visibility for p in lm])
-            # Landmarks BlazePose extrapolates outside the crop are guesses: drop them.
-            inside = (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
-            item = make_person(
-                xy, np.where(inside, vis, 0.0), skeleton.FROM_BLAZEPOSE33, source="blazepose33", image=image,
-                index=index, config=self.config.parse, box=box,
-            )
+        for index, box in enumerate(wanted):
+            rest = (wanted[:index] + wanted[index + 1:] + extra) if self.config.mask_others else []
+            item = self.estimate_person(img, box, rest, image=image, index=index)
             (frame.people if isinstance(item, PersonKeypoints) else frame.skipped).append(item)
         return frame
 
-    def _crop_window(self, box: Box, w: int, h: int) -> tuple[int, int, int, int] | None:
-        side = max(box.width, box.height) * (1 + 2 * self.config.crop_margin)
-        if side < self.config.min_box_side_px:
+    def estimate_person(self, img: np.ndarray, box: Box, others: Sequence[Box], image: str = "", index: int = 0
+                        ) -> PersonKeypoints | SkippedDetection:
+        """The box's own person: each crop margin in turn (others masked), re-grown to the landmarks'
+        extent when they spill out of the crop, until the keypoints pass the ownership check."""
+        h, w = img.shape[:2]
+        reason = "box too small or outside the image"
+        for margin in self.config.crop_margins:
+            window = square_window(box, margin, w, h, self.config.min_box_side_px)
+            if window is None:
+                continue
+            found = self._run(img, window, box, others)
+            if found is None:
+                reason = "BlazePose found no person in the box"
+                continue
+            xy, vis, outside = found
+            own = box
+            if outside > self.config.regrow_outside_share:
+                # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees.
+                lo, hi = xy.min(0), xy.max(0)
+                own = Box(x0=max(min(box.x0, lo[0]), 0), y0=max(min(box.y0, lo[1]), 0),
+                          x1=min(max(box.x1, hi[0]), w), y1=min(max(box.y1, hi[1]), h))
+                regrown = square_window(own, margin, w, h, self.config.min_box_side_px)
+                again = self._run(img, regrown, own, others) if regrown is not None else None
+                if again is None:
+                    reason = "BlazePose found only part of a body in the box"
+                    continue
+                xy, vis, _ = again
+                window = regrown
+            item = self._person(xy, vis, window, own, image, index)
+            if isinstance(item, SkippedDetection):
+                reason = item.reason
+                continue
+            problem = ownership_problem(item.xy(), item.conf(), own, others, self.config.own_box_margin,
+                                        self.config.min_inside_share)
+            if problem is None:
+                return item
+            reason = problem
+        return SkippedDetection(image=image, index=index, reason=reason)
+
+    def _run(self, img: np.ndarray, window: Window, own: Box, others: Sequence[Box]
+             ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Landmarks [33,2] in image pixels, their visibility [33], and the share lying outside the window."""
+        x0, y0, x1, y1 = window
+        result = self._pose.process(masked_crop(img, window, own, others))
+        if result.pose_landmarks is None:
             return None
-        cx, cy = 0.5 * (box.x0 + box.x1), 0.5 * (box.y0 + box.y1)
-        x0, y0 = int(max(0, np.floor(cx - side / 2))), int(max(0, np.floor(cy - side / 2)))
-        x1, y1 = int(min(w, np.ceil(cx + side / 2))), int(min(h, np.ceil(cy + side / 2)))
-        if x1 - x0 < self.config.min_box_side_px or y1 - y0 < self.config.min_box_side_px:
-            return None
-        return x0, y0, x1, y1
+        lm = result.pose_landmarks.landmark
+        xy = np.array([[p.x * (x1 - x0) + x0, p.y * (y1 - y0) + y0] for p in lm])
+        vis = np.array([p.visibility for p in lm])
+        return xy, vis, float(1.0 - _in_window(xy, window).mean())
+
+    def _person(self, xy: np.ndarray, vis: np.ndarray, window: Window, box: Box, image: str, index: int
+                ) -> PersonKeypoints | SkippedDetection:
+        # Landmarks BlazePose extrapolates outside the crop are guesses: drop them.
+        return make_person(
+            xy, np.where(_in_window(xy, window), vis, 0.0), skeleton.FROM_BLAZEPOSE33, source="blazepose33",
+            image=image, index=index, config=self.config.parse, box=box,
+        )
+
+
+def _in_window(xy: np.ndarray, window: Window) -> np.ndarray:
+    x0, y0, x1, y1 = window
+    return (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)

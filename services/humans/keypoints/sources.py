@@ -17,7 +17,8 @@ import numpy as np
 from pydantic import BaseModel
 
 from services.humans.keypoints.config import KeypointsConfig
-from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
+from services.humans.keypoints.laterality import TrackMemory, fix_laterality
 from services.humans.keypoints.io import _box_from_joints, parse_coco, parse_openpose, rescaled
 from services.humans.reid import keypoint_similarity
 from shared.contracts.boxes import Box
@@ -137,16 +138,23 @@ class DetectionTiming(BaseModel):
 
 
 class KeypointDetector:
-    """Person boxes + BlazePose per box (see the module docstring). Close it, or use `with`."""
+    """Person boxes + BlazePose per box (see the module docstring). Close it, or use `with`.
+
+    Frames passed to `detect` one after another are taken as a sequence: the left/right check compares
+    each detection with the previous frame's (laterality.py). Call `new_sequence()` between videos."""
 
     def __init__(self, conf: KeypointsConfig) -> None:
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
         from services.persons.detector import PersonDetector
 
         self.conf = conf
-        self.detector = PersonDetector(conf.detector)
+        low = conf.detector.score_threshold
+        if conf.candidate_score_threshold is not None:
+            low = min(low, conf.candidate_score_threshold)
+        self.detector = PersonDetector(conf.detector.model_copy(update={"score_threshold": low}))
         self.pose = BlazePoseEstimator(conf.blazepose)
         self.timing = DetectionTiming()
+        self._track = TrackMemory(conf.laterality.max_gap)
 
     def __enter__(self) -> "KeypointDetector":
         return self
@@ -154,12 +162,19 @@ class KeypointDetector:
     def __exit__(self, *exc: object) -> None:
         self.pose.close()
 
-    def boxes(self, rgb: np.ndarray) -> tuple[list[Box], int, list[PersonKeypoints]]:
-        """Detector boxes, plus the box of the whole-frame BlazePose person where no detector box covers
-        it; how many of the boxes (the first ones) came from the detector; the whole-frame people
-        behind the added boxes."""
+    def new_sequence(self) -> None:
+        self._track = TrackMemory(self.conf.laterality.max_gap)
+
+    def boxes(self, rgb: np.ndarray) -> tuple[list[Box], int, list[PersonKeypoints], int]:
+        """Detector boxes (confident ones first, then the low-score candidates that BlazePose must
+        confirm), plus the box of the whole-frame BlazePose person where no detector box covers it; how
+        many of the boxes (the first ones) came from the detector; the whole-frame people behind the
+        added boxes; how many of the detector boxes are confident."""
         h, w = rgb.shape[:2]
-        boxes: list[Box] = [Box.of(b) for b in self.detector.detect(rgb)]
+        found = self.detector.detect(rgb)
+        confident = [b for b in found if b.score >= self.conf.detector.score_threshold]
+        candidates = [b for b in found if b.score < self.conf.detector.score_threshold]
+        boxes: list[Box] = [Box.of(b) for b in confident + candidates]
         n_detector = len(boxes)
         added: list[PersonKeypoints] = []
         if self.conf.blazepose_boxes:
@@ -167,38 +182,65 @@ class KeypointDetector:
             for p in whole.people:
                 box = _box_from_joints(p.xy(), p.conf(), self.conf.parse.min_confidence, 0.1)
                 box = Box(x0=max(box.x0, 0), y0=max(box.y0, 0), x1=min(box.x1, w), y1=min(box.y1, h))
-                if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes):
+                if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes[: len(confident)]):
                     boxes.append(box)
                     added.append(p.model_copy(update={"box": box, "index": len(boxes) - 1}))
-        return boxes, n_detector, added
+        return boxes, n_detector, added, len(confident)
 
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first,
-        then the BlazePose box: see `timing`)."""
+        then the BlazePose box: see `timing`). Every box that yields no kept person has a reason in
+        `skipped`; left/right swaps are fixed (or the detection skipped) as `conf.laterality` says."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 2:
+            raise InputError(f"frame {image_name}: expected an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")
         t0 = time.perf_counter()
-        boxes, n_detector, added = self.boxes(rgb)
+        boxes, n_detector, added, n_confident = self.boxes(rgb)
         t1 = time.perf_counter()
         if self.conf.blazepose_box_keypoints == "whole_frame":
-            frame = self.pose.estimate(rgb, boxes[:n_detector], image=image_name)
+            frame = self.pose.estimate(rgb, boxes[:n_detector], image=image_name, others=boxes[n_detector:])
             frame.people += [p.model_copy(update={"image": image_name}) for p in added]
         else:
             frame = self.pose.estimate(rgb, boxes, image=image_name)
+        frame = _confirm_candidates(frame, n_confident, n_detector, self.conf.candidate_min_score)
+        frame = dedupe(frame)
+        frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
+        self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
         self.timing.boxes_s += t1 - t0
         self.timing.pose_s += time.perf_counter() - t1
         self.timing.detector_boxes += n_detector
         self.timing.blazepose_boxes += len(boxes) - n_detector
-        return dedupe(frame)
+        return frame
+
+
+def _confirm_candidates(frame: KeypointFrame, first: int, end: int, min_score: float) -> KeypointFrame:
+    """Low-score detector boxes (indices first..end-1) are kept only when BlazePose found a confident
+    person in them (mean landmark visibility >= `min_score`)."""
+    kept, skipped = [], list(frame.skipped)
+    for p in frame.people:
+        if first <= p.index < end and p.score < min_score:
+            skipped.append(SkippedDetection(image=frame.image, index=p.index,
+                                            reason=f"low-score box not confirmed by BlazePose (score {p.score:.2f})"))
+        else:
+            kept.append(p)
+    skipped.sort(key=lambda s: s.index)
+    return frame.model_copy(update={"people": kept, "skipped": skipped})
 
 
 def dedupe(frame: KeypointFrame, similarity: float = 0.7) -> KeypointFrame:
     """Drop a detection whose keypoints match a higher-scoring one's (two boxes on one body)."""
     kept: list[PersonKeypoints] = []
+    skipped = list(frame.skipped)
     for p in sorted(frame.people, key=lambda q: -q.score):
-        if all(keypoint_similarity(p, q) < similarity for q in kept):
+        twin = next((q for q in kept if keypoint_similarity(p, q) >= similarity), None)
+        if twin is None:
             kept.append(p)
+        else:
+            skipped.append(SkippedDetection(image=frame.image, index=p.index,
+                                            reason=f"same person as detection {twin.index}"))
     kept.sort(key=lambda q: q.index)
-    return frame.model_copy(update={"people": kept})
+    skipped.sort(key=lambda s: s.index)
+    return frame.model_copy(update={"people": kept, "skipped": skipped})
 
 
 def decode_rgb(data: bytes, image_name: str) -> np.ndarray:

@@ -1,0 +1,103 @@
+"""Per-person crops for a single-person pose model on a multi-person frame, and the check that a crop's
+keypoints belong to the person the crop was made for.
+
+A crop is a square window around one person box; the other detected people's regions inside it (their
+boxes, less the own box, which holds the wanted person) are filled with a neutral grey, so a window
+holding two people shows the model one. The keypoints found are then checked against the own box: most
+of them inside the box grown by a margin, and the body's centre nearer the own box than any other
+person's box. A crop that fails is tried again at the next scale (see `MediapipeConfig.crop_scales`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from services.humans import skeleton
+from shared.contracts.boxes import Box
+
+NEUTRAL_GREY = 127
+Window = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1/y1 exclusive)
+
+
+def square_window(box: Box, margin: float, w: int, h: int, min_side: float, up: float = 0.0) -> Window | None:
+    """The box grown by `margin` of its larger side on each side (and by `up` of its height upwards:
+    boxes that cover only the legs), squared, clipped to the image; None when too small."""
+    grown = Box(x0=box.x0, y0=box.y0 - up * box.height, x1=box.x1, y1=box.y1)
+    side = max(grown.width, grown.height) * (1 + 2 * margin)
+    if side < min_side:
+        return None
+    cx, cy = 0.5 * (grown.x0 + grown.x1), 0.5 * (grown.y0 + grown.y1)
+    x0, y0 = int(max(0, np.floor(cx - side / 2))), int(max(0, np.floor(cy - side / 2)))
+    x1, y1 = int(min(w, np.ceil(cx + side / 2))), int(min(h, np.ceil(cy + side / 2)))
+    if x1 - x0 < min_side or y1 - y0 < min_side:
+        return None
+    return x0, y0, x1, y1
+
+
+def masked_crop(image: np.ndarray, window: Window, own: Box, others: Sequence[Box]) -> np.ndarray:
+    """The window of `image` with every other person's box, outside the own box, filled neutral grey."""
+    x0, y0, x1, y1 = window
+    crop = np.array(image[y0:y1, x0:x1], dtype=np.uint8, copy=True)
+    if not others:
+        return crop
+    hole = np.zeros(crop.shape[:2], bool)
+    for other in others:
+        hole[_slice(other, window)] = True
+    hole[_slice(own, window)] = False
+    crop[hole] = NEUTRAL_GREY
+    return crop
+
+
+def _slice(box: Box, window: Window) -> tuple[slice, slice]:
+    x0, y0, x1, y1 = window
+    bx0 = int(np.clip(np.floor(box.x0) - x0, 0, x1 - x0))
+    bx1 = int(np.clip(np.ceil(box.x1) - x0, 0, x1 - x0))
+    by0 = int(np.clip(np.floor(box.y0) - y0, 0, y1 - y0))
+    by1 = int(np.clip(np.ceil(box.y1) - y0, 0, y1 - y0))
+    return slice(by0, by1), slice(bx0, bx1)
+
+
+def grow(box: Box, fraction: float) -> Box:
+    """The box grown by `fraction` of its larger side on each side."""
+    pad = fraction * max(box.width, box.height)
+    return Box(x0=box.x0 - pad, y0=box.y0 - pad, x1=box.x1 + pad, y1=box.y1 + pad)
+
+
+def _inside(xy: np.ndarray, box: Box) -> np.ndarray:
+    return (xy[:, 0] >= box.x0) & (xy[:, 0] <= box.x1) & (xy[:, 1] >= box.y0) & (xy[:, 1] <= box.y1)
+
+
+def body_centre(xy: np.ndarray, conf: np.ndarray) -> np.ndarray | None:
+    """Mean of the seen torso joints (else of every seen joint); None when nothing is seen."""
+    torso = [j for j in skeleton.TORSO if conf[j] > 0]
+    seen = torso if len(torso) >= 2 else list(np.flatnonzero(conf > 0))
+    return xy[seen].mean(0) if seen else None
+
+
+def ownership_problem(
+    xy: np.ndarray, conf: np.ndarray, own: Box, others: Sequence[Box], margin: float, min_inside: float
+) -> str | None:
+    """Why the keypoints (`xy` [J,2], `conf` [J], 0 = unseen) are not the own box's person, or None.
+
+    Fails when under `min_inside` of the seen joints lie in the own box grown by `margin`, or when the
+    body's centre is nearer another box's centre than the own one's (distances in units of each box's
+    larger side, so a small box behind a large one is not favoured)."""
+    seen = conf > 0
+    if not seen.any():
+        return "no joint seen"
+    share = float(_inside(xy[seen], grow(own, margin)).mean())
+    if share < min_inside:
+        return f"only {100 * share:.0f}% of the keypoints inside the person's box"
+    centre = body_centre(xy, conf)
+    own_d = _box_distance(centre, own)
+    for other in others:
+        if _box_distance(centre, other) < own_d and _inside(centre[None], other)[0]:
+            return "the keypoints are centred on another person's box"
+    return None
+
+
+def _box_distance(point: np.ndarray, box: Box) -> float:
+    c = np.array([0.5 * (box.x0 + box.x1), 0.5 * (box.y0 + box.y1)])
+    return float(np.linalg.norm(point - c) / max(box.width, box.height, 1.0))
