@@ -32,7 +32,14 @@ median pixel offset from a plain 4-view DLT of all the detections (the cameras d
 Markers used (19): nose, shoulders, elbows, wrists, hips, knees, ankles, big toes, small toes, heels.
 The .trc Neck and Head (top) have no joint in the 23-joint skeleton and are left out.
 
+Keypoints (`--keypoints`): `detect` (default) runs the product's own front end (person boxes, BlazePose per
+masked crop, left/right check against the track: services/humans/keypoints) on every frame of the four
+videos, one sequence per camera, and fits those; `openpose` fits the OpenPose files (the second row). The
+front end's left/right swap rate per camera is judged against the reference OpenPose labelling.
+
     python bench/humans/pose2sim.py --frames 20 --out bench/results/humans_pose2sim.json
+    python bench/humans/pose2sim.py --modes calibrated --monocular '' --detections /tmp/p2s_det.json   # own detector
+    python bench/humans/pose2sim.py --modes calibrated --monocular '' --keypoints openpose              # OpenPose input
     python bench/humans/pose2sim.py --modes calibrated --monocular '' --pairs 1-2,3-4   # quicker
     python bench/humans/pose2sim.py --modes calibrated --monocular '' --reference-inliers --out /tmp/inliers.json
 """
@@ -292,6 +299,11 @@ def run(args: argparse.Namespace) -> dict:
     detections = people if settings.undistort_points else {key: frame.people for key, frame in frames.items()}
     reference, kept_by = reference_check(cams, detections, truth_all, mask, settings)
     inputs = people  # what the fits see; held-out PCK is always scored against all detections
+    front_end: dict = {}
+    if args.keypoints == "detect":
+        own, front_end = detect_videos(root / TRIAL / "videos", cams, n_frames, args)
+        inputs = {key: undistorted(frame, *cams[key[0]]) for key, frame in own.items()}
+        front_end["swaps"] = swap_rates(inputs, people, cams, truth_all, mask)
     if args.reference_inliers:
         inputs = {(c, f): reference_inliers(ppl, cams[c][0], kept_by[(f, c)], truth_all[f], mask) for (c, f), ppl in people.items()}
     rows = []
@@ -347,7 +359,77 @@ def run(args: argparse.Namespace) -> dict:
     summary = summarise(rows, mono)
     summary["camera_offset_px"] = camera_agreement(cams, people, truth_all, mask, n_frames)
     summary["reference"] = reference
+    summary["keypoints"] = args.keypoints
+    summary["front_end"] = front_end
     return {"rows": rows, "monocular": mono, "summary": summary}
+
+
+def detect_videos(videos: Path, cams: dict, n_frames: int, args: argparse.Namespace) -> tuple[dict, dict]:
+    """The product's own front end (KeypointDetector, stage defaults) on every frame of each camera's
+    video, in order (one sequence per camera, as the stage sees a shot); raw (distorted) pixels.
+    `--detections` caches them as JSON (the front end is the slow part)."""
+    import cv2
+
+    cache = Path(args.detections) if args.detections else None
+    if cache is not None and cache.is_file():
+        data = json.loads(cache.read_text())
+        return ({(c, f): KeypointFrame.model_validate(data["frames"][f"{c}/{f}"]) for c in cams for f in range(n_frames)},
+                data["timing"])
+    from services.humans.keypoints.config import KeypointsConfig
+    from services.humans.keypoints.sources import KeypointDetector
+
+    cv2.setNumThreads(args.threads)
+    conf = KeypointsConfig()
+    conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": args.threads})})
+    out: dict[tuple[int, int], KeypointFrame] = {}
+    with KeypointDetector(conf) as kd:
+        for c in cams:
+            kd.new_sequence()
+            cap = cv2.VideoCapture(str(videos / f"cam{c:02d}.mp4"))
+            for f in range(n_frames):
+                ok, bgr = cap.read()
+                if not ok:
+                    raise SystemExit(f"cam{c:02d}.mp4 has no frame {f}")
+                out[(c, f)] = kd.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), f"cam{c:02d}/{f:04d}")
+            cap.release()
+        t = kd.timing
+        timing = {"frames": t.frames, "seconds_per_frame": t.per_frame_s, "boxes_s_per_frame": t.boxes_s / max(t.frames, 1),
+                  "skipped": sum(len(fr.skipped) for fr in out.values()),
+                  "frames_without_person": sum(not fr.people for fr in out.values())}
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps({"frames": {f"{c}/{f}": fr.model_dump() for (c, f), fr in out.items()}, "timing": timing}))
+    return out, timing
+
+
+def swap_rates(inputs: dict, reference: dict, cams: dict, truth_all: np.ndarray, mask: np.ndarray) -> dict:
+    """Per camera: frames whose main detection has its arms or legs left/right swapped, judged against the
+    reference OpenPose detection of the same frame (the part's mirrored labelling lies nearer it than the
+    labelling as given), out of the frames where both have the main person; the frames listed."""
+    from services.humans.keypoints.laterality import PARTS
+
+    out = {}
+    for c in cams:
+        swapped, total = [], 0
+        for f in range(truth_all.shape[0]):
+            i = main_person(inputs[(c, f)], cams[c][0], truth_all[f], mask)
+            r = main_person(reference[(c, f)], cams[c][0], truth_all[f], mask)
+            if i is None or r is None:
+                continue
+            total += 1
+            p, q = inputs[(c, f)][i], reference[(c, f)][r]
+            for part in ("arms", "legs"):
+                joints = [j for pair in PARTS[part] for j in pair]
+                seen = [j for j in joints if p.conf()[j] > 0 and p.conf()[skeleton.FLIP[j]] > 0 and q.conf()[j] > 0.3]
+                if len(seen) < 2:
+                    continue
+                as_is = np.linalg.norm(p.xy()[seen] - q.xy()[seen], axis=-1).mean()
+                mirrored = np.linalg.norm(p.xy()[[skeleton.FLIP[j] for j in seen]] - q.xy()[seen], axis=-1).mean()
+                if mirrored < as_is:
+                    swapped.append(f)
+                    break
+        out[c] = {"swapped": len(swapped), "frames": total, "rate": len(swapped) / max(total, 1), "swapped_frames": swapped}
+    return out
 
 
 def monocular_rows(args, model, cams, inputs, people, truth_all, mask, instants, pairs, shapes) -> list[dict]:
@@ -469,6 +551,13 @@ def print_table(summary: dict) -> None:
         print(f"{key:<34}{s['n']:>4}{_fmt(s['mpjpe_mm'], '.1f'):>8}{_fmt(s['root_mpjpe_mm'], '.1f'):>10}{_fmt(s['pa_mpjpe_mm'], '.1f'):>10}"
               f"{_fmt(s['pck_heldout'], '.1f', 100):>17}%{_fmt(s.get('tri2_mpjpe_mm'), '.1f'):>12}"
               f"{_fmt(s.get('seconds_per_pair'), '.3f'):>8}{_fmt(s.get('pair_bias_mm'), '.1f'):>11}")
+    fe = summary.get("front_end") or {}
+    print(f"\nkeypoints fitted: {summary.get('keypoints')}")
+    if fe:
+        print(f"front end: {fe['seconds_per_frame']:.3f} s/frame over {fe['frames']} frames (machine shared), "
+              f"{fe['frames_without_person']} frames without a person, {fe['skipped']} skipped detections")
+        print("left/right swapped main detections per camera (vs the reference OpenPose labelling): "
+              + ", ".join(f"cam {c} {s['swapped']}/{s['frames']}" for c, s in fe["swaps"].items()))
     ref = summary.get("reference")
     if ref:
         print(f"\n.trc vs Pose2Sim's triangulation re-done here: median {ref['median_mm']:.4f} mm, "
@@ -505,6 +594,9 @@ def main() -> None:
     ap.add_argument("--calibrated-bodies", choices=["glob", "shared"], default="glob")
     ap.add_argument("--reference-inliers", action="store_true",
                     help="diagnostic: hide the detections the .trc's own triangulation dropped (uses the held-out views)")
+    ap.add_argument("--keypoints", choices=["detect", "openpose"], default="detect",
+                    help="what the fits see: the product's own front end on the videos (default) or the OpenPose files")
+    ap.add_argument("--detections", default=None, help="JSON cache of the detect front end's keypoints (read if present)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--anny-cache", default=None)
     ap.add_argument("--out", default=None, help="write the rows and summary as JSON here")

@@ -75,6 +75,9 @@ class KeypointsConfig(StrictModel):
     # half hidden or small in crowded frames score low. None: no candidates.
     candidate_score_threshold: float | None = Field(0.2, ge=0.0, le=1.0)
     candidate_min_score: float = Field(0.6, ge=0.0, le=1.0)
+    # Passes of BlazePose on the whole frame with everyone found so far masked grey: finds people no
+    # box covers (behind another, small, cut by the border). Each pass costs one BlazePose run.
+    peel_passes: int = Field(2, ge=0)
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
 
     @field_validator("openpose_dir", "coco_file")

@@ -8,9 +8,10 @@ Two checks, per body part (face, arms with the shoulders, legs with the hips and
   than the labelling as detected is swapped back. A body turning round moves its joints smoothly, so
   it is not taken for a swap.
 * against the body's facing: the face, shoulders and hips each say which way the body faces (the
-  person's left side is on the image right when facing the camera). Parts that disagree after the
-  track check mean one part is mislabelled and nothing tells which: the detection is dropped with a
-  reason, never passed on as it is.
+  person's left side is on the image right when facing the camera). Shoulders and hips that disagree
+  after the track check mean one of them is mislabelled and nothing tells which: the detection is
+  dropped with a reason, never passed on as it is. A face that alone disagrees with the body (a small
+  part, or a head turned) has its joints marked unseen.
 """
 
 from __future__ import annotations
@@ -56,6 +57,14 @@ def flip_parts(person: PersonKeypoints, parts: Sequence[str]) -> PersonKeypoints
         for left, right in PARTS[part]:
             order[left], order[right] = skeleton.FLIP[left], skeleton.FLIP[right]
     xy, conf = person.xy()[order], person.conf()[order]
+    return person.model_copy(update={"joints": xy.tolist(), "confidence": conf.tolist()})
+
+
+def unseen(person: PersonKeypoints, joints: Sequence[int]) -> PersonKeypoints:
+    """The detection with `joints` marked unseen (confidence 0, position 0 as parsed unseen joints)."""
+    conf, xy = person.conf(), person.xy()
+    conf[list(joints)] = 0.0
+    xy[list(joints)] = 0.0
     return person.model_copy(update={"joints": xy.tolist(), "confidence": conf.tolist()})
 
 
@@ -140,11 +149,14 @@ def fix_laterality(frame: KeypointFrame, previous: Sequence[PersonKeypoints], co
         before = _same_person(person, previous, config.min_track_iou) if config.track else None
         if before is not None and (parts := swapped_parts(person, before, config)):
             person = flip_parts(person, parts)
-        signs = set(facing_signs(person, config.min_facing_sine).values()) if config.facing else set()
-        if len(signs) > 1:
+        signs = facing_signs(person, config.min_facing_sine) if config.facing else {}
+        body = {signs[p] for p in ("arms", "legs") if p in signs}
+        if len(body) > 1:
             skipped.append(SkippedDetection(image=frame.image, index=person.index,
-                                            reason="left/right labelling inconsistent between face, shoulders and hips"))
+                                            reason="left/right labelling inconsistent between shoulders and hips"))
             continue
+        if body and "face" in signs and signs["face"] not in body:
+            person = unseen(person, [j for pair in PARTS["face"] for j in pair])  # the face alone disagrees: not used
         people.append(person)
     skipped.sort(key=lambda s: s.index)
     return frame.model_copy(update={"people": people, "skipped": skipped})

@@ -18,6 +18,8 @@ from pydantic import BaseModel
 
 from services.humans.keypoints.config import KeypointsConfig
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
+from services.humans.keypoints.crops import NEUTRAL_GREY
+from services.persons.segmentation import fill_box
 from services.humans.keypoints.laterality import TrackMemory, fix_laterality
 from services.humans.keypoints.io import _box_from_joints, parse_coco, parse_openpose, rescaled
 from services.humans.reid import keypoint_similarity
@@ -203,6 +205,7 @@ class KeypointDetector:
             frame = self.pose.estimate(rgb, boxes, image=image_name)
         frame = _confirm_candidates(frame, n_confident, n_detector, self.conf.candidate_min_score)
         frame = dedupe(frame)
+        frame = self._peel(rgb, frame, len(boxes))
         frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
         self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
@@ -211,6 +214,31 @@ class KeypointDetector:
         self.timing.detector_boxes += n_detector
         self.timing.blazepose_boxes += len(boxes) - n_detector
         return frame
+
+
+    def _peel(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int) -> KeypointFrame:
+        """People no box found: BlazePose on the whole frame with everyone found so far masked grey, up
+        to `peel_passes` times; a person found so is kept when confident and not on a found one."""
+        h, w = rgb.shape[:2]
+        people = list(frame.people)
+        for k in range(self.conf.peel_passes):
+            hole = np.zeros((h, w), np.uint8)
+            for p in people:
+                fill_box(hole, _joint_box(p, self.conf, w, h))
+            masked = np.where(hole[..., None] > 0, np.uint8(NEUTRAL_GREY), rgb)
+            found = self.pose.estimate(masked, [Box(x0=0, y0=0, x1=w, y1=h)], image=frame.image).people
+            if not found or found[0].score < self.conf.candidate_min_score:
+                break
+            box = _joint_box(found[0], self.conf, w, h)
+            if box.area <= 0 or any(box.iou(_joint_box(p, self.conf, w, h)) >= self.conf.box_overlap_iou for p in people):
+                break
+            people.append(found[0].model_copy(update={"box": box, "index": first_index + k}))
+        return frame.model_copy(update={"people": people})
+
+
+def _joint_box(person: PersonKeypoints, conf: KeypointsConfig, w: int, h: int) -> Box:
+    box = _box_from_joints(person.xy(), person.conf(), conf.parse.min_confidence, 0.1)
+    return Box(x0=min(max(box.x0, 0), w), y0=min(max(box.y0, 0), h), x1=max(min(box.x1, w), 0), y1=max(min(box.y1, h), 0))
 
 
 def _confirm_candidates(frame: KeypointFrame, first: int, end: int, min_score: float) -> KeypointFrame:
