@@ -44,9 +44,9 @@ class LateralityConfig(StrictModel):
     flip_ratio: float = Field(0.5, gt=0.0, le=1.0)
     min_error: float = Field(0.04, ge=0.0)
     facing: bool = True  # drop a detection whose parts disagree on the facing
-    # |sine| of the angle between a part's left-right line and the body's up direction below which the
-    # part is seen edge-on and says nothing about the facing.
-    min_facing_sine: float = Field(0.5, ge=0.0, le=1.0)
+    # A part's left-to-right width across the body's up direction, as a fraction of the torso length
+    # (hips to shoulders), below which it is seen edge-on and says nothing about the facing.
+    min_facing_width: float = Field(0.15, ge=0.0)
     max_gap: int = Field(5, ge=0)  # frames a person may go undetected and still be compared with
 
 
@@ -95,7 +95,7 @@ def swapped_parts(person: PersonKeypoints, previous: PersonKeypoints, config: La
     return [part for part, pairs in PARTS.items() if mirrored_better([j for pair in pairs for j in pair])]
 
 
-def facing_signs(person: PersonKeypoints, min_sine: float) -> dict[str, int]:
+def facing_signs(person: PersonKeypoints, min_width: float) -> dict[str, int]:
     """Per part, +1 where it is labelled as facing the camera, -1 as facing away (parts seen edge-on or
     not seen are left out)."""
     xy, conf = person.xy(), person.conf()
@@ -107,13 +107,13 @@ def facing_signs(person: PersonKeypoints, min_sine: float) -> dict[str, int]:
         if conf[left] <= 0 or conf[right] <= 0:
             continue
         lateral = xy[left] - xy[right]
-        norm = float(np.linalg.norm(up) * np.linalg.norm(lateral))
-        if norm <= 0:
+        length2 = float(up @ up)
+        if length2 <= 0:
             continue
         # Image y points down: facing the camera, the person's left is at +x while up is -y.
-        sine = float(up[0] * lateral[1] - up[1] * lateral[0]) / norm
-        if abs(sine) >= min_sine:
-            out[part] = 1 if sine > 0 else -1
+        width = float(up[0] * lateral[1] - up[1] * lateral[0]) / length2
+        if abs(width) >= min_width:
+            out[part] = 1 if width > 0 else -1
     return out
 
 
@@ -149,7 +149,7 @@ def fix_laterality(frame: KeypointFrame, previous: Sequence[PersonKeypoints], co
         before = _same_person(person, previous, config.min_track_iou) if config.track else None
         if before is not None and (parts := swapped_parts(person, before, config)):
             person = flip_parts(person, parts)
-        signs = facing_signs(person, config.min_facing_sine) if config.facing else {}
+        signs = facing_signs(person, config.min_facing_width) if config.facing else {}
         body = {signs[p] for p in ("arms", "legs") if p in signs}
         if len(body) > 1:
             skipped.append(SkippedDetection(image=frame.image, index=person.index,

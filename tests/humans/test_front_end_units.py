@@ -1,0 +1,101 @@
+"""The front end's pieces without models: masked crops, the ownership check, the left/right checks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.humans import skeleton
+from services.humans.keypoints.crops import NEUTRAL_GREY, masked_crop, ownership_problem, square_window
+from services.humans.keypoints.laterality import PARTS, LateralityConfig, TrackMemory, fix_laterality, flip_parts
+from shared.contracts.boxes import Box
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
+
+# An upright person facing the camera, 200 px tall: the person's left on the image right (+x).
+_FRONT = {
+    "nose": (100, 20), "left_eye": (105, 15), "right_eye": (95, 15), "left_ear": (112, 18), "right_ear": (88, 18),
+    "left_shoulder": (125, 50), "right_shoulder": (75, 50), "left_elbow": (135, 85), "right_elbow": (65, 85),
+    "left_wrist": (140, 115), "right_wrist": (60, 118), "left_hip": (115, 120), "right_hip": (85, 120),
+    "left_knee": (118, 160), "right_knee": (82, 160), "left_ankle": (120, 200), "right_ankle": (80, 200),
+    "left_big_toe": (126, 206), "right_big_toe": (74, 206), "left_small_toe": (124, 206),
+    "right_small_toe": (76, 206), "left_heel": (118, 204), "right_heel": (82, 204),
+}
+
+
+def person(shift=(0.0, 0.0), box=None) -> PersonKeypoints:
+    xy = np.array([_FRONT[n] for n in skeleton.JOINT_INDEX], float) + np.array(shift)
+    return PersonKeypoints(joints=xy.tolist(), confidence=[0.9] * skeleton.NUM_JOINTS,
+                           box=box or Box(x0=xy[:, 0].min() - 10 + 0, y0=xy[:, 1].min() - 10, x1=xy[:, 0].max() + 10,
+                                          y1=xy[:, 1].max() + 10), score=0.9)
+
+
+def test_masked_crop_greys_the_other_people_but_not_the_own_box():
+    image = np.full((100, 200, 3), 10, np.uint8)
+    own, other = Box(x0=40, y0=10, x1=100, y1=90), Box(x0=80, y0=20, x1=160, y1=95)
+    window = square_window(own, 0.5, 200, 100, 16)
+    crop = masked_crop(image, window, own, [other])
+    x0, y0 = window[:2]
+    assert (crop[50 - y0, 90 - x0] == 10).all()  # inside both boxes: the own person's pixels are kept
+    assert (crop[50 - y0, 120 - x0] == NEUTRAL_GREY).all()  # the neighbour, outside the own box
+    assert (image == 10).all()  # the frame itself is untouched
+
+
+def test_ownership_check_refuses_keypoints_of_the_neighbour():
+    p = person()
+    own = Box(x0=60, y0=0, x1=140, y1=215)
+    assert ownership_problem(p.xy(), p.conf(), own, [], 0.25, 0.8) is None
+    far = Box(x0=400, y0=0, x1=480, y1=215)
+    assert "inside the person's box" in ownership_problem(p.xy(), p.conf(), far, [], 0.25, 0.8)
+    # A wide own box that also covers the neighbour, whose box holds the body's centre more closely.
+    wide = Box(x0=-100, y0=0, x1=400, y1=215)
+    neighbour = Box(x0=60, y0=0, x1=140, y1=215)
+    assert "another person" in ownership_problem(p.xy(), p.conf(), wide, [neighbour], 0.25, 0.8)
+
+
+def test_a_skeleton_swapped_against_its_track_is_swapped_back():
+    config = LateralityConfig()
+    before = person()
+    now = person(shift=(3.0, 1.0))
+    swapped = flip_parts(now, ["face", "arms", "legs"])
+    fixed = fix_laterality(KeypointFrame(image="f", people=[swapped]), [before], config).people[0]
+    assert np.allclose(fixed.xy(), now.xy())
+    # Legs alone swapped (the upper body right): only the legs are swapped back.
+    legs = flip_parts(now, ["legs"])
+    fixed = fix_laterality(KeypointFrame(image="f", people=[legs]), [before], config).people[0]
+    assert np.allclose(fixed.xy(), now.xy())
+    # Without a track nothing tells a whole-body swap from a person facing away: kept as it is.
+    alone = fix_laterality(KeypointFrame(image="f", people=[swapped]), [], config).people[0]
+    assert np.allclose(alone.xy(), swapped.xy())
+
+
+def test_a_side_view_is_not_taken_for_a_swap():
+    before = person()
+    xy = before.xy()
+    for left, right in [pair for pairs in PARTS.values() for pair in pairs]:
+        xy[[left, right]] = xy[[left, right]].mean(0) + np.array([[1.0, 0.0], [-1.0, 0.0]])
+    side = before.model_copy(update={"joints": xy.tolist()})
+    out = fix_laterality(KeypointFrame(image="f", people=[flip_parts(side, ["arms", "legs"])]), [side], LateralityConfig())
+    assert len(out.people) == 1  # left and right 2 px apart: no evidence, no change, no drop
+    assert np.allclose(out.people[0].xy(), flip_parts(side, ["arms", "legs"]).xy())
+
+
+def test_shoulders_and_hips_disagreeing_is_dropped_with_a_reason_and_a_lone_face_is_unseen():
+    legs_swapped = flip_parts(person(), ["legs"])
+    out = fix_laterality(KeypointFrame(image="f", people=[legs_swapped]), [], LateralityConfig())
+    assert out.people == [] and "shoulders and hips" in out.skipped[0].reason
+    face_swapped = flip_parts(person(), ["face"])
+    out = fix_laterality(KeypointFrame(image="f", people=[face_swapped]), [], LateralityConfig())
+    assert len(out.people) == 1 and (out.people[0].conf()[1:5] == 0).all()  # eyes and ears unseen
+    assert out.people[0].conf()[0] > 0 and out.people[0].conf()[5] > 0  # the nose and the body kept
+    off = LateralityConfig(facing=False)
+    assert len(fix_laterality(KeypointFrame(image="f", people=[legs_swapped]), [], off).people) == 1
+
+
+def test_track_memory_keeps_a_person_through_a_dropped_frame():
+    memory = TrackMemory(max_gap=2)
+    memory.update([person()], 0.3)
+    memory.update([], 0.3)  # dropped in this frame
+    assert len(memory.recent()) == 1
+    memory.update([], 0.3)
+    memory.update([], 0.3)
+    memory.update([], 0.3)
+    assert memory.recent() == []
