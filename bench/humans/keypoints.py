@@ -62,6 +62,15 @@ def pose2sim_frames(n: int) -> list[tuple[str, np.ndarray, PersonKeypoints]]:
     return out
 
 
+def six_people_frames() -> list[np.ndarray]:
+    """Two panoptic views of one instant (3 people each) stacked into one 1920x2160 frame: 6 people."""
+    out = []
+    for inst in ("00004500", "00005514", "00006859", "00009348", "00013007"):
+        views = [cv2.imread(str(PANOPTIC / cam / f"{cam}_{inst}.jpg")) for cam in ("00_12", "00_13")]
+        out.append(cv2.cvtColor(np.vstack(views), cv2.COLOR_BGR2RGB))
+    return out
+
+
 def score(found: list[PersonKeypoints], ref: PersonKeypoints) -> tuple[bool, float | None]:
     conf = np.where(ref.conf() > 0.3, 1.0, 0.0)
     best, best_err = 0.0, None
@@ -83,8 +92,13 @@ def run(args: argparse.Namespace) -> dict:
         "detector": KeypointsConfig(blazepose_boxes=False),
         "detector+blazepose": KeypointsConfig(),  # the stage default: whole-frame landmarks for the added box
         "detector+blazepose, crop": KeypointsConfig(blazepose_box_keypoints="crop"),
+        # The front end before masked crops, crop retries, candidate boxes, peel passes and the left/right
+        # check: the same boxes and BlazePose, for the side-by-side time ratio.
+        "before (one plain crop)": KeypointsConfig(
+            candidate_score_threshold=None, peel_passes=0, laterality={"track": False, "facing": False},
+            blazepose={"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0, "min_inside_share": 0.0}),
     }
-    result: dict = {"pose2sim": {}, "panoptic": {}}
+    result: dict = {"pose2sim": {}, "panoptic": {}, "six_people": {}}
     frames = pose2sim_frames(args.frames) if POSE2SIM_TRIAL.is_dir() else []
     panoptic = sorted(PANOPTIC.glob("*/*.jpg")) if PANOPTIC.is_dir() else []
     for name, conf in sources.items():
@@ -116,6 +130,12 @@ def run(args: argparse.Namespace) -> dict:
                 "images": len(counts), "detections": int(sum(counts)), "per_image": counts,
                 "seconds_per_frame": t.per_frame_s, "detector_boxes": t.detector_boxes, "blazepose_boxes": t.blazepose_boxes,
             }
+            kd.timing = kd.timing.model_copy(update={"frames": 0, "boxes_s": 0.0, "pose_s": 0.0, "detector_boxes": 0, "blazepose_boxes": 0})
+            counts = []
+            for rgb in six_people_frames() if panoptic else []:
+                counts.append(len(kd.detect(rgb, "six").people))
+            result["six_people"][name] = {"images": len(counts), "detections": int(sum(counts)),
+                                          "seconds_per_frame": kd.timing.per_frame_s}
         print(json.dumps({k: {kk: vv for kk, vv in v[name].items() if kk not in ("rows", "per_image")} for k, v in result.items()}), flush=True)
     return result
 
@@ -128,6 +148,9 @@ def print_table(result: dict) -> None:
     print(f"\n{'panoptic_5view (<=3/image)':<28}{'detections':>11}{'s/frame':>9}{'boxes: det + BP':>17}")
     for name, r in result["panoptic"].items():
         print(f"{name:<28}{r['detections']:>7}/{3 * r['images']:<3}{r['seconds_per_frame']:>9.3f}{r['detector_boxes']:>10} + {r['blazepose_boxes']}")
+    print(f"\n{'six people (2 views stacked)':<28}{'detections':>11}{'s/frame':>9}   (machine shared: compare rows, not runs)")
+    for name, r in result["six_people"].items():
+        print(f"{name:<28}{r['detections']:>7}/{6 * r['images']:<3}{r['seconds_per_frame']:>9.3f}")
 
 
 def main() -> None:

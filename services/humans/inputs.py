@@ -88,6 +88,8 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
     with KeypointDetector(conf) as detector:
         for k, frame in enumerate(frames):
             check(k, frame.image_name)
+            if k and frame.shot != frames[k - 1].shot:
+                detector.new_sequence()  # the left/right track check compares within a shot only
             key = keys.FRAMES_PREFIX + frame.image_name
             if not outputs.exists(key):
                 ctx.warn(f"frame {frame.image_name} is not in the store: no people there")
