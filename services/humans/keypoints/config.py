@@ -78,6 +78,7 @@ class KeypointsConfig(StrictModel):
     # Passes of BlazePose on the whole frame with everyone found so far masked grey: finds people no
     # box covers (behind another, small, cut by the border). Each pass costs one BlazePose run.
     peel_passes: int = Field(2, ge=0)
+    peel_min_similarity: float = Field(0.5, ge=0.0, le=1.0)  # whole-frame vs own-crop keypoints of a peeled person
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
 
     @field_validator("openpose_dir", "coco_file")

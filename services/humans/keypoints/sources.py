@@ -218,7 +218,8 @@ class KeypointDetector:
 
     def _peel(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int) -> KeypointFrame:
         """People no box found: BlazePose on the whole frame with everyone found so far masked grey, up
-        to `peel_passes` times; a person found so is kept when confident and not on a found one."""
+        to `peel_passes` times; a person found so is kept when confident, not on a found one, and found
+        again on its own crop."""
         h, w = rgb.shape[:2]
         people = list(frame.people)
         for k in range(self.conf.peel_passes):
@@ -230,9 +231,16 @@ class KeypointDetector:
             if not found or found[0].score < self.conf.candidate_min_score:
                 break
             box = _joint_box(found[0], self.conf, w, h)
-            if box.area <= 0 or any(box.iou(_joint_box(p, self.conf, w, h)) >= self.conf.box_overlap_iou for p in people):
+            others = [_joint_box(p, self.conf, w, h) for p in people]
+            if box.area <= 0 or any(box.iou(o) >= self.conf.box_overlap_iou for o in others):
                 break
-            people.append(found[0].model_copy(update={"box": box, "index": first_index + k}))
+            # Confirmed by BlazePose on the person's own crop (a whole-frame pass on a frame mostly grey
+            # can see a body in clutter): the same body again, confidently.
+            again = self.pose.estimate_person(rgb, box, others, image=frame.image, index=first_index + k)
+            if (not isinstance(again, PersonKeypoints) or again.score < self.conf.candidate_min_score
+                    or keypoint_similarity(again, found[0]) < self.conf.peel_min_similarity):
+                break
+            people.append(again)
         return frame.model_copy(update={"people": people})
 
 
