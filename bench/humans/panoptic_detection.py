@@ -52,12 +52,13 @@ LABEL_SETTINGS = {"candidate_score_threshold": 0.1, "candidate_min_score": 0.5}
 # Tuples of more views are taken first; two views still label a person the others do not see (one
 # standing at the edge of the dome is in two or three of the five images).
 LABEL_MIN_VIEWS = 2
-# Rows: the product's defaults (headline) and the front end without this work's additions (masking,
-# wider crops, candidate boxes), for comparison.
+# Rows: the product's defaults (headline) and the front end without this work's additions (masked crops,
+# crop retries, the ownership and left/right checks, candidate boxes, peel passes), for comparison.
 ROWS = {
     "defaults": {},
-    "no masking, one crop, no candidates": {"candidate_score_threshold": None,
-                                            "blazepose": {"mask_others": False, "crop_margins": [0.15]}},
+    "before (plain crops)": {"candidate_score_threshold": None, "peel_passes": 0, "laterality": {"track": False, "facing": False},
+                             "blazepose": {"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0,
+                                           "min_inside_share": 0.0}},
 }
 
 
