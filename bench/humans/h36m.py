@@ -1,9 +1,18 @@
 """Benchmark monocular fitting with the known camera on the 4 Human3.6M frames of h36m_coco_shelf.
 
 Each frame (S1, S5, S7, S8; one camera each) is fitted on its own by the stage's monocular fit with
-the frame's calibrated camera (cameras.pkl: f, c; the fit runs in the camera frame, R = I, t = 0),
-shape free (a single frame has no shot change to give the person's shape), no structure term.
-Ground truth: the camera-frame 3D joints `S` of test_h36m_body3d.npz (metres, 17-joint H36M order).
+the frame's calibrated camera (cameras.pkl: f, c, and the pose: a camera point x maps to the world
+point R x + T, metres; the fit runs in the H36M world frame), shape free (a single frame has no shot
+change to give the person's shape), no structure term.
+Ground truth: the camera-frame 3D joints `S` of test_h36m_body3d.npz (metres, 17-joint H36M order); the
+fitted world joints are taken into the camera frame to compare.
+
+Support surfaces (`--support`, rows "floor" and "none"): the H36M world has its floor at z = 0. The
+bench gives the fit the floor as a user's scene would give it, a point set: a 0.25 m grid of points on
+z = 0 over 12 x 12 m around the camera, made into support surfaces by `support.from_points` (the path
+the stage takes with SfM points where there is no NeRF), gravity from the camera's up refined by the
+points' plane. This is a convenient input (not derived from the images); nothing of the subject's
+position is read.
 
 Joints compared (12, the H36M joints the 23-joint skeleton shares): shoulders, elbows, wrists, hips,
 knees, ankles (H36M "Foot" is the ankle). H36M hips are hip-joint centres from mocap, the skeleton's
@@ -48,6 +57,7 @@ from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
 from services.humans.keypoints.io import make_person  # noqa: E402
 from services.humans.fit.config import MonocularConfig  # noqa: E402
 from services.humans.fit.monocular import fit_monocular  # noqa: E402
+from services.humans.fit import support as supports  # noqa: E402
 from bench.common import write_result
 
 H36M = Path(__file__).resolve().parents[3] / "shared/data/h36m_coco_shelf/tests/data/h36m"
@@ -69,7 +79,15 @@ def camera_of(cams: dict, imgname: str) -> tuple[Camera, np.ndarray]:
     K = np.array([[f[0], 0, cc[0]], [0, f[1], cc[1]], [0, 0, 1.0]])
     k, p = np.asarray(c["k"], float).ravel(), np.asarray(c["p"], float).ravel()
     dist = np.array([k[0], k[1], p[0], p[1], k[2]])
-    return Camera(K, np.eye(3), np.zeros(3), int(c["w"]), int(c["h"]), cam_id), dist
+    R_c2w, centre = np.asarray(c["R"], float), np.asarray(c["T"], float).reshape(3)
+    return Camera(K, R_c2w.T, -R_c2w.T @ centre, int(c["w"]), int(c["h"]), cam_id), dist
+
+
+def floor_points(cam: Camera, half_m: float = 6.0, step_m: float = 0.25) -> np.ndarray:
+    """A grid of points on the H36M floor (z = 0) around the camera: the user-supplied floor."""
+    g = np.arange(-half_m, half_m + 1e-9, step_m)
+    x, y = np.meshgrid(g + cam.center[0], g + cam.center[1])
+    return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
 
 
 def gt_person(part: np.ndarray) -> PersonKeypoints:
@@ -128,36 +146,48 @@ def run(args: argparse.Namespace) -> dict:
                 xy, seen = det.xy(), det.conf() > 0
                 xy[seen] = undistort_points(xy[seen], cam.K, dist)
                 inputs["detected"] = det.model_copy(update={"joints": xy.tolist()})
-            for name, person in inputs.items():
-                fit = fit_monocular(model, [cam], [person], None, mcfg)
-                row = {"frame": str(imgname).split("/")[1], "input": name, **errors(fit.joints[0], gt3d),
-                       "height_m": float(fit.height_m[0]), "reproj_px": float(fit.reproj_px[0]), "seconds": fit.seconds}
-                if name == "detected":
-                    row["detection_s"] = det_s
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+            floor = supports.from_points(floor_points(cam), supports.cameras_up([cam]), cameras=[cam])
+            for support in args.support.split(","):
+                for name, person in inputs.items():
+                    fit = fit_monocular(model, [cam], [person], None, mcfg, support=floor if support == "floor" else None)
+                    row = {"frame": str(imgname).split("/")[1], "input": name, "support": support,
+                           **errors(cam.to_camera(fit.joints[0]), gt3d), "height_m": float(fit.height_m[0]),
+                           "reproj_px": float(fit.reproj_px[0]), "seconds": fit.seconds,
+                           "flipped": bool(fit.flipped[0]) if fit.flipped is not None else False,
+                           "support_gap_m": float(fit.support_gap_m[0]) if fit.support_gap_m is not None else None}
+                    if name == "detected":
+                        row["detection_s"] = det_s
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
     summary = {}
-    for name in ("gt2d", "detected"):
-        sel = [r for r in rows if r["input"] == name]
-        if sel:
-            summary[name] = {k: float(np.mean([r[k] for r in sel])) for k in ("mpjpe_mm", "root_mpjpe_mm", "pa_mpjpe_mm")}
-            summary[name]["frames"] = len(sel)
+    for support in args.support.split(","):
+        for name in ("detected", "gt2d"):
+            sel = [r for r in rows if r["input"] == name and r["support"] == support]
+            if sel:
+                keys = ("mpjpe_mm", "root_mpjpe_mm", "pa_mpjpe_mm")
+                summary[f"{name}/{support}"] = {**{k: float(np.mean([r[k] for r in sel])) for k in keys},
+                                                "abs_depth_error_mm": float(np.mean([abs(r["depth_error_mm"]) for r in sel])),
+                                                "frames": len(sel)}
     return {"rows": rows, "summary": summary}
 
 
 def print_table(result: dict) -> None:
-    print(f"\n{'frame':<34}{'2D input':<12}{'MPJPE':>8}{'root-rel':>10}{'PA-MPJPE':>10}{'depth err':>11}{'height':>8}")
-    for r in result["rows"]:
-        print(f"{r['frame']:<34}{r['input']:<12}{r['mpjpe_mm']:>8.1f}{r['root_mpjpe_mm']:>10.1f}{r['pa_mpjpe_mm']:>10.1f}"
-              f"{r['depth_error_mm']:>11.1f}{r['height_m']:>8.2f}")
+    print(f"\n{'frame':<34}{'2D input':<10}{'support':<8}{'MPJPE':>8}{'root-rel':>10}{'PA-MPJPE':>10}{'depth err':>11}"
+          f"{'height':>8}{'feet gap':>9}{'flip':>5}")
+    for r in sorted(result["rows"], key=lambda r: (r["support"] != "floor", r["input"] != "detected")):
+        gap = "" if r["support_gap_m"] is None else f"{r['support_gap_m']:.3f}"
+        print(f"{r['frame']:<34}{r['input']:<10}{r['support']:<8}{r['mpjpe_mm']:>8.1f}{r['root_mpjpe_mm']:>10.1f}"
+              f"{r['pa_mpjpe_mm']:>10.1f}{r['depth_error_mm']:>11.1f}{r['height_m']:>8.2f}{gap:>9}{'y' if r['flipped'] else '':>5}")
     for name, s in result["summary"].items():
-        print(f"{'mean (' + str(s['frames']) + ' frames)':<34}{name:<12}{s['mpjpe_mm']:>8.1f}{s['root_mpjpe_mm']:>10.1f}{s['pa_mpjpe_mm']:>10.1f}")
+        print(f"{'mean (' + str(s['frames']) + ' frames)':<34}{name:<18}{s['mpjpe_mm']:>8.1f}{s['root_mpjpe_mm']:>10.1f}"
+              f"{s['pa_mpjpe_mm']:>10.1f}{s['abs_depth_error_mm']:>11.1f} (|depth|)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--anny-cache", default=None)
+    ap.add_argument("--support", default="floor,none", help="rows: floor (the floor point set), none (no support)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if not H36M.is_dir():

@@ -32,7 +32,8 @@ def person_fit(fit: FittedDetection, track_id: int, detection: int, person: Pers
                               shape=p.shape[0].tolist()),
         joints_world=fit.joints.round(5).tolist(), joints_camera=cam.to_camera(fit.joints).round(5).tolist(),
         height_m=fit.height, reprojection_error_px=max(fit.reproj_px, 0.0), cost=max(fit.cost, 0.0),
-        method=fit.method, shape_from=fit.shape_from,
+        method=fit.method, shape_from=fit.shape_from, flipped=fit.flipped,
+        support_gap_m=None if fit.support_gap_m is None or not np.isfinite(fit.support_gap_m) else round(fit.support_gap_m, 4),
     )
 
 

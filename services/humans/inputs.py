@@ -1,5 +1,6 @@
-"""What the humans stage reads: the registered frames in time order, the density grid (E_structure) and
-the 2D keypoints of every frame (detected on the stored frames, or precomputed in the episode folder)."""
+"""What the humans stage reads: the registered frames in time order, the density grid (E_structure), the
+support surfaces (from the density grid, else the SfM points) and the 2D keypoints of every frame
+(detected on the stored frames, or precomputed in the episode folder)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
+from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import KeypointDetector, SourceFrame, decode_rgb, precomputed_keypoints
+from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex
@@ -70,6 +74,38 @@ def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageCont
         ctx.warn(f"the density grid could not be used ({exc.message}): structure term off")
         return None
     return StructureTerm(grid, conf.structure)
+
+
+def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
+                 cams: Sequence[Camera]) -> supports.SupportSurfaces | None:
+    """The floor and furniture tops that hold monocular bodies: from the density grid when the NeRF
+    stage made one, else the floor of the SfM points; gravity from the cameras' mean up."""
+    mono = conf.monocular
+    if not (mono.use_support and mono.use_camera) or not cams:
+        return None
+    try:
+        up = supports.cameras_up(cams)
+    except InputError as exc:
+        ctx.warn(f"no support surfaces ({exc.message}): monocular depth from body size only")
+        return None
+    found = None
+    if outputs.exists(conf.density_grid_key):
+        try:
+            grid = DensityGrid.load(outputs.get_file(conf.density_grid_key, work_dir / "density_grid.npz"))
+            found = supports.from_density(grid, up, mono.support, cams)
+        except InputError as exc:
+            ctx.warn(f"the density grid could not give support surfaces ({exc.message})")
+    if found is None and outputs.exists(keys.SPARSE_POINTS):
+        try:
+            points = read_ply_points(outputs.get_file(keys.SPARSE_POINTS, work_dir / "points3d.ply"))
+        except (ValueError, StopIteration) as exc:
+            ctx.warn(f"the SfM points could not be read ({exc}): no support surfaces")
+            points = np.zeros((0, 3))
+        found = supports.from_points(points, up, mono.support, cams)
+    if found is None:
+        ctx.warn("no floor found (no density grid or SfM points with a floor plane under the cameras): monocular "
+                 "bodies are placed by their size alone, not by their ground contact")
+    return found
 
 
 def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: ObjectStore, frames: Sequence[CameraFrame],

@@ -14,6 +14,7 @@ from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
 from services.humans.fit.monocular import fit_monocular
 from services.humans.fit.structure import StructureTerm
+from services.humans.fit.support import SupportSurfaces
 from services.humans.identity import ShotChangeFit, nearest_shape
 from shared.contracts.keypoints import PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -30,6 +31,8 @@ class FittedDetection:
     cost: float
     method: str
     shape_from: str
+    support_gap_m: float | None = None  # monocular, with support surfaces: lowest joint above its support
+    flipped: bool = False  # fitted with the detection's left/right labels swapped
 
 
 def multishot_fits(changes: list[ShotChangeFit]) -> dict[tuple[int, int], FittedDetection]:
@@ -73,22 +76,26 @@ def _one(params: BodyParams, n: int) -> BodyParams:
     return params.index([n])
 
 
-def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularTodo], people, cams, structure) -> list[FittedDetection]:
+def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularTodo], people, cams, structure,
+               support: SupportSurfaces | None) -> list[FittedDetection]:
     """One batched monocular fit of items that all have, or all lack, a shape and an init."""
     with_shape = items[0].shape is not None
     cfg = conf.monocular if with_shape else conf.monocular.model_copy(update={"use_shape": False})
     shapes = torch.stack([it.shape for it in items]) if with_shape else None
     cams_b = [cams[it.frame] for it in items]
     people_b = [people[it.frame][it.detection] for it in items]
-    fits = [fit_monocular(model, cams_b, people_b, shapes, cfg, structure)]
+    fits = [fit_monocular(model, cams_b, people_b, shapes, cfg, structure, support=support)]
     if items[0].init is not None:
-        fits.append(fit_monocular(model, cams_b, people_b, shapes, cfg, structure, init=BodyParams.cat([it.init for it in items])))
+        fits.append(fit_monocular(model, cams_b, people_b, shapes, cfg, structure, init=BodyParams.cat([it.init for it in items]),
+                                  support=support))
     shape_from = "shot_change" if with_shape else "free"
     out = []
     for n in range(len(items)):
         f = min(fits, key=lambda fit: float(fit.energy[n]))
+        gap = None if f.support_gap_m is None else float(f.support_gap_m[n])
+        flipped = False if f.flipped is None else bool(f.flipped[n])
         out.append(FittedDetection(_one(f.params, n), f.joints[n], float(f.height_m[n]), float(f.reproj_px[n]), float(f.reproj_norm[n]),
-                        "monocular", shape_from))
+                        "monocular", shape_from, gap, flipped))
     return out
 
 
@@ -114,7 +121,8 @@ def _ready(pending: dict[tuple[int, int], MonocularTodo], fitted: dict[tuple[int
 
 def monocular_rounds(model: BodyModel, conf: HumansStageConfig, todo: list[MonocularTodo], fitted: dict[tuple[int, int], FittedDetection],
                person_of: dict, segment_of: list[int], people: list[list[PersonKeypoints]], cams: list[Camera],
-               structure: StructureTerm | None, ctx: StageContext) -> dict[tuple[int, int], FittedDetection]:
+               structure: StructureTerm | None, ctx: StageContext, support: SupportSurfaces | None = None
+               ) -> dict[tuple[int, int], FittedDetection]:
     """Monocular fits of `todo`, in rounds spreading out from the frames already `fitted`."""
     pending = {(it.frame, it.detection): it for it in todo}
     fitted = dict(fitted)
@@ -130,7 +138,7 @@ def monocular_rounds(model: BodyModel, conf: HumansStageConfig, todo: list[Monoc
                 done = len(todo) - len(pending)
                 ctx.progress(done / max(len(todo), 1), f"monocular fits {done}/{len(todo)}")
                 chunk = items[start : start + conf.monocular_batch]
-                for it, fit in zip(chunk, _fit_batch(model, conf, chunk, people, cams, structure)):
+                for it, fit in zip(chunk, _fit_batch(model, conf, chunk, people, cams, structure, support)):
                     key = (it.frame, it.detection)
                     out[key] = fitted[key] = fit
                     del pending[key]

@@ -16,8 +16,9 @@ scheduling.py, documents.py):
    segments' tracks into one id per person (`reid.assign_identities`). Matched detections keep their
    multi-shot fit; the pair's shape is the person's shape estimate there.
 5. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
-   from the nearest shot change where the track was matched (free shape when there is none), and
-   E_structure from the density grid when there is one.
+   from the nearest shot change where the track was matched (free shape when there is none),
+   E_structure from the density grid when there is one, and the ground contact on the support surfaces
+   (floor and furniture tops from the density grid, else the floor of the SfM points).
 6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/report.json`, and `humans/humans.json` last (its presence means the stage finished).
 """
@@ -98,6 +99,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     cams = [Camera.from_frame(f) for f in frames]
     index = store.get_model(keys.FRAMES_INDEX, FrameIndex) if store.exists(keys.FRAMES_INDEX) else None
     structure = inputs.load_structure(conf, store, ctx, run.work_dir)
+    support = inputs.load_support(conf, store, ctx, run.work_dir, cams)
 
     found, t_kp = inputs.episode_keypoints(conf.keypoints, run.episode_dir, store, frames, index, ScaledContext(ctx, 0.0, 0.3))
     timings.update(t_kp)
@@ -127,7 +129,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     t0 = time.perf_counter()
     segment_of = [s for s, seg in enumerate(segments) for _ in seg]
     fits.update(scheduling.monocular_rounds(model, conf, todo, fits, person_of, segment_of, people, cams, structure,
-                                            ScaledContext(ctx, 0.55, 0.92)))
+                                            ScaledContext(ctx, 0.55, 0.92), support))
     timings["monocular_s"] = time.perf_counter() - t0
     if todo:
         timings["monocular_per_person_frame_s"] = timings["monocular_s"] / len(todo)
@@ -168,7 +170,8 @@ SPEC = StageSpec(
     name=Stage.HUMANS,
     config=HumansStageConfig,
     main=main,
-    # Also conf.density_grid_key (nerf/density_grid.npz) when the nerf stage made one: E_structure is off without it.
+    # Also conf.density_grid_key (nerf/density_grid.npz) when the nerf stage made one: E_structure is off without
+    # it; the support surfaces come from it, else from keys.SPARSE_POINTS when the sfm stage made them.
     reads=(keys.CAMERAS, keys.FRAMES_INDEX, keys.FRAMES_PREFIX),
     writes=(keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.EXPORT_HUMAN_DATA, keys.EXPORT_HUMAN_PAIRS,
             keys.HUMANS_MESHES_PREFIX, keys.HUMANS_REPORT, keys.HUMANS),

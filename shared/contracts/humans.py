@@ -67,6 +67,10 @@ class PersonFit(StrictModel):
     method: FitMethod
     shape_from: Literal["shot_change", "free"] = Field(
         description="shot_change: shape fixed to the track's estimate from a shot change (or fitted there)")
+    support_gap_m: float | None = Field(
+        None, description="monocular fits placed with support surfaces: height of the body's lowest joint above "
+                          "the floor or furniture top below it (negative: below it); null where there was none")
+    flipped: bool = Field(False, description="the detection's left/right labels were fitted swapped (a better fit)")
 
     @field_validator("keypoints")
     @classmethod

@@ -39,6 +39,13 @@ class FitWeights(StrictModel):
     shape_l2: float = 0.05
     structure: float = 0.0
     behind_camera: float = 100.0
+    # Ground contact (terms.Support): the lowest joint on the support surface below it, in units
+    # of support_unit_m, Geman-McClure with scale support_sigma_m (a jump or a foot on a rung costs at
+    # most support_sigma^2); joints sunk below their support cost support_penetration per unit squared.
+    support: float = 0.0
+    support_unit_m: float = Field(0.02, gt=0.0)
+    support_sigma_m: float = Field(0.15, gt=0.0)
+    support_penetration: float = Field(1.0, ge=0.0)
 
 
 class FitConfig(StrictModel):
@@ -58,6 +65,25 @@ class StructureConfig(StrictModel):
     step_m: float = Field(0.02, gt=0.0)  # opacity step length
     rho_vertices: float = Field(20.0, gt=0.0)  # Geman-McClure scale, in vertices fully inside matter
     blur_voxels: float = Field(1.0, ge=0.0)  # Gaussian blur of the opacity grid (std, voxels); 0 = none
+
+
+class SupportConfig(StrictModel):
+    """Support surfaces (support.py) and how the monocular fit uses them."""
+
+    tolerance_m: float = Field(0.1, ge=0.0)  # a top this far above a joint still supports it
+    floor_bin_m: float = Field(0.03, gt=0.0)  # a point this close to a plane lies on it
+    floor_min_fraction: float = Field(0.05, gt=0.0, le=1.0)  # of the points (or tops) on the floor plane
+    min_points: int = Field(20, ge=3)
+    # The cameras' mean image-up tilts from gravity by their mean pitch: the floor's normal may be this far off.
+    max_tilt_deg: float = Field(25.0, ge=0.0, le=89.0)
+    ransac_iters: int = Field(300, ge=1)
+    # density grid
+    step_m: float = Field(0.02, gt=0.0)  # opacity step (as StructureConfig)
+    occupied_opacity: float = Field(0.5, gt=0.0, lt=1.0)
+    clearance_m: float = Field(0.5, gt=0.0)  # free space above matter that makes it a top
+    cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
+    min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
+    max_tops_per_cell: int = Field(4, ge=1)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]
@@ -91,7 +117,7 @@ class MultiShotConfig(StrictModel):
         return _partial_fit(_multishot_fit(), v)
 
 
-Ablation = Literal["full", "no_camera", "no_shape", "no_structure", "no_context"]
+Ablation = Literal["full", "no_camera", "no_shape", "no_structure", "no_support", "no_context"]
 
 
 def _monocular_fit() -> FitConfig:
@@ -126,6 +152,27 @@ class MonocularConfig(StrictModel):
     # Off by default: on H36M (gt2d, shape free) 8 full fits mended S5's sitting pose (PA-MPJPE 268 ->
     # 172 mm) but the lowest energy picked a worse S8 (37 -> 62 mm): one view's energy ranks poorly.
     full_fit_headings: int = Field(1, ge=1)
+    # Ground contact (needs the camera and support surfaces): one view gives depth only through the
+    # body's size; a person whose feet are seen standing or sitting on the set's floor is pinned by
+    # where the feet meet it. The weight replaces fit.weights.support; the initial depth puts the
+    # seen feet on the floor along their rays.
+    use_support: bool = True
+    support_weight: float = Field(1.0, ge=0.0)
+    support: SupportConfig = Field(default_factory=SupportConfig)  # how the surfaces are found
+    # Shape free and the feet held by a support: the floor measures the body's scale, so the height prior
+    # goes back to this weight (None: free_shape_height_weight). Held at 1.0 a tall person pinned by the
+    # floor leans back to look shorter (H36M S7: 15 cm of pelvis depth; a synthetic 2 m person: 55 cm).
+    support_height_weight: float | None = Field(0.01, ge=0.0)
+    # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and the lower
+    # final energy is kept. "all" (default) tries it on every person-frame: a swapped front view fits
+    # almost as well as it is (a body turned round: synthetic, normalised error 0.002), so no cost
+    # threshold finds it, only the energy of the other labelling (0.19 as is, 0.09 mirrored). It
+    # doubles the monocular fitting time. "ambiguous" tries it only where the facing is ambiguous (2D
+    # shoulder width under flip_facing_ratio of the torso length: side views) or the fit costs over
+    # flip_cost (normalised reprojection error); "off" never.
+    flip: Literal["off", "ambiguous", "all"] = "all"
+    flip_facing_ratio: float = Field(0.35, ge=0.0)
+    flip_cost: float = Field(0.06, ge=0.0)
 
     @field_validator("fit", mode="before")
     @classmethod
@@ -139,6 +186,7 @@ class MonocularConfig(StrictModel):
             "no_camera": {"use_camera": False},
             "no_shape": {"use_shape": False},
             "no_structure": {"use_structure": False},
-            "no_context": {"use_camera": False, "use_shape": False, "use_structure": False},
+            "no_support": {"use_support": False},
+            "no_context": {"use_camera": False, "use_shape": False, "use_structure": False, "use_support": False},
         }[name]
         return MonocularConfig(**{**flags, **overrides})

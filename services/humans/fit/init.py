@@ -17,6 +17,7 @@ from services.humans.cameras import Camera
 from services.humans.fit.config import FitConfig, FitStage
 from services.humans.fit.problem import SINGLE, Problem
 from services.humans.fit.solvers import fit
+from services.humans.fit.support import SupportSurfaces
 from shared.geometry.similarity import umeyama
 
 
@@ -61,6 +62,44 @@ def init_from_points(
     return RootInit(sim.rotation, sim.translation, float(np.clip(s * h0, *height_range)))
 
 
+# Joints whose 2D position, put on the floor along its ray, gives a standing body's depth.
+CONTACT_JOINTS: tuple[int, ...] = tuple(skeleton.joints("left_ankle", "right_ankle")) + skeleton.FEET
+
+
+def sole_clearance(model: BodyModel) -> float:
+    """How far the average body's lowest joint sits above its lowest vertex, standing at rest (anny: its
+    toe joints, 1.5 cm above the sole): where the ground-contact term puts that joint above the floor."""
+    with torch.no_grad():
+        out = model.forward(model.zero_params(1), vertices="full")
+    assert out.vertices is not None
+    up = canonical_frame(model.canonical_joints(model.default_shape(1))[0])[:, 1]
+    return float((out.joints[0] @ up).min() - (out.vertices[0] @ up).min())
+
+
+def feet_depth(camera: Camera, keypoints: np.ndarray, conf: np.ndarray, support: SupportSurfaces,
+               canon: np.ndarray, canon_up: np.ndarray, clearance: float, min_grazing_deg: float = 2.0) -> float | None:
+    """Camera depth of the seen feet when they stand on the floor: each seen contact joint's ray meets
+    the floor raised by that joint's rest height above the sole (canonical joints [23,3], their up
+    axis; the lowest joint `clearance` above the floor); the median depth. None when no foot is seen or
+    the rays graze or miss the floor."""
+    heights = canon @ canon_up
+    sole = heights.min() - clearance
+    centre = camera.center
+    depths = []
+    for k in CONTACT_JOINTS:
+        if conf[k] <= 0:
+            continue
+        ray_c = np.linalg.solve(camera.K, np.array([keypoints[k, 0], keypoints[k, 1], 1.0]))  # z = 1
+        ray_w = camera.R.T @ ray_c
+        down = float(ray_w @ support.up)
+        if down > -np.sin(np.deg2rad(min_grazing_deg)) * np.linalg.norm(ray_w):
+            continue
+        lam = (support.floor + heights[k] - sole - float(centre @ support.up)) / down
+        if lam > 0:
+            depths.append(lam)
+    return float(np.median(depths)) if depths else None
+
+
 def monocular_hypotheses(
     model: BodyModel,
     camera: Camera,
@@ -68,12 +107,14 @@ def monocular_hypotheses(
     conf: np.ndarray,
     shape: torch.Tensor | None = None,
     n_yaw: int = 4,
+    support: SupportSurfaces | None = None,
+    clearance: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Candidate roots (orientations [H,3,3], translations [H,3], world) from one view.
 
-    Depth from the least foreshortened torso segment and the focal length; up from the 2D torso
-    (image up when the torso is not seen); `n_yaw` headings about that up axis, the first facing
-    the camera.
+    Depth where the seen feet meet the floor (`support`, `feet_depth`), else from the least
+    foreshortened torso segment and the focal length; up from the 2D torso (image up when the torso
+    is not seen); `n_yaw` headings about that up axis, the first facing the camera.
     """
     shape = model.default_shape(1) if shape is None else shape.reshape(1, -1)
     canon_t = model.canonical_joints(shape)[0].double()
@@ -95,7 +136,8 @@ def monocular_hypotheses(
         extent = float(np.ptp(pts[:, 1])) if len(pts) >= 2 else 0.0
         height = float(model.shape_state(shape).height[0])
         depth = f * height / max(extent, 10.0) if extent > 0 else 3.0
-    depth = float(np.clip(depth, 0.3, 200.0))
+    on_floor = None if support is None else feet_depth(camera, keypoints, conf, support, canon, frame[:, 1], clearance)
+    depth = float(np.clip(depth if on_floor is None else on_floor, 0.3, 200.0))
     torso_seen = [i for i in skeleton.TORSO if seen[i]]
     used = torso_seen if torso_seen else list(np.flatnonzero(seen))
     centre_2d = keypoints[used].mean(0)
@@ -140,21 +182,27 @@ def heading_candidates(
     config: FitConfig,
     n_yaw: int = 4,
     iters: int = 5,
+    support: SupportSurfaces | None = None,
+    contact: np.ndarray | None = None,
+    clearance: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All `n_yaw` monocular headings of each detection (cameras[n] sees keypoints [n,23,2]) after a short
-    root-only fit with the shape [n,1,S] fixed: orient [n,H,3,3],
+    root-only fit with the shape [n,1,S] fixed (with the ground-contact term when `support` is given, on the
+    detections `contact` [n] marks): orient [n,H,3,3],
     transl [n,H,3] (world) and the root-only fit's energy [n,H] (lower is better)."""
     n, H = len(cameras), n_yaw
     orient = np.zeros((n * H, 1, 3, 3))
     transl = np.zeros((n * H, 1, 3))
     for p in range(n):
-        o, t = monocular_hypotheses(model, cameras[p], keypoints[p], conf[p], shape=shape[p, 0], n_yaw=H)
+        o, t = monocular_hypotheses(model, cameras[p], keypoints[p], conf[p], shape=shape[p, 0], n_yaw=H, support=support,
+                                    clearance=clearance)
         orient[p * H : (p + 1) * H, 0] = o
         transl[p * H : (p + 1) * H, 0] = t
     rep = lambda a: np.repeat(a, H, axis=0)[:, None]  # noqa: E731
     prob = Problem.build(
         SINGLE, [[cameras[p]] for p in range(n) for _ in range(H)], rep(keypoints), rep(conf), rep(scale), orient, transl,
-        shape.repeat_interleave(H, 0), model.num_pose, dtype=model.dtype, shape_fixed=True,
+        shape.repeat_interleave(H, 0), model.num_pose, dtype=model.dtype, shape_fixed=True, support=support,
+        contact=None if contact is None else np.repeat(np.asarray(contact, float), H)[:, None], clearance=clearance,
     )
     res = fit(model, prob, config.model_copy(update={"stages": (FitStage(iters=iters, free=("root",)),)}))
     orient_out = rotvec_to_rotmat(res.params.orient).double().numpy().reshape(n, H, 3, 3)

@@ -4,9 +4,12 @@ Context, each piece switchable for the paper's ablations:
 * camera: the frame's calibrated camera (K and pose, fixed) puts the body in the world; without it a
   heuristic focal (focal_factor * max(w, h)) and the camera frame are used;
 * shape: the track's shape from its nearest shot change, fixed; without it shape is free (priors only);
-* structure: E_structure from the NeRF density grid keeps the body out of furniture (needs the camera).
+* structure: E_structure from the NeRF density grid keeps the body out of furniture (needs the camera);
+* support: the floor and furniture tops (support.py) hold the feet that are seen, as a term and as the
+  initial depth (needs the camera);
+* left/right: the mirrored labelling is fitted too where the facing is ambiguous or the fit is poor.
 
-`ablation("no_context")` turns all three off.
+`ablation("no_context")` turns the first four off.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from services.humans.fit.init import best_heading, heading_candidates
+from services.humans import skeleton
+from services.humans.fit.init import CONTACT_JOINTS, best_heading, heading_candidates, sole_clearance
 from services.humans.fit.config import FitStage, MonocularConfig
 from services.humans.fit.problem import SINGLE, Problem
 from services.humans.fit.solvers import fit
@@ -28,6 +32,7 @@ from services.humans.cameras import Camera
 from shared.contracts.keypoints import PersonKeypoints
 from services.humans.keypoints.io import stack
 from services.humans.fit.structure import StructureTerm
+from services.humans.fit.support import SupportSurfaces
 
 @dataclasses.dataclass
 class MonocularFit:
@@ -40,6 +45,8 @@ class MonocularFit:
     structure_inside: np.ndarray | None  # [N] structure-subset vertices inside matter
     seconds: float
     energy: np.ndarray | None = None  # [N] final fitting energy (comparable between fits of one problem)
+    support_gap_m: np.ndarray | None = None  # [N] lowest joint's height above its support surface
+    flipped: np.ndarray | None = None  # [N] the 2D labelling was fitted mirrored (left <-> right)
 
 
 def fit_monocular(
@@ -50,13 +57,82 @@ def fit_monocular(
     config: MonocularConfig | None = None,
     structure: StructureTerm | None = None,
     init: BodyParams | None = None,
+    support: SupportSurfaces | None = None,
 ) -> MonocularFit:
     """Fit N person-frames at once: cameras[n] sees people[n]; shapes [N,S] fixes each body's shape
     (required unless use_shape is off); `init` (e.g. the previous frame's fit, same frame of
-    reference) replaces the heading search."""
+    reference) replaces the heading search; `support` (world) holds the seen feet. Where the config
+    says so, the mirrored labelling is fitted too and the better kept (`flipped`)."""
     cfg = config or MonocularConfig()
-    t0 = time.perf_counter()
+    first = _fit_labelling(model, cameras, people, shapes, cfg, structure, init, support)
+    if cfg.flip == "off" or not len(people):
+        return first
+    todo = np.flatnonzero([cfg.flip == "all" or _ambiguous(p, cfg) or float(c) > cfg.flip_cost
+                           for p, c in zip(people, first.reproj_norm)])
+    if not len(todo):
+        return first
+    mirrored = [mirror(people[i]) for i in todo]
+    second = _fit_labelling(model, [cameras[i] for i in todo], mirrored, None if shapes is None else shapes[todo], cfg,
+                            structure, None if init is None else init.index(torch.as_tensor(todo)), support)
+    assert first.energy is not None and second.energy is not None
+    pick = np.arange(len(people))
+    better = second.energy < first.energy[todo]
+    pick[todo[better]] = len(people) + np.flatnonzero(better)
+    second.flipped = np.ones(len(todo), bool)
+    return _select(_concat(first, second), pick, first.seconds + second.seconds)
+
+
+def mirror(person: PersonKeypoints) -> PersonKeypoints:
+    """The same detection with its left and right labels swapped (skeleton.FLIP)."""
+    flip = list(skeleton.FLIP)
+    return person.model_copy(update={"joints": np.asarray(person.joints, float)[flip].tolist()})
+
+
+def _ambiguous(person: PersonKeypoints, cfg: MonocularConfig) -> bool:
+    """A side view: the 2D shoulders (or hips) much narrower than the torso is long."""
+    xy, seen = person.xy(), person.conf() > 0
+    ls, rs, lh, rh = skeleton.TORSO
+    if not (seen[ls] and seen[rs]):
+        return True
+    width = np.linalg.norm(xy[ls] - xy[rs])
+    if seen[lh] and seen[rh]:
+        length = np.linalg.norm(0.5 * (xy[ls] + xy[rs]) - 0.5 * (xy[lh] + xy[rh]))
+        return bool(width < cfg.flip_facing_ratio * length)
+    return False
+
+
+def _fit_labelling(
+    model: BodyModel,
+    cameras: Sequence[Camera],
+    people: Sequence[PersonKeypoints],
+    shapes: torch.Tensor | None,
+    cfg: MonocularConfig,
+    structure: StructureTerm | None,
+    init: BodyParams | None,
+    support: SupportSurfaces | None,
+) -> MonocularFit:
+    """One batched monocular fit of the detections as they are labelled. With the shape free, the bodies
+    the support holds by their seen feet are fitted apart with `support_height_weight`: the floor
+    measures their scale, so the height prior need not carry it."""
     n = len(people)
+    if (n and support is not None and cfg.use_support and cfg.use_camera and not cfg.use_shape
+            and cfg.support_height_weight is not None):
+        held = np.array([bool((p.conf()[list(CONTACT_JOINTS)] > 0).any()) for p in people])
+        groups = [np.flatnonzero(held), np.flatnonzero(~held)]
+        held_cfg = cfg.model_copy(update={"free_shape_height_weight": cfg.support_height_weight, "support_height_weight": None})
+        other_cfg = cfg.model_copy(update={"support_height_weight": None})
+        fits, order = [], []
+        for idx, c in zip(groups, (held_cfg, other_cfg)):
+            if len(idx):
+                fits.append(_fit_labelling(model, [cameras[i] for i in idx], [people[i] for i in idx], None, c, structure,
+                                           None if init is None else init.index(torch.as_tensor(idx)), support))
+                order.append(idx)
+        if len(fits) == 1:
+            return fits[0]
+        pos = np.empty(n, int)
+        pos[np.concatenate(order)] = np.arange(n)
+        return _select(_concat(fits[0], fits[1]), pos, fits[0].seconds + fits[1].seconds)
+    t0 = time.perf_counter()
     if len(cameras) != n:
         raise ValueError(f"{len(cameras)} cameras for {n} people")
     if n == 0:
@@ -74,14 +150,21 @@ def fit_monocular(
     if not shape_fixed and cfg.use_camera and cfg.free_shape_height_weight is not None:
         w = cfg.fit.weights.model_copy(update={"height": cfg.free_shape_height_weight})
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"weights": w}), "free_shape_height_weight": None})
+    floor = support if (cfg.use_support and cfg.use_camera) else None
+    contact = None if floor is None else (cs[:, list(CONTACT_JOINTS)] > 0).any(1).astype(float)
+    clearance = 0.0 if floor is None else sole_clearance(model)
+    if floor is not None:
+        w = cfg.fit.weights.model_copy(update={"support": cfg.support_weight})
+        cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"weights": w})})
     if init is not None:
         orient = rotvec_to_rotmat(init.orient.to(model.dtype)).double().numpy()
         transl = init.transl.double().numpy()
         pose = init.pose.double().numpy()[:, None]
     elif cfg.full_fit_headings > 1:
-        return _fit_best_headings(model, cameras, people, shapes, shape, cfg, structure, cams, t0)
+        return _fit_best_headings(model, cameras, people, shapes, shape, cfg, structure, cams, t0, floor, clearance)
     else:
-        orient, transl = best_heading(*heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters))
+        orient, transl = best_heading(*heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters,
+                                                          floor, contact, clearance))
         pose = None
     term = structure if (cfg.use_structure and cfg.use_camera and structure is not None) else None
     fit_cfg = cfg.fit
@@ -93,22 +176,30 @@ def fit_monocular(
     prob = Problem.build(
         SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], orient[:, None], transl[:, None],
         shape, model.num_pose, pose=pose, dtype=model.dtype, shape_fixed=shape_fixed, structure=term,
+        support=floor, contact=None if contact is None else contact[:, None], clearance=clearance,
     )
     res = fit(model, prob, fit_cfg)
     inside = None if res.structure_inside is None else res.structure_inside[:, 0].numpy()
+    joints = res.joints[:, 0].double().numpy()
+    gap = None
+    if support is not None and cfg.use_camera:
+        gap = support.gap(joints).min(1)
     return MonocularFit(
-        res.params, res.joints[:, 0].double().numpy(), res.reproj_px[:, 0].numpy(), res.reproj_norm[:, 0].numpy(),
+        res.params, joints, res.reproj_px[:, 0].numpy(), res.reproj_norm[:, 0].numpy(),
         res.height[:, 0].numpy(), "world" if cfg.use_camera else "camera", inside, time.perf_counter() - t0,
-        res.energy.numpy(),
+        res.energy.numpy(), gap, np.zeros(n, bool),
     )
 
 
-def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConfig, structure, cams, t0: float) -> MonocularFit:
+def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConfig, structure, cams, t0: float,
+                       support: SupportSurfaces | None, clearance: float) -> MonocularFit:
     """The `full_fit_headings` best root-only headings of each person-frame, fully fitted in one batch;
     the lowest final energy wins."""
     n = len(people)
     ks, cs, ss = stack(people)
-    o_all, t_all, e_all = heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters)
+    contact = None if support is None else (cs[:, list(CONTACT_JOINTS)] > 0).any(1).astype(float)
+    o_all, t_all, e_all = heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters,
+                                             support, contact, clearance)
     k = min(cfg.full_fit_headings, cfg.n_yaw)
     top = np.argsort(e_all, 1)[:, :k]  # [n,k]
     rows = np.arange(n)[:, None]
@@ -119,8 +210,8 @@ def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConf
     )
     repeat = lambda items: [x for x in items for _ in range(k)]  # noqa: E731
     single = cfg.model_copy(update={"full_fit_headings": 1})
-    fits = fit_monocular(model, repeat(cameras), repeat(people), None if shapes is None else shapes.repeat_interleave(k, 0),
-                         single, structure, init)
+    fits = _fit_labelling(model, repeat(cameras), repeat(people), None if shapes is None else shapes.repeat_interleave(k, 0),
+                          single, structure, init, support)
     assert fits.energy is not None
     best = np.arange(n) * k + fits.energy.reshape(n, k).argmin(1)
     return _select(fits, best, time.perf_counter() - t0)
@@ -130,4 +221,14 @@ def _select(fit: MonocularFit, idx: np.ndarray, seconds: float) -> MonocularFit:
     """The person-frames `idx` of a fit."""
     opt = lambda a: None if a is None else a[idx]  # noqa: E731
     return MonocularFit(fit.params.index(torch.as_tensor(idx)), fit.joints[idx], fit.reproj_px[idx], fit.reproj_norm[idx],
-                        fit.height_m[idx], fit.frame, opt(fit.structure_inside), seconds, opt(fit.energy))
+                        fit.height_m[idx], fit.frame, opt(fit.structure_inside), seconds, opt(fit.energy),
+                        opt(fit.support_gap_m), opt(fit.flipped))
+
+
+def _concat(a: MonocularFit, b: MonocularFit) -> MonocularFit:
+    """The person-frames of `a`, then those of `b`."""
+    cat = lambda x, y: None if x is None or y is None else np.concatenate([x, y])  # noqa: E731
+    return MonocularFit(BodyParams.cat([a.params, b.params]), cat(a.joints, b.joints), cat(a.reproj_px, b.reproj_px),
+                        cat(a.reproj_norm, b.reproj_norm), cat(a.height_m, b.height_m), a.frame,
+                        cat(a.structure_inside, b.structure_inside), a.seconds + b.seconds, cat(a.energy, b.energy),
+                        cat(a.support_gap_m, b.support_gap_m), cat(a.flipped, b.flipped))

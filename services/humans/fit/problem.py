@@ -28,6 +28,7 @@ from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.cameras import Camera
 from services.humans.fit.config import FitConfig, Free
 from services.humans.fit.structure import StructureTerm
+from services.humans.fit.support import SupportSurfaces
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +81,9 @@ class Problem:
     shape: torch.Tensor  # [C,ns,S]
     shape_fixed: bool = False
     structure: StructureTerm | None = None
+    support: SupportSurfaces | None = None
+    contact: torch.Tensor | None = None  # [C,nb] 1 where the ground-contact term holds the body's feet
+    clearance: float = 0.0  # the lowest joint's height above the sole (init.sole_clearance)
 
     @property
     def n_components(self) -> int:
@@ -100,9 +104,13 @@ class Problem:
         dtype: torch.dtype = torch.float32,
         shape_fixed: bool = False,
         structure: StructureTerm | None = None,
+        support: SupportSurfaces | None = None,
+        contact: np.ndarray | None = None,
+        clearance: float = 0.0,
     ) -> "Problem":
         """From numpy: cameras[c][o], keypoints [C,O,23,2], conf [C,O,23], scale [C,O], orient
-        [C,nr,3,3], transl [C,nr,3], shape [C,ns,S], pose [C,np,P,3] (zeros if None)."""
+        [C,nr,3,3], transl [C,nr,3], shape [C,ns,S], pose [C,np,P,3] (zeros if None); contact [C,nb]
+        (ones if None) selects the bodies the `support` surfaces hold by their feet."""
         t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype)  # noqa: E731
         C = len(cameras)
         K = t([[cam.K for cam in row] for row in cameras]).reshape(C, layout.n_obs, 3, 3)
@@ -111,7 +119,9 @@ class Problem:
         pose_t = torch.zeros(C, layout.n_poses, num_pose, 3, dtype=dtype) if pose is None else t(pose)
         return Problem(
             layout, K, R, tt, t(keypoints), t(conf), t(scale), t(orient), t(transl), pose_t,
-            shape.to(dtype).reshape(C, layout.n_shapes, -1).clone(), shape_fixed, structure,
+            shape.to(dtype).reshape(C, layout.n_shapes, -1).clone(), shape_fixed, structure, support,
+            None if support is None else (torch.ones(C, layout.n_bodies, dtype=dtype) if contact is None else t(contact)),
+            clearance,
         )
 
 

@@ -15,6 +15,7 @@ rows [C,n,n_par] with sum r^2 = energy at the current point (IRLS weights frozen
 | height prior | a plausible standing height | `HeightPrior` |
 |  | (shape and height priors are added per shape row) | `ShapeRowPriors` |
 | E_structure | bodies out of the set's occupied space (structure.py) | `Structure` |
+| ground contact | the lowest joint on its support surface, no joint below it (support.py) | `Support` |
 """
 
 from __future__ import annotations
@@ -238,6 +239,50 @@ class Structure:
         return [structure_rows(self.ctx, v, jac.free, self.body_energy)]
 
 
+class Support:
+    """Ground contact: support * GM(gap of the lowest joint above the support below it) / support_unit^2
+    for the bodies in contact (`prob.contact`, those whose feet are seen; standing or sitting the lowest
+    joint is a foot's, held `prob.clearance` above the surface; lying a hip's or a hand's), + support_penetration * the
+    squared depth / support_unit^2 of every joint below its support. The support heights are read at
+    the current joints and held fixed (piecewise constant), so a row's Jacobian is up . dJoint."""
+
+    def __init__(self, ctx: FitContext) -> None:
+        self.ctx = ctx
+        assert ctx.prob.support is not None
+        self.surfaces = ctx.prob.support
+        self.up = torch.as_tensor(self.surfaces.up, dtype=ctx.prob.K.dtype)
+
+    def _gaps(self, joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gap of every joint above its support [C,nb,23] and the index of each body's lowest joint [C,nb]."""
+        below = torch.as_tensor(self.surfaces.below(joints.detach().double().numpy()), dtype=joints.dtype)
+        gap = joints @ self.up - below
+        return gap, gap.argmin(-1)
+
+    def _contact(self, gap: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
+        """The lowest joint's gap above the sole's clearance, for the bodies in contact [C,nb]."""
+        return (gap.gather(-1, low[..., None])[..., 0] - self.ctx.prob.clearance) * self.ctx.prob.contact
+
+    def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
+        w = self.ctx.cfg.weights
+        gap, low = self._gaps(bodies.joints)
+        contact = w.support * priors.gmof(self._contact(gap, low) ** 2, w.support_sigma_m) / w.support_unit_m**2
+        sunk = w.support_penetration * (torch.relu(-gap) / w.support_unit_m) ** 2
+        return contact.sum(-1) + sunk.sum((-1, -2))
+
+    def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
+        w = self.ctx.cfg.weights
+        C, n_par = bodies.joints.shape[0], jac.joints.shape[-1]
+        gap, low = self._gaps(bodies.joints)
+        dh = torch.einsum("d,cbkdn->cbkn", self.up, jac.joints)  # [C,nb,23,n_par] d height / d parameters
+        g = self._contact(gap, low)
+        sw = (w.support * priors.gmof_irls_weight(g**2, w.support_sigma_m)).sqrt() / w.support_unit_m * self.ctx.prob.contact
+        d_low = dh.gather(2, low[..., None, None].expand(-1, -1, 1, n_par))[:, :, 0]
+        sp = math.sqrt(w.support_penetration) / w.support_unit_m
+        sunk = (gap < 0).to(gap.dtype)
+        return [((sw * g).reshape(C, -1), (sw[..., None] * d_low).reshape(C, -1, n_par)),
+                ((sp * sunk * gap).reshape(C, -1), (sp * sunk[..., None] * dh).reshape(C, -1, n_par))]
+
+
 class ShapeRowPriors:
     """ShapePrior and HeightPrior together: their energies added per shape row, then summed per component
     (the order the fitter has always summed them in, which keeps fits bit-identical); their rows stacked."""
@@ -253,7 +298,7 @@ class ShapeRowPriors:
         return [row for part in self.parts for row in part.rows(bodies, v, jac)]
 
 
-Term = Reprojection | BehindCamera | Glob | PosePrior | ShapeRowPriors | Structure
+Term = Reprojection | BehindCamera | Glob | PosePrior | ShapeRowPriors | Structure | Support
 
 
 def energy_terms(ctx: FitContext, with_structure: bool) -> list[Term]:
@@ -263,4 +308,6 @@ def energy_terms(ctx: FitContext, with_structure: bool) -> list[Term]:
         terms.append(ShapeRowPriors(ctx))
     if with_structure and ctx.prob.structure is not None and ctx.cfg.weights.structure > 0:
         terms.append(Structure(ctx))
+    if ctx.prob.support is not None and ctx.cfg.weights.support > 0:
+        terms.append(Support(ctx))
     return terms

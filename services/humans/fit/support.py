@@ -1,0 +1,183 @@
+"""Support surfaces: where a standing or sitting person's feet (or seat) can rest — the floor and the tops
+of furniture — and gravity's up direction. They pin a monocular body's depth (the ground-contact term
+`terms.Support` and the initial depth along the body's ray in init.py).
+
+Sources, one function each:
+* `from_density`: the NeRF density grid (the tops of occupied matter: the floor is the largest top,
+  furniture tops the others), gravity from the cameras;
+* `from_points`: a point set (the SfM points where there is no NeRF, or a floor a user supplies): a
+  robust floor plane perpendicular to gravity (the cameras' mean up, refined by the plane's normal).
+
+A surface is a height along `up`. Heights of the raised tops are kept in a map over the horizontal
+plane (cells of `cell_m`); everywhere else the floor holds. `below(points)` is the highest support at
+or below each point (a `tolerance_m` above counts, so a foot sunk a little into a seat still rests on it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from services.humans.cameras import Camera
+from services.humans.fit.config import SupportConfig
+from shared.errors import InputError
+from shared.geometry.density_grid import DensityGrid
+
+
+def cameras_up(cameras: Sequence[Camera]) -> np.ndarray:
+    """Gravity's up in world coordinates from the cameras: the mean of their image-up axes (−y of an
+    OpenCV camera), which a film camera keeps roughly level."""
+    if not cameras:
+        raise InputError("the up direction needs at least one camera")
+    up = -np.mean([c.R[1] for c in cameras], axis=0)
+    norm = np.linalg.norm(up)
+    if norm < 1e-6:
+        raise InputError("the cameras' up axes cancel out: no gravity direction")
+    return up / norm
+
+
+def _basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two horizontal unit axes perpendicular to `up`."""
+    a = np.eye(3)[int(np.argmin(np.abs(up)))]
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SupportSurfaces:
+    up: np.ndarray  # [3] unit, world
+    floor: float  # the floor's height along `up`
+    tolerance_m: float = 0.1
+    # Raised tops (furniture): heights [X,Y,K] (NaN: none) over cells of `cell_m` from `origin` along (e1, e2).
+    tops: np.ndarray | None = None
+    origin: np.ndarray | None = None  # [2]
+    cell_m: float = 0.1
+    source: str = "points"
+
+    def height(self, points: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        """Height along `up` of world points [...,3]."""
+        up = torch.as_tensor(self.up, dtype=points.dtype) if isinstance(points, torch.Tensor) else self.up
+        return points @ up
+
+    def below(self, points: np.ndarray) -> np.ndarray:
+        """The support height under each world point [...,3] -> [...]: the highest top at most
+        `tolerance_m` above the point in its cell, else the floor."""
+        pts = np.asarray(points, dtype=np.float64)
+        out = np.full(pts.shape[:-1], self.floor)
+        if self.tops is None or self.origin is None:
+            return out
+        e1, e2 = _basis(self.up)
+        h = pts @ self.up
+        ij = np.floor((np.stack([pts @ e1, pts @ e2], -1) - self.origin) / self.cell_m).astype(int)
+        X, Y, _ = self.tops.shape
+        inside = (ij[..., 0] >= 0) & (ij[..., 0] < X) & (ij[..., 1] >= 0) & (ij[..., 1] < Y)
+        cell = self.tops[np.clip(ij[..., 0], 0, X - 1), np.clip(ij[..., 1], 0, Y - 1)]  # [...,K]
+        usable = inside[..., None] & np.isfinite(cell) & (cell <= h[..., None] + self.tolerance_m)
+        best = np.where(usable, cell, -np.inf).max(-1)
+        return np.maximum(out, best)
+
+    def gap(self, points: np.ndarray) -> np.ndarray:
+        """Height of each world point above its support [...] (negative: below it)."""
+        pts = np.asarray(points, dtype=np.float64)
+        return pts @ self.up - self.below(pts)
+
+
+def floor_plane(points: np.ndarray, up: np.ndarray, config: SupportConfig, below: float | None = None
+                ) -> tuple[np.ndarray, float] | None:
+    """The floor in a point set [N,3]: RANSAC over planes whose normal is within `max_tilt_deg` of `up`
+    (the cameras' mean up tilts with their pitch) and whose height is under `below` (the cameras stand
+    above the floor: this drops a ceiling); the plane with the most points within `floor_bin_m`, holding
+    at least `floor_min_fraction` of them, refined by least squares. (normal, height along it) or None."""
+    pts = np.asarray(points, float)
+    if len(pts) < config.min_points:
+        return None
+    rng = np.random.default_rng(0)
+    cos_tilt = np.cos(np.deg2rad(config.max_tilt_deg))
+    best, best_count = None, int(np.ceil(config.floor_min_fraction * len(pts)))
+    for _ in range(config.ransac_iters):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n = n / norm if n @ up > 0 else -n / norm
+        if n @ up < cos_tilt:
+            continue
+        h = float(n @ a)
+        count = int((np.abs(pts @ n - h) < config.floor_bin_m).sum())
+        if (below is None or h < below) and count >= best_count:
+            best, best_count = (n, h), count
+    if best is None:
+        return None
+    inliers = pts[np.abs(pts @ best[0] - best[1]) < config.floor_bin_m]
+    normal = np.linalg.svd(inliers - inliers.mean(0), full_matrices=False)[2][-1]
+    normal = normal if normal @ best[0] > 0 else -normal
+    return normal, float(np.median(inliers @ normal))
+
+
+def from_points(points: np.ndarray, up: np.ndarray, config: SupportConfig | None = None,
+                cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
+    """A floor from a point set [N,3] (world), gravity near `up`, under every camera given; None when
+    no floor plane is found."""
+    cfg = config or SupportConfig()
+    pts = np.asarray(points, float).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(-1)]
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    below = min(float(c.center @ up) for c in cameras) if cameras else None
+    plane = floor_plane(pts, up, cfg, below)
+    if plane is None:
+        return None
+    return SupportSurfaces(plane[0], plane[1], cfg.tolerance_m, source="points")
+
+
+def _tops(grid: DensityGrid, solid: np.ndarray, up: np.ndarray, cfg: SupportConfig
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World points topping matter (at least `clearance_m` free above them along `up`), their heights,
+    their horizontal cells and the cells' origin."""
+    world = solid @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
+    e1, e2 = _basis(up)
+    uv = np.stack([world @ e1, world @ e2], -1)
+    origin = uv.min(0)
+    ij = np.floor((uv - origin) / cfg.cell_m).astype(int)
+    h = world @ up
+    order = np.lexsort((h, ij[:, 1], ij[:, 0]))
+    world, ij, h = world[order], ij[order], h[order]
+    same_cell = np.r_[(ij[1:] == ij[:-1]).all(-1), False]
+    gap_above = np.where(same_cell, np.r_[h[1:] - h[:-1], np.inf], np.inf)
+    top = gap_above >= cfg.clearance_m
+    # a voxel centre sits half a voxel below the surface it tops
+    half = 0.5 * float(np.abs(grid.grid_to_world[:3, :3].T @ up).max())
+    return world[top] + half * up, h[top] + half, ij[top], origin
+
+
+def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None = None,
+                 cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
+    """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
+    opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
+    it. The floor is the plane through most tops (`floor_plane`, under the cameras); the tops higher
+    than `min_raise_m` above it are raised supports, kept per horizontal cell."""
+    cfg = config or SupportConfig()
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    opacity = 1.0 - np.exp(-np.maximum(grid.sigma.astype(np.float64), 0.0) * cfg.step_m)
+    solid = np.argwhere(opacity > cfg.occupied_opacity).astype(float)
+    if len(solid) < cfg.min_points:
+        return None
+    floor = from_points(_tops(grid, solid, up, cfg)[0], up, cfg, cameras)
+    if floor is None:
+        return None
+    _, top_h, top_ij, origin = _tops(grid, solid, floor.up, cfg)
+    raised = top_h > floor.floor + cfg.min_raise_m
+    if not raised.any():
+        return dataclasses.replace(floor, source="density_grid")
+    X, Y = top_ij.max(0) + 1
+    tops = np.full((X, Y, cfg.max_tops_per_cell), np.nan)
+    fill = np.zeros((X, Y), int)
+    for (i, j), t in zip(top_ij[raised], top_h[raised]):
+        if fill[i, j] < cfg.max_tops_per_cell:
+            tops[i, j, fill[i, j]] = t
+            fill[i, j] += 1
+    return dataclasses.replace(floor, tops=tops, origin=origin, cell_m=cfg.cell_m, source="density_grid")

@@ -1,0 +1,128 @@
+"""Support surfaces (floor and furniture tops) and the monocular depth they pin; left/right in fitting."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
+from evaluation.humans import metrics
+from services.humans import skeleton
+from services.humans.fit import support as supports
+from services.humans.fit.config import FitWeights, MonocularConfig, SupportConfig
+from services.humans.fit.monocular import fit_monocular, mirror
+from services.humans.fit.problem import SINGLE, FitContext, Problem
+from services.humans.fit.solvers import evaluate, linearize
+from services.humans.fit.config import FitConfig, FitStage
+from services.humans.fit.problem import Vars
+from services.humans.body.so3 import rotvec_to_rotmat
+from shared.geometry.density_grid import DensityGrid
+
+
+def _floor_grid(half: float = 5.0, step: float = 0.25, z: float = 0.0) -> np.ndarray:
+    g = np.arange(-half, half + 1e-9, step)
+    x, y = np.meshgrid(g, g)
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+
+
+def test_floor_from_points_under_the_cameras():
+    cam = look_at([0.5, -4.0, 1.6], [0.0, 0.0, 0.6])  # pitched down: its image-up is ~13 deg off gravity
+    rng = np.random.default_rng(0)
+    floor = _floor_grid() + rng.normal(0, 0.005, (1681, 3))
+    ceiling = _floor_grid(z=2.6)[::1]  # as dense as the floor, above the camera: never the floor
+    wall = np.stack([rng.uniform(-5, 5, 800), np.full(800, 5.0), rng.uniform(0, 2.6, 800)], 1)
+    up = supports.cameras_up([cam])
+    assert np.degrees(np.arccos(up @ [0, 0, 1])) > 5
+    s = supports.from_points(np.concatenate([ceiling, floor, wall]), up, cameras=[cam])
+    assert s is not None and abs(s.floor) < 0.01 and s.up @ [0, 0, 1] > np.cos(np.radians(0.5))
+    assert np.allclose(s.below(np.array([[1.0, 1.0, 0.5], [-2.0, 3.0, 1.5]])), s.floor)
+    assert supports.from_points(wall, up, cameras=[cam]) is None  # no horizontal plane: no floor
+
+
+def test_support_from_density_grid_floor_and_table():
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.05)
+    centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
+    world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
+    sigma = np.zeros(grid.sigma.shape, np.float32)
+    sigma[world[..., 2] <= 0.0] = 500.0  # the floor slab, top at z = 0
+    table = (np.abs(world[..., 0] - 1.0) < 0.4) & (np.abs(world[..., 1]) < 0.3) & (world[..., 2] > 0.65) & (world[..., 2] <= 0.7)
+    sigma[table] = 500.0
+    grid = DensityGrid.create(sigma, grid.world_to_grid)
+    cam = look_at([0.0, -3.5, 1.5], [0.0, 0.0, 0.8])
+    s = supports.from_density(grid, supports.cameras_up([cam]), SupportConfig(), [cam])
+    assert s is not None and s.source == "density_grid"
+    assert abs(s.floor) < 0.04
+    h = s.below(np.array([[1.0, 0.0, 0.75], [1.0, 0.0, 0.5], [-1.0, 0.0, 0.75]]))
+    assert abs(h[0] - 0.7) < 0.04  # on the table
+    assert abs(h[1] - s.floor) < 1e-9 and abs(h[2] - s.floor) < 1e-9  # under it, and beside it: the floor
+
+
+def _standing(body, seed: int, height_slider: float):
+    truth = random_bodies(body, 1, seed=seed, spread=0.0)
+    truth.pose = 0.3 * truth.pose  # near standing
+    truth.shape[:, body.shape_names.index("height")] = height_slider
+    out = body.forward(truth, vertices="full")
+    truth.transl[:, 2] -= float(out.vertices[0, :, 2].min())  # soles on the floor z = 0
+    return truth, body(truth).joints.double().numpy()[0]
+
+
+def test_floor_pins_monocular_depth(body):
+    """A tall person, shape unknown: one view gives depth only through the assumed size; the floor fixes it."""
+    truth, joints = _standing(body, seed=3, height_slider=0.7)  # 2.01 m
+    cam = look_at([0.4, -4.5, 1.5], [0.0, 0.0, 0.9])
+    person = person_from_joints(cam, joints)
+    floor = supports.from_points(_floor_grid(), supports.cameras_up([cam]), cameras=[cam])
+    cfg = MonocularConfig(use_shape=False, use_structure=False, flip="off")
+    depth = lambda j: cam.to_camera(j[[11, 12]].mean(0)[None])[0, 2]  # noqa: E731 pelvis depth
+    placed = fit_monocular(body, [cam], [person], None, cfg, support=floor)
+    free = fit_monocular(body, [cam], [person], None, cfg)
+    assert abs(depth(placed.joints[0]) - depth(joints)) < 0.05
+    assert abs(depth(free.joints[0]) - depth(joints)) > 0.15  # without the floor the height prior guesses
+    assert abs(float(placed.support_gap_m[0]) - float(joints[:, 2].min())) < 0.03  # the reported feet gap
+    assert free.support_gap_m is None
+
+
+def test_support_rows_give_the_energy_gradient(body):
+    """The ground-contact term's least-squares rows are its linearisation: J^T r is half the energy's
+    gradient (IRLS weights are the robust kernel's derivative), checked by finite differences."""
+    truth, joints = _standing(body, seed=4, height_slider=0.5)
+    cam = look_at([0.4, -4.5, 1.5], [0.0, 0.0, 0.9])
+    person = person_from_joints(cam, joints)
+    floor = supports.SupportSurfaces(np.array([0, 0, 1.0]), 0.12)  # raised: some joints below it, the rest above
+    weights = FitWeights(reproj=0.0, behind_camera=0.0, pose_l2=0.0, limits=0.0, support=1.0)
+    cfg = FitConfig(weights=weights, stages=(FitStage(iters=1, free=("root",)),))
+    k, c = np.asarray(person.joints)[None, None], np.asarray(person.confidence)[None, None]
+
+    def at(dz: float):
+        transl = truth.transl.double().numpy()[:, None] + [0.0, 0.0, dz]
+        prob = Problem.build(SINGLE, [[cam]], k, c, np.array([[person.scale()]]),
+                             rotvec_to_rotmat(truth.orient).double().numpy()[:, None], transl, truth.shape[:, None],
+                             body.num_pose, pose=truth.pose.double().numpy()[:, None], dtype=body.dtype,
+                             shape_fixed=True, support=floor, contact=np.ones((1, 1)), clearance=0.015)
+        ctx = FitContext(body, prob, cfg, body.shape_state(prob.shape[:, 0]))
+        v = Vars(prob.orient, prob.transl, rotvec_to_rotmat(prob.pose), prob.shape)
+        return ctx, v, evaluate(ctx, v, False)
+
+    ctx, v, ev = at(0.0)
+    r, J = linearize(ctx, v, cfg.stages[0], ev, False, {})
+    grad = 2 * torch.einsum("cn,cnp->cp", r, J)[0, 3:6]  # d energy / d root translation
+    h = 1e-3
+    fd = (at(h)[2].energy - at(-h)[2].energy) / (2 * h)
+    assert float(ev.energy[0]) > 1.0 and float(fd[0]) < 0  # joints sunk below the support: up lowers it
+    assert abs(float(grad[2] - fd[0])) < 1e-2 * abs(float(fd[0])) and abs(float(grad[0])) < 1e-3 * abs(float(fd[0]))
+
+
+def test_swapped_skeleton_is_fitted_in_the_right_labelling(body):
+    truth, joints = _standing(body, seed=5, height_slider=0.5)
+    truth.orient[:, 2] = 0.3  # roughly facing the camera
+    joints = body(truth).joints.double().numpy()[0]
+    cam = look_at([0.4, -4.5, 1.5], [0.0, 0.0, 0.9])
+    swapped = mirror(person_from_joints(cam, joints))
+    assert np.allclose(np.asarray(swapped.joints)[skeleton.JOINT_INDEX["left_wrist"]],
+                       cam.project(joints[skeleton.JOINT_INDEX["right_wrist"]][None])[0])
+    shape = truth.shape
+    fixed = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False))
+    as_is = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False, flip="off"))
+    assert bool(fixed.flipped[0]) and not bool(as_is.flipped[0])
+    assert metrics.mpjpe(fixed.joints[0], joints) < 0.1
+    assert metrics.mpjpe(as_is.joints[0], joints) > metrics.mpjpe(fixed.joints[0], joints) + 0.05
