@@ -41,12 +41,13 @@ def multishot_fits(changes: list[ShotChangeFit]) -> dict[tuple[int, int], Fitted
     for ch in changes:
         for m in ch.matches:
             pair = ch.result.pair(m.i, m.j)
-            for key, params, joints, px in (
-                ((ch.frame_a, m.i), pair.params_a, pair.joints_a, pair.reproj_px[0]),
-                ((ch.frame_b, m.j), pair.params_b, pair.joints_b, pair.reproj_px[1]),
+            for key, params, joints, px, flipped in (
+                ((ch.frame_a, m.i), pair.params_a, pair.joints_a, pair.reproj_px[0], pair.flipped[0]),
+                ((ch.frame_b, m.j), pair.params_b, pair.joints_b, pair.reproj_px[1], pair.flipped[1]),
             ):
                 if key not in fits or m.cost < fits[key].cost:
-                    fits[key] = FittedDetection(params, np.asarray(joints, float), pair.height_m, float(px), m.cost, "multishot", "shot_change")
+                    fits[key] = FittedDetection(params, np.asarray(joints, float), pair.height_m, float(px), m.cost, "multishot",
+                                                "shot_change", flipped=flipped)
     return fits
 
 

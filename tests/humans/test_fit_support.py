@@ -10,7 +10,8 @@ from evaluation.humans import metrics
 from services.humans import skeleton
 from services.humans.fit import support as supports
 from services.humans.fit.config import FitWeights, MonocularConfig, SupportConfig
-from services.humans.fit.monocular import fit_monocular, mirror
+from services.humans.fit.labelling import mirror
+from services.humans.fit.monocular import fit_monocular
 from services.humans.fit.problem import SINGLE, FitContext, Problem
 from services.humans.fit.solvers import evaluate, linearize
 from services.humans.fit.config import FitConfig, FitStage
@@ -126,3 +127,20 @@ def test_swapped_skeleton_is_fitted_in_the_right_labelling(body):
     assert bool(fixed.flipped[0]) and not bool(as_is.flipped[0])
     assert metrics.mpjpe(fixed.joints[0], joints) < 0.1
     assert metrics.mpjpe(as_is.joints[0], joints) > metrics.mpjpe(fixed.joints[0], joints) + 0.05
+
+
+def test_swapped_detection_at_a_shot_change_is_fitted_mirrored(body):
+    from services.humans.fit import multishot
+
+    truth = random_bodies(body, 2, seed=3)
+    joints = body(truth).joints.double().numpy()
+    cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
+    cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+    people_a = [person_from_joints(cam_a, j) for j in joints]
+    people_b = [mirror(person_from_joints(cam_b, joints[0])), person_from_joints(cam_b, joints[1])]
+    on = multishot.fit_shot_change(body, cam_a, people_a, cam_b, people_b)
+    off = multishot.fit_shot_change(body, cam_a, people_a, cam_b, people_b, multishot.MultiShotConfig(flip=False))
+    assert on.pair(0, 0).flipped == (False, True) and on.pair(1, 1).flipped == (False, False)
+    assert on.cost[0, 0] < 0.03 < off.cost[0, 0]
+    assert metrics.mpjpe(on.pair(0, 0).joints_b, joints[0]) < 0.03
+    assert min(on.cost[0, 1], on.cost[1, 0]) > 20 * on.cost[0, 0]  # other people stay expensive either way

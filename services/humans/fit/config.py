@@ -110,6 +110,11 @@ class MultiShotConfig(StrictModel):
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
     calibrated_bodies: Literal["glob", "shared"] = "glob"
+    # Calibrated: each detection's cheapest pair, where it costs more than flip_cost, is fitted again with
+    # either detection's left/right labels mirrored, the cheaper kept. A swapped synthetic pair cost 0.035
+    # (0.0005 mirrored back); true pairs cost <= 0.03 on pose2sim_lab, up to ~0.08 on Panoptic.
+    flip: bool = True
+    flip_cost: float = Field(0.01, ge=0.0)
 
     @field_validator("fit", mode="before")
     @classmethod
@@ -169,7 +174,9 @@ class MonocularConfig(StrictModel):
     # threshold finds it, only the energy of the other labelling (0.19 as is, 0.09 mirrored). It
     # doubles the monocular fitting time. "ambiguous" tries it only where the facing is ambiguous (2D
     # shoulder width under flip_facing_ratio of the torso length: side views) or the fit costs over
-    # flip_cost (normalised reprojection error); "off" never.
+    # flip_cost (normalised reprojection error); "off" never. Never without a seen face joint: then the
+    # mirrored labelling is the same body turned round, as good a fit (H36M S1 with its 12 true 2D joints
+    # picked it: 96 -> 346 mm).
     flip: Literal["off", "ambiguous", "all"] = "all"
     flip_facing_ratio: float = Field(0.35, ge=0.0)
     flip_cost: float = Field(0.06, ge=0.0)

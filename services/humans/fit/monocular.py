@@ -23,6 +23,7 @@ import torch
 
 from services.humans import skeleton
 from services.humans.fit.init import CONTACT_JOINTS, best_heading, heading_candidates, sole_clearance
+from services.humans.fit.labelling import face_seen, mirror, side_view
 from services.humans.fit.config import FitStage, MonocularConfig
 from services.humans.fit.problem import SINGLE, Problem
 from services.humans.fit.solvers import fit
@@ -67,7 +68,8 @@ def fit_monocular(
     first = _fit_labelling(model, cameras, people, shapes, cfg, structure, init, support)
     if cfg.flip == "off" or not len(people):
         return first
-    todo = np.flatnonzero([cfg.flip == "all" or _ambiguous(p, cfg) or float(c) > cfg.flip_cost
+    # Without the face, the mirrored labelling is the same body turned round: as good a fit, no evidence.
+    todo = np.flatnonzero([face_seen(p) and (cfg.flip == "all" or side_view(p, cfg.flip_facing_ratio) or float(c) > cfg.flip_cost)
                            for p, c in zip(people, first.reproj_norm)])
     if not len(todo):
         return first
@@ -80,25 +82,6 @@ def fit_monocular(
     pick[todo[better]] = len(people) + np.flatnonzero(better)
     second.flipped = np.ones(len(todo), bool)
     return _select(_concat(first, second), pick, first.seconds + second.seconds)
-
-
-def mirror(person: PersonKeypoints) -> PersonKeypoints:
-    """The same detection with its left and right labels swapped (skeleton.FLIP)."""
-    flip = list(skeleton.FLIP)
-    return person.model_copy(update={"joints": np.asarray(person.joints, float)[flip].tolist()})
-
-
-def _ambiguous(person: PersonKeypoints, cfg: MonocularConfig) -> bool:
-    """A side view: the 2D shoulders (or hips) much narrower than the torso is long."""
-    xy, seen = person.xy(), person.conf() > 0
-    ls, rs, lh, rh = skeleton.TORSO
-    if not (seen[ls] and seen[rs]):
-        return True
-    width = np.linalg.norm(xy[ls] - xy[rs])
-    if seen[lh] and seen[rh]:
-        length = np.linalg.norm(0.5 * (xy[ls] + xy[rs]) - 0.5 * (xy[lh] + xy[rh]))
-        return bool(width < cfg.flip_facing_ratio * length)
-    return False
 
 
 def _fit_labelling(

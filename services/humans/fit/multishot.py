@@ -13,6 +13,12 @@ All M x N candidate pairs are fitted in one batch. Modes:
 A pair's cost = mean over both views of the normalised reprojection error (mean joint error / person
 size, each joint capped) + glob_cost_weight * joint disagreement / body height (world distance for
 ``calibrated``, after alignment for ``uncalibrated``, none for ``partial``).
+
+Left/right (calibrated): a detection with its sides swapped cannot agree with a correct one in 3D (the
+body would be its mirror image), so its pairs cost more. Pairs costing over `flip_cost` are fitted again,
+in one batch, with either detection's labelling mirrored; the cheapest labelling is kept (`PairFit.flipped`).
+Only each detection's cheapest pair is tried (at most M + N pairs, not M x N): a wrong person stays
+wrong in either labelling.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import numpy as np
 from services.humans import skeleton
 from services.humans.fit.init import RootInit, best_heading, heading_candidates, init_from_points, monocular_hypotheses
 from services.humans.fit.config import Mode, MultiShotConfig
+from services.humans.fit.labelling import mirror
 from services.humans.fit.problem import ONE_BODY_TWO_VIEWS, PAIR_GLOB, PAIR_SHARED_POSE, SINGLE, FitResult, Problem
 from services.humans.fit.solvers import fit
 from shared.geometry.similarity import umeyama
@@ -48,6 +55,7 @@ class PairFit:
     joints_a: np.ndarray  # [23,3] in `frame`
     joints_b: np.ndarray
     frame: Literal["world", "camera"]  # camera: each body in its own view's camera frame
+    flipped: tuple[bool, bool] = (False, False)  # detection a's / b's left-right labels fitted swapped
 
 
 @dataclasses.dataclass
@@ -78,6 +86,8 @@ def fit_shot_change(
         return empty
     if cfg.mode == "calibrated":
         result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg)
+        if cfg.flip:
+            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result)
     elif cfg.mode == "partial":
         result = _partial(model, Camera.intrinsics_only(cam_a.K, cam_a.width, cam_a.height), people_a,
                           Camera.intrinsics_only(cam_b.K, cam_b.width, cam_b.height), people_b, cfg)
@@ -88,12 +98,16 @@ def fit_shot_change(
     return result
 
 
-def _pairs_arrays(people_a, people_b):
+def _pairs_arrays(people_a, people_b, pairs: tuple[np.ndarray, np.ndarray] | None = None):
+    """Pair indices (all M x N, or `pairs`) and their stacked keypoints, confidences and sizes."""
     ka, ca, sa = stack(people_a)
     kb, cb, sb = stack(people_b)
     M, N = len(ka), len(kb)
-    ii, jj = np.meshgrid(np.arange(M), np.arange(N), indexing="ij")
-    ii, jj = ii.reshape(-1), jj.reshape(-1)
+    if pairs is None:
+        ii, jj = np.meshgrid(np.arange(M), np.arange(N), indexing="ij")
+        ii, jj = ii.reshape(-1), jj.reshape(-1)
+    else:
+        ii, jj = pairs
     kp = np.stack([ka[ii], kb[jj]], 1)
     cf = np.stack([ca[ii], cb[jj]], 1)
     sc = np.stack([sa[ii], sb[jj]], 1)
@@ -117,9 +131,37 @@ def _quick_pick(model: BodyModel, cams: Sequence[Camera], kp: np.ndarray, cf: np
     return best
 
 
-def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig) -> MultiShotResult:
+def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig, result: MultiShotResult
+                         ) -> MultiShotResult:
+    """Each detection's cheapest pair (its row's or column's minimum: the pair it could be matched in),
+    where it costs over `flip_cost`, fitted with a's, then b's, labelling mirrored (one batch); the
+    cheapest labelling of each pair is kept."""
     M, N = len(people_a), len(people_b)
-    ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b)
+    cost = result.cost
+    finite = np.isfinite(cost)
+    best = np.where(finite, cost, np.inf)
+    nearest = (best == best.min(1, keepdims=True)) | (best == best.min(0, keepdims=True))
+    ii, jj = np.nonzero(finite & nearest & (cost > cfg.flip_cost))
+    if not len(ii):
+        return result
+    both_a = list(people_a) + [mirror(p) for p in people_a]
+    both_b = list(people_b) + [mirror(p) for p in people_b]
+    pairs = (np.concatenate([ii + M, ii]), np.concatenate([jj, jj + N]))
+    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs)
+    for i2, j2 in zip(*pairs):
+        i, j = i2 % M, j2 % N
+        alt = again.pairs[i2][j2]
+        if alt is not None and alt.cost < result.cost[i, j]:
+            result.cost[i, j] = alt.cost
+            result.pairs[i][j] = dataclasses.replace(alt, i=int(i), j=int(j), flipped=(bool(i2 >= M), bool(j2 >= N)))
+    return result
+
+
+def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
+                pairs: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
+    """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch."""
+    M, N = len(people_a), len(people_b)
+    ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     C = len(ii)
     P = np.stack([cam_a.P, cam_b.P])
     orient = np.zeros((C, 2, 3, 3))
