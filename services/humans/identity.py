@@ -62,6 +62,11 @@ def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[l
         ka, kb = segments[s][-1], segments[s + 1][0]
         ctx.progress(s / total, f"shot change {s + 1}/{total}: {len(people[ka])} x {len(people[kb])} candidate pairs")
         res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot)
+        # The matched cost (and the one reid.json stores) is occlusion-aware: one detection per 3D person
+        # and view, joints hidden behind a nearer person left out (reid.occlusion_aware_cost).
+        res = dataclasses.replace(res, cost=reid.occlusion_aware_cost(
+            res, cams[ka], people[ka], cams[kb], people[kb], conf.multishot.occlusion, conf.multishot.reproj_cap,
+            conf.multishot.min_common_joints))
         changes.append(ShotChangeFit(s, ka, kb, res, reid.match(res.cost, conf.no_match_threshold)))
     return changes
 

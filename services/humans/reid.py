@@ -3,6 +3,8 @@
 * `match`: linear assignment on a cost matrix with a no-match threshold.
 * `triangulation_cost`: the paper's baseline cost, the mean reprojection error of the pair's joints
   triangulated by DLT from the two calibrated views.
+* `occlusion_aware_cost`: the multi-shot pair cost with occlusion taken into account (depth order of the
+  fitted bodies, the joints a nearer person hides).
 * `track_shot`: frame-to-frame tracking inside a shot by box IoU blended with keypoint similarity.
 * `assign_identities`: union of within-shot tracks through the shot-change matches -> global ids.
 """
@@ -18,6 +20,9 @@ from scipy.optimize import linear_sum_assignment
 from services.humans import skeleton
 from services.humans.cameras import Camera, triangulate_dlt
 from services.humans.config import TrackerConfig
+from services.humans.fit.config import OcclusionConfig
+from services.humans.fit.multishot import MultiShotResult, PairFit
+from shared.contracts.boxes import Box
 from shared.contracts.keypoints import PersonKeypoints
 from services.humans.keypoints.io import stack
 
@@ -89,6 +94,94 @@ def triangulation_cost(
                 e = np.where(cam.to_camera(x)[:, 2] > 0, e, cap)
                 errs.append(float(e.mean()))
             out[i, j] = float(np.mean(errs))
+    return out
+
+
+def _pelvis(joints: np.ndarray) -> np.ndarray:
+    return joints[[skeleton.JOINT_INDEX["left_hip"], skeleton.JOINT_INDEX["right_hip"]]].mean(0)
+
+
+def _view_error(cam: Camera, joints: np.ndarray, person: PersonKeypoints, keep: np.ndarray, cap: float) -> float:
+    """The fit's normalised reprojection error in one view over the joints `keep` (as the fitter's reproj_norm)."""
+    c = person.conf() * keep
+    if c.sum() <= 0:
+        return float("inf")
+    err = np.minimum(np.linalg.norm(cam.project(joints) - person.xy(), axis=-1) / person.scale(), cap)
+    return float((c * err).sum() / c.sum())
+
+
+def _box_fit(cam: Camera, pair: PairFit, person: PersonKeypoints) -> float:
+    """IoU of a detection's box with the box of the pair's body projected into the view."""
+    uv = cam.project(pair.joints_a)
+    return person.box.iou(Box(x0=float(uv[:, 0].min()), y0=float(uv[:, 1].min()), x1=float(uv[:, 0].max()), y1=float(uv[:, 1].max())))
+
+
+def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Sequence[PersonKeypoints], cam_b: Camera,
+                         people_b: Sequence[PersonKeypoints], config: OcclusionConfig, cap: float = 0.5,
+                         min_common: int = 4) -> np.ndarray:
+    """[M,N] multi-shot pair costs with occlusion taken into account (calibrated: bodies in one world).
+
+    Each detection's own body is the body of its cheapest pair. For pair (i, j) and each of its views:
+    * one 3D person, one detection per view: when another detection of the view has its own body within
+      `same_person_m` of the pair's body and its box agrees better with the pair's projected body (box
+      IoU), the pair is that detection's person, not this one's: the pair costs inf (a person hidden
+      behind another, whose detection carries the visible person's keypoints, does not take the visible
+      person's match);
+    * depth order: where another detection's own body is nearer the camera by `behind_m` than the pair's
+      body, this detection's joints inside that detection's box are hidden behind it: the pair's
+      reprojection error in this view is taken over its other joints (inf with fewer than `min_common`
+      left), so keypoints a detector put on the occluder do not make a true pair look wrong.
+    """
+    cost = np.array(result.cost, dtype=float)
+    M, N = cost.shape
+    if not config.enabled or result.mode != "calibrated" or M == 0 or N == 0:
+        return cost
+    finite = np.isfinite(cost)
+    sides = ((cam_a, people_a, 0), (cam_b, people_b, 1))
+    own: list[list[tuple[float, np.ndarray] | None]] = [[], []]  # per view and detection: (cost, pelvis)
+    for _, people, side in sides:
+        for d in range(len(people)):
+            line = cost[d] if side == 0 else cost[:, d]
+            ok = np.isfinite(line)
+            if not ok.any():
+                own[side].append(None)
+                continue
+            k = int(np.flatnonzero(ok)[np.argmin(line[ok])])
+            pair = result.pair(d, k) if side == 0 else result.pair(k, d)
+            assert pair is not None
+            own[side].append((float(line[k]), _pelvis(pair.joints_a if side == 0 else pair.joints_b)))
+    out = cost.copy()
+    for i in range(M):
+        for j in range(N):
+            pair = result.pair(i, j)
+            if not finite[i, j] or pair is None:
+                continue
+            body = _pelvis(pair.joints_a)
+            errors = list(pair.reproj_norm)
+            for cam, people, side in sides:
+                d = (i, j)[side]
+                person = people[d]
+                depth = float(cam.to_camera(body[None])[0, 2])
+                hidden = np.zeros(skeleton.NUM_JOINTS, bool)
+                for other in range(len(people)):
+                    mine = own[side][other]
+                    if other == d or mine is None:
+                        continue
+                    if (np.linalg.norm(mine[1] - body) < config.same_person_m
+                            and _box_fit(cam, pair, people[other]) > _box_fit(cam, pair, person)):
+                        out[i, j] = np.inf
+                    elif float(cam.to_camera(mine[1][None])[0, 2]) < depth - config.behind_m:
+                        box = people[other].box
+                        gx, gy = config.box_margin * box.width, config.box_margin * box.height
+                        xy = person.xy()
+                        hidden |= ((xy[:, 0] > box.x0 - gx) & (xy[:, 0] < box.x1 + gx)
+                                   & (xy[:, 1] > box.y0 - gy) & (xy[:, 1] < box.y1 + gy))
+                if hidden.any() and np.isfinite(out[i, j]):
+                    keep = (person.conf() > 0) & ~hidden
+                    joints = pair.joints_a if side == 0 else pair.joints_b
+                    errors[side] = _view_error(cam, joints, person, keep, cap) if keep.sum() >= min_common else np.inf
+            if np.isfinite(out[i, j]):
+                out[i, j] = cost[i, j] + 0.5 * (errors[0] + errors[1]) - 0.5 * sum(pair.reproj_norm)
     return out
 
 

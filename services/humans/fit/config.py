@@ -98,6 +98,16 @@ def _multishot_fit() -> FitConfig:
     return FitConfig(stages=(FitStage(iters=6, free=("root",)), FitStage(iters=30)))
 
 
+class OcclusionConfig(StrictModel):
+    """Occlusion at a shot change (reid.occlusion_aware_cost): one 3D person is one detection per view, and
+    a detection's joints hidden behind a nearer person are not evidence."""
+
+    enabled: bool = True
+    same_person_m: float = Field(0.3, gt=0.0)  # pelvis distance under which two fitted bodies are one person
+    behind_m: float = Field(0.3, ge=0.0)  # a body this much farther from the camera than another is behind it
+    box_margin: float = Field(0.05, ge=0.0)  # the occluder's box grown by this fraction of its size
+
+
 class MultiShotConfig(StrictModel):
     mode: Mode = "calibrated"
     fit: FitConfig = Field(default_factory=_multishot_fit)
@@ -115,6 +125,7 @@ class MultiShotConfig(StrictModel):
     # (0.0005 mirrored back); true pairs cost <= 0.03 on pose2sim_lab, up to ~0.08 on Panoptic.
     flip: bool = True
     flip_cost: float = Field(0.01, ge=0.0)
+    occlusion: OcclusionConfig = Field(default_factory=OcclusionConfig)
 
     @field_validator("fit", mode="before")
     @classmethod
