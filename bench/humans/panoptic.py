@@ -20,10 +20,21 @@ left out so is reported. The 3-view agreement makes a wrong identity very unlike
 do not reproject consistently into three calibrated views); the verified people per instant are printed.
 
 Scores: precision / recall / F1 of the predicted cross-view pairs against the ground-truth pairs, summed
-over all 50 shot changes, for (a) the Hungarian matching on the calibrated multi-shot fit cost
-(the stage's method, no-match threshold `--threshold`) and (b) the baseline: Hungarian on the
-keypoint-triangulation cost (`reid.triangulation_cost`, threshold `--tri-threshold`). Both are also
-swept over thresholds. Timing: seconds per candidate pair of the batched multi-shot fit.
+over all 50 shot changes, for (a) the Hungarian matching on the stage's cost, the calibrated multi-shot
+fit cost made occlusion-aware (`reid.occlusion_aware_cost`, what identity.py matches; no-match threshold
+`--threshold`), (a') the same without the occlusion step (the plain multi-shot cost), and (b) the
+baseline: Hungarian on the keypoint-triangulation cost (`reid.triangulation_cost`, threshold
+`--tri-threshold`). All are also swept over thresholds. Timing: seconds per candidate pair of the
+batched multi-shot fit.
+
+Monocular head position (`--monocular`, on by default): every verified person in every view it is
+verified in is fitted monocularly by the stage's fit (that view's calibrated camera, shape free: no
+shot change here, no structure term) with the support surfaces, and its head (the mean of the seen
+face joints of the body) is compared with the reference head: the face joints triangulated over all
+the person's views. Panoptic's floor is derived, not given: the foot joints (ankles, heels, toes) of
+the verified people of the *other* four instants, triangulated over their views, make a point set
+that `support.from_points` turns into a floor (gravity from the cameras' mean up), so no instant's
+floor comes from its own people. Rows: with that floor, and without any support (depth from body size).
 
     python bench/humans/panoptic.py --out bench/results/humans_panoptic.json
 """
@@ -44,6 +55,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from services.humans.fit import multishot  # noqa: E402
+from services.humans.fit import support as supports  # noqa: E402
+from services.humans.fit.config import MonocularConfig  # noqa: E402
+from services.humans.fit.init import CONTACT_JOINTS  # noqa: E402
+from services.humans.fit.monocular import fit_monocular  # noqa: E402
 from services.humans import reid, skeleton  # noqa: E402
 from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
 from services.humans.cameras import Camera, triangulate_dlt, undistort_points  # noqa: E402
@@ -130,6 +145,44 @@ def consistent_people(cams: list[Camera], dets: list[list[PersonKeypoints]], min
     return people
 
 
+def triangulated(cams: list[Camera], dets: list[list[PersonKeypoints]], person: dict[int, int]) -> np.ndarray:
+    """[23,3] joints of one verified person triangulated over its views (NaN where fewer than 2 see a joint)."""
+    views = sorted(person)
+    P = np.stack([cams[v].P for v in views])
+    xy = np.stack([dets[v][person[v]].xy() for v in views], 1)
+    cf = np.stack([dets[v][person[v]].conf() for v in views], 1)
+    return triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, len(views), 3, 4)), xy, cf)
+
+
+def monocular_heads(model, cams: list[Camera], people_by_instant: dict[str, list[list[PersonKeypoints]]],
+                    gt_by_instant: dict[str, list[dict[int, int]]]) -> list[dict]:
+    """Head position error of monocular fits of every verified person-view (module docstring)."""
+    face = list(skeleton.FACE)
+    feet = {inst: np.concatenate([triangulated(cams, people_by_instant[inst], p)[list(CONTACT_JOINTS)] for p in gt]
+                                 or [np.zeros((0, 3))])
+            for inst, gt in gt_by_instant.items()}
+    up = supports.cameras_up(cams)
+    rows = []
+    for inst, gt in gt_by_instant.items():
+        others = np.concatenate([f for k, f in feet.items() if k != inst])
+        floor = supports.from_points(others[np.isfinite(others).all(-1)], up, cameras=cams)
+        dets = people_by_instant[inst]
+        items = [(n, v) for n, p in enumerate(gt) for v in p]
+        ref = [triangulated(cams, dets, gt[n])[face] for n in range(len(gt))]
+        for label, support in (("floor", floor), ("none", None)):
+            fit = fit_monocular(model, [cams[v] for _, v in items], [dets[v][gt[n][v]] for n, v in items], None,
+                                MonocularConfig(use_shape=False, use_structure=False), support=support)
+            for k, (n, v) in enumerate(items):
+                ok = np.isfinite(ref[n]).all(-1)
+                if not ok.any():
+                    continue
+                err = float(np.linalg.norm(fit.joints[k][face][ok].mean(0) - ref[n][ok].mean(0)))
+                rows.append({"instant": inst, "person": n, "view": CAMERAS[v], "support": label, "head_error_m": err,
+                             "floor_found": floor is not None,
+                             "support_gap_m": None if fit.support_gap_m is None else float(fit.support_gap_m[k])})
+    return rows
+
+
 def score_pairs(pred: list[tuple[int, int]], verified_a: set[int], verified_b: set[int]) -> tuple[list[tuple[int, int]], int]:
     """Predicted pairs between verified detections, and how many were left out."""
     kept = [p for p in pred if p[0] in verified_a and p[1] in verified_b]
@@ -145,10 +198,11 @@ def run(args: argparse.Namespace) -> dict:
     people = {k: undistorted(f, *cams[k[0]]) for k, f in raw.items()}
     model = AnnyBody(AnnyConfig(cache_dir=Path(args.anny_cache) if args.anny_cache else None))
     cfg = multishot.MultiShotConfig(mode="calibrated")
-    rows, gt_summary = [], []
+    rows, gt_summary, gt_all = [], [], {}
     for inst in INSTANTS:
         dets = [people[(c, inst)] for c in CAMERAS]
         gt = consistent_people([cams[c][0] for c in CAMERAS], dets, args.gt_min_views, args.gt_max_error)
+        gt_all[inst] = gt
         gt_summary.append({"instant": inst, "detections": [len(d) for d in dets], "people": len(gt),
                            "views_per_person": [len(p) for p in gt]})
         print(json.dumps(gt_summary[-1]), flush=True)
@@ -158,14 +212,20 @@ def run(args: argparse.Namespace) -> dict:
             va = {p[u] for p in gt if u in p}
             vb = {p[v] for p in gt if v in p}
             res = multishot.fit_shot_change(model, ca, dets[u], cb, dets[v], cfg)
+            occl = reid.occlusion_aware_cost(res, ca, dets[u], cb, dets[v], cfg.occlusion, cfg.reproj_cap, cfg.min_common_joints)
             tri = reid.triangulation_cost(ca, dets[u], cb, dets[v])
             rows.append({
                 "instant": inst, "pair": f"{CAMERAS[u]}-{CAMERAS[v]}", "M": len(dets[u]), "N": len(dets[v]),
                 "seconds": res.seconds, "truth": sorted(truth), "verified_a": sorted(va), "verified_b": sorted(vb),
                 "fit_cost": np.where(np.isfinite(res.cost), res.cost, -1).round(4).tolist(),
+                "stage_cost": np.where(np.isfinite(occl), occl, -1).round(4).tolist(),
                 "tri_cost": np.where(np.isfinite(tri), tri, -1).round(4).tolist(),
             })
-    return {"detection": det_timing, "ground_truth": gt_summary, "rows": rows}
+    out = {"detection": det_timing, "ground_truth": gt_summary, "rows": rows}
+    if args.monocular:
+        cam_list = [cams[c][0] for c in CAMERAS]
+        out["monocular"] = monocular_heads(model, cam_list, {i: [people[(c, i)] for c in CAMERAS] for i in INSTANTS}, gt_all)
+    return out
 
 
 def evaluate(rows: list[dict], key: str, threshold: float) -> dict:
@@ -191,9 +251,11 @@ def summarise(result: dict, args: argparse.Namespace) -> dict:
     rows = result["rows"]
     pairs = sum(r["M"] * r["N"] for r in rows)
     out = {
+        "stage": evaluate(rows, "stage_cost", args.threshold),
         "multishot": evaluate(rows, "fit_cost", args.threshold),
         "triangulation": evaluate(rows, "tri_cost", args.tri_threshold),
         "sweep": {
+            "stage": [evaluate(rows, "stage_cost", t) for t in (0.05, 0.08, 0.1, 0.15, 0.2, 0.3)],
             "multishot": [evaluate(rows, "fit_cost", t) for t in (0.05, 0.08, 0.1, 0.15, 0.2, 0.3)],
             "triangulation": [evaluate(rows, "tri_cost", t) for t in (0.03, 0.05, 0.08, 0.1, 0.15, 0.2)],
         },
@@ -201,6 +263,12 @@ def summarise(result: dict, args: argparse.Namespace) -> dict:
         "candidate_pairs": pairs,
         "seconds_per_pair": sum(r["seconds"] for r in rows) / max(pairs, 1),
     }
+    mono = result.get("monocular", [])
+    for label in ("floor", "none"):
+        errs = [r["head_error_m"] for r in mono if r["support"] == label]
+        if errs:
+            out[f"monocular_{label}"] = {"person_views": len(errs), "median_head_error_m": float(np.median(errs)),
+                                         "over_30cm": int(sum(e > 0.3 for e in errs))}
     return out
 
 
@@ -211,11 +279,16 @@ def print_table(result: dict) -> None:
           f"{d['blazepose_boxes']} BlazePose; verified people per instant: {[g['people'] for g in result['ground_truth']]}")
     print(f"{s['shot_changes']} shot changes, {s['candidate_pairs']} candidate pairs, multi-shot {s['seconds_per_pair']:.3f} s/pair\n")
     print(f"{'re-ID (Hungarian)':<28}{'threshold':>10}{'precision':>11}{'recall':>8}{'F1':>7}{'TP/pred/true':>15}{'left out':>10}")
-    for name in ("multishot", "triangulation"):
+    for name in ("stage", "multishot", "triangulation"):
         for e in [s[name]] + s["sweep"][name]:
             label = f"{name} (default)" if e is s[name] else f"  {name}"
             print(f"{label:<28}{e['threshold']:>10.2f}{e['precision']:>11.3f}{e['recall']:>8.3f}{e['f1']:>7.3f}"
                   f"{e['true_positives']:>6}/{e['predicted']}/{e['actual']:<4}{e['unverified_matches_left_out']:>8}")
+    for label in ("floor", "none"):
+        m = s.get(f"monocular_{label}")
+        if m:
+            print(f"monocular head error, support {label:<6}: median {100 * m['median_head_error_m']:.1f} cm over "
+                  f"{m['person_views']} person-views, {m['over_30cm']} over 30 cm")
 
 
 def main() -> None:
@@ -224,6 +297,8 @@ def main() -> None:
     ap.add_argument("--tri-threshold", type=float, default=0.1)
     ap.add_argument("--gt-min-views", type=int, default=3)
     ap.add_argument("--gt-max-error", type=float, default=0.08)
+    ap.add_argument("--monocular", action=argparse.BooleanOptionalAction, default=True,
+                    help="also measure monocular head position error (with / without the derived floor)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--anny-cache", default=None)
     ap.add_argument("--out", default=None)

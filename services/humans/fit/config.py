@@ -179,16 +179,17 @@ class MonocularConfig(StrictModel):
     # goes back to this weight (None: free_shape_height_weight). Held at 1.0 a tall person pinned by the
     # floor leans back to look shorter (H36M S7: 15 cm of pelvis depth; a synthetic 2 m person: 55 cm).
     support_height_weight: float | None = Field(0.01, ge=0.0)
-    # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and the lower
-    # final energy is kept. "all" (default) tries it on every person-frame: a swapped front view fits
-    # almost as well as it is (a body turned round: synthetic, normalised error 0.002), so no cost
-    # threshold finds it, only the energy of the other labelling (0.19 as is, 0.09 mirrored). It
+    # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and kept where
+    # its normalised reprojection error is lower by flip_margin. "all" (default) tries it on every
+    # person-frame: a swapped front view fits almost as well as it is (a body turned round: synthetic,
+    # normalised error 0.002), so no cost threshold finds it, only the other labelling (0.0011). It
     # doubles the monocular fitting time. "ambiguous" tries it only where the facing is ambiguous (2D
     # shoulder width under flip_facing_ratio of the torso length: side views) or the fit costs over
     # flip_cost (normalised reprojection error); "off" never. Never without a seen face joint: then the
     # mirrored labelling is the same body turned round, as good a fit (H36M S1 with its 12 true 2D joints
     # picked it: 96 -> 346 mm).
     flip: Literal["off", "ambiguous", "all"] = "all"
+    flip_margin: float = Field(0.25, ge=0.0, lt=1.0)  # the mirrored fit's normalised error must be this much lower
     flip_facing_ratio: float = Field(0.35, ge=0.0)
     flip_cost: float = Field(0.06, ge=0.0)
 

@@ -63,7 +63,7 @@ def fit_monocular(
     """Fit N person-frames at once: cameras[n] sees people[n]; shapes [N,S] fixes each body's shape
     (required unless use_shape is off); `init` (e.g. the previous frame's fit, same frame of
     reference) replaces the heading search; `support` (world) holds the seen feet. Where the config
-    says so, the mirrored labelling is fitted too and the better kept (`flipped`)."""
+    says so, the mirrored labelling is fitted too and kept where it reprojects clearly better (`flipped`)."""
     cfg = config or MonocularConfig()
     first = _fit_labelling(model, cameras, people, shapes, cfg, structure, init, support)
     if cfg.flip == "off" or not len(people):
@@ -76,9 +76,10 @@ def fit_monocular(
     mirrored = [mirror(people[i]) for i in todo]
     second = _fit_labelling(model, [cameras[i] for i in todo], mirrored, None if shapes is None else shapes[todo], cfg,
                             structure, None if init is None else init.index(torch.as_tensor(todo)), support)
-    assert first.energy is not None and second.energy is not None
     pick = np.arange(len(people))
-    better = second.energy < first.energy[todo]
+    # By the data term alone, by a margin: the total energy also holds the pose prior, which can favour
+    # the mirrored body turned round over a true but bent pose (synthetic stage scene: 1.9 px vs 1.5 px).
+    better = second.reproj_norm < (1.0 - cfg.flip_margin) * first.reproj_norm[todo]
     pick[todo[better]] = len(people) + np.flatnonzero(better)
     second.flipped = np.ones(len(todo), bool)
     return _select(_concat(first, second), pick, first.seconds + second.seconds)
