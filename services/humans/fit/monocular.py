@@ -21,7 +21,6 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from services.humans import skeleton
 from services.humans.fit.init import CONTACT_JOINTS, best_heading, heading_candidates, sole_clearance
 from services.humans.fit.labelling import face_seen, mirror, side_view
 from services.humans.fit.config import FitStage, MonocularConfig

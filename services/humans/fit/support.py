@@ -19,7 +19,6 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from services.humans.cameras import Camera
 from services.humans.fit.config import SupportConfig
@@ -57,11 +56,6 @@ class SupportSurfaces:
     origin: np.ndarray | None = None  # [2]
     cell_m: float = 0.1
     source: str = "points"
-
-    def height(self, points: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-        """Height along `up` of world points [...,3]."""
-        up = torch.as_tensor(self.up, dtype=points.dtype) if isinstance(points, torch.Tensor) else self.up
-        return points @ up
 
     def below(self, points: np.ndarray) -> np.ndarray:
         """The support height under each world point [...,3] -> [...]: the highest top at most
