@@ -22,7 +22,6 @@ from services.humans.cameras import Camera, triangulate_dlt
 from services.humans.config import TrackerConfig
 from services.humans.fit.config import OcclusionConfig
 from services.humans.fit.multishot import MultiShotResult, PairFit
-from shared.contracts.boxes import Box
 from shared.contracts.keypoints import PersonKeypoints
 from services.humans.keypoints.io import stack
 
@@ -110,23 +109,18 @@ def _view_error(cam: Camera, joints: np.ndarray, person: PersonKeypoints, keep: 
     return float((c * err).sum() / c.sum())
 
 
-def _box_fit(cam: Camera, pair: PairFit, person: PersonKeypoints) -> float:
-    """IoU of a detection's box with the box of the pair's body projected into the view."""
-    uv = cam.project(pair.joints_a)
-    return person.box.iou(Box(x0=float(uv[:, 0].min()), y0=float(uv[:, 1].min()), x1=float(uv[:, 0].max()), y1=float(uv[:, 1].max())))
-
-
 def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Sequence[PersonKeypoints], cam_b: Camera,
                          people_b: Sequence[PersonKeypoints], config: OcclusionConfig, cap: float = 0.5,
                          min_common: int = 4) -> np.ndarray:
     """[M,N] multi-shot pair costs with occlusion taken into account (calibrated: bodies in one world).
 
-    Each detection's own body is the body of its cheapest pair. For pair (i, j) and each of its views:
+    Each detection's own body is the body of its cheapest pair, where that pair fits (`own_max_cost`) and
+    is clearly the cheapest (`own_margin`); other detections have none. For pair (i, j) and each of its views:
     * one 3D person, one detection per view: when another detection of the view has its own body within
-      `same_person_m` of the pair's body and its box agrees better with the pair's projected body (box
-      IoU), the pair is that detection's person, not this one's: the pair costs inf (a person hidden
-      behind another, whose detection carries the visible person's keypoints, does not take the visible
-      person's match);
+      `same_person_m` of the pair's body, fitted at a lower cost, the pair is that detection's person, not
+      this one's: the pair costs inf (a person hidden behind another, whose detection carries the
+      visible person's keypoints, does not take the visible person's match). (Box agreement decided it
+      wrongly twice on panoptic_5view, where a box spanning two people agreed better.)
     * depth order: where another detection's own body is nearer the camera by `behind_m` than the pair's
       body, this detection's joints inside that detection's box are hidden behind it: the pair's
       reprojection error in this view is taken over its other joints (inf with fewer than `min_common`
@@ -147,6 +141,10 @@ def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Seque
                 own[side].append(None)
                 continue
             k = int(np.flatnonzero(ok)[np.argmin(line[ok])])
+            rest = np.sort(line[ok])[1:2]
+            if line[k] > config.own_max_cost or (len(rest) and rest[0] < line[k] + config.own_margin):
+                own[side].append(None)  # no trusted body of its own
+                continue
             pair = result.pair(d, k) if side == 0 else result.pair(k, d)
             assert pair is not None
             own[side].append((float(line[k]), _pelvis(pair.joints_a if side == 0 else pair.joints_b)))
@@ -167,8 +165,7 @@ def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Seque
                     mine = own[side][other]
                     if other == d or mine is None:
                         continue
-                    if (np.linalg.norm(mine[1] - body) < config.same_person_m
-                            and _box_fit(cam, pair, people[other]) > _box_fit(cam, pair, person)):
+                    if np.linalg.norm(mine[1] - body) < config.same_person_m and mine[0] < cost[i, j]:
                         out[i, j] = np.inf
                     elif float(cam.to_camera(mine[1][None])[0, 2]) < depth - config.behind_m:
                         box = people[other].box

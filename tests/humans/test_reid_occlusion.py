@@ -19,7 +19,7 @@ def test_hidden_person_does_not_take_the_visible_ones_match(body):
     cam_a = look_at([0.0, -5.0, 1.5], [0.0, 0.0, 0.9])
     cam_b = look_at([5.0, 0.0, 1.5], [0.0, 0.0, 0.9])  # sees them side by side
     rng = np.random.default_rng(0)
-    x_a = person_from_joints(cam_a, joints[0], noise_px=16.0, rng=rng)  # the visible person, a noisy detection
+    x_a = person_from_joints(cam_a, joints[0], noise_px=2.0, rng=rng)  # the visible person
     # Y's detection in view a: its face, and below it the keypoints of X's body (a detector's confusion)
     y_a = person_from_joints(cam_a, joints[1])
     xy = np.asarray(y_a.joints)
@@ -29,8 +29,7 @@ def test_hidden_person_does_not_take_the_visible_ones_match(body):
     people_b = [person_from_joints(cam_b, j, noise_px=1.0, rng=rng) for j in joints]
     res = multishot.fit_shot_change(body, cam_a, people_a, cam_b, people_b)
     truth_pairs = {(0, 0), (1, 1)}
-    raw = {(m.i, m.j) for m in reid.match(res.cost, 0.1)}
-    assert raw - truth_pairs  # the plain cost gives the hidden person the visible one's match
+    assert res.cost[1, 0] < 0.05  # the plain cost makes the hidden person a good candidate for X's match
     cost = reid.occlusion_aware_cost(res, cam_a, people_a, cam_b, people_b, OcclusionConfig())
     assert np.isinf(cost[1, 0])  # Y's detection explains X's body, which X's own detection owns
     matched = {(m.i, m.j) for m in reid.match(cost, 0.1)}

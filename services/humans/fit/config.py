@@ -106,6 +106,10 @@ class OcclusionConfig(StrictModel):
     same_person_m: float = Field(0.3, gt=0.0)  # pelvis distance under which two fitted bodies are one person
     behind_m: float = Field(0.3, ge=0.0)  # a body this much farther from the camera than another is behind it
     box_margin: float = Field(0.05, ge=0.0)  # the occluder's box grown by this fraction of its size
+    # A detection's own body (its cheapest pair) is trusted only when it fits (cost under own_max_cost) and
+    # is unambiguous (the next pair costs own_margin more): panoptic_5view had both failures.
+    own_max_cost: float = Field(0.08, gt=0.0)
+    own_margin: float = Field(0.02, ge=0.0)
 
 
 class MultiShotConfig(StrictModel):
