@@ -73,6 +73,10 @@ class PersonFit(StrictModel):
         description="shot_change: shape fixed to the track's estimate from a shot change (or fitted there)")
     calibrated: bool = Field(True, description="False: the frame has no registered camera; joints_world are in its "
                                                "camera frame, depth from an estimated focal")
+    support_gap_m: float | None = Field(
+        None, description="monocular fits placed with support surfaces: height of the body's lowest joint above "
+                          "the floor or furniture top below it (negative: below it); null where there was none")
+    flipped: bool = Field(False, description="the detection's left/right labels were fitted swapped (a better fit)")
 
     @field_validator("keypoints")
     @classmethod

@@ -39,6 +39,13 @@ class FitWeights(StrictModel):
     shape_l2: float = 0.05
     structure: float = 0.0
     behind_camera: float = 100.0
+    # Ground contact (terms.Support): the lowest joint on the support surface below it, in units
+    # of support_unit_m, Geman-McClure with scale support_sigma_m (a jump or a foot on a rung costs at
+    # most support_sigma^2); joints sunk below their support cost support_penetration per unit squared.
+    support: float = 0.0
+    support_unit_m: float = Field(0.02, gt=0.0)
+    support_sigma_m: float = Field(0.15, gt=0.0)
+    support_penetration: float = Field(1.0, ge=0.0)
 
 
 class FitConfig(StrictModel):
@@ -60,6 +67,25 @@ class StructureConfig(StrictModel):
     blur_voxels: float = Field(1.0, ge=0.0)  # Gaussian blur of the opacity grid (std, voxels); 0 = none
 
 
+class SupportConfig(StrictModel):
+    """Support surfaces (support.py) and how the monocular fit uses them."""
+
+    tolerance_m: float = Field(0.1, ge=0.0)  # a top this far above a joint still supports it
+    floor_bin_m: float = Field(0.03, gt=0.0)  # a point this close to a plane lies on it
+    floor_min_fraction: float = Field(0.05, gt=0.0, le=1.0)  # of the points (or tops) on the floor plane
+    min_points: int = Field(20, ge=3)
+    # The cameras' mean image-up tilts from gravity by their mean pitch: the floor's normal may be this far off.
+    max_tilt_deg: float = Field(25.0, ge=0.0, le=89.0)
+    ransac_iters: int = Field(300, ge=1)
+    # density grid
+    step_m: float = Field(0.02, gt=0.0)  # opacity step (as StructureConfig)
+    occupied_opacity: float = Field(0.5, gt=0.0, lt=1.0)
+    clearance_m: float = Field(0.5, gt=0.0)  # free space above matter that makes it a top
+    cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
+    min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
+    max_tops_per_cell: int = Field(4, ge=1)
+
+
 Mode = Literal["calibrated", "partial", "uncalibrated"]
 
 
@@ -70,6 +96,20 @@ def _partial_fit(default: FitConfig, given: Any) -> Any:
 
 def _multishot_fit() -> FitConfig:
     return FitConfig(stages=(FitStage(iters=6, free=("root",)), FitStage(iters=30)))
+
+
+class OcclusionConfig(StrictModel):
+    """Occlusion at a shot change (reid.occlusion_aware_cost): one 3D person is one detection per view, and
+    a detection's joints hidden behind a nearer person are not evidence."""
+
+    enabled: bool = True
+    same_person_m: float = Field(0.3, gt=0.0)  # pelvis distance under which two fitted bodies are one person
+    behind_m: float = Field(0.3, ge=0.0)  # a body this much farther from the camera than another is behind it
+    box_margin: float = Field(0.05, ge=0.0)  # the occluder's box grown by this fraction of its size
+    # A detection's own body (its cheapest pair) is trusted only when it fits (cost under own_max_cost) and
+    # is unambiguous (the next pair costs own_margin more): panoptic_5view had both failures.
+    own_max_cost: float = Field(0.08, gt=0.0)
+    own_margin: float = Field(0.02, ge=0.0)
 
 
 class MultiShotConfig(StrictModel):
@@ -84,6 +124,12 @@ class MultiShotConfig(StrictModel):
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
     calibrated_bodies: Literal["glob", "shared"] = "glob"
+    # Calibrated: each detection's cheapest pair, where it costs more than flip_cost, is fitted again with
+    # either detection's left/right labels mirrored, the cheaper kept. A swapped synthetic pair cost 0.035
+    # (0.0005 mirrored back); true pairs cost <= 0.03 on pose2sim_lab, up to ~0.08 on Panoptic.
+    flip: bool = True
+    flip_cost: float = Field(0.01, ge=0.0)
+    occlusion: OcclusionConfig = Field(default_factory=OcclusionConfig)
 
     @field_validator("fit", mode="before")
     @classmethod
@@ -91,7 +137,7 @@ class MultiShotConfig(StrictModel):
         return _partial_fit(_multishot_fit(), v)
 
 
-Ablation = Literal["full", "no_camera", "no_shape", "no_structure", "no_context"]
+Ablation = Literal["full", "no_camera", "no_shape", "no_structure", "no_support", "no_context"]
 
 
 def _monocular_fit() -> FitConfig:
@@ -126,6 +172,30 @@ class MonocularConfig(StrictModel):
     # Off by default: on H36M (gt2d, shape free) 8 full fits mended S5's sitting pose (PA-MPJPE 268 ->
     # 172 mm) but the lowest energy picked a worse S8 (37 -> 62 mm): one view's energy ranks poorly.
     full_fit_headings: int = Field(1, ge=1)
+    # Ground contact (needs the camera and support surfaces): one view gives depth only through the
+    # body's size; a person whose feet are seen standing or sitting on the set's floor is pinned by
+    # where the feet meet it. The weight replaces fit.weights.support; the initial depth puts the
+    # seen feet on the floor along their rays.
+    use_support: bool = True
+    support_weight: float = Field(1.0, ge=0.0)
+    support: SupportConfig = Field(default_factory=SupportConfig)  # how the surfaces are found
+    # Shape free and the feet held by a support: the floor measures the body's scale, so the height prior
+    # goes back to this weight (None: free_shape_height_weight). Held at 1.0 a tall person pinned by the
+    # floor leans back to look shorter (H36M S7: 15 cm of pelvis depth; a synthetic 2 m person: 55 cm).
+    support_height_weight: float | None = Field(0.01, ge=0.0)
+    # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and kept where
+    # its normalised reprojection error is lower by flip_margin. "all" (default) tries it on every
+    # person-frame: a swapped front view fits almost as well as it is (a body turned round: synthetic,
+    # normalised error 0.002), so no cost threshold finds it, only the other labelling (0.0011). It
+    # doubles the monocular fitting time. "ambiguous" tries it only where the facing is ambiguous (2D
+    # shoulder width under flip_facing_ratio of the torso length: side views) or the fit costs over
+    # flip_cost (normalised reprojection error); "off" never. Never without a seen face joint: then the
+    # mirrored labelling is the same body turned round, as good a fit (H36M S1 with its 12 true 2D joints
+    # picked it: 96 -> 346 mm).
+    flip: Literal["off", "ambiguous", "all"] = "all"
+    flip_margin: float = Field(0.25, ge=0.0, lt=1.0)  # the mirrored fit's normalised error must be this much lower
+    flip_facing_ratio: float = Field(0.35, ge=0.0)
+    flip_cost: float = Field(0.06, ge=0.0)
 
     @field_validator("fit", mode="before")
     @classmethod
@@ -139,6 +209,7 @@ class MonocularConfig(StrictModel):
             "no_camera": {"use_camera": False},
             "no_shape": {"use_shape": False},
             "no_structure": {"use_structure": False},
-            "no_context": {"use_camera": False, "use_shape": False, "use_structure": False},
+            "no_support": {"use_support": False},
+            "no_context": {"use_camera": False, "use_shape": False, "use_structure": False, "use_support": False},
         }[name]
         return MonocularConfig(**{**flags, **overrides})
