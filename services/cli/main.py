@@ -27,7 +27,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from services.cli.demo import run_demo
 
-    return run_demo(Path(args.out), seed=args.seed, progress=not args.quiet)
+    return run_demo(Path(args.out), seed=args.seed, progress=not args.quiet, quick=args.quick)
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from shared.synthetic.sitcom import SitcomSeasonConfig, generate_season, generate_sitcom_episode, sitcom_config
+
+    config = sitcom_config({"seed": args.seed})
+    if args.season:
+        episodes = generate_season(Path(args.out), SitcomSeasonConfig(), progress=not args.quiet)
+        print(f"{len(episodes)} episodes, {sum(len(e.truth.shot_changes) for e in episodes)} shot changes under "
+              f"{args.out}")
+    else:
+        episode = generate_sitcom_episode(Path(args.out), config, progress=not args.quiet)
+        print(f"{len(episode.truth.frames)} frames under {episode.episode_dir}, truth {episode.truth_path}")
+    return 0
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -71,11 +85,20 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
 
-    demo = sub.add_parser("demo", help="generate a synthetic episode with ground truth and reconstruct it")
+    demo = sub.add_parser("demo", help="generate a sitcom episode with truth, run ingest, sfm, nerf and humans on it, "
+                                       "score every stage")
     demo.add_argument("--out", default="out/demo")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true")
+    demo.add_argument("--quick", action="store_true", help="a smaller episode and shorter NeRF training")
     demo.set_defaults(func=_cmd_demo)
+
+    gen = sub.add_parser("generate", help="generate a sitcom episode (or --season) with its truth")
+    gen.add_argument("--out", default="out/sitcom")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--season", action="store_true", help="several episodes of one set, >= 300 shot changes")
+    gen.add_argument("--quiet", action="store_true")
+    gen.set_defaults(func=_cmd_generate)
 
     serve = sub.add_parser("serve", help="start the HTTP API (configuration from SITCOMS3D_* variables)")
     serve.add_argument("--host", default="127.0.0.1")

@@ -1,0 +1,293 @@
+"""Every figure of a pipeline result against a generated episode's truth.
+
+* cameras: registered share, rotation / centre / focal error after a similarity alignment of the centres
+  (shared/geometry/camera_metrics.py); the similarity (SfM world -> truth metres) carries every 3D figure below;
+* set: relative depth error of the NeRF's held-out renders (nerf/renders/<stem>_depth.npy) against the true
+  depth of the set alone, people's pixels left out;
+* 2D: detections (humans/keypoints.json) matched to the true people by their keypoints; detection recall and
+  PCK@0.5 (torso-relative, evaluation/humans/metrics.py) over the true visible joints;
+* people: per fitted person (humans/humans.json) matched the same way, MPJPE in the aligned world, PA-MPJPE,
+  root-relative MPJPE (pelvis subtracted), the pelvis' top-down (floor-plane) error; by fit method;
+* re-ID: at every true shot change the predicted matches (humans/reid.json) against the true pairs (actors
+  visible in both frames): precision / recall / F1;
+* heights: each track's height (humans/people.json) against its actor (the actor most of its fits matched).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel
+
+from evaluation.humans.metrics import mpjpe, pa_mpjpe, pck, reid_prf
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.humans import HumansFile, PeopleFile, ReidFile
+from shared.contracts.keypoints import KeypointsFile
+from shared.contracts.synthetic_truth import SyntheticTruth, TruthFrame, TruthPerson
+from shared.geometry.camera_metrics import compare_camera_files
+from shared.geometry.similarity import Similarity
+
+HIP_L, HIP_R = 11, 12
+MATCH_MAX = 0.2  # median keypoint distance over the true person's box diagonal for a detection to be theirs
+MIN_VISIBLE_JOINTS = 4  # a true person with fewer visible joints is not expected to be detected or matched
+
+
+class CameraScore(BaseModel):
+    frames: int
+    registered: int
+    median_rotation_deg: float | None = None
+    max_rotation_deg: float | None = None
+    median_centre_error_m: float | None = None
+    median_focal_error_pct: float | None = None
+    scale_truth_per_sfm: float | None = None
+
+
+class SetScore(BaseModel):
+    renders: int
+    median_relative_depth_error: float | None = None
+    mean_relative_depth_error: float | None = None
+
+
+class DetectionScore(BaseModel):
+    true_people: int  # person-frames with at least MIN_VISIBLE_JOINTS visible joints
+    detected: int
+    recall: float | None
+    false_detections: int
+    pck_at_0_5: float | None
+    joints_counted: int
+
+
+class PeopleScore(BaseModel):
+    method: str
+    fits: int
+    matched: int
+    mpjpe_mm: float | None = None
+    pa_mpjpe_mm: float | None = None
+    root_relative_mpjpe_mm: float | None = None
+    pelvis_top_down_error_cm: float | None = None
+
+
+class ReidScore(BaseModel):
+    shot_changes: int
+    precision: float
+    recall: float
+    f1: float
+    true_pairs: int
+    predicted_pairs: int
+
+
+class HeightScore(BaseModel):
+    tracks: int
+    median_abs_error_cm: float | None
+    median_abs_error_cm_shot_change: float | None
+    per_track: list[dict]
+
+
+class EpisodeScore(BaseModel):
+    cameras: CameraScore
+    set: SetScore | None = None
+    detections: DetectionScore | None = None
+    people: list[PeopleScore] = []
+    reid: ReidScore | None = None
+    heights: HeightScore | None = None
+
+
+def _read(model, path: Path):
+    return model.model_validate_json(path.read_text()) if path.exists() else None
+
+
+def match_people(keypoints: list[np.ndarray], truth: list[TruthPerson]) -> dict[int, int]:
+    """Detection index -> index into `truth`: greedy on the median keypoint distance over the true person's
+    box diagonal, below MATCH_MAX; `keypoints` each [23, 3] (x, y, confidence)."""
+    costs = []
+    for d, kp in enumerate(keypoints):
+        for t, person in enumerate(truth):
+            box = person.amodal_box or person.box
+            if box is None:
+                continue
+            seen = (kp[:, 2] > 0.05) & np.asarray(person.joint_visible)
+            if seen.sum() < 3:
+                continue
+            err = np.linalg.norm(kp[seen, :2] - np.asarray(person.joints_px)[seen], axis=1)
+            costs.append((float(np.median(err)) / max(box.diagonal, 1.0), d, t))
+    out, used = {}, set()
+    for cost, d, t in sorted(costs):
+        if cost <= MATCH_MAX and d not in out and t not in used:
+            out[d] = t
+            used.add(t)
+    return out
+
+
+def _expected(frame: TruthFrame) -> list[TruthPerson]:
+    return [p for p in frame.people if sum(p.joint_visible) >= MIN_VISIBLE_JOINTS]
+
+
+def score_cameras(estimated: CamerasFile, truth: SyntheticTruth) -> tuple[CameraScore, Similarity | None]:
+    registered = len(estimated.registered())
+    score = CameraScore(frames=len(truth.frames), registered=registered)
+    if registered < 3:
+        return score, None
+    errors, sim = compare_camera_files(estimated, truth.cameras)
+    return score.model_copy(update=dict(
+        median_rotation_deg=errors.median_rotation_deg, max_rotation_deg=errors.max_rotation_deg,
+        median_centre_error_m=errors.median_center_error, median_focal_error_pct=errors.median_focal_error_pct,
+        scale_truth_per_sfm=sim.scale)), sim
+
+
+def score_set(renders_dir: Path, truth: SyntheticTruth, truth_dir: Path, sim: Similarity) -> SetScore:
+    rel = []
+    for frame in truth.frames:
+        path = renders_dir / f"{Path(frame.image_name).stem}_depth.npy"
+        if not path.exists() or frame.set_depth is None:
+            continue
+        est = np.load(path).astype(float) * sim.scale
+        true = np.load(truth_dir / frame.set_depth).astype(float)
+        labels = cv2.imread(str(truth_dir / frame.labels), cv2.IMREAD_UNCHANGED)
+        size = (est.shape[1], est.shape[0])
+        true = cv2.resize(true, size, interpolation=cv2.INTER_AREA)
+        people = cv2.resize((labels > 0).astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0
+        ok = ~people & np.isfinite(est) & (est > 0) & np.isfinite(true)
+        rel.append(np.abs(est[ok] - true[ok]) / true[ok])
+    if not rel:
+        return SetScore(renders=0)
+    allrel = np.concatenate(rel)
+    return SetScore(renders=len(rel), median_relative_depth_error=float(np.median(allrel)),
+                    mean_relative_depth_error=float(np.mean(allrel)))
+
+
+def score_detections(keypoints: KeypointsFile, truth: SyntheticTruth) -> DetectionScore:
+    expected = detected = false = joints = 0
+    preds, gts, confs = [], [], []
+    for kf in keypoints.frames:
+        frame = truth.frame(kf.image)
+        if frame is None:
+            continue
+        people = _expected(frame)
+        kps = [np.c_[p.xy(), p.conf()] for p in kf.people]
+        matches = match_people(kps, people)
+        expected += len(people)
+        detected += len(matches)
+        false += len(kps) - len(matches)
+        matched_truth = {t: d for d, t in matches.items()}
+        for t, person in enumerate(people):
+            gt = np.asarray(person.joints_px)
+            vis = np.asarray(person.joint_visible, float)
+            pred = np.where(kps[matched_truth[t]][:, 2:3] > 0, kps[matched_truth[t]][:, :2], -1e6) \
+                if t in matched_truth else np.full_like(gt, -1e6)
+            preds.append(pred), gts.append(gt), confs.append(vis)
+    value, joints = pck(np.array(preds), np.array(gts), np.array(confs)) if preds else (float("nan"), 0)
+    return DetectionScore(true_people=expected, detected=detected, recall=detected / expected if expected else None,
+                          false_detections=false, pck_at_0_5=None if not np.isfinite(value) else value,
+                          joints_counted=joints)
+
+
+def _nan_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def score_people(humans: HumansFile, truth: SyntheticTruth, sim: Similarity) -> tuple[list[PeopleScore], dict]:
+    """Per fit method and all together; also track id -> Counter of matched actors (for heights)."""
+    rows: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    fits: Counter = Counter()
+    track_actors: dict[int, Counter] = {}
+    for fh in humans.frames:
+        frame = truth.frame(fh.image_name)
+        if frame is None:
+            continue
+        people = _expected(frame)
+        matches = match_people([np.asarray(p.keypoints) for p in fh.people], people)
+        for d, fit in enumerate(fh.people):
+            fits[fit.method] += 1
+            fits["all"] += 1
+            if d not in matches:
+                continue
+            person = people[matches[d]]
+            track_actors.setdefault(fit.track_id, Counter())[person.actor_id] += 1
+            pair = (sim.apply(np.asarray(fit.joints_world)), np.asarray(person.joints_world))
+            rows.setdefault(fit.method, []).append(pair)
+            rows.setdefault("all", []).append(pair)
+    out = []
+    for method in sorted(fits, key=lambda m: (m != "all", m)):
+        pairs = rows.get(method, [])
+        row = PeopleScore(method=method, fits=fits[method], matched=len(pairs))
+        if pairs:
+            pred, gt = np.array([p for p, _ in pairs]), np.array([g for _, g in pairs])
+            pel_p, pel_g = pred[:, [HIP_L, HIP_R]].mean(1), gt[:, [HIP_L, HIP_R]].mean(1)
+            row = row.model_copy(update=dict(
+                mpjpe_mm=_nan_none(1000 * np.nanmean(mpjpe(pred, gt))),
+                pa_mpjpe_mm=_nan_none(1000 * np.nanmean(pa_mpjpe(pred, gt))),
+                root_relative_mpjpe_mm=_nan_none(1000 * np.nanmean(mpjpe(pred - pel_p[:, None], gt - pel_g[:, None]))),
+                pelvis_top_down_error_cm=_nan_none(100 * np.median(np.linalg.norm((pel_p - pel_g)[:, :2], axis=1)))))
+        out.append(row)
+    return out, track_actors
+
+
+def score_reid(reid: ReidFile, keypoints: KeypointsFile, truth: SyntheticTruth) -> ReidScore:
+    kp = {f.image: [np.c_[p.xy(), p.conf()] for p in f.people] for f in keypoints.frames}
+    changes = {(c.frame_a, c.frame_b): c for c in reid.shot_changes}
+    predicted, actual, counted = [], [], 0
+    for ci, change in enumerate(truth.shot_changes):
+        fa, fb = truth.frame(change.frame_a), truth.frame(change.frame_b)
+        pa, pb = _expected(fa), _expected(fb)
+        ids_b = {p.actor_id for p in pb}
+        actual += [(ci, p.actor_id, p.actor_id) for p in pa if p.actor_id in ids_b]
+        counted += 1
+        found = changes.get((change.frame_a, change.frame_b))
+        if found is None:
+            continue
+        ma, mb = match_people(kp.get(change.frame_a, []), pa), match_people(kp.get(change.frame_b, []), pb)
+        for m in found.matches:
+            # a detection that is no true person gets an identity of its own: its match is wrong
+            ia = pa[ma[m.detection_a]].actor_id if m.detection_a in ma else -1 - m.detection_a
+            ib = pb[mb[m.detection_b]].actor_id if m.detection_b in mb else -100 - m.detection_b
+            predicted.append((ci, ia, ib))
+    prf = reid_prf(predicted, actual)
+    return ReidScore(shot_changes=counted, precision=prf.precision, recall=prf.recall, f1=prf.f1,
+                     true_pairs=prf.actual, predicted_pairs=prf.predicted)
+
+
+def score_heights(people: PeopleFile, track_actors: dict[int, Counter], truth: SyntheticTruth) -> HeightScore:
+    height = {a.actor_id: a.height_m for a in truth.actors}
+    rows = []
+    for person in people.people:
+        if person.height_m is None or person.track_id not in track_actors:
+            continue
+        actor = track_actors[person.track_id].most_common(1)[0][0]
+        rows.append({"track_id": person.track_id, "actor_id": actor, "height_m": person.height_m,
+                     "true_height_m": height[actor], "error_cm": 100 * (person.height_m - height[actor]),
+                     "source": person.height_source})
+    errs = [abs(r["error_cm"]) for r in rows]
+    sc = [abs(r["error_cm"]) for r in rows if r["source"] == "shot_change"]
+    return HeightScore(tracks=len(rows), median_abs_error_cm=float(np.median(errs)) if errs else None,
+                       median_abs_error_cm_shot_change=float(np.median(sc)) if sc else None, per_track=rows)
+
+
+def score_episode(result_dir: Path, truth: SyntheticTruth, truth_dir: Path) -> EpisodeScore:
+    """Whatever of the result exists is scored; a missing stage output leaves its section None."""
+    result_dir = Path(result_dir)
+    estimated = _read(CamerasFile, result_dir / "cameras.json")
+    if estimated is None:
+        return EpisodeScore(cameras=CameraScore(frames=len(truth.frames), registered=0))
+    cameras, sim = score_cameras(estimated, truth)
+    score = EpisodeScore(cameras=cameras)
+    if sim is None:
+        return score
+    if (result_dir / "nerf" / "renders").is_dir():
+        score.set = score_set(result_dir / "nerf" / "renders", truth, Path(truth_dir), sim)
+    keypoints = _read(KeypointsFile, result_dir / "humans" / "keypoints.json")
+    if keypoints is not None:
+        score.detections = score_detections(keypoints, truth)
+    humans = _read(HumansFile, result_dir / "humans" / "humans.json")
+    track_actors: dict = {}
+    if humans is not None:
+        score.people, track_actors = score_people(humans, truth, sim)
+    reid = _read(ReidFile, result_dir / "humans" / "reid.json")
+    if reid is not None and keypoints is not None:
+        score.reid = score_reid(reid, keypoints, truth)
+    people = _read(PeopleFile, result_dir / "humans" / "people.json")
+    if people is not None:
+        score.heights = score_heights(people, track_actors, truth)
+    return score
