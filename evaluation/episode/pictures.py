@@ -12,7 +12,7 @@ from services.humans import skeleton
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile
 from shared.contracts.synthetic_truth import SyntheticTruth
-from shared.geometry.camera_metrics import compare_camera_files
+from evaluation.episode.score import align_cameras
 
 COLOURS = [(230, 60, 60), (60, 160, 230), (60, 200, 90), (230, 180, 40), (180, 80, 220)]
 HIPS = [skeleton.JOINT_INDEX["left_hip"], skeleton.JOINT_INDEX["right_hip"]]
@@ -42,10 +42,10 @@ def topdown(path: Path, truth: SyntheticTruth, estimated: CamerasFile | None, hu
         pts = np.array([np.mean(np.asarray(p.joints_world)[HIPS], 0) for fr in truth.frames for p in fr.people
                         if p.actor_id == a.actor_id])
         if len(pts):
-            ax.plot(pts[:, 0], pts[:, 1], "-", color=np.array(COLOURS[a.actor_id % 5]) / 255, lw=2,
-                    label=f"{a.name} (truth)")
+            ax.plot(pts[:, 0], pts[:, 1], "-o", color=np.array(COLOURS[a.actor_id % 5]) / 255, lw=2, ms=3,
+                    label=f"{a.name} (truth{', seated' if a.seated else ''})")
     if estimated is not None and len(estimated.registered()) >= 3:
-        _, sim = compare_camera_files(estimated, truth.cameras)
+        sim, _ = align_cameras(estimated, truth.cameras)
         for f in estimated.registered():
             c2w = sim.apply_c2w(f.c2w())
             ax.arrow(*c2w[:2, 3], *(0.4 * c2w[:2, 2]), color="tab:red", head_width=0.08, alpha=0.6)

@@ -2,8 +2,9 @@
 
 * cameras: registered share, rotation / centre / focal error after a similarity alignment of the centres
   (shared/geometry/camera_metrics.py); the similarity (SfM world -> truth metres) carries every 3D figure below;
-* set: relative depth error of the NeRF's held-out renders (nerf/renders/<stem>_depth.npy) against the true
-  depth of the set alone, people's pixels left out;
+* set: relative depth error against the true depth of the set alone (people's pixels left out) of the NeRF's
+  held-out renders (nerf/renders/<stem>_depth.npy) and of its density grid (nerf/density_grid.npz) marched from
+  the estimated cameras (the depth where a ray first reaches half opacity);
 * 2D: detections (humans/keypoints.json) matched to the true people by their keypoints; detection recall and
   PCK@0.5 (torso-relative, evaluation/humans/metrics.py) over the true visible joints;
 * people: per fitted person (humans/humans.json) matched the same way, MPJPE in the aligned world, PA-MPJPE,
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 from pydantic import BaseModel
 
 from evaluation.humans.metrics import mpjpe, pa_mpjpe, pck, reid_prf
@@ -27,7 +29,8 @@ from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile, ReidFile
 from shared.contracts.keypoints import KeypointsFile
 from shared.contracts.synthetic_truth import SyntheticTruth, TruthFrame, TruthPerson
-from shared.geometry.camera_metrics import compare_camera_files
+from shared.geometry.camera_metrics import rotation_angle_deg
+from shared.geometry.density_grid import DensityGrid, sample_density
 from shared.geometry.similarity import Similarity
 
 HIP_L, HIP_R = 11, 12
@@ -46,9 +49,11 @@ class CameraScore(BaseModel):
 
 
 class SetScore(BaseModel):
-    renders: int
+    source: str  # "renders": the NeRF's held-out renders; "density_grid": the grid marched from the SfM cameras
+    renders: int  # frames compared
     median_relative_depth_error: float | None = None
     mean_relative_depth_error: float | None = None
+    surface_found: float | None = None  # share of the set's pixels where the grid reached half opacity
 
 
 class DetectionScore(BaseModel):
@@ -88,7 +93,8 @@ class HeightScore(BaseModel):
 
 class EpisodeScore(BaseModel):
     cameras: CameraScore
-    set: SetScore | None = None
+    set: SetScore | None = None  # from the NeRF's held-out renders (none when every frame was trained on)
+    set_grid: SetScore | None = None  # from the density grid the fitter uses, every frame's camera
     detections: DetectionScore | None = None
     people: list[PeopleScore] = []
     reid: ReidScore | None = None
@@ -125,37 +131,108 @@ def _expected(frame: TruthFrame) -> list[TruthPerson]:
     return [p for p in frame.people if sum(p.joint_visible) >= MIN_VISIBLE_JOINTS]
 
 
+def align_cameras(estimated: CamerasFile, truth: CamerasFile) -> tuple[Similarity, list[str]]:
+    """The similarity SfM world -> truth world. Rotation: the chordal mean of R_true R_est^T over the frames;
+    scale and translation: least squares on the centres given it. (Umeyama on the centres alone, as in
+    shared/geometry/camera_metrics.py, leaves the rotation about their line free when the cameras are a few
+    recurring rigs standing nearly in a row, which is how a sitcom is filmed.)"""
+    est, ref = estimated.by_name(), truth.by_name()
+    names = [f.image_name for f in estimated.registered() if f.image_name in ref]
+    if len(names) < 2:
+        raise ValueError("fewer than two registered frames to align")
+    mean = sum(ref[n].c2w()[:3, :3] @ est[n].c2w()[:3, :3].T for n in names)
+    u, _, vt = np.linalg.svd(mean)
+    rot = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    ce = np.array([est[n].c2w()[:3, 3] for n in names]) @ rot.T
+    ct = np.array([ref[n].c2w()[:3, 3] for n in names])
+    de, dt = ce - ce.mean(0), ct - ct.mean(0)
+    scale = float((de * dt).sum() / max((de * de).sum(), 1e-12))
+    return Similarity(scale=scale, rotation=rot, translation=ct.mean(0) - scale * ce.mean(0)), names
+
+
 def score_cameras(estimated: CamerasFile, truth: SyntheticTruth) -> tuple[CameraScore, Similarity | None]:
     registered = len(estimated.registered())
     score = CameraScore(frames=len(truth.frames), registered=registered)
     if registered < 3:
         return score, None
-    errors, sim = compare_camera_files(estimated, truth.cameras)
+    sim, names = align_cameras(estimated, truth.cameras)
+    est, ref = estimated.by_name(), truth.cameras.by_name()
+    rot = [rotation_angle_deg(sim.rotation @ est[n].c2w()[:3, :3], ref[n].c2w()[:3, :3]) for n in names]
+    centre = [float(np.linalg.norm(sim.apply(est[n].c2w()[:3, 3]) - ref[n].c2w()[:3, 3])) for n in names]
+    focal = [100 * abs(est[n].K()[0, 0] - ref[n].K()[0, 0]) / ref[n].K()[0, 0] for n in names]
     return score.model_copy(update=dict(
-        median_rotation_deg=errors.median_rotation_deg, max_rotation_deg=errors.max_rotation_deg,
-        median_centre_error_m=errors.median_center_error, median_focal_error_pct=errors.median_focal_error_pct,
+        median_rotation_deg=float(np.median(rot)), max_rotation_deg=float(np.max(rot)),
+        median_centre_error_m=float(np.median(centre)), median_focal_error_pct=float(np.median(focal)),
         scale_truth_per_sfm=sim.scale)), sim
+
+
+def _relative_depth_errors(est: np.ndarray, frame: TruthFrame, truth_dir: Path) -> np.ndarray:
+    """|est - true| / true over the set's pixels (people left out), `est` in truth metres at any resolution."""
+    true = np.load(truth_dir / frame.set_depth).astype(np.float32)
+    labels = cv2.imread(str(truth_dir / frame.labels), cv2.IMREAD_UNCHANGED)
+    size = (est.shape[1], est.shape[0])
+    true = cv2.resize(true, size, interpolation=cv2.INTER_AREA)
+    people = cv2.resize((labels > 0).astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0
+    ok = ~people & np.isfinite(est) & (est > 0) & np.isfinite(true)
+    return np.abs(est[ok] - true[ok]) / true[ok]
+
+
+def _summary(source: str, rel: list[np.ndarray], found: float | None = None) -> SetScore:
+    if not rel:
+        return SetScore(source=source, renders=0)
+    allrel = np.concatenate(rel)
+    return SetScore(source=source, renders=len(rel), median_relative_depth_error=float(np.median(allrel)),
+                    mean_relative_depth_error=float(np.mean(allrel)), surface_found=found)
 
 
 def score_set(renders_dir: Path, truth: SyntheticTruth, truth_dir: Path, sim: Similarity) -> SetScore:
     rel = []
     for frame in truth.frames:
         path = renders_dir / f"{Path(frame.image_name).stem}_depth.npy"
-        if not path.exists() or frame.set_depth is None:
-            continue
-        est = np.load(path).astype(float) * sim.scale
-        true = np.load(truth_dir / frame.set_depth).astype(float)
-        labels = cv2.imread(str(truth_dir / frame.labels), cv2.IMREAD_UNCHANGED)
-        size = (est.shape[1], est.shape[0])
-        true = cv2.resize(true, size, interpolation=cv2.INTER_AREA)
-        people = cv2.resize((labels > 0).astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0
-        ok = ~people & np.isfinite(est) & (est > 0) & np.isfinite(true)
-        rel.append(np.abs(est[ok] - true[ok]) / true[ok])
-    if not rel:
-        return SetScore(renders=0)
-    allrel = np.concatenate(rel)
-    return SetScore(renders=len(rel), median_relative_depth_error=float(np.median(allrel)),
-                    mean_relative_depth_error=float(np.mean(allrel)))
+        if path.exists() and frame.set_depth is not None:
+            rel.append(_relative_depth_errors(np.load(path).astype(float) * sim.scale, frame, truth_dir))
+    return _summary("renders", rel)
+
+
+def grid_depth(grid: DensityGrid, camera, width: int, height: int, opacity: float = 0.5) -> np.ndarray:
+    """Camera-space depth [height, width] (grid units) where the ray through each pixel centre of `camera`
+    (scaled to width x height) first reaches `opacity` in the density grid; NaN where it never does."""
+    K = np.diag([width / camera.width, height / camera.height, 1.0]) @ camera.K()
+    c2w = camera.c2w()
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    dirs = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T @ c2w[:3, :3].T  # z = 1
+    step = 0.75 * float(np.min(grid.voxel_size))
+    corners = grid.index_to_world(np.array([[i, j, k] for i in (0, grid.sigma.shape[0]) for j in
+                                            (0, grid.sigma.shape[1]) for k in (0, grid.sigma.shape[2])]))
+    far = float(np.max(np.linalg.norm(corners - c2w[:3, 3], axis=1)))
+    ts = np.arange(step, far, step)
+    points = torch.as_tensor(c2w[:3, 3] + dirs[:, None] * ts[None, :, None], dtype=torch.float32)
+    with torch.no_grad():  # torch's trilinear lookup: much faster than the numpy path on a few million points
+        sigma = sample_density(grid, points).double().numpy()  # [rays, samples]
+    seg = step * np.linalg.norm(dirs, axis=1, keepdims=True)
+    opaque = 1.0 - np.exp(-np.cumsum(sigma * seg, axis=1))
+    reached = opaque >= opacity
+    first = reached.argmax(1)
+    depth = np.where(reached.any(1), ts[first], np.nan)
+    return depth.reshape(height, width)
+
+
+def score_set_grid(grid: DensityGrid, estimated: CamerasFile, truth: SyntheticTruth, truth_dir: Path,
+                   sim: Similarity, frames: int = 8, width: int = 48) -> SetScore:
+    """The set's depth from the density grid, marched from the estimated cameras of up to `frames` frames
+    spread over the episode."""
+    est = estimated.by_name()
+    usable = [f for f in truth.frames if f.set_depth is not None and f.image_name in est
+              and est[f.image_name].registered and est[f.image_name].camtoworld is not None]
+    picked = [usable[i] for i in np.unique(np.linspace(0, len(usable) - 1, min(frames, len(usable))).astype(int))]
+    rel, found = [], []
+    for frame in picked:
+        cam = est[frame.image_name]
+        height = max(int(round(width * cam.height / cam.width)), 1)
+        depth = grid_depth(grid, cam, width, height) * sim.scale
+        found.append(float(np.isfinite(depth).mean()))
+        rel.append(_relative_depth_errors(depth, frame, truth_dir))
+    return _summary("density_grid", rel, float(np.mean(found)) if found else None)
 
 
 def score_detections(keypoints: KeypointsFile, truth: SyntheticTruth) -> DetectionScore:
@@ -277,6 +354,9 @@ def score_episode(result_dir: Path, truth: SyntheticTruth, truth_dir: Path) -> E
         return score
     if (result_dir / "nerf" / "renders").is_dir():
         score.set = score_set(result_dir / "nerf" / "renders", truth, Path(truth_dir), sim)
+    if (result_dir / "nerf" / "density_grid.npz").exists():
+        score.set_grid = score_set_grid(DensityGrid.load(result_dir / "nerf" / "density_grid.npz"), estimated, truth,
+                                        Path(truth_dir), sim)
     keypoints = _read(KeypointsFile, result_dir / "humans" / "keypoints.json")
     if keypoints is not None:
         score.detections = score_detections(keypoints, truth)

@@ -55,10 +55,11 @@ def report_rows(score) -> list[tuple[str, str, str]]:
             ("cameras", "median centre error", _fmt(None if c.median_centre_error_m is None
                                                     else 100 * c.median_centre_error_m, " cm")),
             ("cameras", "median focal error", _fmt(c.median_focal_error_pct, " %"))]
-    if score.set is not None:
-        rows += [("set", f"NeRF relative depth error (median, {score.set.renders} renders)",
-                  _fmt(None if score.set.median_relative_depth_error is None
-                       else 100 * score.set.median_relative_depth_error, " %"))]
+    for label, s in (("NeRF renders", score.set), ("NeRF density grid", score.set_grid)):
+        if s is not None:
+            rows += [("set", f"{label}: relative depth error (median, {s.renders} frames)",
+                      _fmt(None if s.median_relative_depth_error is None else 100 * s.median_relative_depth_error,
+                           " %"))]
     if score.detections is not None:
         d = score.detections
         rows += [("2D", "people detected", f"{d.detected} / {d.true_people} ({d.false_detections} false)"),

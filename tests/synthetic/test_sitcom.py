@@ -16,8 +16,7 @@ from shared.errors import InputError
 from shared.synthetic.render import PinholeCamera
 from shared.synthetic.sitcom import SitcomEpisode, generate_sitcom_episode, load_truth, sitcom_config
 
-TINY = {"seed": 4, "n_actors": 2, "n_cameras": 2, "n_shots": 3, "shot_seconds": (1.0, 1.5), "fps": 2.0,
-        "width": 256, "height": 144, "texels_per_m": 100.0}
+from tests.synthetic.conftest import TINY
 
 
 @pytest.mark.parametrize("values, key", [
@@ -33,13 +32,6 @@ def test_bad_settings_are_refused_naming_the_key(values: dict, key: str, tmp_pat
     with pytest.raises(InputError, match=key):
         generate_sitcom_episode(tmp_path / "ep", sitcom_config(values))
     assert not (tmp_path / "ep").exists()  # refused before anything was rendered
-
-
-@pytest.fixture(scope="module")
-def episode(tmp_path_factory: pytest.TempPathFactory) -> SitcomEpisode:
-    pytest.importorskip("anny")
-    pytest.importorskip("embreex")
-    return generate_sitcom_episode(tmp_path_factory.mktemp("sitcom"), sitcom_config(TINY))
 
 
 def _truth_dir(episode: SitcomEpisode) -> Path:

@@ -1,0 +1,65 @@
+"""`sitcoms3d demo` end to end on a tiny sitcom episode: every stage runs through the embedded runner, every
+figure is scored against the truth, the pictures are drawn; a failing stage is named and what came before kept."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.cli import demo
+from shared.synthetic.sitcom import sitcom_config
+
+pytestmark = pytest.mark.slow
+
+TINY = demo.DemoVariant(
+    episode=sitcom_config({"n_actors": 2, "n_cameras": 3, "n_shots": 3, "shot_seconds": (1.5, 2.0), "fps": 2.0,
+                           "width": 384, "height": 216, "texels_per_m": 150.0}),
+    options={"preset": "quick",
+             "nerf": {"heldout_renders": 1, "video": False, "mesh": False, "grid_resolution": 32,
+                      "trainer": {"max_steps": 150, "time_budget_s": 600}}})
+
+
+@pytest.fixture(scope="module")
+def tiny_demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    pytest.importorskip("anny")
+    out = tmp_path_factory.mktemp("demo")
+    return out, demo.run_demo(out, seed=2, progress=False, variant=TINY)
+
+
+def test_demo_runs_every_stage_and_scores_it(tiny_demo: tuple[Path, int]) -> None:
+    out, code = tiny_demo
+    report = json.loads((out / "demo_report.json").read_text())
+    assert code == 0 and report["failed"] is None
+    score = report["score"]
+    cams = score["cameras"]
+    assert cams["registered"] == cams["frames"] and cams["median_rotation_deg"] < 1.0
+    assert score["set"]["renders"] == 1 and score["set"]["median_relative_depth_error"] is not None
+    assert score["detections"]["true_people"] > 0 and score["detections"]["pck_at_0_5"] is not None
+    assert score["people"] and score["people"][0]["method"] == "all" and score["people"][0]["matched"] > 0
+    assert score["reid"]["shot_changes"] == 2 and 0.0 <= score["reid"]["f1"] <= 1.0
+    assert score["heights"] is not None
+    for picture in report["pictures"]:
+        assert (out / picture).stat().st_size > 0
+    assert (out / "pictures" / "topdown.png").exists() and (out / "pictures" / "nerf_vs_truth.png").exists()
+    assert len(list((out / "pictures" / "shots").glob("*.png"))) == 3
+
+
+def test_a_failing_stage_is_named_and_earlier_artifacts_kept(tmp_path: Path, tiny_demo: tuple[Path, int],
+                                                             monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    real = demo.run_embedded
+
+    def nerf_breaks(episode_dir, out_dir, stages, **kwargs):
+        if [str(getattr(s, "value", s)) for s in stages] == ["nerf"]:
+            raise RuntimeError("the GPU caught fire")
+        return real(episode_dir, out_dir, stages, **kwargs)
+
+    monkeypatch.setattr(demo, "run_embedded", nerf_breaks)
+    small = TINY.model_copy(update={"episode": TINY.episode.model_copy(update={"n_shots": 2})})
+    code = demo.run_demo(tmp_path, seed=3, progress=False, variant=small)
+    report = json.loads((tmp_path / "demo_report.json").read_text())
+    assert code == 1 and report["failed"]["stage"] == "nerf" and "GPU caught fire" in report["failed"]["error"]
+    assert "stage nerf failed" in capsys.readouterr().out
+    assert (tmp_path / "result" / "cameras.json").exists()  # sfm's output kept
+    assert report["score"]["cameras"]["registered"] > 0 and report["score"]["people"] == []
