@@ -11,14 +11,24 @@ import pytest
 from services.cli import demo
 from shared.synthetic.sitcom import sitcom_config
 
-pytestmark = pytest.mark.slow
+# minutes on a quiet machine, many more on a loaded one
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
+# Steps, not seconds, bound the NeRF (as in tests/e2e): a loaded machine must not change what is tested.
 TINY = demo.DemoVariant(
     episode=sitcom_config({"n_actors": 2, "n_cameras": 3, "n_shots": 3, "shot_seconds": (1.5, 2.0), "fps": 2.0,
-                           "width": 384, "height": 216, "texels_per_m": 150.0}),
+                           "width": 320, "height": 180, "texels_per_m": 150.0}),
     options={"preset": "quick",
-             "nerf": {"heldout_renders": 1, "video": False, "mesh": False, "grid_resolution": 32,
-                      "trainer": {"max_steps": 150, "time_budget_s": 600}}})
+             "sfm": {"max_num_features": 4096},
+             "nerf": {"data": {"downscale": 4}, "grid_resolution": 32, "heldout_renders": 1, "mesh": False,
+                      "video": False, "views": {"max_views": 6}, "checkpoint_sync_s": 0,
+                      "trainer": {"max_steps": 60, "time_budget_s": 600, "checkpoint_interval": 30,
+                                  "eval_interval": 30, "eval_rays": 1024,
+                                  "model": {"field": {"hash_grid": {"num_levels": 8, "log2_table_size": 14,
+                                                                    "base_resolution": 8, "max_resolution": 128},
+                                                      "density_hidden": 32, "color_hidden": 32, "appearance_dim": 4},
+                                            "occupancy": {"resolution": 32, "warmup_steps": 32, "update_every": 8},
+                                            "steps_per_diagonal": 128}}}})
 
 
 @pytest.fixture(scope="module")
