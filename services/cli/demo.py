@@ -76,8 +76,8 @@ def report_rows(score) -> list[tuple[str, str, str]]:
                   f"{r.precision:.3f} / {r.recall:.3f} / {r.f1:.3f}")]
     if score.heights is not None:
         h = score.heights
-        rows += [("heights", f"median |error| ({h.tracks} tracks)", _fmt(h.median_abs_error_cm, " cm", 1)),
-                 ("heights", "median |error|, heights from a shot change", _fmt(h.median_abs_error_cm_shot_change,
+        rows += [("heights", f"median abs. error ({h.tracks} tracks)", _fmt(h.median_abs_error_cm, " cm", 1)),
+                 ("heights", "median abs. error, heights from a shot change", _fmt(h.median_abs_error_cm_shot_change,
                                                                                  " cm", 1))]
     return rows
 

@@ -1,4 +1,4 @@
-"""`sitcoms3d` command line: run (embedded, no Redis), demo, serve, worker, openapi."""
+"""`sitcoms3d` command line: run (embedded, no Redis), demo, report, generate, serve, worker, openapi."""
 
 from __future__ import annotations
 
@@ -28,6 +28,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from services.cli.demo import run_demo
 
     return run_demo(Path(args.out), seed=args.seed, progress=not args.quiet, quick=args.quick)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from services.cli.report import run_report
+
+    return run_report(Path(args.out), quick=args.quick, seed=args.seed, progress=not args.quiet)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -92,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true")
     demo.add_argument("--quick", action="store_true", help="a smaller episode and shorter NeRF training")
     demo.set_defaults(func=_cmd_demo)
+
+    report = sub.add_parser("report", help="run the demo and write it up: OUT/report.md (tables, pictures) and "
+                                           "OUT/report.json")
+    report.add_argument("--out", default="out/report")
+    report.add_argument("--seed", type=int, default=0)
+    report.add_argument("--quick", action="store_true", help="the demo's smaller episode")
+    report.add_argument("--quiet", action="store_true")
+    report.set_defaults(func=_cmd_report)
 
     gen = sub.add_parser("generate", help="generate a sitcom episode (or --season) with its truth")
     gen.add_argument("--out", default="out/sitcom")

@@ -73,3 +73,17 @@ def test_a_failing_stage_is_named_and_earlier_artifacts_kept(tmp_path: Path, tin
     assert "stage nerf failed" in capsys.readouterr().out
     assert (tmp_path / "result" / "cameras.json").exists()  # sfm's output kept
     assert report["score"]["cameras"]["registered"] > 0 and report["score"]["people"] == []
+
+
+def test_report_writes_the_demo_up(tiny_demo: tuple[Path, int], tmp_path: Path) -> None:
+    from services.cli.report import write_report
+
+    out, _ = tiny_demo
+    md, js = write_report(out, tmp_path / "report")
+    text = md.read_text()
+    demo_report = json.loads((out / "demo_report.json").read_text())
+    assert json.loads(js.read_text())["sitcom_episode"]["score"] == demo_report["score"]
+    cams = demo_report["score"]["cameras"]
+    assert f"| cameras | frames registered | {cams['registered']} / {cams['frames']} |" in text
+    for picture in demo_report["pictures"]:
+        assert (md.parent / text.split(f"![{picture}](")[1].split(")")[0]).exists()
