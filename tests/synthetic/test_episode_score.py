@@ -10,7 +10,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from evaluation.episode import score_episode
-from shared.contracts.boxes import Box
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import (BodyParameters, FrameHumans, HumansFile, PeopleFile, Person, PersonFit,
                                      ReidFile, ReidMatch, ShotChange)

@@ -14,7 +14,7 @@ import numpy as np
 
 from shared.geometry.conventions import look_at
 from shared.synthetic.scene import StaticScene
-from shared.synthetic.sitcom.cast import Actor, facing, yaw_towards
+from shared.synthetic.sitcom.cast import Actor, yaw_towards
 from shared.synthetic.sitcom.config import SitcomEpisodeConfig
 
 GAZE_OBJECTS = ("picture", "lamp", "shelf", "table_top", "cabinet")
@@ -226,5 +226,5 @@ def shot_cameras(shot: ShotPlan, rig: CameraRig, chests: np.ndarray, config: Sit
     return out
 
 
-__all__ = ["ActorAt", "CameraRig", "GAZE_OBJECTS", "ShotPlan", "aim_shots", "facing", "make_rigs",
+__all__ = ["ActorAt", "CameraRig", "GAZE_OBJECTS", "ShotPlan", "aim_shots", "make_rigs",
            "object_point", "plan_actors", "plan_shots", "seat_height", "shot_cameras"]

@@ -26,7 +26,7 @@ from shared.contracts.synthetic_truth import (GAZE_TARGET_DEG, GazeTarget, ShotC
                                               TruthActor, TruthBody, TruthFrame, TruthObject, TruthPerson, TruthShot)
 from shared.synthetic.render import PinholeCamera, SceneRenderer
 from shared.synthetic.scene import make_living_room
-from shared.synthetic.sitcom.cast import HIPS, Cast, PosedActor
+from shared.synthetic.sitcom.cast import Cast, PosedActor
 from shared.synthetic.sitcom.config import SitcomEpisodeConfig, SitcomSeasonConfig
 from shared.synthetic.sitcom.direction import (GAZE_OBJECTS, ActorAt, aim_shots, make_rigs, object_point,
                                                plan_actors, plan_shots, seat_height, shot_cameras)
@@ -50,13 +50,12 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
-def _pose_actor(cast: Cast, scene, posed_plan: ActorAt, actor, look_at: np.ndarray) -> PosedActor:
-    base = cast.base_pose(walk_phase=posed_plan.walk_phase, seated=posed_plan.seated)
-    return cast.pose(actor, posed_plan.position, posed_plan.yaw, base, look_at,
-                     seat_z=seat_height(scene) if posed_plan.seated else None)
+def _pose_actor(cast: Cast, scene, at: ActorAt, actor, look_at: np.ndarray | None) -> PosedActor:
+    base = cast.base_pose(walk_phase=at.walk_phase, seated=at.seated)
+    return cast.pose(actor, at.position, at.yaw, base, look_at, seat_z=seat_height(scene) if at.seated else None)
 
 
-def _target_point(scene, plan_row: list[ActorAt], heads: dict[str, np.ndarray], at: ActorAt) -> np.ndarray:
+def _target_point(scene, heads: dict[str, np.ndarray], at: ActorAt) -> np.ndarray:
     return heads[at.target_name] if at.target_kind == "person" else object_point(scene, at.target_name)
 
 
@@ -149,7 +148,7 @@ def generate_sitcom_episode(out_dir: Path, config: SitcomEpisodeConfig | None = 
         # whom to look at: where their heads were a moment before (the first frame: heads looking ahead)
         before = posed[-1] if posed else [_pose_actor(cast, scene, at, a, None) for at, a in zip(row, actors)]
         heads = {a.name: r.head for a, r in zip(actors, before)}
-        posed.append([_pose_actor(cast, scene, at, a, _target_point(scene, row, heads, at))
+        posed.append([_pose_actor(cast, scene, at, a, _target_point(scene, heads, at))
                       for at, a in zip(row, actors)])
     centre = blur // 2
     chests = np.array([[0.5 * (p.head + p.pelvis) for p in posed[i * blur + centre]] for i in range(n_frames)])
@@ -188,7 +187,7 @@ def generate_sitcom_episode(out_dir: Path, config: SitcomEpisodeConfig | None = 
             heads = {p.actor.name: p.head for p in people}
             truth_people = []
             for p_idx, (at, p) in enumerate(zip(row, people)):
-                target = _gaze_target(p, _target_point(scene, row, heads, at), at)
+                target = _gaze_target(p, _target_point(scene, heads, at), at)
                 action = "seated" if at.seated else ("walking" if at.walk_phase is not None else "standing")
                 person = _truth_person(p, camera, truth_layer, p_idx, set_render.static_depth, target, action)
                 if person is not None:

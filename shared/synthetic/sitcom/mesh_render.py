@@ -42,7 +42,6 @@ def cast_people(camera: PinholeCamera, meshes: list[tuple[np.ndarray, np.ndarray
     colour = np.zeros((h * s, w * s, 3))
     per_depth = np.full((h, w, n), np.inf)
     alone = np.zeros(n)
-    light_cam = KEY_LIGHT
     for p, (verts, faces, vcol) in enumerate(meshes):
         uv, z = camera.project(verts)
         if np.all(z <= 0.05):
@@ -71,7 +70,7 @@ def cast_people(camera: PinholeCamera, meshes: list[tuple[np.ndarray, np.ndarray
         normal = np.einsum("nk,nkd->nd", bary, mesh.vertex_normals[corners])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
         albedo = np.einsum("nk,nkd->nd", bary, vcol[corners])
-        shade = AMBIENT + (1 - AMBIENT) * np.clip(normal @ light_cam, 0.0, 1.0)
+        shade = AMBIENT + (1 - AMBIENT) * np.clip(normal @ KEY_LIGHT, 0.0, 1.0)
         closer = in_front & (depth < t_best[r_img, c_img])
         rr, cc = r_img[closer], c_img[closer]
         t_best[rr, cc] = depth[closer]
