@@ -133,7 +133,7 @@ class SyntheticTruth(StrictModel):
     shots: list[TruthShot]
     shot_changes: list[ShotChangeFrames]
     frames: list[TruthFrame]
-    video: str | None = None  # the episode as H.264 mp4 (relative to the episode root), frame k at k / fps
+    video: str | None = None  # the episode as H.264 mp4 (relative to truth.json), about 24 fps: frame k shows from k / fps
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 

@@ -15,6 +15,7 @@ from shared.contracts.synthetic_truth import GAZE_TARGET_DEG, SyntheticTruth
 from shared.errors import InputError
 from shared.synthetic.render import PinholeCamera
 from shared.synthetic.sitcom import SitcomEpisode, generate_sitcom_episode, load_truth, sitcom_config
+from shared.synthetic.sitcom.generate import video_repeat
 
 from tests.synthetic.conftest import TINY
 
@@ -51,7 +52,8 @@ def test_layout_truth_schema_and_video(episode: SitcomEpisode) -> None:
     reader = imageio_ffmpeg.read_frames(str(episode.video))
     meta = next(reader)
     assert meta["codec"] == "h264" and tuple(meta["size"]) == (TINY["width"], TINY["height"])
-    assert sum(1 for _ in reader) == len(names)
+    assert sum(1 for _ in reader) == len(names) * video_repeat(TINY["fps"])
+    assert meta["fps"] == pytest.approx(TINY["fps"] * video_repeat(TINY["fps"]))
     # shots are cut between recurring rigs; every shot change is two consecutive frames of different shots
     assert len(truth.shot_changes) == TINY["n_shots"] - 1
     index = {f.image_name: f.index for f in truth.frames}
@@ -114,3 +116,20 @@ def test_gaze_and_body_truth(episode: SitcomEpisode) -> None:
             assert len(person.body.pose) == len(truth.pose_bones)
             assert all(0.0 <= s <= 1.0 for s in person.body.phenotype)
     assert SyntheticTruth.model_validate_json(episode.truth_path.read_text()).frames[0].people
+
+
+def test_the_video_is_an_episode_the_ingest_cuts_where_the_truth_does(episode: SitcomEpisode, tmp_path: Path) -> None:
+    from services.pipeline.embedded import run_embedded
+    from shared.contracts.frames import FrameIndex
+
+    run_embedded(episode.video.parent, tmp_path / "out", ["ingest"], progress=False)
+    index = FrameIndex.model_validate_json((tmp_path / "out" / "frames.json").read_text())
+    shots: dict[str, list[float]] = {}
+    for f in index.frames:
+        shots.setdefault(f.shot, []).append(f.time_s)
+    truth = episode.truth
+    assert len(shots) == len(truth.shots)
+    # each detected shot starts where a true shot starts (to a video frame)
+    starts = sorted(min(t) for t in shots.values())
+    true_starts = [truth.frame(s.first_frame).time_s for s in truth.shots]
+    np.testing.assert_allclose(starts, true_starts, atol=1.5 / (TINY["fps"] * video_repeat(TINY["fps"])))

@@ -3,7 +3,8 @@
 Layout under out_dir:
   episode/images/<shot>_<k>.png, episode/episode.json (EpisodeManifest: shots, times; no masks: the product
       finds people itself)  -- the pipeline's input
-  video/episode.mp4  -- the same frames as H.264 (an episode folder of its own; frame k at time k / fps)
+  video/episode.mp4  -- the same frames as H.264 (an episode folder of its own): each held for video_repeat(fps)
+      video frames (about 24 fps), so rendered frame k shows from time k / fps
   truth/truth.json (sitcoms3d.synthetic_truth/v1, shared/contracts/synthetic_truth.py), truth/cameras.json,
   truth/depth/<frame>.npy (set alone), truth/labels/<frame>.png (person labels)
 """
@@ -107,15 +108,27 @@ def _gaze_target(posed: PosedActor, wanted: np.ndarray, at: ActorAt) -> GazeTarg
     return GazeTarget(kind=at.target_kind, name=at.target_name) if angle <= GAZE_TARGET_DEG else GazeTarget(kind="none")
 
 
+VIDEO_FPS = 24.0
+
+
+def video_repeat(fps: float) -> int:
+    """Video frames per rendered frame: the mp4 runs at about VIDEO_FPS, so that a shot of a second or more is
+    longer than the ingest's shortest shot (`min_shot_frames`, 15) and every cut is found in the video."""
+    return max(1, int(round(VIDEO_FPS / fps)))
+
+
 def _write_video(path: Path, frames: list[Path], fps: float, size: tuple[int, int]) -> None:
     import imageio_ffmpeg
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = imageio_ffmpeg.write_frames(str(path), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p",
+    repeat = video_repeat(fps)
+    writer = imageio_ffmpeg.write_frames(str(path), size, fps=fps * repeat, codec="libx264", pix_fmt_out="yuv420p",
                                          macro_block_size=2, quality=8, ffmpeg_log_level="error")
     writer.send(None)
     for f in frames:
-        writer.send(np.ascontiguousarray(cv2.imread(str(f))[..., ::-1]))
+        image = np.ascontiguousarray(cv2.imread(str(f))[..., ::-1])
+        for _ in range(repeat):
+            writer.send(image)
     writer.close()
 
 
