@@ -56,23 +56,25 @@ def test_demo_runs_every_stage_and_scores_it(tiny_demo: tuple[Path, int]) -> Non
     assert len(list((out / "pictures" / "shots").glob("*.png"))) == 3
 
 
-def test_a_failing_stage_is_named_and_earlier_artifacts_kept(tmp_path: Path, tiny_demo: tuple[Path, int],
-                                                             monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+def test_a_failing_stage_is_named_and_earlier_artifacts_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys) -> None:
     real = demo.run_embedded
 
-    def nerf_breaks(episode_dir, out_dir, stages, **kwargs):
-        if [str(getattr(s, "value", s)) for s in stages] == ["nerf"]:
-            raise RuntimeError("the GPU caught fire")
+    def sfm_breaks(episode_dir, out_dir, stages, **kwargs):
+        if [str(getattr(s, "value", s)) for s in stages] == ["sfm"]:
+            raise RuntimeError("the disk caught fire")
         return real(episode_dir, out_dir, stages, **kwargs)
 
-    monkeypatch.setattr(demo, "run_embedded", nerf_breaks)
+    monkeypatch.setattr(demo, "run_embedded", sfm_breaks)
     small = TINY.model_copy(update={"episode": TINY.episode.model_copy(update={"n_shots": 2})})
     code = demo.run_demo(tmp_path, seed=3, progress=False, variant=small)
     report = json.loads((tmp_path / "demo_report.json").read_text())
-    assert code == 1 and report["failed"]["stage"] == "nerf" and "GPU caught fire" in report["failed"]["error"]
-    assert "stage nerf failed" in capsys.readouterr().out
-    assert (tmp_path / "result" / "cameras.json").exists()  # sfm's output kept
-    assert report["score"]["cameras"]["registered"] > 0 and report["score"]["people"] == []
+    assert code == 1 and report["failed"]["stage"] == "sfm" and "disk caught fire" in report["failed"]["error"]
+    assert "stage sfm failed" in capsys.readouterr().out
+    assert (tmp_path / "result" / "frames.json").exists()  # the ingest's output kept
+    assert report["seconds"]["ingest"] > 0 and "nerf" not in report["seconds"]  # nothing ran after the failure
+    assert report["score"]["cameras"]["registered"] == 0 and report["score"]["people"] == []
+    assert (tmp_path / "pictures" / "topdown.png").exists()  # the truth is still drawn
 
 
 def test_report_writes_the_demo_up(tiny_demo: tuple[Path, int], tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import scipy.sparse
 import torch
@@ -145,14 +146,16 @@ class Cast:
     def cast(self, n: int, height_range: tuple[float, float], rng: np.random.Generator) -> list[Actor]:
         heights = rng.permutation(np.linspace(*height_range, n) + rng.uniform(-0.02, 0.02, n))
         heights = np.clip(heights, *height_range)
+        # shirt hues spread round the colour wheel: two actors never wear the same colour
+        hues = (rng.uniform(0, 180) + np.arange(n) * 180 / n + rng.uniform(-10, 10, n)) % 180
         actors = []
         for k in range(n):
             gender = float(rng.choice([rng.uniform(0.0, 0.3), rng.uniform(0.7, 1.0)]))
             others = np.array([gender, rng.uniform(0.35, 0.6), rng.uniform(0.3, 0.7), rng.uniform(0.2, 0.8), 0.5,
                                rng.uniform(0.3, 0.7)])
             phenotype = self.phenotype_for(float(heights[k]), others)
-            shirt = rng.uniform(40, 230, 3)
-            shirt[rng.integers(3)] *= 0.35  # saturated
+            hsv = np.uint8([[[hues[k], rng.uniform(120, 230), rng.uniform(110, 230)]]])
+            shirt = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(float)
             colours = {
                 "skin": tuple(SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.95, 1.05)),
                 "hair": tuple(HAIR_COLOURS[rng.integers(len(HAIR_COLOURS))]),

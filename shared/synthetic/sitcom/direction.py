@@ -21,6 +21,7 @@ GAZE_OBJECTS = ("picture", "lamp", "shelf", "table_top", "cabinet")
 RIG_NAMES = ("master", "left", "right", "close", "side")
 WALK_SPEED_M_S = 0.8
 STRIDE_M = 1.3  # one walking cycle (two steps)
+CHEAT_OUT = 0.8  # weight of the cameras' direction (-y) in a standing actor's facing
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,9 +156,10 @@ def plan_actors(scene: StaticScene, actors: list[Actor], times: np.ndarray,
                 j = min(i + 1, len(times) - 1)
                 step = positions[a.actor_id][j] - positions[a.actor_id][max(i - 1, 0)]
                 yaw = yaw_towards(np.r_[step, 0.0]) if np.linalg.norm(step) > 1e-6 else 0.0
-            else:  # face the others
+            else:  # face the others, opened towards the cameras' side as actors "cheat out" on a set
                 centre = np.mean([positions[b.actor_id][i] for b in actors if b.actor_id != a.actor_id], axis=0)
-                yaw = yaw_towards(np.r_[centre - p, 0.0])
+                towards = (centre - p) / max(np.linalg.norm(centre - p), 1e-6)
+                yaw = yaw_towards(np.r_[towards + CHEAT_OUT * np.array([0.0, -1.0]), 0.0])
             travelled = np.sum(np.linalg.norm(np.diff(positions[a.actor_id][: i + 1], axis=0), axis=1))
             phase = 2 * np.pi * travelled / STRIDE_M if walking[a.actor_id][i] else None
             kind, name = targets[a.actor_id][i]
@@ -216,7 +218,8 @@ def shot_cameras(shot: ShotPlan, rig: CameraRig, chests: np.ndarray, config: Sit
     """(K, camtoworld) per frame of the shot: a static rig aimed at the subject's mean chest over the shot
     (the master: at the group's centre); the zooming rig's focal grows by `zoom` over the shot."""
     span = chests[shot.first_frame: shot.first_frame + shot.n_frames]
-    target = span.reshape(-1, 3).mean(0) if shot.subject is None else span[:, shot.subject].mean(0)
+    # the master frames the group; the other rigs the subject's upper body (a little above the chest)
+    target = span.reshape(-1, 3).mean(0) if shot.subject is None else span[:, shot.subject].mean(0) + [0, 0, 0.15]
     c2w = look_at(rig.position, target)
     out = []
     for k in range(shot.n_frames):
