@@ -177,7 +177,8 @@ def generate_sitcom_episode(out_dir: Path, config: SitcomEpisodeConfig | None = 
             name = f"{shot.shot_id}_{k:02d}"
             image_name = f"images/{name}.png"
             camera = PinholeCamera(K, c2w, config.width, config.height)
-            set_render = renderer.render(camera, (), supersample=config.supersample)
+            if k == 0 or rigs[shot.rig].zooms:  # a static rig sees the same set all shot long
+                set_render = renderer.render(camera, (), supersample=config.supersample)
             rgb = np.zeros((config.height, config.width, 3))
             for b in range(blur):
                 people = posed[i * blur + b]
