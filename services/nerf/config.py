@@ -70,6 +70,9 @@ class HashModelConfig(StrictModel):
     prepass_max_keep: float = Field(0.6, gt=0.0, le=1.0)
     prepass_retry: int = Field(16, ge=1)
     transient_start_step: int = Field(500, ge=0)  # static-only (plain MSE) before: β would swallow everything
+    # Static renders outside training march this many steps at a time and drop every ray that became opaque
+    # (early termination); 0 marches the whole ray at once, as training does.
+    render_segment_steps: int = Field(32, ge=0)
     near_min: float = Field(0.02, ge=0.0)  # model units in front of the camera centre
     embedding_lr_factor: float = Field(0.1, gt=0.0)
     train_background: Background = "random"

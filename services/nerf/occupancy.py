@@ -139,6 +139,21 @@ def march_rays(
     )
 
 
+def march_segment(
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    start: torch.Tensor,
+    far: torch.Tensor,
+    step_size: float,
+    n_steps: int,
+    grid: OccupancyGrid | None = None,
+) -> PackedSamples:
+    """The next `n_steps` unperturbed steps of each ray from `start` (a whole number of steps past its near):
+    the same sample positions `march_rays` gives that stretch of the ray."""
+    pos, d, t_mid, deltas, ridx = _march_chunk(origins, dirs, start, far, step_size, n_steps, grid, False, None, 0)
+    return PackedSamples(pos, d, t_mid, deltas, ridx, int(origins.shape[0]))
+
+
 def _march_chunk(
     origins: torch.Tensor,
     dirs: torch.Tensor,

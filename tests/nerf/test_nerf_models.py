@@ -20,6 +20,7 @@ def test_hash_model_forward_and_prepass_agree(scene, scene_box) -> None:
     data = dataset_of(scene, scene.train_names[:2], scene_box)
     cfg = small_trainer_config().model
     model = build_model(cfg, data.num_images, scene_box).eval()
+    model.config.render_segment_steps = 0  # the training path, in eval mode
     rays = data.sample(300, torch.Generator().manual_seed(0))
     with torch.no_grad():
         model.config.density_prepass = "off"
@@ -29,6 +30,39 @@ def test_hash_model_forward_and_prepass_agree(scene, scene_box) -> None:
     assert full.rgb.shape == (300, 3) and full.depth.shape == (300,)
     assert pruned.num_samples <= full.num_samples
     assert torch.allclose(full.rgb, pruned.rgb, atol=2e-3)
+
+
+@pytest.fixture(scope="module")
+def trained_small(tmp_path_factory, scene, scene_box):
+    data = dataset_of(scene, scene.train_names, scene_box)
+    result = train(small_trainer_config(max_steps=200), data, SilentContext(), tmp_path_factory.mktemp("m") / "m.pt")
+    model, _ = load_model(result.checkpoint_path, "cpu")
+    return model, data
+
+
+def test_segment_render_terminates_early_and_matches_the_training_path(trained_small, monkeypatch) -> None:
+    """Static renders march a few steps at a time and drop opaque rays: the same image from fewer density
+    evaluations."""
+    model, data = trained_small
+    rays = data.image_rays(0)
+    app = model.mean_appearance()
+    evaluated = []
+    density = model.field.static.density
+    monkeypatch.setattr(model.field.static, "density", lambda x: evaluated.append(len(x)) or density(x))
+
+    def render(segment_steps: int):
+        evaluated.clear()
+        model.config.render_segment_steps = segment_steps
+        with torch.no_grad(), evaluating(model):
+            return model(rays, appearance=app), sum(evaluated)
+
+    full, full_evals = render(0)
+    segments, segment_evals = render(8)
+    assert segment_evals < 0.6 * full_evals
+    assert (segments.rgb - full.rgb).abs().max() < 0.02
+    assert (segments.accumulation - full.accumulation).abs().max() < 0.02
+    opaque = full.accumulation > 0.9
+    assert torch.allclose(segments.depth[opaque], full.depth[opaque], rtol=0.02, atol=1e-3)
 
 
 def test_baseline_trains_with_the_same_interface(tmp_path, scene, scene_box) -> None:
