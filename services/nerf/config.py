@@ -112,13 +112,24 @@ class LossConfig(StrictModel):
 class TrainerConfig(StrictModel):
     model: ModelConfig = HashModelConfig()
     loss: LossConfig = LossConfig()
+    # The budget is work, not time: `max_steps` (or an earlier plateau) is the target and the learning-rate schedule
+    # runs over it, so a busy machine takes longer for the same set; `time_budget_s` only caps the training time
+    # and, when it cuts training short, the stage warns with the steps reached and the PSNR measured.
     max_steps: int = Field(30000, ge=1)
     # CPU-tuned: many small steps beat few big ones (fox, 1 thread: 256 rays/step, lr 2e-2 was best).
     batch_rays: int = Field(256, ge=1)
     lr: float = Field(2e-2, gt=0.0)
     lr_final_ratio: float = Field(0.1, gt=0.0, le=1.0)  # exponential decay over the run (steps or budget)
     warmup_steps: int = Field(20, ge=0)
-    time_budget_s: float | None = Field(None, gt=0.0)  # training compute time; evaluation is not counted
+    time_budget_s: float | None = Field(None, gt=0.0)  # cap on training time; evaluation is not counted
+    # Stop early once the curve metric gained less than `plateau_db` over the last `plateau_points` curve points.
+    plateau_db: float | None = Field(None, gt=0.0)
+    plateau_points: int = Field(4, ge=2)
+    # Torch intra-op threads while training: "auto" takes the cores other processes leave free (measured before
+    # training and every `threads_check_s`), at most `max_threads`; two threads on one free core collapse.
+    threads: int | Literal["auto"] = "auto"
+    max_threads: int = Field(2, ge=1)
+    threads_check_s: float = Field(10.0, gt=0.0)
     checkpoint_interval: int = Field(500, ge=1)  # steps
     eval_interval: int = Field(250, ge=1)  # steps between curve points
     eval_every_s: float | None = Field(None, gt=0.0)  # or: training seconds between curve points
@@ -166,7 +177,7 @@ class NerfStageConfig(StrictModel):
     views: ViewSelectionConfig = ViewSelectionConfig()
     data: DataConfig = DataConfig(downscale=4.0)
     scene_box: SceneBoxConfig = SceneBoxConfig()
-    trainer: TrainerConfig = TrainerConfig(time_budget_s=600.0)
+    trainer: TrainerConfig = TrainerConfig(max_steps=5000, time_budget_s=3600.0)
     grid_resolution: int = Field(128, ge=2)
     heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True

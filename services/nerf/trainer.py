@@ -18,6 +18,7 @@ from services.nerf.data import RayBundle, RayDataset
 from services.nerf.losses import mse_to_psnr, nerfw_loss
 from services.nerf.models import NerfModel, NerfWHashModel, evaluating
 from services.nerf.renderer import render_chunked
+from services.nerf.threads import ThreadGovernor, torch_threads
 from shared.contracts.scene import SceneBox, TrainingCurvePoint
 from shared.errors import InputError
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -34,7 +35,7 @@ class TrainResult:
     curve: list[TrainingCurvePoint]
     checkpoint_path: Path
     resumed_from_step: int = 0
-    stopped_by: str = "max_steps"  # "max_steps" or "time_budget"
+    stopped_by: str = "max_steps"  # "max_steps", "plateau" or "time_budget" (the cap cut training short)
     extras: dict = field(default_factory=dict)
 
 
@@ -67,11 +68,9 @@ def make_optimizer(model: NerfModel, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(groups, **kwargs)
 
 
-def _set_lr(opt: torch.optim.Optimizer, config: TrainerConfig, step: int, elapsed: float) -> None:
-    progress = step / config.max_steps
-    if config.time_budget_s is not None:
-        progress = max(progress, elapsed / config.time_budget_s)
-    factor = config.lr_final_ratio ** min(progress, 1.0)
+def _set_lr(opt: torch.optim.Optimizer, config: TrainerConfig, step: int) -> None:
+    # Over steps only: a schedule over seconds would make a busy machine decay the rate after fewer steps.
+    factor = config.lr_final_ratio ** min(step / config.max_steps, 1.0)
     if config.warmup_steps > 0:
         factor *= min(1.0, (step + 1) / config.warmup_steps)
     for g in opt.param_groups:
@@ -144,16 +143,33 @@ def train(
     checkpoint_path: Path,
     eval_fn: EvalFn | None = None,
 ) -> TrainResult:
-    """Train (or resume from `checkpoint_path`) until max_steps or the time budget; checkpoint on the way."""
-    with flush_denormals(config.flush_denormal):
-        return _train(config, dataset, ctx, Path(checkpoint_path), eval_fn)
+    """Train (or resume from `checkpoint_path`) to max_steps or a plateau, within the time cap; checkpoint on the
+    way. A run the cap cuts short is a job warning, with the steps reached and the PSNR measured."""
+    with flush_denormals(config.flush_denormal), \
+            torch_threads(config.threads, config.max_threads, config.threads_check_s) as governor:
+        result = _train(config, dataset, ctx, Path(checkpoint_path), eval_fn, governor)
+    if result.stopped_by == "time_budget":
+        ctx.warn(f"NeRF training hit its time cap of {config.time_budget_s:.0f} s at step {result.steps} of "
+                 f"{config.max_steps} ({100 * result.steps / config.max_steps:.0f} %), PSNR {result.final_psnr:.2f} dB "
+                 "(training-ray metric): the set is less trained than asked, the worker was slow or busy; raise "
+                 "nerf.trainer.time_budget_s, or run again to resume from the checkpoint")
+    return result
+
+
+def plateaued(curve: list[TrainingCurvePoint], gain_db: float | None, points: int) -> bool:
+    """The last curve point beat the best of the `points` before it by less than `gain_db`."""
+    if gain_db is None or len(curve) <= points:
+        return False
+    return curve[-1].psnr - max(p.psnr for p in curve[-points - 1:-1]) < gain_db
 
 
 def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkpoint_path: Path,
-           eval_fn: EvalFn | None) -> TrainResult:
+           eval_fn: EvalFn | None, governor: ThreadGovernor | None = None) -> TrainResult:
     device = resolve_device(config.device)
     dataset.to(device)
-    model = build_model(config.model, dataset.num_images, dataset.scene_box).to(device)
+    with torch.random.fork_rng(devices=[]):  # the same seed, the same initial weights; the caller's RNG untouched
+        torch.manual_seed(config.seed)
+        model = build_model(config.model, dataset.num_images, dataset.scene_box).to(device)
     opt = make_optimizer(model, config.lr)
     step, elapsed, curve = 0, 0.0, []
     if checkpoint_path.exists():
@@ -195,8 +211,10 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
         if ctx.cancelled():
             save_checkpoint(checkpoint_path, payload())
             raise_if_cancelled(ctx)
+        if governor is not None:
+            governor.check()
         t0 = time.perf_counter()
-        _set_lr(opt, config, step, elapsed)
+        _set_lr(opt, config, step)
         model.on_train_step(step, gen)
         batch = dataset.sample(config.batch_rays, gen)
         out = model(batch, perturb=True, generator=gen)
@@ -224,6 +242,9 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
         if step % config.eval_interval == 0 or due_time:
             record()
             last_eval_t = elapsed
+            if plateaued(curve, config.plateau_db, config.plateau_points):
+                stopped_by = "plateau"
+                break
         if step % config.checkpoint_interval == 0:
             save_checkpoint(checkpoint_path, payload())
     if not curve or curve[-1].step != step:
@@ -239,6 +260,7 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
         checkpoint_path=checkpoint_path,
         resumed_from_step=start_step,
         stopped_by=stopped_by,
+        extras={"threads": governor.history if governor is not None else [torch.get_num_threads()]},
     )
 
 

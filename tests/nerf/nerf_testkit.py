@@ -146,6 +146,7 @@ def small_trainer_config(**overrides) -> TrainerConfig:
         train_background="black",
         transient_start_step=100,
     )
-    base = dict(model=model, max_steps=300, batch_rays=256, lr=2e-2, eval_interval=100, checkpoint_interval=100, seed=0)
+    base = dict(model=model, max_steps=300, batch_rays=256, lr=2e-2, eval_interval=100, checkpoint_interval=100, seed=0,
+                threads=1)
     base.update(overrides)
     return TrainerConfig(**base)

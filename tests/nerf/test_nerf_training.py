@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,8 +94,34 @@ def test_cancel_raises_between_steps_and_leaves_a_checkpoint(tmp_path: Path, sce
     assert resumed.resumed_from_step == 7 and resumed.steps == 9
 
 
-def test_time_budget_stops_training(tmp_path: Path, scene, scene_box) -> None:
+def test_time_cap_stops_training_and_says_so(tmp_path: Path, scene, scene_box) -> None:
     data = dataset_of(scene, scene.train_names, scene_box)
-    result = train(small_trainer_config(max_steps=10**6, time_budget_s=1.0), data, SilentContext(), tmp_path / "c.pt")
+    ctx = SilentContext()
+    result = train(small_trainer_config(max_steps=10**6, time_budget_s=1.0), data, ctx, tmp_path / "c.pt")
     assert result.stopped_by == "time_budget"
     assert 1.0 <= result.wall_time_s < 3.0
+    assert len(ctx.warnings) == 1
+    assert f"step {result.steps} of 1000000" in ctx.warnings[0] and f"{result.final_psnr:.2f} dB" in ctx.warnings[0]
+
+
+def test_a_slow_machine_trains_the_same_model(tmp_path: Path, scene, scene_box, monkeypatch) -> None:
+    """The budget is steps: a machine whose every step takes 50x longer (a clock running 50x fast) ends at the
+    same steps with the same weights, only later; the time cap is far enough not to cut it."""
+    data = dataset_of(scene, scene.train_names, scene_box)
+    config = small_trainer_config(max_steps=30, time_budget_s=10**4, eval_interval=10)
+    quiet = train(config, data, SilentContext(), tmp_path / "quiet.pt")
+    real = time.perf_counter
+    monkeypatch.setattr("services.nerf.trainer.time.perf_counter", lambda: 50.0 * real())
+    busy_ctx = SilentContext()
+    busy = train(config, data, busy_ctx, tmp_path / "busy.pt")
+    assert busy.steps == quiet.steps == 30 and busy.stopped_by == "max_steps" and not busy_ctx.warnings
+    assert busy.wall_time_s > 10 * quiet.wall_time_s
+    a, b = (torch.load(r.checkpoint_path, weights_only=False)["model"] for r in (quiet, busy))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_plateau_ends_training_before_the_target(tmp_path: Path, scene, scene_box) -> None:
+    data = dataset_of(scene, scene.train_names, scene_box)
+    config = small_trainer_config(max_steps=10**5, eval_interval=10, plateau_db=50.0, plateau_points=2)
+    result = train(config, data, SilentContext(), tmp_path / "p.pt")
+    assert result.stopped_by == "plateau" and result.steps == 20  # no 50 dB gain: stops at the first chance
