@@ -38,12 +38,12 @@ import numpy as np
 import torch
 
 from bench.common import RESULTS, ensure_sfm, write_result
+from bench.nerf.competitor import competing_process
 from bench.nerf.fox import PrintContext
 from services.nerf.config import NerfStageConfig
 from services.nerf.data import load_dataset
 from services.nerf.export import density_grid
-from services.nerf.inspect import (distance_summary, inside_grid, nearest_distances, occupied_mask,
-                                   surface_mask, voxel_points)
+from services.nerf.inspect import distance_summary, nearest_distances, occupied_mask, surface_mask, voxel_points
 from services.nerf.trainer import load_model, train
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
@@ -51,7 +51,7 @@ from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.scene import SceneBox
 from shared.geometry.camera_metrics import compare_camera_files
-from shared.geometry.density_grid import DensityGrid
+from shared.geometry.density_grid import DensityGrid, GridQuality, assess_grid, ray_termination_depth
 from shared.geometry.similarity import Similarity
 from shared.synthetic import StaticScene, SyntheticEpisodeConfig, generate_episode, load_static_scene
 
@@ -112,6 +112,37 @@ def visible_from_cameras(points: np.ndarray, episode: Path, cameras: CamerasFile
     return seen
 
 
+def ray_depth_errors(grid: DensityGrid, episode: Path, cameras: CamerasFile, names: list[str], stride: int) -> dict:
+    """Relative depth error along the true cameras' pixel rays: where the grid first turns 50 % opaque against the
+    renderer's true depth of the set (people dropped). `early` counts rays stopped before 95 % of the true depth
+    (floaters, fog), `missed` rays the grid never stops."""
+    frames = cameras.by_name()
+    errors = []
+    for name in names:
+        stem = Path(name).stem
+        depth = np.load(episode / "ground_truth" / "depth" / f"{stem}.npy")
+        person = cv2.imread(str(episode / "masks" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE)
+        rows, cols = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
+        z = depth[rows, cols]
+        keep = np.isfinite(z) & (z > 0)
+        if person is not None:
+            keep &= person[rows, cols] <= 127
+        frame = frames[name]
+        pix = np.stack([cols[keep] + 0.5, rows[keep] + 0.5, np.ones(int(keep.sum()))], axis=1)
+        cam = pix @ np.linalg.inv(frame.K()).T  # z = 1
+        true_t = z[keep] * np.linalg.norm(cam, axis=1)
+        c2w = frame.c2w()
+        dirs = (cam / np.linalg.norm(cam, axis=1, keepdims=True)) @ c2w[:3, :3].T
+        origins = np.broadcast_to(c2w[:3, 3], dirs.shape)
+        hit = ray_termination_depth(grid, origins, dirs, 1.5 * true_t)
+        errors.append((hit - true_t) / true_t)
+    e = np.concatenate(errors)
+    finite = np.isfinite(e)
+    return {"rays": int(len(e)), "median_abs_rel": float(np.median(np.where(finite, np.abs(e), np.inf))),
+            "within_5pct": float((np.abs(e) <= 0.05).mean()), "early": float((e < -0.05).mean()),
+            "missed": float((~finite).mean()), "median_signed_rel": float(np.median(np.where(finite, e, np.inf)))}
+
+
 def grid_in_frame(grid: DensityGrid, to_gt: Similarity) -> DensityGrid:
     """The same grid re-expressed in the ground-truth frame: σ per metre, world_to_grid composed with sim⁻¹."""
     w2g = grid.world_to_grid @ np.linalg.inv(to_gt.matrix())
@@ -148,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grid-out", type=Path, default=RESULTS / "synthetic_density_grid.npz")
     ap.add_argument("--variants", default="sfm,gt", help="comma-separated: sfm, gt")
     ap.add_argument("--seed", type=int, default=0, help="synthetic episode seed")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", default="1", help="torch threads while training, or auto (the stage's default)")
+    ap.add_argument("--load", action="store_true", help="train beside one CPU-bound competing process")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--downscale", type=float, default=4.0, help="NeRF images (the stage's default)")
     ap.add_argument("--resolution", type=int, default=128, help="density grid voxels per side")
@@ -162,14 +194,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--fresh", action="store_true", help="retrain even if --work holds checkpoints")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    cv2.setNumThreads(args.threads)
+    threads = args.threads if args.threads == "auto" else int(args.threads)
+    torch.set_num_threads(1 if threads == "auto" else threads)
+    cv2.setNumThreads(1 if threads == "auto" else threads)
     variants = [v for v in args.variants.split(",") if v]
     if not set(variants) <= {"sfm", "gt"}:
         ap.error(f"unknown variants {variants}")
     episode, sfm_out = args.work / "episode", args.work / "sfm"
     ensure_episode(episode, args.seed)
-    sfm_seconds = ensure_sfm(episode, sfm_out, {"sfm": {"num_threads": args.threads}})
+    sfm_seconds = ensure_sfm(episode, sfm_out, {"sfm": {"num_threads": 1 if threads == "auto" else threads}})
 
     gt_cams = CamerasFile.model_validate_json((episode / "ground_truth" / "cameras.json").read_text())
     est_cams = CamerasFile.model_validate_json((sfm_out / keys.CAMERAS).read_text())
@@ -182,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     points_sfm = read_ply_points(sfm_out / keys.SPARSE_POINTS)
     stage = NerfStageConfig()
     box_cfg = stage.scene_box.model_copy(update={"include_cameras": args.box_include_cameras})
-    suffix = "_boxcams" if args.box_include_cameras else ""
+    suffix = ("_boxcams" if args.box_include_cameras else "") + ("_load" if args.load else "")
     results: dict = {
         "scale": "1 scene unit = 1 m (the synthetic set is built in metres); cm = 100 x m",
         "threshold": f"occupied: 1 - exp(-sigma * L) >= {args.opacity} with L the voxel side",
@@ -208,14 +241,21 @@ def main(argv: list[str] | None = None) -> int:
         data = load_dataset(cameras, sfm_out / keys.FRAMES_PREFIX, box, names=names, mask_dir=sfm_out / keys.MASKS_PREFIX,
                             mask_names=mask_names, config=stage.data.model_copy(update={"downscale": args.downscale}))
         config = stage.trainer.model_copy(update={
-            "max_steps": args.steps, "time_budget_s": None, "device": args.device,
+            "max_steps": args.steps, "time_budget_s": None, "device": args.device, "threads": threads,
             "eval_interval": max(1, args.steps // 10), "checkpoint_interval": max(1, args.steps // 4)})
         ckpt = args.work / f"{variant}{suffix}.pt"
         if args.fresh:
             ckpt.unlink(missing_ok=True)
-        result = train(config, data, PrintContext(variant), ckpt)
+        with competing_process(args.load):
+            result = train(config, data, PrintContext(variant), ckpt)
         model, _ = load_model(ckpt, args.device)
-        grid = grid_in_frame(density_grid(model, args.resolution), to_gt)
+        own_grid = density_grid(model, args.resolution)
+        frames = cameras.by_name()
+        quality = assess_grid(own_grid, np.stack([frames[n].K() for n in names]),
+                              np.stack([frames[n].c2w() for n in names]),
+                              [(frames[n].width, frames[n].height) for n in names],
+                              points_sfm if variant == "sfm" else sim.apply(points_sfm))
+        grid = grid_in_frame(own_grid, to_gt)
         occupied = occupied_mask(grid, args.opacity)
         voxel_m = float(np.min(grid.voxel_size))
 
@@ -223,6 +263,9 @@ def main(argv: list[str] | None = None) -> int:
             return visible_from_cameras(points, episode, gt_cams, names, args.visible_tolerance_voxels * voxel_m)
 
         entry = {"steps": result.steps, "train_seconds": result.wall_time_s, "final_train_psnr": result.final_psnr,
+                 "threads": result.extras.get("threads"), "loaded": args.load,
+                 "depth_error": ray_depth_errors(grid, episode, gt_cams, names, args.stride),
+                 "grid_quality": quality.model_dump(),
                  "resumed_from_step": result.resumed_from_step, "voxel_m": voxel_m,
                  "sigma_level_per_m": grid.opacity_level(args.opacity), "box_in_own_frame": box.model_dump(),
                  "model": score_grid(grid, occupied, scene, seen_gt, visible),
@@ -244,6 +287,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{variant:12s} {kind:8s} {100 * voxel_m:8.2f} {s['visible_surface_voxels']:7d} ({s['surface_voxels']:6d})"
               f" | {100 * a['median']:6.2f} ({100 * aa['median']:6.2f}) {100 * a['p90']:6.2f} ({100 * aa['p90']:6.2f})"
               f" {a['within_0.05']:8.3f} | {100 * c['median']:8.2f} {100 * c['p90']:8.2f} {c['within_0.05']:9.3f}")
+    print(f"\n{'cameras':12s} {'steps':>6s} {'train s':>8s} {'threads':>8s} | depth error along true rays: "
+          f"{'median':>7s} {'<=5%':>6s} {'early':>6s} {'missed':>6s} | grid quality: {'opaque seen':>11s} "
+          f"{'pts hidden':>10s} trusted")
+    for name, e in results["variants"].items():
+        d, q = e["depth_error"], GridQuality.model_validate(e["grid_quality"])
+        print(f"{name:12s} {e['steps']:6d} {e['train_seconds']:8.0f} {str(e['threads']):>8s} | {' ' * 28}"
+              f"{100 * d['median_abs_rel']:6.2f}% {d['within_5pct']:6.3f} {d['early']:6.3f} {d['missed']:6.3f} | "
+              f"{' ' * 14}{q.opaque_seen:11.3f} {q.points_hidden if q.points_hidden is not None else float('nan'):10.3f} "
+              f"{q.trusted}")
     results["box_include_cameras"] = args.box_include_cameras
     write_result(results, args.json, "nerf_synthetic_density" + suffix)
     return 0

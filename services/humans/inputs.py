@@ -69,6 +69,9 @@ def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageCont
     except InputError as exc:
         ctx.warn(f"the density grid could not be used ({exc.message}): structure term off")
         return None
+    if grid.quality is not None and not grid.quality.trusted:  # measured by the nerf stage: fog reads as furniture
+        ctx.warn(f"the density grid is not trusted as the set's geometry ({grid.quality.reason}): structure term off")
+        return None
     return StructureTerm(grid, conf.structure)
 
 

@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import Field, model_validator
 
 from shared.contracts.scene import SceneBoxConfig
+from shared.geometry.grid_quality import GridQualityConfig
 from shared.stage_contract import StrictModel
 
 Background = Literal["black", "white", "gray", "random"]
@@ -179,6 +180,7 @@ class NerfStageConfig(StrictModel):
     scene_box: SceneBoxConfig = SceneBoxConfig()
     trainer: TrainerConfig = TrainerConfig(max_steps=5000, time_budget_s=3600.0)
     grid_resolution: int = Field(128, ge=2)
+    grid_quality: GridQualityConfig = GridQualityConfig()  # when the human fitter may trust the grid
     heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True
     video: bool = True  # orbit video of the set (nerf/orbit.mp4)

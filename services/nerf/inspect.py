@@ -125,13 +125,6 @@ def nearest_distances(queries: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return cKDTree(ref).query(q)[0]
 
 
-def inside_grid(grid: DensityGrid, points: np.ndarray) -> np.ndarray:
-    """[N] bool: world points inside the grid's box (within half a voxel of the outermost centres)."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    idx = p @ grid.world_to_grid[:3, :3].T + grid.world_to_grid[:3, 3]
-    return np.all((idx >= -0.5) & (idx <= np.asarray(grid.sigma.shape) - 0.5), axis=1)
-
-
 def distance_summary(distances: np.ndarray, thresholds: tuple[float, ...] = ()) -> dict[str, float]:
     """Median, 90th percentile, mean and the share below each threshold of a set of distances."""
     d = np.asarray(distances, dtype=np.float64)

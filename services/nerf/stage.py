@@ -8,6 +8,7 @@ Training checkpoints go to the store as they are written, so a re-delivered or r
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ from shared.contracts.frames import FrameIndex
 from shared.contracts.jobs import Stage
 from shared.contracts.scene import NerfTraining, SceneBox, SelectedViews
 from shared.errors import InputError, MissingArtifact, Sitcoms3dError
+from shared.geometry.density_grid import assess_grid
+from shared.geometry.grid_quality import GridQuality
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
 from shared.stage_contract import StageRun, StageSpec, StageSummary
 from shared.store.base import ObjectStore
@@ -34,8 +37,12 @@ class NerfSummary(StageSummary):
     steps: int
     train_seconds: float
     final_psnr: float
-    stopped_by: str
+    target_steps: int
+    stopped_by: str  # "max_steps" (the target), "plateau", or "time_budget" (the cap cut it short: a job warning)
     resumed_from_step: int
+    threads: list[int]  # torch threads while training (each change of the free-core count)
+    render_seconds: float  # held-out renders and the orbit video
+    grid_quality: GridQuality
 
 
 class CheckpointSync:
@@ -122,10 +129,19 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     ctx.progress(0.87, f"density grid {conf.grid_resolution}^3")
     model, _ = load_model(checkpoint, conf.trainer.device)
     grid = density_grid(model, conf.grid_resolution)
+    by_name = cameras.by_name()
+    seen = [by_name[n] for n in views]
+    quality = assess_grid(grid, np.stack([f.K() for f in seen]), np.stack([f.c2w() for f in seen]),
+                          [(f.width, f.height) for f in seen], points, conf.grid_quality)
+    if not quality.trusted:
+        ctx.warn(f"the density grid is not trusted as the set's geometry ({quality.reason}): the humans stage will "
+                 "fit bodies without E_structure")
+    grid = replace(grid, quality=quality)
     grid.save(tmp / "density_grid.npz")
     store.put_file(keys.NERF_DENSITY_GRID, tmp / "density_grid.npz")
     written.append(keys.NERF_DENSITY_GRID)
 
+    render_start = time.perf_counter()
     heldout = [n for n in names if n not in set(views)][: conf.heldout_renders]
     if heldout:
         raise_if_cancelled(ctx)
@@ -144,6 +160,7 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
         render_orbit_video(model, cameras, tmp / "orbit.mp4", conf.video_frames, conf.video_width, on_frame=on_frame)
         store.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
         written.append(keys.NERF_VIDEO)
+    render_seconds = time.perf_counter() - render_start
     if conf.mesh:
         try:
             surface = mesh_surface(grid)
@@ -156,20 +173,24 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
         except Sitcoms3dError as exc:
             ctx.warn(f"no scene mesh: {exc.message}")
     ctx.progress(1.0, f"trained {result.steps} steps, PSNR {result.final_psnr:.2f} dB")
-    return NerfSummary(views=len(views), steps=result.steps, train_seconds=result.wall_time_s,
-                       final_psnr=result.final_psnr, stopped_by=result.stopped_by,
-                       resumed_from_step=result.resumed_from_step, artifacts=sorted(written))
+    return NerfSummary(views=len(views), steps=result.steps, target_steps=conf.trainer.max_steps,
+                       train_seconds=result.wall_time_s, final_psnr=result.final_psnr, stopped_by=result.stopped_by,
+                       resumed_from_step=result.resumed_from_step, threads=result.extras.get("threads", []),
+                       render_seconds=render_seconds, grid_quality=quality, artifacts=sorted(written))
 
 
 
-# Budgets in training seconds (steps cap them); quick is for trying an episode out, quality for a final set.
+# Budgets in training steps, with a wall-time cap far above a quiet machine's time for them (a busy worker takes
+# longer for the same set; only the cap cuts it short, with a job warning); quick is for trying an episode out,
+# quality for a final set.
 # "default" repeats NerfStageConfig's own nested defaults so that an override of another key of `data` or
 # `trainer` keeps them (a nested dict replaces the whole default sub-model when validated).
 PRESETS = {
     "quick": {"data": {"downscale": 8.0}, "grid_resolution": 64, "heldout_renders": 1, "video_frames": 12,
-              "video_width": 160, "trainer": {"time_budget_s": 120.0}},
-    "default": {"data": {"downscale": 4.0}, "trainer": {"time_budget_s": 600.0}},
-    "quality": {"data": {"downscale": 2.0}, "grid_resolution": 192, "trainer": {"time_budget_s": 3600.0}},
+              "video_width": 160, "trainer": {"max_steps": 1000, "time_budget_s": 600.0}},
+    "default": {"data": {"downscale": 4.0}, "trainer": {"max_steps": 5000, "time_budget_s": 3600.0}},
+    "quality": {"data": {"downscale": 2.0}, "grid_resolution": 192,
+                "trainer": {"max_steps": 20000, "time_budget_s": 14400.0}},
 }
 
 SPEC = StageSpec(

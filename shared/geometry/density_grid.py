@@ -2,7 +2,8 @@
 
 `sigma` float32 [X,Y,Z] indexed by x,y,z in world axes (static density per world unit); `world_to_grid` 4x4
 maps a world point to continuous voxel index coordinates (`sigma[i,j,k]` sits exactly at (i,j,k));
-`grid_to_world` is its inverse.
+`grid_to_world` is its inverse; `quality` (optional, a JSON string) is `GridQuality`, how far the NeRF stage found
+the grid fit to stand for the set's geometry.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 
 from shared.errors import InputError
+from shared.geometry.grid_quality import GridQuality, GridQualityConfig
 
 
 @dataclass(frozen=True)
@@ -24,6 +26,7 @@ class DensityGrid:
     sigma: np.ndarray  # float32 [X,Y,Z]
     world_to_grid: np.ndarray  # [4,4]
     grid_to_world: np.ndarray  # [4,4]
+    quality: GridQuality | None = None
 
     @staticmethod
     def load(path: Path | str) -> "DensityGrid":
@@ -32,15 +35,18 @@ class DensityGrid:
             raise InputError(f"density grid not found: {p}")
         try:
             with np.load(p, allow_pickle=False) as data:
-                arrays = {k: np.asarray(data[k]) for k in ("sigma", "world_to_grid", "grid_to_world") if k in data}
+                arrays = {k: np.asarray(data[k]) for k in ("sigma", "world_to_grid", "grid_to_world", "quality")
+                          if k in data}
+            quality = GridQuality.model_validate_json(str(arrays["quality"])) if "quality" in arrays else None
         except (OSError, ValueError) as exc:
             raise InputError(f"density grid {p.name} is not a readable .npz: {exc}") from exc
         if "sigma" not in arrays or "world_to_grid" not in arrays:
             raise InputError(f"density grid {p.name} needs 'sigma' and 'world_to_grid'")
-        return DensityGrid.create(arrays["sigma"], arrays["world_to_grid"], arrays.get("grid_to_world"))
+        return DensityGrid.create(arrays["sigma"], arrays["world_to_grid"], arrays.get("grid_to_world"), quality)
 
     @staticmethod
-    def create(sigma: np.ndarray, world_to_grid: np.ndarray, grid_to_world: np.ndarray | None = None) -> "DensityGrid":
+    def create(sigma: np.ndarray, world_to_grid: np.ndarray, grid_to_world: np.ndarray | None = None,
+               quality: GridQuality | None = None) -> "DensityGrid":
         sigma = np.asarray(sigma)
         if sigma.ndim != 3 or min(sigma.shape) < 2:
             raise InputError(f"density grid sigma must be [X,Y,Z] with every side >= 2, got {sigma.shape}")
@@ -50,7 +56,7 @@ class DensityGrid:
         if w2g.shape != (4, 4) or not np.all(np.isfinite(w2g)):
             raise InputError("density grid world_to_grid must be a finite 4x4 matrix")
         g2w = np.linalg.inv(w2g) if grid_to_world is None else np.asarray(grid_to_world, dtype=np.float64)
-        return DensityGrid(sigma.astype(np.float32), w2g, g2w)
+        return DensityGrid(sigma.astype(np.float32), w2g, g2w, quality)
 
     @staticmethod
     def from_box(box_min: np.ndarray, box_max: np.ndarray, voxel_m: float, sigma: np.ndarray | None = None
@@ -64,7 +70,9 @@ class DensityGrid:
         return DensityGrid.create(np.zeros(shape, np.float32) if sigma is None else sigma, w2g)
 
     def save(self, path: Path | str) -> None:
-        np.savez_compressed(path, sigma=self.sigma, world_to_grid=self.world_to_grid, grid_to_world=self.grid_to_world)
+        extra = {} if self.quality is None else {"quality": np.array(self.quality.model_dump_json())}
+        np.savez_compressed(path, sigma=self.sigma, world_to_grid=self.world_to_grid, grid_to_world=self.grid_to_world,
+                            **extra)
 
     @property
     def voxel_size(self) -> np.ndarray:
@@ -154,3 +162,98 @@ def sample_density(grid: DensityGrid, world_points: np.ndarray | torch.Tensor) -
         j = np.minimum(i0 + c, shape - 1)
         out += w * grid.sigma[j[..., 0], j[..., 1], j[..., 2]]
     return np.where(inside, out, 0.0).astype(np.float32)
+
+
+def _in_view(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """[N] bool: world points in front of an OpenCV camera and inside its image; and their distance to it."""
+    rel = points - c2w[:3, 3]
+    cam = rel @ c2w[:3, :3]
+    z = cam[:, 2]
+    uv = cam @ np.asarray(K, float).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uv[:, 0] / z, uv[:, 1] / z
+    w, h = size
+    return (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h), np.linalg.norm(rel, axis=1)
+
+
+def line_of_sight_opacity(grid: DensityGrid, origins: np.ndarray, targets: np.ndarray, stop: float = 0.95) -> np.ndarray:
+    """[N] opacity 1 - exp(-∫σ) of the grid along each segment origin -> origin + stop·(target - origin)."""
+    step = 0.5 * float(np.min(grid.voxel_size))
+    seg = (targets - origins) * stop
+    length = np.linalg.norm(seg, axis=1)
+    n = max(1, int(np.ceil(length.max() / step))) if len(length) else 1
+    t = (np.arange(n) + 0.5) / n  # midpoints, each segment cut into n equal pieces
+    pts = origins[:, None] + seg[:, None] * t[None, :, None]
+    sigma = sample_density(grid, pts.reshape(-1, 3)).reshape(len(origins), n).astype(np.float64)
+    return 1.0 - np.exp(-(sigma * (length / n)[:, None]).sum(axis=1))
+
+
+def ray_termination_depth(grid: DensityGrid, origins: np.ndarray, dirs: np.ndarray, max_t: np.ndarray,
+                          opacity: float = 0.5) -> np.ndarray:
+    """[N] distance along each unit ray at which the grid's accumulated opacity first reaches `opacity`
+    (inf where it never does before `max_t`)."""
+    step = 0.5 * float(np.min(grid.voxel_size))
+    n = max(1, int(np.ceil(float(np.max(max_t)) / step)))
+    out = np.full(len(origins), np.inf)
+    optical = np.zeros(len(origins))
+    limit = -np.log(1.0 - opacity)
+    for start in range(0, n, 64):  # a stretch at a time: memory stays small for long rays
+        t = (np.arange(start, min(n, start + 64)) + 0.5) * step
+        pts = origins[:, None] + dirs[:, None] * t[None, :, None]
+        sigma = sample_density(grid, pts.reshape(-1, 3)).reshape(len(origins), len(t)).astype(np.float64)
+        sigma[t[None, :] > max_t[:, None]] = 0.0
+        cum = optical[:, None] + np.cumsum(sigma * step, axis=1)
+        hit = (cum >= limit) & ~np.isfinite(out)[:, None]
+        first = hit.argmax(axis=1)
+        rows = np.flatnonzero(hit.any(axis=1))
+        out[rows] = t[first[rows]]
+        optical = cum[:, -1]
+    return out
+
+
+def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[tuple[int, int]],
+                points: np.ndarray | None, config: GridQualityConfig | None = None) -> GridQuality:
+    """`GridQuality` of `grid` seen by cameras K [N,3,3], c2w [N,4,4] (OpenCV, world), image sizes (w, h), with
+    the sparse SfM points (world) as the surfaces they saw."""
+    cfg = config or GridQualityConfig()
+    rng = np.random.default_rng(cfg.seed)
+    n_vox = grid.sigma.size
+    pick = rng.choice(n_vox, size=min(n_vox, cfg.sample_voxels), replace=False)
+    centres = grid.index_to_world(np.stack(np.unravel_index(pick, grid.sigma.shape), axis=1))
+    seen = np.zeros(len(pick), bool)
+    for k, c, size in zip(K, c2w, sizes):
+        seen |= _in_view(centres, k, c, size)[0]
+    opaque = grid.sigma.reshape(-1)[pick] >= grid.opacity_level(cfg.voxel_opacity)
+    opaque_seen = float(opaque[seen].mean()) if seen.any() else 1.0
+    hidden, checked = None, 0
+    if points is not None and len(points):
+        pts = np.asarray(points, float).reshape(-1, 3)
+        pts = pts[inside_grid(grid, pts)]
+        pts = pts[rng.choice(len(pts), size=min(len(pts), cfg.sample_points), replace=False)] if len(pts) else pts
+        dist = np.full(len(pts), np.inf)
+        origin = np.zeros((len(pts), 3))
+        for k, c, size in zip(K, c2w, sizes):
+            ok, d = _in_view(pts, k, c, size)
+            better = ok & (d < dist)
+            dist[better], origin[better] = d[better], c[:3, 3]
+        framed = np.isfinite(dist)
+        checked = int(framed.sum())
+        if checked:
+            hidden = float((line_of_sight_opacity(grid, origin[framed], pts[framed]) > 0.5).mean())
+    if hidden is not None and checked >= cfg.min_points and hidden > cfg.max_points_hidden:
+        trusted, reason = False, (f"{hidden:.0%} of {checked} sparse points are hidden behind density from their "
+                                  f"nearest camera (at most {cfg.max_points_hidden:.0%}): fog or floaters")
+    elif opaque_seen > cfg.max_opaque_seen:
+        trusted, reason = False, (f"{opaque_seen:.0%} of the volume the cameras see is opaque (at most "
+                                  f"{cfg.max_opaque_seen:.0%}): fog")
+    else:
+        trusted, reason = True, (f"{opaque_seen:.0%} of the seen volume opaque"
+                                 + ("" if hidden is None else f", {hidden:.0%} of {checked} sparse points hidden"))
+    return GridQuality(opaque_seen=opaque_seen, voxels_seen=int(seen.sum()), points_hidden=hidden,
+                       points_checked=checked, trusted=trusted, reason=reason)
+
+
+def inside_grid(grid: DensityGrid, points: np.ndarray) -> np.ndarray:
+    """[N] bool: world points inside the grid's box (within half a voxel of the outermost centres)."""
+    idx = np.asarray(points, np.float64).reshape(-1, 3) @ grid.world_to_grid[:3, :3].T + grid.world_to_grid[:3, 3]
+    return np.all((idx >= -0.5) & (idx <= np.asarray(grid.sigma.shape) - 0.5), axis=1)

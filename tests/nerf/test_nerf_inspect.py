@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from services.nerf.export import appearance_of, grid_transforms
+from shared.geometry.density_grid import inside_grid
 from services.nerf.inspect import (
     distance_summary,
-    inside_grid,
     inside_outside_mean,
     nearest_distances,
     occupied_mask,

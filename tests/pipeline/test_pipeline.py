@@ -111,7 +111,7 @@ def test_the_options_keep_only_what_the_user_set():
     assert options.explicit() == {"preset": "quick", "nerf": {"trainer": {"max_steps": 50}}}
     assert options.overrides(NERF) == {"trainer": {"max_steps": 50}} and options.overrides(SFM) == {}
     conf = stage_spec(NERF).make_config(options.overrides(NERF), options.preset)
-    assert conf.trainer.max_steps == 50 and conf.trainer.time_budget_s == 120.0  # the preset still applies
+    assert conf.trainer.max_steps == 50 and conf.trainer.time_budget_s == 600.0  # the preset's cap still applies
 
 
 def test_one_fit_key_keeps_the_presets_fit_and_only_it_is_stored():
