@@ -25,6 +25,7 @@ import torch
 from bench.common import write_result
 from services.nerf.appearance import AppearanceConfig, evaluate_heldout
 from services.nerf.baseline import BaselineModelConfig
+from services.nerf.config import NerfStageConfig
 from services.nerf.data import DataConfig, RayBundle, RayDataset, downscale_intrinsics, load_dataset, read_rgb
 from services.nerf.models import HashModelConfig
 from services.nerf.trainer import TrainerConfig, eval_psnr_on_rays, train
@@ -133,7 +134,7 @@ def run_model(
     def quick_heldout(model) -> float:
         return eval_psnr_on_rays_mean_app(model, rays)
 
-    print(f"== {label}: training for {config.time_budget_s:.0f}s", flush=True)
+    print(f"== {label}: training to step {config.max_steps} (cap {config.time_budget_s:.0f}s)", flush=True)
     result = train(config, train_data, PrintContext(label), work / f"{label}.pt", eval_fn=quick_heldout)
     from services.nerf.trainer import load_model
 
@@ -170,8 +171,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="run our SfM stage on fox at half resolution into DIR (kept: reruns reuse it)")
     ap.add_argument("--images", type=Path, help="image folder for --cameras")
     ap.add_argument("--points", type=Path, help=".npy Nx3 sparse points for the scene box (--cameras)")
-    ap.add_argument("--budget-s", type=float, default=600.0)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=NerfStageConfig().trainer.max_steps,
+                    help="our model's training target (the stage's default); the baseline trains for --budget-s")
+    ap.add_argument("--budget-s", type=float, default=600.0, help="the baseline's budget, and our model's time cap")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (the stage's default picks them: auto)")
     ap.add_argument("--downscale", type=float, default=4.0)
     ap.add_argument("--holdout-every", type=int, default=8)
     ap.add_argument("--out", default=None, help="results JSON (default bench/results/nerf_fox.json)")
@@ -241,9 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     if not args.skip_ours:
         cfg = TrainerConfig(
-            model=args.model, batch_rays=args.batch_rays, time_budget_s=args.budget_s, max_steps=10**9,
-            eval_interval=10**9, eval_every_s=every_s, eval_at_s=early_s, checkpoint_interval=10**9,
-            device=args.device,
+            model=args.model, batch_rays=args.batch_rays, time_budget_s=args.budget_s, max_steps=args.steps,
+            eval_interval=max(1, args.steps // args.curve_points), eval_at_s=early_s, checkpoint_interval=10**9,
+            device=args.device, threads=args.threads,
         )
         runs.append(("ours", cfg))
     if not args.skip_baseline:
@@ -254,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
             batch_rays=args.baseline_batch_rays, lr=5e-4, lr_final_ratio=0.1, time_budget_s=args.budget_s,
             max_steps=10**9, eval_interval=10**9, eval_every_s=every_s, eval_at_s=early_s, checkpoint_interval=10**9,
-            device=args.device,
+            device=args.device, threads=args.threads,
         )
         runs.append(("baseline", bcfg))
     for label, cfg in runs:

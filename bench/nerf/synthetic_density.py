@@ -51,7 +51,7 @@ from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.scene import SceneBox
 from shared.geometry.camera_metrics import compare_camera_files
-from shared.geometry.density_grid import DensityGrid, GridQuality, assess_grid, ray_termination_depth
+from shared.geometry.density_grid import DensityGrid, GridQuality, assess_grid, inside_grid, ray_termination_depth
 from shared.geometry.similarity import Similarity
 from shared.synthetic import StaticScene, SyntheticEpisodeConfig, generate_episode, load_static_scene
 
