@@ -44,13 +44,13 @@ def trainer_config(base: TrainerConfig, steps: int, threads: str, cap_s: float |
         "eval_interval": 10**9, "checkpoint_interval": 10**9, "log_interval": 10**9})
 
 
-def throughput(base: TrainerConfig, data: RayDataset, work: Path, rounds: int, burst: int) -> list[dict]:
+def throughput(base: TrainerConfig, data: RayDataset, work: Path, rounds: int, burst: int, warmup: int) -> list[dict]:
     """Bursts of `burst` steps on one model (resumed from its checkpoint), every condition once per round in a
-    shuffled order, after one unmeasured warm-up burst."""
+    shuffled order, after `warmup` unmeasured steps (the occupancy grid empties the air in the first hundreds)."""
     ckpt = work / "throughput.pt"
     ckpt.unlink(missing_ok=True)
-    step = burst
-    train(trainer_config(base, step, "1", None), data, SilentContext(), ckpt)  # warm-up: the grid, the caches
+    step = warmup
+    train(trainer_config(base, step, "auto", None), data, SilentContext(), ckpt)
     conditions = [(t, loaded) for t in THREADS for loaded in (False, True)]
     rows = []
     rng = random.Random(0)
@@ -104,9 +104,10 @@ def quality_runs(base: TrainerConfig, data: RayDataset, held: RayDataset, work: 
 
 
 def render_times(ckpt: Path, cameras: CamerasFile, views: RayDataset, held: RayDataset, stage: NerfStageConfig,
-                 work: Path, appearance: AppearanceConfig) -> dict:
-    """Seconds for the stage's held-out renders and orbit video at its defaults, both marching paths, and the
-    appearance protocol (early-terminating path) on every held-out image."""
+                 work: Path, appearance: AppearanceConfig, orbit_frames: int) -> dict:
+    """Seconds for the stage's held-out renders and orbit video at its defaults (`orbit_frames` of its frames:
+    the stage's total is s/frame x video_frames), both marching paths, and the appearance protocol
+    (early-terminating path) on every held-out image."""
     out: dict = {}
     for label, segment in (("segments", None), ("training_path", 0)):
         model, _ = load_model(ckpt, "cpu")
@@ -115,18 +116,33 @@ def render_times(ckpt: Path, cameras: CamerasFile, views: RayDataset, held: RayD
         t0 = time.perf_counter()
         render_views(model, views, work / f"renders_{label}")
         t1 = time.perf_counter()
-        render_orbit_video(model, cameras, work / f"orbit_{label}.mp4", stage.video_frames, stage.video_width)
-        t2 = time.perf_counter()
-        out[label] = {"heldout_s": t1 - t0, "heldout_views": views.num_images, "orbit_s": t2 - t1,
-                      "orbit_s_per_frame": (t2 - t1) / stage.video_frames}
-        print(f"  {label}: {views.num_images} held-out views {t1 - t0:.1f}s, orbit {t2 - t1:.1f}s "
-              f"({(t2 - t1) / stage.video_frames:.2f} s/frame)", flush=True)
+        done: list[float] = []
+
+        def on_frame(i: int, n: int) -> None:
+            done.append(time.perf_counter())
+            if len(done) >= orbit_frames:
+                raise _EnoughFrames
+
+        try:
+            render_orbit_video(model, cameras, work / f"orbit_{label}.mp4", stage.video_frames, stage.video_width,
+                               on_frame=on_frame)
+        except _EnoughFrames:
+            pass
+        per_frame = (done[-1] - t1) / len(done)
+        out[label] = {"heldout_s": t1 - t0, "heldout_views": views.num_images, "orbit_frames_timed": len(done),
+                      "orbit_s_per_frame": per_frame, "orbit_s": per_frame * stage.video_frames}
+        print(f"  {label}: {views.num_images} held-out views {t1 - t0:.1f}s, orbit {per_frame:.2f} s/frame "
+              f"(x {stage.video_frames} frames = {per_frame * stage.video_frames:.0f}s)", flush=True)
     model, _ = load_model(ckpt, "cpu")
     t0 = time.perf_counter()
     scores = evaluate_heldout(model, held, appearance)
     out["appearance_protocol"] = {"images": held.num_images, "seconds": time.perf_counter() - t0,
                                   "psnr": float(np.mean([s.psnr for s in scores]))}
     return out
+
+
+class _EnoughFrames(Exception):
+    pass
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,10 +154,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--holdout-every", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--burst", type=int, default=40, help="steps per measured burst")
+    ap.add_argument("--warmup", type=int, default=300, help="unmeasured steps before the bursts")
     ap.add_argument("--quality-steps", type=int, default=0, help="also train quiet and loaded to this many steps")
     ap.add_argument("--quality-cap-s", type=float, default=NerfStageConfig().trainer.time_budget_s)
     ap.add_argument("--eval-rays", type=int, default=16384)
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--orbit-frames", type=int, default=NerfStageConfig().video_frames,
+                    help="orbit frames to time (the stage's total is scaled from s/frame)")
     ap.add_argument("--work-dir", type=Path)
     ap.add_argument("--out", default=None, help="results JSON (default bench/results/nerf_load.json)")
     args = ap.parse_args(argv)
@@ -171,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(train_names)} training / {len(held_names)} held-out images at {w}x{h}")
     if not args.skip_throughput:
         print("== throughput (interleaved bursts)")
-        rows = throughput(stage.trainer, data, work, args.rounds, args.burst)
+        rows = throughput(stage.trainer, data, work, args.rounds, args.burst, args.warmup)
         results["throughput"] = {"rows": rows, **summarise(rows)}
     ckpt = work / "throughput.pt"
     if args.quality_steps > 0:
@@ -182,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     if ckpt.is_file():
         print("== rendering at the stage's defaults")
         views = load_dataset(cameras, image_dir, box, held_names[: stage.heldout_renders], config=data_cfg)
-        results["render"] = render_times(ckpt, cameras, views, held, stage, work, AppearanceConfig())
+        results["render"] = render_times(ckpt, cameras, views, held, stage, work, AppearanceConfig(), args.orbit_frames)
         if "quality" in results:
             train_s = results["quality"]["quiet"]["train_s"]
             r = results["render"]

@@ -70,6 +70,8 @@ def test_density_grid_marks_the_set_not_the_air(nerf_out, synthetic_episode):
     surface = sample_density(grid, visible_points(synthetic_episode, 1.0))
     air = sample_density(grid, visible_points(synthetic_episode, 0.5))  # seen through by the camera: empty
     assert np.median(surface) > 3 * np.median(air)
+    # the stage's own verdict on the grid travels with it: sparse points checked against the cameras' views
+    assert grid.quality is not None and grid.quality.points_checked > 100 and grid.quality.voxels_seen > 0
 
 
 def test_rerun_resumes_from_the_stored_checkpoint(nerf_out, synthetic_episode):

@@ -142,7 +142,7 @@ def test_the_default_preset_is_the_configs_defaults_and_keeps_them_under_an_over
     # a nested override replaces the nested default model: the preset carries the stage's own nested defaults
     conf = nerf.make_config({"data": {"use_masks": False}, "trainer": {"max_steps": 10}})
     assert conf.data.downscale == 4.0 and conf.data.use_masks is False
-    assert conf.trainer.time_budget_s == 600.0 and conf.trainer.max_steps == 10
+    assert conf.trainer.time_budget_s == 3600.0 and conf.trainer.max_steps == 10
 
 
 def readme_presets() -> dict[tuple[str, str], dict]:
@@ -162,6 +162,7 @@ def test_presets_are_what_the_readme_documents():
     assert sfm.make_config(preset="quick").max_num_features == 4096
     assert sfm.make_config(preset="quality").max_image_size == 3200
     quick = nerf.make_config(preset="quick")
-    assert (quick.data.downscale, quick.trainer.time_budget_s, quick.grid_resolution) == (8.0, 120.0, 64)
-    assert nerf.make_config(preset="quality").trainer.time_budget_s == 3600.0
+    assert (quick.data.downscale, quick.trainer.max_steps, quick.trainer.time_budget_s, quick.grid_resolution) == (
+        8.0, 1000, 600.0, 64)
+    assert nerf.make_config(preset="quality").trainer.max_steps == 20000
     assert ingest.make_config(preset="quick").sample_fps == 0.25
