@@ -181,9 +181,11 @@ class NerfStageConfig(StrictModel):
     trainer: TrainerConfig = TrainerConfig(max_steps=5000, time_budget_s=3600.0)
     grid_resolution: int = Field(128, ge=2)
     grid_quality: GridQualityConfig = GridQualityConfig()  # when the human fitter may trust the grid
-    heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
+    # Renders after training cost at most a tenth of the training at the defaults: 2 held-out views at the training
+    # resolution and 24 orbit frames 160 px wide are ~0.5 M rays, against 5,000 steps x 256 rays with gradients.
+    heldout_renders: int = Field(2, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True
     video: bool = True  # orbit video of the set (nerf/orbit.mp4)
-    video_frames: int = Field(48, ge=2)
-    video_width: int = Field(320, ge=16)  # pixels; height from the median camera's aspect
+    video_frames: int = Field(24, ge=2)
+    video_width: int = Field(160, ge=16)  # pixels; height from the median camera's aspect
     checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
