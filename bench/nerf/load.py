@@ -39,8 +39,9 @@ THREADS = ("1", "2", "auto")
 
 
 def trainer_config(base: TrainerConfig, steps: int, threads: str, cap_s: float | None) -> TrainerConfig:
-    return base.model_copy(update={
+    return base.model_copy(update={  # "auto" here may take both cores: the governor at work
         "max_steps": steps, "time_budget_s": cap_s, "threads": threads if threads == "auto" else int(threads),
+        "max_threads": max(2, base.max_threads),
         "eval_interval": 10**9, "checkpoint_interval": 10**9, "log_interval": 10**9})
 
 

@@ -129,7 +129,9 @@ class TrainerConfig(StrictModel):
     # Torch intra-op threads while training: "auto" takes the cores other processes leave free (measured before
     # training and every `threads_check_s`), at most `max_threads`; two threads on one free core collapse.
     threads: int | Literal["auto"] = "auto"
-    max_threads: int = Field(2, ge=1)
+    # 1: at 256 rays a step the kernels are too small for a second thread (fox, quiet 2-core machine: 2 threads made
+    # 456 steps a minute, about what 1 thread makes); raise it where bench/nerf/load.py shows 2_over_1_quiet >= 1.6.
+    max_threads: int = Field(1, ge=1)
     threads_check_s: float = Field(10.0, gt=0.0)
     checkpoint_interval: int = Field(500, ge=1)  # steps
     eval_interval: int = Field(250, ge=1)  # steps between curve points
