@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import Field, model_validator
 
 from shared.contracts.scene import SceneBoxConfig
+from shared.geometry.grid_quality import GridQualityConfig
 from shared.stage_contract import StrictModel
 
 Background = Literal["black", "white", "gray", "random"]
@@ -70,6 +71,9 @@ class HashModelConfig(StrictModel):
     prepass_max_keep: float = Field(0.6, gt=0.0, le=1.0)
     prepass_retry: int = Field(16, ge=1)
     transient_start_step: int = Field(500, ge=0)  # static-only (plain MSE) before: β would swallow everything
+    # Static renders outside training march this many steps at a time and drop every ray that became opaque
+    # (early termination); 0 marches the whole ray at once, as training does.
+    render_segment_steps: int = Field(32, ge=0)
     near_min: float = Field(0.02, ge=0.0)  # model units in front of the camera centre
     embedding_lr_factor: float = Field(0.1, gt=0.0)
     train_background: Background = "random"
@@ -109,13 +113,26 @@ class LossConfig(StrictModel):
 class TrainerConfig(StrictModel):
     model: ModelConfig = Field(default_factory=HashModelConfig)  # a factory: no object default in the JSON schema, which client generators refuse
     loss: LossConfig = LossConfig()
+    # The budget is work, not time: `max_steps` (or an earlier plateau) is the target and the learning-rate schedule
+    # runs over it, so a busy machine takes longer for the same set; `time_budget_s` only caps the training time
+    # and, when it cuts training short, the stage warns with the steps reached and the PSNR measured.
     max_steps: int = Field(30000, ge=1)
     # CPU-tuned: many small steps beat few big ones (fox, 1 thread: 256 rays/step, lr 2e-2 was best).
     batch_rays: int = Field(256, ge=1)
     lr: float = Field(2e-2, gt=0.0)
     lr_final_ratio: float = Field(0.1, gt=0.0, le=1.0)  # exponential decay over the run (steps or budget)
     warmup_steps: int = Field(20, ge=0)
-    time_budget_s: float | None = Field(None, gt=0.0)  # training compute time; evaluation is not counted
+    time_budget_s: float | None = Field(None, gt=0.0)  # cap on training time; evaluation is not counted
+    # Stop early once the curve metric gained less than `plateau_db` over the last `plateau_points` curve points.
+    plateau_db: float | None = Field(None, gt=0.0)
+    plateau_points: int = Field(4, ge=2)
+    # Torch intra-op threads while training: "auto" takes the cores other processes leave free (measured before
+    # training and every `threads_check_s`), at most `max_threads`; two threads on one free core collapse.
+    threads: int | Literal["auto"] = "auto"
+    # 1: at 256 rays a step the kernels are too small for a second thread (fox, quiet 2-core machine: 2 threads made
+    # 456 steps a minute, about what 1 thread makes); raise it where bench/nerf/load.py shows 2_over_1_quiet >= 1.6.
+    max_threads: int = Field(1, ge=1)
+    threads_check_s: float = Field(10.0, gt=0.0)
     checkpoint_interval: int = Field(500, ge=1)  # steps
     eval_interval: int = Field(250, ge=1)  # steps between curve points
     eval_every_s: float | None = Field(None, gt=0.0)  # or: training seconds between curve points
@@ -163,11 +180,14 @@ class NerfStageConfig(StrictModel):
     views: ViewSelectionConfig = ViewSelectionConfig()
     data: DataConfig = DataConfig(downscale=4.0)
     scene_box: SceneBoxConfig = SceneBoxConfig()
-    trainer: TrainerConfig = TrainerConfig(time_budget_s=600.0)
+    trainer: TrainerConfig = TrainerConfig(max_steps=5000, time_budget_s=3600.0)
     grid_resolution: int = Field(128, ge=2)
-    heldout_renders: int = Field(4, ge=0)  # registered frames not trained on, rendered for a look
+    grid_quality: GridQualityConfig = GridQualityConfig()  # when the human fitter may trust the grid
+    # Renders after training cost at most a tenth of the training at the defaults: 2 held-out views at the training
+    # resolution and 24 orbit frames 160 px wide are ~0.5 M rays, against 5,000 steps x 256 rays with gradients.
+    heldout_renders: int = Field(2, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True
     video: bool = True  # orbit video of the set (nerf/orbit.mp4)
-    video_frames: int = Field(48, ge=2)
-    video_width: int = Field(320, ge=16)  # pixels; height from the median camera's aspect
+    video_frames: int = Field(24, ge=2)
+    video_width: int = Field(160, ge=16)  # pixels; height from the median camera's aspect
     checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
