@@ -24,19 +24,20 @@ PIPELINE = (Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS)
 
 
 class DemoVariant(BaseModel):
-    """The episode and the pipeline options of one demo size (the product's `quick` preset, a NeRF time budget)."""
+    """The episode and the pipeline options of one demo size (the product's `quick` preset: its NeRF trains to a
+    number of steps, so a busy machine takes longer for the same result instead of a worse one)."""
 
     episode: SitcomEpisodeConfig
     options: dict
 
 
 DEFAULT = DemoVariant(episode=SitcomEpisodeConfig(),
-                      options={"preset": "quick", "nerf": {"heldout_renders": 3, "trainer": {"time_budget_s": 90.0}}})
+                      options={"preset": "quick", "nerf": {"heldout_renders": 3}})
 QUICK = DemoVariant(
     episode=SitcomEpisodeConfig(n_actors=2, n_cameras=3, n_shots=4, shot_seconds=(1.0, 2.0), width=480, height=270,
                                 fps=2.0),
     options={"preset": "quick", "nerf": {"heldout_renders": 2, "video": False, "mesh": False,
-                                         "trainer": {"time_budget_s": 25.0}}})
+                                         "trainer": {"max_steps": 300}}})
 
 
 def _fmt(value, unit: str = "", digits: int = 2) -> str:
