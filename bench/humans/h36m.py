@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> dict:
     with open(H36M / "cameras.pkl", "rb") as fh:
         cams = pickle.load(fh)
     model = AnnyBody(AnnyConfig(cache_dir=Path(args.anny_cache) if args.anny_cache else None))
-    mcfg = MonocularConfig(use_shape=False, use_structure=False)
+    mcfg = MonocularConfig(use_shape=False, use_structure=False, use_support=True)  # metric world: the floor holds
     rows = []
     with KeypointDetector(KeypointsConfig()) as kd:
         for n, imgname in enumerate(data["imgname"]):

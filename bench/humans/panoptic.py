@@ -171,7 +171,7 @@ def monocular_heads(model, cams: list[Camera], people_by_instant: dict[str, list
         ref = [triangulated(cams, dets, gt[n])[face] for n in range(len(gt))]
         for label, support in (("floor", floor), ("none", None)):
             fit = fit_monocular(model, [cams[v] for _, v in items], [dets[v][gt[n][v]] for n, v in items], None,
-                                MonocularConfig(use_shape=False, use_structure=False), support=support)
+                                MonocularConfig(use_shape=False, use_structure=False, use_support=True), support=support)
             for k, (n, v) in enumerate(items):
                 ok = np.isfinite(ref[n]).all(-1)
                 if not ok.any():

@@ -75,20 +75,25 @@ def seen_points(episode: Path, cameras: CamerasFile, names: list[str], stride: i
     frames = cameras.by_name()
     out = []
     for name in names:
-        stem = Path(name).stem
-        depth = np.load(episode / "ground_truth" / "depth" / f"{stem}.npy")
-        person = cv2.imread(str(episode / "masks" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE)
-        rows, cols = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-        z = depth[rows, cols]
-        keep = np.isfinite(z) & (z > 0)
-        if person is not None:
-            keep &= person[rows, cols] <= 127
-        pix = np.stack([cols[keep] + 0.5, rows[keep] + 0.5, np.ones(int(keep.sum()))], axis=1)
-        frame = frames[name]
-        cam = (pix @ np.linalg.inv(frame.K()).T) * z[keep][:, None]
-        c2w = frame.c2w()
-        out.append(cam @ c2w[:3, :3].T + c2w[:3, 3])
+        rays, z = set_pixel_rays(episode, frames[name], name, stride)
+        c2w = frames[name].c2w()
+        out.append((rays * z[:, None]) @ c2w[:3, :3].T + c2w[:3, 3])
     return np.concatenate(out)
+
+
+def set_pixel_rays(episode: Path, frame, name: str, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-space rays (z = 1) through every `stride`-th pixel centre where the true depth of the set is known and
+    no person covers it, and that true depth (camera z)."""
+    stem = Path(name).stem
+    depth = np.load(episode / "ground_truth" / "depth" / f"{stem}.npy")
+    person = cv2.imread(str(episode / "masks" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE)
+    rows, cols = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
+    z = depth[rows, cols]
+    keep = np.isfinite(z) & (z > 0)
+    if person is not None:
+        keep &= person[rows, cols] <= 127
+    pix = np.stack([cols[keep] + 0.5, rows[keep] + 0.5, np.ones(int(keep.sum()))], axis=1)
+    return pix @ np.linalg.inv(frame.K()).T, z[keep]
 
 
 def visible_from_cameras(points: np.ndarray, episode: Path, cameras: CamerasFile, names: list[str],
@@ -119,18 +124,9 @@ def ray_depth_errors(grid: DensityGrid, episode: Path, cameras: CamerasFile, nam
     frames = cameras.by_name()
     errors = []
     for name in names:
-        stem = Path(name).stem
-        depth = np.load(episode / "ground_truth" / "depth" / f"{stem}.npy")
-        person = cv2.imread(str(episode / "masks" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE)
-        rows, cols = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-        z = depth[rows, cols]
-        keep = np.isfinite(z) & (z > 0)
-        if person is not None:
-            keep &= person[rows, cols] <= 127
         frame = frames[name]
-        pix = np.stack([cols[keep] + 0.5, rows[keep] + 0.5, np.ones(int(keep.sum()))], axis=1)
-        cam = pix @ np.linalg.inv(frame.K()).T  # z = 1
-        true_t = z[keep] * np.linalg.norm(cam, axis=1)
+        cam, z = set_pixel_rays(episode, frame, name, stride)
+        true_t = z * np.linalg.norm(cam, axis=1)
         c2w = frame.c2w()
         dirs = (cam / np.linalg.norm(cam, axis=1, keepdims=True)) @ c2w[:3, :3].T
         origins = np.broadcast_to(c2w[:3, 3], dirs.shape)

@@ -86,7 +86,7 @@ def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageCont
 def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
                  cams: Sequence[Camera]) -> supports.SupportSurfaces | None:
     """The floor and furniture tops that hold monocular bodies: from the density grid when the NeRF
-    stage made one, else the floor of the SfM points; gravity from the cameras' mean up."""
+    stage made one it trusts, else the floor of the SfM points; gravity from the cameras' mean up."""
     mono = conf.monocular
     if not (mono.use_support and mono.use_camera) or not cams:
         return None
@@ -99,7 +99,10 @@ def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContex
     if outputs.exists(conf.density_grid_key):
         try:
             grid = DensityGrid.load(outputs.get_file(conf.density_grid_key, work_dir / "density_grid.npz"))
-            found = supports.from_density(grid, up, mono.support, cams)
+            if grid.quality is not None and not grid.quality.trusted:  # fog would read as floors and tables
+                ctx.warn("the density grid is not trusted: support surfaces from the SfM points instead")
+            else:
+                found = supports.from_density(grid, up, mono.support, cams)
         except InputError as exc:
             ctx.warn(f"the density grid could not give support surfaces ({exc.message})")
     if found is None and outputs.exists(keys.SPARSE_POINTS):

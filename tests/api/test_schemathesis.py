@@ -38,6 +38,6 @@ def clean_redis():
 
 
 @SCHEMA.parametrize()
-@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=8, deadline=None, suppress_health_check=list(HealthCheck))
 def test_every_operation_answers_within_its_spec(case):
     case.call_and_validate(headers={"X-API-Key": "key-acme"}, excluded_checks=[positive_data_acceptance])

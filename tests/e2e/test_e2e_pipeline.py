@@ -62,6 +62,8 @@ def write_openpose(episode, folder: Path) -> dict[str, list[int]]:
             params.orient = params.orient.clone()
             params.orient[k] = torch.tensor([0.0, 0.0, pose.yaw])
             joints = body(params).joints.double().numpy()[k]
+            # standing on the room's floor, as people do (the monocular fit uses the floor as ground contact)
+            joints[:, 2] += episode.scene.room.lo()[2] - joints[:, 2].min()
             in_cam = joints @ w2c[:3, :3].T + w2c[:3, 3]
             uv = in_cam @ np.asarray(cam.intrinsics).T
             xy = uv[:, :2] / uv[:, 2:3]
@@ -132,7 +134,9 @@ def test_every_stage_runs_through_its_queue(stack: Stack, synthetic_episode):
 
     humans = HumansFile.model_validate_json(artifact("humans", "humans/humans.json"))
     people = PeopleFile.model_validate_json(artifact("humans", "humans/people.json"))
-    assert humans.structure_term  # the humans stage used the NeRF's density grid
+    # 60 steps leave fog: the grid carries the nerf stage's verdict, and the humans stage follows it
+    assert grid.quality is not None
+    assert humans.structure_term == grid.quality.trusted, (grid.quality, humans.structure_term)
     fitted = {f.image_name: f.people for f in humans.frames}
     assert all(len(fitted.get(name, [])) <= len(ids) for name, ids in written.items())  # nobody made up
     found = sum(len(p) for p in fitted.values())

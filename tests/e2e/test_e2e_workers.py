@@ -277,8 +277,10 @@ def test_a_generated_client_drives_submit_poll_fetch(stack: Stack, synthetic_epi
         shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
         client = AuthenticatedClient(base_url=stack.url(""), token=HEADERS["X-API-Key"], prefix="",
                                      auth_header_name="X-API-Key", timeout=httpx.Timeout(60))
+        # known cameras (the SfM stage aligns them instead of reconstructing): the client is under test, not SfM
+        cameras = json.loads(synthetic_episode.cameras.to_json())
         body = EpisodeCreate.from_dict({"source": {"kind": "folder", "path": str(folder)}, "stages": ["sfm"],
-                                        "options": FAST_SFM})
+                                        "options": FAST_SFM, "cameras": cameras})
         created = create_episode_v1_episodes_post.sync(client=client, body=body)
         assert isinstance(created, EpisodeCreated), created
         deadline = time.time() + 400

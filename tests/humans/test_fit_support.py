@@ -73,7 +73,7 @@ def test_floor_pins_monocular_depth(body):
     cam = look_at([0.4, -4.5, 1.5], [0.0, 0.0, 0.9])
     person = person_from_joints(cam, joints)
     floor = supports.from_points(_floor_grid(), supports.cameras_up([cam]), cameras=[cam])
-    cfg = MonocularConfig(use_shape=False, use_structure=False, flip="off")
+    cfg = MonocularConfig(use_shape=False, use_structure=False, flip="off", use_support=True)
     depth = lambda j: cam.to_camera(j[[11, 12]].mean(0)[None])[0, 2]  # noqa: E731 pelvis depth
     placed = fit_monocular(body, [cam], [person], None, cfg, support=floor)
     free = fit_monocular(body, [cam], [person], None, cfg)
