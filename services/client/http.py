@@ -21,7 +21,6 @@ from pydantic import BaseModel, TypeAdapter
 from services.api.schemas import ArtifactOut, EpisodeCreated, EpisodeOut, ErrorResponse, JobOut
 from services.pipeline.options import PipelineOptions
 from shared.contracts.cameras import CamerasFile
-from shared.contracts.jobs import JobState
 from shared.stage_contract import StrictModel
 
 RETRIED_STATUS = frozenset({502, 503, 504})
@@ -162,10 +161,6 @@ class Sitcoms3dClient:
 def stage_jobs(client: Sitcoms3dClient, pipeline: JobOut) -> Iterator[JobOut]:
     for child in pipeline.children:
         yield client.job(child)
-
-
-def succeeded(job: JobOut) -> bool:
-    return job.state == JobState.SUCCEEDED
 
 
 def _api_error(response: httpx.Response) -> ApiError:
