@@ -105,6 +105,18 @@ class FrameHumans(StrictModel):
     skipped: list[str] = Field(default_factory=list, description="detections not fitted, with the reason")
 
 
+class WorldScale(StrictModel):
+    """How the camera world's unit relates to metres. `joints_world`, `transl` and the cameras' centres share the
+    world's unit; `metres_per_unit` turns them into metres (1.0 where the world is metric)."""
+
+    metres_per_unit: float = Field(gt=0.0)
+    source: Literal["shot_changes", "supplied_metric", "assumed"] = Field(
+        description="shot_changes: measured from people seen by two registered cameras at shot changes; "
+                    "supplied_metric: the cameras were supplied in metres; assumed: nothing measured it (1.0)")
+    samples: int = Field(0, ge=0, description="measurements the estimate is the median of")
+    spread: float | None = Field(None, ge=0.0, description="relative spread (MAD / median) of those measurements")
+
+
 class HumansFile(StrictModel):
     """`humans/humans.json`: every frame of cameras.json, in time order, with its fitted people."""
 
@@ -114,6 +126,7 @@ class HumansFile(StrictModel):
     pose_bones: list[str]
     shape_names: list[str]
     structure_term: bool = Field(description="whether E_structure (NeRF density grid) was used")
+    world_scale: WorldScale | None = Field(None, description="the world's unit in metres (absent in older files)")
     frames: list[FrameHumans]
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
