@@ -17,4 +17,6 @@ if ! command -v chromium >/dev/null 2>&1 && [[ "$(id -u)" == "0" ]] && command -
     || echo "chromium could not be installed: the browser test will skip"
 fi
 venv="${SITCOMS3D_VENV:-.venv}"
-exec "$venv/bin/python" -m pytest "$@"
+# Two pytest-xdist workers (the machine's two cores; NeRF tests train on one thread each), each test file whole on
+# one worker so its module fixtures are built once. SITCOMS3D_TEST_WORKERS=0 runs in one process.
+exec "$venv/bin/python" -m pytest -n "${SITCOMS3D_TEST_WORKERS:-2}" --dist loadfile "$@"

@@ -1,4 +1,5 @@
-"""Shared fixtures. Tests talk to the real Redis on 127.0.0.1:6379 (db 15, cleaned) and real worker processes."""
+"""Shared fixtures. Tests talk to the real Redis on 127.0.0.1:6379 (cleaned dbs, see `redis_db_url`) and real worker
+processes. scripts/test.sh runs the suite on two pytest-xdist workers, each test file on one of them."""
 
 from __future__ import annotations
 
@@ -12,7 +13,25 @@ import redis
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
-TEST_REDIS_URL = os.environ.get("SITCOMS3D_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+
+
+def xdist_worker() -> int:
+    """This process's pytest-xdist worker number (0 without xdist)."""
+    return int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+
+
+def redis_db_url(db: int) -> str:
+    """Redis db `db` (8-15) of the shared server for the first (or only) pytest process, db - 8 for the second:
+    test files that flush their db never share it with a file running beside them."""
+    if not 8 <= db <= 15:
+        raise ValueError(f"test Redis dbs are 8-15, got {db}")
+    worker = xdist_worker()
+    if worker > 1:
+        raise RuntimeError("the test suite's Redis dbs are split for two pytest-xdist workers at most (-n 2)")
+    return f"redis://127.0.0.1:6379/{db - 8 * worker}"
+
+
+TEST_REDIS_URL = os.environ.get("SITCOMS3D_TEST_REDIS_URL") or redis_db_url(15)
 
 
 def shared_data(*parts: str) -> Path:

@@ -16,7 +16,9 @@ from services.humans.config import HumansStageConfig
 from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
 from services.humans.keypoints.config import KeypointsConfig
-from services.humans.keypoints.sources import KeypointDetector, SourceFrame, decode_rgb, precomputed_keypoints
+from services.humans.keypoints.sources import (DetectionTiming, KeypointDetector, SourceFrame, decode_rgb,
+                                              precomputed_keypoints)
+from services.persons.recovery import FreshOnFailure, ModelFailure
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
@@ -131,11 +133,13 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
         found = precomputed_keypoints(conf, episode_dir, _source_frames(frames, index), ctx.warn, check)
         return found, {"keypoints_s": time.perf_counter() - t0}
     out: dict[str, KeypointFrame] = {}
-    with KeypointDetector(conf) as detector:
+    timing = DetectionTiming()
+    detector = FreshOnFailure(lambda: KeypointDetector(conf, timing))
+    try:
         for k, frame in enumerate(frames):
             check(k, frame.image_name)
             if k and frame.shot != frames[k - 1].shot:
-                detector.new_sequence()  # the left/right track check compares within a shot only
+                detector.model.new_sequence()  # the left/right track check compares within a shot only
             key = keys.FRAMES_PREFIX + frame.image_name
             if not outputs.exists(key):
                 ctx.warn(f"frame {frame.image_name} is not in the store: no people there")
@@ -147,10 +151,25 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
                 ctx.warn(f"{exc.message}: no people there")
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
                 continue
-            out[frame.image_name] = detector.detect(rgb, frame.image_name)
-        t = detector.timing
-        return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
-                     "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s}
+            out[frame.image_name] = _detect(detector, rgb, frame.image_name, ctx)
+    finally:
+        detector.close()
+    t = timing
+    return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
+                 "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s}
+
+
+def _detect(detector: FreshOnFailure[KeypointDetector], rgb: np.ndarray, name: str, ctx: StageContext) -> KeypointFrame:
+    """One frame's keypoints; a model failing on it is restarted and tried again, and failing twice leaves the
+    frame without people (a warning), not the stage failed."""
+    def retried(reason: str) -> None:
+        ctx.warn(f"frame {name}: the keypoint model failed ({reason}); retried on a fresh instance")
+
+    try:
+        return detector.call(lambda d: d.detect(rgb, name), on_retry=retried)
+    except ModelFailure as exc:
+        ctx.warn(f"frame {name}: the keypoint model failed twice ({exc}): no people there")
+        return KeypointFrame(image=name)
 
 
 def pinhole_people(people: Sequence[PersonKeypoints], frame: CameraFrame) -> list[PersonKeypoints]:

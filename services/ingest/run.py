@@ -12,6 +12,7 @@ from services.ingest.frames import IMREAD_FLAGS, WrittenFrame, sample_frames
 from services.ingest.scan import EpisodeScan, MediaKind, scan_episode
 from services.ingest.shots import Shot, detect_video_shots, image_shots, video_stems
 from services.persons.masker import Masker, build_masker
+from services.persons.recovery import FreshOnFailure, ModelFailure
 from shared.contracts.frames import FrameIndex, FrameRecord
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -115,7 +116,8 @@ def _write_masks(
     masks_dir: Path,
     report: _Reporter,
 ) -> list[FrameRecord]:
-    masker: Masker | None = None if config.masker == "none" else build_masker(config.masker, config.masker_config())
+    masker: FreshOnFailure[Masker] | None = None if config.masker == "none" else FreshOnFailure(
+        lambda: build_masker(config.masker, config.masker_config()))
     media = {m.name: m for m in scan.media}
     records = []
     try:
@@ -132,7 +134,7 @@ def _write_masks(
                 if image is None:
                     report.warn(f"frame {frame.image_name} could not be read back for masking; it has no mask")
                 else:
-                    mask = masker.mask(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+                    mask = _mask_frame(masker, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.image_name, report)
             mask_name = None
             if mask is not None:
                 mask_name = mask_name_for(frame.image_name)
@@ -147,10 +149,22 @@ def _write_masks(
                 )
             )
     finally:
-        close = getattr(masker, "close", None)
-        if callable(close):
-            close()
+        if masker is not None:
+            masker.close()
     return records
+
+
+def _mask_frame(masker: FreshOnFailure[Masker], rgb: np.ndarray, image_name: str, report: _Reporter) -> np.ndarray | None:
+    """The frame's person mask; a masker model failing on it is restarted and tried again, and failing twice
+    leaves the frame unmasked (a warning: its features on people may enter SfM), not the stage failed."""
+    def retried(reason: str) -> None:
+        report.warn(f"frame {image_name}: the person masker failed ({reason}); retried on a fresh instance")
+
+    try:
+        return masker.call(lambda m: m.mask(rgb), on_retry=retried)
+    except ModelFailure as exc:
+        report.warn(f"frame {image_name}: the person masker failed twice ({exc}); the frame has no person mask")
+        return None
 
 
 def _load_user_mask(path: Path, original_shape: tuple[int, int], frame: WrittenFrame, report: _Reporter) -> np.ndarray | None:

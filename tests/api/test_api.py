@@ -17,9 +17,9 @@ from services.api.openapi import render, spec_document
 from shared.config import Settings, TenantSources
 from shared.contracts.jobs import Stage
 from shared.jobs.repository import JobRepository
-from tests.conftest import REPO_ROOT
+from tests.conftest import REPO_ROOT, redis_db_url
 
-API_REDIS = "redis://127.0.0.1:6379/14"
+API_REDIS = redis_db_url(14)
 ACME = {"X-API-Key": "key-acme"}
 GLOBEX = {"X-API-Key": "key-globex"}
 

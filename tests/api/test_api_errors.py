@@ -14,10 +14,10 @@ from fastapi.testclient import TestClient
 from services.api.main import create_app
 from services.api.openapi import spec_document
 from shared.config import Settings
-from tests.conftest import free_port
+from tests.conftest import free_port, redis_db_url
 from tests.api.test_api import jpeg_bytes, make_folder, post_folder
 
-API_REDIS = "redis://127.0.0.1:6379/11"
+API_REDIS = redis_db_url(11)
 ACME = {"X-API-Key": "key-acme"}
 BEYOND_64_BIT = str(2**64 + 1)
 RENDER = {"width": 8, "height": 8, "fx": 8.0, "fy": 8.0, "cx": 4.0, "cy": 4.0,

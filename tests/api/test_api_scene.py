@@ -22,8 +22,9 @@ from shared.contracts import artifacts as keys
 from shared.contracts.scene import NerfTraining, SceneInfo, SelectedViews
 from shared.stage_context import SilentContext
 from tests.nerf.nerf_testkit import dataset_of, make_scene, small_trainer_config
+from tests.conftest import redis_db_url
 
-API_REDIS = "redis://127.0.0.1:6379/12"
+API_REDIS = redis_db_url(12)
 ACME = {"X-API-Key": "key-acme"}
 GLOBEX = {"X-API-Key": "key-globex"}
 

@@ -21,8 +21,9 @@ from shared.jobs.repository import JobRepository
 from shared.store import build_store
 from shared.store.base import PrefixedStore
 from tests.api.test_api import jpeg_bytes
+from tests.conftest import redis_db_url
 
-SOURCES_REDIS = "redis://127.0.0.1:6379/12"
+SOURCES_REDIS = redis_db_url(12)
 TA = {"X-API-Key": "key-ta"}
 TB = {"X-API-Key": "key-tb"}
 

@@ -27,8 +27,9 @@ from shared.stage_contract import StageRun
 from shared.store.local import LocalStore
 from evaluation.humans.synthetic import look_at_camera as look_at, random_bodies
 from tests.humans.test_glb import read_glb
+from tests.conftest import redis_db_url
 
-API_REDIS = "redis://127.0.0.1:6379/13"
+API_REDIS = redis_db_url(13)
 ACME = {"X-API-Key": "key-acme"}
 GLOBEX = {"X-API-Key": "key-globex"}
 

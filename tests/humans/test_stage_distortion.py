@@ -23,9 +23,9 @@ from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.keypoints import NUM_JOINTS, PersonKeypoints
 from shared.contracts.scene import SceneBox
 from shared.geometry.distortion import undistort_image
-from tests.conftest import REPO_ROOT
+from tests.conftest import REPO_ROOT, redis_db_url
 
-API_REDIS = "redis://127.0.0.1:6379/13"
+API_REDIS = redis_db_url(13)
 ACME = {"X-API-Key": "key-acme"}
 K = np.array([[400.0, 0.0, 320.0], [0.0, 400.0, 240.0], [0.0, 0.0, 1.0]])
 DIST = [-0.25, 0.08, 0.001, -0.0015, -0.01]  # a wide lens' barrel distortion, OpenCV's order k1 k2 p1 p2 k3

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import logging
 import os
 import time
@@ -91,6 +92,18 @@ def _anny_cache(path: Path) -> Iterator[None]:
         anny.paths.set_anny_cache_path(previous)
 
 
+@contextlib.contextmanager
+def _build_lock(path: Path) -> Iterator[None]:
+    """One process at a time builds or reads the cache: two workers (or test processes) starting together on a
+    clean machine would otherwise both write it."""
+    with open(path / ".build.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def load_anny_model(cache_dir: Path | None = None):
     """Build (first time: ~1 min, ~1.8 GB RAM, ~790 MB written to the cache) or load (~0.4 s) anny."""
     try:
@@ -100,7 +113,7 @@ def load_anny_model(cache_dir: Path | None = None):
     path = Path(cache_dir) if cache_dir is not None else default_anny_cache_dir()
     path.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with _anny_cache(path):
+    with _build_lock(path), _anny_cache(path):
         # Plain-torch LBS: avoids importing warp (CUDA probing, kernel compilation); our own forward
         # never calls anny's skinning anyway.
         model = anny.Anny(skinning_method="lbs")

@@ -145,7 +145,7 @@ class KeypointDetector:
     Frames passed to `detect` one after another are taken as a sequence: the left/right check compares
     each detection with the previous frame's (laterality.py). Call `new_sequence()` between videos."""
 
-    def __init__(self, conf: KeypointsConfig) -> None:
+    def __init__(self, conf: KeypointsConfig, timing: DetectionTiming | None = None) -> None:
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
         from services.persons.detector import PersonDetector
 
@@ -155,13 +155,16 @@ class KeypointDetector:
             low = min(low, conf.candidate_score_threshold)
         self.detector = PersonDetector(conf.detector.model_copy(update={"score_threshold": low}))
         self.pose = BlazePoseEstimator(conf.blazepose)
-        self.timing = DetectionTiming()
+        self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
         self._track = TrackMemory(conf.laterality.max_gap)
 
     def __enter__(self) -> "KeypointDetector":
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
         self.pose.close()
 
     def new_sequence(self) -> None:

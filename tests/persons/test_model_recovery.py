@@ -1,0 +1,116 @@
+"""A third-party model failing on one frame (MediaPipe's XNNPack "failed to reshape runtime" took the SfM stage
+down) is restarted and tried again; failing twice is a warning for that frame, and the stage goes on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.ingest import run as ingest_run
+from services.ingest.config import IngestConfig
+from services.persons.recovery import FreshOnFailure, ModelFailure
+from shared.errors import InputError
+from shared.stage_context import SilentContext
+from tests.ingest.test_ingest import write_image
+
+
+class FlakyModel:
+    """Fails on the inputs named in `bad` (a shared dict: how many more times each one fails)."""
+
+    def __init__(self, bad: dict) -> None:
+        self.bad, self.closed = bad, False
+
+    def mask(self, rgb: np.ndarray) -> np.ndarray:
+        key = int(rgb[0, 0, 0])
+        if self.bad.get(key, 0) > 0:
+            self.bad[key] -= 1
+            raise RuntimeError("failed to reshape runtime")
+        return np.full(rgb.shape[:2], 255, np.uint8)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_a_call_failing_once_is_retried_on_a_fresh_instance():
+    bad = {7: 1}
+    built: list[FlakyModel] = []
+    slot = FreshOnFailure(lambda: built.append(FlakyModel(bad)) or built[-1])
+    notes: list[str] = []
+    out = slot.call(lambda m: m.mask(np.full((4, 4, 3), 7, np.uint8)), on_retry=notes.append)
+    assert out.shape == (4, 4) and slot.retries == 1
+    assert len(built) == 2 and built[0].closed and not built[1].closed
+    assert notes == ["RuntimeError: failed to reshape runtime"]
+
+
+def test_a_call_failing_twice_is_a_model_failure_and_an_input_error_is_not_retried():
+    slot = FreshOnFailure(lambda: FlakyModel({7: 5}))
+    with pytest.raises(ModelFailure, match="again on a fresh instance"):
+        slot.call(lambda m: m.mask(np.full((4, 4, 3), 7, np.uint8)))
+
+    def bad_input(_model):
+        raise InputError("not an image")
+
+    fresh = FreshOnFailure(lambda: FlakyModel({}))
+    with pytest.raises(InputError):
+        fresh.call(bad_input)
+    assert fresh.retries == 0
+
+
+def test_ingest_masks_every_frame_when_the_masker_fails_once_and_warns_where_it_fails_twice(tmp_path: Path,
+                                                                                       monkeypatch):
+    folder = tmp_path / "ep"
+    folder.mkdir()
+    for name, grey in (("a.jpg", 40), ("b.jpg", 120), ("c.jpg", 200)):
+        write_image(folder / name, colour=(grey, grey, grey), size=(64, 48))
+    # a frame is named by its top-left grey as read back (JPEG moves it a little)
+    grey = {name: int(cv2.imread(str(folder / name))[0, 0, 0]) for name in ("a.jpg", "b.jpg", "c.jpg")}
+    bad = {grey["b.jpg"]: 1, grey["c.jpg"]: 2}  # b fails once: retried, masked; c fails twice: a warning, no mask
+    monkeypatch.setattr(ingest_run, "build_masker", lambda name, config: FlakyModel(bad))
+    ctx = SilentContext()
+    index = ingest_run.ingest_episode(folder, IngestConfig(masker="boxes"), tmp_path / "frames", tmp_path / "masks", ctx)
+
+    masks = {f.image_name: f.mask_name for f in index.frames}
+    assert masks["a.jpg"] is not None and masks["b.jpg"] is not None and masks["c.jpg"] is None
+    assert any("b.jpg" in w and "retried on a fresh instance" in w for w in ctx.warnings), ctx.warnings
+    assert any("c.jpg" in w and "failed twice" in w and "no person mask" in w for w in ctx.warnings), ctx.warnings
+
+
+def test_the_humans_stage_keypoints_go_on_when_the_keypoint_model_fails(tmp_path: Path, monkeypatch):
+    from services.humans import inputs
+    from services.humans.keypoints.config import KeypointsConfig
+    from shared.contracts import artifacts as keys
+    from shared.contracts.cameras import CameraFrame
+    from shared.contracts.keypoints import KeypointFrame
+    from shared.store.local import LocalStore
+
+    store = LocalStore(tmp_path / "store")
+    frames = []
+    for name, grey in (("a.png", 40), ("b.png", 120), ("c.png", 200)):
+        ok, png = cv2.imencode(".png", np.full((24, 32, 3), grey, np.uint8))
+        store.put_bytes(keys.FRAMES_PREFIX + name, png.tobytes())
+        frames.append(CameraFrame(image_name=name, width=32, height=24, shot="s0"))
+    bad = {120: 1, 200: 2}
+
+    class FlakyDetector:
+        def __init__(self, conf, timing) -> None:
+            self.timing = timing
+
+        def new_sequence(self) -> None:
+            pass
+
+        def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
+            FlakyModel(bad).mask(rgb)
+            return KeypointFrame(image=image_name)
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(inputs, "KeypointDetector", FlakyDetector)
+    ctx = SilentContext()
+    found, _ = inputs.episode_keypoints(KeypointsConfig(), None, store, frames, None, ctx)
+    assert sorted(found) == ["a.png", "b.png", "c.png"]
+    assert any("b.png" in w and "retried on a fresh instance" in w for w in ctx.warnings), ctx.warnings
+    assert any("c.png" in w and "failed twice" in w and "no people there" in w for w in ctx.warnings), ctx.warnings
