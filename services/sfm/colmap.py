@@ -70,14 +70,20 @@ def _reader_options(pycolmap, job: ColmapJob):
 def _extraction_options(pycolmap, cfg: SfmConfig):
     opts = pycolmap.FeatureExtractionOptions()
     opts.max_image_size = cfg.max_image_size
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = _ordered_threads(cfg)
     opts.sift.max_num_features = cfg.max_num_features
     return opts
 
 
+def _ordered_threads(cfg: SfmConfig) -> int:
+    """Threads for COLMAP's steps: each of them (SIFT extraction included) gives results that depend on thread
+    scheduling when it runs on several."""
+    return 1 if cfg.deterministic else cfg.num_threads
+
+
 def _matching_options(pycolmap, cfg: SfmConfig):
     opts = pycolmap.FeatureMatchingOptions()
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = _ordered_threads(cfg)
     opts.max_num_matches = cfg.matching.max_num_matches
     opts.sift.max_ratio = cfg.matching.max_ratio
     return opts
@@ -99,6 +105,13 @@ def _descriptors_by_name(pycolmap, db_path: Path) -> dict[str, np.ndarray]:
         db.close()
 
 
+def _verification_options(pycolmap, cfg: SfmConfig):
+    """Two-view geometry (RANSAC per image pair), seeded: COLMAP draws a fresh seed per run otherwise."""
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = cfg.random_seed
+    return opts
+
+
 def _match_pairs(pycolmap, db_path: Path, pairs: list[tuple[str, str]], job: ColmapJob) -> None:
     if not pairs:
         return
@@ -107,7 +120,8 @@ def _match_pairs(pycolmap, db_path: Path, pairs: list[tuple[str, str]], job: Col
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = str(pairs_file)
     pycolmap.match_image_pairs(db_path, matching_options=_matching_options(pycolmap, job.config),
-                               pairing_options=pairing, device=pycolmap.Device.cpu)
+                               pairing_options=pairing, verification_options=_verification_options(pycolmap, job.config),
+                               device=pycolmap.Device.cpu)
 
 
 def choose_strategy(cfg: SfmConfig, n_keyframes: int) -> str:
@@ -119,6 +133,7 @@ def choose_strategy(cfg: SfmConfig, n_keyframes: int) -> str:
 def _match_keyframes(pycolmap, db_path: Path, job: ColmapJob, strategy: str) -> None:
     if strategy == "exhaustive":
         pycolmap.match_exhaustive(db_path, matching_options=_matching_options(pycolmap, job.config),
+                                  verification_options=_verification_options(pycolmap, job.config),
                                   device=pycolmap.Device.cpu)
         return
     names = job.keyframes  # in episode (time) order
@@ -148,8 +163,10 @@ def _registration_pairs(pycolmap, db_path: Path, job: ColmapJob, registered_keyf
 def _mapper_options(pycolmap, cfg: SfmConfig, fix_existing: bool = False):
     opts = pycolmap.IncrementalPipelineOptions()
     opts.min_model_size = cfg.min_model_size
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = _ordered_threads(cfg)
     opts.random_seed = cfg.random_seed
+    opts.mapper.random_seed = cfg.random_seed
+    opts.triangulation.random_seed = cfg.random_seed
     opts.ba_refine_focal_length = True
     opts.ba_refine_principal_point = False
     opts.fix_existing_frames = fix_existing
@@ -193,6 +210,7 @@ def image_results(rec, names: list[str]) -> list[ImageResult]:
 
 def reconstruct(job: ColmapJob, report: Report) -> ColmapResult:
     pycolmap = _pycolmap()
+    pycolmap.set_random_seed(job.config.random_seed)  # what the options above do not reach
     job.work_dir.mkdir(parents=True, exist_ok=True)
     db_path = job.work_dir / "database.db"
     db_path.unlink(missing_ok=True)

@@ -33,17 +33,17 @@ def keep_mask(person: np.ndarray) -> np.ndarray:
     return np.where(person > 127, 0, 255).astype(np.uint8)
 
 
-def write_colmap_masks(index: FrameIndex, masks_dir: Path, out_dir: Path) -> Path:
-    """COLMAP drops keypoints where its mask is 0: `<image_name>.png` per frame with a person mask."""
+def write_colmap_masks(index: FrameIndex, masks_dir: Path, out_dir: Path) -> Path | None:
+    """COLMAP drops keypoints where its mask is 0: `<image_name>.png` for every frame, all kept (255) where a frame
+    has no person mask (COLMAP reads a missing mask file as "drop every keypoint"). None where no frame has one."""
+    if not any(rec.mask_name for rec in index.frames):
+        return None
     for rec in index.frames:
-        if rec.mask_name is None:
-            continue
-        person = cv2.imread(str(masks_dir / rec.mask_name), cv2.IMREAD_GRAYSCALE)
-        if person is None:
-            continue
+        person = cv2.imread(str(masks_dir / rec.mask_name), cv2.IMREAD_GRAYSCALE) if rec.mask_name else None
+        keep = keep_mask(person) if person is not None else np.full((rec.height, rec.width), 255, np.uint8)
         dest = out_dir / f"{rec.image_name}.png"
         dest.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(dest), keep_mask(person))
+        cv2.imwrite(str(dest), keep)
     return out_dir
 
 

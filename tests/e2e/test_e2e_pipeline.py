@@ -1,7 +1,9 @@
-"""End to end through every stage queue: a real API process, one Celery worker consuming every stage's queue,
-the real Redis (db 15), a local store. A generated episode (people given as OpenPose files made from anny bodies
-standing where the episode's people stand) is POSTed over HTTP and polled until the pipeline finishes; then what
-a user would check is checked through the API alone."""
+"""End to end through every stage queue, as a media platform would use the service: a real API process, one
+Celery worker consuming every stage's queue, the real Redis, a local store. A tiny generated sitcom episode (posed
+anny actors, recurring cameras, shot changes; its truth kept aside) is POSTed over HTTP with the product's defaults
+(its own person detector and keypoints, its own SfM) and polled until the pipeline finishes; the artifacts are then
+fetched through the API alone and scored against the truth with the scorer `sitcoms3d demo` uses on its embedded
+run, so the HTTP path is shown to give what the demo gives."""
 
 from __future__ import annotations
 
@@ -11,73 +13,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from services.humans import skeleton
-from evaluation.humans.synthetic import random_bodies
+from evaluation.episode import score_episode
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.jobs import STAGE_ORDER, Stage
 from shared.geometry.density_grid import DensityGrid
+from shared.synthetic.sitcom import generate_sitcom_episode, sitcom_config
+from tests.cli.test_demo import TINY
 from tests.e2e.test_e2e_workers import Stack
 
 pytestmark = pytest.mark.slow
-
-# Steps, not seconds, bound the NeRF: a loaded machine must not change what is tested.
-FAST = {
-    "sfm": {"max_num_features": 4096},
-    "nerf": {"data": {"downscale": 8}, "grid_resolution": 32, "heldout_renders": 1, "mesh": False, "video": False,
-             "views": {"max_views": 10}, "checkpoint_sync_s": 0,
-             "trainer": {"max_steps": 60, "time_budget_s": 600, "checkpoint_interval": 30, "eval_interval": 30,
-                         "eval_rays": 1024,
-                         "model": {"field": {"hash_grid": {"num_levels": 8, "log2_table_size": 14, "base_resolution": 8,
-                                                           "max_resolution": 128},
-                                             "density_hidden": 32, "color_hidden": 32, "appearance_dim": 4},
-                                   "occupancy": {"resolution": 32, "warmup_steps": 32, "update_every": 8},
-                                   "steps_per_diagonal": 128}}},
-    "humans": {"keypoints": "openpose"},
-}
-
-
-def write_openpose(episode, folder: Path) -> dict[str, list[int]]:
-    """OpenPose BODY_25 files for every frame: an anny body at each person's place, projected with the frame's
-    true camera. Returns the person ids written per frame, in detection order."""
-    pytest.importorskip("anny")
-    from services.humans.body.anny import AnnyBody
-
-    body = AnnyBody()
-    people = sorted({p.person_id for f in episode.occluders for p in f.people})
-    bodies = random_bodies(body, len(people), seed=5)
-    cams = {f.image_name: f for f in episode.cameras.frames}
-    written: dict[str, list[int]] = {}
-    for frame in episode.occluders:
-        cam = cams[frame.image_name]
-        w2c = np.linalg.inv(np.asarray(cam.camtoworld))
-        out, written[frame.image_name] = [], []
-        for pose in frame.people:
-            params = bodies.detach()
-            k = people.index(pose.person_id)
-            params.transl = params.transl.clone()
-            params.transl[k, :2] = torch.tensor([pose.x, pose.y])
-            params.orient = params.orient.clone()
-            params.orient[k] = torch.tensor([0.0, 0.0, pose.yaw])
-            joints = body(params).joints.double().numpy()[k]
-            # standing on the room's floor, as people do (the monocular fit uses the floor as ground contact)
-            joints[:, 2] += episode.scene.room.lo()[2] - joints[:, 2].min()
-            in_cam = joints @ w2c[:3, :3].T + w2c[:3, 3]
-            uv = in_cam @ np.asarray(cam.intrinsics).T
-            xy = uv[:, :2] / uv[:, 2:3]
-            seen = (in_cam[:, 2] > 0.1) & (xy[:, 0] >= 0) & (xy[:, 0] < cam.width) & (xy[:, 1] >= 0) & (
-                xy[:, 1] < cam.height)
-            if seen.sum() < 12:
-                continue
-            b_xy, b_c = skeleton.to_body25(np.where(seen[:, None], xy, 0.0), seen.astype(float))
-            out.append({"pose_keypoints_2d": np.concatenate([b_xy, b_c[:, None]], 1).reshape(-1).tolist()})
-            written[frame.image_name].append(pose.person_id)
-        path = folder / "openpose" / f"{Path(frame.image_name).with_suffix('')}_keypoints.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"version": 1.3, "people": out}))
-    return written
 
 
 @pytest.fixture(scope="module")
@@ -91,23 +37,22 @@ def stack(tmp_path_factory, redis_client):
         s.stop()
 
 
-@pytest.mark.timeout(900)  # ~4 min on a quiet 2-core machine; allow for a loaded one
-def test_every_stage_runs_through_its_queue(stack: Stack, synthetic_episode):
-    folder = stack.episodes / "pipeline"
-    shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
-    written = write_openpose(synthetic_episode, folder)
-    detections = sum(len(ids) for ids in written.values())
-    assert detections >= 10
+@pytest.mark.timeout(1200)  # a few minutes on a quiet 2-core machine; allow for a loaded one
+def test_a_generated_episode_runs_every_stage_through_its_queue_and_scores_as_the_demo(stack: Stack, tmp_path):
+    pytest.importorskip("anny")
+    episode = generate_sitcom_episode(tmp_path / "generated", TINY.episode.model_copy(update={"seed": 2}))
+    folder = stack.episodes / "sitcom"
+    shutil.copytree(episode.episode_dir, folder)
     stages = [s.value for s in STAGE_ORDER]
     r = stack.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)}, "stages": stages,
-                                         "options": FAST})
+                                         "options": TINY.options})
     assert r.status_code == 202, r.text
     ids = r.json()
     assert set(ids["stage_job_ids"]) == set(stages)
-    job = stack.wait_job(ids["pipeline_job_id"], {"succeeded", "failed", "cancelled"}, timeout=600)
+    job = stack.wait_job(ids["pipeline_job_id"], {"succeeded", "failed", "cancelled"}, timeout=1000)
     assert job["state"] == "succeeded", job
-    jobs = {s: stack.get(f"/v1/jobs/{ids['stage_job_ids'][s]}").json() for s in stages}
-    for stage, stage_job in jobs.items():
+    for stage in stages:
+        stage_job = stack.get(f"/v1/jobs/{ids['stage_job_ids'][stage]}").json()
         assert stage_job["state"] == "succeeded" and stage_job["progress"] == 1.0, (stage, stage_job)
         assert stage_job["attempts"] == 1, (stage, stage_job)
     # each stage ran on the worker that consumes its own queue (the worker logs the task names it receives)
@@ -115,38 +60,37 @@ def test_every_stage_runs_through_its_queue(stack: Stack, synthetic_episode):
     for stage in stages:
         assert f"sitcoms3d.stage.{stage}[{ids['stage_job_ids'][stage]}] succeeded" in log, stage
 
+    # every artifact of the pipeline, fetched over HTTP into a folder laid out as the embedded runner's output
+    result = tmp_path / "fetched"
+    listed = stack.get(f"/v1/jobs/{ids['pipeline_job_id']}/artifacts").json()
+    for artifact in listed:
+        got = stack.get(artifact["url"])
+        assert got.status_code == 200 and len(got.content) == artifact["size"], artifact["key"]
+        target = result / artifact["key"]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(got.content)
+    keys = {a["key"] for a in listed}
+    assert {"frames.json", "cameras.json", "nerf/density_grid.npz", "nerf/training.json", "humans/humans.json",
+            "humans/people.json", "humans/reid.json"} <= keys, sorted(keys)
+
     cams = CamerasFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/cameras").json())
-    assert sum(f.registered for f in cams.frames) >= len(cams.frames) - 1 >= 16
-
-    def artifact(stage: str, key: str) -> bytes:
-        listed = {a["key"]: a for a in stack.get(f"/v1/jobs/{ids['stage_job_ids'][stage]}/artifacts").json()}
-        assert key in listed, (stage, key, sorted(listed))
-        r = stack.get(listed[key]["url"])
-        assert r.status_code == 200 and len(r.content) == listed[key]["size"]
-        return r.content
-
-    grid_file = stack.root / "density_grid.npz"
-    grid_file.write_bytes(artifact("nerf", "nerf/density_grid.npz"))
-    grid = DensityGrid.load(grid_file)
+    assert cams == CamerasFile.model_validate_json((result / "cameras.json").read_bytes())
+    grid = DensityGrid.load(result / "nerf" / "density_grid.npz")
     assert grid.sigma.shape == (32, 32, 32) and np.isfinite(grid.sigma).all() and grid.sigma.max() > 0
-    training = json.loads(artifact("nerf", "nerf/training.json"))
-    assert training["steps"] == 60
-
-    humans = HumansFile.model_validate_json(artifact("humans", "humans/humans.json"))
-    people = PeopleFile.model_validate_json(artifact("humans", "humans/people.json"))
+    assert json.loads((result / "nerf" / "training.json").read_text())["steps"] == 60
+    humans = HumansFile.model_validate_json((result / "humans" / "humans.json").read_bytes())
+    people = PeopleFile.model_validate_json((result / "humans" / "people.json").read_bytes())
     # 60 steps leave fog: the grid carries the nerf stage's verdict, and the humans stage follows it
-    assert grid.quality is not None
-    assert humans.structure_term == grid.quality.trusted, (grid.quality, humans.structure_term)
-    fitted = {f.image_name: f.people for f in humans.frames}
-    assert all(len(fitted.get(name, [])) <= len(ids) for name, ids in written.items())  # nobody made up
-    found = sum(len(p) for p in fitted.values())
-    assert found >= 0.8 * detections, (found, detections)
-    # the keypoints are exact projections of anny bodies: the fitted bodies reproject onto them
-    errors = [p.reprojection_error_px for ps in fitted.values() for p in ps]
-    assert float(np.median(errors)) < 8.0, sorted(errors)
-    # at most one track per person and shot (matching people across these shot changes is not checked here)
-    shots = {f.image_name: f.shot for f in synthetic_episode.occluders}
-    assert 1 <= len(people.people) <= len({(shots[n], i) for n, ids in written.items() for i in ids})
-    assert {p.track_id for ps in fitted.values() for p in ps} == {p.track_id for p in people.people}
+    assert grid.quality is not None and humans.structure_term == grid.quality.trusted
+    assert {p.track_id for f in humans.frames for p in f.people} == {p.track_id for p in people.people}
     served = PeopleFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/people").json())
-    assert [p.track_id for p in served.people] == [p.track_id for p in people.people]
+    assert served == people
+
+    # scored against the truth exactly as the demo scores its embedded run (tests/cli/test_demo.py)
+    score = score_episode(result, episode.truth, episode.truth_path.parent)
+    assert score.cameras.registered == score.cameras.frames and score.cameras.median_rotation_deg < 1.0
+    assert score.set_grid is not None and score.set_grid.median_relative_depth_error is not None
+    d = score.detections
+    assert d is not None and d.true_people > 0 and d.detected >= 0.6 * d.true_people, d
+    assert score.people and score.people[0].matched > 0
+    assert score.reid is not None and score.reid.shot_changes == len(episode.truth.shot_changes)

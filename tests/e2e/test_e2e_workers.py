@@ -236,9 +236,13 @@ def test_cli_submit_uploads_waits_with_progress_and_downloads(stack: Stack, synt
     folder = tmp_path / "upload"
     shutil.copytree(synthetic_episode.root, folder, ignore=shutil.ignore_patterns("ground_truth"))
     out = tmp_path / "downloaded"
+    # known cameras (the SfM stage aligns them instead of reconstructing): the client is under test, not SfM
+    known = tmp_path / "cameras.json"
+    known.write_text(synthetic_episode.cameras.to_json())
     done = subprocess.run(
         [sys.executable, "-m", "services.cli.main", "submit", str(folder), "--server", stack.url(""), "--stages", "sfm",
-         "--options", json.dumps(FAST_SFM), "--wait", "--poll-s", "0.5", "--timeout-s", "400", "--download", str(out)],
+         "--cameras", str(known), "--options", json.dumps(FAST_SFM), "--wait", "--poll-s", "0.5", "--timeout-s", "400",
+         "--download", str(out)],
         cwd=REPO_ROOT, env={**stack.env, "SITCOMS3D_API_KEY": HEADERS["X-API-Key"]}, capture_output=True, text=True,
         timeout=460)
     assert done.returncode == 0, done.stdout + done.stderr
