@@ -14,6 +14,7 @@ training path (render_segment_steps 0), and the NeRF-W appearance protocol on th
 from __future__ import annotations
 
 import argparse
+import os
 import random
 import statistics
 import tempfile
@@ -186,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     stage = NerfStageConfig()
     h, w = data.sizes[0]
     results: dict = {"images": [w, h], "train_images": len(train_names), "heldout_images": held_names,
-                     "machine_cores": torch.get_num_threads(), "note": "ratios within one run; timings are the "
+                     "machine_cores": os.cpu_count(), "note": "ratios within one run; timings are the "
                      "machine's of the moment"}
     print(f"{len(train_names)} training / {len(held_names)} held-out images at {w}x{h}")
     if not args.skip_throughput:
