@@ -45,6 +45,13 @@ services:
     volumes: [store:/data/store, ./data/episodes:/data/episodes:ro]
     depends_on: {redis: {condition: service_healthy}}
 
+  worker-analytics:
+    build: {context: ., dockerfile: deploy/Dockerfile}
+    command: ["sitcoms3d", "worker", "--queue", "analytics", "--concurrency", "1"]
+    environment: *env
+    volumes: [store:/data/store]
+    depends_on: {redis: {condition: service_healthy}}
+
 volumes:
   store:
   redis-data:

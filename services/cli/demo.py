@@ -1,5 +1,5 @@
 """`sitcoms3d demo`: a generated sitcom episode with truth, reconstructed by the whole pipeline (ingest -> sfm
--> nerf -> humans through the embedded runner `sitcoms3d run` uses), then scored and drawn.
+-> nerf -> humans -> analytics through the embedded runner `sitcoms3d run` uses), then scored and drawn.
 
 Layout under OUT: episode/ (the pipeline's input), video/episode.mp4, truth/ (never shown to the pipeline),
 result/ (the store: every stage's artifacts), demo_report.json, pictures/ (topdown.png, shots/<shot>.png,
@@ -20,7 +20,7 @@ from services.pipeline.embedded import run_embedded
 from shared.contracts.jobs import Stage
 from shared.synthetic.sitcom import SitcomEpisodeConfig, generate_sitcom_episode
 
-PIPELINE = (Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS)
+PIPELINE = (Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS, Stage.ANALYTICS)
 
 
 class DemoVariant(BaseModel):

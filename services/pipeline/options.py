@@ -10,6 +10,7 @@ from typing import Any
 from pydantic import BaseModel, PrivateAttr, ValidationError, ValidatorFunctionWrapHandler, model_validator
 from pydantic_core import to_jsonable_python
 
+from services.analytics.config import AnalyticsConfig
 from services.humans.config import HumansStageConfig
 from services.ingest.config import IngestConfig
 from services.nerf.config import NerfStageConfig
@@ -28,6 +29,7 @@ class PipelineOptions(StrictModel):
     sfm: SfmConfig | None = None
     nerf: NerfStageConfig | None = None
     humans: HumansStageConfig | None = None
+    analytics: AnalyticsConfig | None = None
     # Each stage's section as the user wrote it (validated above by the stage's model). Kept raw because a
     # stage model's before-validators may fill in defaults (humans' partial `fit`), which `exclude_unset`
     # would then count as set: they would override the preset's values and be stored with the record.

@@ -21,6 +21,7 @@ STAGE_MODULES: dict[Stage, str] = {
     Stage.SFM: "services.sfm.stage",
     Stage.NERF: "services.nerf.stage",
     Stage.HUMANS: "services.humans.stage",
+    Stage.ANALYTICS: "services.analytics.stage",
 }
 AVAILABLE_STAGES: tuple[Stage, ...] = tuple(s for s in STAGE_ORDER if s in STAGE_MODULES)
 

@@ -34,3 +34,6 @@ NERF_MESH = "nerf/mesh.ply"  # marching cubes on the density grid (world units)
 NERF_MESH_GLB = "nerf/mesh.glb"  # the same mesh as glTF binary for viewers: +Y up (cameras' mean up), SfM units
 NERF_MESH_GLB_COLMAP = "nerf/mesh_colmap.glb"  # the same mesh as glTF binary in the SfM (COLMAP) world
 NERF_VIDEO = "nerf/orbit.mp4"  # orbit of the set around the point the cameras look at, mean appearance
+ANALYTICS_GAZE = "analytics/gaze.json"  # sitcoms3d.gaze/v1 (shared.contracts.analytics.GazeFile)
+ANALYTICS_PLOTS_PREFIX = "analytics/plots/"  # PNG: fov_histogram, cameras_topdown, people_heatmap, screen_time, shot_lengths
+ANALYTICS = "analytics/analytics.json"  # sitcoms3d.analytics/v1 (AnalyticsFile), written last

@@ -20,9 +20,10 @@ class Stage(str, Enum):
     SFM = "sfm"
     NERF = "nerf"
     HUMANS = "humans"
+    ANALYTICS = "analytics"
 
 
-STAGE_ORDER: tuple[Stage, ...] = (Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS)
+STAGE_ORDER: tuple[Stage, ...] = (Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS, Stage.ANALYTICS)
 
 
 class JobState(str, Enum):

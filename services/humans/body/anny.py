@@ -367,6 +367,32 @@ class AnnyBody(BodyCounts, torch.nn.Module):
         T_t = W_t - (T_rot @ h[..., None])[..., 0]
         return homogeneous(T_rot, T_t), homogeneous(W_rot, W_t)
 
+    def bone_rotation(self, state: ShapeState, pose: torch.Tensor, bone: str) -> torch.Tensor:
+        """[B,3,3] the skinning rotation (rest -> posed, canonical frame) of one bone for pose [B,P,3]: the rotation
+        block of `bone_transforms(...)[:, bone]`, chained over that bone's ancestors only (the gaze of thousands of
+        fits needs the head alone)."""
+        labels = list(self._anny.bone_labels)
+        parents = [int(p) for p in self._anny.bone_parents]
+        chain, b = [], labels.index(bone)
+        while b >= 0:
+            chain.append(b)
+            b = parents[b]
+        chain.reverse()
+        batch = pose.shape[0]
+        state = state.expand(batch)
+        R = state.rest_bone_poses[..., :3, :3]
+        U = self._anny.reference_bone_orientations
+        U = R if U is None else U[None].expand(batch, -1, -1, -1)
+        posed = {int(j): k for k, j in enumerate(self._pose_bone_idx.tolist())}
+        pose_rot = rotvec_to_rotmat(pose)
+        W = torch.eye(3, dtype=pose.dtype).expand(batch, 3, 3)  # the root's posed frame is the identity
+        for b in chain[1:]:
+            K = U[:, parents[b]].transpose(-1, -2)
+            if b in posed:
+                K = K @ pose_rot[:, posed[b]]
+            W = W @ K @ U[:, b]
+        return W @ R[:, chain[-1]].transpose(-1, -2)
+
     def subset_vertices(self, state: ShapeState, pose_rot: torch.Tensor) -> torch.Tensor:
         """Canonical-frame structure-subset vertices [B,S,3] for pose rotations [B,P,3,3]."""
         transforms, _ = self._chain(state, pose_rot)

@@ -1,0 +1,72 @@
+"""What a gaze ray meets first: another person's head or body, else the set (the NeRF density grid), else nothing."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from services.analytics.config import GazeConfig
+from shared.contracts.analytics import GazeTarget
+from shared.geometry.density_grid import DensityGrid, ray_termination_depth
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """A person a ray may meet: their track, head point and joints (same frame as the ray)."""
+
+    track_id: int
+    head: np.ndarray  # [3]
+    joints: np.ndarray  # [23,3]
+
+
+def _angles_deg(origin: np.ndarray, direction: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angle between the ray and each point [N,3] seen from its origin, and the points' distance along the ray."""
+    rel = points - origin
+    dist = np.linalg.norm(rel, axis=-1)
+    cos = (rel @ direction) / np.maximum(dist, 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), rel @ direction
+
+
+def nearest_person(origin: np.ndarray, direction: np.ndarray, people: Sequence[Candidate], conf: GazeConfig
+                   ) -> GazeTarget | None:
+    """The first person along the ray whose head is within `head_tolerance_deg` of it, or one of whose joints is
+    within `body_tolerance_deg`; None when nobody is."""
+    best: tuple[float, GazeTarget] | None = None
+    for person in people:
+        head_angle, head_t = _angles_deg(origin, direction, person.head[None])
+        if head_angle[0] <= conf.head_tolerance_deg:
+            hit = (float(head_t[0]), "head", person.head)
+        else:
+            angles, ts = _angles_deg(origin, direction, person.joints)
+            near = np.flatnonzero(angles <= conf.body_tolerance_deg)
+            if not len(near):
+                continue
+            j = near[np.argmin(ts[near])]
+            hit = (float(ts[j]), "body", person.joints[j])
+        if best is None or hit[0] < best[0]:
+            best = (hit[0], GazeTarget(kind="person", track_id=person.track_id, part=hit[1], distance=hit[0],
+                                       point=tuple(float(v) for v in hit[2])))
+    return best[1] if best else None
+
+
+def set_hits(grid: DensityGrid, origins: np.ndarray, directions: np.ndarray, opacity: float) -> np.ndarray:
+    """[N] distance along each ray where the set's opacity first reaches `opacity` (inf: never inside the grid)."""
+    if not len(origins):
+        return np.zeros(0)
+    corners = grid.index_to_world(np.array(np.meshgrid(*[[0, n - 1] for n in grid.sigma.shape])).T.reshape(-1, 3))
+    reach = np.linalg.norm(corners[None] - origins[:, None], axis=-1).max(axis=1)  # beyond it the ray left the grid
+    return ray_termination_depth(grid, origins, directions, reach, opacity)
+
+
+def choose_target(origin: np.ndarray, direction: np.ndarray, people: Sequence[Candidate], set_distance: float,
+                  conf: GazeConfig) -> GazeTarget:
+    """The person the ray passes near unless the set stands in front of them; else the set; else none."""
+    person = nearest_person(origin, direction, people, conf)
+    if person is not None and (person.distance is None or person.distance <= set_distance):
+        return person
+    if np.isfinite(set_distance):
+        point = origin + set_distance * direction
+        return GazeTarget(kind="set", distance=float(set_distance), point=tuple(float(v) for v in point))
+    return GazeTarget(kind="none")

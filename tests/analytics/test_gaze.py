@@ -1,0 +1,89 @@
+"""Gaze on posed anny actors with known answers: the ray is the head's forward axis, a body posed to look at
+another hits that body, a wall in between is the set, and across a cut the ray lands on the person it looked at."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.analytics.config import GazeConfig
+from services.analytics.gaze.episode import episode_gaze, looks_at_table
+from services.analytics.gaze.head_pose import gaze_rays
+from services.analytics.inputs import frame_camera
+from shared.geometry.density_grid import DensityGrid
+from tests.analytics.scenes import camera_frame, fit_of, humans_file, standing
+
+
+def test_the_head_rotation_is_the_full_chain_s_head_bone(body):
+    rng = np.random.default_rng(0)
+    pose = torch.as_tensor(rng.normal(0, 0.3, (5, body.num_pose, 3)), dtype=body.dtype)
+    shape = torch.as_tensor(rng.uniform(0.2, 0.8, (5, body.num_shape)), dtype=body.dtype)
+    state = body.shape_state(shape)
+    head = list(body.reference_anny().bone_labels).index("head")
+    full = body.bone_transforms(state, pose)[:, head, :3, :3]
+    assert torch.allclose(body.bone_rotation(state, pose, "head"), full, atol=1e-5)
+
+
+def test_the_gaze_ray_is_the_posed_head_s_forward_axis(cast, actors, body):
+    cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.2])
+    looker = standing(cast, actors[0], 0.0, 0.0, np.array([2.0, 1.0, 1.9]))
+    origins, directions, conf = gaze_rays(body, [fit_of(looker, 0, cam)])
+    angle = np.degrees(np.arccos(np.clip(directions[0] @ looker.gaze, -1, 1)))
+    assert angle < 0.5
+    assert np.allclose(origins[0], looker.head, atol=1e-6) and conf[0] == pytest.approx(1.0)
+
+
+@pytest.fixture(scope="module")
+def trio(cast, actors):
+    """Actor 0 looks at actor 1; actor 2 stands off to the side, looking at the floor in front of the camera."""
+    a = standing(cast, actors[0], -1.0, 0.0, None, yaw=0.0)
+    b = standing(cast, actors[1], 1.0, 0.2, a.head)
+    looker = standing(cast, actors[0], -1.0, 0.0, b.head)
+    side = standing(cast, actors[2], 0.0, 2.0, np.array([0.0, -3.0, 0.0]))
+    return looker, b, side
+
+
+def test_a_body_posed_to_look_at_another_hits_that_body(trio, body):
+    looker, target, side = trio
+    cam = camera_frame("f0", [0.0, -5.0, 1.5], [0.0, 0.5, 1.2])
+    h = humans_file([(cam, [fit_of(looker, 0, cam, 0), fit_of(target, 1, cam, 1), fit_of(side, 2, cam, 2)])])
+    gaze = episode_gaze(h, [frame_camera(cam, f) for f in h.frames], body, None, GazeConfig(), "m", 1.0)
+    people = {p.track_id: p for p in gaze.frames[0].people}
+    assert people[0].target.kind == "person" and people[0].target.track_id == 1
+    assert people[0].target.part == "head"
+    assert people[0].target.distance == pytest.approx(np.linalg.norm(target.head - looker.head), rel=0.05)
+    assert people[2].target.kind == "none"  # looks at the floor, and there is no set to meet
+    rows = looks_at_table(gaze, 0.5)
+    assert any(r.track_id == 0 and r.target_track_id == 1 and r.seconds == 0.5 for r in rows)
+
+
+def test_a_wall_between_them_makes_the_target_the_set(trio, body):
+    looker, target, _ = trio
+    cam = camera_frame("f0", [0.0, -5.0, 1.5], [0.0, 0.5, 1.2])
+    grid = DensityGrid.from_box(np.array([-3.0, -3.0, 0.0]), np.array([3.0, 3.0, 3.0]), 0.1)
+    sigma = grid.sigma.copy()
+    xs = grid.index_to_world(np.stack([np.arange(sigma.shape[0]), np.zeros(sigma.shape[0]),
+                                       np.zeros(sigma.shape[0])], 1))[:, 0]
+    sigma[np.abs(xs) < 0.1] = 50.0  # a wall across x = 0, between them
+    grid = DensityGrid.create(sigma, grid.world_to_grid)
+    h = humans_file([(cam, [fit_of(looker, 0, cam, 0), fit_of(target, 1, cam, 1)])])
+    gaze = episode_gaze(h, [frame_camera(cam, f) for f in h.frames], body, grid, GazeConfig(), "m", 1.0)
+    t = gaze.frames[0].people[0].target
+    assert t.kind == "set" and abs(t.point[0]) < 0.2
+
+
+def test_across_a_cut_the_ray_lands_on_the_person_it_looked_at(trio, body):
+    looker, target, side = trio
+    wide = camera_frame("a", [0.0, -5.0, 1.5], [0.0, 0.5, 1.2], shot="s0", time_s=0.0)
+    # the reverse shot: over the looker's shoulder onto the person looked at
+    reverse = camera_frame("b", [-2.0, -0.3, 1.6], target.head, focal=400.0, shot="s1", time_s=0.5)
+    h = humans_file([(wide, [fit_of(looker, 0, wide, 0), fit_of(side, 2, wide, 1)]),
+                     (reverse, [fit_of(target, 1, reverse, 0), fit_of(side, 2, reverse, 1)])])
+    gaze = episode_gaze(h, [frame_camera(c, f) for c, f in zip((wide, reverse), h.frames)], body, None,
+                        GazeConfig(), "m", 1.0)
+    cut = {c.track_id: c for c in gaze.shot_changes}
+    assert cut[0].frame_a == "a" and cut[0].frame_b == "b" and cut[0].lands_on_track == 1
+    assert cut[0].in_image_b
+    u, v = cut[0].pixel_b
+    assert abs(u - 160) < 20 and abs(v - 90) < 20  # the reverse shot is aimed at the target's head
