@@ -61,3 +61,21 @@ def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return 2 * np.outer(axis, axis) - np.eye(3)
     vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def level_camera_up(c2ws_opencv: np.ndarray, min_spread: float = 0.05) -> np.ndarray:
+    """World up for cameras kept level (no roll, as a film camera is): the direction perpendicular to every camera's
+    right axis (+x), which their pitch does not tip the way it tips `mean_camera_up`. Where the right axes barely
+    differ (relative spread under `min_spread`: the cameras all face one way) it is the mean up made perpendicular
+    to their mean right axis."""
+    c2ws = np.asarray(c2ws_opencv, dtype=float)
+    rights = c2ws[:, :3, 0]
+    mean_up = mean_camera_up(c2ws)
+    _, s, vt = np.linalg.svd(rights, full_matrices=False)
+    if len(s) == 3 and s[1] >= min_spread * s[0]:
+        up = vt[2]
+    else:
+        right = rights.mean(axis=0) / np.linalg.norm(rights.mean(axis=0))
+        up = mean_up - (mean_up @ right) * right
+    up = up / np.linalg.norm(up)
+    return up if up @ mean_up > 0 else -up

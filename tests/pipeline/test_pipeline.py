@@ -23,11 +23,11 @@ from shared.stage_contract import PRESET_NAMES, StageRun, StageSpec, StageSummar
 from shared.store.local import LocalStore
 from tests.conftest import REPO_ROOT
 
-INGEST, SFM, NERF, HUMANS = Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS
+INGEST, SFM, NERF, HUMANS, ANALYTICS = Stage.INGEST, Stage.SFM, Stage.NERF, Stage.HUMANS, Stage.ANALYTICS
 
 
 def test_every_stage_is_in_the_table_and_declares_its_spec():
-    assert AVAILABLE_STAGES == STAGE_ORDER == (INGEST, SFM, NERF, HUMANS)
+    assert AVAILABLE_STAGES == STAGE_ORDER == (INGEST, SFM, NERF, HUMANS, ANALYTICS)
     for stage in AVAILABLE_STAGES:
         spec = stage_spec(stage)
         assert spec.name == stage and set(spec.presets) <= set(PRESET_NAMES)
@@ -35,7 +35,7 @@ def test_every_stage_is_in_the_table_and_declares_its_spec():
 
 
 @pytest.mark.parametrize("stage", [
-    INGEST, SFM, NERF, HUMANS,
+    INGEST, SFM, NERF, HUMANS, ANALYTICS,
 ])
 def test_stage_configs_refuse_unknown_keys_all_the_way_down(stage):
     config = stage_spec(stage).config
@@ -55,6 +55,7 @@ def test_a_request_expands_to_the_stages_it_requires():
     assert plan_stages(["nerf"]) == [INGEST, SFM, NERF]
     assert plan_stages(["humans"]) == [INGEST, SFM, HUMANS]
     assert plan_stages(["humans", "nerf"]) == [INGEST, SFM, NERF, HUMANS]
+    assert plan_stages(["analytics"]) == [INGEST, SFM, HUMANS, ANALYTICS]
     assert plan_stages(["ingest"]) == [INGEST]
 
 

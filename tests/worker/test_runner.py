@@ -160,7 +160,7 @@ def test_celery_is_configured_for_long_idempotent_jobs():
     assert opts["visibility_timeout"] <= 300 < conf.task_time_limit
     assert 4 * settings.heartbeat_interval_s() <= min(opts["visibility_timeout"], settings.lease_ttl_s)
     assert opts["unacked_restore_interval"] < opts["visibility_timeout"] and opts["unacked_restore_throttle"] == 1
-    assert {r["queue"] for r in conf.task_routes.values()} == {"ingest", "sfm", "nerf", "humans"}
+    assert {r["queue"] for r in conf.task_routes.values()} == {"ingest", "sfm", "nerf", "humans", "analytics"}
 
 
 def test_stages_working_from_the_store_do_not_fetch_the_episode_media(repo, tmp_path):
