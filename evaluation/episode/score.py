@@ -99,6 +99,7 @@ class EpisodeScore(BaseModel):
     people: list[PeopleScore] = []
     reid: ReidScore | None = None
     heights: HeightScore | None = None
+    applications: "ApplicationsScore | None" = None  # gaze and cinematography (evaluation/episode/applications.py)
 
 
 def _read(model, path: Path):
@@ -370,4 +371,10 @@ def score_episode(result_dir: Path, truth: SyntheticTruth, truth_dir: Path) -> E
     people = _read(PeopleFile, result_dir / "humans" / "people.json")
     if people is not None:
         score.heights = score_heights(people, track_actors, truth)
+    score.applications = score_applications(result_dir, truth, sim)
     return score
+
+
+from evaluation.episode.applications import ApplicationsScore, score_applications  # noqa: E402  (it imports this module)
+
+EpisodeScore.model_rebuild()

@@ -80,6 +80,10 @@ def report_rows(score) -> list[tuple[str, str, str]]:
         rows += [("heights", f"median abs. error ({h.tracks} tracks)", _fmt(h.median_abs_error_cm, " cm", 1)),
                  ("heights", "median abs. error, heights from a shot change", _fmt(h.median_abs_error_cm_shot_change,
                                                                                  " cm", 1))]
+    if score.applications is not None:
+        from evaluation.episode.applications import application_rows
+
+        rows += application_rows(score.applications)
     return rows
 
 

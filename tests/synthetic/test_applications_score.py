@@ -1,0 +1,75 @@
+"""The applications' scorer and the analytics stage on a generated episode with known answers: the truth's own
+bodies and cameras as the result (and a density grid of the true set) must score as the truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evaluation.episode.applications import score_applications
+from services.analytics import stage as analytics_stage
+from services.pipeline.registry import stage_spec
+from shared.contracts import artifacts as keys
+from shared.contracts.boxes import Box
+from shared.contracts.humans import BodyParameters, FrameHumans, HumansFile, PersonFit, WorldScale
+from shared.contracts.jobs import Stage
+from shared.contracts.keypoints import JOINT_NAMES
+from shared.geometry.density_grid import DensityGrid
+from shared.geometry.similarity import Similarity
+from shared.stage_context import SilentContext
+from shared.stage_contract import StageRun
+from shared.store.local import LocalStore
+from shared.synthetic.sitcom import SitcomEpisode
+
+IDENTITY = Similarity(scale=1.0, rotation=np.eye(3), translation=np.zeros(3))
+
+
+def truth_as_result(episode: SitcomEpisode, out: Path) -> None:
+    truth = episode.truth
+    frames = []
+    for f in truth.frames:
+        people = []
+        for p in f.people:
+            if sum(p.joint_visible) < 4:
+                continue
+            px = np.asarray(p.joints_px)
+            people.append(PersonFit(
+                track_id=p.actor_id, detection=len(people),
+                box=Box(x0=px[:, 0].min(), y0=px[:, 1].min(), x1=px[:, 0].max(), y1=px[:, 1].max()),
+                keypoints=np.c_[px, np.ones(len(px))].tolist(),
+                params=BodyParameters(orient=p.body.orient, transl=p.body.transl, pose=p.body.pose,
+                                      shape=p.body.phenotype),
+                joints_world=p.joints_world, joints_camera=p.joints_world, height_m=1.7, reprojection_error_px=0.0,
+                cost=0.0, method="monocular", shape_from="free"))
+        frames.append(FrameHumans(image_name=f.image_name, shot=f.shot, time_s=f.time_s, people=people))
+    humans = HumansFile(body_model="AnnyBody", joint_names=list(JOINT_NAMES), pose_bones=truth.pose_bones,
+                        shape_names=truth.shape_names, structure_term=False, frames=frames,
+                        world_scale=WorldScale(metres_per_unit=1.0, source="supplied_metric"))
+    store = LocalStore(out)
+    store.put_json(keys.HUMANS, humans)
+    store.put_bytes(keys.CAMERAS, truth.cameras.to_json().encode())
+    room = truth.set.room
+    grid = DensityGrid.from_box(room.lo() - 0.2, room.hi() + 0.2, 0.05)
+    occupied = truth.set.is_occupied(grid.voxel_centers_world()).reshape(grid.sigma.shape)
+    grid = DensityGrid.create(np.where(occupied, 200.0, 0.0), grid.world_to_grid)
+    grid.save(out / "density_grid.npz")
+    store.put_file(keys.NERF_DENSITY_GRID, out / "density_grid.npz")
+
+
+def test_the_truth_as_result_scores_as_the_truth(episode, tmp_path):
+    out = tmp_path / "result"
+    truth_as_result(episode, out)
+    work = tmp_path / "work"
+    work.mkdir()
+    summary = analytics_stage.main(stage_spec(Stage.ANALYTICS).make_config({"plots": False}),
+                                   StageRun(store=LocalStore(out), ctx=SilentContext(), work_dir=work))
+    assert summary.gazes > 0 and summary.person_targets > 0
+    s = score_applications(out, episode.truth, IDENTITY)
+    for g in (s.gaze_all, s.gaze_visible_face):
+        assert g.people > 0 and g.pcgd_at_20 == 1.0 and g.mean_angular_error_deg < 0.5
+    assert s.gaze_all.targets > 0 and s.gaze_all.target_top1 >= 0.85
+    assert s.shot_scale_people > 0 and s.shot_scale_accuracy == 1.0
+    assert s.fov_error_deg_max == pytest.approx(0.0, abs=1e-9)
+    assert s.distance_error_m_median == pytest.approx(0.0, abs=1e-6) and s.distance_scale == "world_scale"
