@@ -123,6 +123,7 @@ def test_every_endpoint_answers_503_with_retry_after_while_redis_is_down(setting
         ("GET", "/v1/jobs/job_x/artifacts", {}), ("GET", "/v1/jobs/job_x/artifacts/cameras.json", {}),
         ("GET", "/v1/episodes/ep_x/people", {}), ("GET", "/v1/episodes/ep_x/frames/a.jpg/humans", {}),
         ("GET", "/v1/episodes/ep_x/scene", {}), ("POST", "/v1/episodes/ep_x/render", {"json": RENDER}),
+        ("GET", "/v1/episodes/ep_x/frames/a.jpg/gaze", {}), ("GET", "/v1/episodes/ep_x/analytics", {}),
     ]
     spec = spec_document()
     with TestClient(create_app(down), raise_server_exceptions=False) as c:
