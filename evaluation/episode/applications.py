@@ -17,13 +17,12 @@
 
 from __future__ import annotations
 
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel
 
-from evaluation.episode.score import _expected, match_people
+from evaluation.episode.score import _expected, match_people, score_people
 from services.analytics.cinematography.camera import fov_deg
 from services.analytics.cinematography.shot_scale import shot_scale
 from services.analytics.config import ShotScaleThresholds
@@ -99,17 +98,7 @@ def score_applications(result_dir: Path, truth: SyntheticTruth, sim: Similarity)
     estimated = CamerasFile.model_validate_json(paths[3].read_text()).by_name()
     true_cams = truth.cameras.by_name()
     actor_id = {a.name: a.actor_id for a in truth.actors}
-    # detection matches per frame, then each track's actor by majority
-    matched: dict[str, dict[int, int]] = {}
-    votes: dict[int, Counter] = {}
-    for fh in humans.frames:
-        frame = truth.frame(fh.image_name)
-        if frame is None:
-            continue
-        people = _expected(frame)
-        matched[fh.image_name] = match_people([np.asarray(p.keypoints) for p in fh.people], people)
-        for d, t in matched[fh.image_name].items():
-            votes.setdefault(fh.people[d].track_id, Counter())[people[t].actor_id] += 1
+    _, votes = score_people(humans, truth, sim)  # each track's actor: the one most of its fits matched
     track_actor = {t: c.most_common(1)[0][0] for t, c in votes.items()}
     thresholds = ShotScaleThresholds()
     all_rows, face_rows, scale_hits, dist_err, dist_rel = [], [], [], [], []
@@ -117,12 +106,12 @@ def score_applications(result_dir: Path, truth: SyntheticTruth, sim: Similarity)
     cin = {f.image_name: f for f in analytics.frames}
     for fh, fg in zip(humans.frames, gaze.frames):
         frame = truth.frame(fh.image_name)
-        if frame is None or fh.image_name not in matched:
+        if frame is None:
             continue
         people = _expected(frame)
         est_cam = frame_camera(estimated[fh.image_name], fh)
         true_cam = Camera.from_frame(true_cams[fh.image_name])
-        for d, t in matched[fh.image_name].items():
+        for d, t in match_people([np.asarray(p.keypoints) for p in fh.people], people).items():
             person, pg = people[t], fg.people[d]
             g = np.asarray(person.gaze)
             img = _angle_deg(image_direction(est_cam, np.asarray(pg.origin), np.asarray(pg.direction)),
