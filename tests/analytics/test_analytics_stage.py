@@ -42,6 +42,7 @@ def episode(cast, actors):
 
 
 def run_in(tmp_path, humans, cameras) -> StageRun:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     store = LocalStore(tmp_path / "store")
     if humans is not None:
         store.put_json(keys.HUMANS, humans)
@@ -103,3 +104,19 @@ def test_unknown_options_are_refused():
         stage_spec(Stage.ANALYTICS).make_config({"gaze": {"head_tolerence_deg": 5}})
     with pytest.raises(ValueError, match="increase"):
         stage_spec(Stage.ANALYTICS).make_config({"shot_scale": {"cu": 0.5}})
+
+
+def test_the_command_line_runs_it_over_a_finished_humans_stage(tmp_path, episode):
+    from tests.cli.test_cli import run_cli
+
+    humans, cameras, _, _ = episode
+    out = tmp_path / "out"
+    run_in(out, humans, cameras)  # OUT holds the humans stage's output: only analytics runs
+    (tmp_path / "ep").mkdir()
+    r = run_cli("run", str(tmp_path / "ep"), "--out", str(out / "store"), "--stages", "analytics", "--quiet")
+    assert r.returncode == 0, r.stderr
+    doc = AnalyticsFile.model_validate_json((out / "store" / keys.ANALYTICS).read_text())
+    assert [s.shot for s in doc.shots] == ["wide", "reverse"]
+    r = run_cli("run", str(tmp_path / "ep"), "--out", str(out / "store"), "--stages", "analytics", "--quiet",
+                "--options", '{"analytics": {"gaze": {"head_tolerance_deg": 200}}}')
+    assert r.returncode == 2 and "options.analytics.gaze.head_tolerance_deg" in r.stderr
