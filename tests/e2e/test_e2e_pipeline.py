@@ -15,6 +15,7 @@ import torch
 
 from services.humans import skeleton
 from evaluation.humans.synthetic import random_bodies
+from shared.contracts.analytics import AnalyticsFile, FrameGaze
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.jobs import STAGE_ORDER, Stage
@@ -150,3 +151,9 @@ def test_every_stage_runs_through_its_queue(stack: Stack, synthetic_episode):
     assert {p.track_id for ps in fitted.values() for p in ps} == {p.track_id for p in people.people}
     served = PeopleFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/people").json())
     assert [p.track_id for p in served.people] == [p.track_id for p in people.people]
+    # the analytics stage ran on the same humans: one figure row per frame, a gaze per fitted person
+    analytics = AnalyticsFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/analytics").json())
+    assert [f.image_name for f in analytics.frames] == [f.image_name for f in humans.frames]
+    busy = max(humans.frames, key=lambda f: len(f.people))
+    gaze = FrameGaze.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/frames/{busy.image_name}/gaze").json())
+    assert [g.track_id for g in gaze.people] == [p.track_id for p in busy.people]
