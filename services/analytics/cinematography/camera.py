@@ -37,8 +37,10 @@ def height_over_floor(camera: Camera, up: np.ndarray, floor: float) -> float:
 
 
 def floor_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two horizontal unit axes (e1, e2, up right-handed): the top-down map's x and y."""
-    e1 = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+    """Two horizontal unit axes (e1, e2, up right-handed): the top-down map's x and y; e1 is the world axis least
+    aligned with up, made horizontal (with z up: x and y)."""
+    axis = np.eye(3)[int(np.argmin(np.abs(up)))]
+    e1 = axis - (axis @ up) * up
     e1 /= np.linalg.norm(e1)
     return e1, np.cross(up, e1)
 
