@@ -14,6 +14,12 @@ class GazeConfig(StrictModel):
     head_tolerance_deg: float = Field(12.0, gt=0.0, lt=90.0)
     body_tolerance_deg: float = Field(6.0, gt=0.0, lt=90.0)
     set_opacity: float = Field(0.5, gt=0.0, lt=1.0)  # the set is hit where the grid's opacity reaches this
+    # Where the face keypoints are seen: the head's rotation by PnP of them against the person's rest-pose face,
+    # blended into the fitted head's direction with this weight (gaze/face_pose.py).
+    face_pnp: bool = True
+    face_weight: float = Field(0.5, ge=0.0, le=1.0)
+    face_min_confidence: float = Field(0.3, ge=0.0, le=1.0)
+    face_max_error_px: float = Field(3.0, gt=0.0)
 
 
 class ShotScaleThresholds(StrictModel):

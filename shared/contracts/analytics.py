@@ -22,6 +22,7 @@ ShotScale = Literal["ECU", "CU", "MCU", "MS", "MLS", "LS", "ELS"]
 SHOT_SCALES: tuple[str, ...] = ("ECU", "CU", "MCU", "MS", "MLS", "LS", "ELS")  # closest to widest
 Movement = Literal["static", "pan", "tilt", "zoom"]
 Units = Literal["m", "world"]
+GazeSource = Literal["body_head", "face_pnp", "fused"]
 
 
 class GazeTarget(StrictModel):
@@ -41,7 +42,8 @@ class PersonGaze(StrictModel):
     direction: Vec3 = Field(description="unit gaze direction (world): the fitted head's forward axis")
     direction_camera: Vec3 = Field(description="the same direction in this frame's camera (OpenCV axes)")
     confidence: float = Field(ge=0.0, le=1.0, description="from the head keypoints' detection confidences")
-    source: Literal["body_head"] = Field(description="body_head: the fitted body model's head bone")
+    source: GazeSource = Field(description="body_head: the fitted body model's head bone; face_pnp: the head turned to "
+                                           "fit the detected face keypoints (PnP); fused: a blend of the two")
     face_towards_camera: bool = Field(description="the gaze points towards the camera (the face can be seen)")
     target: GazeTarget
 

@@ -11,6 +11,8 @@ from services.analytics.config import GazeConfig
 from services.analytics.gaze.episode import episode_gaze, looks_at_table
 from services.analytics.gaze.head_pose import gaze_rays
 from services.analytics.inputs import frame_camera
+from services.humans.cameras import Camera
+from shared.synthetic.sitcom.cast import BONE
 from shared.geometry.density_grid import DensityGrid
 from tests.analytics.scenes import camera_frame, fit_of, humans_file, standing
 
@@ -28,10 +30,30 @@ def test_the_head_rotation_is_the_full_chain_s_head_bone(body):
 def test_the_gaze_ray_is_the_posed_head_s_forward_axis(cast, actors, body):
     cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.2])
     looker = standing(cast, actors[0], 0.0, 0.0, np.array([2.0, 1.0, 1.9]))
-    origins, directions, conf = gaze_rays(body, [fit_of(looker, 0, cam)])
+    origins, directions, conf, sources = gaze_rays(body, [fit_of(looker, 0, cam)], [Camera.from_frame(cam)],
+                                                   GazeConfig(face_pnp=False))
     angle = np.degrees(np.arccos(np.clip(directions[0] @ looker.gaze, -1, 1)))
-    assert angle < 0.5
+    assert angle < 0.5 and sources == ["body_head"]
     assert np.allclose(origins[0], looker.head, atol=1e-6) and conf[0] == pytest.approx(1.0)
+
+
+def test_the_face_keypoints_turn_a_head_the_fit_left_straight(cast, actors, body):
+    cam = camera_frame("f0", [0.5, -3.0, 1.6], [0.0, 0.0, 1.5], focal=600.0)
+    looker = standing(cast, actors[0], 0.0, 0.0, np.array([-2.0, -2.0, 1.9]), yaw=0.0)  # head turned ~45 deg
+    fit = fit_of(looker, 0, cam)
+    pose = np.asarray(fit.params.pose)
+    pose[[BONE["neck01"], BONE["head"]]] = 0.0  # the fit missed the head's turn; the keypoints saw it
+    fit = fit.model_copy(update={"params": fit.params.model_copy(update={"pose": pose.tolist()})})
+    camera = Camera.from_frame(cam)
+
+    def error(conf: GazeConfig) -> tuple[float, str]:
+        _, d, _, src = gaze_rays(body, [fit], [camera], conf)
+        return float(np.degrees(np.arccos(np.clip(d[0] @ looker.gaze, -1, 1)))), src[0]
+
+    body_only, face_only, fused = (error(GazeConfig(face_pnp=False)), error(GazeConfig(face_weight=1.0)),
+                                   error(GazeConfig()))
+    assert body_only[0] > 30 and face_only == (pytest.approx(0.0, abs=3.0), "face_pnp")
+    assert fused[1] == "fused" and fused[0] < body_only[0] / 2 + 3
 
 
 @pytest.fixture(scope="module")

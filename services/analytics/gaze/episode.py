@@ -30,7 +30,8 @@ def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, 
                  conf: GazeConfig, units: Units, metres_per_unit: float | None) -> GazeFile:
     """`cameras[i]` is the camera of `humans.frames[i]` (analytics.inputs.frame_camera)."""
     fits = [p for f in humans.frames for p in f.people]
-    origins, directions, confidence = gaze_rays(body, fits)
+    fit_cameras = [c for f, c in zip(humans.frames, cameras) for _ in f.people]
+    origins, directions, confidence, sources = gaze_rays(body, fits, fit_cameras, conf)
     set_distance = np.full(len(fits), np.inf)
     calibrated = np.array([f.calibrated for f in humans.frames for _ in f.people], dtype=bool)
     if grid is not None and calibrated.any():  # an uncalibrated frame's rays are in its own camera frame
@@ -48,7 +49,7 @@ def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, 
             d_cam = camera.R @ d[i]
             out.append(PersonGaze(track_id=fit.track_id, detection=fit.detection, origin=_vec(o[i]),
                                   direction=_vec(d[i]), direction_camera=_vec(d_cam),
-                                  confidence=float(confidence[start + i]), source="body_head",
+                                  confidence=float(confidence[start + i]), source=sources[start + i],
                                   face_towards_camera=bool(d_cam[2] < 0), target=target))
         frames.append(FrameGaze(image_name=frame.image_name, shot=frame.shot, time_s=frame.time_s,
                                 calibrated=frame.calibrated, people=out))

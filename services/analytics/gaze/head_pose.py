@@ -10,9 +10,13 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from services.analytics.config import GazeConfig
+from services.analytics.gaze.face_pose import canonical_faces, face_head_rotation
 from services.humans import skeleton
 from services.humans.body.anny import AnnyBody
 from services.humans.body.so3 import rotvec_to_rotmat
+from services.humans.cameras import Camera
+from shared.contracts.analytics import GazeSource
 from shared.contracts.humans import PersonFit
 
 HEAD_FORWARD = np.array([0.0, -1.0, 0.0])  # in the canonical body frame
@@ -34,13 +38,25 @@ def head_rotations(body: AnnyBody, fits: Sequence[PersonFit]) -> np.ndarray:
         return (root @ head).double().numpy()
 
 
-def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(origins [N,3], unit directions [N,3], confidences [N]) of the fits, in the frame of their joints_world.
-    The confidence is the mean detection confidence of the face keypoints (nose, eyes, ears)."""
+def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[GazeSource]]:
+    """(origins [N,3], unit directions [N,3], confidences [N], sources) of the fits seen by `cameras` (one each), in
+    the frame of their joints_world. The confidence is the mean detection confidence of the face keypoints (nose,
+    eyes, ears). With `conf.face_pnp`, where four or more face keypoints are seen the face's own PnP head
+    (face_pose.py) is blended in with weight `conf.face_weight`."""
     if not fits:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
-    directions = head_rotations(body, fits) @ HEAD_FORWARD
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), []
+    heads = head_rotations(body, fits)
+    directions = heads @ HEAD_FORWARD
+    sources: list[GazeSource] = ["body_head"] * len(fits)
+    if conf.face_pnp:
+        faces = canonical_faces(body, fits)
+        for i, (fit, camera) in enumerate(zip(fits, cameras)):
+            face = face_head_rotation(faces[i], fit, camera, heads[i], conf.face_min_confidence, conf.face_max_error_px)
+            if face is not None:
+                directions[i] = (1 - conf.face_weight) * directions[i] + conf.face_weight * (face @ HEAD_FORWARD)
+                sources[i] = "fused" if conf.face_weight < 1 else "face_pnp"
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     origins = np.array([np.asarray(f.joints_world)[list(EYES)].mean(0) for f in fits])
-    conf = np.array([np.clip(np.asarray(f.keypoints)[list(skeleton.FACE), 2].mean(), 0.0, 1.0) for f in fits])
-    return origins, directions, conf
+    confidence = np.array([np.clip(np.asarray(f.keypoints)[list(skeleton.FACE), 2].mean(), 0.0, 1.0) for f in fits])
+    return origins, directions, confidence, sources
