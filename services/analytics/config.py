@@ -14,12 +14,19 @@ class GazeConfig(StrictModel):
     head_tolerance_deg: float = Field(12.0, gt=0.0, lt=90.0)
     body_tolerance_deg: float = Field(6.0, gt=0.0, lt=90.0)
     set_opacity: float = Field(0.5, gt=0.0, lt=1.0)  # the set is hit where the grid's opacity reaches this
-    # Where the face keypoints are seen: the head's rotation by PnP of them against the person's rest-pose face,
-    # blended into the fitted head's direction with this weight (gaze/face_pose.py).
+    # People off screen count as targets where they were seen this near in time (gaze/episode.py OffscreenPeople);
+    # frames instead of seconds when the frames have no time stamps. 0: only the frame's own people.
+    offscreen_window_s: float = Field(3.0, ge=0.0)
+    offscreen_window_frames: int = Field(12, ge=0)
+    # Where the front of the face is seen (nose and both eyes at face_min_confidence): a fitted head facing away is
+    # mirrored towards the camera, and the head's rotation by PnP of the face keypoints against the person's
+    # rest-pose face (gaze/face_pose.py) is blended in with face_weight (1: replaces it) when it reprojects them
+    # within face_max_error_px and faces the camera within face_max_elevation_deg of level.
     face_pnp: bool = True
-    face_weight: float = Field(0.5, ge=0.0, le=1.0)
-    face_min_confidence: float = Field(0.3, ge=0.0, le=1.0)
+    face_weight: float = Field(1.0, ge=0.0, le=1.0)
+    face_min_confidence: float = Field(0.5, ge=0.0, le=1.0)
     face_max_error_px: float = Field(3.0, gt=0.0)
+    face_max_elevation_deg: float = Field(60.0, gt=0.0, le=90.0)
 
 
 class ShotScaleThresholds(StrictModel):

@@ -33,6 +33,8 @@ class GazeTarget(StrictModel):
     part: Literal["head", "body"] | None = Field(None, description="kind person: passed nearest their head or body")
     distance: float | None = Field(None, ge=0.0, description="along the ray to the target, in `units`")
     point: Vec3 | None = Field(None, description="the point looked at (world; camera frame when not calibrated)")
+    seen_in: str | None = Field(None, description="kind person: the frame their position is from when they are not in "
+                                                 "the ray's own frame (seen near it in time)")
 
 
 class PersonGaze(StrictModel):

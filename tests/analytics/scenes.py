@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.humans.cameras import Camera
+from services.humans.skeleton import FACE
 from shared.contracts.boxes import Box
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.humans import BodyParameters, FrameHumans, HumansFile, PersonFit
@@ -26,10 +27,13 @@ def camera_frame(name: str, eye, target, focal: float = 300.0, shot: str = "s0",
 def fit_of(posed, track_id: int, camera: CameraFrame, detection: int = 0) -> PersonFit:
     cam = Camera.from_frame(camera)
     px = cam.project(posed.joints)
+    conf = np.ones(len(px))
+    if posed.gaze @ (posed.head - cam.center) > 0:  # a detector does not see the face from behind
+        conf[list(FACE)] = 0.0
     return PersonFit(
         track_id=track_id, detection=detection,
         box=Box(x0=float(px[:, 0].min()), y0=float(px[:, 1].min()), x1=float(px[:, 0].max()), y1=float(px[:, 1].max())),
-        keypoints=np.c_[px, np.ones(len(px))].tolist(),
+        keypoints=np.c_[px, conf].tolist(),
         params=BodyParameters(orient=posed.orient.tolist(), transl=posed.transl.tolist(), pose=posed.pose.tolist(),
                               shape=posed.actor.phenotype.tolist()),
         joints_world=posed.joints.tolist(), joints_camera=cam.to_camera(posed.joints).tolist(),

@@ -34,7 +34,7 @@ def test_the_gaze_ray_is_the_posed_head_s_forward_axis(cast, actors, body):
                                                    GazeConfig(face_pnp=False))
     angle = np.degrees(np.arccos(np.clip(directions[0] @ looker.gaze, -1, 1)))
     assert angle < 0.5 and sources == ["body_head"]
-    assert np.allclose(origins[0], looker.head, atol=1e-6) and conf[0] == pytest.approx(1.0)
+    assert np.allclose(origins[0], looker.head, atol=1e-6) and conf[0] == 0.0  # its face is turned from the camera
 
 
 def test_the_face_keypoints_turn_a_head_the_fit_left_straight(cast, actors, body):
@@ -50,8 +50,8 @@ def test_the_face_keypoints_turn_a_head_the_fit_left_straight(cast, actors, body
         _, d, _, src = gaze_rays(body, [fit], [camera], conf)
         return float(np.degrees(np.arccos(np.clip(d[0] @ looker.gaze, -1, 1)))), src[0]
 
-    body_only, face_only, fused = (error(GazeConfig(face_pnp=False)), error(GazeConfig(face_weight=1.0)),
-                                   error(GazeConfig()))
+    body_only, face_only, fused = (error(GazeConfig(face_pnp=False)), error(GazeConfig()),
+                                   error(GazeConfig(face_weight=0.5)))
     assert body_only[0] > 30 and face_only == (pytest.approx(0.0, abs=3.0), "face_pnp")
     assert fused[1] == "fused" and fused[0] < body_only[0] / 2 + 3
 
@@ -109,3 +109,17 @@ def test_across_a_cut_the_ray_lands_on_the_person_it_looked_at(trio, body):
     assert cut[0].in_image_b
     u, v = cut[0].pixel_b
     assert abs(u - 160) < 20 and abs(v - 90) < 20  # the reverse shot is aimed at the target's head
+
+
+def test_a_head_facing_away_from_a_camera_that_sees_its_face_is_mirrored_towards_it(cast, actors, body):
+    cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.2])
+    looker = standing(cast, actors[0], 0.0, 0.0, np.array([2.0, 1.0, 1.9]))  # faces away from the camera
+    fit = fit_of(looker, 0, cam)
+    kp = np.asarray(fit.keypoints)
+    kp[:, 2] = 1.0  # yet the detector reports the front of the face: the fit's front/back is the wrong one
+    fit = fit.model_copy(update={"keypoints": kp.tolist()})
+    camera = Camera.from_frame(cam)
+    _, d, _, _ = gaze_rays(body, [fit], [camera], GazeConfig(face_pnp=False))
+    ray = (looker.head - camera.center) / np.linalg.norm(looker.head - camera.center)
+    mirrored = looker.gaze - 2 * (looker.gaze @ ray) * ray
+    assert d[0] @ ray < 0 and np.degrees(np.arccos(np.clip(d[0] @ mirrored, -1, 1))) < 0.5

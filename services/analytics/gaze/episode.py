@@ -26,6 +26,39 @@ def _candidates(frame: FrameHumans, origins: np.ndarray) -> list[Candidate]:
     return [Candidate(p.track_id, origins[i], np.asarray(p.joints_world)) for i, p in enumerate(frame.people)]
 
 
+class OffscreenPeople:
+    """People not in a frame but seen near it in time: each track's fit in the calibrated frame nearest in time
+    within `window` (seconds where every frame has a time stamp, else frames). A sitcom cuts between the people of a
+    conversation, so the one looked at is often in the reverse shot, not in this frame."""
+
+    def __init__(self, humans: HumansFile, origins: list[np.ndarray], window_s: float, window_frames: int) -> None:
+        timed = all(f.time_s is not None for f in humans.frames)
+        self.clock = np.array([f.time_s if timed else i for i, f in enumerate(humans.frames)], dtype=float)
+        self.window = window_s if timed else float(window_frames)
+        self.humans, self.origins = humans, origins
+        self.seen: dict[int, list[tuple[int, int]]] = {}  # track -> (frame index, person index), in time order
+        for i in np.argsort(self.clock, kind="stable"):
+            if humans.frames[i].calibrated:
+                for k, p in enumerate(humans.frames[i].people):
+                    self.seen.setdefault(p.track_id, []).append((int(i), k))
+
+    def near(self, i: int) -> list[Candidate]:
+        if self.window <= 0 or not self.humans.frames[i].calibrated:
+            return []
+        here = {p.track_id for p in self.humans.frames[i].people}
+        out = []
+        for track, where in self.seen.items():
+            if track in here:
+                continue
+            times = self.clock[[j for j, _ in where]]
+            best = int(np.argmin(np.abs(times - self.clock[i])))
+            if abs(times[best] - self.clock[i]) <= self.window:
+                j, k = where[best]
+                out.append(Candidate(track, self.origins[j][k], np.asarray(self.humans.frames[j].people[k].joints_world),
+                                     self.humans.frames[j].image_name))
+        return out
+
+
 def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, grid: DensityGrid | None,
                  conf: GazeConfig, units: Units, metres_per_unit: float | None) -> GazeFile:
     """`cameras[i]` is the camera of `humans.frames[i]` (analytics.inputs.frame_camera)."""
@@ -38,11 +71,14 @@ def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, 
         set_distance[calibrated] = set_hits(grid, origins[calibrated], directions[calibrated], conf.set_opacity)
     frames, start = [], 0
     rays: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # image -> (origins, directions, set distances)
-    for frame, camera in zip(humans.frames, cameras):
+    bounds = np.cumsum([0] + [len(f.people) for f in humans.frames])
+    offscreen = OffscreenPeople(humans, [origins[a:b] for a, b in zip(bounds[:-1], bounds[1:])],
+                                conf.offscreen_window_s, conf.offscreen_window_frames)
+    for index, (frame, camera) in enumerate(zip(humans.frames, cameras)):
         n = len(frame.people)
         o, d, s = origins[start:start + n], directions[start:start + n], set_distance[start:start + n]
         rays[frame.image_name] = (o, d, s)
-        people = _candidates(frame, o)
+        people = _candidates(frame, o) + offscreen.near(index)
         out = []
         for i, fit in enumerate(frame.people):
             target = choose_target(o[i], d[i], [c for c in people if c.track_id != fit.track_id], s[i], conf)

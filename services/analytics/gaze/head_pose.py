@@ -18,9 +18,11 @@ from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.cameras import Camera
 from shared.contracts.analytics import GazeSource
 from shared.contracts.humans import PersonFit
+from shared.geometry.conventions import rotation_taking
 
 HEAD_FORWARD = np.array([0.0, -1.0, 0.0])  # in the canonical body frame
 EYES = tuple(skeleton.joints("left_eye", "right_eye"))
+FRONT_OF_FACE = tuple(skeleton.joints("nose", "left_eye", "right_eye"))
 
 
 def head_rotations(body: AnnyBody, fits: Sequence[PersonFit]) -> np.ndarray:
@@ -38,25 +40,58 @@ def head_rotations(body: AnnyBody, fits: Sequence[PersonFit]) -> np.ndarray:
         return (root @ head).double().numpy()
 
 
+def _face_seen(fit: PersonFit, min_confidence: float) -> bool:
+    kp = np.asarray(fit.keypoints)
+    return bool(np.all(kp[list(FRONT_OF_FACE), 2] >= min_confidence))
+
+
+def _towards_camera(head: np.ndarray, camera: Camera, origin: np.ndarray) -> np.ndarray:
+    """The head turned, where it faces away from the camera, to its mirror image through the plane perpendicular
+    to the camera's ray: the same picture (the monocular front/back ambiguity), now facing the camera."""
+    ray = origin - camera.center
+    ray /= np.linalg.norm(ray)
+    d = head @ HEAD_FORWARD
+    if d @ ray <= 0:
+        return head
+    return rotation_taking(d, d - 2 * (d @ ray) * ray) @ head
+
+
+def _plausible(d: np.ndarray, camera: Camera, origin: np.ndarray, max_elevation_deg: float) -> bool:
+    """Faces the camera, and no steeper than `max_elevation_deg` from the image's horizontal."""
+    ray = origin - camera.center
+    up = -camera.R[1]
+    return bool(d @ ray < 0 and abs(d @ up) <= np.sin(np.radians(max_elevation_deg)))
+
+
 def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[GazeSource]]:
     """(origins [N,3], unit directions [N,3], confidences [N], sources) of the fits seen by `cameras` (one each), in
-    the frame of their joints_world. The confidence is the mean detection confidence of the face keypoints (nose,
-    eyes, ears). With `conf.face_pnp`, where four or more face keypoints are seen the face's own PnP head
-    (face_pose.py) is blended in with weight `conf.face_weight`."""
+    the frame of their joints_world. The confidence is the mean detection confidence of the face keypoints.
+
+    Where the front of the face (nose and both eyes) is seen, the person faces the camera: a fitted head facing away
+    is mirrored towards it (`_towards_camera`), and with `conf.face_pnp` the face's own PnP head (face_pose.py),
+    started from it, is blended in with weight `conf.face_weight` when it faces the camera within
+    `conf.face_max_elevation_deg` of level."""
     if not fits:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), []
     heads = head_rotations(body, fits)
-    directions = heads @ HEAD_FORWARD
-    sources: list[GazeSource] = ["body_head"] * len(fits)
-    if conf.face_pnp:
-        faces = canonical_faces(body, fits)
-        for i, (fit, camera) in enumerate(zip(fits, cameras)):
-            face = face_head_rotation(faces[i], fit, camera, heads[i], conf.face_min_confidence, conf.face_max_error_px)
-            if face is not None:
-                directions[i] = (1 - conf.face_weight) * directions[i] + conf.face_weight * (face @ HEAD_FORWARD)
-                sources[i] = "fused" if conf.face_weight < 1 else "face_pnp"
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     origins = np.array([np.asarray(f.joints_world)[list(EYES)].mean(0) for f in fits])
+    sources: list[GazeSource] = ["body_head"] * len(fits)
+    faces = canonical_faces(body, fits) if conf.face_pnp else None
+    for i, (fit, camera) in enumerate(zip(fits, cameras)):
+        if not _face_seen(fit, conf.face_min_confidence):
+            continue
+        heads[i] = _towards_camera(heads[i], camera, origins[i])
+        if faces is None:
+            continue
+        face = face_head_rotation(faces[i], fit, camera, heads[i], conf.face_min_confidence, conf.face_max_error_px)
+        if face is not None and _plausible(face @ HEAD_FORWARD, camera, origins[i], conf.face_max_elevation_deg):
+            heads[i] = face if conf.face_weight == 1 else heads[i]
+            sources[i] = "face_pnp" if conf.face_weight == 1 else "fused"
+            if conf.face_weight < 1:
+                blend = (1 - conf.face_weight) * (heads[i] @ HEAD_FORWARD) + conf.face_weight * (face @ HEAD_FORWARD)
+                heads[i] = rotation_taking(heads[i] @ HEAD_FORWARD, blend) @ heads[i]
+    directions = heads @ HEAD_FORWARD
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     confidence = np.array([np.clip(np.asarray(f.keypoints)[list(skeleton.FACE), 2].mean(), 0.0, 1.0) for f in fits])
     return origins, directions, confidence, sources

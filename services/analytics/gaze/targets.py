@@ -19,6 +19,7 @@ class Candidate:
     track_id: int
     head: np.ndarray  # [3]
     joints: np.ndarray  # [23,3]
+    seen_in: str | None = None  # the frame their position is from, when not the ray's own
 
 
 def _angles_deg(origin: np.ndarray, direction: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,7 +48,7 @@ def nearest_person(origin: np.ndarray, direction: np.ndarray, people: Sequence[C
             hit = (float(ts[j]), "body", person.joints[j])
         if best is None or hit[0] < best[0]:
             best = (hit[0], GazeTarget(kind="person", track_id=person.track_id, part=hit[1], distance=hit[0],
-                                       point=tuple(float(v) for v in hit[2])))
+                                       point=tuple(float(v) for v in hit[2]), seen_in=person.seen_in))
     return best[1] if best else None
 
 
