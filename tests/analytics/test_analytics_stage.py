@@ -120,3 +120,13 @@ def test_the_command_line_runs_it_over_a_finished_humans_stage(tmp_path, episode
     r = run_cli("run", str(tmp_path / "ep"), "--out", str(out / "store"), "--stages", "analytics", "--quiet",
                 "--options", '{"analytics": {"gaze": {"head_tolerance_deg": 200}}}')
     assert r.returncode == 2 and "options.analytics.gaze.head_tolerance_deg" in r.stderr
+
+
+def test_frames_without_people_still_get_camera_figures(tmp_path, episode, body):
+    humans, cameras, _, _ = episode
+    empty = humans.model_copy(update={"frames": [f.model_copy(update={"people": []}) for f in humans.frames]})
+    run = run_in(tmp_path, empty, cameras)
+    summary = analytics_stage.main(stage_spec(Stage.ANALYTICS).make_config({"plots": False}), run, body=body)
+    doc = run.store.get_model(keys.ANALYTICS, AnalyticsFile)
+    assert summary.gazes == 0 and doc.looks_at == [] and doc.floor_height is None
+    assert [f.camera_height for f in doc.frames] == [None] * 6 and all(f.fov_h_deg > 0 for f in doc.frames)
