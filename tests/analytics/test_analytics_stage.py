@@ -66,6 +66,9 @@ def test_the_stage_writes_gaze_numbers_and_plots(tmp_path, episode, body):
     assert [p.target.track_id for p in gaze.frame("w0").people if p.track_id == 0] == [1]
     assert [(c.frame_a, c.frame_b, c.lands_on_track) for c in gaze.shot_changes if c.track_id == 0] == \
         [("w3", "r0", 1)]
+    # in the reverse shot the person looked at is alone: the looker, off screen, is where the wide shot last saw them
+    off = gaze.frame("r0").people[0].target
+    assert (off.kind, off.track_id, off.seen_in) == ("person", 0, "w3")
     wide, reverse = doc.shots
     assert (wide.shot, wide.frames, wide.seconds, reverse.frames) == ("wide", 4, 2.0, 2)
     assert "pan" in wide.movement and reverse.movement == ["static"]

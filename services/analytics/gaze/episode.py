@@ -36,24 +36,26 @@ class OffscreenPeople:
         self.clock = np.array([f.time_s if timed else i for i, f in enumerate(humans.frames)], dtype=float)
         self.window = window_s if timed else float(window_frames)
         self.humans, self.origins = humans, origins
-        self.seen: dict[int, list[tuple[int, int]]] = {}  # track -> (frame index, person index), in time order
-        for i in np.argsort(self.clock, kind="stable"):
-            if humans.frames[i].calibrated:
-                for k, p in enumerate(humans.frames[i].people):
-                    self.seen.setdefault(p.track_id, []).append((int(i), k))
+        seen: dict[int, list[tuple[int, int]]] = {}  # track -> (frame index, person index)
+        for i, f in enumerate(humans.frames):
+            if f.calibrated:
+                for k, p in enumerate(f.people):
+                    seen.setdefault(p.track_id, []).append((i, k))
+        # track -> (frame indices, person indices, times): arrays, so each look-up is one vectorised nearest time
+        self.seen = {t: (np.array([i for i, _ in w]), np.array([k for _, k in w]), self.clock[[i for i, _ in w]])
+                     for t, w in seen.items()}
 
     def near(self, i: int) -> list[Candidate]:
         if self.window <= 0 or not self.humans.frames[i].calibrated:
             return []
         here = {p.track_id for p in self.humans.frames[i].people}
         out = []
-        for track, where in self.seen.items():
+        for track, (frames, persons, times) in self.seen.items():
             if track in here:
                 continue
-            times = self.clock[[j for j, _ in where]]
             best = int(np.argmin(np.abs(times - self.clock[i])))
             if abs(times[best] - self.clock[i]) <= self.window:
-                j, k = where[best]
+                j, k = int(frames[best]), int(persons[best])
                 out.append(Candidate(track, self.origins[j][k], np.asarray(self.humans.frames[j].people[k].joints_world),
                                      self.humans.frames[j].image_name))
         return out
