@@ -12,6 +12,7 @@ from evaluation.episode.applications import score_applications
 from services.analytics import stage as analytics_stage
 from services.pipeline.registry import stage_spec
 from shared.contracts import artifacts as keys
+from services.humans.skeleton import FACE
 from shared.contracts.boxes import Box
 from shared.contracts.humans import BodyParameters, FrameHumans, HumansFile, PersonFit, WorldScale
 from shared.contracts.jobs import Stage
@@ -35,10 +36,14 @@ def truth_as_result(episode: SitcomEpisode, out: Path) -> None:
             if sum(p.joint_visible) < 4:
                 continue
             px = np.asarray(p.joints_px)
+            conf = np.ones(len(px))
+            camera = np.asarray(truth.cameras.by_name()[f.image_name].camtoworld)
+            if np.asarray(p.gaze) @ (np.asarray(p.head) - camera[:3, 3]) > 0:
+                conf[list(FACE)] = 0.0  # a detector does not see the face from behind
             people.append(PersonFit(
                 track_id=p.actor_id, detection=len(people),
                 box=Box(x0=px[:, 0].min(), y0=px[:, 1].min(), x1=px[:, 0].max(), y1=px[:, 1].max()),
-                keypoints=np.c_[px, np.ones(len(px))].tolist(),
+                keypoints=np.c_[px, conf].tolist(),
                 params=BodyParameters(orient=p.body.orient, transl=p.body.transl, pose=p.body.pose,
                                       shape=p.body.phenotype),
                 joints_world=p.joints_world, joints_camera=p.joints_world, height_m=1.7, reprojection_error_px=0.0,
@@ -58,18 +63,20 @@ def truth_as_result(episode: SitcomEpisode, out: Path) -> None:
     store.put_file(keys.NERF_DENSITY_GRID, out / "density_grid.npz")
 
 
-def test_the_truth_as_result_scores_as_the_truth(episode, tmp_path):
+@pytest.mark.parametrize("face_pnp", [False, True])
+def test_the_truth_as_result_scores_as_the_truth(episode, tmp_path, face_pnp):
     out = tmp_path / "result"
     truth_as_result(episode, out)
     work = tmp_path / "work"
     work.mkdir()
-    summary = analytics_stage.main(stage_spec(Stage.ANALYTICS).make_config({"plots": False}),
-                                   StageRun(store=LocalStore(out), ctx=SilentContext(), work_dir=work))
+    conf = stage_spec(Stage.ANALYTICS).make_config({"plots": False, "gaze": {"face_pnp": face_pnp}})
+    summary = analytics_stage.main(conf, StageRun(store=LocalStore(out), ctx=SilentContext(), work_dir=work))
     assert summary.gazes > 0 and summary.person_targets > 0
     s = score_applications(out, episode.truth, IDENTITY)
     for g in (s.gaze_all, s.gaze_visible_face):
-        assert g.people > 0 and g.pcgd_at_20 == 1.0 and g.mean_angular_error_deg < 0.5
-    assert s.gaze_all.targets > 0 and s.gaze_all.target_top1 >= 0.85
+        # the fitted head is the truth's own; the face PnP fits five joints that ride a little on the neck too
+        assert g.people > 0 and g.pcgd_at_20 == 1.0 and g.mean_angular_error_deg < (1.5 if face_pnp else 0.01)
+    assert s.gaze_all.targets > 0 and s.gaze_all.target_top1 == 1.0
     assert s.shot_scale_people > 0 and s.shot_scale_accuracy == 1.0
     assert s.fov_error_deg_max == pytest.approx(0.0, abs=1e-9)
     assert s.distance_error_m_median == pytest.approx(0.0, abs=1e-6) and s.distance_scale == "world_scale"
