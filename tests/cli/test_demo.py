@@ -50,6 +50,8 @@ def test_demo_runs_every_stage_and_scores_it(tiny_demo: tuple[Path, int]) -> Non
     assert score["people"] and score["people"][0]["method"] == "all" and score["people"][0]["matched"] > 0
     assert score["reid"]["shot_changes"] == 2 and 0.0 <= score["reid"]["f1"] <= 1.0
     assert score["heights"] is not None
+    apps = score["applications"]  # the analytics stage ran and its figures were scored
+    assert apps["gaze_all"]["people"] > 0 and apps["fov_frames"] == cams["registered"]
     for picture in report["pictures"]:
         assert (out / picture).stat().st_size > 0
     assert (out / "pictures" / "topdown.png").exists() and (out / "pictures" / "nerf_vs_truth.png").exists()
