@@ -16,6 +16,7 @@ def _figure(width: float = 6.0, height: float = 4.0):
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(width, height), dpi=100)
+    fig.subplots_adjust(left=0.14, right=0.95, bottom=0.12, top=0.92)  # fixed margins: no layout pass per figure
     return fig, fig.add_subplot(1, 1, 1)
 
 
@@ -24,7 +25,6 @@ def _png(fig) -> bytes:
 
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
-    fig.tight_layout()
     fig.savefig(buf, format="png")
     return buf.getvalue()
 
@@ -62,7 +62,8 @@ def plots(doc: AnalyticsFile) -> dict[str, bytes]:
     fig, ax = _figure(6, 6)
     if ep.people_floor_points:
         p = np.asarray(ep.people_floor_points)
-        counts, xe, ye = np.histogram2d(p[:, 0], p[:, 1], bins=24)
+        centre, half = (p.max(0) + p.min(0)) / 2, max(float(np.ptp(p, axis=0).max()) / 2 * 1.1, 0.5)
+        counts, xe, ye = np.histogram2d(p[:, 0], p[:, 1], bins=24, range=[(c - half, c + half) for c in centre])
         image = ax.imshow(counts.T, origin="lower", extent=(xe[0], xe[-1], ye[0], ye[-1]), cmap="magma")
         fig.colorbar(image, ax=ax, label="person-frames")
     ax.set(xlabel=unit, ylabel=unit, title="Where people stand (from above)")
