@@ -23,6 +23,7 @@ from shared.stage_context import SilentContext
 from shared.stage_contract import StageRun
 from shared.store.local import LocalStore
 from shared.synthetic.sitcom import SitcomEpisode
+from tests.humans.conftest import body  # noqa: F401  (the session's anny model)
 
 IDENTITY = Similarity(scale=1.0, rotation=np.eye(3), translation=np.zeros(3))
 
@@ -64,13 +65,13 @@ def truth_as_result(episode: SitcomEpisode, out: Path) -> None:
 
 
 @pytest.mark.parametrize("face_pnp", [False, True])
-def test_the_truth_as_result_scores_as_the_truth(episode, tmp_path, face_pnp):
+def test_the_truth_as_result_scores_as_the_truth(episode, body, tmp_path, face_pnp):
     out = tmp_path / "result"
     truth_as_result(episode, out)
     work = tmp_path / "work"
     work.mkdir()
     conf = stage_spec(Stage.ANALYTICS).make_config({"plots": False, "gaze": {"face_pnp": face_pnp}})
-    summary = analytics_stage.main(conf, StageRun(store=LocalStore(out), ctx=SilentContext(), work_dir=work))
+    summary = analytics_stage.main(conf, StageRun(store=LocalStore(out), ctx=SilentContext(), work_dir=work), body=body)
     assert summary.gazes > 0 and summary.person_targets > 0
     s = score_applications(out, episode.truth, IDENTITY)
     for g in (s.gaze_all, s.gaze_visible_face):
