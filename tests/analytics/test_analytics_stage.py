@@ -109,7 +109,7 @@ def test_unknown_options_are_refused():
         stage_spec(Stage.ANALYTICS).make_config({"shot_scale": {"cu": 0.5}})
 
 
-def test_the_command_line_runs_it_over_a_finished_humans_stage(tmp_path, episode):
+def test_the_command_line_runs_it_over_a_finished_humans_stage(tmp_path, episode):  # bad options: tests/cli
     from tests.cli.test_cli import run_cli
 
     humans, cameras, _, _ = episode
@@ -120,9 +120,6 @@ def test_the_command_line_runs_it_over_a_finished_humans_stage(tmp_path, episode
     assert r.returncode == 0, r.stderr
     doc = AnalyticsFile.model_validate_json((out / "store" / keys.ANALYTICS).read_text())
     assert [s.shot for s in doc.shots] == ["wide", "reverse"]
-    r = run_cli("run", str(tmp_path / "ep"), "--out", str(out / "store"), "--stages", "analytics", "--quiet",
-                "--options", '{"analytics": {"gaze": {"head_tolerance_deg": 200}}}')
-    assert r.returncode == 2 and "options.analytics.gaze.head_tolerance_deg" in r.stderr
 
 
 def test_frames_without_people_still_get_camera_figures(tmp_path, episode, body):

@@ -34,6 +34,7 @@ def test_nerf_runs_the_stages_it_requires_first(tmp_path):
     ('{"sfm": {"max_image_size": 10}}', "options.sfm.max_image_size"),  # below its minimum of 64
     ('{"nerf": {"trainer": {"max_stepz": 1}}}', "options.nerf.trainer.max_stepz"),
     ('{"humans": {"body_model": "mannequin"}}', "options.humans.body_model"),
+    ('{"analytics": {"gaze": {"head_tolerance_deg": 200}}}', "options.analytics.gaze.head_tolerance_deg"),
     ('{"preset": "fastest"}', "options.preset"),
     ('{"sfm": ', "options"),  # not JSON
 ])
