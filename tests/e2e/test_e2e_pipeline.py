@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from evaluation.episode import score_episode
+from shared.contracts.analytics import AnalyticsFile, FrameGaze
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.jobs import STAGE_ORDER, Stage
@@ -71,7 +72,7 @@ def test_a_generated_episode_runs_every_stage_through_its_queue_and_scores_as_th
         target.write_bytes(got.content)
     keys = {a["key"] for a in listed}
     assert {"frames.json", "cameras.json", "nerf/density_grid.npz", "nerf/training.json", "humans/humans.json",
-            "humans/people.json", "humans/reid.json"} <= keys, sorted(keys)
+            "humans/people.json", "humans/reid.json", "analytics/analytics.json", "analytics/gaze.json"} <= keys, sorted(keys)
 
     cams = CamerasFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/cameras").json())
     assert cams == CamerasFile.model_validate_json((result / "cameras.json").read_bytes())
@@ -85,6 +86,12 @@ def test_a_generated_episode_runs_every_stage_through_its_queue_and_scores_as_th
     assert {p.track_id for f in humans.frames for p in f.people} == {p.track_id for p in people.people}
     served = PeopleFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/people").json())
     assert served == people
+    # the analytics stage ran on the same humans: one figure row per frame, a gaze per fitted person
+    analytics = AnalyticsFile.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/analytics").json())
+    assert [f.image_name for f in analytics.frames] == [f.image_name for f in humans.frames]
+    busy = max(humans.frames, key=lambda f: len(f.people))
+    gaze = FrameGaze.model_validate(stack.get(f"/v1/episodes/{ids['episode_id']}/frames/{busy.image_name}/gaze").json())
+    assert [g.track_id for g in gaze.people] == [p.track_id for p in busy.people]
 
     # scored against the truth exactly as the demo scores its embedded run (tests/cli/test_demo.py)
     score = score_episode(result, episode.truth, episode.truth_path.parent)
