@@ -135,7 +135,7 @@ def _ray_grid(camera: PinholeCamera, supersample: int) -> tuple[np.ndarray, np.n
     return camera.camtoworld[:3, 3].copy(), d, K
 
 
-def _box_pool(a: np.ndarray, s: int) -> np.ndarray:
+def box_pool(a: np.ndarray, s: int) -> np.ndarray:
     """Mean over s x s blocks."""
     if s == 1:
         return a
@@ -307,11 +307,11 @@ class SceneRenderer:
         s = supersample
         t_all = np.minimum(t_static, t_people)
         # mean inverse depth over the samples: exact at the pixel centre on any plane
-        static_depth = 1.0 / _box_pool(1.0 / t_static, s)
-        depth = 1.0 / _box_pool(1.0 / t_all, s)
-        coverage = _box_pool(on_person.astype(np.float32), s)
+        static_depth = 1.0 / box_pool(1.0 / t_static, s)
+        depth = 1.0 / box_pool(1.0 / t_all, s)
+        coverage = box_pool(on_person.astype(np.float32), s)
         return RenderResult(
-            rgb=np.clip(np.rint(_box_pool(rgb, s)), 0, 255).astype(np.uint8),
+            rgb=np.clip(np.rint(box_pool(rgb, s)), 0, 255).astype(np.uint8),
             depth=depth.astype(np.float32),
             static_depth=static_depth.astype(np.float32),
             occluder_mask=coverage > 0,

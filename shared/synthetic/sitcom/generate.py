@@ -20,6 +20,7 @@ import numpy as np
 
 from services.humans import skeleton
 from services.humans.body.anny import ANNY_POSE_BONES, ANNY_SHAPE_NAMES, AnnyBody
+from services.nerf.threads import torch_threads
 from shared.contracts.boxes import Box
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import EpisodeManifest, ManifestFrame
@@ -135,9 +136,13 @@ def _write_video(path: Path, frames: list[Path], fps: float, size: tuple[int, in
 def generate_sitcom_episode(out_dir: Path, config: SitcomEpisodeConfig | None = None, body: AnnyBody | None = None,
                             progress: bool = False) -> SitcomEpisode:
     """Render the episode (see module docstring). `body`: a built AnnyBody to reuse (one per process)."""
-    config = config or SitcomEpisodeConfig()
+    # posing runs many tiny torch ops: one thread is 3x faster than two here, and far faster on a busy machine
+    with torch_threads(1, max_threads=1, every_s=0.0):
+        return _generate(Path(out_dir), config or SitcomEpisodeConfig(), body, progress)
+
+
+def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None, progress: bool) -> SitcomEpisode:
     started = time.perf_counter()
-    out_dir = Path(out_dir)
     episode_dir, truth_dir = out_dir / "episode", out_dir / "truth"
     rng = np.random.default_rng(config.seed)
     scene = make_living_room(np.random.default_rng(config.set_seed if config.set_seed is not None else config.seed),
