@@ -303,8 +303,16 @@ def score_people(humans: HumansFile, truth: SyntheticTruth, sim: Similarity) -> 
 
 
 def score_reid(reid: ReidFile, keypoints: KeypointsFile, truth: SyntheticTruth) -> ReidScore:
+    """The stage's matches (humans/reid.json) at the true shot changes."""
+    return score_reid_matches({(c.frame_a, c.frame_b): [(m.detection_a, m.detection_b) for m in c.matches]
+                               for c in reid.shot_changes}, keypoints, truth)
+
+
+def score_reid_matches(matches: dict[tuple[str, str], list[tuple[int, int]]], keypoints: KeypointsFile,
+                       truth: SyntheticTruth) -> ReidScore:
+    """Any matcher's pairs (detection index at frame_a, at frame_b) per shot change (frame_a, frame_b), detection
+    indices into humans/keypoints.json, against the true pairs (actors seen in both frames)."""
     kp = {f.image: [np.c_[p.xy(), p.conf()] for p in f.people] for f in keypoints.frames}
-    changes = {(c.frame_a, c.frame_b): c for c in reid.shot_changes}
     predicted, actual, counted = [], [], 0
     for ci, change in enumerate(truth.shot_changes):
         fa, fb = truth.frame(change.frame_a), truth.frame(change.frame_b)
@@ -312,14 +320,14 @@ def score_reid(reid: ReidFile, keypoints: KeypointsFile, truth: SyntheticTruth) 
         ids_b = {p.actor_id for p in pb}
         actual += [(ci, p.actor_id, p.actor_id) for p in pa if p.actor_id in ids_b]
         counted += 1
-        found = changes.get((change.frame_a, change.frame_b))
+        found = matches.get((change.frame_a, change.frame_b))
         if found is None:
             continue
         ma, mb = match_people(kp.get(change.frame_a, []), pa), match_people(kp.get(change.frame_b, []), pb)
-        for m in found.matches:
+        for da, db in found:
             # a detection that is no true person gets an identity of its own: its match is wrong
-            ia = pa[ma[m.detection_a]].actor_id if m.detection_a in ma else -1 - m.detection_a
-            ib = pb[mb[m.detection_b]].actor_id if m.detection_b in mb else -100 - m.detection_b
+            ia = pa[ma[da]].actor_id if da in ma else -1 - da
+            ib = pb[mb[db]].actor_id if db in mb else -100 - db
             predicted.append((ci, ia, ib))
     prf = reid_prf(predicted, actual)
     return ReidScore(shot_changes=counted, precision=prf.precision, recall=prf.recall, f1=prf.f1,

@@ -35,7 +35,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from services.cli.report import run_report
 
-    return run_report(Path(args.out), quick=args.quick, seed=args.seed, progress=not args.quiet)
+    return run_report(Path(args.out), quick=args.quick, seed=args.seed, progress=not args.quiet,
+                      demo_dir=None if args.demo is None else Path(args.demo))
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -127,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", default="out/report")
     report.add_argument("--seed", type=int, default=0)
     report.add_argument("--quick", action="store_true", help="the demo's smaller episode")
+    report.add_argument("--demo", default=None, help="a finished demo folder to write up instead of running the demo")
     report.add_argument("--quiet", action="store_true")
     report.set_defaults(func=_cmd_report)
 

@@ -1,9 +1,10 @@
 """`sitcoms3d report [--quick]`: the demo's run on the generated sitcom episode, written up as Markdown
 (`report.md`, tables and pictures) and JSON (`report.json`, every number).
 
-What it has today: the sitcom episode's figures (cameras, set, 2D, people per fit method, re-ID, heights,
-timings), measured in one run on this machine. The paper-shaped ablation rows (E_glob, shape prior, structure
-term removed; contextual monocular variants) and the re-ID baselines without 3D of issue 12 are not in it yet."""
+The sitcom episode's figures (cameras, set, 2D, people per fit method, re-ID, heights, timings) and the
+paper-shaped tables (evaluation/episode/ablations.py): calibrated multi-shot with each term removed, contextual
+monocular with each context added, re-ID against baselines without 3D. All measured in one run on this machine.
+`--demo DIR` writes the report from a finished demo folder instead of running the demo first."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import time
 from pathlib import Path
 
 from services.cli.demo import report_rows, run_demo
+from shared.errors import InputError
 
 
 def _table(header: tuple[str, ...], rows: list[tuple]) -> list[str]:
@@ -22,8 +24,52 @@ def _table(header: tuple[str, ...], rows: list[tuple]) -> list[str]:
     return lines
 
 
-def write_report(demo_dir: Path, out: Path) -> tuple[Path, Path]:
-    """report.md and report.json under `out` from a finished demo folder (its demo_report.json)."""
+def _r(value: float | None, scale: float = 1.0, digits: int = 1) -> str:
+    return "-" if value is None else f"{scale * value:.{digits}f}"
+
+
+def ablation_tables(ablations) -> list[str]:
+    """The paper-shaped tables of an AblationReport (Markdown lines)."""
+    lines = ["## Calibrated multi-shot (fits at the shot changes)", "",
+             "Each row reruns the humans stage on the same SfM and NeRF output with the same detected 2D "
+             "(evaluation/episode/ablations.py).", ""]
+    rows = []
+    for v in ablations.variants:
+        if "multishot" not in v.rows:
+            continue
+        m = v.multishot
+        rows.append((v.rows["multishot"], "failed" if v.failed else (f"{m.matched} / {m.fits}" if m else "0"),
+                     *(_r(getattr(m, k, None), 1, 0) for k in ("mpjpe_mm", "pa_mpjpe_mm", "root_relative_mpjpe_mm")),
+                     _r(getattr(m, "pelvis_top_down_error_cm", None))))
+    lines += _table(("method", "fits matched", "MPJPE mm", "PA-MPJPE mm", "root-rel. MPJPE mm",
+                     "pelvis top-down cm"), rows)
+    lines += ["", "## Contextual monocular (monocular fits, judged from across the shot change)", "",
+              "Cross-shot PCK@0.5: the fit projected with the estimated camera across its shot's cut, against the true "
+              "joints of the same instant there (evaluation/episode/cross_shot.py).", ""]
+    rows = []
+    for v in ablations.variants:
+        if "monocular" not in v.rows:
+            continue
+        m = v.monocular
+        rows.append((v.rows["monocular"], "failed" if v.failed else (f"{m.scored} / {m.fits}" if m else "0"),
+                     _r(None if m is None else m.pck_at_0_5, 100), _r(getattr(m, "pelvis_distance_error_cm", None)),
+                     _r(getattr(m, "mpjpe_mm", None), 1, 0)))
+    lines += _table(("context", "fits scored", "cross-shot PCK@0.5 %", "pelvis distance error cm", "MPJPE mm"), rows)
+    lines += ["", "## Re-identification at shot changes", ""]
+    ours = next((v for v in ablations.variants if v.name == "ours" and v.reid is not None), None)
+    rows = [("ours (calibrated multi-shot)", ours.reid)] if ours else []
+    rows += [(f"baseline: {name.replace('_', ' ')} (no 3D)", r) for name, r in ablations.reid_baselines.items()]
+    lines += _table(("method", "precision", "recall", "F1", "pairs predicted / true"),
+                    [(n, f"{r.precision:.3f}", f"{r.recall:.3f}", f"{r.f1:.3f}", f"{r.predicted_pairs} / {r.true_pairs}")
+                     for n, r in rows])
+    lines += ["", "Variant run times (s, shared machine): " + ", ".join(f"{v.name} {v.seconds:.0f}"
+                                                                         for v in ablations.variants)]
+    return lines
+
+
+def write_report(demo_dir: Path, out: Path, ablations=None) -> tuple[Path, Path]:
+    """report.md and report.json under `out` from a finished demo folder (its demo_report.json) and, when given,
+    the ablation runs (evaluation.episode.ablations.AblationReport)."""
     from evaluation.episode import EpisodeScore
 
     demo = json.loads((demo_dir / "demo_report.json").read_text())
@@ -50,18 +96,44 @@ def write_report(demo_dir: Path, out: Path) -> tuple[Path, Path]:
         lines += _table(("track", "actor", "height m", "true m", "error cm", "from"),
                         [(r["track_id"], r["actor_id"], round(r["height_m"], 3), round(r["true_height_m"], 3),
                           round(r["error_cm"], 1), r["source"]) for r in score.heights.per_track])
+    if ablations is not None:
+        lines += [""] + ablation_tables(ablations)
     lines += ["", "## Time (s)", ""] + _table(("step", "seconds"), [(k, round(v, 1)) for k, v in demo["seconds"].items()])
     lines += ["", "## Pictures", ""] + [f"![{p}]({os.path.relpath(demo_dir / p, out)})" for p in demo["pictures"]]
     out.mkdir(parents=True, exist_ok=True)
     md, js = out / "report.md", out / "report.json"
     md.write_text("\n".join(lines) + "\n")
-    js.write_text(json.dumps({"sitcom_episode": demo, "machine": machine}, indent=1))
+    numbers = {"sitcom_episode": demo, "machine": machine}
+    if ablations is not None:
+        numbers["ablations"] = ablations.model_dump(mode="json")
+    js.write_text(json.dumps(numbers, indent=1))
     return md, js
 
 
-def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = True) -> int:
+def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = True, demo_dir: Path | None = None
+               ) -> int:
+    """The demo (or the finished one in `demo_dir`), the ablations on its result, the report. 1 when a stage of
+    the demo failed (the report says which) or the demo made no people to ablate."""
+    from evaluation.episode.ablations import run_ablations
+    from shared.synthetic.sitcom import load_truth
+
     out = Path(out)
-    code = run_demo(out / "demo", seed=seed, progress=progress, quick=quick)
-    md, js = write_report(out / "demo", out)
-    print(f"report: {md}  numbers: {js}")
+    t0 = time.perf_counter()
+    code = 0
+    if demo_dir is None:
+        demo_dir = out / "demo"
+        code = run_demo(demo_dir, seed=seed, progress=progress, quick=quick)
+    demo_dir = Path(demo_dir)
+    if not (demo_dir / "demo_report.json").is_file():
+        raise InputError(f"{demo_dir} is not a finished demo folder (no demo_report.json)")
+    demo = json.loads((demo_dir / "demo_report.json").read_text())
+    ablations = None
+    if demo.get("failed") is None and (demo_dir / "result" / "humans" / "keypoints.json").is_file():
+        ablations = run_ablations(demo_dir, out / "ablations", load_truth(demo_dir / "truth" / "truth.json"),
+                                  demo["options"], progress=progress)
+    else:
+        print("no ablations: the demo did not finish the humans stage")
+        code = 1
+    md, js = write_report(demo_dir, out, ablations)
+    print(f"report: {md}  numbers: {js}  ({time.perf_counter() - t0:.0f} s)")
     return code

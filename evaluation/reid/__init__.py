@@ -1,0 +1,1 @@
+"""Re-identification baselines that use no 3D (evaluation only)."""
