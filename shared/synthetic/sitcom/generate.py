@@ -43,6 +43,7 @@ class SitcomEpisode:
     truth_path: Path
     truth: SyntheticTruth
     seconds: float
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)  # seconds per step (posing, set, ...)
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
@@ -143,6 +144,13 @@ def generate_sitcom_episode(out_dir: Path, config: SitcomEpisodeConfig | None = 
 
 def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None, progress: bool) -> SitcomEpisode:
     started = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(step: str, since: float) -> float:
+        now = time.perf_counter()
+        timings[step] = timings.get(step, 0.0) + now - since
+        return now
+
     episode_dir, truth_dir = out_dir / "episode", out_dir / "truth"
     rng = np.random.default_rng(config.seed)
     scene = make_living_room(np.random.default_rng(config.set_seed if config.set_seed is not None else config.seed),
@@ -159,6 +167,7 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
     shutter = 0.5 / config.fps  # 180-degree shutter
     sub_times = (times[:, None] + (np.linspace(-0.5, 0.5, blur) * shutter if blur > 1 else np.zeros(1))).ravel()
     plan = plan_actors(scene, actors, np.maximum(sub_times, 0.0), rng)
+    t = lap("cast_and_plan", started)
 
     # pose everyone at every (sub-)frame: heads first (the gaze targets), then the bodies looking at them
     posed: list[list[PosedActor]] = []
@@ -171,6 +180,7 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
     centre = blur // 2
     chests = np.array([[0.5 * (p.head + p.pelvis) for p in posed[i * blur + centre]] for i in range(n_frames)])
     shots = aim_shots(shots, rigs, chests, config.occlusion, rng)
+    t = lap("pose_actors", t)
     gains = 1.0 + rng.uniform(-config.lighting_change, config.lighting_change, len(shots))
     tints = 1.0 + rng.uniform(-config.lighting_change / 3, config.lighting_change / 3, (len(shots), 3))
 
@@ -184,6 +194,7 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
             camera = PinholeCamera(K, c2w, config.width, config.height)
             if k == 0 or rigs[shot.rig].zooms:  # a static rig sees the same set all shot long
                 set_render = renderer.render(camera, (), supersample=config.supersample)
+                t = lap("render_set", t)
             rgb = np.zeros((config.height, config.width, 3))
             for b in range(blur):
                 people = posed[i * blur + b]
@@ -193,6 +204,7 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
                 if b == centre:
                     truth_layer = layer
             rgb = np.clip(rgb * gains[s_idx] * tints[s_idx], 0, 255).astype(np.uint8)
+            t = lap("render_people", t)
             _write_png(episode_dir / image_name, rgb)
             images.append(episode_dir / image_name)
             labels_rel = f"labels/{name}.png"
@@ -211,6 +223,7 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
                 person = _truth_person(p, camera, truth_layer, p_idx, set_render.static_depth, target, action)
                 if person is not None:
                     truth_people.append(person)
+            t = lap("write_frames_and_truth", t)
             time_s = round(float(times[i]), 6)
             manifest.append(ManifestFrame(image=image_name, shot=shot.shot_id, time_s=time_s))
             cam_frames.append(CameraFrame(image_name=image_name, width=config.width, height=config.height,
@@ -226,9 +239,11 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
     episode_dir.mkdir(parents=True, exist_ok=True)
     (episode_dir / "episode.json").write_text(EpisodeManifest(frames=manifest).model_dump_json(indent=1))
     video = None
+    t = time.perf_counter()
     if config.write_video:
         video = out_dir / "video" / "episode.mp4"
         _write_video(video, images, config.fps, (config.width, config.height))
+        t = lap("write_video", t)
     cameras = CamerasFile(frames=cam_frames)
     truth_dir.mkdir(parents=True, exist_ok=True)
     (truth_dir / "cameras.json").write_text(cameras.to_json())
@@ -248,8 +263,9 @@ def _generate(out_dir: Path, config: SitcomEpisodeConfig, body: AnnyBody | None,
         frames=truth_frames, video=None if video is None else "../video/episode.mp4")
     truth_path = truth_dir / "truth.json"
     truth_path.write_text(truth.to_json())
+    lap("write_frames_and_truth", t)
     return SitcomEpisode(root=out_dir, episode_dir=episode_dir, video=video, truth_path=truth_path, truth=truth,
-                         seconds=time.perf_counter() - started)
+                         seconds=time.perf_counter() - started, timings=timings)
 
 
 def generate_season(out_dir: Path, config: SitcomSeasonConfig | None = None, body: AnnyBody | None = None,
