@@ -26,11 +26,21 @@ import traceback
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
-from evaluation.episode.cross_shot import CrossShotScore, fits_in_world, score_cross_shot
+from evaluation.episode.cross_shot import (
+    CrossShotScore,
+    fits_in_world,
+    score_cross_shot,
+)
 from evaluation.episode.reid_baselines import score_reid_baselines
-from evaluation.episode.score import PeopleScore, ReidScore, score_cameras, score_people, score_reid
+from evaluation.episode.score import (
+    PeopleScore,
+    ReidScore,
+    score_cameras,
+    score_people,
+    score_reid,
+)
 from services.humans.exports import openpose_body25
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -48,7 +58,7 @@ _MONO_OFF = {"use_camera": False, "use_shape": False, "use_structure": False, "u
 
 class HumansVariant(StrictModel):
     name: str
-    humans: dict[str, Any] = {}  # overrides of the humans stage's section
+    humans: dict[str, Any] = Field(default_factory=dict)  # overrides of the humans stage's section
     rows: dict[Table, str]  # the row label of this run in each table it belongs to
     camera_frame_methods: tuple[str, ...] = ()  # fits made without the calibrated camera: in their camera frame
 

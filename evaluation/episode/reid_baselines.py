@@ -3,14 +3,19 @@ on the stage's own detections (humans/keypoints.json) and frames (the store's fr
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np
 
 from evaluation.episode.score import ReidScore, score_reid_matches
-from evaluation.reid.baselines import (AppearanceBaselineConfig, PositionBaselineConfig, appearance_cost, assign,
-                                       position_cost)
+from evaluation.reid.baselines import (
+    AppearanceBaselineConfig,
+    PositionBaselineConfig,
+    appearance_cost,
+    assign,
+    position_cost,
+)
 from shared.contracts import artifacts as keys
 from shared.contracts.keypoints import KeypointFrame, KeypointsFile
 from shared.contracts.synthetic_truth import SyntheticTruth

@@ -10,7 +10,7 @@ the threshold on each side), so only the cost differs from ours."""
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np

@@ -89,3 +89,38 @@ def test_report_writes_the_demo_up(tiny_demo: tuple[Path, int], tmp_path: Path) 
     assert f"| cameras | frames registered | {cams['registered']} / {cams['frames']} |" in text
     for picture in demo_report["pictures"]:
         assert (md.parent / text.split(f"![{picture}](")[1].split(")")[0]).exists()
+
+
+def test_report_ablations_rerun_the_humans_stage_on_the_demos_store(tiny_demo: tuple[Path, int],
+                                                                     tmp_path: Path) -> None:
+    from evaluation.episode.ablations import humans_variants, run_ablations
+    from services.cli.report import write_report
+    from shared.synthetic.sitcom import load_truth
+
+    out, _ = tiny_demo
+    truth = load_truth(out / "truth" / "truth.json")
+    before = (out / "result" / "humans" / "humans.json").read_bytes()
+    picked = [v for v in humans_variants(truth.width, truth.height) if v.name in ("ours", "uncalibrated")]
+    report = run_ablations(out, tmp_path / "ablations", truth,
+                           json.loads((out / "demo_report.json").read_text())["options"], picked)
+    assert [v.name for v in report.variants] == ["ours", "uncalibrated"]
+    assert all(v.failed is None for v in report.variants), [v.failed for v in report.variants]
+    ours, uncal = report.variants
+    assert ours.monocular is not None and ours.monocular.fits > 0 and ours.reid.shot_changes == 2
+    assert ours.options["humans"]["keypoints"]["source"] == "openpose"  # every row on the demo's own 2D
+    assert uncal.options["humans"]["multishot"]["mode"] == "uncalibrated"
+    assert set(report.reid_baselines) == {"appearance", "2d_position"}
+    assert (out / "result" / "humans" / "humans.json").read_bytes() == before  # the demo's store untouched
+    md, js = write_report(out, tmp_path, report)
+    text = md.read_text()
+    assert "| calibrated (ours) |" in text and "| uncalibrated (5000 px focal) |" in text
+    assert "| baseline: appearance (no 3D) |" in text
+    assert json.loads(js.read_text())["ablations"]["variants"][0]["name"] == "ours"
+
+
+def test_report_refuses_a_folder_that_is_no_demo(tmp_path: Path, capsys) -> None:
+    from services.cli.main import main
+
+    assert main(["report", "--demo", str(tmp_path / "nothing"), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+    assert "not a finished demo folder" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -9,7 +9,12 @@ import pytest
 from evaluation.episode.ablations import HumansVariant, variant_options, write_openpose
 from evaluation.episode.cross_shot import fits_in_world, score_cross_shot
 from evaluation.episode.score import score_reid_matches
-from evaluation.reid.baselines import appearance_cost, assign, box_histogram, position_cost
+from evaluation.reid.baselines import (
+    appearance_cost,
+    assign,
+    box_histogram,
+    position_cost,
+)
 from services.humans.config import HumansStageConfig
 from services.humans.keypoints.io import parse_openpose
 from shared.contracts.boxes import Box
