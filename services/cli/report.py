@@ -28,33 +28,34 @@ def _r(value: float | None, scale: float = 1.0, digits: int = 1) -> str:
     return "-" if value is None else f"{scale * value:.{digits}f}"
 
 
+def _variant_rows(ablations, table: str, cells) -> list[tuple]:
+    """One row per variant in `table`: its label, then `cells`(its score), "failed" or "no fits"."""
+    rows = []
+    for v in ablations.variants:
+        if table in v.rows:
+            score = getattr(v, table)
+            rows.append((v.rows[table], *(("failed",) if v.failed else ("no fits",) if score is None
+                                          else cells(score))))
+    return rows
+
+
 def ablation_tables(ablations) -> list[str]:
     """The paper-shaped tables of an AblationReport (Markdown lines)."""
     lines = ["## Calibrated multi-shot (fits at the shot changes)", "",
              "Each row reruns the humans stage on the same SfM and NeRF output with the same detected 2D "
              "(evaluation/episode/ablations.py).", ""]
-    rows = []
-    for v in ablations.variants:
-        if "multishot" not in v.rows:
-            continue
-        m = v.multishot
-        rows.append((v.rows["multishot"], "failed" if v.failed else (f"{m.matched} / {m.fits}" if m else "0"),
-                     *(_r(getattr(m, k, None), 1, 0) for k in ("mpjpe_mm", "pa_mpjpe_mm", "root_relative_mpjpe_mm")),
-                     _r(getattr(m, "pelvis_top_down_error_cm", None))))
     lines += _table(("method", "fits matched", "MPJPE mm", "PA-MPJPE mm", "root-rel. MPJPE mm",
-                     "pelvis top-down cm"), rows)
+                     "pelvis top-down cm"),
+                    _variant_rows(ablations, "multishot", lambda m: (
+                        f"{m.matched} / {m.fits}", *(_r(getattr(m, k), 1, 0) for k in (
+                            "mpjpe_mm", "pa_mpjpe_mm", "root_relative_mpjpe_mm")), _r(m.pelvis_top_down_error_cm))))
     lines += ["", "## Contextual monocular (monocular fits, judged from across the shot change)", "",
               "Cross-shot PCK@0.5: the fit projected with the estimated camera across its shot's cut, against the true "
               "joints of the same instant there (evaluation/episode/cross_shot.py).", ""]
-    rows = []
-    for v in ablations.variants:
-        if "monocular" not in v.rows:
-            continue
-        m = v.monocular
-        rows.append((v.rows["monocular"], "failed" if v.failed else (f"{m.scored} / {m.fits}" if m else "0"),
-                     _r(None if m is None else m.pck_at_0_5, 100), _r(getattr(m, "pelvis_distance_error_cm", None)),
-                     _r(getattr(m, "mpjpe_mm", None), 1, 0)))
-    lines += _table(("context", "fits scored", "cross-shot PCK@0.5 %", "pelvis distance error cm", "MPJPE mm"), rows)
+    lines += _table(("context", "fits scored", "cross-shot PCK@0.5 %", "pelvis distance error cm", "MPJPE mm"),
+                    _variant_rows(ablations, "monocular", lambda m: (
+                        f"{m.scored} / {m.fits}", _r(m.pck_at_0_5, 100), _r(m.pelvis_distance_error_cm),
+                        _r(m.mpjpe_mm, 1, 0))))
     lines += ["", "## Re-identification at shot changes", ""]
     ours = next((v for v in ablations.variants if v.name == "ours" and v.reid is not None), None)
     rows = [("ours (calibrated multi-shot)", ours.reid)] if ours else []
