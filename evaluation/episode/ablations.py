@@ -118,9 +118,16 @@ def write_openpose(keypoints: KeypointsFile, folder: Path) -> int:
     return n
 
 
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:  # another file system
+        shutil.copy2(src, dst)
+
+
 def _linked_copy(src: Path, dst: Path) -> None:
     shutil.rmtree(dst, ignore_errors=True)
-    shutil.copytree(src, dst, copy_function=os.link)
+    shutil.copytree(src, dst, copy_function=_link_or_copy)
     for key in (keys.HUMANS, keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.HUMANS_REPORT):
         (dst / key).unlink(missing_ok=True)  # a fresh run, and a failed one leaves no stale answer
 

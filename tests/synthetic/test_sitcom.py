@@ -133,3 +133,15 @@ def test_the_video_is_an_episode_the_ingest_cuts_where_the_truth_does(episode: S
     starts = sorted(min(t) for t in shots.values())
     true_starts = [truth.frame(s.first_frame).time_s for s in truth.shots]
     np.testing.assert_allclose(starts, true_starts, atol=1.5 / (TINY["fps"] * video_repeat(TINY["fps"])))
+
+
+def test_the_same_seed_renders_the_same_episode(episode: SitcomEpisode, tmp_path: Path) -> None:
+    """Generation is a function of the settings: the speed-ups (one torch thread, rays only inside each person's
+    screen rectangle) must not make it depend on anything else."""
+    again = generate_sitcom_episode(tmp_path / "again", sitcom_config({**TINY, "write_video": False}))
+    assert json.loads(again.truth.to_json())["frames"] == json.loads(episode.truth.to_json())["frames"]
+    for frame in episode.truth.frames:
+        for folder, name in ((episode.episode_dir, frame.image_name), (_truth_dir(episode), frame.labels)):
+            other = again.episode_dir if folder == episode.episode_dir else _truth_dir(again)
+            assert (folder / name).read_bytes() == (other / name).read_bytes(), name
+    assert set(again.timings) >= {"pose_actors", "render_set", "render_people"}
