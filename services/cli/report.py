@@ -63,8 +63,8 @@ def ablation_tables(ablations) -> list[str]:
     lines += _table(("method", "precision", "recall", "F1", "pairs predicted / true"),
                     [(n, f"{r.precision:.3f}", f"{r.recall:.3f}", f"{r.f1:.3f}", f"{r.predicted_pairs} / {r.true_pairs}")
                      for n, r in rows])
-    lines += ["", "Variant run times (s, shared machine): " + ", ".join(f"{v.name} {v.seconds:.0f}"
-                                                                         for v in ablations.variants)]
+    lines += ["", f"Variant run times (s, shared machine; {sum(v.seconds for v in ablations.variants):.0f} in all): "
+              + ", ".join(f"{v.name} {v.seconds:.0f}" for v in ablations.variants)]
     return lines
 
 
