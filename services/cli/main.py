@@ -1,5 +1,5 @@
-"""`sitcoms3d` command line: run (embedded, no Redis), demo, report, generate, serve, worker, sweep, openapi,
-submit (to a server), api-key."""
+"""`sitcoms3d` command line: run (embedded, no Redis), demo, report, generate, serve, worker, sweep, scene-glb,
+openapi, submit (to a server), api-key."""
 
 from __future__ import annotations
 
@@ -89,6 +89,36 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scene_glb(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from services.humans import exports
+    from services.humans.config import HumansStageConfig
+    from services.humans.stage import build_body_model
+    from shared.contracts import artifacts as keys
+    from shared.contracts.cameras import CamerasFile
+    from shared.contracts.humans import HumansFile
+    from shared.errors import MissingArtifact
+    from shared.store.local import LocalStore
+
+    store = LocalStore(Path(args.run_dir))
+    for key, stage in ((keys.CAMERAS, "sfm"), (keys.HUMANS, "humans")):
+        if not store.exists(key):
+            raise MissingArtifact(f"{Path(args.run_dir) / key} is missing: run the {stage} stage into that folder first")
+    doc = store.get_model(keys.HUMANS, HumansFile)
+    cameras = store.get_model(keys.CAMERAS, CamerasFile)
+    frame = args.frame or exports.default_scene_frame(doc)
+    exports.scene_frame(doc, cameras, frame)  # an unknown frame is refused before the body model loads
+    model = build_body_model(HumansStageConfig(body_model=exports.body_model_option(doc)))
+    with tempfile.TemporaryDirectory() as tmp:
+        data = exports.scene_glb_from_store(store, model, doc, cameras, Path(tmp), frame)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(data)
+    print(f"wrote {out}: the set, {len(cameras.registered())} cameras and the people of {frame}")
+    return 0
+
+
 def _cmd_openapi(args: argparse.Namespace) -> int:
     from services.api.openapi import write_spec
 
@@ -154,6 +184,14 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = sub.add_parser("sweep", help="remove what killed workers and uploads left behind (one pass; workers run "
                                          "it every SITCOMS3D_SWEEP_INTERVAL_S)")
     sweep.set_defaults(func=_cmd_sweep)
+
+    scene = sub.add_parser("scene-glb", help="one GLB of a run's set, cameras and the people of a frame (+Y up; metres "
+                                             "where humans.json knows the world's scale)")
+    scene.add_argument("run_dir", help="the folder a run wrote (holds cameras.json and humans/humans.json)")
+    scene.add_argument("--frame", help="image_name of the frame whose people to show (default: the registered frame "
+                                       "with the most fitted people)")
+    scene.add_argument("--out", default="scene.glb")
+    scene.set_defaults(func=_cmd_scene_glb)
 
     spec = sub.add_parser("openapi", help="write the served OpenAPI document")
     spec.add_argument("--out", default="api-spec/openapi.json")

@@ -13,8 +13,9 @@ from services.humans.config import HumansStageConfig
 from services.humans.identity import Local, ShotChangeFit
 from services.humans.scheduling import FittedDetection
 from shared.contracts import artifacts as keys
-from shared.contracts.cameras import CameraFrame
-from shared.contracts.humans import BodyParameters, FrameHumans, PeopleFile, Person, PersonFit, ReidFile, ReidMatch, ShotChange
+from shared.contracts.cameras import CameraFrame, CamerasFile
+from shared.contracts.humans import (BodyParameters, FrameHumans, PeopleFile, Person, PersonFit, ReidFile, ReidMatch,
+                                     ShotChange, WorldScale)
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
@@ -103,19 +104,20 @@ def people_file(frames_out: list[FrameHumans], shapes: dict[int, list]) -> Peopl
 
 
 def write_meshes(model: BodyModel, conf: HumansStageConfig, outputs: ObjectStore, frames_out: list[FrameHumans],
-                  ctx: StageContext) -> list[str]:
+                  ctx: StageContext, cameras: CamerasFile, scale: WorldScale | None) -> list[str]:
+    """One body per person per frame (exports.body_files): viewer GLB and SfM-world GLB, or OBJ."""
     written = []
     faces = model.faces
-    encode = exports.glb_bytes if conf.mesh_format == "glb" else exports.obj_bytes
+    view = exports.viewer_frame(cameras, scale) if cameras.registered() else None
     for k, fh in enumerate(frames_out):
         raise_if_cancelled(ctx)
         if not fh.people:
             continue
         ctx.progress(k / len(frames_out), f"meshes of {fh.image_name}")
-        verts = exports.mesh_vertices(model, fh.people)
+        verts = exports.mesh_vertices(model, fh.people, exports.metres_per_unit(scale))
         for fit, v in zip(fh.people, verts):
-            name = f"person_{fit.track_id:03d}_det{fit.detection}"
-            key = f"{keys.HUMANS_MESHES_PREFIX}{fh.image_name}/{name}.{conf.mesh_format}"
-            outputs.put_bytes(key, encode(v, faces))
-            written.append(key)
+            stem = f"{keys.HUMANS_MESHES_PREFIX}{fh.image_name}/person_{fit.track_id:03d}_det{fit.detection}"
+            for key, data in exports.body_files(stem, v, faces, fit, view, conf.mesh_format).items():
+                outputs.put_bytes(key, data)
+                written.append(key)
     return written

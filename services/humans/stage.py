@@ -24,6 +24,7 @@ scheduling.py, documents.py):
    (floor and furniture tops from the density grid, else the floor of the SfM points); E_structure and the
    ground contact on calibrated frames only (an uncalibrated frame's fit is in its own camera frame).
 6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
+   `humans/scene.glb` (set, cameras and the busiest calibrated frame's people; exports.py),
    `humans/report.json`, and `humans/humans.json` last (its presence means the stage finished).
 """
 
@@ -42,6 +43,7 @@ from services.humans.body.smpl import SmplBody, SmplConfig
 from services.humans.cameras import frame_views
 from services.humans.config import HUMANS_PRESETS, HumansStageConfig
 from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.humans import HumansFile
 from shared.contracts.jobs import Stage
@@ -157,11 +159,18 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     cam_by_name = {f.image_name: c for f, c in zip(frames, cams)}
     store.put_json(keys.HUMANS_REID, reid_doc)
     store.put_json(keys.HUMANS_PEOPLE, people_doc)
-    store.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name, model))
+    store.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name, model,
+                                                              exports.metres_per_unit(humans_doc.world_scale)))
     store.put_json(keys.EXPORT_HUMAN_PAIRS, exports.human_pairs(reid_doc))
     written = [keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.EXPORT_HUMAN_DATA, keys.EXPORT_HUMAN_PAIRS]
+    cameras_doc = CamerasFile(frames=frames)
     if conf.export_meshes:
-        written += documents.write_meshes(model, conf, store, frames_out, ScaledContext(ctx, 0.93, 0.99))
+        written += documents.write_meshes(model, conf, store, frames_out, ScaledContext(ctx, 0.93, 0.99), cameras_doc,
+                                          humans_doc.world_scale)
+    if any(f.calibrated and f.people for f in frames_out):  # the set, the cameras and the busiest frame's people
+        store.put_bytes(keys.HUMANS_SCENE_GLB, exports.scene_glb_from_store(store, model, humans_doc, cameras_doc,
+                                                                         run.work_dir))
+        written.append(keys.HUMANS_SCENE_GLB)
 
     multishot_fits = sum(p.method == "multishot" for f in frames_out for p in f.people)
     summary = HumansSummary(
@@ -185,7 +194,7 @@ SPEC = StageSpec(
     # it; the support surfaces come from it, else from keys.SPARSE_POINTS when the sfm stage made them.
     reads=(keys.CAMERAS, keys.FRAMES_INDEX, keys.FRAMES_PREFIX),
     writes=(keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.EXPORT_HUMAN_DATA, keys.EXPORT_HUMAN_PAIRS,
-            keys.HUMANS_MESHES_PREFIX, keys.HUMANS_REPORT, keys.HUMANS),
+            keys.HUMANS_MESHES_PREFIX, keys.HUMANS_SCENE_GLB, keys.HUMANS_REPORT, keys.HUMANS),
     requires=(Stage.SFM,),
     reads_media=True,  # precomputed keypoints (OpenPose / COCO files) live in the episode folder
     presets=HUMANS_PRESETS,

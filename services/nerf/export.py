@@ -26,7 +26,7 @@ from services.nerf.renderer import render_chunked
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.scene import SceneBox
 from shared.errors import InputError, StageNotAvailable
-from shared.geometry.conventions import look_at, mean_camera_up, rotation_taking
+from shared.geometry.conventions import look_at, mean_camera_up, opencv_to_opengl_c2w, rotation_taking
 from shared.geometry.density_grid import DensityGrid
 from shared.geometry.glb import glb_bytes, vertex_normals
 
@@ -253,12 +253,27 @@ def mesh_surface(grid: DensityGrid, level: float | None = None) -> tuple[np.ndar
     return grid.index_to_world(verts).astype(np.float32), faces
 
 
-def gltf_from_world(cameras: CamerasFile) -> np.ndarray:
-    """4x4 rotation taking the world (COLMAP's, or the supplied cameras') to glTF's +Y up: the cameras' mean up
-    vector turned onto +Y by the smallest rotation. No scale: lengths stay in world units."""
+def gltf_from_world(cameras: CamerasFile, metres_per_unit: float | None = None) -> np.ndarray:
+    """4x4 taking the world (COLMAP's, or the supplied cameras') to glTF's frame: the cameras' mean up vector
+    turned onto +Y by the smallest rotation, then lengths times `metres_per_unit` where the world's metric scale is
+    known (the file is in metres), else none (the file is in world units)."""
     m = np.eye(4)
     m[:3, :3] = rotation_taking(mean_camera_up(np.stack([f.c2w() for f in cameras.registered()])), [0.0, 1.0, 0.0])
+    if metres_per_unit is not None:
+        if not (np.isfinite(metres_per_unit) and metres_per_unit > 0):
+            raise InputError(f"metres_per_unit must be a positive number, got {metres_per_unit}")
+        m[:3, :3] *= metres_per_unit
     return m
+
+
+def viewer_c2w(world_to_file: np.ndarray, c2w_opencv: np.ndarray) -> np.ndarray:
+    """A camera's rigid camtoworld in a file of `world_to_file` (`gltf_from_world`), in glTF's camera axes
+    (OpenGL's: looks down -Z, +Y up): its rotation loses the file's scale, its centre moves with the points."""
+    scale = float(np.cbrt(np.linalg.det(world_to_file[:3, :3])))
+    out = opencv_to_opengl_c2w(np.asarray(c2w_opencv, dtype=float))
+    out[:3, :3] = world_to_file[:3, :3] @ out[:3, :3] / scale
+    out[:3, 3] = world_to_file[:3, :3] @ out[:3, 3] + world_to_file[:3, 3]
+    return out
 
 
 def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, world_to_file: np.ndarray | None = None,
@@ -277,14 +292,17 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, world_to_fil
     return path
 
 
-def viewer_mesh_extras(world_to_file: np.ndarray | None) -> dict:
+def viewer_mesh_extras(world_to_file: np.ndarray | None, scale_source: str | None = None) -> dict:
     """What a mesh GLB states about itself: its frame, unit, and the way back to the pipeline's world
-    (cameras.json's SfM world; `world_to_file` None: the file is in that world)."""
+    (cameras.json's SfM world; `world_to_file` None: the file is in that world). `scale_source` names where a
+    metric scale in `world_to_file` came from (humans.json's world_scale.source); None: no scale was applied."""
     back = np.eye(4) if world_to_file is None else np.linalg.inv(world_to_file)
-    return {"frame": "SfM world of cameras.json (COLMAP axes)" if world_to_file is None else
-            "+Y up (the cameras' mean up), origin and lengths of the SfM world",
-            "unit": "sfm", "unit_note": "SfM units: no metric scale is known for this reconstruction",
-            "world_from_file": back.tolist()}
+    extras = {"frame": "SfM world of cameras.json (COLMAP axes)" if world_to_file is None else
+              "+Y up (the cameras' mean up), origin of the SfM world", "world_from_file": back.tolist()}
+    if world_to_file is not None and scale_source is not None:
+        metres = float(np.cbrt(np.linalg.det(world_to_file[:3, :3])))
+        return {**extras, "unit": "m", "metres_per_world_unit": metres, "scale_source": scale_source}
+    return {**extras, "unit": "sfm", "unit_note": "SfM units: no metric scale is known for this reconstruction"}
 
 
 def export_mesh(grid: DensityGrid, path: Path, level: float | None = None) -> Path:
@@ -306,3 +324,19 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
         fh.write(header.encode("ascii"))
         fh.write(vertices.astype("<f4").tobytes())
         fh.write(face_rec.tobytes())
+
+
+def read_mesh_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices [V, 3] float32, faces [F, 3] int64) of a mesh `write_ply` wrote (nerf/mesh.ply)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").split("\n")
+    counts = {line.split()[1]: int(line.split()[2]) for line in header if line.startswith("element ")}
+    if "format binary_little_endian 1.0" not in header or set(counts) != {"vertex", "face"}:
+        raise InputError(f"{path} is not a mesh written by this project (binary PLY of vertices and triangles)")
+    n_vertex, n_face = counts["vertex"], counts["face"]
+    vertices = np.frombuffer(data, "<f4", 3 * n_vertex, end).reshape(n_vertex, 3)
+    face_rec = np.frombuffer(data, [("n", "u1"), ("idx", "<i4", (3,))], n_face, end + 12 * n_vertex)
+    if n_face and not (face_rec["n"] == 3).all():
+        raise InputError(f"{path} has faces that are not triangles")
+    return vertices.copy(), face_rec["idx"].astype(np.int64)

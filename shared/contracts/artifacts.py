@@ -21,7 +21,9 @@ HUMANS = "humans/humans.json"  # sitcoms3d.humans/v1 (shared.contracts.humans.Hu
 HUMANS_REID = "humans/reid.json"  # sitcoms3d.reid/v1: matches per shot change
 HUMANS_PEOPLE = "humans/people.json"  # sitcoms3d.people/v1: tracks and heights
 HUMANS_REPORT = "humans/report.json"
-HUMANS_MESHES_PREFIX = "humans/meshes/"  # <image_name>/person_<track>_det<detection>.glb (or .obj), world coordinates
+HUMANS_MESHES_PREFIX = "humans/meshes/"  # <image_name>/person_<track>_det<detection>.glb: +Y up, metres where the world
+# scale is known (else SfM units); _colmap.glb: the SfM world; or .obj: the SfM world (humans/exports.py)
+HUMANS_SCENE_GLB = "humans/scene.glb"  # the set, the cameras and one frame's people: +Y up, metres where known
 EXPORT_HUMAN_DATA = "exports/sitcoms3d/human_data.json"
 EXPORT_HUMAN_PAIRS = "exports/sitcoms3d/human_pairs.json"
 NERF_VIEWS = "nerf/selected_views.json"  # the frames NeRF-W trained on

@@ -154,9 +154,13 @@ def test_outputs_validate_and_warn(staged):
     assert sorted(pairs) == sorted([[image_name("s1", 2), 0, image_name("s2", 3), 1],
                                     [image_name("s1", 2), 1, image_name("s2", 3), 0]])
     meshes = sorted((out / keys.HUMANS_MESHES_PREFIX).rglob("*.glb"))
-    assert len(meshes) == 10
+    colmap = [m for m in meshes if m.name.endswith("_colmap.glb")]
+    assert len(meshes) == 20 and len(colmap) == 10  # each body +Y up for viewers, and in the SfM world
     _, mesh = read_glb(meshes[0].read_bytes())
     assert mesh["POSITION"].shape == (13718, 3) and mesh["indices"].size % 3 == 0 and mesh["indices"].max() < 13718
+    scene, _ = read_glb((out / keys.HUMANS_SCENE_GLB).read_bytes())  # cameras and the busiest frame's people
+    assert scene["scenes"][0]["extras"]["frame_name"] in {f.image_name for f in doc.frames}
+    assert keys.HUMANS_SCENE_GLB in summary.artifacts
     assert set(summary.artifacts) >= {keys.HUMANS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.HUMANS_KEYPOINTS}
 
 

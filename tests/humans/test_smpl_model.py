@@ -8,6 +8,7 @@ interface; they say nothing about SMPL's accuracy.
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import numpy as np
@@ -174,6 +175,36 @@ def test_the_release_export_writes_an_smpl_block(smplx, model_files, smpl):
                    (("global_orient", "global_orient"), ("body_pose", "body_pose"), ("betas", "betas"), ("transl", "camera_translation"))})
     world = smpl(p, "full").vertices[0].double().numpy()
     assert np.allclose(out.vertices[0].double().numpy(), world @ R.T + cam.t, atol=1e-4)
+
+
+def test_the_data_demo_notebook_places_the_smpl_block_in_the_colmap_world(smplx, model_files, smpl):
+    """sitcoms3D's notebooks/data_demo.ipynb get_human_obj_mesh on our block, in a world of 0.4 m units: smplx.SMPL
+    without transl, + camera_translation, through the COLMAP camtoworld with its translation x colmap_rescale,
+    / colmap_rescale (human_to_nerf_space) = our body mesh in the world."""
+    from services.humans.cameras import Camera
+    from services.humans.exports import body_fit_entry, mesh_vertices
+    from shared.contracts.humans import BodyParameters, PersonFit
+
+    p = random_params(smpl, 1, 7)
+    fit = PersonFit.model_construct(track_id=0, method="multishot", calibrated=True, params=BodyParameters(
+        orient=p.orient[0].tolist(), transl=p.transl[0].tolist(), pose=p.pose[0].tolist(), shape=p.shape[0].tolist()))
+    R = rotvec_to_rotmat(torch.tensor([[0.5, 0.1, -0.7]]))[0].double().numpy()
+    cam = Camera(np.eye(3), R, np.array([0.3, -0.2, 6.0]), 640, 480)
+    _, block = body_fit_entry(fit, cam, smpl, world_metres_per_unit=0.4)
+    block = json.loads(json.dumps(block))
+    layer = smplx.SMPL(str(model_files["npz"]), data_struct=smplx.utils.Struct(**model_files["arrays"]), num_betas=10)
+    output = layer(betas=torch.tensor(block["betas"])[None], global_orient=torch.tensor(block["global_orient"])[None],
+                   body_pose=torch.tensor(block["body_pose"])[None], return_verts=True)
+    vertices = output.vertices + torch.tensor(block["camera_translation"])[None]
+    colmap_rescale = float(block["colmap_rescale"])
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ cam.t
+    pose_colmap = torch.from_numpy(c2w).float()
+    pose_colmap[:3, 3] *= colmap_rescale
+    vertices = torch.cat([vertices, torch.ones_like(vertices[..., 0:1])], dim=-1) @ pose_colmap.T
+    colmap_world = vertices[0, :, :3].detach().double().numpy() / colmap_rescale
+    assert colmap_rescale == 0.4
+    np.testing.assert_allclose(colmap_world, mesh_vertices(smpl, [fit], 0.4)[0], atol=1e-3)
 
 
 def test_translation_moves_joints_exactly_and_orientation_rotates_them(smpl):
