@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import struct
 from pathlib import Path
@@ -11,6 +12,7 @@ import numpy as np
 from services.sfm.colmap import ColmapResult, ImageResult
 from shared.contracts.cameras import CamerasFile, CameraFrame, LensDistortion
 from shared.contracts.frames import FrameIndex
+from shared.errors import InputError
 from shared.geometry.conventions import (c2w_from_cam_from_world, mean_camera_up, opencv_to_opengl_c2w,
                                          rotation_taking)
 
@@ -85,6 +87,58 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
         frames.append(frame)
     return {"bbox": float32_values(box / scale), "point_cloud_transform": float32_values(transform),
             "scale_factor": float(np.float32(scale)), "frames": frames}
+
+
+# nerfstudio's Sitcoms3D parser (nerfstudio/data/dataparsers/sitcoms3d_dataparser.py) opens the images of
+# cameras.json's frames under images_<downscale_factor>/ (default 4) and, with include_semantics, the person
+# segmentation at the same path under segmentations_<factor>/thing/ (.jpg -> .png), whose pixels index
+# panoptic_classes.json's "thing" list: index 0 "thing" (no thing), 1 "person", as the release's own loader reads it
+# (sitcoms3D/nerf/datasets/sitcom3D.py: `panoptic == 1` is a person).
+RELEASE_DOWNSCALE = 4
+RELEASE_PANOPTIC_CLASSES = {"stuff": ["stuff"], "stuff_colors": [[0, 0, 0]],
+                            "thing": ["thing", "person"], "thing_colors": [[0, 0, 0], [220, 20, 60]]}
+RELEASE_PERSON = 1
+
+
+def release_downscaled_size(frame: CameraFrame, factor: int) -> tuple[int, int]:
+    """(width, height) nerfstudio expects of a frame's image under images_<factor>/: its Cameras take the size
+    as 2 cx, 2 cy (truncated) and scale it by 1 / factor rounding down; cx, cy sit at the image centre here."""
+    k = frame.K()
+    return int(int(2 * k[0, 2]) / factor), int(int(2 * k[1, 2]) / factor)
+
+
+def release_segmentation_name(image_name: str) -> str:
+    """The release name of a frame's segmentation, as the parser derives it from the image's: .jpg -> .png."""
+    return release_image_name(image_name).replace(".jpg", ".png")
+
+
+def write_release_images(cameras: CamerasFile, mask_names: dict[str, str | None], frames_dir: Path,
+                         masks_dir: Path, out_dir: Path, factor: int = RELEASE_DOWNSCALE) -> Path:
+    """images_<factor>/ (area-downscaled frames), segmentations_<factor>/thing/ (1 = person, from our 255 = person
+    masks; 0 where a frame has none) and panoptic_classes.json of the release folder, for every registered frame."""
+    import cv2
+
+    out_dir = Path(out_dir)
+    for f in cameras.registered():
+        size = release_downscaled_size(f, factor)
+        if min(size) < 1:
+            raise InputError(f"{f.image_name}: {f.width}x{f.height} is too small for images_{factor}")
+        image = cv2.imread(str(Path(frames_dir) / f.image_name), cv2.IMREAD_COLOR)
+        if image is None:
+            raise InputError(f"frame {f.image_name} could not be read for the release's images_{factor}")
+        dest = out_dir / f"images_{factor}" / release_image_name(f.image_name)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(dest), cv2.resize(image, size, interpolation=cv2.INTER_AREA))
+        mask_name = mask_names.get(f.image_name)
+        person = cv2.imread(str(Path(masks_dir) / mask_name), cv2.IMREAD_GRAYSCALE) if mask_name else None
+        thing = np.zeros(size[::-1], np.uint8)
+        if person is not None:
+            thing[cv2.resize(person, size, interpolation=cv2.INTER_NEAREST) > 127] = RELEASE_PERSON
+        seg = out_dir / f"segmentations_{factor}" / "thing" / release_segmentation_name(f.image_name)
+        seg.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(seg), thing)
+    (out_dir / "panoptic_classes.json").write_text(json.dumps(RELEASE_PANOPTIC_CLASSES))
+    return out_dir
 
 
 # ns-process-data's world change for COLMAP models (nerfstudio/process_data/colmap_utils.py): (x, y, z) ->

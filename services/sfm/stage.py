@@ -14,7 +14,7 @@ import numpy as np
 from services.sfm.colmap import ColmapJob, ColmapResult
 from services.sfm.config import SfmConfig
 from services.sfm.export import (cameras_from_result, instant_ngp_transforms, nerfstudio_points, nerfstudio_transforms,
-                                 release_colmap_model, sitcoms3d_release)
+                                 release_colmap_model, sitcoms3d_release, write_release_images)
 from services.sfm.isolated import run_isolated
 from services.sfm.ply import point_ply_bytes, read_ply_vertices
 from shared.contracts import artifacts as keys
@@ -66,8 +66,9 @@ def write_nerfstudio_masks(index: FrameIndex, cameras: CamerasFile, masks_dir: P
 
 
 def write_exports(store: ObjectStore, index: FrameIndex, cameras: CamerasFile, points: np.ndarray,
-                  colors: np.ndarray | None, masks_dir: Path, tmp: Path) -> list[str]:
-    """exports/: nerfstudio (transforms, masks, sparse points), instant-ngp, the sitcoms3D release form."""
+                  colors: np.ndarray | None, frames_dir: Path, masks_dir: Path, tmp: Path) -> list[str]:
+    """exports/: nerfstudio (transforms, masks, sparse points), instant-ngp, the sitcoms3D release form (cameras,
+    images_4, segmentations_4 for nerfstudio's Sitcoms3D parser)."""
     if not masks_dir.is_dir() and any(f.mask_name for f in index.frames):
         store.get_tree(keys.MASKS_PREFIX.rstrip("/"), masks_dir)
     ns_masks = tmp / "nerfstudio_masks"
@@ -79,6 +80,12 @@ def write_exports(store: ObjectStore, index: FrameIndex, cameras: CamerasFile, p
     store.put_json(keys.EXPORT_NERFSTUDIO, nerfstudio_transforms(cameras, with_masks, with_points=len(points) > 0))
     store.put_json(keys.EXPORT_INSTANT_NGP, instant_ngp_transforms(cameras))
     store.put_json(keys.EXPORT_SITCOMS3D, sitcoms3d_release(cameras, points))
+    if not frames_dir.is_dir():
+        for f in cameras.registered():
+            store.get_file(keys.FRAMES_PREFIX + f.image_name, frames_dir / f.image_name)
+    release = write_release_images(cameras, {f.image_name: f.mask_name for f in index.frames}, frames_dir, masks_dir,
+                                   tmp / "release_images")
+    written += store.put_tree(keys.EXPORT_SITCOMS3D.rsplit("/", 1)[0], release)
     return written + [keys.EXPORT_NERFSTUDIO, keys.EXPORT_INSTANT_NGP, keys.EXPORT_SITCOMS3D]
 
 
@@ -149,7 +156,7 @@ def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
         ctx.warn(f"frame {name} could not be registered")
     registered = cameras.registered()
     if len(registered) >= 1:
-        written += write_exports(store, index, cameras, points, colors, tmp / "masks", tmp)
+        written += write_exports(store, index, cameras, points, colors, tmp / "frames", tmp / "masks", tmp)
         if result is not None:
             release_model = release_colmap_model(result.model_dir, tmp / "release_colmap")
             written += store.put_tree(keys.EXPORT_SITCOMS3D_COLMAP.rstrip("/"), release_model)

@@ -233,3 +233,116 @@ def test_sitcoms3d_release_colmap_model_gives_each_image_its_own_camera(exported
     for fr in release["frames"]:
         assert np.array_equal(loaded[fr["image_name"]], by_release_name[fr["image_name"]].K().astype(np.float32))
         assert np.array_equal(loaded[fr["image_name"]], np.array(fr["intrinsics"], dtype=np.float32))
+
+
+def nerfstudio_sitcoms3d_parser(data: Path, downscale_factor: int = 4, include_semantics: bool = True) -> dict:
+    """nerfstudio 1.1.5, nerfstudio/data/dataparsers/sitcoms3d_dataparser.py, Sitcoms3D._generate_dataparser_outputs,
+    and what its datasets then open: images at data / images_<factor> / image_name; the camera size 2 cx, 2 cy
+    (Cameras._init_get_height_width, truncated) scaled by 1 / factor rounding down (rescale_output_resolution,
+    "floor"), which full_images_datamanager asserts the image has; one cx and one cy for all frames (asserted);
+    with include_semantics, panoptic_classes.json's "thing" and "thing_colors", mask_classes ["person"], and per
+    image the path with images_<factor> -> segmentations_<factor>/thing and .jpg -> .png, read by
+    get_semantics_and_mask_tensors_from_path as int64 labels, mask = not a person."""
+    cameras_json = json.loads((data / "cameras.json").read_text())
+    images_folder = f"images_{downscale_factor}" if downscale_factor != 1 else "images"
+    segmentations_folder = f"segmentations_{downscale_factor}" if downscale_factor != 1 else "segmentations"
+    frames = []
+    for frame in cameras_json["frames"]:
+        image_filename = data / images_folder / frame["image_name"]
+        K = np.array(frame["intrinsics"], dtype=np.float32)
+        frames.append({"image": image_filename, "K": K, "c2w": np.array(frame["camtoworld"], dtype=np.float32)[:3]})
+    cx = np.array([f["K"][0, 2] for f in frames])
+    cy = np.array([f["K"][1, 2] for f in frames])
+    assert np.all(cx[0] == cx), "Not all cameras have the same cx. Our Cameras class does not support this."
+    assert np.all(cy[0] == cy), "Not all cameras have the same cy. Our Cameras class does not support this."
+    width, height = int(int(2 * cx[0]) * (1.0 / downscale_factor)), int(int(2 * cy[0]) * (1.0 / downscale_factor))
+    classes = mask_indices = None
+    if include_semantics:
+        panoptic_classes = json.loads((data / "panoptic_classes.json").read_text())
+        classes, colors = panoptic_classes["thing"], panoptic_classes["thing_colors"]
+        assert len(colors) == len(classes) and all(len(c) == 3 for c in colors)
+        mask_indices = [classes.index(mask_class) for mask_class in ["person"]]
+    for f in frames:
+        image = np.array(Image.open(f["image"]))  # InputDataset.get_numpy_image
+        assert image.shape[:2] == (height, width), (
+            f"The size of image ({image.shape[1]}, {image.shape[0]}) loaded does not match the camera parameters "
+            f"({width}, {height})")
+        f["rgb"] = image
+        if include_semantics:
+            seg = Path(str(f["image"]).replace(images_folder, str(Path(segmentations_folder) / "thing"))
+                       .replace(".jpg", ".png"))
+            semantics = np.array(Image.open(seg), dtype="int64")[..., None]
+            assert semantics.shape == (height, width, 1)
+            assert semantics.min() >= 0 and semantics.max() < len(classes)
+            f["mask"] = np.sum(semantics == np.array(mask_indices).reshape(1, 1, -1), axis=-1, keepdims=True) == 0
+    return {"frames": frames, "classes": classes, "size": (width, height)}
+
+
+@pytest.mark.parametrize("include_semantics", [True, False])
+def test_nerfstudio_1_1_5_sitcoms3d_parser_opens_images_4_and_the_person_segmentation(exported, include_semantics):
+    release_dir = exported / "exports" / "sitcoms3d"
+    parsed = nerfstudio_sitcoms3d_parser(release_dir, include_semantics=include_semantics)
+    cams = CamerasFile.model_validate_json((exported / "cameras.json").read_text())
+    index = {f.image_name: f for f in FrameIndex.model_validate_json((exported / "frames.json").read_text()).frames}
+    by_release_name = {f.image_name.removeprefix("images/"): f for f in cams.registered()}
+    assert len(parsed["frames"]) == len(by_release_name)
+    w, h = parsed["size"]
+    masked = 0
+    for fr in parsed["frames"]:
+        name = fr["image"].relative_to(release_dir / "images_4").as_posix()
+        cam = by_release_name[name]
+        assert (w, h) == (cam.width // 4, cam.height // 4)
+        full = cv2.cvtColor(cv2.imread(str(exported / "frames" / cam.image_name)), cv2.COLOR_BGR2RGB)
+        small = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
+        assert np.abs(fr["rgb"].astype(int) - small.astype(int)).mean() < 3  # the frame itself, downscaled
+        if not include_semantics:
+            continue
+        assert parsed["classes"][1] == "person"  # the release's own loader: segmentation value 1 is a person
+        rec = index[cam.image_name]
+        if rec.mask_name:
+            person = cv2.imread(str(exported / "masks" / rec.mask_name), cv2.IMREAD_GRAYSCALE)
+            person = cv2.resize(person, (w, h), interpolation=cv2.INTER_NEAREST) > 127
+            assert person.any()
+            np.testing.assert_array_equal(fr["mask"][..., 0], ~person)  # nerfstudio ignores the people
+            masked += 1
+        else:
+            assert fr["mask"].all()
+    assert masked > 0 or not include_semantics
+
+
+def test_release_downscaled_frames_follow_the_parser_for_jpg_frames_in_subfolders(tmp_path):
+    """Video frames are `<video>/sNNN_NNNNNN.jpg`: the parser's .jpg -> .png rename finds their segmentation; a
+    frame without a person mask is all "thing" (0); sizes that do not divide by 4 round down as nerfstudio does."""
+    from services.sfm.export import release_image_name, sitcoms3d_release, write_release_images
+    from shared.contracts.cameras import CameraFrame
+
+    frames_dir, masks_dir, out = tmp_path / "frames", tmp_path / "masks", tmp_path / "release"
+    rng = np.random.default_rng(0)
+    frames, mask_names = [], {}
+    for i in range(3):
+        name = f"clip/s000_{i:06d}.jpg"
+        (frames_dir / "clip").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(frames_dir / name), rng.integers(0, 255, (50, 66, 3), dtype=np.uint8))
+        frames.append(CameraFrame(image_name=name, width=66, height=50, registered=True,
+                                  intrinsics=[[60, 0, 33], [0, 60, 25], [0, 0, 1]],
+                                  camtoworld=[[1, 0, 0, i * 0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+        if i < 2:
+            person = np.zeros((50, 66), np.uint8)
+            person[10:40, 20 + 10 * i:40 + 10 * i] = 255
+            masks_dir.mkdir(exist_ok=True)
+            cv2.imwrite(str(masks_dir / f"m{i}.png"), person)
+            mask_names[name] = f"m{i}.png"
+    cams = CamerasFile(frames=frames)
+    out.mkdir()
+    (out / "cameras.json").write_text(json.dumps(sitcoms3d_release(cams, np.zeros((0, 3)))))
+    write_release_images(cams, mask_names, frames_dir, masks_dir, out)
+    parsed = nerfstudio_sitcoms3d_parser(out)
+    assert parsed["size"] == (16, 12) and len(parsed["frames"]) == 3
+    for f, fr in zip(frames, parsed["frames"]):
+        assert fr["image"] == out / "images_4" / release_image_name(f.image_name)
+        if f.image_name in mask_names:
+            person = cv2.resize(cv2.imread(str(masks_dir / mask_names[f.image_name]), cv2.IMREAD_GRAYSCALE), (16, 12),
+                                interpolation=cv2.INTER_NEAREST) > 127
+            np.testing.assert_array_equal(fr["mask"][..., 0], ~person)
+        else:
+            assert fr["mask"].all()
