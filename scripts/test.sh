@@ -16,5 +16,12 @@ if ! command -v chromium >/dev/null 2>&1 && [[ "$(id -u)" == "0" ]] && command -
   (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null 2>&1 \
     || echo "chromium could not be installed: the browser test will skip"
 fi
+# The GLB tests hand their files to the Khronos glTF validator (npm's gltf-validator; they skip, saying so, without it).
+node_dir="${HOME}/.cache/sitcoms3d/node"
+if command -v npm >/dev/null 2>&1 && [[ ! -d "$node_dir/node_modules/gltf-validator" ]]; then
+  npm install --prefix "$node_dir" --no-audit --no-fund gltf-validator@2.0.0-dev.3.10 >/dev/null 2>&1 \
+    || echo "gltf-validator could not be installed: the glTF validation test will skip"
+fi
+export NODE_PATH="$node_dir/node_modules${NODE_PATH:+:$NODE_PATH}"
 venv="${SITCOMS3D_VENV:-.venv}"
 exec "$venv/bin/python" -m pytest "$@"

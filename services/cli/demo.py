@@ -83,6 +83,26 @@ def report_rows(score) -> list[tuple[str, str, str]]:
     return rows
 
 
+def nerf_time_rows(result_dir: Path) -> list[tuple[str, str, str]]:
+    """The NeRF stage's training and render times (nerf/training.json), renders as a share of training."""
+    from shared.contracts import artifacts as keys
+    from shared.contracts.scene import NerfTraining
+
+    path = Path(result_dir) / keys.NERF_TRAINING
+    if not path.is_file():
+        return []
+    t = NerfTraining.model_validate_json(path.read_text())
+    rows = [("time", f"NeRF training ({t.steps} steps, shared machine)", f"{t.train_seconds:.0f} s")]
+    r = t.renders
+    if r is not None:
+        share = lambda s: f"{s:.1f} s ({100 * s / t.train_seconds:.0f} % of training)" if t.train_seconds else f"{s:.1f} s"  # noqa: E731
+        rows.append(("time", f"NeRF held-out renders ({r.heldout_views} views)", share(r.heldout_seconds)))
+        if r.orbit_frames:
+            w, h = r.orbit_size or (0, 0)
+            rows.append(("time", f"NeRF orbit video ({r.orbit_frames} frames, {w}x{h})", share(r.orbit_seconds)))
+    return rows
+
+
 def print_table(rows: list[tuple[str, str, str]]) -> None:
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
@@ -128,10 +148,12 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, quick: bool = Fals
     timings["total"] = time.perf_counter() - t0
     rows = report_rows(score)
     rows += [("time", f"{k} (shared machine)", f"{v:.0f} s") for k, v in timings.items()]
+    rows += nerf_time_rows(out / "result")
     print("\nsitcoms3d demo: the pipeline against the episode's truth (3D after a similarity alignment of the cameras)")
     print_table(rows)
     report = {"episode": variant.episode.model_copy(update={"seed": seed}).model_dump(mode="json"),
               "options": variant.options, "failed": failed, "seconds": timings, "score": score.model_dump(mode="json"),
+              "nerf_times": [{"figure": name, "value": value} for _, name, value in nerf_time_rows(out / "result")],
               "pictures": [str(p.relative_to(out)) for p in pictures]}
     (out / "demo_report.json").write_text(json.dumps(report, indent=1))
     print(f"\nartifacts: {out / 'result'}  truth: {out / 'truth'}  pictures: {out / 'pictures'}  "

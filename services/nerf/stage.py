@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from services.nerf.config import NerfStageConfig
 from services.nerf.data import load_dataset
-from services.nerf.export import (density_grid, gltf_from_world, mesh_surface, render_orbit_video, render_views,
-                                  viewer_mesh_extras, write_mesh)
+from services.nerf.export import (density_grid, gltf_from_world, mesh_surface, orbit_intrinsics, render_orbit_video,
+                                  render_views, viewer_mesh_extras, write_mesh)
 from services.nerf.trainer import load_model, train
 from services.nerf.views import count_mask_pixels, select_views
 from services.sfm.ply import read_ply_points
@@ -23,7 +23,7 @@ from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.jobs import Stage
-from shared.contracts.scene import NerfTraining, SceneBox, SelectedViews
+from shared.contracts.scene import NerfTraining, RenderTimes, SceneBox, SelectedViews
 from shared.errors import InputError, MissingArtifact, Sitcoms3dError
 from shared.geometry.density_grid import assess_grid
 from shared.geometry.grid_quality import GridQuality
@@ -41,7 +41,9 @@ class NerfSummary(StageSummary):
     stopped_by: str  # "max_steps" (the target), "plateau", or "time_budget" (the cap cut it short: a job warning)
     resumed_from_step: int
     threads: list[int]  # torch threads while training (each change of the free-core count)
-    render_seconds: float  # held-out renders and the orbit video
+    render_seconds: float  # held-out renders and the orbit video (each in nerf/training.json `renders`)
+    heldout_render_seconds: float = 0.0
+    orbit_seconds: float = 0.0
     grid_quality: GridQuality
 
 
@@ -119,10 +121,11 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     finally:
         sync.sync(force=True)  # a cancelled or failed run keeps what it learnt
     written = [keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT]
-    store.put_json(keys.NERF_TRAINING, NerfTraining(
+    training = NerfTraining(
         steps=result.steps, train_seconds=result.wall_time_s, final_psnr=result.final_psnr,
         final_loss=result.final_loss, stopped_by=result.stopped_by, resumed_from_step=result.resumed_from_step,
-        curve=result.curve))
+        curve=result.curve)
+    store.put_json(keys.NERF_TRAINING, training)
     written.append(keys.NERF_TRAINING)
 
     raise_if_cancelled(ctx)
@@ -141,14 +144,17 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     store.put_file(keys.NERF_DENSITY_GRID, tmp / "density_grid.npz")
     written.append(keys.NERF_DENSITY_GRID)
 
-    render_start = time.perf_counter()
+    times = RenderTimes()
     heldout = [n for n in names if n not in set(views)][: conf.heldout_renders]
     if heldout:
         raise_if_cancelled(ctx)
         ctx.progress(0.92, f"rendering {len(heldout)} held-out views")
         data = load_dataset(cameras, tmp / "frames", box, names=heldout, config=conf.data.model_copy(
             update={"use_masks": False}))
+        t0 = time.perf_counter()
         render_views(model, data, tmp / "renders")
+        times.heldout_seconds = time.perf_counter() - t0
+        times.heldout_views, times.heldout_pixels = len(heldout), int(sum(h * w for h, w in data.sizes))
         written += store.put_tree(keys.NERF_RENDERS_PREFIX.rstrip("/"), tmp / "renders")
     if conf.video:
         raise_if_cancelled(ctx)
@@ -157,10 +163,15 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
             ctx.progress(0.95 + 0.04 * done / total, f"orbit video: frame {done}/{total}")
             raise_if_cancelled(ctx)
 
+        t0 = time.perf_counter()
         render_orbit_video(model, cameras, tmp / "orbit.mp4", conf.video_frames, conf.video_width, on_frame=on_frame)
+        times.orbit_seconds = time.perf_counter() - t0
+        width = conf.video_width - conf.video_width % 2  # as render_orbit_video rounds it
+        times.orbit_frames, times.orbit_size = conf.video_frames, (width, orbit_intrinsics(cameras, width)[1])
         store.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
         written.append(keys.NERF_VIDEO)
-    render_seconds = time.perf_counter() - render_start
+    store.put_json(keys.NERF_TRAINING, training.model_copy(update={"renders": times}))  # render times beside training
+    render_seconds = times.heldout_seconds + times.orbit_seconds
     if conf.mesh:
         try:
             surface = mesh_surface(grid)
@@ -176,7 +187,8 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     return NerfSummary(views=len(views), steps=result.steps, target_steps=conf.trainer.max_steps,
                        train_seconds=result.wall_time_s, final_psnr=result.final_psnr, stopped_by=result.stopped_by,
                        resumed_from_step=result.resumed_from_step, threads=result.extras.get("threads", []),
-                       render_seconds=render_seconds, grid_quality=quality, artifacts=sorted(written))
+                       render_seconds=render_seconds, heldout_render_seconds=times.heldout_seconds,
+                       orbit_seconds=times.orbit_seconds, grid_quality=quality, artifacts=sorted(written))
 
 
 

@@ -12,6 +12,10 @@ SFM_MODEL_TEXT = "sfm/model/text/"
 SPARSE_POINTS = "sfm/points3d.ply"
 EXPORT_SITCOMS3D = "exports/sitcoms3d/cameras.json"
 EXPORT_SITCOMS3D_COLMAP = "exports/sitcoms3d/colmap/"  # the release's layout: camera id = image id, names unprefixed
+# nerfstudio's Sitcoms3D parser (downscale 4): frames / 4, person segmentations (1 = person), their class list
+EXPORT_SITCOMS3D_IMAGES = "exports/sitcoms3d/images_4/"
+EXPORT_SITCOMS3D_SEGMENTATIONS = "exports/sitcoms3d/segmentations_4/"
+EXPORT_SITCOMS3D_CLASSES = "exports/sitcoms3d/panoptic_classes.json"
 EXPORT_NERFSTUDIO = "exports/nerfstudio/transforms.json"  # paths relative to its folder; no top-level intrinsics
 EXPORT_NERFSTUDIO_MASKS = "exports/nerfstudio/masks/"  # <image_name>.png, nerfstudio's polarity: 0 = ignore (people)
 EXPORT_NERFSTUDIO_POINTS = "exports/nerfstudio/sparse_pc.ply"  # sparse points in the transforms' world

@@ -135,6 +135,17 @@ class TrainingCurvePoint(BaseModel):
     loss: float | None = None  # mean training loss since the previous point; null at step 0
 
 
+class RenderTimes(BaseModel):
+    """What the NeRF stage rendered after training and how long it took (wall seconds on the worker)."""
+
+    heldout_views: int = 0
+    heldout_pixels: int = 0
+    heldout_seconds: float = 0.0
+    orbit_frames: int = 0  # 0: no orbit video
+    orbit_size: tuple[int, int] | None = None  # width, height
+    orbit_seconds: float = 0.0
+
+
 class NerfTraining(BaseModel):
     """`nerf/training.json`."""
 
@@ -145,6 +156,7 @@ class NerfTraining(BaseModel):
     stopped_by: str  # "max_steps" or "time_budget"
     resumed_from_step: int = 0
     curve: list[TrainingCurvePoint] = Field(default_factory=list)
+    renders: RenderTimes | None = None  # beside train_seconds; null until the renders after training ran
 
 
 class SceneBoxOut(BaseModel):

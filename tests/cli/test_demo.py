@@ -50,6 +50,8 @@ def test_demo_runs_every_stage_and_scores_it(tiny_demo: tuple[Path, int]) -> Non
     assert score["people"] and score["people"][0]["method"] == "all" and score["people"][0]["matched"] > 0
     assert score["reid"]["shot_changes"] == 2 and 0.0 <= score["reid"]["f1"] <= 1.0
     assert score["heights"] is not None
+    nerf_times = [row["figure"] for row in report["nerf_times"]]  # render time beside training time
+    assert nerf_times[0].startswith("NeRF training (60 steps") and nerf_times[1].startswith("NeRF held-out renders (1")
     for picture in report["pictures"]:
         assert (out / picture).stat().st_size > 0
     assert (out / "pictures" / "topdown.png").exists() and (out / "pictures" / "nerf_vs_truth.png").exists()

@@ -28,6 +28,7 @@ from shared.contracts.humans import BodyParameters, FrameHumans, HumansFile, Per
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 from shared.errors import InputError
 from shared.geometry.conventions import look_at
+from shared.store.local import LocalStore
 
 METRES_PER_UNIT = 0.4  # one world unit is 0.4 m: lengths in the world are 2.5x the metric ones
 TILT = np.linalg.qr(np.array([[1.0, 0.3, 0.1], [-0.2, 1.0, 0.4], [0.1, -0.3, 1.0]]))[0]
@@ -270,3 +271,37 @@ def test_scene_glb_refuses_unknown_and_unregistered_frames_and_says_what_is_miss
     assert gltf_json(data)["scenes"][0]["extras"]["set"] == "none: no nerf stage"
     with pytest.raises(InputError, match="no frame with a registered camera has a fitted person"):
         exports.default_scene_frame(doc.model_copy(update={"frames": [FrameHumans(image_name="a")]}))
+
+
+KHRONOS_VALIDATE = """const fs = require('fs'); const validator = require('gltf-validator');
+validator.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1]))).then((r) => console.log(JSON.stringify(
+  {errors: r.issues.numErrors, warnings: r.issues.numWarnings, messages: r.issues.messages.slice(0, 8)})));"""
+
+
+def khronos_report(path: Path) -> dict:
+    """The Khronos glTF validator (npm `gltf-validator`, found through NODE_PATH) on a file."""
+    import shutil
+    import subprocess
+
+    node = shutil.which("node")
+    if node is None or subprocess.run([node, "-e", "require.resolve('gltf-validator')"], capture_output=True).returncode:
+        pytest.skip("the Khronos glTF validator is not installed (npm install gltf-validator; NODE_PATH=.../node_modules)")
+    done = subprocess.run([node, "-e", KHRONOS_VALIDATE, str(path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_the_khronos_validator_finds_no_error_in_the_scene_and_body_glbs(body, tmp_path):
+    out, doc = write_run(body, tmp_path)
+    cams = scene_cameras()
+    scene = tmp_path / "scene.glb"
+    set_mesh, source = exports.set_mesh_from_store(LocalStore(out), tmp_path)
+    scene.write_bytes(exports.scene_glb(cams, doc, "images/f0.png", body, set_mesh, source))
+    fit = doc.frames[0].people[0]
+    verts = exports.mesh_vertices(body, [fit], METRES_PER_UNIT)[0]
+    files = exports.body_files("p", verts, body.faces, fit, exports.viewer_frame(cams, doc.world_scale), "glb")
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    for path in (scene, tmp_path / "p.glb", tmp_path / "p_colmap.glb"):
+        report = khronos_report(path)
+        assert report["errors"] == 0 and report["warnings"] == 0, (path.name, report["messages"])

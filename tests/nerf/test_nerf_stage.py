@@ -48,6 +48,10 @@ def test_artifacts_and_training_record(nerf_out):
     assert training["curve"][-1]["psnr"] > training["curve"][0]["psnr"] + 3
     renders = sorted(k for k in written if k.startswith(keys.NERF_RENDERS_PREFIX) and k.endswith("_rgb.png"))
     assert len(renders) == 2
+    # Render times beside the training time, with what was rendered.
+    times = training["renders"]
+    assert times["heldout_views"] == 2 and times["heldout_pixels"] > 0 and times["heldout_seconds"] > 0
+    assert times["orbit_frames"] == 4 and times["orbit_size"][0] == 32 and times["orbit_seconds"] > 0
 
 
 def visible_points(episode, fraction: float, step: int = 12) -> np.ndarray:
