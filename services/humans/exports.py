@@ -190,9 +190,9 @@ def scene_frame(doc: HumansFile, cameras: CamerasFile, frame: str) -> FrameHuman
 
 def scene_glb(cameras: CamerasFile, doc: HumansFile, frame: str, model: BodyModel,
               set_mesh: tuple[np.ndarray, np.ndarray] | None, set_source: str | None = None) -> bytes:
-    """One GLB of the set (`set_mesh`: world vertices and faces, e.g. nerf/mesh.ply; None: none made), every
-    registered camera (a frustum mesh and a glTF camera node each; `frame`'s first and coloured apart) and the
-    people of `frame`, in the viewer frame (`viewer_frame`)."""
+    """One GLB of the set (`set_mesh`: world vertices and faces, e.g. nerf/mesh.ply; None: none made; `set_source`
+    says which, into the scene's extras), every registered camera (a frustum mesh and a glTF camera node each;
+    `frame`'s first and coloured apart) and the people of `frame`, in the viewer frame (`viewer_frame`)."""
     fh = scene_frame(doc, cameras, frame)
     view = viewer_frame(cameras, doc.world_scale)
     to_file = view.world_to_file
@@ -225,8 +225,8 @@ def scene_glb(cameras: CamerasFile, doc: HumansFile, frame: str, model: BodyMode
                                       np.tile(color, (len(v), 1)), name))
             people.append({"node": name, "track_id": fit.track_id, "detection": fit.detection, "method": fit.method,
                            "height_m": fit.height_m})
-    extras = {**view.extras, "frame_name": frame, "set": set_source or (set_mesh is not None), "people": people,
-              "cameras": len(regs)}
+    set_note = set_source or ("supplied" if set_mesh is not None else "none")
+    extras = {**view.extras, "frame_name": frame, "set": set_note, "people": people, "cameras": len(regs)}
     return glb.scene_glb_bytes(meshes, glb_cameras, extras)
 
 
