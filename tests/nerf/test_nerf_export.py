@@ -105,3 +105,19 @@ def test_mesh_glb_holds_the_same_surface_as_the_ply(tmp_path) -> None:
     assert arrays["indices"].size % 3 == 0 and arrays["indices"].max() < len(ply)
     normals = arrays["NORMAL"]
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)
+
+
+def test_the_mesh_ply_reads_back_and_other_plys_are_refused(tmp_path) -> None:
+    from services.nerf.export import read_mesh_ply, write_ply
+    from services.sfm.ply import point_ply_bytes
+    from shared.errors import InputError
+
+    rng = np.random.default_rng(3)
+    verts = rng.normal(size=(9, 3)).astype(np.float32)
+    faces = rng.integers(0, 9, (7, 3)).astype(np.int32)
+    write_ply(tmp_path / "mesh.ply", verts, faces)
+    back_v, back_f = read_mesh_ply(tmp_path / "mesh.ply")
+    assert np.array_equal(back_v, verts) and np.array_equal(back_f, faces)
+    (tmp_path / "points.ply").write_bytes(point_ply_bytes(verts.astype(float), None))
+    with pytest.raises(InputError, match="not a mesh"):
+        read_mesh_ply(tmp_path / "points.ply")
