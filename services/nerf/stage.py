@@ -12,10 +12,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 from services.nerf.config import NerfStageConfig
 from services.nerf.data import load_dataset
 from services.nerf.export import (density_grid, gltf_from_world, mesh_surface, orbit_intrinsics, render_orbit_video,
                                   render_views, viewer_mesh_extras, write_mesh)
+from services.nerf.threads import torch_threads
 from services.nerf.trainer import load_model, train
 from services.nerf.views import count_mask_pixels, select_views
 from services.sfm.ply import read_ply_points
@@ -144,32 +146,38 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     store.put_file(keys.NERF_DENSITY_GRID, tmp / "density_grid.npz")
     written.append(keys.NERF_DENSITY_GRID)
 
-    times = RenderTimes()
-    heldout = [n for n in names if n not in set(views)][: conf.heldout_renders]
-    if heldout:
-        raise_if_cancelled(ctx)
-        ctx.progress(0.92, f"rendering {len(heldout)} held-out views")
-        data = load_dataset(cameras, tmp / "frames", box, names=heldout, config=conf.data.model_copy(
-            update={"use_masks": False}))
-        t0 = time.perf_counter()
-        render_views(model, data, tmp / "renders")
-        times.heldout_seconds = time.perf_counter() - t0
-        times.heldout_views, times.heldout_pixels = len(heldout), int(sum(h * w for h, w in data.sizes))
-        written += store.put_tree(keys.NERF_RENDERS_PREFIX.rstrip("/"), tmp / "renders")
-    if conf.video:
-        raise_if_cancelled(ctx)
-
-        def on_frame(done: int, total: int) -> None:
-            ctx.progress(0.95 + 0.04 * done / total, f"orbit video: frame {done}/{total}")
+    # Renders take their threads as training does (the free cores, at most max_threads): on a busy 2-core machine the
+    # orbit ran 2.7-3.3x slower per frame on 2 threads than on 1.
+    trainer = conf.trainer
+    with torch_threads(trainer.threads, trainer.max_threads, trainer.threads_check_s) as governor:
+        times = RenderTimes(threads=torch.get_num_threads())
+        heldout = [n for n in names if n not in set(views)][: conf.heldout_renders]
+        if heldout:
+            raise_if_cancelled(ctx)
+            ctx.progress(0.92, f"rendering {len(heldout)} held-out views")
+            data = load_dataset(cameras, tmp / "frames", box, names=heldout, config=conf.data.model_copy(
+                update={"use_masks": False}))
+            t0 = time.perf_counter()
+            render_views(model, data, tmp / "renders")
+            times.heldout_seconds = time.perf_counter() - t0
+            times.heldout_views, times.heldout_pixels = len(heldout), int(sum(h * w for h, w in data.sizes))
+            written.extend(store.put_tree(keys.NERF_RENDERS_PREFIX.rstrip("/"), tmp / "renders"))
+        if conf.video:
             raise_if_cancelled(ctx)
 
-        t0 = time.perf_counter()
-        render_orbit_video(model, cameras, tmp / "orbit.mp4", conf.video_frames, conf.video_width, on_frame=on_frame)
-        times.orbit_seconds = time.perf_counter() - t0
-        width = conf.video_width - conf.video_width % 2  # as render_orbit_video rounds it
-        times.orbit_frames, times.orbit_size = conf.video_frames, (width, orbit_intrinsics(cameras, width)[1])
-        store.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
-        written.append(keys.NERF_VIDEO)
+            def on_frame(done: int, total: int) -> None:
+                ctx.progress(0.95 + 0.04 * done / total, f"orbit video: frame {done}/{total}")
+                raise_if_cancelled(ctx)
+                if governor is not None:
+                    governor.check()
+
+            t0 = time.perf_counter()
+            render_orbit_video(model, cameras, tmp / "orbit.mp4", conf.video_frames, conf.video_width, on_frame=on_frame)
+            times.orbit_seconds = time.perf_counter() - t0
+            width = conf.video_width - conf.video_width % 2  # as render_orbit_video rounds it
+            times.orbit_frames, times.orbit_size = conf.video_frames, (width, orbit_intrinsics(cameras, width)[1])
+            store.put_file(keys.NERF_VIDEO, tmp / "orbit.mp4")
+            written.append(keys.NERF_VIDEO)
     store.put_json(keys.NERF_TRAINING, training.model_copy(update={"renders": times}))  # render times beside training
     render_seconds = times.heldout_seconds + times.orbit_seconds
     if conf.mesh:

@@ -144,6 +144,7 @@ class RenderTimes(BaseModel):
     orbit_frames: int = 0  # 0: no orbit video
     orbit_size: tuple[int, int] | None = None  # width, height
     orbit_seconds: float = 0.0
+    threads: int | None = None  # torch intra-op threads the renders started on (the trainer's policy)
 
 
 class NerfTraining(BaseModel):

@@ -52,6 +52,7 @@ def test_artifacts_and_training_record(nerf_out):
     times = training["renders"]
     assert times["heldout_views"] == 2 and times["heldout_pixels"] > 0 and times["heldout_seconds"] > 0
     assert times["orbit_frames"] == 4 and times["orbit_size"][0] == 32 and times["orbit_seconds"] > 0
+    assert times["threads"] == 1  # the trainer's thread policy (at most max_threads, 1 by default)
 
 
 def visible_points(episode, fraction: float, step: int = 12) -> np.ndarray:
