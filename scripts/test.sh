@@ -16,6 +16,13 @@ if ! command -v chromium >/dev/null 2>&1 && [[ "$(id -u)" == "0" ]] && command -
   (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null 2>&1 \
     || echo "chromium could not be installed: the browser test will skip"
 fi
+# The GLB tests hand their files to the Khronos glTF validator (npm's gltf-validator; they skip, saying so, without it).
+node_dir="${HOME}/.cache/sitcoms3d/node"
+if command -v npm >/dev/null 2>&1 && [[ ! -d "$node_dir/node_modules/gltf-validator" ]]; then
+  npm install --prefix "$node_dir" --no-audit --no-fund gltf-validator@2.0.0-dev.3.10 >/dev/null 2>&1 \
+    || echo "gltf-validator could not be installed: the glTF validation test will skip"
+fi
+export NODE_PATH="$node_dir/node_modules${NODE_PATH:+:$NODE_PATH}"
 venv="${SITCOMS3D_VENV:-.venv}"
 # Two pytest-xdist workers (the machine's two cores; NeRF tests train on one thread each), each test file whole on
 # one worker so its module fixtures are built once. SITCOMS3D_TEST_WORKERS=0 runs in one process.

@@ -12,6 +12,10 @@ SFM_MODEL_TEXT = "sfm/model/text/"
 SPARSE_POINTS = "sfm/points3d.ply"
 EXPORT_SITCOMS3D = "exports/sitcoms3d/cameras.json"
 EXPORT_SITCOMS3D_COLMAP = "exports/sitcoms3d/colmap/"  # the release's layout: camera id = image id, names unprefixed
+# nerfstudio's Sitcoms3D parser (downscale 4): frames / 4, person segmentations (1 = person), their class list
+EXPORT_SITCOMS3D_IMAGES = "exports/sitcoms3d/images_4/"
+EXPORT_SITCOMS3D_SEGMENTATIONS = "exports/sitcoms3d/segmentations_4/"
+EXPORT_SITCOMS3D_CLASSES = "exports/sitcoms3d/panoptic_classes.json"
 EXPORT_NERFSTUDIO = "exports/nerfstudio/transforms.json"  # paths relative to its folder; no top-level intrinsics
 EXPORT_NERFSTUDIO_MASKS = "exports/nerfstudio/masks/"  # <image_name>.png, nerfstudio's polarity: 0 = ignore (people)
 EXPORT_NERFSTUDIO_POINTS = "exports/nerfstudio/sparse_pc.ply"  # sparse points in the transforms' world
@@ -21,7 +25,9 @@ HUMANS = "humans/humans.json"  # sitcoms3d.humans/v1 (shared.contracts.humans.Hu
 HUMANS_REID = "humans/reid.json"  # sitcoms3d.reid/v1: matches per shot change
 HUMANS_PEOPLE = "humans/people.json"  # sitcoms3d.people/v1: tracks and heights
 HUMANS_REPORT = "humans/report.json"
-HUMANS_MESHES_PREFIX = "humans/meshes/"  # <image_name>/person_<track>_det<detection>.glb (or .obj), world coordinates
+HUMANS_MESHES_PREFIX = "humans/meshes/"  # <image_name>/person_<track>_det<detection>.glb: +Y up, metres where the world
+# scale is known (else SfM units); _colmap.glb: the SfM world; or .obj: the SfM world (humans/exports.py)
+HUMANS_SCENE_GLB = "humans/scene.glb"  # the set, the cameras and one frame's people: +Y up, metres where known
 EXPORT_HUMAN_DATA = "exports/sitcoms3d/human_data.json"
 EXPORT_HUMAN_PAIRS = "exports/sitcoms3d/human_pairs.json"
 NERF_VIEWS = "nerf/selected_views.json"  # the frames NeRF-W trained on
