@@ -99,3 +99,51 @@ def test_track_memory_keeps_a_person_through_a_dropped_frame():
     memory.update([], 0.3)
     memory.update([], 0.3)
     assert memory.recent() == []
+
+
+# A box on one person's legs (BlazePose sees more of the body than the box), beside a neighbour.
+_LEGS_BOX, _NEIGHBOUR = Box(x0=60, y0=150, x1=100, y1=210), Box(x0=130, y0=40, x1=190, y1=215)
+_LEGS = {"left_hip": (72, 152), "right_hip": (88, 152), "left_knee": (72, 180), "right_knee": (88, 180),
+         "left_ankle": (72, 205), "right_ankle": (88, 205), "left_heel": (73, 207), "right_heel": (87, 207),
+         "left_foot": (70, 209), "right_foot": (90, 209)}
+
+
+def _estimator(upper: dict):
+    from services.humans.keypoints.config import MediapipeConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from tests.humans.fake_pose import FakePoseGraph, landmarks
+
+    # The landmarks not named are low-visibility guesses in the far corner.
+    graph = FakePoseGraph(lambda call: landmarks({**_LEGS, **upper}, rest=(5, 235), rest_visibility=0.01))
+    return BlazePoseEstimator(MediapipeConfig(), graph=graph), graph
+
+
+def test_a_legs_box_keeps_its_own_body_after_the_regrow():
+    from tests.humans.fake_pose import position_frame
+
+    own_upper = {"nose": (80, 112), "left_eye": (82, 110), "right_eye": (78, 110), "left_ear": (84, 112),
+                 "right_ear": (76, 112), "left_shoulder": (68, 122), "right_shoulder": (92, 122),
+                 "left_elbow": (62, 135), "right_elbow": (98, 135), "left_wrist": (60, 148), "right_wrist": (100, 148)}
+    estimator, graph = _estimator(own_upper)
+    found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
+    assert isinstance(found, PersonKeypoints), found
+    assert len(graph.crops) == 2  # the box's crop, then the crop re-grown to the whole body
+    assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], (80, 112), atol=1.0)
+    assert found.box.y0 <= 112 and found.box.x1 < _NEIGHBOUR.x0  # the body's box: up to the head, not the corner
+    assert all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(2))
+
+
+def test_a_legs_box_does_not_take_the_neighbours_torso_after_the_regrow():
+    """BlazePose joins the box's legs with the neighbour's upper body: the re-grown crop still greys the
+    neighbour, and the ownership check against the legs box refuses the result."""
+    from shared.contracts.keypoints import SkippedDetection
+    from tests.humans.fake_pose import position_frame
+
+    on_neighbour = {"nose": (160, 50), "left_eye": (162, 48), "right_eye": (158, 48), "left_ear": (165, 50),
+                    "right_ear": (155, 50), "left_shoulder": (145, 75), "right_shoulder": (175, 75),
+                    "left_elbow": (142, 100), "right_elbow": (178, 100), "left_wrist": (140, 120),
+                    "right_wrist": (180, 120)}
+    estimator, graph = _estimator(on_neighbour)
+    found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
+    assert isinstance(found, SkippedDetection) and "inside the person's box" in found.reason
+    assert graph.crops and all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(len(graph.crops)))

@@ -9,7 +9,7 @@ foot_index stands for the big toe.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -22,11 +22,23 @@ from services.humans.keypoints.io import make_person
 from shared.errors import InputError, StageNotAvailable
 
 
-class BlazePoseEstimator:
-    """Owns one `mp.solutions.pose.Pose` graph; use as a context manager or call `close()`."""
+class PoseGraph(Protocol):
+    """What is used of `mp.solutions.pose.Pose`: `process(rgb)` gives an object whose `pose_landmarks` is None
+    or has 33 `landmark`s with x, y (fractions of the image) and visibility."""
 
-    def __init__(self, config: MediapipeConfig | None = None) -> None:
+    def process(self, image: np.ndarray) -> Any: ...
+
+    def close(self) -> None: ...
+
+
+class BlazePoseEstimator:
+    """Owns one `mp.solutions.pose.Pose` graph (or the `graph` given); use as a context manager or call `close()`."""
+
+    def __init__(self, config: MediapipeConfig | None = None, graph: PoseGraph | None = None) -> None:
         self.config = config or MediapipeConfig()
+        if graph is not None:
+            self._pose: PoseGraph | None = graph
+            return
         try:
             from mediapipe.python.solutions import pose as mp_pose
         except ImportError as exc:  # pragma: no cover - dependency is declared
@@ -83,25 +95,28 @@ class BlazePoseEstimator:
                 reason = "BlazePose found no person in the box"
                 continue
             xy, vis, outside = found
-            own = box
+            own_margin, person_box = self.config.own_box_margin, box
             if outside > self.config.regrow_outside_share:
-                # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees.
-                lo, hi = xy.min(0), xy.max(0)
-                own = Box(x0=max(min(box.x0, lo[0]), 0), y0=max(min(box.y0, lo[1]), 0),
-                          x1=min(max(box.x1, hi[0]), w), y1=min(max(box.y1, hi[1]), h))
-                regrown = square_window(own, margin, w, h, self.config.min_box_side_px)
-                again = self._run(img, regrown, own, others) if regrown is not None else None
+                # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees,
+                # from its confident landmarks only (low-visibility ones are guesses, often on a neighbour).
+                sure = xy[vis >= self.config.parse.min_confidence]
+                lo, hi = (sure.min(0), sure.max(0)) if len(sure) else (box.as_array()[:2], box.as_array()[2:])
+                body = Box(x0=max(min(box.x0, lo[0]), 0), y0=max(min(box.y0, lo[1]), 0),
+                           x1=min(max(box.x1, hi[0]), w), y1=min(max(box.y1, hi[1]), h))
+                regrown = square_window(body, margin, w, h, self.config.min_box_side_px)
+                # Still masked around the detector box: the re-grown crop must not un-mask the neighbours.
+                again = self._run(img, regrown, box, others) if regrown is not None else None
                 if again is None:
                     reason = "BlazePose found only part of a body in the box"
                     continue
                 xy, vis, _ = again
-                window = regrown
-            item = self._person(xy, vis, window, own, image, index)
+                window, own_margin, person_box = regrown, self.config.regrown_box_margin, body
+            item = self._person(xy, vis, window, person_box, image, index)
             if isinstance(item, SkippedDetection):
                 reason = item.reason
                 continue
-            problem = ownership_problem(item.xy(), item.conf(), own, others, self.config.own_box_margin,
-                                        self.config.min_inside_share)
+            # Against the detector box, never the re-grown one (which holds every kept joint by construction).
+            problem = ownership_problem(item.xy(), item.conf(), box, others, own_margin, self.config.min_inside_share)
             if problem is None:
                 return item
             reason = problem
