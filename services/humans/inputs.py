@@ -144,12 +144,14 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
             if not outputs.exists(key):
                 ctx.warn(f"frame {frame.image_name} is not in the store: no people there")
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                detector.model.missed_frame()
                 continue
             try:
                 rgb = decode_rgb(outputs.get_bytes(key), frame.image_name)
             except InputError as exc:
                 ctx.warn(f"{exc.message}: no people there")
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                detector.model.missed_frame()
                 continue
             out[frame.image_name] = _detect(detector, rgb, frame.image_name, ctx)
     finally:

@@ -90,15 +90,20 @@ def test_shoulders_and_hips_disagreeing_is_dropped_with_a_reason_and_a_lone_face
     assert len(fix_laterality(KeypointFrame(image="f", people=[legs_swapped]), [], off).people) == 1
 
 
-def test_track_memory_keeps_a_person_through_a_dropped_frame():
+def test_track_memory_keeps_a_person_missing_for_max_gap_frames_and_no_longer():
     memory = TrackMemory(max_gap=2)
     memory.update([person()], 0.3)
-    memory.update([], 0.3)  # dropped in this frame
-    assert len(memory.recent()) == 1
+    assert len(memory.recent()) == 1  # seen in the previous frame
     memory.update([], 0.3)
     memory.update([], 0.3)
+    assert len(memory.recent()) == 1  # missing for 2 frames: still compared with
     memory.update([], 0.3)
-    assert memory.recent() == []
+    assert memory.recent() == []  # missing for 3
+    none = TrackMemory(max_gap=0)
+    none.update([person()], 0.3)
+    assert len(none.recent()) == 1
+    none.update([], 0.3)
+    assert none.recent() == []
 
 
 # A box on one person's legs (BlazePose sees more of the body than the box), beside a neighbour.

@@ -118,8 +118,9 @@ def facing_signs(person: PersonKeypoints, min_width: float) -> dict[str, int]:
 
 
 class TrackMemory:
-    """The latest kept detection of each person seen in the last `max_gap` + 1 frames of a sequence
-    (a person dropped in one frame is still compared with in the next)."""
+    """The latest kept detection of each person seen in a sequence, while it has been missing for at most
+    `max_gap` frames (with 1, a person dropped in one frame is still compared with in the next). Call
+    `update` once per frame of the sequence, with no people for a frame that could not be read."""
 
     def __init__(self, max_gap: int) -> None:
         self.max_gap = max_gap
@@ -127,11 +128,11 @@ class TrackMemory:
         self._seen: list[tuple[int, PersonKeypoints]] = []
 
     def recent(self) -> list[PersonKeypoints]:
-        return [p for f, p in self._seen if self._frame - f <= self.max_gap + 1]
+        return [p for f, p in self._seen if self._frame - f <= self.max_gap]
 
     def update(self, people: Sequence[PersonKeypoints], min_iou: float) -> None:
         self._frame += 1
-        kept = [(f, p) for f, p in self._seen if self._frame - f <= self.max_gap + 1
+        kept = [(f, p) for f, p in self._seen if self._frame - f <= self.max_gap
                 and all(p.box.iou(q.box) < min_iou for q in people)]
         self._seen = kept + [(self._frame, p) for p in people]
 

@@ -170,6 +170,10 @@ class KeypointDetector:
     def new_sequence(self) -> None:
         self._track = TrackMemory(self.conf.laterality.max_gap)
 
+    def missed_frame(self) -> None:
+        """A frame of the sequence that could not be read: the people seen before it are one frame older."""
+        self._track.update([], self.conf.laterality.min_track_iou)
+
     def boxes(self, rgb: np.ndarray) -> tuple[list[Box], int, list[PersonKeypoints], int]:
         """Detector boxes (confident ones first, then the low-score candidates that BlazePose must
         confirm), plus the box of the whole-frame BlazePose person where no detector box covers it; how
