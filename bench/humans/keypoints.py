@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from evaluation.humans import metrics  # noqa: E402
 from services.humans.keypoints.config import KeypointsConfig  # noqa: E402
-from services.humans.keypoints.sources import KeypointDetector  # noqa: E402
+from services.humans.keypoints.sources import DetectionTiming, KeypointDetector  # noqa: E402
 from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
 from services.humans.keypoints.io import parse_openpose  # noqa: E402
 from bench.common import write_result
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> dict:
         conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": args.threads})})
         with KeypointDetector(conf) as kd:
             kd.detect(frames[0][1] if frames else np.zeros((64, 64, 3), np.uint8), "warm-up")
-            kd.timing = kd.timing.model_copy(update={"frames": 0, "boxes_s": 0.0, "pose_s": 0.0, "detector_boxes": 0, "blazepose_boxes": 0})
+            kd.timing = DetectionTiming()
             rows = []
             for key, rgb, ref in frames:
                 t0 = time.perf_counter()
@@ -118,9 +118,10 @@ def run(args: argparse.Namespace) -> dict:
                 "frames": len(rows), "found": sum(r["found"] for r in rows),
                 "median_px": float(np.median([r["median_px"] for r in rows if r["median_px"] is not None])) if rows else None,
                 "seconds_per_frame": t.per_frame_s, "boxes_s_per_frame": t.boxes_s / max(t.frames, 1),
-                "detector_boxes": t.detector_boxes, "blazepose_boxes": t.blazepose_boxes, "rows": rows,
+                "detector_boxes": t.detector_boxes, "blazepose_boxes": t.blazepose_boxes, "peel_runs": t.peel_runs,
+                "peel_crops": t.peel_crops, "rows": rows,
             }
-            kd.timing = kd.timing.model_copy(update={"frames": 0, "boxes_s": 0.0, "pose_s": 0.0, "detector_boxes": 0, "blazepose_boxes": 0})
+            kd.timing = DetectionTiming()
             counts = []
             for path in panoptic:
                 rgb = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
@@ -129,8 +130,9 @@ def run(args: argparse.Namespace) -> dict:
             result["panoptic"][name] = {
                 "images": len(counts), "detections": int(sum(counts)), "per_image": counts,
                 "seconds_per_frame": t.per_frame_s, "detector_boxes": t.detector_boxes, "blazepose_boxes": t.blazepose_boxes,
+                "peel_runs": t.peel_runs, "peel_crops": t.peel_crops,
             }
-            kd.timing = kd.timing.model_copy(update={"frames": 0, "boxes_s": 0.0, "pose_s": 0.0, "detector_boxes": 0, "blazepose_boxes": 0})
+            kd.timing = DetectionTiming()
             counts = []
             for rgb in six_people_frames() if panoptic else []:
                 counts.append(len(kd.detect(rgb, "six").people))

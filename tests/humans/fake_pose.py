@@ -39,9 +39,29 @@ def landmarks(points: dict[str, tuple[float, float]], visibility: float = 0.9,
     return xy, vis
 
 
+def standing(x: float, top: float, height: float) -> dict[str, tuple[float, float]]:
+    """An upright body facing the camera (its left on the image right), centred on `x`, head at `top`."""
+    shape = {  # fractions of the height: (x from the centre line, y from the top)
+        "nose": (0, 0.08), "left_eye": (0.02, 0.06), "right_eye": (-0.02, 0.06), "left_ear": (0.05, 0.07),
+        "right_ear": (-0.05, 0.07), "left_shoulder": (0.12, 0.2), "right_shoulder": (-0.12, 0.2),
+        "left_elbow": (0.16, 0.36), "right_elbow": (-0.16, 0.36), "left_wrist": (0.18, 0.5), "right_wrist": (-0.18, 0.5),
+        "left_hip": (0.08, 0.52), "right_hip": (-0.08, 0.52), "left_knee": (0.09, 0.74), "right_knee": (-0.09, 0.74),
+        "left_ankle": (0.09, 0.95), "right_ankle": (-0.09, 0.95), "left_heel": (0.08, 0.97),
+        "right_heel": (-0.08, 0.97), "left_foot": (0.12, 0.99), "right_foot": (-0.12, 0.99),
+    }
+    return {name: (x + dx * height, top + dy * height) for name, (dx, dy) in shape.items()}
+
+
+def shown(crop: np.ndarray, x0: int, y0: int, point: tuple[float, float]) -> bool:
+    """Whether the frame pixel `point` lies in the crop (at x0, y0) and is not masked grey."""
+    col, row = int(point[0]) - x0, int(point[1]) - y0
+    inside = 0 <= row < crop.shape[0] and 0 <= col < crop.shape[1]
+    return inside and crop[row, col, 2] != NEUTRAL_GREY
+
+
 class FakePoseGraph:
-    """Answers every `process(crop)` with `answer(call)` (landmarks in frame pixels, or None: nobody found)
-    mapped into the crop; records each crop and where it lay in the frame."""
+    """Answers every `process(crop)` with `answer(crop, x0, y0)` (the crop and where it lies in the frame;
+    landmarks in frame pixels, or None: nobody found) mapped into the crop; records each crop and its origin."""
 
     def __init__(self, answer) -> None:
         self.answer = answer
@@ -54,7 +74,7 @@ class FakePoseGraph:
         x0, y0 = int(crop[row, col, 0]) - int(col), int(crop[row, col, 1]) - int(row)
         self.crops.append(crop.copy())
         self.origins.append((x0, y0))
-        found = self.answer(len(self.crops) - 1)
+        found = self.answer(crop, x0, y0)
         if found is None:
             return SimpleNamespace(pose_landmarks=None)
         xy, vis = found

@@ -7,7 +7,7 @@ import numpy as np
 from services.humans import skeleton
 from services.humans.keypoints.crops import NEUTRAL_GREY, masked_crop, ownership_problem, square_window
 from services.humans.keypoints.laterality import PARTS, LateralityConfig, TrackMemory, fix_laterality, flip_parts
-from shared.contracts.boxes import Box
+from shared.contracts.boxes import Box, ScoredBox
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 
 # An upright person facing the camera, 200 px tall: the person's left on the image right (+x).
@@ -119,7 +119,7 @@ def _estimator(upper: dict):
     from tests.humans.fake_pose import FakePoseGraph, landmarks
 
     # The landmarks not named are low-visibility guesses in the far corner.
-    graph = FakePoseGraph(lambda call: landmarks({**_LEGS, **upper}, rest=(5, 235), rest_visibility=0.01))
+    graph = FakePoseGraph(lambda crop, x0, y0: landmarks({**_LEGS, **upper}, rest=(5, 235), rest_visibility=0.01))
     return BlazePoseEstimator(MediapipeConfig(), graph=graph), graph
 
 
@@ -152,3 +152,56 @@ def test_a_legs_box_does_not_take_the_neighbours_torso_after_the_regrow():
     found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
     assert isinstance(found, SkippedDetection) and "inside the person's box" in found.reason
     assert graph.crops and all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(len(graph.crops)))
+
+
+class _Boxes:
+    """A person detector that finds the boxes it is given."""
+
+    def __init__(self, *boxes: Box) -> None:
+        self.boxes = [ScoredBox(**b.model_dump(), score=0.9) for b in boxes]
+
+    def detect(self, image_rgb):
+        return self.boxes
+
+
+def _keypoint_detector(boxes: _Boxes, answer):
+    from services.humans.keypoints.config import KeypointsConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from services.humans.keypoints.sources import KeypointDetector
+    from tests.humans.fake_pose import FakePoseGraph
+
+    conf = KeypointsConfig()
+    graph = FakePoseGraph(answer)
+    return KeypointDetector(conf, detector=boxes, pose=BlazePoseEstimator(conf.blazepose, graph=graph)), graph
+
+
+def test_a_frame_with_nobody_runs_blazepose_on_the_whole_frame_once():
+    from tests.humans.fake_pose import position_frame
+
+    detector, graph = _keypoint_detector(_Boxes(), lambda crop, x0, y0: None)
+    frame = detector.detect(position_frame(200, 120), "empty")
+    assert frame.people == []
+    # One whole-frame estimate (two crop margins tried), not repeated by the first peel pass.
+    assert (len(graph.crops), detector.timing.peel_runs) == (2, 0)
+
+
+def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
+    """A detector box on one person (left); the person on the right has none. The first peel pass masks the
+    left person and finds the right one, confirmed on its own crop; the second finds nobody."""
+    from tests.humans.fake_pose import landmarks, position_frame, shown, standing
+
+    left, right = standing(50, 20, 200), standing(180, 25, 190)
+
+    def answer(crop, x0, y0):  # BlazePose answers with one person: the left one where it is shown
+        for body in (left, right):
+            if shown(crop, x0, y0, body["left_hip"]):
+                return landmarks(body)
+        return None
+
+    detector, graph = _keypoint_detector(_Boxes(Box(x0=20, y0=15, x1=82, y1=222)), answer)
+    frame = detector.detect(position_frame(240, 240), "two")
+    assert len(frame.people) == 2
+    found = max(frame.people, key=lambda p: p.xy()[0, 0])
+    assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], right["nose"], atol=1.0)
+    t = detector.timing
+    assert (t.peel_runs, t.peel_crops, t.peel_people) == (2, 1, 1)

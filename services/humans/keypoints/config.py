@@ -80,7 +80,10 @@ class KeypointsConfig(StrictModel):
     candidate_score_threshold: float | None = Field(0.2, ge=0.0, le=1.0)
     candidate_min_score: float = Field(0.6, ge=0.0, le=1.0)
     # Passes of BlazePose on the whole frame with everyone found so far masked grey: finds people no
-    # box covers (behind another, small, cut by the border). Each pass costs one BlazePose run.
+    # box covers (behind another, small, cut by the border). Each pass costs one whole-frame BlazePose
+    # run, and one that finds someone a check on the person's own crop (up to 2 crop margins x (1 +
+    # re-grow) = 4 more runs); passes stop at the first that finds nobody new. A frame with nobody
+    # found reuses the whole-frame run of `blazepose_boxes` for its first pass. Counted in DetectionTiming.
     peel_passes: int = Field(2, ge=0)
     peel_min_similarity: float = Field(0.5, ge=0.0, le=1.0)  # whole-frame vs own-crop keypoints of a peeled person
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)

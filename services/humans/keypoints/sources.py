@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path, PurePosixPath
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
@@ -23,9 +24,12 @@ from services.persons.segmentation import fill_box
 from services.humans.keypoints.laterality import TrackMemory, fix_laterality
 from services.humans.keypoints.io import _box_from_joints, parse_coco, parse_openpose, rescaled
 from services.humans.reid import keypoint_similarity
-from shared.contracts.boxes import Box
+from shared.contracts.boxes import Box, ScoredBox
 from shared.errors import InputError, MissingArtifact
 from shared.paths import resolves_inside
+
+if TYPE_CHECKING:
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
 
 FrameCheck = Callable[[int, str], None]  # called before each frame (index, image name): may raise to stop
 
@@ -133,10 +137,29 @@ class DetectionTiming(BaseModel):
     pose_s: float = 0.0
     detector_boxes: int = 0
     blazepose_boxes: int = 0  # boxes added by the whole-frame BlazePose pass
+    peel_runs: int = 0  # whole-frame BlazePose runs of the peel passes (see KeypointsConfig.peel_passes)
+    peel_crops: int = 0  # people a peel pass found, checked again on their own crop (estimate_person)
+    peel_people: int = 0  # people the peel passes added
 
     @property
     def per_frame_s(self) -> float:
         return (self.boxes_s + self.pose_s) / max(self.frames, 1)
+
+
+class BoxDetector(Protocol):
+    """Person boxes of an RGB frame, each with a score (services.persons.detector.PersonDetector)."""
+
+    def detect(self, image_rgb: np.ndarray) -> Sequence[ScoredBox]: ...
+
+
+class FrameBoxes(BaseModel):
+    """The boxes BlazePose is run on for one frame (`KeypointDetector.boxes`)."""
+
+    boxes: list[Box]  # detector boxes first (the confident ones, then the candidates), then BlazePose's
+    n_detector: int
+    n_confident: int
+    added: list[PersonKeypoints]  # the whole-frame BlazePose people behind the boxes after the detector's
+    whole: list[PersonKeypoints] | None  # BlazePose's people on the whole frame; None where not run
 
 
 class KeypointDetector:
@@ -145,7 +168,9 @@ class KeypointDetector:
     Frames passed to `detect` one after another are taken as a sequence: the left/right check compares
     each detection with the previous frame's (laterality.py). Call `new_sequence()` between videos."""
 
-    def __init__(self, conf: KeypointsConfig, timing: DetectionTiming | None = None) -> None:
+    def __init__(self, conf: KeypointsConfig, timing: DetectionTiming | None = None,
+                 detector: BoxDetector | None = None, pose: BlazePoseEstimator | None = None) -> None:
+        """`detector` and `pose` default to the SSDLite person detector and BlazePose built from `conf`."""
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
         from services.persons.detector import PersonDetector
 
@@ -153,8 +178,8 @@ class KeypointDetector:
         low = conf.detector.score_threshold
         if conf.candidate_score_threshold is not None:
             low = min(low, conf.candidate_score_threshold)
-        self.detector = PersonDetector(conf.detector.model_copy(update={"score_threshold": low}))
-        self.pose = BlazePoseEstimator(conf.blazepose)
+        self.detector = detector or PersonDetector(conf.detector.model_copy(update={"score_threshold": low}))
+        self.pose = pose or BlazePoseEstimator(conf.blazepose)
         self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
         self._track = TrackMemory(conf.laterality.max_gap)
 
@@ -174,11 +199,9 @@ class KeypointDetector:
         """A frame of the sequence that could not be read: the people seen before it are one frame older."""
         self._track.update([], self.conf.laterality.min_track_iou)
 
-    def boxes(self, rgb: np.ndarray) -> tuple[list[Box], int, list[PersonKeypoints], int]:
+    def boxes(self, rgb: np.ndarray) -> FrameBoxes:
         """Detector boxes (confident ones first, then the low-score candidates that BlazePose must
-        confirm), plus the box of the whole-frame BlazePose person where no detector box covers it; how
-        many of the boxes (the first ones) came from the detector; the whole-frame people behind the
-        added boxes; how many of the detector boxes are confident."""
+        confirm), plus the box of the whole-frame BlazePose person where no detector box covers it."""
         h, w = rgb.shape[:2]
         found = self.detector.detect(rgb)
         confident = [b for b in found if b.score >= self.conf.detector.score_threshold]
@@ -186,15 +209,16 @@ class KeypointDetector:
         boxes: list[Box] = [Box.of(b) for b in confident + candidates]
         n_detector = len(boxes)
         added: list[PersonKeypoints] = []
+        whole: list[PersonKeypoints] | None = None
         if self.conf.blazepose_boxes:
-            whole = self.pose.estimate(rgb, [Box(x0=0, y0=0, x1=w, y1=h)])
-            for p in whole.people:
+            whole = self.pose.estimate(rgb, [Box(x0=0, y0=0, x1=w, y1=h)]).people
+            for p in whole:
                 box = _box_from_joints(p.xy(), p.conf(), self.conf.parse.min_confidence, 0.1)
                 box = Box(x0=max(box.x0, 0), y0=max(box.y0, 0), x1=min(box.x1, w), y1=min(box.y1, h))
                 if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes[: len(confident)]):
                     boxes.append(box)
                     added.append(p.model_copy(update={"box": box, "index": len(boxes) - 1}))
-        return boxes, n_detector, added, len(confident)
+        return FrameBoxes(boxes=boxes, n_detector=n_detector, n_confident=len(confident), added=added, whole=whole)
 
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first,
@@ -203,16 +227,17 @@ class KeypointDetector:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 2:
             raise InputError(f"frame {image_name}: expected an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")
         t0 = time.perf_counter()
-        boxes, n_detector, added, n_confident = self.boxes(rgb)
+        found = self.boxes(rgb)
+        boxes, n_detector = found.boxes, found.n_detector
         t1 = time.perf_counter()
         if self.conf.blazepose_box_keypoints == "whole_frame":
             frame = self.pose.estimate(rgb, boxes[:n_detector], image=image_name, others=boxes[n_detector:])
-            frame.people += [p.model_copy(update={"image": image_name}) for p in added]
+            frame.people += [p.model_copy(update={"image": image_name}) for p in found.added]
         else:
             frame = self.pose.estimate(rgb, boxes, image=image_name)
-        frame = _confirm_candidates(frame, n_confident, n_detector, self.conf.candidate_min_score)
+        frame = _confirm_candidates(frame, found.n_confident, n_detector, self.conf.candidate_min_score)
         frame = dedupe(frame)
-        frame = self._peel(rgb, frame, len(boxes))
+        frame = self._peel(rgb, frame, len(boxes), found.whole)
         frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
         self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
@@ -222,19 +247,23 @@ class KeypointDetector:
         self.timing.blazepose_boxes += len(boxes) - n_detector
         return frame
 
-
-    def _peel(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int) -> KeypointFrame:
+    def _peel(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int,
+              whole: list[PersonKeypoints] | None = None) -> KeypointFrame:
         """People no box found: BlazePose on the whole frame with everyone found so far masked grey, up
         to `peel_passes` times; a person found so is kept when confident, not on a found one, and found
-        again on its own crop."""
+        again on its own crop. `whole`: BlazePose's people on the unmasked frame, when already run."""
         h, w = rgb.shape[:2]
         people = list(frame.people)
         for k in range(self.conf.peel_passes):
-            hole = np.zeros((h, w), np.uint8)
-            for p in people:
-                fill_box(hole, _joint_box(p, self.conf, w, h))
-            masked = np.where(hole[..., None] > 0, np.uint8(NEUTRAL_GREY), rgb)
-            found = self.pose.estimate(masked, [Box(x0=0, y0=0, x1=w, y1=h)], image=frame.image).people
+            if k == 0 and not people and whole is not None:
+                found = whole  # nobody to mask: the frame `boxes()` already ran BlazePose on
+            else:
+                hole = np.zeros((h, w), np.uint8)
+                for p in people:
+                    fill_box(hole, _joint_box(p, self.conf, w, h))
+                masked = np.where(hole[..., None] > 0, np.uint8(NEUTRAL_GREY), rgb)
+                found = self.pose.estimate(masked, [Box(x0=0, y0=0, x1=w, y1=h)], image=frame.image).people
+                self.timing.peel_runs += 1
             if not found or found[0].score < self.conf.candidate_min_score:
                 break
             box = _joint_box(found[0], self.conf, w, h)
@@ -244,10 +273,12 @@ class KeypointDetector:
             # Confirmed by BlazePose on the person's own crop (a whole-frame pass on a frame mostly grey
             # can see a body in clutter): the same body again, confidently.
             again = self.pose.estimate_person(rgb, box, others, image=frame.image, index=first_index + k)
+            self.timing.peel_crops += 1
             if (not isinstance(again, PersonKeypoints) or again.score < self.conf.candidate_min_score
                     or keypoint_similarity(again, found[0]) < self.conf.peel_min_similarity):
                 break
             people.append(again)
+            self.timing.peel_people += 1
         return frame.model_copy(update={"people": people})
 
 
