@@ -8,6 +8,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.persons.detector import PersonBox
+from shared.contracts.boxes import Box
 from shared.stage_contract import StrictModel
 
 
@@ -36,12 +37,7 @@ class BoxSegment(BaseModel):
 
 
 def crop_window(box: PersonBox, margin: float, width: int, height: int) -> tuple[int, int, int, int]:
-    dx, dy = margin * box.width, margin * box.height
-    x0 = int(max(0, np.floor(box.x0 - dx)))
-    y0 = int(max(0, np.floor(box.y0 - dy)))
-    x1 = int(min(width, np.ceil(box.x1 + dx)))
-    y1 = int(min(height, np.ceil(box.y1 + dy)))
-    return x0, y0, x1, y1
+    return box.grown(margin, per_axis=True).pixel_bounds(width, height)
 
 
 class PersonSegmenter:
@@ -84,10 +80,7 @@ class PersonSegmenter:
         return segments
 
     def _coverage(self, box: PersonBox, window: tuple[int, int, int, int], soft: np.ndarray) -> float:
-        x0, y0 = window[:2]
-        bx0, by0 = int(box.x0) - x0, int(box.y0) - y0
-        bx1, by1 = int(np.ceil(box.x1)) - x0, int(np.ceil(box.y1)) - y0
-        inside = soft[max(by0, 0) : by1, max(bx0, 0) : bx1]
+        inside = soft[box.pixel_slices(window)]
         return float((inside >= self.config.threshold).mean()) if inside.size else 0.0
 
 
@@ -105,8 +98,6 @@ def segments_to_mask(
     return mask
 
 
-def fill_box(mask: np.ndarray, box: PersonBox) -> None:
+def fill_box(mask: np.ndarray, box: Box) -> None:
     height, width = mask.shape[:2]
-    x0, y0 = max(int(np.floor(box.x0)), 0), max(int(np.floor(box.y0)), 0)
-    x1, y1 = min(int(np.ceil(box.x1)), width), min(int(np.ceil(box.y1)), height)
-    mask[y0:y1, x0:x1] = 255
+    mask[box.pixel_slices((0, 0, width, height))] = 255

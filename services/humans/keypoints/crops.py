@@ -5,7 +5,7 @@ A crop is a square window around one person box; the other detected people's reg
 boxes, less the own box, which holds the wanted person) are filled with a neutral grey, so a window
 holding two people shows the model one. The keypoints found are then checked against the own box: most
 of them inside the box grown by a margin, and the body's centre nearer the own box than any other
-person's box. A crop that fails is tried again at the next scale (see `MediapipeConfig.crop_scales`).
+person's box. A crop that fails is tried again at the next margin (see `MediapipeConfig.crop_margins`).
 """
 
 from __future__ import annotations
@@ -21,16 +21,14 @@ NEUTRAL_GREY = 127
 Window = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1/y1 exclusive)
 
 
-def square_window(box: Box, margin: float, w: int, h: int, min_side: float, up: float = 0.0) -> Window | None:
-    """The box grown by `margin` of its larger side on each side (and by `up` of its height upwards:
-    boxes that cover only the legs), squared, clipped to the image; None when too small."""
-    grown = Box(x0=box.x0, y0=box.y0 - up * box.height, x1=box.x1, y1=box.y1)
-    side = max(grown.width, grown.height) * (1 + 2 * margin)
+def square_window(box: Box, margin: float, w: int, h: int, min_side: float) -> Window | None:
+    """The box grown by `margin` of its larger side on each side, squared, clipped to the image; None when
+    too small."""
+    side = max(box.width, box.height) * (1 + 2 * margin)
     if side < min_side:
         return None
-    cx, cy = 0.5 * (grown.x0 + grown.x1), 0.5 * (grown.y0 + grown.y1)
-    x0, y0 = int(max(0, np.floor(cx - side / 2))), int(max(0, np.floor(cy - side / 2)))
-    x1, y1 = int(min(w, np.ceil(cx + side / 2))), int(min(h, np.ceil(cy + side / 2)))
+    cx, cy = 0.5 * (box.x0 + box.x1), 0.5 * (box.y0 + box.y1)
+    x0, y0, x1, y1 = Box(x0=cx - side / 2, y0=cy - side / 2, x1=cx + side / 2, y1=cy + side / 2).pixel_bounds(w, h)
     if x1 - x0 < min_side or y1 - y0 < min_side:
         return None
     return x0, y0, x1, y1
@@ -44,29 +42,10 @@ def masked_crop(image: np.ndarray, window: Window, own: Box, others: Sequence[Bo
         return crop
     hole = np.zeros(crop.shape[:2], bool)
     for other in others:
-        hole[_slice(other, window)] = True
-    hole[_slice(own, window)] = False
+        hole[other.pixel_slices(window)] = True
+    hole[own.pixel_slices(window)] = False
     crop[hole] = NEUTRAL_GREY
     return crop
-
-
-def _slice(box: Box, window: Window) -> tuple[slice, slice]:
-    x0, y0, x1, y1 = window
-    bx0 = int(np.clip(np.floor(box.x0) - x0, 0, x1 - x0))
-    bx1 = int(np.clip(np.ceil(box.x1) - x0, 0, x1 - x0))
-    by0 = int(np.clip(np.floor(box.y0) - y0, 0, y1 - y0))
-    by1 = int(np.clip(np.ceil(box.y1) - y0, 0, y1 - y0))
-    return slice(by0, by1), slice(bx0, bx1)
-
-
-def grow(box: Box, fraction: float) -> Box:
-    """The box grown by `fraction` of its larger side on each side."""
-    pad = fraction * max(box.width, box.height)
-    return Box(x0=box.x0 - pad, y0=box.y0 - pad, x1=box.x1 + pad, y1=box.y1 + pad)
-
-
-def _inside(xy: np.ndarray, box: Box) -> np.ndarray:
-    return (xy[:, 0] >= box.x0) & (xy[:, 0] <= box.x1) & (xy[:, 1] >= box.y0) & (xy[:, 1] <= box.y1)
 
 
 def body_centre(xy: np.ndarray, conf: np.ndarray) -> np.ndarray | None:
@@ -87,13 +66,13 @@ def ownership_problem(
     seen = conf > 0
     if not seen.any():
         return "no joint seen"
-    share = float(_inside(xy[seen], grow(own, margin)).mean())
+    share = float(own.grown(margin).contains(xy[seen]).mean())
     if share < min_inside:
         return f"only {100 * share:.0f}% of the keypoints inside the person's box"
     centre = body_centre(xy, conf)
     own_d = _box_distance(centre, own)
     for other in others:
-        if _box_distance(centre, other) < own_d and _inside(centre[None], other)[0]:
+        if _box_distance(centre, other) < own_d and other.contains(centre)[0]:
             return "the keypoints are centred on another person's box"
     return None
 

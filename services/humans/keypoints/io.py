@@ -24,13 +24,6 @@ from shared.errors import InputError
 
 
 
-def _box_from_joints(xy: np.ndarray, conf: np.ndarray, min_conf: float, margin: float) -> Box:
-    sel = xy[conf >= min_conf]
-    lo, hi = sel.min(0), sel.max(0)
-    pad = margin * (hi - lo).max()
-    return Box(x0=lo[0] - pad, y0=lo[1] - pad, x1=hi[0] + pad, y1=hi[1] + pad)
-
-
 def make_person(
     xy_src: np.ndarray,
     conf_src: np.ndarray,
@@ -58,7 +51,7 @@ def make_person(
             why += f" ({int(bad.sum())} non-finite or negative values dropped)"
         return SkippedDetection(image=image, index=index, reason=why)
     if box is None:
-        box = _box_from_joints(xy, conf, config.min_confidence, config.box_margin)
+        box = Box.bounding(xy[conf >= config.min_confidence]).grown(config.box_margin)
     return PersonKeypoints(
         joints=xy.tolist(),
         confidence=conf.tolist(),

@@ -100,9 +100,7 @@ class BlazePoseEstimator:
                 # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees,
                 # from its confident landmarks only (low-visibility ones are guesses, often on a neighbour).
                 sure = xy[vis >= self.config.parse.min_confidence]
-                lo, hi = (sure.min(0), sure.max(0)) if len(sure) else (box.as_array()[:2], box.as_array()[2:])
-                body = Box(x0=max(min(box.x0, lo[0]), 0), y0=max(min(box.y0, lo[1]), 0),
-                           x1=min(max(box.x1, hi[0]), w), y1=min(max(box.y1, hi[1]), h))
+                body = box.union(Box.bounding(sure)).clipped(w, h) if len(sure) else box
                 regrown = square_window(body, margin, w, h, self.config.min_box_side_px)
                 # Still masked around the detector box: the re-grown crop must not un-mask the neighbours.
                 again = self._run(img, regrown, box, others) if regrown is not None else None
@@ -132,17 +130,13 @@ class BlazePoseEstimator:
         lm = result.pose_landmarks.landmark
         xy = np.array([[p.x * (x1 - x0) + x0, p.y * (y1 - y0) + y0] for p in lm])
         vis = np.array([p.visibility for p in lm])
-        return xy, vis, float(1.0 - _in_window(xy, window).mean())
+        return xy, vis, float(1.0 - Box.of(window).contains(xy).mean())
 
     def _person(self, xy: np.ndarray, vis: np.ndarray, window: Window, box: Box, image: str, index: int
                 ) -> PersonKeypoints | SkippedDetection:
         # Landmarks BlazePose extrapolates outside the crop are guesses: drop them.
         return make_person(
-            xy, np.where(_in_window(xy, window), vis, 0.0), skeleton.FROM_BLAZEPOSE33, source="blazepose33",
+            xy, np.where(Box.of(window).contains(xy), vis, 0.0), skeleton.FROM_BLAZEPOSE33, source="blazepose33",
             image=image, index=index, config=self.config.parse, box=box,
         )
 
-
-def _in_window(xy: np.ndarray, window: Window) -> np.ndarray:
-    x0, y0, x1, y1 = window
-    return (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)

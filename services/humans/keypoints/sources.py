@@ -22,7 +22,7 @@ from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDe
 from services.humans.keypoints.crops import NEUTRAL_GREY
 from services.persons.segmentation import fill_box
 from services.humans.keypoints.laterality import TrackMemory, fix_laterality
-from services.humans.keypoints.io import _box_from_joints, parse_coco, parse_openpose, rescaled
+from services.humans.keypoints.io import parse_coco, parse_openpose, rescaled
 from services.humans.reid import keypoint_similarity
 from shared.contracts.boxes import Box, ScoredBox
 from shared.errors import InputError, MissingArtifact
@@ -213,8 +213,7 @@ class KeypointDetector:
         if self.conf.blazepose_boxes:
             whole = self.pose.estimate(rgb, [Box(x0=0, y0=0, x1=w, y1=h)]).people
             for p in whole:
-                box = _box_from_joints(p.xy(), p.conf(), self.conf.parse.min_confidence, 0.1)
-                box = Box(x0=max(box.x0, 0), y0=max(box.y0, 0), x1=min(box.x1, w), y1=min(box.y1, h))
+                box = _joint_box(p, self.conf, w, h)
                 if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes[: len(confident)]):
                     boxes.append(box)
                     added.append(p.model_copy(update={"box": box, "index": len(boxes) - 1}))
@@ -283,8 +282,8 @@ class KeypointDetector:
 
 
 def _joint_box(person: PersonKeypoints, conf: KeypointsConfig, w: int, h: int) -> Box:
-    box = _box_from_joints(person.xy(), person.conf(), conf.parse.min_confidence, 0.1)
-    return Box(x0=min(max(box.x0, 0), w), y0=min(max(box.y0, 0), h), x1=max(min(box.x1, w), 0), y1=max(min(box.y1, h), 0))
+    """The box of the person's confident joints, grown by 10 % of its larger side, inside the image."""
+    return Box.bounding(person.xy()[person.conf() >= conf.parse.min_confidence]).grown(0.1).clipped(w, h)
 
 
 def _confirm_candidates(frame: KeypointFrame, first: int, end: int, min_score: float) -> KeypointFrame:
