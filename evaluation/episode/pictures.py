@@ -13,6 +13,7 @@ from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile
 from shared.contracts.synthetic_truth import SyntheticTruth
 from evaluation.episode.score import align_cameras
+from shared.geometry.conventions import project
 
 COLOURS = [(230, 60, 60), (60, 160, 230), (60, 200, 90), (230, 180, 40), (180, 80, 220)]
 HIPS = [skeleton.JOINT_INDEX["left_hip"], skeleton.JOINT_INDEX["right_hip"]]
@@ -64,9 +65,20 @@ def topdown(path: Path, truth: SyntheticTruth, estimated: CamerasFile | None, hu
 
 
 def _draw_skeleton(img: np.ndarray, xy: np.ndarray, colour: tuple[int, int, int], thickness: int) -> None:
+    """The bones between joints `xy` [J, 2] (pixels; NaN: not drawn); joints far off the image are not drawn."""
+    shown = np.isfinite(xy).all(1) & (np.abs(np.nan_to_num(xy)) < 1e6).all(1)  # cv2.line takes int32 pixels
     for a, b in skeleton.BONES:
-        if np.all(np.isfinite(xy[[a, b]])):
+        if shown[a] and shown[b]:
             cv2.line(img, tuple(int(v) for v in xy[a]), tuple(int(v) for v in xy[b]), colour, thickness, cv2.LINE_AA)
+
+
+def draw_fit(img: np.ndarray, joints_world: np.ndarray, K: np.ndarray, c2w: np.ndarray, colour: tuple[int, int, int],
+             thickness: int = 2) -> None:
+    """A fitted body's joints [J, 3] (world) projected with the camera (K, OpenCV camera-to-world) and drawn as
+    bones; joints behind the camera are left out."""
+    xy, z = project(K, c2w, joints_world)
+    xy[z <= 0] = np.nan
+    _draw_skeleton(img, xy, colour, thickness)
 
 
 def shot_overlays(folder: Path, episode_dir: Path, truth: SyntheticTruth, estimated: CamerasFile | None,
@@ -87,12 +99,9 @@ def shot_overlays(folder: Path, episode_dir: Path, truth: SyntheticTruth, estima
         fh = humans.frame(frame.image_name) if humans is not None else None
         cam = cams.get(frame.image_name)
         if fh is not None and cam is not None and cam.registered and cam.camtoworld is not None:
-            K, w2c = cam.K(), cam.w2c()
             for p in fh.people:
-                jc = np.asarray(p.joints_world) @ w2c[:3, :3].T + w2c[:3, 3]
-                xy = (jc @ K.T)[:, :2] / np.maximum(jc[:, 2:3], 1e-6)
                 bgr = COLOURS[p.track_id % 5][::-1]
-                _draw_skeleton(img, xy, bgr, 2)
+                draw_fit(img, np.asarray(p.joints_world), cam.K(), cam.c2w(), bgr)
                 cv2.putText(img, f"track {p.track_id}", (int(p.box.x0), max(int(p.box.y0) - 4, 10)),
                             cv2.FONT_HERSHEY_SIMPLEX, 0.45, bgr, 1, cv2.LINE_AA)
         cv2.putText(img, f"{shot.shot} ({shot.rig})", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1,

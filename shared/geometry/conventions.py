@@ -16,6 +16,17 @@ def opengl_to_opencv_c2w(c2w: np.ndarray) -> np.ndarray:
     return np.asarray(c2w, dtype=float) @ OPENCV_TO_OPENGL
 
 
+def project(K: np.ndarray, c2w: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels [N, 2] and camera-space depth z [N] of world points [N, 3] seen by an OpenCV camera (K 3x3,
+    camera-to-world 4x4). Points at z <= 0 are behind the camera: their pixels are meaningless (inf or nan at 0)."""
+    c2w = np.asarray(c2w, dtype=float)
+    cam = (np.asarray(points, dtype=float).reshape(-1, 3) - c2w[:3, 3]) @ c2w[:3, :3]
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (cam @ np.asarray(K, dtype=float).T)[:, :2] / z[:, None]
+    return uv, z
+
+
 def c2w_from_cam_from_world(cam_from_world: np.ndarray) -> np.ndarray:
     """4x4 camera-to-world from a 3x4 (or 4x4) world-to-camera [R|t]."""
     m = np.eye(4)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from shared.errors import InputError
+from shared.geometry.conventions import project
 from shared.geometry.grid_quality import GridQuality, GridQualityConfig
 
 
@@ -166,14 +167,11 @@ def sample_density(grid: DensityGrid, world_points: np.ndarray | torch.Tensor) -
 
 def _in_view(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """[N] bool: world points in front of an OpenCV camera and inside its image; and their distance to it."""
-    rel = points - c2w[:3, 3]
-    cam = rel @ c2w[:3, :3]
-    z = cam[:, 2]
-    uv = cam @ np.asarray(K, float).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uv[:, 0] / z, uv[:, 1] / z
+    uv, z = project(K, c2w, points)
     w, h = size
-    return (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h), np.linalg.norm(rel, axis=1)
+    with np.errstate(invalid="ignore"):
+        inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    return inside, np.linalg.norm(points - c2w[:3, 3], axis=1)
 
 
 def line_of_sight_opacity(grid: DensityGrid, origins: np.ndarray, targets: np.ndarray, stop: float = 0.95) -> np.ndarray:

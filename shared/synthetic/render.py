@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from shared.contracts.cameras import CameraFrame
+from shared.geometry.conventions import project
 from shared.synthetic.occluders import (Primitive, PersonPose, person_primitives, person_texture,
                                         person_texture_coords)
 from shared.synthetic.scene import StaticScene, face_texture
@@ -41,12 +42,7 @@ class PinholeCamera:
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (n, 2) and camera-space depth (n,) of world points."""
-        R, c = self.camtoworld[:3, :3], self.camtoworld[:3, 3]
-        cam = (np.asarray(points, dtype=float) - c) @ R
-        z = cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = (cam @ self.K.T)[:, :2] / z[:, None]
-        return uv, z
+        return project(self.K, self.camtoworld, points)
 
 
 @dataclass(frozen=True)
