@@ -222,7 +222,7 @@ def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[t
     for k, c, size in zip(K, c2w, sizes):
         seen |= _in_view(centres, k, c, size)[0]
     opaque = grid.sigma.reshape(-1)[pick] >= grid.opacity_level(cfg.voxel_opacity)
-    opaque_seen = float(opaque[seen].mean()) if seen.any() else 1.0
+    opaque_seen = float(opaque[seen].mean()) if seen.any() else 0.0
     hidden, checked = None, 0
     if points is not None and len(points):
         pts = np.asarray(points, float).reshape(-1, 3)
@@ -238,7 +238,10 @@ def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[t
         checked = int(framed.sum())
         if checked:
             hidden = float((line_of_sight_opacity(grid, origin[framed], pts[framed]) > 0.5).mean())
-    if hidden is not None and checked >= cfg.min_points and hidden > cfg.max_points_hidden:
+    if not seen.any():
+        trusted, reason = False, ("no grid voxel inside any camera's view: wrong intrinsics or image sizes, or the "
+                                  "cameras outside the grid or facing away from it")
+    elif hidden is not None and checked >= cfg.min_points and hidden > cfg.max_points_hidden:
         trusted, reason = False, (f"{hidden:.0%} of {checked} sparse points are hidden behind density from their "
                                   f"nearest camera (at most {cfg.max_points_hidden:.0%}): fog or floaters")
     elif opaque_seen > cfg.max_opaque_seen:

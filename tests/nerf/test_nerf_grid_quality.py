@@ -50,6 +50,17 @@ def test_a_clear_room_is_trusted_and_fog_is_not() -> None:
     assert not no_points.trusted and no_points.points_hidden is None and no_points.opaque_seen > 0.9
 
 
+def test_cameras_that_see_no_voxel_give_that_reason_not_fog() -> None:
+    Ks, c2w, sizes = cameras()
+    away = c2w.copy()
+    away[:, :3, 3] += [0.0, 0.0, -20.0]  # 20 m behind the room ...
+    away[:, :3, 2] *= -1  # ... looking away from it
+    away[:, :3, 0] *= -1
+    quality = assess_grid(room(), Ks, away, sizes, wall_points())
+    assert not quality.trusted and quality.voxels_seen == 0
+    assert "no grid voxel inside any camera's view" in quality.reason and "fog" not in quality.reason
+
+
 def test_ray_termination_depth_finds_the_wall() -> None:
     o = np.zeros((2, 3)) + [0.0, 0.0, -1.5]
     d = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
