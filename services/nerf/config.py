@@ -131,6 +131,7 @@ class TrainerConfig(StrictModel):
     threads: int | Literal["auto"] = "auto"
     # 1: at 256 rays a step the kernels are too small for a second thread (fox, quiet 2-core machine: 2 threads made
     # 456 steps a minute, about what 1 thread makes); raise it where bench/nerf/load.py shows 2_over_1_quiet >= 1.6.
+    # With 1, "auto" measures nothing and trains on one thread.
     max_threads: int = Field(1, ge=1)
     threads_check_s: float = Field(10.0, gt=0.0)
     checkpoint_interval: int = Field(500, ge=1)  # steps

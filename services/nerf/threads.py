@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,36 +64,54 @@ def threads_for(free_cores: float, max_threads: int) -> int:
 
 
 class ThreadGovernor:
-    """Keeps torch's intra-op thread count at the free cores: `check()` re-measures every `every_s` seconds."""
+    """Keeps torch's intra-op thread count at the free cores: `check()` re-measures every `every_s` seconds.
 
-    def __init__(self, max_threads: int, every_s: float, probe_s: float = 0.3) -> None:
-        self.max_threads, self.every_s = min(max_threads, usable_cores()), every_s
+    `cores` (default: this process's usable cores) and `measure` (default: `snapshot`) are the machine it
+    looks at; `warn` hears, once, that /proc/stat cannot be read. At most one thread: nothing is measured."""
+
+    def __init__(self, max_threads: int, every_s: float, probe_s: float = 0.3, *, cores: int | None = None,
+                 measure: Callable[[], CpuSnapshot] = snapshot, warn: Callable[[str], None] | None = None) -> None:
+        self.cores = cores if cores is not None else usable_cores()
+        self.max_threads, self.every_s = min(max_threads, self.cores), every_s
         self.history: list[int] = []
-        self._last = snapshot()
+        self._measure, self._warn, self._warned = measure, warn, False
+        if self.max_threads <= 1:
+            self._set(1)
+            return
+        self._last = measure()
         time.sleep(probe_s)  # a first look at the machine before the first step
-        self._apply(snapshot())
+        self._apply(measure())
 
-    def _apply(self, now: CpuSnapshot) -> None:
-        free = usable_cores() - others_busy_cores(self._last, now)
-        threads = threads_for(free, self.max_threads)
+    def _set(self, threads: int) -> None:
         if not self.history or self.history[-1] != threads:
             torch.set_num_threads(threads)
             self.history.append(threads)
+
+    def _apply(self, now: CpuSnapshot) -> None:
+        if (now.busy_s is None or self._last.busy_s is None) and not self._warned:
+            self._warned = True
+            if self._warn is not None:
+                self._warn(f"{PROC_STAT} cannot be read: torch threads follow the load average, which counts "
+                           "this process too (set nerf.trainer.threads to a number to fix them)")
+        self._set(threads_for(self.cores - others_busy_cores(self._last, now), self.max_threads))
         self._last = now
 
     def check(self) -> None:
-        now = snapshot()
+        if self.max_threads <= 1:
+            return
+        now = self._measure()
         if now.wall_s - self._last.wall_s >= self.every_s:
             self._apply(now)
 
 
 @contextmanager
-def torch_threads(setting: int | str, max_threads: int, every_s: float) -> Iterator[ThreadGovernor | None]:
+def torch_threads(setting: int | str, max_threads: int, every_s: float, warn: Callable[[str], None] | None = None
+                  ) -> Iterator[ThreadGovernor | None]:
     """Torch's thread count for the block (a fixed number, or "auto": a governor), restored afterwards."""
     previous = torch.get_num_threads()
     try:
         if setting == "auto":
-            yield ThreadGovernor(max_threads, every_s)
+            yield ThreadGovernor(max_threads, every_s, warn=warn)
         else:
             torch.set_num_threads(int(setting))
             yield None

@@ -146,7 +146,7 @@ def train(
     """Train (or resume from `checkpoint_path`) to max_steps or a plateau, within the time cap; checkpoint on the
     way. A run the cap cuts short is a job warning, with the steps reached and the PSNR measured."""
     with flush_denormals(config.flush_denormal), \
-            torch_threads(config.threads, config.max_threads, config.threads_check_s) as governor:
+            torch_threads(config.threads, config.max_threads, config.threads_check_s, ctx.warn) as governor:
         result = _train(config, dataset, ctx, Path(checkpoint_path), eval_fn, governor)
     if result.stopped_by == "time_budget":
         ctx.warn(f"NeRF training hit its time cap of {config.time_budget_s:.0f} s at step {result.steps} of "
