@@ -30,7 +30,7 @@ from shared.contracts.humans import HumansFile, PeopleFile, ReidFile
 from shared.contracts.keypoints import KeypointsFile
 from shared.contracts.synthetic_truth import SyntheticTruth, TruthFrame, TruthPerson
 from shared.geometry.camera_metrics import rotation_angle_deg
-from shared.geometry.density_grid import DensityGrid, sample_density
+from shared.geometry.density_grid import DensityGrid, ray_termination_depth
 from shared.geometry.similarity import Similarity
 
 HIP_L, HIP_R = 11, 12
@@ -196,25 +196,20 @@ def score_set(renders_dir: Path, truth: SyntheticTruth, truth_dir: Path, sim: Si
 
 def grid_depth(grid: DensityGrid, camera, width: int, height: int, opacity: float = 0.5) -> np.ndarray:
     """Camera-space depth [height, width] (grid units) where the ray through each pixel centre of `camera`
-    (scaled to width x height) first reaches `opacity` in the density grid; NaN where it never does."""
+    (scaled to width x height) first reaches `opacity` in the density grid (ray_termination_depth); NaN where it
+    never does."""
     K = np.diag([width / camera.width, height / camera.height, 1.0]) @ camera.K()
     c2w = camera.c2w()
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    dirs = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T @ c2w[:3, :3].T  # z = 1
-    step = 0.75 * float(np.min(grid.voxel_size))
+    rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T @ c2w[:3, :3].T  # camera z = 1
+    length = np.linalg.norm(rays, axis=1)
     corners = grid.index_to_world(np.array([[i, j, k] for i in (0, grid.sigma.shape[0]) for j in
                                             (0, grid.sigma.shape[1]) for k in (0, grid.sigma.shape[2])]))
     far = float(np.max(np.linalg.norm(corners - c2w[:3, 3], axis=1)))
-    ts = np.arange(step, far, step)
-    points = torch.as_tensor(c2w[:3, 3] + dirs[:, None] * ts[None, :, None], dtype=torch.float32)
-    with torch.no_grad():  # torch's trilinear lookup: much faster than the numpy path on a few million points
-        sigma = sample_density(grid, points).double().numpy()  # [rays, samples]
-    seg = step * np.linalg.norm(dirs, axis=1, keepdims=True)
-    opaque = 1.0 - np.exp(-np.cumsum(sigma * seg, axis=1))
-    reached = opaque >= opacity
-    first = reached.argmax(1)
-    depth = np.where(reached.any(1), ts[first], np.nan)
-    return depth.reshape(height, width)
+    origins = np.broadcast_to(c2w[:3, 3], rays.shape)
+    t = ray_termination_depth(grid, origins, rays / length[:, None], np.full(len(rays), far), opacity)
+    depth = t / length  # distance along the unit ray times its camera-z component 1 / length
+    return np.where(np.isfinite(depth), depth, np.nan).reshape(height, width)
 
 
 def score_set_grid(grid: DensityGrid, estimated: CamerasFile, truth: SyntheticTruth, truth_dir: Path,

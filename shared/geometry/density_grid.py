@@ -206,6 +206,8 @@ def ray_termination_depth(grid: DensityGrid, origins: np.ndarray, dirs: np.ndarr
         rows = np.flatnonzero(hit.any(axis=1))
         out[rows] = t[first[rows]]
         optical = cum[:, -1]
+        if np.isfinite(out).all():
+            break
     return out
 
 

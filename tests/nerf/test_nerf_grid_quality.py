@@ -68,6 +68,24 @@ def test_ray_termination_depth_finds_the_wall() -> None:
     assert abs(t[0] - 3.3) <= VOXEL and np.isinf(t[1])
 
 
+def test_the_episode_scores_grid_depth_is_the_grid_marchers_depth() -> None:
+    """evaluation/episode/score.grid_depth marches with ray_termination_depth (the synthetic density bench's):
+    camera-z depth of the wall straight ahead, the same at every pixel of a camera facing it."""
+    from evaluation.episode.score import grid_depth
+    from shared.contracts.cameras import CameraFrame
+
+    Ks, c2w, sizes = cameras()
+    cam = CameraFrame(image_name="f.png", width=64, height=48, intrinsics=K.tolist(), camtoworld=c2w[1].tolist(),
+                      registered=True)
+    depth = grid_depth(room(), cam, 32, 24)  # at half the resolution: K scaled
+    assert depth.shape == (24, 32) and np.all(np.abs(depth - 3.3) <= VOXEL)
+    for row, col in ((0, 0), (12, 16), (23, 31)):
+        ray = np.linalg.inv(np.diag([0.5, 0.5, 1.0]) @ K) @ [col + 0.5, row + 0.5, 1.0]
+        unit = c2w[1, :3, :3] @ ray / np.linalg.norm(ray)
+        t = ray_termination_depth(room(), c2w[1, :3, 3][None], unit[None], np.array([10.0]))[0]
+        assert depth[row, col] == pytest.approx(t / np.linalg.norm(ray), abs=1e-9)
+
+
 def test_quality_travels_in_the_grid_file(tmp_path) -> None:
     Ks, c2w, sizes = cameras()
     grid = replace(room(), quality=assess_grid(room(), Ks, c2w, sizes, wall_points()))

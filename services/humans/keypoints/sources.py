@@ -27,6 +27,7 @@ from services.humans.reid import keypoint_similarity
 from shared.contracts.boxes import Box, ScoredBox
 from shared.errors import InputError, MissingArtifact
 from shared.paths import resolves_inside
+from shared.stage_contract import StrictModel
 
 if TYPE_CHECKING:
     from services.humans.keypoints.mediapipe import BlazePoseEstimator
@@ -152,7 +153,7 @@ class BoxDetector(Protocol):
     def detect(self, image_rgb: np.ndarray) -> Sequence[ScoredBox]: ...
 
 
-class FrameBoxes(BaseModel):
+class FrameBoxes(StrictModel):
     """The boxes BlazePose is run on for one frame (`KeypointDetector.boxes`)."""
 
     boxes: list[Box]  # detector boxes first (the confident ones, then the candidates), then BlazePose's
