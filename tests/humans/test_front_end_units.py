@@ -164,13 +164,13 @@ class _Boxes:
         return self.boxes
 
 
-def _keypoint_detector(boxes: _Boxes, answer):
+def _keypoint_detector(boxes: _Boxes, answer, **settings):
     from services.humans.keypoints.config import KeypointsConfig
     from services.humans.keypoints.mediapipe import BlazePoseEstimator
     from services.humans.keypoints.sources import KeypointDetector
     from tests.humans.fake_pose import FakePoseGraph
 
-    conf = KeypointsConfig()
+    conf = KeypointsConfig.model_validate(settings)
     graph = FakePoseGraph(answer)
     return KeypointDetector(conf, detector=boxes, pose=BlazePoseEstimator(conf.blazepose, graph=graph)), graph
 
@@ -205,3 +205,17 @@ def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
     assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], right["nose"], atol=1.0)
     t = detector.timing
     assert (t.peel_runs, t.peel_crops, t.peel_people) == (2, 1, 1)
+
+
+def test_a_low_score_box_is_kept_only_when_blazepose_is_confident_in_it():
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    body = standing(60, 20, 200)
+    for visibility, kept in ((0.4, False), (0.9, True)):
+        detector, _ = _keypoint_detector(
+            _Boxes(), lambda crop, x0, y0: landmarks(body, visibility), blazepose_boxes=False, peel_passes=0)
+        detector.detector.boxes = [ScoredBox(x0=30, y0=15, x1=90, y1=222, score=0.3)]  # a candidate: 0.2 <= 0.3 < 0.5
+        frame = detector.detect(position_frame(160, 240), "candidate")
+        assert len(frame.people) == int(kept)
+        if not kept:
+            assert "low-score box not confirmed" in frame.skipped[0].reason
