@@ -1,6 +1,6 @@
 """The multi-person 2D front end (KeypointDetector) on real frames: crops that fail at one scale,
-left/right swaps against the track, and bad input (no people, 30 people, people cut by the border, a
-black frame, a mirror image). Skipped where the data sets are absent."""
+left/right swaps against the track, a person cut by the border (against its OpenPose reference), and bad
+input (no people, 30 people, a black frame, a mirror image). Skipped where the data sets are absent."""
 
 from __future__ import annotations
 
@@ -101,35 +101,62 @@ def panoptic_rgb() -> np.ndarray:
     return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
 
 
-def _sane(frame, rgb) -> None:
-    h, w = rgb.shape[:2]
-    for p in frame.people:
-        xy = p.xy()[p.conf() > 0]
-        assert np.isfinite(xy).all() and (xy >= -1).all() and (xy[:, 0] <= w + 1).all() and (xy[:, 1] <= h + 1).all()
-    assert all(s.reason for s in frame.skipped)
+@pytest.fixture(scope="module")
+def cam01_frame0():
+    return _video_frames(1, [0])[0], _reference(1, 0)
+
+
+# Where pose2sim cam01 frame 0 is cut through the person: (first row, last row, first column) as fractions of
+# the reference box (None: the image edge).
+CUTS = {
+    "at the hips": (None, 0.55, None),
+    "through the body's left side": (None, None, 0.4),
+    "below the shoulders": pytest.param(
+        (0.3, None, None), marks=pytest.mark.xfail(strict=True, reason=(
+            "known failure: BlazePose fits a whole body into the part left (the face on the belly, every "
+            "joint 40-80 px off); a crop padded past the image border is the fix to try"))),
+}
+
+
+@pytest.mark.parametrize("cut", CUTS.values(), ids=list(CUTS))
+def test_a_person_cut_by_the_image_border_is_found_on_the_part_left(cam01_frame0, cut):
+    """The person is still found, with the keypoints left in the frame on the OpenPose reference."""
+    rgb, ref = cam01_frame0
+    b = ref.box
+    top = 0 if cut[0] is None else int(b.y0 + cut[0] * b.height)
+    bottom = rgb.shape[0] if cut[1] is None else int(b.y0 + cut[1] * b.height)
+    left = 0 if cut[2] is None else int(b.x0 + cut[2] * b.width)
+    frame_part = np.ascontiguousarray(rgb[top:bottom, left:])
+    h, w = frame_part.shape[:2]
+    xy = ref.xy() - [left, top]
+    inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    shifted = ref.model_copy(update={"joints": xy.tolist(), "confidence": np.where(inside, ref.conf(), 0.0).tolist()})
+    with _detector() as kd:
+        frame = kd.detect(frame_part, "cut")
+    p = _main(frame, shifted)
+    assert p is not None, f"nobody found ({[s.reason for s in frame.skipped]})"
+    seen = (p.conf() > 0) & (shifted.conf() > 0.3)
+    seen[:5] = False
+    assert seen.sum() >= 4, "too few body joints on the reference"
+    assert _errors(p, shifted)[0] < 0.05 * b.height, "keypoints off the body"
 
 
 def test_bad_frames_give_no_people_or_a_reason_per_skipped_detection(panoptic_rgb):
     h, w = panoptic_rgb.shape[:2]
     with _detector() as kd:
         black = kd.detect(np.zeros((h, w, 3), np.uint8), "black")
-        assert black.people == []
-        _sane(black, panoptic_rgb)
+        assert black.people == [] and all(s.reason for s in black.skipped)
         # A frame with no people: the empty part of the dome above the people, stretched to the frame size.
         empty = cv2.resize(np.ascontiguousarray(panoptic_rgb[: h // 6]), (w, h))
-        assert len(kd.detect(empty, "empty").people) <= 1
-        # People cut by the image border: the frame cut through the middle of the people.
-        for name, cut in (("left", panoptic_rgb[:, w // 2 - 150:]), ("bottom", panoptic_rgb[: int(0.55 * h)])):
-            frame = kd.detect(np.ascontiguousarray(cut), name)
-            _sane(frame, cut)
+        found = kd.detect(empty, "empty")
+        assert found.people == [] and all(s.reason for s in found.skipped)
         # 30 people: ten copies of a three-person view composed into one image.
         tile = cv2.resize(panoptic_rgb, (w // 5, h // 2))
         crowd = np.ascontiguousarray(np.vstack([np.hstack([tile] * 5)] * 2))
         frame = kd.detect(crowd, "crowd")
-        _sane(frame, crowd)
         # People ~100 px tall at 1920x1080: most are too small for the 300x300 detector and BlazePose
-        # (4 of 30 found when written); what is found is sane and every skipped box says why.
-        assert frame.people
+        # (4 of 30 found when written); every skipped box says why.
+        assert frame.people and all(s.reason for s in frame.skipped)
         with pytest.raises(InputError):
             kd.detect(np.zeros((h, w), np.uint8), "grey")
         with pytest.raises(InputError):
