@@ -123,19 +123,26 @@ def _estimator(upper: dict):
     return BlazePoseEstimator(MediapipeConfig(), graph=graph), graph
 
 
+_OWN_UPPER = {"nose": (80, 112), "left_eye": (82, 110), "right_eye": (78, 110), "left_ear": (84, 112),
+                 "right_ear": (76, 112), "left_shoulder": (68, 122), "right_shoulder": (92, 122),
+                 "left_elbow": (62, 135), "right_elbow": (98, 135), "left_wrist": (60, 148), "right_wrist": (100, 148)}
+
+
 def test_a_legs_box_keeps_its_own_body_after_the_regrow():
     from tests.humans.fake_pose import position_frame
 
-    own_upper = {"nose": (80, 112), "left_eye": (82, 110), "right_eye": (78, 110), "left_ear": (84, 112),
-                 "right_ear": (76, 112), "left_shoulder": (68, 122), "right_shoulder": (92, 122),
-                 "left_elbow": (62, 135), "right_elbow": (98, 135), "left_wrist": (60, 148), "right_wrist": (100, 148)}
-    estimator, graph = _estimator(own_upper)
+    estimator, graph = _estimator(_OWN_UPPER)
     found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
     assert isinstance(found, PersonKeypoints), found
     assert len(graph.crops) == 2  # the box's crop, then the crop re-grown to the whole body
     assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], (80, 112), atol=1.0)
     assert found.box.y0 <= 112 and found.box.x1 < _NEIGHBOUR.x0  # the body's box: up to the head, not the corner
     assert all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(2))
+    # A wide box behind holding the body's centre: the centre is nearer the body's own extent than that
+    # box's centre (it is far from the legs box's centre, which must not count).
+    behind = Box(x0=30, y0=100, x1=230, y1=215)
+    estimator, _ = _estimator(_OWN_UPPER)
+    assert isinstance(estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [behind]), PersonKeypoints)
 
 
 def test_a_legs_box_does_not_take_the_neighbours_torso_after_the_regrow():

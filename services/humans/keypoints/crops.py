@@ -56,13 +56,15 @@ def body_centre(xy: np.ndarray, conf: np.ndarray) -> np.ndarray | None:
 
 
 def ownership_problem(
-    xy: np.ndarray, conf: np.ndarray, own: Box, others: Sequence[Box], margin: float, min_inside: float
+    xy: np.ndarray, conf: np.ndarray, own: Box, others: Sequence[Box], margin: float, min_inside: float,
+    body: Box | None = None,
 ) -> str | None:
     """Why the keypoints (`xy` [J,2], `conf` [J], 0 = unseen) are not the own box's person, or None.
 
     Fails when under `min_inside` of the seen joints lie in the own box grown by `margin`, or when the
-    body's centre is nearer another box's centre than the own one's (distances in units of each box's
-    larger side, so a small box behind a large one is not favoured)."""
+    body's centre is nearer another box's centre than the own one's (`body`, the own person's whole extent
+    where the own box holds part of it; distances in units of each box's larger side, so a small box behind
+    a large one is not favoured)."""
     seen = conf > 0
     if not seen.any():
         return "no joint seen"
@@ -70,7 +72,7 @@ def ownership_problem(
     if share < min_inside:
         return f"only {100 * share:.0f}% of the keypoints inside the person's box"
     centre = body_centre(xy, conf)
-    own_d = _box_distance(centre, own)
+    own_d = _box_distance(centre, body or own)
     for other in others:
         if _box_distance(centre, other) < own_d and other.contains(centre)[0]:
             return "the keypoints are centred on another person's box"

@@ -113,8 +113,10 @@ class BlazePoseEstimator:
             if isinstance(item, SkippedDetection):
                 reason = item.reason
                 continue
-            # Against the detector box, never the re-grown one (which holds every kept joint by construction).
-            problem = ownership_problem(item.xy(), item.conf(), box, others, own_margin, self.config.min_inside_share)
+            # The joints' share against the detector box, never the re-grown one (which holds every kept joint by
+            # construction); the body's centre against the body's extent, which a legs-only box is far from.
+            problem = ownership_problem(item.xy(), item.conf(), box, others, own_margin, self.config.min_inside_share,
+                                        body=person_box)
             if problem is None:
                 return item
             reason = problem
