@@ -137,7 +137,7 @@ def test_a_legs_box_keeps_its_own_body_after_the_regrow():
     assert len(graph.crops) == 2  # the box's crop, then the crop re-grown to the whole body
     assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], (80, 112), atol=1.0)
     assert found.box.y0 <= 112 and found.box.x1 < _NEIGHBOUR.x0  # the body's box: up to the head, not the corner
-    assert all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(2))
+    assert all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(2))  # the body's extent stops short of it
     # A wide box behind holding the body's centre: the centre is nearer the body's own extent than that
     # box's centre (it is far from the legs box's centre, which must not count).
     behind = Box(x0=30, y0=100, x1=230, y1=215)
@@ -146,8 +146,8 @@ def test_a_legs_box_keeps_its_own_body_after_the_regrow():
 
 
 def test_a_legs_box_does_not_take_the_neighbours_torso_after_the_regrow():
-    """BlazePose joins the box's legs with the neighbour's upper body: the re-grown crop still greys the
-    neighbour, and the ownership check against the legs box refuses the result."""
+    """BlazePose joins the box's legs with the neighbour's upper body: the ownership check against the legs box
+    refuses the result."""
     from shared.contracts.keypoints import SkippedDetection
     from tests.humans.fake_pose import position_frame
 
@@ -158,7 +158,7 @@ def test_a_legs_box_does_not_take_the_neighbours_torso_after_the_regrow():
     estimator, graph = _estimator(on_neighbour)
     found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
     assert isinstance(found, SkippedDetection) and "inside the person's box" in found.reason
-    assert graph.crops and all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(len(graph.crops)))
+    assert graph.greyed(0, _NEIGHBOUR.as_array())  # the first crop greys the neighbour
 
 
 class _Boxes:

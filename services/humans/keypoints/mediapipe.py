@@ -102,8 +102,10 @@ class BlazePoseEstimator:
                 sure = xy[vis >= self.config.parse.min_confidence]
                 body = box.union(Box.bounding(sure)).clipped(w, h) if len(sure) else box
                 regrown = square_window(body, margin, w, h, self.config.min_box_side_px)
-                # Still masked around the detector box: the re-grown crop must not un-mask the neighbours.
-                again = self._run(img, regrown, box, others) if regrown is not None else None
+                # Masked around the body's extent: masking around the detector box greyed the person's own legs
+                # where another box covered them (panoptic 00_03/00006859 lost a person so). A neighbour the
+                # extent reaches is refused by the ownership check below.
+                again = self._run(img, regrown, body, others) if regrown is not None else None
                 if again is None:
                     reason = "BlazePose found only part of a body in the box"
                     continue
