@@ -38,10 +38,10 @@ class MediapipeConfig(StrictModel):
     # Ownership check: at least this share of the seen joints inside the own box grown by `own_box_margin`.
     own_box_margin: float = Field(0.25, ge=0.0)
     min_inside_share: float = Field(0.8, ge=0.0, le=1.0)
-    # The same check after a re-grow, against the detector box grown by this much: the body reaches past a
-    # legs-only box (pose2sim cam03 frames 45 and 50 needed 0.55 of the box's larger side), but not onto a
-    # neighbour beside it.
-    regrown_box_margin: float = Field(0.75, ge=0.0)
+    # The same check after a re-grow: the joints may also lie this much of the detector box's larger side above
+    # or below it (a box on the legs or the upper body holds part of a standing body: pose2sim cam03 frames 45
+    # and 50 needed 0.55, panoptic 00_03/00006859 1.2), but sideways only `own_box_margin` (a neighbour).
+    regrown_box_margin: float = Field(1.5, ge=0.0)
     parse: ParseConfig = Field(default_factory=ParseConfig)
 
 

@@ -95,7 +95,7 @@ class BlazePoseEstimator:
                 reason = "BlazePose found no person in the box"
                 continue
             xy, vis, outside = found
-            own_margin, person_box = self.config.own_box_margin, box
+            region, person_box = box.grown(self.config.own_box_margin), box
             if outside > self.config.regrow_outside_share:
                 # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees,
                 # from its confident landmarks only (low-visibility ones are guesses, often on a neighbour).
@@ -110,14 +110,17 @@ class BlazePoseEstimator:
                     reason = "BlazePose found only part of a body in the box"
                     continue
                 xy, vis, _ = again
-                window, own_margin, person_box = regrown, self.config.regrown_box_margin, body
+                # The rest of a standing body lies above or below a box that holds part of it, not beside it.
+                reach = self.config.regrown_box_margin * max(box.width, box.height)
+                window, person_box = regrown, body
+                region = Box(x0=region.x0, y0=box.y0 - reach, x1=region.x1, y1=box.y1 + reach)
             item = self._person(xy, vis, window, person_box, image, index)
             if isinstance(item, SkippedDetection):
                 reason = item.reason
                 continue
-            # The joints' share against the detector box, never the re-grown one (which holds every kept joint by
-            # construction); the body's centre against the body's extent, which a legs-only box is far from.
-            problem = ownership_problem(item.xy(), item.conf(), box, others, own_margin, self.config.min_inside_share,
+            # The joints' share against the detector box's region, never the re-grown box (which holds every kept
+            # joint by construction); the body's centre against the body's extent, which a legs-only box is far from.
+            problem = ownership_problem(item.xy(), item.conf(), region, others, 0.0, self.config.min_inside_share,
                                         body=person_box)
             if problem is None:
                 return item
