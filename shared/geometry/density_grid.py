@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from shared.errors import InputError
+from shared.geometry.conventions import project
 from shared.geometry.grid_quality import GridQuality, GridQualityConfig
 
 
@@ -166,14 +167,11 @@ def sample_density(grid: DensityGrid, world_points: np.ndarray | torch.Tensor) -
 
 def _in_view(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """[N] bool: world points in front of an OpenCV camera and inside its image; and their distance to it."""
-    rel = points - c2w[:3, 3]
-    cam = rel @ c2w[:3, :3]
-    z = cam[:, 2]
-    uv = cam @ np.asarray(K, float).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uv[:, 0] / z, uv[:, 1] / z
+    uv, z = project(K, c2w, points)
     w, h = size
-    return (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h), np.linalg.norm(rel, axis=1)
+    with np.errstate(invalid="ignore"):
+        inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    return inside, np.linalg.norm(points - c2w[:3, 3], axis=1)
 
 
 def line_of_sight_opacity(grid: DensityGrid, origins: np.ndarray, targets: np.ndarray, stop: float = 0.95) -> np.ndarray:
@@ -208,6 +206,8 @@ def ray_termination_depth(grid: DensityGrid, origins: np.ndarray, dirs: np.ndarr
         rows = np.flatnonzero(hit.any(axis=1))
         out[rows] = t[first[rows]]
         optical = cum[:, -1]
+        if np.isfinite(out).all():
+            break
     return out
 
 
@@ -224,7 +224,7 @@ def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[t
     for k, c, size in zip(K, c2w, sizes):
         seen |= _in_view(centres, k, c, size)[0]
     opaque = grid.sigma.reshape(-1)[pick] >= grid.opacity_level(cfg.voxel_opacity)
-    opaque_seen = float(opaque[seen].mean()) if seen.any() else 1.0
+    opaque_seen = float(opaque[seen].mean()) if seen.any() else 0.0
     hidden, checked = None, 0
     if points is not None and len(points):
         pts = np.asarray(points, float).reshape(-1, 3)
@@ -240,7 +240,10 @@ def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[t
         checked = int(framed.sum())
         if checked:
             hidden = float((line_of_sight_opacity(grid, origin[framed], pts[framed]) > 0.5).mean())
-    if hidden is not None and checked >= cfg.min_points and hidden > cfg.max_points_hidden:
+    if not seen.any():
+        trusted, reason = False, ("no grid voxel inside any camera's view: wrong intrinsics or image sizes, or the "
+                                  "cameras outside the grid or facing away from it")
+    elif hidden is not None and checked >= cfg.min_points and hidden > cfg.max_points_hidden:
         trusted, reason = False, (f"{hidden:.0%} of {checked} sparse points are hidden behind density from their "
                                   f"nearest camera (at most {cfg.max_points_hidden:.0%}): fog or floaters")
     elif opaque_seen > cfg.max_opaque_seen:

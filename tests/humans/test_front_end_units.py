@@ -7,7 +7,7 @@ import numpy as np
 from services.humans import skeleton
 from services.humans.keypoints.crops import NEUTRAL_GREY, masked_crop, ownership_problem, square_window
 from services.humans.keypoints.laterality import PARTS, LateralityConfig, TrackMemory, fix_laterality, flip_parts
-from shared.contracts.boxes import Box
+from shared.contracts.boxes import Box, ScoredBox
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 
 # An upright person facing the camera, 200 px tall: the person's left on the image right (+x).
@@ -90,12 +90,139 @@ def test_shoulders_and_hips_disagreeing_is_dropped_with_a_reason_and_a_lone_face
     assert len(fix_laterality(KeypointFrame(image="f", people=[legs_swapped]), [], off).people) == 1
 
 
-def test_track_memory_keeps_a_person_through_a_dropped_frame():
+def test_track_memory_keeps_a_person_missing_for_max_gap_frames_and_no_longer():
     memory = TrackMemory(max_gap=2)
     memory.update([person()], 0.3)
-    memory.update([], 0.3)  # dropped in this frame
-    assert len(memory.recent()) == 1
+    assert len(memory.recent()) == 1  # seen in the previous frame
     memory.update([], 0.3)
     memory.update([], 0.3)
+    assert len(memory.recent()) == 1  # missing for 2 frames: still compared with
     memory.update([], 0.3)
-    assert memory.recent() == []
+    assert memory.recent() == []  # missing for 3
+    none = TrackMemory(max_gap=0)
+    none.update([person()], 0.3)
+    assert len(none.recent()) == 1
+    none.update([], 0.3)
+    assert none.recent() == []
+
+
+# A box on one person's legs (BlazePose sees more of the body than the box), beside a neighbour.
+_LEGS_BOX, _NEIGHBOUR = Box(x0=60, y0=150, x1=100, y1=210), Box(x0=130, y0=40, x1=190, y1=215)
+_LEGS = {"left_hip": (72, 152), "right_hip": (88, 152), "left_knee": (72, 180), "right_knee": (88, 180),
+         "left_ankle": (72, 205), "right_ankle": (88, 205), "left_heel": (73, 207), "right_heel": (87, 207),
+         "left_foot": (70, 209), "right_foot": (90, 209)}
+
+
+def _estimator(upper: dict):
+    from services.humans.keypoints.config import MediapipeConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from tests.humans.fake_pose import FakePoseGraph, landmarks
+
+    # The landmarks not named are low-visibility guesses in the far corner.
+    graph = FakePoseGraph(lambda crop, x0, y0: landmarks({**_LEGS, **upper}, rest=(5, 235), rest_visibility=0.01))
+    return BlazePoseEstimator(MediapipeConfig(), graph=graph), graph
+
+
+_OWN_UPPER = {"nose": (80, 112), "left_eye": (82, 110), "right_eye": (78, 110), "left_ear": (84, 112),
+                 "right_ear": (76, 112), "left_shoulder": (68, 122), "right_shoulder": (92, 122),
+                 "left_elbow": (62, 135), "right_elbow": (98, 135), "left_wrist": (60, 148), "right_wrist": (100, 148)}
+
+
+def test_a_legs_box_keeps_its_own_body_after_the_regrow():
+    from tests.humans.fake_pose import position_frame
+
+    estimator, graph = _estimator(_OWN_UPPER)
+    found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
+    assert isinstance(found, PersonKeypoints), found
+    assert len(graph.crops) == 2  # the box's crop, then the crop re-grown to the whole body
+    assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], (80, 112), atol=1.0)
+    assert found.box.y0 <= 112 and found.box.x1 < _NEIGHBOUR.x0  # the body's box: up to the head, not the corner
+    assert all(graph.greyed(k, _NEIGHBOUR.as_array()) for k in range(2))  # the body's extent stops short of it
+    # A wide box behind holding the body's centre: the centre is nearer the body's own extent than that
+    # box's centre (it is far from the legs box's centre, which must not count).
+    behind = Box(x0=30, y0=100, x1=230, y1=215)
+    estimator, _ = _estimator(_OWN_UPPER)
+    assert isinstance(estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [behind]), PersonKeypoints)
+
+
+def test_a_legs_box_does_not_take_the_neighbours_torso_after_the_regrow():
+    """BlazePose joins the box's legs with the neighbour's upper body: the ownership check against the legs box
+    refuses the result."""
+    from shared.contracts.keypoints import SkippedDetection
+    from tests.humans.fake_pose import position_frame
+
+    on_neighbour = {"nose": (160, 50), "left_eye": (162, 48), "right_eye": (158, 48), "left_ear": (165, 50),
+                    "right_ear": (155, 50), "left_shoulder": (145, 75), "right_shoulder": (175, 75),
+                    "left_elbow": (142, 100), "right_elbow": (178, 100), "left_wrist": (140, 120),
+                    "right_wrist": (180, 120)}
+    estimator, graph = _estimator(on_neighbour)
+    found = estimator.estimate_person(position_frame(240, 240), _LEGS_BOX, [_NEIGHBOUR])
+    assert isinstance(found, SkippedDetection) and "inside the person's box" in found.reason
+    assert graph.greyed(0, _NEIGHBOUR.as_array())  # the first crop greys the neighbour
+
+
+class _Boxes:
+    """A person detector that finds the boxes it is given."""
+
+    def __init__(self, *boxes: Box) -> None:
+        self.boxes = [ScoredBox(**b.model_dump(), score=0.9) for b in boxes]
+
+    def detect(self, image_rgb):
+        return self.boxes
+
+
+def _keypoint_detector(boxes: _Boxes, answer, **settings):
+    from services.humans.keypoints.config import KeypointsConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from services.humans.keypoints.sources import KeypointDetector
+    from tests.humans.fake_pose import FakePoseGraph
+
+    conf = KeypointsConfig.model_validate(settings)
+    graph = FakePoseGraph(answer)
+    return KeypointDetector(conf, detector=boxes, pose=BlazePoseEstimator(conf.blazepose, graph=graph)), graph
+
+
+def test_a_frame_with_nobody_runs_blazepose_on_the_whole_frame_once():
+    from tests.humans.fake_pose import position_frame
+
+    detector, graph = _keypoint_detector(_Boxes(), lambda crop, x0, y0: None)
+    frame = detector.detect(position_frame(200, 120), "empty")
+    assert frame.people == []
+    # One whole-frame estimate (two crop margins tried), not repeated by the first peel pass.
+    assert (len(graph.crops), detector.timing.peel_runs) == (2, 0)
+
+
+def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
+    """A detector box on one person (left); the person on the right has none. The first peel pass masks the
+    left person and finds the right one, confirmed on its own crop; the second finds nobody."""
+    from tests.humans.fake_pose import landmarks, position_frame, shown, standing
+
+    left, right = standing(50, 20, 200), standing(180, 25, 190)
+
+    def answer(crop, x0, y0):  # BlazePose answers with one person: the left one where it is shown
+        for body in (left, right):
+            if shown(crop, x0, y0, body["left_hip"]):
+                return landmarks(body)
+        return None
+
+    detector, graph = _keypoint_detector(_Boxes(Box(x0=20, y0=15, x1=82, y1=222)), answer)
+    frame = detector.detect(position_frame(240, 240), "two")
+    assert len(frame.people) == 2
+    found = max(frame.people, key=lambda p: p.xy()[0, 0])
+    assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], right["nose"], atol=1.0)
+    t = detector.timing
+    assert (t.peel_runs, t.peel_crops, t.peel_people) == (2, 1, 1)
+
+
+def test_a_low_score_box_is_kept_only_when_blazepose_is_confident_in_it():
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    body = standing(60, 20, 200)
+    for visibility, kept in ((0.4, False), (0.9, True)):
+        detector, _ = _keypoint_detector(
+            _Boxes(), lambda crop, x0, y0: landmarks(body, visibility), blazepose_boxes=False, peel_passes=0)
+        detector.detector.boxes = [ScoredBox(x0=30, y0=15, x1=90, y1=222, score=0.3)]  # a candidate: 0.2 <= 0.3 < 0.5
+        frame = detector.detect(position_frame(160, 240), "candidate")
+        assert len(frame.people) == int(kept)
+        if not kept:
+            assert "low-score box not confirmed" in frame.skipped[0].reason

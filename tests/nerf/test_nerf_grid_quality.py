@@ -50,11 +50,40 @@ def test_a_clear_room_is_trusted_and_fog_is_not() -> None:
     assert not no_points.trusted and no_points.points_hidden is None and no_points.opaque_seen > 0.9
 
 
+def test_cameras_that_see_no_voxel_give_that_reason_not_fog() -> None:
+    Ks, c2w, sizes = cameras()
+    away = c2w.copy()
+    away[:, :3, 3] += [0.0, 0.0, -20.0]  # 20 m behind the room ...
+    away[:, :3, 2] *= -1  # ... looking away from it
+    away[:, :3, 0] *= -1
+    quality = assess_grid(room(), Ks, away, sizes, wall_points())
+    assert not quality.trusted and quality.voxels_seen == 0
+    assert "no grid voxel inside any camera's view" in quality.reason and "fog" not in quality.reason
+
+
 def test_ray_termination_depth_finds_the_wall() -> None:
     o = np.zeros((2, 3)) + [0.0, 0.0, -1.5]
     d = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
     t = ray_termination_depth(room(), o, d, np.array([5.0, 1.0]))
     assert abs(t[0] - 3.3) <= VOXEL and np.isinf(t[1])
+
+
+def test_the_episode_scores_grid_depth_is_the_grid_marchers_depth() -> None:
+    """evaluation/episode/score.grid_depth marches with ray_termination_depth (the synthetic density bench's):
+    camera-z depth of the wall straight ahead, the same at every pixel of a camera facing it."""
+    from evaluation.episode.score import grid_depth
+    from shared.contracts.cameras import CameraFrame
+
+    Ks, c2w, sizes = cameras()
+    cam = CameraFrame(image_name="f.png", width=64, height=48, intrinsics=K.tolist(), camtoworld=c2w[1].tolist(),
+                      registered=True)
+    depth = grid_depth(room(), cam, 32, 24)  # at half the resolution: K scaled
+    assert depth.shape == (24, 32) and np.all(np.abs(depth - 3.3) <= VOXEL)
+    for row, col in ((0, 0), (12, 16), (23, 31)):
+        ray = np.linalg.inv(np.diag([0.5, 0.5, 1.0]) @ K) @ [col + 0.5, row + 0.5, 1.0]
+        unit = c2w[1, :3, :3] @ ray / np.linalg.norm(ray)
+        t = ray_termination_depth(room(), c2w[1, :3, 3][None], unit[None], np.array([10.0]))[0]
+        assert depth[row, col] == pytest.approx(t / np.linalg.norm(ray), abs=1e-9)
 
 
 def test_quality_travels_in_the_grid_file(tmp_path) -> None:

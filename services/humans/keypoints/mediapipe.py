@@ -9,7 +9,7 @@ foot_index stands for the big toe.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -22,11 +22,23 @@ from services.humans.keypoints.io import make_person
 from shared.errors import InputError, StageNotAvailable
 
 
-class BlazePoseEstimator:
-    """Owns one `mp.solutions.pose.Pose` graph; use as a context manager or call `close()`."""
+class PoseGraph(Protocol):
+    """What is used of `mp.solutions.pose.Pose`: `process(rgb)` gives an object whose `pose_landmarks` is None
+    or has 33 `landmark`s with x, y (fractions of the image) and visibility."""
 
-    def __init__(self, config: MediapipeConfig | None = None) -> None:
+    def process(self, image: np.ndarray) -> Any: ...
+
+    def close(self) -> None: ...
+
+
+class BlazePoseEstimator:
+    """Owns one `mp.solutions.pose.Pose` graph (or the `graph` given); use as a context manager or call `close()`."""
+
+    def __init__(self, config: MediapipeConfig | None = None, graph: PoseGraph | None = None) -> None:
         self.config = config or MediapipeConfig()
+        if graph is not None:
+            self._pose: PoseGraph | None = graph
+            return
         try:
             from mediapipe.python.solutions import pose as mp_pose
         except ImportError as exc:  # pragma: no cover - dependency is declared
@@ -83,25 +95,33 @@ class BlazePoseEstimator:
                 reason = "BlazePose found no person in the box"
                 continue
             xy, vis, outside = found
-            own = box
+            region, person_box = box.grown(self.config.own_box_margin), box
             if outside > self.config.regrow_outside_share:
-                # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees.
-                lo, hi = xy.min(0), xy.max(0)
-                own = Box(x0=max(min(box.x0, lo[0]), 0), y0=max(min(box.y0, lo[1]), 0),
-                          x1=min(max(box.x1, hi[0]), w), y1=min(max(box.y1, hi[1]), h))
-                regrown = square_window(own, margin, w, h, self.config.min_box_side_px)
-                again = self._run(img, regrown, own, others) if regrown is not None else None
+                # The box holds part of a body (legs only, cut at the knees): crop the body BlazePose sees,
+                # from its confident landmarks only (low-visibility ones are guesses, often on a neighbour).
+                sure = xy[vis >= self.config.parse.min_confidence]
+                body = box.union(Box.bounding(sure)).clipped(w, h) if len(sure) else box
+                regrown = square_window(body, margin, w, h, self.config.min_box_side_px)
+                # Masked around the body's extent: masking around the detector box greyed the person's own legs
+                # where another box covered them (panoptic 00_03/00006859 lost a person so). A neighbour the
+                # extent reaches is refused by the ownership check below.
+                again = self._run(img, regrown, body, others) if regrown is not None else None
                 if again is None:
                     reason = "BlazePose found only part of a body in the box"
                     continue
                 xy, vis, _ = again
-                window = regrown
-            item = self._person(xy, vis, window, own, image, index)
+                # The rest of a standing body lies above or below a box that holds part of it, not beside it.
+                reach = self.config.regrown_box_margin * max(box.width, box.height)
+                window, person_box = regrown, body
+                region = Box(x0=region.x0, y0=box.y0 - reach, x1=region.x1, y1=box.y1 + reach)
+            item = self._person(xy, vis, window, person_box, image, index)
             if isinstance(item, SkippedDetection):
                 reason = item.reason
                 continue
-            problem = ownership_problem(item.xy(), item.conf(), own, others, self.config.own_box_margin,
-                                        self.config.min_inside_share)
+            # The joints' share against the detector box's region, never the re-grown box (which holds every kept
+            # joint by construction); the body's centre against the body's extent, which a legs-only box is far from.
+            problem = ownership_problem(item.xy(), item.conf(), region, others, 0.0, self.config.min_inside_share,
+                                        body=person_box)
             if problem is None:
                 return item
             reason = problem
@@ -117,17 +137,13 @@ class BlazePoseEstimator:
         lm = result.pose_landmarks.landmark
         xy = np.array([[p.x * (x1 - x0) + x0, p.y * (y1 - y0) + y0] for p in lm])
         vis = np.array([p.visibility for p in lm])
-        return xy, vis, float(1.0 - _in_window(xy, window).mean())
+        return xy, vis, float(1.0 - Box.of(window).contains(xy).mean())
 
     def _person(self, xy: np.ndarray, vis: np.ndarray, window: Window, box: Box, image: str, index: int
                 ) -> PersonKeypoints | SkippedDetection:
         # Landmarks BlazePose extrapolates outside the crop are guesses: drop them.
         return make_person(
-            xy, np.where(_in_window(xy, window), vis, 0.0), skeleton.FROM_BLAZEPOSE33, source="blazepose33",
+            xy, np.where(Box.of(window).contains(xy), vis, 0.0), skeleton.FROM_BLAZEPOSE33, source="blazepose33",
             image=image, index=index, config=self.config.parse, box=box,
         )
 
-
-def _in_window(xy: np.ndarray, window: Window) -> np.ndarray:
-    x0, y0, x1, y1 = window
-    return (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
