@@ -1,0 +1,82 @@
+"""Scoring edits against a generated episode's truth: the set alone as the generator renders it (the answer to a
+person removal), the true actors' meshes and set depth (the answer to an object insertion), PSNR inside a mask
+and mask IoU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from services.editing.layers import SetRenderer
+from services.editing.meshes import Mesh
+from services.humans.body.interface import BodyModel, BodyParams
+from services.nerf.export import CameraRender
+from shared.contracts.synthetic_truth import SyntheticTruth, TruthFrame
+from shared.synthetic.render import PinholeCamera, SceneRenderer
+
+
+def truth_set_renderer(truth: SyntheticTruth, gains: np.ndarray | None = None) -> SetRenderer:
+    """The generator's own renderer of the set alone (no people), at the episode's supersampling, its colour
+    times `gains` (per channel: the shot's light, `frame_light`) and truncated as the generator writes frames."""
+    renderer = SceneRenderer(truth.set)
+    supersample = int(truth.config.get("supersample", 2))
+    g = np.ones(3) if gains is None else np.asarray(gains, float)
+
+    def render(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> CameraRender:
+        out = renderer.render(PinholeCamera(np.asarray(K, float), np.asarray(c2w, float), width, height), (),
+                              supersample=supersample)
+        return CameraRender(rgb=np.clip(out.rgb * g, 0, 255).astype(np.uint8), depth=out.static_depth)
+
+    return render
+
+
+def truth_camera(truth: SyntheticTruth, image_name: str) -> PinholeCamera:
+    return PinholeCamera.from_frame(truth.cameras.by_name()[image_name])
+
+
+def frame_labels(truth_dir: Path, frame: TruthFrame) -> np.ndarray:
+    """uint8 [H, W]: 0 where no person covers most of the pixel, else 1 + the person's index in the frame."""
+    return cv2.imread(str(Path(truth_dir) / frame.labels), cv2.IMREAD_GRAYSCALE)
+
+
+def frame_set_depth(truth_dir: Path, frame: TruthFrame) -> np.ndarray:
+    if frame.set_depth is None:
+        raise ValueError(f"the truth of {frame.image_name} has no set depth (write_set_depth was off)")
+    return np.load(Path(truth_dir) / frame.set_depth)
+
+
+def frame_light(image: np.ndarray, set_rgb: np.ndarray, person_free: np.ndarray) -> np.ndarray:
+    """Per-channel gain of the shot's light (the generator draws one per shot and does not record it): least
+    squares of the frame against the unlit set over the pixels no person touches."""
+    m = person_free & np.all(image < 255, axis=-1)
+    a = set_rgb[m].astype(float)
+    b = image[m].astype(float) + 0.5  # the generator truncates
+    return (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+
+
+def truth_people(truth: SyntheticTruth, frame: TruthFrame, body: BodyModel) -> list[Mesh]:
+    """The true actors' meshes of a frame (their anny parameters through the body model), in truth order."""
+    if not frame.people:
+        return []
+    t = lambda rows: torch.tensor(np.asarray(rows, np.float64), dtype=body.dtype)  # noqa: E731
+    params = BodyParams(t([p.body.pose for p in frame.people]), t([p.body.orient for p in frame.people]),
+                        t([p.body.transl for p in frame.people]), t([p.body.phenotype for p in frame.people]))
+    with torch.no_grad():
+        verts = body(params, "full").vertices.double().numpy()
+    faces = np.asarray(body.faces, np.int64)
+    return [(v, faces) for v in verts]
+
+
+def psnr_inside(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR (dB, peak 255) of two uint8 images over the mask's pixels."""
+    diff = a[mask].astype(float) - b[mask].astype(float)
+    mse = float(np.mean(diff**2)) if diff.size else float("nan")
+    return float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0

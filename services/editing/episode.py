@@ -1,0 +1,138 @@
+"""An edit on an episode's artifacts: what one frame holds (camera, image, person mask, fitted people), the
+appearance to fill it with, and the edit itself. Used by the HTTP API and the command line alike; the NeRF
+renderer and the body model come from the caller (each caches them its own way)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from services.editing.insertion import insert_object
+from services.editing.layers import SetRenderer
+from services.editing.meshes import Mesh, body_meshes, object_mesh, posed_object
+from services.editing.removal import remove_person
+from services.humans.body.interface import BodyModel
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CameraFrame, CamerasFile
+from shared.contracts.editing import EditRequest, InsertObject, RemovePerson
+from shared.contracts.frames import FrameIndex
+from shared.contracts.humans import HumansFile, PersonFit, WorldScale
+from shared.errors import ErrorCode, InputError, MissingArtifact, Sitcoms3dError, StageNotAvailable
+from shared.store.base import ObjectNotFound, ObjectStore
+from shared.synthetic.render import PinholeCamera
+
+
+@dataclass(frozen=True)
+class FrameScene:
+    """One registered frame with what edits need from it."""
+
+    frame: CameraFrame
+    camera: PinholeCamera
+    image: np.ndarray  # uint8 RGB
+    person_mask: np.ndarray | None  # bool: every person of the frame (the ingest's mask), if there is one
+    people: list[PersonFit]
+    world_scale: WorldScale | None
+    body_model: str  # humans.json's body_model
+
+
+def read_humans(store: ObjectStore) -> HumansFile:
+    try:
+        return store.get_model(keys.HUMANS, HumansFile)
+    except ObjectNotFound:
+        raise MissingArtifact("the fitted people are not available yet: run the humans stage first") from None
+
+
+def read_cameras(store: ObjectStore) -> CamerasFile:
+    try:
+        return store.get_model(keys.CAMERAS, CamerasFile)
+    except ObjectNotFound:
+        raise MissingArtifact("cameras.json is not available yet: run the sfm stage first") from None
+
+
+def frame_people(humans: HumansFile, image_name: str) -> list[PersonFit]:
+    found = humans.frame(image_name)
+    if found is None:
+        raise Sitcoms3dError(f"humans.json has no frame {image_name!r}", ErrorCode.NOT_FOUND)
+    if not found.calibrated:
+        raise InputError(f"frame {image_name!r} has no registered camera: its people are not in the world")
+    return found.people
+
+
+def _read_image(store: ObjectStore, key: str, flags: int) -> np.ndarray | None:
+    try:
+        data = store.get_bytes(key)
+    except ObjectNotFound:
+        return None
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+
+
+def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
+    """The frame's camera, image, person mask and fitted people; typed errors for what is missing or unknown."""
+    cameras = read_cameras(store)
+    frame = cameras.by_name().get(image_name)
+    if frame is None:
+        raise Sitcoms3dError(f"cameras.json has no frame {image_name!r}", ErrorCode.NOT_FOUND)
+    if not frame.registered:
+        raise InputError(f"frame {image_name!r} has no registered camera: it cannot be edited in 3D")
+    humans = read_humans(store)
+    people = frame_people(humans, image_name)
+    bgr = _read_image(store, keys.FRAMES_PREFIX + image_name, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise MissingArtifact(f"the frame image {keys.FRAMES_PREFIX + image_name} is not in the store")
+    person_mask = None
+    if store.exists(keys.FRAMES_INDEX):
+        record = next((f for f in store.get_model(keys.FRAMES_INDEX, FrameIndex).frames
+                       if f.image_name == image_name), None)
+        if record is not None and record.mask_name:
+            mask = _read_image(store, keys.MASKS_PREFIX + record.mask_name, cv2.IMREAD_GRAYSCALE)
+            person_mask = None if mask is None or mask.shape != bgr.shape[:2] else mask > 127
+    return FrameScene(frame=frame, camera=PinholeCamera.from_frame(frame), image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+                      person_mask=person_mask, people=people, world_scale=humans.world_scale,
+                      body_model=humans.body_model)
+
+
+def appearance_index(image_names: list[str], cameras: CamerasFile, image_name: str) -> int | None:
+    """The NeRF's appearance embedding for a frame: its own where it was trained on, else the first trained frame
+    of its shot (same light), else None (the mean look)."""
+    if image_name in image_names:
+        return image_names.index(image_name)
+    by_name = cameras.by_name()
+    shot = by_name[image_name].shot if image_name in by_name else None
+    if shot is not None:
+        for i, name in enumerate(image_names):
+            if name in by_name and by_name[name].shot == shot:
+                return i
+    return None
+
+
+def build_body_model(body_model: str) -> BodyModel:
+    """The body model humans.json was fitted with (anny; SMPL needs the user's model files)."""
+    if body_model != "AnnyBody":
+        raise StageNotAvailable(f"edits rebuild bodies with anny only; this episode was fitted with {body_model}")
+    from services.humans.body.anny import AnnyBody
+
+    return AnnyBody()
+
+
+def track_index(people: list[PersonFit], track_id: int, image_name: str) -> int:
+    for i, p in enumerate(people):
+        if p.track_id == track_id:
+            return i
+    raise Sitcoms3dError(f"track {track_id} is not fitted in frame {image_name!r} (tracks there: "
+                         f"{sorted(p.track_id for p in people)})", ErrorCode.NOT_FOUND)
+
+
+def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyModel], render: SetRenderer
+               ) -> np.ndarray:
+    """The edited frame (uint8 RGB). `body()` gives the body model; it is asked for only where the frame has people."""
+    meshes = body_meshes(body(), scene.people) if scene.people else []
+    if isinstance(request, RemovePerson):
+        target = track_index(scene.people, request.track_id, scene.frame.image_name)
+        return remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
+                             request.dilate_px, request.feather_px).image
+    assert isinstance(request, InsertObject)
+    mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
+    return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render).image

@@ -1,0 +1,62 @@
+"""Object insertion: a mesh at a world pose, Lambert-shaded and ray cast in a frame's camera, hidden where the set
+(the NeRF's depth) or a fitted person is nearer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.editing.layers import SetRenderer, Window, composite, people_depths, render_window, shaded_layer, \
+    surface_depth
+from services.editing.meshes import Mesh
+from shared.errors import InputError
+from shared.synthetic.render import PinholeCamera
+
+NEAR = 0.05
+
+
+@dataclass(frozen=True)
+class InsertionResult:
+    image: np.ndarray  # uint8 [H, W, 3]
+    visible: np.ndarray  # bool [H, W]: pixels the object shows in (at least half of each pixel's samples)
+    coverage: np.ndarray  # float [H, W]: share of each pixel the object covers
+
+
+def object_window(camera: PinholeCamera, mesh: Mesh) -> Window:
+    """The image window the object's projection can cover; InputError where it is behind or beside the camera."""
+    uv, z = camera.project(mesh[0])
+    front = z > NEAR
+    if not front.any():
+        raise InputError("the object is behind the camera of this frame: nothing of it can be seen")
+    if not front.all():  # straddles the camera plane: its projection is unbounded
+        return 0, 0, camera.width, camera.height
+    lo, hi = np.floor(uv.min(0)).astype(int) - 1, np.ceil(uv.max(0)).astype(int) + 1
+    x0, y0 = max(lo[0], 0), max(lo[1], 0)
+    x1, y1 = min(hi[0], camera.width), min(hi[1], camera.height)
+    if x0 >= x1 or y0 >= y1:
+        raise InputError("the object projects outside this frame's image: move it into the camera's view")
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def occluder_depth(camera: PinholeCamera, window: Window, people: list[Mesh], render: SetRenderer | None = None,
+                   set_depth: np.ndarray | None = None) -> np.ndarray:
+    """[H, W] nearest of the set (a full-frame `set_depth`, else `render` inside `window`) and the people;
+    inf where neither is."""
+    depth = np.full((camera.height, camera.width), np.inf)
+    x0, y0, x1, y1 = window
+    if set_depth is not None:
+        depth[y0:y1, x0:x1] = surface_depth(set_depth[y0:y1, x0:x1])
+    elif render is not None:
+        depth[y0:y1, x0:x1] = surface_depth(render_window(render, camera, window).depth)
+    return np.minimum(depth, people_depths(camera, people).min(axis=-1, initial=np.inf))
+
+
+def insert_object(frame_rgb: np.ndarray, camera: PinholeCamera, mesh: Mesh, colour: tuple[int, int, int],
+                  people: list[Mesh], render: SetRenderer | None = None, set_depth: np.ndarray | None = None,
+                  supersample: int = 2) -> InsertionResult:
+    """The frame with the object composited; occluded by the set (`set_depth`, or `render`'s depth) and `people`."""
+    window = object_window(camera, mesh)
+    layer = shaded_layer(camera, [mesh], [colour], occluder_depth(camera, window, people, render, set_depth),
+                         supersample)
+    return InsertionResult(image=composite(frame_rgb, layer), visible=layer.labels == 1, coverage=layer.coverage)

@@ -1,0 +1,94 @@
+"""Edits of one frame, computed on request (`POST /v1/episodes/{id}/edit`, `sitcoms3d edit`): remove a person, or
+insert an object with occlusion by the set and the fitted people.
+
+World coordinates are those of cameras.json. A pose's `unit` says how its position and scale are read: "world"
+(the cameras' unit) or "m" (metres, turned into world units with humans.json's `world_scale`; refused where that
+is absent).
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+from typing import Annotated, Literal, Union
+
+from pydantic import Field, field_validator
+
+from shared.stage_contract import StrictModel
+
+MAX_MESH_BYTES = 4 * 1024 * 1024  # an inline mesh (decoded); base64 makes it 4/3 longer on the wire
+MAX_MESH_BASE64_CHARS = (MAX_MESH_BYTES + 2) // 3 * 4
+
+Vec3 = tuple[float, float, float]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+FiniteVec3 = tuple[Finite, Finite, Finite]
+Colour = tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
+               Annotated[int, Field(ge=0, le=255)]]
+
+
+class ObjectPose(StrictModel):
+    """Where the object goes: scaled, rotated (XYZ Euler, degrees, about the object's origin), then moved."""
+
+    position: FiniteVec3 = Field(description="the object's origin in the world")
+    rotation_deg: FiniteVec3 = Field((0.0, 0.0, 0.0), description="extrinsic x, y, z rotations in degrees")
+    scale: float = Field(1.0, gt=0.0, allow_inf_nan=False, description="uniform scale of the object's own units")
+    unit: Literal["world", "m"] = Field("world", description="world: cameras.json units; m: metres "
+                                                             "(needs humans.json world_scale)")
+
+
+class PrimitiveObject(StrictModel):
+    """A built-in shape centred on its origin: box (size = x, y, z extents), sphere (diameter size[0]), cylinder
+    (diameter size[0], height size[2], axis along z)."""
+
+    source: Literal["primitive"] = "primitive"
+    shape: Literal["box", "sphere", "cylinder"]
+    size: tuple[Annotated[float, Field(gt=0.0, allow_inf_nan=False)], ...] = Field(
+        (1.0, 1.0, 1.0), min_length=3, max_length=3)
+
+
+class MeshObject(StrictModel):
+    """A triangle mesh sent inline: a GLB or OBJ file, base64, at most MAX_MESH_BYTES decoded."""
+
+    source: Literal["mesh"] = "mesh"
+    format: Literal["glb", "obj"]
+    data_base64: str = Field(max_length=MAX_MESH_BASE64_CHARS)
+
+    @field_validator("data_base64")
+    @classmethod
+    def _base64(cls, v: str) -> str:
+        try:
+            base64.b64decode(v, validate=True)
+        except (binascii.Error, ValueError):
+            raise ValueError("data_base64 is not valid base64") from None
+        return v
+
+    def data(self) -> bytes:
+        return base64.b64decode(self.data_base64)
+
+
+EditObject = Annotated[Union[PrimitiveObject, MeshObject], Field(discriminator="source")]
+
+
+class EditBase(StrictModel):
+    frame: str = Field(description="the frame's image_name (cameras.json)")
+
+
+class RemovePerson(EditBase):
+    """The track's pixels replaced by the NeRF's set under the frame's appearance; people in front are kept."""
+
+    kind: Literal["remove_person"] = "remove_person"
+    track_id: int = Field(ge=0, description="the person's track (humans.json / people.json)")
+    dilate_px: int = Field(6, ge=0, le=64, description="the person mask is grown by this many pixels")
+    feather_px: int = Field(4, ge=0, le=64, description="the fill fades into the frame over this many pixels")
+
+
+class InsertObject(EditBase):
+    """An object at a world pose, Lambert-shaded, hidden where the set (NeRF depth) or a fitted person is nearer."""
+
+    kind: Literal["insert_object"] = "insert_object"
+    object: EditObject
+    pose: ObjectPose
+    colour: Colour = Field((200, 60, 40), description="RGB albedo")
+
+
+EditRequest = Annotated[Union[RemovePerson, InsertObject], Field(discriminator="kind")]

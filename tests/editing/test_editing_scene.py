@@ -1,0 +1,132 @@
+"""Edits with known answers on a tiny generated episode: the generator's own set renderer stands in for the NeRF
+and the true actors' meshes for the fitted people, so a removal must give back the true background and an
+insertion must be hidden exactly where the true set or a true actor is nearer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from evaluation.episode.editing import (frame_labels, frame_light, frame_set_depth, mask_iou, psnr_inside,
+                                        truth_camera, truth_people, truth_set_renderer)
+from services.editing.insertion import insert_object
+from services.editing.meshes import mesh_from_bytes, posed_object, primitive_mesh
+from services.editing.removal import remove_person, telea_baseline
+from shared.contracts.editing import ObjectPose, PrimitiveObject
+from shared.contracts.humans import WorldScale
+from shared.errors import InputError
+from shared.geometry.glb import glb_bytes, vertex_normals
+
+TINY = {"seed": 4, "n_actors": 2, "n_cameras": 2, "n_shots": 2, "shot_seconds": (1.0, 1.0), "fps": 1.0,
+        "width": 160, "height": 96, "texels_per_m": 60.0, "write_video": False}
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory):
+    pytest.importorskip("anny")
+    pytest.importorskip("embreex")
+    import cv2
+
+    from services.humans.body.anny import AnnyBody
+    from shared.synthetic.sitcom import generate_sitcom_episode, sitcom_config
+
+    body = AnnyBody()
+    ep = generate_sitcom_episode(tmp_path_factory.mktemp("edit_sitcom"), sitcom_config(TINY), body)
+    frame = max(ep.truth.frames, key=lambda f: min(p.visible_pixels for p in f.people))  # both people well seen
+    image = cv2.cvtColor(cv2.imread(str(ep.episode_dir / frame.image_name)), cv2.COLOR_BGR2RGB)
+    return ep, body, frame, image
+
+
+def _frame_truth(episode):
+    ep, body, frame, image = episode
+    truth, truth_dir = ep.truth, ep.truth_path.parent
+    camera = truth_camera(truth, frame.image_name)
+    labels = frame_labels(truth_dir, frame)
+    unlit = truth_set_renderer(truth)(camera.K, camera.camtoworld, camera.width, camera.height).rgb
+    render = truth_set_renderer(truth, frame_light(image, unlit, labels == 0))
+    return camera, labels, render, truth_people(truth, frame, body)
+
+
+@pytest.mark.parametrize("target", [0, 1])
+def test_a_removed_person_leaves_the_true_background(episode, target):
+    image = episode[3]
+    camera, labels, render, meshes = _frame_truth(episode)
+    background = render(camera.K, camera.camtoworld, camera.width, camera.height).rgb
+    assert np.mean(np.abs(background[labels == 0].astype(int) - image[labels == 0])) < 1.0  # the light is right
+
+    result = remove_person(image, camera, meshes, target, render, person_mask=labels > 0, dilate_px=2, feather_px=2)
+    hole = result.mask.hole
+    person = labels == target + 1
+    assert person.sum() > 50 and hole[person].all()  # every pixel the person showed in is filled
+    assert psnr_inside(result.image, background, hole) > 35.0
+    telea = telea_baseline(image, hole)
+    assert psnr_inside(telea, background, hole) < psnr_inside(result.image, background, hole)
+    other = labels == (2 - target)
+    in_front = other & result.mask.kept
+    assert np.array_equal(result.image[in_front], image[in_front])  # the other person is kept where nearer
+    untouched = result.fill == 0
+    assert np.array_equal(result.image[untouched], image[untouched])
+
+
+def test_an_object_behind_the_wall_is_hidden_and_one_in_front_shows(episode):
+    ep, _, frame, image = episode
+    camera, labels, _, meshes = _frame_truth(episode)
+    depth = frame_set_depth(ep.truth_path.parent, frame)
+    free = np.argwhere((labels == 0) & np.isfinite(depth) & (depth > 1.0))
+    r, c = free[len(free) // 2]
+    ray = camera.camtoworld[:3, :3] @ np.linalg.solve(camera.K, [c + 0.5, r + 0.5, 1.0])  # camera z = 1
+    box = primitive_mesh(PrimitiveObject(shape="box", size=(0.2, 0.2, 0.2)))
+
+    def at(z: float):
+        pose = ObjectPose(position=tuple(camera.centre + z * ray))
+        return insert_object(image, camera, posed_object(box, pose), (255, 0, 0), meshes, set_depth=depth)
+
+    behind = at(depth[r, c] + 0.4)  # past the set surface: in or behind the wall
+    assert behind.visible.sum() == 0 and np.array_equal(behind.image, image)
+    front = at(depth[r, c] * 0.6)
+    assert front.visible[r, c] and front.visible.sum() > 20
+    assert np.abs(front.image[front.visible].astype(int) - image[front.visible]).max() > 30
+
+
+def test_an_object_behind_a_person_is_hidden_by_the_person(episode):
+    ep, _, frame, image = episode
+    camera, labels, _, meshes = _frame_truth(episode)
+    depth = frame_set_depth(ep.truth_path.parent, frame)
+    person = frame.people[1]
+    rows, cols = np.nonzero(labels == 2)
+    r, c = int(np.median(rows)), int(np.median(cols))
+    person_z = float(np.median(person.joints_depth))
+    assert depth[r, c] > person_z + 0.5  # room behind the person for the object
+    ray = camera.camtoworld[:3, :3] @ np.linalg.solve(camera.K, [c + 0.5, r + 0.5, 1.0])
+    ball = posed_object(primitive_mesh(PrimitiveObject(shape="sphere", size=(0.15, 0.15, 0.15))),
+                        ObjectPose(position=tuple(camera.centre + (person_z + 0.4) * ray)))
+    hidden = insert_object(image, camera, ball, (0, 255, 0), meshes, set_depth=depth)
+    shown = insert_object(image, camera, ball, (0, 255, 0), [], set_depth=depth)
+    assert not hidden.visible[r, c] and shown.visible[r, c]
+    assert mask_iou(hidden.visible, shown.visible) < 0.5
+
+
+def test_meshes_are_read_from_obj_and_glb_and_garbage_is_refused():
+    box = trimesh.creation.box(extents=(1, 2, 3))
+    obj = trimesh.exchange.obj.export_obj(box).encode()
+    verts, faces = mesh_from_bytes(obj, "obj")
+    assert np.allclose(verts.max(0) - verts.min(0), (1, 2, 3)) and len(faces) == 12
+    glb = glb_bytes(box.vertices.astype(np.float32), box.faces.astype(np.uint32),
+                    vertex_normals(box.vertices, box.faces))
+    verts, faces = mesh_from_bytes(glb, "glb")
+    assert len(faces) == 12 and np.allclose(np.ptp(verts, axis=0), (1, 2, 3), atol=1e-5)
+    for junk, kind in ((b"not a mesh at all", "glb"), (b"hello\nworld\n", "obj"), (b"", "obj")):
+        with pytest.raises(InputError):
+            mesh_from_bytes(junk, kind)
+
+
+def test_a_pose_in_metres_needs_the_world_scale():
+    box = primitive_mesh(PrimitiveObject(shape="box", size=(1.0, 1.0, 1.0)))
+    pose = ObjectPose(position=(1.0, 0.0, 0.0), scale=0.5, unit="m")
+    with pytest.raises(InputError, match="world_scale"):
+        posed_object(box, pose)
+    verts, _ = posed_object(box, pose, WorldScale(metres_per_unit=0.25, source="shot_changes", samples=3))
+    assert np.allclose(verts.mean(0), (4.0, 0.0, 0.0)) and np.allclose(np.ptp(verts, axis=0), 2.0)
+    turned, _ = posed_object(box, ObjectPose(position=(0, 0, 0), rotation_deg=(0, 0, 45)))
+    assert np.isclose(turned[:, 0].max(), np.sqrt(0.5))
