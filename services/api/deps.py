@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated
 
 from celery import Celery
@@ -15,6 +15,7 @@ from services.nerf.trainer import LoadedModel
 
 if TYPE_CHECKING:
     from services.api.services.scene import RenderGate
+    from services.humans.body.interface import BodyModel
 from shared.config import Settings
 from shared.errors import ErrorCode, RateLimited, Sitcoms3dError
 from shared.jobs.repository import JobRepository
@@ -42,6 +43,7 @@ class AppServices:
     api_keys: ApiKeyTable
     models: LruCache[tuple[str, str], LoadedModel]  # (episode prefix, checkpoint version) -> loaded NeRF
     render_gate: "RenderGate"
+    bodies: "LruCache[str, BodyModel]" = field(default_factory=lambda: LruCache(1))  # body model name -> built model
 
 
 def get_services(request: Request) -> AppServices:

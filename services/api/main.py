@@ -18,7 +18,7 @@ from services.api.keys import ApiKeyTable
 from services.api.limits import JsonBodyLimit
 from services.api.openapi import add_body_schemas
 from services.api import metrics
-from services.api.routes import episodes, health, humans, jobs, scene
+from services.api.routes import editing, episodes, health, humans, jobs, scene
 from services.api.schemas import EpisodeCreate, ErrorResponse
 from services.api.services.scene import RenderGate
 from services.pipeline.options import describe_validation_error
@@ -121,7 +121,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(JsonBodyLimit, max_bytes=settings.max_json_body_bytes)
     app.include_router(health.router)
     app.include_router(metrics.router)
-    for router in (episodes.router, jobs.router, humans.router, scene.router):
+    for router in (episodes.router, jobs.router, humans.router, scene.router, editing.router):
         app.include_router(router, responses=COMMON_RESPONSES)
     add_body_schemas(app, EpisodeCreate)  # POST /v1/episodes reads its JSON body itself
     return app

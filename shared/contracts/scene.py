@@ -207,6 +207,9 @@ class RenderRequest(StrictModel):
     cy: float = Field(allow_inf_nan=False)
     camtoworld: Matrix = Field(description="4x4 camera-to-world, camera x right, y down, z forward")
     appearance_frame: str | None = Field(None, description="a trained frame's image_name; default: the mean look")
+    people_frame: str | None = Field(
+        None, description="draw the fitted people of this frame (an image_name of humans.json) as shaded body "
+        "meshes, composited with the set by depth; needs the humans stage")
     output: Literal["rgb", "depth"] = Field(
         "rgb", description="rgb: 8-bit RGB PNG; depth: 16-bit grey PNG of z-depth in world units x 1000 "
         "(millimetres for a metric world), 0 where no surface")

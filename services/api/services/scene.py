@@ -14,6 +14,10 @@ import numpy as np
 
 from services.api.deps import AppServices
 from services.api.services.episodes import episode_store, stage_state
+from services.editing.episode import build_body_model, frame_people, read_humans
+from services.editing.meshes import body_meshes
+from services.editing.people_render import with_people
+from services.humans.body.interface import BodyModel
 from services.nerf.export import CameraRender, appearance_of, depth_png16, render_camera
 from services.nerf.trainer import LoadedModel, load_checkpoint
 from shared.contracts import artifacts as keys
@@ -23,6 +27,7 @@ from shared.contracts.scene import (DensityGridInfo, NerfArtifacts, NerfTraining
 from shared.errors import InputError, MissingArtifact, TransientError
 from shared.geometry.density_grid import read_grid_header
 from shared.store.base import ObjectNotFound, PrefixedStore
+from shared.synthetic.render import PinholeCamera
 
 SCENE_KEYS = (keys.NERF_SCENE_BOX, keys.NERF_TRAINING, keys.NERF_VIEWS, keys.NERF_CHECKPOINT)
 
@@ -79,7 +84,7 @@ def scene_info(svc: AppServices, episode_id: str, tenant: str) -> SceneInfo:
     )
 
 
-def _loaded_model(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore) -> LoadedModel:
+def loaded_model(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore) -> LoadedModel:
     try:
         version = store.version(keys.NERF_CHECKPOINT)  # one HEAD: existence and the cache key
     except ObjectNotFound:
@@ -126,16 +131,42 @@ def render_bands(model, K: np.ndarray, c2w: np.ndarray, width: int, height: int,
     return CameraRender(rgb=np.concatenate([p.rgb for p in parts]), depth=np.concatenate([p.depth for p in parts]))
 
 
+def body_model(svc: AppServices, name: str) -> BodyModel:
+    """The body model an episode's people were fitted with, built once per API process."""
+    return svc.bodies.get_or_load(name, lambda: build_body_model(name))
+
+
+def sees_box(K: np.ndarray, c2w: np.ndarray, width: int, height: int, box: SceneBox, samples: int = 9) -> bool:
+    """Whether any of a grid of the camera's rays passes through the scene box in front of the camera."""
+    u, v = np.meshgrid(np.linspace(0, width, samples), np.linspace(0, height, samples))
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
+    dirs = (pix @ np.linalg.inv(K).T) @ c2w[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (np.asarray(box.aabb_min) - c2w[:3, 3]) / dirs
+        t1 = (np.asarray(box.aabb_max) - c2w[:3, 3]) / dirs
+    near = np.nanmax(np.minimum(t0, t1), axis=1)
+    far = np.nanmin(np.maximum(t0, t1), axis=1)
+    return bool(np.any((far >= np.maximum(near, 0.0)) & (far > 0)))
+
+
 def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRequest) -> bytes:
-    """PNG of the static set seen by the requested camera: 8-bit RGB, or 16-bit z-depth (world units x 1000)."""
+    """PNG of the static set seen by the requested camera: 8-bit RGB, or 16-bit z-depth (world units x 1000); with
+    `people_frame`, that frame's fitted people drawn in by depth."""
     pixels = request.width * request.height
     if pixels > svc.settings.render_max_pixels:
         raise InputError(f"{request.width}x{request.height} is {pixels} pixels, more than the "
                          f"{svc.settings.render_max_pixels} this server renders")
     episode, store = episode_store(svc, episode_id, tenant)
+    people, humans = [], None
+    if request.people_frame is not None:
+        humans = read_humans(store)
+        people = frame_people(humans, request.people_frame)
     with svc.render_gate.slot():
         deadline = time.monotonic() + svc.settings.render_time_limit_s
-        loaded = _loaded_model(svc, episode, store)
+        loaded = loaded_model(svc, episode, store)
+        if not sees_box(request.K(), request.c2w(), request.width, request.height, loaded.model.scene_box):
+            raise InputError("the camera looks nowhere near the set: none of its rays passes through the NeRF's "
+                             "scene box (GET /v1/episodes/{id}/scene gives the box)")
         index = None
         if request.appearance_frame is not None:
             if request.appearance_frame not in loaded.image_names:
@@ -144,6 +175,10 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
             index = loaded.image_names.index(request.appearance_frame)
         view = render_bands(loaded.model, request.K(), request.c2w(), request.width, request.height,
                             appearance_of(loaded.model, index), svc.settings.render_band_pixels, deadline)
+        if people and humans is not None:
+            camera = PinholeCamera(request.K(), request.c2w(), request.width, request.height)
+            meshes = body_meshes(body_model(svc, humans.body_model), people)
+            view = with_people(view, camera, meshes, [p.track_id for p in people])
     image = depth_png16(view.depth) if request.output == "depth" else cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
     ok, png = cv2.imencode(".png", image)
     assert ok, "PNG encoding failed"
