@@ -1,5 +1,5 @@
 """`sitcoms3d` command line: run (embedded, no Redis), demo, report, generate, serve, worker, sweep, openapi,
-submit (to a server), api-key."""
+submit (to a server), api-key, edit and orbit-people (on a run's output)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from services.cli.editing import add_editing_commands
 from services.cli.remote import add_remote_commands
 from shared.contracts.jobs import Stage
 from shared.errors import Sitcoms3dError
@@ -160,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     spec.set_defaults(func=_cmd_openapi)
 
     add_remote_commands(sub)
+    add_editing_commands(sub)
     return parser
 
 

@@ -136,3 +136,11 @@ def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyM
     assert isinstance(request, InsertObject)
     mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
     return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render).image
+
+
+def nerf_set_renderer(model, appearance) -> SetRenderer:
+    """The NeRF's static set under one appearance embedding, as a SetRenderer (whole images: for the command line
+    and benchmarks; the API renders in bands under its time limit)."""
+    from services.nerf.export import render_camera
+
+    return lambda K, c2w, width, height: render_camera(model, K, c2w, width, height, appearance)
