@@ -37,8 +37,8 @@ def with_people(view: CameraRender, camera: PinholeCamera, meshes: list[Mesh], t
 def people_orbit_video(render: Callable[[np.ndarray, np.ndarray, int, int], CameraRender], cameras: CamerasFile,
                        centre: np.ndarray, meshes: list[Mesh], track_ids: list[int], out_path: Path,
                        frames: int = 24, width: int = 160, fps: float = 24.0) -> Path:
-    """H.264 MP4 of the set with one moment's people, seen from the NeRF's orbit around what the cameras look at
-    (`centre`: fallback target, the scene box centre)."""
+    """H.264 MP4 of the set with one moment's people, seen from the NeRF's orbit path (services/nerf/export.py)
+    turned around the people (or, with nobody, around what the cameras look at; `centre`: the scene box centre)."""
     if frames < 2 or width < 16:
         raise InputError("an orbit video needs at least 2 frames and 16 pixels of width")
     width -= width % 2
@@ -47,7 +47,8 @@ def people_orbit_video(render: Callable[[np.ndarray, np.ndarray, int, int], Came
     out_path.parent.mkdir(parents=True, exist_ok=True)
     writer = h264_writer(out_path, width, height, fps)
     try:
-        for c2w in orbit_path(cameras, orbit_target(cameras, centre), frames):
+        target = np.concatenate([v for v, _ in meshes]).mean(0) if meshes else orbit_target(cameras, centre)
+        for c2w in orbit_path(cameras, target, frames):
             camera = PinholeCamera(K, c2w, width, height)
             writer.send(np.ascontiguousarray(with_people(render(K, c2w, width, height), camera, meshes, track_ids).rgb))
     finally:

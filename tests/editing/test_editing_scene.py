@@ -4,6 +4,7 @@ insertion must be hidden exactly where the true set or a true actor is nearer.""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -12,6 +13,7 @@ from evaluation.episode.editing import (frame_labels, frame_light, frame_set_dep
                                         truth_camera, truth_people, truth_set_renderer)
 from services.editing.insertion import insert_object
 from services.editing.meshes import mesh_from_bytes, posed_object, primitive_mesh
+from services.editing.people_render import with_people
 from services.editing.removal import remove_person, telea_baseline
 from shared.contracts.editing import ObjectPose, PrimitiveObject
 from shared.contracts.humans import WorldScale
@@ -26,8 +28,6 @@ TINY = {"seed": 4, "n_actors": 2, "n_cameras": 2, "n_shots": 2, "shot_seconds": 
 def episode(tmp_path_factory):
     pytest.importorskip("anny")
     pytest.importorskip("embreex")
-    import cv2
-
     from services.humans.body.anny import AnnyBody
     from shared.synthetic.sitcom import generate_sitcom_episode, sitcom_config
 
@@ -130,3 +130,14 @@ def test_a_pose_in_metres_needs_the_world_scale():
     assert np.allclose(verts.mean(0), (4.0, 0.0, 0.0)) and np.allclose(np.ptp(verts, axis=0), 2.0)
     turned, _ = posed_object(box, ObjectPose(position=(0, 0, 0), rotation_deg=(0, 0, 45)))
     assert np.isclose(turned[:, 0].max(), np.sqrt(0.5))
+
+
+def test_people_drawn_into_a_view_cover_the_pixels_they_cover_in_the_frame(episode):
+    camera, labels, render, meshes = _frame_truth(episode)
+    view = render(camera.K, camera.camtoworld, camera.width, camera.height)
+    drawn = with_people(view, camera, meshes, [0, 1])
+    on_people = drawn.depth < view.depth - 1e-4  # a body in front of the set
+    assert mask_iou(on_people, labels > 0) > 0.9
+    changed = np.abs(drawn.rgb.astype(int) - view.rgb).max(-1) > 0
+    near = cv2.dilate((labels > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert changed.any() and not (changed & ~near).any()  # the set is untouched away from the people
