@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -15,22 +16,23 @@ from shared.contracts.humans import FrameHumans, HumansFile
 from tests.api.test_api_scene import ACME, GLOBEX, camera_body, client, decode, post_render, trained  # noqa: F401
 
 
-@pytest.fixture
-def edited(client, trained):  # noqa: F811
-    """The NeRF's artifacts plus the frames and a humans.json with nobody fitted (every frame empty)."""
-    import shutil
-
-    c, prefix, ep = client
-    scene, out = trained
-    shutil.copytree(out, prefix, dirs_exist_ok=True)
+def stage_edit_inputs(folder, trained_out, scene) -> None:
+    """Into an episode's artifact folder: the NeRF's artifacts, the frames, and a humans.json with nobody fitted."""
+    shutil.copytree(trained_out, folder, dirs_exist_ok=True)
+    (folder / keys.FRAMES_PREFIX).mkdir(parents=True, exist_ok=True)
     for name, rgb in scene.images.items():
-        (prefix / keys.FRAMES_PREFIX).mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(prefix / keys.FRAMES_PREFIX / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(folder / keys.FRAMES_PREFIX / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     humans = HumansFile(body_model="AnnyBody", joint_names=list(skeleton.JOINT_NAMES), pose_bones=[], shape_names=[],
                         structure_term=False, frames=[FrameHumans(image_name=f.image_name) for f in scene.cameras.frames])
-    (prefix / keys.HUMANS).parent.mkdir(parents=True, exist_ok=True)
-    (prefix / keys.HUMANS).write_text(humans.model_dump_json(by_alias=True))
-    return c, ep, scene, prefix
+    (folder / keys.HUMANS).parent.mkdir(parents=True, exist_ok=True)
+    (folder / keys.HUMANS).write_text(humans.model_dump_json(by_alias=True))
+
+
+@pytest.fixture
+def edited(client, trained):  # noqa: F811
+    c, prefix, ep = client
+    stage_edit_inputs(prefix, trained[1], trained[0])
+    return c, ep, trained[0], prefix
 
 
 def _along_axis(scene, name: str, fraction: float) -> tuple[float, float, float]:

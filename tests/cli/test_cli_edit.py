@@ -3,32 +3,21 @@ with a clear message on bad input."""
 
 from __future__ import annotations
 
-import shutil
-
 import cv2
 import numpy as np
 import pytest
 
 from services.cli.main import main
-from services.humans import skeleton
 from shared.contracts import artifacts as keys
-from shared.contracts.humans import FrameHumans, HumansFile
+from tests.api.test_api_edit import stage_edit_inputs
 from tests.api.test_api_scene import trained  # noqa: F401
 
 
 @pytest.fixture
 def run_dir(tmp_path, trained):  # noqa: F811
-    scene, out = trained
     run = tmp_path / "run"
-    shutil.copytree(out, run)
-    for name, rgb in scene.images.items():
-        (run / keys.FRAMES_PREFIX).mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(run / keys.FRAMES_PREFIX / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    humans = HumansFile(body_model="AnnyBody", joint_names=list(skeleton.JOINT_NAMES), pose_bones=[], shape_names=[],
-                        structure_term=False, frames=[FrameHumans(image_name=f.image_name) for f in scene.cameras.frames])
-    (run / keys.HUMANS).parent.mkdir(parents=True, exist_ok=True)
-    (run / keys.HUMANS).write_text(humans.model_dump_json(by_alias=True))
-    return run, scene
+    stage_edit_inputs(run, trained[1], trained[0])
+    return run, trained[0]
 
 
 def test_edit_inserts_a_box_and_orbit_people_writes_a_video(run_dir, tmp_path):
