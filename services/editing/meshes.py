@@ -62,7 +62,11 @@ def posed_object(mesh: Mesh, pose: ObjectPose, world_scale: WorldScale | None = 
     """The mesh scaled, rotated and moved to its world pose."""
     k = world_units_per(pose, world_scale)
     R = Rotation.from_euler("xyz", pose.rotation_deg, degrees=True).as_matrix()
-    verts = (mesh[0] * (pose.scale * k)) @ R.T + np.asarray(pose.position) * k
+    with np.errstate(over="ignore", invalid="ignore"):
+        verts = (mesh[0] * (pose.scale * k)) @ R.T + np.asarray(pose.position) * k
+    if not np.all(np.isfinite(verts)):
+        raise InputError("the pose puts the object at coordinates too large to represent: use a smaller position "
+                         "or scale")
     return verts, mesh[1]
 
 
