@@ -138,11 +138,16 @@ def run(args) -> dict:
             for row, meshes, target in (("product", fitted, i), ("true bodies", true_in_sfm, k)):
                 res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask)
                 hole = res.mask.hole
+                telea = telea_baseline(scene.image, hole)
+                person_px = labels == k + 1
                 removals.append({
                     "frame": tf.image_name, "track": person.track_id, "actor": tf.people[k].name, "row": row,
                     "hole_px": int(hole.sum()), "person_px_covered": float(hole[labels == k + 1].mean()),
                     "psnr_db": psnr_inside(res.image, background, hole),
-                    "telea_psnr_db": psnr_inside(telea_baseline(scene.image, hole), background, hole)})
+                    "telea_psnr_db": psnr_inside(telea, background, hole),
+                    # over the true person's pixels: is the person gone (a hole beside the person scores well above)
+                    "psnr_person_db": psnr_inside(res.image, background, person_px),
+                    "telea_psnr_person_db": psnr_inside(telea, background, person_px)})
         tdepth = frame_set_depth(truth_dir, tf)
         for k, tp in enumerate(tf.people):
             if tp.visible_pixels < 200:
@@ -192,6 +197,9 @@ def summary(out: dict) -> list[dict]:
             "psnr_mean_db": float(np.mean(finite([r["psnr_db"] for r in rem]))) if rem else None,
             "telea_psnr_median_db": float(np.median(finite([r["telea_psnr_db"] for r in rem]))) if rem else None,
             "person_px_covered_mean": float(np.mean([r["person_px_covered"] for r in rem])) if rem else None,
+            "psnr_person_median_db": float(np.median(finite([r["psnr_person_db"] for r in rem]))) if rem else None,
+            "telea_psnr_person_median_db": float(np.median(finite([r["telea_psnr_person_db"] for r in rem])))
+            if rem else None,
             "insertions": len(ins),
             "iou_mean": float(np.mean([r["iou"] for r in ins])) if ins else None,
             "iou_median": float(np.median([r["iou"] for r in ins])) if ins else None})
@@ -210,11 +218,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = run(args)
     out["summary"] = summary(out)
-    print(f"\n{'row':<12} {'removals':>8} {'PSNR med':>9} {'Telea med':>9} {'covered':>8} {'inserts':>8} "
-          f"{'IoU mean':>8} {'IoU med':>8}")
+    print(f"\n{'row':<12} {'removals':>8} {'PSNR hole':>9} {'Telea':>6} {'PSNR person':>11} {'Telea':>6} "
+          f"{'covered':>8} {'inserts':>8} {'IoU mean':>8} {'IoU med':>8}   (medians, dB)")
     fmt = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
     for r in out["summary"]:
-        print(f"{r['row']:<12} {r['removals']:>8} {fmt(r['psnr_median_db']):>9} {fmt(r['telea_psnr_median_db']):>9} "
+        print(f"{r['row']:<12} {r['removals']:>8} {fmt(r['psnr_median_db']):>9} {fmt(r['telea_psnr_median_db']):>6} "
+              f"{fmt(r['psnr_person_median_db']):>11} {fmt(r['telea_psnr_person_median_db']):>6} "
               f"{fmt(r['person_px_covered_mean']):>8} {r['insertions']:>8} {fmt(r['iou_mean'], 3):>8} "
               f"{fmt(r['iou_median'], 3):>8}")
     for kind, ts in out["seconds"].items():
