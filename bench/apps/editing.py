@@ -39,12 +39,14 @@ from services.editing.layers import people_depths
 from services.editing.meshes import Mesh, body_meshes, posed_object, primitive_mesh
 from services.editing.removal import remove_person, telea_baseline
 from shared.contracts import artifacts as keys
-from shared.contracts.editing import ObjectPose, PrimitiveObject
+from shared.contracts.editing import EditBase, ObjectPose, PrimitiveObject
+from shared.errors import InputError
 from shared.geometry.similarity import Similarity
 from shared.synthetic.render import PinholeCamera
 
 BOX_M = 0.5
 COLOUR = (200, 60, 40)
+RENDER_DOWNSCALE = EditBase.model_fields["render_downscale"].default  # the product's default
 
 
 def to_sfm(sim: Similarity, points: np.ndarray) -> np.ndarray:
@@ -59,6 +61,8 @@ def retrain_nerf(demo: Path, result: Path, steps: int, downscale: float) -> floa
     t0 = time.perf_counter()
     run_embedded(demo / "episode", result, ["nerf"], options={
         "preset": "quick", "nerf": {"data": {"downscale": downscale}, "heldout_renders": 0, "video": False,
+                                    # the quick box (2-98 % of the points) leaves the walls out: nothing to fill with
+                                    "scene_box": {"percentile_low": 0.5, "percentile_high": 99.5, "margin": 0.2},
                                     "mesh": False, "trainer": {"max_steps": steps, "time_budget_s": 3000.0}}},
                  progress=False)
     return time.perf_counter() - t0
@@ -136,7 +140,8 @@ def run(args) -> dict:
             if k is None:
                 continue
             for row, meshes, target in (("product", fitted, i), ("true bodies", true_in_sfm, k)):
-                res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask)
+                res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
+                                    render_downscale=args.render_downscale)
                 hole = res.mask.hole
                 telea = telea_baseline(scene.image, hole)
                 person_px = labels == k + 1
@@ -160,29 +165,35 @@ def run(args) -> dict:
                               scale=1.0 / sim.scale)
             sfm_box = posed_object(box, pose)
             for row, meshes in (("product", fitted), ("true bodies", true_in_sfm)):
-                got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=render).visible
+                got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=render,
+                                    render_downscale=args.render_downscale).visible
                 if want.any() or got.any():
                     inserts.append({"frame": tf.image_name, "behind": tp.name, "row": row, "truth_px": int(want.sum()),
                                     "ours_px": int(got.sum()), "iou": mask_iou(want, got)})
+        print(f"{tf.image_name}: {len(removals)} removals, {len(inserts)} insertions so far", flush=True)
+        if len(times["insert"]) >= args.speed_frames:
+            continue
         # speed: one removal and one insertion at 640x360, NeRF and body model loaded
         big = scaled(scene, *args.speed_size)
         big_fitted = body_meshes(body, big.people)
         if big.people:
             t0 = time.perf_counter()
-            remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask)
+            remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,
+                          render_downscale=args.render_downscale)
             times["remove"].append(time.perf_counter() - t0)
         p, yaw = box_behind(tf.people[0], tcam)
         t0 = time.perf_counter()
         try:
             insert_object(big.image, big.camera, posed_object(box, ObjectPose(
-                position=tuple(to_sfm(sim, p[None])[0]), scale=1.0 / sim.scale)), COLOUR, big_fitted, render=render)
+                position=tuple(to_sfm(sim, p[None])[0]), scale=1.0 / sim.scale)), COLOUR, big_fitted, render=render,
+                render_downscale=args.render_downscale)
             times["insert"].append(time.perf_counter() - t0)
-        except Exception:  # out of view in this frame: nothing timed
+        except InputError:  # out of view in this frame: nothing timed
             pass
-        print(f"{tf.image_name}: {len(removals)} removals, {len(inserts)} insertions so far", flush=True)
     return {"removals": removals, "insertions": inserts, "seconds": times, "nerf_train_s": train_s,
             "nerf": {"steps": loaded.step, "retrained": bool(args.nerf_steps), "downscale": args.nerf_downscale
-                     if args.nerf_steps else "demo's"}, "speed_size": list(args.speed_size), "frames": len(frames)}
+                     if args.nerf_steps else "demo's"}, "speed_size": list(args.speed_size), "frames": len(frames),
+            "render_downscale": args.render_downscale}
 
 
 def summary(out: dict) -> list[dict]:
@@ -214,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nerf-downscale", type=float, default=2.0)
     ap.add_argument("--frames", type=int, default=0, help="at most this many frames (0: all with people)")
     ap.add_argument("--speed-size", type=lambda t: tuple(int(v) for v in t.split("x")), default=(640, 360))
+    ap.add_argument("--speed-frames", type=int, default=3, help="frames timed at --speed-size")
+    ap.add_argument("--render-downscale", type=float, default=RENDER_DOWNSCALE,
+                    help="NeRF fill / depth rendered at 1/k (the product's default)")
     ap.add_argument("--out", help="JSON path (default bench/results/editing.json)")
     args = ap.parse_args(argv)
     out = run(args)

@@ -132,10 +132,11 @@ def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyM
     if isinstance(request, RemovePerson):
         target = track_index(scene.people, request.track_id, scene.frame.image_name)
         return remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
-                             request.dilate_px, request.feather_px).image
+                             request.dilate_px, request.feather_px, request.render_downscale).image
     assert isinstance(request, InsertObject)
     mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
-    return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render).image
+    return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render,
+                         render_downscale=request.render_downscale).image
 
 
 def nerf_set_renderer(model, appearance) -> SetRenderer:

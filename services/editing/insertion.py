@@ -40,7 +40,7 @@ def object_window(camera: PinholeCamera, mesh: Mesh) -> Window:
 
 
 def occluder_depth(camera: PinholeCamera, window: Window, people: list[Mesh], render: SetRenderer | None = None,
-                   set_depth: np.ndarray | None = None) -> np.ndarray:
+                   set_depth: np.ndarray | None = None, render_downscale: float = 1.0) -> np.ndarray:
     """[H, W] nearest of the set (a full-frame `set_depth`, else `render` inside `window`) and the people;
     inf where neither is."""
     depth = np.full((camera.height, camera.width), np.inf)
@@ -48,15 +48,15 @@ def occluder_depth(camera: PinholeCamera, window: Window, people: list[Mesh], re
     if set_depth is not None:
         depth[y0:y1, x0:x1] = surface_depth(set_depth[y0:y1, x0:x1])
     elif render is not None:
-        depth[y0:y1, x0:x1] = surface_depth(render_window(render, camera, window).depth)
+        depth[y0:y1, x0:x1] = surface_depth(render_window(render, camera, window, render_downscale).depth)
     return np.minimum(depth, people_depths(camera, people).min(axis=-1, initial=np.inf))
 
 
 def insert_object(frame_rgb: np.ndarray, camera: PinholeCamera, mesh: Mesh, colour: tuple[int, int, int],
                   people: list[Mesh], render: SetRenderer | None = None, set_depth: np.ndarray | None = None,
-                  supersample: int = 2) -> InsertionResult:
+                  supersample: int = 2, render_downscale: float = 1.0) -> InsertionResult:
     """The frame with the object composited; occluded by the set (`set_depth`, or `render`'s depth) and `people`."""
     window = object_window(camera, mesh)
-    layer = shaded_layer(camera, [mesh], [colour], occluder_depth(camera, window, people, render, set_depth),
+    layer = shaded_layer(camera, [mesh], [colour], occluder_depth(camera, window, people, render, set_depth, render_downscale),
                          supersample)
     return InsertionResult(image=composite(frame_rgb, layer), visible=layer.labels == 1, coverage=layer.coverage)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 
 from services.editing.meshes import Mesh, flat_colours
@@ -31,13 +32,20 @@ def mask_window(mask: np.ndarray, grow: int = 0) -> Window | None:
             min(int(xs.max()) + 1 + grow, w), min(int(ys.max()) + 1 + grow, h))
 
 
-def render_window(render: SetRenderer, camera: PinholeCamera, window: Window) -> CameraRender:
-    """The set inside `window` of the camera's image only (a camera with its principal point shifted)."""
+def render_window(render: SetRenderer, camera: PinholeCamera, window: Window, downscale: float = 1.0) -> CameraRender:
+    """The set inside `window` of the camera's image only (a camera with its principal point shifted), rendered at
+    1/`downscale` of the resolution and resized back (colour bilinear, depth nearest)."""
     x0, y0, x1, y1 = window
+    w, h = x1 - x0, y1 - y0
     K = np.array(camera.K, dtype=float)
     K[0, 2] -= x0
     K[1, 2] -= y0
-    return render(K, camera.camtoworld, x1 - x0, y1 - y0)
+    if downscale <= 1.0:
+        return render(K, camera.camtoworld, w, h)
+    sw, sh = max(1, int(np.ceil(w / downscale))), max(1, int(np.ceil(h / downscale)))
+    small = render(np.diag([sw / w, sh / h, 1.0]) @ K, camera.camtoworld, sw, sh)
+    return CameraRender(rgb=cv2.resize(small.rgb, (w, h), interpolation=cv2.INTER_LINEAR),
+                        depth=cv2.resize(small.depth, (w, h), interpolation=cv2.INTER_NEAREST))
 
 
 def surface_depth(depth: np.ndarray) -> np.ndarray:

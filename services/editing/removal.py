@@ -60,15 +60,16 @@ def feather_weights(hole: np.ndarray, kept: np.ndarray, feather_px: int) -> np.n
 
 def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mesh], target: int,
                   render: SetRenderer, person_mask: np.ndarray | None = None, dilate_px: int = 6,
-                  feather_px: int = 4) -> RemovalResult:
-    """The frame with person `target` replaced by the set; the set is rendered only around the hole."""
+                  feather_px: int = 4, render_downscale: float = 1.0) -> RemovalResult:
+    """The frame with person `target` replaced by the set; the set is rendered only around the hole (at
+    1/`render_downscale` of the frame's resolution)."""
     mask = removal_mask(camera, meshes, target, person_mask, dilate_px)
     weight = feather_weights(mask.hole, mask.kept, feather_px)
     out = frame_rgb.copy()
     window = mask_window(weight > 0)
     if window is not None:
         x0, y0, x1, y1 = window
-        view = render_window(render, camera, window)
+        view = render_window(render, camera, window, render_downscale)
         w = weight[y0:y1, x0:x1, None]
         out[y0:y1, x0:x1] = np.clip(np.rint(frame_rgb[y0:y1, x0:x1] * (1 - w) + view.rgb * w), 0, 255).astype(np.uint8)
     return RemovalResult(image=out, mask=mask, fill=weight)

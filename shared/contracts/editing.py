@@ -71,6 +71,10 @@ EditObject = Annotated[Union[PrimitiveObject, MeshObject], Field(discriminator="
 
 class EditBase(StrictModel):
     frame: str = Field(description="the frame's image_name (cameras.json)")
+    render_downscale: float = Field(
+        2.0, ge=1.0, le=8.0, allow_inf_nan=False,
+        description="the NeRF is rendered at 1/k of the frame's resolution and resized back: it trains at 1/4 (1/8 "
+                    "quick) of it by default, so k = 2 loses little and renders 4x fewer rays")
 
 
 class RemovePerson(EditBase):

@@ -62,6 +62,10 @@ def test_a_removed_person_leaves_the_true_background(episode, target):
     assert psnr_inside(result.image, background, hole) > 35.0
     telea = telea_baseline(image, hole)
     assert psnr_inside(telea, background, hole) < psnr_inside(result.image, background, hole)
+    half = remove_person(image, camera, meshes, target, render, person_mask=labels > 0, dilate_px=2, feather_px=2,
+                         render_downscale=2.0)  # the fill rendered at half resolution, resized back
+    assert np.array_equal(half.mask.hole, hole)
+    assert psnr_inside(telea, background, hole) + 3 < psnr_inside(half.image, background, hole) < 35.0
     other = labels == (2 - target)
     in_front = other & result.mask.kept
     assert np.array_equal(result.image[in_front], image[in_front])  # the other person is kept where nearer
