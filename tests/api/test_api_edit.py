@@ -45,7 +45,9 @@ def _along_axis(scene, name: str, fraction: float) -> tuple[float, float, float]
 def _insert(name: str, position, size: float, **extra) -> dict:
     return {"kind": "insert_object", "frame": name, "object": {"source": "primitive", "shape": "box",
                                                                "size": [size] * 3},
-            "pose": {"position": list(position)}, "colour": [255, 0, 0], **extra}
+            "pose": {"position": list(position)}, "colour": [255, 0, 0],
+            "render_downscale": 1,  # the occlusion checked pixel by pixel against the full-resolution depth
+            **extra}
 
 
 def post_edit(c, ep, body, headers=ACME):
