@@ -191,8 +191,8 @@ def run(args) -> dict:
         except InputError:  # out of view in this frame: nothing timed
             pass
     return {"removals": removals, "insertions": inserts, "seconds": times, "nerf_train_s": train_s,
-            "nerf": {"steps": loaded.step, "retrained": bool(args.nerf_steps), "downscale": args.nerf_downscale
-                     if args.nerf_steps else "demo's"}, "speed_size": list(args.speed_size), "frames": len(frames),
+            "nerf": {"steps": loaded.step, "retrained": (result / "nerf_retrained").read_text().strip()
+                     if (result / "nerf_retrained").exists() else "no: the demo's NeRF"}, "speed_size": list(args.speed_size), "frames": len(frames),
             "render_downscale": args.render_downscale}
 
 
