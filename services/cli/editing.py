@@ -45,13 +45,14 @@ def edit_request(args: argparse.Namespace) -> EditRequest:
     if (args.remove_track is None) == (args.insert is None):
         raise InputError("give exactly one of --remove-track N or --insert MESH")
     if args.remove_track is not None:
-        body: dict = {"kind": "remove_person", "frame": args.frame, "track_id": args.remove_track}
+        body: dict = {"kind": "remove_person", "frame": args.frame, "track_id": args.remove_track,
+                      "render_downscale": args.render_downscale}
     else:
         if args.at is None:
             raise InputError("--insert needs --at x,y,z (the object's position)")
         body = {"kind": "insert_object", "frame": args.frame, "object": _object(args.insert, args.size),
                 "pose": {"position": args.at, "rotation_deg": args.rotate, "scale": args.scale, "unit": args.unit},
-                "colour": args.colour}
+                "colour": args.colour, "render_downscale": args.render_downscale}
     try:
         return TypeAdapter(EditRequest).validate_python(body)
     except ValidationError as exc:
@@ -122,6 +123,8 @@ def add_editing_commands(sub) -> None:
     edit.add_argument("--unit", choices=("world", "m"), default="world")
     edit.add_argument("--colour", type=lambda t: [int(round(v)) for v in _vec3(t)], default=[200, 60, 40],
                       help="r,g,b 0..255")
+    edit.add_argument("--render-downscale", type=float, default=2.0,
+                      help="the NeRF rendered at 1/k of the frame's resolution and resized back (1..8)")
     edit.add_argument("--out", required=True, help="the edited frame (.png)")
     edit.set_defaults(func=_cmd_edit)
 
