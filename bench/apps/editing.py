@@ -159,14 +159,20 @@ def run(args) -> dict:
                 continue
             p, yaw = box_behind(tp, tcam)
             truth_box = posed_object(box, ObjectPose(position=tuple(p), rotation_deg=(0.0, 0.0, yaw)))
-            want = insert_object(scene.image, tcam, truth_box, COLOUR, true_meshes, set_depth=tdepth).visible
+            try:
+                want = insert_object(scene.image, tcam, truth_box, COLOUR, true_meshes, set_depth=tdepth).visible
+            except InputError:  # the box is out of this frame's view: nothing to compare
+                continue
             rot = Rotation.from_matrix(sim.rotation.T @ Rotation.from_euler("z", yaw, degrees=True).as_matrix())
             pose = ObjectPose(position=tuple(to_sfm(sim, p[None])[0]), rotation_deg=tuple(rot.as_euler("xyz", True)),
                               scale=1.0 / sim.scale)
             sfm_box = posed_object(box, pose)
             for row, meshes in (("product", fitted), ("true bodies", true_in_sfm)):
-                got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=render,
-                                    render_downscale=args.render_downscale).visible
+                try:
+                    got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=render,
+                                        render_downscale=args.render_downscale).visible
+                except InputError:  # out of the estimated camera's view: nothing shown
+                    got = np.zeros_like(want)
                 if want.any() or got.any():
                     inserts.append({"frame": tf.image_name, "behind": tp.name, "row": row, "truth_px": int(want.sum()),
                                     "ours_px": int(got.sum()), "iou": mask_iou(want, got)})
