@@ -7,17 +7,15 @@ from fastapi.responses import Response
 
 from services.api.deps import AppServices, get_services, get_tenant
 from services.api.routes.scene import _ERRORS, _PNG
-from services.api.schemas import ErrorResponse
 from services.api.services import editing as editing_service
 from shared.contracts.editing import EditRequest
 
 router = APIRouter(prefix="/v1/episodes", tags=["editing"])
 
-_EDIT_ERRORS = {**_ERRORS, 503: {"model": ErrorResponse, "description": "every render slot is busy: retry"}}
 _EDITED_PNG = {200: {**_PNG[200], "description": "the edited frame: 8-bit RGB PNG of the frame's size"}}
 
 
-@router.post("/{episode_id}/edit", response_class=Response, responses={**_EDITED_PNG, **_EDIT_ERRORS})
+@router.post("/{episode_id}/edit", response_class=Response, responses={**_EDITED_PNG, **_ERRORS})
 def edit(episode_id: str, body: EditRequest = Body(...), tenant: str = Depends(get_tenant),
          svc: AppServices = Depends(get_services)) -> Response:
     """One frame edited: `remove_person` (the track's pixels filled with the NeRF's set under the frame's
