@@ -28,6 +28,18 @@ class TrackerConfig(StrictModel):
     oks_kappa: float = Field(0.1, gt=0.0)  # keypoint similarity falloff, fraction of person size
 
 
+class WorldScaleConfig(StrictModel):
+    """The metres per unit of the camera world (world_scale.py): the fits run in metres."""
+
+    # auto: cameras the SfM stage reconstructed are measured from the people seen at shot changes, supplied
+    # cameras are taken as metric; measure: always measured; metric: never (the cameras are in metres).
+    source: Literal["auto", "measure", "metric"] = "auto"
+    # A pair of detections measures the scale when its triangulation reprojects within this fraction of the
+    # person's size (reid.triangulation_cost; unit-free) and it is the pair's one-to-one best.
+    max_pair_cost: float = Field(0.05, gt=0.0)
+    min_bones: int = Field(4, ge=1)  # limbs triangulated in front of both cameras for one measurement
+
+
 class HumansStageConfig(StrictModel):
     # `{"keypoints": "openpose"}` is short for `{"keypoints": {"source": "openpose"}}`.
     keypoints: KeypointsConfig = Field(default_factory=KeypointsConfig)
@@ -37,6 +49,7 @@ class HumansStageConfig(StrictModel):
     # the nearest wrong ones ~0.2; panoptic_5view: true pairs up to ~0.08 (bench/humans/panoptic.py sweep).
     no_match_threshold: float = Field(0.1, gt=0.0)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+    world_scale: WorldScaleConfig = Field(default_factory=WorldScaleConfig)
     monocular: MonocularConfig = Field(default_factory=MonocularConfig)
     monocular_batch: int = Field(32, ge=1)  # person-frames fitted together
     # Start each monocular fit from the same person's fit in the adjacent frame of the shot (fits

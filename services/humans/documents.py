@@ -14,24 +14,27 @@ from services.humans.identity import Local, ShotChangeFit
 from services.humans.scheduling import FittedDetection
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame
-from shared.contracts.humans import BodyParameters, FrameHumans, PeopleFile, Person, PersonFit, ReidFile, ReidMatch, ShotChange
+from shared.contracts.humans import BodyParameters, FrameHumans, PeopleFile, Person, PersonFit, ReidFile, ReidMatch, ShotChange, WorldScale
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
 
 
 def person_fit(fit: FittedDetection, track_id: int, detection: int, person: PersonKeypoints, cam: Camera,
-               calibrated: bool = True) -> PersonFit | None:
+               calibrated: bool = True, metres_per_unit: float = 1.0) -> PersonFit | None:
+    """The document of one fit made in the metric world, its positions written in the world's unit (`cam`: the
+    frame's camera in the world's unit)."""
     p = fit.params
     values = [fit.joints, p.pose.numpy(), p.orient.numpy(), p.transl.numpy(), p.shape.numpy()]
     if not all(np.all(np.isfinite(v)) for v in values) or not np.isfinite(fit.reproj_px) or not fit.height > 0:
         return None
+    joints = fit.joints / metres_per_unit
     return PersonFit(
         track_id=track_id, detection=detection, box=person.box,
         keypoints=np.concatenate([person.xy(), person.conf()[:, None]], 1).round(3).tolist(),
-        params=BodyParameters(orient=p.orient[0].tolist(), transl=p.transl[0].tolist(), pose=p.pose[0].tolist(),
-                              shape=p.shape[0].tolist()),
-        joints_world=fit.joints.round(5).tolist(), joints_camera=cam.to_camera(fit.joints).round(5).tolist(),
+        params=BodyParameters(orient=p.orient[0].tolist(), transl=(p.transl[0] / metres_per_unit).tolist(),
+                              pose=p.pose[0].tolist(), shape=p.shape[0].tolist()),
+        joints_world=joints.round(5).tolist(), joints_camera=cam.to_camera(joints).round(5).tolist(),
         height_m=fit.height, reprojection_error_px=max(fit.reproj_px, 0.0), cost=max(fit.cost, 0.0),
         method=fit.method, shape_from=fit.shape_from, calibrated=calibrated, flipped=fit.flipped,
         support_gap_m=None if fit.support_gap_m is None or not np.isfinite(fit.support_gap_m) else round(fit.support_gap_m, 4),
@@ -39,9 +42,10 @@ def person_fit(fit: FittedDetection, track_id: int, detection: int, person: Pers
 
 
 def frame_documents(frames: list[CameraFrame], kp_frames: list[KeypointFrame], fits: dict[tuple[int, int], FittedDetection],
-                    person_id: dict[tuple[int, int], int], views: list[FrameView], ctx: StageContext
-                    ) -> tuple[list[FrameHumans], int]:
-    """The people of every frame (humans.json's frames) and how many detections had no usable fit."""
+                    person_id: dict[tuple[int, int], int], views: list[FrameView], ctx: StageContext,
+                    metres_per_unit: float = 1.0) -> tuple[list[FrameHumans], int]:
+    """The people of every frame (humans.json's frames) and how many detections had no usable fit; `fits` made in
+    the metric world, `views` in the world's unit."""
     frames_out: list[FrameHumans] = []
     unfitted = 0
     for k, frame in enumerate(frames):
@@ -50,7 +54,7 @@ def frame_documents(frames: list[CameraFrame], kp_frames: list[KeypointFrame], f
                          focal_px=view.focal_px, focal_source=view.focal_source,
                          skipped=[f"#{s.index}: {s.reason}" for s in kp_frames[k].skipped])
         for d, person in enumerate(kp_frames[k].people):
-            pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, view.camera, view.calibrated)
+            pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, view.camera, view.calibrated, metres_per_unit)
             if pf is None:
                 unfitted += 1
                 fh.skipped.append(f"detection {d}: the fit did not converge to finite values")
@@ -77,7 +81,7 @@ def reid_file(conf: HumansStageConfig, changes: list[ShotChangeFit], frames: lis
     return ReidFile(mode=conf.multishot.mode, threshold=conf.no_match_threshold, shot_changes=out)
 
 
-def people_file(frames_out: list[FrameHumans], shapes: dict[int, list]) -> PeopleFile:
+def people_file(frames_out: list[FrameHumans], shapes: dict[int, list], scale: WorldScale | None = None) -> PeopleFile:
     seen: dict[int, list[tuple[FrameHumans, PersonFit]]] = {}
     for fh in frames_out:
         for p in fh.people:
@@ -99,11 +103,12 @@ def people_file(frames_out: list[FrameHumans], shapes: dict[int, list]) -> Peopl
         people.append(Person(track_id=tid, frames=len(items), first_frame=items[0][0].image_name,
                              last_frame=items[-1][0].image_name, shots=shots, height_m=height, height_source=source,
                              shape=shape, shot_changes_matched=len(entries)))
-    return PeopleFile(people=people)
+    return PeopleFile(world_scale=scale, people=people)
 
 
 def write_meshes(model: BodyModel, conf: HumansStageConfig, outputs: ObjectStore, frames_out: list[FrameHumans],
-                  ctx: StageContext) -> list[str]:
+                  ctx: StageContext, metres_per_unit: float = 1.0) -> list[str]:
+    """One mesh per fitted person per frame, in the world's unit (as joints_world)."""
     written = []
     faces = model.faces
     encode = exports.glb_bytes if conf.mesh_format == "glb" else exports.obj_bytes
@@ -112,7 +117,7 @@ def write_meshes(model: BodyModel, conf: HumansStageConfig, outputs: ObjectStore
         if not fh.people:
             continue
         ctx.progress(k / len(frames_out), f"meshes of {fh.image_name}")
-        verts = exports.mesh_vertices(model, fh.people)
+        verts = exports.mesh_vertices(model, fh.people, metres_per_unit)
         for fit, v in zip(fh.people, verts):
             name = f"person_{fit.track_id:03d}_det{fit.detection}"
             key = f"{keys.HUMANS_MESHES_PREFIX}{fh.image_name}/{name}.{conf.mesh_format}"

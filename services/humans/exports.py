@@ -32,16 +32,19 @@ def openpose_body25(xy: np.ndarray, conf: np.ndarray) -> list[float]:
     return np.concatenate([b_xy, b_c[:, None]], 1).reshape(-1).round(3).tolist()
 
 
-def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel) -> tuple[str, dict]:
-    """(block name, fitted body) of one detection in the release form."""
-    block, values = model.release_parameters(params_of([fit], torch.float64), torch.as_tensor(cam.R), torch.as_tensor(cam.t))
+def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel, metres_per_unit: float = 1.0) -> tuple[str, dict]:
+    """(block name, fitted body) of one detection in the release form: in metres in the camera frame (`cam`: the
+    image's camera in the metric world); `world_translation` in the world's unit, as humans.json."""
+    params = params_of([fit], torch.float64, metres_per_unit)
+    block, values = model.release_parameters(params, torch.as_tensor(cam.R), torch.as_tensor(cam.t))
     entry = {k: v[0].double().numpy().round(6).tolist() for k, v in values.items()}
     return block, {**entry, "world_orient": fit.params.orient, "world_translation": fit.params.transl,
                    "track_id": fit.track_id, "method": fit.method}
 
 
 def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], cameras: dict[str, Camera],
-               model: BodyModel) -> dict:
+               model: BodyModel, metres_per_unit: float = 1.0) -> dict:
+    """`cameras`: each image's camera in the metric world (world_scale.metric_cameras)."""
     out: dict[str, list[dict]] = {}
     for fh in frames:
         kp = keypoints.get(fh.image_name)
@@ -52,7 +55,7 @@ def human_data(frames: list[FrameHumans], keypoints: dict[str, KeypointFrame], c
             row: dict = {"openpose_keypoints": openpose_body25(person.xy(), person.conf())}
             fit = fits.get(d)
             if fit is not None:
-                block, entry = body_fit_entry(fit, cameras[fh.image_name], model)
+                block, entry = body_fit_entry(fit, cameras[fh.image_name], model, metres_per_unit)
                 row[block] = entry
             rows.append(row)
         out[fh.image_name] = rows
@@ -63,18 +66,20 @@ def human_pairs(reid: ReidFile) -> list[list]:
     return [[sc.frame_a, m.detection_a, sc.frame_b, m.detection_b] for sc in reid.shot_changes for m in sc.matches]
 
 
-def params_of(fits: list[PersonFit], dtype: torch.dtype) -> BodyParams:
+def params_of(fits: list[PersonFit], dtype: torch.dtype, metres_per_unit: float = 1.0) -> BodyParams:
+    """The fits' body parameters in the metric world (humans.json's `transl` is in the world's unit:
+    HumansFile.world_scale)."""
     t = lambda rows: torch.tensor(np.asarray(rows, dtype=np.float64), dtype=dtype)  # noqa: E731
     return BodyParams(
-        t([f.params.pose for f in fits]), t([f.params.orient for f in fits]), t([f.params.transl for f in fits]),
-        t([f.params.shape for f in fits]),
+        t([f.params.pose for f in fits]), t([f.params.orient for f in fits]),
+        t([f.params.transl for f in fits]) * metres_per_unit, t([f.params.shape for f in fits]),
     )
 
 
-def mesh_vertices(model: BodyModel, fits: list[PersonFit]) -> np.ndarray:
-    """World vertices [N,V,3] of the fitted bodies."""
+def mesh_vertices(model: BodyModel, fits: list[PersonFit], metres_per_unit: float = 1.0) -> np.ndarray:
+    """World vertices [N,V,3] of the fitted bodies, in the world's unit (metres / metres_per_unit)."""
     with torch.no_grad():
-        return model(params_of(fits, model.dtype), "full").vertices.double().numpy()
+        return model(params_of(fits, model.dtype, metres_per_unit), "full").vertices.double().numpy() / metres_per_unit
 
 
 def obj_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:

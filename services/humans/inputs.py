@@ -15,12 +15,14 @@ from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
 from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
+from services.humans.world_scale import metric_grid
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import KeypointDetector, SourceFrame, decode_rgb, precomputed_keypoints
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex
+from shared.contracts.humans import WorldScale
 from shared.contracts.keypoints import KeypointFrame
 from shared.contracts.boxes import Box
 from shared.contracts.keypoints import PersonKeypoints
@@ -64,7 +66,9 @@ def _source_frames(frames: Sequence[CameraFrame], index: FrameIndex | None) -> l
     return out
 
 
-def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path) -> StructureTerm | None:
+def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
+                   metres_per_unit: float = 1.0) -> StructureTerm | None:
+    """E_structure from the density grid, in the metric world (world_scale.metric_grid)."""
     if not conf.monocular.use_structure:
         return None
     if not outputs.exists(conf.density_grid_key):
@@ -80,16 +84,22 @@ def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageCont
     if grid.quality is not None and not grid.quality.trusted:  # measured by the nerf stage: fog reads as furniture
         ctx.warn(f"the density grid is not trusted as the set's geometry ({grid.quality.reason}): structure term off")
         return None
-    return StructureTerm(grid, conf.structure)
+    return StructureTerm(metric_grid(grid, metres_per_unit), conf.structure)
 
 
 def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
-                 cams: Sequence[Camera]) -> supports.SupportSurfaces | None:
-    """The floor and furniture tops that hold monocular bodies: from the density grid when the NeRF
-    stage made one it trusts, else the floor of the SfM points; gravity from the cameras' mean up."""
+                 cams: Sequence[Camera], scale: WorldScale | None = None) -> supports.SupportSurfaces | None:
+    """The floor and furniture tops that hold monocular bodies, in the metric world of `cams` (`scale`: the world's;
+    None: metric): from the density grid when the NeRF stage made one it trusts, else the floor of the SfM points;
+    gravity from the cameras' mean up. None where the world's scale is only assumed: a ground contact measures
+    depth in metres."""
     mono = conf.monocular
     if not (mono.use_support and mono.use_camera) or not cams:
         return None
+    if scale is not None and scale.source == "assumed":
+        ctx.warn("the world's scale is unknown: monocular bodies are placed without their ground contact")
+        return None
+    s = 1.0 if scale is None else scale.metres_per_unit
     try:
         up = supports.cameras_up(cams)
     except InputError as exc:
@@ -102,7 +112,7 @@ def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContex
             if grid.quality is not None and not grid.quality.trusted:  # fog would read as floors and tables
                 ctx.warn("the density grid is not trusted: support surfaces from the SfM points instead")
             else:
-                found = supports.from_density(grid, up, mono.support, cams)
+                found = supports.from_density(metric_grid(grid, s), up, mono.support, cams)
         except InputError as exc:
             ctx.warn(f"the density grid could not give support surfaces ({exc.message})")
     if found is None and outputs.exists(keys.SPARSE_POINTS):
@@ -111,7 +121,7 @@ def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContex
         except (ValueError, StopIteration) as exc:
             ctx.warn(f"the SfM points could not be read ({exc}): no support surfaces")
             points = np.zeros((0, 3))
-        found = supports.from_points(points, up, mono.support, cams)
+        found = supports.from_points(points * s, up, mono.support, cams)
     if found is None:
         ctx.warn("no floor found (no density grid or SfM points with a floor plane under the cameras): monocular "
                  "bodies are placed by their size alone, not by their ground contact")

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import torch
 
-from services.humans import documents, exports, identity, inputs, scheduling, skeleton
+from services.humans import documents, exports, identity, inputs, scheduling, skeleton, world_scale
 from services.humans.body.anny import AnnyBody, AnnyConfig
 from services.humans.body.interface import BodyModel
 from services.humans.body.smpl import SmplBody, SmplConfig
@@ -43,7 +43,7 @@ from services.humans.cameras import frame_views
 from services.humans.config import HUMANS_PRESETS, HumansStageConfig
 from shared.contracts import artifacts as keys
 from shared.contracts.frames import FrameIndex
-from shared.contracts.humans import HumansFile
+from shared.contracts.humans import HumansFile, WorldScale
 from shared.contracts.jobs import Stage
 from shared.contracts.keypoints import KeypointsFile
 from shared.errors import InputError, MissingArtifact
@@ -63,6 +63,8 @@ class HumansSummary(StageSummary):
     monocular_fits: int
     unfitted: int
     structure_term: bool
+    support: bool = False  # monocular fits placed with their ground contact
+    world_scale: WorldScale | None = None
     keypoint_source: str
     timings_s: dict[str, float] = {}
 
@@ -109,8 +111,6 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
         ctx.warn(f"{calibrated.count(False)} of {len(frames)} frames have no registered camera: their people are "
                  f"fitted in their own camera frame (focal from: {', '.join(sources)}) and marked calibrated: false")
     index = store.get_model(keys.FRAMES_INDEX, FrameIndex) if store.exists(keys.FRAMES_INDEX) else None
-    structure = inputs.load_structure(conf, store, ctx, run.work_dir)
-    support = inputs.load_support(conf, store, ctx, run.work_dir, cams)
 
     found, t_kp = inputs.episode_keypoints(conf.keypoints, run.episode_dir, store, frames, index, ScaledContext(ctx, 0.0, 0.3))
     timings.update(t_kp)
@@ -120,8 +120,15 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     people = [inputs.pinhole_people(kp.people, f) for kp, f in zip(kp_frames, frames)]
     raise_if_cancelled(ctx)
 
-    # Who is who: tracks within shots, matches at shot changes, one id per person.
+    # The fits run in metres: the world's scale from the people seen at shot changes (SfM cameras), or supplied.
     segments = identity.shot_segments(frames)
+    scale = world_scale.measure(model, conf.world_scale, conf.multishot.fit.prior.height_mean_m, store, segments,
+                                people, cams, calibrated, ctx)
+    cams = world_scale.metric_cameras(cams, scale.metres_per_unit)
+    structure = inputs.load_structure(conf, store, ctx, run.work_dir, scale.metres_per_unit)
+    support = inputs.load_support(conf, store, ctx, run.work_dir, cams, scale)
+
+    # Who is who: tracks within shots, matches at shot changes, one id per person.
     times = inputs.frame_times(frames)
     local = identity.track_within_segments(segments, people, conf.tracker)
     t0 = time.perf_counter()
@@ -147,21 +154,25 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     raise_if_cancelled(ctx)
     ctx.progress(0.92, "writing the people")
-    frames_out, unfitted = documents.frame_documents(frames, kp_frames, fits, person_of, views, ctx)
+    frames_out, unfitted = documents.frame_documents(frames, kp_frames, fits, person_of, views, ctx,
+                                                     scale.metres_per_unit)
     reid_doc = documents.reid_file(conf, changes, frames, local, ids)
-    people_doc = documents.people_file(frames_out, shapes)
+    people_doc = documents.people_file(frames_out, shapes, scale)
     humans_doc = HumansFile(
         body_model=type(model).__name__, joint_names=list(skeleton.JOINT_NAMES), pose_bones=list(model.pose_names),
-        shape_names=list(model.shape_names), structure_term=structure is not None, frames=frames_out,
+        shape_names=list(model.shape_names), structure_term=structure is not None, world_scale=scale,
+        frames=frames_out,
     )
-    cam_by_name = {f.image_name: c for f, c in zip(frames, cams)}
+    cam_by_name = {f.image_name: c for f, c in zip(frames, cams)}  # metric: the exports' bodies are in metres
     store.put_json(keys.HUMANS_REID, reid_doc)
     store.put_json(keys.HUMANS_PEOPLE, people_doc)
-    store.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name, model))
+    store.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name, model,
+                                                              scale.metres_per_unit))
     store.put_json(keys.EXPORT_HUMAN_PAIRS, exports.human_pairs(reid_doc))
     written = [keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.EXPORT_HUMAN_DATA, keys.EXPORT_HUMAN_PAIRS]
     if conf.export_meshes:
-        written += documents.write_meshes(model, conf, store, frames_out, ScaledContext(ctx, 0.93, 0.99))
+        written += documents.write_meshes(model, conf, store, frames_out, ScaledContext(ctx, 0.93, 0.99),
+                                          scale.metres_per_unit)
 
     multishot_fits = sum(p.method == "multishot" for f in frames_out for p in f.people)
     summary = HumansSummary(
@@ -169,7 +180,8 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
         frames=len(frames), uncalibrated_frames=calibrated.count(False), detections=sum(len(p) for p in people), detections_skipped=skipped,
         shot_changes=len(changes), matches=sum(len(c.matches) for c in changes), people=len(people_doc.people),
         multishot_fits=multishot_fits, monocular_fits=sum(len(f.people) for f in frames_out) - multishot_fits,
-        unfitted=unfitted, structure_term=structure is not None, keypoint_source=conf.keypoints.source,
+        unfitted=unfitted, structure_term=structure is not None, support=support is not None, world_scale=scale,
+        keypoint_source=conf.keypoints.source,
         timings_s={k: round(v, 4) for k, v in timings.items()},
     )
     store.put_json(keys.HUMANS_REPORT, summary)

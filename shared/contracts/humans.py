@@ -1,8 +1,13 @@
 """The humans stage's documents: `humans/humans.json`, `humans/reid.json`, `humans/people.json`.
 
-Schemas `sitcoms3d.humans/v1`, `sitcoms3d.reid/v1`, `sitcoms3d.people/v1`. Units: pixels for 2D, metres
-for 3D. Unknown keys are refused when a file is read back. World coordinates are those of `cameras.json`; camera coordinates are OpenCV axes (x right,
-y down, z forward) of the frame's own camera. A frame with no registered camera (`calibrated: false`) is fitted
+Schemas `sitcoms3d.humans/v1`, `sitcoms3d.reid/v1`, `sitcoms3d.people/v1`. Units: pixels for 2D; 3D positions
+(`joints_world`, `joints_camera`, `params.transl`, meshes) in the unit of `cameras.json`'s world, so they project
+with its cameras as they are; `world_scale.metres_per_unit` (humans.json and people.json) turns them into metres
+(1.0 for supplied metric cameras; an SfM world has its own unit). Sizes are metres (`height_m`, `support_gap_m`);
+the body model's output for `params` is in metres: with `transl` multiplied by `metres_per_unit` it is the body in
+the metric world (the world scaled by `metres_per_unit` about its origin). Older files without `world_scale`
+are metric. Unknown keys are refused when a file is read back. World coordinates are those of `cameras.json`;
+camera coordinates are OpenCV axes (x right, y down, z forward) of the frame's own camera. A frame with no registered camera (`calibrated: false`) is fitted
 in its own camera frame with an estimated focal (`focal_px`, `focal_source`): there `joints_world` are the
 camera coordinates, and its people are linked to other shots only through calibrated frames of their own shot.
 Keypoints are the detections in the image's pixels; with a distorted lens (cameras.json `distortion`) the fit
@@ -39,13 +44,14 @@ def _rows(value: list[list[float]], cols: int, name: str) -> list[list[float]]:
 class BodyParameters(StrictModel):
     """The fitted body-model parameters (anny by default; see `body_model`).
 
-    `orient` (axis-angle) and `transl` (metres) place the body root in the world; `pose` is one
+    `orient` (axis-angle) and `transl` (the world's unit: times `world_scale.metres_per_unit`, metres) place the
+    body root in the world; `pose` is one
     axis-angle per posed bone (`pose_bones` of the document), `shape` the model's shape vector
     (anny: six phenotype sliders in [0, 1], `shape_names` of the document).
     """
 
     orient: list[float] = Field(min_length=3, max_length=3)
-    transl: list[float] = Field(min_length=3, max_length=3)
+    transl: list[float] = Field(min_length=3, max_length=3, description="world's unit (see world_scale)")
     pose: list[list[float]]
     shape: list[float]
 
@@ -63,8 +69,8 @@ class PersonFit(StrictModel):
     box: Box
     keypoints: list[list[float]] = Field(description="[23][x, y, confidence], pixels; confidence 0 = not seen")
     params: BodyParameters
-    joints_world: list[list[float]] = Field(description="[23][x, y, z] metres, world")
-    joints_camera: list[list[float]] = Field(description="[23][x, y, z] metres, this frame's camera")
+    joints_world: list[list[float]] = Field(description="[23][x, y, z] world, in its unit (see world_scale)")
+    joints_camera: list[list[float]] = Field(description="[23][x, y, z] this frame's camera, the world's unit")
     height_m: float = Field(gt=0.0, description="standing height of the fitted shape")
     reprojection_error_px: float = Field(ge=0.0, description="confidence-weighted mean joint error")
     cost: float = Field(ge=0.0, description="multishot: the matched pair's cost; monocular: normalised reprojection error")
@@ -181,6 +187,7 @@ class Person(StrictModel):
 
 class PeopleFile(StrictModel):
     schema_: Literal["sitcoms3d.people/v1"] = Field(PEOPLE_SCHEMA, alias="schema")
+    world_scale: WorldScale | None = Field(None, description="as humans.json's (absent in older files)")
     people: list[Person]
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)

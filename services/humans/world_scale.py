@@ -1,0 +1,138 @@
+"""The metric scale of the camera world: how many metres one unit of cameras.json is.
+
+SfM cameras live in a world of arbitrary unit, while the body model, its height prior and every fitting
+tolerance are in metres. At each shot change between registered frames, the pairs of detections that
+triangulate consistently (`reid.triangulation_cost`, matched one to one under `max_pair_cost`) are one person
+seen twice: triangulated, their limb lengths are in world units; the same limbs of the body of the prior's mean
+height are in metres. Their ratio (median over the limbs) is one measurement; the estimate is the median over
+every such person and shot change. Supplied cameras are taken as metric; where nothing is seen from two views
+the world is assumed metric (1.0), and the document says which (`WorldScale.source`).
+
+The fits then run in the metric world (the cameras' centres, the density grid and the SfM points scaled by
+`metres_per_unit`) and are written back in the world's unit (documents.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from services.humans import reid, skeleton
+from services.humans.body.interface import BodyModel
+from services.humans.cameras import Camera, triangulate_dlt
+from services.humans.config import WorldScaleConfig
+from shared.contracts import artifacts as keys
+from shared.contracts.humans import WorldScale
+from shared.contracts.keypoints import PersonKeypoints
+from shared.contracts.sfm import SfmSummary
+from shared.geometry.density_grid import DensityGrid
+from shared.stage_context import StageContext
+from shared.store.base import ObjectStore
+
+# Limbs and torso sides (skeleton.BONES without the face and feet, which are short and noisy in 2D).
+SIZE_BONES: tuple[tuple[int, int], ...] = skeleton.BONES[:12]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScaleSample:
+    """One person triangulated at one shot change: metres per world unit, from `bones` limb lengths."""
+
+    frame_a: int
+    frame_b: int
+    detection_a: int
+    detection_b: int
+    metres_per_unit: float
+    bones: int
+
+
+def reference_limbs(model: BodyModel, height_m: float) -> np.ndarray:
+    """Lengths (metres) of SIZE_BONES of the body of the given height at rest."""
+    with torch.no_grad():
+        canon = model.canonical_joints(model.shape_for_height(torch.tensor([height_m])))[0].double().numpy()
+    return np.array([np.linalg.norm(canon[a] - canon[b]) for a, b in SIZE_BONES])
+
+
+def pair_scale(cam_a: Camera, a: PersonKeypoints, cam_b: Camera, b: PersonKeypoints, limbs_m: np.ndarray,
+               min_bones: int) -> tuple[float, int] | None:
+    """(metres per world unit, bones used) of one person seen in two calibrated views: the median ratio of the
+    reference limb lengths to the triangulated ones; None with fewer than `min_bones` limbs triangulated in front
+    of both cameras."""
+    ka, kb = a.xy(), b.xy()
+    both = (a.conf() > 0) & (b.conf() > 0)
+    P = np.broadcast_to(np.stack([cam_a.P, cam_b.P]), (skeleton.NUM_JOINTS, 2, 3, 4))
+    pts = triangulate_dlt(P, np.stack([ka, kb], 1), np.stack([a.conf(), b.conf()], 1).clip(0, None))
+    ok = both & np.isfinite(pts).all(-1)
+    safe = np.nan_to_num(pts)
+    ok &= (cam_a.to_camera(safe)[:, 2] > 0) & (cam_b.to_camera(safe)[:, 2] > 0)
+    ratios = [limbs_m[n] / np.linalg.norm(pts[i] - pts[j]) for n, (i, j) in enumerate(SIZE_BONES)
+              if ok[i] and ok[j] and np.linalg.norm(pts[i] - pts[j]) > 0]
+    if len(ratios) < min_bones:
+        return None
+    return float(np.median(ratios)), len(ratios)
+
+
+def shot_change_samples(model: BodyModel, conf: WorldScaleConfig, height_m: float, segments: list[list[int]],
+                        people: list[list[PersonKeypoints]], cams: Sequence[Camera], calibrated: Sequence[bool]
+                        ) -> list[ScaleSample]:
+    """One sample per person seen on both sides of a shot change between registered frames (see module)."""
+    limbs = reference_limbs(model, height_m)
+    out = []
+    for s in range(len(segments) - 1):
+        ka, kb = segments[s][-1], segments[s + 1][0]
+        if not (calibrated[ka] and calibrated[kb]) or not people[ka] or not people[kb]:
+            continue
+        cost = reid.triangulation_cost(cams[ka], people[ka], cams[kb], people[kb], min_common=conf.min_bones)
+        for m in reid.match(cost, conf.max_pair_cost):
+            found = pair_scale(cams[ka], people[ka][m.i], cams[kb], people[kb][m.j], limbs, conf.min_bones)
+            if found is not None:
+                out.append(ScaleSample(ka, kb, m.i, m.j, *found))
+    return out
+
+
+def from_samples(samples: Sequence[ScaleSample]) -> WorldScale | None:
+    """The median of the samples, with their relative spread (MAD / median); None without samples."""
+    if not samples:
+        return None
+    values = np.array([s.metres_per_unit for s in samples])
+    median = float(np.median(values))
+    return WorldScale(metres_per_unit=median, source="shot_changes", samples=len(values),
+                      spread=float(np.median(np.abs(values - median)) / median))
+
+
+def cameras_reconstructed(store: ObjectStore) -> bool:
+    """Whether cameras.json came from the SfM stage's own reconstruction (its report says so), not from
+    cameras the user supplied (known_cameras.json, or a cameras.json put in the store as it is)."""
+    if not store.exists(keys.SFM_REPORT):
+        return False
+    return not store.get_model(keys.SFM_REPORT, SfmSummary).used_known_cameras
+
+
+def metric_cameras(cams: Sequence[Camera], metres_per_unit: float) -> list[Camera]:
+    """The same cameras in the metric world (x_metric = metres_per_unit * x_world): centres scaled."""
+    return [c.with_world(c.R, c.t * metres_per_unit) for c in cams]
+
+
+def metric_grid(grid: DensityGrid, metres_per_unit: float) -> DensityGrid:
+    """The density grid in the metric world: its voxels scaled, its density (per unit length) divided, so a ray's
+    opacity is unchanged."""
+    s = float(metres_per_unit)
+    to_metric = np.diag([s, s, s, 1.0])
+    return DensityGrid(grid.sigma / s, grid.world_to_grid @ np.linalg.inv(to_metric), to_metric @ grid.grid_to_world,
+                       grid.quality)
+
+
+def measure(model: BodyModel, conf: WorldScaleConfig, height_m: float, store: ObjectStore, segments: list[list[int]],
+            people: list[list[PersonKeypoints]], cams: Sequence[Camera], calibrated: Sequence[bool],
+            ctx: StageContext) -> WorldScale:
+    """The world's scale as the config asks (see module): measured, supplied metric, or assumed (warned)."""
+    if conf.source == "metric" or (conf.source == "auto" and not cameras_reconstructed(store)):
+        return WorldScale(metres_per_unit=1.0, source="supplied_metric")
+    found = from_samples(shot_change_samples(model, conf, height_m, segments, people, cams, calibrated))
+    if found is None:
+        ctx.warn("no person was seen by two registered cameras at a shot change: the world's scale is unknown, "
+                 "taken as 1 metre per unit (heights and monocular depths are uncertain; no ground contact)")
+        return WorldScale(metres_per_unit=1.0, source="assumed")
+    return found

@@ -1,0 +1,117 @@
+"""The world's metric scale (services/humans/world_scale.py): a two-shot scene whose cameras are given in a world
+of 0.25 m per unit, as an SfM reconstruction would give them; the stage measures the unit from the people seen at
+the shot change, fits in metres and writes the people in the world's unit with the scale beside them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from evaluation.humans import metrics
+from evaluation.humans.synthetic import random_bodies
+from services.humans.stage import SPEC, main
+from services.humans.world_scale import metric_grid
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.humans import HumansFile, PeopleFile
+from shared.contracts.sfm import SfmSummary
+from shared.geometry.density_grid import DensityGrid, sample_density
+from shared.stage_context import SilentContext
+from tests.humans.test_humans_stage import CAMS, SHOTS, camera_frame, image_name, openpose_person, stage_run
+
+METRES_PER_UNIT = 0.25
+HEIGHT_M = 1.72  # the height prior's mean: the measured scale is then exact
+
+
+def build_scaled_scene(root: Path, body, metres_per_unit: float, reconstructed: bool = True) -> dict:
+    """Two people of the prior's height, filmed as in test_humans_stage; cameras.json in a world of
+    `metres_per_unit`, with an SfM report saying the cameras were reconstructed (`reconstructed`)."""
+    params = random_bodies(body, 2, seed=5, spread=0.6)
+    params.shape = body.shape_for_height(torch.full((2,), HEIGHT_M))
+    episode, out = root / "episode", root / "out"
+    frames, truth = [], {}
+    for shot, cam_key, t in SHOTS:
+        cam = CAMS[cam_key]
+        name = image_name(shot, t)
+        moved = params.detach()
+        moved.transl = moved.transl + torch.tensor([0.01 * t, 0.0, 0.0])
+        joints = body(moved).joints.double().numpy()
+        path = episode / "openpose" / f"{Path(name).with_suffix('')}_keypoints.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"version": 1.3, "people": [openpose_person(cam, j) for j in joints]}))
+        frames.append(camera_frame(name, shot, t, cam.with_world(cam.R, cam.t / metres_per_unit)))
+        truth[name] = joints  # metres
+    out.mkdir(parents=True)
+    (out / keys.CAMERAS).write_text(CamerasFile(frames=frames).to_json())
+    if reconstructed:
+        report = SfmSummary(artifacts=[], frames=len(frames), keyframes=len(frames), registered=len(frames),
+                            unregistered=[], points3d=0, mean_reprojection_error_px=0.5, matching_strategy="exhaustive",
+                            used_known_cameras=False)
+        (out / keys.SFM_REPORT).parent.mkdir(parents=True, exist_ok=True)
+        (out / keys.SFM_REPORT).write_text(report.model_dump_json())
+    return {"episode": episode, "out": out, "truth": truth}
+
+
+@pytest.fixture(scope="module")
+def scaled(body, tmp_path_factory):
+    scene = build_scaled_scene(tmp_path_factory.mktemp("world_scale"), body, METRES_PER_UNIT)
+    conf = SPEC.make_config({"keypoints": "openpose"})
+    summary = main(conf, stage_run(scene["out"], SilentContext(), scene["episode"]), body=body)
+    return {**scene, "summary": summary,
+            "humans": HumansFile.model_validate_json((scene["out"] / keys.HUMANS).read_text()),
+            "people": PeopleFile.model_validate_json((scene["out"] / keys.HUMANS_PEOPLE).read_text())}
+
+
+def test_the_stage_measures_the_worlds_unit_from_the_shot_change(scaled):
+    scale = scaled["humans"].world_scale
+    assert scale is not None and scale.source == "shot_changes" and scale.samples == 2
+    assert abs(scale.metres_per_unit / METRES_PER_UNIT - 1) < 0.03, scale
+    assert scaled["people"].world_scale == scale and scaled["summary"].world_scale == scale
+
+
+def test_people_land_in_metres_once_scaled_and_keep_their_height(scaled):
+    s = scaled["humans"].world_scale.metres_per_unit
+    for f in scaled["humans"].frames:
+        truth = scaled["truth"][f.image_name]
+        assert len(f.people) == 2
+        for p in f.people:
+            joints_m = np.asarray(p.joints_world) * s
+            err = min(float(metrics.mpjpe(joints_m, truth[k])) for k in range(2))
+            assert err < (0.04 if p.method == "multishot" else 0.2), (f.image_name, p.method, err)
+            assert p.reprojection_error_px < 8.0
+    for person in scaled["people"].people:
+        assert person.height_source == "shot_change" and abs(person.height_m - HEIGHT_M) < 0.03
+
+
+def test_the_body_parameters_rebuild_the_joints_in_the_worlds_unit(scaled, body):
+    from services.humans.exports import params_of
+
+    s = scaled["humans"].world_scale.metres_per_unit
+    fit = scaled["humans"].frames[0].people[0]
+    with torch.no_grad():
+        joints = body(params_of([fit], body.dtype, s)).joints[0].double().numpy() / s
+    assert np.allclose(joints, fit.joints_world, atol=1e-3)
+
+
+def test_supplied_cameras_are_taken_as_metric(body, tmp_path):
+    scene = build_scaled_scene(tmp_path, body, 1.0, reconstructed=False)
+    conf = SPEC.make_config({"keypoints": "openpose", "multishot": {"fit": {"stages": [{"iters": 1}]}},
+                             "monocular": {"n_yaw": 1, "flip": "off", "fit": {"stages": [{"iters": 1}]}}},
+                            preset="quick")
+    main(conf, stage_run(scene["out"], SilentContext(), scene["episode"]), body=body)
+    scale = HumansFile.model_validate_json((scene["out"] / keys.HUMANS).read_text()).world_scale
+    assert scale is not None and scale.source == "supplied_metric" and scale.metres_per_unit == 1.0
+
+
+def test_a_metric_grid_keeps_every_rays_opacity():
+    rng = np.random.default_rng(0)
+    grid = DensityGrid.from_box(np.zeros(3), np.ones(3), 0.1, rng.uniform(0, 5, (11, 11, 11)).astype(np.float32))
+    scaled_grid = metric_grid(grid, 2.5)
+    pts = rng.uniform(0.05, 0.95, (50, 3))
+    a = sample_density(grid, torch.as_tensor(pts, dtype=torch.float32)).numpy()
+    b = sample_density(scaled_grid, torch.as_tensor(2.5 * pts, dtype=torch.float32)).numpy()
+    assert np.allclose(b, a / 2.5, rtol=1e-4)  # density per metre: the same opacity over the 2.5x longer path
