@@ -175,11 +175,10 @@ class MonocularConfig(StrictModel):
     # Ground contact (needs the camera and support surfaces): one view gives depth only through the
     # body's size; a person whose feet are seen standing or sitting on the set's floor is pinned by
     # where the feet meet it. The weight replaces fit.weights.support; the initial depth puts the
-    # seen feet on the floor along their rays. Opt-in for now: it assumes the world is in metres (the body's
-    # size against the floor), while an SfM world has its own scale; on the synthetic pipeline test in SfM units
-    # it raised the median reprojection error from < 8 px to ~35 px. Until the stage rescales the world from
-    # people's heights at shot changes, turn it on where the cameras are metric (known cameras, the benches).
-    use_support: bool = False
+    # seen feet on the floor along their rays. It measures depth in metres: the stage fits in the metric world
+    # (services/humans/world_scale.py) and leaves it off where the world's scale is only assumed; the surfaces
+    # come from a trusted density grid or the SfM points (inputs.load_support).
+    use_support: bool = True
     support_weight: float = Field(1.0, ge=0.0)
     support: SupportConfig = Field(default_factory=SupportConfig)  # how the surfaces are found
     # Shape free and the feet held by a support: the floor measures the body's scale, so the height prior
