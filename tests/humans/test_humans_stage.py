@@ -61,9 +61,12 @@ def openpose_person(cam, joints: np.ndarray) -> dict:
     return {"pose_keypoints_2d": np.concatenate([b_xy, b_c[:, None]], 1).reshape(-1).tolist()}
 
 
-def build_scene(root: Path, body) -> dict:
-    """Episode folder with OpenPose files and an OUT store holding cameras.json; the truth."""
+def build_scene(root: Path, body, metres_per_unit: float = 1.0, height_m: float | None = None) -> dict:
+    """Episode folder with OpenPose files and an OUT store holding cameras.json; the truth (metres).
+    `metres_per_unit`: cameras.json's world unit, as an SfM world has its own; `height_m`: both people's height."""
     truth = random_bodies(body, 2, seed=11, spread=0.6)
+    if height_m is not None:
+        truth.shape = body.shape_for_height(torch.full((2,), height_m))
     episode, out = root / "episode", root / "out"
     frames, truth_joints = [], {}
     for shot, cam_key, t in SHOTS:
@@ -79,7 +82,7 @@ def build_scene(root: Path, body) -> dict:
         path = episode / "openpose" / f"{Path(name).with_suffix('')}_keypoints.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"version": 1.3, "people": people}).replace("NaN", "null"))
-        frames.append(camera_frame(name, shot, t, cam))
+        frames.append(camera_frame(name, shot, t, cam.with_world(cam.R, cam.t / metres_per_unit)))
         truth_joints[name] = {k: joints[p] for k, p in enumerate(order)}
     out.mkdir(parents=True)
     (out / keys.CAMERAS).write_text(CamerasFile(frames=frames).to_json())

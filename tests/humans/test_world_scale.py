@@ -4,7 +4,6 @@ the shot change, fits in metres and writes the people in the world's unit with t
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -12,53 +11,31 @@ import pytest
 import torch
 
 from evaluation.humans import metrics
-from evaluation.humans.synthetic import random_bodies
 from services.humans.stage import SPEC, main
 from services.humans.world_scale import metric_grid
 from shared.contracts import artifacts as keys
-from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.sfm import SfmSummary
 from shared.geometry.density_grid import DensityGrid, sample_density
 from shared.stage_context import SilentContext
-from tests.humans.test_humans_stage import CAMS, SHOTS, camera_frame, image_name, openpose_person, stage_run
+from tests.humans.test_humans_stage import build_scene, stage_run
 
 METRES_PER_UNIT = 0.25
 HEIGHT_M = 1.72  # the height prior's mean: the measured scale is then exact
 
 
-def build_scaled_scene(root: Path, body, metres_per_unit: float, reconstructed: bool = True) -> dict:
-    """Two people of the prior's height, filmed as in test_humans_stage; cameras.json in a world of
-    `metres_per_unit`, with an SfM report saying the cameras were reconstructed (`reconstructed`)."""
-    params = random_bodies(body, 2, seed=5, spread=0.6)
-    params.shape = body.shape_for_height(torch.full((2,), HEIGHT_M))
-    episode, out = root / "episode", root / "out"
-    frames, truth = [], {}
-    for shot, cam_key, t in SHOTS:
-        cam = CAMS[cam_key]
-        name = image_name(shot, t)
-        moved = params.detach()
-        moved.transl = moved.transl + torch.tensor([0.01 * t, 0.0, 0.0])
-        joints = body(moved).joints.double().numpy()
-        path = episode / "openpose" / f"{Path(name).with_suffix('')}_keypoints.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"version": 1.3, "people": [openpose_person(cam, j) for j in joints]}))
-        frames.append(camera_frame(name, shot, t, cam.with_world(cam.R, cam.t / metres_per_unit)))
-        truth[name] = joints  # metres
-    out.mkdir(parents=True)
-    (out / keys.CAMERAS).write_text(CamerasFile(frames=frames).to_json())
-    if reconstructed:
-        report = SfmSummary(artifacts=[], frames=len(frames), keyframes=len(frames), registered=len(frames),
-                            unregistered=[], points3d=0, mean_reprojection_error_px=0.5, matching_strategy="exhaustive",
-                            used_known_cameras=False)
-        (out / keys.SFM_REPORT).parent.mkdir(parents=True, exist_ok=True)
-        (out / keys.SFM_REPORT).write_text(report.model_dump_json())
-    return {"episode": episode, "out": out, "truth": truth}
+def reconstructed(out: Path) -> None:
+    """An SfM report saying the cameras were reconstructed (not supplied): their world has its own unit."""
+    report = SfmSummary(artifacts=[], frames=5, keyframes=5, registered=5, unregistered=[], points3d=0,
+                        mean_reprojection_error_px=0.5, matching_strategy="exhaustive", used_known_cameras=False)
+    (out / keys.SFM_REPORT).parent.mkdir(parents=True, exist_ok=True)
+    (out / keys.SFM_REPORT).write_text(report.model_dump_json())
 
 
 @pytest.fixture(scope="module")
 def scaled(body, tmp_path_factory):
-    scene = build_scaled_scene(tmp_path_factory.mktemp("world_scale"), body, METRES_PER_UNIT)
+    scene = build_scene(tmp_path_factory.mktemp("world_scale"), body, METRES_PER_UNIT, HEIGHT_M)
+    reconstructed(scene["out"])
     conf = SPEC.make_config({"keypoints": "openpose"})
     summary = main(conf, stage_run(scene["out"], SilentContext(), scene["episode"]), body=body)
     return {**scene, "summary": summary,
@@ -80,11 +57,11 @@ def test_people_land_in_metres_once_scaled_and_keep_their_height(scaled):
         assert len(f.people) == 2
         for p in f.people:
             joints_m = np.asarray(p.joints_world) * s
-            err = min(float(metrics.mpjpe(joints_m, truth[k])) for k in range(2))
+            err = float(metrics.mpjpe(joints_m, truth[p.detection]))
             assert err < (0.04 if p.method == "multishot" else 0.2), (f.image_name, p.method, err)
             assert p.reprojection_error_px < 8.0
     for person in scaled["people"].people:
-        assert person.height_source == "shot_change" and abs(person.height_m - HEIGHT_M) < 0.03
+        assert person.height_source == "shot_change" and abs(person.height_m / HEIGHT_M - 1) < 0.03  # as the scale
 
 
 def test_the_body_parameters_rebuild_the_joints_in_the_worlds_unit(scaled, body):
@@ -98,7 +75,7 @@ def test_the_body_parameters_rebuild_the_joints_in_the_worlds_unit(scaled, body)
 
 
 def test_supplied_cameras_are_taken_as_metric(body, tmp_path):
-    scene = build_scaled_scene(tmp_path, body, 1.0, reconstructed=False)
+    scene = build_scene(tmp_path, body, height_m=HEIGHT_M)
     conf = SPEC.make_config({"keypoints": "openpose", "multishot": {"fit": {"stages": [{"iters": 1}]}},
                              "monocular": {"n_yaw": 1, "flip": "off", "fit": {"stages": [{"iters": 1}]}}},
                             preset="quick")
