@@ -75,7 +75,17 @@ def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[l
     return changes
 
 
-def person_ids(changes: list[ShotChangeFit], local: Local) -> dict[tuple[int, int], int]:
+@dataclasses.dataclass(frozen=True)
+class ShotChangeMatches:
+    """The matches of one shot change (segment -> segment + 1) between detections of frame_a and frame_b."""
+
+    segment: int
+    frame_a: int
+    frame_b: int
+    matches: list[reid.Match]
+
+
+def person_ids(changes: Sequence[ShotChangeFit | ShotChangeMatches], local: Local) -> dict[tuple[int, int], int]:
     """(segment, track) -> person id over the episode: tracks matched at a shot change are one person."""
     links = [reid.ShotChangeLink(str(ch.segment), str(ch.segment + 1),
                                  tuple((local[(ch.frame_a, m.i)][1], local[(ch.frame_b, m.j)][1]) for m in ch.matches))

@@ -122,15 +122,15 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     # The fits run in metres: the world's scale from the people seen at shot changes (SfM cameras), or supplied.
     segments = identity.shot_segments(frames)
+    local = identity.track_within_segments(segments, people, conf.tracker)
     scale = world_scale.measure(model, conf.world_scale, conf.multishot.fit.prior.height_mean_m, store, segments,
-                                people, cams, calibrated, ctx)
+                                people, local, cams, calibrated, ctx)
     cams = world_scale.metric_cameras(cams, scale.metres_per_unit)
     structure = inputs.load_structure(conf, store, ctx, run.work_dir, scale.metres_per_unit)
     support = inputs.load_support(conf, store, ctx, run.work_dir, cams, scale)
 
     # Who is who: tracks within shots, matches at shot changes, one id per person.
     times = inputs.frame_times(frames)
-    local = identity.track_within_segments(segments, people, conf.tracker)
     t0 = time.perf_counter()
     changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55), calibrated)
     timings["multishot_s"] = time.perf_counter() - t0

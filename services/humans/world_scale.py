@@ -4,8 +4,10 @@ SfM cameras live in a world of arbitrary unit, while the body model, its height 
 tolerance are in metres. At each shot change between registered frames, the pairs of detections that
 triangulate consistently (`reid.triangulation_cost`, matched one to one under `max_pair_cost`) are one person
 seen twice: triangulated, their limb lengths are in world units; the same limbs of the body of the prior's mean
-height are in metres. Their ratio (median over the limbs) is one measurement; the estimate is the median over
-every such person and shot change. Supplied cameras are taken as metric; where nothing is seen from two views
+height are in metres. Their ratio (median over the limbs) is one measurement. The measurements are grouped by
+person (the within-shot tracks chained through those pairs), and the estimate is the median over the people of
+each one's median: every actor counts once, however many shot changes they are seen at, so the world is scaled
+to make the cast's typical height the prior's mean (a sitcom's few actors each differ from it by up to 15 %). Supplied cameras are taken as metric; where nothing is seen from two views
 the world is assumed metric (1.0), and the document says which (`WorldScale.source`).
 
 The fits then run in the metric world (the cameras' centres, the density grid and the SfM points scaled by
@@ -24,6 +26,7 @@ from services.humans import reid, skeleton
 from services.humans.body.interface import BodyModel
 from services.humans.cameras import Camera, triangulate_dlt
 from services.humans.config import WorldScaleConfig
+from services.humans.identity import Local, ShotChangeMatches, person_ids
 from shared.contracts import artifacts as keys
 from shared.contracts.humans import WorldScale
 from shared.contracts.keypoints import PersonKeypoints
@@ -40,6 +43,7 @@ SIZE_BONES: tuple[tuple[int, int], ...] = skeleton.BONES[:12]
 class ScaleSample:
     """One person triangulated at one shot change: metres per world unit, from `bones` limb lengths."""
 
+    segment: int  # the change is between segment and segment + 1
     frame_a: int
     frame_b: int
     detection_a: int
@@ -88,17 +92,24 @@ def shot_change_samples(model: BodyModel, conf: WorldScaleConfig, height_m: floa
         for m in reid.match(cost, conf.max_pair_cost):
             found = pair_scale(cams[ka], people[ka][m.i], cams[kb], people[kb][m.j], limbs, conf.min_bones)
             if found is not None:
-                out.append(ScaleSample(ka, kb, m.i, m.j, *found))
+                out.append(ScaleSample(s, ka, kb, m.i, m.j, *found))
     return out
 
 
-def from_samples(samples: Sequence[ScaleSample]) -> WorldScale | None:
-    """The median of the samples, with their relative spread (MAD / median); None without samples."""
+def from_samples(samples: Sequence[ScaleSample], local: Local) -> WorldScale | None:
+    """The median over the people of each person's median sample (people: the within-shot tracks `local` chained
+    through the samples' pairs), with the people's relative spread (MAD / median); None without samples."""
     if not samples:
         return None
-    values = np.array([s.metres_per_unit for s in samples])
+    changes = [ShotChangeMatches(s.segment, s.frame_a, s.frame_b, [reid.Match(s.detection_a, s.detection_b, 0.0)])
+               for s in samples]
+    person = person_ids(changes, local)
+    by_person: dict[int, list[float]] = {}
+    for s in samples:
+        by_person.setdefault(person[local[(s.frame_a, s.detection_a)]], []).append(s.metres_per_unit)
+    values = np.array([np.median(v) for v in by_person.values()])
     median = float(np.median(values))
-    return WorldScale(metres_per_unit=median, source="shot_changes", samples=len(values),
+    return WorldScale(metres_per_unit=median, source="shot_changes", samples=len(samples), people=len(values),
                       spread=float(np.median(np.abs(values - median)) / median))
 
 
@@ -125,12 +136,13 @@ def metric_grid(grid: DensityGrid, metres_per_unit: float) -> DensityGrid:
 
 
 def measure(model: BodyModel, conf: WorldScaleConfig, height_m: float, store: ObjectStore, segments: list[list[int]],
-            people: list[list[PersonKeypoints]], cams: Sequence[Camera], calibrated: Sequence[bool],
+            people: list[list[PersonKeypoints]], local: Local, cams: Sequence[Camera], calibrated: Sequence[bool],
             ctx: StageContext) -> WorldScale:
-    """The world's scale as the config asks (see module): measured, supplied metric, or assumed (warned)."""
+    """The world's scale as the config asks (see module): measured, supplied metric, or assumed (warned);
+    `local`: the within-shot tracks (identity.track_within_segments)."""
     if conf.source == "metric" or (conf.source == "auto" and not cameras_reconstructed(store)):
         return WorldScale(metres_per_unit=1.0, source="supplied_metric")
-    found = from_samples(shot_change_samples(model, conf, height_m, segments, people, cams, calibrated))
+    found = from_samples(shot_change_samples(model, conf, height_m, segments, people, cams, calibrated), local)
     if found is None:
         ctx.warn("no person was seen by two registered cameras at a shot change: the world's scale is unknown, "
                  "taken as 1 metre per unit (heights and monocular depths are uncertain; no ground contact)")

@@ -119,8 +119,9 @@ class WorldScale(StrictModel):
     source: Literal["shot_changes", "supplied_metric", "assumed"] = Field(
         description="shot_changes: measured from people seen by two registered cameras at shot changes; "
                     "supplied_metric: the cameras were supplied in metres; assumed: nothing measured it (1.0)")
-    samples: int = Field(0, ge=0, description="measurements the estimate is the median of")
-    spread: float | None = Field(None, ge=0.0, description="relative spread (MAD / median) of those measurements")
+    samples: int = Field(0, ge=0, description="measurements (a person seen at a shot change) the estimate is made of")
+    people: int | None = Field(None, ge=0, description="shot_changes: the people they come from (each counts once)")
+    spread: float | None = Field(None, ge=0.0, description="relative spread (MAD / median) over those people")
 
 
 class HumansFile(StrictModel):

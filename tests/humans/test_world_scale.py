@@ -12,7 +12,7 @@ import torch
 
 from evaluation.humans import metrics
 from services.humans.stage import SPEC, main
-from services.humans.world_scale import metric_grid
+from services.humans.world_scale import ScaleSample, from_samples, metric_grid
 from shared.contracts import artifacts as keys
 from shared.contracts.humans import HumansFile, PeopleFile
 from shared.contracts.sfm import SfmSummary
@@ -45,7 +45,7 @@ def scaled(body, tmp_path_factory):
 
 def test_the_stage_measures_the_worlds_unit_from_the_shot_change(scaled):
     scale = scaled["humans"].world_scale
-    assert scale is not None and scale.source == "shot_changes" and scale.samples == 2
+    assert scale is not None and scale.source == "shot_changes" and scale.samples == 2 and scale.people == 2
     assert abs(scale.metres_per_unit / METRES_PER_UNIT - 1) < 0.03, scale
     assert scaled["people"].world_scale == scale and scaled["summary"].world_scale == scale
 
@@ -92,3 +92,13 @@ def test_a_metric_grid_keeps_every_rays_opacity():
     a = sample_density(grid, torch.as_tensor(pts, dtype=torch.float32)).numpy()
     b = sample_density(scaled_grid, torch.as_tensor(2.5 * pts, dtype=torch.float32)).numpy()
     assert np.allclose(b, a / 2.5, rtol=1e-4)  # density per metre: the same opacity over the 2.5x longer path
+
+
+def test_every_person_counts_once_however_many_shot_changes_see_them():
+    # Four shots of two frames; person A (track 0 in every shot) is measured at all three changes, B (track 1) once.
+    local = {(k, d): (k // 2, d) for k in range(8) for d in range(2)}
+    samples = [ScaleSample(s, 2 * s + 1, 2 * s + 2, 0, 0, 0.30, 10) for s in range(3)]
+    samples.append(ScaleSample(0, 1, 2, 1, 1, 0.20, 10))
+    scale = from_samples(samples, local)
+    assert scale.samples == 4 and scale.people == 2
+    assert scale.metres_per_unit == pytest.approx(0.25)  # a plain median of the samples would say 0.30
