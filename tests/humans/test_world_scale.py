@@ -11,14 +11,17 @@ import pytest
 import torch
 
 from evaluation.humans import metrics
+from services.humans import inputs
+from services.humans.config import HumansStageConfig
 from services.humans.stage import SPEC, main
 from services.humans.world_scale import ScaleSample, from_samples, metric_grid
 from shared.contracts import artifacts as keys
-from shared.contracts.humans import HumansFile, PeopleFile
+from shared.contracts.humans import HumansFile, PeopleFile, WorldScale
 from shared.contracts.sfm import SfmSummary
 from shared.geometry.density_grid import DensityGrid, sample_density
 from shared.stage_context import SilentContext
-from tests.humans.test_humans_stage import build_scene, stage_run
+from shared.store.local import LocalStore
+from tests.humans.test_humans_stage import CAMS, build_scene, stage_run
 
 METRES_PER_UNIT = 0.25
 HEIGHT_M = 1.72  # the height prior's mean: the measured scale is then exact
@@ -102,3 +105,10 @@ def test_every_person_counts_once_however_many_shot_changes_see_them():
     scale = from_samples(samples, local)
     assert scale.samples == 4 and scale.people == 2
     assert scale.metres_per_unit == pytest.approx(0.25)  # a plain median of the samples would say 0.30
+
+
+def test_no_ground_contact_in_a_world_of_unknown_scale(tmp_path):
+    ctx = SilentContext()
+    got = inputs.load_support(HumansStageConfig(), LocalStore(tmp_path), ctx, tmp_path, list(CAMS.values()),
+                              WorldScale(metres_per_unit=1.0, source="assumed"))
+    assert got is None and any("scale is unknown" in w for w in ctx.warnings)
