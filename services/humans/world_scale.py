@@ -35,8 +35,21 @@ from shared.geometry.density_grid import DensityGrid
 from shared.stage_context import StageContext
 from shared.store.base import ObjectStore
 
-# Limbs and torso sides (skeleton.BONES without the face and feet, which are short and noisy in 2D).
+# Limbs and torso sides (skeleton.BONES without the face and feet, short and noisy in 2D): their lengths give a
+# body's size whatever its pose (a similarity onto the standing body shrinks a seated one by ~20 %).
 SIZE_BONES: tuple[tuple[int, int], ...] = skeleton.BONES[:12]
+
+
+def limb_scale(points: np.ndarray, reference: np.ndarray, min_bones: int = 4) -> tuple[float, int] | None:
+    """(median ratio of the SIZE_BONES lengths of `points` [23,3] to those of `reference` [23,3], bones used);
+    NaN joints are unknown; None with fewer than `min_bones` bones known."""
+    ratios = []
+    for i, j in SIZE_BONES:
+        ref = float(np.linalg.norm(reference[i] - reference[j]))
+        got = float(np.linalg.norm(points[i] - points[j]))
+        if np.isfinite(got) and got > 0 and ref > 0:
+            ratios.append(got / ref)
+    return (float(np.median(ratios)), len(ratios)) if len(ratios) >= min_bones else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,37 +65,30 @@ class ScaleSample:
     bones: int
 
 
-def reference_limbs(model: BodyModel, height_m: float) -> np.ndarray:
-    """Lengths (metres) of SIZE_BONES of the body of the given height at rest."""
+def reference_joints(model: BodyModel, height_m: float) -> np.ndarray:
+    """The rest joints [23,3] (metres) of the body of the given height."""
     with torch.no_grad():
-        canon = model.canonical_joints(model.shape_for_height(torch.tensor([height_m])))[0].double().numpy()
-    return np.array([np.linalg.norm(canon[a] - canon[b]) for a, b in SIZE_BONES])
+        return model.canonical_joints(model.shape_for_height(torch.tensor([height_m])))[0].double().numpy()
 
 
-def pair_scale(cam_a: Camera, a: PersonKeypoints, cam_b: Camera, b: PersonKeypoints, limbs_m: np.ndarray,
+def pair_scale(cam_a: Camera, a: PersonKeypoints, cam_b: Camera, b: PersonKeypoints, reference: np.ndarray,
                min_bones: int) -> tuple[float, int] | None:
-    """(metres per world unit, bones used) of one person seen in two calibrated views: the median ratio of the
-    reference limb lengths to the triangulated ones; None with fewer than `min_bones` limbs triangulated in front
-    of both cameras."""
-    ka, kb = a.xy(), b.xy()
-    both = (a.conf() > 0) & (b.conf() > 0)
+    """(metres per world unit, bones used) of one person seen in two calibrated views: the reference body's limb
+    lengths (metres) against the triangulated ones (limb_scale); None with fewer than `min_bones` limbs
+    triangulated in front of both cameras."""
     P = np.broadcast_to(np.stack([cam_a.P, cam_b.P]), (skeleton.NUM_JOINTS, 2, 3, 4))
-    pts = triangulate_dlt(P, np.stack([ka, kb], 1), np.stack([a.conf(), b.conf()], 1).clip(0, None))
-    ok = both & np.isfinite(pts).all(-1)
+    pts = triangulate_dlt(P, np.stack([a.xy(), b.xy()], 1), np.stack([a.conf(), b.conf()], 1).clip(0, None))
     safe = np.nan_to_num(pts)
-    ok &= (cam_a.to_camera(safe)[:, 2] > 0) & (cam_b.to_camera(safe)[:, 2] > 0)
-    ratios = [limbs_m[n] / np.linalg.norm(pts[i] - pts[j]) for n, (i, j) in enumerate(SIZE_BONES)
-              if ok[i] and ok[j] and np.linalg.norm(pts[i] - pts[j]) > 0]
-    if len(ratios) < min_bones:
-        return None
-    return float(np.median(ratios)), len(ratios)
+    ok = (a.conf() > 0) & (b.conf() > 0) & (cam_a.to_camera(safe)[:, 2] > 0) & (cam_b.to_camera(safe)[:, 2] > 0)
+    found = limb_scale(np.where(ok[:, None], pts, np.nan), reference, min_bones)
+    return None if found is None else (1.0 / found[0], found[1])
 
 
 def shot_change_samples(model: BodyModel, conf: WorldScaleConfig, height_m: float, segments: list[list[int]],
                         people: list[list[PersonKeypoints]], cams: Sequence[Camera], calibrated: Sequence[bool]
                         ) -> list[ScaleSample]:
     """One sample per person seen on both sides of a shot change between registered frames (see module)."""
-    limbs = reference_limbs(model, height_m)
+    reference = reference_joints(model, height_m)
     out = []
     for s in range(len(segments) - 1):
         ka, kb = segments[s][-1], segments[s + 1][0]
@@ -90,7 +96,7 @@ def shot_change_samples(model: BodyModel, conf: WorldScaleConfig, height_m: floa
             continue
         cost = reid.triangulation_cost(cams[ka], people[ka], cams[kb], people[kb], min_common=conf.min_bones)
         for m in reid.match(cost, conf.max_pair_cost):
-            found = pair_scale(cams[ka], people[ka][m.i], cams[kb], people[kb][m.j], limbs, conf.min_bones)
+            found = pair_scale(cams[ka], people[ka][m.i], cams[kb], people[kb][m.j], reference, conf.min_bones)
             if found is not None:
                 out.append(ScaleSample(s, ka, kb, m.i, m.j, *found))
     return out
