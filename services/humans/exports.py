@@ -8,7 +8,9 @@ the body fit. With the SMPL body model the fit is under `smpl` as the release ha
 default) it is under `anny` in the same spirit: `global_orient` (axis-angle) and `camera_translation`
 (metres) of the body root in the camera frame, `body_pose` (axis-angle per posed bone, flattened),
 `phenotype` (anny's six shape sliders). Both add the world-frame `world_orient` / `world_translation`
-of our parameters, `track_id` and `method`. `human_pairs.json` rows are `[img_a, idx_a, img_b, idx_b]`:
+of our parameters (the translation in the world's unit, as humans.json: `world_scale.metres_per_unit` turns it
+into metres), `track_id` and `method`. `camera_translation` is metres whatever the world's unit: the body is
+expressed in the metric world's camera frame. `human_pairs.json` rows are `[img_a, idx_a, img_b, idx_b]`:
 detection idx_a of img_a and idx_b of img_b are the same person across a shot change.
 """
 

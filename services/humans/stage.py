@@ -10,20 +10,23 @@ scheduling.py, documents.py):
    A frame SfM did not register is fitted uncalibrated (cameras.frame_views): its own camera frame, its
    intrinsics if supplied, else its shot's registered frames' focal, else the default field of view
    (monocular.focal_factor * max(width, height): 53° across the long side at the default 1.0).
-2. Frames in time order (`time_s` when every frame has one, else the cameras.json order); a shot
+2. The world's metric scale (world_scale.py): measured from the people triangulated at shot changes when SfM made
+   the cameras, else taken as metric; every fit below runs in metres (the cameras, the density grid and the SfM
+   points scaled), and the documents write positions back in the world's unit with `world_scale` beside them.
+3. Frames in time order (`time_s` when every frame has one, else the cameras.json order); a shot
    segment is a run of consecutive frames with the same shot id; a shot change is the last frame of
    one segment and the first of the next.
-3. Within each segment, detections are tracked frame to frame (`identity.track_within_segments`).
-4. At each shot change between calibrated frames, every candidate pair is fitted by multi-shot fitting and matched
+4. Within each segment, detections are tracked frame to frame (`identity.track_within_segments`).
+5. At each shot change between calibrated frames, every candidate pair is fitted by multi-shot fitting and matched
    by the Hungarian algorithm with a no-match threshold (`humans/reid.json`); matches merge the
    segments' tracks into one id per person (`reid.assign_identities`). Matched detections keep their
    multi-shot fit; the pair's shape is the person's shape estimate there.
-5. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
+6. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
    from the nearest shot change where the track was matched (free shape when there is none),
    E_structure from the density grid when there is one, and the ground contact on the support surfaces
    (floor and furniture tops from the density grid, else the floor of the SfM points); E_structure and the
    ground contact on calibrated frames only (an uncalibrated frame's fit is in its own camera frame).
-6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
+7. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/report.json`, and `humans/humans.json` last (its presence means the stage finished).
 """
 
