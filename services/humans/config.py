@@ -38,6 +38,8 @@ class WorldScaleConfig(StrictModel):
     # person's size (reid.triangulation_cost; unit-free) and it is the pair's one-to-one best.
     max_pair_cost: float = Field(0.05, gt=0.0)
     min_bones: int = Field(4, ge=1)  # limbs triangulated in front of both cameras for one measurement
+    # Limb length ratios (triangulated / reference) spread more than this (MAD / median): not one person.
+    max_limb_spread: float = Field(0.15, gt=0.0)
 
 
 class HumansStageConfig(StrictModel):

@@ -40,16 +40,19 @@ from shared.store.base import ObjectStore
 SIZE_BONES: tuple[tuple[int, int], ...] = skeleton.BONES[:12]
 
 
-def limb_scale(points: np.ndarray, reference: np.ndarray, min_bones: int = 4) -> tuple[float, int] | None:
-    """(median ratio of the SIZE_BONES lengths of `points` [23,3] to those of `reference` [23,3], bones used);
-    NaN joints are unknown; None with fewer than `min_bones` bones known."""
+def limb_scale(points: np.ndarray, reference: np.ndarray, min_bones: int = 4) -> tuple[float, int, float] | None:
+    """(median ratio of the SIZE_BONES lengths of `points` [23,3] to those of `reference` [23,3], bones used,
+    their relative spread: MAD / median); NaN joints are unknown; None with fewer than `min_bones` bones known."""
     ratios = []
     for i, j in SIZE_BONES:
         ref = float(np.linalg.norm(reference[i] - reference[j]))
         got = float(np.linalg.norm(points[i] - points[j]))
         if np.isfinite(got) and got > 0 and ref > 0:
             ratios.append(got / ref)
-    return (float(np.median(ratios)), len(ratios)) if len(ratios) >= min_bones else None
+    if len(ratios) < min_bones:
+        return None
+    median = float(np.median(ratios))
+    return median, len(ratios), float(np.median(np.abs(np.array(ratios) / median - 1)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,16 +75,19 @@ def reference_joints(model: BodyModel, height_m: float) -> np.ndarray:
 
 
 def pair_scale(cam_a: Camera, a: PersonKeypoints, cam_b: Camera, b: PersonKeypoints, reference: np.ndarray,
-               min_bones: int) -> tuple[float, int] | None:
+               conf: WorldScaleConfig) -> tuple[float, int] | None:
     """(metres per world unit, bones used) of one person seen in two calibrated views: the reference body's limb
     lengths (metres) against the triangulated ones (limb_scale); None with fewer than `min_bones` limbs
-    triangulated in front of both cameras."""
+    triangulated in front of both cameras, or limbs that disagree by more than `max_limb_spread` (two different
+    people triangulate into no body: 48 % on a wrong pair of the pipeline test, 5 % on true pairs of BlazePose)."""
     P = np.broadcast_to(np.stack([cam_a.P, cam_b.P]), (skeleton.NUM_JOINTS, 2, 3, 4))
     pts = triangulate_dlt(P, np.stack([a.xy(), b.xy()], 1), np.stack([a.conf(), b.conf()], 1).clip(0, None))
     safe = np.nan_to_num(pts)
     ok = (a.conf() > 0) & (b.conf() > 0) & (cam_a.to_camera(safe)[:, 2] > 0) & (cam_b.to_camera(safe)[:, 2] > 0)
-    found = limb_scale(np.where(ok[:, None], pts, np.nan), reference, min_bones)
-    return None if found is None else (1.0 / found[0], found[1])
+    found = limb_scale(np.where(ok[:, None], pts, np.nan), reference, conf.min_bones)
+    if found is None or found[2] > conf.max_limb_spread:
+        return None
+    return 1.0 / found[0], found[1]
 
 
 def shot_change_samples(model: BodyModel, conf: WorldScaleConfig, height_m: float, segments: list[list[int]],
@@ -96,7 +102,7 @@ def shot_change_samples(model: BodyModel, conf: WorldScaleConfig, height_m: floa
             continue
         cost = reid.triangulation_cost(cams[ka], people[ka], cams[kb], people[kb], min_common=conf.min_bones)
         for m in reid.match(cost, conf.max_pair_cost):
-            found = pair_scale(cams[ka], people[ka][m.i], cams[kb], people[kb][m.j], reference, conf.min_bones)
+            found = pair_scale(cams[ka], people[ka][m.i], cams[kb], people[kb][m.j], reference, conf)
             if found is not None:
                 out.append(ScaleSample(s, ka, kb, m.i, m.j, *found))
     return out

@@ -112,3 +112,15 @@ def test_no_ground_contact_in_a_world_of_unknown_scale(tmp_path):
     got = inputs.load_support(HumansStageConfig(), LocalStore(tmp_path), ctx, tmp_path, list(CAMS.values()),
                               WorldScale(metres_per_unit=1.0, source="assumed"))
     assert got is None and any("scale is unknown" in w for w in ctx.warnings)
+
+
+def test_two_different_people_do_not_measure_the_scale(body):
+    from evaluation.humans.synthetic import person_from_joints, random_bodies
+    from services.humans.world_scale import pair_scale, reference_joints
+
+    joints = body(random_bodies(body, 2, seed=3)).joints.double().numpy()
+    a, b = CAMS["a"], CAMS["b"]
+    ref, conf = reference_joints(body, HEIGHT_M), HumansStageConfig().world_scale
+    same = pair_scale(a, person_from_joints(a, joints[0]), b, person_from_joints(b, joints[0]), ref, conf)
+    assert same is not None and same[1] == 12
+    assert pair_scale(a, person_from_joints(a, joints[0]), b, person_from_joints(b, joints[1]), ref, conf) is None
