@@ -10,20 +10,23 @@ scheduling.py, documents.py):
    A frame SfM did not register is fitted uncalibrated (cameras.frame_views): its own camera frame, its
    intrinsics if supplied, else its shot's registered frames' focal, else the default field of view
    (monocular.focal_factor * max(width, height): 53° across the long side at the default 1.0).
-2. Frames in time order (`time_s` when every frame has one, else the cameras.json order); a shot
+2. The world's metric scale (world_scale.py): measured from the people triangulated at shot changes when SfM made
+   the cameras, else taken as metric; every fit below runs in metres (the cameras, the density grid and the SfM
+   points scaled), and the documents write positions back in the world's unit with `world_scale` beside them.
+3. Frames in time order (`time_s` when every frame has one, else the cameras.json order); a shot
    segment is a run of consecutive frames with the same shot id; a shot change is the last frame of
    one segment and the first of the next.
-3. Within each segment, detections are tracked frame to frame (`identity.track_within_segments`).
-4. At each shot change between calibrated frames, every candidate pair is fitted by multi-shot fitting and matched
+4. Within each segment, detections are tracked frame to frame (`identity.track_within_segments`).
+5. At each shot change between calibrated frames, every candidate pair is fitted by multi-shot fitting and matched
    by the Hungarian algorithm with a no-match threshold (`humans/reid.json`); matches merge the
    segments' tracks into one id per person (`reid.assign_identities`). Matched detections keep their
    multi-shot fit; the pair's shape is the person's shape estimate there.
-5. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
+6. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
    from the nearest shot change where the track was matched (free shape when there is none),
    E_structure from the density grid when there is one, and the ground contact on the support surfaces
    (floor and furniture tops from the density grid, else the floor of the SfM points); E_structure and the
    ground contact on calibrated frames only (an uncalibrated frame's fit is in its own camera frame).
-6. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
+7. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/scene.glb` (set, cameras and the busiest calibrated frame's people; exports.py),
    `humans/report.json`, and `humans/humans.json` last (its presence means the stage finished).
 """
@@ -36,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from services.humans import documents, exports, identity, inputs, scheduling, skeleton
+from services.humans import documents, exports, identity, inputs, scheduling, skeleton, world_scale
 from services.humans.body.anny import AnnyBody, AnnyConfig
 from services.humans.body.interface import BodyModel
 from services.humans.body.smpl import SmplBody, SmplConfig
@@ -45,7 +48,7 @@ from services.humans.config import HUMANS_PRESETS, HumansStageConfig
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
-from shared.contracts.humans import HumansFile
+from shared.contracts.humans import HumansFile, WorldScale
 from shared.contracts.jobs import Stage
 from shared.contracts.keypoints import KeypointsFile
 from shared.errors import InputError, MissingArtifact
@@ -65,6 +68,8 @@ class HumansSummary(StageSummary):
     monocular_fits: int
     unfitted: int
     structure_term: bool
+    support: bool = False  # monocular fits placed with their ground contact
+    world_scale: WorldScale | None = None
     keypoint_source: str
     timings_s: dict[str, float] = {}
 
@@ -111,8 +116,6 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
         ctx.warn(f"{calibrated.count(False)} of {len(frames)} frames have no registered camera: their people are "
                  f"fitted in their own camera frame (focal from: {', '.join(sources)}) and marked calibrated: false")
     index = store.get_model(keys.FRAMES_INDEX, FrameIndex) if store.exists(keys.FRAMES_INDEX) else None
-    structure = inputs.load_structure(conf, store, ctx, run.work_dir)
-    support = inputs.load_support(conf, store, ctx, run.work_dir, cams)
 
     found, t_kp = inputs.episode_keypoints(conf.keypoints, run.episode_dir, store, frames, index, ScaledContext(ctx, 0.0, 0.3))
     timings.update(t_kp)
@@ -122,10 +125,17 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     people = [inputs.pinhole_people(kp.people, f) for kp, f in zip(kp_frames, frames)]
     raise_if_cancelled(ctx)
 
-    # Who is who: tracks within shots, matches at shot changes, one id per person.
+    # The fits run in metres: the world's scale from the people seen at shot changes (SfM cameras), or supplied.
     segments = identity.shot_segments(frames)
-    times = inputs.frame_times(frames)
     local = identity.track_within_segments(segments, people, conf.tracker)
+    scale = world_scale.measure(model, conf.world_scale, conf.multishot.fit.prior.height_mean_m, store, segments,
+                                people, local, cams, calibrated, ctx)
+    world_cams, cams = cams, world_scale.metric_cameras(cams, scale.metres_per_unit)
+    structure = inputs.load_structure(conf, store, ctx, run.work_dir, scale.metres_per_unit)
+    support = inputs.load_support(conf, store, ctx, run.work_dir, cams, scale)
+
+    # Who is who: tracks within shots, matches at shot changes, one id per person.
+    times = inputs.frame_times(frames)
     t0 = time.perf_counter()
     changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55), calibrated)
     timings["multishot_s"] = time.perf_counter() - t0
@@ -149,14 +159,17 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     raise_if_cancelled(ctx)
     ctx.progress(0.92, "writing the people")
-    frames_out, unfitted = documents.frame_documents(frames, kp_frames, fits, person_of, views, ctx)
+    frames_out, unfitted = documents.frame_documents(frames, kp_frames, fits, person_of, views, ctx,
+                                                     scale.metres_per_unit)
     reid_doc = documents.reid_file(conf, changes, frames, local, ids)
-    people_doc = documents.people_file(frames_out, shapes)
+    people_doc = documents.people_file(frames_out, shapes, scale)
     humans_doc = HumansFile(
         body_model=type(model).__name__, joint_names=list(skeleton.JOINT_NAMES), pose_bones=list(model.pose_names),
-        shape_names=list(model.shape_names), structure_term=structure is not None, frames=frames_out,
+        shape_names=list(model.shape_names), structure_term=structure is not None, world_scale=scale,
+        frames=frames_out,
     )
-    cam_by_name = {f.image_name: c for f, c in zip(frames, cams)}
+    # the world's unit, as cameras.json: the release exports scale it themselves (exports.fit_scale, colmap_rescale)
+    cam_by_name = {f.image_name: c for f, c in zip(frames, world_cams)}
     store.put_json(keys.HUMANS_REID, reid_doc)
     store.put_json(keys.HUMANS_PEOPLE, people_doc)
     store.put_json(keys.EXPORT_HUMAN_DATA, exports.human_data(frames_out, found, cam_by_name, model,
@@ -178,7 +191,8 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
         frames=len(frames), uncalibrated_frames=calibrated.count(False), detections=sum(len(p) for p in people), detections_skipped=skipped,
         shot_changes=len(changes), matches=sum(len(c.matches) for c in changes), people=len(people_doc.people),
         multishot_fits=multishot_fits, monocular_fits=sum(len(f.people) for f in frames_out) - multishot_fits,
-        unfitted=unfitted, structure_term=structure is not None, keypoint_source=conf.keypoints.source,
+        unfitted=unfitted, structure_term=structure is not None, support=support is not None, world_scale=scale,
+        keypoint_source=conf.keypoints.source,
         timings_s={k: round(v, 4) for k, v in timings.items()},
     )
     store.put_json(keys.HUMANS_REPORT, summary)
