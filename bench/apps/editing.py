@@ -131,7 +131,7 @@ def run(args) -> dict:
         unlit = truth_set_renderer(truth)(tcam.K, tcam.camtoworld, tcam.width, tcam.height).rgb
         background = truth_set_renderer(truth, frame_light(scene.image, unlit, labels == 0))(
             tcam.K, tcam.camtoworld, tcam.width, tcam.height).rgb
-        fitted = body_meshes(body, scene.people)
+        fitted = body_meshes(body, scene.people, scene.world_scale)
         true_meshes = truth_people(truth, tf, body)
         true_in_sfm: list[Mesh] = [(to_sfm(sim, v), f) for v, f in true_meshes]
         bodies = people_depths(scene.camera, fitted)
@@ -181,7 +181,7 @@ def run(args) -> dict:
             continue
         # speed: one removal and one insertion at 640x360, NeRF and body model loaded
         big = scaled(scene, *args.speed_size)
-        big_fitted = body_meshes(body, big.people)
+        big_fitted = body_meshes(body, big.people, big.world_scale)
         if big.people:
             t0 = time.perf_counter()
             remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,

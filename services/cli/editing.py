@@ -102,7 +102,7 @@ def _cmd_orbit_people(args: argparse.Namespace) -> int:
     humans = read_humans(store)
     people = frame_people(humans, args.frame)
     loaded = _loaded_nerf(out)
-    meshes = body_meshes(build_body_model(humans.body_model), people) if people else []
+    meshes = body_meshes(build_body_model(humans.body_model), people, humans.world_scale) if people else []
     path = people_orbit_video(nerf_set_renderer(loaded.model, None), cameras, loaded.model.scene_box.center, meshes,
                               [p.track_id for p in people], Path(args.out), args.frames, args.width)
     print(f"wrote {path} ({len(people)} people of {args.frame})")

@@ -128,7 +128,7 @@ def track_index(people: list[PersonFit], track_id: int, image_name: str) -> int:
 def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyModel], render: SetRenderer
                ) -> np.ndarray:
     """The edited frame (uint8 RGB). `body()` gives the body model; it is asked for only where the frame has people."""
-    meshes = body_meshes(body(), scene.people) if scene.people else []
+    meshes = body_meshes(body(), scene.people, scene.world_scale) if scene.people else []
     if isinstance(request, RemovePerson):
         target = track_index(scene.people, request.track_id, scene.frame.image_name)
         return remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,

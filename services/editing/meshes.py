@@ -10,7 +10,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from services.humans.body.interface import BodyModel
-from services.humans.exports import mesh_vertices
+from services.humans.exports import mesh_vertices, metres_per_unit
 from shared.contracts.editing import MeshObject, ObjectPose, PrimitiveObject
 from shared.contracts.humans import PersonFit, WorldScale
 from shared.errors import InputError
@@ -70,12 +70,13 @@ def posed_object(mesh: Mesh, pose: ObjectPose, world_scale: WorldScale | None = 
     return verts, mesh[1]
 
 
-def body_meshes(body: BodyModel, fits: list[PersonFit]) -> list[Mesh]:
-    """World meshes of fitted people (the body model's vertices and faces)."""
+def body_meshes(body: BodyModel, fits: list[PersonFit], scale: WorldScale | None) -> list[Mesh]:
+    """World meshes of fitted people (the body model's vertices and faces), in the world's unit: the metric bodies
+    placed by humans.json's `world_scale`."""
     if not fits:
         return []
     faces = np.asarray(body.faces, np.int64)
-    return [(v, faces) for v in mesh_vertices(body, fits)]
+    return [(v, faces) for v in mesh_vertices(body, fits, metres_per_unit(scale))]
 
 
 def flat_colours(mesh: Mesh, rgb: tuple[int, int, int]) -> np.ndarray:

@@ -177,7 +177,7 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
                             appearance_of(loaded.model, index), svc.settings.render_band_pixels, deadline)
         if people and humans is not None:
             camera = PinholeCamera(request.K(), request.c2w(), request.width, request.height)
-            meshes = body_meshes(body_model(svc, humans.body_model), people)
+            meshes = body_meshes(body_model(svc, humans.body_model), people, humans.world_scale)
             view = with_people(view, camera, meshes, [p.track_id for p in people])
     image = depth_png16(view.depth) if request.output == "depth" else cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
     ok, png = cv2.imencode(".png", image)
