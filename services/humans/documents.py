@@ -22,17 +22,22 @@ from shared.store.base import ObjectStore
 
 
 def person_fit(fit: FittedDetection, track_id: int, detection: int, person: PersonKeypoints, cam: Camera,
-               calibrated: bool = True) -> PersonFit | None:
+               calibrated: bool = True, metres_per_unit: float = 1.0) -> PersonFit | None:
+    """The document of one fit made in the metric world, its positions written in the world's unit (`cam`: the
+    frame's camera in the world's unit). An uncalibrated frame's fit stays in its own metric camera frame
+    (exports.fit_scale reads it so)."""
     p = fit.params
     values = [fit.joints, p.pose.numpy(), p.orient.numpy(), p.transl.numpy(), p.shape.numpy()]
     if not all(np.all(np.isfinite(v)) for v in values) or not np.isfinite(fit.reproj_px) or not fit.height > 0:
         return None
+    unit = metres_per_unit if calibrated else 1.0
+    joints = fit.joints / unit
     return PersonFit(
         track_id=track_id, detection=detection, box=person.box,
         keypoints=np.concatenate([person.xy(), person.conf()[:, None]], 1).round(3).tolist(),
-        params=BodyParameters(orient=p.orient[0].tolist(), transl=p.transl[0].tolist(), pose=p.pose[0].tolist(),
-                              shape=p.shape[0].tolist()),
-        joints_world=fit.joints.round(5).tolist(), joints_camera=cam.to_camera(fit.joints).round(5).tolist(),
+        params=BodyParameters(orient=p.orient[0].tolist(), transl=(p.transl[0] / unit).tolist(),
+                              pose=p.pose[0].tolist(), shape=p.shape[0].tolist()),
+        joints_world=joints.round(5).tolist(), joints_camera=cam.to_camera(joints).round(5).tolist(),
         height_m=fit.height, reprojection_error_px=max(fit.reproj_px, 0.0), cost=max(fit.cost, 0.0),
         method=fit.method, shape_from=fit.shape_from, calibrated=calibrated, flipped=fit.flipped,
         support_gap_m=None if fit.support_gap_m is None or not np.isfinite(fit.support_gap_m) else round(fit.support_gap_m, 4),
@@ -40,9 +45,10 @@ def person_fit(fit: FittedDetection, track_id: int, detection: int, person: Pers
 
 
 def frame_documents(frames: list[CameraFrame], kp_frames: list[KeypointFrame], fits: dict[tuple[int, int], FittedDetection],
-                    person_id: dict[tuple[int, int], int], views: list[FrameView], ctx: StageContext
-                    ) -> tuple[list[FrameHumans], int]:
-    """The people of every frame (humans.json's frames) and how many detections had no usable fit."""
+                    person_id: dict[tuple[int, int], int], views: list[FrameView], ctx: StageContext,
+                    metres_per_unit: float = 1.0) -> tuple[list[FrameHumans], int]:
+    """The people of every frame (humans.json's frames) and how many detections had no usable fit; `fits` made in
+    the metric world, `views` in the world's unit."""
     frames_out: list[FrameHumans] = []
     unfitted = 0
     for k, frame in enumerate(frames):
@@ -51,7 +57,7 @@ def frame_documents(frames: list[CameraFrame], kp_frames: list[KeypointFrame], f
                          focal_px=view.focal_px, focal_source=view.focal_source,
                          skipped=[f"#{s.index}: {s.reason}" for s in kp_frames[k].skipped])
         for d, person in enumerate(kp_frames[k].people):
-            pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, view.camera, view.calibrated)
+            pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, view.camera, view.calibrated, metres_per_unit)
             if pf is None:
                 unfitted += 1
                 fh.skipped.append(f"detection {d}: the fit did not converge to finite values")
@@ -78,7 +84,7 @@ def reid_file(conf: HumansStageConfig, changes: list[ShotChangeFit], frames: lis
     return ReidFile(mode=conf.multishot.mode, threshold=conf.no_match_threshold, shot_changes=out)
 
 
-def people_file(frames_out: list[FrameHumans], shapes: dict[int, list]) -> PeopleFile:
+def people_file(frames_out: list[FrameHumans], shapes: dict[int, list], scale: WorldScale | None = None) -> PeopleFile:
     seen: dict[int, list[tuple[FrameHumans, PersonFit]]] = {}
     for fh in frames_out:
         for p in fh.people:
@@ -100,7 +106,7 @@ def people_file(frames_out: list[FrameHumans], shapes: dict[int, list]) -> Peopl
         people.append(Person(track_id=tid, frames=len(items), first_frame=items[0][0].image_name,
                              last_frame=items[-1][0].image_name, shots=shots, height_m=height, height_source=source,
                              shape=shape, shot_changes_matched=len(entries)))
-    return PeopleFile(people=people)
+    return PeopleFile(world_scale=scale, people=people)
 
 
 def write_meshes(model: BodyModel, conf: HumansStageConfig, outputs: ObjectStore, frames_out: list[FrameHumans],
