@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -23,28 +22,16 @@ from bench.common import write_result
 from bench.nerf.competitor import competing_process
 from evaluation.episode import score_episode
 from services.pipeline.embedded import run_embedded
+from shared.store.local import linked_copy
 from shared.synthetic.sitcom.generate import load_truth
 
 STAGE_OUTPUTS = ("nerf", "humans", "analytics")  # left out of the copy: the nerf stage runs again, alone
 
 
-def link_tree(src: Path, dest: Path) -> None:
-    """`src` without the stage outputs above, hard-linked where the file system allows (the store writes by rename,
-    so a linked file is never changed in place)."""
-    def copy(a: str, b: str) -> None:
-        try:
-            os.link(a, b)
-        except OSError:
-            shutil.copy2(a, b)
-
-    shutil.copytree(src, dest, copy_function=copy, ignore=lambda d, names: [
-        n for n in names if Path(d) == src and n in STAGE_OUTPUTS])
-
-
 def train_and_score(demo: Path, work: Path, loaded: bool) -> dict:
     report = json.loads((demo / "demo_report.json").read_text())
     truth_path = demo / "truth" / "truth.json"
-    link_tree(demo / "result", work)
+    linked_copy(demo / "result", work, leave_out=STAGE_OUTPUTS)
     t0 = time.perf_counter()
     with competing_process(loaded):
         run_embedded(demo / "episode", work, ["nerf"], options=report["options"], progress=False)

@@ -19,7 +19,6 @@ Tables (issue 12):
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import traceback
@@ -45,6 +44,7 @@ from services.humans.exports import openpose_body25
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, ReidFile
+from shared.store.local import linked_copy
 from shared.contracts.jobs import Stage
 from shared.contracts.keypoints import KeypointsFile
 from shared.contracts.synthetic_truth import SyntheticTruth
@@ -118,16 +118,8 @@ def write_openpose(keypoints: KeypointsFile, folder: Path) -> int:
     return n
 
 
-def _link_or_copy(src: str, dst: str) -> None:
-    try:
-        os.link(src, dst)
-    except OSError:  # another file system
-        shutil.copy2(src, dst)
-
-
 def _linked_copy(src: Path, dst: Path) -> None:
-    shutil.rmtree(dst, ignore_errors=True)
-    shutil.copytree(src, dst, copy_function=_link_or_copy)
+    linked_copy(src, dst)
     for key in (keys.HUMANS, keys.HUMANS_KEYPOINTS, keys.HUMANS_REID, keys.HUMANS_PEOPLE, keys.HUMANS_REPORT):
         (dst / key).unlink(missing_ok=True)  # a fresh run, and a failed one leaves no stale answer
 

@@ -129,3 +129,18 @@ class LocalStore(ObjectStore):
     def ping(self) -> None:
         if not os.access(self.root, os.W_OK):
             raise OSError(f"store root {self.root} is not writable")
+
+
+def linked_copy(src: Path, dst: Path, leave_out: tuple[str, ...] = ()) -> None:
+    """A copy of the local store folder `src` at `dst` (replaced), its files hard-linked where the file system
+    allows: the store writes by rename, so a linked file is never changed in place. `leave_out`: top-level names
+    not copied."""
+    def link_or_copy(a: str, b: str) -> None:
+        try:
+            os.link(a, b)
+        except OSError:  # another file system
+            shutil.copy2(a, b)
+
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(src, dst, copy_function=link_or_copy,
+                    ignore=lambda d, names: [n for n in names if Path(d) == Path(src) and n in leave_out])

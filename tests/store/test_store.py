@@ -193,3 +193,18 @@ def test_local_readers_never_see_partial_objects(tmp_path: Path):
     assert seen, "reader never ran"
     for sig in seen:
         assert sig[0] == sig[1] and int.from_bytes(sig[2:], "big") == 2_000_000
+
+
+def test_a_linked_copy_shares_the_files_leaves_out_what_is_named_and_replaces_the_target(tmp_path):
+    from shared.store.local import linked_copy
+
+    src = LocalStore(tmp_path / "src")
+    src.put_bytes("cameras.json", b"{}")
+    src.put_bytes("nerf/checkpoint.pt", b"x")
+    (tmp_path / "dst").mkdir()
+    (tmp_path / "dst" / "stale.txt").write_text("old")
+    linked_copy(tmp_path / "src", tmp_path / "dst", leave_out=("nerf",))
+    assert sorted(p.name for p in (tmp_path / "dst").iterdir()) == ["cameras.json"]
+    assert (tmp_path / "dst" / "cameras.json").stat().st_ino == (tmp_path / "src" / "cameras.json").stat().st_ino
+    LocalStore(tmp_path / "dst").put_bytes("cameras.json", b"{\"new\": 1}")  # the store replaces, never edits in place
+    assert src.get_bytes("cameras.json") == b"{}"
