@@ -1,11 +1,11 @@
 """Speed of the analytics stage (gaze + cinematography) on a 1,000-frame humans.json, one torch thread.
 
 The 1,000 frames are a real result's frames repeated under new names (default: the quick demo's store,
-/work/runs/demo_quick/result): each repetition renames its frames and shots, so the episode has as many cuts per
+out/demo/result): each repetition renames its frames and shots, so the episode has as many cuts per
 frame as the source. Its cameras.json, density grid and SfM points come along. Times the stage's `main` as the
 worker runs it (the body model built inside), then again with a body model already built, and its parts.
 
-    python -m bench.apps.analytics_speed --result /work/runs/demo_quick/result --frames 1000
+    python -m bench.apps.analytics_speed --result out/demo/result --frames 1000
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ def run_once(store_dir: Path, body: AnnyBody | None, plots: bool) -> tuple[float
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--result", default="/work/runs/demo_quick/result", help="a finished store with humans.json")
+    ap.add_argument("--result", default="out/demo/result",
+                    help="a finished store with humans.json (default: the README's `sitcoms3d demo --out out/demo`)")
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/analytics_speed.json)")
     args = ap.parse_args()

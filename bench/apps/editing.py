@@ -11,7 +11,7 @@
   (a convenient input: isolates the NeRF and the masks from the body fits).
 * Time of one edit on the frame scaled to 640x360 (camera scaled with it), NeRF and body model already loaded.
 
-    python -m bench.apps.editing --demo /work/runs/demo_quick --work /tmp/edit_bench --nerf-steps 3000
+    python -m bench.apps.editing --demo out/demo --nerf-steps 3000
 
 `--nerf-steps N` retrains the NeRF on a copy of the demo's result (the quick demo's is 300 steps at 1/8 size);
 0 uses it as it is.
@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bench.common import write_result
+from bench.common import RESULTS, write_result
 from evaluation.episode.editing import (frame_labels, frame_light, frame_set_depth, mask_iou, psnr_inside,
                                         truth_camera, truth_people, truth_set_renderer)
 from evaluation.episode.score import align_cameras
@@ -100,13 +100,13 @@ def run(args) -> dict:
     from services.humans.body.anny import AnnyBody
     from services.nerf.export import appearance_of
     from services.nerf.trainer import load_checkpoint
-    from shared.store.local import LocalStore
+    from shared.store.local import LocalStore, linked_copy
     from shared.synthetic.sitcom.generate import load_truth
 
     demo, work = Path(args.demo), Path(args.work)
     result = work / "result"
     if not result.exists():
-        shutil.copytree(demo / "result", result)
+        linked_copy(demo / "result", result)
     train_s = None
     if args.nerf_steps and not (result / "nerf_retrained").exists():
         train_s = retrain_nerf(demo, result, args.nerf_steps, args.nerf_downscale)
@@ -226,7 +226,8 @@ def summary(out: dict) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", required=True, help="a finished demo folder (episode/, truth/, result/)")
-    ap.add_argument("--work", default="/tmp/edit_bench", help="where the copy of result/ goes")
+    ap.add_argument("--work", default=str(RESULTS / "editing_work"),
+                    help="where the (hard-linked) copy of result/ goes, kept for reruns")
     ap.add_argument("--nerf-steps", type=int, default=0, help="retrain the copy's NeRF for this many steps (0: no)")
     ap.add_argument("--nerf-downscale", type=float, default=2.0)
     ap.add_argument("--frames", type=int, default=0, help="at most this many frames (0: all with people)")
