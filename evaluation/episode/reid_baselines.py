@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import cv2
 import numpy as np
 
 from evaluation.episode.score import ReidScore, score_reid_matches
@@ -20,16 +19,13 @@ from shared.contracts import artifacts as keys
 from shared.contracts.keypoints import KeypointFrame, KeypointsFile
 from shared.contracts.synthetic_truth import SyntheticTruth
 from shared.store.base import ObjectStore
+from services.humans.keypoints.sources import decode_rgb
 
 Matcher = Callable[[str, KeypointFrame, str, KeypointFrame], list[tuple[int, int]]]
 
 
 def _rgb(store: ObjectStore, image_name: str) -> np.ndarray:
-    data = np.frombuffer(store.get_bytes(keys.FRAMES_PREFIX + image_name), np.uint8)
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"frame {image_name} in the store is not an image")
-    return bgr[..., ::-1]
+    return decode_rgb(store.get_bytes(keys.FRAMES_PREFIX + image_name), image_name)  # as the stage decodes frames
 
 
 def appearance_matcher(store: ObjectStore, config: AppearanceBaselineConfig | None = None) -> Matcher:

@@ -152,12 +152,13 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, quick: bool = Fals
     timings["total"] = time.perf_counter() - t0
     rows = report_rows(score)
     rows += [("time", f"{k} (shared machine)", f"{v:.0f} s") for k, v in timings.items()]
-    rows += nerf_time_rows(out / "result")
+    nerf_times = nerf_time_rows(out / "result")
+    rows += nerf_times
     print("\nsitcoms3d demo: the pipeline against the episode's truth (3D after a similarity alignment of the cameras)")
     print_table(rows)
     report = {"episode": variant.episode.model_copy(update={"seed": seed}).model_dump(mode="json"),
               "options": variant.options, "failed": failed, "seconds": timings, "score": score.model_dump(mode="json"),
-              "nerf_times": [{"figure": name, "value": value} for _, name, value in nerf_time_rows(out / "result")],
+              "nerf_times": [{"figure": name, "value": value} for _, name, value in nerf_times],
               "pictures": [str(p.relative_to(out)) for p in pictures]}
     (out / "demo_report.json").write_text(json.dumps(report, indent=1))
     print(f"\nartifacts: {out / 'result'}  truth: {out / 'truth'}  pictures: {out / 'pictures'}  "

@@ -111,7 +111,7 @@ def _cmd_scene_glb(args: argparse.Namespace) -> int:
     cameras = store.get_model(keys.CAMERAS, CamerasFile)
     frame = args.frame or exports.default_scene_frame(doc)
     exports.scene_frame(doc, cameras, frame)  # an unknown frame is refused before the body model loads
-    model = build_body_model(HumansStageConfig(body_model=exports.body_model_option(doc)))
+    model = build_body_model(HumansStageConfig(body_model=exports.body_model_option(doc.body_model)))
     with tempfile.TemporaryDirectory() as tmp:
         data = exports.scene_glb_from_store(store, model, doc, cameras, Path(tmp), frame)
     out = Path(args.out)

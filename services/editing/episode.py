@@ -109,12 +109,13 @@ def appearance_index(image_names: list[str], cameras: CamerasFile, image_name: s
 
 
 def build_body_model(body_model: str) -> BodyModel:
-    """The body model humans.json was fitted with (anny; SMPL needs the user's model files)."""
-    if body_model != "AnnyBody":
-        raise StageNotAvailable(f"edits rebuild bodies with anny only; this episode was fitted with {body_model}")
-    from services.humans.body.anny import AnnyBody
+    """The body model humans.json was fitted with (its `body_model`), built as the humans stage builds it (SMPL
+    needs the user's model files)."""
+    from services.humans.config import HumansStageConfig
+    from services.humans.exports import body_model_option
+    from services.humans.stage import build_body_model as stage_body_model
 
-    return AnnyBody()
+    return stage_body_model(HumansStageConfig(body_model=body_model_option(body_model)))
 
 
 def track_index(people: list[PersonFit], track_id: int, image_name: str) -> int:

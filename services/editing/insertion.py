@@ -20,7 +20,6 @@ NEAR = 0.05
 class InsertionResult:
     image: np.ndarray  # uint8 [H, W, 3]
     visible: np.ndarray  # bool [H, W]: pixels the object shows in (at least half of each pixel's samples)
-    coverage: np.ndarray  # float [H, W]: share of each pixel the object covers
 
 
 def object_window(camera: PinholeCamera, mesh: Mesh) -> Window:
@@ -59,4 +58,4 @@ def insert_object(frame_rgb: np.ndarray, camera: PinholeCamera, mesh: Mesh, colo
     window = object_window(camera, mesh)
     layer = shaded_layer(camera, [mesh], [colour], occluder_depth(camera, window, people, render, set_depth, render_downscale),
                          supersample)
-    return InsertionResult(image=composite(frame_rgb, layer), visible=layer.labels == 1, coverage=layer.coverage)
+    return InsertionResult(image=composite(frame_rgb, layer), visible=layer.labels == 1)

@@ -12,7 +12,7 @@ import numpy as np
 from services.editing.meshes import Mesh, flat_colours
 from services.nerf.export import CameraRender
 from shared.synthetic.render import PinholeCamera
-from shared.synthetic.sitcom.mesh_render import MeshLayer, cast_people
+from shared.synthetic.sitcom.mesh_render import MeshLayer, cast_people, compose
 
 # (K, camtoworld, width, height) -> the static set: RGB uint8 and z-depth (0 = no surface)
 SetRenderer = Callable[[np.ndarray, np.ndarray, int, int], CameraRender]
@@ -71,5 +71,4 @@ def shaded_layer(camera: PinholeCamera, meshes: list[Mesh], colours: list[tuple[
 
 def composite(frame_rgb: np.ndarray, layer: MeshLayer) -> np.ndarray:
     """The frame with the layer's colour over it, blended by its per-pixel coverage (uint8)."""
-    out = frame_rgb.astype(float) * (1.0 - layer.coverage[..., None]) + layer.rgb
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    return np.clip(np.rint(compose(frame_rgb, layer)), 0, 255).astype(np.uint8)

@@ -22,7 +22,6 @@ SEGMENTATION_REACH_PX = 12  # segmentation pixels this close to the projected bo
 class RemovalMask:
     hole: np.ndarray  # bool [H, W]: pixels replaced by the set
     kept: np.ndarray  # bool [H, W]: pixels of other people in front of the removed one, never replaced
-    body: np.ndarray  # bool [H, W]: the removed person's projected fitted body
 
 
 @dataclass(frozen=True)
@@ -45,7 +44,7 @@ def removal_mask(camera: PinholeCamera, meshes: list[Mesh], target: int, person_
     if person_mask is not None:
         hole |= person_mask & (dilate_mask(body, SEGMENTATION_REACH_PX + dilate_px) > 0)
     hole = (dilate_mask(hole, dilate_px) > 0) & ~kept
-    return RemovalMask(hole=hole, kept=kept, body=body)
+    return RemovalMask(hole=hole, kept=kept)
 
 
 def feather_weights(hole: np.ndarray, kept: np.ndarray, feather_px: int) -> np.ndarray:

@@ -30,7 +30,7 @@ def person_fit(fit: FittedDetection, track_id: int, detection: int, person: Pers
     values = [fit.joints, p.pose.numpy(), p.orient.numpy(), p.transl.numpy(), p.shape.numpy()]
     if not all(np.all(np.isfinite(v)) for v in values) or not np.isfinite(fit.reproj_px) or not fit.height > 0:
         return None
-    unit = metres_per_unit if calibrated else 1.0
+    unit = exports.fit_scale(calibrated, metres_per_unit)
     joints = fit.joints / unit
     return PersonFit(
         track_id=track_id, detection=detection, box=person.box,

@@ -58,15 +58,15 @@ def metres_per_unit(scale: WorldScale | None) -> float:
     return 1.0 if scale is None else float(scale.metres_per_unit)
 
 
-def fit_scale(fit: PersonFit, world_metres_per_unit: float) -> float:
+def fit_scale(calibrated: bool, world_metres_per_unit: float) -> float:
     """Metres per unit of the frame a fit lives in: the world's, or 1 for an uncalibrated frame's camera frame."""
-    return world_metres_per_unit if fit.calibrated else 1.0
+    return world_metres_per_unit if calibrated else 1.0
 
 
 def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel, world_metres_per_unit: float = 1.0) -> tuple[str, dict]:
     """(block name, fitted body) of one detection in the release form: the body model's parameters in the image's
     metric camera frame, and `colmap_rescale` (metres per world unit)."""
-    s = fit_scale(fit, world_metres_per_unit)
+    s = fit_scale(fit.calibrated, world_metres_per_unit)
     block, values = model.release_parameters(params_of([fit], torch.float64, world_metres_per_unit),
                                              torch.as_tensor(cam.R), torch.as_tensor(cam.t) * s)
     entry = {k: v[0].double().numpy().round(6).tolist() for k, v in values.items()}
@@ -101,7 +101,7 @@ def human_pairs(reid: ReidFile) -> list[list]:
 def params_of(fits: list[PersonFit], dtype: torch.dtype, world_metres_per_unit: float = 1.0) -> BodyParams:
     """The fits' parameters with their translations in metres (`fit_scale`): the body model's own units."""
     t = lambda rows: torch.tensor(np.asarray(rows, dtype=np.float64), dtype=dtype)  # noqa: E731
-    scales = t([[fit_scale(f, world_metres_per_unit)] for f in fits])
+    scales = t([[fit_scale(f.calibrated, world_metres_per_unit)] for f in fits])
     return BodyParams(
         t([f.params.pose for f in fits]), t([f.params.orient for f in fits]),
         t([f.params.transl for f in fits]) * scales, t([f.params.shape for f in fits]),
@@ -110,7 +110,7 @@ def params_of(fits: list[PersonFit], dtype: torch.dtype, world_metres_per_unit: 
 
 def mesh_vertices(model: BodyModel, fits: list[PersonFit], world_metres_per_unit: float = 1.0) -> np.ndarray:
     """Vertices [N,V,3] of the fitted bodies in their frame's units (the world's, for calibrated frames)."""
-    scales = np.array([fit_scale(f, world_metres_per_unit) for f in fits])[:, None, None]
+    scales = np.array([fit_scale(f.calibrated, world_metres_per_unit) for f in fits])[:, None, None]
     with torch.no_grad():
         metric = model(params_of(fits, model.dtype, world_metres_per_unit), "full").vertices.double().numpy()
     return metric / scales
@@ -275,8 +275,8 @@ def scene_glb_from_store(store: ObjectStore, model: BodyModel, doc: HumansFile, 
 BODY_MODEL_OPTION = {"AnnyBody": "anny", "SmplBody": "smpl"}  # humans.json's body_model -> the stage's option
 
 
-def body_model_option(doc: HumansFile) -> str:
-    """The humans stage's `body_model` option that made `doc` (to rebuild the same model)."""
-    if doc.body_model not in BODY_MODEL_OPTION:
-        raise InputError(f"humans.json was made with an unknown body model {doc.body_model!r}")
-    return BODY_MODEL_OPTION[doc.body_model]
+def body_model_option(body_model: str) -> str:
+    """The humans stage's `body_model` option that made a humans.json whose `body_model` is this (to rebuild it)."""
+    if body_model not in BODY_MODEL_OPTION:
+        raise InputError(f"humans.json was made with an unknown body model {body_model!r}")
+    return BODY_MODEL_OPTION[body_model]

@@ -17,6 +17,7 @@ from services.humans.cameras import Camera
 from shared.contracts.analytics import (SHOT_SCALES, CameraPlacement, EpisodeAnalytics, FrameCinematography,
                                         Histogram, PersonFraming, ShotLengthStats, ShotStats, TrackScreenTime)
 from shared.contracts.humans import FrameHumans, HumansFile
+from services.humans.identity import shot_segments
 
 
 def frame_figures(frame: FrameHumans, camera: Camera, floor: Floor, to_units: float, conf: AnalyticsConfig
@@ -40,24 +41,13 @@ def frame_figures(frame: FrameHumans, camera: Camera, floor: Floor, to_units: fl
         people=people, shot_scale=closest.shot_scale if closest else None)
 
 
-def shot_runs(humans: HumansFile) -> list[list[int]]:
-    """Frame indices of each shot segment: a run of consecutive frames with the same shot id."""
-    runs: list[list[int]] = []
-    for i, f in enumerate(humans.frames):
-        if runs and humans.frames[runs[-1][-1]].shot == f.shot:
-            runs[-1].append(i)
-        else:
-            runs.append([i])
-    return runs
-
-
 def cinematography(humans: HumansFile, cameras: Sequence[Camera], floor: Floor, to_units: float,
                    seconds_per_frame: float | None, conf: AnalyticsConfig
                    ) -> tuple[list[FrameCinematography], list[ShotStats], EpisodeAnalytics]:
     frames = [frame_figures(f, c, floor, to_units, conf) for f, c in zip(humans.frames, cameras)]
     shots = []
     mc = conf.movement
-    for run in shot_runs(humans):
+    for run in shot_segments(humans.frames):  # FrameHumans carry `shot` as cameras.json's frames do
         calibrated = [i for i in run if humans.frames[i].calibrated]
         for prev, cur in zip(calibrated, calibrated[1:]):
             frames[cur].movement = frame_movement(cameras[prev], cameras[cur], floor.up, mc)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from services.api.deps import AppServices
 from services.api.services.episodes import episode_store, stage_state
@@ -18,6 +19,7 @@ from services.editing.episode import build_body_model, frame_people, read_humans
 from services.editing.meshes import body_meshes
 from services.editing.people_render import with_people
 from services.humans.body.interface import BodyModel
+from services.nerf.scene_box import ray_aabb
 from services.nerf.export import CameraRender, appearance_of, depth_png16, render_camera
 from services.nerf.trainer import LoadedModel, load_checkpoint
 from shared.contracts import artifacts as keys
@@ -137,16 +139,15 @@ def body_model(svc: AppServices, name: str) -> BodyModel:
 
 
 def sees_box(K: np.ndarray, c2w: np.ndarray, width: int, height: int, box: SceneBox, samples: int = 9) -> bool:
-    """Whether any of a grid of the camera's rays passes through the scene box in front of the camera."""
+    """Whether any of a grid of the camera's rays passes through the scene box in front of the camera (the
+    renderer's own slab test, services.nerf.scene_box.ray_aabb)."""
     u, v = np.meshgrid(np.linspace(0, width, samples), np.linspace(0, height, samples))
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
-    dirs = (pix @ np.linalg.inv(K).T) @ c2w[:3, :3].T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t0 = (np.asarray(box.aabb_min) - c2w[:3, 3]) / dirs
-        t1 = (np.asarray(box.aabb_max) - c2w[:3, 3]) / dirs
-    near = np.nanmax(np.minimum(t0, t1), axis=1)
-    far = np.nanmin(np.maximum(t0, t1), axis=1)
-    return bool(np.any((far >= np.maximum(near, 0.0)) & (far > 0)))
+    dirs = torch.as_tensor((pix @ np.linalg.inv(K).T) @ c2w[:3, :3].T)
+    origins = torch.as_tensor(c2w[:3, 3]).expand_as(dirs)
+    _, _, hit = ray_aabb(origins, dirs, torch.as_tensor(box.aabb_min, dtype=dirs.dtype),
+                         torch.as_tensor(box.aabb_max, dtype=dirs.dtype))
+    return bool(hit.any())
 
 
 def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRequest) -> bytes:
