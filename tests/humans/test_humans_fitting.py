@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
 from evaluation.humans import metrics
 from services.humans.fit import multishot
-from services.humans import reid
+from services.humans import reid, skeleton
 
 
 @pytest.fixture(scope="module")
@@ -102,3 +103,40 @@ def test_weighted_similarity_ignores_zero_weight_points():
     assert not np.isclose(umeyama(src, dst).scale, 1.8, atol=1e-3)  # unweighted, the outliers pull it off
     uniform = umeyama(src, dst, np.full(12, 3.0))
     assert np.allclose(uniform.matrix(), umeyama(src, dst).matrix())
+
+
+@pytest.fixture(scope="module")
+def seated(body):
+    """A tall person seated (thighs forward, knees bent: the generated episode's sofa pose) seen from the front and
+    from 40 degrees aside; the legs' keypoints at their true pixels but with BlazePose's low confidence for legs
+    it barely sees (0.1), the upper body confident."""
+    truth = body.zero_params(1)
+    truth.shape = body.shape_for_height(torch.tensor([1.9])).reshape(1, -1)
+    pose = torch.zeros(1, body.num_pose, 3)
+    for side in "LR":
+        pose[0, body.pose_names.index(f"upperleg01.{side}")] = torch.tensor([-1.5, 0.0, 0.0])
+        pose[0, body.pose_names.index(f"lowerleg01.{side}")] = torch.tensor([1.45, 0.0, 0.0])
+    truth.pose = pose
+    truth.transl = torch.tensor([[0.0, 0.0, 0.55]])
+    joints = body(truth).joints[0].double().numpy()
+    conf = np.where(np.arange(len(joints)) >= skeleton.JOINT_INDEX["left_knee"], 0.1, 1.0)
+    cam_a = look_at([0.3, -3.5, 1.2], [0.0, 0.0, 0.7])
+    cam_b = look_at([2.6, -2.6, 1.4], [0.0, 0.0, 0.7])
+    return joints, cam_a, person_from_joints(cam_a, joints, conf), cam_b, person_from_joints(cam_b, joints, conf)
+
+
+@pytest.mark.parametrize("hypothesis", [True, False])
+def test_seated_person_with_unsure_legs_is_fitted_seated(body, seated, hypothesis):
+    joints, cam_a, a, cam_b, b = seated
+    cfg = multishot.MultiShotConfig(seated_hypothesis=hypothesis)
+    pair = multishot.fit_shot_change(body, cam_a, [a], cam_b, [b], cfg).pair(0, 0)
+    legs = list(range(skeleton.JOINT_INDEX["left_knee"], skeleton.NUM_JOINTS))
+    knees = skeleton.joints("left_knee", "right_knee")
+    leg_error = np.linalg.norm(pair.joints_a[legs] - joints[legs], axis=-1).mean()
+    if not hypothesis:  # the rest pose's straight legs win: the fit this change mends (kept as the control)
+        assert leg_error > 0.15
+        return
+    assert pair.seated
+    assert leg_error < 0.08  # metres
+    assert np.abs(pair.joints_a[knees, 2] - joints[knees, 2]).max() < 0.08  # knees at the seat's height, not below
+    assert abs(pair.height_m - 1.9) < 0.06

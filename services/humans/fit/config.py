@@ -130,6 +130,18 @@ class MultiShotConfig(StrictModel):
     flip: bool = True
     flip_cost: float = Field(0.01, ge=0.0)
     occlusion: OcclusionConfig = Field(default_factory=OcclusionConfig)
+    # Calibrated: every pair is also fitted from a seated pose (thighs forward, knees bent), the cheaper fit
+    # kept. From the rest pose a seated person's bent legs, foreshortened in a frontal view and seen with low
+    # confidence, are fitted as a short standing body's straight legs (generated episode: 50-70 cm leg error).
+    seated_hypothesis: bool = True
+    seated_hip_rad: float = Field(1.5, ge=0.0, le=2.5)
+    seated_knee_rad: float = Field(1.5, ge=0.0, le=2.5)
+    # The pose prior of each hypothesis pulls towards its own initial pose (else towards the rest pose: legs
+    # seen by nobody straighten).
+    seated_prior: bool = True
+    # With its own prior a hypothesis keeps the legs nobody sees as it started them: where the seen joints fit
+    # both alike, the cost differs by noise. The seated fit must be this much cheaper (relative) to be kept.
+    seated_margin: float = Field(0.1, ge=0.0, lt=1.0)
 
     @field_validator("fit", mode="before")
     @classmethod

@@ -28,6 +28,7 @@ import time
 from typing import Literal, Sequence
 
 import numpy as np
+import torch
 
 from services.humans import skeleton
 from services.humans.fit.init import RootInit, best_heading, heading_candidates, init_from_points, monocular_hypotheses
@@ -56,6 +57,7 @@ class PairFit:
     joints_b: np.ndarray
     frame: Literal["world", "camera"]  # camera: each body in its own view's camera frame
     flipped: tuple[bool, bool] = (False, False)  # detection a's / b's left-right labels fitted swapped
+    seated: bool = False  # the pair's fit started from the seated pose (`seated_pose`) and kept it, cheaper
 
 
 @dataclasses.dataclass
@@ -157,9 +159,35 @@ def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShot
     return result
 
 
+def seated_pose(model: BodyModel, hip_rad: float, knee_rad: float) -> np.ndarray:
+    """[P,3] axis-angles of a seated body: each knee (model.hinges) bent by `knee_rad`, its thigh swung forward by
+    `hip_rad` about the same axis. The thigh's bone is found as the one pose bone besides the knee's own whose
+    rotation moves the knee joint (the legs hang from the root), so any body model with knee hinges has it."""
+    pose = np.zeros((model.num_pose, 3))
+    knees = [h for h in model.hinges if h.name.endswith("knee")]
+    if not knees:
+        return pose
+    P = model.num_pose
+    params = model.zero_params(P + 1)
+    trial = torch.zeros(P + 1, P, 3, dtype=params.pose.dtype)
+    for k in knees:
+        trial[torch.arange(P), torch.arange(P)] = torch.as_tensor(k.axis, dtype=trial.dtype) * 0.3
+        params.pose = trial.clone()
+        with torch.no_grad():
+            joints = model.forward(params).joints.double().numpy()
+        joint = skeleton.JOINT_INDEX[k.name]
+        moved = np.linalg.norm(joints[:P, joint] - joints[P, joint], axis=-1)
+        moved[k.pose_index] = 0.0
+        axis = np.asarray(k.axis)
+        pose[int(np.argmax(moved))] = -hip_rad * axis  # a positive angle swings a segment backwards (Hinge)
+        pose[k.pose_index] = knee_rad * axis
+    return pose
+
+
 def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
                 pairs: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
-    """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch."""
+    """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch; with
+    `cfg.seated_hypothesis` each pair twice, from the rest pose and from the seated one, the cheaper kept."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     C = len(ii)
@@ -184,10 +212,19 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     shared = cfg.calibrated_bodies == "shared"
     layout = ONE_BODY_TWO_VIEWS if shared else PAIR_GLOB
     roots = (orient[:, :1], transl[:, :1]) if shared else (orient, transl)
-    prob = Problem.build(layout, [[cam_a, cam_b]] * C, kp, cf, sc, *roots, shape, model.num_pose, dtype=model.dtype)
+    inits = [np.zeros((model.num_pose, 3))]
+    if cfg.seated_hypothesis:
+        inits.append(seated_pose(model, cfg.seated_hip_rad, cfg.seated_knee_rad))
+    H = len(inits)
+    pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
+    rep = lambda a: np.concatenate([a] * H)  # noqa: E731  (hypothesis-major: component h * C + c)
+    prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), rep(kp), rep(cf), rep(sc), *map(rep, roots),
+                         shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
+                         pose_mean=pose if cfg.seated_prior else None)
     res = fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
-    agreement = np.zeros(C) if shared else res.glob_m[:, 0].numpy()
-    return _collect(res, ii, jj, M, N, agreement, common, cfg, "world")
+    agreement = np.zeros(H * C) if shared else res.glob_m[:, 0].numpy()
+    return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",
+                    seated=np.repeat(np.arange(H) == 1, C))
 
 
 def _best_single_roots(model, cams: Sequence[Camera], people: Sequence[PersonKeypoints], cfg: MultiShotConfig):
@@ -253,7 +290,10 @@ def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig)
     return MultiShotResult("uncalibrated", costs, pairs, 0.0)
 
 
-def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConfig, frame) -> MultiShotResult:
+def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConfig, frame,
+             seated: np.ndarray | None = None) -> MultiShotResult:
+    """The pairs' fits as a cost matrix; a pair fitted more than once (from the rest pose first, then from the
+    seated one: `seated`) keeps its cheapest fit, the seated one only where it is `cfg.seated_margin` cheaper."""
     costs = np.full((M, N), np.inf)
     pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
     joints = res.joints.double().numpy()
@@ -265,10 +305,13 @@ def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConf
         cost = 0.5 * (ra + rb) + cfg.glob_cost_weight * float(agreement[c]) / max(height, 1e-3)
         if common[c] < cfg.min_common_joints or not np.isfinite(cost):
             cost = np.inf
+        margin = cfg.seated_margin if seated is not None and seated[c] else 0.0
+        if pairs[i][j] is not None and not cost < (1.0 - margin) * costs[i, j]:
+            continue
         costs[i, j] = cost
         pairs[i][j] = PairFit(
             int(i), int(j), float(cost), (ra, rb), (float(res.reproj_px[c, 0]), float(res.reproj_px[c, 1])),
             float(agreement[c]), height, res.params.index([nb * c]), res.params.index([nb * c + second]),
-            joints[c, 0], joints[c, second], frame,
+            joints[c, 0], joints[c, second], frame, seated=bool(seated is not None and seated[c]),
         )
     return MultiShotResult(cfg.mode, costs, pairs, 0.0)

@@ -84,6 +84,7 @@ class Problem:
     support: SupportSurfaces | None = None
     contact: torch.Tensor | None = None  # [C,nb] 1 where the ground-contact term holds the body's feet
     clearance: float = 0.0  # the lowest joint's height above the sole (init.sole_clearance)
+    pose_mean: torch.Tensor | None = None  # [C,np,P,3] axis-angles the pose prior pulls towards (None: the rest pose)
 
     @property
     def n_components(self) -> int:
@@ -107,10 +108,12 @@ class Problem:
         support: SupportSurfaces | None = None,
         contact: np.ndarray | None = None,
         clearance: float = 0.0,
+        pose_mean: np.ndarray | None = None,
     ) -> "Problem":
         """From numpy: cameras[c][o], keypoints [C,O,23,2], conf [C,O,23], scale [C,O], orient
         [C,nr,3,3], transl [C,nr,3], shape [C,ns,S], pose [C,np,P,3] (zeros if None); contact [C,nb]
-        (ones if None) selects the bodies the `support` surfaces hold by their feet."""
+        (ones if None) selects the bodies the `support` surfaces hold by their feet; pose_mean [C,np,P,3] the pose
+        prior's centre (a pose hypothesis; None: the rest pose)."""
         t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype)  # noqa: E731
         C = len(cameras)
         K = t([[cam.K for cam in row] for row in cameras]).reshape(C, layout.n_obs, 3, 3)
@@ -121,7 +124,7 @@ class Problem:
             layout, K, R, tt, t(keypoints), t(conf), t(scale), t(orient), t(transl), pose_t,
             shape.to(dtype).reshape(C, layout.n_shapes, -1).clone(), shape_fixed, structure, support,
             None if support is None else (torch.ones(C, layout.n_bodies, dtype=dtype) if contact is None else t(contact)),
-            clearance,
+            clearance, None if pose_mean is None else t(pose_mean),
         )
 
 

@@ -137,16 +137,22 @@ class Glob:
 
 
 class PosePrior:
-    """pose_l2 * |axis-angle|^2 of every posed bone + limits * the hinge limits (priors.joint_limits)."""
+    """pose_l2 * |axis-angle - the problem's pose mean (0: rest)|^2 of every posed bone + limits * the hinge limits
+    (priors.joint_limits)."""
 
     def __init__(self, ctx: FitContext) -> None:
         self.ctx = ctx
+
+    def _offset(self, phi: torch.Tensor) -> torch.Tensor:
+        mean = self.ctx.prob.pose_mean
+        return phi if mean is None else phi - mean
 
     def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
         w, prior = self.ctx.cfg.weights, self.ctx.cfg.prior
         phi = rotmat_to_rotvec(v.pose)  # [C,np,P,3]
         flat = phi.reshape(-1, *phi.shape[2:])
-        e = w.pose_l2 * priors.pose_l2(flat) + w.limits * priors.joint_limits(flat, self.ctx.model.hinges, prior.hinge_off_axis_weight)
+        off = self._offset(phi).reshape(flat.shape)
+        e = w.pose_l2 * priors.pose_l2(off) + w.limits * priors.joint_limits(flat, self.ctx.model.hinges, prior.hinge_off_axis_weight)
         return e.reshape(phi.shape[0], -1).sum(-1)
 
     def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
@@ -156,7 +162,7 @@ class PosePrior:
         phi = rotmat_to_rotvec(v.pose)  # [C,np,P,3]
         C, n_par = phi.shape[0], jac.phi.shape[-1]
         sp = math.sqrt(w.pose_l2)
-        rows = [((sp * phi).reshape(C, -1), (sp * jac.phi).reshape(C, -1, n_par))]
+        rows = [((sp * self._offset(phi)).reshape(C, -1), (sp * jac.phi).reshape(C, -1, n_par))]
         return rows + priors.joint_limit_rows(phi, jac.phi, self.ctx.model.hinges, w.limits, prior.hinge_off_axis_weight)
 
 
