@@ -11,7 +11,10 @@
   root-relative MPJPE (pelvis subtracted), the pelvis' top-down (floor-plane) error; by fit method;
 * re-ID: at every true shot change the predicted matches (humans/reid.json) against the true pairs (actors
   visible in both frames): precision / recall / F1;
-* heights: each track's height (humans/people.json) against its actor (the actor most of its fits matched).
+* heights: each track's height (humans/people.json) against its actor (the actor most of its fits matched); for
+  the heights from a shot change also with the true world scale (each height times the true metres per unit over
+  the stage's: what error the body shapes leave) and scale-free (each height over the median of those tracks'
+  heights, against the same ratio of their actors' true heights).
 """
 
 from __future__ import annotations
@@ -88,6 +91,10 @@ class HeightScore(BaseModel):
     tracks: int
     median_abs_error_cm: float | None
     median_abs_error_cm_shot_change: float | None
+    # the shot-change heights rescaled by the true world scale over the stage's (None without people.json's scale)
+    median_abs_error_cm_shot_change_true_scale: float | None = None
+    # scale-free: |(h / median h) / (true / median true) - 1| over the shot-change tracks, percent
+    median_relative_error_pct_shot_change: float | None = None
     per_track: list[dict]
 
 
@@ -330,8 +337,13 @@ def score_reid_matches(matches: dict[tuple[str, str], list[tuple[int, int]]], ke
                      true_pairs=prf.actual, predicted_pairs=prf.predicted)
 
 
-def score_heights(people: PeopleFile, track_actors: dict[int, Counter], truth: SyntheticTruth) -> HeightScore:
+def score_heights(people: PeopleFile, track_actors: dict[int, Counter], truth: SyntheticTruth,
+                  truth_per_unit: float | None = None) -> HeightScore:
+    """`truth_per_unit`: the true metres per world unit (the camera alignment's scale), for the true-scale row."""
     height = {a.actor_id: a.height_m for a in truth.actors}
+    rescale = None
+    if truth_per_unit is not None and people.world_scale is not None:
+        rescale = truth_per_unit / people.world_scale.metres_per_unit
     rows = []
     for person in people.people:
         if person.height_m is None or person.track_id not in track_actors:
@@ -341,9 +353,18 @@ def score_heights(people: PeopleFile, track_actors: dict[int, Counter], truth: S
                      "true_height_m": height[actor], "error_cm": 100 * (person.height_m - height[actor]),
                      "source": person.height_source})
     errs = [abs(r["error_cm"]) for r in rows]
-    sc = [abs(r["error_cm"]) for r in rows if r["source"] == "shot_change"]
+    shot = [r for r in rows if r["source"] == "shot_change"]
+    sc = [abs(r["error_cm"]) for r in shot]
+    true_scale = relative = None
+    if shot and rescale is not None:
+        true_scale = float(np.median([abs(100 * (r["height_m"] * rescale - r["true_height_m"])) for r in shot]))
+    if len(shot) >= 2:
+        est, ref = np.array([r["height_m"] for r in shot]), np.array([r["true_height_m"] for r in shot])
+        relative = float(np.median(100 * np.abs((est / np.median(est)) / (ref / np.median(ref)) - 1)))
     return HeightScore(tracks=len(rows), median_abs_error_cm=float(np.median(errs)) if errs else None,
-                       median_abs_error_cm_shot_change=float(np.median(sc)) if sc else None, per_track=rows)
+                       median_abs_error_cm_shot_change=float(np.median(sc)) if sc else None,
+                       median_abs_error_cm_shot_change_true_scale=true_scale,
+                       median_relative_error_pct_shot_change=relative, per_track=rows)
 
 
 def score_episode(result_dir: Path, truth: SyntheticTruth, truth_dir: Path) -> EpisodeScore:
@@ -373,7 +394,7 @@ def score_episode(result_dir: Path, truth: SyntheticTruth, truth_dir: Path) -> E
         score.reid = score_reid(reid, keypoints, truth)
     people = _read(PeopleFile, result_dir / "humans" / "people.json")
     if people is not None:
-        score.heights = score_heights(people, track_actors, truth)
+        score.heights = score_heights(people, track_actors, truth, sim.scale)
     score.applications = score_applications(result_dir, truth, sim)
     return score
 

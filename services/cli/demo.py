@@ -79,7 +79,11 @@ def report_rows(score) -> list[tuple[str, str, str]]:
         h = score.heights
         rows += [("heights", f"median abs. error ({h.tracks} tracks)", _fmt(h.median_abs_error_cm, " cm", 1)),
                  ("heights", "median abs. error, heights from a shot change", _fmt(h.median_abs_error_cm_shot_change,
-                                                                                 " cm", 1))]
+                                                                                 " cm", 1)),
+                 ("heights", "  the same with the true world scale", _fmt(h.median_abs_error_cm_shot_change_true_scale,
+                                                                        " cm", 1)),
+                 ("heights", "  scale-free (ratios between the cast)", _fmt(h.median_relative_error_pct_shot_change,
+                                                                          " %", 1))]
     if score.applications is not None:
         from evaluation.episode.applications import application_rows
 

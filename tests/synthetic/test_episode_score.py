@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from evaluation.episode import score_episode
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import (BodyParameters, FrameHumans, HumansFile, PeopleFile, Person, PersonFit,
-                                     ReidFile, ReidMatch, ShotChange)
+                                     ReidFile, ReidMatch, ShotChange, WorldScale)
 from shared.contracts.keypoints import KeypointFrame, KeypointsFile, PersonKeypoints
 from shared.geometry.similarity import Similarity
 from shared.synthetic.sitcom import SitcomEpisode
@@ -21,6 +21,7 @@ from shared.synthetic.sitcom import SitcomEpisode
 S = Similarity(scale=2.5, rotation=Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix(), translation=np.array([1.0, -2.0, 0.5]))
 SHIFT_M = np.array([0.10, 0.0, 0.0])  # every fitted body 10 cm off along truth x: top-down pelvis error 10 cm
 HEIGHT_OFF_M = 0.02
+SCALE_OFF = 1.1  # the stage's metres per unit over the true one
 
 
 def _to_sfm(points: np.ndarray) -> np.ndarray:
@@ -77,7 +78,8 @@ def _write_result(episode: SitcomEpisode, out: Path, swap_first_change: bool) ->
     people = [Person(track_id=a.actor_id, frames=1, first_frame="", last_frame="", shots=[],
                      height_m=a.height_m + HEIGHT_OFF_M, height_source="shot_change", shape=None,
                      shot_changes_matched=1) for a in truth.actors]
-    (out / "humans" / "people.json").write_text(PeopleFile(people=people).model_dump_json(by_alias=True))
+    scale = WorldScale(metres_per_unit=SCALE_OFF * S.scale, source="shot_changes")
+    (out / "humans" / "people.json").write_text(PeopleFile(people=people, world_scale=scale).model_dump_json(by_alias=True))
     return {"pairs": expected_pairs, "wrong": wrong}
 
 
@@ -103,3 +105,9 @@ def test_scores_known_errors_exactly(episode: SitcomEpisode, tmp_path: Path, swa
     assert r.recall == pytest.approx(r.precision)
     h = score.heights
     assert h.tracks == len(episode.truth.actors) and h.median_abs_error_cm_shot_change == pytest.approx(2.0, abs=1e-4)
+    true = np.array([a.height_m for a in episode.truth.actors])
+    fitted = true + HEIGHT_OFF_M
+    assert h.median_abs_error_cm_shot_change_true_scale == pytest.approx(
+        float(np.median(100 * np.abs(fitted / SCALE_OFF - true))), abs=1e-4)
+    assert h.median_relative_error_pct_shot_change == pytest.approx(
+        float(np.median(100 * np.abs(fitted / np.median(fitted) / (true / np.median(true)) - 1))), abs=1e-4)
