@@ -30,8 +30,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench.common import RESULTS, write_result
-from evaluation.episode.editing import (frame_labels, frame_light, frame_set_depth, mask_iou, psnr_inside,
-                                        truth_camera, truth_people, truth_set_renderer)
+from evaluation.episode.editing import (frame_labels, frame_set_depth, lit_set_image, mask_iou, psnr_inside,
+                                        truth_camera, truth_people)
 from evaluation.episode.score import align_cameras
 from services.editing.episode import FrameScene, appearance_index, frame_scene, nerf_set_renderer, read_cameras
 from services.editing.insertion import insert_object
@@ -128,9 +128,7 @@ def run(args) -> dict:
         render = nerf_set_renderer(loaded.model, app)
         tcam = truth_camera(truth, tf.image_name)
         labels = frame_labels(truth_dir, tf)
-        unlit = truth_set_renderer(truth)(tcam.K, tcam.camtoworld, tcam.width, tcam.height).rgb
-        background = truth_set_renderer(truth, frame_light(scene.image, unlit, labels == 0))(
-            tcam.K, tcam.camtoworld, tcam.width, tcam.height).rgb
+        background = lit_set_image(truth, tcam, scene.image, labels == 0)
         fitted = body_meshes(body, scene.people, scene.world_scale)
         true_meshes = truth_people(truth, tf, body)
         true_in_sfm: list[Mesh] = [(to_sfm(sim, v), f) for v, f in true_meshes]

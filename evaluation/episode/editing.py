@@ -18,19 +18,34 @@ from shared.contracts.synthetic_truth import SyntheticTruth, TruthFrame
 from shared.synthetic.render import PinholeCamera, SceneRenderer
 
 
+def _set_only(renderer: SceneRenderer, truth: SyntheticTruth, camera: PinholeCamera):
+    """The generator's render of the set alone (no people) at the episode's supersampling, colour not truncated."""
+    return renderer.render(camera, (), supersample=int(truth.config.get("supersample", 2)))
+
+
+def _truncated(rgb: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
+    """The colour times per-channel `gains`, truncated to 8 bits as the generator writes frames."""
+    return np.clip(rgb * (np.ones(3) if gains is None else np.asarray(gains, float)), 0, 255).astype(np.uint8)
+
+
 def truth_set_renderer(truth: SyntheticTruth, gains: np.ndarray | None = None) -> SetRenderer:
-    """The generator's own renderer of the set alone (no people), at the episode's supersampling, its colour
-    times `gains` (per channel: the shot's light, `frame_light`) and truncated as the generator writes frames."""
+    """The generator's own renderer of the set alone, its colour times `gains` (per channel: the shot's light,
+    `frame_light`)."""
     renderer = SceneRenderer(truth.set)
-    supersample = int(truth.config.get("supersample", 2))
-    g = np.ones(3) if gains is None else np.asarray(gains, float)
 
     def render(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> CameraRender:
-        out = renderer.render(PinholeCamera(np.asarray(K, float), np.asarray(c2w, float), width, height), (),
-                              supersample=supersample)
-        return CameraRender(rgb=np.clip(out.rgb * g, 0, 255).astype(np.uint8), depth=out.static_depth)
+        out = _set_only(renderer, truth, PinholeCamera(np.asarray(K, float), np.asarray(c2w, float), width, height))
+        return CameraRender(rgb=_truncated(out.rgb, gains), depth=out.static_depth)
 
     return render
+
+
+def lit_set_image(truth: SyntheticTruth, camera: PinholeCamera, image: np.ndarray, person_free: np.ndarray
+                  ) -> np.ndarray:
+    """The frame's true set-only image (uint8 RGB), rendered once: the unlit set, the shot's light fitted to
+    `image` over `person_free` pixels (`frame_light`), applied."""
+    rgb = _set_only(SceneRenderer(truth.set), truth, camera).rgb
+    return _truncated(rgb, frame_light(image, _truncated(rgb), person_free))
 
 
 def truth_camera(truth: SyntheticTruth, image_name: str) -> PinholeCamera:

@@ -72,7 +72,7 @@ def _cmd_edit(args: argparse.Namespace) -> int:
     import cv2
 
     from services.editing.episode import (appearance_index, apply_edit, build_body_model, frame_scene,
-                                          nerf_set_renderer, read_cameras)
+                                          nerf_set_renderer)
     from services.nerf.export import appearance_of
     from shared.store.local import LocalStore
 
@@ -81,7 +81,7 @@ def _cmd_edit(args: argparse.Namespace) -> int:
     store = LocalStore(out)
     scene = frame_scene(store, request.frame)
     loaded = _loaded_nerf(out)
-    app = appearance_of(loaded.model, appearance_index(loaded.image_names, read_cameras(store), request.frame))
+    app = appearance_of(loaded.model, appearance_index(loaded.image_names, scene.cameras, request.frame))
     image = apply_edit(request, scene, lambda: build_body_model(scene.body_model), nerf_set_renderer(loaded.model, app))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):

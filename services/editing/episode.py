@@ -30,6 +30,7 @@ class FrameScene:
     """One registered frame with what edits need from it."""
 
     frame: CameraFrame
+    cameras: CamerasFile  # the episode's cameras.json, read once per edit
     camera: PinholeCamera
     image: np.ndarray  # uint8 RGB
     person_mask: np.ndarray | None  # bool: every person of the frame (the ingest's mask), if there is one
@@ -89,7 +90,7 @@ def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
         if record is not None and record.mask_name:
             mask = _read_image(store, keys.MASKS_PREFIX + record.mask_name, cv2.IMREAD_GRAYSCALE)
             person_mask = None if mask is None or mask.shape != bgr.shape[:2] else mask > 127
-    return FrameScene(frame=frame, camera=PinholeCamera.from_frame(frame), image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+    return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame), image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
                       person_mask=person_mask, people=people, world_scale=humans.world_scale,
                       body_model=humans.body_model)
 

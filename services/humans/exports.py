@@ -36,6 +36,7 @@ import torch
 from services.humans import skeleton
 from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera
+from services.humans.world_scale import metric_cameras
 from services.nerf.export import gltf_from_world, mesh_surface, read_mesh_ply, viewer_c2w, viewer_mesh_extras
 from services.sfm.export import release_image_name
 from shared.contracts import artifacts as keys
@@ -67,8 +68,9 @@ def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel, world_metres_p
     """(block name, fitted body) of one detection in the release form: the body model's parameters in the image's
     metric camera frame, and `colmap_rescale` (metres per world unit)."""
     s = fit_scale(fit.calibrated, world_metres_per_unit)
+    metric = metric_cameras([cam], s)[0]
     block, values = model.release_parameters(params_of([fit], torch.float64, world_metres_per_unit),
-                                             torch.as_tensor(cam.R), torch.as_tensor(cam.t) * s)
+                                             torch.as_tensor(metric.R), torch.as_tensor(metric.t))
     entry = {k: v[0].double().numpy().round(6).tolist() for k, v in values.items()}
     return block, {**entry, "colmap_rescale": s, "world_orient": fit.params.orient,
                    "world_translation": fit.params.transl, "track_id": fit.track_id, "method": fit.method}

@@ -10,7 +10,7 @@ import cv2
 from services.api.deps import AppServices
 from services.api.services.episodes import episode_store
 from services.api.services.scene import body_model, loaded_model, render_bands
-from services.editing.episode import appearance_index, apply_edit, frame_scene, read_cameras
+from services.editing.episode import appearance_index, apply_edit, frame_scene
 from services.nerf.export import appearance_of
 from shared.contracts.editing import EditRequest
 from shared.errors import InputError
@@ -27,7 +27,7 @@ def edit_png(svc: AppServices, episode_id: str, tenant: str, request: EditReques
     with svc.render_gate.slot():
         deadline = time.monotonic() + svc.settings.render_time_limit_s
         loaded = loaded_model(svc, episode, store)
-        app = appearance_of(loaded.model, appearance_index(loaded.image_names, read_cameras(store), request.frame))
+        app = appearance_of(loaded.model, appearance_index(loaded.image_names, scene.cameras, request.frame))
 
         def render(K, c2w, width, height):
             return render_bands(loaded.model, K, c2w, width, height, app, svc.settings.render_band_pixels, deadline)
