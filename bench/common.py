@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"  # the reference data beside the repository
 
 
 def write_result(result: dict, out: str | None, name: str) -> Path:

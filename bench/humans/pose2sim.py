@@ -71,9 +71,9 @@ from services.humans.fit.config import MonocularConfig  # noqa: E402
 from services.humans.fit.monocular import fit_monocular  # noqa: E402
 from services.humans.fit.structure import StructureTerm  # noqa: E402
 from shared.geometry.density_grid import DensityGrid  # noqa: E402
-from bench.common import write_result
+from bench.common import SHARED_DATA, write_result
 
-DEFAULT_ROOT = Path("/work/shared/data/pose2sim_lab/Pose2Sim/S00_Demo_Session")
+DEFAULT_ROOT = SHARED_DATA / "pose2sim_lab/Pose2Sim/S00_Demo_Session"
 TRIAL = "S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial"
 TRC_TO_SKELETON = {
     "Nose": "nose", "RShoulder": "right_shoulder", "LShoulder": "left_shoulder", "RElbow": "right_elbow",

@@ -36,8 +36,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from services.cli.report import run_report
 
+    benches = None if args.benches == "all" else {b for b in args.benches.split(",") if b and b != "none"}
     return run_report(Path(args.out), quick=args.quick, seed=args.seed, progress=not args.quiet,
-                      demo_dir=None if args.demo is None else Path(args.demo))
+                      demo_dir=None if args.demo is None else Path(args.demo), benches=benches)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -160,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--seed", type=int, default=0)
     report.add_argument("--quick", action="store_true", help="the demo's smaller episode")
     report.add_argument("--demo", default=None, help="a finished demo folder to write up instead of running the demo")
+    report.add_argument("--benches", default="all",
+                        help="reference benchmarks of bench/suite.py to run after the episode: all (default), none, "
+                             "or comma-separated names (sfm_fox,nerf_fox,keypoints,...)")
     report.add_argument("--quiet", action="store_true")
     report.set_defaults(func=_cmd_report)
 

@@ -3,8 +3,11 @@
 
 The sitcom episode's figures (cameras, set, 2D, people per fit method, re-ID, heights, timings) and the
 paper-shaped tables (evaluation/episode/ablations.py): calibrated multi-shot with each term removed, contextual
-monocular with each context added, re-ID against baselines without 3D. All measured in one run on this machine.
-`--demo DIR` writes the report from a finished demo folder instead of running the demo first."""
+monocular with each context added, re-ID against baselines without 3D; then the reference benchmarks of bench/
+(bench/suite.py: SfM and NeRF on fox, the 2D front end, pose2sim, Panoptic, H36M, the applications' benches),
+each in its own process, with its printed table. All measured in one run on this machine.
+`--demo DIR` writes the report from a finished demo folder instead of running the demo first; `--benches` picks
+the benchmarks (`none` for none)."""
 
 from __future__ import annotations
 
@@ -68,9 +71,22 @@ def ablation_tables(ablations) -> list[str]:
     return lines
 
 
-def write_report(demo_dir: Path, out: Path, ablations=None) -> tuple[Path, Path]:
+def bench_sections(runs) -> list[str]:
+    """The reference benchmarks' section: a summary table, then each one's command and printed table."""
+    lines = ["## Reference benchmarks (bench/)", "",
+             "Each ran as its own process with the command shown; its full numbers are in report.json `benches`.", ""]
+    lines += _table(("benchmark", "what", "status", "seconds"),
+                    [(r.name, r.what, r.status + (f" ({r.reason.splitlines()[-1]})" if r.reason else ""),
+                      round(r.seconds)) for r in runs])
+    for r in runs:
+        if r.table:
+            lines += ["", f"### {r.name}", "", f"`{r.command}`", "", "```", r.table, "```"]
+    return lines
+
+
+def write_report(demo_dir: Path, out: Path, ablations=None, benches=None) -> tuple[Path, Path]:
     """report.md and report.json under `out` from a finished demo folder (its demo_report.json) and, when given,
-    the ablation runs (evaluation.episode.ablations.AblationReport)."""
+    the ablation runs (evaluation.episode.ablations.AblationReport) and the reference benchmarks (bench.suite)."""
     from evaluation.episode import EpisodeScore
 
     demo = json.loads((demo_dir / "demo_report.json").read_text())
@@ -99,6 +115,8 @@ def write_report(demo_dir: Path, out: Path, ablations=None) -> tuple[Path, Path]
                           round(r["error_cm"], 1), r["source"]) for r in score.heights.per_track])
     if ablations is not None:
         lines += [""] + ablation_tables(ablations)
+    if benches:
+        lines += [""] + bench_sections(benches)
     lines += ["", "## Time (s)", ""] + _table(("step", "seconds"), [(k, round(v, 1)) for k, v in demo["seconds"].items()])
     lines += ["", "## Pictures", ""] + [f"![{p}]({os.path.relpath(demo_dir / p, out)})" for p in demo["pictures"]]
     out.mkdir(parents=True, exist_ok=True)
@@ -107,18 +125,25 @@ def write_report(demo_dir: Path, out: Path, ablations=None) -> tuple[Path, Path]
     numbers = {"sitcom_episode": demo, "machine": machine}
     if ablations is not None:
         numbers["ablations"] = ablations.model_dump(mode="json")
+    if benches:
+        numbers["benches"] = [r.model_dump(mode="json") for r in benches]
     js.write_text(json.dumps(numbers, indent=1))
     return md, js
 
 
-def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = True, demo_dir: Path | None = None
-               ) -> int:
-    """The demo (or the finished one in `demo_dir`), the ablations on its result, the report. 1 when a stage of
-    the demo failed (the report says which) or the demo made no people to ablate."""
+def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = True, demo_dir: Path | None = None,
+               benches: set[str] | None = None) -> int:
+    """The demo (or the finished one in `demo_dir`), the ablations on its result, the reference benchmarks
+    (`benches`: their names, None for all, an empty set for none), the report. 1 when a stage of the demo
+    failed (the report says which), the demo made no people to ablate, or a benchmark failed."""
+    from bench.suite import SUITE, run_suite
     from evaluation.episode.ablations import run_ablations
     from shared.synthetic.sitcom import load_truth
 
     out = Path(out)
+    unknown = (benches or set()) - {b.name for b in SUITE}
+    if unknown:  # before anything runs
+        raise InputError(f"unknown benchmarks {sorted(unknown)}; the suite has {[b.name for b in SUITE]}")
     t0 = time.perf_counter()
     code = 0
     if demo_dir is None:
@@ -135,6 +160,10 @@ def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = T
     else:
         print("no ablations: the demo did not finish the humans stage")
         code = 1
-    md, js = write_report(demo_dir, out, ablations)
+    runs = []
+    if benches is None or benches:
+        runs = run_suite(out / "benches", quick=quick, demo=demo_dir, only=benches, progress=progress)
+        code = code or int(any(r.status in ("failed", "timed_out") for r in runs))
+    md, js = write_report(demo_dir, out, ablations, runs)
     print(f"report: {md}  numbers: {js}  ({time.perf_counter() - t0:.0f} s)")
     return code
