@@ -29,7 +29,8 @@ TABLE_LINES = 40  # the tail of a benchmark's output kept as its table
 
 class BenchSpec(BaseModel):
     """One benchmark: its module, what it measures, the data it reads, its arguments in full and quick form.
-    Arguments may name {json} (its results file), {work} (its scratch folder) and {demo} (a finished demo)."""
+    Arguments may name {json} (its results file), {work} (its scratch folder), {demo} (a finished demo) and
+    {data} (../shared/data)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -61,10 +62,12 @@ SUITE: tuple[BenchSpec, ...] = (
               full=("--skip-synthetic", "--out", "{json}"),
               quick=("--skip-plain", "--skip-synthetic", "--preset", "quick", "--scale", "0.25", "--out", "{json}")),
     BenchSpec(name="nerf_fox", module="bench.nerf.fox", data=("fox",),
-              what="NeRF-W on fox with our SfM cameras: held-out PSNR/SSIM (appearance protocol), steps and time",
+              what="NeRF-W on fox: held-out PSNR/SSIM (appearance protocol), steps and time; with our SfM cameras "
+                   "(quick: the data set's reference cameras, so that no second SfM runs)",
               full=("--own-sfm", "{work}/fox_sfm", "--skip-baseline", "--out", "{json}"),
-              quick=("--own-sfm", "{work}/fox_sfm", "--skip-baseline", "--steps", "300", "--downscale", "8",
-                     "--budget-s", "120", "--curve-points", "3", "--appearance-steps", "10", "--out", "{json}")),
+              quick=("--cameras-from-transforms", "{data}/fox/data/nerf/fox/transforms.json", "--skip-baseline",
+                     "--steps", "300", "--downscale", "8", "--budget-s", "120", "--curve-points", "3",
+                     "--appearance-steps", "10", "--work-dir", "{work}", "--out", "{json}")),
     BenchSpec(name="keypoints", module="bench.humans.keypoints", data=("pose2sim_lab", "panoptic_5view"),
               what="2D front end: people found, joint error against OpenPose, seconds per frame",
               full=("--out", "{json}"), quick=("--frames", "2", "--out", "{json}")),
@@ -99,7 +102,7 @@ def missing_data(spec: BenchSpec, shared_data: Path = SHARED_DATA) -> str | None
 
 
 def bench_command(spec: BenchSpec, quick: bool, json_path: Path, work: Path, demo: Path | None) -> list[str]:
-    values = {"json": str(json_path), "work": str(work), "demo": str(demo) if demo else ""}
+    values = {"json": str(json_path), "work": str(work), "demo": str(demo) if demo else "", "data": str(SHARED_DATA)}
     return [sys.executable, "-m", spec.module, *(a.format(**values) for a in (spec.quick if quick else spec.full))]
 
 
