@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from services.humans.cameras import Camera
 from shared.contracts.analytics import AnalyticsFile, GazeFile
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile
-from shared.contracts.synthetic_truth import SyntheticTruth
+from shared.contracts.synthetic_truth import SyntheticTruth, TruthPerson
 from shared.geometry.similarity import Similarity
 
 PCGD_DEG = 20.0
@@ -86,6 +87,68 @@ def _rows(rows: list[tuple[float, float, bool | None]]) -> GazeRows:
                     target_top1=float(np.mean(hits)) if hits else None)
 
 
+@dataclasses.dataclass(frozen=True)
+class GazeMatch:
+    """One fitted person matched to a true one, with the gaze figures of that person-frame (for the scores and for
+    the breakdowns of bench/apps/gaze.py)."""
+
+    image_name: str
+    frame: int  # index into humans.frames (and gaze.frames)
+    person: int  # index into that frame's people
+    track_id: int
+    method: str  # the fit's: "multishot" | "monocular"
+    source: str  # the gaze's: "body_head" | "face_pnp" | "fused"
+    image_angle_deg: float  # between the projected directions (PCGD's)
+    angle_deg: float  # 3D, each in its frame's camera
+    hit: bool | None  # the target right; None: the truth has no target
+    visible_face: bool  # the true nose and eyes visible and the true gaze towards the camera
+    truth_towards_camera: bool
+    towards_camera: bool  # the estimate's
+    truth_direction_camera: np.ndarray  # [3]
+
+
+def gaze_matches(gaze: GazeFile, humans: HumansFile, estimated: dict, truth: SyntheticTruth,
+                 track_actor: dict[int, int]) -> list[tuple[GazeMatch, TruthPerson]]:
+    """(match, true person) for every fitted person matched to a true one."""
+    true_cams = truth.cameras.by_name()
+    actor_id = {a.name: a.actor_id for a in truth.actors}
+    out = []
+    for index, (fh, fg) in enumerate(zip(humans.frames, gaze.frames)):
+        frame = truth.frame(fh.image_name)
+        if frame is None:
+            continue
+        people = _expected(frame)
+        est_cam = frame_camera(estimated[fh.image_name], fh)
+        true_cam = Camera.from_frame(true_cams[fh.image_name])
+        for d, t in match_people([np.asarray(p.keypoints) for p in fh.people], people).items():
+            person, pg = people[t], fg.people[d]
+            g = np.asarray(person.gaze)
+            img = _angle_deg(image_direction(est_cam, np.asarray(pg.origin), np.asarray(pg.direction)),
+                             image_direction(true_cam, np.asarray(person.head), g))
+            g_cam = true_cam.R @ g
+            ang = _angle_deg(np.asarray(pg.direction_camera), g_cam)
+            want = person.gaze_target
+            hit = None
+            if want.kind == "person":
+                hit = pg.target.kind == "person" and track_actor.get(pg.target.track_id) == actor_id.get(want.name)
+            elif want.kind == "object":
+                hit = pg.target.kind == "set"
+            towards = bool(g_cam[2] < 0)
+            visible = all(person.joint_visible[j] for j in FACE) and towards
+            out.append((GazeMatch(image_name=fh.image_name, frame=index, person=d, track_id=fh.people[d].track_id,
+                                  method=fh.people[d].method, source=pg.source, image_angle_deg=img, angle_deg=ang,
+                                  hit=hit, visible_face=visible, truth_towards_camera=towards,
+                                  towards_camera=bool(pg.direction_camera[2] < 0), truth_direction_camera=g_cam),
+                        person))
+    return out
+
+
+def track_actors(humans: HumansFile, truth: SyntheticTruth, sim: Similarity) -> dict[int, int]:
+    """Each track's actor: the one most of its fits matched."""
+    _, votes = score_people(humans, truth, sim)
+    return {t: c.most_common(1)[0][0] for t, c in votes.items()}
+
+
 def score_applications(result_dir: Path, truth: SyntheticTruth, sim: Similarity) -> ApplicationsScore | None:
     result_dir = Path(result_dir)
     paths = [result_dir / "analytics" / "gaze.json", result_dir / "analytics" / "analytics.json",
@@ -98,42 +161,25 @@ def score_applications(result_dir: Path, truth: SyntheticTruth, sim: Similarity)
     estimated = CamerasFile.model_validate_json(paths[3].read_text()).by_name()
     true_cams = truth.cameras.by_name()
     actor_id = {a.name: a.actor_id for a in truth.actors}
-    _, votes = score_people(humans, truth, sim)  # each track's actor: the one most of its fits matched
-    track_actor = {t: c.most_common(1)[0][0] for t, c in votes.items()}
+    track_actor = track_actors(humans, truth, sim)
     thresholds = ShotScaleThresholds()
     all_rows, face_rows, scale_hits, dist_err, dist_rel = [], [], [], [], []
     metric = analytics.units == "m"
     cin = {f.image_name: f for f in analytics.frames}
-    for fh, fg in zip(humans.frames, gaze.frames):
-        frame = truth.frame(fh.image_name)
-        if frame is None:
-            continue
-        people = _expected(frame)
-        est_cam = frame_camera(estimated[fh.image_name], fh)
-        true_cam = Camera.from_frame(true_cams[fh.image_name])
-        for d, t in match_people([np.asarray(p.keypoints) for p in fh.people], people).items():
-            person, pg = people[t], fg.people[d]
-            g = np.asarray(person.gaze)
-            img = _angle_deg(image_direction(est_cam, np.asarray(pg.origin), np.asarray(pg.direction)),
-                             image_direction(true_cam, np.asarray(person.head), g))
-            ang = _angle_deg(np.asarray(pg.direction_camera), true_cam.R @ g)
-            want = person.gaze_target
-            hit = None
-            if want.kind == "person":
-                hit = pg.target.kind == "person" and track_actor.get(pg.target.track_id) == actor_id.get(want.name)
-            elif want.kind == "object":
-                hit = pg.target.kind == "set"
-            row = (img, ang, hit)
-            all_rows.append(row)
-            if all(person.joint_visible[j] for j in FACE) and (true_cam.R @ g)[2] < 0:
-                face_rows.append(row)
-            framing = cin[fh.image_name].people[d]
-            truth_scale = shot_scale(np.asarray(person.joints_world), true_cam, thresholds)[0]
-            scale_hits.append(framing.shot_scale == truth_scale)
-            if fh.calibrated:
-                distance = framing.distance if metric else framing.distance * sim.scale
-                dist_err.append(abs(distance - person.distance_m))
-                dist_rel.append(abs(distance - person.distance_m) / person.distance_m)
+    for m, person in gaze_matches(gaze, humans, estimated, truth, track_actor):
+        row = (m.image_angle_deg, m.angle_deg, m.hit)
+        all_rows.append(row)
+        if m.visible_face:
+            face_rows.append(row)
+        fh = humans.frames[m.frame]
+        framing = cin[m.image_name].people[m.person]
+        true_cam = Camera.from_frame(true_cams[m.image_name])
+        truth_scale = shot_scale(np.asarray(person.joints_world), true_cam, thresholds)[0]
+        scale_hits.append(framing.shot_scale == truth_scale)
+        if fh.calibrated:
+            distance = framing.distance if metric else framing.distance * sim.scale
+            dist_err.append(abs(distance - person.distance_m))
+            dist_rel.append(abs(distance - person.distance_m) / person.distance_m)
     fov_err = [abs(f.fov_h_deg - fov_deg(Camera.from_frame(true_cams[f.image_name]))[0])
                for f in analytics.frames if f.calibrated and f.image_name in true_cams]
     cut_hits = []
