@@ -27,6 +27,13 @@ class GazeConfig(StrictModel):
     face_min_confidence: float = Field(0.5, ge=0.0, le=1.0)
     face_max_error_px: float = Field(3.0, gt=0.0)
     face_max_elevation_deg: float = Field(60.0, gt=0.0, le=90.0)
+    # Whether the face is seen at all (gaze/face_detect.py): a face detector on a window `face_window_heads` head
+    # widths wide around each head, where the frames are in the store. A face found (score >= face_detector_score)
+    # faces the camera as above; none found: a fitted head facing the camera is mirrored away from it. Without the
+    # frames (or with face_detector off) the face keypoints decide, as above.
+    face_detector: bool = True
+    face_detector_score: float = Field(0.75, gt=0.0, lt=1.0)
+    face_window_heads: float = Field(3.5, gt=1.0)
 
 
 class ShotScaleThresholds(StrictModel):

@@ -45,13 +45,14 @@ def _face_seen(fit: PersonFit, min_confidence: float) -> bool:
     return bool(np.all(kp[list(FRONT_OF_FACE), 2] >= min_confidence))
 
 
-def _towards_camera(head: np.ndarray, camera: Camera, origin: np.ndarray) -> np.ndarray:
-    """The head turned, where it faces away from the camera, to its mirror image through the plane perpendicular
-    to the camera's ray: the same picture (the monocular front/back ambiguity), now facing the camera."""
+def _mirrored(head: np.ndarray, camera: Camera, origin: np.ndarray, towards: bool) -> np.ndarray:
+    """The head turned, where it faces away from the camera (`towards`; else where it faces the camera), to its
+    mirror image through the plane perpendicular to the camera's ray: the same picture (the monocular front/back
+    ambiguity), now facing the other way."""
     ray = origin - camera.center
     ray /= np.linalg.norm(ray)
     d = head @ HEAD_FORWARD
-    if d @ ray <= 0:
+    if (d @ ray <= 0) == towards:
         return head
     return rotation_taking(d, d - 2 * (d @ ray) * ray) @ head
 
@@ -63,13 +64,19 @@ def _plausible(d: np.ndarray, camera: Camera, origin: np.ndarray, max_elevation_
     return bool(d @ ray < 0 and abs(d @ up) <= np.sin(np.radians(max_elevation_deg)))
 
 
-def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig
+def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig,
+              face_scores: Sequence[float | None] | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[GazeSource]]:
     """(origins [N,3], unit directions [N,3], confidences [N], sources) of the fits seen by `cameras` (one each), in
     the frame of their joints_world. The confidence is the mean detection confidence of the face keypoints.
 
-    Where the front of the face (nose and both eyes) is seen, the person faces the camera: a fitted head facing away
-    is mirrored towards it (`_towards_camera`), and with `conf.face_pnp` the face's own PnP head (face_pose.py),
+    `face_scores`: per fit the face detector's score in its head window (face_detect.py; None: not looked at).
+    A face found there (>= `conf.face_detector_score`) is seen; none found: the person faces away from the camera,
+    and a fitted head facing it is mirrored away. Not looked at: the face is seen where the front of the face
+    (nose and both eyes) is detected among the keypoints, and nothing is said where it is not.
+
+    Where the face is seen, the person faces the camera: a fitted head facing away
+    is mirrored towards it (`_mirrored`), and with `conf.face_pnp` the face's own PnP head (face_pose.py),
     started from it, is blended in with weight `conf.face_weight` when it faces the camera within
     `conf.face_max_elevation_deg` of level."""
     if not fits:
@@ -79,9 +86,13 @@ def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camer
     sources: list[GazeSource] = ["body_head"] * len(fits)
     faces = canonical_faces(body, fits) if conf.face_pnp else None
     for i, (fit, camera) in enumerate(zip(fits, cameras)):
-        if not _face_seen(fit, conf.face_min_confidence):
+        score = None if face_scores is None else face_scores[i]
+        if score is not None and score < conf.face_detector_score:
+            heads[i] = _mirrored(heads[i], camera, origins[i], towards=False)
             continue
-        heads[i] = _towards_camera(heads[i], camera, origins[i])
+        if score is None and not _face_seen(fit, conf.face_min_confidence):
+            continue
+        heads[i] = _mirrored(heads[i], camera, origins[i], towards=True)
         if faces is None:
             continue
         face = face_head_rotation(faces[i], fit, camera, heads[i], conf.face_min_confidence, conf.face_max_error_px)
