@@ -9,9 +9,11 @@ from shared.stage_contract import StrictModel
 
 class GazeConfig(StrictModel):
     """A ray passes "near" a person when its angle to their head (or to one of their joints) is within a
-    tolerance: unit-free, so it holds in an SfM world whose unit is not the metre."""
+    tolerance: unit-free, so it holds in an SfM world whose unit is not the metre. The head tolerance is wide
+    (the head nearest the ray in angle is taken): a monocular body is placed tens of centimetres off, and the ray's
+    own error adds to that."""
 
-    head_tolerance_deg: float = Field(12.0, gt=0.0, lt=90.0)
+    head_tolerance_deg: float = Field(25.0, gt=0.0, lt=90.0)
     body_tolerance_deg: float = Field(6.0, gt=0.0, lt=90.0)
     set_opacity: float = Field(0.5, gt=0.0, lt=1.0)  # the set is hit where the grid's opacity reaches this
     # People off screen count as targets where they were seen this near in time (gaze/episode.py OffscreenPeople);

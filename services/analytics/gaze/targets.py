@@ -32,24 +32,30 @@ def _angles_deg(origin: np.ndarray, direction: np.ndarray, points: np.ndarray) -
 
 def nearest_person(origin: np.ndarray, direction: np.ndarray, people: Sequence[Candidate], conf: GazeConfig
                    ) -> GazeTarget | None:
-    """The first person along the ray whose head is within `head_tolerance_deg` of it, or one of whose joints is
-    within `body_tolerance_deg`; None when nobody is."""
-    best: tuple[float, GazeTarget] | None = None
+    """The person whose head is nearest the ray in angle, within `head_tolerance_deg` (people look at faces, and
+    the angle rather than the order along the ray picks the one looked at where several are near it); else the
+    first along the ray one of whose joints is within `body_tolerance_deg`; None when nobody is."""
+    if not people:
+        return None
+    heads = np.array([p.head for p in people])
+    head_angles, head_ts = _angles_deg(origin, direction, heads)
+    k = int(np.argmin(head_angles))
+    if head_angles[k] <= conf.head_tolerance_deg:
+        return _person_target(people[k], "head", float(head_ts[k]), people[k].head)
+    best: tuple[float, Candidate, np.ndarray] | None = None
     for person in people:
-        head_angle, head_t = _angles_deg(origin, direction, person.head[None])
-        if head_angle[0] <= conf.head_tolerance_deg:
-            hit = (float(head_t[0]), "head", person.head)
-        else:
-            angles, ts = _angles_deg(origin, direction, person.joints)
-            near = np.flatnonzero(angles <= conf.body_tolerance_deg)
-            if not len(near):
-                continue
+        angles, ts = _angles_deg(origin, direction, person.joints)
+        near = np.flatnonzero(angles <= conf.body_tolerance_deg)
+        if len(near):
             j = near[np.argmin(ts[near])]
-            hit = (float(ts[j]), "body", person.joints[j])
-        if best is None or hit[0] < best[0]:
-            best = (hit[0], GazeTarget(kind="person", track_id=person.track_id, part=hit[1], distance=hit[0],
-                                       point=tuple(float(v) for v in hit[2]), seen_in=person.seen_in))
-    return best[1] if best else None
+            if best is None or ts[j] < best[0]:
+                best = (float(ts[j]), person, person.joints[j])
+    return None if best is None else _person_target(best[1], "body", best[0], best[2])
+
+
+def _person_target(person: Candidate, part: str, distance: float, point: np.ndarray) -> GazeTarget:
+    return GazeTarget(kind="person", track_id=person.track_id, part=part, distance=distance,
+                      point=tuple(float(v) for v in point), seen_in=person.seen_in)
 
 
 def set_hits(grid: DensityGrid, origins: np.ndarray, directions: np.ndarray, opacity: float) -> np.ndarray:
