@@ -17,8 +17,9 @@ class GazeConfig(StrictModel):
     body_tolerance_deg: float = Field(6.0, gt=0.0, lt=90.0)
     set_opacity: float = Field(0.5, gt=0.0, lt=1.0)  # the set is hit where the grid's opacity reaches this
     # People off screen count as targets where they were seen this near in time (gaze/episode.py OffscreenPeople);
-    # frames instead of seconds when the frames have no time stamps. 0: only the frame's own people.
-    offscreen_window_s: float = Field(3.0, ge=0.0)
+    # frames instead of seconds when the frames have no time stamps. 0: only the frame's own people. A sitcom's
+    # people keep their places through a scene while the cuts go back and forth: a few shots, some seconds each.
+    offscreen_window_s: float = Field(10.0, ge=0.0)
     offscreen_window_frames: int = Field(12, ge=0)
     # Where the front of the face is seen (nose and both eyes at face_min_confidence): a fitted head facing away is
     # mirrored towards the camera, and the head's rotation by PnP of the face keypoints against the person's

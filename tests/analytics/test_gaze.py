@@ -30,7 +30,7 @@ def test_the_head_rotation_is_the_full_chain_s_head_bone(body):
 def test_the_gaze_ray_is_the_posed_head_s_forward_axis(cast, actors, body):
     cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.2])
     looker = standing(cast, actors[0], 0.0, 0.0, np.array([2.0, 1.0, 1.9]))
-    origins, directions, conf, sources = gaze_rays(body, [fit_of(looker, 0, cam)], [Camera.from_frame(cam)],
+    origins, directions, conf, sources, _ = gaze_rays(body, [fit_of(looker, 0, cam)], [Camera.from_frame(cam)],
                                                    GazeConfig(face_pnp=False))
     angle = np.degrees(np.arccos(np.clip(directions[0] @ looker.gaze, -1, 1)))
     assert angle < 0.5 and sources == ["body_head"]
@@ -47,7 +47,7 @@ def test_the_face_keypoints_turn_a_head_the_fit_left_straight(cast, actors, body
     camera = Camera.from_frame(cam)
 
     def error(conf: GazeConfig) -> tuple[float, str]:
-        _, d, _, src = gaze_rays(body, [fit], [camera], conf)
+        _, d, _, src, _ = gaze_rays(body, [fit], [camera], conf)
         return float(np.degrees(np.arccos(np.clip(d[0] @ looker.gaze, -1, 1)))), src[0]
 
     body_only, face_only, fused = (error(GazeConfig(face_pnp=False)), error(GazeConfig()),
@@ -119,7 +119,7 @@ def test_a_head_facing_away_from_a_camera_that_sees_its_face_is_mirrored_towards
     kp[:, 2] = 1.0  # yet the detector reports the front of the face: the fit's front/back is the wrong one
     fit = fit.model_copy(update={"keypoints": kp.tolist()})
     camera = Camera.from_frame(cam)
-    _, d, _, _ = gaze_rays(body, [fit], [camera], GazeConfig(face_pnp=False))
+    d = gaze_rays(body, [fit], [camera], GazeConfig(face_pnp=False)).directions
     ray = (looker.head - camera.center) / np.linalg.norm(looker.head - camera.center)
     mirrored = looker.gaze - 2 * (looker.gaze @ ray) * ray
     assert d[0] @ ray < 0 and np.degrees(np.arccos(np.clip(d[0] @ mirrored, -1, 1))) < 0.5

@@ -68,7 +68,7 @@ def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, 
     in order, the face detector's score (head_pose.gaze_rays)."""
     fits = [p for f in humans.frames for p in f.people]
     fit_cameras = [c for f, c in zip(humans.frames, cameras) for _ in f.people]
-    origins, directions, confidence, sources = gaze_rays(body, fits, fit_cameras, conf, face_scores)
+    origins, directions, confidence, sources, _ = gaze_rays(body, fits, fit_cameras, conf, face_scores)
     set_distance = np.full(len(fits), np.inf)
     calibrated = np.array([f.calibrated for f in humans.frames for _ in f.people], dtype=bool)
     if grid is not None and calibrated.any():  # an uncalibrated frame's rays are in its own camera frame

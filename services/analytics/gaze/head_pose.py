@@ -6,6 +6,7 @@ posed rotation applied to -Y: the same axis the generated episode's truth calls 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -64,11 +65,18 @@ def _plausible(d: np.ndarray, camera: Camera, origin: np.ndarray, max_elevation_
     return bool(d @ ray < 0 and abs(d @ up) <= np.sin(np.radians(max_elevation_deg)))
 
 
+class GazeRays(NamedTuple):
+    origins: np.ndarray  # [N,3]
+    directions: np.ndarray  # [N,3] unit
+    confidence: np.ndarray  # [N]
+    sources: list[GazeSource]
+    face: np.ndarray  # [N] int: 1 the face is seen, -1 the face detector found none, 0 not known
+
+
 def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig,
-              face_scores: Sequence[float | None] | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[GazeSource]]:
-    """(origins [N,3], unit directions [N,3], confidences [N], sources) of the fits seen by `cameras` (one each), in
-    the frame of their joints_world. The confidence is the mean detection confidence of the face keypoints.
+              face_scores: Sequence[float | None] | None = None) -> GazeRays:
+    """The gaze rays of the fits seen by `cameras` (one each), in the frame of their joints_world. The confidence
+    is the mean detection confidence of the face keypoints.
 
     `face_scores`: per fit the face detector's score in its head window (face_detect.py; None: not looked at).
     A face found there (>= `conf.face_detector_score`) is seen; none found: the person faces away from the camera,
@@ -80,8 +88,9 @@ def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camer
     started from it, is blended in with weight `conf.face_weight` when it faces the camera within
     `conf.face_max_elevation_deg` of level."""
     if not fits:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), []
+        return GazeRays(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), [], np.zeros(0, int))
     heads = head_rotations(body, fits)
+    seen = np.zeros(len(fits), int)
     origins = np.array([np.asarray(f.joints_world)[list(EYES)].mean(0) for f in fits])
     sources: list[GazeSource] = ["body_head"] * len(fits)
     faces = canonical_faces(body, fits) if conf.face_pnp else None
@@ -89,9 +98,11 @@ def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camer
         score = None if face_scores is None else face_scores[i]
         if score is not None and score < conf.face_detector_score:
             heads[i] = _mirrored(heads[i], camera, origins[i], towards=False)
+            seen[i] = -1
             continue
         if score is None and not _face_seen(fit, conf.face_min_confidence):
             continue
+        seen[i] = 1
         heads[i] = _mirrored(heads[i], camera, origins[i], towards=True)
         if faces is None:
             continue
@@ -105,4 +116,4 @@ def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camer
     directions = heads @ HEAD_FORWARD
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     confidence = np.array([np.clip(np.asarray(f.keypoints)[list(skeleton.FACE), 2].mean(), 0.0, 1.0) for f in fits])
-    return origins, directions, confidence, sources
+    return GazeRays(origins, directions, confidence, sources, seen)
