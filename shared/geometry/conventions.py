@@ -90,3 +90,13 @@ def level_camera_up(c2ws_opencv: np.ndarray, min_spread: float = 0.05) -> np.nda
         up = mean_up - (mean_up @ right) * right
     up = up / np.linalg.norm(up)
     return up if up @ mean_up > 0 else -up
+
+
+def floor_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two horizontal unit axes (e1, e2, up right-handed): e1 is the world axis least aligned with up, made
+    horizontal (with z up: x and y). The analytics' top-down map and azimuths use them; the humans stage's support
+    grid (services/humans/fit/support.py::_basis) uses the same pair turned by -90 deg about up: (e2, -e1)."""
+    axis = np.eye(3)[int(np.argmin(np.abs(up)))]
+    e1 = axis - (axis @ up) * up
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)

@@ -8,6 +8,7 @@ import numpy as np
 from services.humans.cameras import Camera
 from services.analytics.config import MovementConfig
 from shared.contracts.analytics import Movement
+from shared.geometry.conventions import floor_axes
 
 
 def fov_deg(camera: Camera) -> tuple[float, float]:
@@ -34,15 +35,6 @@ def tilt_deg(camera: Camera, up: np.ndarray) -> float:
 
 def height_over_floor(camera: Camera, up: np.ndarray, floor: float) -> float:
     return float(camera.center @ up - floor)
-
-
-def floor_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two horizontal unit axes (e1, e2, up right-handed): the top-down map's x and y; e1 is the world axis least
-    aligned with up, made horizontal (with z up: x and y)."""
-    axis = np.eye(3)[int(np.argmin(np.abs(up)))]
-    e1 = axis - (axis @ up) * up
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(up, e1)
 
 
 def azimuth_deg(direction: np.ndarray, up: np.ndarray) -> float:

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from services.analytics.cinematography.camera import (camera_motion, floor_axes, focal_35mm, forward, fov_deg,
+from services.analytics.cinematography.camera import (camera_motion, focal_35mm, forward, fov_deg,
                                                       frame_movement, height_over_floor, movement_classes, tilt_deg)
 from services.analytics.cinematography.shot_scale import HIPS, shot_scale
 from services.analytics.config import AnalyticsConfig
@@ -17,6 +17,7 @@ from services.humans.cameras import Camera
 from shared.contracts.analytics import (SHOT_SCALES, CameraPlacement, EpisodeAnalytics, FrameCinematography,
                                         Histogram, PersonFraming, ShotLengthStats, ShotStats, TrackScreenTime)
 from shared.contracts.humans import FrameHumans, HumansFile
+from shared.geometry.conventions import floor_axes
 from services.humans.identity import shot_segments
 
 

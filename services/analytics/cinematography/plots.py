@@ -6,8 +6,8 @@ import io
 
 import numpy as np
 
-from services.analytics.cinematography.camera import floor_axes
 from shared.contracts.analytics import AnalyticsFile
+from shared.geometry.conventions import floor_axes
 
 PLOT_NAMES = ("fov_histogram", "cameras_topdown", "people_heatmap", "screen_time", "shot_lengths")
 

@@ -27,11 +27,9 @@ def body_framing(joints_world: np.ndarray, camera: Camera, conf: ShotScaleThresh
     eyes, soles = joints[EYES].mean(0), joints[HEELS].mean(0)
     crown = eyes + conf.crown_above_eyes * (eyes - soles)
     s = np.linspace(0.0, 1.0, AXIS_SAMPLES)[:, None]
-    axis = camera.to_camera(crown + s * (soles - crown))
-    z = axis[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = camera.K[0, 0] * axis[:, 0] / z + camera.K[0, 2]
-        v = camera.K[1, 1] * axis[:, 1] / z + camera.K[1, 2]
+    axis = crown + s * (soles - crown)
+    z = camera.to_camera(axis)[:, 2]
+    u, v = camera.project(axis).T
     inside = (z > 1e-6) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
     depth = float(camera.to_camera(joints[HIPS].mean(0)[None])[0, 2])
     length = float(np.linalg.norm(soles - crown))

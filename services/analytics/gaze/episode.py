@@ -10,7 +10,7 @@ import numpy as np
 
 from services.analytics.config import GazeConfig
 from services.analytics.gaze.head_pose import gaze_rays
-from services.analytics.gaze.targets import Candidate, choose_target, set_hits
+from services.analytics.gaze.targets import Candidate, Candidates, choose_target, set_hits
 from services.humans.body.anny import AnnyBody
 from services.humans.cameras import Camera
 from shared.contracts.analytics import CrossShotGaze, FrameGaze, GazeFile, GazeTarget, LooksAt, PersonGaze, Units
@@ -82,10 +82,10 @@ def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, 
         n = len(frame.people)
         o, d, s = origins[start:start + n], directions[start:start + n], set_distance[start:start + n]
         rays[frame.image_name] = (o, d, s)
-        people = _candidates(frame, o) + offscreen.near(index)
+        people = Candidates.of(_candidates(frame, o) + offscreen.near(index))
         out = []
         for i, fit in enumerate(frame.people):
-            target = choose_target(o[i], d[i], [c for c in people if c.track_id != fit.track_id], s[i], conf)
+            target = choose_target(o[i], d[i], people, s[i], conf, fit.track_id)
             d_cam = camera.R @ d[i]
             out.append(PersonGaze(track_id=fit.track_id, detection=fit.detection, origin=_vec(o[i]),
                                   direction=_vec(d[i]), direction_camera=_vec(d_cam),
@@ -108,11 +108,10 @@ def across_cuts(humans: HumansFile, cameras: Sequence[Camera],
         if a.shot == b.shot or not (a.calibrated and b.calibrated):
             continue
         cam_b = cameras[i + 1]
-        origins_b = rays[b.image_name][0]
+        people_b = Candidates.of(_candidates(b, rays[b.image_name][0]))
         o, d, s = rays[a.image_name]
         for k, fit in enumerate(a.people):
-            others = [c for c in _candidates(b, origins_b) if c.track_id != fit.track_id]
-            target = choose_target(o[k], d[k], others, s[k], conf)
+            target = choose_target(o[k], d[k], people_b, s[k], conf, fit.track_id)
             pixel, inside = None, False
             if target.point is not None:
                 point = np.asarray(target.point)

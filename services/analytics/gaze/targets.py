@@ -22,35 +22,53 @@ class Candidate:
     seen_in: str | None = None  # the frame their position is from, when not the ray's own
 
 
+@dataclasses.dataclass(frozen=True)
+class Candidates:
+    """The people a frame's rays may meet, stacked once for all its lookers."""
+
+    people: tuple[Candidate, ...]
+    heads: np.ndarray  # [M,3]
+    joints: np.ndarray  # [M,23,3]
+    tracks: np.ndarray  # [M]
+
+    @classmethod
+    def of(cls, people: Sequence[Candidate]) -> "Candidates":
+        if not people:
+            return cls((), np.zeros((0, 3)), np.zeros((0, 0, 3)), np.zeros(0, int))
+        return cls(tuple(people), np.array([p.head for p in people]), np.array([p.joints for p in people]),
+                   np.array([p.track_id for p in people]))
+
+
 def _angles_deg(origin: np.ndarray, direction: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Angle between the ray and each point [N,3] seen from its origin, and the points' distance along the ray."""
+    """Angle between the ray and each point [...,3] seen from its origin, and the points' distance along the ray."""
     rel = points - origin
     dist = np.linalg.norm(rel, axis=-1)
-    cos = (rel @ direction) / np.maximum(dist, 1e-12)
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), rel @ direction
+    t = rel @ direction
+    cos = t / np.maximum(dist, 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), t
 
 
-def nearest_person(origin: np.ndarray, direction: np.ndarray, people: Sequence[Candidate], conf: GazeConfig
-                   ) -> GazeTarget | None:
-    """The person whose head is nearest the ray in angle, within `head_tolerance_deg` (people look at faces, and
-    the angle rather than the order along the ray picks the one looked at where several are near it); else the
-    first along the ray one of whose joints is within `body_tolerance_deg`; None when nobody is."""
-    if not people:
+def nearest_person(origin: np.ndarray, direction: np.ndarray, people: Candidates, conf: GazeConfig,
+                   looker: int | None = None) -> GazeTarget | None:
+    """Of the people other than track `looker`: the one whose head is nearest the ray in angle, within
+    `head_tolerance_deg` (people look at faces, and the angle rather than the order along the ray picks the one
+    looked at where several are near it); else the first along the ray one of whose joints is within
+    `body_tolerance_deg`; None when nobody is."""
+    others = np.flatnonzero(people.tracks != looker) if looker is not None else np.arange(len(people.people))
+    if not len(others):
         return None
-    heads = np.array([p.head for p in people])
-    head_angles, head_ts = _angles_deg(origin, direction, heads)
+    head_angles, head_ts = _angles_deg(origin, direction, people.heads[others])
     k = int(np.argmin(head_angles))
     if head_angles[k] <= conf.head_tolerance_deg:
-        return _person_target(people[k], "head", float(head_ts[k]), people[k].head)
-    best: tuple[float, Candidate, np.ndarray] | None = None
-    for person in people:
-        angles, ts = _angles_deg(origin, direction, person.joints)
-        near = np.flatnonzero(angles <= conf.body_tolerance_deg)
-        if len(near):
-            j = near[np.argmin(ts[near])]
-            if best is None or ts[j] < best[0]:
-                best = (float(ts[j]), person, person.joints[j])
-    return None if best is None else _person_target(best[1], "body", best[0], best[2])
+        person = people.people[others[k]]
+        return _person_target(person, "head", float(head_ts[k]), person.head)
+    angles, ts = _angles_deg(origin, direction, people.joints[others])  # [M,23]
+    ts = np.where(angles <= conf.body_tolerance_deg, ts, np.inf)
+    if not np.isfinite(ts).any():
+        return None
+    m, j = np.unravel_index(int(np.argmin(ts)), ts.shape)
+    person = people.people[others[m]]
+    return _person_target(person, "body", float(ts[m, j]), person.joints[j])
 
 
 def _person_target(person: Candidate, part: str, distance: float, point: np.ndarray) -> GazeTarget:
@@ -67,10 +85,11 @@ def set_hits(grid: DensityGrid, origins: np.ndarray, directions: np.ndarray, opa
     return ray_termination_depth(grid, origins, directions, reach, opacity)
 
 
-def choose_target(origin: np.ndarray, direction: np.ndarray, people: Sequence[Candidate], set_distance: float,
-                  conf: GazeConfig) -> GazeTarget:
-    """The person the ray passes near unless the set stands in front of them; else the set; else none."""
-    person = nearest_person(origin, direction, people, conf)
+def choose_target(origin: np.ndarray, direction: np.ndarray, people: Candidates, set_distance: float,
+                  conf: GazeConfig, looker: int | None = None) -> GazeTarget:
+    """The person (other than track `looker`) the ray passes near unless the set stands in front of them; else the
+    set; else none."""
+    person = nearest_person(origin, direction, people, conf, looker)
     if person is not None and (person.distance is None or person.distance <= set_distance):
         return person
     if np.isfinite(set_distance):
