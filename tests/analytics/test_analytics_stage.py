@@ -130,3 +130,23 @@ def test_frames_without_people_still_get_camera_figures(tmp_path, episode, body)
     doc = run.store.get_model(keys.ANALYTICS, AnalyticsFile)
     assert summary.gazes == 0 and doc.looks_at == [] and doc.floor_height is None
     assert [f.camera_height for f in doc.frames] == [None] * 6 and all(f.fov_h_deg > 0 for f in doc.frames)
+
+
+def test_the_face_detector_looks_at_the_stored_frames(tmp_path, episode, body):
+    """Frames in the store with no face in them (flat grey): every head is judged to face away from the camera,
+    where without the frames the keypoints (the front of the face seen) turn the faces towards it."""
+    import cv2
+
+    humans, cameras, _, _ = episode
+    run = run_in(tmp_path / "frames", humans, cameras)
+    grey = cv2.imencode(".png", np.full((180, 320, 3), 127, np.uint8))[1].tobytes()
+    for f in humans.frames:
+        run.store.put_bytes(keys.FRAMES_PREFIX + f.image_name, grey)
+    summary = analytics_stage.main(analytics_stage.AnalyticsConfig(), run, body=body)
+    assert summary.timings_s["face_detector_s"] >= 0
+    gaze = run.store.get_model(keys.ANALYTICS_GAZE, GazeFile)
+    assert all(not p.face_towards_camera for f in gaze.frames for p in f.people)
+    bare = run_in(tmp_path / "bare", humans, cameras)
+    analytics_stage.main(analytics_stage.AnalyticsConfig(), bare, body=body)
+    seen = bare.store.get_model(keys.ANALYTICS_GAZE, GazeFile)
+    assert any(p.face_towards_camera for f in seen.frames for p in f.people)

@@ -123,3 +123,61 @@ def test_a_head_facing_away_from_a_camera_that_sees_its_face_is_mirrored_towards
     ray = (looker.head - camera.center) / np.linalg.norm(looker.head - camera.center)
     mirrored = looker.gaze - 2 * (looker.gaze @ ray) * ray
     assert d[0] @ ray < 0 and np.degrees(np.arccos(np.clip(d[0] @ mirrored, -1, 1))) < 0.5
+
+
+def _facing_away(cast, actors):
+    """A camera behind actor 0, who looks at actor 1 standing beyond them; the fit took the head to face the camera
+    (the mirror image: the same picture), and BlazePose reports the front of the face at full confidence."""
+    cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.4])
+    camera = Camera.from_frame(cam)
+    target = standing(cast, actors[1], 0.6, 2.5, None, yaw=np.pi)
+    looker = standing(cast, actors[0], 0.0, 0.0, target.head)
+    ray = (looker.head - camera.center) / np.linalg.norm(looker.head - camera.center)
+    mirrored = looker.gaze - 2 * (looker.gaze @ ray) * ray
+    fitted = standing(cast, actors[0], 0.0, 0.0, looker.head + 2.0 * mirrored, yaw=0.0)
+    fit = fit_of(fitted, 0, cam)
+    kp = np.asarray(fit.keypoints)
+    kp[:, 2] = 1.0
+    return cam, camera, looker, target, fit.model_copy(update={"keypoints": kp.tolist()}), ray
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+def test_a_head_seen_from_behind_where_no_face_is_found_gazes_away_from_the_camera(cast, actors, body):
+    _, camera, looker, _, fit, ray = _facing_away(cast, actors)
+    conf = GazeConfig(face_pnp=False)
+    by_keypoints = gaze_rays(body, [fit], [camera], conf)  # the front of the face "seen": towards the camera
+    assert by_keypoints.directions[0] @ ray < 0 and by_keypoints.face[0] == 1
+    rays = gaze_rays(body, [fit], [camera], conf, face_scores=[0.0])  # no face in the head's window
+    assert rays.face[0] == -1 and rays.directions[0] @ ray > 0
+    assert _angle(rays.directions[0], looker.gaze) < 5.0
+    found = gaze_rays(body, [fit], [camera], conf, face_scores=[0.9])  # a face found: as the keypoints say
+    assert found.face[0] == 1 and found.directions[0] @ ray < 0
+
+
+def test_a_looker_whose_face_is_not_seen_still_gets_its_target(cast, actors, body):
+    cam, _, _, target, fit, _ = _facing_away(cast, actors)
+    h = humans_file([(cam, [fit, fit_of(target, 1, cam, 1)])])
+    cameras = [frame_camera(cam, f) for f in h.frames]
+    gaze = episode_gaze(h, cameras, body, None, GazeConfig(), "m", 1.0, face_scores=[0.0, 0.9])
+    looker = gaze.frames[0].people[0]
+    assert looker.target.kind == "person" and looker.target.track_id == 1 and not looker.face_towards_camera
+    by_keypoints = episode_gaze(h, cameras, body, None, GazeConfig(), "m", 1.0)
+    assert by_keypoints.frames[0].people[0].target.kind != "person"
+
+
+def test_the_head_nearest_the_ray_in_angle_is_the_target_not_the_first_along_it(trio, body):
+    looker, target, side = trio
+    cam = camera_frame("f0", [0.0, -5.0, 1.5], [0.0, 0.5, 1.2])
+    # someone just short of the target, 20 deg off the ray: nearer along it, farther in angle
+    d = (target.head - looker.head) / np.linalg.norm(target.head - looker.head)
+    near = looker.head + 0.8 * np.linalg.norm(target.head - looker.head) * (
+        np.cos(np.radians(20)) * d + np.sin(np.radians(20)) * np.array([0.0, -1.0, 0.0]))
+    bystander = fit_of(side, 2, cam, 2)
+    shift = near - side.head
+    bystander = bystander.model_copy(update={"joints_world": (np.asarray(bystander.joints_world) + shift).tolist()})
+    h = humans_file([(cam, [fit_of(looker, 0, cam, 0), fit_of(target, 1, cam, 1), bystander])])
+    gaze = episode_gaze(h, [frame_camera(cam, f) for f in h.frames], body, None, GazeConfig(), "m", 1.0)
+    assert gaze.frames[0].people[0].target.track_id == 1
