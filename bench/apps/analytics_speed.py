@@ -5,12 +5,16 @@ out/demo/result): each repetition renames its frames and shots, so the episode h
 frame as the source. Its cameras.json, density grid and SfM points come along. Times the stage's `main` as the
 worker runs it (the body model built inside), then again with a body model already built, and its parts.
 
-    python -m bench.apps.analytics_speed --result out/demo/result --frames 1000
+    python -m bench.apps.analytics_speed --result out/demo/result --frames 1000 [--with-frames]
+
+Without the frame images in the store the gaze's face detector is skipped (the keypoints decide front from back);
+`--with-frames` links them in, as a worker's store has them.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -30,8 +34,9 @@ from shared.stage_contract import StageRun
 from shared.store.local import LocalStore
 
 
-def repeated(result: Path, frames: int, out: Path) -> tuple[int, int]:
-    """Write a store under `out` with `frames` frames made from `result`'s; (source frames, people)."""
+def repeated(result: Path, frames: int, out: Path, images: bool = False) -> tuple[int, int]:
+    """Write a store under `out` with `frames` frames made from `result`'s; (source frames, people). `images`: the
+    frame images too (hard-linked), for the gaze's face detector."""
     humans = HumansFile.model_validate_json((result / keys.HUMANS).read_text())
     cameras = CamerasFile.model_validate_json((result / keys.CAMERAS).read_text()).by_name()
     src = humans.frames
@@ -44,6 +49,10 @@ def repeated(result: Path, frames: int, out: Path) -> tuple[int, int]:
         time_s = None if f.time_s is None else f.time_s + rep * period
         new_frames.append(f.model_copy(update={"image_name": name, "shot": shot, "time_s": time_s}))
         new_cams.append(cameras[f.image_name].model_copy(update={"image_name": name, "shot": shot, "time_s": time_s}))
+        image = result / (keys.FRAMES_PREFIX + f.image_name)
+        if images and image.exists():
+            (out / (keys.FRAMES_PREFIX + name)).parent.mkdir(parents=True, exist_ok=True)
+            os.link(image, out / (keys.FRAMES_PREFIX + name))
     store = LocalStore(out)
     store.put_json(keys.HUMANS, humans.model_copy(update={"frames": new_frames}))
     store.put_bytes(keys.CAMERAS, CamerasFile(frames=new_cams).to_json().encode())
@@ -66,12 +75,14 @@ def main() -> None:
     ap.add_argument("--result", default="out/demo/result",
                     help="a finished store with humans.json (default: the README's `sitcoms3d demo --out out/demo`)")
     ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--with-frames", action="store_true",
+                    help="put the frame images in the store too, so the gaze's face detector runs on them")
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/analytics_speed.json)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         store_dir = Path(tmp) / "store"
-        source_frames, people = repeated(Path(args.result), args.frames, store_dir)
+        source_frames, people = repeated(Path(args.result), args.frames, store_dir, args.with_frames)
         cold, summary = run_once(store_dir, None, plots=True)
         t0 = time.perf_counter()
         body = AnnyBody()
@@ -85,7 +96,7 @@ def main() -> None:
     rows += [(f"  part: {k}", f"{v:.2f} s") for k, v in summary_warm["timings_s"].items()]
     for name, value in rows:
         print(f"  {name:<56} {value}")
-    write_result({"frames": args.frames, "source": args.result, "source_frames": source_frames, "people": people,
+    write_result({"frames": args.frames, "with_frames": args.with_frames, "source": args.result, "source_frames": source_frames, "people": people,
                   "seconds_cold": cold, "seconds_body_build": build, "seconds_warm": warm,
                   "timings_cold": summary["timings_s"], "timings_warm": summary_warm["timings_s"],
                   "goal_s": 10.0, "torch_threads": 1}, args.out, "analytics_speed")
