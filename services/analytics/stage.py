@@ -153,7 +153,8 @@ SPEC = StageSpec(
     name=Stage.ANALYTICS,
     config=AnalyticsConfig,
     main=main,
-    # Also nerf/density_grid.npz (set targets) and sfm/points3d.ply (the floor) when those stages made them.
+    # Also the frames (the gaze's face detector), nerf/density_grid.npz (set targets) and sfm/points3d.ply (the
+    # floor) when the stages before made them.
     reads=(keys.HUMANS, keys.CAMERAS),
     writes=(keys.ANALYTICS_GAZE, keys.ANALYTICS_PLOTS_PREFIX, keys.ANALYTICS),
     requires=(Stage.HUMANS,),
