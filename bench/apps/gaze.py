@@ -22,16 +22,16 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench.common import write_result
-from evaluation.episode.applications import GazeMatch, gaze_matches, score_applications, track_actors
+from evaluation.episode.applications import gaze_matches, score_applications, track_actors
 from evaluation.episode.score import align_cameras
-from services.humans.body.anny import AnnyBody
-from services.humans.cameras import Camera
-from services.analytics.gaze.head_pose import HEAD_FORWARD, head_rotations
+from services.analytics.config import GazeConfig
+from services.analytics.gaze.head_pose import FRONT_OF_FACE, HEAD_FORWARD
 from services.analytics.inputs import frame_camera
+from services.humans.cameras import Camera
 from shared.contracts.analytics import GazeFile
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile
-from shared.contracts.synthetic_truth import SyntheticTruth, TruthPerson
+from shared.contracts.synthetic_truth import SyntheticTruth
 from shared.store.local import linked_copy
 
 PCGD_DEG = 20.0
@@ -86,10 +86,9 @@ def person_rows(result: Path, truth: SyntheticTruth) -> list[dict]:
     return rows
 
 
-def _face_detected(keypoints: list[list[float]], min_confidence: float = 0.5) -> bool:
-    from services.analytics.gaze.head_pose import FRONT_OF_FACE
-
-    return all(keypoints[j][2] >= min_confidence for j in FRONT_OF_FACE)
+def _face_detected(keypoints: list[list[float]]) -> bool:
+    """The keypoint detector's front of the face (nose and both eyes) at the gaze's face_min_confidence."""
+    return all(keypoints[j][2] >= GazeConfig().face_min_confidence for j in FRONT_OF_FACE)
 
 
 def breakdown(rows: list[dict]) -> list[dict]:

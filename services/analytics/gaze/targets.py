@@ -32,7 +32,7 @@ class Candidates:
     tracks: np.ndarray  # [M]
 
     @classmethod
-    def of(cls, people: Sequence[Candidate]) -> "Candidates":
+    def of(cls, people: Sequence[Candidate]) -> Candidates:
         if not people:
             return cls((), np.zeros((0, 3)), np.zeros((0, 0, 3)), np.zeros(0, int))
         return cls(tuple(people), np.array([p.head for p in people]), np.array([p.joints for p in people]),
