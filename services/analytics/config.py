@@ -9,14 +9,17 @@ from shared.stage_contract import StrictModel
 
 class GazeConfig(StrictModel):
     """A ray passes "near" a person when its angle to their head (or to one of their joints) is within a
-    tolerance: unit-free, so it holds in an SfM world whose unit is not the metre."""
+    tolerance: unit-free, so it holds in an SfM world whose unit is not the metre. The head tolerance is wide
+    (the head nearest the ray in angle is taken): a monocular body is placed tens of centimetres off, and the ray's
+    own error adds to that."""
 
-    head_tolerance_deg: float = Field(12.0, gt=0.0, lt=90.0)
+    head_tolerance_deg: float = Field(25.0, gt=0.0, lt=90.0)
     body_tolerance_deg: float = Field(6.0, gt=0.0, lt=90.0)
     set_opacity: float = Field(0.5, gt=0.0, lt=1.0)  # the set is hit where the grid's opacity reaches this
     # People off screen count as targets where they were seen this near in time (gaze/episode.py OffscreenPeople);
-    # frames instead of seconds when the frames have no time stamps. 0: only the frame's own people.
-    offscreen_window_s: float = Field(3.0, ge=0.0)
+    # frames instead of seconds when the frames have no time stamps. 0: only the frame's own people. A sitcom's
+    # people keep their places through a scene while the cuts go back and forth: a few shots, some seconds each.
+    offscreen_window_s: float = Field(10.0, ge=0.0)
     offscreen_window_frames: int = Field(12, ge=0)
     # Where the front of the face is seen (nose and both eyes at face_min_confidence): a fitted head facing away is
     # mirrored towards the camera, and the head's rotation by PnP of the face keypoints against the person's
@@ -27,6 +30,13 @@ class GazeConfig(StrictModel):
     face_min_confidence: float = Field(0.5, ge=0.0, le=1.0)
     face_max_error_px: float = Field(3.0, gt=0.0)
     face_max_elevation_deg: float = Field(60.0, gt=0.0, le=90.0)
+    # Whether the face is seen at all (gaze/face_detect.py): a face detector on a window `face_window_heads` head
+    # widths wide around each head, where the frames are in the store. A face found (score >= face_detector_score)
+    # faces the camera as above; none found: a fitted head facing the camera is mirrored away from it. Without the
+    # frames (or with face_detector off) the face keypoints decide, as above.
+    face_detector: bool = True
+    face_detector_score: float = Field(0.75, gt=0.0, lt=1.0)
+    face_window_heads: float = Field(3.5, gt=1.0)
 
 
 class ShotScaleThresholds(StrictModel):
