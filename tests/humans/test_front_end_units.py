@@ -226,3 +226,57 @@ def test_a_low_score_box_is_kept_only_when_blazepose_is_confident_in_it():
         assert len(frame.people) == int(kept)
         if not kept:
             assert "low-score box not confirmed" in frame.skipped[0].reason
+
+
+def test_a_body_blazepose_finds_no_face_of_is_found_by_the_landmark_model_alone():
+    """A box on a body whose head the frame cuts: BlazePose (detector first) finds no one at either crop margin;
+    the landmark model alone, on a square around the box that reaches above the image (padded grey), finds the
+    body, and the joints outside the image are dropped."""
+    from services.humans.keypoints.config import MediapipeConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from shared.contracts.keypoints import SkippedDetection
+    from tests.humans.fake_pose import FakePoseGraph, landmarks, position_frame, standing
+
+    box, body = Box(x0=60, y0=0, x1=140, y1=150), standing(100, -20, 220)  # head above the frame's top
+    config = MediapipeConfig(landmark_margins=(0.125, 0.5))
+    pose, alone = FakePoseGraph(lambda crop, x0, y0: None), FakePoseGraph(lambda crop, x0, y0: landmarks(body))
+    found = BlazePoseEstimator(config, graph=pose, landmarks=alone).estimate_person(position_frame(240, 240), box, [])
+    assert isinstance(found, PersonKeypoints), found
+    assert len(pose.crops) == len(config.crop_margins) and len(alone.crops) == 1
+    crop = alone.crops[0]
+    assert crop.shape == (188, 188, 3) and (crop[0] == NEUTRAL_GREY).all()  # 1.25 x the box's side, above: grey
+    conf = found.conf()
+    assert conf[skeleton.JOINT_INDEX["nose"]] == 0 and conf[skeleton.JOINT_INDEX["left_hip"]] > 0
+    assert np.allclose(found.xy()[skeleton.JOINT_INDEX["left_hip"]], body["left_hip"], atol=1.0)
+    # Without the landmark model (or with no margins for it) the box yields no one, with the reason.
+    for estimator in (BlazePoseEstimator(config, graph=pose),
+                      BlazePoseEstimator(config.model_copy(update={"landmark_margins": ()}), graph=pose, landmarks=alone)):
+        skipped = estimator.estimate_person(position_frame(240, 240), box, [])
+        assert isinstance(skipped, SkippedDetection) and "found no person" in skipped.reason
+
+
+def test_a_small_figure_blazepose_sees_in_a_large_box_is_not_the_boxs_person():
+    from services.humans.keypoints.config import MediapipeConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from shared.contracts.keypoints import SkippedDetection
+    from tests.humans.fake_pose import FakePoseGraph, landmarks, position_frame, standing
+
+    box = Box(x0=20, y0=20, x1=220, y1=220)
+    for height, kept in ((40, False), (150, True)):  # the figure spans 19 % or 71 % of the box's side
+        graph = FakePoseGraph(lambda crop, x0, y0: landmarks(standing(120, 60, height)))
+        found = BlazePoseEstimator(MediapipeConfig(), graph=graph).estimate_person(position_frame(240, 240), box, [])
+        assert isinstance(found, PersonKeypoints) == kept, found
+        if not kept:
+            assert isinstance(found, SkippedDetection) and "span only 19%" in found.reason
+
+
+def test_a_small_person_found_on_the_whole_frame_is_kept():
+    """The joints' extent is checked against a person's box, never against the whole frame that BlazePose is also
+    run on: a person a fifth of the frame's height, whom no detector box covers, is kept."""
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    body = standing(120, 100, 50)
+    detector, _ = _keypoint_detector(_Boxes(), lambda crop, x0, y0: landmarks(body))
+    frame = detector.detect(position_frame(240, 240), "small")
+    assert len(frame.people) == 1, frame.skipped
+    assert np.allclose(frame.people[0].xy()[skeleton.JOINT_INDEX["nose"]], body["nose"], atol=1.0)

@@ -28,6 +28,14 @@ class MediapipeConfig(StrictModel):
     # Crop margins tried in turn (fraction of the box's larger side per side) until BlazePose finds the
     # box's own person: a tight crop first, a wider one where it found no one or someone else.
     crop_margins: tuple[float, ...] = Field((0.15, 0.4), min_length=1)
+    # Where every crop margin fails, BlazePose's landmark model alone (no person detector before it, which needs
+    # a face: a back view or a head cut by the frame is not found) on a square window around the box, grown by
+    # each of these margins in turn (of the box's larger side per side; the window may leave the image, which
+    # is padded grey): 0.125 is the 1.25x region BlazePose's own alignment crops, 0.5 a body the box holds only
+    # part of. The model's own presence flag decides whether someone is there. Off by default: (0.125, 0.5)
+    # found 2 more of 141 people on the generated episode but put 2 people's keypoints on another's box on
+    # panoptic_5view (each margin one), against the goal of keypoints always on their own person.
+    landmark_margins: tuple[float, ...] = ()
     # When more than this share of BlazePose's landmarks lie outside the crop (a box that covers only
     # the legs, a body cut by the box), it is run again on the box grown to the landmarks' extent.
     regrow_outside_share: float = Field(0.25, ge=0.0, le=1.0)
@@ -38,6 +46,9 @@ class MediapipeConfig(StrictModel):
     # Ownership check: at least this share of the seen joints inside the own box grown by `own_box_margin`.
     own_box_margin: float = Field(0.25, ge=0.0)
     min_inside_share: float = Field(0.8, ge=0.0, le=1.0)
+    # ... and the seen joints spanning at least this share of the box's larger side: a small figure that
+    # BlazePose sees in the texture of a large box is not the box's person.
+    min_extent_share: float = Field(0.3, ge=0.0, le=1.0)
     # The same check after a re-grow: the joints may also lie this much of the detector box's larger side above
     # or below it (a box on the legs or the upper body holds part of a standing body: pose2sim cam03 frames 45
     # and 50 needed 0.55, panoptic 00_03/00006859 1.2), but sideways only `own_box_margin` (a neighbour).

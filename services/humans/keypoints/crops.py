@@ -10,6 +10,7 @@ person's box. A crop that fails is tried again at the next margin (see `Mediapip
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,6 +33,27 @@ def square_window(box: Box, margin: float, w: int, h: int, min_side: float) -> W
     if x1 - x0 < min_side or y1 - y0 < min_side:
         return None
     return x0, y0, x1, y1
+
+
+def centred_window(box: Box, margin: float, min_side: float) -> Window | None:
+    """The square around the box grown by `margin` of its larger side on each side, not clipped to the image (see
+    `padded_crop`); None when too small."""
+    side = max(box.width, box.height) * (1 + 2 * margin)
+    if side < min_side:
+        return None
+    x0, y0 = math.floor(0.5 * (box.x0 + box.x1 - side)), math.floor(0.5 * (box.y0 + box.y1 - side))
+    return x0, y0, x0 + math.ceil(side), y0 + math.ceil(side)
+
+
+def padded_crop(image: np.ndarray, window: Window, own: Box, others: Sequence[Box]) -> np.ndarray:
+    """`masked_crop` of a window that may reach outside the image: the outside is filled neutral grey."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = window
+    ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    out = np.full((y1 - y0, x1 - x0, 3), NEUTRAL_GREY, np.uint8)
+    if ix1 > ix0 and iy1 > iy0:
+        out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = masked_crop(image, (ix0, iy0, ix1, iy1), own, others)
+    return out
 
 
 def masked_crop(image: np.ndarray, window: Window, own: Box, others: Sequence[Box]) -> np.ndarray:
@@ -76,6 +98,19 @@ def ownership_problem(
     for other in others:
         if _box_distance(centre, other) < own_d and other.contains(centre)[0]:
             return "the keypoints are centred on another person's box"
+    return None
+
+
+def extent_problem(xy: np.ndarray, conf: np.ndarray, box: Box, min_share: float) -> str | None:
+    """Why the seen joints are too small a figure for `box` (their extent under `min_share` of its larger side), or
+    None."""
+    seen = conf > 0
+    if not seen.any():
+        return "no joint seen"
+    found = Box.bounding(xy[seen])
+    share = max(found.width, found.height) / max(box.width, box.height, 1.0)
+    if share < min_share:
+        return f"the keypoints span only {100 * share:.0f}% of the person's box"
     return None
 
 

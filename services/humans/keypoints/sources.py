@@ -212,7 +212,7 @@ class KeypointDetector:
         added: list[PersonKeypoints] = []
         whole: list[PersonKeypoints] | None = None
         if self.conf.blazepose_boxes:
-            whole = self.pose.estimate(rgb, [Box(x0=0, y0=0, x1=w, y1=h)]).people
+            whole = self.pose.estimate(rgb, [Box(x0=0, y0=0, x1=w, y1=h)], person_boxes=False).people
             for p in whole:
                 box = _joint_box(p, self.conf, w, h)
                 if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes[: len(confident)]):
@@ -262,7 +262,8 @@ class KeypointDetector:
                 for p in people:
                     fill_box(hole, _joint_box(p, self.conf, w, h))
                 masked = np.where(hole[..., None] > 0, np.uint8(NEUTRAL_GREY), rgb)
-                found = self.pose.estimate(masked, [Box(x0=0, y0=0, x1=w, y1=h)], image=frame.image).people
+                found = self.pose.estimate(masked, [Box(x0=0, y0=0, x1=w, y1=h)], image=frame.image,
+                                           person_boxes=False).people
                 self.timing.peel_runs += 1
             if not found or found[0].score < self.conf.candidate_min_score:
                 break
