@@ -250,14 +250,17 @@ def body_files(stem: str, vertices: np.ndarray, faces: np.ndarray, fit: PersonFi
     return files
 
 
-def set_mesh_from_store(store: ObjectStore, work_dir: Path) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+def set_mesh_from_store(store: ObjectStore, work_dir: Path, grid: DensityGrid | None = None
+                        ) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
     """(the set's surface in the world, where it came from): nerf/mesh.ply where the nerf stage made it, else
-    marching cubes on nerf/density_grid.npz (needs scikit-image), else none."""
+    marching cubes on the density grid (`grid` where the caller has already read it, else nerf/density_grid.npz;
+    needs scikit-image), else none."""
     if store.exists(keys.NERF_MESH):
         return read_mesh_ply(store.get_file(keys.NERF_MESH, Path(work_dir) / "set_mesh.ply")), keys.NERF_MESH
-    if store.exists(keys.NERF_DENSITY_GRID):
+    if grid is not None or store.exists(keys.NERF_DENSITY_GRID):
         try:
-            grid = DensityGrid.load(store.get_file(keys.NERF_DENSITY_GRID, Path(work_dir) / "set_grid.npz"))
+            if grid is None:
+                grid = DensityGrid.load(store.get_file(keys.NERF_DENSITY_GRID, Path(work_dir) / "set_grid.npz"))
             return mesh_surface(grid), keys.NERF_DENSITY_GRID
         except Sitcoms3dError as exc:
             return None, f"none: {exc.message}"
@@ -265,10 +268,11 @@ def set_mesh_from_store(store: ObjectStore, work_dir: Path) -> tuple[tuple[np.nd
 
 
 def scene_glb_from_store(store: ObjectStore, model: BodyModel, doc: HumansFile, cameras: CamerasFile, work_dir: Path,
-                         frame: str | None = None) -> bytes:
-    """`scene_glb` of `frame` (default: `default_scene_frame`) with the set found in the store."""
+                         frame: str | None = None, grid: DensityGrid | None = None) -> bytes:
+    """`scene_glb` of `frame` (default: `default_scene_frame`) with the set found in the store (`grid`: its density
+    grid, already read)."""
     frame = frame or default_scene_frame(doc)
-    set_mesh, source = set_mesh_from_store(store, work_dir)
+    set_mesh, source = set_mesh_from_store(store, work_dir, grid)
     return scene_glb(cameras, doc, frame, model, set_mesh, source)
 
 

@@ -5,6 +5,7 @@ camera has one."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -68,28 +69,50 @@ def _source_frames(frames: Sequence[CameraFrame], index: FrameIndex | None) -> l
     return out
 
 
-def load_structure(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
+@dataclasses.dataclass(frozen=True)
+class SetGrid:
+    """The NeRF stage's density grid (world unit), read once for the whole stage: E_structure, the support surfaces
+    and the scene's set mesh. `grid` is None where there is none (`error` None) or it could not be read (`error`)."""
+
+    grid: DensityGrid | None
+    error: str | None = None
+
+    @property
+    def untrusted(self) -> str | None:
+        """Why the NeRF stage does not trust the grid as the set's geometry (fog reads as furniture); None: trusted."""
+        q = None if self.grid is None else self.grid.quality
+        return q.reason if q is not None and not q.trusted else None
+
+
+def read_grid(conf: HumansStageConfig, outputs: ObjectStore, work_dir: Path) -> SetGrid:
+    """The density grid at `conf.density_grid_key`, decoded once."""
+    if not outputs.exists(conf.density_grid_key):
+        return SetGrid(None)
+    try:
+        return SetGrid(DensityGrid.load(outputs.get_file(conf.density_grid_key, work_dir / "density_grid.npz")))
+    except InputError as exc:
+        return SetGrid(None, exc.message)
+
+
+def load_structure(conf: HumansStageConfig, grid: SetGrid, ctx: StageContext,
                    metres_per_unit: float = 1.0) -> StructureTerm | None:
     """E_structure from the density grid, in the metric world (world_scale.metric_grid)."""
     if not conf.monocular.use_structure:
         return None
-    if not outputs.exists(conf.density_grid_key):
+    if grid.error is not None:
+        ctx.warn(f"the density grid could not be used ({grid.error}): structure term off")
+        return None
+    if grid.grid is None:
         ctx.warn(f"no density grid ({conf.density_grid_key}): bodies are fitted without the structure term "
                  "(E_structure off); run the nerf stage first to keep bodies out of the set's geometry")
         return None
-    path = outputs.get_file(conf.density_grid_key, work_dir / "density_grid.npz")
-    try:
-        grid = DensityGrid.load(path)
-    except InputError as exc:
-        ctx.warn(f"the density grid could not be used ({exc.message}): structure term off")
+    if grid.untrusted is not None:  # measured by the nerf stage
+        ctx.warn(f"the density grid is not trusted as the set's geometry ({grid.untrusted}): structure term off")
         return None
-    if grid.quality is not None and not grid.quality.trusted:  # measured by the nerf stage: fog reads as furniture
-        ctx.warn(f"the density grid is not trusted as the set's geometry ({grid.quality.reason}): structure term off")
-        return None
-    return StructureTerm(metric_grid(grid, metres_per_unit), conf.structure)
+    return StructureTerm(metric_grid(grid.grid, metres_per_unit), conf.structure)
 
 
-def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
+def load_support(conf: HumansStageConfig, grid: SetGrid, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
                  cams: Sequence[Camera], scale: WorldScale | None = None) -> supports.SupportSurfaces | None:
     """The floor and furniture tops that hold monocular bodies, in the metric world of `cams` (`scale`: the world's;
     None: metric): from the density grid when the NeRF stage made one it trusts, else the floor of the SfM points;
@@ -108,15 +131,12 @@ def load_support(conf: HumansStageConfig, outputs: ObjectStore, ctx: StageContex
         ctx.warn(f"no support surfaces ({exc.message}): monocular depth from body size only")
         return None
     found = None
-    if outputs.exists(conf.density_grid_key):
-        try:
-            grid = DensityGrid.load(outputs.get_file(conf.density_grid_key, work_dir / "density_grid.npz"))
-            if grid.quality is not None and not grid.quality.trusted:  # fog would read as floors and tables
-                ctx.warn("the density grid is not trusted: support surfaces from the SfM points instead")
-            else:
-                found = supports.from_density(metric_grid(grid, s), up, mono.support, cams)
-        except InputError as exc:
-            ctx.warn(f"the density grid could not give support surfaces ({exc.message})")
+    if grid.error is not None:
+        ctx.warn(f"the density grid could not give support surfaces ({grid.error})")
+    elif grid.grid is not None and grid.untrusted is not None:  # fog would read as floors and tables
+        ctx.warn("the density grid is not trusted: support surfaces from the SfM points instead")
+    elif grid.grid is not None:
+        found = supports.from_density(metric_grid(grid.grid, s), up, mono.support, cams)
     if found is None and outputs.exists(keys.SPARSE_POINTS):
         try:
             points = read_ply_points(outputs.get_file(keys.SPARSE_POINTS, work_dir / "points3d.ply"))

@@ -131,8 +131,9 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     scale = world_scale.measure(model, conf.world_scale, conf.multishot.fit.prior.height_mean_m, store, segments,
                                 people, local, cams, calibrated, ctx)
     world_cams, cams = cams, world_scale.metric_cameras(cams, scale.metres_per_unit)
-    structure = inputs.load_structure(conf, store, ctx, run.work_dir, scale.metres_per_unit)
-    support = inputs.load_support(conf, store, ctx, run.work_dir, cams, scale)
+    grid = inputs.read_grid(conf, store, run.work_dir)  # decoded once: structure, support, the scene's set
+    structure = inputs.load_structure(conf, grid, ctx, scale.metres_per_unit)
+    support = inputs.load_support(conf, grid, store, ctx, run.work_dir, cams, scale)
 
     # Who is who: tracks within shots, matches at shot changes, one id per person.
     times = inputs.frame_times(frames)
@@ -182,7 +183,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
                                           humans_doc.world_scale)
     if any(f.calibrated and f.people for f in frames_out):  # the set, the cameras and the busiest frame's people
         store.put_bytes(keys.HUMANS_SCENE_GLB, exports.scene_glb_from_store(store, model, humans_doc, cameras_doc,
-                                                                         run.work_dir))
+                                                                         run.work_dir, grid=grid.grid))
         written.append(keys.HUMANS_SCENE_GLB)
 
     multishot_fits = sum(p.method == "multishot" for f in frames_out for p in f.people)

@@ -109,7 +109,8 @@ def test_every_person_counts_once_however_many_shot_changes_see_them():
 
 def test_no_ground_contact_in_a_world_of_unknown_scale(tmp_path):
     ctx = SilentContext()
-    got = inputs.load_support(HumansStageConfig(), LocalStore(tmp_path), ctx, tmp_path, list(CAMS.values()),
+    got = inputs.load_support(HumansStageConfig(), inputs.SetGrid(None), LocalStore(tmp_path), ctx, tmp_path,
+                              list(CAMS.values()),
                               WorldScale(metres_per_unit=1.0, source="assumed"))
     assert got is None and any("scale is unknown" in w for w in ctx.warnings)
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.humans.config import HumansStageConfig
-from services.humans.inputs import load_structure
+from services.humans.inputs import load_structure, read_grid
 from shared.contracts import artifacts as keys
 from shared.geometry.conventions import look_at
 from shared.geometry.density_grid import DensityGrid, assess_grid, ray_termination_depth
@@ -103,6 +103,6 @@ def test_humans_stage_uses_only_a_trusted_grid(tmp_path, fog, used) -> None:
     grid.save(tmp_path / "g.npz")
     store.put_file(keys.NERF_DENSITY_GRID, tmp_path / "g.npz")
     ctx = SilentContext()
-    term = load_structure(HumansStageConfig(), store, ctx, tmp_path)
+    term = load_structure(HumansStageConfig(), read_grid(HumansStageConfig(), store, tmp_path), ctx)
     assert (term is not None) == used
     assert used or any("not trusted" in w for w in ctx.warnings)
