@@ -144,3 +144,69 @@ def test_swapped_detection_at_a_shot_change_is_fitted_mirrored(body):
     assert on.cost[0, 0] < 0.03 < off.cost[0, 0]
     assert metrics.mpjpe(on.pair(0, 0).joints_b, joints[0]) < 0.03
     assert min(on.cost[0, 1], on.cost[1, 0]) > 20 * on.cost[0, 0]  # other people stay expensive either way
+
+
+def _set_grid(boxes: list[tuple[tuple[float, float, float], tuple[float, float, float]]]) -> DensityGrid:
+    """A density grid (5 cm voxels) holding a floor slab (top z = 0) and the given matter boxes (lo, hi)."""
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.05)
+    centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
+    world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
+    sigma = np.zeros(grid.sigma.shape, np.float32)
+    sigma[world[..., 2] <= 0.0] = 500.0
+    for lo, hi in boxes:
+        sigma[np.all((world >= np.array(lo)) & (world <= np.array(hi)), -1)] = 500.0
+    return DensityGrid.create(sigma, grid.world_to_grid)
+
+
+def test_feet_hidden_behind_furniture_are_no_ground_contact(body):
+    """A foot's 2D behind a table is the detector's guess: its floor point is hidden from the camera, so it
+    holds no depth; a foot in the open still does."""
+    from services.humans.fit.init import contact_flags, sole_clearance
+
+    cam = look_at([0.0, -3.5, 1.5], [0.0, 0.0, 0.5])
+    table = ((-0.6, -1.2, 0.38), (0.6, -0.6, 0.45))  # between the camera and the floor at y = 0
+    s = supports.from_density(_set_grid([table]), supports.cameras_up([cam]), SupportConfig(), [cam])
+    assert s is not None and s.matter is not None
+    behind, open_floor = np.array([0.0, 0.0, 0.0]), np.array([1.3, 0.0, 0.0])
+    assert list(s.hidden(cam.center, np.stack([behind, open_floor]))) == [True, False]
+    _, joints = _standing(body, seed=3, height_slider=0.5)
+    flags = []
+    for x in (0.0, 1.3):  # the person behind the table, then beside it
+        person = person_from_joints(cam, joints + [x, 0.0, 0.0])
+        k, c = np.asarray(person.joints)[None], np.asarray(person.confidence)[None]
+        flags.append(contact_flags(body, [cam], k, c, s, sole_clearance(body))[0])
+    assert flags == [0.0, 1.0]
+
+
+def test_seated_person_lands_on_the_seat_not_the_floor(body):
+    """A sitter whose feet are hidden, fitted with a shape 20 cm too short: body size alone puts them ~0.6 m
+    too near; the seat under the hips pins the depth."""
+    from services.humans.fit.init import HIPS
+    from shared.synthetic.sitcom.cast import Cast
+
+    seat = ((-1.0, -0.3, 0.0), (1.0, 0.45, 0.45))
+    cam = look_at([1.8, -3.6, 1.4], [0.0, 0.0, 0.6])
+    s = supports.from_density(_set_grid([seat]), supports.cameras_up([cam]), SupportConfig(), [cam])
+    truth = body.zero_params(1)
+    truth.shape[:, body.shape_names.index("height")] = 0.7  # ~2.0 m
+    truth.pose = torch.as_tensor(Cast.base_pose(seated=True)[None], dtype=body.dtype)
+    hips = body(truth).joints.double().numpy()[0, list(HIPS)].mean(0)
+    truth.transl = torch.as_tensor([[0.0, -hips[1], 0.45 + 0.09 - hips[2]]], dtype=body.dtype)  # hips 9 cm above the seat
+    joints = body(truth).joints.double().numpy()[0]
+    conf = np.ones(23)
+    conf[list(skeleton.joints("left_ankle", "right_ankle")) + list(skeleton.FEET)] = 0.0  # behind a table
+    person = person_from_joints(cam, joints, conf)
+    short = body.default_shape(1)  # the average body, ~1.7 m
+    def depth(j):
+        return cam.to_camera(j[list(HIPS)].mean(0)[None])[0, 2]
+
+    cfg = MonocularConfig(use_structure=False, flip="off")
+    seated = fit_monocular(body, [cam], [person], short, cfg, support=s)
+    by_size = fit_monocular(body, [cam], [person], short, cfg.model_copy(update={"seat": False}), support=s)
+    err_size, err_seat = (abs(depth(f.joints[0]) - depth(joints)) for f in (by_size, seated))
+    assert err_size > 0.5
+    # One view meets the seat at a grazing angle (6 cm of height is 30 cm of depth here), and the fixed short
+    # shape still pulls the body nearer: the seat halves the error at least, and the hips rest on it.
+    assert err_seat < 0.5 * err_size
+    hip = seated.joints[0, list(HIPS)].mean(0)
+    assert abs(float(s.below(hip[None])[0]) - 0.45) < 0.05 and float(s.gap(hip[None])[0]) < 0.2

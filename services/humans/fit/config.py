@@ -84,6 +84,11 @@ class SupportConfig(StrictModel):
     cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
     min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
     max_tops_per_cell: int = Field(4, ge=1)
+    # A seen foot whose floor point the grid's matter hides from the camera (opacity along the sight line over
+    # hide_opacity, stopped hide_margin_m short of the point) is no ground contact: BlazePose guesses hidden feet.
+    hide_feet: bool = True
+    hide_opacity: float = Field(0.5, gt=0.0, lt=1.0)
+    hide_margin_m: float = Field(0.15, ge=0.0)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]
@@ -185,6 +190,11 @@ class MonocularConfig(StrictModel):
     # goes back to this weight (None: free_shape_height_weight). Held at 1.0 a tall person pinned by the
     # floor leans back to look shorter (H36M S7: 15 cm of pelvis depth; a synthetic 2 m person: 55 cm).
     support_height_weight: float | None = Field(0.01, ge=0.0)
+    # A fit that sits, with no seen foot on the floor (none detected, or hidden by the set), and whose hips' ray
+    # meets a seat: fitted again from the seat with its hips held there (the floor term's seat form), kept unless
+    # its normalised reprojection error is over seat_max_reproj_ratio times the first fit's.
+    seat: bool = True
+    seat_max_reproj_ratio: float = Field(1.5, gt=0.0)
     # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and kept where
     # its normalised reprojection error is lower by flip_margin. "all" (default) tries it on every
     # person-frame: a swapped front view fits almost as well as it is (a body turned round: synthetic,

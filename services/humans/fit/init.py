@@ -76,16 +76,41 @@ def sole_clearance(model: BodyModel) -> float:
     return float((out.joints[0] @ up).min() - (out.vertices[0] @ up).min())
 
 
-def feet_depth(camera: Camera, keypoints: np.ndarray, conf: np.ndarray, support: SupportSurfaces,
-               canon: np.ndarray, canon_up: np.ndarray, clearance: float, min_grazing_deg: float = 2.0) -> float | None:
-    """Camera depth of the seen feet when they stand on the floor: each seen contact joint's ray meets
-    the floor raised by that joint's rest height above the sole (canonical joints [23,3], their up
-    axis; the lowest joint `clearance` above the floor); the median depth. None when no foot is seen or
-    the rays graze or miss the floor."""
+HIPS: tuple[int, ...] = tuple(skeleton.joints("left_hip", "right_hip"))
+KNEES: tuple[int, ...] = tuple(skeleton.joints("left_knee", "right_knee"))
+
+
+def seat_clearance(model: BodyModel) -> float:
+    """How far the average body's hip joints sit above a seat: at rest, their distance to the back of the thighs
+    (the vertices within 3 cm of hip height, behind them), which faces the seat when the thighs are level."""
+    with torch.no_grad():
+        out = model.forward(model.zero_params(1), vertices="full")
+    assert out.vertices is not None
+    frame = canonical_frame(model.canonical_joints(model.default_shape(1))[0])
+    up, fwd = frame[:, 1], frame[:, 2]
+    hip = out.joints[0, list(HIPS)].mean(0)
+    v = out.vertices[0] - hip
+    near = (v @ up).abs() < 0.03
+    return float((-(v[near] @ fwd)).max())
+
+
+def seated_pose(joints: np.ndarray, up: np.ndarray, min_deg: float = 30.0) -> np.ndarray:
+    """[N] whether bodies (world joints [N,23,3]) sit: both thighs (hip -> knee) at least `min_deg` from
+    pointing down."""
+    thigh = joints[:, list(KNEES)] - joints[:, list(HIPS)]  # [N,2,3]
+    cos = -(thigh @ up) / np.maximum(np.linalg.norm(thigh, axis=-1), 1e-9)
+    return (cos < np.cos(np.deg2rad(min_deg))).all(-1)
+
+
+def _floor_hits(camera: Camera, keypoints: np.ndarray, conf: np.ndarray, support: SupportSurfaces, canon: np.ndarray,
+                canon_up: np.ndarray, clearance: float, min_grazing_deg: float = 2.0) -> dict[int, float]:
+    """Seen contact joint -> camera depth along its ray where it meets the floor raised by that joint's rest height
+    above the sole (canonical joints [23,3], their up axis; the lowest joint `clearance` above the floor); rays that
+    graze or miss the floor are left out."""
     heights = canon @ canon_up
     sole = heights.min() - clearance
     centre = camera.center
-    depths = []
+    hits = {}
     for k in CONTACT_JOINTS:
         if conf[k] <= 0:
             continue
@@ -96,8 +121,48 @@ def feet_depth(camera: Camera, keypoints: np.ndarray, conf: np.ndarray, support:
             continue
         lam = (support.floor + heights[k] - sole - float(centre @ support.up)) / down
         if lam > 0:
-            depths.append(lam)
-    return float(np.median(depths)) if depths else None
+            hits[k] = float(lam)
+    return hits
+
+
+def visible_contacts(camera: Camera, keypoints: np.ndarray, conf: np.ndarray, support: SupportSurfaces,
+                     canon: np.ndarray, canon_up: np.ndarray, clearance: float) -> dict[int, float]:
+    """`_floor_hits` without the joints whose floor point the set hides from the camera (`SupportSurfaces.hidden`):
+    a foot there cannot be seen standing, so its 2D is the detector's guess; none when most of them are hidden
+    (the feet are guessed together)."""
+    hits = _floor_hits(camera, keypoints, conf, support, canon, canon_up, clearance)
+    if not hits or support.matter is None:
+        return hits
+    ks = list(hits)
+    rays = np.stack([np.linalg.solve(camera.K, np.array([keypoints[k, 0], keypoints[k, 1], 1.0])) for k in ks])
+    world = np.stack([camera.R.T @ (hits[k] * r - camera.t) for k, r in zip(ks, rays)])
+    hidden = support.hidden(camera.center, world)
+    if hidden.sum() * 2 >= len(ks):
+        return {}
+    return {k: hits[k] for k, h in zip(ks, hidden) if not h}
+
+
+def feet_depth(camera: Camera, keypoints: np.ndarray, conf: np.ndarray, support: SupportSurfaces,
+               canon: np.ndarray, canon_up: np.ndarray, clearance: float) -> float | None:
+    """Camera depth of the seen feet when they stand on the floor: the median of `visible_contacts`. None when no
+    foot is seen (or every seen one is hidden by the set), or the rays graze or miss the floor."""
+    hits = visible_contacts(camera, keypoints, conf, support, canon, canon_up, clearance)
+    return float(np.median(list(hits.values()))) if hits else None
+
+
+def contact_flags(model: BodyModel, cameras: Sequence[Camera], keypoints: np.ndarray, conf: np.ndarray,
+                  support: SupportSurfaces, clearance: float, shape: torch.Tensor | None = None) -> np.ndarray:
+    """[n] 1.0 where detection n shows a foot standing on the support (`visible_contacts` not empty), else 0.0:
+    the bodies the ground-contact term holds. `shape` [n,S] (default: the average body) sets the rest heights."""
+    out = np.zeros(len(cameras))
+    for n, cam in enumerate(cameras):
+        if not (conf[n, list(CONTACT_JOINTS)] > 0).any():
+            continue
+        s = model.default_shape(1) if shape is None else shape[n].reshape(1, -1)
+        canon_t = model.canonical_joints(s)[0].double()
+        up = canonical_frame(canon_t).numpy()[:, 1]
+        out[n] = float(bool(visible_contacts(cam, keypoints[n], conf[n], support, canon_t.numpy(), up, clearance)))
+    return out
 
 
 def monocular_hypotheses(

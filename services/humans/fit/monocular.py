@@ -21,7 +21,8 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from services.humans.fit.init import CONTACT_JOINTS, best_heading, heading_candidates, sole_clearance
+from services.humans.fit.init import (HIPS, best_heading, contact_flags, heading_candidates, seat_clearance, seated_pose,
+                                      sole_clearance)
 from services.humans.fit.labelling import face_seen, mirror, side_view
 from services.humans.fit.config import FitStage, MonocularConfig
 from services.humans.fit.problem import SINGLE, Problem
@@ -93,14 +94,17 @@ def _fit_labelling(
     structure: StructureTerm | None,
     init: BodyParams | None,
     support: SupportSurfaces | None,
+    sit: bool = False,
 ) -> MonocularFit:
     """One batched monocular fit of the detections as they are labelled. With the shape free, the bodies
     the support holds by their seen feet are fitted apart with `support_height_weight`: the floor
-    measures their scale, so the height prior need not carry it."""
+    measures their scale, so the height prior need not carry it. `sit`: every body is held by its hips on
+    the seat below them (`_seated_refit`)."""
     n = len(people)
     if (n and support is not None and cfg.use_support and cfg.use_camera and not cfg.use_shape
             and cfg.support_height_weight is not None):
-        held = np.array([bool((p.conf()[list(CONTACT_JOINTS)] > 0).any()) for p in people])
+        ks, cs, _ = stack(people)
+        held = contact_flags(model, cameras, ks, cs, support, sole_clearance(model)) > 0
         groups = [np.flatnonzero(held), np.flatnonzero(~held)]
         held_cfg = cfg.model_copy(update={"free_shape_height_weight": cfg.support_height_weight, "support_height_weight": None})
         other_cfg = cfg.model_copy(update={"support_height_weight": None})
@@ -134,8 +138,10 @@ def _fit_labelling(
         w = cfg.fit.weights.model_copy(update={"height": cfg.free_shape_height_weight})
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"weights": w}), "free_shape_height_weight": None})
     floor = support if (cfg.use_support and cfg.use_camera) else None
-    contact = None if floor is None else (cs[:, list(CONTACT_JOINTS)] > 0).any(1).astype(float)
     clearance = 0.0 if floor is None else sole_clearance(model)
+    contact = None if floor is None else contact_flags(model, cams, ks, cs, floor, clearance, shape[:, 0])
+    if sit and contact is not None:
+        contact = np.ones(n)
     if floor is not None:
         w = cfg.fit.weights.model_copy(update={"support": cfg.support_weight})
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"weights": w})})
@@ -160,6 +166,7 @@ def _fit_labelling(
         SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], orient[:, None], transl[:, None],
         shape, model.num_pose, pose=pose, dtype=model.dtype, shape_fixed=shape_fixed, structure=term,
         support=floor, contact=None if contact is None else contact[:, None], clearance=clearance,
+        seated=np.ones((n, 1)) if sit else None, seat_clearance=seat_clearance(model) if sit else 0.0,
     )
     res = fit(model, prob, fit_cfg)
     inside = None if res.structure_inside is None else res.structure_inside[:, 0].numpy()
@@ -167,11 +174,46 @@ def _fit_labelling(
     gap = None
     if support is not None and cfg.use_camera:
         gap = support.gap(joints).min(1)
-    return MonocularFit(
+    out = MonocularFit(
         res.params, joints, res.reproj_px[:, 0].numpy(), res.reproj_norm[:, 0].numpy(),
         res.height[:, 0].numpy(), "world" if cfg.use_camera else "camera", inside, time.perf_counter() - t0,
         res.energy.numpy(), gap, np.zeros(n, bool),
     )
+    if floor is None or sit or not cfg.seat:
+        return out
+    assert contact is not None
+    return _seated_refit(model, cams, people, shapes, cfg, structure, floor, out, contact)
+
+
+def _seated_refit(model: BodyModel, cams: Sequence[Camera], people: Sequence[PersonKeypoints], shapes: torch.Tensor | None,
+                  cfg: MonocularConfig, structure: StructureTerm | None, support: SupportSurfaces, first: MonocularFit,
+                  contact: np.ndarray) -> MonocularFit:
+    """Sitters whose feet the floor cannot hold (none seen, or hidden by the set): where the fit sits (`seated_pose`)
+    and its hips' ray meets a seat (`SupportSurfaces.seat_point`), fitted again from there with the hips held on
+    the seat; kept unless the 2D fits `seat_max_reproj_ratio` times worse."""
+    ks, cs, _ = stack(people)
+    clearance = seat_clearance(model)
+    hips_seen = (cs[:, list(HIPS)] > 0).all(1)
+    todo, shift = [], []
+    for i in np.flatnonzero((contact == 0) & hips_seen & seated_pose(first.joints, support.up)):
+        cam = cams[i]
+        mid = ks[i, list(HIPS)].mean(0)
+        ray = cam.R.T @ np.linalg.solve(cam.K, np.array([mid[0], mid[1], 1.0]))
+        seat = support.seat_point(cam.center, ray, clearance)
+        if seat is not None:
+            todo.append(i)
+            shift.append(seat - first.joints[i, list(HIPS)].mean(0))
+    if not todo:
+        return first
+    idx = np.array(todo)
+    p = first.params.index(torch.as_tensor(idx))
+    moved = BodyParams(p.pose, p.orient, p.transl + torch.as_tensor(np.array(shift), dtype=p.transl.dtype), p.shape)
+    sat = _fit_labelling(model, [cams[i] for i in idx], [people[i] for i in idx], None if shapes is None else shapes[idx],
+                         cfg, structure, moved, support, sit=True)
+    keep = sat.reproj_norm <= cfg.seat_max_reproj_ratio * first.reproj_norm[idx]
+    pick = np.arange(len(people))
+    pick[idx[keep]] = len(people) + np.flatnonzero(keep)
+    return _select(_concat(first, sat), pick, first.seconds + sat.seconds)
 
 
 def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConfig, structure, cams, t0: float,
@@ -180,7 +222,7 @@ def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConf
     the lowest final energy wins."""
     n = len(people)
     ks, cs, ss = stack(people)
-    contact = None if support is None else (cs[:, list(CONTACT_JOINTS)] > 0).any(1).astype(float)
+    contact = None if support is None else contact_flags(model, cams, ks, cs, support, clearance, shape[:, 0])
     o_all, t_all, e_all = heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters,
                                              support, contact, clearance)
     k = min(cfg.full_fit_headings, cfg.n_yaw)

@@ -84,6 +84,9 @@ class Problem:
     support: SupportSurfaces | None = None
     contact: torch.Tensor | None = None  # [C,nb] 1 where the ground-contact term holds the body's feet
     clearance: float = 0.0  # the lowest joint's height above the sole (init.sole_clearance)
+    # [C,nb] 1 where the body sits: its hips, not its lowest joint, rest on the support (seat_clearance above it)
+    seated: torch.Tensor | None = None
+    seat_clearance: float = 0.0
 
     @property
     def n_components(self) -> int:
@@ -107,6 +110,8 @@ class Problem:
         support: SupportSurfaces | None = None,
         contact: np.ndarray | None = None,
         clearance: float = 0.0,
+        seated: np.ndarray | None = None,
+        seat_clearance: float = 0.0,
     ) -> "Problem":
         """From numpy: cameras[c][o], keypoints [C,O,23,2], conf [C,O,23], scale [C,O], orient
         [C,nr,3,3], transl [C,nr,3], shape [C,ns,S], pose [C,np,P,3] (zeros if None); contact [C,nb]
@@ -121,7 +126,7 @@ class Problem:
             layout, K, R, tt, t(keypoints), t(conf), t(scale), t(orient), t(transl), pose_t,
             shape.to(dtype).reshape(C, layout.n_shapes, -1).clone(), shape_fixed, structure, support,
             None if support is None else (torch.ones(C, layout.n_bodies, dtype=dtype) if contact is None else t(contact)),
-            clearance,
+            clearance, None if support is None or seated is None else t(seated), seat_clearance,
         )
 
 

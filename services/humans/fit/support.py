@@ -8,6 +8,10 @@ Sources, one function each:
 * `from_points`: a point set (the SfM points where there is no NeRF, or a floor a user supplies): a
   robust floor plane perpendicular to gravity (the cameras' mean up, refined by the plane's normal).
 
+The density grid also says which seen feet can be evidence of a contact: a foot whose floor point the set's
+matter hides from the camera (a sofa-sitter's feet behind the coffee table) is a detector's guess, not a
+foot seen standing there (`hidden`).
+
 A surface is a height along `up`. Heights of the raised tops are kept in a map over the horizontal
 plane (cells of `cell_m`); everywhere else the floor holds. `below(points)` is the highest support at
 or below each point (a `tolerance_m` above counts, so a foot sunk a little into a seat still rests on it).
@@ -19,11 +23,12 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from services.humans.cameras import Camera
 from services.humans.fit.config import SupportConfig
 from shared.errors import InputError
-from shared.geometry.density_grid import DensityGrid
+from shared.geometry.density_grid import DensityGrid, trilinear
 
 
 def cameras_up(cameras: Sequence[Camera]) -> np.ndarray:
@@ -56,6 +61,11 @@ class SupportSurfaces:
     origin: np.ndarray | None = None  # [2]
     cell_m: float = 0.1
     source: str = "points"
+    # The set's matter (metric density grid) that can hide a contact point from the camera; None: nothing hides.
+    matter: DensityGrid | None = None
+    hide_opacity: float = 0.5
+    hide_margin_m: float = 0.15
+    hide_samples: int = 48
 
     def below(self, points: np.ndarray) -> np.ndarray:
         """The support height under each world point [...,3] -> [...]: the highest top at most
@@ -78,6 +88,39 @@ class SupportSurfaces:
         """Height of each world point above its support [...] (negative: below it)."""
         pts = np.asarray(points, dtype=np.float64)
         return pts @ self.up - self.below(pts)
+
+    def seat_point(self, centre: np.ndarray, direction: np.ndarray, clearance: float, step_m: float = 0.01,
+                   max_m: float = 20.0) -> np.ndarray | None:
+        """Where a sitter's hips seen along the ray `centre + lam * direction` rest `clearance` above a raised top
+        (furniture, `min_raise` above the floor): the first point of the ray at or under that height over a raised
+        top, or None (no raised tops, or the ray meets none)."""
+        if self.tops is None:
+            return None
+        d = np.asarray(direction, float) / np.linalg.norm(direction)
+        lam = np.arange(step_m, max_m, step_m)
+        pts = np.asarray(centre, float) + lam[:, None] * d
+        under = self.below(pts)
+        hit = np.flatnonzero((under > self.floor + 1e-6) & (pts @ self.up - under <= clearance))
+        return None if not len(hit) else pts[hit[0]]
+
+    def hidden(self, centre: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Whether the set's matter hides each world point [N,3] from a camera at `centre` [3] -> [N] bool: the
+        opacity accumulated along the sight line, stopped `hide_margin_m` short of the point (a NeRF's floor is
+        a fuzzy layer there), exceeds `hide_opacity`. All False without `matter`."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if self.matter is None or not len(pts):
+            return np.zeros(len(pts), bool)
+        c = np.asarray(centre, dtype=np.float64)
+        length = np.linalg.norm(pts - c, axis=1)
+        reach = np.clip(length - self.hide_margin_m, 0.0, None)  # [N]
+        t = (np.arange(self.hide_samples) + 0.5) / self.hide_samples  # [S]
+        dirs = (pts - c) / np.maximum(length, 1e-9)[:, None]
+        samples = c + (reach[:, None, None] * t[None, :, None]) * dirs[:, None]  # [N,S,3]
+        g = self.matter
+        idx = samples @ g.world_to_grid[:3, :3].T + g.world_to_grid[:3, 3]
+        sigma = trilinear(torch.as_tensor(np.maximum(g.sigma, 0.0), dtype=torch.float64), torch.as_tensor(idx)).numpy()
+        alpha = 1.0 - np.exp(-sigma.sum(1) * reach / self.hide_samples)
+        return alpha > self.hide_opacity
 
 
 def floor_plane(points: np.ndarray, up: np.ndarray, config: SupportConfig, below: float | None = None
@@ -165,8 +208,9 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
         return None
     _, top_h, top_ij, origin = _tops(grid, solid, floor.up, cfg)
     raised = top_h > floor.floor + cfg.min_raise_m
+    hide = {"matter": grid, "hide_opacity": cfg.hide_opacity, "hide_margin_m": cfg.hide_margin_m} if cfg.hide_feet else {}
     if not raised.any():
-        return dataclasses.replace(floor, source="density_grid")
+        return dataclasses.replace(floor, source="density_grid", **hide)
     X, Y = top_ij.max(0) + 1
     tops = np.full((X, Y, cfg.max_tops_per_cell), np.nan)
     fill = np.zeros((X, Y), int)
@@ -174,4 +218,4 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
         if fill[i, j] < cfg.max_tops_per_cell:
             tops[i, j, fill[i, j]] = t
             fill[i, j] += 1
-    return dataclasses.replace(floor, tops=tops, origin=origin, cell_m=cfg.cell_m, source="density_grid")
+    return dataclasses.replace(floor, tops=tops, origin=origin, cell_m=cfg.cell_m, source="density_grid", **hide)

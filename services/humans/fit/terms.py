@@ -30,6 +30,8 @@ from services.humans.fit import priors
 from services.humans.fit.jacobians import structure_rows
 from services.humans.fit.problem import Bodies, FitContext, Jacobians, Problem, Vars
 
+SEAT_JOINTS = tuple(skeleton.joints("left_hip", "right_hip"))  # what rests on a seat (Support, prob.seated)
+
 Rows = list[tuple[torch.Tensor, torch.Tensor]]  # (residuals [C,n], Jacobian [C,n,n_par]) blocks
 
 
@@ -253,14 +255,21 @@ class Support:
         self.up = torch.as_tensor(self.surfaces.up, dtype=ctx.prob.K.dtype)
 
     def _gaps(self, joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Gap of every joint above its support [C,nb,23] and the index of each body's lowest joint [C,nb]."""
+        """Gap of every joint above its support [C,nb,23] and the index of each body's contact joint [C,nb]: its
+        lowest, or for a seated body (`prob.seated`) its lower hip."""
         below = torch.as_tensor(self.surfaces.below(joints.detach().double().numpy()), dtype=joints.dtype)
         gap = joints @ self.up - below
-        return gap, gap.argmin(-1)
+        low = gap.argmin(-1)
+        if self.ctx.prob.seated is not None:
+            hips = torch.as_tensor(SEAT_JOINTS)
+            low = torch.where(self.ctx.prob.seated > 0, hips[gap[..., hips].argmin(-1)], low)
+        return gap, low
 
     def _contact(self, gap: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
-        """The lowest joint's gap above the sole's clearance, for the bodies in contact [C,nb]."""
-        return (gap.gather(-1, low[..., None])[..., 0] - self.ctx.prob.clearance) * self.ctx.prob.contact
+        """The contact joint's gap above its clearance (the sole's, or the seat's), for the bodies in contact [C,nb]."""
+        p = self.ctx.prob
+        clearance = p.clearance if p.seated is None else p.clearance + (p.seat_clearance - p.clearance) * p.seated
+        return (gap.gather(-1, low[..., None])[..., 0] - clearance) * p.contact
 
     def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
         w = self.ctx.cfg.weights
