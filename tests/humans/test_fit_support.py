@@ -210,3 +210,17 @@ def test_seated_person_lands_on_the_seat_not_the_floor(body):
     assert err_seat < 0.5 * err_size
     hip = seated.joints[0, list(HIPS)].mean(0)
     assert abs(float(s.below(hip[None])[0]) - 0.45) < 0.05 and float(s.gap(hip[None])[0]) < 0.2
+
+
+def test_a_seat_is_a_top_at_seat_height():
+    """The hips' ray meets a seat top 45 cm up at the hips' point; a top 90 cm up (a sofa's back) is no seat."""
+    cam = look_at([0.0, -3.5, 1.6], [0.0, 0.0, 0.5])
+    for top in (0.45, 0.9):
+        s = supports.from_density(_set_grid([((-1.0, -0.5, 0.0), (1.0, 1.5, top))]), supports.cameras_up([cam]),
+                                  SupportConfig(), [cam])
+        hips = np.array([0.0, 0.0, top + 0.11])
+        got = s.seat_point(cam.center, hips - cam.center, 0.11)
+        assert (got is not None) == (top < 0.8)
+        if got is not None:
+            assert np.linalg.norm(got - hips) < 0.25
+        assert s.seat_point(cam.center, hips - cam.center, 0.11, heights=(0.25, 1.0)) is not None

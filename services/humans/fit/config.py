@@ -195,6 +195,9 @@ class MonocularConfig(StrictModel):
     # its normalised reprojection error is over seat_max_reproj_ratio times the first fit's.
     seat: bool = True
     seat_max_reproj_ratio: float = Field(1.5, gt=0.0)
+    # What can be a seat: a raised top this high above the floor (chairs, sofas, stools); a sofa's back or a
+    # shelf behind a sitter whose seat the NeRF never saw (the sitter hid it) is not one.
+    seat_heights_m: tuple[float, float] = (0.25, 0.8)
     # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and kept where
     # its normalised reprojection error is lower by flip_margin. "all" (default) tries it on every
     # person-frame: a swapped front view fits almost as well as it is (a body turned round: synthetic,

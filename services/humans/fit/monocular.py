@@ -199,7 +199,7 @@ def _seated_refit(model: BodyModel, cams: Sequence[Camera], people: Sequence[Per
         cam = cams[i]
         mid = ks[i, list(HIPS)].mean(0)
         ray = cam.R.T @ np.linalg.solve(cam.K, np.array([mid[0], mid[1], 1.0]))
-        seat = support.seat_point(cam.center, ray, clearance)
+        seat = support.seat_point(cam.center, ray, clearance, cfg.seat_heights_m)
         if seat is not None:
             todo.append(i)
             shift.append(seat - first.joints[i, list(HIPS)].mean(0))

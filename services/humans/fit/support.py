@@ -89,18 +89,21 @@ class SupportSurfaces:
         pts = np.asarray(points, dtype=np.float64)
         return pts @ self.up - self.below(pts)
 
-    def seat_point(self, centre: np.ndarray, direction: np.ndarray, clearance: float, step_m: float = 0.01,
-                   max_m: float = 20.0) -> np.ndarray | None:
-        """Where a sitter's hips seen along the ray `centre + lam * direction` rest `clearance` above a raised top
-        (furniture, `min_raise` above the floor): the first point of the ray at or under that height over a raised
-        top, or None (no raised tops, or the ray meets none)."""
+    def seat_point(self, centre: np.ndarray, direction: np.ndarray, clearance: float,
+                   heights: tuple[float, float] = (0.25, 0.8), step_m: float = 0.01, max_m: float = 20.0
+                   ) -> np.ndarray | None:
+        """Where a sitter's hips seen along the ray `centre + lam * direction` rest `clearance` above a seat (a
+        raised top `heights` above the floor): the first point of the ray at or under that height over a seat,
+        or None (no raised tops, or the ray meets none)."""
         if self.tops is None:
             return None
         d = np.asarray(direction, float) / np.linalg.norm(direction)
         lam = np.arange(step_m, max_m, step_m)
         pts = np.asarray(centre, float) + lam[:, None] * d
         under = self.below(pts)
-        hit = np.flatnonzero((under > self.floor + 1e-6) & (pts @ self.up - under <= clearance))
+        raise_m = under - self.floor
+        seat = (raise_m >= heights[0]) & (raise_m <= heights[1])
+        hit = np.flatnonzero(seat & (pts @ self.up - under <= clearance))
         return None if not len(hit) else pts[hit[0]]
 
     def hidden(self, centre: np.ndarray, points: np.ndarray) -> np.ndarray:
