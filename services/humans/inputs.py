@@ -113,12 +113,10 @@ def load_structure(conf: HumansStageConfig, grid: SetGrid, ctx: StageContext,
 
 
 def load_support(conf: HumansStageConfig, grid: SetGrid, outputs: ObjectStore, ctx: StageContext, work_dir: Path,
-                 cams: Sequence[Camera], scale: WorldScale | None = None, feet: np.ndarray | None = None,
-                 sole_clearance: float = 0.0) -> supports.SupportSurfaces | None:
+                 cams: Sequence[Camera], scale: WorldScale | None = None) -> supports.SupportSurfaces | None:
     """The floor and furniture tops that hold monocular bodies, in the metric world of `cams` (`scale`: the world's;
-    None: metric): from the density grid when the NeRF stage made one it trusts, else the floor of the SfM points,
-    else the floor under `feet` (the metric world joints [N,23,3] of the bodies fitted at shot changes, their
-    lowest joint `sole_clearance` above it); gravity from the cameras' mean up. None where the world's scale is only assumed: a ground contact measures
+    None: metric): from the density grid when the NeRF stage made one it trusts, else the floor of the SfM points;
+    gravity from the cameras' mean up. None where the world's scale is only assumed: a ground contact measures
     depth in metres."""
     mono = conf.monocular
     if not (mono.use_support and mono.use_camera) or not cams:
@@ -146,13 +144,8 @@ def load_support(conf: HumansStageConfig, grid: SetGrid, outputs: ObjectStore, c
             ctx.warn(f"the SfM points could not be read ({exc}): no support surfaces")
             points = np.zeros((0, 3))
         found = supports.from_points(points * s, up, mono.support, cams)
-    if found is None and feet is not None and len(feet):
-        found = supports.from_feet(feet, up, sole_clearance, mono.support)
-        if found is not None:
-            ctx.warn(f"no floor in the density grid or the SfM points: the floor is that under the {len(feet)} bodies "
-                     "fitted at shot changes")
     if found is None:
-        ctx.warn("no floor found (no density grid, SfM points or shot-change bodies that show one): monocular "
+        ctx.warn("no floor found (no density grid or SfM points with a floor plane under the cameras): monocular "
                  "bodies are placed by their size alone, not by their ground contact")
     return found
 

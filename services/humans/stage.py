@@ -37,7 +37,6 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from services.humans import documents, exports, identity, inputs, scheduling, skeleton, world_scale
@@ -46,7 +45,6 @@ from services.humans.body.interface import BodyModel
 from services.humans.body.smpl import SmplBody, SmplConfig
 from services.humans.cameras import frame_views
 from services.humans.config import HUMANS_PRESETS, HumansStageConfig
-from services.humans.fit.init import sole_clearance
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.frames import FrameIndex
@@ -135,6 +133,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     world_cams, cams = cams, world_scale.metric_cameras(cams, scale.metres_per_unit)
     grid = inputs.read_grid(conf, store, run.work_dir)  # decoded once: structure, support, the scene's set
     structure = inputs.load_structure(conf, grid, ctx, scale.metres_per_unit)
+    support = inputs.load_support(conf, grid, store, ctx, run.work_dir, cams, scale)
 
     # Who is who: tracks within shots, matches at shot changes, one id per person.
     times = inputs.frame_times(frames)
@@ -149,10 +148,6 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     # Bodies: the matched detections keep their multi-shot fit, the rest get monocular fits.
     fits = scheduling.multishot_fits(changes)
-    # bodies two calibrated views placed: where the grid and the SfM points show no floor, it is under their feet
-    world_fits = [f.joints for (k, _), f in fits.items() if calibrated[k]] if conf.multishot.mode == "calibrated" else []
-    feet = np.array(world_fits).reshape(-1, 23, 3)
-    support = inputs.load_support(conf, grid, store, ctx, run.work_dir, cams, scale, feet, sole_clearance(model))
     shapes = identity.track_shapes(changes, local, ids, times)
     todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
     t0 = time.perf_counter()

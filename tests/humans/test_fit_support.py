@@ -224,20 +224,3 @@ def test_a_seat_is_a_top_at_seat_height():
         if got is not None:
             assert np.linalg.norm(got - hips) < 0.25
         assert s.seat_point(cam.center, hips - cam.center, 0.11, heights=(0.25, 1.0)) is not None
-
-
-def test_floor_under_the_shot_change_bodies_where_the_set_shows_none(body, tmp_path):
-    """No density grid and no SfM points: the bodies two views placed stand on the floor, 0.3 m up here."""
-    from services.humans import inputs
-    from services.humans.config import HumansStageConfig
-    from services.humans.fit.init import sole_clearance
-    from shared.stage_context import SilentContext
-    from shared.store.local import LocalStore
-
-    cam = look_at([0.4, -4.5, 1.8], [0.0, 0.0, 0.9])
-    bodies = np.stack([_standing(body, seed=k, height_slider=0.5)[1] + [0.5 * k, 0.0, 0.3] for k in range(3)])
-    ctx = SilentContext()
-    got = inputs.load_support(HumansStageConfig(), inputs.SetGrid(None), LocalStore(tmp_path), ctx, tmp_path, [cam],
-                              feet=bodies, sole_clearance=sole_clearance(body))
-    assert got is not None and got.source == "people" and abs(got.floor - 0.3) < 0.02
-    assert supports.from_feet(bodies[:2], got.up, 0.015) is None  # too few bodies to trust

@@ -84,7 +84,6 @@ class SupportConfig(StrictModel):
     cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
     min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
     max_tops_per_cell: int = Field(4, ge=1)
-    min_feet_bodies: int = Field(3, ge=1)  # from_feet: bodies fitted at shot changes needed for a floor
     # A seen foot whose floor point the grid's matter hides from the camera (opacity along the sight line over
     # hide_opacity, stopped hide_margin_m short of the point) is no ground contact: BlazePose guesses hidden feet.
     hide_feet: bool = True

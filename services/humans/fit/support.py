@@ -6,9 +6,7 @@ Sources, one function each:
 * `from_density`: the NeRF density grid (the tops of occupied matter: the floor is the largest top,
   furniture tops the others), gravity from the cameras;
 * `from_points`: a point set (the SfM points where there is no NeRF, or a floor a user supplies): a
-  robust floor plane perpendicular to gravity (the cameras' mean up, refined by the plane's normal);
-* `from_feet`: the bodies fitted at shot changes (two views measure their depth): the floor under their
-  lowest joints, where neither the grid nor the SfM points show one.
+  robust floor plane perpendicular to gravity (the cameras' mean up, refined by the plane's normal).
 
 The density grid also says which seen feet can be evidence of a contact: a foot whose floor point the set's
 matter hides from the camera (a sofa-sitter's feet behind the coffee table) is a detector's guess, not a
@@ -174,18 +172,6 @@ def from_points(points: np.ndarray, up: np.ndarray, config: SupportConfig | None
     if plane is None:
         return None
     return SupportSurfaces(plane[0], plane[1], cfg.tolerance_m, source="points")
-
-
-def from_feet(joints: np.ndarray, up: np.ndarray, clearance: float, config: SupportConfig | None = None
-              ) -> SupportSurfaces | None:
-    """A floor perpendicular to `up` from bodies standing or sitting on it (world joints [N,23,3]): the median
-    height of their lowest joints less the sole's `clearance`; None with fewer than `min_feet_bodies`."""
-    cfg = config or SupportConfig()
-    j = np.asarray(joints, float).reshape(-1, 23, 3)
-    if len(j) < cfg.min_feet_bodies:
-        return None
-    up = np.asarray(up, float) / np.linalg.norm(up)
-    return SupportSurfaces(up, float(np.median((j @ up).min(1))) - clearance, cfg.tolerance_m, source="people")
 
 
 def _tops(grid: DensityGrid, solid: np.ndarray, up: np.ndarray, cfg: SupportConfig
