@@ -1,7 +1,9 @@
 """NeRF-W test-time appearance protocol and image metrics (PSNR, Gaussian-window SSIM).
 
 For a held-out image only a fresh appearance embedding is optimised, on the left half of the
-image; PSNR and SSIM are scored on the right half, rendered static-only with that embedding.
+image; PSNR and SSIM are scored on the right half, rendered static-only with that embedding. The model's
+weights are frozen, so each ray is marched once (`NerfModel.static_samples`) and only shaded again
+(`NerfModel.shade`) as the embedding moves.
 """
 
 from __future__ import annotations
@@ -12,10 +14,10 @@ import torch
 import torch.nn.functional as F
 
 from services.nerf.config import AppearanceConfig
-from services.nerf.data import RayDataset
+from services.nerf.data import RayBundle, RayDataset
 from services.nerf.losses import psnr
 from services.nerf.models import NerfModel, evaluating
-from services.nerf.renderer import render_chunked
+from services.nerf.renderer import StaticSamples
 
 
 @dataclass
@@ -50,17 +52,32 @@ def ssim(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: float = 
     return float((num / den).mean().item())
 
 
-def _render_half(model: NerfModel, data: RayDataset, index: int, cols: slice, app: torch.Tensor | None, chunk: int) -> torch.Tensor:
-    rays = data.image_rays(index, cols)
-    out = render_chunked(lambda sl: model(rays.slice(sl), appearance=app, with_transient=False), len(rays), chunk)
-    h = data.sizes[index][0]
-    return out.rgb_static.view(h, -1, 3)
+@torch.no_grad()
+def static_samples_chunked(model: NerfModel, rays: RayBundle, chunk: int) -> StaticSamples:
+    """`model.static_samples` of many rays, `chunk` rays at a time."""
+    return StaticSamples.cat([model.static_samples(rays.slice(slice(s, s + chunk))) for s in range(0, len(rays), chunk)])
+
+
+@torch.no_grad()
+def render_appearances(model: NerfModel, rays: RayBundle, appearances: list[torch.Tensor | None], chunk: int
+                       ) -> list[torch.Tensor]:
+    """Static colours [R, 3] of `rays` with each of `appearances`: one marching and density pass for them all."""
+    outs: list[list[torch.Tensor]] = [[] for _ in appearances]
+    for s in range(0, len(rays), chunk):
+        sub = rays.slice(slice(s, s + chunk))
+        samples = model.static_samples(sub)
+        for out, app in zip(outs, appearances):
+            out.append(model.shade(samples, sub.image_idx, app).rgb_static)
+    return [torch.cat(o) for o in outs]
 
 
 def optimise_appearance(
     model: NerfModel, data: RayDataset, index: int, cols: slice, config: AppearanceConfig
 ) -> torch.Tensor | None:
-    """A new embedding for image `index`, fitted on the pixels in `cols` (model weights frozen)."""
+    """A new embedding for image `index`, fitted on the pixels in `cols` (model weights frozen; eval mode).
+
+    The weights are frozen, so where a ray samples and how much each sample counts do not change while the
+    embedding does: `fit_rays` pixels are marched once, and every step only shades a batch of them again."""
     emb = model.appearance_embedding()
     if emb is None:
         return None
@@ -74,18 +91,22 @@ def optimise_appearance(
     flat = (torch.arange(h, device=data.device)[:, None] * w + col_ids[None]).reshape(-1)
     valid = data.valid_mask(index).reshape(-1)[flat]
     flat = flat[valid] if bool(valid.any()) else flat
-    opt = torch.optim.Adam([app], lr=config.lr)
     gen = torch.Generator().manual_seed(config.seed + index)
+    pool = flat[torch.randperm(len(flat), generator=gen)[: config.fit_rays].to(flat.device)]
+    rays = data.rays_at(pool + data.image_start[index])
+    assert rays.rgb is not None
+    samples = static_samples_chunked(model, rays, config.chunk_rays)
+    batch = min(config.batch_rays, len(pool))
+    opt = torch.optim.Adam([app], lr=config.lr)
     params = [p for p in model.parameters()]
     flags = [p.requires_grad for p in params]
     for p in params:
         p.requires_grad_(False)
     try:
         for _ in range(config.steps):
-            pick = flat[torch.randint(len(flat), (config.batch_rays,), generator=gen).to(flat.device)]
-            rays = data.rays_at(pick + data.image_start[index])
-            out = model(rays, appearance=app, with_transient=False)
-            loss = (out.rgb_static - rays.rgb).square().mean()
+            pick = torch.randperm(len(pool), generator=gen)[:batch].to(pool.device)
+            out = model.shade(samples.select_rays(pick), rays.image_idx[pick], app)
+            loss = (out.rgb_static - rays.rgb[pick]).square().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -107,11 +128,12 @@ def evaluate_heldout(
             left, right = slice(0, w // 2), slice(w // 2, w)
             gt = data.image(i)[:, right]
             keep = data.valid_mask(i)[:, right]  # PSNR ignores person pixels; SSIM needs the full half
-            before = None
-            if cfg.score_initial:
-                init = model.mean_appearance() if cfg.init == "mean" else None
-                before = psnr(_render_half(model, data, i, right, init, cfg.chunk_rays)[keep], gt[keep])
             app = optimise_appearance(model, data, i, left, cfg)
-            pred = _render_half(model, data, i, right, app, cfg.chunk_rays)
+            init = model.mean_appearance() if cfg.init == "mean" else None
+            apps = [app, init] if cfg.score_initial else [app]
+            renders = [rgb.view(h, -1, 3) for rgb in render_appearances(model, data.image_rays(i, right), apps,
+                                                                         cfg.chunk_rays)]
+            pred = renders[0]
+            before = psnr(renders[1][keep], gt[keep]) if cfg.score_initial else None
             results.append(AppearanceResult(name, psnr(pred[keep], gt[keep]), ssim(pred, gt), before))
     return results

@@ -14,7 +14,7 @@ from services.nerf.config import BaselineModelConfig
 from services.nerf.data import RayBundle
 from services.nerf.encodings import FourierEncoding
 from services.nerf.models import NerfModel
-from services.nerf.renderer import RenderOutput, composite
+from services.nerf.renderer import RenderOutput, StaticSamples, composite, composite_static, transmittance
 from shared.contracts.scene import SceneBox
 
 
@@ -150,16 +150,7 @@ class NerfWBaseline(NerfModel):
         if background is None:
             background = self.default_background(n_rays, device, perturb, generator)
         near, far = self.near_far(rays, self.config.near_min)
-        t_c = stratified_t(near, far, self.config.num_coarse, perturb, generator)
-        coarse = self._render(self.coarse, rays, t_c, far, background, None, False)
-        t_all = t_c
-        if self.config.num_fine > 0:
-            with torch.no_grad():
-                assert coarse.samples is not None
-                w = coarse.samples.weights.view(n_rays, -1)  # T_i α_i of the coarse samples
-                mids = 0.5 * (t_c[:, 1:] + t_c[:, :-1])
-                t_f = sample_pdf(mids, w[:, 1:-1], self.config.num_fine, perturb, generator)
-            t_all = torch.sort(torch.cat([t_c, t_f.detach()], dim=-1), dim=-1).values
+        t_all, coarse = self._depths(rays, near, far, background, perturb, generator)
         use_transient = (
             with_transient
             and appearance is None
@@ -169,6 +160,39 @@ class NerfWBaseline(NerfModel):
         fine = self._render(self.fine, rays, t_all, far, background, appearance, use_transient)
         fine.extras = {"rgb_coarse": coarse.rgb}
         return fine
+
+    def _depths(self, rays: RayBundle, near: torch.Tensor, far: torch.Tensor, background: torch.Tensor,
+                perturb: bool, generator: torch.Generator | None) -> tuple[torch.Tensor, RenderOutput]:
+        """Sample depths [R, coarse + fine] (sorted) and the coarse render they were drawn from."""
+        t_c = stratified_t(near, far, self.config.num_coarse, perturb, generator)
+        coarse = self._render(self.coarse, rays, t_c, far, background, None, False)
+        if self.config.num_fine == 0:
+            return t_c, coarse
+        with torch.no_grad():
+            assert coarse.samples is not None
+            w = coarse.samples.weights.view(len(rays), -1)  # T_i α_i of the coarse samples
+            mids = 0.5 * (t_c[:, 1:] + t_c[:, :-1])
+            t_f = sample_pdf(mids, w[:, 1:-1], self.config.num_fine, perturb, generator)
+        return torch.sort(torch.cat([t_c, t_f.detach()], dim=-1), dim=-1).values, coarse
+
+    @torch.no_grad()
+    def static_samples(self, rays: RayBundle, background: torch.Tensor | None = None) -> StaticSamples:
+        n_rays = len(rays)
+        if background is None:
+            background = self.default_background(n_rays, rays.origins.device, False, None)
+        near, far = self.near_far(rays, self.config.near_min)
+        t, _ = self._depths(rays, near, far, background, False, None)
+        ridx = torch.arange(n_rays, device=t.device).repeat_interleave(t.shape[1])
+        sigma, h = self.fine.trunk_features((rays.origins[:, None] + rays.dirs[:, None] * t[..., None]).reshape(-1, 3))
+        sd = sigma * _deltas(t, far).reshape(-1)
+        weights = transmittance(sd, ridx, n_rays) * (1.0 - torch.exp(-sd))
+        return StaticSamples(ridx, weights, t.reshape(-1), h, rays.dirs[ridx],
+                             background.expand(n_rays, 3) if background.dim() == 1 else background)
+
+    def shade(self, samples: StaticSamples, image_idx: torch.Tensor, appearance: torch.Tensor | None = None
+              ) -> RenderOutput:
+        app = self.appearance_codes(image_idx, samples.ray_indices, appearance) if self.fine.app_dim > 0 else None
+        return composite_static(samples, self.fine.color(samples.features, samples.directions, app))
 
     def _render(
         self,

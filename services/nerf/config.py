@@ -169,7 +169,8 @@ class ViewSelectionConfig(StrictModel):
 
 class AppearanceConfig(StrictModel):
     steps: int = Field(40, ge=0)
-    batch_rays: int = Field(2048, ge=1)
+    batch_rays: int = Field(2048, ge=1)  # rays shaded per step, drawn from the `fit_rays` marched once
+    fit_rays: int = Field(16384, ge=1)  # pixels of the fitted half (at most) marched for the fit
     lr: float = Field(5e-2, gt=0.0)
     init: str = Field("mean", pattern="^(mean|zero)$")  # start from the mean training embedding, or zeros
     chunk_rays: int = Field(8192, ge=1)

@@ -137,8 +137,15 @@ class HashGridEncoding(nn.Module):
         cell = torch.minimum(scaled.floor(), res - 1.0)  # x == 1 stays in the last cell
         frac = scaled - cell
         mask = self.table_size - 1
-        lo = (cell.long() * self._primes) & mask
-        hi = (lo + self._primes) & mask  # (i + 1) p = i p + p; only the low bits matter
+        # Only the low bits of i·p survive the mask, and they are those of i·(p mod T): with the primes reduced
+        # the products stay below 2^31 (finest resolution × T < 2^31) and int32 is exact.
+        primes = self._primes & mask
+        if self.index_dtype == torch.int32 and self.hashed_resolutions[-1] * mask < 2**31:
+            cell_i, primes = cell.to(torch.int32), primes.to(torch.int32)
+        else:
+            cell_i = cell.long()
+        lo = (cell_i * primes) & mask
+        hi = (lo + primes) & mask  # (i + 1) p = i p + p; only the low bits matter
         lo, hi = lo.to(self.index_dtype), hi.to(self.index_dtype)
         offsets = self._level_offsets.to(self.index_dtype)
         x0, y0, z0 = lo.unbind(1)

@@ -12,8 +12,8 @@ from services.nerf.config import HashModelConfig
 from services.nerf.data import RayBundle
 from services.nerf.fields import NerfWField
 from services.nerf.occupancy import OccupancyGrid, PackedSamples, march_rays, march_segment
-from services.nerf.renderer import (RenderOutput, background_color, composite, exclusive_cumsum_per_ray, sum_per_ray,
-                                    transmittance)
+from services.nerf.renderer import (RenderOutput, StaticSamples, background_color, composite, composite_static,
+                                    exclusive_cumsum_per_ray, sum_per_ray, transmittance)
 from services.nerf.scene_box import ray_aabb
 from shared.contracts.scene import SceneBox
 
@@ -40,6 +40,17 @@ class NerfModel(nn.Module):
 
     def on_train_step(self, step: int, generator: torch.Generator | None = None) -> None:
         """Called before every training step (occupancy-grid updates)."""
+
+    def static_samples(self, rays: RayBundle, background: torch.Tensor | None = None) -> StaticSamples:
+        """The samples a static render (eval mode, no gradient) colours, with their weights; `shade` colours them.
+        A static render is `shade(static_samples(rays), ...)`."""
+        raise NotImplementedError
+
+    def shade(self, samples: StaticSamples, image_idx: torch.Tensor, appearance: torch.Tensor | None = None
+              ) -> RenderOutput:
+        """Static render of `samples` with each ray's image appearance or `appearance` ([A] or [R, A]); gradients
+        reach the colour head and the appearance."""
+        raise NotImplementedError
 
     def param_groups(self, lr: float) -> list[dict]:
         raise NotImplementedError
@@ -156,7 +167,7 @@ class NerfWHashModel(NerfModel):
             background = self.default_background(n_rays, device, perturb, generator)
         use_transient = with_transient and appearance is None and self.transient_active
         if not self.training and not use_transient and self.config.render_segment_steps > 0:
-            return self._render_static_segments(rays, background, appearance)
+            return self.shade(self.static_samples(rays, background), rays.image_idx, appearance)
         near, far = self.near_far(rays, self.config.near_min)
         samples = march_rays(rays.origins, rays.dirs, near, far, self.step_size, self.grid, perturb, generator)
         if self._prepass_due() and samples.num_samples > 0:
@@ -207,46 +218,47 @@ class NerfWHashModel(NerfModel):
         alpha = 1.0 - torch.exp(-sd)
         return torch.nonzero((trans > self.config.early_stop_eps) & (alpha > self.config.prune_alpha)).squeeze(-1)
 
-    def _render_static_segments(self, rays: RayBundle, background: torch.Tensor,
-                                appearance: torch.Tensor | None) -> RenderOutput:
-        """Static render with early ray termination: march `render_segment_steps` steps of every live ray, composite
-        them, drop the rays whose transmittance fell below `early_stop_eps`, go on with the rest. The samples, the
-        density and the colour are those of training; only samples that matter (T > eps, α > prune_alpha) get a
-        colour. Density is evaluated without gradient; colours keep theirs (the appearance protocol fits one)."""
+    def shade(self, samples: StaticSamples, image_idx: torch.Tensor, appearance: torch.Tensor | None = None
+              ) -> RenderOutput:
+        app = self.appearance_codes(image_idx, samples.ray_indices, appearance)
+        return composite_static(samples, self.field.static.color(samples.features, samples.directions, app))
+
+    @torch.no_grad()
+    def static_samples(self, rays: RayBundle, background: torch.Tensor | None = None) -> StaticSamples:
+        """Static marching with early ray termination: march `render_segment_steps` steps of every live ray (0: the
+        whole ray at once), drop the rays whose transmittance fell below `early_stop_eps`, go on with the rest. The
+        samples and the density are those of training; only samples that matter (T > eps, α > prune_alpha) are
+        kept for a colour."""
         cfg = self.config
         n_rays, device = len(rays), rays.origins.device
+        if background is None:
+            background = self.default_background(n_rays, device, False, None)
         near, far = self.near_far(rays, cfg.near_min)
-        background = background.expand(n_rays, 3) if background.dim() == 1 else background
         log_t = torch.zeros(n_rays, device=device)  # Σ σδ so far, per ray
-        rgb = torch.zeros(n_rays, 3, device=device)
-        acc = torch.zeros(n_rays, device=device)
-        depth = torch.zeros(n_rays, device=device)
         total_steps = int(math.ceil(float((far - near).clamp_min(0.0).max().item()) / self.step_size)) if n_rays else 0
         alive = torch.nonzero(far > near).squeeze(-1)
-        seg, num_samples, k0 = cfg.render_segment_steps, 0, 0
+        seg, k0 = cfg.render_segment_steps or max(total_steps, 1), 0
         max_log_t = -math.log(cfg.early_stop_eps) if cfg.early_stop_eps > 0 else math.inf
+        parts: list[tuple[torch.Tensor, ...]] = []
         while alive.numel() > 0 and k0 < total_steps:
             start = near[alive] + k0 * self.step_size
             s = march_segment(rays.origins[alive], rays.dirs[alive], start, far[alive], self.step_size, seg, self.grid)
             if s.num_samples > 0:
                 n_alive = int(alive.numel())
-                with torch.no_grad():
-                    sigma, geo = self.field.static.density(s.positions)
-                    sd = sigma * s.deltas
-                    trans = torch.exp(-(exclusive_cumsum_per_ray(sd, s.ray_indices, n_alive) + log_t[alive][s.ray_indices]))
-                    alpha = 1.0 - torch.exp(-sd)
-                    keep = torch.nonzero((trans > cfg.early_stop_eps) & (alpha > cfg.prune_alpha)).squeeze(-1)
-                    log_t[alive] += sum_per_ray(sd, s.ray_indices, n_alive)
-                ray_of = alive[s.ray_indices[keep]]
-                w = (trans * alpha)[keep]
-                app = self.appearance_codes(rays.image_idx, ray_of, appearance)
-                colors = self.field.static.color(geo[keep], s.directions[keep], app)
-                rgb = rgb.index_add(0, ray_of, w[:, None] * colors)
-                acc = acc.index_add(0, ray_of, w)
-                depth = depth.index_add(0, ray_of, w * s.t_mid[keep])
-                num_samples += int(keep.numel())
+                sigma, geo = self.field.static.density(s.positions)
+                sd = sigma * s.deltas
+                trans = torch.exp(-(exclusive_cumsum_per_ray(sd, s.ray_indices, n_alive) + log_t[alive][s.ray_indices]))
+                alpha = 1.0 - torch.exp(-sd)
+                keep = torch.nonzero((trans > cfg.early_stop_eps) & (alpha > cfg.prune_alpha)).squeeze(-1)
+                log_t[alive] += sum_per_ray(sd, s.ray_indices, n_alive)
+                parts.append((alive[s.ray_indices[keep]], (trans * alpha)[keep], s.t_mid[keep], geo[keep],
+                              s.directions[keep]))
             k0 += seg
             alive = alive[(log_t[alive] < max_log_t) & (near[alive] + k0 * self.step_size < far[alive])]
-        rgb = rgb + (1.0 - acc[:, None]) * background
-        return RenderOutput(rgb=rgb, rgb_static=rgb, depth=depth / acc.clamp_min(1e-6), accumulation=acc,
-                            accumulation_static=acc, num_samples=num_samples)
+        background = background.expand(n_rays, 3) if background.dim() == 1 else background
+        if not parts:
+            z = rays.origins.new_zeros(0)
+            return StaticSamples(torch.zeros(0, dtype=torch.long, device=device), z, z,
+                                 rays.origins.new_zeros(0, self.config.field.geo_feat_dim), rays.origins.new_zeros(0, 3),
+                                 background)
+        return StaticSamples(*(torch.cat(c) for c in zip(*parts)), background)  # type: ignore[call-arg]

@@ -42,6 +42,54 @@ class RenderOutput:
     samples: SampleWeights | None = None  # training only: per-sample weights for the distortion loss
 
 
+@dataclass
+class StaticSamples:
+    """The samples of a static render that get a colour, with their compositing weights T·α. The marching, the
+    density and the early termination do not depend on the appearance: a render with another appearance (the
+    NeRF-W protocol's fit) only shades these again."""
+
+    ray_indices: torch.Tensor  # [S] (any order)
+    weights: torch.Tensor  # [S] T_i α_i of the static field
+    t_mid: torch.Tensor  # [S]
+    features: torch.Tensor  # [S, G] what the colour head reads besides the direction and the appearance
+    directions: torch.Tensor  # [S, 3]
+    background: torch.Tensor  # [R, 3]
+
+    @property
+    def num_rays(self) -> int:
+        return int(self.background.shape[0])
+
+    def select_rays(self, rays: torch.Tensor) -> "StaticSamples":
+        """The samples of rays `rays` (distinct indices), renumbered 0..len(rays)-1 in that order."""
+        new_id = torch.full((self.num_rays,), -1, dtype=torch.long, device=self.ray_indices.device)
+        new_id[rays] = torch.arange(len(rays), device=new_id.device)
+        mapped = new_id[self.ray_indices]
+        keep = torch.nonzero(mapped >= 0).squeeze(-1)
+        return StaticSamples(mapped[keep], self.weights[keep], self.t_mid[keep], self.features[keep],
+                             self.directions[keep], self.background[rays])
+
+    @staticmethod
+    def cat(parts: list["StaticSamples"]) -> "StaticSamples":
+        """Samples of consecutive ray chunks as one set (ray indices offset by the rays before)."""
+        offsets = [0]
+        for p in parts[:-1]:
+            offsets.append(offsets[-1] + p.num_rays)
+        return StaticSamples(
+            torch.cat([p.ray_indices + o for p, o in zip(parts, offsets)]),
+            *(torch.cat([getattr(p, k) for p in parts]) for k in ("weights", "t_mid", "features", "directions",
+                                                                   "background")))
+
+
+def composite_static(samples: StaticSamples, colors: torch.Tensor) -> RenderOutput:
+    """Static render of `samples` with their colours [S, 3] over their background."""
+    n, ridx, w = samples.num_rays, samples.ray_indices, samples.weights
+    acc = sum_per_ray(w, ridx, n)
+    rgb = sum_per_ray(w[:, None] * colors, ridx, n) + (1.0 - acc[:, None]) * samples.background
+    depth = sum_per_ray(w * samples.t_mid, ridx, n) / acc.clamp_min(1e-6)
+    return RenderOutput(rgb=rgb, rgb_static=rgb, depth=depth, accumulation=acc, accumulation_static=acc,
+                        num_samples=int(ridx.shape[0]))
+
+
 def exclusive_cumsum_per_ray(values: torch.Tensor, ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:
     """Σ_{j<i} values_j within each ray (packed, ray-sorted). float64 keeps long batches exact."""
     if values.shape[0] == 0:

@@ -142,3 +142,28 @@ def test_appearance_protocol_only_moves_the_embedding(tmp_path, scene, scene_box
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # nothing else did
     written = render_views(model, held, tmp_path / "views")
     assert len(written) == 4 and all(p.exists() for p in written)
+
+
+def test_appearance_fit_marches_each_ray_once(trained_small, scene, scene_box, monkeypatch) -> None:
+    """The protocol's fit shades the same marched samples at every step: more steps cost no more density
+    evaluations, and the baseline's static samples shade to its own static render."""
+    model, _ = trained_small
+    held = dataset_of(scene, scene.heldout_names[:1], scene_box)
+    evaluated = []
+    density = model.field.static.density
+    monkeypatch.setattr(model.field.static, "density", lambda x: evaluated.append(len(x)) or density(x))
+    counts = []
+    for steps in (2, 20):
+        evaluated.clear()
+        evaluate_heldout(model, held, AppearanceConfig(steps=steps, batch_rays=128, fit_rays=512))
+        counts.append(sum(evaluated))
+    assert counts[0] == counts[1] > 0
+
+    base = build_model(BaselineModelConfig(depth=2, width=16, skip_layer=1, num_coarse=8, num_fine=8,
+                                           appearance_dim=4), held.num_images, scene_box).eval()
+    rays = held.image_rays(0)
+    with torch.no_grad():
+        direct = base(rays, appearance=base.mean_appearance(), with_transient=False)
+        shaded = base.shade(base.static_samples(rays), rays.image_idx, base.mean_appearance())
+    assert torch.allclose(direct.rgb_static, shaded.rgb_static, atol=1e-5)
+    assert torch.allclose(direct.depth, shaded.depth, atol=1e-4)
