@@ -10,9 +10,8 @@ import numpy as np
 
 from services.editing.layers import composite, shaded_layer, surface_depth
 from services.editing.meshes import Mesh
-from services.nerf.export import CameraRender, h264_writer, orbit_intrinsics, orbit_path, orbit_target
+from services.nerf.export import CameraRender, orbit_target, orbit_video
 from shared.contracts.cameras import CamerasFile
-from shared.errors import InputError
 from shared.synthetic.render import PinholeCamera
 
 TRACK_COLOURS = ((66, 135, 245), (235, 87, 87), (80, 200, 120), (245, 190, 65), (170, 110, 230), (60, 200, 210),
@@ -37,20 +36,12 @@ def with_people(view: CameraRender, camera: PinholeCamera, meshes: list[Mesh], t
 def people_orbit_video(render: Callable[[np.ndarray, np.ndarray, int, int], CameraRender], cameras: CamerasFile,
                        centre: np.ndarray, meshes: list[Mesh], track_ids: list[int], out_path: Path,
                        frames: int = 24, width: int = 160, fps: float = 24.0) -> Path:
-    """H.264 MP4 of the set with one moment's people, seen from the NeRF's orbit path (services/nerf/export.py)
-    turned around the people (or, with nobody, around what the cameras look at; `centre`: the scene box centre)."""
-    if frames < 2 or width < 16:
-        raise InputError("an orbit video needs at least 2 frames and 16 pixels of width")
-    width -= width % 2
-    K, height = orbit_intrinsics(cameras, width)
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    writer = h264_writer(out_path, width, height, fps)
-    try:
-        target = np.concatenate([v for v, _ in meshes]).mean(0) if meshes else orbit_target(cameras, centre)
-        for c2w in orbit_path(cameras, target, frames):
-            camera = PinholeCamera(K, c2w, width, height)
-            writer.send(np.ascontiguousarray(with_people(render(K, c2w, width, height), camera, meshes, track_ids).rgb))
-    finally:
-        writer.close()
-    return out_path
+    """The NeRF's orbit video (services/nerf/export.py `orbit_video`) with one moment's people drawn into every
+    frame, turned around the people (or, with nobody, around what the cameras look at; `centre`: the scene box
+    centre)."""
+    target = np.concatenate([v for v, _ in meshes]).mean(0) if meshes else orbit_target(cameras, centre)
+
+    def frame(K: np.ndarray, c2w: np.ndarray, w: int, h: int) -> np.ndarray:
+        return with_people(render(K, c2w, w, h), PinholeCamera(K, c2w, w, h), meshes, track_ids).rgb
+
+    return orbit_video(frame, cameras, target, out_path, frames, width, fps)

@@ -208,30 +208,38 @@ def h264_writer(path: Path, width: int, height: int, fps: float):
     return writer
 
 
-def render_orbit_video(model: NerfModel, cameras: CamerasFile, out_path: Path, frames: int = 48, width: int = 320,
-                       fps: float = 24.0, on_frame: Callable[[int, int], None] | None = None) -> Path:
-    """MP4 (H.264, yuv420p: plays in browsers) of the static set seen from `orbit_path`, mean appearance.
+# (K, c2w, width, height) -> RGB uint8 [height, width, 3]: one frame of an orbit video.
+FrameRenderer = Callable[[np.ndarray, np.ndarray, int, int], np.ndarray]
 
-    `width` is rounded down to an even number (yuv420p). `on_frame(done, total)` is called after each frame
-    (progress, cancellation).
-    """
+
+def orbit_video(render_frame: FrameRenderer, cameras: CamerasFile, target: np.ndarray, out_path: Path,
+                frames: int = 48, width: int = 320, fps: float = 24.0,
+                on_frame: Callable[[int, int], None] | None = None) -> Path:
+    """MP4 (H.264, yuv420p: plays in browsers) of `render_frame` along `orbit_path` around `target`, with the
+    median camera's intrinsics (`orbit_intrinsics`). `width` is rounded down to an even number (yuv420p).
+    `on_frame(done, total)` is called after each frame (progress, cancellation)."""
     if frames < 2 or width < 16:
         raise InputError("an orbit video needs at least 2 frames and 16 pixels of width")
     width -= width % 2
-    target = orbit_target(cameras, model.scene_box.center)
     K, height = orbit_intrinsics(cameras, width)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     writer = h264_writer(out_path, width, height, fps)
     try:
         for i, c2w in enumerate(orbit_path(cameras, target, frames)):
-            view = render_camera(model, K, c2w, width, height)
-            writer.send(np.ascontiguousarray(view.rgb))
+            writer.send(np.ascontiguousarray(render_frame(K, c2w, width, height)))
             if on_frame is not None:
                 on_frame(i + 1, frames)
     finally:
         writer.close()
     return out_path
+
+
+def render_orbit_video(model: NerfModel, cameras: CamerasFile, out_path: Path, frames: int = 48, width: int = 320,
+                       fps: float = 24.0, on_frame: Callable[[int, int], None] | None = None) -> Path:
+    """`orbit_video` of the static set (mean appearance) around the point the cameras look at."""
+    return orbit_video(lambda K, c2w, w, h: render_camera(model, K, c2w, w, h).rgb, cameras,
+                       orbit_target(cameras, model.scene_box.center), out_path, frames, width, fps, on_frame)
 
 
 def mesh_surface(grid: DensityGrid, level: float | None = None) -> tuple[np.ndarray, np.ndarray]:
