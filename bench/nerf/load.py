@@ -163,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--orbit-frames", type=int, default=NerfStageConfig().video_frames,
                     help="orbit frames to time (the stage's total is scaled from s/frame)")
+    ap.add_argument("--checkpoint", type=Path, help="time the renders on this trained fox model (a checkpoint of "
+                    "the stage's trainer on the same split) instead of the throughput model; its training seconds "
+                    "are the denominator of render_over_training")
     ap.add_argument("--work-dir", type=Path)
     ap.add_argument("--out", default=None, help="results JSON (default bench/results/nerf_load.json)")
     args = ap.parse_args(argv)
@@ -194,19 +197,21 @@ def main(argv: list[str] | None = None) -> int:
         print("== throughput (interleaved bursts)")
         rows = throughput(stage.trainer, data, work, args.rounds, args.burst, args.warmup)
         results["throughput"] = {"rows": rows, **summarise(rows)}
-    ckpt = work / "throughput.pt"
+    ckpt = args.checkpoint or work / "throughput.pt"
+    train_s = float(torch.load(ckpt, weights_only=False)["elapsed_s"]) if args.checkpoint else None
     if args.quality_steps > 0:
         print(f"== quality: {args.quality_steps} steps quiet, then loaded")
         results["quality"] = quality_runs(stage.trainer, data, held, work, args.quality_steps, args.quality_cap_s,
                                           args.eval_rays)
         ckpt = Path(results["quality"]["quiet"]["checkpoint"])
+        train_s = results["quality"]["quiet"]["train_s"]
     if ckpt.is_file():
         print("== rendering at the stage's defaults")
         views = load_dataset(cameras, image_dir, box, held_names[: stage.heldout_renders], config=data_cfg)
         results["render"] = render_times(ckpt, cameras, views, held, stage, work, AppearanceConfig(), args.orbit_frames)
-        if "quality" in results:
-            train_s = results["quality"]["quiet"]["train_s"]
+        if train_s is not None:
             r = results["render"]
+            results["train_s"] = train_s
             results["render_over_training"] = {
                 "segments": (r["segments"]["heldout_s"] + r["segments"]["orbit_s"]) / train_s,
                 "training_path": (r["training_path"]["heldout_s"] + r["training_path"]["orbit_s"]) / train_s,
