@@ -206,7 +206,7 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
 # "default" repeats NerfStageConfig's own nested defaults so that an override of another key of `data` or
 # `trainer` keeps them (a nested dict replaces the whole default sub-model when validated).
 PRESETS = {
-    # quick's orbit is 80 px wide: a rendered pixel costs about half a trained ray (same field, same marcher), so
+    # quick's orbit is 80 px wide: a rendered pixel costs under half a trained ray (same field, same marcher), so
     # 12 frames of 160x90 (173k pixels) took a quarter of 1,000 steps x 256 rays; 80x44 keeps the orbit under a tenth.
     "quick": {"data": {"downscale": 8.0}, "grid_resolution": 64, "heldout_renders": 1, "video_frames": 12,
               "video_width": 80, "trainer": {"max_steps": 1000, "time_budget_s": 600.0}},
