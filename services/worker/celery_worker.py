@@ -12,7 +12,7 @@ import redis
 from celery import Celery, Task
 from celery.signals import after_setup_logger, after_setup_task_logger, worker_ready, worker_shutting_down
 
-from services.worker.reaper import ReaperThread
+from services.worker.reaper import ReaperThread, broker_lookup
 from services.worker.runner import TRANSIENT_ERRORS, LeaseHeld, run_job
 from shared.config import Settings
 from shared.contracts.jobs import JobRecord, Stage
@@ -83,7 +83,7 @@ def create_app(settings: Settings | None = None) -> Celery:
     @worker_ready.connect(weak=False)
     def start_reaper(**_) -> None:
         svc = services()
-        reapers.append(ReaperThread(svc.repo, svc.settings, svc.enqueue, svc.store).start())
+        reapers.append(ReaperThread(svc.repo, svc.settings, svc.enqueue, svc.store, broker_lookup(svc.broker)).start())
 
     @worker_shutting_down.connect(weak=False)
     def stop_reaper(**_) -> None:

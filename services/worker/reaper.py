@@ -1,5 +1,8 @@
 """The reaper: finds stage jobs left `running` with no live lease (their worker died, their task was lost) and
-re-queues them, or fails them with `attempts_exhausted` once they were started `max_job_attempts` times.
+re-queues them, or fails them with `attempts_exhausted` once they were started `max_job_attempts` times; and stage
+jobs left `queued` whose task message is in no queue and held by no worker (the broker lost it in a restart, or it
+was acknowledged and dropped), whose task it sends again, or fails with `attempts_exhausted` after
+`max_job_attempts` re-sends.
 
 Every worker process runs it in a background thread (`ReaperThread`, started by services.worker.celery_worker);
 several reapers at once are safe: each re-queue is one atomic transition, so a job is re-queued once.
@@ -10,14 +13,18 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
+import redis
 from pydantic import Field
 
-from services.worker.runner import Enqueue, give_up
+from services.worker.runner import Enqueue, finish_pipeline, give_up
 from services.worker.sweep import sweep
 from services.worker.webhooks import deliver_due
 from shared.config import Settings
-from shared.contracts.jobs import JobState
+from shared.contracts.jobs import JobError, JobRecord, JobState
+from shared.errors import ErrorCode
+from shared.jobs.queue import tasks_in_broker
 from shared.jobs.repository import JobNotFound, JobRepository
 from shared.stage_contract import StrictModel
 from shared.store.base import ObjectStore
@@ -28,6 +35,15 @@ log = logging.getLogger(__name__)
 class ReapReport(StrictModel):
     requeued: list[str] = Field(default_factory=list)
     failed: list[str] = Field(default_factory=list)
+    resent: list[str] = Field(default_factory=list)  # queued jobs whose lost task was sent again
+
+
+# Which of the given stage jobs' tasks the broker holds (shared.jobs.queue.tasks_in_broker on the broker's client).
+BrokerLookup = Callable[[list[JobRecord]], set[str]]
+
+
+def broker_lookup(broker: redis.Redis) -> BrokerLookup:
+    return lambda jobs: tasks_in_broker(broker, {j.stage for j in jobs if j.stage}, [j.id for j in jobs])
 
 
 def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_since: dict[str, float]
@@ -66,15 +82,68 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
     return report
 
 
-class ReaperThread:
-    """Runs `reap` and the due webhook deliveries every `settings.reap_interval_s`, and the sweep of crash left-overs every `sweep_interval_s` (given
-    the store), until stopped; a failed pass (Redis down) is retried next time."""
+def resend_lost(repo: JobRepository, settings: Settings, enqueue: Enqueue, in_broker: BrokerLookup,
+                missing_since: dict[str, float]) -> ReapReport:
+    """One pass over the queued jobs whose task was sent at least `lease_ttl_s` ago. One whose message the broker
+    holds nowhere is sent again once it was seen so in passes `lease_ttl_s` apart (`missing_since`, kept between
+    passes; a message is out of the broker's sight only for the moment a worker moves it from the queue to its
+    unacknowledged set); after `max_job_attempts` re-sends it is failed instead."""
+    report = ReapReport()
+    sent = repo.dispatched_before(time.time() - settings.lease_ttl_s)
+    for gone in set(missing_since) - set(sent):
+        del missing_since[gone]
+    queued: list[JobRecord] = []
+    for job_id in sent:
+        try:
+            job = repo.get_job(job_id)
+        except JobNotFound:
+            repo.undispatch(job_id)
+            continue
+        if job.state != JobState.QUEUED:  # left the queue after the index was read
+            missing_since.pop(job_id, None)
+            continue
+        queued.append(job)
+    present = in_broker(queued)
+    now = time.monotonic()
+    for job in queued:
+        if job.id in present:
+            missing_since.pop(job.id, None)
+            continue
+        if now - missing_since.setdefault(job.id, now) < settings.lease_ttl_s:
+            continue
+        del missing_since[job.id]
+        if repo.get_job(job.id).state != JobState.QUEUED:  # a worker took it since: its message was in flight
+            continue
+        resends = repo.claim_resend(job.id, sent[job.id])
+        if resends is None:  # another reaper did it
+            continue
+        if resends > settings.max_job_attempts:
+            failed = repo.finish(job.id, JobState.FAILED, "its task was lost", error=JobError(
+                code=ErrorCode.ATTEMPTS_EXHAUSTED, message=f"its task message was lost {resends} times while it "
+                                                           "waited in the queue"))
+            if failed.state == JobState.FAILED and failed.parent_id:
+                finish_pipeline(repo, failed.parent_id, enqueue)
+            report.failed.append(job.id)
+            repo.count_event("reaper_gave_up")
+            continue
+        log.warning("job %s: queued, but its task is in no queue and held by no worker: sending it again", job.id)
+        enqueue(job)
+        report.resent.append(job.id)
+        repo.count_event("reaper_resend")
+    return report
 
-    def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue, store: ObjectStore | None = None
-                 ) -> None:
-        self.repo, self.settings, self.enqueue, self.store = repo, settings, enqueue, store
+
+class ReaperThread:
+    """Runs `reap`, `resend_lost` (given the broker lookup) and the due webhook deliveries every
+    `settings.reap_interval_s`, and the sweep of crash left-overs every `sweep_interval_s` (given the store), until
+    stopped; a failed pass (Redis down) is retried next time."""
+
+    def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue, store: ObjectStore | None = None,
+                 in_broker: BrokerLookup | None = None) -> None:
+        self.repo, self.settings, self.enqueue, self.store, self.in_broker = repo, settings, enqueue, store, in_broker
         self._next_sweep = time.monotonic() + settings.reap_interval_s
         self._orphaned_since: dict[str, float] = {}
+        self._missing_since: dict[str, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sitcoms3d-reaper", daemon=True)
 
@@ -84,6 +153,11 @@ class ReaperThread:
                 reap(self.repo, self.settings, self.enqueue, self._orphaned_since)
             except Exception:  # noqa: BLE001 - the next pass tries again
                 log.exception("reaper pass failed")
+            if self.in_broker is not None:
+                try:
+                    resend_lost(self.repo, self.settings, self.enqueue, self.in_broker, self._missing_since)
+                except Exception:  # noqa: BLE001
+                    log.exception("lost-task pass failed")
             try:
                 deliver_due(self.repo, self.settings)
             except Exception:  # noqa: BLE001

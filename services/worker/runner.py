@@ -57,7 +57,7 @@ def worker_identity() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
 
-def _finish_pipeline(repo: JobRepository, parent_id: str, enqueue: Enqueue) -> None:
+def finish_pipeline(repo: JobRepository, parent_id: str, enqueue: Enqueue) -> None:
     """After a child ends: start the next stage, or settle the pipeline's own state."""
     parent = repo.get_job(parent_id)
     children = [repo.get_job(c) for c in parent.children]
@@ -79,6 +79,7 @@ def _finish_pipeline(repo: JobRepository, parent_id: str, enqueue: Enqueue) -> N
     # Stages run in order: only the first unfinished one is started, and only if no worker has it yet. Sending
     # it again is safe: a second task with its id stands down on its lease, or on its terminal state.
     if current.state == JobState.QUEUED:
+        repo.mark_dispatched(current.id)
         enqueue(current)
 
 
@@ -87,7 +88,7 @@ def _settle_after_redelivery(repo: JobRepository, job: JobRecord, enqueue: Enque
     on (enqueueing the next stage, settling the pipeline), so that is done again here."""
     log.info("job %s already %s: nothing to run (re-delivered task)", job.id, job.state.value)
     if job.parent_id and not repo.get_job(job.parent_id).state.terminal:
-        _finish_pipeline(repo, job.parent_id, enqueue)
+        finish_pipeline(repo, job.parent_id, enqueue)
     return job.state
 
 
@@ -99,7 +100,7 @@ def give_up(repo: JobRepository, job: JobRecord, enqueue: Enqueue, lease_owner: 
                                                    "renewing the lease (killed, out of memory, lost its host)"),
         lease_owner=lease_owner)
     if failed is not None and failed.parent_id:
-        _finish_pipeline(repo, failed.parent_id, enqueue)
+        finish_pipeline(repo, failed.parent_id, enqueue)
     return failed is not None
 
 
@@ -179,5 +180,5 @@ def _run_leased(job: JobRecord, settings: Settings, repo: JobRepository, store: 
         return JobState.RUNNING
     repo.finish(job.id, state, message, error=error, artifacts=artifacts)
     if job.parent_id:
-        _finish_pipeline(repo, job.parent_id, enqueue)
+        finish_pipeline(repo, job.parent_id, enqueue)
     return state

@@ -8,15 +8,19 @@ a task whose claim is older than `visibility_timeout_s`; a running task renews i
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 
 import redis
 from celery import Celery
+from kombu.transport.redis import PRIORITY_STEPS, Channel
 
 from shared.config import Settings
 from shared.contracts.jobs import JobRecord, Stage
 
-# kombu's Redis transport: the sorted set of delivered, unacknowledged messages scored by delivery time.
+# kombu's Redis transport: the sorted set of delivered, unacknowledged messages scored by delivery time, and the hash
+# of those messages by delivery tag.
 UNACKED_INDEX_KEY = "unacked_index"
+UNACKED_KEY = Channel.unacked_key
 
 
 def task_name(stage: Stage) -> str:
@@ -57,6 +61,25 @@ def renew_claim(broker: redis.Redis, delivery_tag: str) -> None:
     """Push back the redelivery of a task still running: its unacked entry counts as delivered now. XX: an
     acknowledged (removed) entry is never re-added."""
     broker.zadd(UNACKED_INDEX_KEY, {delivery_tag: time.time()}, xx=True)
+
+
+def tasks_in_broker(broker: redis.Redis, stages: Iterable[Stage], task_ids: Iterable[str]) -> set[str]:
+    """Which of `task_ids` have a message in the broker: waiting in one of the stages' queues (any priority list) or
+    delivered and not yet acknowledged (running, or held by a worker until its retry countdown ends). A message
+    holds its task id in its headers and its job id in its arguments, so a byte search of the raw messages finds it."""
+    wanted = {i: i.encode() for i in task_ids}
+    if not wanted:
+        return set()
+    lists = [s.value if not p else f"{s.value}{Channel.sep}{p}" for s in set(stages) for p in PRIORITY_STEPS]
+    with broker.pipeline(transaction=False) as pipe:
+        for key in lists:
+            pipe.lrange(key, 0, -1)
+        pipe.hvals(UNACKED_KEY)
+        batches = pipe.execute()
+    found: set[str] = set()
+    for raw in (m for batch in batches for m in batch):
+        found |= {i for i, needle in wanted.items() if i not in found and needle in raw}
+    return found
 
 
 def enqueue(app: Celery, job: JobRecord) -> None:

@@ -1,7 +1,9 @@
 """Job and episode records in Redis: they outlive any worker or API process.
 
 Keys (under a namespace): `job:<id>` JSON record; `job:<id>:cancel` flag; `job:<id>:lease` the worker running it
-(expires unless renewed); `running` the stage jobs in state running (sorted by when they entered it), for the reaper;
+(expires unless renewed); `running` the stage jobs in state running (sorted by when they entered it) and `dispatched`
+the queued stage jobs whose task was sent (sorted by when), for the reaper; `job:<id>:resends` how often the reaper
+sent a lost task again;
 `episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
 `webhooks` the outbox (sorted by when each is due), `webhook:<id>` a delivery;
 `tenant:<t>:active` its unfinished pipeline jobs; `tenant:<t>:rate:<minute>` its request count;
@@ -82,10 +84,12 @@ class JobRepository:
                 return  # someone else changed it: theirs now
 
     def create_episode(self, episode: EpisodeRecord, jobs: list[JobRecord]) -> None:
-        """Store an episode with its jobs."""
+        """Store an episode with its jobs, its first stage marked as dispatched (its caller sends that task next; if
+        the send fails or the message is lost, the reaper sends it again)."""
         score = episode.created_at.timestamp()
         pipe = self.r.pipeline(transaction=True)
         pipe.set(self._key("episode", episode.id), episode.model_dump_json())
+        pipe.zadd(self._key("dispatched"), {episode.stage_job_ids[episode.stages[0]]: time.time()})
         pipe.zadd(self._key("tenant", episode.tenant, "episodes"), {episode.id: score})
         pipe.sadd(self._key("tenant", episode.tenant, "active"), episode.pipeline_job_id)
         for i, job in enumerate(jobs):
@@ -174,6 +178,8 @@ class JobRepository:
                         pipe.zadd(self._key("running"), {job.id: time.time()}, nx=True)
                     else:
                         pipe.zrem(self._key("running"), job.id)
+                    if job.state != JobState.QUEUED:
+                        pipe.zrem(self._key("dispatched"), job.id)
                     pipe.execute()
                     return job
                 except redis.WatchError:
@@ -328,6 +334,34 @@ class JobRepository:
     def running_job_ids(self) -> list[str]:
         return [i.decode() for i in self.r.zrange(self._key("running"), 0, -1)]
 
+    def mark_dispatched(self, job_id: str) -> None:
+        """The job's task is about to be sent: from now on a message for it must exist while it is queued."""
+        self.r.zadd(self._key("dispatched"), {job_id: time.time()})
+
+    def dispatched_before(self, before: float) -> dict[str, float]:
+        """Queued stage jobs whose task was sent before `before` (epoch seconds), with when it was."""
+        found = self.r.zrangebyscore(self._key("dispatched"), "-inf", before, withscores=True)
+        return {i.decode(): score for i, score in found}
+
+    def undispatch(self, job_id: str) -> None:
+        """Drop a job that is gone or no longer queued from the index (update_job does so on every change)."""
+        self.r.zrem(self._key("dispatched"), job_id)
+
+    # Mark a re-send, once among several reapers: only if the job was last sent at the time the caller saw.
+    _CLAIM_RESEND = """
+    local score = redis.call('ZSCORE', KEYS[1], ARGV[1])
+    if not score or tonumber(score) ~= tonumber(ARGV[2]) then return -1 end
+    redis.call('ZADD', KEYS[1], ARGV[3], ARGV[1])
+    return redis.call('INCR', KEYS[2])
+    """
+
+    def claim_resend(self, job_id: str, sent_at: float) -> int | None:
+        """Claim the re-send of a job whose task was last sent at `sent_at`: how many re-sends it has had with this
+        one, or None when another reaper re-sent it (or it left the queue) meanwhile."""
+        count = int(self.r.eval(self._CLAIM_RESEND, 2, self._key("dispatched"), self._key("job", job_id, "resends"),
+                                job_id, repr(sent_at), time.time()))
+        return None if count < 0 else count
+
     def requeue_orphan(self, job_id: str, message: str) -> JobRecord | None:
         """Put a running stage job with no live lease back to queued, atomically (one of several reapers wins).
         Returns the job if this call re-queued it, None if it has a lease, is not running, or is gone."""
@@ -371,6 +405,8 @@ class JobRepository:
                     pipe.multi()
                     pipe.set(key, job.model_dump_json())
                     pipe.zrem(self._key("running"), job_id)
+                    if job.state == JobState.QUEUED:  # re-queued: its caller sends the task
+                        pipe.zadd(self._key("dispatched"), {job_id: time.time()})
                     if job.state.terminal:
                         self._count_finish(pipe, job)
                         self._notify_finish(pipe, job)

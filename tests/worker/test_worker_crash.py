@@ -1,5 +1,5 @@
 """Delivery that survives crashes, with real processes: Celery workers SIGKILLed mid-SfM, a Redis server killed and
-restarted mid-job, a job whose task was lost. Each against a private redis-server (tests/redis_server.py), short
+restarted mid-job, a running job whose task was lost, a queued job whose task message vanished. Each against a private redis-server (tests/redis_server.py), short
 leases (seconds), and a small synthetic episode."""
 
 from __future__ import annotations
@@ -9,9 +9,11 @@ import time
 
 import pytest
 
+from services.worker.reaper import broker_lookup, resend_lost
 from shared.contracts import artifacts as keys
 from shared.contracts.jobs import JobState, Stage
 from shared.errors import ErrorCode
+from shared.jobs.queue import enqueue, make_celery, tasks_in_broker
 from shared.synthetic import generate_episode
 from tests.worker.worker_cluster import FAST_SFM, SMALL_EPISODE, TERMINAL, Cluster
 
@@ -117,3 +119,55 @@ def test_reaper_requeues_a_running_job_whose_task_is_gone_and_fails_one_out_of_a
         assert cluster.wait(ep2.pipeline_job_id, TERMINAL, 10).state == JobState.FAILED
         cluster.wait(job1.id, TERMINAL, 90)
         assert_clean_finish(cluster, ep1, job1.id, attempts=2, marker=keys.FRAMES_INDEX)
+
+
+def test_a_queued_job_whose_task_message_vanished_is_sent_again_and_runs(tmp_path, episode_folder):
+    # The broker lost the message while the record says `queued` (a Redis restart without AOF, or a message
+    # acknowledged and dropped): no worker would ever see the job. A worker's reaper must find and re-send it.
+    with Cluster(tmp_path, lease_ttl_s=3, reap_interval_s=1) as cluster:
+        episode, (_, ingest) = cluster.submit(episode_folder(cluster), [Stage.INGEST])
+        waiting, (_, later) = cluster.submit(episode_folder(cluster, "ep2"), [Stage.INGEST])
+        assert tasks_in_broker(cluster.repo.r, [Stage.INGEST], [ingest.id, later.id]) == {ingest.id, later.id}
+        cluster.repo.r.lrem("ingest", 0, next(m for m in cluster.repo.r.lrange("ingest", 0, -1)
+                                                 if ingest.id.encode() in m))
+        assert tasks_in_broker(cluster.repo.r, [Stage.INGEST], [ingest.id, later.id]) == {later.id}
+        cluster.start_worker("ingest")
+        job = cluster.wait(ingest.id, TERMINAL, 90)
+        assert job.state == JobState.SUCCEEDED and job.attempts == 1, job
+        assert cluster.wait(later.id, TERMINAL, 60).attempts == 1
+        for ep in (episode, waiting):
+            assert cluster.wait(ep.pipeline_job_id, TERMINAL, 30).state == JobState.SUCCEEDED
+            assert cluster.leftovers(ep) == {"unlisted": [], "missing": []}
+        assert cluster.repo.stats().get("event|reaper_resend") == 1  # the lost one only, once
+
+
+def test_a_task_lost_every_time_is_failed_after_max_attempts_resends(tmp_path, episode_folder):
+    with Cluster(tmp_path, max_job_attempts=2) as cluster:  # no worker: every message is dropped by hand
+        repo, settings = cluster.repo, cluster.settings
+        celery = make_celery(settings)
+        episode, (pipe, ingest, sfm) = cluster.submit(episode_folder(cluster), [Stage.SFM])
+        in_broker, missing, sent = broker_lookup(repo.r), {}, []
+
+        def send(job):
+            sent.append(job.id)
+            enqueue(celery, job)
+
+        def sent_long_ago() -> None:
+            repo.r.zadd(repo._key("dispatched"), {ingest.id: time.time() - 60}, xx=True)
+
+        sent_long_ago()
+        assert resend_lost(repo, settings, send, in_broker, missing).resent == []  # its message is in the queue
+        for resend in range(1, 4):
+            repo.r.delete("ingest")
+            sent_long_ago()
+            assert resend_lost(repo, settings, send, in_broker, missing).resent == []  # missing: seen once
+            missing[ingest.id] -= settings.lease_ttl_s  # ... and again a lease TTL later
+            report = resend_lost(repo, settings, send, in_broker, missing)
+            if resend <= settings.max_job_attempts:
+                assert report.resent == [ingest.id] and report.failed == []
+                assert tasks_in_broker(repo.r, [Stage.INGEST], [ingest.id]) == {ingest.id}
+        assert report.failed == [ingest.id] and sent == [ingest.id] * 2  # sfm, never sent, was never looked for
+        job = repo.get_job(ingest.id)
+        assert job.state == JobState.FAILED and job.error.code == ErrorCode.ATTEMPTS_EXHAUSTED, job
+        assert repo.get_job(pipe.id).state == JobState.FAILED and repo.get_job(sfm.id).state == JobState.CANCELLED
+        assert repo.dispatched_before(time.time()) == {}
