@@ -1,5 +1,5 @@
 # Redis, the API and the stage workers (ingest+sfm, nerf, humans) sharing one store volume (local-folder backend).
-# Episodes to process by server path go under ./data/episodes (mounted read-only at /data/episodes).
+# Episodes to process by server path go under ./data/episodes/<tenant> (mounted read-only at /data/episodes).
 x-env: &env
   SITCOMS3D_REDIS_URL: redis://redis:6379/0
   SITCOMS3D_STORE_BACKEND: local

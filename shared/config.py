@@ -17,7 +17,7 @@ class TenantSources(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     s3: list[str] = []  # s3://bucket/prefix roots; a tenant with none may not submit S3 sources
-    folder: list[Path] | None = None  # server folder roots; None: the global `allowed_roots`
+    folder: list[Path] | None = None  # server folder roots; None: `<root>/<tenant>` under each of `allowed_roots`
 
     @field_validator("s3")
     @classmethod
@@ -52,10 +52,11 @@ class Settings(BaseSettings):
     s3_endpoint_url: str | None = None
     s3_region: str = "us-east-1"
 
-    # Server-side episode folders must lie under one of these, for tenants without their own `folder` roots.
+    # A tenant without its own `folder` roots may read server-side episode folders only under `<root>/<tenant>` for
+    # a root listed here (its tenant id as one folder name): never another tenant's folder.
     allowed_roots: list[Path] = Field(default_factory=lambda: [Path("./data/episodes")])
     # Per-tenant source roots, e.g. '{"ta": {"s3": ["s3://media-ta/"], "folder": ["/data/ta"]}}'. A tenant's own
-    # `folder` list wins over `allowed_roots`; S3 sources are accepted only under the tenant's `s3` roots.
+    # `folder` list replaces its folders under `allowed_roots`; S3 sources are accepted only under its `s3` roots.
     tenant_sources: dict[str, TenantSources] = {}
     # Limits of a tenant without its own entry in `tenant_limits` (JSON, e.g. '{"ta": {"requests_per_minute": 60}}').
     default_tenant_limits: TenantLimits = TenantLimits()

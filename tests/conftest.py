@@ -15,6 +15,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
+def folder_roots(root: Path, *tenants: str) -> dict:
+    """`Settings.tenant_sources` giving each tenant (default acme) the server folders under `root`, for tests whose
+    folder sources are not about authorisation (a tenant without roots reads only `<allowed root>/<tenant>`)."""
+    from shared.config import TenantSources
+
+    return {t: TenantSources(folder=[root]) for t in tenants or ("acme",)}
+
+
 def xdist_worker() -> int:
     """This process's pytest-xdist worker number (0 without xdist)."""
     return int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)

@@ -18,6 +18,7 @@ from shared.errors import ErrorCode, InputError, Sitcoms3dError
 from shared.store.base import ObjectStore
 
 _BUCKET = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")
+_TENANT_FOLDER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")  # one path component, never '.' or '..'
 
 
 class SourceNotAllowed(Sitcoms3dError):
@@ -96,11 +97,20 @@ def authorise_folder(tenant: str, path: str, settings: Settings) -> Path:
         own_real = Path(os.path.realpath(own_dir))
         if _path_within(real, own_real) or _path_within(own_real, real):
             raise SourceNotAllowed(f"path {path!r} overlaps the service's own {what}")
-    own = settings.tenant_sources.get(tenant)
-    roots = own.folder if own is not None and own.folder is not None else settings.allowed_roots
-    if not any(_path_within(real, Path(os.path.realpath(r))) for r in roots):
-        raise SourceNotAllowed(f"path {path!r} is outside the allowed roots")
+    if not any(_path_within(real, Path(os.path.realpath(r))) for r in folder_roots(tenant, settings)):
+        raise SourceNotAllowed(f"path {path!r} is outside the folder roots allowed for this tenant")
     return real
+
+
+def folder_roots(tenant: str, settings: Settings) -> list[Path]:
+    """The server folder roots a tenant may read: its own `folder` list, else its own folder `<root>/<tenant>` under
+    each of `allowed_roots`, which no other tenant can name (none for a tenant id that is not a plain folder name)."""
+    own = settings.tenant_sources.get(tenant)
+    if own is not None and own.folder is not None:
+        return own.folder
+    if not _TENANT_FOLDER.match(tenant):
+        return []
+    return [root / tenant for root in settings.allowed_roots]
 
 
 def authorise_upload(episode: EpisodeRecord) -> str:

@@ -17,7 +17,7 @@ from services.api.openapi import render, spec_document
 from shared.config import Settings, TenantSources
 from shared.contracts.jobs import Stage
 from shared.jobs.repository import JobRepository
-from tests.conftest import REPO_ROOT, redis_db_url
+from tests.conftest import REPO_ROOT, folder_roots, redis_db_url
 
 API_REDIS = redis_db_url(14)
 ACME = {"X-API-Key": "key-acme"}
@@ -28,7 +28,7 @@ GLOBEX = {"X-API-Key": "key-globex"}
 def settings(tmp_path: Path) -> Settings:
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
                     api_keys="key-acme:acme,key-globex:globex", max_upload_file_bytes=200_000,
                     max_upload_bytes=400_000)
 

@@ -15,7 +15,7 @@ from shared.contracts.analytics import (AnalyticsFile, EpisodeAnalytics, FrameCi
 from shared.store.local import LocalStore
 from tests.api.test_api import make_folder, post_folder
 from tests.api.test_api_errors import error_of
-from tests.conftest import redis_db_url
+from tests.conftest import folder_roots, redis_db_url
 
 API_REDIS = redis_db_url(11)
 ACME = {"X-API-Key": "key-acme"}
@@ -39,7 +39,7 @@ ANALYTICS = AnalyticsFile(
 @pytest.fixture
 def client(tmp_path):
     redis.Redis.from_url(API_REDIS).flushdb()
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path],
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path),
                         api_keys="key-acme:acme,key-globex:globex")
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         body = post_folder(c, make_folder(tmp_path), stages=["analytics"]).json()

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from services.api.main import create_app
 from services.api.openapi import spec_document
 from shared.config import Settings
-from tests.conftest import free_port, redis_db_url
+from tests.conftest import folder_roots, free_port, redis_db_url
 from tests.api.test_api import jpeg_bytes, make_folder, post_folder
 
 API_REDIS = redis_db_url(11)
@@ -28,7 +28,7 @@ RENDER = {"width": 8, "height": 8, "fx": 8.0, "fy": 8.0, "cx": 4.0, "cy": 4.0,
 def settings(tmp_path: Path) -> Settings:
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
                     api_keys="key-acme:acme", max_upload_file_bytes=200_000, max_upload_bytes=400_000)
 
 

@@ -22,7 +22,7 @@ from shared.contracts import artifacts as keys
 from shared.contracts.scene import NerfTraining, SceneInfo, SelectedViews
 from shared.stage_context import SilentContext
 from tests.nerf.nerf_testkit import dataset_of, make_scene, small_trainer_config
-from tests.conftest import redis_db_url
+from tests.conftest import folder_roots, redis_db_url
 
 API_REDIS = redis_db_url(12)
 ACME = {"X-API-Key": "key-acme"}
@@ -59,7 +59,7 @@ def client(tmp_path):
     folder = tmp_path / "episodes" / "ep"
     folder.mkdir(parents=True)
     (folder / "a.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme,key-globex:globex", render_max_pixels=64 * 64)
     with TestClient(create_app(settings)) as c:
         r = c.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)},

@@ -41,11 +41,12 @@ class World:
                             (self.media_ta, "secret/a.jpg"), (self.media_tb, "ep1/a.jpg"),
                             (self.svc, "other/ep1/a.jpg")]:
             s3.put_object(Bucket=bucket, Key=key, Body=jpeg_bytes())
-        self.folders = root / "folders"
-        for tenant in ("ta", "tb"):
+        self.folders = root / "folders"  # ta and tb list their own folder roots; tc and "../folders/ta" none
+        for tenant in ("ta", "tb", "tc"):
             (self.folders / tenant / "ep1").mkdir(parents=True)
             (self.folders / tenant / "ep1" / "a.jpg").write_bytes(jpeg_bytes())
         (self.folders / "tb" / "link").symlink_to(self.folders / "ta" / "ep1")
+        (self.folders / "tc" / "link").symlink_to(self.folders / "tb" / "ep1")
         self.store_root = self.folders / "tb" / "store"  # inside tb's folder root: still never a source
         self.work_dir = self.folders / "tb" / "work"  # likewise: it holds materialised episodes of every tenant
         (self.work_dir / "sitcoms3d-job-x" / "episode").mkdir(parents=True)
@@ -54,7 +55,7 @@ class World:
         self.settings = Settings(
             redis_url=SOURCES_REDIS, store_backend="s3", s3_bucket=self.svc, s3_prefix="store",
             s3_endpoint_url=endpoint, store_root=self.store_root, work_dir=self.work_dir,
-            api_keys="key-ta:ta,key-tb:tb,key-tc:tc",
+            api_keys="key-ta:ta,key-tb:tb,key-tc:tc,key-td:../folders/ta",
             allowed_roots=[self.folders],
             tenant_sources={"ta": TenantSources(s3=[f"s3://{self.media_ta}/ok/"], folder=[self.folders / "ta"]),
                             "tb": TenantSources(s3=[f"s3://{self.media_tb}/", f"s3://{self.svc}/"],
@@ -131,14 +132,22 @@ def test_s3_sources_matrix(world: World):
 
 def test_folder_sources_matrix(world: World):
     f = world.folders
+    tc, td = {"X-API-Key": "key-tc"}, {"X-API-Key": "key-td"}
     with TestClient(create_app(world.local_settings)) as c:
         ep_a = upload(c, TA)["episode_id"]
         a_input = world.store_root / "tenants" / "ta" / "episodes" / ep_a / "input"
         assert (a_input / "images" / "a.jpg").is_file()
         allowed = {"own root": (str(f / "tb" / "ep1"), TB), "trailing slash": (f"{f}/tb/ep1/", TB),
                    "doubled slashes": (f"{f}//tb//ep1", TB), "'..' that stays inside": (f"{f}/tb/x/../ep1", TB),
-                   "other tenant without own roots: the global roots": (str(f / "ta" / "ep1"), {"X-API-Key": "key-tc"})}
-        forbidden = {"other tenant's folder": (str(f / "ta" / "ep1"), TB),
+                   "no own roots: its own folder under the allowed roots": (str(f / "tc" / "ep1"), tc)}
+        forbidden = {"no own roots: another tenant's folder under the allowed roots": (str(f / "ta" / "ep1"), tc),
+                     "no own roots: the allowed root itself": (str(f), tc),
+                     "no own roots: '..' out of its own folder": (f"{f}/tc/../tb/ep1", tc),
+                     "no own roots: a symlink out of its own folder": (str(f / "tc" / "link"), tc),
+                     "a tenant id that climbs ('../folders/ta'): no folder of its own": (str(f / "ta" / "ep1"), td),
+                     "a tenant id that climbs: nor the allowed root": (str(f / "tc" / "ep1"), td),
+                     "a tenant with own roots: another's folder under the allowed roots": (str(f / "tc" / "ep1"), TB),
+                     "other tenant's folder": (str(f / "ta" / "ep1"), TB),
                      "the parent of both tenants": (str(f), TB),
                      "'..' into the other tenant": (f"{f}/tb/../ta/ep1", TB),
                      "a symlink into the other tenant": (str(f / "tb" / "link"), TB),
@@ -162,12 +171,13 @@ def edit_source(repo: JobRepository, episode_id: str, kind: str, location: str) 
 
 
 @pytest.mark.parametrize("kind", ["folder", "s3", "upload"])
-def test_the_worker_refuses_a_source_edited_in_redis(world: World, tmp_path, kind):
+@pytest.mark.parametrize("key", ["key-tb", "key-tc"])  # a tenant with its own roots, one with none
+def test_the_worker_refuses_a_source_edited_in_redis(world: World, tmp_path, kind, key):
     settings = world.settings if kind != "folder" else world.local_settings
     repo = JobRepository.from_url(SOURCES_REDIS)
     with TestClient(create_app(settings)) as c:
         ep_a = upload(c, TA)["episode_id"]
-        ids = upload(c, TB)
+        ids = upload(c, {"X-API-Key": key})
     a_input = f"tenants/ta/episodes/{ep_a}/input/"
     location = {"folder": str(world.folders / "ta" / "ep1"),
                 "s3": f"s3://{world.svc}/store/{a_input}",

@@ -33,11 +33,11 @@ FAST_SFM = {"preset": "quick"}
 class Stack:
     def __init__(self, root: Path) -> None:
         self.root = root
-        self.episodes = root / "episodes"
+        self.episodes = root / "episodes" / "e2e"  # the tenant's own folder under the allowed root
         self.store_root = root / "store"
         self.episodes.mkdir(parents=True, exist_ok=True)
         self.env = {**os.environ, "SITCOMS3D_REDIS_URL": TEST_REDIS_URL, "SITCOMS3D_STORE_ROOT": str(self.store_root),
-                    "SITCOMS3D_ALLOWED_ROOTS": json.dumps([str(self.episodes)]),
+                    "SITCOMS3D_ALLOWED_ROOTS": json.dumps([str(root / "episodes")]),
                     "SITCOMS3D_API_KEYS": "e2e-key:e2e", "SITCOMS3D_WORK_DIR": str(root / "work")}
         (root / "work").mkdir(exist_ok=True)
         self.port = free_port()

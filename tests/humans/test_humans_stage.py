@@ -27,7 +27,7 @@ from shared.stage_contract import StageRun
 from shared.store.local import LocalStore
 from evaluation.humans.synthetic import look_at_camera as look_at, random_bodies
 from tests.humans.test_glb import read_glb
-from tests.conftest import redis_db_url
+from tests.conftest import folder_roots, redis_db_url
 
 API_REDIS = redis_db_url(13)
 ACME = {"X-API-Key": "key-acme"}
@@ -191,7 +191,7 @@ def client(tmp_path):
     import cv2
 
     (tmp_path / "episodes" / "ep" / "a.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme,key-globex:globex")
     with TestClient(create_app(settings)) as c:
         yield c, settings, tmp_path / "episodes" / "ep"

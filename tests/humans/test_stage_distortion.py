@@ -23,7 +23,7 @@ from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.keypoints import NUM_JOINTS, PersonKeypoints
 from shared.contracts.scene import SceneBox
 from shared.geometry.distortion import undistort_image
-from tests.conftest import REPO_ROOT, redis_db_url
+from tests.conftest import REPO_ROOT, folder_roots, redis_db_url
 
 API_REDIS = redis_db_url(13)
 ACME = {"X-API-Key": "key-acme"}
@@ -137,7 +137,7 @@ def client(tmp_path):
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes" / "ep").mkdir(parents=True)
     (tmp_path / "episodes" / "ep" / "a.png").write_bytes(cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme")
     with TestClient(create_app(settings)) as c:
         yield c, tmp_path / "episodes" / "ep"

@@ -16,6 +16,7 @@ from shared.config import Settings
 from shared.contracts.jobs import JobState
 from shared.jobs.repository import JobRepository
 from tests.api.test_api import ACME, API_REDIS, make_folder, post_folder
+from tests.conftest import folder_roots
 
 SECRET = "s3cr3t"
 
@@ -51,7 +52,7 @@ def api(tmp_path):
 
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", allowed_roots=[tmp_path / "episodes"],
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes", "acme", "globex"),
                         api_keys="key-acme:acme,key-globex:globex", webhook_secrets={"acme": SECRET},
                         webhook_backoff_s=5, webhook_max_attempts=3)
     with TestClient(create_app(settings)) as client:

@@ -27,6 +27,7 @@ from tests.conftest import REPO_ROOT
 from tests.worker.redis_server import RedisServer
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
+TENANT = "soak"
 SMALL_EPISODE = SyntheticEpisodeConfig(seed=3, width=320, height=240, n_shots=4, frames_per_shot=3, write_depth=False)
 FAST_SFM = {"sfm": {"max_num_features": 2048}}
 
@@ -75,17 +76,18 @@ class Cluster:
     def __init__(self, root: Path, lease_ttl_s: int = 6, visibility_timeout_s: int = 8, reap_interval_s: float = 2.0,
                  max_job_attempts: int = 3, extra_env: dict[str, str] | None = None) -> None:
         self.root = root
-        self.episodes, self.store_root, self.work = root / "episodes", root / "store", root / "work"
+        # episode folders of the TENANT, in its own folder under the allowed root
+        self.episodes, self.store_root, self.work = root / "episodes" / TENANT, root / "store", root / "work"
         for d in (self.episodes, self.store_root, self.work):
             d.mkdir(parents=True, exist_ok=True)
         self.redis = RedisServer(root)
-        self.settings = Settings(redis_url=self.redis.url, store_root=self.store_root, allowed_roots=[self.episodes],
+        self.settings = Settings(redis_url=self.redis.url, store_root=self.store_root, allowed_roots=[root / "episodes"],
                                  work_dir=self.work, lease_ttl_s=lease_ttl_s, visibility_timeout_s=visibility_timeout_s,
                                  unacked_restore_interval_s=1, reap_interval_s=reap_interval_s,
                                  max_job_attempts=max_job_attempts, redis_retry_s=60)
         self.env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "SITCOMS3D_REDIS_URL": self.redis.url,
                     "SITCOMS3D_STORE_ROOT": str(self.store_root),
-                    "SITCOMS3D_ALLOWED_ROOTS": json.dumps([str(self.episodes)]),
+                    "SITCOMS3D_ALLOWED_ROOTS": json.dumps([str(root / "episodes")]),
                     "SITCOMS3D_WORK_DIR": str(self.work), "SITCOMS3D_LEASE_TTL_S": str(lease_ttl_s),
                     "SITCOMS3D_VISIBILITY_TIMEOUT_S": str(visibility_timeout_s),
                     "SITCOMS3D_UNACKED_RESTORE_INTERVAL_S": "1", "SITCOMS3D_REAP_INTERVAL_S": str(reap_interval_s),
@@ -132,7 +134,7 @@ class Cluster:
                 time.sleep(0.3)
         return worker
 
-    def submit(self, folder: Path, stages: list[Stage], options: dict | None = None, tenant: str = "soak"
+    def submit(self, folder: Path, stages: list[Stage], options: dict | None = None, tenant: str = TENANT
                ) -> tuple[EpisodeRecord, list[JobRecord]]:
         """Records and the first task of an episode running `stages` and those they require (ingest first), as the
         API would; jobs are [pipeline, *stage jobs in order]."""
