@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import logging
+import signal
+import threading
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
 
 import redis
 from fastapi import FastAPI, Request
@@ -70,9 +74,49 @@ def _methods_on_path(app: FastAPI, request: Request) -> list[str]:
     return sorted(methods)
 
 
+def _before_stop_signals(first: Callable[[], None]) -> Callable[[], None]:
+    """Call `first` when the process is told to stop (SIGTERM, SIGINT), then the handler the server installed; returns
+    what undoes this. In the main thread only (the server's; a test client runs the app in another)."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def handler(sig: int, frame) -> None:
+        first()
+        then = previous[sig]
+        if callable(then):
+            then(sig, frame)
+        else:  # no server handler: what the signal would have done
+            signal.signal(sig, then if then is not None else signal.SIG_DFL)
+            signal.raise_signal(sig)
+
+    def undo() -> None:
+        for sig, then in previous.items():
+            if then is not None:
+                signal.signal(sig, then)
+
+    for sig in previous:
+        signal.signal(sig, handler)
+    return undo
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    # Renders in progress are abandoned (503, Retry-After) as soon as the server is told to stop, within its
+    # graceful wait; their threads are not daemons, and a render the server cancelled would answer 500 and still
+    # hold up the exit until its time limit.
+    gate = app.state.services.render_gate
+    undo = _before_stop_signals(gate.close)
+    try:
+        yield
+    finally:
+        gate.close()
+        undo()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    app = FastAPI(title="sitcoms3d", version="0.1.0",
+    app = FastAPI(title="sitcoms3d", version="0.1.0", lifespan=_lifespan,
                   description="3D cameras, set structure and actor bodies from TV-show footage.")
     api_keys = ApiKeyTable.parse(settings.api_keys)
     if not len(api_keys):

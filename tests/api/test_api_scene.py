@@ -59,7 +59,8 @@ def client(tmp_path):
     folder = tmp_path / "episodes" / "ep"
     folder.mkdir(parents=True)
     (folder / "a.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                        tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme,key-globex:globex", render_max_pixels=64 * 64)
     with TestClient(create_app(settings)) as c:
         r = c.post("/v1/episodes", json={"source": {"kind": "folder", "path": str(folder)},
@@ -181,13 +182,14 @@ def test_bad_render_requests_are_refused(staged):
 
 
 def test_a_banded_render_equals_the_whole_image(trained):
-    from services.api.services.scene import render_bands
+    from services.api.services.scene import RenderGate, render_bands
 
     scene, out = trained
     model = load_model(out / keys.NERF_CHECKPOINT, "cpu")[0]
     frame = scene.cameras.by_name()[scene.train_names[1]]
     whole = render_camera(model, frame.K(), frame.c2w(), 40, 40)
-    banded = render_bands(model, frame.K(), frame.c2w(), 40, 40, None, band_pixels=7 * 40, deadline=float("inf"))
+    with RenderGate(1).slot(time_limit_s=float("inf")) as budget:
+        banded = render_bands(model, frame.K(), frame.c2w(), 40, 40, None, band_pixels=7 * 40, budget=budget)
     assert banded.rgb.shape == (40, 40, 3)
     assert np.abs(banded.rgb.astype(int) - whole.rgb.astype(int)).max() <= 1
     assert np.allclose(banded.depth, whole.depth, atol=1e-3)
@@ -197,7 +199,7 @@ def test_renders_are_bounded_in_concurrency_and_time(staged, monkeypatch):
     c, ep, scene = staged
     svc = c.app.state.services
     body = camera_body(scene, scene.train_names[0])
-    with svc.render_gate.slot():  # another request holds the only slot
+    with svc.render_gate.slot(60):  # another request holds the only slot
         busy = post_render(c, ep, body)
     assert busy.status_code == 503 and busy.json()["error"]["code"] == "transient" and "Retry-After" in busy.headers
     assert post_render(c, ep, body).status_code == 200  # the slot is free again

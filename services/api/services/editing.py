@@ -3,8 +3,6 @@ frame's pixels under render_max_pixels, the NeRF rendered in bands within render
 
 from __future__ import annotations
 
-import time
-
 import cv2
 
 from services.api.deps import AppServices
@@ -24,13 +22,12 @@ def edit_png(svc: AppServices, episode_id: str, tenant: str, request: EditReques
     if pixels > svc.settings.render_max_pixels:
         raise InputError(f"frame {request.frame!r} is {pixels} pixels, more than the "
                          f"{svc.settings.render_max_pixels} this server renders")
-    with svc.render_gate.slot():
-        deadline = time.monotonic() + svc.settings.render_time_limit_s
+    with svc.render_gate.slot(svc.settings.render_time_limit_s) as budget:
         loaded = loaded_model(svc, episode, store)
         app = appearance_of(loaded.model, appearance_index(loaded.image_names, read_cameras(store), request.frame))
 
         def render(K, c2w, width, height):
-            return render_bands(loaded.model, K, c2w, width, height, app, svc.settings.render_band_pixels, deadline)
+            return render_bands(loaded.model, K, c2w, width, height, app, svc.settings.render_band_pixels, budget)
 
         image = apply_edit(request, scene, lambda: body_model(svc, scene.body_model), render)
     ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))

@@ -100,33 +100,51 @@ def loaded_model(svc: AppServices, episode: EpisodeRecord, store: PrefixedStore)
     return svc.models.get_or_load((store.prefix, version), load)
 
 
+class RenderBudget:
+    """When a render in progress must stop, checked between its bands: past its time limit (refused: too many
+    pixels), or once its server shuts down (abandoned, so that a render never holds up the process's exit)."""
+
+    def __init__(self, deadline: float, closing: threading.Event) -> None:
+        self.deadline, self.closing = deadline, closing
+
+    def check(self, rows_done: int, rows: int) -> None:
+        if self.closing.is_set():
+            raise TransientError("this server is shutting down: the render was abandoned, retry shortly")
+        if time.monotonic() > self.deadline:
+            raise InputError(f"the render would exceed this server's time budget after {rows_done} of {rows} rows: "
+                             "ask for fewer pixels")
+
+
 class RenderGate:
     """At most `slots` renders at once in this API process; a request finding none free is answered 503 at once
-    (never queued behind a long render)."""
+    (never queued behind a long render), as is every request once `close` was called (the app's shutdown)."""
 
     def __init__(self, slots: int) -> None:
         self._slots = threading.BoundedSemaphore(slots)
+        self._closing = threading.Event()
 
     @contextmanager
-    def slot(self) -> Iterator[None]:
-        if not self._slots.acquire(blocking=False):
+    def slot(self, time_limit_s: float) -> Iterator[RenderBudget]:
+        if self._closing.is_set() or not self._slots.acquire(blocking=False):
             raise TransientError("every render slot of this server is busy: retry shortly")
         try:
-            yield
+            yield RenderBudget(time.monotonic() + time_limit_s, self._closing)
         finally:
             self._slots.release()
 
+    def close(self) -> None:
+        """Stop the renders in progress at their next band, and start no other."""
+        self._closing.set()
+
 
 def render_bands(model, K: np.ndarray, c2w: np.ndarray, width: int, height: int, appearance,
-                 band_pixels: int, deadline: float) -> CameraRender:
+                 band_pixels: int, budget: RenderBudget) -> CameraRender:
     """The image in horizontal bands (each a camera with shifted principal point), so memory stays bounded by a band
-    and the time budget is checked between bands: an image that cannot finish in time is refused, not ground out."""
+    and the budget is checked between bands: an image that cannot finish in time is refused, not ground out."""
     rows = max(1, band_pixels // width)
     parts = []
     for top in range(0, height, rows):
-        if time.monotonic() > deadline:
-            raise InputError(f"the render would exceed this server's time budget after {top} of {height} rows: "
-                             "ask for fewer pixels")
+        budget.check(top, height)
         band = np.array(K, dtype=np.float64)
         band[1, 2] -= top
         parts.append(render_camera(model, band, c2w, width, min(rows, height - top), appearance))
@@ -162,8 +180,7 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
     if request.people_frame is not None:
         humans = read_humans(store)
         people = frame_people(humans, request.people_frame)
-    with svc.render_gate.slot():
-        deadline = time.monotonic() + svc.settings.render_time_limit_s
+    with svc.render_gate.slot(svc.settings.render_time_limit_s) as budget:
         loaded = loaded_model(svc, episode, store)
         if not sees_box(request.K(), request.c2w(), request.width, request.height, loaded.model.scene_box):
             raise InputError("the camera looks nowhere near the set: none of its rays passes through the NeRF's "
@@ -175,7 +192,7 @@ def render_png(svc: AppServices, episode_id: str, tenant: str, request: RenderRe
                                  f"(GET /v1/episodes/{episode_id}/scene lists appearance_frames)")
             index = loaded.image_names.index(request.appearance_frame)
         view = render_bands(loaded.model, request.K(), request.c2w(), request.width, request.height,
-                            appearance_of(loaded.model, index), svc.settings.render_band_pixels, deadline)
+                            appearance_of(loaded.model, index), svc.settings.render_band_pixels, budget)
         if people and humans is not None:
             camera = PinholeCamera(request.K(), request.c2w(), request.width, request.height)
             meshes = body_meshes(body_model(svc, humans.body_model), people, humans.world_scale)
