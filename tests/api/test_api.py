@@ -28,7 +28,8 @@ GLOBEX = {"X-API-Key": "key-globex"}
 def settings(tmp_path: Path) -> Settings:
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
+    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                    tenant_sources=folder_roots(tmp_path / "episodes"),
                     api_keys="key-acme:acme,key-globex:globex", max_upload_file_bytes=200_000,
                     max_upload_bytes=400_000)
 

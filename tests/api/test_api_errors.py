@@ -28,7 +28,8 @@ RENDER = {"width": 8, "height": 8, "fx": 8.0, "fy": 8.0, "cx": 4.0, "cy": 4.0,
 def settings(tmp_path: Path) -> Settings:
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
+    return Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                    tenant_sources=folder_roots(tmp_path / "episodes"),
                     api_keys="key-acme:acme", max_upload_file_bytes=200_000, max_upload_bytes=400_000)
 
 

@@ -20,7 +20,8 @@ from tests.conftest import folder_roots
 def limited(tmp_path: Path):
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                        tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme,key-globex:globex",
                         tenant_limits={"acme": TenantLimits(requests_per_minute=8, max_active_pipelines=2,
                                                             max_upload_bytes=10_000)})

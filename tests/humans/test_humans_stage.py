@@ -191,7 +191,8 @@ def client(tmp_path):
     import cv2
 
     (tmp_path / "episodes" / "ep" / "a.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                        tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme,key-globex:globex")
     with TestClient(create_app(settings)) as c:
         yield c, settings, tmp_path / "episodes" / "ep"

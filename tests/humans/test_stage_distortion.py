@@ -137,7 +137,8 @@ def client(tmp_path):
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes" / "ep").mkdir(parents=True)
     (tmp_path / "episodes" / "ep" / "a.png").write_bytes(cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes"),
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                        tenant_sources=folder_roots(tmp_path / "episodes"),
                         api_keys="key-acme:acme")
     with TestClient(create_app(settings)) as c:
         yield c, tmp_path / "episodes" / "ep"

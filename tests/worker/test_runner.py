@@ -37,6 +37,11 @@ def submit(repo: JobRepository, folder: Path, stages=(Stage.SFM,), options=None)
     return episode, jobs
 
 
+def folder_settings(root: Path) -> Settings:
+    """Settings under which acme may read the folders under `root`."""
+    return Settings(tenant_sources=folder_roots(root))
+
+
 def run_in_order(repo: JobRepository, jobs, store, settings: Settings | None = None) -> list[JobState]:
     """Run each stage job as the queue would hand them out, one after the other."""
     return [run_job(j.id, settings or Settings(), repo, store, lambda j: None) for j in jobs if j.kind == "stage"]
@@ -56,7 +61,7 @@ def test_bad_input_fails_the_job_and_the_pipeline_with_a_typed_error(repo, tmp_p
     (tmp_path / "ep" / "notes.txt").write_text("no media here")
     episode, (pipeline, ingest, sfm) = submit(repo, tmp_path / "ep")
     enqueued = []
-    state = run_job(ingest.id, Settings(tenant_sources=folder_roots(tmp_path)), repo, LocalStore(tmp_path / "store"), enqueued.append)
+    state = run_job(ingest.id, folder_settings(tmp_path), repo, LocalStore(tmp_path / "store"), enqueued.append)
     assert state == JobState.FAILED
     job = repo.get_job(ingest.id)
     assert job.error.code == ErrorCode.UNSUPPORTED_TYPE and "notes.txt" in job.error.message
@@ -91,7 +96,7 @@ def test_corrupt_files_become_warnings_and_known_cameras_skip_sfm(repo, tmp_path
     pipeline, ingest, sfm = jobs
     store = LocalStore(tmp_path / "store")
     PrefixedStore(store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_in_order(repo, jobs, store, Settings(tenant_sources=folder_roots(tmp_path))) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
+    assert run_in_order(repo, jobs, store, folder_settings(tmp_path)) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
     assert any("broken.png" in w for w in repo.get_job(ingest.id).warnings)
     assert keys.FRAMES_INDEX in repo.get_job(ingest.id).artifacts
     job = repo.get_job(sfm.id)
@@ -116,11 +121,11 @@ def test_transient_errors_are_re_raised_for_retry_and_leave_the_job_open(repo, t
     folder = small_episode(synthetic_episode, tmp_path / "ep")
     episode, (pipeline, ingest, sfm) = submit(repo, folder)
     with pytest.raises(TransientError):
-        run_job(ingest.id, Settings(tenant_sources=folder_roots(tmp_path)), repo, FlakyStore(tmp_path / "store"), lambda j: None)
+        run_job(ingest.id, folder_settings(tmp_path), repo, FlakyStore(tmp_path / "store"), lambda j: None)
     job = repo.get_job(ingest.id)
     assert job.state == JobState.RUNNING and "retrying" in job.message
     # the retry (a later delivery of the same task) runs it through
-    assert run_job(ingest.id, Settings(tenant_sources=folder_roots(tmp_path)), repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.SUCCEEDED
+    assert run_job(ingest.id, folder_settings(tmp_path), repo, LocalStore(tmp_path / "store"), lambda j: None) == JobState.SUCCEEDED
     assert repo.get_job(ingest.id).attempts == 2
 
 
@@ -128,7 +133,7 @@ def test_stage_writes_through_the_s3_backend(repo, tmp_path, s3_store, synthetic
     folder = small_episode(synthetic_episode, tmp_path / "ep")
     episode, jobs = submit(repo, folder)
     PrefixedStore(s3_store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, synthetic_episode.cameras)
-    assert run_in_order(repo, jobs, s3_store, Settings(tenant_sources=folder_roots(tmp_path))) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
+    assert run_in_order(repo, jobs, s3_store, folder_settings(tmp_path)) == [JobState.SUCCEEDED, JobState.SUCCEEDED]
     listed = {i.key for i in PrefixedStore(s3_store, episode.artifact_prefix()).list("")}
     assert {keys.CAMERAS, keys.FRAMES_INDEX} <= listed and "frames/images/broken.png" not in listed
     assert any(k.startswith(keys.MASKS_PREFIX) for k in listed)

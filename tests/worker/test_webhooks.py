@@ -52,7 +52,8 @@ def api(tmp_path):
 
     redis.Redis.from_url(API_REDIS).flushdb()
     (tmp_path / "episodes").mkdir()
-    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store", tenant_sources=folder_roots(tmp_path / "episodes", "acme", "globex"),
+    settings = Settings(redis_url=API_REDIS, store_root=tmp_path / "store",
+                        tenant_sources=folder_roots(tmp_path / "episodes", "acme", "globex"),
                         api_keys="key-acme:acme,key-globex:globex", webhook_secrets={"acme": SECRET},
                         webhook_backoff_s=5, webhook_max_attempts=3)
     with TestClient(create_app(settings)) as client:

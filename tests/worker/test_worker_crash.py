@@ -1,6 +1,6 @@
 """Delivery that survives crashes, with real processes: Celery workers SIGKILLed mid-SfM, a Redis server killed and
-restarted mid-job, a running job whose task was lost, a queued job whose task message vanished. Each against a private redis-server (tests/redis_server.py), short
-leases (seconds), and a small synthetic episode."""
+restarted mid-job, a running job whose task was lost, a queued job whose task message vanished. Each against a
+private redis-server (tests/redis_server.py), short leases (seconds), and a small synthetic episode."""
 
 from __future__ import annotations
 

@@ -81,8 +81,9 @@ class Cluster:
         for d in (self.episodes, self.store_root, self.work):
             d.mkdir(parents=True, exist_ok=True)
         self.redis = RedisServer(root)
-        self.settings = Settings(redis_url=self.redis.url, store_root=self.store_root, allowed_roots=[root / "episodes"],
-                                 work_dir=self.work, lease_ttl_s=lease_ttl_s, visibility_timeout_s=visibility_timeout_s,
+        self.settings = Settings(redis_url=self.redis.url, store_root=self.store_root,
+                                 allowed_roots=[root / "episodes"], work_dir=self.work, lease_ttl_s=lease_ttl_s,
+                                 visibility_timeout_s=visibility_timeout_s,
                                  unacked_restore_interval_s=1, reap_interval_s=reap_interval_s,
                                  max_job_attempts=max_job_attempts, redis_retry_s=60)
         self.env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "SITCOMS3D_REDIS_URL": self.redis.url,
