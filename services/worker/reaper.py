@@ -22,7 +22,7 @@ from services.worker.runner import Enqueue, finish_pipeline, give_up
 from services.worker.sweep import sweep
 from services.worker.webhooks import deliver_due
 from shared.config import Settings
-from shared.contracts.jobs import JobError, JobRecord, JobState
+from shared.contracts.jobs import JobError, JobRecord, JobState, utcnow
 from shared.errors import ErrorCode
 from shared.jobs.queue import tasks_in_broker
 from shared.jobs.repository import JobNotFound, JobRepository
@@ -118,13 +118,20 @@ def resend_lost(repo: JobRepository, settings: Settings, enqueue: Enqueue, in_br
         if resends is None:  # another reaper did it
             continue
         if resends > settings.max_job_attempts:
-            failed = repo.finish(job.id, JobState.FAILED, "its task was lost", error=JobError(
-                code=ErrorCode.ATTEMPTS_EXHAUSTED, message=f"its task message was lost {resends} times while it "
-                                                           "waited in the queue"))
-            if failed.state == JobState.FAILED and failed.parent_id:
-                finish_pipeline(repo, failed.parent_id, enqueue)
-            report.failed.append(job.id)
-            repo.count_event("reaper_gave_up")
+            error = JobError(code=ErrorCode.ATTEMPTS_EXHAUSTED,
+                             message=f"its task message was lost {resends} times while it waited in the queue")
+
+            def fail_if_queued(record: JobRecord, error: JobError = error) -> None:  # a worker may take it meanwhile
+                if record.state == JobState.QUEUED:
+                    record.state, record.message, record.error = JobState.FAILED, "its task was lost", error
+                    record.finished_at = utcnow()
+
+            failed = repo.update_job(job.id, fail_if_queued)
+            if failed.state == JobState.FAILED and failed.error == error:
+                if failed.parent_id:
+                    finish_pipeline(repo, failed.parent_id, enqueue)
+                report.failed.append(job.id)
+                repo.count_event("reaper_gave_up")
             continue
         log.warning("job %s: queued, but its task is in no queue and held by no worker: sending it again", job.id)
         enqueue(job)
