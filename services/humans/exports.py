@@ -36,6 +36,7 @@ import torch
 from services.humans import skeleton
 from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera
+from services.humans.world_scale import metric_cameras
 from services.nerf.export import gltf_from_world, mesh_surface, read_mesh_ply, viewer_c2w, viewer_mesh_extras
 from services.sfm.export import release_image_name
 from shared.contracts import artifacts as keys
@@ -67,8 +68,9 @@ def body_fit_entry(fit: PersonFit, cam: Camera, model: BodyModel, world_metres_p
     """(block name, fitted body) of one detection in the release form: the body model's parameters in the image's
     metric camera frame, and `colmap_rescale` (metres per world unit)."""
     s = fit_scale(fit.calibrated, world_metres_per_unit)
+    metric = metric_cameras([cam], s)[0]
     block, values = model.release_parameters(params_of([fit], torch.float64, world_metres_per_unit),
-                                             torch.as_tensor(cam.R), torch.as_tensor(cam.t) * s)
+                                             torch.as_tensor(metric.R), torch.as_tensor(metric.t))
     entry = {k: v[0].double().numpy().round(6).tolist() for k, v in values.items()}
     return block, {**entry, "colmap_rescale": s, "world_orient": fit.params.orient,
                    "world_translation": fit.params.transl, "track_id": fit.track_id, "method": fit.method}
@@ -250,14 +252,17 @@ def body_files(stem: str, vertices: np.ndarray, faces: np.ndarray, fit: PersonFi
     return files
 
 
-def set_mesh_from_store(store: ObjectStore, work_dir: Path) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
+def set_mesh_from_store(store: ObjectStore, work_dir: Path, grid: DensityGrid | None = None
+                        ) -> tuple[tuple[np.ndarray, np.ndarray] | None, str]:
     """(the set's surface in the world, where it came from): nerf/mesh.ply where the nerf stage made it, else
-    marching cubes on nerf/density_grid.npz (needs scikit-image), else none."""
+    marching cubes on the density grid (`grid` where the caller has already read it, else nerf/density_grid.npz;
+    needs scikit-image), else none."""
     if store.exists(keys.NERF_MESH):
         return read_mesh_ply(store.get_file(keys.NERF_MESH, Path(work_dir) / "set_mesh.ply")), keys.NERF_MESH
-    if store.exists(keys.NERF_DENSITY_GRID):
+    if grid is not None or store.exists(keys.NERF_DENSITY_GRID):
         try:
-            grid = DensityGrid.load(store.get_file(keys.NERF_DENSITY_GRID, Path(work_dir) / "set_grid.npz"))
+            if grid is None:
+                grid = DensityGrid.load(store.get_file(keys.NERF_DENSITY_GRID, Path(work_dir) / "set_grid.npz"))
             return mesh_surface(grid), keys.NERF_DENSITY_GRID
         except Sitcoms3dError as exc:
             return None, f"none: {exc.message}"
@@ -265,10 +270,11 @@ def set_mesh_from_store(store: ObjectStore, work_dir: Path) -> tuple[tuple[np.nd
 
 
 def scene_glb_from_store(store: ObjectStore, model: BodyModel, doc: HumansFile, cameras: CamerasFile, work_dir: Path,
-                         frame: str | None = None) -> bytes:
-    """`scene_glb` of `frame` (default: `default_scene_frame`) with the set found in the store."""
+                         frame: str | None = None, grid: DensityGrid | None = None) -> bytes:
+    """`scene_glb` of `frame` (default: `default_scene_frame`) with the set found in the store (`grid`: its density
+    grid, already read)."""
     frame = frame or default_scene_frame(doc)
-    set_mesh, source = set_mesh_from_store(store, work_dir)
+    set_mesh, source = set_mesh_from_store(store, work_dir, grid)
     return scene_glb(cameras, doc, frame, model, set_mesh, source)
 
 

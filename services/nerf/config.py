@@ -169,7 +169,10 @@ class ViewSelectionConfig(StrictModel):
 
 class AppearanceConfig(StrictModel):
     steps: int = Field(40, ge=0)
-    batch_rays: int = Field(2048, ge=1)
+    # Rays shaded per step, drawn from `fit_rays` pixels of the fitted half marched once. Fox (own SfM, 1/4 res.,
+    # 2 held-out images): 512 of 4,096 scored 0.04 dB below 2,048 rays re-marched every step, 4.2x faster.
+    batch_rays: int = Field(512, ge=1)
+    fit_rays: int = Field(4096, ge=1)
     lr: float = Field(5e-2, gt=0.0)
     init: str = Field("mean", pattern="^(mean|zero)$")  # start from the mean training embedding, or zeros
     chunk_rays: int = Field(8192, ge=1)
@@ -184,11 +187,13 @@ class NerfStageConfig(StrictModel):
     trainer: TrainerConfig = TrainerConfig(max_steps=5000, time_budget_s=3600.0)
     grid_resolution: int = Field(128, ge=2)
     grid_quality: GridQualityConfig = GridQualityConfig()  # when the human fitter may trust the grid
-    # Renders after training cost at most a tenth of the training at the defaults: 2 held-out views at the training
-    # resolution and 24 orbit frames 160 px wide are ~0.5 M rays, against 5,000 steps x 256 rays with gradients.
+    # Renders after training should cost at most a tenth of it: a rendered pixel costs under half a trained ray (the
+    # same field and marcher, no gradient), and 5,000 steps x 256 rays train. Fox (portrait, quiet, 5,000 steps):
+    # 24 frames 160 px wide (118 s) and 2 held-out views (7.6 s) took 14.5 % of 865 s. 128 px wide has 0.64x the
+    # pixels: ~9.6 % before any speed-up (renders got 1.0-1.4x faster since: int32 hashing, 2,048-ray chunks).
     heldout_renders: int = Field(2, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True
     video: bool = True  # orbit video of the set (nerf/orbit.mp4)
     video_frames: int = Field(24, ge=2)
-    video_width: int = Field(160, ge=16)  # pixels; height from the median camera's aspect
+    video_width: int = Field(128, ge=16)  # pixels; height from the median camera's aspect
     checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
