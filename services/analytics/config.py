@@ -37,6 +37,9 @@ class GazeConfig(StrictModel):
     face_detector: bool = True
     face_detector_score: float = Field(0.75, gt=0.0, lt=1.0)
     face_window_heads: float = Field(3.5, gt=1.0)
+    # A head narrower than this on screen is not looked at (too few pixels for the detector to find a face: not
+    # finding one there says nothing), and the face keypoints decide.
+    face_detector_min_head_px: float = Field(10.0, ge=0.0)
 
 
 class ShotScaleThresholds(StrictModel):

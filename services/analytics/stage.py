@@ -82,10 +82,16 @@ def _face_scores(conf: AnalyticsConfig, humans: HumansFile, cameras: list, store
                 missing += bool(frame.people)
                 scores += [None] * len(frame.people)
                 continue
-            scores += face_scores(detector, decode_rgb(store.get_bytes(key), frame.image_name), frame.people,
-                                  camera, conf.gaze)
+            try:
+                rgb = decode_rgb(store.get_bytes(key), frame.image_name)
+            except InputError:  # a frame that does not decode: its faces are judged by the keypoints
+                missing += 1
+                scores += [None] * len(frame.people)
+                continue
+            scores += face_scores(detector, rgb, frame.people, camera, conf.gaze)
     if missing:
-        ctx.warn(f"{missing} frame(s) with people are not in the store: their faces are judged by the keypoints")
+        ctx.warn(f"{missing} frame(s) with people are not in the store or do not decode: their faces are judged by "
+                 "the keypoints")
     return scores
 
 

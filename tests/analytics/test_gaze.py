@@ -11,6 +11,7 @@ from services.analytics.config import GazeConfig
 from services.analytics.gaze.episode import episode_gaze, looks_at_table
 from services.analytics.gaze.head_pose import gaze_rays
 from services.analytics.inputs import frame_camera
+from services.humans import skeleton
 from services.humans.cameras import Camera
 from shared.synthetic.sitcom.cast import BONE
 from shared.geometry.density_grid import DensityGrid
@@ -181,3 +182,19 @@ def test_the_head_nearest_the_ray_in_angle_is_the_target_not_the_first_along_it(
     h = humans_file([(cam, [fit_of(looker, 0, cam, 0), fit_of(target, 1, cam, 1), bystander])])
     gaze = episode_gaze(h, [frame_camera(cam, f) for f in h.frames], body, None, GazeConfig(), "m", 1.0)
     assert gaze.frames[0].people[0].target.track_id == 1
+
+
+def test_a_head_too_small_on_screen_is_not_looked_at_for_a_face(cast, actors):
+    from services.analytics.gaze.face_detect import head_window
+
+    cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.4])
+    camera = Camera.from_frame(cam)
+    fit = fit_of(standing(cast, actors[0], 0.0, 0.0, None, yaw=np.pi), 0, cam)  # facing the camera
+    kp = np.asarray(fit.keypoints)
+    kp[:, 2] = 1.0
+    fit = fit.model_copy(update={"keypoints": kp.tolist()})
+    face = np.asarray(fit.joints_camera)[list(skeleton.FACE)]
+    head_px = np.linalg.norm(face[:, None] - face[None], axis=-1).max() * camera.K[0, 0] / face[:, 2].mean()
+    assert head_window(fit, camera, 3.5, min_head_px=head_px * 0.9) is not None
+    # narrower than the minimum: no window, so no "no face found" that would turn the head away
+    assert head_window(fit, camera, 3.5, min_head_px=head_px * 1.1) is None

@@ -247,7 +247,8 @@ def test_cli_submit_uploads_waits_with_progress_and_downloads(stack: Stack, synt
         timeout=460)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "pipeline succeeded" in done.stdout
-    assert any(line.split()[:2] == ["sfm", "running"] for line in done.stdout.splitlines()), done.stdout
+    # progress while it runs: a stage seen running (with known cameras sfm may finish between two 0.5 s polls)
+    assert any(line.split()[1:2] == ["running"] for line in done.stdout.splitlines() if line.split()), done.stdout
     cams = CamerasFile.model_validate_json((out / "cameras.json").read_bytes())
     assert sum(f.registered for f in cams.frames) >= len(cams.frames) - 1 >= 16
     assert (out / "frames.json").is_file() and (out / "exports" / "nerfstudio" / "transforms.json").is_file()

@@ -19,10 +19,11 @@ HEAD = list(skeleton.FACE)
 INPUT_PX = 128  # the detector's input side
 
 
-def head_window(fit: PersonFit, camera: Camera, heads: float) -> tuple[int, int, int, int] | None:
+def head_window(fit: PersonFit, camera: Camera, heads: float, min_head_px: float = 0.0
+                ) -> tuple[int, int, int, int] | None:
     """(x0, y0, x1, y1) pixels: a square `heads` times the fitted head's width (its widest pair of face joints, at
     its depth: unit-free) around the detected face keypoints, clipped to the image; None when the head is behind
-    the camera or the window is under 8 px."""
+    the camera, narrower than `min_head_px` on screen, or the window is under 8 px."""
     kp = np.asarray(fit.keypoints)[HEAD]
     seen = kp[:, 2] > 0
     face = np.asarray(fit.joints_camera)[HEAD]
@@ -31,7 +32,10 @@ def head_window(fit: PersonFit, camera: Camera, heads: float) -> tuple[int, int,
         return None
     width = np.linalg.norm(face[:, None] - face[None], axis=-1).max()
     centre = kp[seen, :2].mean(0)
-    half = 0.5 * heads * width * camera.K[0, 0] / depth
+    head_px = width * camera.K[0, 0] / depth
+    if head_px < min_head_px:
+        return None
+    half = 0.5 * heads * head_px
     x0, y0 = (np.floor(centre - half)).astype(int)
     x1, y1 = (np.ceil(centre + half)).astype(int)
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, camera.width), min(y1, camera.height)
@@ -66,6 +70,6 @@ def face_scores(detector: FaceDetector, rgb: np.ndarray, fits: Sequence[PersonFi
     """Per fit of one frame the face detector's score in its head window (None: no window)."""
     out: list[float | None] = []
     for fit in fits:
-        window = head_window(fit, camera, conf.face_window_heads)
+        window = head_window(fit, camera, conf.face_window_heads, conf.face_detector_min_head_px)
         out.append(None if window is None else detector.score(rgb, window))
     return out
