@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -25,6 +26,10 @@ from bench.common import SHARED_DATA
 
 REPO = Path(__file__).resolve().parents[1]
 TABLE_LINES = 40  # the tail of a benchmark's output kept as its table
+# (seconds per benchmark, seconds for the whole suite): quick keeps `sitcoms3d report --quick` within 15 minutes
+# beside the quick episode and its ablations (about 5 minutes on a quiet 2-core machine)
+QUICK_LIMITS = (240.0, 540.0)
+FULL_LIMITS = (3600.0, 6 * 3600.0)
 
 
 class BenchSpec(BaseModel):
@@ -119,18 +124,25 @@ def run_bench(spec: BenchSpec, out_dir: Path, quick: bool, demo: Path | None, ti
     json_path.unlink(missing_ok=True)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
     t0 = time.perf_counter()
+    # its own session: on a timeout the benchmark's own children (SfM runs, workers) go with it
+    proc = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
-        proc = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
-    except subprocess.TimeoutExpired as e:
-        tail = (e.stdout or b"").decode(errors="replace") if isinstance(e.stdout, bytes) else (e.stdout or "")
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, _ = proc.communicate()
         return BenchRun(**base, status="timed_out", reason=f"not finished in {timeout_s:.0f} s",
-                        seconds=time.perf_counter() - t0, table=_tail(tail))
+                        seconds=time.perf_counter() - t0, table=_tail(stdout))
     seconds = time.perf_counter() - t0
-    results = json.loads(json_path.read_text()) if json_path.is_file() else None
-    if proc.returncode != 0 or results is None:
-        err = _tail(proc.stderr, 8) or f"exit code {proc.returncode}"
-        return BenchRun(**base, status="failed", reason=err, seconds=seconds, table=_tail(proc.stdout))
-    return BenchRun(**base, status="ok", seconds=seconds, table=_tail(proc.stdout), results=results)
+    try:
+        results = json.loads(json_path.read_text()) if json_path.is_file() else None
+    except (OSError, ValueError) as e:
+        results, stderr = None, f"{stderr}\nits results file {json_path} does not read as JSON: {e}"
+    if proc.returncode != 0 or not isinstance(results, dict):
+        err = _tail(stderr, 8) or f"exit code {proc.returncode}, no results file"
+        return BenchRun(**base, status="failed", reason=err, seconds=seconds, table=_tail(stdout))
+    return BenchRun(**base, status="ok", seconds=seconds, table=_tail(stdout), results=results)
 
 
 def _tail(text: str, lines: int = TABLE_LINES) -> str:
@@ -139,20 +151,30 @@ def _tail(text: str, lines: int = TABLE_LINES) -> str:
 
 
 def run_suite(out_dir: Path, quick: bool = False, demo: Path | None = None, only: set[str] | None = None,
-              timeout_s: float | None = None, progress: bool = True) -> list[BenchRun]:
-    """Every benchmark of SUITE (or those named in `only`), one after the other; the runs and suite.json."""
-    unknown = (only or set()) - {s.name for s in SUITE}
+              timeout_s: float | None = None, budget_s: float | None = None, progress: bool = True,
+              suite: tuple[BenchSpec, ...] = SUITE) -> list[BenchRun]:
+    """Every benchmark of `suite` (or those named in `only`), one after the other, each within `timeout_s` and
+    all within `budget_s` (defaults: QUICK_LIMITS / FULL_LIMITS); once the budget is spent the rest are skipped,
+    saying so. Writes suite.json beside the benchmarks' own JSON."""
+    unknown = (only or set()) - {s.name for s in suite}
     if unknown:
-        raise ValueError(f"unknown benchmarks {sorted(unknown)}; the suite has {[s.name for s in SUITE]}")
+        raise ValueError(f"unknown benchmarks {sorted(unknown)}; the suite has {[s.name for s in suite]}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    limit = timeout_s or (300.0 if quick else 3600.0)
+    each, budget = QUICK_LIMITS if quick else FULL_LIMITS
+    each, budget = timeout_s or each, budget_s or budget
+    started = time.perf_counter()
     runs = []
-    for spec in SUITE:
+    for spec in suite:
         if only and spec.name not in only:
+            continue
+        left = budget - (time.perf_counter() - started)
+        if left < 30.0:
+            runs.append(BenchRun(name=spec.name, what=spec.what, command=f"python -m {spec.module}", status="skipped",
+                                 reason=f"the suite's {budget:.0f} s budget is spent"))
             continue
         if progress:
             print(f"benchmark {spec.name}: {spec.what}", flush=True)
-        run = run_bench(spec, out_dir, quick, demo, limit)
+        run = run_bench(spec, out_dir, quick, demo, min(each, left))
         if progress:
             print(f"  {run.status} in {run.seconds:.0f} s" + (f": {run.reason}" if run.reason else ""), flush=True)
         runs.append(run)
@@ -166,9 +188,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the smaller settings `sitcoms3d report --quick` uses")
     ap.add_argument("--demo", type=Path, default=None, help="a finished demo folder (for the application benches)")
     ap.add_argument("--only", default="", help=f"comma-separated, of: {', '.join(s.name for s in SUITE)}")
-    ap.add_argument("--timeout-s", type=float, default=None, help="per benchmark (default 300 quick, 3600 full)")
+    ap.add_argument("--timeout-s", type=float, default=None, help=f"per benchmark (default {QUICK_LIMITS[0]:.0f} s "
+                    f"quick, {FULL_LIMITS[0]:.0f} s full)")
+    ap.add_argument("--budget-s", type=float, default=None, help=f"for the whole suite (default {QUICK_LIMITS[1]:.0f} "
+                    f"s quick, {FULL_LIMITS[1]:.0f} s full); the benchmarks left when it is spent are skipped")
     args = ap.parse_args(argv)
-    runs = run_suite(args.out, args.quick, args.demo, {n for n in args.only.split(",") if n} or None, args.timeout_s)
+    runs = run_suite(args.out, args.quick, args.demo, {n for n in args.only.split(",") if n} or None, args.timeout_s,
+                     args.budget_s)
     print(f"\n{'benchmark':<20} {'status':<10} {'seconds':>8}  reason")
     for r in runs:
         print(f"{r.name:<20} {r.status:<10} {r.seconds:>8.0f}  {r.reason or ''}")

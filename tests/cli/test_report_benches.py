@@ -1,10 +1,15 @@
 """The report's reference benchmarks (bench/suite.py): each runs as its own process; its table, JSON and status
 are kept, a missing data set is a skip with its reason, a failing benchmark does not stop the others."""
 
+import os
+import time
 from pathlib import Path
 
-from bench.suite import SUITE, BenchSpec, bench_command, missing_data, run_bench
-from services.cli.report import bench_sections
+import pytest
+
+from bench.suite import SUITE, BenchSpec, bench_command, missing_data, run_bench, run_suite
+from services.cli.report import bench_sections, run_report
+from shared.errors import InputError
 
 
 def _spec(mode: str, data: tuple[str, ...] = ()) -> BenchSpec:
@@ -31,3 +36,30 @@ def test_suite_names_its_data_and_fills_its_arguments(tmp_path: Path):
     cmd = bench_command(demo_benches[0], True, tmp_path / "x.json", tmp_path / "w", tmp_path / "demo")
     assert "{" not in " ".join(cmd) and str(tmp_path / "demo") in " ".join(cmd)
     assert missing_data(SUITE[0], shared_data=tmp_path) is not None  # nothing under an empty folder
+
+
+def test_a_hanging_benchmark_is_stopped_with_its_children_and_the_budget_skips_the_rest(tmp_path: Path):
+    runs = run_suite(tmp_path, quick=True, timeout_s=3, budget_s=40, progress=False,
+                     suite=(_spec("hang"), _spec("badjson"), _spec("ok")))
+    hung, bad, ok = runs
+    assert hung.status == "timed_out" and "first 1.5" in hung.table
+    child = int((tmp_path / "fake_hang.json.child").read_text())
+    for _ in range(50):  # the child was killed with the benchmark's process group
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail(f"the benchmark's child {child} outlived the timeout")
+    assert bad.status == "failed" and "does not read as JSON" in bad.reason
+    assert ok.status == "ok"
+    spent = run_suite(tmp_path, quick=True, timeout_s=3, budget_s=32, progress=False,
+                      suite=(_spec("hang"), _spec("ok")))
+    assert spent[0].status == "timed_out" and spent[1].status == "skipped" and "budget is spent" in spent[1].reason
+
+
+def test_the_report_refuses_an_unknown_benchmark_before_running_anything(tmp_path: Path):
+    with pytest.raises(InputError, match="no_such_bench"):
+        run_report(tmp_path / "report", quick=True, benches={"no_such_bench"})
+    assert not (tmp_path / "report").exists()
