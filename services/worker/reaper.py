@@ -101,6 +101,8 @@ def resend_lost(repo: JobRepository, settings: Settings, enqueue: Enqueue, in_br
             continue
         if job.state != JobState.QUEUED:  # left the queue after the index was read
             missing_since.pop(job_id, None)
+            if job.state.terminal:  # never queued again: its entry would be read on every pass for ever
+                repo.undispatch(job_id)
             continue
         queued.append(job)
     present = in_broker(queued)

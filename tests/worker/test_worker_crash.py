@@ -171,3 +171,20 @@ def test_a_task_lost_every_time_is_failed_after_max_attempts_resends(tmp_path, e
         assert job.state == JobState.FAILED and job.error.code == ErrorCode.ATTEMPTS_EXHAUSTED, job
         assert repo.get_job(pipe.id).state == JobState.FAILED and repo.get_job(sfm.id).state == JobState.CANCELLED
         assert repo.dispatched_before(time.time()) == {}
+
+
+def test_a_finished_job_left_in_the_dispatched_index_is_dropped_from_it(tmp_path, episode_folder):
+    # finish_pipeline can mark a job dispatched just as a worker takes it: once it has finished, the reaper must
+    # not keep reading its entry on every pass
+    with Cluster(tmp_path) as cluster:  # no worker
+        repo, settings = cluster.repo, cluster.settings
+        _, (_, ingest) = cluster.submit(episode_folder(cluster), [Stage.INGEST])
+
+        def succeed(record) -> None:
+            record.state = JobState.SUCCEEDED
+
+        repo.update_job(ingest.id, succeed)
+        repo.r.zadd(repo._key("dispatched"), {ingest.id: time.time() - 60})  # the stale entry
+        report = resend_lost(repo, settings, lambda job: None, broker_lookup(repo.r), {})
+        assert report.resent == [] and report.failed == []
+        assert ingest.id not in repo.dispatched_before(time.time())
