@@ -90,9 +90,10 @@ SUITE: tuple[BenchSpec, ...] = (
               what="monocular fits with the known camera on 4 Human3.6M frames (MPJPE, depth error)",
               full=("--out", "{json}"), quick=("--support", "floor", "--out", "{json}")),
     BenchSpec(name="analytics_speed", module="bench.apps.analytics_speed", needs_demo=True,
-              what="gaze and analytics of a 1000-frame humans.json (the demo's frames repeated)",
-              full=("--result", "{demo}/result", "--out", "{json}"),
-              quick=("--result", "{demo}/result", "--out", "{json}")),
+              what="gaze and analytics of a 1000-frame humans.json (the demo's frames repeated, their images in the "
+                   "store for the face detector, as a worker has them)",
+              full=("--result", "{demo}/result", "--with-frames", "--out", "{json}"),
+              quick=("--result", "{demo}/result", "--with-frames", "--out", "{json}")),
     BenchSpec(name="editing", module="bench.apps.editing", needs_demo=True,
               what="person removal (PSNR in the hole, Telea beside) and object insertion (IoU) on the demo",
               full=("--demo", "{demo}", "--work", "{work}/editing", "--out", "{json}"),

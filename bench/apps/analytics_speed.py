@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -52,7 +53,10 @@ def repeated(result: Path, frames: int, out: Path, images: bool = False) -> tupl
         image = result / (keys.FRAMES_PREFIX + f.image_name)
         if images and image.exists():
             (out / (keys.FRAMES_PREFIX + name)).parent.mkdir(parents=True, exist_ok=True)
-            os.link(image, out / (keys.FRAMES_PREFIX + name))
+            try:
+                os.link(image, out / (keys.FRAMES_PREFIX + name))
+            except OSError:  # another file system (a tmpfs /tmp): a copy
+                shutil.copyfile(image, out / (keys.FRAMES_PREFIX + name))
     store = LocalStore(out)
     store.put_json(keys.HUMANS, humans.model_copy(update={"frames": new_frames}))
     store.put_bytes(keys.CAMERAS, CamerasFile(frames=new_cams).to_json().encode())
