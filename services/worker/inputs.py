@@ -97,8 +97,11 @@ def authorise_folder(tenant: str, path: str, settings: Settings) -> Path:
         own_real = Path(os.path.realpath(own_dir))
         if _path_within(real, own_real) or _path_within(own_real, real):
             raise SourceNotAllowed(f"path {path!r} overlaps the service's own {what}")
-    if not any(_path_within(real, Path(os.path.realpath(r))) for r in folder_roots(tenant, settings)):
-        raise SourceNotAllowed(f"path {path!r} is outside the folder roots allowed for this tenant")
+    roots = folder_roots(tenant, settings)
+    if not any(_path_within(real, Path(os.path.realpath(r))) for r in roots):
+        # the tenant's own roots only: naming them tells it nothing about anyone else's
+        where = ", ".join(str(r) for r in roots) or "none: this tenant may not read server folders"
+        raise SourceNotAllowed(f"path {path!r} is outside the folder roots allowed for this tenant ({where})")
     return real
 
 
