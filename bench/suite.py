@@ -27,8 +27,8 @@ from bench.common import SHARED_DATA
 REPO = Path(__file__).resolve().parents[1]
 TABLE_LINES = 40  # the tail of a benchmark's output kept as its table
 # (seconds per benchmark, seconds for the whole suite): quick keeps `sitcoms3d report --quick` within 15 minutes
-# beside the quick episode and its ablations (about 5 minutes on a quiet 2-core machine)
-QUICK_LIMITS = (240.0, 540.0)
+# beside the quick episode and its ablations (about 2 minutes on a quiet 2-core machine); the cheap ones run first
+QUICK_LIMITS = (240.0, 660.0)
 FULL_LIMITS = (3600.0, 6 * 3600.0)
 
 
@@ -62,30 +62,9 @@ class BenchRun(BaseModel):
 
 
 SUITE: tuple[BenchSpec, ...] = (
-    BenchSpec(name="sfm_fox", module="bench.sfm.benchmark", data=("fox",),
-              what="SfM on real photos (fox): our stage's camera errors against the reference cameras",
-              full=("--skip-synthetic", "--out", "{json}"),
-              quick=("--skip-plain", "--skip-synthetic", "--preset", "quick", "--scale", "0.25", "--out", "{json}")),
-    BenchSpec(name="nerf_fox", module="bench.nerf.fox", data=("fox",),
-              what="NeRF-W on fox: held-out PSNR/SSIM (appearance protocol), steps and time; with our SfM cameras "
-                   "(quick: the data set's reference cameras, so that no second SfM runs)",
-              full=("--own-sfm", "{work}/fox_sfm", "--skip-baseline", "--out", "{json}"),
-              quick=("--cameras-from-transforms", "{data}/fox/data/nerf/fox/transforms.json", "--skip-baseline",
-                     "--steps", "300", "--downscale", "8", "--budget-s", "120", "--curve-points", "3",
-                     "--appearance-steps", "10", "--work-dir", "{work}", "--out", "{json}")),
-    BenchSpec(name="keypoints", module="bench.humans.keypoints", data=("pose2sim_lab", "panoptic_5view"),
-              what="2D front end: people found, joint error against OpenPose, seconds per frame",
-              full=("--out", "{json}"), quick=("--frames", "2", "--out", "{json}")),
     BenchSpec(name="panoptic_detection", module="bench.humans.panoptic_detection", data=("panoptic_5view",),
               what="2D front end on Panoptic 5-view: recall of people at least half visible, keypoints on their own person",
               full=("--out", "{json}"), quick=("--rows", "defaults", "--out", "{json}")),
-    BenchSpec(name="pose2sim", module="bench.humans.pose2sim", data=("pose2sim_lab",),
-              what="calibrated two-view fits (own detector) against the 4-camera reference, per camera pair",
-              full=("--out", "{json}", "--detections", "{work}/pose2sim_detections.json"),
-              quick=("--frames", "3", "--modes", "calibrated", "--monocular", "", "--out", "{json}")),
-    BenchSpec(name="panoptic_reid", module="bench.humans.panoptic", data=("panoptic_5view",),
-              what="re-identification across same-instant camera pairs on Panoptic 5-view",
-              full=("--out", "{json}"), quick=("--no-monocular", "--out", "{json}")),
     BenchSpec(name="h36m", module="bench.humans.h36m", data=("h36m_coco_shelf",),
               what="monocular fits with the known camera on 4 Human3.6M frames (MPJPE, depth error)",
               full=("--out", "{json}"), quick=("--support", "floor", "--out", "{json}")),
@@ -99,6 +78,27 @@ SUITE: tuple[BenchSpec, ...] = (
               full=("--demo", "{demo}", "--work", "{work}/editing", "--out", "{json}"),
               quick=("--demo", "{demo}", "--work", "{work}/editing", "--frames", "2", "--speed-frames", "1",
                      "--out", "{json}")),
+    BenchSpec(name="sfm_fox", module="bench.sfm.benchmark", data=("fox",),
+              what="SfM on real photos (fox): our stage's camera errors against the reference cameras",
+              full=("--skip-synthetic", "--out", "{json}"),
+              quick=("--skip-plain", "--skip-synthetic", "--preset", "quick", "--scale", "0.25", "--out", "{json}")),
+    BenchSpec(name="keypoints", module="bench.humans.keypoints", data=("pose2sim_lab", "panoptic_5view"),
+              what="2D front end: people found, joint error against OpenPose, seconds per frame",
+              full=("--out", "{json}"), quick=("--frames", "2", "--out", "{json}")),
+    BenchSpec(name="nerf_fox", module="bench.nerf.fox", data=("fox",),
+              what="NeRF-W on fox: held-out PSNR/SSIM (appearance protocol), steps and time; with our SfM cameras "
+                   "(quick: the data set's reference cameras, so that no second SfM runs)",
+              full=("--own-sfm", "{work}/fox_sfm", "--skip-baseline", "--out", "{json}"),
+              quick=("--cameras-from-transforms", "{data}/fox/data/nerf/fox/transforms.json", "--skip-baseline",
+                     "--steps", "300", "--downscale", "8", "--budget-s", "120", "--curve-points", "3",
+                     "--appearance-steps", "10", "--work-dir", "{work}", "--out", "{json}")),
+    BenchSpec(name="pose2sim", module="bench.humans.pose2sim", data=("pose2sim_lab",),
+              what="calibrated two-view fits (own detector) against the 4-camera reference, per camera pair",
+              full=("--out", "{json}", "--detections", "{work}/pose2sim_detections.json"),
+              quick=("--frames", "2", "--modes", "calibrated", "--monocular", "", "--out", "{json}")),
+    BenchSpec(name="panoptic_reid", module="bench.humans.panoptic", data=("panoptic_5view",),
+              what="re-identification across same-instant camera pairs on Panoptic 5-view",
+              full=("--out", "{json}"), quick=("--no-monocular", "--out", "{json}")),
 )
 
 

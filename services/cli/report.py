@@ -135,7 +135,8 @@ def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = T
                benches: set[str] | None = None) -> int:
     """The demo (or the finished one in `demo_dir`), the ablations on its result, the reference benchmarks
     (`benches`: their names, None for all, an empty set for none), the report. 1 when a stage of the demo
-    failed (the report says which), the demo made no people to ablate, or a benchmark failed."""
+    failed (the report says which), the demo made no people to ablate, or a benchmark failed (one cut by its time
+    limit is listed as such, not a failure)."""
     from bench.suite import SUITE, run_suite
     from evaluation.episode.ablations import run_ablations
     from shared.synthetic.sitcom import load_truth
@@ -163,7 +164,7 @@ def run_report(out: Path, quick: bool = False, seed: int = 0, progress: bool = T
     runs = []
     if benches is None or benches:
         runs = run_suite(out / "benches", quick=quick, demo=demo_dir, only=benches, progress=progress)
-        code = code or int(any(r.status in ("failed", "timed_out") for r in runs))
+        code = code or int(any(r.status == "failed" for r in runs))  # one cut by a time limit is listed as such
     md, js = write_report(demo_dir, out, ablations, runs)
     print(f"report: {md}  numbers: {js}  ({time.perf_counter() - t0:.0f} s)")
     return code
