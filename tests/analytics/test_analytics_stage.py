@@ -142,8 +142,10 @@ def test_the_face_detector_looks_at_the_stored_frames(tmp_path, episode, body):
     grey = cv2.imencode(".png", np.full((180, 320, 3), 127, np.uint8))[1].tobytes()
     for f in humans.frames:
         run.store.put_bytes(keys.FRAMES_PREFIX + f.image_name, grey)
-    summary = analytics_stage.main(analytics_stage.AnalyticsConfig(), run, body=body)
-    assert summary.timings_s["face_detector_s"] >= 0
+    # this small scene's heads are a few pixels wide: every one looked at, however small
+    conf = analytics_stage.AnalyticsConfig.model_validate({"gaze": {"face_detector_min_head_px": 0.0}})
+    summary = analytics_stage.main(conf, run, body=body)
+    assert summary.timings_s["face_detector_s"] > 0
     gaze = run.store.get_model(keys.ANALYTICS_GAZE, GazeFile)
     assert all(not p.face_towards_camera for f in gaze.frames for p in f.people)
     bare = run_in(tmp_path / "bare", humans, cameras)
