@@ -16,7 +16,7 @@ from evaluation.episode.score import align_cameras
 from shared.geometry.conventions import project
 
 COLOURS = [(230, 60, 60), (60, 160, 230), (60, 200, 90), (230, 180, 40), (180, 80, 220)]
-HIPS = [skeleton.JOINT_INDEX["left_hip"], skeleton.JOINT_INDEX["right_hip"]]
+HIPS = list(skeleton.HIPS)
 
 
 def _load(model, path: Path):

@@ -71,14 +71,12 @@ def test_level_cameras_give_the_true_up_whatever_their_pitch():
     assert np.allclose(level_camera_up(one_way), mean_camera_up(one_way))  # facing one way: pitch is not observable
 
 
-def test_the_floor_axes_are_the_support_grid_s_turned_by_a_right_angle():
-    """One helper for the floor's horizontal axes (shared.geometry.conventions.floor_axes); the humans stage's
-    support grid uses the same pair turned by -90 deg about up, (e2, -e1)."""
-    from services.humans.fit.support import _basis
+def test_the_floor_axes_are_horizontal_and_right_handed_with_up():
+    """One helper for the floor's horizontal axes (shared.geometry.conventions.floor_axes), which the humans stage's
+    support grid uses too: with z up they are x and y."""
     from shared.geometry.conventions import floor_axes
 
+    assert np.allclose(np.array(floor_axes(np.array([0.0, 0.0, 1.0]))), np.eye(3)[:2])
     for up in (np.array([0.0, 0.0, 1.0]), np.array([0.1, -0.2, 0.97]) / np.linalg.norm([0.1, -0.2, 0.97])):
         e1, e2 = floor_axes(up)
         assert abs(e1 @ up) < 1e-12 and abs(e2 @ up) < 1e-12 and np.allclose(np.cross(e1, e2), up)
-        b1, b2 = _basis(up)
-        assert np.allclose(b1, e2) and np.allclose(b2, -e1)

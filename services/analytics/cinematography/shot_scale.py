@@ -17,7 +17,7 @@ from shared.contracts.analytics import ShotScale
 
 EYES = list(skeleton.joints("left_eye", "right_eye"))
 HEELS = list(skeleton.joints("left_heel", "right_heel"))
-HIPS = list(skeleton.joints("left_hip", "right_hip"))
+HIPS = list(skeleton.HIPS)
 AXIS_SAMPLES = 101
 
 

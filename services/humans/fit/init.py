@@ -76,7 +76,7 @@ def sole_clearance(model: BodyModel) -> float:
     return float((out.joints[0] @ up).min() - (out.vertices[0] @ up).min())
 
 
-HIPS: tuple[int, ...] = tuple(skeleton.joints("left_hip", "right_hip"))
+HIPS = skeleton.HIPS
 KNEES: tuple[int, ...] = tuple(skeleton.joints("left_knee", "right_knee"))
 
 
@@ -94,7 +94,7 @@ def seat_clearance(model: BodyModel) -> float:
     return float((-(v[near] @ fwd)).max())
 
 
-def seated_pose(joints: np.ndarray, up: np.ndarray, min_deg: float = 30.0) -> np.ndarray:
+def is_seated(joints: np.ndarray, up: np.ndarray, min_deg: float = 30.0) -> np.ndarray:
     """[N] whether bodies (world joints [N,23,3]) sit: both thighs (hip -> knee) at least `min_deg` from
     pointing down."""
     thigh = joints[:, list(KNEES)] - joints[:, list(HIPS)]  # [N,2,3]

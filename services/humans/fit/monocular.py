@@ -21,7 +21,7 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from services.humans.fit.init import (HIPS, best_heading, contact_flags, heading_candidates, seat_clearance, seated_pose,
+from services.humans.fit.init import (HIPS, best_heading, contact_flags, heading_candidates, seat_clearance, is_seated,
                                       sole_clearance)
 from services.humans.fit.labelling import face_seen, mirror, side_view
 from services.humans.fit.config import FitStage, MonocularConfig
@@ -188,14 +188,14 @@ def _fit_labelling(
 def _seated_refit(model: BodyModel, cams: Sequence[Camera], people: Sequence[PersonKeypoints], shapes: torch.Tensor | None,
                   cfg: MonocularConfig, structure: StructureTerm | None, support: SupportSurfaces, first: MonocularFit,
                   contact: np.ndarray) -> MonocularFit:
-    """Sitters whose feet the floor cannot hold (none seen, or hidden by the set): where the fit sits (`seated_pose`)
+    """Sitters whose feet the floor cannot hold (none seen, or hidden by the set): where the fit sits (`is_seated`)
     and its hips' ray meets a seat (`SupportSurfaces.seat_point`), fitted again from there with the hips held on
     the seat; kept unless the 2D fits `seat_max_reproj_ratio` times worse."""
     ks, cs, _ = stack(people)
     clearance = seat_clearance(model)
     hips_seen = (cs[:, list(HIPS)] > 0).all(1)
     todo, shift = [], []
-    for i in np.flatnonzero((contact == 0) & hips_seen & seated_pose(first.joints, support.up)):
+    for i in np.flatnonzero((contact == 0) & hips_seen & is_seated(first.joints, support.up)):
         cam = cams[i]
         mid = ks[i, list(HIPS)].mean(0)
         ray = cam.R.T @ np.linalg.solve(cam.K, np.array([mid[0], mid[1], 1.0]))

@@ -57,7 +57,7 @@ class PairFit:
     joints_b: np.ndarray
     frame: Literal["world", "camera"]  # camera: each body in its own view's camera frame
     flipped: tuple[bool, bool] = (False, False)  # detection a's / b's left-right labels fitted swapped
-    seated: bool = False  # the pair's fit started from the seated pose (`seated_pose`) and kept it, cheaper
+    seated: bool = False  # the pair's fit started from the seated pose (`seated_start_pose`) and kept it, cheaper
 
 
 @dataclasses.dataclass
@@ -159,7 +159,7 @@ def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShot
     return result
 
 
-def seated_pose(model: BodyModel, hip_rad: float, knee_rad: float) -> np.ndarray:
+def seated_start_pose(model: BodyModel, hip_rad: float, knee_rad: float) -> np.ndarray:
     """[P,3] axis-angles of a seated body: each knee (model.hinges) bent by `knee_rad`, its thigh swung forward by
     `hip_rad` about the same axis. The thigh's bone is found as the one pose bone besides the knee's own whose
     rotation moves the knee joint (the legs hang from the root), so any body model with knee hinges has it."""
@@ -214,7 +214,7 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     roots = (orient[:, :1], transl[:, :1]) if shared else (orient, transl)
     inits = [np.zeros((model.num_pose, 3))]
     if cfg.seated_hypothesis:
-        inits.append(seated_pose(model, cfg.seated_hip_rad, cfg.seated_knee_rad))
+        inits.append(seated_start_pose(model, cfg.seated_hip_rad, cfg.seated_knee_rad))
     H = len(inits)
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
     rep = lambda a: np.concatenate([a] * H)  # noqa: E731  (hypothesis-major: component h * C + c)

@@ -28,6 +28,7 @@ import torch
 from services.humans.cameras import Camera
 from services.humans.fit.config import SupportConfig
 from shared.errors import InputError
+from shared.geometry.conventions import floor_axes
 from shared.geometry.density_grid import DensityGrid, trilinear
 
 
@@ -44,11 +45,10 @@ def cameras_up(cameras: Sequence[Camera]) -> np.ndarray:
 
 
 def _basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two horizontal unit axes perpendicular to `up`."""
-    a = np.eye(3)[int(np.argmin(np.abs(up)))]
-    e1 = np.cross(up, a)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(up, e1)
+    """Two horizontal unit axes perpendicular to `up`: the analytics' floor axes turned by -90 deg about up (the
+    support grid's layout since it was written)."""
+    e1, e2 = floor_axes(up)
+    return e2, -e1
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,7 +30,6 @@ from services.humans.fit import priors
 from services.humans.fit.jacobians import structure_rows
 from services.humans.fit.problem import Bodies, FitContext, Jacobians, Problem, Vars
 
-SEAT_JOINTS = tuple(skeleton.joints("left_hip", "right_hip"))  # what rests on a seat (Support, prob.seated)
 
 Rows = list[tuple[torch.Tensor, torch.Tensor]]  # (residuals [C,n], Jacobian [C,n,n_par]) blocks
 
@@ -267,7 +266,7 @@ class Support:
         gap = joints @ self.up - below
         low = gap.argmin(-1)
         if self.ctx.prob.seated is not None:
-            hips = torch.as_tensor(SEAT_JOINTS)
+            hips = torch.as_tensor(skeleton.HIPS)  # what rests on a seat
             low = torch.where(self.ctx.prob.seated > 0, hips[gap[..., hips].argmin(-1)], low)
         return gap, low
 
