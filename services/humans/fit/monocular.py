@@ -15,6 +15,7 @@ Context, each piece switchable for the paper's ablations:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Literal, Sequence
 
@@ -50,6 +51,22 @@ class MonocularFit:
     flipped: np.ndarray | None = None  # [N] the 2D labelling was fitted mirrored (left <-> right)
 
 
+@dataclasses.dataclass
+class _Clearances:
+    """The body model's sole and seat clearances (a forward pass each), computed once per fit_monocular call and
+    only where needed."""
+
+    model: BodyModel
+
+    @functools.cached_property
+    def sole(self) -> float:
+        return sole_clearance(self.model)
+
+    @functools.cached_property
+    def seat(self) -> float:
+        return seat_clearance(self.model)
+
+
 def fit_monocular(
     model: BodyModel,
     cameras: Sequence[Camera],
@@ -65,7 +82,8 @@ def fit_monocular(
     reference) replaces the heading search; `support` (world) holds the seen feet. Where the config
     says so, the mirrored labelling is fitted too and kept where it reprojects clearly better (`flipped`)."""
     cfg = config or MonocularConfig()
-    first = _fit_labelling(model, cameras, people, shapes, cfg, structure, init, support)
+    clear = _Clearances(model)
+    first = _fit_labelling(model, cameras, people, shapes, cfg, structure, init, support, clear)
     if cfg.flip == "off" or not len(people):
         return first
     # Without the face, the mirrored labelling is the same body turned round: as good a fit, no evidence.
@@ -75,7 +93,7 @@ def fit_monocular(
         return first
     mirrored = [mirror(people[i]) for i in todo]
     second = _fit_labelling(model, [cameras[i] for i in todo], mirrored, None if shapes is None else shapes[todo], cfg,
-                            structure, None if init is None else init.index(torch.as_tensor(todo)), support)
+                            structure, None if init is None else init.index(torch.as_tensor(todo)), support, clear)
     pick = np.arange(len(people))
     # By the data term alone, by a margin: the total energy also holds the pose prior, which can favour
     # the mirrored body turned round over a true but bent pose (synthetic stage scene: 1.9 px vs 1.5 px).
@@ -94,6 +112,7 @@ def _fit_labelling(
     structure: StructureTerm | None,
     init: BodyParams | None,
     support: SupportSurfaces | None,
+    clear: _Clearances,
     sit: bool = False,
 ) -> MonocularFit:
     """One batched monocular fit of the detections as they are labelled. With the shape free, the bodies
@@ -104,7 +123,7 @@ def _fit_labelling(
     if (n and support is not None and cfg.use_support and cfg.use_camera and not cfg.use_shape
             and cfg.support_height_weight is not None):
         ks, cs, _ = stack(people)
-        held = contact_flags(model, cameras, ks, cs, support, sole_clearance(model)) > 0
+        held = contact_flags(model, cameras, ks, cs, support, clear.sole) > 0
         groups = [np.flatnonzero(held), np.flatnonzero(~held)]
         held_cfg = cfg.model_copy(update={"free_shape_height_weight": cfg.support_height_weight, "support_height_weight": None})
         other_cfg = cfg.model_copy(update={"support_height_weight": None})
@@ -112,7 +131,7 @@ def _fit_labelling(
         for idx, c in zip(groups, (held_cfg, other_cfg)):
             if len(idx):
                 fits.append(_fit_labelling(model, [cameras[i] for i in idx], [people[i] for i in idx], None, c, structure,
-                                           None if init is None else init.index(torch.as_tensor(idx)), support))
+                                           None if init is None else init.index(torch.as_tensor(idx)), support, clear))
                 order.append(idx)
         if len(fits) == 1:
             return fits[0]
@@ -138,7 +157,7 @@ def _fit_labelling(
         w = cfg.fit.weights.model_copy(update={"height": cfg.free_shape_height_weight})
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"weights": w}), "free_shape_height_weight": None})
     floor = support if (cfg.use_support and cfg.use_camera) else None
-    clearance = 0.0 if floor is None else sole_clearance(model)
+    clearance = 0.0 if floor is None else clear.sole
     contact = None if floor is None else contact_flags(model, cams, ks, cs, floor, clearance, shape[:, 0])
     if sit and contact is not None:
         contact = np.ones(n)
@@ -150,7 +169,8 @@ def _fit_labelling(
         transl = init.transl.double().numpy()
         pose = init.pose.double().numpy()[:, None]
     elif cfg.full_fit_headings > 1:
-        return _fit_best_headings(model, cameras, people, shapes, shape, cfg, structure, cams, t0, floor, clearance)
+        return _fit_best_headings(model, cameras, people, shapes, shape, cfg, structure, cams, t0, floor, clearance,
+                                  clear)
     else:
         orient, transl = best_heading(*heading_candidates(model, cams, ks, cs, ss, shape, cfg.fit, cfg.n_yaw, cfg.hypothesis_iters,
                                                           floor, contact, clearance))
@@ -166,7 +186,7 @@ def _fit_labelling(
         SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], orient[:, None], transl[:, None],
         shape, model.num_pose, pose=pose, dtype=model.dtype, shape_fixed=shape_fixed, structure=term,
         support=floor, contact=None if contact is None else contact[:, None], clearance=clearance,
-        seated=np.ones((n, 1)) if sit else None, seat_clearance=seat_clearance(model) if sit else 0.0,
+        seated=np.ones((n, 1)) if sit else None, seat_clearance=clear.seat if sit else 0.0,
     )
     res = fit(model, prob, fit_cfg)
     inside = None if res.structure_inside is None else res.structure_inside[:, 0].numpy()
@@ -182,17 +202,17 @@ def _fit_labelling(
     if floor is None or sit or not cfg.seat:
         return out
     assert contact is not None
-    return _seated_refit(model, cams, people, shapes, cfg, structure, floor, out, contact)
+    return _seated_refit(model, cams, people, shapes, cfg, structure, floor, out, contact, clear)
 
 
 def _seated_refit(model: BodyModel, cams: Sequence[Camera], people: Sequence[PersonKeypoints], shapes: torch.Tensor | None,
                   cfg: MonocularConfig, structure: StructureTerm | None, support: SupportSurfaces, first: MonocularFit,
-                  contact: np.ndarray) -> MonocularFit:
+                  contact: np.ndarray, clear: _Clearances) -> MonocularFit:
     """Sitters whose feet the floor cannot hold (none seen, or hidden by the set): where the fit sits (`is_seated`)
     and its hips' ray meets a seat (`SupportSurfaces.seat_point`), fitted again from there with the hips held on
     the seat; kept unless the 2D fits `seat_max_reproj_ratio` times worse."""
     ks, cs, _ = stack(people)
-    clearance = seat_clearance(model)
+    clearance = clear.seat
     hips_seen = (cs[:, list(HIPS)] > 0).all(1)
     todo, shift = [], []
     for i in np.flatnonzero((contact == 0) & hips_seen & is_seated(first.joints, support.up)):
@@ -209,7 +229,7 @@ def _seated_refit(model: BodyModel, cams: Sequence[Camera], people: Sequence[Per
     p = first.params.index(torch.as_tensor(idx))
     moved = BodyParams(p.pose, p.orient, p.transl + torch.as_tensor(np.array(shift), dtype=p.transl.dtype), p.shape)
     sat = _fit_labelling(model, [cams[i] for i in idx], [people[i] for i in idx], None if shapes is None else shapes[idx],
-                         cfg, structure, moved, support, sit=True)
+                         cfg, structure, moved, support, clear, sit=True)
     keep = sat.reproj_norm <= cfg.seat_max_reproj_ratio * first.reproj_norm[idx]
     pick = np.arange(len(people))
     pick[idx[keep]] = len(people) + np.flatnonzero(keep)
@@ -217,7 +237,7 @@ def _seated_refit(model: BodyModel, cams: Sequence[Camera], people: Sequence[Per
 
 
 def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConfig, structure, cams, t0: float,
-                       support: SupportSurfaces | None, clearance: float) -> MonocularFit:
+                       support: SupportSurfaces | None, clearance: float, clear: _Clearances) -> MonocularFit:
     """The `full_fit_headings` best root-only headings of each person-frame, fully fitted in one batch;
     the lowest final energy wins."""
     n = len(people)
@@ -236,7 +256,7 @@ def _fit_best_headings(model, cameras, people, shapes, shape, cfg: MonocularConf
     repeat = lambda items: [x for x in items for _ in range(k)]  # noqa: E731
     single = cfg.model_copy(update={"full_fit_headings": 1})
     fits = _fit_labelling(model, repeat(cameras), repeat(people), None if shapes is None else shapes.repeat_interleave(k, 0),
-                          single, structure, init, support)
+                          single, structure, init, support, clear)
     assert fits.energy is not None
     best = np.arange(n) * k + fits.energy.reshape(n, k).argmin(1)
     return _select(fits, best, time.perf_counter() - t0)
