@@ -187,13 +187,13 @@ class NerfStageConfig(StrictModel):
     trainer: TrainerConfig = TrainerConfig(max_steps=5000, time_budget_s=3600.0)
     grid_resolution: int = Field(128, ge=2)
     grid_quality: GridQualityConfig = GridQualityConfig()  # when the human fitter may trust the grid
-    # Renders after training should cost at most a tenth of it: a rendered pixel costs under half a trained ray (the
-    # same field and marcher, no gradient), and 5,000 steps x 256 rays train. Fox (portrait, quiet, 5,000 steps):
-    # 24 frames 160 px wide (118 s) and 2 held-out views (7.6 s) took 14.5 % of 865 s. 128 px wide has 0.64x the
-    # pixels: ~9.6 % before any speed-up (renders got 1.0-1.4x faster since: int32 hashing, 2,048-ray chunks).
+    # Renders after training should cost at most a tenth of it. A rendered pixel costs about a fifth of a trained
+    # ray, but the orbit has more pixels than 5,000 steps x 256 rays train. Fox (own SfM, portrait, quiet, 5,000
+    # steps in 444 s): 24 frames 128 px wide took 46-56 s (10.5-12.6 %), 20 frames 112 px wide 29 s (6.6 %);
+    # `python -m bench.nerf.orbit_share RUN --sizes 24x128,20x112`.
     heldout_renders: int = Field(2, ge=0)  # registered frames not trained on, rendered for a look
     mesh: bool = True
     video: bool = True  # orbit video of the set (nerf/orbit.mp4)
-    video_frames: int = Field(24, ge=2)
-    video_width: int = Field(128, ge=16)  # pixels; height from the median camera's aspect
+    video_frames: int = Field(20, ge=2)
+    video_width: int = Field(112, ge=16)  # pixels; height from the median camera's aspect
     checkpoint_sync_s: float = Field(60.0, ge=0.0)  # upload a new local checkpoint at most this often
