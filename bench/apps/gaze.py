@@ -5,6 +5,7 @@ orientation's forward, in the frame's camera) and the head's own turn from the b
 
     python -m bench.apps.gaze --demo out/demo                  # score the demo's own analytics
     python -m bench.apps.gaze --demo out/demo --rerun          # rerun the analytics stage on a linked copy first
+    python -m bench.apps.gaze --demo out/demo --result W/ours/result --rerun   # ... of a humans-stage rerun
 
 `--rerun` runs this checkout's analytics stage, with the options the demo ran with (its demo_report.json), over a
 hard-linked copy of the demo's store (`--work`, default a folder beside the JSON), so the demo is left as it was.
@@ -37,9 +38,9 @@ from shared.store.local import linked_copy
 PCGD_DEG = 20.0
 
 
-def rerun_analytics(demo: Path, work: Path, analytics: dict | None = None) -> float:
-    """The analytics stage over a linked copy of `demo`/result at `work`, with the demo's options and `analytics`
-    over its analytics settings; its wall time."""
+def rerun_analytics(demo: Path, work: Path, analytics: dict | None = None, source: Path | None = None) -> float:
+    """The analytics stage over a linked copy of `source` (default `demo`/result) at `work`, with the demo's options
+    and `analytics` over its analytics settings; its wall time."""
     from services.pipeline.embedded import run_embedded
 
     options: dict = {}
@@ -48,7 +49,7 @@ def rerun_analytics(demo: Path, work: Path, analytics: dict | None = None) -> fl
         options = json.loads(report.read_text()).get("options") or {}
     if analytics:
         options = {**options, "analytics": {**options.get("analytics", {}), **analytics}}
-    linked_copy(demo / "result", work, leave_out=("analytics",))
+    linked_copy(source or demo / "result", work, leave_out=("analytics",))
     t0 = time.perf_counter()
     run_embedded(demo / "episode", work, ["analytics"], options=options, progress=False)
     return time.perf_counter() - t0
@@ -77,7 +78,7 @@ def person_rows(result: Path, truth: SyntheticTruth) -> list[dict]:
         turn = root.T @ est_cam.R.T @ np.asarray(pg.direction_camera)
         true_turn = true_root.T @ np.asarray(person.gaze)
         rows.append({**{k: v for k, v in vars(m).items() if k != "truth_direction_camera"},
-                     "shot": fh.shot, "face_detected": _face_detected(fit.keypoints),
+                     "shot": fh.shot, "face_detected": _face_detected(fit.keypoints), "face_score": fit.face_score,
                      "truth_target": person.gaze_target.kind, "target": pg.target.kind,
                      "target_track": pg.target.track_id, "body_error_deg": _angle(body, true_body),
                      "head_turn_error_deg": _angle(turn, true_turn),
@@ -93,6 +94,7 @@ def _face_detected(keypoints: list[list[float]]) -> bool:
 
 def breakdown(rows: list[dict]) -> list[dict]:
     """The rows' figures per group (a group with no rows is left out)."""
+    face_found = GazeConfig().face_detector_score
     groups = {
         "all": lambda r: True,
         "visible face (truth)": lambda r: r["visible_face"],
@@ -101,6 +103,9 @@ def breakdown(rows: list[dict]) -> list[dict]:
         "true gaze away from camera": lambda r: not r["truth_towards_camera"],
         "front of face detected": lambda r: r["face_detected"],
         "front of face not detected": lambda r: not r["face_detected"],
+        "face found (face_score)": lambda r: r["face_score"] is not None and r["face_score"] >= face_found,
+        "no face found (face_score)": lambda r: r["face_score"] is not None and r["face_score"] < face_found,
+        "not looked at (no face_score)": lambda r: r["face_score"] is None,
         "multishot fit": lambda r: r["method"] == "multishot",
         "monocular fit": lambda r: r["method"] == "monocular",
         "towards/away wrong": lambda r: r["towards_camera"] != r["truth_towards_camera"],
@@ -142,6 +147,9 @@ def print_tables(score, groups: list[dict]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--demo", type=Path, default=Path("out/demo"))
+    ap.add_argument("--result", type=Path, default=None,
+                    help="score (or with --rerun, copy) this store instead of the demo's result: a humans-stage "
+                         "rerun of the same demo (bench/sitcom/monocular.py --rerun)")
     ap.add_argument("--rerun", action="store_true", help="rerun the analytics stage on a linked copy first")
     ap.add_argument("--work", type=Path, default=None, help="where the linked copy goes (with --rerun)")
     ap.add_argument("--analytics", type=json.loads, default=None,
@@ -150,10 +158,10 @@ def main() -> None:
     ap.add_argument("--rows", action="store_true", help="also write every person-frame row into the JSON")
     args = ap.parse_args()
     truth = SyntheticTruth.model_validate_json((args.demo / "truth" / "truth.json").read_text())
-    result, seconds = args.demo / "result", None
+    result, seconds = args.result or args.demo / "result", None
     if args.rerun:
         result = args.work or Path(tempfile.mkdtemp(prefix="gaze-bench-"))
-        seconds = rerun_analytics(args.demo, result, args.analytics)
+        seconds = rerun_analytics(args.demo, result, args.analytics, args.result)
     sim, _ = align_cameras(CamerasFile.model_validate_json((result / "cameras.json").read_text()), truth.cameras)
     score = score_applications(result, truth, sim)
     if score is None:

@@ -30,16 +30,13 @@ class GazeConfig(StrictModel):
     face_min_confidence: float = Field(0.5, ge=0.0, le=1.0)
     face_max_error_px: float = Field(3.0, gt=0.0)
     face_max_elevation_deg: float = Field(60.0, gt=0.0, le=90.0)
-    # Whether the face is seen at all (gaze/face_detect.py): a face detector on a window `face_window_heads` head
-    # widths wide around each head, where the frames are in the store. A face found (score >= face_detector_score)
-    # faces the camera as above; none found: a fitted head facing the camera is mirrored away from it. Without the
-    # frames (or with face_detector off) the face keypoints decide, as above.
+    # Whether the face is seen at all: each fit's face_score, the humans stage's face detector around the head
+    # (services/persons/face.py, option humans.keypoints.face). A face found (score >= face_detector_score) faces
+    # the camera as above; none found: a fitted head facing the camera is mirrored away from it. Where a fit has no
+    # score (a head too small on screen, the frame not in the store, a humans.json older than the score) or with
+    # face_detector off, the face keypoints decide, as above.
     face_detector: bool = True
     face_detector_score: float = Field(0.75, gt=0.0, lt=1.0)
-    face_window_heads: float = Field(3.5, gt=1.0)
-    # A head narrower than this on screen is not looked at (too few pixels for the detector to find a face: not
-    # finding one there says nothing), and the face keypoints decide.
-    face_detector_min_head_px: float = Field(10.0, ge=0.0)
 
 
 class ShotScaleThresholds(StrictModel):

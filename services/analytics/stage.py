@@ -1,9 +1,9 @@
 """The analytics stage: gaze and cinematography from the fitted people and the cameras.
 
-`main(conf, run)` reads `humans/humans.json` and `cameras.json` (and, when there, the frames for the face detector,
-the NeRF's density grid for set targets and the SfM points for the floor), and writes `analytics/gaze.json` (a gaze ray and target per fitted
-person per frame, the rays followed across each cut), the PNG plots under `analytics/plots/`, and
-`analytics/analytics.json` last (per-frame camera and shot figures, per-shot statistics and "looks at" rows,
+`main(conf, run)` reads `humans/humans.json` (each fit's face score too, from the humans stage's keypoint pass) and
+`cameras.json` (and, when there, the NeRF's density grid for set targets and the SfM points for the floor), and
+writes `analytics/gaze.json` (a gaze ray and target per fitted person per frame, the rays followed across each cut),
+the PNG plots under `analytics/plots/`, and `analytics/analytics.json` last (per-frame camera and shot figures, per-shot statistics and "looks at" rows,
 episode statistics). Distances are in metres where humans.json gives the world's scale, else in world units.
 """
 
@@ -17,11 +17,9 @@ import numpy as np
 from services.analytics.cinematography.episode import cinematography
 from services.analytics.cinematography.plots import plots
 from services.analytics.config import AnalyticsConfig
-from services.analytics.gaze.face_detect import FaceDetector, face_scores
 from services.analytics.gaze.episode import episode_gaze, frame_seconds, looks_at_table
 from services.analytics.inputs import find_floor, frame_camera, world_units
 from services.humans.body.anny import AnnyBody
-from services.humans.keypoints.sources import decode_rgb
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.analytics import AnalyticsFile
@@ -67,34 +65,6 @@ def _points(store: ObjectStore, ctx: StageContext, work_dir: Path) -> np.ndarray
         return None
 
 
-def _face_scores(conf: AnalyticsConfig, humans: HumansFile, cameras: list, store: ObjectStore, ctx: StageContext
-                 ) -> list[float | None] | None:
-    """Per fit, in order, the face detector's score in its head window (gaze/face_detect.py); None for a fit whose
-    frame is not in the store; None altogether when the detector is off."""
-    if not conf.gaze.face_detector:
-        return None
-    scores: list[float | None] = []
-    missing = 0
-    with FaceDetector() as detector:
-        for frame, camera in zip(humans.frames, cameras):
-            key = keys.FRAMES_PREFIX + frame.image_name
-            if not frame.people or not store.exists(key):
-                missing += bool(frame.people)
-                scores += [None] * len(frame.people)
-                continue
-            try:
-                rgb = decode_rgb(store.get_bytes(key), frame.image_name)
-            except InputError:  # a frame that does not decode: its faces are judged by the keypoints
-                missing += 1
-                scores += [None] * len(frame.people)
-                continue
-            scores += face_scores(detector, rgb, frame.people, camera, conf.gaze)
-    if missing:
-        ctx.warn(f"{missing} frame(s) with people are not in the store or do not decode: their faces are judged by "
-                 "the keypoints")
-    return scores
-
-
 def main(conf: AnalyticsConfig, run: StageRun, body: AnnyBody | None = None) -> AnalyticsSummary:
     """Run the stage (module docstring). `body`: an anny body model already built (tests, benchmarks)."""
     store, ctx, timings = run.store, run.ctx, {}
@@ -121,10 +91,7 @@ def main(conf: AnalyticsConfig, run: StageRun, body: AnnyBody | None = None) -> 
     model = body if body is not None else AnnyBody()
     timings["body_model_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    faces = _face_scores(conf, humans, cameras, store, ctx)
-    timings["face_detector_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    gaze = episode_gaze(humans, cameras, model, grid, conf.gaze, units, metres_per_unit, faces)
+    gaze = episode_gaze(humans, cameras, model, grid, conf.gaze, units, metres_per_unit)
     timings["gaze_s"] = time.perf_counter() - t0
     ctx.progress(0.6, "cinematography")
 
@@ -159,8 +126,7 @@ SPEC = StageSpec(
     name=Stage.ANALYTICS,
     config=AnalyticsConfig,
     main=main,
-    # Also the frames (the gaze's face detector), nerf/density_grid.npz (set targets) and sfm/points3d.ply (the
-    # floor) when the stages before made them.
+    # Also nerf/density_grid.npz (set targets) and sfm/points3d.ply (the floor) when the stages before made them.
     reads=(keys.HUMANS, keys.CAMERAS),
     writes=(keys.ANALYTICS_GAZE, keys.ANALYTICS_PLOTS_PREFIX, keys.ANALYTICS),
     requires=(Stage.HUMANS,),

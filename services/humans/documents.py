@@ -40,6 +40,7 @@ def person_fit(fit: FittedDetection, track_id: int, detection: int, person: Pers
         joints_world=joints.round(5).tolist(), joints_camera=cam.to_camera(joints).round(5).tolist(),
         height_m=fit.height, reprojection_error_px=max(fit.reproj_px, 0.0), cost=max(fit.cost, 0.0),
         method=fit.method, shape_from=fit.shape_from, calibrated=calibrated, flipped=fit.flipped,
+        face_score=person.face_score,
         support_gap_m=None if fit.support_gap_m is None or not np.isfinite(fit.support_gap_m) else round(fit.support_gap_m, 4),
     )
 

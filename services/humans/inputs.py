@@ -20,6 +20,7 @@ from services.humans.world_scale import metric_grid
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import (DetectionTiming, KeypointDetector, SourceFrame, decode_rgb,
                                               precomputed_keypoints)
+from services.persons.face import FaceCheck
 from services.persons.recovery import FreshOnFailure, ModelFailure
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
@@ -158,10 +159,14 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
         raise_if_cancelled(ctx)
         ctx.progress(k / max(n, 1), f"keypoints of {name}")
 
+    faces = FaceCheck(conf.face, ctx.warn)
     if conf.source != "detect":
         t0 = time.perf_counter()
         found = precomputed_keypoints(conf, episode_dir, _source_frames(frames, index), ctx.warn, check)
-        return found, {"keypoints_s": time.perf_counter() - t0}
+        t1 = time.perf_counter()
+        with faces:  # the frames decoded for the face check alone: its time with the decoding
+            found = _face_checked(found, outputs, faces, ctx)
+        return found, {"keypoints_s": t1 - t0, "face_check_s": time.perf_counter() - t1}
     out: dict[str, KeypointFrame] = {}
     timing = DetectionTiming()
     detector = FreshOnFailure(lambda: KeypointDetector(conf, timing))
@@ -183,12 +188,35 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
                 detector.model.missed_frame()
                 continue
-            out[frame.image_name] = _detect(detector, rgb, frame.image_name, ctx)
+            out[frame.image_name] = faces.check(rgb, _detect(detector, rgb, frame.image_name, ctx))
     finally:
         detector.close()
+        faces.close()
     t = timing
     return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
-                 "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s}
+                 "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s, "face_check_s": faces.seconds}
+
+
+def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: FaceCheck, ctx: StageContext
+                  ) -> dict[str, KeypointFrame]:
+    """Precomputed detections with their face scores, from the stored frames (decoded here only)."""
+    if not faces.conf.enabled:
+        return found
+    out, missing = {}, 0
+    for name, frame in found.items():
+        key = keys.FRAMES_PREFIX + name
+        if not frame.people or not outputs.exists(key):
+            missing += bool(frame.people)
+            out[name] = frame
+            continue
+        try:
+            out[name] = faces.check(decode_rgb(outputs.get_bytes(key), name), frame)
+        except InputError:
+            missing += 1
+            out[name] = frame
+    if missing:
+        ctx.warn(f"{missing} frame(s) with people are not in the store or do not decode: no face scores there")
+    return out
 
 
 def _detect(detector: FreshOnFailure[KeypointDetector], rgb: np.ndarray, name: str, ctx: StageContext) -> KeypointFrame:

@@ -83,6 +83,9 @@ class PersonFit(StrictModel):
         None, description="monocular fits placed with support surfaces: height of the body's lowest joint above "
                           "the floor or furniture top below it (negative: below it); null where there was none")
     flipped: bool = Field(False, description="the detection's left/right labels were fitted swapped (a better fit)")
+    face_score: float | None = Field(None, ge=0.0, le=1.0, description=(
+        "the detection's face_score (keypoints.json): the face detector's score around the head; null where not "
+        "looked at (the head too small on screen, the frame not in the store, or an older file)"))
 
     @field_validator("keypoints")
     @classmethod

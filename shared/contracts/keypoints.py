@@ -59,6 +59,10 @@ class PersonKeypoints(StrictModel):
     source: str = ""  # layout it came from: body25, body25b, coco17, blazepose33, ...
     image: str | None = None
     index: int = 0  # position of the detection in its source file
+    # The face detector's score in a window around the head, on the frame (services/persons/face.py): a face seen,
+    # not just a nose and eyes labelled; None where not looked at (the check off, the head too small on screen,
+    # the frame not in the store, or an older file).
+    face_score: float | None = Field(None, ge=0.0, le=1.0)
 
     @field_validator("joints")
     @classmethod

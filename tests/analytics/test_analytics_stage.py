@@ -132,20 +132,16 @@ def test_frames_without_people_still_get_camera_figures(tmp_path, episode, body)
     assert [f.camera_height for f in doc.frames] == [None] * 6 and all(f.fov_h_deg > 0 for f in doc.frames)
 
 
-def test_the_face_detector_looks_at_the_stored_frames(tmp_path, episode, body):
-    """Frames in the store with no face in them (flat grey): every head is judged to face away from the camera,
-    where without the frames the keypoints (the front of the face seen) turn the faces towards it."""
-    import cv2
-
+def test_the_stage_reads_the_humans_stages_face_scores(tmp_path, episode, body):
+    """Fits whose face score says no face was found around the head: every head is judged to face away from the
+    camera, where without scores (a humans.json older than them) the keypoints (the front of the face seen) turn
+    the faces towards it. No frame is in the store: the stage decodes none."""
     humans, cameras, _, _ = episode
-    run = run_in(tmp_path / "frames", humans, cameras)
-    grey = cv2.imencode(".png", np.full((180, 320, 3), 127, np.uint8))[1].tobytes()
-    for f in humans.frames:
-        run.store.put_bytes(keys.FRAMES_PREFIX + f.image_name, grey)
-    # this small scene's heads are a few pixels wide: every one looked at, however small
-    conf = analytics_stage.AnalyticsConfig.model_validate({"gaze": {"face_detector_min_head_px": 0.0}})
-    summary = analytics_stage.main(conf, run, body=body)
-    assert summary.timings_s["face_detector_s"] > 0
+    no_face = humans.model_copy(update={"frames": [
+        f.model_copy(update={"people": [p.model_copy(update={"face_score": 0.05}) for p in f.people]})
+        for f in humans.frames]})
+    run = run_in(tmp_path / "scored", no_face, cameras)
+    analytics_stage.main(analytics_stage.AnalyticsConfig(), run, body=body)
     gaze = run.store.get_model(keys.ANALYTICS_GAZE, GazeFile)
     assert all(not p.face_towards_camera for f in gaze.frames for p in f.people)
     bare = run_in(tmp_path / "bare", humans, cameras)

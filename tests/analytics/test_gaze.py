@@ -151,21 +151,27 @@ def test_a_head_seen_from_behind_where_no_face_is_found_gazes_away_from_the_came
     conf = GazeConfig(face_pnp=False)
     by_keypoints = gaze_rays(body, [fit], [camera], conf)  # the front of the face "seen": towards the camera
     assert by_keypoints.directions[0] @ ray < 0 and by_keypoints.face[0] == 1
-    rays = gaze_rays(body, [fit], [camera], conf, face_scores=[0.0])  # no face in the head's window
+    no_face = fit.model_copy(update={"face_score": 0.0})  # the humans stage found no face in the head's window
+    rays = gaze_rays(body, [no_face], [camera], conf)
     assert rays.face[0] == -1 and rays.directions[0] @ ray > 0
     assert _angle(rays.directions[0], looker.gaze) < 5.0
-    found = gaze_rays(body, [fit], [camera], conf, face_scores=[0.9])  # a face found: as the keypoints say
+    unused = gaze_rays(body, [no_face], [camera], GazeConfig(face_pnp=False, face_detector=False))
+    assert unused.face[0] == 1 and unused.directions[0] @ ray < 0  # the score not read: the keypoints decide
+    found = gaze_rays(body, [fit.model_copy(update={"face_score": 0.9})], [camera], conf)  # as the keypoints say
     assert found.face[0] == 1 and found.directions[0] @ ray < 0
 
 
 def test_a_looker_whose_face_is_not_seen_still_gets_its_target(cast, actors, body):
     cam, _, _, target, fit, _ = _facing_away(cast, actors)
-    h = humans_file([(cam, [fit, fit_of(target, 1, cam, 1)])])
+    scored = [fit.model_copy(update={"face_score": 0.0}),
+              fit_of(target, 1, cam, 1).model_copy(update={"face_score": 0.9})]
+    h = humans_file([(cam, scored)])
     cameras = [frame_camera(cam, f) for f in h.frames]
-    gaze = episode_gaze(h, cameras, body, None, GazeConfig(), "m", 1.0, face_scores=[0.0, 0.9])
+    gaze = episode_gaze(h, cameras, body, None, GazeConfig(), "m", 1.0)
     looker = gaze.frames[0].people[0]
     assert looker.target.kind == "person" and looker.target.track_id == 1 and not looker.face_towards_camera
-    by_keypoints = episode_gaze(h, cameras, body, None, GazeConfig(), "m", 1.0)
+    unscored = humans_file([(cam, [fit, fit_of(target, 1, cam, 1)])])  # a humans.json older than the face score
+    by_keypoints = episode_gaze(unscored, cameras, body, None, GazeConfig(), "m", 1.0)
     assert by_keypoints.frames[0].people[0].target.kind != "person"
 
 
@@ -182,19 +188,3 @@ def test_the_head_nearest_the_ray_in_angle_is_the_target_not_the_first_along_it(
     h = humans_file([(cam, [fit_of(looker, 0, cam, 0), fit_of(target, 1, cam, 1), bystander])])
     gaze = episode_gaze(h, [frame_camera(cam, f) for f in h.frames], body, None, GazeConfig(), "m", 1.0)
     assert gaze.frames[0].people[0].target.track_id == 1
-
-
-def test_a_head_too_small_on_screen_is_not_looked_at_for_a_face(cast, actors):
-    from services.analytics.gaze.face_detect import head_window
-
-    cam = camera_frame("f0", [0.0, -4.0, 1.6], [0.0, 0.0, 1.4])
-    camera = Camera.from_frame(cam)
-    fit = fit_of(standing(cast, actors[0], 0.0, 0.0, None, yaw=np.pi), 0, cam)  # facing the camera
-    kp = np.asarray(fit.keypoints)
-    kp[:, 2] = 1.0
-    fit = fit.model_copy(update={"keypoints": kp.tolist()})
-    face = np.asarray(fit.joints_camera)[list(skeleton.FACE)]
-    head_px = np.linalg.norm(face[:, None] - face[None], axis=-1).max() * camera.K[0, 0] / face[:, 2].mean()
-    assert head_window(fit, camera, 3.5, min_head_px=head_px * 0.9) is not None
-    # narrower than the minimum: no window, so no "no face found" that would turn the head away
-    assert head_window(fit, camera, 3.5, min_head_px=head_px * 1.1) is None

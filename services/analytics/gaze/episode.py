@@ -62,13 +62,11 @@ class OffscreenPeople:
 
 
 def episode_gaze(humans: HumansFile, cameras: Sequence[Camera], body: AnnyBody, grid: DensityGrid | None,
-                 conf: GazeConfig, units: Units, metres_per_unit: float | None,
-                 face_scores: Sequence[float | None] | None = None) -> GazeFile:
-    """`cameras[i]` is the camera of `humans.frames[i]` (analytics.inputs.frame_camera); `face_scores`: per fit,
-    in order, the face detector's score (head_pose.gaze_rays)."""
+                 conf: GazeConfig, units: Units, metres_per_unit: float | None) -> GazeFile:
+    """`cameras[i]` is the camera of `humans.frames[i]` (analytics.inputs.frame_camera)."""
     fits = [p for f in humans.frames for p in f.people]
     fit_cameras = [c for f, c in zip(humans.frames, cameras) for _ in f.people]
-    origins, directions, confidence, sources, _ = gaze_rays(body, fits, fit_cameras, conf, face_scores)
+    origins, directions, confidence, sources, _ = gaze_rays(body, fits, fit_cameras, conf)
     set_distance = np.full(len(fits), np.inf)
     calibrated = np.array([f.calibrated for f in humans.frames for _ in f.people], dtype=bool)
     if grid is not None and calibrated.any():  # an uncalibrated frame's rays are in its own camera frame

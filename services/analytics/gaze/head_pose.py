@@ -73,15 +73,15 @@ class GazeRays(NamedTuple):
     face: np.ndarray  # [N] int: 1 the face is seen, -1 the face detector found none, 0 not known
 
 
-def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig,
-              face_scores: Sequence[float | None] | None = None) -> GazeRays:
+def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig) -> GazeRays:
     """The gaze rays of the fits seen by `cameras` (one each), in the frame of their joints_world. The confidence
     is the mean detection confidence of the face keypoints.
 
-    `face_scores`: per fit the face detector's score in its head window (face_detect.py; None: not looked at).
-    A face found there (>= `conf.face_detector_score`) is seen; none found: the person faces away from the camera,
-    and a fitted head facing it is mirrored away. Not looked at: the face is seen where the front of the face
-    (nose and both eyes) is detected among the keypoints, and nothing is said where it is not.
+    Each fit's `face_score` (the humans stage's face detector around its head, services/persons/face.py; None: not
+    looked at), read with `conf.face_detector`: a face found (>= `conf.face_detector_score`) is seen; none found:
+    the person faces away from the camera, and a fitted head facing it is mirrored away. Not looked at: the face is
+    seen where the front of the face (nose and both eyes) is detected among the keypoints, and nothing is said
+    where it is not.
 
     Where the face is seen, the person faces the camera: a fitted head facing away
     is mirrored towards it (`_mirrored`), and with `conf.face_pnp` the face's own PnP head (face_pose.py),
@@ -95,7 +95,7 @@ def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camer
     sources: list[GazeSource] = ["body_head"] * len(fits)
     faces = canonical_faces(body, fits) if conf.face_pnp else None
     for i, (fit, camera) in enumerate(zip(fits, cameras)):
-        score = None if face_scores is None else face_scores[i]
+        score = fit.face_score if conf.face_detector else None
         if score is not None and score < conf.face_detector_score:
             heads[i] = _mirrored(heads[i], camera, origins[i], towards=False)
             seen[i] = -1

@@ -11,6 +11,7 @@ from pydantic import Field, field_validator
 
 from services.humans.keypoints.laterality import LateralityConfig
 from services.persons.detector import DetectorConfig
+from services.persons.face import FaceCheckConfig
 from shared.stage_contract import StrictModel
 
 KeypointSource = Literal["detect", "openpose", "coco"]
@@ -98,6 +99,8 @@ class KeypointsConfig(StrictModel):
     peel_passes: int = Field(2, ge=0)
     peel_min_similarity: float = Field(0.5, ge=0.0, le=1.0)  # whole-frame vs own-crop keypoints of a peeled person
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
+    # Each detection's face_score (services/persons/face.py), whatever the source, where its frame is in the store.
+    face: FaceCheckConfig = Field(default_factory=FaceCheckConfig)
 
     @field_validator("openpose_dir", "coco_file")
     @classmethod
