@@ -31,9 +31,11 @@ class FaceCheckConfig(StrictModel):
 
     enabled: bool = True
     window_heads: float = Field(3.5, gt=1.0)  # the window's side, in head widths
-    # A head narrower than this on screen is not looked at (too few pixels for the detector to find a face: not
-    # finding one there says nothing): its face_score is null.
-    min_head_px: float = Field(10.0, ge=0.0)
+    # A head narrower than this on screen (head_width_px) is not looked at (too few pixels for the detector to find a
+    # face: not finding one there says nothing): its face_score is null. 6.5 px of face-keypoint span is the 10 px
+    # of fitted head width the analytics-side detector used (the span is 0.64 of it, median over the default demo's
+    # fits).
+    min_head_px: float = Field(6.5, ge=0.0)
     # The head's width is at least this share of the shoulders' span on screen (a head in profile, whose face
     # keypoints bunch together, with its shoulders seen): a head is about 0.15 m wide, shoulders about 0.4 m.
     shoulder_heads: float = Field(0.35, ge=0.0, le=1.0)

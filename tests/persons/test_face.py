@@ -66,7 +66,8 @@ def test_the_window_is_sized_from_the_face_and_the_shoulders():
     x0, _, x1, _ = head_window(person(profile, ((70.0, 120.0), (130.0, 120.0))), 640, 360, conf)
     assert x1 - x0 == pytest.approx(conf.window_heads * conf.shoulder_heads * 60.0, abs=2)
     # too small to look at, or no face joint seen: no window (no "no face found" that would turn the head away)
-    assert head_window(person(frontal(100.0, 80.0, 8.0)), 640, 360, conf) is None
+    assert head_window(person(frontal(100.0, 80.0, 0.9 * conf.min_head_px)), 640, 360, conf) is None
+    assert head_window(person(frontal(100.0, 80.0, 1.1 * conf.min_head_px)), 640, 360, conf) is not None
     assert head_window(person({}, ((92.0, 120.0), (112.0, 120.0))), 640, 360, conf) is None
 
 
@@ -106,7 +107,7 @@ def test_the_detect_pass_scores_each_detection_on_the_frame_it_decoded(tmp_path,
             pass
 
         def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
-            return KeypointFrame(image=image_name, people=[person(ASTRONAUT_FACE), person(frontal(400, 400, 6))])
+            return KeypointFrame(image=image_name, people=[person(ASTRONAUT_FACE), person(frontal(400, 400, 4))])
 
         def close(self) -> None:
             pass
