@@ -80,7 +80,7 @@ class FaceDetector:
 
         self._graph = mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=0.1)
 
-    def __enter__(self) -> "FaceDetector":
+    def __enter__(self) -> FaceDetector:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -124,7 +124,7 @@ class FaceCheck:
         self._warn = warn
         self._detector: FreshOnFailure[FaceDetector] = FreshOnFailure(FaceDetector)
 
-    def __enter__(self) -> "FaceCheck":
+    def __enter__(self) -> FaceCheck:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from services.humans import skeleton
-from services.persons.face import FaceCheck, FaceCheckConfig, FaceDetector, face_scores, head_window
+from services.persons.face import (
+    FaceCheck,
+    FaceCheckConfig,
+    FaceDetector,
+    face_scores,
+    head_window,
+)
 from shared.contracts.boxes import Box
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 from shared.stage_context import SilentContext
@@ -144,7 +150,7 @@ def test_precomputed_keypoints_are_scored_on_the_stored_frames(tmp_path, astrona
 
 
 def test_a_failing_face_detector_leaves_the_frame_unscored_not_the_stage_failed(astronaut, monkeypatch):
-    import services.persons.face as face
+    from services.persons import face
 
     class Broken:
         def score(self, rgb, window):
