@@ -6,7 +6,9 @@ episode folder `run.episode_dir`; scratch files go to `run.work_dir`. Steps (inp
 scheduling.py, documents.py):
 
 1. 2D keypoints of every person in every frame (detected, or OpenPose / COCO files): `humans/keypoints.json`
-   (image pixels); where cameras.json gives the frame a lens distortion, the fits see them undistorted.
+   (image pixels), each detection with the face detector's `face_score` around its head on the stored frame
+   (services/persons/face.py; humans.json carries it for the gaze); where cameras.json gives the frame a lens
+   distortion, the fits see them undistorted.
    A frame SfM did not register is fitted uncalibrated (cameras.frame_views): its own camera frame, its
    intrinsics if supplied, else its shot's registered frames' focal, else the default field of view
    (monocular.focal_factor * max(width, height): 53° across the long side at the default 1.0).
