@@ -109,13 +109,14 @@ def test_weighted_similarity_ignores_zero_weight_points():
 def seated(body):
     """A tall person seated (thighs forward, knees bent: the generated episode's sofa pose) seen from the front and
     from 40 degrees aside; the legs' keypoints at their true pixels but with BlazePose's low confidence for legs
-    it barely sees (0.1), the upper body confident."""
+    it barely sees (0.1), the upper body confident. The legs are not the seated start pose (thighs and knees at
+    1.5 rad): the thighs 1.2 and 1.0 rad forward, one turned out, the knees bent 1.1 and 1.8 rad."""
     truth = body.zero_params(1)
     truth.shape = body.shape_for_height(torch.tensor([1.9])).reshape(1, -1)
     pose = torch.zeros(1, body.num_pose, 3)
-    for side in "LR":
-        pose[0, body.pose_names.index(f"upperleg01.{side}")] = torch.tensor([-1.5, 0.0, 0.0])
-        pose[0, body.pose_names.index(f"lowerleg01.{side}")] = torch.tensor([1.45, 0.0, 0.0])
+    for side, thigh, knee in (("L", [-1.2, 0.0, 0.2], 1.1), ("R", [-1.0, 0.0, 0.0], 1.8)):
+        pose[0, body.pose_names.index(f"upperleg01.{side}")] = torch.tensor(thigh)
+        pose[0, body.pose_names.index(f"lowerleg01.{side}")] = torch.tensor([knee, 0.0, 0.0])
     truth.pose = pose
     truth.transl = torch.tensor([[0.0, 0.0, 0.55]])
     joints = body(truth).joints[0].double().numpy()
@@ -140,3 +141,7 @@ def test_seated_person_with_unsure_legs_is_fitted_seated(body, seated, hypothesi
     assert leg_error < 0.08  # metres
     assert np.abs(pair.joints_a[knees, 2] - joints[knees, 2]).max() < 0.08  # knees at the seat's height, not below
     assert abs(pair.height_m - 1.9) < 0.06
+    # The fit left the start pose for the true legs: its knee bends are the truth's, not the start's 1.5 rad.
+    bends = [float(pair.params_a.pose[0, h.pose_index] @ torch.tensor(h.axis, dtype=pair.params_a.pose.dtype))
+             for h in body.hinges if h.name.endswith("knee")]
+    assert bends == pytest.approx([1.1, 1.8], abs=0.2)
