@@ -10,8 +10,8 @@ under them.
 Tables (issue 12):
 * calibrated multi-shot, scored on the multi-shot fits at the shot changes: uncalibrated (a fixed 5000 px
   focal, as the multi-shot baseline), calibrated (ours), and ours without E_glob, without the height / shape
-  prior, without the structure term (the multi-shot fit itself has none: the row removes it from the stage, so
-  its monocular fits lose it, which the shapes and identities do not depend on);
+  prior, without the structure term (the row removes E_structure from the stage: from the calibrated pair fits,
+  `multishot.structure_weight`, and from the monocular fits);
 * contextual monocular, scored on the monocular fits: no context, + camera, + body scale (the shape from the
   shot changes), + structure (the product's default), all (+ ground contact on the support surfaces);
 * re-ID at the shot changes: ours against the appearance and 2D-position baselines (evaluation/reid)."""

@@ -58,6 +58,9 @@ class HumansStageConfig(StrictModel):
     # spread outwards from the shot changes); a fresh heading search competes, the lower energy wins.
     # One view alone often settles in a limb-flip minimum that a nearby fit avoids.
     monocular_propagate: bool = True
+    # False: only the multi-shot fits at the shot changes, the other detections left unfitted (a benchmark of the
+    # multi-shot fits and heights: bench/sitcom/multishot.py; the monocular rounds are most of the stage's time).
+    monocular_fits: bool = True
     structure: StructureConfig = Field(default_factory=StructureConfig)
     density_grid_key: str = artifacts.NERF_DENSITY_GRID
 

@@ -57,6 +57,10 @@ def frame_documents(frames: list[CameraFrame], kp_frames: list[KeypointFrame], f
                          focal_px=view.focal_px, focal_source=view.focal_source,
                          skipped=[f"#{s.index}: {s.reason}" for s in kp_frames[k].skipped])
         for d, person in enumerate(kp_frames[k].people):
+            if (k, d) not in fits:  # the stage fitted the shot changes only (monocular_fits off)
+                unfitted += 1
+                fh.skipped.append(f"detection {d}: no multi-shot fit, and monocular fits are off")
+                continue
             pf = person_fit(fits[(k, d)], person_id[(k, d)], d, person, view.camera, view.calibrated, metres_per_unit)
             if pf is None:
                 unfitted += 1

@@ -15,6 +15,7 @@ from services.humans.body.interface import BodyModel
 from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig, TrackerConfig
 from services.humans.fit.multishot import MultiShotResult, fit_shot_change
+from services.humans.fit.structure import StructureTerm
 from shared.contracts.cameras import CameraFrame
 from shared.contracts.keypoints import PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -54,9 +55,11 @@ def track_within_segments(segments: list[list[int]], people: list[list[PersonKey
 
 
 def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[list[int]], people: list[list[PersonKeypoints]],
-                  cams: list[Camera], ctx: StageContext, calibrated: Sequence[bool] | None = None) -> list[ShotChangeFit]:
+                  cams: list[Camera], ctx: StageContext, calibrated: Sequence[bool] | None = None,
+                  structure: StructureTerm | None = None) -> list[ShotChangeFit]:
     """The fitted and matched shot changes; one where either frame is uncalibrated (`calibrated[k]` False) is
-    left out: without both cameras there is no evidence to link the shots' people."""
+    left out: without both cameras there is no evidence to link the shots' people. `structure`: the set's
+    E_structure for the calibrated fits."""
     changes = []
     total = max(len(segments) - 1, 1)
     for s in range(len(segments) - 1):
@@ -65,7 +68,7 @@ def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[l
         if calibrated is not None and not (calibrated[ka] and calibrated[kb]):
             continue
         ctx.progress(s / total, f"shot change {s + 1}/{total}: {len(people[ka])} x {len(people[kb])} candidate pairs")
-        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot)
+        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot, structure)
         # The matched cost (and the one reid.json stores) is occlusion-aware: one detection per 3D person
         # and view, joints hidden behind a nearer person left out (reid.occlusion_aware_cost).
         res = dataclasses.replace(res, cost=reid.occlusion_aware_cost(

@@ -138,7 +138,8 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     # Who is who: tracks within shots, matches at shot changes, one id per person.
     times = inputs.frame_times(frames)
     t0 = time.perf_counter()
-    changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55), calibrated)
+    changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55), calibrated,
+                                        structure)
     timings["multishot_s"] = time.perf_counter() - t0
     n_pairs = sum(r.result.cost.size for r in changes)
     if n_pairs:
@@ -149,7 +150,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     # Bodies: the matched detections keep their multi-shot fit, the rest get monocular fits.
     fits = scheduling.multishot_fits(changes)
     shapes = identity.track_shapes(changes, local, ids, times)
-    todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
+    todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated) if conf.monocular_fits else []
     t0 = time.perf_counter()
     segment_of = [s for s, seg in enumerate(segments) for _ in seg]
     fits.update(scheduling.monocular_rounds(model, conf, todo, fits, person_of, segment_of, people, cams, structure,

@@ -145,3 +145,38 @@ def test_seated_person_with_unsure_legs_is_fitted_seated(body, seated, hypothesi
     bends = [float(pair.params_a.pose[0, h.pose_index] @ torch.tensor(h.axis, dtype=pair.params_a.pose.dtype))
              for h in body.hinges if h.name.endswith("knee")]
     assert bends == pytest.approx([1.1, 1.8], abs=0.2)
+
+
+def test_calibrated_fit_keeps_the_body_out_of_the_set(body):
+    """A standing person on a solid floor (a density grid solid below z = 0) whose ankles and feet the detector puts
+    12 cm too low in both views, with low confidence (as BlazePose guesses feet it barely sees): without E_structure
+    the fitted feet sink into the floor by most of it; with it (the default weight) they sink less and the body is
+    nearer the truth."""
+    from services.humans.fit.structure import StructureTerm
+    from shared.geometry.density_grid import DensityGrid
+
+    grid = DensityGrid.from_box(np.array([-3.0, -3.0, -0.5]), np.array([3.0, 3.0, 2.5]), 0.05)
+    z = grid.voxel_centers_world()[:, 2].reshape(grid.sigma.shape)
+    floor = StructureTerm(DensityGrid.create(np.where(z < 0.0, 200.0, 0.0).astype(np.float32), grid.world_to_grid))
+    truth = body.zero_params(1)
+    truth.shape = body.shape_for_height(torch.tensor([1.75])).reshape(1, -1)
+    rest = body(truth, vertices="full")
+    truth.transl = torch.tensor([[0.0, 0.0, -float(rest.vertices[0, :, 2].min())]])  # soles on z = 0
+    joints = body(truth).joints[0].double().numpy()
+    low = list(range(skeleton.JOINT_INDEX["left_ankle"], skeleton.NUM_JOINTS))
+    shown = joints.copy()
+    shown[low, 2] -= 0.12
+    conf = np.where(np.isin(np.arange(len(joints)), low), 0.3, 1.0)
+    cam_a = look_at([0.5, -4.0, 1.3], [0.0, 0.0, 0.9])
+    cam_b = look_at([3.5, -2.5, 1.5], [0.0, 0.0, 0.9])
+    a, b = person_from_joints(cam_a, shown, conf), person_from_joints(cam_b, shown, conf)
+    fits = {}
+    for weight in (0.0, multishot.MultiShotConfig().structure_weight):
+        cfg = multishot.MultiShotConfig(structure_weight=weight, seated_hypothesis=False)
+        fits[weight] = multishot.fit_shot_change(body, cam_a, [a], cam_b, [b], cfg, structure=floor).pair(0, 0)
+    sink = {w: float(joints[low, 2].mean() - f.joints_a[low, 2].mean()) for w, f in fits.items()}
+    error = {w: float(metrics.mpjpe(f.joints_a, joints)) for w, f in fits.items()}
+    off, on = sorted(fits)
+    assert sink[off] > 0.07  # metres: the control follows the feet into the floor
+    assert sink[on] < sink[off] - 0.015
+    assert error[on] < error[off] - 0.003

@@ -61,6 +61,14 @@ class FitConfig(StrictModel):
     shape_jacobian_every: int = Field(4, ge=1)
 
 
+    def refined_with_structure(self, weight: float, iters: int) -> "FitConfig":
+        """These stages without E_structure, then a last one of `iters` with it at `weight`: switched on from the start
+        it can trap the first (root-only) iterations in a worse minimum (seen on pose2sim: feet grazing the blurred
+        floor)."""
+        stages = tuple(st.model_copy(update={"structure": False}) for st in self.stages) + (FitStage(iters=iters),)
+        return self.model_copy(update={"weights": self.weights.model_copy(update={"structure": weight}), "stages": stages})
+
+
 class StructureConfig(StrictModel):
     step_m: float = Field(0.02, gt=0.0)  # opacity step length
     rho_vertices: float = Field(20.0, gt=0.0)  # Geman-McClure scale, in vertices fully inside matter
@@ -147,6 +155,11 @@ class MultiShotConfig(StrictModel):
     # With its own prior a hypothesis keeps the legs nobody sees as it started them: where the seen joints fit
     # both alike, the cost differs by noise. The seated fit must be this much cheaper (relative) to be kept.
     seated_margin: float = Field(0.1, ge=0.0, lt=1.0)
+    # Calibrated: E_structure (structure.py; the stage's density grid, where it has a trusted one) in a last stage of
+    # structure_iters (FitConfig.refined_with_structure): a seated person's legs, barely seen, are kept out of the
+    # sofa and the floor. 0: off.
+    structure_weight: float = Field(5.0, ge=0.0)
+    structure_iters: int = Field(10, ge=1)
 
     @field_validator("fit", mode="before")
     @classmethod

@@ -25,7 +25,7 @@ import torch
 from services.humans.fit.init import (HIPS, best_heading, contact_flags, heading_candidates, seat_clearance, is_seated,
                                       sole_clearance)
 from services.humans.fit.labelling import face_seen, mirror, side_view
-from services.humans.fit.config import FitStage, MonocularConfig
+from services.humans.fit.config import MonocularConfig
 from services.humans.fit.problem import SINGLE, Problem
 from services.humans.fit.solvers import fit
 from services.humans.body.interface import BodyModel, BodyParams
@@ -176,12 +176,7 @@ def _fit_labelling(
                                                           floor, contact, clearance))
         pose = None
     term = structure if (cfg.use_structure and cfg.use_camera and structure is not None) else None
-    fit_cfg = cfg.fit
-    if term is not None:
-        stages = tuple(st.model_copy(update={"structure": False}) for st in fit_cfg.stages) + (FitStage(iters=cfg.structure_iters),)
-        fit_cfg = fit_cfg.model_copy(update={
-            "weights": fit_cfg.weights.model_copy(update={"structure": cfg.structure_weight}), "stages": stages,
-        })
+    fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
     prob = Problem.build(
         SINGLE, [[c] for c in cams], ks[:, None], cs[:, None], ss[:, None], orient[:, None], transl[:, None],
         shape, model.num_pose, pose=pose, dtype=model.dtype, shape_fixed=shape_fixed, structure=term,

@@ -36,6 +36,7 @@ from services.humans.fit.config import Mode, MultiShotConfig
 from services.humans.fit.labelling import mirror
 from services.humans.fit.problem import ONE_BODY_TWO_VIEWS, PAIR_GLOB, PAIR_SHARED_POSE, SINGLE, FitResult, Problem
 from services.humans.fit.solvers import fit
+from services.humans.fit.structure import StructureTerm
 from shared.geometry.similarity import umeyama
 from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera, triangulate_dlt
@@ -78,8 +79,10 @@ def fit_shot_change(
     cam_b: Camera,
     people_b: Sequence[PersonKeypoints],
     config: MultiShotConfig | None = None,
+    structure: StructureTerm | None = None,
 ) -> MultiShotResult:
-    """Fit all M x N candidate pairs between two shots' frames (see module docstring)."""
+    """Fit all M x N candidate pairs between two shots' frames (see module docstring); `structure`: E_structure
+    of the set (calibrated mode, `structure_weight`)."""
     cfg = config or MultiShotConfig()
     t0 = time.perf_counter()
     M, N = len(people_a), len(people_b)
@@ -87,9 +90,9 @@ def fit_shot_change(
     if M == 0 or N == 0:
         return empty
     if cfg.mode == "calibrated":
-        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg)
+        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure)
         if cfg.flip:
-            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result)
+            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result, structure)
     elif cfg.mode == "partial":
         result = _partial(model, Camera.intrinsics_only(cam_a.K, cam_a.width, cam_a.height), people_a,
                           Camera.intrinsics_only(cam_b.K, cam_b.width, cam_b.height), people_b, cfg)
@@ -133,8 +136,8 @@ def _quick_pick(model: BodyModel, cams: Sequence[Camera], kp: np.ndarray, cf: np
     return best
 
 
-def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig, result: MultiShotResult
-                         ) -> MultiShotResult:
+def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig, result: MultiShotResult,
+                         structure: StructureTerm | None = None) -> MultiShotResult:
     """Each detection's cheapest pair (its row's or column's minimum: the pair it could be matched in),
     where it costs over `flip_cost`, fitted with a's, then b's, labelling mirrored (one batch); the
     cheapest labelling of each pair is kept."""
@@ -149,7 +152,7 @@ def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShot
     both_a = list(people_a) + [mirror(p) for p in people_a]
     both_b = list(people_b) + [mirror(p) for p in people_b]
     pairs = (np.concatenate([ii + M, ii]), np.concatenate([jj, jj + N]))
-    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs)
+    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs, structure)
     for i2, j2 in zip(*pairs):
         i, j = i2 % M, j2 % N
         alt = again.pairs[i2][j2]
@@ -185,9 +188,11 @@ def seated_start_pose(model: BodyModel, hip_rad: float, knee_rad: float) -> np.n
 
 
 def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
-                pairs: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
+                pairs: tuple[np.ndarray, np.ndarray] | None = None, structure: StructureTerm | None = None
+                ) -> MultiShotResult:
     """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch; with
-    `cfg.seated_hypothesis` each pair twice, from the rest pose and from the seated one, the cheaper kept."""
+    `cfg.seated_hypothesis` each pair twice, from the rest pose and from the seated one, the cheaper kept; with
+    `structure` (and `structure_weight`) E_structure in a last stage."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     C = len(ii)
@@ -218,10 +223,12 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     H = len(inits)
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
     rep = lambda a: np.concatenate([a] * H)  # noqa: E731  (hypothesis-major: component h * C + c)
+    term = structure if cfg.structure_weight > 0 else None
+    fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
     prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), rep(kp), rep(cf), rep(sc), *map(rep, roots),
                          shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
-                         pose_mean=pose if cfg.seated_prior else None)
-    res = fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
+                         pose_mean=pose if cfg.seated_prior else None, structure=term)
+    res = fit(model, prob, fit_cfg, cap=cfg.reproj_cap)
     agreement = np.zeros(H * C) if shared else res.glob_m[:, 0].numpy()
     return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",
                     seated=np.repeat(np.arange(H) == 1, C))
