@@ -150,7 +150,8 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     # Bodies: the matched detections keep their multi-shot fit, the rest get monocular fits.
     fits = scheduling.multishot_fits(changes)
     shapes = identity.track_shapes(changes, local, ids, times)
-    todo = scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated) if conf.monocular_fits else []
+    todo = (scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
+            if conf.monocular_fits else [])
     t0 = time.perf_counter()
     segment_of = [s for s, seg in enumerate(segments) for _ in seg]
     fits.update(scheduling.monocular_rounds(model, conf, todo, fits, person_of, segment_of, people, cams, structure,

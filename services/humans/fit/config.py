@@ -60,7 +60,6 @@ class FitConfig(StrictModel):
     # slowly: refresh it every k iterations, reuse it in between (accept/reject keeps LM monotone).
     shape_jacobian_every: int = Field(4, ge=1)
 
-
     def refined_with_structure(self, weight: float, iters: int) -> "FitConfig":
         """These stages without E_structure, then a last one of `iters` with it at `weight`: switched on from the start
         it can trap the first (root-only) iterations in a worse minimum (seen on pose2sim: feet grazing the blurred
