@@ -124,17 +124,19 @@ def _write_masks(
         for i, frame in enumerate(frames):
             raise_if_cancelled(report.ctx)
             report.progress(_FRAMES_DONE, 1.0, i / len(frames), f"masking people in {frame.image_name}")
-            mask = None
+            mask, dilation = None, None
             manifest_entry = scan.manifest_frames.get(frame.source) if frame.kind == MediaKind.IMAGE else None
             if manifest_entry is not None and manifest_entry.mask is not None:
                 original = media[frame.source]
                 mask = _load_user_mask(scan.folder / manifest_entry.mask, (original.height, original.width), frame, report)
+                dilation = 0
             if mask is None and masker is not None:
                 image = cv2.imread(str(frames_dir / frame.image_name), IMREAD_FLAGS)
                 if image is None:
                     report.warn(f"frame {frame.image_name} could not be read back for masking; it has no mask")
                 else:
                     mask = _mask_frame(masker, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.image_name, report)
+                    dilation = config.masker_config().dilation_for(image.shape[1], image.shape[0])
             mask_name = None
             if mask is not None:
                 mask_name = mask_name_for(frame.image_name)
@@ -146,6 +148,7 @@ def _write_masks(
                 FrameRecord(
                     image_name=frame.image_name, source=frame.source, time_s=frame.time_s, shot=frame.shot,
                     role=frame.role, width=frame.width, height=frame.height, mask_name=mask_name,
+                    mask_dilation_px=dilation if mask is not None else None,
                 )
             )
     finally:

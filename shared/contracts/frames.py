@@ -26,6 +26,7 @@ class FrameRecord(BaseModel):
     width: int = Field(gt=0)
     height: int = Field(gt=0)
     mask_name: str | None = None  # key under `masks/`: uint8 PNG, 255 where a person is
+    mask_dilation_px: int | None = Field(None, ge=0)  # how far the mask was grown past the people (None: unknown)
 
 
 class FrameIndex(BaseModel):
