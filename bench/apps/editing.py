@@ -1,14 +1,19 @@
 """Edits on the generated sitcom episode (issue 14), scored against the generator's truth.
 
 * Person removal: every fitted person of every frame removed in turn (the product's defaults: its SfM cameras, its
-  fitted bodies, its person masks, its NeRF under the frame's appearance). PSNR inside the filled hole against the
-  generator's true set-only image (its own set renderer, the shot's light recovered from the person-free pixels),
-  beside OpenCV's Telea inpainting of the same hole. Goal >= 25 dB.
+  fitted bodies, its person masks, the set from other frames where they saw it, what none saw inpainted). PSNR
+  inside the filled hole against the generator's true set-only image (its own set renderer, the shot's light
+  recovered from the person-free pixels), beside OpenCV's Telea inpainting of the same hole. Goal >= 25 dB. Rows:
+  "product"; "frames+nerf" (what no frame saw from the NeRF); "nerf only" (no other frames: the fill before they
+  were used, with the split of its error: colour, cameras, detail, depth); "true bodies" (the hole from the true
+  actors' meshes moved into the SfM world: a convenient input).
 * Object insertion: a 0.5 m box set down behind each visible actor (partly hidden by the actor), placed in the
   truth's world and moved into the SfM world by the camera alignment. IoU of its visible pixels against the truth's
   (the same box ray cast in the true camera with the true set depth and the true actors' meshes). Goal >= 0.9.
-* Second row ("true bodies"): the same with the true actors' meshes moved into the SfM world in place of the fits
-  (a convenient input: isolates the NeRF and the masks from the body fits).
+  Rows: "product" (people hide it inside the frame's segmented person mask, at their fitted bodies' depth);
+  "product, meshes" (the fitted bodies' own silhouettes hide it); "true bodies" (the true actors' meshes in the SfM
+  world, the NeRF's depth); "true bodies, true set" (and the true set's depth seen from the SfM camera: what is left
+  is the cameras' error).
 * Time of one edit on the frame scaled to 640x360 (camera scaled with it), NeRF and body model already loaded.
 
     python -m bench.apps.editing --demo out/demo --nerf-steps 3000
@@ -30,16 +35,18 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench.common import RESULTS, write_result
-from evaluation.episode.editing import (frame_labels, frame_set_depth, lit_set_image, mask_iou, psnr_inside,
+from evaluation.episode.editing import (blurred_to, depth_split, frame_labels, frame_set_depth, lit_set_image,
+                                        low_frequency_share, mask_iou, psnr_inside, sfm_truth_renderer,
                                         truth_camera, truth_people)
 from evaluation.episode.score import align_cameras
-from services.editing.episode import FrameScene, appearance_index, frame_scene, nerf_set_renderer, read_cameras
+from services.editing.episode import (FrameScene, appearance_index, frame_scene, nerf_set_renderer, read_cameras,
+                                      segmented_people, source_views)
 from services.editing.insertion import insert_object
-from services.editing.layers import people_depths
+from services.editing.layers import mask_window, people_depths, render_window
 from services.editing.meshes import Mesh, body_meshes, posed_object, primitive_mesh
 from services.editing.removal import remove_person, telea_baseline
 from shared.contracts import artifacts as keys
-from shared.contracts.editing import EditBase, ObjectPose, PrimitiveObject
+from shared.contracts.editing import EditBase, ObjectPose, PrimitiveObject, RemovalFill
 from shared.errors import InputError
 from shared.geometry.similarity import Similarity
 from shared.synthetic.render import PinholeCamera
@@ -86,6 +93,40 @@ def box_behind(truth_person, camera: PinholeCamera) -> tuple[np.ndarray, float]:
     return p, 30.0
 
 
+def ROWS(fitted: list[Mesh], i: int, true_in_sfm: list[Mesh], k: int):
+    """The removal rows: the product (its defaults: other frames, then what none saw inpainted), other frames then
+    the NeRF, the NeRF alone (the fill before other frames were used), and the true bodies (a convenient input:
+    the hole from the true actors' meshes)."""
+    return (("product", fitted, i, RemovalFill()), ("frames+nerf", fitted, i, RemovalFill(unseen="nerf")),
+            ("nerf only", fitted, i, RemovalFill(source_frames=0)), ("true bodies", true_in_sfm, k, RemovalFill()))
+
+
+def removal_diagnosis(scene: FrameScene, meshes: list[Mesh], target: int, render, oracle, background: np.ndarray,
+                      hole: np.ndarray, args, nerf_downscale: float) -> dict:
+    """Where the NeRF fill's error comes from, inside the hole: colour (the NeRF's colour given the perfect
+    colour gain per channel), the cameras (the true set rendered in the SfM camera: what a perfect NeRF would
+    give), detail (the truth brought down to the NeRF's resolution and back), and the NeRF's depth against the
+    true set's depth in the SfM camera (fog and floaters nearer, holes farther or missing)."""
+    window = mask_window(hole, 2)
+    x0, y0, x1, y1 = window
+    view = render_window(render, scene.camera, window, args.render_downscale)
+    truth_view = render_window(oracle, scene.camera, window)
+    h = hole[y0:y1, x0:x1]
+    nerf, want = view.rgb[h].astype(float), background[y0:y1, x0:x1][h].astype(float)
+    gain = (nerf * want).sum(0) / np.maximum((nerf * nerf).sum(0), 1e-9)
+    as_image = lambda rgb: np.clip(np.rint(rgb), 0, 255).astype(np.uint8)  # noqa: E731
+    crop = background[y0:y1, x0:x1]
+    perfect = remove_person(scene.image, scene.camera, meshes, target, oracle, scene.person_mask, fill=RemovalFill(
+        source_frames=0, colour_match=False))
+    return {"nerf_raw_psnr_db": psnr_inside(view.rgb, crop, h),
+            "nerf_best_gain_psnr_db": psnr_inside(as_image(view.rgb * gain), crop, h),
+            "perfect_nerf_psnr_db": psnr_inside(perfect.image, background, hole),
+            "truth_in_sfm_camera_psnr_db": psnr_inside(truth_view.rgb, crop, h),
+            "detail_ceiling_psnr_db": psnr_inside(blurred_to(background, nerf_downscale * args.render_downscale),
+                                                  background, hole),
+            "depth": depth_split(view.depth, truth_view.depth, h)}
+
+
 def scaled(scene: FrameScene, width: int, height: int) -> FrameScene:
     """The frame resized to width x height, its camera scaled with it (for timing at a given size)."""
     sx, sy = width / scene.camera.width, height / scene.camera.height
@@ -111,6 +152,7 @@ def run(args) -> dict:
     if args.nerf_steps and not (result / "nerf_retrained").exists():
         train_s = retrain_nerf(demo, result, args.nerf_steps, args.nerf_downscale)
         (result / "nerf_retrained").write_text(f"{args.nerf_steps} steps at downscale {args.nerf_downscale}\n")
+    nerf_downscale = args.nerf_downscale if (result / "nerf_retrained").exists() else args.nerf_data_downscale
     truth = load_truth(demo / "truth" / "truth.json")
     truth_dir = demo / "truth"
     store = LocalStore(result)
@@ -128,7 +170,8 @@ def run(args) -> dict:
         render = nerf_set_renderer(loaded.model, app)
         tcam = truth_camera(truth, tf.image_name)
         labels = frame_labels(truth_dir, tf)
-        background = lit_set_image(truth, tcam, scene.image, labels == 0)
+        background, gains = lit_set_image(truth, tcam, scene.image, labels == 0)
+        oracle = sfm_truth_renderer(truth, sim, gains)  # a perfect NeRF in the SfM cameras
         fitted = body_meshes(body, scene.people, scene.world_scale)
         true_meshes = truth_people(truth, tf, body)
         true_in_sfm: list[Mesh] = [(to_sfm(sim, v), f) for v, f in true_meshes]
@@ -137,21 +180,33 @@ def run(args) -> dict:
             k = owner(labels, np.isfinite(bodies[..., i]))
             if k is None:
                 continue
-            for row, meshes, target in (("product", fitted, i), ("true bodies", true_in_sfm, k)):
+            person_px = labels == k + 1
+            for row, meshes, target, fill in ROWS(fitted, i, true_in_sfm, k):
+                sources = source_views(scene, meshes[target][0].mean(0), fill)
                 res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
-                                    render_downscale=args.render_downscale)
+                                    render_downscale=args.render_downscale, sources=sources, fill=fill)
                 hole = res.mask.hole
                 telea = telea_baseline(scene.image, hole)
-                person_px = labels == k + 1
-                removals.append({
+                rec = {
                     "frame": tf.image_name, "track": person.track_id, "actor": tf.people[k].name, "row": row,
-                    "hole_px": int(hole.sum()), "person_px_covered": float(hole[labels == k + 1].mean()),
+                    "hole_px": int(hole.sum()), "person_px_covered": float(hole[person_px].mean()),
+                    "person_px_left": int((person_px & ~hole).sum()),
                     "psnr_db": psnr_inside(res.image, background, hole),
                     "telea_psnr_db": psnr_inside(telea, background, hole),
                     # over the true person's pixels: is the person gone (a hole beside the person scores well above)
                     "psnr_person_db": psnr_inside(res.image, background, person_px),
-                    "telea_psnr_person_db": psnr_inside(telea, background, person_px)})
+                    "telea_psnr_person_db": psnr_inside(telea, background, person_px),
+                    "sources_used": res.sources_used,
+                    "from_frames_share": float(res.from_frames[hole].mean()) if hole.any() else 0.0,
+                    "psnr_from_frames_db": psnr_inside(res.image, background, hole & res.from_frames),
+                    "psnr_from_nerf_db": psnr_inside(res.image, background, hole & ~res.from_frames),
+                    "low_frequency_share": low_frequency_share(res.image, background, hole)}
+                if row == "nerf only":  # where the NeRF-only fill loses: the split of its error
+                    rec.update(removal_diagnosis(scene, meshes, target, render, oracle, background, hole, args,
+                                                 nerf_downscale))
+                removals.append(rec)
         tdepth = frame_set_depth(truth_dir, tf)
+        segmented = segmented_people(scene)
         for k, tp in enumerate(tf.people):
             if tp.visible_pixels < 200:
                 continue
@@ -165,10 +220,14 @@ def run(args) -> dict:
             pose = ObjectPose(position=tuple(to_sfm(sim, p[None])[0]), rotation_deg=tuple(rot.as_euler("xyz", True)),
                               scale=1.0 / sim.scale)
             sfm_box = posed_object(box, pose)
-            for row, meshes in (("product", fitted), ("true bodies", true_in_sfm)):
+            # the last row: the true set's depth seen from the SfM camera (no NeRF, no fits: the cameras alone)
+            for row, meshes, set_render, mask in (
+                    ("product", fitted, render, segmented), ("product, meshes", fitted, render, None),
+                    ("true bodies", true_in_sfm, render, None), ("true bodies, true set", true_in_sfm, oracle, None)):
                 try:
-                    got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=render,
-                                        render_downscale=args.render_downscale).visible
+                    got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=set_render,
+                                        render_downscale=args.render_downscale if set_render is render else 1.0,
+                                        person_mask=mask).visible
                 except InputError:  # out of the estimated camera's view: nothing shown
                     got = np.zeros_like(want)
                 if want.any() or got.any():
@@ -180,10 +239,12 @@ def run(args) -> dict:
         # speed: one removal and one insertion at 640x360, NeRF and body model loaded
         big = scaled(scene, *args.speed_size)
         big_fitted = body_meshes(body, big.people, big.world_scale)
-        if big.people:
+        if big.people:  # as apply_edit does it: the other frames chosen and read, then the removal
             t0 = time.perf_counter()
+            fill = RemovalFill()
             remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,
-                          render_downscale=args.render_downscale)
+                          render_downscale=args.render_downscale,
+                          sources=source_views(big, big_fitted[0][0].mean(0), fill), fill=fill)
             times["remove"].append(time.perf_counter() - t0)
         p, yaw = box_behind(tf.people[0], tcam)
         t0 = time.perf_counter()
@@ -200,25 +261,63 @@ def run(args) -> dict:
             "render_downscale": args.render_downscale}
 
 
-def summary(out: dict) -> list[dict]:
-    rows = []
-    for row in ("product", "true bodies"):
+def _median(rows: list[dict], key: str, sub: str | None = None) -> float | None:
+    values = [r[key] if sub is None else r[key][sub] for r in rows if key in r]
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.median(values)) if values else None
+
+
+REMOVAL_ROWS = ("product", "frames+nerf", "nerf only", "true bodies")
+INSERTION_ROWS = ("product", "product, meshes", "true bodies", "true bodies, true set")
+DIAGNOSIS = (("nerf_raw_psnr_db", None), ("nerf_best_gain_psnr_db", None), ("perfect_nerf_psnr_db", None),
+             ("detail_ceiling_psnr_db", None), ("low_frequency_share", None), ("depth", "nearer"),
+             ("depth", "farther"), ("depth", "missing"), ("depth", "median_rel"))
+
+
+def summary(out: dict) -> dict:
+    removal, insertion = [], []
+    for row in REMOVAL_ROWS:
         rem = [r for r in out["removals"] if r["row"] == row]
+        removal.append({"row": row, "removals": len(rem), **{
+            f"{k}_median": _median(rem, k) for k in (
+                "psnr_db", "telea_psnr_db", "psnr_person_db", "telea_psnr_person_db", "person_px_covered",
+                "person_px_left", "from_frames_share", "psnr_from_frames_db", "psnr_from_nerf_db",
+                "low_frequency_share", "sources_used")},
+            "psnr_mean_db": float(np.mean([r["psnr_db"] for r in rem if np.isfinite(r["psnr_db"])])) if rem else None})
+    diag = [r for r in out["removals"] if "nerf_raw_psnr_db" in r]
+    diagnosis = {(k if sub is None else f"{k}_{sub}"): _median(diag, k, sub) for k, sub in DIAGNOSIS}
+    for row in INSERTION_ROWS:
         ins = [r for r in out["insertions"] if r["row"] == row]
-        finite = lambda xs: [x for x in xs if np.isfinite(x)]  # noqa: E731
-        rows.append({
-            "row": row, "removals": len(rem),
-            "psnr_median_db": float(np.median(finite([r["psnr_db"] for r in rem]))) if rem else None,
-            "psnr_mean_db": float(np.mean(finite([r["psnr_db"] for r in rem]))) if rem else None,
-            "telea_psnr_median_db": float(np.median(finite([r["telea_psnr_db"] for r in rem]))) if rem else None,
-            "person_px_covered_mean": float(np.mean([r["person_px_covered"] for r in rem])) if rem else None,
-            "psnr_person_median_db": float(np.median(finite([r["psnr_person_db"] for r in rem]))) if rem else None,
-            "telea_psnr_person_median_db": float(np.median(finite([r["telea_psnr_person_db"] for r in rem])))
-            if rem else None,
-            "insertions": len(ins),
-            "iou_mean": float(np.mean([r["iou"] for r in ins])) if ins else None,
-            "iou_median": float(np.median([r["iou"] for r in ins])) if ins else None})
-    return rows
+        insertion.append({"row": row, "insertions": len(ins),
+                          "iou_mean": float(np.mean([r["iou"] for r in ins])) if ins else None,
+                          "iou_median": float(np.median([r["iou"] for r in ins])) if ins else None})
+    return {"removal": removal, "removal_diagnosis": diagnosis, "insertion": insertion}
+
+
+def print_summary(out: dict) -> None:
+    fmt = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+    sm = out["summary"]
+    print(f"\nremoval (medians; PSNR in dB inside the hole unless said)\n{'row':<12} {'n':>4} {'PSNR hole':>9} "
+          f"{'Telea':>6} {'PSNR person':>11} {'Telea':>6} {'covered':>8} {'frames %':>8} {'PSNR frames':>11} "
+          f"{'PSNR nerf':>9} {'low-freq':>8} {'sources':>7}")
+    for r in sm["removal"]:
+        print(f"{r['row']:<12} {r['removals']:>4} {fmt(r['psnr_db_median']):>9} {fmt(r['telea_psnr_db_median']):>6} "
+              f"{fmt(r['psnr_person_db_median']):>11} {fmt(r['telea_psnr_person_db_median']):>6} "
+              f"{fmt(r['person_px_covered_median']):>8} "
+              f"{fmt(None if r['from_frames_share_median'] is None else 100 * r['from_frames_share_median'], 0):>8} "
+              f"{fmt(r['psnr_from_frames_db_median']):>11} {fmt(r['psnr_from_nerf_db_median']):>9} "
+              f"{fmt(r['low_frequency_share_median']):>8} {fmt(r['sources_used_median'], 0):>7}")
+    d = sm["removal_diagnosis"]
+    print("\nthe NeRF-only fill's error, inside the hole (medians):")
+    print(f"  NeRF render {fmt(d['nerf_raw_psnr_db'])} dB; with the best per-channel gain {fmt(d['nerf_best_gain_psnr_db'])}"
+          f" dB (colour); share of the error that is smooth (sigma 8 px) {fmt(d['low_frequency_share'])}")
+    print(f"  a perfect NeRF in the SfM cameras {fmt(d['perfect_nerf_psnr_db'])} dB (cameras + mask); the truth at the "
+          f"NeRF's resolution {fmt(d['detail_ceiling_psnr_db'])} dB (detail ceiling)")
+    print(f"  NeRF depth vs the true set's: nearer by >10 % {fmt(d['depth_nearer'])} (fog / floaters), farther "
+          f"{fmt(d['depth_farther'])}, none {fmt(d['depth_missing'])}, median |rel. error| {fmt(d['depth_median_rel'], 3)}")
+    print(f"\ninsertion\n{'row':<24} {'n':>4} {'IoU mean':>8} {'IoU med':>8}")
+    for r in sm["insertion"]:
+        print(f"{r['row']:<24} {r['insertions']:>4} {fmt(r['iou_mean'], 3):>8} {fmt(r['iou_median'], 3):>8}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -228,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="where the (hard-linked) copy of result/ goes, kept for reruns")
     ap.add_argument("--nerf-steps", type=int, default=0, help="retrain the copy's NeRF for this many steps (0: no)")
     ap.add_argument("--nerf-downscale", type=float, default=2.0)
+    ap.add_argument("--nerf-data-downscale", type=float, default=8.0,
+                    help="the demo NeRF's training downscale (the quick preset's 8), for the detail ceiling")
     ap.add_argument("--frames", type=int, default=0, help="at most this many frames (0: all with people)")
     ap.add_argument("--speed-size", type=lambda t: tuple(int(v) for v in t.split("x")), default=(640, 360))
     ap.add_argument("--speed-frames", type=int, default=3, help="frames timed at --speed-size")
@@ -237,14 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = run(args)
     out["summary"] = summary(out)
-    print(f"\n{'row':<12} {'removals':>8} {'PSNR hole':>9} {'Telea':>6} {'PSNR person':>11} {'Telea':>6} "
-          f"{'covered':>8} {'inserts':>8} {'IoU mean':>8} {'IoU med':>8}   (medians, dB)")
-    fmt = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
-    for r in out["summary"]:
-        print(f"{r['row']:<12} {r['removals']:>8} {fmt(r['psnr_median_db']):>9} {fmt(r['telea_psnr_median_db']):>6} "
-              f"{fmt(r['psnr_person_median_db']):>11} {fmt(r['telea_psnr_person_median_db']):>6} "
-              f"{fmt(r['person_px_covered_mean']):>8} {r['insertions']:>8} {fmt(r['iou_mean'], 3):>8} "
-              f"{fmt(r['iou_median'], 3):>8}")
+    print_summary(out)
     for kind, ts in out["seconds"].items():
         if ts:
             print(f"{kind} at {out['speed_size'][0]}x{out['speed_size'][1]}: median {np.median(ts):.2f} s, "

@@ -15,6 +15,7 @@ from services.editing.meshes import Mesh
 from services.humans.body.interface import BodyModel, BodyParams
 from services.nerf.export import CameraRender
 from shared.contracts.synthetic_truth import SyntheticTruth, TruthFrame
+from shared.geometry.similarity import Similarity
 from shared.synthetic.render import PinholeCamera, SceneRenderer
 
 
@@ -40,12 +41,25 @@ def truth_set_renderer(truth: SyntheticTruth, gains: np.ndarray | None = None) -
     return render
 
 
+def sfm_truth_renderer(truth: SyntheticTruth, sim: Similarity, gains: np.ndarray | None = None) -> SetRenderer:
+    """The generator's set (times `gains`) seen through cameras of the SfM world (`sim`: SfM -> truth), depth in
+    SfM units: a perfect NeRF in the estimated cameras, to tell the cameras' error from the NeRF's."""
+    render = truth_set_renderer(truth, gains)
+
+    def in_sfm(K: np.ndarray, c2w: np.ndarray, width: int, height: int) -> CameraRender:
+        out = render(K, sim.apply_c2w(np.asarray(c2w, float)), width, height)
+        return CameraRender(rgb=out.rgb, depth=(out.depth / sim.scale).astype(np.float32))
+
+    return in_sfm
+
+
 def lit_set_image(truth: SyntheticTruth, camera: PinholeCamera, image: np.ndarray, person_free: np.ndarray
-                  ) -> np.ndarray:
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """The frame's true set-only image (uint8 RGB), rendered once: the unlit set, the shot's light fitted to
-    `image` over `person_free` pixels (`frame_light`), applied."""
+    `image` over `person_free` pixels (`frame_light`), applied; and that light (per-channel gains)."""
     rgb = _set_only(SceneRenderer(truth.set), truth, camera).rgb
-    return _truncated(rgb, frame_light(image, _truncated(rgb), person_free))
+    gains = frame_light(image, _truncated(rgb), person_free)
+    return _truncated(rgb, gains), gains
 
 
 def truth_camera(truth: SyntheticTruth, image_name: str) -> PinholeCamera:
@@ -95,3 +109,38 @@ def psnr_inside(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def blurred_to(image: np.ndarray, downscale: float) -> np.ndarray:
+    """`image` brought down to 1/`downscale` of its size and back (area, then bilinear): the detail a model of
+    that resolution can hold at best."""
+    if downscale <= 1.0:
+        return image
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (max(1, round(w / downscale)), max(1, round(h / downscale))), interpolation=cv2.INTER_AREA)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def low_frequency_share(a: np.ndarray, b: np.ndarray, mask: np.ndarray, sigma_px: float = 8.0) -> float:
+    """The share of the squared difference of two images over `mask` that is smooth (a Gaussian of `sigma_px`
+    over the masked difference): a colour / light error, not missing detail or misplaced edges."""
+    d = (a.astype(float) - b.astype(float)) * mask[..., None]
+    m = cv2.GaussianBlur(mask.astype(float), (0, 0), sigma_px)
+    low = cv2.GaussianBlur(d, (0, 0), sigma_px) / np.maximum(m, 1e-6)[..., None]
+    total = float((d[mask] ** 2).sum())
+    return float((low[mask] ** 2).sum() / total) if total > 0 else 0.0
+
+
+def depth_split(depth: np.ndarray, true_depth: np.ndarray, mask: np.ndarray, tolerance: float = 0.1
+                ) -> dict[str, float]:
+    """Over `mask`: the share of pixels whose (NeRF) depth is nearer than the truth by more than `tolerance` (fog,
+    floaters), farther, or missing (no surface), and the median relative error."""
+    d, t = depth[mask].astype(float), true_depth[mask].astype(float)
+    known = t > 0
+    d, t = d[known], t[known]
+    if not len(t):
+        return {"nearer": float("nan"), "farther": float("nan"), "missing": float("nan"), "median_rel": float("nan")}
+    rel = np.where(d > 0, d / t - 1.0, np.nan)
+    return {"nearer": float(np.mean(rel < -tolerance)), "farther": float(np.mean(rel > tolerance)),
+            "missing": float(np.mean(d <= 0)), "median_rel": float(np.nanmedian(np.abs(rel))) if (d > 0).any()
+            else float("nan")}

@@ -11,13 +11,14 @@ import cv2
 import numpy as np
 
 from services.editing.insertion import insert_object
-from services.editing.layers import SetRenderer
+from services.editing.layers import SetRenderer, shrink_mask
 from services.editing.meshes import Mesh, body_meshes, object_mesh, posed_object
-from services.editing.removal import remove_person
+from services.editing.removal import SourceView, remove_person, viewpoint_order
 from services.humans.body.interface import BodyModel
+from services.ingest.config import IngestConfig
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
-from shared.contracts.editing import EditRequest, InsertObject, RemovePerson
+from shared.contracts.editing import EditRequest, InsertObject, RemovalFill, RemovePerson
 from shared.contracts.frames import FrameIndex
 from shared.contracts.humans import HumansFile, PersonFit, WorldScale
 from shared.errors import ErrorCode, InputError, MissingArtifact, Sitcoms3dError, StageNotAvailable
@@ -37,6 +38,9 @@ class FrameScene:
     people: list[PersonFit]
     world_scale: WorldScale | None
     body_model: str  # humans.json's body_model
+    mask_dilation_px: int  # how far the ingest grew `person_mask` past the people
+    store: ObjectStore  # the episode's artifacts: other frames' pixels and masks for a removal
+    mask_names: dict[str, str]  # image_name -> its person mask under masks/ (frames.json)
 
 
 def read_humans(store: ObjectStore) -> HumansFile:
@@ -83,16 +87,49 @@ def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
     bgr = _read_image(store, keys.FRAMES_PREFIX + image_name, cv2.IMREAD_COLOR)
     if bgr is None:
         raise MissingArtifact(f"the frame image {keys.FRAMES_PREFIX + image_name} is not in the store")
-    person_mask = None
-    if store.exists(keys.FRAMES_INDEX):
-        record = next((f for f in store.get_model(keys.FRAMES_INDEX, FrameIndex).frames
-                       if f.image_name == image_name), None)
-        if record is not None and record.mask_name:
-            mask = _read_image(store, keys.MASKS_PREFIX + record.mask_name, cv2.IMREAD_GRAYSCALE)
-            person_mask = None if mask is None or mask.shape != bgr.shape[:2] else mask > 127
-    return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame), image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                      person_mask=person_mask, people=people, world_scale=humans.world_scale,
-                      body_model=humans.body_model)
+    records = store.get_model(keys.FRAMES_INDEX, FrameIndex).frames if store.exists(keys.FRAMES_INDEX) else []
+    mask_names = {f.image_name: f.mask_name for f in records if f.mask_name}
+    person_mask = _read_mask(store, mask_names.get(image_name), bgr.shape[:2])
+    dilation = next((f.mask_dilation_px for f in records if f.image_name == image_name), None)
+    if dilation is None:  # frames.json from before it was recorded: the ingest's default
+        dilation = IngestConfig().masker_config().dilation_for(bgr.shape[1], bgr.shape[0])
+    return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame),
+                      image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), person_mask=person_mask, people=people,
+                      world_scale=humans.world_scale, body_model=humans.body_model, mask_dilation_px=dilation,
+                      store=store, mask_names=mask_names)
+
+
+def _read_mask(store: ObjectStore, mask_name: str | None, shape: tuple[int, int]) -> np.ndarray | None:
+    mask = None if mask_name is None else _read_image(store, keys.MASKS_PREFIX + mask_name, cv2.IMREAD_GRAYSCALE)
+    return None if mask is None or mask.shape != shape else mask > 127
+
+
+def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> list[SourceView]:
+    """The other registered frames that see `point` (world), the nearest viewpoints first, at most
+    `fill.candidate_frames`; a frame without a person mask is left out (where its people are is unknown)."""
+    if fill.source_frames == 0:
+        return []
+    frames = [f for f in scene.cameras.registered()
+              if f.image_name != scene.frame.image_name and f.image_name in scene.mask_names]
+    cameras = [PinholeCamera.from_frame(f) for f in frames]
+    order = viewpoint_order(scene.camera, point, cameras, [f.shot == scene.frame.shot for f in frames])
+    views = []
+    for i in order[: fill.candidate_frames]:
+        f = frames[i]
+        mask = _read_mask(scene.store, scene.mask_names[f.image_name], (f.height, f.width))
+        if mask is None:
+            continue
+        key = keys.FRAMES_PREFIX + f.image_name
+        views.append(SourceView(camera=cameras[i], person=mask, same_shot=f.shot == scene.frame.shot,
+                                image=lambda key=key: _source_image(scene.store, key)))
+    return views
+
+
+def _source_image(store: ObjectStore, key: str) -> np.ndarray:
+    bgr = _read_image(store, key, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise MissingArtifact(f"the frame image {key} is not in the store")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def appearance_index(image_names: list[str], cameras: CamerasFile, image_name: str) -> int | None:
@@ -133,12 +170,23 @@ def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyM
     meshes = body_meshes(body(), scene.people, scene.world_scale) if scene.people else []
     if isinstance(request, RemovePerson):
         target = track_index(scene.people, request.track_id, scene.frame.image_name)
+        sources = source_views(scene, meshes[target][0].mean(0), request.fill)
         return remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
-                             request.dilate_px, request.feather_px, request.render_downscale).image
+                             request.dilate_px, request.feather_px, request.render_downscale, sources,
+                             request.fill).image
     assert isinstance(request, InsertObject)
     mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
     return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render,
-                         render_downscale=request.render_downscale).image
+                         render_downscale=request.render_downscale,
+                         person_mask=segmented_people(scene) if request.people_occlusion == "mask" else None).image
+
+
+def segmented_people(scene: FrameScene) -> np.ndarray | None:
+    """The frame's people as the segmentation found them: its stored person mask shrunk by the dilation the
+    ingest grew it by; None without a mask."""
+    if scene.person_mask is None:
+        return None
+    return shrink_mask(scene.person_mask, scene.mask_dilation_px)
 
 
 def nerf_set_renderer(model, appearance) -> SetRenderer:

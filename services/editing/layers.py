@@ -11,6 +11,7 @@ import numpy as np
 
 from services.editing.meshes import Mesh, flat_colours
 from services.nerf.export import CameraRender
+from services.persons.masker import dilate_mask
 from shared.synthetic.render import PinholeCamera
 from shared.synthetic.sitcom.mesh_render import MeshLayer, cast_people, compose
 
@@ -30,6 +31,13 @@ def mask_window(mask: np.ndarray, grow: int = 0) -> Window | None:
     h, w = mask.shape
     return (max(int(xs.min()) - grow, 0), max(int(ys.min()) - grow, 0),
             min(int(xs.max()) + 1 + grow, w), min(int(ys.max()) + 1 + grow, h))
+
+
+def shrink_mask(mask: np.ndarray, pixels: int) -> np.ndarray:
+    """The mask's pixels farther than `pixels` from its outside (undoes a dilation, up to its closing of gaps)."""
+    if pixels <= 0:
+        return mask.astype(bool)
+    return dilate_mask(~mask.astype(bool), pixels) == 0
 
 
 def render_window(render: SetRenderer, camera: PinholeCamera, window: Window, downscale: float = 1.0) -> CameraRender:

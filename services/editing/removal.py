@@ -1,34 +1,60 @@
 """Person removal: the track's pixels in one frame (its fitted body projected, with the segmentation's person
 pixels around it, dilated) filled with the set seen by that frame's camera, faded into the frame at the border.
 People nearer the camera than the removed person (depth order from the fitted meshes) are kept. Pixels of a
-person standing behind the removed one are filled with the set: nothing there says how that person looks."""
+person standing behind the removed one are filled with the set: nothing there says how that person looks.
+
+The set behind the person comes first from other frames that saw it directly (within a shot the people move and
+the camera does not; recurring cameras see the same set again): each hole pixel's set point (the NeRF's depth)
+is projected into those frames and their pixel is taken where no person of theirs covers it and, from another
+viewpoint, their own set depth agrees. Only where no frame saw the set is the NeRF's render used. Every source's
+colour is scaled per channel to the frame's own set pixels around the hole."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from services.editing.layers import SetRenderer, mask_window, people_depths, render_window
+from services.editing.layers import SetRenderer, Window, mask_window, people_depths, render_window
 from services.editing.meshes import Mesh
 from services.persons.masker import dilate_mask
+from shared.contracts.editing import RemovalFill
 from shared.synthetic.render import PinholeCamera
 
 SEGMENTATION_REACH_PX = 12  # segmentation pixels this close to the projected body belong to it
+RING_PX = 12  # the window is grown by this much around the fill: the frame's own set pixels there set the colour
+MIN_RING_PX = 30  # fewer matched ring pixels than this: no colour gain can be fitted
+PARALLAX_PX = 1.0  # two viewpoints whose parallax stays under this see the same surfaces: no depth check needed
+SOURCE_DEPTH_DOWNSCALE = 4.0  # a source's set depth (for the agreement check) is rendered at 1/4 resolution
+NEAR = 0.05
 
 
 @dataclass(frozen=True)
 class RemovalMask:
     hole: np.ndarray  # bool [H, W]: pixels replaced by the set
     kept: np.ndarray  # bool [H, W]: pixels of other people in front of the removed one, never replaced
+    people: np.ndarray  # bool [H, W]: any person of the frame (fitted bodies, the segmentation), grown a little
+
+
+@dataclass(frozen=True)
+class SourceView:
+    """Another frame of the episode that may see the set behind the removed person."""
+
+    camera: PinholeCamera
+    person: np.ndarray  # bool [h, w]: its people (the ingest's mask)
+    image: Callable[[], np.ndarray]  # its uint8 RGB pixels, read only where the frame gives any
+    same_shot: bool
 
 
 @dataclass(frozen=True)
 class RemovalResult:
     image: np.ndarray  # uint8 [H, W, 3]
     mask: RemovalMask
-    fill: np.ndarray  # float [H, W] in [0, 1]: weight of the set render in each pixel
+    fill: np.ndarray  # float [H, W] in [0, 1]: weight of the fill in each pixel
+    from_frames: np.ndarray  # bool [H, W]: fill pixels taken from other frames (the rest: the NeRF render)
+    sources_used: int  # frames that gave pixels
 
 
 def removal_mask(camera: PinholeCamera, meshes: list[Mesh], target: int, person_mask: np.ndarray | None,
@@ -41,10 +67,12 @@ def removal_mask(camera: PinholeCamera, meshes: list[Mesh], target: int, person_
     others = np.delete(depths, target, axis=-1).min(axis=-1, initial=np.inf)
     kept = others < own_depth  # another person is nearer (or the removed one is not there at all)
     hole = body.copy()
+    people = np.isfinite(depths).any(axis=-1)
     if person_mask is not None:
         hole |= person_mask & (dilate_mask(body, SEGMENTATION_REACH_PX + dilate_px) > 0)
+        people |= person_mask
     hole = (dilate_mask(hole, dilate_px) > 0) & ~kept
-    return RemovalMask(hole=hole, kept=kept)
+    return RemovalMask(hole=hole, kept=kept, people=dilate_mask(people, dilate_px) > 0)
 
 
 def feather_weights(hole: np.ndarray, kept: np.ndarray, feather_px: int) -> np.ndarray:
@@ -57,21 +85,157 @@ def feather_weights(hole: np.ndarray, kept: np.ndarray, feather_px: int) -> np.n
     return np.where(kept, 0.0, weight)
 
 
+def channel_gain(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Per-channel gain taking `source` colours [N, 3] to `target`'s: the median ratio (robust to the few pixels
+    where the two disagree: a person the mask missed, an edge), over pixels neither dark nor saturated."""
+    s, t = source.astype(float), target.astype(float)
+    ok = (s > 8) & (t > 8) & (s < 250) & (t < 250)
+    return np.array([float(np.median(t[ok[:, c], c] / s[ok[:, c], c])) if ok[:, c].sum() >= MIN_RING_PX else 1.0
+                     for c in range(3)])
+
+
+def viewpoint_order(camera: PinholeCamera, point: np.ndarray, cameras: list[PinholeCamera],
+                    same_shot: list[bool]) -> list[int]:
+    """Indices of the `cameras` that see `point` in their image, the smallest parallax with `camera` first (1
+    degree bins), the same shot first within a bin (its light is the frame's)."""
+    ray = point - camera.centre
+    order = []
+    for i, cam in enumerate(cameras):
+        uv, z = cam.project(point[None])
+        if z[0] <= NEAR or not (0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height):
+            continue
+        other = point - cam.centre
+        cos = ray @ other / max(np.linalg.norm(ray) * np.linalg.norm(other), 1e-12)
+        order.append((round(float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))), not same_shot[i], i))
+    return [i for *_, i in sorted(order)]
+
+
+def _window_points(camera: PinholeCamera, window: Window, depth: np.ndarray) -> np.ndarray:
+    """[h, w, 3] world points of the window's pixel centres at z-depth `depth` (no surface: the median depth)."""
+    x0, y0, x1, y1 = window
+    v, u = np.mgrid[y0:y1, x0:x1] + 0.5
+    z = np.where(depth > 0, depth, np.median(depth[depth > 0]))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(camera.K).T
+    return camera.centre + (rays * z[..., None]) @ camera.camtoworld[:3, :3].T
+
+
+def _sample(image: np.ndarray, uv: np.ndarray, interpolation: int) -> np.ndarray:
+    """`image` at pixel coordinates uv [N, 2] (pixel centres at +0.5)."""
+    n = len(uv)
+    cols = 1024  # cv2.remap wants maps below 32767 a side
+    rows = max(-(-n // cols), 1)
+    maps = np.zeros((2, rows * cols), np.float32)
+    maps[:, :n] = (uv - 0.5).T
+    out = cv2.remap(image, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols), interpolation,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n]
+
+
+def _depth_agrees(render: SetRenderer, source: PinholeCamera, uv: np.ndarray, z: np.ndarray, tolerance: float
+                  ) -> np.ndarray:
+    """Whether the source's own set depth (NeRF, rendered around `uv`) is the warped points' depth `z`."""
+    lo, hi = np.floor(uv.min(0)).astype(int), np.ceil(uv.max(0)).astype(int) + 1
+    window = (max(lo[0], 0), max(lo[1], 0), min(hi[0], source.width), min(hi[1], source.height))
+    seen = render_window(render, source, window, SOURCE_DEPTH_DOWNSCALE).depth
+    d = _sample(seen, uv - np.array(window[:2]), cv2.INTER_NEAREST)[:, 0]
+    return (d > 0) & (np.abs(d - z) <= tolerance * z)
+
+
+def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, depth: np.ndarray, need: np.ndarray,
+                ring: np.ndarray, sources: list[SourceView], render: SetRenderer, fill: RemovalFill
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The set at the window's `need` pixels from the `sources` (in that order of preference): [h, w, 3] float
+    colour (the per-pixel median of the first `fill.samples` sources that see the set there), [h, w] bool where
+    any did, and how many sources gave pixels. `depth`: the window's set z-depth; `ring`: the frame's own set
+    pixels the colour is matched to."""
+    x0, y0, x1, y1 = window
+    out = np.zeros((y1 - y0, x1 - x0, 3))
+    if not need.any() or not (depth > 0).any() or fill.source_frames == 0:
+        return out, np.zeros(need.shape, bool), 0
+    points = _window_points(camera, window, depth)
+    used_px = need | ring
+    pts = points[used_px]
+    at_need, at_ring = need[used_px], ring[used_px]
+    target_ring = frame_rgb[y0:y1, x0:x1][ring]
+    samples: list[np.ndarray] = []
+    count = np.zeros(int(at_need.sum()), int)
+    for src in sources:
+        if len(samples) == fill.source_frames or (count >= fill.samples).all():
+            break
+        cam = src.camera
+        uv, z = cam.project(pts)
+        ok = (z > NEAR) & (uv[:, 0] >= 0.5) & (uv[:, 1] >= 0.5) & (uv[:, 0] <= cam.width - 0.5) & \
+             (uv[:, 1] <= cam.height - 0.5)
+        free = dilate_mask(src.person, fill.person_margin_px) == 0
+        ok[ok] = _sample(free.astype(np.uint8), uv[ok], cv2.INTER_NEAREST)[:, 0] > 0
+        wanted = ok[at_need] & (count < fill.samples)
+        if not wanted.any():
+            continue
+        baseline_px = cam.K[0, 0] * np.linalg.norm(cam.centre - camera.centre) / np.maximum(z[ok], NEAR)
+        if baseline_px.max() > PARALLAX_PX:  # another viewpoint: what it sees there may be something else
+            check = np.zeros_like(ok)  # the wanted pixels only: the ring's colour is matched robustly
+            check[np.flatnonzero(at_need)[wanted]] = True
+            ok[check] = _depth_agrees(render, cam, uv[check], z[check], fill.depth_tolerance)
+            wanted = ok[at_need] & (count < fill.samples)
+            if not wanted.any():
+                continue
+        colour = np.zeros((len(pts), 3))
+        colour[ok] = _sample(src.image(), uv[ok], cv2.INTER_LINEAR).astype(float)
+        ring_ok = ok[at_ring]
+        if fill.colour_match:
+            if ring_ok.sum() >= MIN_RING_PX:
+                colour *= channel_gain(colour[at_ring][ring_ok], target_ring[ring_ok])
+            elif not src.same_shot:  # another shot's light, and nothing to match it to
+                continue
+        taken = np.full((len(count), 3), np.nan)
+        taken[wanted] = colour[at_need][wanted]
+        samples.append(taken)
+        count += wanted
+    covered = np.zeros(need.shape, bool)
+    if samples:
+        have = count > 0
+        with np.errstate(all="ignore"):
+            median = np.nanmedian(np.stack(samples)[:, have], axis=0)
+        idx = np.argwhere(need)[have]
+        out[idx[:, 0], idx[:, 1]] = median
+        covered[idx[:, 0], idx[:, 1]] = True
+    return out, covered, len(samples)
+
+
 def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mesh], target: int,
                   render: SetRenderer, person_mask: np.ndarray | None = None, dilate_px: int = 6,
-                  feather_px: int = 4, render_downscale: float = 1.0) -> RemovalResult:
-    """The frame with person `target` replaced by the set; the set is rendered only around the hole (at
-    1/`render_downscale` of the frame's resolution)."""
+                  feather_px: int = 4, render_downscale: float = 1.0, sources: list[SourceView] = (),
+                  fill: RemovalFill | None = None) -> RemovalResult:
+    """The frame with person `target` replaced by the set: from the `sources` (other frames, best first) where
+    they saw it, else the NeRF; the set is rendered only around the hole (at 1/`render_downscale` of the frame's
+    resolution)."""
+    fill = fill or RemovalFill()
     mask = removal_mask(camera, meshes, target, person_mask, dilate_px)
     weight = feather_weights(mask.hole, mask.kept, feather_px)
     out = frame_rgb.copy()
-    window = mask_window(weight > 0)
+    from_frames = np.zeros(weight.shape, bool)
+    window = mask_window(weight > 0, RING_PX)
+    used = 0
     if window is not None:
         x0, y0, x1, y1 = window
         view = render_window(render, camera, window, render_downscale)
-        w = weight[y0:y1, x0:x1, None]
-        out[y0:y1, x0:x1] = np.clip(np.rint(frame_rgb[y0:y1, x0:x1] * (1 - w) + view.rgb * w), 0, 255).astype(np.uint8)
-    return RemovalResult(image=out, mask=mask, fill=weight)
+        w = weight[y0:y1, x0:x1]
+        ring = (w == 0) & ~mask.people[y0:y1, x0:x1]
+        frame = frame_rgb[y0:y1, x0:x1]
+        colour = view.rgb.astype(float)
+        if fill.colour_match and ring.sum() >= MIN_RING_PX:
+            colour *= channel_gain(colour[ring], frame[ring])
+        warped, covered, used = frames_fill(camera, frame_rgb, window, view.depth, w > 0, ring, list(sources),
+                                            render, fill)
+        colour[covered] = warped[covered]
+        if fill.unseen == "inpaint" and used:  # what no frame saw: inpainted from the frame and the warped pixels
+            known = np.where(((w > 0) & ~covered)[..., None], 0, np.where(covered[..., None], colour, frame))
+            colour = np.where(((w > 0) & ~covered)[..., None], telea_baseline(
+                np.clip(np.rint(known), 0, 255).astype(np.uint8), (w > 0) & ~covered), colour)
+        from_frames[y0:y1, x0:x1] = covered
+        out[y0:y1, x0:x1] = np.clip(np.rint(frame * (1 - w[..., None]) + colour * w[..., None]), 0, 255
+                                    ).astype(np.uint8)
+    return RemovalResult(image=out, mask=mask, fill=weight, from_frames=from_frames, sources_used=used)
 
 
 def telea_baseline(frame_rgb: np.ndarray, hole: np.ndarray, radius: int = 5) -> np.ndarray:

@@ -77,13 +77,39 @@ class EditBase(StrictModel):
                     "quick) of it by default, so k = 2 loses little and renders 4x fewer rays")
 
 
+class RemovalFill(StrictModel):
+    """Where the set behind a removed person comes from: first the pixels of other frames that see that set
+    directly (warped into the frame with the cameras and the NeRF's depth, kept where no person covers them there
+    and the depth agrees, their colour matched to the frame around the hole), then the NeRF render (its colour
+    matched the same way) where no other frame saw it."""
+
+    source_frames: int = Field(12, ge=0, le=64, description="at most this many other frames give pixels (0: the "
+                                                            "NeRF render alone)")
+    candidate_frames: int = Field(48, ge=0, le=512, description="frames whose person masks are read to choose "
+                                                                "them from (the nearest viewpoints first)")
+    samples: int = Field(3, ge=1, le=16, description="per pixel, the median of this many frames' pixels (the "
+                                                     "nearest viewpoints first)")
+    person_margin_px: int = Field(4, ge=0, le=64, description="a source pixel this close to a person of its frame "
+                                                              "(its mask) is not used")
+    depth_tolerance: float = Field(0.05, gt=0.0, le=1.0, allow_inf_nan=False,
+                                   description="a source pixel is used where its set depth (NeRF) agrees with the "
+                                               "warped point's within this fraction (seen from another viewpoint)")
+    unseen: Literal["nerf", "inpaint"] = Field(
+        "inpaint", description="the pixels no other frame saw: the NeRF render, or inpainted (OpenCV Telea) from "
+                               "the frame and the pixels other frames gave (where no frame gave any: the NeRF)")
+    colour_match: bool = Field(True, description="each source's (and the NeRF's) colour scaled per channel to the "
+                                                 "frame's own person-free pixels around the hole")
+
+
 class RemovePerson(EditBase):
-    """The track's pixels replaced by the NeRF's set under the frame's appearance; people in front are kept."""
+    """The track's pixels replaced by the set seen in other frames, else the NeRF's set under the frame's
+    appearance; people in front are kept."""
 
     kind: Literal["remove_person"] = "remove_person"
     track_id: int = Field(ge=0, description="the person's track (humans.json / people.json)")
     dilate_px: int = Field(6, ge=0, le=64, description="the person mask is grown by this many pixels")
     feather_px: int = Field(4, ge=0, le=64, description="the fill fades into the frame over this many pixels")
+    fill: RemovalFill = Field(default_factory=RemovalFill)
 
 
 class InsertObject(EditBase):
@@ -93,6 +119,10 @@ class InsertObject(EditBase):
     object: EditObject
     pose: ObjectPose
     colour: Colour = Field((200, 60, 40), description="RGB albedo")
+    people_occlusion: Literal["mask", "meshes"] = Field(
+        "mask", description="where the fitted people hide the object: mask: the frame's person mask (the "
+                            "segmentation, its dilation undone), each pixel at the depth of the body nearest it; "
+                            "meshes: the bodies' own silhouettes (also where the frame has no mask)")
 
 
 EditRequest = Annotated[Union[RemovePerson, InsertObject], Field(discriminator="kind")]
