@@ -159,6 +159,7 @@ def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, de
     target_ring = frame_rgb[y0:y1, x0:x1][ring]
     samples: list[np.ndarray] = []
     count = np.zeros(int(at_need.sum()), int)
+    checked = 0
     for src in sources:
         if len(samples) == fill.source_frames or (count >= fill.samples).all():
             break
@@ -173,6 +174,9 @@ def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, de
             continue
         baseline_px = cam.K[0, 0] * np.linalg.norm(cam.centre - camera.centre) / np.maximum(z[ok], NEAR)
         if baseline_px.max() > PARALLAX_PX:  # another viewpoint: what it sees there may be something else
+            if checked == fill.checked_frames:
+                continue
+            checked += 1
             check = np.zeros_like(ok)  # the wanted pixels only: the ring's colour is matched robustly
             check[np.flatnonzero(at_need)[wanted]] = True
             ok[check] = _depth_agrees(render, cam, uv[check], z[check], fill.depth_tolerance)

@@ -87,6 +87,8 @@ class RemovalFill(StrictModel):
                                                             "NeRF render alone)")
     candidate_frames: int = Field(48, ge=0, le=512, description="frames whose person masks are read to choose "
                                                                 "them from (the nearest viewpoints first)")
+    checked_frames: int = Field(2, ge=0, le=64, description="of those, at most this many from another viewpoint "
+                                                           "(each costs a NeRF depth render of its own)")
     samples: int = Field(3, ge=1, le=16, description="per pixel, the median of this many frames' pixels (the "
                                                      "nearest viewpoints first)")
     person_margin_px: int = Field(4, ge=0, le=64, description="a source pixel this close to a person of its frame "
