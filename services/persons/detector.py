@@ -120,7 +120,7 @@ class PersonDetector:
         for box, is_cut in candidates:
             if any(box.iou(other) > self.config.nms_threshold for other in kept):
                 continue
-            if is_cut and any(_containment(box, other) > self.config.fragment_containment for other in kept):
+            if is_cut and any(containment(box, other) > self.config.fragment_containment for other in kept):
                 continue
             kept.append(box)
         kept.sort(key=lambda b: b.score, reverse=True)
@@ -151,7 +151,7 @@ def _cut_by_inner_edge(box: PersonBox, window: tuple[int, int, int, int], width:
     )
 
 
-def _containment(inner: PersonBox, outer: PersonBox) -> float:
+def containment(inner: PersonBox, outer: PersonBox) -> float:
     """Fraction of `inner`'s area lying inside `outer`."""
     w = min(inner.x1, outer.x1) - max(inner.x0, outer.x0)
     h = min(inner.y1, outer.y1) - max(inner.y0, outer.y0)

@@ -171,15 +171,15 @@ class KeypointDetector:
 
     def __init__(self, conf: KeypointsConfig, timing: DetectionTiming | None = None,
                  detector: BoxDetector | None = None, pose: BlazePoseEstimator | None = None) -> None:
-        """`detector` and `pose` default to the SSDLite person detector and BlazePose built from `conf`."""
+        """`detector` and `pose` default to the person detector `conf.box_detector` names and BlazePose built
+        from `conf`."""
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
-        from services.persons.detector import PersonDetector
 
         self.conf = conf
-        low = conf.detector.score_threshold
+        low = conf.box_score_threshold
         if conf.candidate_score_threshold is not None:
             low = min(low, conf.candidate_score_threshold)
-        self.detector = detector or PersonDetector(conf.detector.model_copy(update={"score_threshold": low}))
+        self.detector = detector or _box_detector(conf, low)
         self.pose = pose or BlazePoseEstimator(conf.blazepose)
         self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
         self._track = TrackMemory(conf.laterality.max_gap)
@@ -205,9 +205,9 @@ class KeypointDetector:
         confirm), plus the box of the whole-frame BlazePose person where no detector box covers it."""
         h, w = rgb.shape[:2]
         found = self.detector.detect(rgb)
-        confident = [b for b in found if b.score >= self.conf.detector.score_threshold]
-        candidates = [b for b in found if b.score < self.conf.detector.score_threshold]
-        boxes: list[Box] = [Box.of(b) for b in confident + candidates]
+        confident = [Box.of(b) for b in found if b.score >= self.conf.box_score_threshold]
+        candidates = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold]
+        boxes: list[Box] = confident + candidates
         n_detector = len(boxes)
         added: list[PersonKeypoints] = []
         whole: list[PersonKeypoints] | None = None
@@ -281,6 +281,17 @@ class KeypointDetector:
             people.append(again)
             self.timing.peel_people += 1
         return frame.model_copy(update={"people": people})
+
+
+def _box_detector(conf: KeypointsConfig, score_threshold: float) -> BoxDetector:
+    """The person-box detector `conf.box_detector` names, keeping boxes from `score_threshold`."""
+    if conf.box_detector == "yolov8":
+        from services.persons.yolo_detector import YoloPersonDetector
+
+        return YoloPersonDetector(conf.yolo.model_copy(update={"score_threshold": score_threshold}))
+    from services.persons.detector import PersonDetector
+
+    return PersonDetector(conf.detector.model_copy(update={"score_threshold": score_threshold}))
 
 
 def _joint_box(person: PersonKeypoints, conf: KeypointsConfig, w: int, h: int) -> Box:
