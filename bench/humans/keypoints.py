@@ -98,6 +98,8 @@ def run(args: argparse.Namespace) -> dict:
             candidate_score_threshold=None, peel_passes=0, laterality={"track": False, "facing": False},
             blazepose={"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0, "min_inside_share": 0.0}),
     }
+    if args.sources:
+        sources = {name: sources[name] for name in args.sources.split(",")}
     result: dict = {"pose2sim": {}, "panoptic": {}, "six_people": {}}
     frames = pose2sim_frames(args.frames) if POSE2SIM_TRIAL.is_dir() else []
     panoptic = sorted(PANOPTIC.glob("*/*.jpg")) if PANOPTIC.is_dir() else []
@@ -159,6 +161,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=5, help="instants per pose2sim camera")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sources", default=None, help="comma-separated box sources to run (default: all)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     result = run(args)

@@ -56,6 +56,12 @@ LABEL_MIN_VIEWS = 2
 # crop retries, the ownership and left/right checks, candidate boxes, peel passes), for comparison.
 ROWS = {
     "defaults": {},
+    "joints on a person mask": {"min_mask_share": 0.5},
+    "YOLOv8 boxes (opt-in)": {"box_detector": "yolov8"},
+    "YOLOv8 no whole-frame or peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0},
+    "YOLOv8 + landmark model alone": {"box_detector": "yolov8", "blazepose": {"landmark_margins": [0.125, 0.5]}},
+    "YOLOv8 + landmark alone no peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0,
+                                        "blazepose": {"landmark_margins": [0.125, 0.5]}},
     "before (plain crops)": {"candidate_score_threshold": None, "peel_passes": 0, "laterality": {"track": False, "facing": False},
                              "blazepose": {"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0,
                                            "min_inside_share": 0.0}},
@@ -63,7 +69,7 @@ ROWS = {
 
 
 def detect_images(settings: dict, threads: int) -> tuple[dict[tuple[str, str], list], float]:
-    conf = KeypointsConfig.model_validate({**settings, "detector": {"num_threads": threads}})
+    conf = KeypointsConfig.model_validate({**settings, "detector": {"num_threads": threads}, "yolo": {"num_threads": threads}})
     out = {}
     with KeypointDetector(conf) as kd:
         for cam in CAMERAS:

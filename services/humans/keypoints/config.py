@@ -11,6 +11,7 @@ from pydantic import Field, field_validator
 
 from services.humans.keypoints.laterality import LateralityConfig
 from services.persons.detector import DetectorConfig
+from services.persons.segmentation import SegmentationConfig
 from services.persons.yolo_detector import YoloDetectorConfig
 from shared.stage_contract import StrictModel
 
@@ -103,6 +104,11 @@ class KeypointsConfig(StrictModel):
     # found reuses the whole-frame run of `blazepose_boxes` for its first pass. Counted in DetectionTiming.
     peel_passes: int = Field(2, ge=0)
     peel_min_similarity: float = Field(0.5, ge=0.0, le=1.0)  # whole-frame vs own-crop keypoints of a peeled person
+    # A person is kept only where at least this share of its seen joints lie on the selfie-segmentation person
+    # mask of its box (`segmentation`, one ~8 ms run per person): figures in a busy wall texture that BlazePose takes
+    # for people are often not segmented as people. 0: not checked.
+    min_mask_share: float = Field(0.0, ge=0.0, le=1.0)
+    segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
 
     @property

@@ -20,7 +20,8 @@ from pydantic import BaseModel
 from services.humans.keypoints.config import KeypointsConfig
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
 from services.humans.keypoints.crops import NEUTRAL_GREY
-from services.persons.segmentation import fill_box
+from services.persons.detector import PersonBox
+from services.persons.segmentation import BoxSegment, PersonSegmenter, fill_box
 from services.humans.keypoints.laterality import TrackMemory, fix_laterality
 from services.humans.keypoints.io import parse_coco, parse_openpose, rescaled
 from services.humans.reid import keypoint_similarity
@@ -170,9 +171,10 @@ class KeypointDetector:
     each detection with the previous frame's (laterality.py). Call `new_sequence()` between videos."""
 
     def __init__(self, conf: KeypointsConfig, timing: DetectionTiming | None = None,
-                 detector: BoxDetector | None = None, pose: BlazePoseEstimator | None = None) -> None:
-        """`detector` and `pose` default to the person detector `conf.box_detector` names and BlazePose built
-        from `conf`."""
+                 detector: BoxDetector | None = None, pose: BlazePoseEstimator | None = None,
+                 segmenter: PersonSegmenter | None = None) -> None:
+        """`detector`, `pose` and `segmenter` default to the person detector `conf.box_detector` names, BlazePose
+        and (where `conf.min_mask_share` asks) selfie segmentation, built from `conf`."""
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
 
         self.conf = conf
@@ -181,6 +183,11 @@ class KeypointDetector:
             low = min(low, conf.candidate_score_threshold)
         self.detector = detector or _box_detector(conf, low)
         self.pose = pose or BlazePoseEstimator(conf.blazepose)
+        self.segmenter = segmenter
+        if segmenter is None and conf.min_mask_share > 0:
+            from services.persons.segmentation import PersonSegmenter
+
+            self.segmenter = PersonSegmenter(conf.segmentation)
         self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
         self._track = TrackMemory(conf.laterality.max_gap)
 
@@ -192,6 +199,8 @@ class KeypointDetector:
 
     def close(self) -> None:
         self.pose.close()
+        if self.segmenter is not None:
+            self.segmenter.close()
 
     def new_sequence(self) -> None:
         self._track = TrackMemory(self.conf.laterality.max_gap)
@@ -238,6 +247,7 @@ class KeypointDetector:
         frame = _confirm_candidates(frame, found.n_confident, n_detector, self.conf.candidate_min_score)
         frame = dedupe(frame)
         frame = self._peel(rgb, frame, len(boxes), found.whole)
+        frame = self._on_person_masks(rgb, frame)
         frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
         self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
@@ -246,6 +256,22 @@ class KeypointDetector:
         self.timing.detector_boxes += n_detector
         self.timing.blazepose_boxes += len(boxes) - n_detector
         return frame
+
+    def _on_person_masks(self, rgb: np.ndarray, frame: KeypointFrame) -> KeypointFrame:
+        """The people whose joints lie on a person mask (`conf.min_mask_share`); the others skipped with the share."""
+        if self.segmenter is None or self.conf.min_mask_share <= 0 or not frame.people:
+            return frame
+        kept, skipped = [], list(frame.skipped)
+        for p in frame.people:
+            segments = self.segmenter.segment(rgb, [PersonBox(x0=p.box.x0, y0=p.box.y0, x1=p.box.x1, y1=p.box.y1, score=1.0)])
+            share = mask_share(p, segments[0], self.conf.segmentation.threshold) if segments else 0.0
+            if share >= self.conf.min_mask_share:
+                kept.append(p)
+            else:
+                skipped.append(SkippedDetection(image=frame.image, index=p.index,
+                                                reason=f"only {100 * share:.0f}% of the keypoints on a person mask"))
+        skipped.sort(key=lambda s: s.index)
+        return frame.model_copy(update={"people": kept, "skipped": skipped})
 
     def _peel(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int,
               whole: list[PersonKeypoints] | None = None) -> KeypointFrame:
@@ -281,6 +307,19 @@ class KeypointDetector:
             people.append(again)
             self.timing.peel_people += 1
         return frame.model_copy(update={"people": people})
+
+
+def mask_share(person: PersonKeypoints, segment: BoxSegment, threshold: float) -> float:
+    """The share of the person's seen joints lying on the segment's person mask (joints outside its window: off)."""
+    seen = person.xy()[person.conf() > 0]
+    if not len(seen):
+        return 0.0
+    x0, y0, x1, y1 = segment.window
+    col, row = np.floor(seen[:, 0]).astype(int) - x0, np.floor(seen[:, 1]).astype(int) - y0
+    inside = (col >= 0) & (col < x1 - x0) & (row >= 0) & (row < y1 - y0)
+    on = np.zeros(len(seen), bool)
+    on[inside] = segment.soft[row[inside], col[inside]] >= threshold
+    return float(on.mean())
 
 
 def _box_detector(conf: KeypointsConfig, score_threshold: float) -> BoxDetector:
