@@ -92,6 +92,7 @@ def run(args: argparse.Namespace) -> dict:
         "detector": KeypointsConfig(blazepose_boxes=False),
         "detector+blazepose": KeypointsConfig(),  # the stage default: whole-frame landmarks for the added box
         "detector+blazepose, crop": KeypointsConfig(blazepose_box_keypoints="crop"),
+        "YOLOv8 boxes (opt-in)": KeypointsConfig(box_detector="yolov8"),
         # The front end before masked crops, crop retries, candidate boxes, peel passes and the left/right
         # check: the same boxes and BlazePose, for the side-by-side time ratio.
         "before (one plain crop)": KeypointsConfig(
@@ -104,7 +105,8 @@ def run(args: argparse.Namespace) -> dict:
     frames = pose2sim_frames(args.frames) if POSE2SIM_TRIAL.is_dir() else []
     panoptic = sorted(PANOPTIC.glob("*/*.jpg")) if PANOPTIC.is_dir() else []
     for name, conf in sources.items():
-        conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": args.threads})})
+        conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": args.threads}),
+                                       "yolo": conf.yolo.model_copy(update={"num_threads": args.threads})})
         with KeypointDetector(conf) as kd:
             kd.detect(frames[0][1] if frames else np.zeros((64, 64, 3), np.uint8), "warm-up")
             kd.timing = DetectionTiming()
