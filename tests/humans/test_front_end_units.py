@@ -177,7 +177,7 @@ def _keypoint_detector(boxes: _Boxes, answer, **settings):
     from services.humans.keypoints.sources import KeypointDetector
     from tests.humans.fake_pose import FakePoseGraph
 
-    conf = KeypointsConfig.model_validate(settings)
+    conf = KeypointsConfig.model_validate({"min_mask_share": 0.0, **settings})  # no segmentation model here
     graph = FakePoseGraph(answer)
     return KeypointDetector(conf, detector=boxes, pose=BlazePoseEstimator(conf.blazepose, graph=graph)), graph
 

@@ -18,7 +18,7 @@ def test_the_box_detector_is_chosen_by_name_and_its_own_threshold_splits_confide
 
     assert KeypointsConfig().box_detector == "ssdlite"  # the default: the MIT-licensed SSDLite graph
     for name, kind, confident in (("ssdlite", PersonDetector, 0.5), ("yolov8", YoloPersonDetector, 0.25)):
-        conf = KeypointsConfig(box_detector=name)
+        conf = KeypointsConfig(box_detector=name, min_mask_share=0.0)
         assert conf.box_score_threshold == confident
         kd = KeypointDetector(conf, pose=BlazePoseEstimator(conf.blazepose, graph=FakePoseGraph(lambda *a: None)))
         assert isinstance(kd.detector, kind)  # built lazily: no model is loaded here
@@ -67,8 +67,9 @@ def test_a_person_whose_joints_are_off_the_person_mask_is_skipped_with_the_share
         assert len(frame.people) == int(kept) and segmenter.calls == 1
         if not kept:
             assert "of the keypoints on a person mask" in frame.skipped[0].reason
-    # Off by default: no segmentation is run.
-    conf = KeypointsConfig(blazepose_boxes=False, peel_passes=0)
+    # 0 turns the check off: no segmentation is run (on by default, at 0.5).
+    assert KeypointsConfig().min_mask_share == 0.5
+    conf = KeypointsConfig(min_mask_share=0.0, blazepose_boxes=False, peel_passes=0)
     kd = KeypointDetector(conf, detector=_Boxes(box),
                           pose=BlazePoseEstimator(conf.blazepose, graph=FakePoseGraph(lambda *a: landmarks(body))))
     assert kd.segmenter is None and len(kd.detect(position_frame(160, 240), "figure").people) == 1

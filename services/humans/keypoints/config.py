@@ -106,8 +106,10 @@ class KeypointsConfig(StrictModel):
     peel_min_similarity: float = Field(0.5, ge=0.0, le=1.0)  # whole-frame vs own-crop keypoints of a peeled person
     # A person is kept only where at least this share of its seen joints lie on the selfie-segmentation person
     # mask of its box (`segmentation`, one ~8 ms run per person): figures in a busy wall texture that BlazePose takes
-    # for people are often not segmented as people. 0: not checked.
-    min_mask_share: float = Field(0.0, ge=0.0, le=1.0)
+    # for people are often not segmented as people. 0: not checked. 0.5 removed 3 of 9 false people on the default
+    # demo (chosen there: its true people had >= 0.62), 1 of 5 on a seed-11 episode, 1 unlabelled detection on
+    # panoptic_5view, no true person on any of them nor on pose2sim (bench/sitcom/detection.py, bench/humans/).
+    min_mask_share: float = Field(0.5, ge=0.0, le=1.0)
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
 
