@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> dict:
         "detector+blazepose": KeypointsConfig(),  # the stage default: whole-frame landmarks for the added box
         "detector+blazepose, crop": KeypointsConfig(blazepose_box_keypoints="crop"),
         "YOLOv8 boxes (opt-in)": KeypointsConfig(box_detector="yolov8"),
-        "joints on a person mask": KeypointsConfig(min_mask_share=0.5),
+        "no person-mask check": KeypointsConfig(min_mask_share=0.0),
         # The front end before masked crops, crop retries, candidate boxes, peel passes and the left/right
         # check: the same boxes and BlazePose, for the side-by-side time ratio.
         "before (one plain crop)": KeypointsConfig(

@@ -41,7 +41,7 @@ from shared.store.local import LocalStore  # noqa: E402
 ROWS: dict[str, dict] = {
     "defaults": {},
     "no whole-frame or peel passes": {"blazepose_boxes": False, "peel_passes": 0},
-    "joints on a person mask": {"min_mask_share": 0.5},
+    "no person-mask check": {"min_mask_share": 0.0},
     "YOLOv8 boxes (opt-in)": {"box_detector": "yolov8"},
     "YOLOv8 no whole-frame or peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0},
     "YOLOv8 + landmark model alone": {"box_detector": "yolov8", "blazepose": {"landmark_margins": [0.125, 0.5]}},
