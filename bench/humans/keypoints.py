@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> dict:
         # The front end before masked crops, crop retries, candidate boxes, peel passes and the left/right
         # check: the same boxes and BlazePose, for the side-by-side time ratio.
         "before (one plain crop)": KeypointsConfig(
-            candidate_score_threshold=None, peel_passes=0, laterality={"track": False, "facing": False},
+            candidate_score_threshold=None, peel_passes=0, min_mask_share=0.0, laterality={"track": False, "facing": False},
             blazepose={"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0, "min_inside_share": 0.0}),
     }
     if args.sources:

@@ -62,7 +62,7 @@ ROWS = {
     "YOLOv8 + landmark model alone": {"box_detector": "yolov8", "blazepose": {"landmark_margins": [0.125, 0.5]}},
     "YOLOv8 + landmark alone no peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0,
                                         "blazepose": {"landmark_margins": [0.125, 0.5]}},
-    "before (plain crops)": {"candidate_score_threshold": None, "peel_passes": 0, "laterality": {"track": False, "facing": False},
+    "before (plain crops)": {"candidate_score_threshold": None, "peel_passes": 0, "min_mask_share": 0.0, "laterality": {"track": False, "facing": False},
                              "blazepose": {"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0,
                                            "min_inside_share": 0.0}},
 }
