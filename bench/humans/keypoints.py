@@ -92,17 +92,22 @@ def run(args: argparse.Namespace) -> dict:
         "detector": KeypointsConfig(blazepose_boxes=False),
         "detector+blazepose": KeypointsConfig(),  # the stage default: whole-frame landmarks for the added box
         "detector+blazepose, crop": KeypointsConfig(blazepose_box_keypoints="crop"),
+        "YOLOv8 boxes (opt-in)": KeypointsConfig(box_detector="yolov8"),
+        "no person-mask check": KeypointsConfig(min_mask_share=0.0),
         # The front end before masked crops, crop retries, candidate boxes, peel passes and the left/right
         # check: the same boxes and BlazePose, for the side-by-side time ratio.
         "before (one plain crop)": KeypointsConfig(
-            candidate_score_threshold=None, peel_passes=0, laterality={"track": False, "facing": False},
+            candidate_score_threshold=None, peel_passes=0, min_mask_share=0.0, laterality={"track": False, "facing": False},
             blazepose={"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0, "min_inside_share": 0.0}),
     }
+    if args.sources:
+        sources = {name: sources[name] for name in args.sources.split(",")}
     result: dict = {"pose2sim": {}, "panoptic": {}, "six_people": {}}
     frames = pose2sim_frames(args.frames) if POSE2SIM_TRIAL.is_dir() else []
     panoptic = sorted(PANOPTIC.glob("*/*.jpg")) if PANOPTIC.is_dir() else []
     for name, conf in sources.items():
-        conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": args.threads})})
+        conf = conf.model_copy(update={"detector": conf.detector.model_copy(update={"num_threads": args.threads}),
+                                       "yolo": conf.yolo.model_copy(update={"num_threads": args.threads})})
         with KeypointDetector(conf) as kd:
             kd.detect(frames[0][1] if frames else np.zeros((64, 64, 3), np.uint8), "warm-up")
             kd.timing = DetectionTiming()
@@ -159,6 +164,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=5, help="instants per pose2sim camera")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sources", default=None, help="comma-separated box sources to run (default: all)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     result = run(args)
