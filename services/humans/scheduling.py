@@ -13,9 +13,9 @@ import numpy as np
 import torch
 
 from services.humans.body.interface import BodyModel, BodyParams
-from services.humans.body.so3 import rotmat_to_rotvec, rotvec_to_rotmat
 from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
+from services.humans.fit.init import rigidly_moved
 from services.humans.fit.monocular import fit_monocular
 from services.humans.fit.structure import StructureTerm
 from services.humans.fit.support import SupportSurfaces
@@ -107,19 +107,6 @@ def _fit_batch(model: BodyModel, conf: HumansStageConfig, items: list[MonocularT
         out.append(FittedDetection(_one(f.params, n), f.joints[n], float(f.height_m[n]), float(f.reproj_px[n]), float(f.reproj_norm[n]),
                         "monocular", shape_from, gap, flipped))
     return out
-
-
-def rigidly_moved(model: BodyModel, params: BodyParams, R: np.ndarray, t: np.ndarray) -> BodyParams:
-    """The same bodies moved by x -> R x + t: the orientation turned by R, the translation set so the joints land
-    where the moved joints of `params` are (whatever pivot the model rotates its root about)."""
-    dtype = params.orient.dtype
-    Rt, tt = torch.as_tensor(R, dtype=dtype), torch.as_tensor(t, dtype=dtype)
-    orient = rotmat_to_rotvec(Rt @ rotvec_to_rotmat(params.orient))
-    moved = BodyParams(params.pose, orient, params.transl @ Rt.T + tt, params.shape)
-    with torch.no_grad():
-        want = (model(params.to(model.dtype)).joints.to(dtype) @ Rt.T + tt).mean(1)
-        got = model(moved.to(model.dtype)).joints.to(dtype).mean(1)
-    return BodyParams(params.pose, orient, moved.transl + want - got, params.shape)
 
 
 Carry = Callable[[BodyParams, int, int], BodyParams]

@@ -224,3 +224,57 @@ def test_a_seat_is_a_top_at_seat_height():
         if got is not None:
             assert np.linalg.norm(got - hips) < 0.25
         assert s.seat_point(cam.center, hips - cam.center, 0.11, heights=(0.25, 1.0)) is not None
+
+
+def test_level_cameras_give_gravity_whatever_their_pitch():
+    """Cameras pitched 10-25 deg down, looking from three directions: their mean image-up tilts by the mean
+    pitch, the level-camera up does not; one viewing direction leaves it open (None)."""
+    cams = [look_at([3.5 * np.sin(a), -3.5 * np.cos(a), h], [0.0, 0.0, 0.4]) for a, h in ((-0.6, 1.6), (0.0, 2.0), (0.7, 1.4))]
+    mean_up = -np.mean([c.R[1] for c in cams], axis=0)
+    assert np.degrees(np.arccos(mean_up @ [0, 0, 1] / np.linalg.norm(mean_up))) > 8
+    up = supports.cameras_up(cams)
+    assert np.degrees(np.arccos(np.clip(up @ [0, 0, 1], -1, 1))) < 0.01
+    assert supports.level_cameras_up(cams[1:2] * 3) is None
+
+
+def test_density_floor_under_fog_is_the_floor():
+    """A NeRF floor with fog on parts of it (matter up to 25 cm above the floor) and a pitched camera rig: the floor
+    is level and at its true height, not tilted through the fog nor raised to its median."""
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.09)
+    centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
+    world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
+    sigma = np.zeros(grid.sigma.shape, np.float32)
+    sigma[world[..., 2] <= 0.0] = 500.0
+    rng = np.random.default_rng(1)
+    fog_top = np.where(rng.random(world.shape[:2]) < 0.8, rng.uniform(0.0, 0.25, world.shape[:2]), -1.0)
+    fog_top += 0.08 * (world[..., 0, 1] + 2.0) / 4.0  # thicker towards the back: a tilted plane fits it best
+    sigma[world[..., 2] <= fog_top[..., None]] = 500.0
+    grid = DensityGrid.create(sigma, grid.world_to_grid)
+    cams = [look_at([3.0 * np.sin(a), -3.5 * np.cos(a), 1.5], [0.0, 0.5, 0.3]) for a in (-0.7, 0.0, 0.6)]
+    s = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(), cams)
+    assert s is not None and s.up @ [0, 0, 1] > np.cos(np.radians(0.1))
+    assert abs(s.floor) < 0.05
+    median = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(floor_quantile=0.5), cams)
+    assert median is not None and median.floor > 0.06  # the fog's median: what a floor through the layer gets
+
+
+
+def test_a_fit_that_missed_its_facing_is_not_mirrored(body):
+    """Labels right, the first fit started facing away (as a heading search on the rest pose can): the mirrored
+    labelling, fitted from there, wins over it without any swap. Fitted again from the mirrored fit turned round,
+    the labels as they are win back, and the body faces the camera."""
+    from services.humans.fit.init import rigidly_moved
+
+    truth, _ = _standing(body, seed=5, height_slider=0.5)
+    truth.orient[:, 2] = 0.3
+    joints = body(truth).joints.double().numpy()[0]
+    cam = look_at([0.4, -4.5, 1.5], [0.0, 0.0, 0.9])
+    person = person_from_joints(cam, joints)
+    pivot = joints[list(skeleton.HIPS)].mean(0)
+    R = np.diag([-1.0, -1.0, 1.0])  # turned round about the vertical
+    away = rigidly_moved(body, truth, R, pivot - R @ pivot)
+    cfg = MonocularConfig(use_structure=False)
+    unchecked = fit_monocular(body, [cam], [person], truth.shape, cfg.model_copy(update={"flip_turned_check": False}), init=away)
+    checked = fit_monocular(body, [cam], [person], truth.shape, cfg, init=away)
+    assert bool(unchecked.flipped[0]) and metrics.mpjpe(unchecked.joints[0], joints) > 0.15
+    assert not bool(checked.flipped[0]) and metrics.mpjpe(checked.joints[0], joints) < 0.1

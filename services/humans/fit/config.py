@@ -89,6 +89,10 @@ class SupportConfig(StrictModel):
     hide_feet: bool = True
     hide_opacity: float = Field(0.5, gt=0.0, lt=1.0)
     hide_margin_m: float = Field(0.15, ge=0.0)
+    # With level cameras (support.level_cameras_up) the density grid's floor is normal to gravity, at this quantile
+    # of its densest layer of tops (support._level_floor: fog lies on a floor, never under it).
+    level_floor: bool = True
+    floor_quantile: float = Field(0.1, ge=0.0, le=0.5)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]
@@ -223,6 +227,10 @@ class MonocularConfig(StrictModel):
     flip_margin: float = Field(0.25, ge=0.0, lt=1.0)  # the mirrored fit's normalised error must be this much lower
     flip_facing_ratio: float = Field(0.35, ge=0.0)
     flip_cost: float = Field(0.06, ge=0.0)
+    # Where the mirrored labelling wins, the labelling as it is is fitted again from the mirrored fit turned round
+    # and the mirror kept only if it still wins by flip_margin: a first fit that missed its facing makes the mirror
+    # win without any swap (generated episode: every mirrored monocular fit, 8 of 8, faced over 45 deg off).
+    flip_turned_check: bool = True
 
     @field_validator("fit", mode="before")
     @classmethod

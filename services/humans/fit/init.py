@@ -11,8 +11,8 @@ import numpy as np
 import torch
 
 from services.humans import skeleton
-from services.humans.body.interface import BodyModel
-from services.humans.body.so3 import rotvec_to_rotmat
+from services.humans.body.interface import BodyModel, BodyParams
+from services.humans.body.so3 import rotmat_to_rotvec, rotvec_to_rotmat
 from services.humans.cameras import Camera
 from services.humans.fit.config import FitConfig, FitStage
 from services.humans.fit.problem import SINGLE, Problem
@@ -272,3 +272,16 @@ def heading_candidates(
     res = fit(model, prob, config.model_copy(update={"stages": (FitStage(iters=iters, free=("root",)),)}))
     orient_out = rotvec_to_rotmat(res.params.orient).double().numpy().reshape(n, H, 3, 3)
     return orient_out, res.params.transl.double().numpy().reshape(n, H, 3), res.energy.double().numpy().reshape(n, H)
+
+
+def rigidly_moved(model: BodyModel, params: BodyParams, R: np.ndarray, t: np.ndarray) -> BodyParams:
+    """The same bodies moved by x -> R x + t: the orientation turned by R, the translation set so the joints land
+    where the moved joints of `params` are (whatever pivot the model rotates its root about)."""
+    dtype = params.orient.dtype
+    Rt, tt = torch.as_tensor(R, dtype=dtype), torch.as_tensor(t, dtype=dtype)
+    orient = rotmat_to_rotvec(Rt @ rotvec_to_rotmat(params.orient))
+    moved = BodyParams(params.pose, orient, params.transl @ Rt.T + tt, params.shape)
+    with torch.no_grad():
+        want = (model(params.to(model.dtype)).joints.to(dtype) @ Rt.T + tt).mean(1)
+        got = model(moved.to(model.dtype)).joints.to(dtype).mean(1)
+    return BodyParams(params.pose, orient, moved.transl + want - got, params.shape)

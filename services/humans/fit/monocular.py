@@ -22,8 +22,8 @@ from typing import Literal, Sequence
 import numpy as np
 import torch
 
-from services.humans.fit.init import (HIPS, best_heading, contact_flags, heading_candidates, seat_clearance, is_seated,
-                                      sole_clearance)
+from services.humans.fit.init import (HIPS, best_heading, contact_flags, heading_candidates, is_seated, rigidly_moved,
+                                      seat_clearance, sole_clearance)
 from services.humans.fit.labelling import face_seen, mirror, side_view
 from services.humans.fit.config import FitStage, MonocularConfig
 from services.humans.fit.problem import SINGLE, Problem
@@ -98,9 +98,35 @@ def fit_monocular(
     # By the data term alone, by a margin: the total energy also holds the pose prior, which can favour
     # the mirrored body turned round over a true but bent pose (synthetic stage scene: 1.9 px vs 1.5 px).
     better = second.reproj_norm < (1.0 - cfg.flip_margin) * first.reproj_norm[todo]
-    pick[todo[better]] = len(people) + np.flatnonzero(better)
     second.flipped = np.ones(len(todo), bool)
-    return _select(_concat(first, second), pick, first.seconds + second.seconds)
+    merged, seconds = _concat(first, second), first.seconds + second.seconds
+    won = todo[better]
+    if len(won) and cfg.flip_turned_check:
+        # The mirrored labelling wins where the labels are swapped, but also where the first fit missed its facing
+        # (a heading search on the rest pose): then the labels as they are, fitted from the mirrored fit's facing
+        # turned round, fit as well. Keep the mirror only where it still wins by the margin.
+        starts = BodyParams.cat([_turned_round(model, second.params.index([k]), second.joints[k], cameras[i], cfg.use_camera)
+                                 for k, i in zip(np.flatnonzero(better), won)])
+        third = _fit_labelling(model, [cameras[i] for i in won], [people[i] for i in won],
+                               None if shapes is None else shapes[won], cfg, structure, starts, support, clear)
+        as_is = np.minimum(first.reproj_norm[won], third.reproj_norm)
+        still = second.reproj_norm[better] < (1.0 - cfg.flip_margin) * as_is
+        regained = ~still & (third.reproj_norm < first.reproj_norm[won])
+        pick[won[still]] = len(people) + np.flatnonzero(better)[still]
+        pick[won[regained]] = len(people) + len(todo) + np.flatnonzero(regained)
+        return _select(_concat(merged, third), pick, seconds + third.seconds)
+    pick[won] = len(people) + np.flatnonzero(better)
+    return _select(merged, pick, seconds)
+
+
+def _turned_round(model: BodyModel, params: BodyParams, joints: np.ndarray, camera: Camera, world: bool) -> BodyParams:
+    """One fitted body (batch 1, joints [23,3]) turned 180 deg about the vertical through its hips: the camera's
+    image up (world), or -y of the camera frame."""
+    up = -camera.R[1] if world else np.array([0.0, -1.0, 0.0])
+    up = up / np.linalg.norm(up)
+    R = 2.0 * np.outer(up, up) - np.eye(3)
+    pivot = joints[list(HIPS)].mean(0)
+    return rigidly_moved(model, params, R, pivot - R @ pivot)
 
 
 def _fit_labelling(

@@ -32,11 +32,30 @@ from shared.geometry.conventions import floor_axes
 from shared.geometry.density_grid import DensityGrid, trilinear
 
 
+def level_cameras_up(cameras: Sequence[Camera], min_spread: float = 0.2) -> np.ndarray | None:
+    """Gravity's up from cameras kept level (no roll), as film cameras are: each one's x axis (image right) is
+    horizontal however it pitches, so up is the direction most perpendicular to all of them (least squares), signed
+    by their image up. None where the x axes do not span the horizontal (their second singular value per camera is
+    under `min_spread`, about 12 deg of yaw between the cameras at 0.2): one viewing direction leaves its pitch open,
+    and a roll error grows by about 1 / spread."""
+    if not cameras:
+        return None
+    x_axes = np.stack([c.R[0] for c in cameras])
+    _, sv, vt = np.linalg.svd(x_axes, full_matrices=False)
+    if len(sv) < 2 or sv[1] / np.sqrt(len(cameras)) < min_spread:
+        return None
+    up = vt[-1]
+    return up if up @ -np.mean([c.R[1] for c in cameras], axis=0) > 0 else -up
+
+
 def cameras_up(cameras: Sequence[Camera]) -> np.ndarray:
-    """Gravity's up in world coordinates from the cameras: the mean of their image-up axes (−y of an
-    OpenCV camera), which a film camera keeps roughly level."""
+    """Gravity's up in world coordinates from the cameras: `level_cameras_up` where their directions differ, else
+    the mean of their image-up axes (−y of an OpenCV camera), which tilts from gravity by their mean pitch."""
     if not cameras:
         raise InputError("the up direction needs at least one camera")
+    level = level_cameras_up(cameras)
+    if level is not None:
+        return level
     up = -np.mean([c.R[1] for c in cameras], axis=0)
     norm = np.linalg.norm(up)
     if norm < 1e-6:
@@ -194,19 +213,48 @@ def _tops(grid: DensityGrid, solid: np.ndarray, up: np.ndarray, cfg: SupportConf
     return world[top] + half * up, h[top] + half, ij[top], origin
 
 
+def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: float, below: float | None
+                 ) -> float | None:
+    """The floor's height along a trusted gravity `up` from the tops [N,3] of the grid's matter: the band of two
+    voxels (at least `floor_bin_m`) under the cameras holding the most tops (at least `floor_min_fraction`), and
+    its `floor_quantile`: fog over a floor (a NeRF's, where few views constrain it) can only add matter above it,
+    so the floor is the band's lower envelope, a low quantile of its tops rather than their median. None: no band."""
+    h = tops @ up
+    keep = np.ones(len(h), bool) if below is None else h < below
+    if keep.sum() < cfg.min_points:
+        return None
+    band = max(2.0 * voxel_m, cfg.floor_bin_m)
+    hs = np.sort(h[keep])
+    counts = np.searchsorted(hs, hs + band) - np.arange(len(hs))  # tops in [h, h + band)
+    best = int(counts.argmax())
+    if counts[best] < np.ceil(cfg.floor_min_fraction * len(h)):
+        return None
+    layer = hs[(hs >= hs[best] - voxel_m) & (hs < hs[best] + band)]
+    return float(np.quantile(layer, cfg.floor_quantile))
+
+
 def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None = None,
                  cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
     """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
     opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
-    it. The floor is the plane through most tops (`floor_plane`, under the cameras); the tops higher
-    than `min_raise_m` above it are raised supports, kept per horizontal cell."""
+    it. With level cameras (`level_cameras_up`) gravity is the floor's normal and its height the densest layer of
+    tops under the cameras (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
+    the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
+    the cameras). The tops higher than `min_raise_m` above it are raised supports, kept per horizontal cell."""
     cfg = config or SupportConfig()
     up = np.asarray(up, float) / np.linalg.norm(up)
     opacity = 1.0 - np.exp(-np.maximum(grid.sigma.astype(np.float64), 0.0) * cfg.step_m)
     solid = np.argwhere(opacity > cfg.occupied_opacity).astype(float)
     if len(solid) < cfg.min_points:
         return None
-    floor = from_points(_tops(grid, solid, up, cfg)[0], up, cfg, cameras)
+    level = level_cameras_up(cameras) if cfg.level_floor else None
+    if level is not None:
+        below = min(float(c.center @ level) for c in cameras)
+        voxel = float(np.abs(grid.grid_to_world[:3, :3].T @ level).max())
+        height = _level_floor(_tops(grid, solid, level, cfg)[0], level, cfg, voxel, below)
+        floor = None if height is None else SupportSurfaces(level, height, cfg.tolerance_m, source="points")
+    else:
+        floor = from_points(_tops(grid, solid, up, cfg)[0], up, cfg, cameras)
     if floor is None:
         return None
     _, top_h, top_ij, origin = _tops(grid, solid, floor.up, cfg)
