@@ -199,7 +199,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
     work = args.work_dir or Path(tempfile.mkdtemp(prefix="nerf_bench_"))
     work.mkdir(parents=True, exist_ok=True)
     if not args.resume:
@@ -208,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.own_sfm is not None:
         args.cameras, args.images, args.points = own_sfm_cameras(args.own_sfm)
+    # After our SfM stage: MediaPipe graphs built while denormals are flushed fail in XNNPack (its person masker
+    # died so here before); train() sets the flag for training itself, this keeps the rest of the bench as it was.
+    torch.set_flush_denormal(True)
     if args.cameras_from_transforms is not None:
         cameras, image_dir, box = cameras_from_transforms(
             args.cameras_from_transforms, args.downscale, work, not args.no_undistort

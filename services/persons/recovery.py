@@ -4,13 +4,41 @@ caller's per-frame warning instead of taking the stage down."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Generic, TypeVar
+
+import numpy as np
 
 from shared.errors import InputError
 
 M = TypeVar("M")
 R = TypeVar("R")
+
+
+def flushing_denormals() -> bool:
+    """Whether this thread's CPU treats denormal floats as zero (x86 DAZ, set with flush-to-zero by
+    torch.set_flush_denormal(True)): a denormal times one is then zero."""
+    tiny = np.array([1e-40], np.float32)
+    return bool((tiny * np.float32(1.0))[0] == 0.0)
+
+
+@contextmanager
+def denormals_kept() -> Iterator[None]:
+    """Build a MediaPipe graph with denormals kept. A graph built while this thread flushes them (torch's flag, left
+    on by code that trains with it) fails for good: its threads inherit the builder's float mode, and in them
+    XNNPack's setup fails ("XNNPack delegate failed to reshape runtime", the node "failed to prepare"); a graph
+    built with them kept runs whatever the mode later. Only torch's flag can be undone here, and it is restored."""
+    torch = sys.modules.get("torch")  # nothing else sets it in this product; never imported for this
+    if torch is None or not flushing_denormals():
+        yield
+        return
+    torch.set_flush_denormal(False)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(True)
 
 
 class ModelFailure(RuntimeError):

@@ -51,7 +51,10 @@ class PersonSegmenter:
         if self._model is None:
             from mediapipe.python.solutions import selfie_segmentation  # slow import: only when used
 
-            self._model = selfie_segmentation.SelfieSegmentation(model_selection=self.config.model_selection)
+            from services.persons.recovery import denormals_kept
+
+            with denormals_kept():  # built in a thread flushing denormals, the graph would never run
+                self._model = selfie_segmentation.SelfieSegmentation(model_selection=self.config.model_selection)
         return self._model
 
     def close(self) -> None:

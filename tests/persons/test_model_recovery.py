@@ -114,3 +114,55 @@ def test_the_humans_stage_keypoints_go_on_when_the_keypoint_model_fails(tmp_path
     assert sorted(found) == ["a.png", "b.png", "c.png"]
     assert any("b.png" in w and "retried on a fresh instance" in w for w in ctx.warnings), ctx.warnings
     assert any("c.png" in w and "failed twice" in w and "no people there" in w for w in ctx.warnings), ctx.warnings
+
+
+def in_a_thread_flushing_denormals(fn):
+    """Run `fn` in a fresh thread with torch.set_flush_denormal(True), as NeRF training and bench/nerf/fox.py set
+    it (the CPU's FTZ/DAZ flags are per thread: the test's own thread is left as it was). Returns what fn gave."""
+    import threading
+
+    torch = pytest.importorskip("torch")
+    out: dict = {}
+
+    def run() -> None:
+        assert torch.set_flush_denormal(True), "this CPU cannot flush denormals"
+        try:
+            out["value"] = fn()
+        except Exception as exc:  # noqa: BLE001 - handed back to the test
+            out["error"] = exc
+        finally:
+            torch.set_flush_denormal(False)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join(timeout=120)
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def test_the_person_segmenter_runs_in_a_thread_that_flushes_denormals():
+    """The cause of MediaPipe's XNNPack "failed to reshape runtime" (bench/nerf/fox.py --own-sfm): a selfie
+    segmentation graph built while torch's flush-denormal flag is on fails on every call, on a fresh instance as
+    well (reproduced here without denormals_kept). It is built with denormals kept, and then runs; the flag is
+    left as the caller had it."""
+    from services.persons.detector import PersonBox
+    from services.persons.recovery import flushing_denormals
+    from services.persons.segmentation import PersonSegmenter
+
+    rgb = np.zeros((240, 320, 3), np.uint8)
+    cv2.ellipse(rgb, (160, 120), (40, 100), 0, 0, 360, (200, 170, 150), -1)
+    box = PersonBox(x0=100, y0=10, x1=220, y1=230, score=0.9)
+
+    def segment() -> tuple[bool, list]:
+        with PersonSegmenter() as segmenter:
+            segments = segmenter.segment(rgb, [box])
+            return flushing_denormals(), segments
+
+    still_flushing, segments = in_a_thread_flushing_denormals(segment)
+    assert still_flushing and len(segments) == 1
+    x0, y0, x1, y1 = segments[0].window
+    assert segments[0].soft.shape == (y1 - y0, x1 - x0)
+    assert not flushing_denormals()
+    with PersonSegmenter() as segmenter:  # the same image in this thread: the same mask
+        np.testing.assert_allclose(segments[0].soft, segmenter.segment(rgb, [box])[0].soft, atol=1e-6)
