@@ -45,6 +45,10 @@ class EpisodeCreated(BaseModel):
     pipeline_job_id: str
     stage_job_ids: dict[Stage, str]
     created: bool = Field(description="false when an earlier request with the same Idempotency-Key made it")
+    dispatch: Literal["sent", "pending"] = Field(
+        "sent", description="sent: the first stage's task is in the queue. pending: the episode is stored (it will "
+                            "run: do not submit it again) but the broker refused its task; the workers' reaper "
+                            "sends it within about two lease TTLs (SITCOMS3D_LEASE_TTL_S, 30 s)")
 
 
 class EpisodeOut(EpisodeView):

@@ -123,28 +123,49 @@ def test_a_duplicate_upload_stores_nothing_and_a_failed_one_frees_its_key(client
     assert sorted(p.name for p in tenant_root.iterdir()) == [a.json()["episode_id"]]
 
 
-def test_a_retry_enqueues_the_first_stage_the_first_request_failed_to(client, tmp_path, monkeypatch):
-    from kombu.exceptions import OperationalError
+def test_an_episode_whose_first_send_the_broker_refuses_is_accepted_and_sent_by_the_reaper(settings, tmp_path):
+    """Review finding 6: the records are stored before the send, so a refused send must not answer an error (the
+    episode runs anyway; a client retrying without an Idempotency-Key would get two). It is a 202 saying the
+    dispatch is pending; the reaper sends the task; nothing is lost and nothing runs twice."""
+    import time
 
-    from services.api.services import episodes as episode_service
+    from services.worker.reaper import broker_lookup, resend_lost
+    from shared.jobs.queue import enqueue, make_celery
 
-    real_enqueue = episode_service.enqueue
-
-    def broker_down(app, job):
-        raise OperationalError("broker went away after the records were written")
-
+    refusing = settings.model_copy(update={"broker_url": "redis://127.0.0.1:1/0"})  # nothing listens there
     folder = make_folder(tmp_path)
-    h = {**ACME, "Idempotency-Key": "req-2"}
-    monkeypatch.setattr(episode_service, "enqueue", broker_down)
-    assert post_folder(client, folder, headers=h).status_code == 503
+    with TestClient(create_app(refusing)) as down:
+        r = post_folder(down, folder)
+        assert r.status_code == 202, r.text
+        body = r.json()
+        assert body["created"] and body["dispatch"] == "pending"
+        replay = post_folder(down, folder, headers={**ACME, "Idempotency-Key": "k-1"})  # a keyed one: the same
+        assert replay.status_code == 202 and replay.json()["dispatch"] == "pending"
+        again = post_folder(down, folder, headers={**ACME, "Idempotency-Key": "k-1"})
+        assert again.json()["episode_id"] == replay.json()["episode_id"] and not again.json()["created"]
     assert queued_task_ids() == []
-    monkeypatch.setattr(episode_service, "enqueue", real_enqueue)
-    retry = post_folder(client, folder, headers=h).json()
-    assert not retry["created"] and queued_task_ids() == [retry["stage_job_ids"]["ingest"]]
+    first = body["stage_job_ids"]["ingest"]
     repo = JobRepository.from_url(API_REDIS)
-    repo.mark_running(retry["stage_job_ids"]["ingest"])  # a worker took it: no further send
-    assert not post_folder(client, folder, headers=h).json()["created"]
-    assert queued_task_ids() == [retry["stage_job_ids"]["ingest"]]
+    assert repo.get_job(first).state == "queued" and first in repo.dispatched_before(time.time())
+
+    sent: list[str] = []
+    celery = make_celery(settings)
+
+    def send(job) -> None:
+        sent.append(job.id)
+        enqueue(celery, job)
+
+    reaper_settings = settings.model_copy(update={"lease_ttl_s": 2})
+    missing: dict[str, float] = {}
+    time.sleep(2.1)  # sent at least a lease TTL ago
+    assert resend_lost(repo, reaper_settings, send, broker_lookup(repo.r), missing).resent == []  # seen missing once
+    for job_id in missing:
+        missing[job_id] -= reaper_settings.lease_ttl_s  # ... and again a lease TTL later
+    report = resend_lost(repo, reaper_settings, send, broker_lookup(repo.r), missing)
+    assert first in report.resent and sorted(queued_task_ids()) == sorted(report.resent) == sorted(sent)
+    with TestClient(create_app(settings)) as up:  # the broker is back: a repeat of the keyed request sends nothing
+        assert post_folder(up, folder, headers={**ACME, "Idempotency-Key": "k-1"}).json()["dispatch"] == "sent"
+    assert len(queued_task_ids()) == len(set(sent)) + 1  # the keyed episode's unstarted first stage, once more
 
 
 def test_other_tenant_sees_nothing(client, tmp_path):

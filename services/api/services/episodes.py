@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path, PurePosixPath
+from typing import Literal
 
 import redis
 from pydantic import TypeAdapter, ValidationError
@@ -29,6 +31,8 @@ from shared.jobs.queue import enqueue, revoke
 from shared.jobs.repository import new_id
 from shared.paths import check_path_text
 from shared.store.base import PrefixedStore
+
+log = logging.getLogger(__name__)
 
 
 def resolve_allowed_folder(tenant: str, path: str, settings: Settings) -> Path:
@@ -138,13 +142,14 @@ def _replay(svc: AppServices, tenant: str, key: str, held: IdempotencyClaim, fin
     if stored is None or stored.tenant != tenant:
         raise Sitcoms3dError(f"the first request with Idempotency-Key {key!r} is still being processed: retry shortly",
                              ErrorCode.IDEMPOTENCY_CONFLICT)
-    # The first request may have failed between storing and enqueueing: send its first stage again while it has not
-    # started. A second task with the same id (enqueue uses the job's id) stands down on the job's lease or state.
+    # The first request's send may have failed: send its first stage again while it has not started. A second task
+    # with the same id (enqueue uses the job's id) stands down on the job's lease or state.
     first = svc.repo.get_job(stored.stage_job_ids[stored.stages[0]])
+    dispatch = "sent"
     if first.state == JobState.QUEUED and first.started_at is None and first.progress == 0.0:
-        enqueue(svc.celery, first)
+        dispatch = _send_first_stage(svc, first)
     return EpisodeCreated(episode_id=stored.id, pipeline_job_id=stored.pipeline_job_id,
-                          stage_job_ids=stored.stage_job_ids, created=False)
+                          stage_job_ids=stored.stage_job_ids, created=False, dispatch=dispatch)
 
 
 @contextmanager
@@ -162,21 +167,36 @@ def _idempotent(svc: AppServices, tenant: str, key: str | None, episode_id: str,
     try:
         yield None
     except BaseException:
-        # Kept once the episode is stored (the broker failed after it): a retry then re-sends its first stage.
+        # Kept if the episode was stored after all (its reply was lost): a retry then gets that episode.
         with suppress(redis.RedisError):
             if svc.repo.find_episode(episode_id) is None:
                 svc.repo.release_idempotency_key(tenant, key, claim)
         raise
 
 
+def _send_first_stage(svc: AppServices, job: JobRecord) -> Literal["sent", "pending"]:
+    """Send a stored episode's first stage. The records are durable and marked dispatched (create_episode), so a
+    refused send is not the request's failure: the reaper (resend_lost) sends the task once it sees it in no queue.
+    Answering an error here would be untrue, as the episode runs anyway, and a retry would make a second one."""
+    try:
+        enqueue(svc.celery, job)
+    except Exception as exc:  # noqa: BLE001 - whatever the broker raised, the stored job is sent later
+        log.warning("episode %s: its first task could not be sent (%s: %s); the reaper will send it",
+                    job.episode_id, type(exc).__name__, exc)
+        return "pending"
+    return "sent"
+
+
 def _register_and_start(svc: AppServices, episode: EpisodeRecord, jobs: list[JobRecord],
                         cameras: CamerasFile | None) -> EpisodeCreated:
+    """Store the episode (all or nothing: a failure here is a 503 and nothing was created), then send its first
+    stage (each stage enqueues the next when it succeeds)."""
     if cameras is not None:
         PrefixedStore(svc.store, episode.artifact_prefix()).put_json(keys.KNOWN_CAMERAS, cameras)
     svc.repo.create_episode(episode, jobs)
-    enqueue(svc.celery, jobs[1])  # the first stage; each stage enqueues the next when it succeeds
     return EpisodeCreated(episode_id=episode.id, pipeline_job_id=episode.pipeline_job_id,
-                          stage_job_ids=episode.stage_job_ids, created=True)
+                          stage_job_ids=episode.stage_job_ids, created=True,
+                          dispatch=_send_first_stage(svc, jobs[1]))
 
 
 def create_from_source(svc: AppServices, tenant: str, body: EpisodeCreate, idempotency_key: str | None
