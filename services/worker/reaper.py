@@ -4,13 +4,16 @@ jobs left `queued` whose task message is in no queue and held by no worker (the 
 was acknowledged and dropped), whose task it sends again, or fails with `attempts_exhausted` after
 `max_job_attempts` re-sends.
 
-Every worker process runs it in a background thread (`ReaperThread`, started by services.worker.celery_worker);
-several reapers at once are safe: each re-queue is one atomic transition, so a job is re-queued once.
+Every worker process runs it in a background thread (`ReaperThread`, started by services.worker.celery_worker), and
+one of them at a time has the turn (JobRepository.claim_reaper_turn, taken over when its holder stops renewing it):
+a pass reads every queued message, so N workers would read the queues N times. Were two to pass at once (a turn
+that lapsed during a long pass), it is still safe: each re-queue or re-send is one atomic claim, made once.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -18,7 +21,7 @@ from collections.abc import Callable
 import redis
 from pydantic import Field
 
-from services.worker.runner import Enqueue, finish_pipeline, give_up
+from services.worker.runner import Enqueue, finish_pipeline, give_up, worker_identity
 from services.worker.sweep import sweep
 from services.worker.webhooks import deliver_due
 from shared.config import Settings
@@ -54,10 +57,10 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
     running = repo.running_job_ids()
     for gone in set(orphaned_since) - set(running):
         del orphaned_since[gone]
+    jobs = repo.get_jobs(running)
     for job_id in running:
-        try:
-            job = repo.get_job(job_id)
-        except JobNotFound:
+        job = jobs.get(job_id)
+        if job is None:
             continue
         if job.state != JobState.RUNNING or repo.lease_holder(job_id) is not None:
             orphaned_since.pop(job_id, None)
@@ -93,10 +96,10 @@ def resend_lost(repo: JobRepository, settings: Settings, enqueue: Enqueue, in_br
     for gone in set(missing_since) - set(sent):
         del missing_since[gone]
     queued: list[JobRecord] = []
+    jobs = repo.get_jobs(list(sent))  # each record read once, in batches
     for job_id in sent:
-        try:
-            job = repo.get_job(job_id)
-        except JobNotFound:
+        job = jobs.get(job_id)
+        if job is None:
             repo.undispatch(job_id)
             continue
         if job.state != JobState.QUEUED:  # left the queue after the index was read
@@ -114,7 +117,10 @@ def resend_lost(repo: JobRepository, settings: Settings, enqueue: Enqueue, in_br
         if now - missing_since.setdefault(job.id, now) < settings.lease_ttl_s:
             continue
         del missing_since[job.id]
-        if repo.get_job(job.id).state != JobState.QUEUED:  # a worker took it since: its message was in flight
+        try:
+            if repo.get_job(job.id).state != JobState.QUEUED:  # a worker took it since: its message was in flight
+                continue
+        except JobNotFound:
             continue
         resends = repo.claim_resend(job.id, sent[job.id])
         if resends is None:  # another reaper did it
@@ -143,13 +149,15 @@ def resend_lost(repo: JobRepository, settings: Settings, enqueue: Enqueue, in_br
 
 
 class ReaperThread:
-    """Runs `reap`, `resend_lost` (given the broker lookup) and the due webhook deliveries every
-    `settings.reap_interval_s`, and the sweep of crash left-overs every `sweep_interval_s` (given the store), until
-    stopped; a failed pass (Redis down) is retried next time."""
+    """Every `settings.reap_interval_s` until stopped: `reap` and `resend_lost` (given the broker lookup) while this
+    reaper has the turn, the due webhook deliveries, and every `sweep_interval_s` the sweep of crash left-overs
+    (given the store); a failed pass (Redis down) is retried next time."""
 
     def __init__(self, repo: JobRepository, settings: Settings, enqueue: Enqueue, store: ObjectStore | None = None,
                  in_broker: BrokerLookup | None = None) -> None:
         self.repo, self.settings, self.enqueue, self.store, self.in_broker = repo, settings, enqueue, store, in_broker
+        self.owner = worker_identity()
+        self._turn_ttl_s = max(2, math.ceil(2 * settings.reap_interval_s + 1))  # one missed pass keeps it
         self._next_sweep = time.monotonic() + settings.reap_interval_s
         self._orphaned_since: dict[str, float] = {}
         self._missing_since: dict[str, float] = {}
@@ -158,6 +166,21 @@ class ReaperThread:
 
     def _run(self) -> None:
         while not self._stop.wait(self.settings.reap_interval_s):
+            self._pass()
+
+    def _has_turn(self) -> bool:
+        try:
+            mine = self.repo.claim_reaper_turn(self.owner, self._turn_ttl_s)
+        except Exception:  # noqa: BLE001 - Redis down: no pass now
+            log.exception("reaper: could not claim the turn")
+            mine = False
+        if not mine:  # what this reaper saw is stale by the time it has the turn again
+            self._orphaned_since.clear()
+            self._missing_since.clear()
+        return mine
+
+    def _pass(self) -> None:
+        if self._has_turn():
             try:
                 reap(self.repo, self.settings, self.enqueue, self._orphaned_since)
             except Exception:  # noqa: BLE001 - the next pass tries again
@@ -167,21 +190,27 @@ class ReaperThread:
                     resend_lost(self.repo, self.settings, self.enqueue, self.in_broker, self._missing_since)
                 except Exception:  # noqa: BLE001
                     log.exception("lost-task pass failed")
+        try:
+            deliver_due(self.repo, self.settings)
+        except Exception:  # noqa: BLE001
+            log.exception("webhook pass failed")
+        if self.store is not None and time.monotonic() >= self._next_sweep:
+            self._next_sweep = time.monotonic() + self.settings.sweep_interval_s
             try:
-                deliver_due(self.repo, self.settings)
+                sweep(self.settings, self.repo, self.store)
             except Exception:  # noqa: BLE001
-                log.exception("webhook pass failed")
-            if self.store is not None and time.monotonic() >= self._next_sweep:
-                self._next_sweep = time.monotonic() + self.settings.sweep_interval_s
-                try:
-                    sweep(self.settings, self.repo, self.store)
-                except Exception:  # noqa: BLE001
-                    log.exception("sweep pass failed")
+                log.exception("sweep pass failed")
 
     def start(self) -> "ReaperThread":
         self._thread.start()
         return self
 
     def stop(self) -> None:
+        """Stop, and hand the turn on at once (another worker's reaper takes it at its next pass)."""
         self._stop.set()
-        self._thread.join(timeout=5)
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        try:
+            self.repo.release_reaper_turn(self.owner)
+        except Exception:  # noqa: BLE001 - it lapses by itself
+            log.warning("reaper: could not release the turn; it lapses in %d s", self._turn_ttl_s)

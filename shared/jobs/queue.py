@@ -7,6 +7,7 @@ a task whose claim is older than `visibility_timeout_s`; a running task renews i
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterable
 
@@ -63,11 +64,26 @@ def renew_claim(broker: redis.Redis, delivery_tag: str) -> None:
     broker.zadd(UNACKED_INDEX_KEY, {delivery_tag: time.time()}, xx=True)
 
 
+def message_task_id(raw: bytes) -> str | None:
+    """The task id of a raw kombu message: a queued one is the message's JSON, an unacknowledged one the JSON of
+    [message, exchange, routing key]; Celery's protocol 2 puts the id in the message's headers. None if the bytes
+    are not such a message."""
+    try:
+        doc = json.loads(raw)
+    except ValueError:
+        return None
+    if isinstance(doc, list) and doc:
+        doc = doc[0]
+    headers = doc.get("headers") if isinstance(doc, dict) else None
+    task_id = headers.get("id") if isinstance(headers, dict) else None
+    return task_id if isinstance(task_id, str) else None
+
+
 def tasks_in_broker(broker: redis.Redis, stages: Iterable[Stage], task_ids: Iterable[str]) -> set[str]:
     """Which of `task_ids` have a message in the broker: waiting in one of the stages' queues (any priority list) or
-    delivered and not yet acknowledged (running, or held by a worker until its retry countdown ends). A message
-    holds its task id in its headers and its job id in its arguments, so a byte search of the raw messages finds it."""
-    wanted = {i: i.encode() for i in task_ids}
+    delivered and not yet acknowledged (running, or held by a worker until its retry countdown ends). Each message is
+    decoded once, so a pass costs one read of the queues whatever the number of ids asked about."""
+    wanted = set(task_ids)
     if not wanted:
         return set()
     lists = [s.value if not p else f"{s.value}{Channel.sep}{p}" for s in set(stages) for p in PRIORITY_STEPS]
@@ -76,10 +92,7 @@ def tasks_in_broker(broker: redis.Redis, stages: Iterable[Stage], task_ids: Iter
             pipe.lrange(key, 0, -1)
         pipe.hvals(UNACKED_KEY)
         batches = pipe.execute()
-    found: set[str] = set()
-    for raw in (m for batch in batches for m in batch):
-        found |= {i for i, needle in wanted.items() if i not in found and needle in raw}
-    return found
+    return wanted & {message_task_id(raw) for batch in batches for raw in batch}
 
 
 def enqueue(app: Celery, job: JobRecord) -> None:

@@ -7,7 +7,8 @@ sent a lost task again;
 `episode:<id>` JSON record; `episode:<id>:jobs` and `tenant:<t>:episodes` sorted sets by creation time;
 `webhooks` the outbox (sorted by when each is due), `webhook:<id>` a delivery;
 `tenant:<t>:active` its unfinished pipeline jobs; `tenant:<t>:rate:<minute>` its request count;
-`tenant:<t>:idem:<key>` an Idempotency-Key's claim (episode id, request fingerprint), expiring.
+`tenant:<t>:idem:<key>` an Idempotency-Key's claim (episode id, request fingerprint), expiring;
+`reaper` the worker whose reaper has the turn (expires unless renewed).
 """
 
 from __future__ import annotations
@@ -145,6 +146,16 @@ class JobRepository:
         if tenant is not None and job.tenant != tenant:
             raise JobNotFound(f"no job {job_id!r}")
         return job
+
+    def get_jobs(self, job_ids: list[str], chunk: int = 1000) -> dict[str, JobRecord]:
+        """The records of those of `job_ids` that exist, by id: one MGET per `chunk` ids (the reaper's passes)."""
+        found: dict[str, JobRecord] = {}
+        for start in range(0, len(job_ids), chunk):
+            part = job_ids[start:start + chunk]
+            for job_id, raw in zip(part, self.r.mget([self._key("job", i) for i in part])):
+                if raw is not None:
+                    found[job_id] = JobRecord.model_validate_json(raw)
+        return found
 
     def list_jobs(self, episode_id: str, offset: int = 0, limit: int = 50) -> tuple[list[JobRecord], int]:
         key = self._key("episode", episode_id, "jobs")
@@ -309,17 +320,34 @@ class JobRepository:
             return True
         return (self.r.get(key) or b"").decode() == owner
 
-    # Renew our lease, or take it again if it lapsed (e.g. Redis restarted) and nobody else holds it.
-    _RENEW = """
+    # Renew our claim, or take it if it lapsed (its holder died, or Redis restarted) and nobody else holds it.
+    _CLAIM = """
     local holder = redis.call('GET', KEYS[1])
     if holder == ARGV[1] then return redis.call('EXPIRE', KEYS[1], ARGV[2]) end
     if not holder then redis.call('SET', KEYS[1], ARGV[1], 'EX', ARGV[2]) return 1 end
     return 0
     """
 
+    def _claim(self, key: str, owner: str, ttl_s: int) -> bool:
+        return bool(self.r.eval(self._CLAIM, 1, key, owner, ttl_s))
+
+    # Delete a claim only if `owner` still holds it.
+    _RELEASE = """
+    if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+    return 0
+    """
+
     def renew_lease(self, job_id: str, owner: str, ttl_s: int) -> bool:
         """False once another worker holds the job: this one must stop and leave the record to it."""
-        return bool(self.r.eval(self._RENEW, 1, self._lease_key(job_id), owner, ttl_s))
+        return self._claim(self._lease_key(job_id), owner, ttl_s)
+
+    def claim_reaper_turn(self, owner: str, ttl_s: int) -> bool:
+        """One reaper at a time (every worker process runs one) checks the running and the dispatched jobs: True
+        while `owner` holds the turn (renewed for `ttl_s`), or took it from a holder that stopped renewing it."""
+        return self._claim(self._key("reaper"), owner, ttl_s)
+
+    def release_reaper_turn(self, owner: str) -> None:
+        self.r.eval(self._RELEASE, 1, self._key("reaper"), owner)
 
     def lease_holder(self, job_id: str) -> str | None:
         holder = self.r.get(self._lease_key(job_id))
