@@ -51,8 +51,23 @@ def float32_values(m: np.ndarray) -> list:
 
 
 def release_image_name(image_name: str) -> str:
-    """The release lists images by their name inside its `images/` folder."""
-    return image_name.removeprefix("images/")
+    """A frame's name in the release: a file of its one flat `images/` folder, as its loader lists that folder and
+    looks each entry up in the COLMAP model (sitcoms3D/nerf/datasets/sitcom3D.py, get_image_paths). Our `images/`
+    prefix is dropped and sub-folders (a video's frames) are joined with '__'."""
+    return image_name.removeprefix("images/").replace("/", "__")
+
+
+def release_names(frames: list[CameraFrame]) -> dict[str, str]:
+    """Each frame's release name; InputError where two frames would share one."""
+    names = {f.image_name: release_image_name(f.image_name) for f in frames}
+    if len(set(names.values())) != len(names):
+        seen: dict[str, str] = {}
+        for ours, theirs in names.items():
+            if theirs in seen:
+                raise InputError(f"frames {seen[theirs]!r} and {ours!r} would both be {theirs!r} in the sitcoms3D "
+                                 "release layout: rename one")
+            seen[theirs] = ours
+    return names
 
 
 def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
@@ -64,6 +79,7 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     float32 values (the release's loaders read float32). Each frame keeps its own intrinsics.
     """
     reg = cameras.registered()
+    names = release_names(reg)
     centres = np.array([f.c2w()[:3, 3] for f in reg])
     cloud = points if len(points) >= 10 else centres
     centre = np.median(cloud, axis=0)
@@ -80,7 +96,7 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     for f in reg:
         c2w = transform @ opencv_to_opengl_c2w(f.c2w())
         c2w[:3, 3] /= scale
-        frame = {"image_name": release_image_name(f.image_name), "intrinsics": float32_values(f.K()),
+        frame = {"image_name": names[f.image_name], "intrinsics": float32_values(f.K()),
                  "camtoworld": float32_values(c2w)}
         if f.dist_coeffs() is not None:  # not a field of the release (pinhole): an extra its loaders skip
             frame["distortion"] = float32_values(f.dist_coeffs())
@@ -89,54 +105,114 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
             "scale_factor": float(np.float32(scale)), "frames": frames}
 
 
-# nerfstudio's Sitcoms3D parser (nerfstudio/data/dataparsers/sitcoms3d_dataparser.py) opens the images of
-# cameras.json's frames under images_<downscale_factor>/ (default 4) and, with include_semantics, the person
-# segmentation at the same path under segmentations_<factor>/thing/ (.jpg -> .png), whose pixels index
-# panoptic_classes.json's "thing" list: index 0 "thing" (no thing), 1 "person", as the release's own loader reads it
-# (sitcoms3D/nerf/datasets/sitcom3D.py: `panoptic == 1` is a person).
+# The release folder as its own loader (sitcoms3D/nerf/datasets/sitcom3D.py, Sitcom3DDataset) and nerfstudio's
+# Sitcoms3D parser (nerfstudio/data/dataparsers/sitcoms3d_dataparser.py) read it. The loader opens images/<name> and
+# segmentations/thing/<name minus its 4-character suffix>.png, resizing the segmentation to int(2 cx) x int(2 cy)
+# (width_height_from_intr), which the image must then be, pixel for pixel. nerfstudio opens images_<f>/<name>
+# (images/ for f = 1) and, with include_semantics, the same path with images_<f> -> segmentations_<f>/thing and
+# .jpg -> .png; its camera is int(2 cx) x int(2 cy) scaled by 1 / f rounding down, and it asserts the image is that.
+# Segmentation pixels index panoptic_classes.json's "thing" list: 0 "thing" (no thing), 1 "person", which both
+# ignore (the loader: `panoptic == 1` is a person; nerfstudio: mask_classes ["person"]).
 RELEASE_DOWNSCALE = 4
+RELEASE_FACTORS = (1, RELEASE_DOWNSCALE)
 RELEASE_PANOPTIC_CLASSES = {"stuff": ["stuff"], "stuff_colors": [[0, 0, 0]],
                             "thing": ["thing", "person"], "thing_colors": [[0, 0, 0], [220, 20, 60]]}
 RELEASE_PERSON = 1
 
 
-def release_downscaled_size(frame: CameraFrame, factor: int) -> tuple[int, int]:
-    """(width, height) nerfstudio expects of a frame's image under images_<factor>/: its Cameras take the size
-    as 2 cx, 2 cy (truncated) and scale it by 1 / factor rounding down; cx, cy sit at the image centre here."""
+def release_folders(factor: int) -> tuple[str, str]:
+    """The image and segmentation folders of a downscale factor (nerfstudio's downscale_suffix)."""
+    suffix = f"_{factor}" if factor != 1 else ""
+    return f"images{suffix}", f"segmentations{suffix}"
+
+
+def release_canvas_size(frame: CameraFrame) -> tuple[int, int]:
+    """(width, height) both consumers take a frame's full-resolution image to have: int(2 cx), int(2 cy)."""
     k = frame.K()
-    return int(int(2 * k[0, 2]) / factor), int(int(2 * k[1, 2]) / factor)
+    return int(2 * k[0, 2]), int(2 * k[1, 2])
 
 
-def release_segmentation_name(image_name: str) -> str:
-    """The release name of a frame's segmentation, as the parser derives it from the image's: .jpg -> .png."""
-    return release_image_name(image_name).replace(".jpg", ".png")
+def release_downscaled_size(frame: CameraFrame, factor: int) -> tuple[int, int]:
+    """(width, height) of a frame's image under images_<factor>/: nerfstudio's Cameras.rescale_output_resolution
+    of the canvas size by 1 / factor, rounding down."""
+    width, height = release_canvas_size(frame)
+    return int(width * (1.0 / factor)), int(height * (1.0 / factor))
+
+
+def release_segmentation_names(release_name: str) -> set[str]:
+    """The names under segmentations*/thing/ the two consumers derive from an image's release name (nerfstudio:
+    .jpg -> .png; the release's loader: the last 4 characters -> .png); one name for .jpg and .png frames."""
+    return {release_name.replace(".jpg", ".png"), release_name[:-4] + ".png"}
+
+
+def on_canvas(image: np.ndarray, size: tuple[int, int], fill: int) -> np.ndarray:
+    """`image` on a canvas of `size` (width, height) with unchanged pixel coordinates, so the frame's intrinsics still
+    hold: cut at the right and bottom, or padded there with `fill`, where the canvas (2 cx, 2 cy) differs."""
+    width, height = size
+    out = np.full((height, width, *image.shape[2:]), fill, image.dtype)
+    h, w = min(height, image.shape[0]), min(width, image.shape[1])
+    out[:h, :w] = image[:h, :w]
+    return out
+
+
+def release_frame_images(image: np.ndarray, person: np.ndarray | None, frame: CameraFrame, factor: int
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's image and its "thing" segmentation for the folders of `factor`: the canvas, then each pixel the
+    mean of a factor x factor block of it (nerfstudio scales the intrinsics by exactly 1 / factor), a person where
+    any pixel of the block is one. Padding is labelled a person, so both consumers ignore it."""
+    import cv2
+
+    width, height = release_downscaled_size(frame, factor)
+    if min(width, height) < 1:
+        raise InputError(f"{frame.image_name}: its principal point ({frame.K()[0, 2]:.1f}, {frame.K()[1, 2]:.1f}) "
+                         f"gives no image at 1/{factor} size")
+    canvas_size = release_canvas_size(frame)
+    thing = np.zeros(image.shape[:2], np.uint8) if person is None else np.where(person > 127, RELEASE_PERSON, 0)
+    rgb = on_canvas(image, canvas_size, 0)[:height * factor, :width * factor]
+    seg = on_canvas(thing.astype(np.uint8), canvas_size, RELEASE_PERSON)[:height * factor, :width * factor]
+    if factor == 1:
+        return rgb, seg
+    rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+    return rgb, seg.reshape(height, factor, width, factor).max(axis=(1, 3))
 
 
 def write_release_images(cameras: CamerasFile, mask_names: dict[str, str | None], frames_dir: Path,
-                         masks_dir: Path, out_dir: Path, factor: int = RELEASE_DOWNSCALE) -> Path:
-    """images_<factor>/ (area-downscaled frames), segmentations_<factor>/thing/ (1 = person, from our 255 = person
-    masks; 0 where a frame has none) and panoptic_classes.json of the release folder, for every registered frame."""
+                         masks_dir: Path, out_dir: Path, factors: tuple[int, ...] = RELEASE_FACTORS) -> Path:
+    """images/ and segmentations/thing/ (full resolution), images_<f>/ and segmentations_<f>/thing/ for the other
+    factors (release_frame_images: 1 = person, from our 255 = person masks; 0 where a frame has none) and
+    panoptic_classes.json of the release folder, for every registered frame. A full-resolution image whose canvas
+    is the frame itself is the frame's file, copied."""
     import cv2
 
+    from services.ingest.frames import IMREAD_FLAGS  # pixels as stored (no EXIF turn), as SfM saw them
+
     out_dir = Path(out_dir)
+    names = release_names(cameras.registered())
+    # a frame written again keeps full-resolution colour: at a quarter size, chroma subsampling smears it
+    jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
     for f in cameras.registered():
-        size = release_downscaled_size(f, factor)
-        if min(size) < 1:
-            raise InputError(f"{f.image_name}: {f.width}x{f.height} is too small for images_{factor}")
-        image = cv2.imread(str(Path(frames_dir) / f.image_name), cv2.IMREAD_COLOR)
+        source = Path(frames_dir) / f.image_name
+        image = cv2.imread(str(source), IMREAD_FLAGS)
         if image is None:
-            raise InputError(f"frame {f.image_name} could not be read for the release's images_{factor}")
-        dest = out_dir / f"images_{factor}" / release_image_name(f.image_name)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(dest), cv2.resize(image, size, interpolation=cv2.INTER_AREA))
+            raise InputError(f"frame {f.image_name} could not be read for the release's images")
         mask_name = mask_names.get(f.image_name)
         person = cv2.imread(str(Path(masks_dir) / mask_name), cv2.IMREAD_GRAYSCALE) if mask_name else None
-        thing = np.zeros(size[::-1], np.uint8)
-        if person is not None:
-            thing[cv2.resize(person, size, interpolation=cv2.INTER_NEAREST) > 127] = RELEASE_PERSON
-        seg = out_dir / f"segmentations_{factor}" / "thing" / release_segmentation_name(f.image_name)
-        seg.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(seg), thing)
+        if person is not None and person.shape != image.shape[:2]:
+            person = cv2.resize(person, image.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+        for factor in factors:
+            images_dir, segmentations_dir = release_folders(factor)
+            rgb, seg = release_frame_images(image, person, f, factor)
+            dest = out_dir / images_dir / names[f.image_name]
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            if factor == 1 and rgb.shape == image.shape:
+                shutil.copyfile(source, dest)
+            elif not cv2.imwrite(str(dest), rgb, jpeg):
+                raise OSError(f"could not write {dest}")
+            png = cv2.imencode(".png", seg)[1].tobytes()  # PNG under either name (PIL reads the content)
+            for seg_name in release_segmentation_names(names[f.image_name]):
+                seg_dest = out_dir / segmentations_dir / "thing" / seg_name
+                seg_dest.parent.mkdir(parents=True, exist_ok=True)
+                seg_dest.write_bytes(png)
     (out_dir / "panoptic_classes.json").write_text(json.dumps(RELEASE_PANOPTIC_CLASSES))
     return out_dir
 

@@ -68,7 +68,8 @@ def write_nerfstudio_masks(index: FrameIndex, cameras: CamerasFile, masks_dir: P
 def write_exports(store: ObjectStore, index: FrameIndex, cameras: CamerasFile, points: np.ndarray,
                   colors: np.ndarray | None, frames_dir: Path, masks_dir: Path, tmp: Path) -> list[str]:
     """exports/: nerfstudio (transforms, masks, sparse points), instant-ngp, the sitcoms3D release form (cameras,
-    images_4, segmentations_4 for nerfstudio's Sitcoms3D parser)."""
+    COLMAP model, images/ and segmentations/ for the release's loaders, images_4/ and segmentations_4/ for
+    nerfstudio's Sitcoms3D parser)."""
     if not masks_dir.is_dir() and any(f.mask_name for f in index.frames):
         store.get_tree(keys.MASKS_PREFIX.rstrip("/"), masks_dir)
     ns_masks = tmp / "nerfstudio_masks"
@@ -186,7 +187,8 @@ SPEC = StageSpec(
     reads=(keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.KNOWN_CAMERAS),
     writes=(keys.SFM_MODEL_BINARY, keys.SFM_MODEL_TEXT, keys.SPARSE_POINTS, keys.EXPORT_NERFSTUDIO,
             keys.EXPORT_NERFSTUDIO_MASKS, keys.EXPORT_NERFSTUDIO_POINTS, keys.EXPORT_INSTANT_NGP,
-            keys.EXPORT_SITCOMS3D, keys.EXPORT_SITCOMS3D_COLMAP, keys.EXPORT_SITCOMS3D_IMAGES,
-            keys.EXPORT_SITCOMS3D_SEGMENTATIONS, keys.EXPORT_SITCOMS3D_CLASSES, keys.SFM_REPORT, keys.CAMERAS),
+            keys.EXPORT_SITCOMS3D, keys.EXPORT_SITCOMS3D_COLMAP, keys.EXPORT_SITCOMS3D_FULL_IMAGES,
+            keys.EXPORT_SITCOMS3D_FULL_SEGMENTATIONS, keys.EXPORT_SITCOMS3D_IMAGES, keys.EXPORT_SITCOMS3D_SEGMENTATIONS,
+            keys.EXPORT_SITCOMS3D_CLASSES, keys.SFM_REPORT, keys.CAMERAS),
     requires=(Stage.INGEST,), done_key=keys.CAMERAS, presets=PRESETS,
 )

@@ -12,7 +12,10 @@ SFM_MODEL_TEXT = "sfm/model/text/"
 SPARSE_POINTS = "sfm/points3d.ply"
 EXPORT_SITCOMS3D = "exports/sitcoms3d/cameras.json"
 EXPORT_SITCOMS3D_COLMAP = "exports/sitcoms3d/colmap/"  # the release's layout: camera id = image id, names unprefixed
-# nerfstudio's Sitcoms3D parser (downscale 4): frames / 4, person segmentations (1 = person), their class list
+# The release's images and person segmentations (1 = person) at full resolution (its loader; nerfstudio's Sitcoms3D
+# parser at downscale 1) and / 4 (that parser's default), their class list
+EXPORT_SITCOMS3D_FULL_IMAGES = "exports/sitcoms3d/images/"
+EXPORT_SITCOMS3D_FULL_SEGMENTATIONS = "exports/sitcoms3d/segmentations/"
 EXPORT_SITCOMS3D_IMAGES = "exports/sitcoms3d/images_4/"
 EXPORT_SITCOMS3D_SEGMENTATIONS = "exports/sitcoms3d/segmentations_4/"
 EXPORT_SITCOMS3D_CLASSES = "exports/sitcoms3d/panoptic_classes.json"

@@ -300,8 +300,8 @@ def test_nerfstudio_1_1_5_sitcoms3d_parser_opens_images_4_and_the_person_segment
         assert parsed["classes"][1] == "person"  # the release's own loader: segmentation value 1 is a person
         rec = index[cam.image_name]
         if rec.mask_name:
-            person = cv2.imread(str(exported / "masks" / rec.mask_name), cv2.IMREAD_GRAYSCALE)
-            person = cv2.resize(person, (w, h), interpolation=cv2.INTER_NEAREST) > 127
+            person = cv2.imread(str(exported / "masks" / rec.mask_name), cv2.IMREAD_GRAYSCALE) > 127
+            person = blocks(person, 4, np.max) > 0  # a 4 x 4 block with any person pixel is ignored
             assert person.any()
             np.testing.assert_array_equal(fr["mask"][..., 0], ~person)  # nerfstudio ignores the people
             masked += 1
@@ -310,39 +310,143 @@ def test_nerfstudio_1_1_5_sitcoms3d_parser_opens_images_4_and_the_person_segment
     assert masked > 0 or not include_semantics
 
 
-def test_release_downscaled_frames_follow_the_parser_for_jpg_frames_in_subfolders(tmp_path):
-    """Video frames are `<video>/sNNN_NNNNNN.jpg`: the parser's .jpg -> .png rename finds their segmentation; a
-    frame without a person mask is all "thing" (0); sizes that do not divide by 4 round down as nerfstudio does."""
-    from services.sfm.export import release_image_name, sitcoms3d_release, write_release_images
+def sitcoms3d_release_dataset(data: Path, intrinsics: dict[str, np.ndarray]) -> dict[str, dict]:
+    """The sitcoms3D release's training loader (github.com/ethanweber/sitcoms3D @895d75c,
+    sitcoms3D/nerf/datasets/sitcom3D.py, Sitcom3DDataset with img_downscale 1): image_filenames = os.listdir(images);
+    get_image_paths asserts each is an image of the COLMAP model (`intrinsics` here: K per image name, as read from
+    colmap/ by release_colmap_intrinsics) and exists under images/; get_img opens images/<name> with PIL, RGB;
+    get_mask opens segmentations/thing/<name[:-4]>.png, person = value 1, resized (nearest) to width_height_from_intr
+    = int(2 cx), int(2 cy); the pixels of image and mask are then paired one for one (read_meta's valid_rays)."""
+    listed = sorted(p.name for p in (data / "images").iterdir())
+    assert set(listed) <= set(intrinsics), f"not images of the COLMAP model: {sorted(set(listed) - set(intrinsics))[:3]}"
+    out = {}
+    for name in listed:
+        K = intrinsics[name]
+        img = np.array(Image.open(data / "images" / name).convert("RGB"))
+        panoptic = np.array(Image.open(data / "segmentations" / "thing" / ("%s.png" % name[:-4])))
+        mask = (panoptic == 1).astype(np.uint8)
+        w, h = int(2 * K[0, 2]), int(2 * K[1, 2])
+        mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
+        assert img.shape[:2] == mask.shape, f"{name}: image {img.shape[1]}x{img.shape[0]}, rays {w}x{h}"
+        out[name] = {"rgb": img, "person": mask == 1}
+    return out
+
+
+def test_sitcoms3d_release_loader_and_nerfstudio_open_the_full_resolution_folders(exported):
+    release_dir = exported / "exports" / "sitcoms3d"
+    cams = CamerasFile.model_validate_json((exported / "cameras.json").read_text())
+    index = {f.image_name: f for f in FrameIndex.model_validate_json((exported / "frames.json").read_text()).frames}
+    by_release_name = {f.image_name.removeprefix("images/"): f for f in cams.registered()}
+    loaded = sitcoms3d_release_dataset(release_dir, release_colmap_intrinsics(release_dir / "colmap"))
+    assert set(loaded) == set(by_release_name)
+    masked = 0
+    for name, fr in loaded.items():
+        cam = by_release_name[name]
+        full = cv2.cvtColor(cv2.imread(str(exported / "frames" / cam.image_name)), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(fr["rgb"], full)  # the frame itself (cx, cy at its centre here)
+        rec = index[cam.image_name]
+        person = (cv2.imread(str(exported / "masks" / rec.mask_name), cv2.IMREAD_GRAYSCALE) > 127
+                  if rec.mask_name else np.zeros(full.shape[:2], bool))
+        np.testing.assert_array_equal(fr["person"], person)
+        masked += int(person.any())
+    assert masked > 0
+    parsed = nerfstudio_sitcoms3d_parser(release_dir, downscale_factor=1)
+    assert len(parsed["frames"]) == len(loaded)
+    for fr in parsed["frames"]:
+        name = fr["image"].relative_to(release_dir / "images").as_posix()
+        np.testing.assert_array_equal(fr["rgb"], loaded[name]["rgb"])
+        np.testing.assert_array_equal(fr["mask"][..., 0], ~loaded[name]["person"])
+
+
+def write_release(tmp_path: Path, names: list[str], size: tuple[int, int], K: list[list[float]],
+                  masked: set[str]) -> tuple[Path, CamerasFile, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """A release folder from supplied cameras: PNG frames (lossless, to compare pixels) of `size`, a person mask
+    for the frames in `masked`."""
+    from services.sfm.export import sitcoms3d_release, write_release_images
     from shared.contracts.cameras import CameraFrame
 
     frames_dir, masks_dir, out = tmp_path / "frames", tmp_path / "masks", tmp_path / "release"
+    masks_dir.mkdir(parents=True)
     rng = np.random.default_rng(0)
-    frames, mask_names = [], {}
-    for i in range(3):
-        name = f"clip/s000_{i:06d}.jpg"
-        (frames_dir / "clip").mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(frames_dir / name), rng.integers(0, 255, (50, 66, 3), dtype=np.uint8))
-        frames.append(CameraFrame(image_name=name, width=66, height=50, registered=True,
-                                  intrinsics=[[60, 0, 33], [0, 60, 25], [0, 0, 1]],
+    width, height = size
+    frames, mask_names, pixels, persons = [], {}, {}, {}
+    for i, name in enumerate(names):
+        (frames_dir / name).parent.mkdir(parents=True, exist_ok=True)
+        noise = rng.integers(0, 255, (height, width, 3), dtype=np.uint8)
+        smooth = cv2.normalize(cv2.GaussianBlur(noise, (0, 0), 2.0), None, 0, 255, cv2.NORM_MINMAX)
+        cv2.imwrite(str(frames_dir / name), smooth)  # smooth, so that a .jpg stays close to it
+        pixels[name] = cv2.imread(str(frames_dir / name))  # as stored
+        frames.append(CameraFrame(image_name=name, width=width, height=height, registered=True, intrinsics=K,
                                   camtoworld=[[1, 0, 0, i * 0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
-        if i < 2:
-            person = np.zeros((50, 66), np.uint8)
-            person[10:40, 20 + 10 * i:40 + 10 * i] = 255
-            masks_dir.mkdir(exist_ok=True)
-            cv2.imwrite(str(masks_dir / f"m{i}.png"), person)
+        persons[name] = np.zeros((height, width), bool)
+        if name in masked:
+            persons[name][10:40, 20 + 10 * i:40 + 10 * i] = True
+            cv2.imwrite(str(masks_dir / f"m{i}.png"), persons[name].astype(np.uint8) * 255)
             mask_names[name] = f"m{i}.png"
     cams = CamerasFile(frames=frames)
     out.mkdir()
     (out / "cameras.json").write_text(json.dumps(sitcoms3d_release(cams, np.zeros((0, 3)))))
     write_release_images(cams, mask_names, frames_dir, masks_dir, out)
+    return out, cams, pixels, persons
+
+
+def blocks(a: np.ndarray, factor: int, reduce) -> np.ndarray:
+    h, w = a.shape[0] // factor, a.shape[1] // factor
+    return reduce(a[:h * factor, :w * factor].reshape(h, factor, w, factor, *a.shape[2:]).astype(float), axis=(1, 3))
+
+
+def test_release_frames_in_subfolders_are_flat_and_follow_both_consumers(tmp_path):
+    """Video frames are `<video>/sNNN_NNNNNN.jpg`: the release's loader lists one flat images/ folder, so they are
+    joined into one name; the parser's .jpg -> .png rename finds their segmentation; a frame without a person mask
+    is all "thing" (0); sizes that do not divide by 4 round down as nerfstudio does, each pixel of images_4 the
+    mean of a 4 x 4 block of the frame (the intrinsics scale by exactly 1/4)."""
+    from services.sfm.export import release_image_name
+
+    names = [f"clip/s000_{i:06d}.png" for i in range(3)]
+    out, cams, pixels, persons = write_release(tmp_path, names, (66, 50), [[60, 0, 33], [0, 60, 25], [0, 0, 1]],
+                                               masked=set(names[:2]))
+    assert sorted(p.name for p in (out / "images").iterdir()) == [f"clip__s000_{i:06d}.png" for i in range(3)]
+    loaded = sitcoms3d_release_dataset(out, {release_image_name(f.image_name): f.K() for f in cams.frames})
     parsed = nerfstudio_sitcoms3d_parser(out)
     assert parsed["size"] == (16, 12) and len(parsed["frames"]) == 3
-    for f, fr in zip(frames, parsed["frames"]):
-        assert fr["image"] == out / "images_4" / release_image_name(f.image_name)
-        if f.image_name in mask_names:
-            person = cv2.resize(cv2.imread(str(masks_dir / mask_names[f.image_name]), cv2.IMREAD_GRAYSCALE), (16, 12),
-                                interpolation=cv2.INTER_NEAREST) > 127
-            np.testing.assert_array_equal(fr["mask"][..., 0], ~person)
-        else:
-            assert fr["mask"].all()
+    for f, fr in zip(cams.frames, parsed["frames"]):
+        name = release_image_name(f.image_name)
+        assert fr["image"] == out / "images_4" / name
+        rgb = cv2.cvtColor(pixels[f.image_name], cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(loaded[name]["rgb"], rgb)
+        np.testing.assert_array_equal(loaded[name]["person"], persons[f.image_name])
+        assert np.abs(fr["rgb"].astype(float) - blocks(rgb, 4, np.mean)).max() <= 1.0
+        np.testing.assert_array_equal(fr["mask"][..., 0], blocks(persons[f.image_name], 4, np.max) == 0)
+    assert parsed["frames"][2]["mask"].all() and not parsed["frames"][0]["mask"].all()
+
+
+@pytest.mark.parametrize("cx,cy", [(40.0, 20.0), (26.5, 31.0)])
+def test_supplied_cameras_off_centre_get_images_of_2cx_by_2cy_with_their_pixels_in_place(tmp_path, cx, cy):
+    """Supplied cameras whose principal point is off the centre of a 66 x 50 frame: both consumers take the image
+    to be int(2 cx) x int(2 cy) (nerfstudio's Cameras, the release's width_height_from_intr), so the frame is cut or
+    padded at the right and bottom to that size with its pixels where they were (the intrinsics still hold), padding
+    labelled a person so that both ignore it, and images_4 is that canvas in 4 x 4 blocks."""
+    from services.sfm.export import release_image_name
+
+    names = ["a.png", "b.jpg"]
+    K = [[60.0, 0, cx], [0, 60.0, cy], [0, 0, 1]]
+    out, cams, pixels, persons = write_release(tmp_path, names, (66, 50), K, masked={"a.png"})
+    width, height = int(2 * cx), int(2 * cy)
+    loaded = sitcoms3d_release_dataset(out, {release_image_name(f.image_name): f.K() for f in cams.frames})
+    parsed = nerfstudio_sitcoms3d_parser(out)
+    full = nerfstudio_sitcoms3d_parser(out, downscale_factor=1)
+    assert parsed["size"] == (width // 4, height // 4) and full["size"] == (width, height)
+    for f, fr, fr1 in zip(cams.frames, parsed["frames"], full["frames"]):
+        name = release_image_name(f.image_name)
+        rgb = cv2.cvtColor(pixels[f.image_name], cv2.COLOR_BGR2RGB)
+        canvas = np.zeros((height, width, 3), np.uint8)
+        ignored = np.ones((height, width), bool)
+        h, w = min(height, 50), min(width, 66)
+        canvas[:h, :w], ignored[:h, :w] = rgb[:h, :w], persons[f.image_name][:h, :w]
+        tol = 0 if name.endswith(".png") else 3  # a .jpg canvas that differs from the frame is encoded again
+        for got in (loaded[name]["rgb"], fr1["rgb"]):
+            assert got.shape == canvas.shape and np.abs(got.astype(int) - canvas.astype(int)).mean() <= tol
+        np.testing.assert_array_equal(loaded[name]["person"], ignored)
+        np.testing.assert_array_equal(fr1["mask"][..., 0], ~ignored)
+        assert np.abs(fr["rgb"].astype(float) - blocks(canvas, 4, np.mean)).mean() <= 1.0 + tol
+        np.testing.assert_array_equal(fr["mask"][..., 0], blocks(ignored, 4, np.max) == 0)
