@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -165,7 +165,7 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
         found = precomputed_keypoints(conf, episode_dir, _source_frames(frames, index), ctx.warn, check)
         t1 = time.perf_counter()
         with faces:  # the frames decoded for the face check alone: its time with the decoding
-            found = _face_checked(found, outputs, faces, ctx)
+            found = _face_checked(found, outputs, faces, ctx, check)
         return found, {"keypoints_s": t1 - t0, "face_check_s": time.perf_counter() - t1}
     out: dict[str, KeypointFrame] = {}
     timing = DetectionTiming()
@@ -197,13 +197,15 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
                  "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s, "face_check_s": faces.seconds}
 
 
-def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: FaceCheck, ctx: StageContext
-                  ) -> dict[str, KeypointFrame]:
-    """Precomputed detections with their face scores, from the stored frames (decoded here only)."""
+def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: FaceCheck, ctx: StageContext,
+                  check: Callable[[int, str], None]) -> dict[str, KeypointFrame]:
+    """Precomputed detections with their face scores, from the stored frames (decoded here only); `check(k, name)`
+    before each frame (cancellation, progress)."""
     if not faces.conf.enabled:
         return found
     out, missing = {}, 0
-    for name, frame in found.items():
+    for k, (name, frame) in enumerate(found.items()):
+        check(k, name)
         key = keys.FRAMES_PREFIX + name
         if not frame.people or not outputs.exists(key):
             missing += bool(frame.people)

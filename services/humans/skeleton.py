@@ -42,6 +42,7 @@ def joints(*names: str) -> list[int]:
 TORSO: Final[tuple[int, ...]] = tuple(joints("left_shoulder", "right_shoulder", "left_hip", "right_hip"))
 FACE: Final[tuple[int, ...]] = tuple(joints("nose", "left_eye", "right_eye", "left_ear", "right_ear"))
 HIPS: Final[tuple[int, ...]] = tuple(joints("left_hip", "right_hip"))  # their midpoint: the pelvis
+SHOULDERS: Final[tuple[int, ...]] = tuple(joints("left_shoulder", "right_shoulder"))
 FEET: Final[tuple[int, ...]] = tuple(range(17, 23))
 # Person-left / person-right swap, for flip tests and mirrored inputs.
 FLIP: Final[tuple[int, ...]] = (0, 2, 1, 4, 3, 6, 5, 8, 7, 10, 9, 12, 11, 14, 13, 16, 15, 18, 17, 20, 19, 22, 21)

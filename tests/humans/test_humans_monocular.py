@@ -96,3 +96,27 @@ def test_monocular_full_fit_headings_keeps_lowest_energy(body):
     # The best of three full fits (the root-only favourite among them) is never worse in energy.
     assert np.all(three.energy <= one.energy + 1e-4)
     assert np.all(three.reproj_px < 5.0)
+
+
+def test_a_body_turned_round_for_the_labelling_check_stays_upright(body):
+    """The mirrored-labelling check refits the labels as detected from the mirrored fit turned round: about
+    gravity's up, or the body's own spine where the world has none. A body turned about a pitched camera's image up
+    would lean by twice the pitch (review finding: 50 deg on a camera pitched 25 deg)."""
+    from services.humans.fit.monocular import _turned_round
+    from services.humans.skeleton import HIPS, SHOULDERS
+
+    params = body.zero_params(1)
+    with torch.no_grad():
+        joints = body(params).joints[0].double().numpy()
+    spine = joints[list(SHOULDERS)].mean(0) - joints[list(HIPS)].mean(0)
+    spine /= np.linalg.norm(spine)
+    for vertical in (spine, None):
+        turned = _turned_round(body, params, joints, vertical)
+        with torch.no_grad():
+            after = body(turned.to(body.dtype)).joints[0].double().numpy()
+        new_spine = after[list(SHOULDERS)].mean(0) - after[list(HIPS)].mean(0)
+        lean = np.degrees(np.arccos(np.clip(new_spine @ spine / np.linalg.norm(new_spine), -1, 1)))
+        assert lean < 1.0, lean
+        np.testing.assert_allclose(after[list(HIPS)].mean(0), joints[list(HIPS)].mean(0), atol=1e-3)
+        facing = np.cross(joints[HIPS[0]] - joints[HIPS[1]], spine)  # turned round: the hips' axis reversed
+        assert np.dot(np.cross(after[HIPS[0]] - after[HIPS[1]], spine), facing) < 0

@@ -31,6 +31,7 @@ from services.humans.fit.solvers import fit
 from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.body.so3 import rotmat_to_rotvec, rotvec_to_rotmat
 from services.humans.cameras import Camera
+from services.humans.skeleton import SHOULDERS
 from shared.contracts.keypoints import PersonKeypoints
 from services.humans.keypoints.io import stack
 from services.humans.fit.structure import StructureTerm
@@ -105,8 +106,9 @@ def fit_monocular(
         # The mirrored labelling wins where the labels are swapped, but also where the first fit missed its facing
         # (a heading search on the rest pose): then the labels as they are, fitted from the mirrored fit's facing
         # turned round, fit as well. Keep the mirror only where it still wins by the margin.
-        starts = BodyParams.cat([_turned_round(model, second.params.index([k]), second.joints[k], cameras[i], cfg.use_camera)
-                                 for k, i in zip(np.flatnonzero(better), won)])
+        vertical = support.up if (support is not None and cfg.use_camera) else None
+        starts = BodyParams.cat([_turned_round(model, second.params.index([k]), second.joints[k], vertical)
+                                 for k in np.flatnonzero(better)])
         third = _fit_labelling(model, [cameras[i] for i in won], [people[i] for i in won],
                                None if shapes is None else shapes[won], cfg, structure, starts, support, clear)
         as_is = np.minimum(first.reproj_norm[won], third.reproj_norm)
@@ -119,13 +121,14 @@ def fit_monocular(
     return _select(merged, pick, seconds)
 
 
-def _turned_round(model: BodyModel, params: BodyParams, joints: np.ndarray, camera: Camera, world: bool) -> BodyParams:
-    """One fitted body (batch 1, joints [23,3]) turned 180 deg about the vertical through its hips: the camera's
-    image up (world), or -y of the camera frame."""
-    up = -camera.R[1] if world else np.array([0.0, -1.0, 0.0])
-    up = up / np.linalg.norm(up)
-    R = 2.0 * np.outer(up, up) - np.eye(3)
+def _turned_round(model: BodyModel, params: BodyParams, joints: np.ndarray, vertical: np.ndarray | None) -> BodyParams:
+    """One fitted body (batch 1, joints [23,3]) turned 180 deg about the vertical through its hips: gravity's up
+    where the world has one (`vertical`), else the body's own spine (hips to shoulders). Not the camera's image up:
+    on a camera pitched by t that axis leans t from the vertical, and the turned body would lean 2t."""
     pivot = joints[list(HIPS)].mean(0)
+    up = vertical if vertical is not None else joints[list(SHOULDERS)].mean(0) - pivot
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    R = 2.0 * np.outer(up, up) - np.eye(3)
     return rigidly_moved(model, params, R, pivot - R @ pivot)
 
 

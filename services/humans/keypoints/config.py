@@ -110,7 +110,7 @@ class KeypointsConfig(StrictModel):
     # for people are often not segmented as people. 0: not checked. 0.5 removed 3 of 9 false people on the default
     # demo (chosen there: its true people had >= 0.62), 1 of 5 on a seed-11 episode, 1 unlabelled detection on
     # panoptic_5view, no true person on any of them nor on pose2sim (bench/sitcom/detection.py, bench/humans/).
-    min_mask_share: float = Field(0.5, ge=0.0, le=1.0)
+    min_mask_share: float = Field(0.5, ge=0.0, le=1.0)  # the detect source only: precomputed keypoints are not checked
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
     # Each detection's face_score (services/persons/face.py), whatever the source, where its frame is in the store.
