@@ -54,7 +54,8 @@ LABEL_SETTINGS = {"candidate_score_threshold": 0.1, "candidate_min_score": 0.5}
 LABEL_MIN_VIEWS = 2
 # Rows: the product's defaults (headline) and the front end without this work's additions (masked crops,
 # crop retries, the ownership and left/right checks, candidate boxes, peel passes), for comparison.
-ROWS = {
+# The front end's rows that every detection bench shares (bench/sitcom/detection.py too): its defaults first.
+FRONT_END_ROWS: dict[str, dict] = {
     "defaults": {},
     "no person-mask check": {"min_mask_share": 0.0},
     "YOLOv8 boxes (opt-in)": {"box_detector": "yolov8"},
@@ -62,6 +63,9 @@ ROWS = {
     "YOLOv8 + landmark model alone": {"box_detector": "yolov8", "blazepose": {"landmark_margins": [0.125, 0.5]}},
     "YOLOv8 + landmark alone no peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0,
                                         "blazepose": {"landmark_margins": [0.125, 0.5]}},
+}
+ROWS = {
+    **FRONT_END_ROWS,
     "before (plain crops)": {"candidate_score_threshold": None, "peel_passes": 0, "min_mask_share": 0.0, "laterality": {"track": False, "facing": False},
                              "blazepose": {"mask_others": False, "crop_margins": [0.15], "regrow_outside_share": 1.0,
                                            "min_inside_share": 0.0}},

@@ -27,6 +27,7 @@ import cv2
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bench.common import write_result  # noqa: E402
+from bench.humans.panoptic_detection import FRONT_END_ROWS  # noqa: E402
 from evaluation.episode.score import score_detections, score_reid  # noqa: E402
 from services.humans.keypoints.config import KeypointsConfig  # noqa: E402
 from services.humans.keypoints.sources import DetectionTiming, KeypointDetector  # noqa: E402
@@ -41,12 +42,7 @@ from shared.store.local import LocalStore  # noqa: E402
 ROWS: dict[str, dict] = {
     "defaults": {},
     "no whole-frame or peel passes": {"blazepose_boxes": False, "peel_passes": 0},
-    "no person-mask check": {"min_mask_share": 0.0},
-    "YOLOv8 boxes (opt-in)": {"box_detector": "yolov8"},
-    "YOLOv8 no whole-frame or peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0},
-    "YOLOv8 + landmark model alone": {"box_detector": "yolov8", "blazepose": {"landmark_margins": [0.125, 0.5]}},
-    "YOLOv8 + landmark alone no peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0,
-                                        "blazepose": {"landmark_margins": [0.125, 0.5]}},
+    **FRONT_END_ROWS,
 }
 
 
