@@ -17,6 +17,7 @@ from evaluation.humans import metrics
 from services.humans import skeleton
 from services.humans.config import HumansStageConfig
 from services.humans.stage import SPEC, main
+from services.sfm.export import release_image_name
 from shared.geometry.density_grid import DensityGrid
 from shared.config import Settings
 from shared.contracts import artifacts as keys
@@ -152,11 +153,11 @@ def test_outputs_validate_and_warn(staged):
     assert summary.shot_changes == 1 and summary.matches == 2 and summary.people == 2
     assert summary.multishot_fits == 4 and summary.monocular_fits == 6 and summary.detections_skipped == 1
     data = json.loads((out / keys.EXPORT_HUMAN_DATA).read_text())
-    row = data[image_name("s2", 3)][0]
+    a, b = release_image_name(image_name("s1", 2)), release_image_name(image_name("s2", 3))  # the release's flat names
+    row = data[b][0]
     assert len(row["openpose_keypoints"]) == 75 and row["anny"]["method"] == "multishot"
     pairs = json.loads((out / keys.EXPORT_HUMAN_PAIRS).read_text())
-    assert sorted(pairs) == sorted([[image_name("s1", 2), 0, image_name("s2", 3), 1],
-                                    [image_name("s1", 2), 1, image_name("s2", 3), 0]])
+    assert sorted(pairs) == sorted([[a, 0, b, 1], [a, 1, b, 0]])
     meshes = sorted((out / keys.HUMANS_MESHES_PREFIX).rglob("*.glb"))
     colmap = [m for m in meshes if m.name.endswith("_colmap.glb")]
     assert len(meshes) == 20 and len(colmap) == 10  # each body +Y up for viewers, and in the SfM world
