@@ -20,7 +20,6 @@ import argparse
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -29,21 +28,9 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-import torch
 
 from bench.common import write_result
-from services.api.services.episodes import new_episode_records
-from services.nerf.scene_box import SceneBox, SceneBoxConfig
-from services.nerf.trainer import train
-from services.pipeline.options import PipelineOptions
-from services.pipeline.registry import plan_stages
-from shared.contracts import artifacts as keys
-from shared.contracts.jobs import EpisodeSource, Stage
-from shared.jobs.repository import JobRepository
-from shared.stage_context import SilentContext
-from tests.api.test_api_shutdown import wait_healthy
-from tests.conftest import REPO_ROOT, free_port
-from tests.nerf.nerf_testkit import dataset_of, make_scene, small_trainer_config
+from tests.api.api_process import API_KEY, nerf_episode, render_request, serve_api, trained_nerf
 from tests.worker.redis_server import RedisServer
 
 BOUNDARY = "sitcoms3dhealthbench"
@@ -109,37 +96,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render-side", type=int, default=1024, help="the render's width and height in pixels")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
     root = Path(tempfile.mkdtemp(prefix="health_latency_"))
     try:
-        scene = make_scene(num_train=4, size=24)
-        box = SceneBox.from_points(scene.points, config=SceneBoxConfig(margin=0.05))
         nerf_out = root / "nerf"
-        train(small_trainer_config(max_steps=5), dataset_of(scene, scene.train_names, box), SilentContext(),
-              nerf_out / keys.NERF_CHECKPOINT)
+        scene = trained_nerf(nerf_out)
         store_root, work = root / "store", root / "work"
         work.mkdir()
         with RedisServer(root) as server:
-            episode, jobs = new_episode_records("acme", EpisodeSource(kind="folder", location="/never/read"),
-                                                plan_stages([Stage.NERF]), PipelineOptions())
-            JobRepository.from_url(server.url).create_episode(episode, jobs)
-            shutil.copytree(nerf_out, store_root / episode.artifact_prefix())
-            port, log = free_port(), root / "api.log"
-            env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "SITCOMS3D_REDIS_URL": server.url,
-                   "SITCOMS3D_STORE_ROOT": str(store_root), "SITCOMS3D_WORK_DIR": str(work),
-                   "SITCOMS3D_API_KEYS": "key-acme:acme", "SITCOMS3D_RENDER_DEVICE": "cpu", "OMP_NUM_THREADS": "1"}
-            api = subprocess.Popen([sys.executable, "-m", "services.cli.main", "serve", "--port", str(port)],
-                                   cwd=REPO_ROOT, env=env, stdout=open(log, "ab"), stderr=subprocess.STDOUT,
-                                   start_new_session=True)
+            episode = nerf_episode(server.url, store_root, nerf_out)
+            api, url = serve_api(server.url, store_root, work, root / "api.log")
             try:
-                url = f"http://127.0.0.1:{port}"
-                wait_healthy(url, api, log)
-                headers = {"X-API-Key": "key-acme"}
-                frame = scene.cameras.by_name()[scene.train_names[0]]
-                K, s = frame.K(), args.render_side / frame.width
-                render_body = {"width": args.render_side, "height": args.render_side, "fx": K[0, 0] * s,
-                               "fy": K[1, 1] * s, "cx": K[0, 2] * s, "cy": K[1, 2] * s,
-                               "camtoworld": frame.camtoworld}
+                headers = {"X-API-Key": API_KEY}
+                render_body = render_request(scene, args.render_side)
 
                 def upload() -> dict:
                     t0 = time.perf_counter()
