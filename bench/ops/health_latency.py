@@ -30,7 +30,13 @@ import httpx
 import numpy as np
 
 from bench.common import write_result
-from tests.api.api_process import API_KEY, nerf_episode, render_request, serve_api, trained_nerf
+from tests.api.api_process import (
+    API_KEY,
+    nerf_episode,
+    render_request,
+    serve_api,
+    trained_nerf,
+)
 from tests.worker.redis_server import RedisServer
 
 BOUNDARY = "sitcoms3dhealthbench"

@@ -24,7 +24,12 @@ from shared.contracts.jobs import EpisodeRecord, EpisodeSource, Stage
 from shared.jobs.repository import JobRepository
 from shared.stage_context import SilentContext
 from tests.conftest import REPO_ROOT, free_port
-from tests.nerf.nerf_testkit import SyntheticScene, dataset_of, make_scene, small_trainer_config
+from tests.nerf.nerf_testkit import (
+    SyntheticScene,
+    dataset_of,
+    make_scene,
+    small_trainer_config,
+)
 
 API_KEY = "key-acme"
 
@@ -58,7 +63,8 @@ def serve_api(redis_url: str, store_root: Path, work: Path, log: Path, env: dict
                 "SITCOMS3D_API_KEYS": f"{API_KEY}:acme", "SITCOMS3D_RENDER_DEVICE": "cpu", "OMP_NUM_THREADS": "1",
                 **(env or {})}
     api = subprocess.Popen([sys.executable, "-m", "services.cli.main", "serve", "--port", str(port), *args],
-                           cwd=REPO_ROOT, env=full_env, stdout=open(log, "ab"), stderr=subprocess.STDOUT,
+                           cwd=REPO_ROOT, env=full_env, stdout=open(log, "ab"),  # noqa: SIM115 - the child holds it
+                           stderr=subprocess.STDOUT,
                            start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:

@@ -12,7 +12,13 @@ import time
 import httpx
 import pytest
 
-from tests.api.api_process import API_KEY, nerf_episode, render_request, serve_api, trained_nerf
+from tests.api.api_process import (
+    API_KEY,
+    nerf_episode,
+    render_request,
+    serve_api,
+    trained_nerf,
+)
 from tests.worker.redis_server import RedisServer
 
 GRACEFUL_S = 5
