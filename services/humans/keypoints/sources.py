@@ -11,21 +11,21 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path, PurePosixPath
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, Self
 
 import cv2
 import numpy as np
 from pydantic import BaseModel
 
 from services.humans.keypoints.config import KeypointsConfig
-from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
 from services.humans.keypoints.crops import NEUTRAL_GREY
-from services.persons.detector import PersonBox
-from services.persons.segmentation import BoxSegment, PersonSegmenter, fill_box
-from services.humans.keypoints.laterality import TrackMemory, fix_laterality
 from services.humans.keypoints.io import parse_coco, parse_openpose, rescaled
+from services.humans.keypoints.laterality import TrackMemory, fix_laterality
 from services.humans.reid import keypoint_similarity
+from services.persons.detector import PersonBox
+from services.persons.segmentation import BoxSegment, PersonSegmenter
 from shared.contracts.boxes import Box, ScoredBox
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
 from shared.errors import InputError, MissingArtifact
 from shared.paths import resolves_inside
 from shared.stage_contract import StrictModel
@@ -142,6 +142,8 @@ class DetectionTiming(BaseModel):
     peel_runs: int = 0  # whole-frame BlazePose runs of the peel passes (see KeypointsConfig.peel_passes)
     peel_crops: int = 0  # people a peel pass found, checked again on their own crop (estimate_person)
     peel_people: int = 0  # people the peel passes added
+    peel_s: float = 0.0  # of pose_s: the peel passes
+    mask_check_s: float = 0.0  # of pose_s: the person-mask check (min_mask_share)
 
     @property
     def per_frame_s(self) -> float:
@@ -191,7 +193,7 @@ class KeypointDetector:
         self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
         self._track = TrackMemory(conf.laterality.max_gap)
 
-    def __enter__(self) -> "KeypointDetector":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -246,8 +248,12 @@ class KeypointDetector:
             frame = self.pose.estimate(rgb, boxes, image=image_name)
         frame = _confirm_candidates(frame, found.n_confident, n_detector, self.conf.candidate_min_score)
         frame = dedupe(frame)
+        t2 = time.perf_counter()
         frame = self._peel(rgb, frame, len(boxes), found.whole)
+        t3 = time.perf_counter()
         frame = self._on_person_masks(rgb, frame)
+        self.timing.peel_s += t3 - t2
+        self.timing.mask_check_s += time.perf_counter() - t3
         frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
         self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
@@ -284,10 +290,9 @@ class KeypointDetector:
             if k == 0 and not people and whole is not None:
                 found = whole  # nobody to mask: the frame `boxes()` already ran BlazePose on
             else:
-                hole = np.zeros((h, w), np.uint8)
+                masked = rgb.copy()  # boxes filled in place: a frame-wide np.where cost ~0.1 s CPU per pass at 1920x2160
                 for p in people:
-                    fill_box(hole, _joint_box(p, self.conf, w, h))
-                masked = np.where(hole[..., None] > 0, np.uint8(NEUTRAL_GREY), rgb)
+                    masked[_joint_box(p, self.conf, w, h).pixel_slices((0, 0, w, h))] = NEUTRAL_GREY
                 found = self.pose.estimate(masked, [Box(x0=0, y0=0, x1=w, y1=h)], image=frame.image,
                                            person_boxes=False).people
                 self.timing.peel_runs += 1
