@@ -35,6 +35,7 @@ from shared.contracts.synthetic_truth import SyntheticTruth
 ROWS: dict[str, dict] = {
     "defaults": {},
     "no peel passes": {"peel_passes": 0},
+    "no whole-frame pass (peel only)": {"blazepose_boxes": False},
     "no person-mask check": {"min_mask_share": 0.0},
 }
 PARTS = ("boxes_s", "peel_s", "mask_check_s")

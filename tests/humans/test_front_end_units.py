@@ -188,8 +188,8 @@ def test_a_frame_with_nobody_runs_blazepose_on_the_whole_frame_once():
     detector, graph = _keypoint_detector(_Boxes(), lambda crop, x0, y0: None)
     frame = detector.detect(position_frame(200, 120), "empty")
     assert frame.people == []
-    # One whole-frame estimate (two crop margins tried), not repeated by the first peel pass.
-    assert (len(graph.crops), detector.timing.peel_runs) == (2, 0)
+    # One whole-frame estimate: both crop margins give the whole frame, run once; not repeated by the first peel pass.
+    assert (len(graph.crops), detector.timing.peel_runs) == (1, 0)
 
 
 def test_peel_passes_find_the_person_no_box_covers_and_are_counted():

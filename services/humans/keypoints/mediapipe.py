@@ -11,18 +11,26 @@ foot_index stands for the big toe.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from types import SimpleNamespace
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol, Self
 
 import numpy as np
 
 from services.humans import skeleton
 from services.humans.keypoints.config import MediapipeConfig
+from services.humans.keypoints.crops import (
+    Window,
+    centred_window,
+    extent_problem,
+    masked_crop,
+    ownership_problem,
+    padded_crop,
+    square_window,
+)
+from services.humans.keypoints.io import make_person
 from shared.contracts.boxes import Box
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
-from services.humans.keypoints.crops import (Window, centred_window, extent_problem, masked_crop, ownership_problem,
-                                             padded_crop, square_window)
-from services.humans.keypoints.io import make_person
 from shared.errors import InputError, StageNotAvailable
 
 
@@ -65,7 +73,7 @@ class LandmarkModelGraph:
                                         side_inputs={"model_complexity": 1, "enable_segmentation": False})
         self._whole = rect_pb2.NormalizedRect(x_center=0.5, y_center=0.5, width=1.0, height=1.0, rotation=0.0)
 
-    def __enter__(self) -> "LandmarkModelGraph":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -106,7 +114,7 @@ class BlazePoseEstimator:
         if landmarks is None and self.config.landmark_margins:
             self._landmarks = LandmarkModelGraph()
 
-    def __enter__(self) -> "BlazePoseEstimator":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -146,10 +154,12 @@ class BlazePoseEstimator:
         is a whole frame, not one person's): no joints' extent check and no landmark model alone."""
         h, w = img.shape[:2]
         reason = "box too small or outside the image"
+        tried: set[Window] = set()
         for margin in self.config.crop_margins:
             window = square_window(box, margin, w, h, self.config.min_box_side_px)
-            if window is None:
-                continue
+            if window is None or window in tried:
+                continue  # the same window again (a box filling the image at each margin): the same answer
+            tried.add(window)
             found = self._run(img, window, box, others)
             if found is None:
                 reason = "BlazePose found no person in the box"
