@@ -4,7 +4,7 @@ processes on a shared machine), with its parts (person boxes, BlazePose crops, p
 face check).
 
 Frames: the six-people frames of bench/humans/keypoints.py (two panoptic_5view views of one instant stacked:
-1920x2160, 6 people) and, with --demo DIR, the first --demo-frames frames of a demo's or generated episode (truth
+1920x2160, 6 people), with --panoptic the 25 panoptic_5view images (1920x1080, 3 people) and, with --demo DIR, the first --demo-frames frames of a demo's or generated episode (truth
 order). Rows (keypoint option overrides) run interleaved frame by frame, each with its own detector, so a change in
 the machine's load falls on every row alike; report ratios between rows of one run, with the load average.
 
@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bench.common import write_result
 from bench.humans.keypoints import six_people_frames
+from bench.humans.panoptic import CAMERAS, DEMO, INSTANTS
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import DetectionTiming, KeypointDetector
 from services.persons.face import FaceCheck
@@ -39,6 +40,15 @@ ROWS: dict[str, dict] = {
     "no person-mask check": {"min_mask_share": 0.0},
 }
 PARTS = ("boxes_s", "peel_s", "mask_check_s")
+
+
+def panoptic_frames() -> list[tuple[str, np.ndarray]]:
+    out = []
+    for cam in CAMERAS:
+        for inst in INSTANTS:
+            bgr = cv2.imread(str(DEMO / cam / f"{cam}_{inst}.jpg"))
+            out.append((f"{cam}/{inst}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
+    return out
 
 
 def demo_frames(demo: Path, n: int) -> list[tuple[str, np.ndarray]]:
@@ -112,13 +122,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", type=Path, default=None, help="a demo's (or generated) output folder")
     ap.add_argument("--demo-frames", type=int, default=12)
+    ap.add_argument("--panoptic", action="store_true", help="also the 25 panoptic_5view images")
+    ap.add_argument("--no-six", action="store_true", help="leave out the six-people frames")
     ap.add_argument("--rows", default="defaults", help=f"comma-separated, of: {', '.join(ROWS)}")
     ap.add_argument("--rounds", type=int, default=2, help="passes over each frame set")
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (the person-box detector)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
-    sets = {"six people (1920x2160)": [(f"six/{k}", rgb) for k, rgb in enumerate(six_people_frames())]}
+    sets = {} if args.no_six else {"six people (1920x2160)": [(f"six/{k}", rgb) for k, rgb in enumerate(six_people_frames())]}
+    if args.panoptic:
+        sets["panoptic_5view (1920x1080)"] = panoptic_frames()
     if args.demo is not None:
         sets[f"{args.demo.name} (first {args.demo_frames})"] = demo_frames(args.demo, args.demo_frames)
     result: dict = {"load_before": os.getloadavg(), "sets": {}}

@@ -94,23 +94,30 @@ class PersonDetector:
 
     def _detect_windows(self, image_rgb: np.ndarray, windows: list[tuple[int, int, int, int]]
                         ) -> list[list[PersonBox]]:
-        """Boxes per window, all windows in one batched forward pass."""
+        """Boxes per window, one forward pass per window: a batch of the four windows of a 16:9 frame took ~20 %
+        more CPU time than four single passes here (same boxes)."""
         net = self._load()
-        crops = [image_rgb[y : y + h, x : x + w] for x, y, w, h in windows]
         # The graph resizes to a fixed 300x300 without keeping the aspect ratio, as in training;
         # it expects RGB uint8 values and scales them to [-1, 1] itself.
         size = (self._spec.image_width, self._spec.image_height)
-        net.setInput(cv2.dnn.blobFromImages(crops, size=size, swapRB=False, crop=False))
-        rows = net.forward().reshape(-1, 7)  # image id, label, score, x0, y0, x1, y1 (normalised)
-        out: list[list[PersonBox]] = [[] for _ in windows]
+        out: list[list[PersonBox]] = []
+        for x, y, w, h in windows:
+            net.setInput(cv2.dnn.blobFromImage(image_rgb[y : y + h, x : x + w], size=size, swapRB=False, crop=False))
+            out.append(self._boxes(net.forward().reshape(-1, 7), (x, y, w, h)))
+        return out
+
+    def _boxes(self, rows: np.ndarray, window: tuple[int, int, int, int]) -> list[PersonBox]:
+        """The boxes, in image pixels, of one window's detections (rows of image id, label, score, x0, y0, x1, y1,
+        normalised to the window)."""
+        x, y, w, h = window
+        out: list[PersonBox] = []
         for image_id, _, score, bx0, by0, bx1, by1 in rows:
-            if score < self.config.score_threshold or not 0 <= int(image_id) < len(windows):
+            if score < self.config.score_threshold or int(image_id) != 0:  # -1: no detection
                 continue
-            x, y, w, h = windows[int(image_id)]
             x0, x1 = sorted((x + float(np.clip(bx0, 0, 1) * w), x + float(np.clip(bx1, 0, 1) * w)))
             y0, y1 = sorted((y + float(np.clip(by0, 0, 1) * h), y + float(np.clip(by1, 0, 1) * h)))
             if min(x1 - x0, y1 - y0) >= self.config.min_box_side_px:
-                out[int(image_id)].append(PersonBox(x0=x0, y0=y0, x1=x1, y1=y1, score=float(min(score, 1.0))))
+                out.append(PersonBox(x0=x0, y0=y0, x1=x1, y1=y1, score=float(min(score, 1.0))))
         return out
 
     def _merge(self, candidates: list[tuple[PersonBox, bool]]) -> list[PersonBox]:
