@@ -6,7 +6,8 @@ person-frame, on synthetic people (anny bodies with random poses) seen by two ca
   without a structure term (a floor density grid), and from scratch vs started from a neighbour's fit
   (how the stage propagates fits along a shot).
 Each is timed after one warm-up call; the median of `--repeats` runs is reported.
-Keypoint detection time per frame is measured on real frames by keypoints.py.
+Keypoint detection time per frame is measured on real frames by keypoints.py and, wall and CPU per part, by
+keypoint_speed.py.
 
     python bench/humans/speed.py --out bench/results/humans_speed.json
 """

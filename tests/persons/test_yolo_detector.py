@@ -39,6 +39,22 @@ def test_decode_maps_back_to_image_pixels_takes_either_class_and_suppresses_dupl
     assert decode(np.zeros((6, 0)), 1.0, (0.0, 0.0), (10, 10), YoloDetectorConfig()) == []
 
 
+def test_decode_keeps_a_second_person_inside_a_box_that_spans_two_and_boxes_inside_a_group_box():
+    """In a 200x100 image (no letterbox): a person A, a second person standing behind A to one side (a box inside A's,
+    off A's axis: a person, kept), A's upper body (inside A's box and centred on it: a part, dropped), a person C, a
+    box around the whole frame (it holds A and C: a group's box) and a small box inside it only (kept)."""
+    rows = np.array([
+        [60.0, 50.0, 60.0, 90.0, 0.9, 0.0],  # A: 30..90 x 5..95
+        [150.0, 52.5, 40.0, 85.0, 0.8, 0.0],  # C
+        [60.0, 30.0, 50.0, 40.0, 0.6, 0.0],  # A's upper body
+        [100.0, 50.0, 200.0, 100.0, 0.5, 0.0],  # the whole frame
+        [75.0, 50.0, 24.0, 76.0, 0.4, 0.0],  # behind A, 0.25 of A's width off its axis
+        [100.0, 50.0, 20.0, 40.0, 0.3, 0.0],  # inside the whole-frame box only
+    ])
+    boxes = decode(rows.T, 1.0, (0.0, 0.0), (200, 100), YoloDetectorConfig(score_threshold=0.25))
+    assert [round(b.score, 2) for b in boxes] == [0.9, 0.8, 0.5, 0.4, 0.3]
+
+
 def _installed() -> bool:
     try:
         import onnxruntime  # noqa: F401
