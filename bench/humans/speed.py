@@ -25,17 +25,21 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.humans.fit import multishot  # noqa: E402
-from services.humans.body.anny import AnnyBody, AnnyConfig  # noqa: E402
-from services.humans.body.interface import BodyParams  # noqa: E402
-from services.humans.cameras import Camera  # noqa: E402
-from shared.contracts.keypoints import PersonKeypoints  # noqa: E402
-from services.humans.fit.config import MonocularConfig  # noqa: E402
-from services.humans.fit.monocular import fit_monocular  # noqa: E402
-from services.humans.fit.structure import StructureTerm  # noqa: E402
-from evaluation.humans.synthetic import look_at_camera, person_from_joints, random_bodies  # noqa: E402
-from shared.geometry.density_grid import DensityGrid  # noqa: E402
 from bench.common import write_result
+from evaluation.humans.synthetic import (
+    look_at_camera,
+    person_from_joints,
+    random_bodies,
+)
+from services.humans.body.anny import AnnyBody, AnnyConfig
+from services.humans.body.interface import BodyParams
+from services.humans.cameras import Camera
+from services.humans.fit import multishot
+from services.humans.fit.config import MonocularConfig
+from services.humans.fit.monocular import fit_monocular
+from services.humans.fit.structure import StructureTerm
+from shared.contracts.keypoints import PersonKeypoints
+from shared.geometry.density_grid import DensityGrid
 
 
 def look_at(eye, target) -> Camera:
@@ -71,7 +75,7 @@ def run(args: argparse.Namespace) -> dict:
         joints = model(truth).joints.double().numpy()
         pa = [keypoints(cam_a, j, rng, args.noise_px) for j in joints]
         pb = [keypoints(cam_b, j, rng, args.noise_px) for j in joints[::-1]]
-        s = timed(lambda: multishot.fit_shot_change(model, cam_a, pa, cam_b, pb), args.repeats)
+        s = timed(lambda pa=pa, pb=pb: multishot.fit_shot_change(model, cam_a, pa, cam_b, pb), args.repeats)
         out["multishot"].append({"people": n, "pairs": n * n, "seconds": s, "seconds_per_pair": s / (n * n)})
         print(json.dumps(out["multishot"][-1]), flush=True)
     grid = DensityGrid.from_box(np.array([-3.0, -3.0, -0.3]), np.array([3.0, 3.0, 2.2]), 0.05)
@@ -85,7 +89,8 @@ def run(args: argparse.Namespace) -> dict:
     near.transl = near.transl + 0.03
     for name, structure, init in (("from scratch", None, None), ("from scratch + structure", floor, None),
                                   ("from a neighbour's fit", None, near), ("from a neighbour's fit + structure", floor, near)):
-        s = timed(lambda: fit_monocular(model, [cam_a] * n, people, truth.shape, MonocularConfig(), structure=structure, init=init),
+        s = timed(lambda structure=structure, init=init: fit_monocular(model, [cam_a] * n, people, truth.shape, MonocularConfig(),
+                                                                       structure=structure, init=init),
                   args.repeats)
         out["monocular"].append({"variant": name, "person_frames": n, "seconds": s, "seconds_per_person_frame": s / n})
         print(json.dumps(out["monocular"][-1]), flush=True)

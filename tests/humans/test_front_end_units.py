@@ -5,8 +5,19 @@ from __future__ import annotations
 import numpy as np
 
 from services.humans import skeleton
-from services.humans.keypoints.crops import NEUTRAL_GREY, masked_crop, ownership_problem, square_window
-from services.humans.keypoints.laterality import PARTS, LateralityConfig, TrackMemory, fix_laterality, flip_parts
+from services.humans.keypoints.crops import (
+    NEUTRAL_GREY,
+    masked_crop,
+    ownership_problem,
+    square_window,
+)
+from services.humans.keypoints.laterality import (
+    PARTS,
+    LateralityConfig,
+    TrackMemory,
+    fix_laterality,
+    flip_parts,
+)
 from shared.contracts.boxes import Box, ScoredBox
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 
@@ -205,7 +216,7 @@ def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
                 return landmarks(body)
         return None
 
-    detector, graph = _keypoint_detector(_Boxes(Box(x0=20, y0=15, x1=82, y1=222)), answer)
+    detector, _ = _keypoint_detector(_Boxes(Box(x0=20, y0=15, x1=82, y1=222)), answer)
     frame = detector.detect(position_frame(240, 240), "two")
     assert len(frame.people) == 2
     found = max(frame.people, key=lambda p: p.xy()[0, 0])
@@ -220,7 +231,7 @@ def test_a_low_score_box_is_kept_only_when_blazepose_is_confident_in_it():
     body = standing(60, 20, 200)
     for visibility, kept in ((0.4, False), (0.9, True)):
         detector, _ = _keypoint_detector(
-            _Boxes(), lambda crop, x0, y0: landmarks(body, visibility), blazepose_boxes=False, peel_passes=0)
+            _Boxes(), lambda crop, x0, y0, v=visibility: landmarks(body, v), blazepose_boxes=False, peel_passes=0)
         detector.detector.boxes = [ScoredBox(x0=30, y0=15, x1=90, y1=222, score=0.3)]  # a candidate: 0.2 <= 0.3 < 0.5
         frame = detector.detect(position_frame(160, 240), "candidate")
         assert len(frame.people) == int(kept)
@@ -235,7 +246,12 @@ def test_a_body_blazepose_finds_no_face_of_is_found_by_the_landmark_model_alone(
     from services.humans.keypoints.config import MediapipeConfig
     from services.humans.keypoints.mediapipe import BlazePoseEstimator
     from shared.contracts.keypoints import SkippedDetection
-    from tests.humans.fake_pose import FakePoseGraph, landmarks, position_frame, standing
+    from tests.humans.fake_pose import (
+        FakePoseGraph,
+        landmarks,
+        position_frame,
+        standing,
+    )
 
     box, body = Box(x0=60, y0=0, x1=140, y1=150), standing(100, -20, 220)  # head above the frame's top
     config = MediapipeConfig(landmark_margins=(0.125, 0.5))
@@ -259,11 +275,16 @@ def test_a_small_figure_blazepose_sees_in_a_large_box_is_not_the_boxs_person():
     from services.humans.keypoints.config import MediapipeConfig
     from services.humans.keypoints.mediapipe import BlazePoseEstimator
     from shared.contracts.keypoints import SkippedDetection
-    from tests.humans.fake_pose import FakePoseGraph, landmarks, position_frame, standing
+    from tests.humans.fake_pose import (
+        FakePoseGraph,
+        landmarks,
+        position_frame,
+        standing,
+    )
 
     box = Box(x0=20, y0=20, x1=220, y1=220)
     for height, kept in ((40, False), (150, True)):  # the figure spans 19 % or 71 % of the box's side
-        graph = FakePoseGraph(lambda crop, x0, y0: landmarks(standing(120, 60, height)))
+        graph = FakePoseGraph(lambda crop, x0, y0, h=height: landmarks(standing(120, 60, h)))
         found = BlazePoseEstimator(MediapipeConfig(), graph=graph).estimate_person(position_frame(240, 240), box, [])
         assert isinstance(found, PersonKeypoints) == kept, found
         if not kept:

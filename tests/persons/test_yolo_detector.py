@@ -5,11 +5,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from services.persons.yolo_detector import (
+    YoloDetectorConfig,
+    YoloPersonDetector,
+    decode,
+    find_yolo_graph,
+    letterbox,
+)
+from shared.errors import Sitcoms3dError
 from tests.conftest import shared_data
 from tests.persons.test_persons import PANOPTIC, read_rgb
-
-from services.persons.yolo_detector import YoloDetectorConfig, YoloPersonDetector, decode, find_yolo_graph, letterbox
-from shared.errors import Sitcoms3dError
 
 
 def test_letterbox_centres_the_image_on_grey_and_says_where():
