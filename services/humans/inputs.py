@@ -18,6 +18,7 @@ from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
 from services.humans.world_scale import metric_grid
 from services.humans.keypoints.config import KeypointsConfig
+from services.humans.keypoints.gaps import GapFill, fill_track_gaps, refind
 from services.humans.keypoints.sources import (DetectionTiming, KeypointDetector, SourceFrame, decode_rgb,
                                               precomputed_keypoints)
 from services.persons.face import FaceCheck
@@ -175,26 +176,64 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
             check(k, frame.image_name)
             if k and frame.shot != frames[k - 1].shot:
                 detector.model.new_sequence()  # the left/right track check compares within a shot only
-            key = keys.FRAMES_PREFIX + frame.image_name
-            if not outputs.exists(key):
-                ctx.warn(f"frame {frame.image_name} is not in the store: no people there")
-                out[frame.image_name] = KeypointFrame(image=frame.image_name)
-                detector.model.missed_frame()
-                continue
-            try:
-                rgb = decode_rgb(outputs.get_bytes(key), frame.image_name)
-            except InputError as exc:
-                ctx.warn(f"{exc.message}: no people there")
+            rgb = _stored_rgb(outputs, frame.image_name, ctx.warn)
+            if rgb is None:
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
                 detector.model.missed_frame()
                 continue
             out[frame.image_name] = faces.check(rgb, _detect(detector, rgb, frame.image_name, ctx))
+        t0 = time.perf_counter()
+        out, gaps = _gaps_filled(conf, out, frames, detector, faces, outputs, ctx)
+        t_gaps = time.perf_counter() - t0
     finally:
         detector.close()
         faces.close()
     t = timing
     return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
-                 "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s, "face_check_s": faces.seconds}
+                 "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s, "face_check_s": faces.seconds,
+                 "track_gaps_s": t_gaps, "track_gap_people": float(gaps.people)}
+
+
+def _stored_rgb(outputs: ObjectStore, name: str, warn: Callable[[str], None]) -> np.ndarray | None:
+    """A stored frame's RGB, or None with a warning (not in the store, undecodable: no people there)."""
+    key = keys.FRAMES_PREFIX + name
+    if not outputs.exists(key):
+        warn(f"frame {name} is not in the store: no people there")
+        return None
+    try:
+        return decode_rgb(outputs.get_bytes(key), name)
+    except InputError as exc:
+        warn(f"{exc.message}: no people there")
+        return None
+
+
+def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], frames: Sequence[CameraFrame],
+                 detector: FreshOnFailure[KeypointDetector], faces: FaceCheck, outputs: ObjectStore, ctx: StageContext
+                 ) -> tuple[dict[str, KeypointFrame], GapFill]:
+    """The people a frame missed carried in from nearby frames of its shot (`conf.track_gaps`), face-checked."""
+    shots: dict[str, list[str]] = {}
+    for f in frames:
+        shots.setdefault(f.shot, []).append(f.image_name)
+
+    def find(rgb: np.ndarray, frame: KeypointFrame, source: PersonKeypoints) -> PersonKeypoints | None:
+        try:
+            person = detector.call(lambda d: refind(d, rgb, frame, source, conf.track_gaps))
+        except ModelFailure as exc:
+            ctx.warn(f"frame {frame.image}: the keypoint model failed twice on a carried box ({exc})")
+            return None
+        return None if person is None else faces.check(rgb, KeypointFrame(image=frame.image, people=[person])).people[0]
+
+    def read(name: str) -> np.ndarray | None:
+        return _stored_rgb(outputs, name, lambda message: None)  # the first pass warned about these frames
+
+    def check(name: str) -> None:
+        raise_if_cancelled(ctx)
+        ctx.progress(1.0, f"people missed in {name}, carried from its shot")
+
+    filled, report = fill_track_gaps(list(shots.values()), found, find, read, conf.track_gaps, check)
+    ctx.progress(1.0, f"{report.people} people found in frames that missed them, carried from nearby frames of "
+                      f"their shot ({report.tries} tries on {report.frames_read} frames)")
+    return filled, report
 
 
 def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: FaceCheck, ctx: StageContext,

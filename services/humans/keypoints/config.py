@@ -66,6 +66,21 @@ def _relative(value: str) -> str:
     return value
 
 
+class TrackGapConfig(StrictModel):
+    """People the detection of one frame missed (a box detector miss, a candidate box BlazePose scored just under
+    `candidate_min_score`) but found in a frame of the same shot up to `max_gap` frames away: BlazePose runs on that
+    detection's box in this frame (the track stands in for the box detector), and the person is kept when it passes
+    the checks every detection passes (ownership, the person mask, left/right against the found detection). Swept
+    forwards then backwards over each shot, so a person carried into a frame can be carried on."""
+
+    enabled: bool = True
+    max_gap: int = Field(3, ge=1)
+    # BlazePose's mean landmark visibility on the carried box: lower than `candidate_min_score`, since the track
+    # confirms the box, not the box detector.
+    min_score: float = Field(0.4, ge=0.0, le=1.0)
+    same_iou: float = Field(0.3, ge=0.0, le=1.0)  # a carried box overlapping a person of the frame this much is that person
+
+
 class KeypointsConfig(StrictModel):
     # Where 2D keypoints come from: "detect" (person boxes, then BlazePose per box, on the stored
     # frames), or precomputed detections in the episode folder: "openpose" (one OpenPose JSON per
@@ -113,6 +128,7 @@ class KeypointsConfig(StrictModel):
     min_mask_share: float = Field(0.5, ge=0.0, le=1.0)  # the detect source only: precomputed keypoints are not checked
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
+    track_gaps: TrackGapConfig = Field(default_factory=TrackGapConfig)  # the detect source only
     # Each detection's face_score (services/persons/face.py), whatever the source, where its frame is in the store.
     face: FaceCheckConfig = Field(default_factory=FaceCheckConfig)
 

@@ -247,7 +247,7 @@ class KeypointDetector:
         frame = _confirm_candidates(frame, found.n_confident, n_detector, self.conf.candidate_min_score)
         frame = dedupe(frame)
         frame = self._peel(rgb, frame, len(boxes), found.whole)
-        frame = self._on_person_masks(rgb, frame)
+        frame = self.on_person_masks(rgb, frame)
         frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
         self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
@@ -257,7 +257,7 @@ class KeypointDetector:
         self.timing.blazepose_boxes += len(boxes) - n_detector
         return frame
 
-    def _on_person_masks(self, rgb: np.ndarray, frame: KeypointFrame) -> KeypointFrame:
+    def on_person_masks(self, rgb: np.ndarray, frame: KeypointFrame) -> KeypointFrame:
         """The people whose joints lie on a person mask (`conf.min_mask_share`); the others skipped with the share."""
         if self.segmenter is None or self.conf.min_mask_share <= 0 or not frame.people:
             return frame
