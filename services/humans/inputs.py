@@ -215,23 +215,31 @@ def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], frames:
     for f in frames:
         shots.setdefault(f.shot, []).append(f.image_name)
 
-    def find(rgb: np.ndarray, frame: KeypointFrame, source: PersonKeypoints) -> PersonKeypoints | None:
+    def find(rgb: np.ndarray, frame: KeypointFrame, source: PersonKeypoints, boxes: Sequence[Box]
+             ) -> PersonKeypoints | None:
         try:
-            person = detector.call(lambda d: refind(d, rgb, frame, source, conf.track_gaps))
+            person = detector.call(lambda d: refind(d, rgb, frame, source, boxes, conf.track_gaps))
         except ModelFailure as exc:
             ctx.warn(f"frame {frame.image}: the keypoint model failed twice on a carried box ({exc})")
             return None
         return None if person is None else faces.check(rgb, KeypointFrame(image=frame.image, people=[person])).people[0]
 
-    def read(name: str) -> np.ndarray | None:
-        return _stored_rgb(outputs, name, lambda message: None)  # the first pass warned about these frames
+    def read(name: str) -> tuple[np.ndarray, list[Box]] | None:
+        rgb = _stored_rgb(outputs, name, lambda message: None)  # the first pass warned about these frames
+        if rgb is None:
+            return None
+        try:
+            return rgb, [Box.of(b) for b in detector.call(lambda d: d.detector.detect(rgb))]
+        except ModelFailure as exc:
+            ctx.warn(f"frame {name}: the person detector failed twice ({exc})")
+            return None
 
     def check(name: str) -> None:
         raise_if_cancelled(ctx)
-        ctx.progress(1.0, f"people missed in {name}, carried from its shot")
+        ctx.progress(1.0, f"people confirmed from nearby frames in {name}")
 
     filled, report = fill_track_gaps(list(shots.values()), found, find, read, conf.track_gaps, check)
-    ctx.progress(1.0, f"{report.people} people found in frames that missed them, carried from nearby frames of "
+    ctx.progress(1.0, f"{report.people} candidate boxes confirmed by the same person in nearby frames of "
                       f"their shot ({report.tries} tries on {report.frames_read} frames)")
     return filled, report
 

@@ -1,5 +1,6 @@
-"""People a frame's box detector missed, carried in from a nearby frame of the same shot (`KeypointsConfig.track_gaps`),
-without models: a fake BlazePose that sees the person in the frames where the test says it is there."""
+"""A low-score detector box that BlazePose scored under the candidate bar, confirmed by the same person found in a
+nearby frame of the shot (`KeypointsConfig.track_gaps`), without models: a fake box detector and a fake BlazePose
+that see the person as the test says, frame by frame."""
 
 from __future__ import annotations
 
@@ -8,99 +9,95 @@ from shared.contracts.boxes import Box
 BODY_BOX = Box(x0=30, y0=15, x1=90, y1=222)
 
 
-def _setup(present: set[str], detected: set[str], **gap_settings):
-    """A keypoint detector whose box detector finds the person only in `detected` frames, BlazePose seeing it in
-    `present` ones; the frames and a reader of them."""
+def _setup(names: list[str], found: set[str], candidates: set[str], unboxed: frozenset[str] = frozenset(),
+           **gap_settings):
+    """The first pass over frames `names` of a keypoint detector seeing the person confidently in `found` frames, as a
+    low-score box BlazePose is unsure of (landmark visibility 0.5: under the candidate bar 0.6) in `candidates`, and
+    in `unboxed` frames only for BlazePose (no detector box); then what the gap pass needs: the refinder, the reader
+    of the frames and the settings."""
     from services.humans.keypoints.config import KeypointsConfig, TrackGapConfig
     from services.humans.keypoints.mediapipe import BlazePoseEstimator
     from services.humans.keypoints.sources import KeypointDetector
+    from services.persons.detector import ScoredBox
     from tests.humans.fake_pose import FakePoseGraph, landmarks, position_frame, standing
 
     shown = {"frame": ""}
-    body = landmarks(standing(60, 20, 200))
-    graph = FakePoseGraph(lambda *a: body if shown["frame"] in present else None)
+    body = standing(60, 20, 200)
+
+    def answer(*_):
+        name = shown["frame"]
+        return landmarks(body, 0.9) if name in found | unboxed else landmarks(body, 0.5) if name in candidates else None
 
     class Boxes:
         def detect(self, image_rgb):
-            from services.persons.detector import ScoredBox
-
-            return [ScoredBox(**BODY_BOX.model_dump(), score=0.9)] if shown["frame"] in detected else []
+            name = shown["frame"]
+            score = 0.9 if name in found else 0.3 if name in candidates else None
+            return [] if score is None else [ScoredBox(**BODY_BOX.model_dump(), score=score)]
 
     conf = KeypointsConfig(min_mask_share=0.0, blazepose_boxes=False, peel_passes=0,
                            track_gaps=TrackGapConfig(**gap_settings))
-    kd = KeypointDetector(conf, detector=Boxes(), pose=BlazePoseEstimator(conf.blazepose, graph=graph))
+    kd = KeypointDetector(conf, detector=Boxes(), pose=BlazePoseEstimator(conf.blazepose, graph=FakePoseGraph(answer)))
     image = position_frame(160, 240)
 
-    def read(name: str):
+    def show(name: str):
         shown["frame"] = name
         return image
 
-    return kd, conf, read, graph
+    def read(name: str):
+        rgb = show(name)
+        return rgb, [Box.of(b) for b in kd.detector.detect(rgb)]
+
+    detected = {n: kd.detect(show(n), n) for n in names}
+
+    def find(rgb, frame, source, boxes):
+        from services.humans.keypoints.gaps import refind
+
+        return refind(kd, rgb, frame, source, boxes, conf.track_gaps)
+
+    return detected, find, read, conf.track_gaps
 
 
-def _detected(kd, read, names):
-    return {n: kd.detect(read(n), n) for n in names}
-
-
-def test_a_person_missed_in_frames_of_its_shot_is_carried_in_from_the_frame_that_found_it():
-    from services.humans.keypoints.gaps import fill_track_gaps, refind
+def test_a_candidate_box_blazepose_was_unsure_of_is_confirmed_by_the_person_found_nearby_in_its_shot():
+    from services.humans.keypoints.gaps import fill_track_gaps
 
     shot_a = [f"a{k}" for k in range(6)]
     shot_b = ["b0", "b1"]
-    present = set(shot_a[1:]) | set(shot_b)  # a0: the person is not there; shot b: there but never detected
-    kd, conf, read, graph = _setup(present, detected={"a3"})
-    found = _detected(kd, read, shot_a + shot_b)
+    # a0: nobody there; a1, a2, a4, a5 and shot b: a candidate box BlazePose is unsure of; a3: found
+    found, find, read, conf = _setup(shot_a + shot_b, {"a3"}, {"a1", "a2", "a4", "a5", "b0", "b1"})
     assert [n for n, f in found.items() if f.people] == ["a3"]
-
-    def find(rgb, frame, source):
-        return refind(kd, rgb, frame, source, conf.track_gaps)
-
-    filled, report = fill_track_gaps([shot_a, shot_b], found, find, read, conf.track_gaps)
-    # a1 is 2 frames from a3, a5 2 after: found directly; a0 is tried (3 frames away) but nobody is there.
+    assert "not confirmed by BlazePose" in found["a2"].skipped[0].reason
+    filled, report = fill_track_gaps([shot_a, shot_b], found, find, read, conf)
     assert [n for n, f in filled.items() if f.people] == ["a1", "a2", "a3", "a4", "a5"]
     assert all(len(filled[n].people) == 1 for n in shot_a[1:])
     assert report.people == 4 and set(report.added) == {"a1", "a2", "a4", "a5"}
-    # each added person is a new detection of its frame (its own index), on its own box
-    person = filled["a2"].people[0]
-    assert person.image == "a2" and person.index == 0 and person.box.iou(BODY_BOX) > 0.9
-    assert not filled["b0"].people and not filled["b1"].people  # nothing is carried across a cut
-    # forwards a4 (from a3) and a5 (from a4); backwards a2, a1 and a0 (from a1, in vain): one try each
+    person = filled["a2"].people[0]  # a new detection of its frame, on the frame's own box, with its own index
+    assert person.image == "a2" and person.index == 1 and person.box.iou(BODY_BOX) > 0.9 and 0.4 <= person.score < 0.6
+    assert not filled["b0"].people and not filled["b1"].people  # nothing is confirmed across a cut
+    # forwards a4 (from a3) and a5 (from a4); backwards a2, a1 and a0 (from a1: no box there): one try each
     assert report.tries == 5 and report.frames_read == 5
 
 
-def test_a_long_gap_is_bridged_by_carrying_a_person_on_and_the_pass_can_be_switched_off():
-    from services.humans.keypoints.gaps import fill_track_gaps, refind
+def test_a_person_kept_so_confirms_the_next_frame_and_the_pass_can_be_switched_off():
+    from services.humans.keypoints.gaps import fill_track_gaps
 
     shot = [f"s{k}" for k in range(7)]
-    kd, conf, read, _ = _setup(set(shot), detected={"s6"}, max_gap=2)
-    found = _detected(kd, read, shot)
-
-    def find(rgb, frame, source):
-        return refind(kd, rgb, frame, source, conf.track_gaps)
-
-    filled, report = fill_track_gaps([shot], found, find, read, conf.track_gaps)
+    found, find, read, conf = _setup(shot, {"s6"}, set(shot[:6]), max_gap=2)
+    filled, report = fill_track_gaps([shot], found, find, read, conf)
     assert all(len(filled[n].people) == 1 for n in shot) and report.people == 6
-    off = conf.track_gaps.model_copy(update={"enabled": False})
-    unchanged, report = fill_track_gaps([shot], found, find, read, off)
+    unchanged, report = fill_track_gaps([shot], found, find, read, conf.model_copy(update={"enabled": False}))
     assert unchanged == found and report.people == 0 and report.tries == 0
 
 
-def test_a_carried_person_must_pass_the_checks_of_every_detection():
-    """BlazePose scoring under the bar on the carried box, or the frame's own detection already on that body: kept
-    as it is."""
-    from services.humans.keypoints.gaps import fill_track_gaps, refind
+def test_no_box_or_a_box_blazepose_scores_under_the_bar_is_not_confirmed():
+    from services.humans.keypoints.gaps import fill_track_gaps
 
-    shot = ["f0", "f1"]
-    kd, conf, read, _ = _setup(set(shot), detected={"f1"}, min_score=0.95)  # the fake's landmarks: 0.9 visibility
-    found = _detected(kd, read, shot)
-
-    def find(rgb, frame, source):
-        return refind(kd, rgb, frame, source, conf.track_gaps)
-
-    filled, report = fill_track_gaps([shot], found, find, read, conf.track_gaps)
-    assert not filled["f0"].people and report.tries == 1 and report.people == 0
-    # a frame whose detection overlaps the carried box is not tried at all
-    kd, conf, read, _ = _setup(set(shot), detected=set(shot))
-    found = _detected(kd, read, shot)
-    filled, report = fill_track_gaps([shot], found, find, read, conf.track_gaps)
+    shot = ["f0", "f1", "f2"]
+    # f0: the person is there for BlazePose but no detector box: not confirmed on the nearby box alone; f2: a box
+    # BlazePose scores 0.5, under this bar
+    found, find, read, conf = _setup(shot, {"f1"}, {"f2"}, unboxed=frozenset({"f0"}), min_score=0.55)
+    filled, report = fill_track_gaps([shot], found, find, read, conf)
+    assert not filled["f0"].people and not filled["f2"].people and report.people == 0 and report.tries == 2
+    # a frame whose own detection overlaps the nearby one is not tried at all
+    found, find, read, conf = _setup(shot, {"f0", "f1", "f2"}, set())
+    filled, report = fill_track_gaps([shot], found, find, read, conf)
     assert report.tries == 0 and all(len(f.people) == 1 for f in filled.values())

@@ -67,18 +67,19 @@ def _relative(value: str) -> str:
 
 
 class TrackGapConfig(StrictModel):
-    """People the detection of one frame missed (a box detector miss, a candidate box BlazePose scored just under
-    `candidate_min_score`) but found in a frame of the same shot up to `max_gap` frames away: BlazePose runs on that
-    detection's box in this frame (the track stands in for the box detector), and the person is kept when it passes
-    the checks every detection passes (ownership, the person mask, left/right against the found detection). Swept
-    forwards then backwards over each shot, so a person carried into a frame can be carried on."""
+    """A detector box of one frame that yields nobody (a low-score candidate BlazePose scored under
+    `candidate_min_score`) is confirmed by the same person found up to `max_gap` frames away in the shot: BlazePose
+    runs on it again and the person is kept at a lower score, when it passes the checks every detection passes
+    (ownership, the person mask, left/right against the found detection). Swept forwards then backwards over each
+    shot, so a person kept so can confirm the next frame's box (services/humans/keypoints/gaps.py)."""
 
     enabled: bool = True
     max_gap: int = Field(3, ge=1)
-    # BlazePose's mean landmark visibility on the carried box: lower than `candidate_min_score`, since the track
-    # confirms the box, not the box detector.
+    # BlazePose's mean landmark visibility on a confirmed box: lower than `candidate_min_score`, since a person
+    # found nearby confirms the box.
     min_score: float = Field(0.4, ge=0.0, le=1.0)
-    same_iou: float = Field(0.3, ge=0.0, le=1.0)  # a carried box overlapping a person of the frame this much is that person
+    box_iou: float = Field(0.5, ge=0.0, le=1.0)  # the frame's detector box against the nearby detection's
+    same_iou: float = Field(0.3, ge=0.0, le=1.0)  # a nearby box overlapping a person of the frame this much is that person
 
 
 class KeypointsConfig(StrictModel):

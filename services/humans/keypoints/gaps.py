@@ -1,8 +1,11 @@
 """People a frame's detection missed but a nearby frame of the same shot found (`KeypointsConfig.track_gaps`).
 
-The box detector misses a person in some frames of a shot and finds the same person a frame or two later (a back
-view, a box scored just under the candidate bar). The found detection's box is carried into the frames around it and
-BlazePose is run there, with the checks every detection passes; a person found so can be carried on."""
+A person's box scores under the box detector's confident bar in some frames of a shot, and BlazePose under the bar a
+candidate box needs (a back view, a body half in shadow), while a frame or two away the same person is found. There
+the nearby detection confirms the candidate: BlazePose runs on this frame's detector box that overlaps the found
+one's, with the checks every detection passes, and a person kept so can confirm the next frame's. A carried box
+without a detector box under it is not tried: on the generated episode BlazePose then found figures in the wall
+texture (17 of 22 people carried so were none)."""
 
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ from services.humans.keypoints.config import TrackGapConfig
 from services.humans.keypoints.laterality import fix_laterality
 from services.humans.keypoints.sources import KeypointDetector
 from services.humans.reid import keypoint_similarity
+from shared.contracts.boxes import Box
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 
 SAME_PERSON_SIMILARITY = 0.7  # as `sources.dedupe`: keypoints this similar to a frame's person are that person
@@ -44,10 +48,14 @@ def carried_boxes(frame: KeypointFrame, nearby: Sequence[KeypointFrame], same_io
 
 
 def refind(detector: KeypointDetector, rgb: np.ndarray, frame: KeypointFrame, source: PersonKeypoints,
-           conf: TrackGapConfig) -> PersonKeypoints | None:
-    """The person of `source` (a nearby frame's detection) in this frame, found by BlazePose on its box, or None."""
+           boxes: Sequence[Box], conf: TrackGapConfig) -> PersonKeypoints | None:
+    """The person of `source` (a nearby frame's detection) in this frame, found by BlazePose on the frame's own
+    detector box (`boxes`, any score) that overlaps the source's by `conf.box_iou`, or None."""
+    box = max(boxes, key=source.box.iou, default=None)
+    if box is None or source.box.iou(box) < conf.box_iou:
+        return None
     index = 1 + max([p.index for p in frame.people] + [s.index for s in frame.skipped], default=-1)
-    item = detector.pose.estimate_person(rgb, source.box, [p.box for p in frame.people], image=frame.image, index=index)
+    item = detector.pose.estimate_person(rgb, box, [p.box for p in frame.people], image=frame.image, index=index)
     if not isinstance(item, PersonKeypoints) or item.score < conf.min_score:
         return None
     if any(keypoint_similarity(item, p) >= SAME_PERSON_SIMILARITY for p in frame.people):
@@ -57,15 +65,17 @@ def refind(detector: KeypointDetector, rgb: np.ndarray, frame: KeypointFrame, so
     return one.people[0] if one.people else None
 
 
-Refind = Callable[[np.ndarray, KeypointFrame, PersonKeypoints], "PersonKeypoints | None"]
+Refind = Callable[[np.ndarray, KeypointFrame, PersonKeypoints, Sequence[Box]], "PersonKeypoints | None"]
+FrameReader = Callable[[str], "tuple[np.ndarray, list[Box]] | None"]
 
 
 def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFrame], find: Refind,
-                    read_rgb: Callable[[str], np.ndarray | None], conf: TrackGapConfig,
+                    read: FrameReader, conf: TrackGapConfig,
                     check: Callable[[str], None] = lambda name: None) -> tuple[dict[str, KeypointFrame], GapFill]:
     """`found` with the people carried into the frames that missed them. `shots`: each shot's frame names in order;
-    `find(rgb, frame, source)`: the person of a nearby frame's detection `source` in this frame, or None (`refind`);
-    `read_rgb(name)`: a frame's RGB (None: unreadable, left as it is); `check(name)`: before each frame decoded."""
+    `find(rgb, frame, source, boxes)`: the person of a nearby frame's detection `source` in this frame, or None
+    (`refind`); `read(name)`: a frame's RGB and its box detector's boxes (None: unreadable, left as it is);
+    `check(name)`: before each frame read."""
     out, report = dict(found), GapFill()
     if not conf.enabled:
         return out, report
@@ -77,14 +87,15 @@ def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFra
                 if not sources:
                     continue
                 check(name)
-                rgb = read_rgb(name)
-                if rgb is None:
+                seen = read(name)
+                if seen is None:
                     continue
+                rgb, boxes = seen
                 report.frames_read += 1
                 frame = out[name]
                 for source in sources:
                     report.tries += 1
-                    person = find(rgb, frame, source)
+                    person = find(rgb, frame, source, boxes)
                     if person is not None:
                         frame = frame.model_copy(update={"people": [*frame.people, person]})
                         report.added.setdefault(name, []).append(person)
