@@ -169,6 +169,7 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
             found = _face_checked(found, outputs, faces, ctx, check)
         return found, {"keypoints_s": t1 - t0, "face_check_s": time.perf_counter() - t1}
     out: dict[str, KeypointFrame] = {}
+    boxes: dict[str, list[Box]] = {}
     timing = DetectionTiming()
     detector = FreshOnFailure(lambda: KeypointDetector(conf, timing))
     try:
@@ -181,9 +182,10 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
                 detector.model.missed_frame()
                 continue
-            out[frame.image_name] = faces.check(rgb, _detect(detector, rgb, frame.image_name, ctx))
+            found, boxes[frame.image_name] = _detect(detector, rgb, frame.image_name, ctx)
+            out[frame.image_name] = faces.check(rgb, found)
         t0 = time.perf_counter()
-        out, gaps = _gaps_filled(conf, out, frames, detector, faces, outputs, ctx)
+        out, gaps = _gaps_filled(conf, out, boxes, frames, detector, faces, outputs, ctx)
         t_gaps = time.perf_counter() - t0
     finally:
         detector.close()
@@ -207,7 +209,8 @@ def _stored_rgb(outputs: ObjectStore, name: str, warn: Callable[[str], None]) ->
         return None
 
 
-def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], frames: Sequence[CameraFrame],
+def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], boxes: dict[str, list[Box]],
+                 frames: Sequence[CameraFrame],
                  detector: FreshOnFailure[KeypointDetector], faces: FaceCheck, outputs: ObjectStore, ctx: StageContext
                  ) -> tuple[dict[str, KeypointFrame], GapFill]:
     """The people a frame missed carried in from nearby frames of its shot (`conf.track_gaps`), face-checked."""
@@ -224,21 +227,14 @@ def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], frames:
             return None
         return None if person is None else faces.check(rgb, KeypointFrame(image=frame.image, people=[person])).people[0]
 
-    def read(name: str) -> tuple[np.ndarray, list[Box]] | None:
-        rgb = _stored_rgb(outputs, name, lambda message: None)  # the first pass warned about these frames
-        if rgb is None:
-            return None
-        try:
-            return rgb, [Box.of(b) for b in detector.call(lambda d: d.detector.detect(rgb))]
-        except ModelFailure as exc:
-            ctx.warn(f"frame {name}: the person detector failed twice ({exc})")
-            return None
+    def read(name: str) -> np.ndarray | None:
+        return _stored_rgb(outputs, name, lambda message: None)  # the first pass warned about these frames
 
     def check(name: str) -> None:
         raise_if_cancelled(ctx)
         ctx.progress(1.0, f"people confirmed from nearby frames in {name}")
 
-    filled, report = fill_track_gaps(list(shots.values()), found, find, read, conf.track_gaps, check)
+    filled, report = fill_track_gaps(list(shots.values()), found, boxes, find, read, conf.track_gaps, check)
     ctx.progress(1.0, f"{report.people} candidate boxes confirmed by the same person in nearby frames of "
                       f"their shot ({report.tries} tries on {report.frames_read} frames)")
     return filled, report
@@ -268,17 +264,18 @@ def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: 
     return out
 
 
-def _detect(detector: FreshOnFailure[KeypointDetector], rgb: np.ndarray, name: str, ctx: StageContext) -> KeypointFrame:
-    """One frame's keypoints; a model failing on it is restarted and tried again, and failing twice leaves the
-    frame without people (a warning), not the stage failed."""
+def _detect(detector: FreshOnFailure[KeypointDetector], rgb: np.ndarray, name: str, ctx: StageContext
+            ) -> tuple[KeypointFrame, list[Box]]:
+    """One frame's keypoints and detector boxes; a model failing on it is restarted and tried again, and failing
+    twice leaves the frame without people (a warning), not the stage failed."""
     def retried(reason: str) -> None:
         ctx.warn(f"frame {name}: the keypoint model failed ({reason}); retried on a fresh instance")
 
     try:
-        return detector.call(lambda d: d.detect(rgb, name), on_retry=retried)
+        return detector.call(lambda d: d.detect_boxed(rgb, name), on_retry=retried)
     except ModelFailure as exc:
         ctx.warn(f"frame {name}: the keypoint model failed twice ({exc}): no people there")
-        return KeypointFrame(image=name)
+        return KeypointFrame(image=name), []
 
 
 def pinhole_people(people: Sequence[PersonKeypoints], frame: CameraFrame) -> list[PersonKeypoints]:

@@ -43,18 +43,16 @@ def _setup(names: list[str], found: set[str], candidates: set[str], unboxed: fro
         shown["frame"] = name
         return image
 
-    def read(name: str):
-        rgb = show(name)
-        return rgb, [Box.of(b) for b in kd.detector.detect(rgb)]
-
-    detected = {n: kd.detect(show(n), n) for n in names}
+    detected, boxes = {}, {}
+    for n in names:
+        detected[n], boxes[n] = kd.detect_boxed(show(n), n)
 
     def find(rgb, frame, source, boxes):
         from services.humans.keypoints.gaps import refind
 
         return refind(kd, rgb, frame, source, boxes, conf.track_gaps)
 
-    return detected, find, read, conf.track_gaps
+    return detected, boxes, find, show, conf.track_gaps
 
 
 def test_a_candidate_box_blazepose_was_unsure_of_is_confirmed_by_the_person_found_nearby_in_its_shot():
@@ -63,28 +61,28 @@ def test_a_candidate_box_blazepose_was_unsure_of_is_confirmed_by_the_person_foun
     shot_a = [f"a{k}" for k in range(6)]
     shot_b = ["b0", "b1"]
     # a0: nobody there; a1, a2, a4, a5 and shot b: a candidate box BlazePose is unsure of; a3: found
-    found, find, read, conf = _setup(shot_a + shot_b, {"a3"}, {"a1", "a2", "a4", "a5", "b0", "b1"})
+    found, boxes, find, read, conf = _setup(shot_a + shot_b, {"a3"}, {"a1", "a2", "a4", "a5", "b0", "b1"})
     assert [n for n, f in found.items() if f.people] == ["a3"]
     assert "not confirmed by BlazePose" in found["a2"].skipped[0].reason
-    filled, report = fill_track_gaps([shot_a, shot_b], found, find, read, conf)
+    filled, report = fill_track_gaps([shot_a, shot_b], found, boxes, find, read, conf)
     assert [n for n, f in filled.items() if f.people] == ["a1", "a2", "a3", "a4", "a5"]
     assert all(len(filled[n].people) == 1 for n in shot_a[1:])
     assert report.people == 4 and set(report.added) == {"a1", "a2", "a4", "a5"}
     person = filled["a2"].people[0]  # a new detection of its frame, on the frame's own box, with its own index
     assert person.image == "a2" and person.index == 1 and person.box.iou(BODY_BOX) > 0.9 and 0.4 <= person.score < 0.6
     assert not filled["b0"].people and not filled["b1"].people  # nothing is confirmed across a cut
-    # forwards a4 (from a3) and a5 (from a4); backwards a2, a1 and a0 (from a1: no box there): one try each
-    assert report.tries == 5 and report.frames_read == 5
+    # forwards a4 (from a3) and a5 (from a4), backwards a2 and a1: one try each; a0 has no box: not even read
+    assert report.tries == 4 and report.frames_read == 4
 
 
 def test_a_person_kept_so_confirms_the_next_frame_and_the_pass_can_be_switched_off():
     from services.humans.keypoints.gaps import fill_track_gaps
 
     shot = [f"s{k}" for k in range(7)]
-    found, find, read, conf = _setup(shot, {"s6"}, set(shot[:6]), max_gap=2)
-    filled, report = fill_track_gaps([shot], found, find, read, conf)
+    found, boxes, find, read, conf = _setup(shot, {"s6"}, set(shot[:6]), max_gap=2)
+    filled, report = fill_track_gaps([shot], found, boxes, find, read, conf)
     assert all(len(filled[n].people) == 1 for n in shot) and report.people == 6
-    unchanged, report = fill_track_gaps([shot], found, find, read, conf.model_copy(update={"enabled": False}))
+    unchanged, report = fill_track_gaps([shot], found, boxes, find, read, conf.model_copy(update={"enabled": False}))
     assert unchanged == found and report.people == 0 and report.tries == 0
 
 
@@ -94,10 +92,10 @@ def test_no_box_or_a_box_blazepose_scores_under_the_bar_is_not_confirmed():
     shot = ["f0", "f1", "f2"]
     # f0: the person is there for BlazePose but no detector box: not confirmed on the nearby box alone; f2: a box
     # BlazePose scores 0.5, under this bar
-    found, find, read, conf = _setup(shot, {"f1"}, {"f2"}, unboxed=frozenset({"f0"}), min_score=0.55)
-    filled, report = fill_track_gaps([shot], found, find, read, conf)
-    assert not filled["f0"].people and not filled["f2"].people and report.people == 0 and report.tries == 2
+    found, boxes, find, read, conf = _setup(shot, {"f1"}, {"f2"}, unboxed=frozenset({"f0"}), min_score=0.55)
+    filled, report = fill_track_gaps([shot], found, boxes, find, read, conf)
+    assert not filled["f0"].people and not filled["f2"].people and report.people == 0 and report.tries == 1
     # a frame whose own detection overlaps the nearby one is not tried at all
-    found, find, read, conf = _setup(shot, {"f0", "f1", "f2"}, set())
-    filled, report = fill_track_gaps([shot], found, find, read, conf)
+    found, boxes, find, read, conf = _setup(shot, {"f0", "f1", "f2"}, set())
+    filled, report = fill_track_gaps([shot], found, boxes, find, read, conf)
     assert report.tries == 0 and all(len(f.people) == 1 for f in filled.values())

@@ -9,7 +9,7 @@ texture (17 of 22 people carried so were none)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,16 +66,16 @@ def refind(detector: KeypointDetector, rgb: np.ndarray, frame: KeypointFrame, so
 
 
 Refind = Callable[[np.ndarray, KeypointFrame, PersonKeypoints, Sequence[Box]], "PersonKeypoints | None"]
-FrameReader = Callable[[str], "tuple[np.ndarray, list[Box]] | None"]
 
 
-def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFrame], find: Refind,
-                    read: FrameReader, conf: TrackGapConfig,
+def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFrame],
+                    boxes: Mapping[str, Sequence[Box]], find: Refind, read_rgb: Callable[[str], np.ndarray | None],
+                    conf: TrackGapConfig,
                     check: Callable[[str], None] = lambda name: None) -> tuple[dict[str, KeypointFrame], GapFill]:
-    """`found` with the people carried into the frames that missed them. `shots`: each shot's frame names in order;
-    `find(rgb, frame, source, boxes)`: the person of a nearby frame's detection `source` in this frame, or None
-    (`refind`); `read(name)`: a frame's RGB and its box detector's boxes (None: unreadable, left as it is);
-    `check(name)`: before each frame read."""
+    """`found` with the people confirmed by nearby frames. `shots`: each shot's frame names in order; `boxes`: each
+    frame's detector boxes; `find(rgb, frame, source, boxes)`: the person of a nearby frame's detection `source` in
+    this frame, or None (`refind`); `read_rgb(name)`: a frame's RGB (None: unreadable, left as it is); `check(name)`:
+    before each frame read. A frame is read only where a detector box of its own lies under a nearby person."""
     out, report = dict(found), GapFill()
     if not conf.enabled:
         return out, report
@@ -83,19 +83,20 @@ def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFra
         for order in (list(names), list(reversed(names))):
             for k, name in enumerate(order):
                 nearby = [out[n] for n in reversed(order[max(0, k - conf.max_gap):k])]
-                sources = carried_boxes(out[name], nearby, conf.same_iou)
+                own = boxes.get(name, ())
+                sources = [s for s in carried_boxes(out[name], nearby, conf.same_iou)
+                           if any(s.box.iou(b) >= conf.box_iou for b in own)]
                 if not sources:
                     continue
                 check(name)
-                seen = read(name)
-                if seen is None:
+                rgb = read_rgb(name)
+                if rgb is None:
                     continue
-                rgb, boxes = seen
                 report.frames_read += 1
                 frame = out[name]
                 for source in sources:
                     report.tries += 1
-                    person = find(rgb, frame, source, boxes)
+                    person = find(rgb, frame, source, own)
                     if person is not None:
                         frame = frame.model_copy(update={"people": [*frame.people, person]})
                         report.added.setdefault(name, []).append(person)

@@ -233,6 +233,10 @@ class KeypointDetector:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first,
         then the BlazePose box: see `timing`). Every box that yields no kept person has a reason in
         `skipped`; left/right swaps are fixed (or the detection skipped) as `conf.laterality` says."""
+        return self.detect_boxed(rgb, image_name)[0]
+
+    def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list[Box]]:
+        """`detect`, and the box detector's boxes of the frame (confident and candidates, whether kept or not)."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 2:
             raise InputError(f"frame {image_name}: expected an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")
         t0 = time.perf_counter()
@@ -255,7 +259,7 @@ class KeypointDetector:
         self.timing.pose_s += time.perf_counter() - t1
         self.timing.detector_boxes += n_detector
         self.timing.blazepose_boxes += len(boxes) - n_detector
-        return frame
+        return frame, boxes[:n_detector]
 
     def on_person_masks(self, rgb: np.ndarray, frame: KeypointFrame) -> KeypointFrame:
         """The people whose joints lie on a person mask (`conf.min_mask_share`); the others skipped with the share."""
