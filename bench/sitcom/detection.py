@@ -30,8 +30,10 @@ from bench.common import write_result  # noqa: E402
 from bench.humans.panoptic_detection import FRONT_END_ROWS  # noqa: E402
 from evaluation.episode.score import score_detections, score_reid  # noqa: E402
 from services.humans.keypoints.config import KeypointsConfig  # noqa: E402
+from services.humans.keypoints.gaps import fill_track_gaps, refind  # noqa: E402
 from services.humans.keypoints.sources import DetectionTiming, KeypointDetector  # noqa: E402
 from shared.contracts import artifacts as keys  # noqa: E402
+from shared.contracts.boxes import Box  # noqa: E402
 from shared.contracts.humans import ReidFile  # noqa: E402
 from shared.contracts.keypoints import KeypointFrame, KeypointsFile  # noqa: E402
 from shared.contracts.synthetic_truth import SyntheticTruth  # noqa: E402
@@ -42,24 +44,35 @@ from shared.store.local import LocalStore  # noqa: E402
 ROWS: dict[str, dict] = {
     "defaults": {},
     "no whole-frame or peel passes": {"blazepose_boxes": False, "peel_passes": 0},
+    "no track gaps": {"track_gaps": {"enabled": False}},
     **FRONT_END_ROWS,
 }
 
 
 def detect_episode(episode: Path, truth: SyntheticTruth, conf: KeypointsConfig) -> tuple[KeypointsFile, DetectionTiming]:
-    frames: list[KeypointFrame] = []
+    """The stage's keypoint pass on the episode's frames: per frame, then the people confirmed from nearby frames of
+    their shot (`conf.track_gaps`)."""
+    found: dict[str, KeypointFrame] = {}
+    boxes: dict[str, list[Box]] = {}
+    shots: dict[str, list[str]] = {}
     timing = DetectionTiming()
+
+    def read(name: str):
+        bgr = cv2.imread(str(episode / name))
+        if bgr is None:
+            raise SystemExit(f"frame {name} not found under {episode}")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
     with KeypointDetector(conf, timing) as kd:
-        shot = None
         for frame in truth.frames:
-            if frame.shot != shot:
+            if frame.shot not in shots:
                 kd.new_sequence()
-                shot = frame.shot
-            bgr = cv2.imread(str(episode / frame.image_name))
-            if bgr is None:
-                raise SystemExit(f"frame {frame.image_name} not found under {episode}")
-            frames.append(kd.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), frame.image_name))
-    return KeypointsFile(source="detect", frames=frames), timing
+            shots.setdefault(frame.shot, []).append(frame.image_name)
+            found[frame.image_name], boxes[frame.image_name] = kd.detect_boxed(read(frame.image_name), frame.image_name)
+        found, _ = fill_track_gaps(list(shots.values()), found, boxes,
+                                   lambda rgb, f, source, own: refind(kd, rgb, f, source, own, conf.track_gaps),
+                                   read, conf.track_gaps)
+    return KeypointsFile(source="detect", frames=[found[f.image_name] for f in truth.frames]), timing
 
 
 def rerun_reid(demo: Path, work: Path, name: str, keypoints: dict, truth: SyntheticTruth) -> dict:
