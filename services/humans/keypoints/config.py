@@ -66,6 +66,22 @@ def _relative(value: str) -> str:
     return value
 
 
+class TrackGapConfig(StrictModel):
+    """A detector box of one frame that yields nobody (a low-score candidate BlazePose scored under
+    `candidate_min_score`) is confirmed by the same person found up to `max_gap` frames away in the shot: BlazePose
+    runs on it again and the person is kept at a lower score, when it passes the checks every detection passes
+    (ownership, the person mask, left/right against the found detection). Swept forwards then backwards over each
+    shot, so a person kept so can confirm the next frame's box (services/humans/keypoints/gaps.py)."""
+
+    enabled: bool = True
+    max_gap: int = Field(3, ge=1)
+    # BlazePose's mean landmark visibility on a confirmed box: lower than `candidate_min_score`, since a person
+    # found nearby confirms the box.
+    min_score: float = Field(0.4, ge=0.0, le=1.0)
+    box_iou: float = Field(0.5, ge=0.0, le=1.0)  # the frame's detector box against the nearby detection's
+    same_iou: float = Field(0.3, ge=0.0, le=1.0)  # a nearby box overlapping a person of the frame this much is that person
+
+
 class KeypointsConfig(StrictModel):
     # Where 2D keypoints come from: "detect" (person boxes, then BlazePose per box, on the stored
     # frames), or precomputed detections in the episode folder: "openpose" (one OpenPose JSON per
@@ -113,6 +129,7 @@ class KeypointsConfig(StrictModel):
     min_mask_share: float = Field(0.5, ge=0.0, le=1.0)  # the detect source only: precomputed keypoints are not checked
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     laterality: LateralityConfig = Field(default_factory=LateralityConfig)
+    track_gaps: TrackGapConfig = Field(default_factory=TrackGapConfig)  # the detect source only
     # Each detection's face_score (services/persons/face.py), whatever the source, where its frame is in the store.
     face: FaceCheckConfig = Field(default_factory=FaceCheckConfig)
 
