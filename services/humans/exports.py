@@ -38,9 +38,9 @@ from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera
 from services.humans.world_scale import metric_cameras
 from services.nerf.export import gltf_from_world, mesh_surface, read_mesh_ply, viewer_c2w, viewer_mesh_extras
-from services.sfm.export import release_image_name
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
+from shared.contracts.frames import release_image_name
 from shared.contracts.humans import FrameHumans, HumansFile, PersonFit, ReidFile, WorldScale
 from shared.contracts.keypoints import KeypointFrame
 from shared.errors import InputError, Sitcoms3dError

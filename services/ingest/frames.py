@@ -19,7 +19,7 @@ from pydantic import BaseModel, Field
 from services.ingest.config import IngestConfig
 from services.ingest.scan import EpisodeScan, MediaFile, MediaKind
 from services.ingest.shots import Shot, video_stems
-from shared.contracts.frames import FrameRole
+from shared.contracts.frames import FrameRole, release_names
 from shared.errors import InputError
 
 _CHECK_EVERY_FRAMES = 250  # decoded frames between two calls of the caller's check
@@ -91,6 +91,7 @@ def plan_frames(scan: EpisodeScan, shots: list[Shot], config: IngestConfig, stem
         if frame.image_name in seen:
             raise InputError(f"two frames would both be named {frame.image_name!r}: rename the image or the video")
         seen.add(frame.image_name)
+    release_names(f.image_name for f in plan)  # a clash in the flat release names fails here, not after SfM
     return plan
 
 

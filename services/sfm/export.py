@@ -11,7 +11,7 @@ import numpy as np
 
 from services.sfm.colmap import ColmapResult, ImageResult
 from shared.contracts.cameras import CamerasFile, CameraFrame, LensDistortion
-from shared.contracts.frames import FrameIndex
+from shared.contracts.frames import FrameIndex, release_image_name, release_names
 from shared.errors import InputError
 from shared.geometry.conventions import (c2w_from_cam_from_world, mean_camera_up, opencv_to_opengl_c2w,
                                          rotation_taking)
@@ -50,26 +50,6 @@ def float32_values(m: np.ndarray) -> list:
     return np.asarray(m, dtype=np.float32).astype(float).tolist()
 
 
-def release_image_name(image_name: str) -> str:
-    """A frame's name in the release: a file of its one flat `images/` folder, as its loader lists that folder and
-    looks each entry up in the COLMAP model (sitcoms3D/nerf/datasets/sitcom3D.py, get_image_paths). Our `images/`
-    prefix is dropped and sub-folders (a video's frames) are joined with '__'."""
-    return image_name.removeprefix("images/").replace("/", "__")
-
-
-def release_names(frames: list[CameraFrame]) -> dict[str, str]:
-    """Each frame's release name; InputError where two frames would share one."""
-    names = {f.image_name: release_image_name(f.image_name) for f in frames}
-    if len(set(names.values())) != len(names):
-        seen: dict[str, str] = {}
-        for ours, theirs in names.items():
-            if theirs in seen:
-                raise InputError(f"frames {seen[theirs]!r} and {ours!r} would both be {theirs!r} in the sitcoms3D "
-                                 "release layout: rename one")
-            seen[theirs] = ours
-    return names
-
-
 def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     """cameras.json of the sitcoms3D data release: NeRF cameras = (point_cloud_transform @ COLMAP cameras) / scale.
 
@@ -79,7 +59,7 @@ def sitcoms3d_release(cameras: CamerasFile, points: np.ndarray) -> dict:
     float32 values (the release's loaders read float32). Each frame keeps its own intrinsics.
     """
     reg = cameras.registered()
-    names = release_names(reg)
+    names = release_names(f.image_name for f in reg)
     centres = np.array([f.c2w()[:3, 3] for f in reg])
     cloud = points if len(points) >= 10 else centres
     centre = np.median(cloud, axis=0)
@@ -187,7 +167,7 @@ def write_release_images(cameras: CamerasFile, mask_names: dict[str, str | None]
     from services.ingest.frames import IMREAD_FLAGS  # pixels as stored (no EXIF turn), as SfM saw them
 
     out_dir = Path(out_dir)
-    names = release_names(cameras.registered())
+    names = release_names(f.image_name for f in cameras.registered())
     # a frame written again keeps full-resolution colour: at a quarter size, chroma subsampling smears it
     jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
     for f in cameras.registered():

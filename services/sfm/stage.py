@@ -19,7 +19,7 @@ from services.sfm.isolated import run_isolated
 from services.sfm.ply import point_ply_bytes, read_ply_vertices
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile, CameraFrame
-from shared.contracts.frames import FrameIndex, FrameRole
+from shared.contracts.frames import FrameIndex, FrameRole, release_names
 from shared.contracts.jobs import Stage
 from shared.contracts.sfm import SfmSummary
 from shared.errors import InputError, MissingArtifact
@@ -125,6 +125,7 @@ def load_frame_index(store: ObjectStore) -> FrameIndex:
 def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
     store, ctx, tmp = run.store, run.ctx, run.work_dir
     index = load_frame_index(store)
+    release_names(f.image_name for f in index.frames)  # an index of an earlier ingest: refused before the work
     known = store.get_model(keys.KNOWN_CAMERAS, CamerasFile) if store.exists(keys.KNOWN_CAMERAS) else None
     written: list[str] = []
     result: ColmapResult | None = None

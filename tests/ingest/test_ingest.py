@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from tests.conftest import shared_data
 
 from services.ingest.config import IngestConfig
@@ -17,7 +18,7 @@ from services.ingest.run import ingest_episode
 from services.ingest.scan import MediaKind, scan_episode
 from services.ingest.shots import Shot, detect_video_shots, image_shots, video_stems
 from services.persons.detector import DetectorConfig
-from shared.contracts.frames import FrameIndex, FrameRole
+from shared.contracts.frames import FrameIndex, FrameRecord, FrameRole
 from shared.errors import Cancelled, ErrorCode, InputError, Sitcoms3dError
 from shared.stage_context import SilentContext
 
@@ -349,6 +350,43 @@ def test_frame_name_clash_is_an_input_error(tmp_path):
     shots = detect_video_shots(scan.videos[0], fast_config()) + image_shots(scan)
     with pytest.raises(InputError, match="clip/s000_000000.jpg"):
         plan_frames(scan, shots, fast_config(), video_stems(scan))
+
+
+def test_two_frames_with_one_release_name_are_refused_at_ingest_naming_both(tmp_path):
+    """`a/b__c.jpg` and `a__b/c.jpg` are both `a__b__c.jpg` in the release's flat images/: refused before SfM."""
+    folder = tmp_path / "ep"
+    for name in ("a/b__c.jpg", "a__b/c.jpg"):
+        write_image(folder / name)
+    with pytest.raises(InputError, match=r"'a/b__c.jpg' and 'a__b/c.jpg' would both be 'a__b__c.jpg'"):
+        run(folder, fast_config(), tmp_path / "out")
+
+
+def test_the_sfm_stage_refuses_an_index_with_one_release_name_twice_before_any_work(tmp_path):
+    """An index written by an earlier ingest (no such check then) fails at the SfM stage's start, not after it."""
+    from services.sfm.config import SfmConfig
+    from services.sfm.stage import main as sfm_main
+    from shared.contracts import artifacts as keys
+    from shared.stage_contract import StageRun
+    from shared.store.local import LocalStore
+
+    store = LocalStore(tmp_path / "store")
+    frames = [FrameRecord(image_name=n, source=n, width=64, height=48) for n in ("a/b__c.jpg", "a__b/c.jpg")]
+    store.put_json(keys.FRAMES_INDEX, FrameIndex(frames=frames))  # no frame files: any work would fail otherwise
+    with pytest.raises(InputError, match="would both be 'a__b__c.jpg'"):
+        sfm_main(SfmConfig(), StageRun(store=store, ctx=SilentContext(), work_dir=tmp_path / "work"))
+
+
+def test_a_frame_record_refuses_unknown_keys_and_a_stored_index_still_reads(tmp_path):
+    record = {"image_name": "a.jpg", "source": "a.jpg", "width": 64, "height": 48}
+    with pytest.raises(ValidationError, match=r"frames\.0\.widht\s+Extra inputs are not permitted"):
+        FrameIndex.model_validate({"schema": "sitcoms3d.frames/v1", "frames": [{**record, "widht": 64}]})
+    with pytest.raises(ValidationError, match=r"framez\s+Extra inputs are not permitted"):
+        FrameIndex.model_validate({"frames": [record], "framez": []})
+    # an index as an earlier ingest stored it (no mask_dilation_px, by alias) reads unchanged
+    old = FrameIndex.model_validate_json(json.dumps({"schema": "sitcoms3d.frames/v1", "frames": [record],
+                                                     "warnings": []}))
+    assert old.frames[0].mask_dilation_px is None
+    assert FrameIndex.model_validate_json(old.model_dump_json(by_alias=True)) == old
 
 
 # ---- masks with the real masker ----------------------------------------------------------------
