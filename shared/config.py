@@ -94,7 +94,9 @@ class Settings(BaseSettings):
     redis_retry_s: float = Field(60.0, ge=0)
     stage_time_limit_s: int = 10 * 3600
     log_format: Literal["text", "json"] = "text"  # json: one object per line with job_id, tenant, stage (shared/logs.py)
-    work_dir: Path | None = None  # scratch space for stages and upload staging; default: system temp
+    # Scratch space for stages and upload staging; default: system temp. On the local store's file system, an
+    # upload is renamed into the store (written once) rather than copied.
+    work_dir: Path | None = None
     # Left-overs of killed processes (upload staging, store files of episodes never recorded, `.part` writes) are
     # swept once this old; a dead job's scratch folder once its lease has lapsed (services/worker/sweep.py).
     sweep_grace_s: int = Field(3600, ge=60)

@@ -1,20 +1,23 @@
 """Multipart uploads read as a stream: every limit is checked while the bytes arrive, file parts go straight to a
-staging folder in the work dir (written off the event loop, hashed on the way), and the folder is removed on every
-exit path by the caller (`staging_dir`). A 1 GB body without Content-Length is refused after the first limit's
-worth of bytes, not after it sits on disk."""
+staging folder in the work dir (written and hashed off the event loop), and the folder is removed on every exit path
+by the caller (`staging_dir`, off the event loop too). A 1 GB body without Content-Length is refused after the first
+limit's worth of bytes, not after it sits on disk. The store then takes each staged file by rename where it shares
+the work dir's file system (`ObjectStore.move_file`): its bytes are written once. (Copying them a second time
+right before the episode's record made Redis' append-only fsync wait 0.2-0.5 s, and /healthz's PING with it.)"""
 
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
-from anyio import to_thread
+from anyio import CancelScope, to_thread
 from fastapi import Request
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -47,15 +50,35 @@ class ReceivedUpload:
     fields: dict[str, bytes] = field(default_factory=dict)
 
 
-@contextmanager
-def staging_dir(root: Path) -> Iterator[Path]:
-    """A private folder under `root` (Settings.upload_staging_root()), gone afterwards whatever happens."""
+@asynccontextmanager
+async def staging_dir(root: Path) -> AsyncIterator[Path]:
+    """A private folder under `root` (Settings.upload_staging_root()), gone afterwards whatever happens. Removed on a
+    thread: unlinking a few hundred MiB on ext4 took 50-110 ms, a stall of every other request on the loop."""
     root.mkdir(parents=True, exist_ok=True)
     path = Path(tempfile.mkdtemp(prefix="upload-", dir=root))
     try:
         yield path
     finally:
-        shutil.rmtree(path, ignore_errors=True)
+        with CancelScope(shield=True):  # a cancelled request still cleans up
+            await to_thread.run_sync(shutil.rmtree, path, True)
+
+
+class _StagedFile:
+    """One file part being written to staging, hashed on the way; each call runs on a thread."""
+
+    def __init__(self, path: Path) -> None:
+        # owner-only, as the store's own writes (mkstemp): the file becomes the stored object by rename
+        self.handle: BinaryIO = os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb")
+        self.digest = hashlib.sha256()
+
+    def write(self, data: bytes) -> None:
+        self.digest.update(data)
+        self.handle.write(data)
+
+    def close(self) -> str:
+        """Close; the file's sha256."""
+        self.handle.close()
+        return self.digest.hexdigest()
 
 
 def _too_large(what: str, limit: int) -> Sitcoms3dError:
@@ -115,8 +138,7 @@ async def receive_multipart(request: Request, limits: UploadLimits, staging: Pat
     parser = MultipartParser(boundary, collector.callbacks())
     out = ReceivedUpload()
     current: ReceivedFile | None = None
-    handle: BinaryIO | None = None
-    digest = hashlib.sha256()
+    staged: _StagedFile | None = None
     field_name: str | None = None
     field_bytes = bytearray()
     file_total = 0
@@ -137,8 +159,7 @@ async def receive_multipart(request: Request, limits: UploadLimits, staging: Pat
                     if len(out.files) >= MAX_FILES:
                         raise InputError(f"more than {MAX_FILES} files in one upload")
                     current = ReceivedFile(name=filename, field=name, path=staging / f"{len(out.files):06d}.part")
-                    handle = await to_thread.run_sync(current.path.open, "wb")
-                    digest = hashlib.sha256()
+                    staged = await to_thread.run_sync(_StagedFile, current.path)
                 elif kind == "data":
                     data: bytes = value  # type: ignore[assignment]
                     if current is None:
@@ -152,19 +173,17 @@ async def receive_multipart(request: Request, limits: UploadLimits, staging: Pat
                         raise _too_large(f"file {current.name!r}", limits.max_file_bytes)
                     if file_total > limits.max_total_bytes:
                         raise _too_large("the upload", limits.max_total_bytes)
-                    digest.update(data)
-                    await to_thread.run_sync(handle.write, data)  # type: ignore[union-attr]
+                    await to_thread.run_sync(staged.write, data)  # type: ignore[union-attr]
                 else:  # end of a part
                     if current is None:
                         out.fields[field_name or ""] = bytes(field_bytes)
                     else:
-                        await to_thread.run_sync(handle.close)  # type: ignore[union-attr]
-                        current.sha256 = digest.hexdigest()
+                        current.sha256 = await to_thread.run_sync(staged.close)  # type: ignore[union-attr]
                         out.files.append(current)
-                        current, handle = None, None
+                        current, staged = None, None
             collector.events.clear()
         parser.finalize()
     finally:
-        if handle is not None:
-            handle.close()
+        if staged is not None:
+            staged.handle.close()
     return out

@@ -50,6 +50,12 @@ class ObjectStore(ABC):
     @abstractmethod
     def put_file(self, key: str, path: Path) -> None: ...
 
+    def move_file(self, key: str, path: Path) -> None:
+        """`put_file` that consumes `path`: afterwards it is gone (a local store renames it into place when it is
+        on the store's file system, so the bytes are written once)."""
+        self.put_file(key, path)
+        path.unlink(missing_ok=True)
+
     @abstractmethod
     def get_bytes(self, key: str) -> bytes: ...
 
@@ -147,6 +153,9 @@ class PrefixedStore(ObjectStore):
 
     def put_file(self, key: str, path: Path) -> None:
         self.inner.put_file(self._k(key), path)
+
+    def move_file(self, key: str, path: Path) -> None:
+        self.inner.move_file(self._k(key), path)
 
     def get_bytes(self, key: str) -> bytes:
         return self.inner.get_bytes(self._k(key))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 from collections.abc import Iterator
@@ -39,6 +40,16 @@ class LocalStore(ObjectStore):
                 shutil.copyfileobj(src, fh, 1 << 20)
 
         self._atomic_write(key, copy)
+
+    def move_file(self, key: str, path: Path) -> None:
+        dest = self._path(key)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(path, dest)  # atomic, and no byte rewritten
+        except OSError as exc:
+            if exc.errno != errno.EXDEV:
+                raise
+            super().move_file(key, path)  # another file system: copied (atomically), then removed
 
     def get_bytes(self, key: str) -> bytes:
         try:

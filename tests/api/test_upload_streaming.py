@@ -110,3 +110,20 @@ def test_a_small_upload_is_stored_once_with_its_names(server, tmp_path):
     root = tmp_path / "store" / "tenants" / "acme" / "episodes" / r.json()["episode_id"] / "input" / "shot1"
     assert sorted(p.name for p in root.iterdir()) == ["a.jpg", "b.jpg"]
     assert (root / "a.jpg").read_bytes() == jpeg_bytes(1)
+
+
+def test_an_upload_is_moved_into_the_store_never_copied(server, tmp_path, monkeypatch):
+    """Staging and the store share a file system here: each file is written once (received), then renamed."""
+    from shared.store.local import LocalStore
+
+    def no_copy(self, key: str, path: Path) -> None:
+        raise AssertionError(f"{key} was copied into the store")
+
+    monkeypatch.setattr(LocalStore, "put_file", no_copy)
+    url, _ = server
+    body = CountingBody(size=5 * MiB, name="shot1/a.mp4")
+    r = post_stream(url, body)
+    assert r is not None and r.status_code == 202, r and r.text
+    stored = tmp_path / "store" / "tenants" / "acme" / "episodes" / r.json()["episode_id"] / "input" / "shot1" / "a.mp4"
+    assert stored.read_bytes() == b"\xff" * body.sent
+    assert list((tmp_path / "work" / "sitcoms3d-uploads").iterdir()) == []

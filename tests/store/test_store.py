@@ -158,6 +158,44 @@ def test_a_name_of_255_bytes_in_four_byte_characters_round_trips(store, tmp_path
     assert out.read_bytes() == b"abc" and [p.name for p in out.parent.iterdir()] == [out.name]
 
 
+def test_move_file_stores_the_file_once_and_consumes_it(store, tmp_path: Path):
+    """The upload path: a staged file handed over whole (a local store on its file system renames it: same inode)."""
+    src = tmp_path / "staged.part"
+    src.write_bytes(bytes(range(256)) * 4_000)
+    data, inode = src.read_bytes(), src.stat().st_ino
+    view = PrefixedStore(store, "tenants/t/episodes/e")
+    view.move_file("input/clip/a.mp4", src)
+    assert not src.exists()
+    assert view.get_bytes("input/clip/a.mp4") == data
+    assert [i.key for i in view.list("input/")] == ["input/clip/a.mp4"]
+    if isinstance(store, LocalStore):
+        assert (store.root / "tenants/t/episodes/e/input/clip/a.mp4").stat().st_ino == inode  # renamed, not copied
+
+
+def test_local_move_file_copies_across_file_systems(tmp_path: Path, monkeypatch):
+    import errno
+    import os
+
+    store = LocalStore(tmp_path / "store")
+    src = tmp_path / "staged.part"
+    src.write_bytes(b"x" * 100_000)
+
+    real_replace = os.replace
+    calls: list[str] = []
+
+    def replace_once_across(a, b):
+        calls.append(str(a))
+        if len(calls) == 1:  # the staged file is on another file system
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        real_replace(a, b)
+
+    monkeypatch.setattr(os, "replace", replace_once_across)
+    store.move_file("k.bin", src)
+    assert store.get_bytes("k.bin") == b"x" * 100_000 and not src.exists()
+    assert calls[0] == str(src) and calls[1] != str(src)  # renamed first, then copied to a temp file and that renamed
+    assert [i.key for i in store.list("")] == ["k.bin"]
+
+
 def test_local_write_is_atomic_when_the_writer_fails(tmp_path: Path):
     store = LocalStore(tmp_path)
     store.put_bytes("k.bin", b"old")

@@ -72,7 +72,7 @@ async def create_episode(request: Request, tenant: str = Depends(get_tenant),
             raise Sitcoms3dError(f"the upload ({declared} bytes) exceeds {max_total} bytes", ErrorCode.FILE_TOO_LARGE)
         limits = UploadLimits(max_file_bytes=svc.settings.max_upload_file_bytes, max_total_bytes=max_total,
                               max_field_bytes=svc.settings.max_json_body_bytes)
-        with staging_dir(svc.settings.upload_staging_root()) as staging:
+        async with staging_dir(svc.settings.upload_staging_root()) as staging:
             upload = await receive_multipart(request, limits, staging)
             stages = [s.strip() for s in (upload.fields.get("stages") or b"sfm").decode().split(",") if s.strip()]
             options = parse_options(upload.fields.get("options"))

@@ -243,7 +243,7 @@ def create_from_upload(svc: AppServices, tenant: str, files: list[ReceivedFile],
         store = PrefixedStore(svc.store, prefix)
         try:
             for name, upload in zip(names, files):
-                store.put_file(keys.INPUT_PREFIX + name, upload.path)
+                store.move_file(keys.INPUT_PREFIX + name, upload.path)
         except Exception:
             store.delete_prefix(keys.INPUT_PREFIX)
             raise
