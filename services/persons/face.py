@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from typing import Self
 
 import numpy as np
 from pydantic import Field
@@ -39,6 +40,8 @@ class FaceCheckConfig(StrictModel):
     # The head's width is at least this share of the shoulders' span on screen (a head in profile, whose face
     # keypoints bunch together, with its shoulders seen): a head is about 0.15 m wide, shoulders about 0.4 m.
     shoulder_heads: float = Field(0.35, ge=0.0, le=1.0)
+    # Only a face whose box overlaps the head (one head width about the seen face keypoints' mean) is its face.
+    face_on_head: bool = True
 
 
 def head_width_px(person: PersonKeypoints, conf: FaceCheckConfig) -> float | None:
@@ -54,14 +57,29 @@ def head_width_px(person: PersonKeypoints, conf: FaceCheckConfig) -> float | Non
     return width
 
 
+def head_centre(person: PersonKeypoints) -> np.ndarray | None:
+    """The mean of the seen face keypoints (pixels), the window's centre before clipping; None: none seen."""
+    seen = person.conf()[HEAD] > 0
+    return person.xy()[HEAD][seen].mean(0) if seen.any() else None
+
+
+def head_box(person: PersonKeypoints, conf: FaceCheckConfig) -> Window | None:
+    """A square one head width wide about the head's centre (pixels, not clipped); None: no face keypoint seen."""
+    width, centre = head_width_px(person, conf), head_centre(person)
+    if width is None or centre is None:
+        return None
+    x0, y0 = np.floor(centre - width / 2).astype(int)
+    x1, y1 = np.ceil(centre + width / 2).astype(int)
+    return int(x0), int(y0), int(x1), int(y1)
+
+
 def head_window(person: PersonKeypoints, width: int, height: int, conf: FaceCheckConfig) -> Window | None:
     """A square `conf.window_heads` head widths wide around the seen face keypoints, clipped to the image; None
     when no face keypoint is seen, the head is narrower than `conf.min_head_px` or the window is under 8 px."""
     head_px = head_width_px(person, conf)
     if head_px is None or head_px < conf.min_head_px:
         return None
-    seen = person.conf()[HEAD] > 0
-    centre = person.xy()[HEAD][seen].mean(0)
+    centre = head_centre(person)
     half = 0.5 * conf.window_heads * max(head_px, 1.0)
     x0, y0 = np.floor(centre - half).astype(int)
     x1, y1 = np.ceil(centre + half).astype(int)
@@ -80,7 +98,7 @@ class FaceDetector:
 
         self._graph = mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=0.1)
 
-    def __enter__(self) -> FaceDetector:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -89,21 +107,33 @@ class FaceDetector:
     def close(self) -> None:
         self._graph.close()
 
-    def score(self, rgb: np.ndarray, window: Window) -> float:
+    def score(self, rgb: np.ndarray, window: Window, head: Window | None = None) -> float:
+        """The best detection's score in `window`; with `head` (a pixel box), only of detections overlapping it."""
         import cv2
 
         x0, y0, x1, y1 = window
         crop = cv2.resize(np.ascontiguousarray(rgb[y0:y1, x0:x1]), (INPUT_PX, INPUT_PX), interpolation=cv2.INTER_AREA)
-        found = self._graph.process(crop).detections
-        return max((float(d.score[0]) for d in found), default=0.0) if found else 0.0
+        found = self._graph.process(crop).detections or []
+        if head is not None:  # in the crop's relative coordinates, as the detections' boxes
+            u0, v0 = (head[0] - x0) / (x1 - x0), (head[1] - y0) / (y1 - y0)
+            u1, v1 = (head[2] - x0) / (x1 - x0), (head[3] - y0) / (y1 - y0)
+            found = [d for d in found if _overlaps(d.location_data.relative_bounding_box, u0, v0, u1, v1)]
+        return max((float(d.score[0]) for d in found), default=0.0)
+
+
+def _overlaps(box, u0: float, v0: float, u1: float, v1: float) -> bool:
+    return box.xmin < u1 and u0 < box.xmin + box.width and box.ymin < v1 and v0 < box.ymin + box.height
 
 
 def face_scores(detector: FaceDetector, rgb: np.ndarray, people: Sequence[PersonKeypoints], conf: FaceCheckConfig
                 ) -> list[float | None]:
-    """Per detection of one frame the face detector's score in its head window (None: no window)."""
+    """Per detection of one frame the face detector's score in its head window (None: no window). With
+    `conf.face_on_head`, a face counts only where its box overlaps the head (`head_box`): the window, 3.5 heads wide,
+    also holds a neighbour's face in a two-shot, and a head turned away beside a face must not take its score."""
     h, w = rgb.shape[:2]
     windows = [head_window(p, w, h, conf) for p in people]
-    return [None if win is None else round(detector.score(rgb, win), 4) for win in windows]
+    return [None if win is None else round(detector.score(rgb, win, head_box(p, conf) if conf.face_on_head else None), 4)
+            for p, win in zip(people, windows)]
 
 
 def with_face_scores(frame: KeypointFrame, scores: Sequence[float | None]) -> KeypointFrame:
@@ -124,7 +154,7 @@ class FaceCheck:
         self._warn = warn
         self._detector: FreshOnFailure[FaceDetector] = FreshOnFailure(FaceDetector)
 
-    def __enter__(self) -> FaceCheck:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -86,6 +86,15 @@ def test_a_face_is_found_on_a_face_and_not_on_a_wall(detector, astronaut):
     assert on_face > 0.9 and on_wall < 0.1 and elsewhere < 0.5
 
 
+def test_a_face_beside_the_head_in_its_window_is_not_its_face(detector, astronaut):
+    # a head 120 px right of the astronaut's face: its 3.5-head window holds her face, the head itself does not
+    beside = person(frontal(332.0, 105.0, 80.0))
+    (anywhere,) = face_scores(detector, astronaut, [beside], FaceCheckConfig(face_on_head=False))
+    (on_head,) = face_scores(detector, astronaut, [beside], FaceCheckConfig())
+    (own,) = face_scores(detector, astronaut, [person(ASTRONAUT_FACE)], FaceCheckConfig())
+    assert anywhere > 0.5 and on_head == 0.0 and own > 0.9
+
+
 def _store_with(tmp_path: Path, frames: dict[str, np.ndarray]):
     from shared.contracts import artifacts as keys
     from shared.contracts.cameras import CameraFrame
