@@ -23,7 +23,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench.common import write_result
-from evaluation.episode.applications import gaze_matches, score_applications, track_actors
+from evaluation.episode.applications import (
+    gaze_matches,
+    score_applications,
+    track_actors,
+)
 from evaluation.episode.score import align_cameras
 from services.analytics.config import GazeConfig
 from services.analytics.gaze.head_pose import FRONT_OF_FACE, HEAD_FORWARD
@@ -108,10 +112,14 @@ def breakdown(rows: list[dict]) -> list[dict]:
         "not looked at (no face_score)": lambda r: r["face_score"] is None,
         "multishot fit": lambda r: r["method"] == "multishot",
         "monocular fit": lambda r: r["method"] == "monocular",
+        "true away, face found": lambda r: not r["truth_towards_camera"] and r["face_score"] is not None
+        and r["face_score"] >= face_found,
+        "true away, no face found": lambda r: not r["truth_towards_camera"] and r["face_score"] is not None
+        and r["face_score"] < face_found,
         "towards/away wrong": lambda r: r["towards_camera"] != r["truth_towards_camera"],
         "body facing wrong (>90 deg)": lambda r: r["body_error_deg"] > 90,
     }
-    out = []
+    out, total = [], sum(r["angle_deg"] for r in rows)
     for name, keep in groups.items():
         g = [r for r in rows if keep(r)]
         if not g:
@@ -120,6 +128,7 @@ def breakdown(rows: list[dict]) -> list[dict]:
         out.append({"group": name, "n": len(g),
                     "pcgd_at_20": float(np.mean([r["image_angle_deg"] <= PCGD_DEG for r in g])),
                     "mean_angle_deg": float(np.mean([r["angle_deg"] for r in g])),
+                    "error_share": float(sum(r["angle_deg"] for r in g) / max(total, 1e-12)),
                     "median_angle_deg": float(np.median([r["angle_deg"] for r in g])),
                     "body_error_deg": float(np.median([r["body_error_deg"] for r in g])),
                     "head_turn_error_deg": float(np.median([r["head_turn_error_deg"] for r in g])),
@@ -135,13 +144,16 @@ def print_tables(score, groups: list[dict]) -> None:
               f" {top1:>16}")
     cut = "-" if score.cut_top1 is None else f"{100 * score.cut_top1:.1f} %"
     print(f"across cuts: lands on the true target {cut} ({score.cut_rays} rays)\n")
-    print(f"{'group':<30} {'n':>4} {'PCGD':>7} {'mean':>7} {'median':>7} {'body':>7} {'turn':>7} {'top-1':>12}")
+    print(f"{'group':<30} {'n':>4} {'PCGD':>7} {'mean':>7} {'median':>7} {'share':>6} {'body':>7} {'turn':>7} "
+          f"{'top-1':>12}")
     for g in groups:
         top1 = "-" if g["target_top1"] is None else f"{100 * g['target_top1']:.0f} % ({g['targets']})"
         print(f"{g['group']:<30} {g['n']:>4} {100 * g['pcgd_at_20']:>6.1f}% {g['mean_angle_deg']:>6.1f}° "
-              f"{g['median_angle_deg']:>6.1f}° {g['body_error_deg']:>6.1f}° {g['head_turn_error_deg']:>6.1f}° "
+              f"{g['median_angle_deg']:>6.1f}° {100 * g['error_share']:>5.0f}% {g['body_error_deg']:>6.1f}° "
+              f"{g['head_turn_error_deg']:>6.1f}° "
               f"{top1:>12}")
-    print("(body: median error of the fitted root's facing; turn: median error of the head's turn from the body)")
+    print("(share: of the summed 3D error of all people; body: median error of the fitted root's facing; turn: median "
+          "error of the head's turn from the body)")
 
 
 def main() -> None:
