@@ -43,7 +43,8 @@ class PersonGaze(StrictModel):
     origin: Vec3 = Field(description="midpoint of the eyes (world)")
     direction: Vec3 = Field(description="unit gaze direction (world): the fitted head's forward axis")
     direction_camera: Vec3 = Field(description="the same direction in this frame's camera (OpenCV axes)")
-    confidence: float = Field(ge=0.0, le=1.0, description="from the head keypoints' detection confidences")
+    confidence: float = Field(ge=0.0, le=1.0, description="the face detector's score around the head (humans "
+                              "face_score) where it looked, else the face keypoints' mean detection confidence")
     source: GazeSource = Field(description="body_head: the fitted body model's head bone; face_pnp: the head turned to "
                                            "fit the detected face keypoints (PnP); fused: a blend of the two")
     face_towards_camera: bool = Field(description="the gaze points towards the camera (the face can be seen)")
@@ -55,7 +56,7 @@ class FrameGaze(StrictModel):
     shot: str | None = None
     time_s: float | None = None
     calibrated: bool = True
-    people: list[PersonGaze] = []
+    people: list[PersonGaze] = Field(default_factory=list)
 
 
 class CrossShotGaze(StrictModel):
@@ -77,7 +78,7 @@ class GazeFile(StrictModel):
     metres_per_unit: float | None = Field(description="from humans.json's world_scale; null: unknown")
     set_targets: bool = Field(description="whether the set (the NeRF density grid) was marched for targets")
     frames: list[FrameGaze]
-    shot_changes: list[CrossShotGaze] = []
+    shot_changes: list[CrossShotGaze] = Field(default_factory=list)
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
@@ -102,7 +103,7 @@ class FrameCinematography(StrictModel):
     focal_35mm: float = Field(description="35 mm equivalent focal (mm) across the diagonal (43.27 mm)")
     camera_height: float | None = Field(None, description="above the floor, in `units`; null without a camera or floor")
     tilt_deg: float | None = Field(None, description="optical axis above (+) or below (-) the horizon")
-    people: list[PersonFraming] = []
+    people: list[PersonFraming] = Field(default_factory=list)
     shot_scale: ShotScale | None = Field(None, description="the scale of the closest person; null without people")
     movement: list[Movement] = Field(default_factory=list, description="against the previous frame of the shot")
 

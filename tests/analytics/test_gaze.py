@@ -159,6 +159,8 @@ def test_a_head_seen_from_behind_where_no_face_is_found_gazes_away_from_the_came
     assert unused.face[0] == 1 and unused.directions[0] @ ray < 0  # the score not read: the keypoints decide
     found = gaze_rays(body, [fit.model_copy(update={"face_score": 0.9})], [camera], conf)  # as the keypoints say
     assert found.face[0] == 1 and found.directions[0] @ ray < 0
+    # the ray's confidence is the face score where there is one (the keypoints' 1.0 says nothing of front or back)
+    assert rays.confidence[0] == 0.0 and found.confidence[0] == 0.9 and unused.confidence[0] == 1.0
 
 
 def test_a_looker_whose_face_is_not_seen_still_gets_its_target(cast, actors, body):

@@ -75,7 +75,10 @@ class GazeRays(NamedTuple):
 
 def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camera], conf: GazeConfig) -> GazeRays:
     """The gaze rays of the fits seen by `cameras` (one each), in the frame of their joints_world. The confidence
-    is the mean detection confidence of the face keypoints.
+    is the fit's `face_score` where it has one (and `conf.face_detector` is on), else the mean detection confidence
+    of the face keypoints: BlazePose reports the face keypoints at about 1 on a head seen from behind too, so their
+    confidence says nothing of the ray's error (rank correlation 0.02 and 0.03 on two generated episodes), while
+    the face score does (0.63 and 0.73): a face found gives the head's turn, none gives only the back of the head.
 
     Each fit's `face_score` (the humans stage's face detector around its head, services/persons/face.py; None: not
     looked at), read with `conf.face_detector`: a face found (>= `conf.face_detector_score`) is seen; none found:
@@ -115,5 +118,7 @@ def gaze_rays(body: AnnyBody, fits: Sequence[PersonFit], cameras: Sequence[Camer
                 heads[i] = rotation_taking(heads[i] @ HEAD_FORWARD, blend) @ heads[i]
     directions = heads @ HEAD_FORWARD
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    confidence = np.array([np.clip(np.asarray(f.keypoints)[list(skeleton.FACE), 2].mean(), 0.0, 1.0) for f in fits])
+    confidence = np.array([f.face_score if conf.face_detector and f.face_score is not None
+                           else np.clip(np.asarray(f.keypoints)[list(skeleton.FACE), 2].mean(), 0.0, 1.0)
+                           for f in fits])
     return GazeRays(origins, directions, confidence, sources, seen)
