@@ -11,10 +11,9 @@ from services.analytics.config import GazeConfig
 from services.analytics.gaze.episode import episode_gaze, looks_at_table
 from services.analytics.gaze.head_pose import gaze_rays
 from services.analytics.inputs import frame_camera
-from services.humans import skeleton
 from services.humans.cameras import Camera
-from shared.synthetic.sitcom.cast import BONE
 from shared.geometry.density_grid import DensityGrid
+from shared.synthetic.sitcom.cast import BONE
 from tests.analytics.scenes import camera_frame, fit_of, humans_file, standing
 
 
