@@ -11,10 +11,9 @@ from services.analytics.config import GazeConfig
 from services.analytics.gaze.episode import episode_gaze, looks_at_table
 from services.analytics.gaze.head_pose import gaze_rays
 from services.analytics.inputs import frame_camera
-from services.humans import skeleton
 from services.humans.cameras import Camera
-from shared.synthetic.sitcom.cast import BONE
 from shared.geometry.density_grid import DensityGrid
+from shared.synthetic.sitcom.cast import BONE
 from tests.analytics.scenes import camera_frame, fit_of, humans_file, standing
 
 
@@ -159,6 +158,8 @@ def test_a_head_seen_from_behind_where_no_face_is_found_gazes_away_from_the_came
     assert unused.face[0] == 1 and unused.directions[0] @ ray < 0  # the score not read: the keypoints decide
     found = gaze_rays(body, [fit.model_copy(update={"face_score": 0.9})], [camera], conf)  # as the keypoints say
     assert found.face[0] == 1 and found.directions[0] @ ray < 0
+    # the ray's confidence is the face score where there is one (the keypoints' 1.0 says nothing of front or back)
+    assert rays.confidence[0] == 0.0 and found.confidence[0] == 0.9 and unused.confidence[0] == 1.0
 
 
 def test_a_looker_whose_face_is_not_seen_still_gets_its_target(cast, actors, body):
