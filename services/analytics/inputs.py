@@ -9,12 +9,11 @@ import numpy as np
 
 from services.humans import skeleton
 from services.humans.cameras import Camera
-from services.humans.fit.support import from_points
+from services.humans.fit.support import cameras_up, from_points
 from shared.contracts.analytics import Units
 from shared.contracts.cameras import CameraFrame
 from shared.contracts.humans import FrameHumans, HumansFile
 from shared.errors import InputError
-from shared.geometry.conventions import c2w_from_cam_from_world, level_camera_up
 
 FEET = list(skeleton.FEET)
 
@@ -51,8 +50,7 @@ def find_floor(cameras: list[Camera], humans: HumansFile, points: np.ndarray | N
     calibrated fits' lowest foot joints along the up of level cameras (perpendicular to their right axes)."""
     if not cameras:
         return Floor(np.array([0.0, 0.0, 1.0]), None, None)
-    c2w = np.array([c2w_from_cam_from_world(np.c_[c.R, c.t]) for c in cameras])
-    up = level_camera_up(c2w)
+    up = cameras_up(cameras)
     if points is not None and len(points):
         surfaces = from_points(points, up, cameras=cameras)
         if surfaces is not None:

@@ -16,23 +16,27 @@ from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
 from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
-from services.humans.world_scale import metric_grid
 from services.humans.keypoints.config import KeypointsConfig
-from services.humans.keypoints.sources import (DetectionTiming, KeypointDetector, SourceFrame, decode_rgb,
-                                              precomputed_keypoints)
+from services.humans.keypoints.sources import (
+    DetectionTiming,
+    KeypointDetector,
+    SourceFrame,
+    decode_rgb,
+    precomputed_keypoints,
+)
+from services.humans.world_scale import metric_grid
 from services.persons.face import FaceCheck
 from services.persons.recovery import FreshOnFailure, ModelFailure
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
+from shared.contracts.boxes import Box
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.humans import WorldScale
-from shared.contracts.keypoints import KeypointFrame
-from shared.contracts.boxes import Box
-from shared.contracts.keypoints import PersonKeypoints
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 from shared.errors import InputError, MissingArtifact
-from shared.geometry.distortion import undistort_points
 from shared.geometry.density_grid import DensityGrid
+from shared.geometry.distortion import undistort_points
 from shared.stage_context import StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
 
@@ -127,7 +131,7 @@ def load_support(conf: HumansStageConfig, grid: SetGrid, outputs: ObjectStore, c
         return None
     s = 1.0 if scale is None else scale.metres_per_unit
     try:
-        up = supports.cameras_up(cams)
+        up = supports.cameras_up(cams, mono.support.level_floor)
     except InputError as exc:
         ctx.warn(f"no support surfaces ({exc.message}): monocular depth from body size only")
         return None

@@ -34,7 +34,10 @@ def c2w_from_cam_from_world(cam_from_world: np.ndarray) -> np.ndarray:
     return np.linalg.inv(m)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]), roll: float = 0.0
+Z_UP = np.array([0.0, 0.0, 1.0])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = Z_UP, roll: float = 0.0
             ) -> np.ndarray:
     """OpenCV camera-to-world 4x4 (x right, y down, z forward) at `eye` looking at `target`; `up` is the
     world's up direction, `roll` turns the camera about its viewing axis (radians)."""
@@ -74,22 +77,38 @@ def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1 + c)
 
 
-def level_camera_up(c2ws_opencv: np.ndarray, min_spread: float = 0.05) -> np.ndarray:
-    """World up for cameras kept level (no roll, as a film camera is): the direction perpendicular to every camera's
-    right axis (+x), which their pitch does not tip the way it tips `mean_camera_up`. Where the right axes barely
-    differ (relative spread under `min_spread`: the cameras all face one way) it is the mean up made perpendicular
-    to their mean right axis."""
+def level_camera_up(c2ws_opencv: np.ndarray, min_spread: float = 0.2) -> np.ndarray | None:
+    """Gravity's up from cameras kept level (no roll), as film cameras are [N, 4, 4]: each one's right axis (+x) is
+    horizontal however it pitches, so up is the direction most perpendicular to all of them (least squares), signed
+    by their mean image up. None where the right axes do not span the horizontal (their second singular value per
+    camera under `min_spread`: 0.2 is about 23 deg of yaw between two cameras): one viewing direction leaves its
+    pitch open, and a roll error grows by about 1 / spread."""
     c2ws = np.asarray(c2ws_opencv, dtype=float)
-    rights = c2ws[:, :3, 0]
+    if not len(c2ws):
+        return None
+    _, s, vt = np.linalg.svd(c2ws[:, :3, 0], full_matrices=False)
+    if len(s) < 2 or s[1] / np.sqrt(len(c2ws)) < min_spread:
+        return None
+    up = vt[-1]
+    return up if up @ mean_camera_up(c2ws) > 0 else -up
+
+
+def camera_up(c2ws_opencv: np.ndarray, level: bool = True) -> np.ndarray:
+    """World up from the cameras [N, 4, 4], the one rule every stage uses: with `level`, `level_camera_up` where the
+    cameras' directions span the horizontal, else their mean up made perpendicular to their mean right axis (it
+    still tilts by their mean pitch: facing one way, pitch is not observable); without, the mean up
+    (`mean_camera_up`, which tilts by the mean pitch however the cameras face)."""
+    c2ws = np.asarray(c2ws_opencv, dtype=float)
     mean_up = mean_camera_up(c2ws)
-    _, s, vt = np.linalg.svd(rights, full_matrices=False)
-    if len(s) == 3 and s[1] >= min_spread * s[0]:
-        up = vt[2]
-    else:
-        right = rights.mean(axis=0) / np.linalg.norm(rights.mean(axis=0))
-        up = mean_up - (mean_up @ right) * right
-    up = up / np.linalg.norm(up)
-    return up if up @ mean_up > 0 else -up
+    if not level:
+        return mean_up
+    found = level_camera_up(c2ws)
+    if found is not None:
+        return found
+    right = c2ws[:, :3, 0].mean(axis=0)
+    right /= np.linalg.norm(right)
+    up = mean_up - (mean_up @ right) * right
+    return up / np.linalg.norm(up)
 
 
 def floor_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

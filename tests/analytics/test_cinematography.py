@@ -6,8 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.analytics.cinematography.camera import (focal_35mm, fov_deg, frame_movement, height_over_floor,
-                                                      tilt_deg)
+from services.analytics.cinematography.camera import (
+    focal_35mm,
+    fov_deg,
+    frame_movement,
+    height_over_floor,
+    tilt_deg,
+)
 from services.analytics.cinematography.shot_scale import shot_scale
 from services.analytics.config import MovementConfig, ShotScaleThresholds
 from services.humans.cameras import Camera
@@ -62,13 +67,19 @@ def test_shot_scale_classes_follow_the_camera_s_distance(cast, actors):
 
 
 def test_level_cameras_give_the_true_up_whatever_their_pitch():
-    from shared.geometry.conventions import level_camera_up, look_at, mean_camera_up
+    from shared.geometry.conventions import (
+        camera_up,
+        level_camera_up,
+        look_at,
+        mean_camera_up,
+    )
 
     c2ws = np.array([look_at(np.array([0.0, -4.0, 2.0]), np.array([x, 0.0, 0.5])) for x in (-2.0, 0.0, 3.0)])
     assert np.degrees(np.arccos(mean_camera_up(c2ws) @ UP)) > 10  # every camera looks down
     assert np.allclose(level_camera_up(c2ws), UP, atol=1e-9)
     one_way = c2ws[[1, 1]]
-    assert np.allclose(level_camera_up(one_way), mean_camera_up(one_way))  # facing one way: pitch is not observable
+    assert level_camera_up(one_way) is None
+    assert np.allclose(camera_up(one_way), mean_camera_up(one_way))  # facing one way: pitch is not observable
 
 
 def test_the_floor_axes_are_horizontal_and_right_handed_with_up():

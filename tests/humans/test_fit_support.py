@@ -5,18 +5,24 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
 from evaluation.humans import metrics
+from evaluation.humans.synthetic import look_at_camera as look_at
+from evaluation.humans.synthetic import person_from_joints, random_bodies
 from services.humans import skeleton
+from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.fit import support as supports
-from services.humans.fit.config import FitWeights, MonocularConfig, SupportConfig
+from services.humans.fit.config import (
+    FitConfig,
+    FitStage,
+    FitWeights,
+    MonocularConfig,
+    SupportConfig,
+)
 from services.humans.fit.labelling import mirror
 from services.humans.fit.monocular import fit_monocular
-from services.humans.fit.problem import SINGLE, FitContext, Problem
+from services.humans.fit.problem import SINGLE, FitContext, Problem, Vars
 from services.humans.fit.solvers import evaluate, linearize
-from services.humans.fit.config import FitConfig, FitStage
-from services.humans.fit.problem import Vars
-from services.humans.body.so3 import rotvec_to_rotmat
+from shared.geometry.conventions import level_camera_up
 from shared.geometry.density_grid import DensityGrid
 
 
@@ -69,12 +75,12 @@ def _standing(body, seed: int, height_slider: float):
 
 def test_floor_pins_monocular_depth(body):
     """A tall person, shape unknown: one view gives depth only through the assumed size; the floor fixes it."""
-    truth, joints = _standing(body, seed=3, height_slider=0.7)  # 2.01 m
+    _, joints = _standing(body, seed=3, height_slider=0.7)  # 2.01 m
     cam = look_at([0.4, -4.5, 1.5], [0.0, 0.0, 0.9])
     person = person_from_joints(cam, joints)
     floor = supports.from_points(_floor_grid(), supports.cameras_up([cam]), cameras=[cam])
     cfg = MonocularConfig(use_shape=False, use_structure=False, flip="off", use_support=True)
-    depth = lambda j: cam.to_camera(j[[11, 12]].mean(0)[None])[0, 2]  # noqa: E731 pelvis depth
+    depth = lambda j: cam.to_camera(j[[11, 12]].mean(0)[None])[0, 2]
     placed = fit_monocular(body, [cam], [person], None, cfg, support=floor)
     free = fit_monocular(body, [cam], [person], None, cfg)
     assert abs(depth(placed.joints[0]) - depth(joints)) < 0.05
@@ -234,7 +240,25 @@ def test_level_cameras_give_gravity_whatever_their_pitch():
     assert np.degrees(np.arccos(mean_up @ [0, 0, 1] / np.linalg.norm(mean_up))) > 8
     up = supports.cameras_up(cams)
     assert np.degrees(np.arccos(np.clip(up @ [0, 0, 1], -1, 1))) < 0.01
-    assert supports.level_cameras_up(cams[1:2] * 3) is None
+    assert level_camera_up(supports.c2ws(cams[1:2] * 3)) is None
+    assert np.allclose(supports.cameras_up(cams, level=False), mean_up / np.linalg.norm(mean_up))  # the old up
+
+
+def test_one_up_rule_for_the_support_and_the_analytics_floor():
+    """Three cameras 7.5 deg of yaw apart, pitched down: too close for a level up (one rule, `conventions.camera_up`), so
+    the humans stage's support and the analytics' floor both take the mean up made perpendicular to the mean right
+    axis."""
+    from services.analytics.inputs import find_floor
+    from shared.contracts.humans import HumansFile
+
+    cams = [look_at([4.0 * np.sin(a), -4.0 * np.cos(a), 1.8], [0.0, 0.0, 0.6]) for a in (-0.13, 0.0, 0.13)]
+    assert level_camera_up(supports.c2ws(cams)) is None
+    empty = HumansFile(body_model="anny", joint_names=[], pose_bones=[], shape_names=[], structure_term=False, frames=[])
+    analytics_up = find_floor(cams, empty, None).up
+    assert np.allclose(analytics_up, supports.cameras_up(cams))
+    mean_up = -np.mean([c.R[1] for c in cams], axis=0)
+    mean_up /= np.linalg.norm(mean_up)
+    assert analytics_up @ mean_up > np.cos(np.radians(1.0))
 
 
 def test_density_floor_under_fog_is_the_floor():

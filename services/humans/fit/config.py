@@ -10,6 +10,7 @@ from pydantic import Field, field_validator
 
 from shared.stage_contract import StrictModel, deep_merge
 
+
 class PriorConfig(StrictModel):
     height_mean_m: float = 1.72  # 1.5-1.95 m is mean +- 2 std
     height_std_m: float = Field(0.1125, gt=0.0)
@@ -60,7 +61,7 @@ class FitConfig(StrictModel):
     # slowly: refresh it every k iterations, reuse it in between (accept/reject keeps LM monotone).
     shape_jacobian_every: int = Field(4, ge=1)
 
-    def refined_with_structure(self, weight: float, iters: int) -> "FitConfig":
+    def refined_with_structure(self, weight: float, iters: int) -> FitConfig:
         """These stages without E_structure, then a last one of `iters` with it at `weight`: switched on from the start
         it can trap the first (root-only) iterations in a worse minimum (seen on pose2sim: feet grazing the blurred
         floor)."""
@@ -96,8 +97,9 @@ class SupportConfig(StrictModel):
     hide_feet: bool = True
     hide_opacity: float = Field(0.5, gt=0.0, lt=1.0)
     hide_margin_m: float = Field(0.15, ge=0.0)
-    # With level cameras (support.level_cameras_up) the density grid's floor is normal to gravity, at this quantile
-    # of its densest layer of tops (support._level_floor: fog lies on a floor, never under it).
+    # Gravity from level cameras (conventions.level_camera_up: perpendicular to every camera's right axis) and the
+    # density grid's floor normal to it, at this quantile of its densest layer of tops (support._level_floor: fog lies
+    # on a floor, never under it). False: the cameras' mean image up and a plane fitted to the tops (the old rule).
     level_floor: bool = True
     floor_quantile: float = Field(0.1, ge=0.0, le=0.5)
 
@@ -250,7 +252,7 @@ class MonocularConfig(StrictModel):
         return _partial_fit(_monocular_fit(), v)
 
     @staticmethod
-    def ablation(name: Ablation, **overrides) -> "MonocularConfig":
+    def ablation(name: Ablation, **overrides) -> MonocularConfig:
         flags = {
             "full": {},
             "no_camera": {"use_camera": False},

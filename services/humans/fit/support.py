@@ -20,7 +20,7 @@ or below each point (a `tolerance_m` above counts, so a foot sunk a little into 
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -28,39 +28,29 @@ import torch
 from services.humans.cameras import Camera
 from services.humans.fit.config import SupportConfig
 from shared.errors import InputError
-from shared.geometry.conventions import floor_axes
+from shared.geometry.conventions import (
+    c2w_from_cam_from_world,
+    camera_up,
+    floor_axes,
+    level_camera_up,
+)
 from shared.geometry.density_grid import DensityGrid, trilinear
 
 
-def level_cameras_up(cameras: Sequence[Camera], min_spread: float = 0.2) -> np.ndarray | None:
-    """Gravity's up from cameras kept level (no roll), as film cameras are: each one's x axis (image right) is
-    horizontal however it pitches, so up is the direction most perpendicular to all of them (least squares), signed
-    by their image up. None where the x axes do not span the horizontal (their second singular value per camera is
-    under `min_spread`, about 12 deg of yaw between the cameras at 0.2): one viewing direction leaves its pitch open,
-    and a roll error grows by about 1 / spread."""
-    if not cameras:
-        return None
-    x_axes = np.stack([c.R[0] for c in cameras])
-    _, sv, vt = np.linalg.svd(x_axes, full_matrices=False)
-    if len(sv) < 2 or sv[1] / np.sqrt(len(cameras)) < min_spread:
-        return None
-    up = vt[-1]
-    return up if up @ -np.mean([c.R[1] for c in cameras], axis=0) > 0 else -up
+def c2ws(cameras: Sequence[Camera]) -> np.ndarray:
+    """The cameras' OpenCV camera-to-world matrices [N, 4, 4] (shared.geometry.conventions' form)."""
+    return np.array([c2w_from_cam_from_world(np.c_[c.R, c.t]) for c in cameras]).reshape(-1, 4, 4)
 
 
-def cameras_up(cameras: Sequence[Camera]) -> np.ndarray:
-    """Gravity's up in world coordinates from the cameras: `level_cameras_up` where their directions differ, else
-    the mean of their image-up axes (−y of an OpenCV camera), which tilts from gravity by their mean pitch."""
+def cameras_up(cameras: Sequence[Camera], level: bool = True) -> np.ndarray:
+    """Gravity's up in world coordinates from the cameras (`conventions.camera_up`: with `level`, perpendicular to
+    every level camera's right axis where their directions differ; without, their mean image up)."""
     if not cameras:
         raise InputError("the up direction needs at least one camera")
-    level = level_cameras_up(cameras)
-    if level is not None:
-        return level
-    up = -np.mean([c.R[1] for c in cameras], axis=0)
-    norm = np.linalg.norm(up)
-    if norm < 1e-6:
-        raise InputError("the cameras' up axes cancel out: no gravity direction")
-    return up / norm
+    try:
+        return camera_up(c2ws(cameras), level)
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
 
 
 def _basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +227,7 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
                  cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
     """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
     opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
-    it. With level cameras (`level_cameras_up`) gravity is the floor's normal and its height the densest layer of
+    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the densest layer of
     tops under the cameras (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
     the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
     the cameras). The tops higher than `min_raise_m` above it are raised supports, kept per horizontal cell."""
@@ -247,7 +237,7 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
     solid = np.argwhere(opacity > cfg.occupied_opacity).astype(float)
     if len(solid) < cfg.min_points:
         return None
-    level = level_cameras_up(cameras) if cfg.level_floor else None
+    level = level_camera_up(c2ws(cameras)) if cfg.level_floor else None
     if level is not None:
         below = min(float(c.center @ level) for c in cameras)
         voxel = float(np.abs(grid.grid_to_world[:3, :3].T @ level).max())
