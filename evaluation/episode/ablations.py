@@ -10,8 +10,8 @@ under them.
 Tables (issue 12):
 * calibrated multi-shot, scored on the multi-shot fits at the shot changes: uncalibrated (a fixed 5000 px
   focal, as the multi-shot baseline), calibrated (ours), and ours without E_glob, without the height / shape
-  prior, without the structure term (the row removes E_structure from the stage: from the calibrated pair fits,
-  `multishot.structure_weight`, and from the monocular fits);
+  prior, without the structure term (the row removes E_structure from the calibrated pair fits,
+  `multishot.use_structure`, and from the monocular fits, `monocular.use_structure`);
 * contextual monocular, scored on the monocular fits: no context, + camera, + body scale (the shape from the
   shot changes), + structure (the product's default), all (+ ground contact on the support surfaces);
 * re-ID at the shot changes: ours against the appearance and 2D-position baselines (evaluation/reid)."""
@@ -44,12 +44,11 @@ from services.humans.exports import openpose_body25
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile, ReidFile
-from shared.store.local import linked_copy
 from shared.contracts.jobs import Stage
 from shared.contracts.keypoints import KeypointsFile
 from shared.contracts.synthetic_truth import SyntheticTruth
 from shared.stage_contract import StrictModel, deep_merge
-from shared.store.local import LocalStore
+from shared.store.local import LocalStore, linked_copy
 
 UNCALIBRATED_FOCAL_PX = 5000.0
 Table = Literal["multishot", "monocular"]
@@ -78,7 +77,8 @@ def humans_variants(width: int, height: int) -> list[HumansVariant]:
                       humans={"multishot": {"fit": {"weights": {"height": 0.0, "shape_l2": 0.0}}}}),
         HumansVariant(name="no_structure", rows={"multishot": "ours without the structure term",
                                                  "monocular": "+ body scale"},
-                      humans={"monocular": {"use_structure": False, "use_support": False}}),
+                      humans={"multishot": {"use_structure": False},
+                              "monocular": {"use_structure": False, "use_support": False}}),
         HumansVariant(name="no_context", rows={"monocular": "no context"}, humans={"monocular": _MONO_OFF},
                       camera_frame_methods=("monocular",)),
         HumansVariant(name="camera_only", rows={"monocular": "+ camera"},

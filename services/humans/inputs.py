@@ -101,8 +101,9 @@ def read_grid(conf: HumansStageConfig, outputs: ObjectStore, work_dir: Path) -> 
 
 def load_structure(conf: HumansStageConfig, grid: SetGrid, ctx: StageContext,
                    metres_per_unit: float = 1.0) -> StructureTerm | None:
-    """E_structure from the density grid, in the metric world (world_scale.metric_grid)."""
-    if not conf.monocular.use_structure:
+    """E_structure from the density grid, in the metric world (world_scale.metric_grid); None where neither the
+    multi-shot nor the monocular fits use it (each fit's own `use_structure`)."""
+    if not (conf.monocular.use_structure or conf.multishot.use_structure):
         return None
     if grid.error is not None:
         ctx.warn(f"the density grid could not be used ({grid.error}): structure term off")

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from evaluation.humans.synthetic import look_at_camera as look_at, person_from_joints, random_bodies
 from evaluation.humans import metrics
-from services.humans.fit import multishot
+from evaluation.humans.synthetic import look_at_camera as look_at
+from evaluation.humans.synthetic import person_from_joints, random_bodies
 from services.humans import reid, skeleton
+from services.humans.fit import multishot
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +23,8 @@ def scene(body):
     perm = [2, 0, 1]  # detection k of shot b is person perm[k]
     people_a = [person_from_joints(cam_a, j) for j in joints]
     people_b = [person_from_joints(cam_b, joints[p]) for p in perm]
-    return dict(truth=truth, joints=joints, cam_a=cam_a, cam_b=cam_b, perm=perm, people_a=people_a, people_b=people_b)
+    return {"truth": truth, "joints": joints, "cam_a": cam_a, "cam_b": cam_b, "perm": perm, "people_a": people_a,
+            "people_b": people_b}
 
 
 def _expected(perm):
@@ -171,12 +173,26 @@ def test_calibrated_fit_keeps_the_body_out_of_the_set(body):
     cam_b = look_at([3.5, -2.5, 1.5], [0.0, 0.0, 0.9])
     a, b = person_from_joints(cam_a, shown, conf), person_from_joints(cam_b, shown, conf)
     fits = {}
-    for weight in (0.0, multishot.MultiShotConfig().structure_weight):
-        cfg = multishot.MultiShotConfig(structure_weight=weight, seated_hypothesis=False)
-        fits[weight] = multishot.fit_shot_change(body, cam_a, [a], cam_b, [b], cfg, structure=floor).pair(0, 0)
+    for use in (False, True):  # the multi-shot fit's own switch (MultiShotConfig.use_structure)
+        cfg = multishot.MultiShotConfig(use_structure=use, seated_hypothesis=False)
+        fits[use] = multishot.fit_shot_change(body, cam_a, [a], cam_b, [b], cfg, structure=floor).pair(0, 0)
     sink = {w: float(joints[low, 2].mean() - f.joints_a[low, 2].mean()) for w, f in fits.items()}
     error = {w: float(metrics.mpjpe(f.joints_a, joints)) for w, f in fits.items()}
-    off, on = sorted(fits)
+    off, on = False, True
     assert sink[off] > 0.07  # metres: the control follows the feet into the floor
     assert sink[on] < sink[off] - 0.015
     assert error[on] < error[off] - 0.003
+
+
+def test_the_stage_loads_e_structure_for_either_fit_that_uses_it():
+    """Review finding 7: `monocular.use_structure` no longer switches the multi-shot fits' E_structure off; each fit
+    has its own switch, and the grid is loaded where either uses it."""
+    from services.humans import inputs
+    from services.humans.config import HumansStageConfig
+    from shared.geometry.density_grid import DensityGrid
+    from shared.stage_context import SilentContext
+
+    grid = inputs.SetGrid(DensityGrid.from_box(np.array([-1.0, -1.0, -0.5]), np.array([1.0, 1.0, 1.0]), 0.1))
+    for mono, multi, loaded in ((True, True, True), (False, True, True), (True, False, True), (False, False, False)):
+        conf = HumansStageConfig.model_validate({"monocular": {"use_structure": mono}, "multishot": {"use_structure": multi}})
+        assert (inputs.load_structure(conf, grid, SilentContext()) is not None) is loaded, (mono, multi)

@@ -162,7 +162,9 @@ class MultiShotConfig(StrictModel):
     seated_margin: float = Field(0.1, ge=0.0, lt=1.0)
     # Calibrated: E_structure (structure.py; the stage's density grid, where it has a trusted one) in a last stage of
     # structure_iters (FitConfig.refined_with_structure): a seated person's legs, barely seen, are kept out of the
-    # sofa and the floor. 0: off.
+    # sofa and the floor. Off with use_structure False (this fit's own switch; monocular.use_structure is the monocular
+    # fits') or a weight of 0.
+    use_structure: bool = True
     structure_weight: float = Field(5.0, ge=0.0)
     structure_iters: int = Field(10, ge=1)
 

@@ -25,23 +25,38 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
 
 from services.humans import skeleton
-from services.humans.fit.init import RootInit, best_heading, heading_candidates, init_from_points, monocular_hypotheses
-from services.humans.fit.config import Mode, MultiShotConfig
-from services.humans.fit.labelling import mirror
-from services.humans.fit.problem import ONE_BODY_TWO_VIEWS, PAIR_GLOB, PAIR_SHARED_POSE, SINGLE, FitResult, Problem
-from services.humans.fit.solvers import fit
-from services.humans.fit.structure import StructureTerm
-from shared.geometry.similarity import umeyama
 from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera, triangulate_dlt
-from shared.contracts.keypoints import PersonKeypoints
+from services.humans.fit.config import Mode, MultiShotConfig
+from services.humans.fit.init import (
+    RootInit,
+    best_heading,
+    heading_candidates,
+    init_from_points,
+    monocular_hypotheses,
+)
+from services.humans.fit.labelling import mirror
+from services.humans.fit.problem import (
+    ONE_BODY_TWO_VIEWS,
+    PAIR_GLOB,
+    PAIR_SHARED_POSE,
+    SINGLE,
+    FitResult,
+    Problem,
+)
+from services.humans.fit.solvers import fit
+from services.humans.fit.structure import StructureTerm
 from services.humans.keypoints.io import stack
+from shared.contracts.keypoints import PersonKeypoints
+from shared.geometry.similarity import umeyama
+
 
 @dataclasses.dataclass
 class PairFit:
@@ -82,7 +97,7 @@ def fit_shot_change(
     structure: StructureTerm | None = None,
 ) -> MultiShotResult:
     """Fit all M x N candidate pairs between two shots' frames (see module docstring); `structure`: E_structure
-    of the set (calibrated mode, `structure_weight`)."""
+    of the set (calibrated mode, `use_structure`, `structure_weight`)."""
     cfg = config or MultiShotConfig()
     t0 = time.perf_counter()
     M, N = len(people_a), len(people_b)
@@ -222,8 +237,8 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
         inits.append(seated_start_pose(model, cfg.seated_hip_rad, cfg.seated_knee_rad))
     H = len(inits)
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
-    rep = lambda a: np.concatenate([a] * H)  # noqa: E731  (hypothesis-major: component h * C + c)
-    term = structure if cfg.structure_weight > 0 else None
+    rep = lambda a: np.concatenate([a] * H)
+    term = structure if cfg.use_structure and cfg.structure_weight > 0 else None
     fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
     prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), rep(kp), rep(cf), rep(sc), *map(rep, roots),
                          shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
@@ -269,7 +284,7 @@ def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig)
         model.default_shape(n).reshape(n, 1, -1), model.num_pose, dtype=model.dtype,
     )
     single = fit(model, prob, cfg.fit, cap=cfg.reproj_cap)
-    ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b)
+    ii, jj, _, cf, _ = _pairs_arrays(people_a, people_b)
     C = len(ii)
     common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
     joints = single.joints[:, 0].double().numpy()
