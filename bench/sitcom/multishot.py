@@ -13,7 +13,8 @@ checkout's stage is what is measured. Variants: the multi-shot rows of the repor
 hypothesis: what it costs and gives). Per variant: the multi-shot MPJPE / PA-MPJPE / root-relative / top-down pelvis
 error and re-ID F1, the heights (all tracks, from a shot change, with the true world scale, scale-free), the
 stage's multi-shot seconds (the machine's load makes a time comparable only with one measured in the same run);
-then, per multi-shot fit matched to an actor, its MPJPE, leg error (knees, ankles, feet), pelvis error and height.
+then, per multi-shot fit matched to an actor, its MPJPE, leg error (knees, ankles, feet), pelvis error and height,
+and per joint over the fits the error along the true camera's ray (depth) and across it (image plane).
 """
 
 from __future__ import annotations
@@ -27,16 +28,24 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from bench.common import write_result  # noqa: E402
-from evaluation.episode.ablations import HumansVariant, humans_variants, run_ablations  # noqa: E402
-from evaluation.episode.score import HIP_L, HIP_R, _expected, match_people, score_cameras, score_heights, score_people  # noqa: E402
-from services.humans import skeleton  # noqa: E402
-from shared.contracts import artifacts as keys  # noqa: E402
-from shared.contracts.cameras import CamerasFile  # noqa: E402
-from shared.contracts.humans import HumansFile, PeopleFile  # noqa: E402
-from shared.contracts.synthetic_truth import SyntheticTruth  # noqa: E402
-from shared.stage_contract import deep_merge  # noqa: E402
-from shared.store.local import LocalStore  # noqa: E402
+from bench.common import write_result
+from evaluation.episode.ablations import HumansVariant, humans_variants, run_ablations
+from evaluation.episode.score import (
+    HIP_L,
+    HIP_R,
+    _expected,
+    match_people,
+    score_cameras,
+    score_heights,
+    score_people,
+)
+from services.humans import skeleton
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CamerasFile
+from shared.contracts.humans import HumansFile, PeopleFile
+from shared.contracts.synthetic_truth import SyntheticTruth
+from shared.stage_contract import deep_merge
+from shared.store.local import LocalStore
 
 LEGS = [skeleton.JOINT_INDEX[n] for n in ("left_knee", "right_knee", "left_ankle", "right_ankle")] + list(skeleton.FEET)
 MULTISHOT_ROWS = ("ours", "uncalibrated", "no_glob", "no_shape_prior", "no_structure")
@@ -62,6 +71,7 @@ def fit_rows(humans: HumansFile, estimated: CamerasFile, truth: SyntheticTruth, 
     if camera_frame:
         humans = fits_in_world(humans, estimated, frozenset({"multishot"}))
     heights = {a.actor_id: a.height_m for a in truth.actors}
+    centres = {f.image_name: f.c2w()[:3, 3] for f in truth.cameras.frames}
     rows = []
     for fh in humans.frames:
         frame = truth.frame(fh.image_name)
@@ -75,13 +85,34 @@ def fit_rows(humans: HumansFile, estimated: CamerasFile, truth: SyntheticTruth, 
             t = people[found[d]]
             j, g = sim.apply(np.asarray(p.joints_world)), np.asarray(t.joints_world)
             err = np.linalg.norm(j - g, axis=1)
+            depth, plane = depth_and_plane(j - g, g, centres[fh.image_name])
             pel, pel_t = j[[HIP_L, HIP_R]].mean(0), g[[HIP_L, HIP_R]].mean(0)
             rows.append({"image": fh.image_name, "track": p.track_id, "actor": t.actor_id, "action": t.action,
                          "mpjpe_mm": float(1000 * err.mean()), "legs_mm": float(1000 * err[LEGS].mean()),
+                         "joint_mm": (1000 * err).round(1).tolist(), "joint_depth_mm": (1000 * depth).round(1).tolist(),
+                         "joint_plane_mm": (1000 * plane).round(1).tolist(),
                          "pelvis_top_down_cm": float(100 * np.linalg.norm((pel - pel_t)[:2])),
                          "pelvis_height_error_cm": float(100 * (pel[2] - pel_t[2])),
                          "height_m": p.height_m, "true_height_m": heights[t.actor_id]})
     return rows
+
+
+def depth_and_plane(err: np.ndarray, joints: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint [23] the error `err` [23,3] along the frame's true camera ray through the true joint (signed:
+    positive = too far) and its size across the ray (the image plane's share)."""
+    ray = joints - centre
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    along = (err * ray).sum(1)
+    return along, np.linalg.norm(err - along[:, None] * ray, axis=1)
+
+
+def joint_table(fits: list[dict]) -> None:
+    """Per joint over the fits: mean error, mean |depth| and across-ray error, and the signed mean depth."""
+    e, d, p = (np.array([f[k] for f in fits]) for k in ("joint_mm", "joint_depth_mm", "joint_plane_mm"))
+    print(f"  {'joint':<18}{'MPJPE':>8}{'|depth|':>9}{'depth':>8}{'plane':>8}   (mm, mean over {len(fits)} fits)")
+    for k, name in enumerate(skeleton.JOINT_NAMES):
+        print(f"  {name:<18}{e[:, k].mean():>8.0f}{np.abs(d[:, k]).mean():>9.0f}{d[:, k].mean():>8.0f}{p[:, k].mean():>8.0f}")
+    print(f"  {'all':<18}{e.mean():>8.0f}{np.abs(d).mean():>9.0f}{d.mean():>8.0f}{p.mean():>8.0f}")
 
 
 def score_result(result: Path, truth: SyntheticTruth, camera_frame: bool = False) -> dict:
@@ -128,6 +159,9 @@ def print_tables(rows: dict[str, dict]) -> None:
             print(f"  {f['image'][:27]:<28}{f['actor']:>6}{f['action']:>10}{f['mpjpe_mm']:>8.0f}{f['legs_mm']:>8.0f}"
                   f"{f['pelvis_top_down_cm']:>10.1f}{f['pelvis_height_error_cm']:>10.1f}{f['height_m']:>8.3f}"
                   f"{f['true_height_m']:>7.3f}")
+        if r["fits"]:
+            print(f"\n{name}: per joint")
+            joint_table(r["fits"])
 
 
 def main() -> None:
