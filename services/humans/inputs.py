@@ -16,24 +16,28 @@ from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
 from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
-from services.humans.world_scale import metric_grid
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.gaps import GapFill, fill_track_gaps, refind
-from services.humans.keypoints.sources import (DetectionTiming, KeypointDetector, SourceFrame, decode_rgb,
-                                              precomputed_keypoints)
+from services.humans.keypoints.sources import (
+    DetectionTiming,
+    KeypointDetector,
+    SourceFrame,
+    decode_rgb,
+    precomputed_keypoints,
+)
+from services.humans.world_scale import metric_grid
 from services.persons.face import FaceCheck
 from services.persons.recovery import FreshOnFailure, ModelFailure
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
+from shared.contracts.boxes import Box
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.frames import FrameIndex
 from shared.contracts.humans import WorldScale
-from shared.contracts.keypoints import KeypointFrame
-from shared.contracts.boxes import Box
-from shared.contracts.keypoints import PersonKeypoints
+from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
 from shared.errors import InputError, MissingArtifact
-from shared.geometry.distortion import undistort_points
 from shared.geometry.density_grid import DensityGrid
+from shared.geometry.distortion import undistort_points
 from shared.stage_context import StageContext, raise_if_cancelled
 from shared.store.base import ObjectStore
 
@@ -98,8 +102,9 @@ def read_grid(conf: HumansStageConfig, outputs: ObjectStore, work_dir: Path) -> 
 
 def load_structure(conf: HumansStageConfig, grid: SetGrid, ctx: StageContext,
                    metres_per_unit: float = 1.0) -> StructureTerm | None:
-    """E_structure from the density grid, in the metric world (world_scale.metric_grid)."""
-    if not conf.monocular.use_structure:
+    """E_structure from the density grid, in the metric world (world_scale.metric_grid); None where neither the
+    multi-shot nor the monocular fits use it (each fit's own `use_structure`)."""
+    if not (conf.monocular.use_structure or conf.multishot.use_structure):
         return None
     if grid.error is not None:
         ctx.warn(f"the density grid could not be used ({grid.error}): structure term off")
@@ -128,7 +133,7 @@ def load_support(conf: HumansStageConfig, grid: SetGrid, outputs: ObjectStore, c
         return None
     s = 1.0 if scale is None else scale.metres_per_unit
     try:
-        up = supports.cameras_up(cams)
+        up = supports.cameras_up(cams, mono.support.level_floor)
     except InputError as exc:
         ctx.warn(f"no support surfaces ({exc.message}): monocular depth from body size only")
         return None
