@@ -21,7 +21,7 @@ from services.editing.layers import SetRenderer, Window, mask_window, people_dep
 from services.editing.meshes import Mesh
 from services.persons.masker import dilate_mask
 from shared.contracts.editing import RemovalFill
-from shared.synthetic.render import PinholeCamera
+from shared.synthetic.render import PinholeCamera, sample_image
 
 SEGMENTATION_REACH_PX = 12  # segmentation pixels this close to the projected body belong to it
 RING_PX = 12  # the window is grown by this much around the fill: the frame's own set pixels there set the colour
@@ -121,14 +121,7 @@ def _window_points(camera: PinholeCamera, window: Window, depth: np.ndarray) -> 
 
 def _sample(image: np.ndarray, uv: np.ndarray, interpolation: int) -> np.ndarray:
     """`image` at pixel coordinates uv [N, 2] (pixel centres at +0.5)."""
-    n = len(uv)
-    cols = 1024  # cv2.remap wants maps below 32767 a side
-    rows = max(-(-n // cols), 1)
-    maps = np.zeros((2, rows * cols), np.float32)
-    maps[:, :n] = (uv - 0.5).T
-    out = cv2.remap(image, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols), interpolation,
-                    borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(rows * cols, -1)[:n]
+    return sample_image(image, uv[:, 0] - 0.5, uv[:, 1] - 0.5, interpolation)
 
 
 def _depth_agrees(render: SetRenderer, source: PinholeCamera, uv: np.ndarray, z: np.ndarray, tolerance: float

@@ -61,21 +61,28 @@ def _pyramid(tex: np.ndarray, min_size: int = 4) -> list[np.ndarray]:
     return levels
 
 
-def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False) -> np.ndarray:
-    """Sample (h, w, 3) uint8 at float texel-index coordinates (texel centres at integers), (n, 3) float32."""
+def sample_image(image: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: int = cv2.INTER_LINEAR,
+                 wrap_x: bool = False) -> np.ndarray:
+    """`image` (h, w) or (h, w, c), any dtype cv2.remap takes, at float coordinates (pixel or texel centres at
+    integers): (n, c) in the image's dtype, the border replicated (or wrapped in x)."""
     n = len(x)
     cols = 1024  # cv2.remap wants maps below 32767 a side: lay the samples out as rows of a 2D map
-    rows = -(-n // cols)
+    rows = max(-(-n // cols), 1)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
     mx[:n], my[:n] = x, y
     border = cv2.BORDER_WRAP if wrap_x else cv2.BORDER_REPLICATE
     if wrap_x:
-        mx[:n] = np.mod(x, tex.shape[1])
-        # BORDER_WRAP wraps rows too: keep them inside the texture
-        my[:n] = np.clip(y, 0, tex.shape[0] - 1)
-    out = cv2.remap(tex, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
-    return out.reshape(-1, 3)[:n].astype(np.float32)
+        mx[:n] = np.mod(x, image.shape[1])
+        # BORDER_WRAP wraps rows too: keep them inside the image
+        my[:n] = np.clip(y, 0, image.shape[0] - 1)
+    out = cv2.remap(image, mx.reshape(rows, cols), my.reshape(rows, cols), interpolation, borderMode=border)
+    return out.reshape(rows * cols, -1)[:n]
+
+
+def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False) -> np.ndarray:
+    """Sample (h, w, 3) uint8 at float texel-index coordinates (texel centres at integers), (n, 3) float32."""
+    return sample_image(tex, x, y, cv2.INTER_LINEAR, wrap_x).astype(np.float32)
 
 
 def _trilinear(levels: list[np.ndarray], x: np.ndarray, y: np.ndarray, footprint: np.ndarray,
