@@ -35,16 +35,34 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench.common import RESULTS, write_result
-from evaluation.episode.editing import (blurred_to, depth_split, frame_labels, frame_set_depth, lit_set_image,
-                                        low_frequency_share, mask_iou, psnr_inside, sfm_truth_renderer,
-                                        truth_camera, truth_people)
+from evaluation.episode.editing import (
+    blurred_to,
+    depth_split,
+    frame_labels,
+    frame_set_depth,
+    lit_set_image,
+    low_frequency_share,
+    mask_iou,
+    psnr_inside,
+    sfm_truth_renderer,
+    truth_camera,
+    truth_people,
+)
 from evaluation.episode.score import align_cameras
-from services.editing.episode import (FrameScene, appearance_index, frame_scene, nerf_set_renderer, read_cameras,
-                                      segmented_people, source_views)
+from services.editing.episode import (
+    FrameScene,
+    appearance_index,
+    frame_scene,
+    nerf_set_renderer,
+    person_outlines,
+    read_cameras,
+    segmented_people,
+    source_views,
+)
 from services.editing.insertion import insert_object
 from services.editing.layers import mask_window, people_depths, render_window
 from services.editing.meshes import Mesh, body_meshes, posed_object, primitive_mesh
-from services.editing.removal import remove_person, telea_baseline
+from services.editing.removal import PersonOutline, remove_person, telea_baseline
 from shared.contracts import artifacts as keys
 from shared.contracts.editing import EditBase, ObjectPose, PrimitiveObject, RemovalFill
 from shared.errors import InputError
@@ -93,12 +111,16 @@ def box_behind(truth_person, camera: PinholeCamera) -> tuple[np.ndarray, float]:
     return p, 30.0
 
 
-def ROWS(fitted: list[Mesh], i: int, true_in_sfm: list[Mesh], k: int):
-    """The removal rows: the product (its defaults: other frames, then what none saw inpainted), other frames then
-    the NeRF, the NeRF alone (the fill before other frames were used), and the true bodies (a convenient input:
-    the hole from the true actors' meshes)."""
-    return (("product", fitted, i, RemovalFill()), ("frames+nerf", fitted, i, RemovalFill(unseen="nerf")),
-            ("nerf only", fitted, i, RemovalFill(source_frames=0)), ("true bodies", true_in_sfm, k, RemovalFill()))
+def ROWS(fitted: list[Mesh], i: int, true_in_sfm: list[Mesh], k: int, outlines: list[PersonOutline]):
+    """The removal rows: the product (its defaults: the person's segmented pixels by its detection, other frames,
+    then the NeRF, then inpainting where the NeRF has no surface), the same inpainting what no frame saw, the hole
+    before (the fitted body and the segmentation near it), the NeRF alone (the fill before other frames were
+    used), and the true bodies (a convenient input: the hole from the true actors' meshes, no detections)."""
+    return (("product", fitted, i, RemovalFill(), outlines),
+            ("frames+inpaint", fitted, i, RemovalFill(unseen="inpaint"), outlines),
+            ("body+near mask", fitted, i, RemovalFill(), None),
+            ("nerf only", fitted, i, RemovalFill(source_frames=0), outlines),
+            ("true bodies", true_in_sfm, k, RemovalFill(), None))
 
 
 def removal_diagnosis(scene: FrameScene, meshes: list[Mesh], target: int, render, oracle, background: np.ndarray,
@@ -114,10 +136,11 @@ def removal_diagnosis(scene: FrameScene, meshes: list[Mesh], target: int, render
     h = hole[y0:y1, x0:x1]
     nerf, want = view.rgb[h].astype(float), background[y0:y1, x0:x1][h].astype(float)
     gain = (nerf * want).sum(0) / np.maximum((nerf * nerf).sum(0), 1e-9)
-    as_image = lambda rgb: np.clip(np.rint(rgb), 0, 255).astype(np.uint8)  # noqa: E731
+    as_image = lambda rgb: np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
     crop = background[y0:y1, x0:x1]
     perfect = remove_person(scene.image, scene.camera, meshes, target, oracle, scene.person_mask, fill=RemovalFill(
-        source_frames=0, colour_match=False))
+        source_frames=0, colour_match=False), outlines=person_outlines(scene.people),
+        mask_grown_px=scene.mask_dilation_px)
     return {"nerf_raw_psnr_db": psnr_inside(view.rgb, crop, h),
             "nerf_best_gain_psnr_db": psnr_inside(as_image(view.rgb * gain), crop, h),
             "perfect_nerf_psnr_db": psnr_inside(perfect.image, background, hole),
@@ -133,8 +156,13 @@ def scaled(scene: FrameScene, width: int, height: int) -> FrameScene:
     K = np.diag([sx, sy, 1.0]) @ scene.camera.K
     mask = None if scene.person_mask is None else cv2.resize(scene.person_mask.astype(np.uint8), (width, height),
                                                              interpolation=cv2.INTER_NEAREST) > 0
+    people = [p.model_copy(update={
+        "box": p.box.model_copy(update={"x0": p.box.x0 * sx, "y0": p.box.y0 * sy, "x1": p.box.x1 * sx,
+                                        "y1": p.box.y1 * sy}),
+        "keypoints": [[x * sx, y * sy, c] for x, y, c in p.keypoints]}) for p in scene.people]
     return dataclasses.replace(scene, camera=PinholeCamera(K, scene.camera.camtoworld, width, height),
-                               image=cv2.resize(scene.image, (width, height)), person_mask=mask)
+                               image=cv2.resize(scene.image, (width, height)), person_mask=mask, people=people,
+                               mask_dilation_px=round(scene.mask_dilation_px * float(np.hypot(sx, sy)) / np.sqrt(2)))
 
 
 def run(args) -> dict:
@@ -176,21 +204,26 @@ def run(args) -> dict:
         true_meshes = truth_people(truth, tf, body)
         true_in_sfm: list[Mesh] = [(to_sfm(sim, v), f) for v, f in true_meshes]
         bodies = people_depths(scene.camera, fitted)
+        outlines = person_outlines(scene.people)
         for i, person in enumerate(scene.people):
             k = owner(labels, np.isfinite(bodies[..., i]))
             if k is None:
                 continue
             person_px = labels == k + 1
-            for row, meshes, target, fill in ROWS(fitted, i, true_in_sfm, k):
+            for row, meshes, target, fill, outl in ROWS(fitted, i, true_in_sfm, k, outlines):
                 sources = source_views(scene, meshes[target][0].mean(0), fill)
                 res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
-                                    render_downscale=args.render_downscale, sources=sources, fill=fill)
+                                    render_downscale=args.render_downscale, sources=sources, fill=fill,
+                                    outlines=outl, mask_grown_px=scene.mask_dilation_px)
                 hole = res.mask.hole
                 telea = telea_baseline(scene.image, hole)
                 rec = {
                     "frame": tf.image_name, "track": person.track_id, "actor": tf.people[k].name, "row": row,
                     "hole_px": int(hole.sum()), "person_px_covered": float(hole[person_px].mean()),
                     "person_px_left": int((person_px & ~hole).sum()),
+                    # set pixels filled beside the person (per person pixel), other people's pixels filled
+                    "set_px_filled_per_person_px": float((hole & (labels == 0)).sum() / max(person_px.sum(), 1)),
+                    "other_people_px_filled": int((hole & (labels > 0) & ~person_px).sum()),
                     "psnr_db": psnr_inside(res.image, background, hole),
                     "telea_psnr_db": psnr_inside(telea, background, hole),
                     # over the true person's pixels: is the person gone (a hole beside the person scores well above)
@@ -214,25 +247,36 @@ def run(args) -> dict:
             truth_box = posed_object(box, ObjectPose(position=tuple(p), rotation_deg=(0.0, 0.0, yaw)))
             try:
                 want = insert_object(scene.image, tcam, truth_box, COLOUR, true_meshes, set_depth=tdepth).visible
+                bare = insert_object(scene.image, tcam, truth_box, COLOUR, []).visible  # no occluders at all
             except InputError:  # the box is out of this frame's view: nothing to compare
                 continue
             rot = Rotation.from_matrix(sim.rotation.T @ Rotation.from_euler("z", yaw, degrees=True).as_matrix())
             pose = ObjectPose(position=tuple(to_sfm(sim, p[None])[0]), rotation_deg=tuple(rot.as_euler("xyz", True)),
                               scale=1.0 / sim.scale)
             sfm_box = posed_object(box, pose)
-            # the last row: the true set's depth seen from the SfM camera (no NeRF, no fits: the cameras alone)
-            for row, meshes, set_render, mask in (
-                    ("product", fitted, render, segmented), ("product, meshes", fitted, render, None),
-                    ("true bodies", true_in_sfm, render, None), ("true bodies, true set", true_in_sfm, oracle, None)):
+            # the split of what loses IoU: "projection only" (no occluders either side: the cameras and the pose
+            # moved between worlds), "true bodies, true set" (the true set's depth and actors in the SfM camera: the
+            # cameras), "true bodies" (the NeRF's depth for the set), "fitted people, true set" (the product's
+            # people alone)
+            for row, meshes, set_render, mask, truth_px in (
+                    ("product", fitted, render, segmented, want), ("product, meshes", fitted, render, None, want),
+                    ("true bodies", true_in_sfm, render, None, want),
+                    ("fitted people, true set", fitted, oracle, segmented, want),
+                    ("true bodies, true set", true_in_sfm, oracle, None, want),
+                    ("projection only", [], None, None, bare)):
                 try:
                     got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=set_render,
                                         render_downscale=args.render_downscale if set_render is render else 1.0,
                                         person_mask=mask).visible
                 except InputError:  # out of the estimated camera's view: nothing shown
-                    got = np.zeros_like(want)
-                if want.any() or got.any():
-                    inserts.append({"frame": tf.image_name, "behind": tp.name, "row": row, "truth_px": int(want.sum()),
-                                    "ours_px": int(got.sum()), "iou": mask_iou(want, got)})
+                    got = np.zeros_like(truth_px)
+                if truth_px.any() or got.any():
+                    inserts.append({"frame": tf.image_name, "behind": tp.name, "row": row,
+                                    "truth_px": int(truth_px.sum()), "ours_px": int(got.sum()),
+                                    "iou": mask_iou(truth_px, got),
+                                    # pixels shown where the truth hides the box, hidden where it shows
+                                    "false_shown_px": int((got & ~truth_px).sum()),
+                                    "false_hidden_px": int((truth_px & ~got).sum())})
         print(f"{tf.image_name}: {len(removals)} removals, {len(inserts)} insertions so far", flush=True)
         if len(times["insert"]) >= args.speed_frames:
             continue
@@ -244,7 +288,8 @@ def run(args) -> dict:
             fill = RemovalFill()
             remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,
                           render_downscale=args.render_downscale,
-                          sources=source_views(big, big_fitted[0][0].mean(0), fill), fill=fill)
+                          sources=source_views(big, big_fitted[0][0].mean(0), fill), fill=fill,
+                          outlines=person_outlines(big.people), mask_grown_px=big.mask_dilation_px)
             times["remove"].append(time.perf_counter() - t0)
         p, yaw = box_behind(tf.people[0], tcam)
         t0 = time.perf_counter()
@@ -267,8 +312,9 @@ def _median(rows: list[dict], key: str, sub: str | None = None) -> float | None:
     return float(np.median(values)) if values else None
 
 
-REMOVAL_ROWS = ("product", "frames+nerf", "nerf only", "true bodies")
-INSERTION_ROWS = ("product", "product, meshes", "true bodies", "true bodies, true set")
+REMOVAL_ROWS = ("product", "frames+inpaint", "body+near mask", "nerf only", "true bodies")
+INSERTION_ROWS = ("product", "product, meshes", "true bodies", "fitted people, true set", "true bodies, true set",
+                  "projection only")
 DIAGNOSIS = (("nerf_raw_psnr_db", None), ("nerf_best_gain_psnr_db", None), ("perfect_nerf_psnr_db", None),
              ("detail_ceiling_psnr_db", None), ("low_frequency_share", None), ("depth", "nearer"),
              ("depth", "farther"), ("depth", "missing"), ("depth", "median_rel"))
@@ -281,7 +327,7 @@ def summary(out: dict) -> dict:
         removal.append({"row": row, "removals": len(rem), **{
             f"{k}_median": _median(rem, k) for k in (
                 "psnr_db", "telea_psnr_db", "psnr_person_db", "telea_psnr_person_db", "person_px_covered",
-                "person_px_left", "from_frames_share", "psnr_from_frames_db", "psnr_from_nerf_db",
+                "person_px_left", "set_px_filled_per_person_px", "other_people_px_filled", "from_frames_share", "psnr_from_frames_db", "psnr_from_nerf_db",
                 "low_frequency_share", "sources_used")},
             "psnr_mean_db": float(np.mean([r["psnr_db"] for r in rem if np.isfinite(r["psnr_db"])])) if rem else None})
     diag = [r for r in out["removals"] if "nerf_raw_psnr_db" in r]
@@ -290,20 +336,24 @@ def summary(out: dict) -> dict:
         ins = [r for r in out["insertions"] if r["row"] == row]
         insertion.append({"row": row, "insertions": len(ins),
                           "iou_mean": float(np.mean([r["iou"] for r in ins])) if ins else None,
-                          "iou_median": float(np.median([r["iou"] for r in ins])) if ins else None})
+                          "iou_median": float(np.median([r["iou"] for r in ins])) if ins else None,
+                          # over every insertion: wrong pixels per true visible pixel
+                          **{f"{k}_per_truth_px": float(sum(r[k] for r in ins) / max(sum(r["truth_px"] for r in ins),
+                                                                                       1)) if ins else None
+                             for k in ("false_shown_px", "false_hidden_px")}})
     return {"removal": removal, "removal_diagnosis": diagnosis, "insertion": insertion}
 
 
 def print_summary(out: dict) -> None:
-    fmt = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+    fmt = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"
     sm = out["summary"]
-    print(f"\nremoval (medians; PSNR in dB inside the hole unless said)\n{'row':<12} {'n':>4} {'PSNR hole':>9} "
-          f"{'Telea':>6} {'PSNR person':>11} {'Telea':>6} {'covered':>8} {'frames %':>8} {'PSNR frames':>11} "
+    print(f"\nremoval (medians; PSNR in dB inside the hole unless said)\n{'row':<15} {'n':>4} {'PSNR hole':>9} "
+          f"{'Telea':>6} {'PSNR person':>11} {'Telea':>6} {'covered':>8} {'set/px':>6} {'frames %':>8} {'PSNR frames':>11} "
           f"{'PSNR nerf':>9} {'low-freq':>8} {'sources':>7}")
     for r in sm["removal"]:
-        print(f"{r['row']:<12} {r['removals']:>4} {fmt(r['psnr_db_median']):>9} {fmt(r['telea_psnr_db_median']):>6} "
+        print(f"{r['row']:<15} {r['removals']:>4} {fmt(r['psnr_db_median']):>9} {fmt(r['telea_psnr_db_median']):>6} "
               f"{fmt(r['psnr_person_db_median']):>11} {fmt(r['telea_psnr_person_db_median']):>6} "
-              f"{fmt(r['person_px_covered_median']):>8} "
+              f"{fmt(r['person_px_covered_median']):>8} {fmt(r['set_px_filled_per_person_px_median']):>6} "
               f"{fmt(None if r['from_frames_share_median'] is None else 100 * r['from_frames_share_median'], 0):>8} "
               f"{fmt(r['psnr_from_frames_db_median']):>11} {fmt(r['psnr_from_nerf_db_median']):>9} "
               f"{fmt(r['low_frequency_share_median']):>8} {fmt(r['sources_used_median'], 0):>7}")
@@ -315,9 +365,10 @@ def print_summary(out: dict) -> None:
           f"NeRF's resolution {fmt(d['detail_ceiling_psnr_db'])} dB (detail ceiling)")
     print(f"  NeRF depth vs the true set's: nearer by >10 % {fmt(d['depth_nearer'])} (fog / floaters), farther "
           f"{fmt(d['depth_farther'])}, none {fmt(d['depth_missing'])}, median |rel. error| {fmt(d['depth_median_rel'], 3)}")
-    print(f"\ninsertion\n{'row':<24} {'n':>4} {'IoU mean':>8} {'IoU med':>8}")
+    print(f"\ninsertion\n{'row':<24} {'n':>4} {'IoU mean':>8} {'IoU med':>8} {'shown/px':>8} {'hidden/px':>9}")
     for r in sm["insertion"]:
-        print(f"{r['row']:<24} {r['insertions']:>4} {fmt(r['iou_mean'], 3):>8} {fmt(r['iou_median'], 3):>8}")
+        print(f"{r['row']:<24} {r['insertions']:>4} {fmt(r['iou_mean'], 3):>8} {fmt(r['iou_median'], 3):>8} "
+              f"{fmt(r['false_shown_px_per_truth_px'], 3):>8} {fmt(r['false_hidden_px_per_truth_px'], 3):>9}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,15 +13,30 @@ import numpy as np
 from services.editing.insertion import insert_object
 from services.editing.layers import SetRenderer, shrink_mask
 from services.editing.meshes import Mesh, body_meshes, object_mesh, posed_object
-from services.editing.removal import SourceView, remove_person, viewpoint_order
+from services.editing.removal import (
+    PersonOutline,
+    SourceView,
+    remove_person,
+    viewpoint_order,
+)
 from services.humans.body.interface import BodyModel
 from services.ingest.config import IngestConfig
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
-from shared.contracts.editing import EditRequest, InsertObject, RemovalFill, RemovePerson
+from shared.contracts.editing import (
+    EditRequest,
+    InsertObject,
+    RemovalFill,
+    RemovePerson,
+)
 from shared.contracts.frames import FrameIndex
 from shared.contracts.humans import HumansFile, PersonFit, WorldScale
-from shared.errors import ErrorCode, InputError, MissingArtifact, Sitcoms3dError, StageNotAvailable
+from shared.errors import (
+    ErrorCode,
+    InputError,
+    MissingArtifact,
+    Sitcoms3dError,
+)
 from shared.store.base import ObjectNotFound, ObjectStore
 from shared.synthetic.render import PinholeCamera
 
@@ -173,12 +188,18 @@ def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyM
         sources = source_views(scene, meshes[target][0].mean(0), request.fill)
         return remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
                              request.dilate_px, request.feather_px, request.render_downscale, sources,
-                             request.fill).image
+                             request.fill, person_outlines(scene.people), scene.mask_dilation_px).image
     assert isinstance(request, InsertObject)
     mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
     return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render,
                          render_downscale=request.render_downscale,
                          person_mask=segmented_people(scene) if request.people_occlusion == "mask" else None).image
+
+
+def person_outlines(people: list[PersonFit]) -> list[PersonOutline]:
+    """Each fitted person's detection box and keypoints (humans.json), in the fits' order."""
+    return [PersonOutline(box=(p.box.x0, p.box.y0, p.box.x1, p.box.y1), keypoints=np.asarray(p.keypoints, float))
+            for p in people]
 
 
 def segmented_people(scene: FrameScene) -> np.ndarray | None:

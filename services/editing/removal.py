@@ -17,13 +17,26 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.editing.layers import SetRenderer, Window, mask_window, people_depths, render_window
+from services.editing.layers import (
+    SetRenderer,
+    Window,
+    mask_window,
+    people_depths,
+    render_window,
+    shrink_mask,
+)
 from services.editing.meshes import Mesh
+from services.humans.skeleton import BONES, TORSO
 from services.persons.masker import dilate_mask
 from shared.contracts.editing import RemovalFill
 from shared.synthetic.render import PinholeCamera, sample_image
 
-SEGMENTATION_REACH_PX = 12  # segmentation pixels this close to the projected body belong to it
+SEGMENTATION_REACH_PX = 12  # without detections: segmentation pixels this close to the projected body belong to it
+BOX_MARGIN = 0.1  # a person's segmented pixels may lie this far (a fraction of its size) outside its detection box
+BONE_PX = 3  # the detected skeleton's bones drawn this thick, for which person a segmented pixel belongs to
+TIE_PX = 1.0  # within this of a farther person's cue, the nearer person takes a pixel (it hides the other)
+MIN_CUE_JOINTS = 4  # fewer joints seen than this: the fitted body says where the person is
+TORSO_RING = (5, 6, 12, 11)  # shoulders and hips around the torso
 RING_PX = 12  # the window is grown by this much around the fill: the frame's own set pixels there set the colour
 MIN_RING_PX = 30  # fewer matched ring pixels than this: no colour gain can be fitted
 PARALLAX_PX = 1.0  # two viewpoints whose parallax stays under this see the same surfaces: no depth check needed
@@ -57,10 +70,71 @@ class RemovalResult:
     sources_used: int  # frames that gave pixels
 
 
+@dataclass(frozen=True)
+class PersonOutline:
+    """A fitted person as the frame's own 2D detection saw it (humans.json): where its segmented pixels may lie."""
+
+    box: tuple[float, float, float, float]  # x0, y0, x1, y1, pixels
+    keypoints: np.ndarray  # [J, 3] x, y, confidence (0: not seen), pixels
+
+
+def outline_cue(shape: tuple[int, int], outline: PersonOutline, body: np.ndarray) -> np.ndarray:
+    """bool [H, W]: where the person is in the image: its detected skeleton (bones, the torso filled) where enough
+    joints were seen, else its fitted body's silhouette (a fitted body may lie off the person in the image; the
+    detection is on it)."""
+    seen = outline.keypoints[:, 2] > 0
+    if seen.sum() < MIN_CUE_JOINTS:
+        return body
+    canvas = np.zeros(shape, np.uint8)
+    xy = [(round(x), round(y)) for x, y in outline.keypoints[:, :2].tolist()]
+    if seen[list(TORSO)].all():
+        cv2.fillConvexPoly(canvas, np.array([xy[j] for j in TORSO_RING], np.int32), 1)
+    for a, b in BONES:
+        if seen[a] and seen[b]:
+            cv2.line(canvas, xy[a], xy[b], 1, BONE_PX)
+    for j in np.flatnonzero(seen):
+        cv2.circle(canvas, xy[j], BONE_PX, 1, -1)
+    return canvas > 0
+
+
+def mask_owners(segmented: np.ndarray, bodies: np.ndarray, outlines: list[PersonOutline],
+                distances: list[float]) -> np.ndarray:
+    """int [H, W]: for each segmented person pixel the fitted person it belongs to: the one nearest in the image
+    (its `outline_cue`) among those whose detection box (grown by BOX_MARGIN) holds the pixel, a person nearer the
+    camera (`distances`) taking the pixel within TIE_PX of a farther one (it hides the other there); -1 where no
+    box holds the pixel (a person nobody fitted) and off the mask. `bodies`: bool [H, W, P], the fitted bodies'
+    silhouettes."""
+    h, w = segmented.shape
+    owners = np.full((h, w), -1, np.int64)
+    if not outlines or not segmented.any():
+        return owners
+    best = np.full((h, w), np.inf, np.float32)
+    for p in sorted(range(len(outlines)), key=lambda q: -distances[q]):  # the farthest first
+        x0, y0, x1, y1 = outlines[p].box
+        mx, my = BOX_MARGIN * (x1 - x0), BOX_MARGIN * (y1 - y0)
+        c0, r0 = max(int(np.floor(x0 - mx)), 0), max(int(np.floor(y0 - my)), 0)
+        c1, r1 = min(int(np.ceil(x1 + mx)), w), min(int(np.ceil(y1 + my)), h)
+        if c0 >= c1 or r0 >= r1:
+            continue
+        cue = outline_cue((h, w), outlines[p], bodies[..., p])
+        if not cue.any():
+            continue
+        dist = cv2.distanceTransform((~cue).astype(np.uint8), cv2.DIST_L2, 3)
+        inside = np.zeros((h, w), bool)
+        inside[r0:r1, c0:c1] = True
+        taken = inside & segmented & (dist <= best + TIE_PX)
+        best[taken] = np.minimum(best[taken], dist[taken])
+        owners[taken] = p
+    return owners
+
+
 def removal_mask(camera: PinholeCamera, meshes: list[Mesh], target: int, person_mask: np.ndarray | None,
-                 dilate_px: int) -> RemovalMask:
-    """The hole for `meshes[target]`; `person_mask` (bool, every person of the frame) adds the segmented pixels
-    near its body."""
+                 dilate_px: int, outlines: list[PersonOutline] | None = None, mask_grown_px: int = 0
+                 ) -> RemovalMask:
+    """The hole for `meshes[target]`: its fitted body and, from `person_mask` (bool, every person of the frame,
+    grown by `mask_grown_px` past them), its segmented pixels: those `outlines` (each fitted person's detection)
+    give it, else the pixels near its body. Pixels of people nearer the camera (their bodies, and their segmented
+    pixels by `outlines`) are kept."""
     depths = people_depths(camera, meshes)
     own_depth = depths[..., target]
     body = np.isfinite(own_depth)
@@ -68,8 +142,15 @@ def removal_mask(camera: PinholeCamera, meshes: list[Mesh], target: int, person_
     kept = others < own_depth  # another person is nearer (or the removed one is not there at all)
     hole = body.copy()
     people = np.isfinite(depths).any(axis=-1)
-    if person_mask is not None:
+    if person_mask is not None and outlines is not None:
+        distance = [float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else np.inf
+                    for d in np.moveaxis(depths, -1, 0)]
+        owners = mask_owners(shrink_mask(person_mask, mask_grown_px), np.isfinite(depths), outlines, distance)
+        hole |= owners == target
+        kept |= np.isin(owners, [q for q in range(len(meshes)) if q != target and distance[q] < distance[target]])
+    elif person_mask is not None:
         hole |= person_mask & (dilate_mask(body, SEGMENTATION_REACH_PX + dilate_px) > 0)
+    if person_mask is not None:
         people |= person_mask
     hole = (dilate_mask(hole, dilate_px) > 0) & ~kept
     return RemovalMask(hole=hole, kept=kept, people=dilate_mask(people, dilate_px) > 0)
@@ -202,12 +283,14 @@ def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, de
 def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mesh], target: int,
                   render: SetRenderer, person_mask: np.ndarray | None = None, dilate_px: int = 6,
                   feather_px: int = 4, render_downscale: float = 1.0, sources: list[SourceView] = (),
-                  fill: RemovalFill | None = None) -> RemovalResult:
+                  fill: RemovalFill | None = None, outlines: list[PersonOutline] | None = None,
+                  mask_grown_px: int = 0) -> RemovalResult:
     """The frame with person `target` replaced by the set: from the `sources` (other frames, best first) where
-    they saw it, else the NeRF; the set is rendered only around the hole (at 1/`render_downscale` of the frame's
-    resolution)."""
+    they saw it, else the NeRF, else (where the NeRF has no surface) inpainted from the set's pixels around; the
+    set is rendered only around the hole (at 1/`render_downscale` of the frame's resolution). `outlines`: each
+    fitted person's detection, to tell whose segmented pixels in `person_mask` are whose."""
     fill = fill or RemovalFill()
-    mask = removal_mask(camera, meshes, target, person_mask, dilate_px)
+    mask = removal_mask(camera, meshes, target, person_mask, dilate_px, outlines, mask_grown_px)
     weight = feather_weights(mask.hole, mask.kept, feather_px)
     out = frame_rgb.copy()
     from_frames = np.zeros(weight.shape, bool)
@@ -225,14 +308,23 @@ def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mes
         warped, covered, used = frames_fill(camera, frame_rgb, window, view.depth, w > 0, ring, list(sources),
                                             render, fill)
         colour[covered] = warped[covered]
-        if fill.unseen == "inpaint" and used:  # what no frame saw: inpainted from the frame and the warped pixels
-            known = np.where(((w > 0) & ~covered)[..., None], 0, np.where(covered[..., None], colour, frame))
-            colour = np.where(((w > 0) & ~covered)[..., None], telea_baseline(
-                np.clip(np.rint(known), 0, 255).astype(np.uint8), (w > 0) & ~covered), colour)
+        need = w > 0
+        # the last resort, where no frame saw the set and the NeRF has no surface there (or `unseen` asks for it)
+        last = need & ~covered & ((view.depth <= 0) if fill.unseen == "nerf" else True)
+        if last.any():
+            colour = np.where(last[..., None], inpaint_from_set(np.where(need[..., None], colour, frame), last,
+                                                                mask.people[y0:y1, x0:x1] & ~need), colour)
         from_frames[y0:y1, x0:x1] = covered
         out[y0:y1, x0:x1] = np.clip(np.rint(frame * (1 - w[..., None]) + colour * w[..., None]), 0, 255
                                     ).astype(np.uint8)
     return RemovalResult(image=out, mask=mask, fill=weight, from_frames=from_frames, sources_used=used)
+
+
+def inpaint_from_set(image: np.ndarray, hole: np.ndarray, people: np.ndarray) -> np.ndarray:
+    """Telea inpainting of `hole` (float or uint8 RGB) that takes nothing from the `people` pixels around it: they
+    are inpainted with it and left out (uint8)."""
+    known = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    return telea_baseline(known, hole | people)
 
 
 def telea_baseline(frame_rgb: np.ndarray, hole: np.ndarray, radius: int = 5) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import base64
 import binascii
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 
@@ -66,7 +66,7 @@ class MeshObject(StrictModel):
         return base64.b64decode(self.data_base64)
 
 
-EditObject = Annotated[Union[PrimitiveObject, MeshObject], Field(discriminator="source")]
+EditObject = Annotated[PrimitiveObject | MeshObject, Field(discriminator="source")]
 
 
 class EditBase(StrictModel):
@@ -81,7 +81,8 @@ class RemovalFill(StrictModel):
     """Where the set behind a removed person comes from: first the pixels of other frames that see that set
     directly (warped into the frame with the cameras and the NeRF's depth, kept where no person covers them there
     and the depth agrees, their colour matched to the frame around the hole), then the NeRF render (its colour
-    matched the same way) where no other frame saw it."""
+    matched the same way) where no other frame saw it, then inpainting from the set around the hole where the NeRF
+    has no surface."""
 
     source_frames: int = Field(12, ge=0, le=64, description="at most this many other frames give pixels (0: the "
                                                             "NeRF render alone)")
@@ -97,8 +98,9 @@ class RemovalFill(StrictModel):
                                    description="a source pixel is used where its set depth (NeRF) agrees with the "
                                                "warped point's within this fraction (seen from another viewpoint)")
     unseen: Literal["nerf", "inpaint"] = Field(
-        "inpaint", description="the pixels no other frame saw: the NeRF render, or inpainted (OpenCV Telea) from "
-                               "the frame and the pixels other frames gave (where no frame gave any: the NeRF)")
+        "nerf", description="the pixels no other frame saw: nerf: the NeRF render (inpainted where it has no "
+                            "surface); inpaint: inpainted (OpenCV Telea) from the set around them, the frame's and "
+                            "what other frames gave. Inpainting never takes pixels of people")
     colour_match: bool = Field(True, description="each source's (and the NeRF's) colour scaled per channel to the "
                                                  "frame's own person-free pixels around the hole")
 
@@ -127,4 +129,4 @@ class InsertObject(EditBase):
                             "meshes: the bodies' own silhouettes (also where the frame has no mask)")
 
 
-EditRequest = Annotated[Union[RemovePerson, InsertObject], Field(discriminator="kind")]
+EditRequest = Annotated[RemovePerson | InsertObject, Field(discriminator="kind")]

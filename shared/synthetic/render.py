@@ -9,16 +9,21 @@ Textures are sampled bilinearly from mip pyramids at the level matching each pix
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
 
 from shared.contracts.cameras import CameraFrame
 from shared.geometry.conventions import project
-from shared.synthetic.occluders import (Primitive, PersonPose, person_primitives, person_texture,
-                                        person_texture_coords)
+from shared.synthetic.occluders import (
+    PersonPose,
+    Primitive,
+    person_primitives,
+    person_texture,
+    person_texture_coords,
+)
 from shared.synthetic.scene import StaticScene, face_texture
 
 _LIGHT = np.array([0.35, -0.55, 0.76]) / np.linalg.norm([0.35, -0.55, 0.76])
@@ -33,7 +38,7 @@ class PinholeCamera:
     height: int
 
     @classmethod
-    def from_frame(cls, frame: CameraFrame) -> "PinholeCamera":
+    def from_frame(cls, frame: CameraFrame) -> PinholeCamera:
         return cls(frame.K(), frame.c2w(), frame.width, frame.height)
 
     @property
@@ -163,7 +168,7 @@ def _groups(labels: np.ndarray) -> list[tuple[int, np.ndarray]]:
 
 @dataclass(frozen=True)
 class CoverageProbe:
-    renderer: "SceneRenderer"
+    renderer: SceneRenderer
     camera: PinholeCamera
     origin: np.ndarray
     d: np.ndarray
@@ -246,10 +251,10 @@ class SceneRenderer:
             which[r0:r1, c0:c1] = np.where(closer, j, which[r0:r1, c0:c1])
         return t_best, which, prims
 
-    def coverage_probe(self, camera: PinholeCamera, scale: float = 0.25) -> "CoverageProbe":
+    def coverage_probe(self, camera: PinholeCamera, scale: float = 0.25) -> CoverageProbe:
         """A cheap low-resolution view for measuring how much of the image people cover."""
         small = PinholeCamera(np.diag([scale, scale, 1.0]) @ camera.K, camera.camtoworld,
-                              max(int(round(camera.width * scale)), 1), max(int(round(camera.height * scale)), 1))
+                              max(round(camera.width * scale), 1), max(round(camera.height * scale), 1))
         origin, d, K = _ray_grid(small, 1)
         t_static, _ = self.trace_static(small, origin, d, K)
         return CoverageProbe(self, small, origin, d, K, t_static)
