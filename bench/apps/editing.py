@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import shutil
 import time
 from pathlib import Path
@@ -190,6 +191,7 @@ def run(args) -> dict:
     body = AnnyBody()
     box = primitive_mesh(PrimitiveObject(shape="box", size=(BOX_M, BOX_M, BOX_M)))
     removals, inserts, times = [], [], {"remove": [], "insert": []}
+    cpu = {"remove": [], "insert": []}  # process CPU seconds (all threads): less sensitive to a shared machine
     registered = {f.image_name for f in cameras.registered()}
     frames = [f for f in truth.frames if f.image_name in registered and f.people][: args.frames or None]
     for tf in frames:
@@ -284,23 +286,26 @@ def run(args) -> dict:
         big = scaled(scene, *args.speed_size)
         big_fitted = body_meshes(body, big.people, big.world_scale)
         if big.people:  # as apply_edit does it: the other frames chosen and read, then the removal
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fill = RemovalFill()
             remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,
                           render_downscale=args.render_downscale,
                           sources=source_views(big, big_fitted[0][0].mean(0), fill), fill=fill,
                           outlines=person_outlines(big.people), mask_grown_px=big.mask_dilation_px)
             times["remove"].append(time.perf_counter() - t0)
+            cpu["remove"].append(time.process_time() - c0)
         p, yaw = box_behind(tf.people[0], tcam)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             insert_object(big.image, big.camera, posed_object(box, ObjectPose(
                 position=tuple(to_sfm(sim, p[None])[0]), scale=1.0 / sim.scale)), COLOUR, big_fitted, render=render,
                 render_downscale=args.render_downscale)
             times["insert"].append(time.perf_counter() - t0)
+            cpu["insert"].append(time.process_time() - c0)
         except InputError:  # out of view in this frame: nothing timed
             pass
-    return {"removals": removals, "insertions": inserts, "seconds": times, "nerf_train_s": train_s,
+    return {"removals": removals, "insertions": inserts, "seconds": times, "cpu_seconds": cpu,
+            "loadavg_end": list(os.getloadavg()), "nerf_train_s": train_s,
             "nerf": {"steps": loaded.step, "retrained": (result / "nerf_retrained").read_text().strip()
                      if (result / "nerf_retrained").exists() else "no: the demo's NeRF"}, "speed_size": list(args.speed_size), "frames": len(frames),
             "render_downscale": args.render_downscale}
@@ -393,7 +398,8 @@ def main(argv: list[str] | None = None) -> int:
     for kind, ts in out["seconds"].items():
         if ts:
             print(f"{kind} at {out['speed_size'][0]}x{out['speed_size'][1]}: median {np.median(ts):.2f} s, "
-                  f"max {np.max(ts):.2f} s over {len(ts)} (machine shared)")
+                  f"max {np.max(ts):.2f} s over {len(ts)}; CPU median {np.median(out['cpu_seconds'][kind]):.2f} s "
+                  f"(load average at the end {out['loadavg_end'][0]:.1f})")
     write_result(out, args.out, "editing")
     return 0
 
