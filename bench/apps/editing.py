@@ -1,19 +1,21 @@
 """Edits on the generated sitcom episode (issue 14), scored against the generator's truth.
 
 * Person removal: every fitted person of every frame removed in turn (the product's defaults: its SfM cameras, its
-  fitted bodies, its person masks, the set from other frames where they saw it, what none saw inpainted). PSNR
-  inside the filled hole against the generator's true set-only image (its own set renderer, the shot's light
-  recovered from the person-free pixels), beside OpenCV's Telea inpainting of the same hole. Goal >= 25 dB. Rows:
-  "product"; "frames+nerf" (what no frame saw from the NeRF); "nerf only" (no other frames: the fill before they
-  were used, with the split of its error: colour, cameras, detail, depth); "true bodies" (the hole from the true
-  actors' meshes moved into the SfM world: a convenient input).
+  fitted bodies and detections, its person masks, the set from other frames where they saw it, then the NeRF, then
+  inpainting where the NeRF has no surface). PSNR inside the filled hole against the generator's true set-only
+  image (its own set renderer, the shot's light recovered from the person-free pixels), beside OpenCV's Telea
+  inpainting of the same hole. Goal >= 25 dB. Rows: "product"; "frames+inpaint" (what no frame saw inpainted);
+  "body+near mask" (the hole before: the fitted body and the segmentation near it); "nerf only" (no other frames,
+  with the split of its error: colour, cameras, detail, depth); "true bodies" (the hole from the true actors'
+  meshes moved into the SfM world: a convenient input).
 * Object insertion: a 0.5 m box set down behind each visible actor (partly hidden by the actor), placed in the
   truth's world and moved into the SfM world by the camera alignment. IoU of its visible pixels against the truth's
   (the same box ray cast in the true camera with the true set depth and the true actors' meshes). Goal >= 0.9.
   Rows: "product" (people hide it inside the frame's segmented person mask, at their fitted bodies' depth);
   "product, meshes" (the fitted bodies' own silhouettes hide it); "true bodies" (the true actors' meshes in the SfM
-  world, the NeRF's depth); "true bodies, true set" (and the true set's depth seen from the SfM camera: what is left
-  is the cameras' error).
+  world, the NeRF's depth); "fitted people, true set" (the product's people on the true set's depth seen from the
+  SfM camera); "true bodies, true set" (what is left is the cameras' error); "projection only" (no occluders on
+  either side: the box's own projection).
 * Time of one edit on the frame scaled to 640x360 (camera scaled with it), NeRF and body model already loaded.
 
     python -m bench.apps.editing --demo out/demo --nerf-steps 3000
