@@ -9,16 +9,21 @@ Textures are sampled bilinearly from mip pyramids at the level matching each pix
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
 
 from shared.contracts.cameras import CameraFrame
 from shared.geometry.conventions import project
-from shared.synthetic.occluders import (Primitive, PersonPose, person_primitives, person_texture,
-                                        person_texture_coords)
+from shared.synthetic.occluders import (
+    PersonPose,
+    Primitive,
+    person_primitives,
+    person_texture,
+    person_texture_coords,
+)
 from shared.synthetic.scene import StaticScene, face_texture
 
 _LIGHT = np.array([0.35, -0.55, 0.76]) / np.linalg.norm([0.35, -0.55, 0.76])
@@ -33,7 +38,7 @@ class PinholeCamera:
     height: int
 
     @classmethod
-    def from_frame(cls, frame: CameraFrame) -> "PinholeCamera":
+    def from_frame(cls, frame: CameraFrame) -> PinholeCamera:
         return cls(frame.K(), frame.c2w(), frame.width, frame.height)
 
     @property
@@ -61,21 +66,28 @@ def _pyramid(tex: np.ndarray, min_size: int = 4) -> list[np.ndarray]:
     return levels
 
 
-def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False) -> np.ndarray:
-    """Sample (h, w, 3) uint8 at float texel-index coordinates (texel centres at integers), (n, 3) float32."""
+def sample_image(image: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: int = cv2.INTER_LINEAR,
+                 wrap_x: bool = False) -> np.ndarray:
+    """`image` (h, w) or (h, w, c), any dtype cv2.remap takes, at float coordinates (pixel or texel centres at
+    integers): (n, c) in the image's dtype, the border replicated (or wrapped in x)."""
     n = len(x)
     cols = 1024  # cv2.remap wants maps below 32767 a side: lay the samples out as rows of a 2D map
-    rows = -(-n // cols)
+    rows = max(-(-n // cols), 1)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
     mx[:n], my[:n] = x, y
     border = cv2.BORDER_WRAP if wrap_x else cv2.BORDER_REPLICATE
     if wrap_x:
-        mx[:n] = np.mod(x, tex.shape[1])
-        # BORDER_WRAP wraps rows too: keep them inside the texture
-        my[:n] = np.clip(y, 0, tex.shape[0] - 1)
-    out = cv2.remap(tex, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
-    return out.reshape(-1, 3)[:n].astype(np.float32)
+        mx[:n] = np.mod(x, image.shape[1])
+        # BORDER_WRAP wraps rows too: keep them inside the image
+        my[:n] = np.clip(y, 0, image.shape[0] - 1)
+    out = cv2.remap(image, mx.reshape(rows, cols), my.reshape(rows, cols), interpolation, borderMode=border)
+    return out.reshape(rows * cols, -1)[:n]
+
+
+def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False) -> np.ndarray:
+    """Sample (h, w, 3) uint8 at float texel-index coordinates (texel centres at integers), (n, 3) float32."""
+    return sample_image(tex, x, y, cv2.INTER_LINEAR, wrap_x).astype(np.float32)
 
 
 def _trilinear(levels: list[np.ndarray], x: np.ndarray, y: np.ndarray, footprint: np.ndarray,
@@ -156,7 +168,7 @@ def _groups(labels: np.ndarray) -> list[tuple[int, np.ndarray]]:
 
 @dataclass(frozen=True)
 class CoverageProbe:
-    renderer: "SceneRenderer"
+    renderer: SceneRenderer
     camera: PinholeCamera
     origin: np.ndarray
     d: np.ndarray
@@ -239,10 +251,10 @@ class SceneRenderer:
             which[r0:r1, c0:c1] = np.where(closer, j, which[r0:r1, c0:c1])
         return t_best, which, prims
 
-    def coverage_probe(self, camera: PinholeCamera, scale: float = 0.25) -> "CoverageProbe":
+    def coverage_probe(self, camera: PinholeCamera, scale: float = 0.25) -> CoverageProbe:
         """A cheap low-resolution view for measuring how much of the image people cover."""
         small = PinholeCamera(np.diag([scale, scale, 1.0]) @ camera.K, camera.camtoworld,
-                              max(int(round(camera.width * scale)), 1), max(int(round(camera.height * scale)), 1))
+                              max(round(camera.width * scale), 1), max(round(camera.height * scale), 1))
         origin, d, K = _ray_grid(small, 1)
         t_static, _ = self.trace_static(small, origin, d, K)
         return CoverageProbe(self, small, origin, d, K, t_static)
