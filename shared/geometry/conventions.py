@@ -86,7 +86,8 @@ def level_camera_up(c2ws_opencv: np.ndarray, min_spread: float = 0.2) -> np.ndar
     c2ws = np.asarray(c2ws_opencv, dtype=float)
     if not len(c2ws):
         return None
-    _, s, vt = np.linalg.svd(c2ws[:, :3, 0], full_matrices=False)
+    # full_matrices: with two cameras vt[-1] must still be the normal of their right axes' plane, not in it
+    _, s, vt = np.linalg.svd(c2ws[:, :3, 0], full_matrices=True)
     if len(s) < 2 or s[1] / np.sqrt(len(c2ws)) < min_spread:
         return None
     up = vt[-1]
@@ -106,6 +107,8 @@ def camera_up(c2ws_opencv: np.ndarray, level: bool = True) -> np.ndarray:
     if found is not None:
         return found
     right = c2ws[:, :3, 0].mean(axis=0)
+    if np.linalg.norm(right) < 1e-6:  # cameras facing each other: their right axes cancel, and tell nothing
+        return mean_up
     right /= np.linalg.norm(right)
     up = mean_up - (mean_up @ right) * right
     return up / np.linalg.norm(up)

@@ -80,6 +80,13 @@ def test_level_cameras_give_the_true_up_whatever_their_pitch():
     one_way = c2ws[[1, 1]]
     assert level_camera_up(one_way) is None
     assert np.allclose(camera_up(one_way), mean_camera_up(one_way))  # facing one way: pitch is not observable
+    # two cameras are enough where they face 23 deg or more apart (review: the up came out horizontal with two)
+    assert np.allclose(level_camera_up(c2ws[[0, 2]]), UP, atol=1e-9)
+    assert np.allclose(camera_up(c2ws[[0, 2]]), UP, atol=1e-9)
+    # two cameras facing each other: the right axes cancel; the mean up, not NaN
+    facing = np.array([look_at(np.array([0.0, -4.0, 2.0]), np.array([0.0, 0.0, 0.5])),
+                       look_at(np.array([0.0, 4.0, 2.0]), np.array([0.0, 0.0, 0.5]))])
+    assert level_camera_up(facing) is None and np.allclose(camera_up(facing), mean_camera_up(facing))
 
 
 def test_the_floor_axes_are_horizontal_and_right_handed_with_up():
