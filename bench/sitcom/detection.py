@@ -26,19 +26,19 @@ import cv2
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from bench.common import write_result  # noqa: E402
-from bench.humans.panoptic_detection import FRONT_END_ROWS  # noqa: E402
-from evaluation.episode.score import score_detections, score_reid  # noqa: E402
-from services.humans.keypoints.config import KeypointsConfig  # noqa: E402
-from services.humans.keypoints.gaps import fill_track_gaps, refind  # noqa: E402
-from services.humans.keypoints.sources import DetectionTiming, KeypointDetector  # noqa: E402
-from shared.contracts import artifacts as keys  # noqa: E402
-from shared.contracts.boxes import Box  # noqa: E402
-from shared.contracts.humans import ReidFile  # noqa: E402
-from shared.contracts.keypoints import KeypointFrame, KeypointsFile  # noqa: E402
-from shared.contracts.synthetic_truth import SyntheticTruth  # noqa: E402
-from shared.stage_contract import deep_merge  # noqa: E402
-from shared.store.local import LocalStore  # noqa: E402
+from bench.common import write_result
+from bench.humans.panoptic_detection import FRONT_END_ROWS
+from evaluation.episode.score import score_detections, score_reid
+from services.humans.keypoints.config import KeypointsConfig
+from services.humans.keypoints.gaps import fill_track_gaps, refind
+from services.humans.keypoints.sources import DetectionTiming, KeypointDetector
+from shared.contracts import artifacts as keys
+from shared.contracts.boxes import Box
+from shared.contracts.humans import ReidFile
+from shared.contracts.keypoints import KeypointFrame, KeypointsFile
+from shared.contracts.synthetic_truth import SyntheticTruth
+from shared.stage_contract import deep_merge
+from shared.store.local import LocalStore
 
 # Rows: the product's defaults first (the headline); the others take parts of the front end away.
 ROWS: dict[str, dict] = {

@@ -190,7 +190,7 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
             found, boxes[frame.image_name] = _detect(detector, rgb, frame.image_name, ctx)
             out[frame.image_name] = faces.check(rgb, found)
         t0 = time.perf_counter()
-        out, gaps = _gaps_filled(conf, out, boxes, frames, detector, faces, outputs, ctx)
+        out, _ = _gaps_filled(conf, out, boxes, frames, detector, faces, outputs, ctx)
         t_gaps = time.perf_counter() - t0
     finally:
         detector.close()
@@ -198,7 +198,7 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
     t = timing
     return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
                  "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s, "face_check_s": faces.seconds,
-                 "track_gaps_s": t_gaps, "track_gap_people": float(gaps.people)}
+                 "track_gaps_s": t_gaps}
 
 
 def _stored_rgb(outputs: ObjectStore, name: str, warn: Callable[[str], None]) -> np.ndarray | None:

@@ -135,7 +135,8 @@ class HumansFile(StrictModel):
     joint_names: list[str]
     pose_bones: list[str]
     shape_names: list[str]
-    structure_term: bool = Field(description="whether E_structure (NeRF density grid) was used")
+    structure_term: bool = Field(description="whether the E_structure grid (NeRF density) was loaded, so that the "
+                                             "monocular or the multi-shot fits (each by its own switch) could use it")
     world_scale: WorldScale | None = Field(None, description="the world's unit in metres (absent in older files)")
     frames: list[FrameHumans]
 

@@ -68,8 +68,9 @@ def test_a_candidate_box_blazepose_was_unsure_of_is_confirmed_by_the_person_foun
     assert [n for n, f in filled.items() if f.people] == ["a1", "a2", "a3", "a4", "a5"]
     assert all(len(filled[n].people) == 1 for n in shot_a[1:])
     assert report.people == 4 and set(report.added) == {"a1", "a2", "a4", "a5"}
-    person = filled["a2"].people[0]  # a new detection of its frame, on the frame's own box, with its own index
-    assert person.image == "a2" and person.index == 1 and person.box.iou(BODY_BOX) > 0.9 and 0.4 <= person.score < 0.6
+    person = filled["a2"].people[0]  # the frame's own box, no longer a skipped detection
+    assert person.image == "a2" and person.index == 0 and person.box.iou(BODY_BOX) > 0.9 and 0.4 <= person.score < 0.6
+    assert not filled["a2"].skipped and found["a2"].skipped[0].index == 0
     assert not filled["b0"].people and not filled["b1"].people  # nothing is confirmed across a cut
     # forwards a4 (from a3) and a5 (from a4), backwards a2 and a1: one try each; a0 has no box: not even read
     assert report.tries == 4 and report.frames_read == 4

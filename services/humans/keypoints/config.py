@@ -67,9 +67,10 @@ def _relative(value: str) -> str:
 
 
 class TrackGapConfig(StrictModel):
-    """A detector box of one frame that yields nobody (a low-score candidate BlazePose scored under
+    """A detector box of one frame that yielded nobody (mostly a low-score candidate BlazePose scored under
     `candidate_min_score`) is confirmed by the same person found up to `max_gap` frames away in the shot: BlazePose
-    runs on it again and the person is kept at a lower score, when it passes the checks every detection passes
+    runs on it again and the person is kept at a lower score, with the box's index, when it passes the checks every
+    detection passes
     (ownership, the person mask, left/right against the found detection). Swept forwards then backwards over each
     shot, so a person kept so can confirm the next frame's box (services/humans/keypoints/gaps.py)."""
 

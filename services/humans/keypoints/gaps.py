@@ -47,14 +47,21 @@ def carried_boxes(frame: KeypointFrame, nearby: Sequence[KeypointFrame], same_io
     return out
 
 
+def refused_boxes(frame: KeypointFrame, boxes: Sequence[Box]) -> list[tuple[int, Box]]:
+    """The frame's detector boxes (`boxes`, in detection-index order) that yielded nobody, with their index."""
+    refused = {s.index for s in frame.skipped} - {p.index for p in frame.people}
+    return [(i, b) for i, b in enumerate(boxes) if i in refused]
+
+
 def refind(detector: KeypointDetector, rgb: np.ndarray, frame: KeypointFrame, source: PersonKeypoints,
            boxes: Sequence[Box], conf: TrackGapConfig) -> PersonKeypoints | None:
     """The person of `source` (a nearby frame's detection) in this frame, found by BlazePose on the frame's own
-    detector box (`boxes`, any score) that overlaps the source's by `conf.box_iou`, or None."""
-    box = max(boxes, key=source.box.iou, default=None)
-    if box is None or source.box.iou(box) < conf.box_iou:
+    detector box that yielded nobody (`refused_boxes`) and overlaps the source's by `conf.box_iou`, or None. The
+    person takes that box's detection index."""
+    best = max(refused_boxes(frame, boxes), key=lambda ib: source.box.iou(ib[1]), default=None)
+    if best is None or source.box.iou(best[1]) < conf.box_iou:
         return None
-    index = 1 + max([p.index for p in frame.people] + [s.index for s in frame.skipped], default=-1)
+    index, box = best
     item = detector.pose.estimate_person(rgb, box, [p.box for p in frame.people], image=frame.image, index=index)
     if not isinstance(item, PersonKeypoints) or item.score < conf.min_score:
         return None
@@ -84,8 +91,9 @@ def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFra
             for k, name in enumerate(order):
                 nearby = [out[n] for n in reversed(order[max(0, k - conf.max_gap):k])]
                 own = boxes.get(name, ())
+                refused = [b for _, b in refused_boxes(out[name], own)]
                 sources = [s for s in carried_boxes(out[name], nearby, conf.same_iou)
-                           if any(s.box.iou(b) >= conf.box_iou for b in own)]
+                           if any(s.box.iou(b) >= conf.box_iou for b in refused)]
                 if not sources:
                     continue
                 check(name)
@@ -97,8 +105,10 @@ def fill_track_gaps(shots: Sequence[Sequence[str]], found: dict[str, KeypointFra
                 for source in sources:
                     report.tries += 1
                     person = find(rgb, frame, source, own)
-                    if person is not None:
-                        frame = frame.model_copy(update={"people": [*frame.people, person]})
+                    if person is not None:  # its box is no longer a skipped detection
+                        frame = frame.model_copy(update={
+                            "people": sorted([*frame.people, person], key=lambda q: q.index),
+                            "skipped": [k for k in frame.skipped if k.index != person.index]})
                         report.added.setdefault(name, []).append(person)
                 out[name] = frame
     return out, report
