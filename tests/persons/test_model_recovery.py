@@ -101,9 +101,9 @@ def test_the_humans_stage_keypoints_go_on_when_the_keypoint_model_fails(tmp_path
         def new_sequence(self) -> None:
             pass
 
-        def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
+        def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list]:
             FlakyModel(bad).mask(rgb)
-            return KeypointFrame(image=image_name)
+            return KeypointFrame(image=image_name), []
 
         def close(self) -> None:
             pass
@@ -114,6 +114,7 @@ def test_the_humans_stage_keypoints_go_on_when_the_keypoint_model_fails(tmp_path
     assert sorted(found) == ["a.png", "b.png", "c.png"]
     assert any("b.png" in w and "retried on a fresh instance" in w for w in ctx.warnings), ctx.warnings
     assert any("c.png" in w and "failed twice" in w and "no people there" in w for w in ctx.warnings), ctx.warnings
+    assert not any("a.png" in w for w in ctx.warnings), ctx.warnings  # the frame the model does not fail on
 
 
 def in_a_thread_flushing_denormals(fn):
