@@ -154,13 +154,14 @@ class BlazePoseEstimator:
         is a whole frame, not one person's): no joints' extent check and no landmark model alone."""
         h, w = img.shape[:2]
         reason = "box too small or outside the image"
-        tried: set[Window] = set()
+        runs: dict[Window, tuple[np.ndarray, np.ndarray, float] | None] = {}
         for margin in self.config.crop_margins:
             window = square_window(box, margin, w, h, self.config.min_box_side_px)
-            if window is None or window in tried:
-                continue  # the same window again (a box filling the image at each margin): the same answer
-            tried.add(window)
-            found = self._run(img, window, box, others)
+            if window is None:
+                continue
+            if window not in runs:  # the same window again (a box filling the image at each margin): its answer
+                runs[window] = self._run(img, window, box, others)
+            found = runs[window]
             if found is None:
                 reason = "BlazePose found no person in the box"
                 continue
