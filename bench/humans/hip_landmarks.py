@@ -26,7 +26,6 @@ References (each independent of BlazePose):
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -145,7 +144,7 @@ def h36m_rows(args) -> list[dict]:
 
 
 def generated_rows(args) -> list[dict]:
-    from evaluation.episode.score import _expected, match_people
+    from evaluation.episode.score import truth_matches
     from shared.contracts.keypoints import KeypointsFile
     from shared.synthetic.sitcom import load_truth
 
@@ -154,13 +153,8 @@ def generated_rows(args) -> list[dict]:
     kp = KeypointsFile.model_validate_json((demo / "result" / "humans" / "keypoints.json").read_text())
     rows = []
     for frame in kp.frames:
-        tf = truth.frame(frame.image)
-        if tf is None:
-            continue
-        people = _expected(tf)
-        matches = match_people([np.c_[p.xy(), p.conf()] for p in frame.people], people)
-        for d, t in matches.items():
-            ref, det = people[t], frame.people[d]
+        for d, ref in truth_matches(truth, frame.image, [np.c_[p.xy(), p.conf()] for p in frame.people]).items():
+            det = frame.people[d]
             o = offsets(det.xy(), det.conf(), np.asarray(ref.joints_px), np.asarray(ref.joint_visible), args.min_conf,
                         args.min_width_share)
             if o:

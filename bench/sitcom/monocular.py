@@ -38,7 +38,7 @@ SHOULDER_L, SHOULDER_R = 5, 6
 from bench.common import write_result  # noqa: E402
 from evaluation.episode.ablations import HumansVariant, humans_variants, run_ablations  # noqa: E402
 from evaluation.episode.cross_shot import score_cross_shot  # noqa: E402
-from evaluation.episode.score import HIP_L, HIP_R, _expected, match_people, score_cameras  # noqa: E402
+from evaluation.episode.score import HIP_L, HIP_R, score_cameras, truth_matches  # noqa: E402
 from services.humans import skeleton  # noqa: E402
 from services.humans.fit.init import CONTACT_JOINTS  # noqa: E402
 from shared.contracts import artifacts as keys  # noqa: E402
@@ -84,16 +84,14 @@ def fit_rows(humans: HumansFile, estimated: CamerasFile, truth: SyntheticTruth) 
     true_cams = truth.cameras.by_name()
     rows = []
     for fh in humans.frames:
-        frame = truth.frame(fh.image_name)
-        if frame is None or fh.image_name not in true_cams:
+        if fh.image_name not in true_cams:
             continue
-        people = _expected(frame)
-        found = match_people([np.asarray(p.keypoints) for p in fh.people], people)
+        found = truth_matches(truth, fh.image_name, [np.asarray(p.keypoints) for p in fh.people])
         centre = true_cams[fh.image_name].c2w()[:3, 3]
         for d, p in enumerate(fh.people):
             if p.method != "monocular" or d not in found:
                 continue
-            t = people[found[d]]
+            t = found[d]
             j, g = sim.apply(np.asarray(p.joints_world)), np.asarray(t.joints_world)
             pel, pel_t = j[[HIP_L, HIP_R]].mean(0), g[[HIP_L, HIP_R]].mean(0)
             kp = np.asarray(p.keypoints)

@@ -33,11 +33,10 @@ from evaluation.episode.ablations import HumansVariant, humans_variants, run_abl
 from evaluation.episode.score import (
     HIP_L,
     HIP_R,
-    _expected,
-    match_people,
     score_cameras,
     score_heights,
     score_people,
+    truth_matches,
 )
 from services.humans import skeleton
 from shared.contracts import artifacts as keys
@@ -74,15 +73,11 @@ def fit_rows(humans: HumansFile, estimated: CamerasFile, truth: SyntheticTruth, 
     centres = {f.image_name: f.c2w()[:3, 3] for f in truth.cameras.frames}
     rows = []
     for fh in humans.frames:
-        frame = truth.frame(fh.image_name)
-        if frame is None:
-            continue
-        people = _expected(frame)
-        found = match_people([np.asarray(p.keypoints) for p in fh.people], people)
+        found = truth_matches(truth, fh.image_name, [np.asarray(p.keypoints) for p in fh.people])
         for d, p in enumerate(fh.people):
             if p.method != "multishot" or d not in found:
                 continue
-            t = people[found[d]]
+            t = found[d]
             j, g = sim.apply(np.asarray(p.joints_world)), np.asarray(t.joints_world)
             err = np.linalg.norm(j - g, axis=1)
             depth, plane = depth_and_plane(j - g, g, centres[fh.image_name])

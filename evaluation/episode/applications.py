@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel
 
-from evaluation.episode.score import _expected, match_people, score_people
+from evaluation.episode.score import _expected, score_people, truth_matches
 from services.analytics.cinematography.camera import fov_deg
 from services.analytics.cinematography.shot_scale import shot_scale
 from services.analytics.config import ShotScaleThresholds
@@ -117,11 +117,10 @@ def gaze_matches(gaze: GazeFile, humans: HumansFile, estimated: dict, truth: Syn
         frame = truth.frame(fh.image_name)
         if frame is None:
             continue
-        people = _expected(frame)
         est_cam = frame_camera(estimated[fh.image_name], fh)
         true_cam = Camera.from_frame(true_cams[fh.image_name])
-        for d, t in match_people([np.asarray(p.keypoints) for p in fh.people], people).items():
-            person, pg = people[t], fg.people[d]
+        for d, person in truth_matches(truth, fh.image_name, [np.asarray(p.keypoints) for p in fh.people]).items():
+            pg = fg.people[d]
             g = np.asarray(person.gaze)
             img = _angle_deg(image_direction(est_cam, np.asarray(pg.origin), np.asarray(pg.direction)),
                              image_direction(true_cam, np.asarray(person.head), g))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
-from evaluation.episode.score import HIP_L, HIP_R, _expected, _nan_none, match_people
+from evaluation.episode.score import HIP_L, HIP_R, _nan_none, truth_matches
 from evaluation.humans.metrics import mpjpe, pck, torso_size
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import HumansFile
@@ -85,15 +85,14 @@ def score_cross_shot(humans: HumansFile, estimated: CamerasFile, truth: Syntheti
             continue
         mine = [(d, p) for d, p in enumerate(fh.people) if p.method == method]
         fits += len(mine)
-        people = _expected(frame)
-        found = match_people([np.asarray(p.keypoints) for p in fh.people], people)
+        found = truth_matches(truth, fh.image_name, [np.asarray(p.keypoints) for p in fh.people])
         centre = true_cams[fh.image_name].c2w()[:3, 3]
         target = other.get(fh.image_name)
         for d, fit in mine:
             if d not in found:
                 continue
             matched += 1
-            person = people[found[d]]
+            person = found[d]
             joints = sim.apply(np.asarray(fit.joints_world))
             gt = np.asarray(person.joints_world)
             pairs.append((joints, gt))

@@ -139,6 +139,16 @@ def _expected(frame: TruthFrame) -> list[TruthPerson]:
     return [p for p in frame.people if sum(p.joint_visible) >= MIN_VISIBLE_JOINTS]
 
 
+def truth_matches(truth: SyntheticTruth, image_name: str, keypoints: list[np.ndarray]) -> dict[int, TruthPerson]:
+    """Detection index -> the true person it is (`match_people` over the frame's expected people), for the
+    detections' `keypoints` of one frame, each [23, 3]; {} for a frame the truth does not hold."""
+    frame = truth.frame(image_name)
+    if frame is None:
+        return {}
+    people = _expected(frame)
+    return {d: people[t] for d, t in match_people(keypoints, people).items()}
+
+
 def align_cameras(estimated: CamerasFile, truth: CamerasFile) -> tuple[Similarity, list[str]]:
     """The similarity SfM world -> truth world. Rotation: the chordal mean of R_true R_est^T over the frames;
     scale and translation: least squares on the centres given it. (Umeyama on the centres alone, as in
@@ -274,17 +284,15 @@ def score_people(humans: HumansFile, truth: SyntheticTruth, sim: Similarity) -> 
     fits: Counter = Counter()
     track_actors: dict[int, Counter] = {}
     for fh in humans.frames:
-        frame = truth.frame(fh.image_name)
-        if frame is None:
+        if truth.frame(fh.image_name) is None:
             continue
-        people = _expected(frame)
-        matches = match_people([np.asarray(p.keypoints) for p in fh.people], people)
+        matches = truth_matches(truth, fh.image_name, [np.asarray(p.keypoints) for p in fh.people])
         for d, fit in enumerate(fh.people):
             fits[fit.method] += 1
             fits["all"] += 1
             if d not in matches:
                 continue
-            person = people[matches[d]]
+            person = matches[d]
             track_actors.setdefault(fit.track_id, Counter())[person.actor_id] += 1
             pair = (sim.apply(np.asarray(fit.joints_world)), np.asarray(person.joints_world))
             rows.setdefault(fit.method, []).append(pair)
