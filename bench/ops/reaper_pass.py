@@ -12,7 +12,6 @@ nothing; the bench checks that too. Prints a table and writes JSON (default benc
 from __future__ import annotations
 
 import argparse
-import inspect
 import statistics
 import tempfile
 import time
@@ -57,15 +56,10 @@ def round_of_passes(reapers: int, repo: JobRepository, settings: Settings) -> tu
     threads = [reaper.ReaperThread(repo, settings, lambda job: None, None, lookup) for _ in range(reapers)]
     t0 = time.perf_counter()
     for thread in threads:
-        if hasattr(thread, "_pass"):
-            thread._pass()
-        else:
-            reaper.reap(repo, settings, thread.enqueue, thread._orphaned_since)
-            reaper.resend_lost(repo, settings, thread.enqueue, lookup, thread._missing_since)
+        thread._pass()
     seconds = time.perf_counter() - t0
     for thread in threads:  # the next round's reapers start afresh
-        if hasattr(thread, "owner"):
-            repo.release_reaper_turn(thread.owner)
+        repo.release_reaper_turn(thread.owner)
     return seconds, looked
 
 
@@ -102,7 +96,6 @@ def main(argv: list[str] | None = None) -> dict:
         "messages": args.messages, "reapers": args.reapers, "repeats": args.repeats, "fill_s": round(fill_s, 1),
         "lookup_s": round(statistics.median(lookups), 3), "pass_s": round(statistics.median(passes), 3),
         "round_s": round(statistics.median(rounds), 3), "round_broker_scans": looked, "wrongly_resent": resent,
-        "pass_has_lock": "_pass" in dict(inspect.getmembers(reaper.ReaperThread)),
     }
     print(f"{'messages':>9} {'lookup s':>9} {'pass s':>8} {'round of ' + str(args.reapers) + ' s':>13} "
           f"{'scans/round':>11} {'wrongly resent':>14}")

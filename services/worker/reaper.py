@@ -57,12 +57,12 @@ def reap(repo: JobRepository, settings: Settings, enqueue: Enqueue, orphaned_sin
     running = repo.running_job_ids()
     for gone in set(orphaned_since) - set(running):
         del orphaned_since[gone]
-    jobs = repo.get_jobs(running)
+    jobs, holders = repo.get_jobs(running), repo.lease_holders(running)
     for job_id in running:
         job = jobs.get(job_id)
         if job is None:
             continue
-        if job.state != JobState.RUNNING or repo.lease_holder(job_id) is not None:
+        if job.state != JobState.RUNNING or holders[job_id] is not None:
             orphaned_since.pop(job_id, None)
             continue
         now = time.monotonic()  # when this job was seen without a lease: the calls before may have retried long

@@ -102,8 +102,8 @@ class JobRepository:
         """The tenant's pipelines not yet finished; finished (or vanished) ones leave the set as they are seen."""
         key = self._key("tenant", tenant, "active")
         ids = [i.decode() for i in self.r.smembers(key)]
-        raws = self.r.mget([self._key("job", i) for i in ids]) if ids else []
-        done = [i for i, raw in zip(ids, raws) if raw is None or JobRecord.model_validate_json(raw).state.terminal]
+        jobs = self.get_jobs(ids)
+        done = [i for i in ids if i not in jobs or jobs[i].state.terminal]
         if done:
             self.r.srem(key, *done)
         return len(ids) - len(done)
@@ -350,8 +350,16 @@ class JobRepository:
         self.r.eval(self._RELEASE, 1, self._key("reaper"), owner)
 
     def lease_holder(self, job_id: str) -> str | None:
-        holder = self.r.get(self._lease_key(job_id))
-        return holder.decode() if holder else None
+        return self.lease_holders([job_id])[job_id]
+
+    def lease_holders(self, job_ids: list[str], chunk: int = 1000) -> dict[str, str | None]:
+        """Each job's lease owner (None: no live lease), one MGET per `chunk` ids (the reaper's passes)."""
+        out: dict[str, str | None] = {}
+        for start in range(0, len(job_ids), chunk):
+            part = job_ids[start:start + chunk]
+            for job_id, holder in zip(part, self.r.mget([self._lease_key(i) for i in part])):
+                out[job_id] = holder.decode() if holder else None
+        return out
 
     def release_lease(self, job_id: str, owner: str) -> None:
         key = self._lease_key(job_id)

@@ -231,10 +231,11 @@ def test_a_redelivered_task_of_a_finished_stage_moves_the_pipeline_on(repo, tmp_
 class LeaseTakenAfterLook(JobRepository):
     """A worker takes the job's lease just after the reaper saw it without one."""
 
-    def lease_holder(self, job_id: str) -> str | None:
-        holder = super().lease_holder(job_id)
-        assert self.acquire_lease(job_id, "w2", 30)
-        return holder
+    def lease_holders(self, job_ids: list[str], chunk: int = 1000) -> dict[str, str | None]:
+        holders = super().lease_holders(job_ids, chunk)
+        for job_id in job_ids:
+            assert self.acquire_lease(job_id, "w2", 30)
+        return holders
 
 
 def test_the_reaper_does_not_fail_a_job_a_worker_leased_after_it_looked(repo, namespace):
