@@ -99,17 +99,15 @@ def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
         raise InputError(f"frame {image_name!r} has no registered camera: it cannot be edited in 3D")
     humans = read_humans(store)
     people = frame_people(humans, image_name)
-    bgr = _read_image(store, keys.FRAMES_PREFIX + image_name, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise MissingArtifact(f"the frame image {keys.FRAMES_PREFIX + image_name} is not in the store")
+    rgb = _source_image(store, keys.FRAMES_PREFIX + image_name)
     records = store.get_model(keys.FRAMES_INDEX, FrameIndex).frames if store.exists(keys.FRAMES_INDEX) else []
     mask_names = {f.image_name: f.mask_name for f in records if f.mask_name}
-    person_mask = _read_mask(store, mask_names.get(image_name), bgr.shape[:2])
+    person_mask = _read_mask(store, mask_names.get(image_name), rgb.shape[:2])
     dilation = next((f.mask_dilation_px for f in records if f.image_name == image_name), None)
     if dilation is None:  # frames.json from before it was recorded: the ingest's default
-        dilation = IngestConfig().masker_config().dilation_for(bgr.shape[1], bgr.shape[0])
+        dilation = IngestConfig().masker_config().dilation_for(rgb.shape[1], rgb.shape[0])
     return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame),
-                      image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), person_mask=person_mask, people=people,
+                      image=rgb, person_mask=person_mask, people=people,
                       world_scale=humans.world_scale, body_model=humans.body_model, mask_dilation_px=dilation,
                       store=store, mask_names=mask_names)
 
@@ -121,7 +119,8 @@ def _read_mask(store: ObjectStore, mask_name: str | None, shape: tuple[int, int]
 
 def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> list[SourceView]:
     """The other registered frames that see `point` (world), the nearest viewpoints first, at most
-    `fill.candidate_frames`; a frame without a person mask is left out (where its people are is unknown)."""
+    `fill.candidate_frames`; a frame without a person mask is left out (where its people are is unknown). Masks are
+    read when a source is tried (`SourceView.person`)."""
     if fill.source_frames == 0:
         return []
     frames = [f for f in scene.cameras.registered()
@@ -131,11 +130,10 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
     views = []
     for i in order[: fill.candidate_frames]:
         f = frames[i]
-        mask = _read_mask(scene.store, scene.mask_names[f.image_name], (f.height, f.width))
-        if mask is None:
-            continue
-        key = keys.FRAMES_PREFIX + f.image_name
-        views.append(SourceView(camera=cameras[i], person=mask, same_shot=f.shot == scene.frame.shot,
+        key, mask = keys.FRAMES_PREFIX + f.image_name, scene.mask_names[f.image_name]
+        shape = (f.height, f.width)
+        views.append(SourceView(camera=cameras[i], same_shot=f.shot == scene.frame.shot,
+                                person=lambda mask=mask, shape=shape: _read_mask(scene.store, mask, shape),
                                 image=lambda key=key: _source_image(scene.store, key)))
     return views
 

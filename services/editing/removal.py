@@ -56,7 +56,7 @@ class SourceView:
     """Another frame of the episode that may see the set behind the removed person."""
 
     camera: PinholeCamera
-    person: np.ndarray  # bool [h, w]: its people (the ingest's mask)
+    person: Callable[[], np.ndarray | None]  # bool [h, w]: its people (the ingest's mask; None: unreadable, not used)
     image: Callable[[], np.ndarray]  # its uint8 RGB pixels, read only where the frame gives any
     same_shot: bool
 
@@ -241,7 +241,12 @@ def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, de
         uv, z = cam.project(pts)
         ok = (z > NEAR) & (uv[:, 0] >= 0.5) & (uv[:, 1] >= 0.5) & (uv[:, 0] <= cam.width - 0.5) & \
              (uv[:, 1] <= cam.height - 0.5)
-        free = dilate_mask(src.person, fill.person_margin_px) == 0
+        if not ok.any():
+            continue
+        person = src.person()  # read only for a frame that sees any of the points
+        if person is None:
+            continue
+        free = dilate_mask(person, fill.person_margin_px) == 0
         ok[ok] = _sample(free.astype(np.uint8), uv[ok], cv2.INTER_NEAREST)[:, 0] > 0
         wanted = ok[at_need] & (count < fill.samples)
         if not wanted.any():

@@ -86,8 +86,8 @@ class RemovalFill(StrictModel):
 
     source_frames: int = Field(12, ge=0, le=64, description="at most this many other frames give pixels (0: the "
                                                             "NeRF render alone)")
-    candidate_frames: int = Field(48, ge=0, le=512, description="frames whose person masks are read to choose "
-                                                                "them from (the nearest viewpoints first)")
+    candidate_frames: int = Field(48, ge=0, le=512, description="frames tried in turn, the nearest viewpoints "
+                                                                "first (each one's person mask read when tried)")
     checked_frames: int = Field(2, ge=0, le=64, description="of those, at most this many from another viewpoint "
                                                            "(each costs a NeRF depth render of its own)")
     samples: int = Field(3, ge=1, le=16, description="per pixel, the median of this many frames' pixels (the "

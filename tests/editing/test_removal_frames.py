@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evaluation.episode.editing import (frame_labels, frame_light, frame_set_depth, mask_iou, psnr_inside,
+from evaluation.episode.editing import (frame_labels, frame_set_depth, lit_set_image, mask_iou, psnr_inside,
                                         truth_camera, truth_people, truth_set_renderer)
 from services.editing.insertion import insert_object, masked_people_depth
 from services.editing.layers import shrink_mask
@@ -57,9 +57,7 @@ def _scene(episode, name: str):
     frame = next(f for f in ep.truth.frames if f.image_name == name)
     camera = truth_camera(ep.truth, name)
     labels = frame_labels(ep.truth_path.parent, frame)
-    unlit = truth_set_renderer(ep.truth)(camera.K, camera.camtoworld, camera.width, camera.height).rgb
-    lit = truth_set_renderer(ep.truth, frame_light(images[name], unlit, labels == 0))
-    background = lit(camera.K, camera.camtoworld, camera.width, camera.height).rgb
+    background, _ = lit_set_image(ep.truth, camera, images[name], labels == 0)
     return frame, camera, labels, background, truth_people(ep.truth, frame, body)
 
 
@@ -73,7 +71,8 @@ def _sources(episode, target_name: str, point: np.ndarray, shots: set[str] | Non
     views = []
     for i in viewpoint_order(truth_camera(ep.truth, target_name), point, cameras, same):
         labels = frame_labels(ep.truth_path.parent, frames[i])
-        views.append(SourceView(camera=cameras[i], person=dilate_mask(labels > 0, 2) > 0, same_shot=same[i],
+        mask = dilate_mask(labels > 0, 2) > 0
+        views.append(SourceView(camera=cameras[i], person=lambda mask=mask: mask, same_shot=same[i],
                                 image=lambda name=frames[i].image_name: images[name]))
     return views
 
@@ -146,6 +145,10 @@ def test_a_source_whose_own_depth_disagrees_gives_nothing(episode):
     moved = [s for s in _sources(episode, name, meshes[k][0].mean(0))
              if np.linalg.norm(s.camera.centre - camera.centre) > 0.1]
     assert moved
+    # the control: where their depth agrees, the same sources give pixels
+    agreeing = remove_person(image, camera, meshes, k, target_depth, labels > 0, dilate_px=2, feather_px=2,
+                             sources=moved)
+    assert agreeing.from_frames.any() and agreeing.sources_used > 0
     res = remove_person(image, camera, meshes, k, render, labels > 0, dilate_px=2, feather_px=2, sources=moved)
     assert not res.from_frames.any() and res.sources_used == 0
 
