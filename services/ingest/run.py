@@ -116,8 +116,9 @@ def _write_masks(
     masks_dir: Path,
     report: _Reporter,
 ) -> list[FrameRecord]:
+    masker_conf = config.masker_config()
     masker: FreshOnFailure[Masker] | None = None if config.masker == "none" else FreshOnFailure(
-        lambda: build_masker(config.masker, config.masker_config()))
+        lambda: build_masker(config.masker, masker_conf))
     media = {m.name: m for m in scan.media}
     records = []
     try:
@@ -136,7 +137,7 @@ def _write_masks(
                     report.warn(f"frame {frame.image_name} could not be read back for masking; it has no mask")
                 else:
                     mask = _mask_frame(masker, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.image_name, report)
-                    dilation = config.masker_config().dilation_for(image.shape[1], image.shape[0])
+                    dilation = masker_conf.dilation_for(image.shape[1], image.shape[0])
             mask_name = None
             if mask is not None:
                 mask_name = mask_name_for(frame.image_name)
