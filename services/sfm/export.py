@@ -135,21 +135,27 @@ def on_canvas(image: np.ndarray, size: tuple[int, int], fill: int) -> np.ndarray
     return out
 
 
-def release_frame_images(image: np.ndarray, person: np.ndarray | None, frame: CameraFrame, factor: int
+def release_canvas(image: np.ndarray, person: np.ndarray | None, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's image and its "thing" segmentation on the release canvas (2 cx, 2 cy: `on_canvas`), once for every
+    factor: 1 = person, from our 255 = person masks (0 where a frame has none); padding is labelled a person, so both
+    consumers ignore it."""
+    size = release_canvas_size(frame)
+    thing = np.zeros(image.shape[:2], np.uint8) if person is None else np.where(person > 127, RELEASE_PERSON, 0)
+    return on_canvas(image, size, 0), on_canvas(thing.astype(np.uint8), size, RELEASE_PERSON)
+
+
+def release_frame_images(canvas_rgb: np.ndarray, canvas_seg: np.ndarray, frame: CameraFrame, factor: int
                          ) -> tuple[np.ndarray, np.ndarray]:
-    """A frame's image and its "thing" segmentation for the folders of `factor`: the canvas, then each pixel the
-    mean of a factor x factor block of it (nerfstudio scales the intrinsics by exactly 1 / factor), a person where
-    any pixel of the block is one. Padding is labelled a person, so both consumers ignore it."""
+    """The image and segmentation of `release_canvas` for the folders of `factor`: each pixel the mean of a
+    factor x factor block of the canvas (nerfstudio scales the intrinsics by exactly 1 / factor), a person where any
+    pixel of the block is one."""
     import cv2
 
     width, height = release_downscaled_size(frame, factor)
     if min(width, height) < 1:
         raise InputError(f"{frame.image_name}: its principal point ({frame.K()[0, 2]:.1f}, {frame.K()[1, 2]:.1f}) "
                          f"gives no image at 1/{factor} size")
-    canvas_size = release_canvas_size(frame)
-    thing = np.zeros(image.shape[:2], np.uint8) if person is None else np.where(person > 127, RELEASE_PERSON, 0)
-    rgb = on_canvas(image, canvas_size, 0)[:height * factor, :width * factor]
-    seg = on_canvas(thing.astype(np.uint8), canvas_size, RELEASE_PERSON)[:height * factor, :width * factor]
+    rgb, seg = canvas_rgb[:height * factor, :width * factor], canvas_seg[:height * factor, :width * factor]
     if factor == 1:
         return rgb, seg
     rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
@@ -159,7 +165,7 @@ def release_frame_images(image: np.ndarray, person: np.ndarray | None, frame: Ca
 def write_release_images(cameras: CamerasFile, mask_names: dict[str, str | None], frames_dir: Path,
                          masks_dir: Path, out_dir: Path, factors: tuple[int, ...] = RELEASE_FACTORS) -> Path:
     """images/ and segmentations/thing/ (full resolution), images_<f>/ and segmentations_<f>/thing/ for the other
-    factors (release_frame_images: 1 = person, from our 255 = person masks; 0 where a frame has none) and
+    factors (`release_canvas`, then `release_frame_images` per factor) and
     panoptic_classes.json of the release folder, for every registered frame. A full-resolution image whose canvas
     is the frame itself is the frame's file, copied."""
     import cv2
@@ -179,9 +185,10 @@ def write_release_images(cameras: CamerasFile, mask_names: dict[str, str | None]
         person = cv2.imread(str(Path(masks_dir) / mask_name), cv2.IMREAD_GRAYSCALE) if mask_name else None
         if person is not None and person.shape != image.shape[:2]:
             person = cv2.resize(person, image.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+        canvas_rgb, canvas_seg = release_canvas(image, person, f)
         for factor in factors:
             images_dir, segmentations_dir = release_folders(factor)
-            rgb, seg = release_frame_images(image, person, f, factor)
+            rgb, seg = release_frame_images(canvas_rgb, canvas_seg, f, factor)
             dest = out_dir / images_dir / names[f.image_name]
             dest.parent.mkdir(parents=True, exist_ok=True)
             if factor == 1 and rgb.shape == image.shape:
