@@ -19,6 +19,7 @@ from shared.contracts.editing import ObjectPose, PrimitiveObject
 from shared.contracts.humans import WorldScale
 from shared.errors import InputError
 from shared.geometry.glb import glb_bytes, vertex_normals
+from tests.editing.episodes import actor_episode
 
 TINY = {"seed": 4, "n_actors": 2, "n_cameras": 2, "n_shots": 2, "shot_seconds": (1.0, 1.0), "fps": 1.0,
         "width": 160, "height": 96, "texels_per_m": 60.0, "write_video": False}
@@ -26,13 +27,7 @@ TINY = {"seed": 4, "n_actors": 2, "n_cameras": 2, "n_shots": 2, "shot_seconds": 
 
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory):
-    pytest.importorskip("anny")
-    pytest.importorskip("embreex")
-    from services.humans.body.anny import AnnyBody
-    from shared.synthetic.sitcom import generate_sitcom_episode, sitcom_config
-
-    body = AnnyBody()
-    ep = generate_sitcom_episode(tmp_path_factory.mktemp("edit_sitcom"), sitcom_config(TINY), body)
+    ep, body = actor_episode(tmp_path_factory, "edit_sitcom", TINY)
     frame = max(ep.truth.frames, key=lambda f: min(p.visible_pixels for p in f.people))  # both people well seen
     image = cv2.cvtColor(cv2.imread(str(ep.episode_dir / frame.image_name)), cv2.COLOR_BGR2RGB)
     return ep, body, frame, image

@@ -20,6 +20,7 @@ from services.editing.removal import SourceView, channel_gain, remove_person, vi
 from services.nerf.export import CameraRender
 from services.persons.masker import dilate_mask
 from shared.contracts.editing import ObjectPose, PrimitiveObject, RemovalFill
+from tests.editing.episodes import actor_episode
 
 SMALL = {"seed": 7, "n_actors": 2, "n_cameras": 2, "n_shots": 3, "shot_seconds": (3.0, 3.0), "fps": 1.0,
          "width": 160, "height": 96, "texels_per_m": 60.0, "write_video": False, "lighting_change": 0.15}
@@ -28,13 +29,7 @@ GREY = 128
 
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory):
-    pytest.importorskip("anny")
-    pytest.importorskip("embreex")
-    from services.humans.body.anny import AnnyBody
-    from shared.synthetic.sitcom import generate_sitcom_episode, sitcom_config
-
-    body = AnnyBody()
-    ep = generate_sitcom_episode(tmp_path_factory.mktemp("edit_frames"), sitcom_config(SMALL), body)
+    ep, body = actor_episode(tmp_path_factory, "edit_frames", SMALL)
     images = {f.image_name: cv2.cvtColor(cv2.imread(str(ep.episode_dir / f.image_name)), cv2.COLOR_BGR2RGB)
               for f in ep.truth.frames}
     return ep, body, images
