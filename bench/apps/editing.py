@@ -127,7 +127,7 @@ def ROWS(fitted: list[Mesh], i: int, true_in_sfm: list[Mesh], k: int, outlines: 
 
 
 def removal_diagnosis(scene: FrameScene, meshes: list[Mesh], target: int, render, oracle, background: np.ndarray,
-                      hole: np.ndarray, args, nerf_downscale: float) -> dict:
+                      hole: np.ndarray, args, nerf_downscale: float, outlines: list[PersonOutline] | None) -> dict:
     """Where the NeRF fill's error comes from, inside the hole: colour (the NeRF's colour given the perfect
     colour gain per channel), the cameras (the true set rendered in the SfM camera: what a perfect NeRF would
     give), detail (the truth brought down to the NeRF's resolution and back), and the NeRF's depth against the
@@ -142,7 +142,7 @@ def removal_diagnosis(scene: FrameScene, meshes: list[Mesh], target: int, render
     as_image = lambda rgb: np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
     crop = background[y0:y1, x0:x1]
     perfect = remove_person(scene.image, scene.camera, meshes, target, oracle, scene.person_mask, fill=RemovalFill(
-        source_frames=0, colour_match=False), outlines=person_outlines(scene.people),
+        source_frames=0, colour_match=False), outlines=outlines,
         mask_grown_px=scene.mask_dilation_px)
     return {"nerf_raw_psnr_db": psnr_inside(view.rgb, crop, h),
             "nerf_best_gain_psnr_db": psnr_inside(as_image(view.rgb * gain), crop, h),
@@ -240,7 +240,7 @@ def run(args) -> dict:
                     "low_frequency_share": low_frequency_share(res.image, background, hole)}
                 if row == "nerf only":  # where the NeRF-only fill loses: the split of its error
                     rec.update(removal_diagnosis(scene, meshes, target, render, oracle, background, hole, args,
-                                                 nerf_downscale))
+                                                 nerf_downscale, outl))
                 removals.append(rec)
         tdepth = frame_set_depth(truth_dir, tf)
         segmented = segmented_people(scene)
