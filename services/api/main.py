@@ -9,7 +9,6 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 import redis
-from celery import Celery
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -101,20 +100,12 @@ def _before_stop_signals(first: Callable[[], None]) -> Callable[[], None]:
     return undo
 
 
-def warm_celery(celery: Celery) -> None:
-    """Celery builds its loader, task router and producer pool on the first send: 0.3-0.5 s holding the GIL, which
-    every request in flight then waits out (/healthz included, behind the first upload). Built at startup instead;
-    nothing connects to the broker here."""
-    _ = celery.loader, celery.amqp.router, celery.producer_pool
-
-
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     # Renders in progress are abandoned (503, Retry-After) as soon as the server is told to stop, within its
     # graceful wait; their threads are not daemons, and a render the server cancelled would answer 500 and still
     # hold up the exit until its time limit.
     gate = app.state.services.render_gate
-    warm_celery(app.state.services.celery)
     undo = _before_stop_signals(gate.close)
     try:
         yield

@@ -379,10 +379,3 @@ def test_the_spec_lists_every_stage_option():
     assert schemas["SfmConfig"]["properties"]["max_image_size"]["default"] == 1600
     assert schemas["EpisodeCreate"]["properties"]["options"]["$ref"] == "#/components/schemas/PipelineOptions"
 
-
-def test_celery_is_built_at_startup_so_the_first_upload_stalls_no_request(client):
-    """Celery builds its loader, router and producer pool on the first send (0.3-0.5 s holding the GIL, measured
-    behind the first upload of a fresh API as a /healthz stall): the API builds them while starting."""
-    celery = client.app.state.services.celery
-    assert {"loader", "amqp", "_pool"} <= set(vars(celery))
-    assert "router" in vars(celery.amqp)
