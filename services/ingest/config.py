@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
+from services.humans.keypoints.config import KeypointsConfig
 from services.persons.detector import DetectorConfig
 from services.persons.masker import MaskerConfig, MaskerName
 from services.persons.segmentation import SegmentationConfig
@@ -37,11 +38,17 @@ class IngestConfig(StrictModel):
     jpeg_quality: int = Field(95, ge=1, le=100)
 
     # Person masks. Masks given in episode.json are used as they are (not dilated).
-    masker: MaskerName = "segmentation"
+    # "people": everyone the humans stage's keypoint front end finds (`keypoints`: box detector, BlazePose on the
+    # whole frame and its peel passes), segmented. "segmentation": the box detector's boxes alone, segmented.
+    # "boxes": the detector's boxes filled. "none". On the default and seed-11 demo episodes "people" masks 78 % and
+    # 89 % of the true person pixels, "segmentation" 57 % and 46 % (95-96 % of either's pixels on a person grown by
+    # the dilation), for about 0.17 s more CPU a 640x360 frame.
+    masker: MaskerName = "people"
     dilation_px: int | None = Field(None, ge=0)  # None: dilation_fraction of the image diagonal
     dilation_fraction: float = Field(0.02, ge=0.0, le=0.5)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
+    keypoints: KeypointsConfig = Field(default_factory=KeypointsConfig)  # the "people" masker's front end
 
     _check_extensions = field_validator("image_extensions", "video_extensions")(_normalise_extensions)
 

@@ -118,7 +118,7 @@ def _write_masks(
 ) -> list[FrameRecord]:
     masker_conf = config.masker_config()
     masker: FreshOnFailure[Masker] | None = None if config.masker == "none" else FreshOnFailure(
-        lambda: build_masker(config.masker, masker_conf))
+        lambda: build_masker(config.masker, masker_conf, config.keypoints))
     media = {m.name: m for m in scan.media}
     records = []
     try:

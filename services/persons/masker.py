@@ -4,7 +4,7 @@ person's outline are dropped too. Used to keep actors out of structure-from-moti
 from __future__ import annotations
 
 import math
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import cv2
 import numpy as np
@@ -14,7 +14,10 @@ from services.persons.detector import DetectorConfig, PersonBox, PersonDetector
 from services.persons.segmentation import PersonSegmenter, SegmentationConfig, fill_box, segments_to_mask
 from shared.stage_contract import StrictModel
 
-MaskerName = Literal["none", "boxes", "segmentation"]
+if TYPE_CHECKING:
+    from services.humans.keypoints.config import KeypointsConfig
+
+MaskerName = Literal["none", "boxes", "segmentation", "people"]
 
 
 class MaskerConfig(StrictModel):
@@ -90,7 +93,9 @@ class SegmentationMasker:
         self.segmenter.close()
 
 
-def build_masker(name: MaskerName, config: MaskerConfig | None = None) -> Masker:
+def build_masker(name: MaskerName, config: MaskerConfig | None = None, keypoints: KeypointsConfig | None = None) -> Masker:
+    """The masker `name`; "people" runs the humans stage's keypoint front end with `keypoints` (default: its own
+    defaults) to find the people whose pixels are segmented."""
     config = config or MaskerConfig()
     if name == "none":
         return NoMasker()
@@ -98,4 +103,10 @@ def build_masker(name: MaskerName, config: MaskerConfig | None = None) -> Masker
         return BoxMasker(config)
     if name == "segmentation":
         return SegmentationMasker(config)
-    raise ValueError(f"unknown masker {name!r}: expected one of none, boxes, segmentation")
+    if name == "people":
+        # MediaPipe and the humans package are imported only when this masker is used
+        from services.humans.keypoints import config as keypoint_config
+        from services.humans.keypoints.masker import PeopleMasker
+
+        return PeopleMasker(config, keypoints or keypoint_config.KeypointsConfig())
+    raise ValueError(f"unknown masker {name!r}: expected one of none, boxes, segmentation, people")
