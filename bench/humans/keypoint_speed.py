@@ -8,7 +8,14 @@ Frames: the six-people frames of bench/humans/keypoints.py (two panoptic_5view v
 order). Rows (keypoint option overrides) run interleaved frame by frame, each with its own detector, so a change in
 the machine's load falls on every row alike; report ratios between rows of one run, with the load average.
 
+With --stage-path, the throughput of the stage's own keypoint step (services.humans.inputs.episode_keypoints: frames
+read from the store, detected, left/right checked, face checked, track gaps filled) for each `humans.keypoints.workers`
+count of --workers, the counts taking turns round by round: on the six-people frames (stored as PNG in a scratch store,
+one shot each) and, with --demo, the demo's first --stage-frames stored frames (its result folder is the store), wall
+and CPU time per frame, and whether every count's keypoints equal the first's.
+
     python bench/humans/keypoint_speed.py [--demo DIR] [--rows defaults,...] [--rounds 2] [--out FILE]
+    python bench/humans/keypoint_speed.py --stage-path --demo out/demo_default [--workers 1,2] [--rows ""]
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,12 +34,18 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bench.common import write_result
+from services.humans import inputs
 from bench.humans.keypoints import six_people_frames
 from bench.humans.panoptic import CAMERAS, DEMO, INSTANTS
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import DetectionTiming, KeypointDetector
 from services.persons.face import FaceCheck
+from shared.contracts import artifacts as keys
+from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.synthetic_truth import SyntheticTruth
+from shared.stage_context import SilentContext
+from shared.store.base import ObjectStore
+from shared.store.local import LocalStore
 
 ROWS: dict[str, dict] = {
     "defaults": {},
@@ -118,6 +132,53 @@ def run_set(rows: list[Row], frames: list[tuple[str, np.ndarray]], rounds: int) 
     return {row.name: row.summary() for row in rows}
 
 
+def stored(frames: list[tuple[str, np.ndarray]], root: Path) -> tuple[ObjectStore, list[CameraFrame]]:
+    """A scratch store holding `frames` as PNG, each frame its own shot (frames of different instants)."""
+    store = LocalStore(root)
+    cams = []
+    for k, (name, rgb) in enumerate(frames):
+        image = f"images/{name.replace('/', '_')}.png"
+        store.put_bytes(keys.FRAMES_PREFIX + image, cv2.imencode(".png", rgb[..., ::-1])[1].tobytes())
+        cams.append(CameraFrame(image_name=image, width=rgb.shape[1], height=rgb.shape[0], shot=f"s{k}"))
+    return store, cams
+
+
+def demo_store(demo: Path, n: int) -> tuple[ObjectStore, list[CameraFrame]]:
+    """The demo's result folder as the store (only read), and its first `n` frames in the stage's order."""
+    store = LocalStore(demo / "result")
+    return store, inputs.episode_frames(store.get_model(keys.CAMERAS, CamerasFile))[:n]
+
+
+def stage_path(store: ObjectStore, frames: list[CameraFrame], workers: list[int], rounds: int) -> dict:
+    """`episode_keypoints` on the frames once per worker count and round, the counts taking turns (a change in the
+    machine's load falls on each alike); wall and CPU time per frame, and whether the keypoints equal the first count's."""
+    wall: dict[int, list[float]] = {w: [] for w in workers}
+    cpu: dict[int, list[float]] = {w: [] for w in workers}
+    found: dict[int, dict] = {}
+    stage_timings: dict[int, dict] = {}
+    warm = KeypointsConfig.model_validate({"detector": {"num_threads": 1}, "workers": 1})
+    inputs.episode_keypoints(warm, None, store, frames[:1], None, SilentContext())  # imports, first model loads
+    for _ in range(rounds):
+        for w in workers:
+            conf = KeypointsConfig.model_validate({"detector": {"num_threads": 1}, "workers": w})
+            t0, c0 = time.perf_counter(), time.process_time()
+            out, stage_timings[w] = inputs.episode_keypoints(conf, None, store, frames, None, SilentContext())
+            wall[w].append(time.perf_counter() - t0)
+            cpu[w].append(time.process_time() - c0)
+            found[w] = {name: f.model_dump(mode="json") for name, f in out.items()}
+    n = len(frames)
+    rows = {}
+    for w in workers:
+        people = sum(len(f["people"]) for f in found[w].values())
+        rows[f"workers {w}"] = {"frames": n, "people": people, "wall_s_per_frame": float(np.median(wall[w])) / n,
+                                "cpu_s_per_frame": float(np.median(cpu[w])) / n, "walls_s": wall[w],
+                                "same_keypoints_as_first": found[w] == found[workers[0]], "stage_timings_s": stage_timings[w]}
+    base = rows[f"workers {workers[0]}"]["wall_s_per_frame"]
+    for r in rows.values():
+        r["wall_ratio_to_first"] = r["wall_s_per_frame"] / base
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", type=Path, default=None, help="a demo's (or generated) output folder")
@@ -127,6 +188,10 @@ def main() -> None:
     ap.add_argument("--rows", default="defaults", help=f"comma-separated, of: {', '.join(ROWS)}")
     ap.add_argument("--rounds", type=int, default=2, help="passes over each frame set")
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (the person-box detector)")
+    ap.add_argument("--stage-path", action="store_true", help="the stage's keypoint step per worker count (see above)")
+    ap.add_argument("--workers", default="1,2", help="worker counts of --stage-path, comma-separated")
+    ap.add_argument("--six-repeat", type=int, default=4, help="the six-people frames in --stage-path, times")
+    ap.add_argument("--stage-frames", type=int, default=10**6, help="frames of --demo in --stage-path (default all)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
@@ -136,21 +201,34 @@ def main() -> None:
     if args.demo is not None:
         sets[f"{args.demo.name} (first {args.demo_frames})"] = demo_frames(args.demo, args.demo_frames)
     result: dict = {"load_before": os.getloadavg(), "sets": {}}
-    rows = [Row(name, ROWS[name], args.threads) for name in args.rows.split(",")]
+    rows = [Row(name, ROWS[name], args.threads) for name in args.rows.split(",") if name]
     try:
-        for set_name, frames in sets.items():
+        for set_name, frames in sets.items() if rows else ():
             result["sets"][set_name] = run_set(rows, frames, args.rounds)
     finally:
         for row in rows:
             row.close()
+    if args.stage_path:
+        workers = [int(w) for w in args.workers.split(",")]
+        with tempfile.TemporaryDirectory() as scratch:
+            six = [(f"{name}/{k}", rgb) for k in range(args.six_repeat) for name, rgb in sets.get("six people (1920x2160)", [])]
+            paths = {} if args.no_six else {f"six people x{args.six_repeat}, stage path": stored(six, Path(scratch))}
+            if args.demo is not None:
+                paths[f"{args.demo.name}, stage path"] = demo_store(args.demo, args.stage_frames)
+            for set_name, (store, cams) in paths.items():
+                result["sets"][set_name] = stage_path(store, cams, workers, args.rounds)
     result["load_after"] = os.getloadavg()
     result["args"] = {k: str(v) for k, v in vars(args).items()}
     print(f"load average before {result['load_before']}, after {result['load_after']}")
     for set_name, by_row in result["sets"].items():
         print(f"\n{set_name:<34}{'people':>8}{'wall s':>8}{'cpu s':>8}   parts (wall s/frame)")
         for name, r in by_row.items():
-            parts = " ".join(f"{k.removesuffix('_s')} {v:.3f}" for k, v in r["parts_wall_s_per_frame"].items())
-            print(f"{name:<34}{r['people']:>8}{r['wall_s_per_frame']:>8.3f}{r['cpu_s_per_frame']:>8.3f}   {parts}")
+            if "parts_wall_s_per_frame" in r:
+                extra = " ".join(f"{k.removesuffix('_s')} {v:.3f}" for k, v in r["parts_wall_s_per_frame"].items())
+            else:
+                extra = (f"wall x{r['wall_ratio_to_first']:.2f} of the first, same keypoints: "
+                         f"{r['same_keypoints_as_first']}, {r['frames']} frames")
+            print(f"{name:<34}{r['people']:>8}{r['wall_s_per_frame']:>8.3f}{r['cpu_s_per_frame']:>8.3f}   {extra}")
     print(json.dumps({s: {n: r["cpu_s_per_frame"] for n, r in v.items()} for s, v in result["sets"].items()}))
     write_result(result, args.out, "humans_keypoint_speed")
 

@@ -6,8 +6,9 @@ camera has one."""
 from __future__ import annotations
 
 import dataclasses
+import queue
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.gaps import GapFill, fill_track_gaps, refind
+from services.humans.keypoints.laterality import LateralityTrack
 from services.humans.keypoints.sources import (
     DetectionTiming,
     KeypointDetector,
@@ -29,6 +31,7 @@ from services.humans.world_scale import metric_grid
 from services.persons.face import FaceCheck
 from services.persons.recovery import FreshOnFailure, ModelFailure
 from services.sfm.ply import read_ply_points
+from shared.concurrency import in_order, usable_cores
 from shared.contracts import artifacts as keys
 from shared.contracts.boxes import Box
 from shared.contracts.cameras import CameraFrame, CamerasFile
@@ -175,30 +178,70 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
         return found, {"keypoints_s": t1 - t0, "face_check_s": time.perf_counter() - t1}
     out: dict[str, KeypointFrame] = {}
     boxes: dict[str, list[Box]] = {}
-    timing = DetectionTiming()
-    detector = FreshOnFailure(lambda: KeypointDetector(conf, timing))
-    try:
+    workers = max(1, min(conf.workers or usable_cores(), n))
+    timings = [DetectionTiming() for _ in range(workers)]  # one per detector: its threads add to it unlocked
+    detectors = [FreshOnFailure(lambda t=t: KeypointDetector(conf, t)) for t in timings]
+    idle: queue.SimpleQueue[FreshOnFailure[KeypointDetector]] = queue.SimpleQueue()
+    for d in detectors:
+        idle.put(d)
+
+    def detect(k: int) -> _Detected:
+        detector = idle.get()  # as many detectors as threads: one is always free
+        try:
+            return _detect_stored(detector, outputs, frames[k].image_name)
+        finally:
+            idle.put(detector)
+
+    def submitted() -> Iterator[int]:
         for k, frame in enumerate(frames):
             check(k, frame.image_name)
+            yield k
+
+    laterality = LateralityTrack(conf.laterality)  # in frame order, after the frames are detected on their own
+    t0 = time.perf_counter()
+    try:
+        for k, found in enumerate(in_order(detect, submitted(), workers)):
+            frame = frames[k]
+            for message in found.warnings:
+                ctx.warn(message)
             if k and frame.shot != frames[k - 1].shot:
-                detector.model.new_sequence()  # the left/right track check compares within a shot only
-            rgb = _stored_rgb(outputs, frame.image_name, ctx.warn)
-            if rgb is None:
+                laterality.new_sequence()  # the left/right track check compares within a shot only
+            if found.rgb is None:
                 out[frame.image_name] = KeypointFrame(image=frame.image_name)
-                detector.model.missed_frame()
+                laterality.missed_frame()
                 continue
-            found, boxes[frame.image_name] = _detect(detector, rgb, frame.image_name, ctx)
-            out[frame.image_name] = faces.check(rgb, found)
-        t0 = time.perf_counter()
-        out, _ = _gaps_filled(conf, out, boxes, frames, detector, faces, outputs, ctx)
-        t_gaps = time.perf_counter() - t0
+            boxes[frame.image_name] = found.boxes
+            out[frame.image_name] = faces.check(found.rgb, laterality.fix(found.frame))
+        t_detect = time.perf_counter() - t0
+        out, _ = _gaps_filled(conf, out, boxes, frames, detectors[0], faces, outputs, ctx)
+        t_gaps = time.perf_counter() - t0 - t_detect
     finally:
-        detector.close()
+        for d in detectors:
+            d.close()
         faces.close()
-    t = timing
+    t = DetectionTiming.summed(timings)
     return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,
                  "person_boxes_s": t.boxes_s, "blazepose_s": t.pose_s, "face_check_s": faces.seconds,
-                 "track_gaps_s": t_gaps}
+                 "keypoints_wall_s": t_detect, "keypoint_workers": float(workers), "track_gaps_s": t_gaps}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Detected:
+    """One stored frame's detection on its own (`KeypointDetector.detect_alone`): its RGB (None: not read, no people),
+    keypoints, detector boxes, and the warnings to give in frame order."""
+
+    rgb: np.ndarray | None
+    frame: KeypointFrame
+    boxes: list[Box]
+    warnings: list[str]
+
+
+def _detect_stored(detector: FreshOnFailure[KeypointDetector], outputs: ObjectStore, name: str) -> _Detected:
+    warnings: list[str] = []
+    rgb = _stored_rgb(outputs, name, warnings.append)
+    if rgb is None:
+        return _Detected(None, KeypointFrame(image=name), [], warnings)
+    return _Detected(rgb, *_detect(detector, rgb, name, warnings.append), warnings)
 
 
 def _stored_rgb(outputs: ObjectStore, name: str, warn: Callable[[str], None]) -> np.ndarray | None:
@@ -269,17 +312,17 @@ def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: 
     return out
 
 
-def _detect(detector: FreshOnFailure[KeypointDetector], rgb: np.ndarray, name: str, ctx: StageContext
+def _detect(detector: FreshOnFailure[KeypointDetector], rgb: np.ndarray, name: str, warn: Callable[[str], None]
             ) -> tuple[KeypointFrame, list[Box]]:
-    """One frame's keypoints and detector boxes; a model failing on it is restarted and tried again, and failing
-    twice leaves the frame without people (a warning), not the stage failed."""
+    """One frame's keypoints on its own (`detect_alone`) and detector boxes; a model failing on it is restarted and
+    tried again, and failing twice leaves the frame without people (a warning), not the stage failed."""
     def retried(reason: str) -> None:
-        ctx.warn(f"frame {name}: the keypoint model failed ({reason}); retried on a fresh instance")
+        warn(f"frame {name}: the keypoint model failed ({reason}); retried on a fresh instance")
 
     try:
-        return detector.call(lambda d: d.detect_boxed(rgb, name), on_retry=retried)
+        return detector.call(lambda d: d.detect_alone(rgb, name), on_retry=retried)
     except ModelFailure as exc:
-        ctx.warn(f"frame {name}: the keypoint model failed twice ({exc}): no people there")
+        warn(f"frame {name}: the keypoint model failed twice ({exc}): no people there")
         return KeypointFrame(image=name), []
 
 

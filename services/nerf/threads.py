@@ -18,14 +18,9 @@ from pathlib import Path
 
 import torch
 
+from shared.concurrency import usable_cores
+
 PROC_STAT = Path("/proc/stat")
-
-
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 @dataclass(frozen=True)

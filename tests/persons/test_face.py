@@ -121,7 +121,7 @@ def test_the_detect_pass_scores_each_detection_on_the_frame_it_decoded(tmp_path,
         def new_sequence(self) -> None:
             pass
 
-        def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list]:
+        def detect_alone(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list]:
             people = [person(ASTRONAUT_FACE), person(frontal(400, 400, 4))]
             return KeypointFrame(image=image_name, people=people), []  # no box yielded nobody: no track gaps
 

@@ -101,7 +101,7 @@ def test_the_humans_stage_keypoints_go_on_when_the_keypoint_model_fails(tmp_path
         def new_sequence(self) -> None:
             pass
 
-        def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list]:
+        def detect_alone(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list]:
             FlakyModel(bad).mask(rgb)
             return KeypointFrame(image=image_name), []
 

@@ -133,6 +133,12 @@ class KeypointsConfig(StrictModel):
     track_gaps: TrackGapConfig = Field(default_factory=TrackGapConfig)  # the detect source only
     # Each detection's face_score (services/persons/face.py), whatever the source, where its frame is in the store.
     face: FaceCheckConfig = Field(default_factory=FaceCheckConfig)
+    # Frames of the detect source detected at once, each on a detector of its own (person boxes, BlazePose, the
+    # person mask) in its own thread: the models run in native code that releases the GIL, so two frames at once
+    # take about two cores. None: the cores this process may use; 1: one frame at a time, in the stage's thread.
+    # The keypoints do not depend on it: the left/right track check, the face check and the track-gap pass run
+    # afterwards in frame order. Each detector holds its own models (about 100 MB).
+    workers: int | None = Field(None, ge=1)
 
     @property
     def box_score_threshold(self) -> float:

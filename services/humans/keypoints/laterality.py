@@ -161,3 +161,26 @@ def fix_laterality(frame: KeypointFrame, previous: Sequence[PersonKeypoints], co
         people.append(person)
     skipped.sort(key=lambda s: s.index)
     return frame.model_copy(update={"people": people, "skipped": skipped})
+
+
+class LateralityTrack:
+    """`fix_laterality` over the frames of a sequence, taken in order: each frame's detections checked against the
+    recent people of the frames before it (TrackMemory). Call `new_sequence()` between shots or videos, and
+    `missed_frame()` for a frame of the sequence that could not be read or detected."""
+
+    def __init__(self, config: LateralityConfig) -> None:
+        self.config = config
+        self._memory = TrackMemory(config.max_gap)
+
+    def new_sequence(self) -> None:
+        self._memory = TrackMemory(self.config.max_gap)
+
+    def missed_frame(self) -> None:
+        """The people seen before it are one frame older."""
+        self._memory.update([], self.config.min_track_iou)
+
+    def fix(self, frame: KeypointFrame) -> KeypointFrame:
+        """The next frame of the sequence, left/right checked (`fix_laterality`), and remembered."""
+        frame = fix_laterality(frame, self._memory.recent(), self.config)
+        self._memory.update(frame.people, self.config.min_track_iou)
+        return frame

@@ -9,7 +9,7 @@ body) are merged by keypoint similarity.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Protocol, Self
 
@@ -20,7 +20,7 @@ from pydantic import BaseModel
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.crops import NEUTRAL_GREY
 from services.humans.keypoints.io import parse_coco, parse_openpose, rescaled
-from services.humans.keypoints.laterality import TrackMemory, fix_laterality
+from services.humans.keypoints.laterality import LateralityTrack
 from services.humans.reid import keypoint_similarity
 from services.persons.detector import PersonBox
 from services.persons.segmentation import BoxSegment, PersonSegmenter
@@ -149,6 +149,12 @@ class DetectionTiming(BaseModel):
     def per_frame_s(self) -> float:
         return (self.boxes_s + self.pose_s) / max(self.frames, 1)
 
+    @classmethod
+    def summed(cls, parts: Iterable[DetectionTiming]) -> DetectionTiming:
+        """The timings of several detectors (one per worker) added up."""
+        parts = list(parts)
+        return cls(**{k: sum(getattr(p, k) for p in parts) for k in cls.model_fields})
+
 
 class BoxDetector(Protocol):
     """Person boxes of an RGB frame, each with a score (services.persons.detector.PersonDetector)."""
@@ -191,7 +197,7 @@ class KeypointDetector:
 
             self.segmenter = PersonSegmenter(conf.segmentation)
         self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
-        self._track = TrackMemory(conf.laterality.max_gap)
+        self.laterality = LateralityTrack(conf.laterality)
 
     def __enter__(self) -> Self:
         return self
@@ -205,11 +211,11 @@ class KeypointDetector:
             self.segmenter.close()
 
     def new_sequence(self) -> None:
-        self._track = TrackMemory(self.conf.laterality.max_gap)
+        self.laterality.new_sequence()
 
     def missed_frame(self) -> None:
         """A frame of the sequence that could not be read: the people seen before it are one frame older."""
-        self._track.update([], self.conf.laterality.min_track_iou)
+        self.laterality.missed_frame()
 
     def boxes(self, rgb: np.ndarray) -> FrameBoxes:
         """Detector boxes (confident ones first, then the low-score candidates that BlazePose must
@@ -239,6 +245,13 @@ class KeypointDetector:
 
     def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list[Box]]:
         """`detect`, and the box detector's boxes of the frame (confident and candidates, whether kept or not)."""
+        frame, boxes = self.detect_alone(rgb, image_name)
+        return self.laterality.fix(frame), boxes
+
+    def detect_alone(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list[Box]]:
+        """`detect_boxed` without the left/right check against the sequence's earlier frames: it depends on this
+        frame alone, so frames may be detected in any order, or at once on several detectors, and then be passed
+        to a `LateralityTrack` in order (services/humans/inputs.py)."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 2:
             raise InputError(f"frame {image_name}: expected an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")
         t0 = time.perf_counter()
@@ -258,8 +271,6 @@ class KeypointDetector:
         frame = self.on_person_masks(rgb, frame)
         self.timing.peel_s += t3 - t2
         self.timing.mask_check_s += time.perf_counter() - t3
-        frame = fix_laterality(frame, self._track.recent(), self.conf.laterality)
-        self._track.update(frame.people, self.conf.laterality.min_track_iou)
         self.timing.frames += 1
         self.timing.boxes_s += t1 - t0
         self.timing.pose_s += time.perf_counter() - t1
