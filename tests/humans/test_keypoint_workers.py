@@ -161,3 +161,12 @@ def test_the_real_models_give_the_same_keypoints_on_two_workers(tmp_path):
         runs[workers] = {name: f.model_dump() for name, f in found.items()}
     assert sum(len(f["people"]) for f in runs[1].values()) >= len(frames) // 2
     assert runs[2] == runs[1]
+
+
+def test_the_worker_count_is_refused_outside_its_range():
+    from pydantic import ValidationError
+
+    assert KeypointsConfig().workers is None  # the cores this process may use
+    for bad in (0, 17):
+        with pytest.raises(ValidationError):
+            KeypointsConfig(workers=bad)

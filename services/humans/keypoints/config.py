@@ -134,11 +134,13 @@ class KeypointsConfig(StrictModel):
     # Each detection's face_score (services/persons/face.py), whatever the source, where its frame is in the store.
     face: FaceCheckConfig = Field(default_factory=FaceCheckConfig)
     # Frames of the detect source detected at once, each on a detector of its own (person boxes, BlazePose, the
-    # person mask) in its own thread: the models run in native code that releases the GIL, so two frames at once
-    # take about two cores. None: the cores this process may use; 1: one frame at a time, in the stage's thread.
-    # The keypoints do not depend on it: the left/right track check, the face check and the track-gap pass run
-    # afterwards in frame order. Each detector holds its own models (about 100 MB).
-    workers: int | None = Field(None, ge=1)
+    # person mask) in a thread of its own: the models run in native code that releases the GIL, so two frames at
+    # once use about two cores (threads, not processes: Celery's prefork children may not start processes, and
+    # each process would load the models again). None: the cores this process may use; 1: one frame at a time, in
+    # the stage's thread. The keypoints do not depend on it: the left/right track check, the face check and the
+    # track-gap pass run in frame order afterwards. On 2 cores, six-people 1920x2160 frames through the stage's
+    # step: 0.46 -> 0.28 s per frame with 2 (3: 0.27), bench/humans/keypoint_speed.py --stage-path.
+    workers: int | None = Field(None, ge=1, le=16)
 
     @property
     def box_score_threshold(self) -> float:
