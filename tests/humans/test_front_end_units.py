@@ -50,6 +50,16 @@ def test_masked_crop_greys_the_other_people_but_not_the_own_box():
     assert (image == 10).all()  # the frame itself is untouched
 
 
+def test_a_whole_frame_crop_with_nobody_to_mask_is_the_frame_and_the_frame_is_never_greyed():
+    image = np.arange(100 * 200 * 3, dtype=np.uint32).astype(np.uint8).reshape(100, 200, 3)
+    everything = Box(x0=0, y0=0, x1=200, y1=100)
+    assert masked_crop(image, (0, 0, 200, 100), everything, []) is image  # the pose model copies what it is given
+    part = masked_crop(image, (10, 10, 60, 60), everything, [])
+    assert part.flags.c_contiguous and (part == image[10:60, 10:60]).all() and part.base is not image
+    greyed = masked_crop(image, (0, 0, 200, 100), Box(x0=0, y0=0, x1=50, y1=50), [Box(x0=100, y0=0, x1=150, y1=50)])
+    assert (greyed[10, 120] == NEUTRAL_GREY).all() and (image[10, 120] != NEUTRAL_GREY).any()
+
+
 def test_ownership_check_refuses_keypoints_of_the_neighbour():
     p = person()
     own = Box(x0=60, y0=0, x1=140, y1=215)

@@ -57,8 +57,12 @@ def padded_crop(image: np.ndarray, window: Window, own: Box, others: Sequence[Bo
 
 
 def masked_crop(image: np.ndarray, window: Window, own: Box, others: Sequence[Box]) -> np.ndarray:
-    """The window of `image` with every other person's box, outside the own box, filled neutral grey."""
+    """The window of `image` with every other person's box, outside the own box, filled neutral grey (a copy, but
+    the image itself where the window is all of a contiguous image and nothing is masked: the pose model copies
+    what it is given, and a 1920x2160 frame's copy cost ~2.5 % of its keypoint time, three whole-frame runs a frame)."""
     x0, y0, x1, y1 = window
+    if not others and (x0, y0, x1, y1) == (0, 0, image.shape[1], image.shape[0]) and image.flags.c_contiguous:
+        return image
     crop = np.array(image[y0:y1, x0:x1], dtype=np.uint8, copy=True)
     if not others:
         return crop
