@@ -138,8 +138,9 @@ class KeypointsConfig(StrictModel):
     # once use about two cores (threads, not processes: Celery's prefork children may not start processes, and
     # each process would load the models again). None: the cores this process may use; 1: one frame at a time, in
     # the stage's thread. The keypoints do not depend on it: the left/right track check, the face check and the
-    # track-gap pass run in frame order afterwards. On 2 cores, six-people 1920x2160 frames through the stage's
-    # step: 0.46 -> 0.28 s per frame with 2 (3: 0.27), bench/humans/keypoint_speed.py --stage-path.
+    # track-gap pass run in frame order afterwards. Each detector holds its own models (~175 MB resident). On 2
+    # cores, six-people 1920x2160 frames through the stage's step: 0.46 -> 0.27-0.31 s per frame with 2 (3 runs;
+    # 3 workers: 0.27), bench/humans/keypoint_speed.py --stage-path.
     workers: int | None = Field(None, ge=1, le=16)
 
     @property
