@@ -75,10 +75,14 @@ def _keypoints(store, frames, workers: int, ctx=None) -> dict:
 def test_frames_detected_at_once_give_the_keypoints_of_one_frame_at_a_time(tmp_path, monkeypatch):
     monkeypatch.setattr(inputs, "KeypointDetector", SeenDetector)
     store, frames = _store(tmp_path, [7, 5])
-    one = _keypoints(store, frames, 1)
+    progress = SilentContext()
+    one = _keypoints(store, frames, 1, progress)
     assert list(one) == [f.image_name for f in frames]
     for workers in (2, 3, 8):
-        assert _keypoints(store, frames, workers) == one
+        ctx = SilentContext()
+        assert _keypoints(store, frames, workers, ctx) == one
+        assert ctx.events == progress.events  # a progress report per frame, in frame order
+    assert [m for _, m in progress.events[:len(frames)]] == [f"keypoints of {f.image_name}" for f in frames]
     # the swapped frames came out as the person walks: left/right checked against the frame before, in order
     for k in (2, 6, 10):
         person = KeypointFrame.model_validate(one[frames[k].image_name]).people[0]
