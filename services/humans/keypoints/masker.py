@@ -17,8 +17,8 @@ from services.persons.segmentation import PersonSegmenter, segments_to_mask
 
 class PeopleMasker:
     """Segmented person pixels inside the box of each person found and of each box detector box (the whole box where
-    segmentation finds nothing, as the segmentation masker does), dilated. Frames are taken one at a time: the
-    front end's left/right memory between frames does not matter for a mask."""
+    segmentation finds nothing, as the segmentation masker does), dilated. Each frame on its own: a mask needs no
+    left/right labels, so the front end's check against earlier frames is not run."""
 
     def __init__(self, config: MaskerConfig, keypoints: KeypointsConfig) -> None:
         self.config = config
@@ -27,7 +27,7 @@ class PeopleMasker:
 
     def mask(self, image_rgb: np.ndarray) -> np.ndarray:
         height, width = image_rgb.shape[:2]
-        frame, detector_boxes = self.keypoints.detect_boxed(image_rgb, "frame to mask")
+        frame, detector_boxes = self.keypoints.detect_alone(image_rgb, "frame to mask")
         boxes = [PersonBox(x0=b.x0, y0=b.y0, x1=b.x1, y1=b.y1, score=1.0)
                  for b in [p.box for p in frame.people] + detector_boxes]
         seg = self.config.segmentation
