@@ -41,8 +41,8 @@ class IngestConfig(StrictModel):
     # "people": everyone the humans stage's keypoint front end finds (`keypoints`: box detector, BlazePose on the
     # whole frame and its peel passes), segmented. "segmentation": the box detector's boxes alone, segmented.
     # "boxes": the detector's boxes filled. "none". On the default and seed-11 demo episodes "people" masks 78 % and
-    # 89 % of the true person pixels, "segmentation" 57 % and 46 % (95-96 % of either's pixels on a person grown by
-    # the dilation), for about 0.17 s more CPU a 640x360 frame.
+    # 89 % of the true person pixels, "segmentation" 57 % and 46 % (93-97 % of either's pixels on a person grown by
+    # the dilation), for about 0.17 s more CPU a 640x360 frame (`python -m bench.sitcom.masks`).
     masker: MaskerName = "people"
     dilation_px: int | None = Field(None, ge=0)  # None: dilation_fraction of the image diagonal
     dilation_fraction: float = Field(0.02, ge=0.0, le=0.5)
