@@ -122,9 +122,12 @@ def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Seque
       visible person's keypoints, does not take the visible person's match). (Box agreement decided it
       wrongly twice on panoptic_5view, where a box spanning two people agreed better.)
     * depth order: where another detection's own body is nearer the camera by `behind_m` than the pair's
-      body, this detection's joints inside that detection's box are hidden behind it: the pair's
-      reprojection error in this view is taken over its other joints (inf with fewer than `min_common`
-      left), so keypoints a detector put on the occluder do not make a true pair look wrong.
+      body, this detection's joints inside that detection's box may be hidden behind it: the pair's
+      reprojection error in this view is the lower of the error over all its joints and over the others
+      (when `min_common` are left), so keypoints a detector put on the occluder do not make a true pair
+      look wrong. A box is coarser than a body: a person standing behind another is often inside the
+      nearer one's box and still fully seen, so leaving the box's joints out never raises a pair's cost
+      (on panoptic_5view that made 9 true pairs fitting at 0.02-0.05 inf or dearer).
     """
     cost = np.array(result.cost, dtype=float)
     M, N = cost.shape
@@ -176,7 +179,8 @@ def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Seque
                 if hidden.any() and np.isfinite(out[i, j]):
                     keep = (person.conf() > 0) & ~hidden
                     joints = pair.joints_a if side == 0 else pair.joints_b
-                    errors[side] = _view_error(cam, joints, person, keep, cap) if keep.sum() >= min_common else np.inf
+                    if keep.sum() >= min_common:
+                        errors[side] = min(errors[side], _view_error(cam, joints, person, keep, cap))
             if np.isfinite(out[i, j]):
                 out[i, j] = cost[i, j] + 0.5 * (errors[0] + errors[1]) - 0.5 * sum(pair.reproj_norm)
     return out

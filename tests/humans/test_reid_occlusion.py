@@ -55,3 +55,22 @@ def test_depth_order_leaves_out_joints_hidden_behind_a_nearer_person(body):
     cost = reid.occlusion_aware_cost(res, cam_a, people_a, cam_b, people_b, OcclusionConfig())
     assert cost[1, 1] < res.cost[1, 1] - 0.005  # Y's true pair, judged on the joints X does not hide
     assert cost[0, 0] == res.cost[0, 0]  # nothing hides X
+
+
+def test_a_person_inside_a_nearer_persons_box_keeps_its_true_pair(body):
+    # Y stands right behind X: in view a all of Y's detection lies inside X's box, though every keypoint is Y's
+    truth = random_bodies(body, 2, seed=2, spread=0.0)
+    truth.transl[0] = torch.tensor([0.0, -0.6, 0.95])
+    truth.transl[1] = torch.tensor([0.0, 1.2, 0.95])
+    joints = body(truth).joints.double().numpy()
+    cam_a = look_at([0.0, -5.0, 1.5], [0.0, 0.0, 0.9])
+    cam_b = look_at([5.0, 0.0, 1.5], [0.0, 0.0, 0.9])
+    rng = np.random.default_rng(0)
+    people_a = [person_from_joints(cam_a, j, noise_px=1.0, rng=rng) for j in joints]
+    people_b = [person_from_joints(cam_b, j, noise_px=1.0, rng=rng) for j in joints]
+    x, y = people_a[0].box, people_a[1].box
+    assert x.x0 < y.x0 and y.x1 < x.x1 and x.y0 < y.y0 and y.y1 < x.y1
+    res = multishot.fit_shot_change(body, cam_a, people_a, cam_b, people_b)
+    cost = reid.occlusion_aware_cost(res, cam_a, people_a, cam_b, people_b, OcclusionConfig())
+    assert cost[1, 1] <= res.cost[1, 1]  # leaving out the joints in X's box never makes Y's true pair dearer
+    assert {(m.i, m.j) for m in reid.match(cost, 0.1)} == {(0, 0), (1, 1)}
