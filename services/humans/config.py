@@ -48,7 +48,9 @@ class HumansStageConfig(StrictModel):
 
     multishot: MultiShotConfig = Field(default_factory=MultiShotConfig)
     # Pair cost above which two detections are different people. pose2sim_lab: true pairs cost <= 0.03,
-    # the nearest wrong ones ~0.2; panoptic_5view: true pairs up to ~0.08 (bench/humans/panoptic.py sweep).
+    # the nearest wrong ones ~0.2; panoptic_5view: true pairs <= 0.05, wrong ones from 0.035 (the assignment
+    # refuses those; F1 0.995 at 0.05-0.1, bench/humans/panoptic.py sweep); the generated demos (default, seed 11):
+    # true pairs 0.007-0.045, wrong ones from 0.046, one at 0.112.
     no_match_threshold: float = Field(0.1, gt=0.0)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     world_scale: WorldScaleConfig = Field(default_factory=WorldScaleConfig)
