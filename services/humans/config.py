@@ -26,6 +26,13 @@ class TrackerConfig(StrictModel):
     keypoint_weight: float = Field(0.5, ge=0.0, le=1.0)  # blend of keypoint similarity vs box IoU
     max_gap: int = Field(5, ge=0)  # frames a track may go unseen and still be continued
     oks_kappa: float = Field(0.1, gt=0.0)  # keypoint similarity falloff, fraction of person size
+    # Share of a track's last box velocity (pixels per frame) carried forward before comparing it with a frame's
+    # detections: a person walking across a low-frame-rate shot (the demos sample 3 fps) moves more than the
+    # IoU and keypoint similarity tolerate. Off by default: 0.5 with oks_kappa 0.2 left the default demo as it is
+    # and on seed 11 cut the extra tracks from 8 to 1 and the detections given another actor's track from 2 to 0,
+    # heights from a shot change 17.4 -> 9.5 cm, monocular pelvis 30.3 -> 28.7 cm, but the scale-free heights
+    # 5.0 -> 7.6 % and gaze looks-at top-1 69.2 -> 65.4 % (bench.sitcom.rescore).
+    velocity: float = Field(0.0, ge=0.0, le=1.0)
 
 
 class WorldScaleConfig(StrictModel):

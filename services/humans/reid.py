@@ -197,11 +197,24 @@ def keypoint_similarity(a: PersonKeypoints, b: PersonKeypoints, kappa: float = 0
     return float(np.exp(-d2 / (2 * (kappa * size) ** 2)).mean())
 
 
+def _centre(p: PersonKeypoints) -> np.ndarray:
+    return np.array([0.5 * (p.box.x0 + p.box.x1), 0.5 * (p.box.y0 + p.box.y1)])
+
+
+def _shifted(p: PersonKeypoints, d: np.ndarray) -> PersonKeypoints:
+    """The detection moved by `d` pixels, box and keypoints (where a moving track is expected next)."""
+    b = p.box
+    box = b.model_copy(update={"x0": b.x0 + d[0], "y0": b.y0 + d[1], "x1": b.x1 + d[0], "y1": b.y1 + d[1]})
+    return p.model_copy(update={"box": box, "joints": (p.xy() + d).tolist()})
+
+
 def track_shot(frames: Sequence[Sequence[PersonKeypoints]], config: TrackerConfig | None = None) -> list[list[int]]:
-    """Track ids (0, 1, ... within the shot) for every detection of every frame of one shot."""
+    """Track ids (0, 1, ... within the shot) for every detection of every frame of one shot; with
+    `config.velocity`, each track's last detection is first moved on by that share of its last velocity."""
     cfg = config or TrackerConfig()
     ids: list[list[int]] = []
     last: dict[int, tuple[int, PersonKeypoints]] = {}  # track -> (frame index, detection)
+    vel: dict[int, np.ndarray] = {}
     next_id = 0
     for f, people in enumerate(frames):
         live = [t for t, (seen, _) in last.items() if f - seen <= cfg.max_gap + 1]
@@ -210,7 +223,9 @@ def track_shot(frames: Sequence[Sequence[PersonKeypoints]], config: TrackerConfi
             sim = np.zeros((len(people), len(live)))
             for a, p in enumerate(people):
                 for b, t in enumerate(live):
-                    q = last[t][1]
+                    seen, q = last[t]
+                    if cfg.velocity > 0 and t in vel:
+                        q = _shifted(q, cfg.velocity * vel[t] * (f - seen))
                     sim[a, b] = (1 - cfg.keypoint_weight) * p.box.iou(q.box) + cfg.keypoint_weight * keypoint_similarity(p, q, cfg.oks_kappa)
             for m in match(1.0 - sim, 1.0 - cfg.min_similarity):
                 frame_ids[m.i] = live[m.j]
@@ -218,6 +233,9 @@ def track_shot(frames: Sequence[Sequence[PersonKeypoints]], config: TrackerConfi
             if frame_ids[a] < 0:
                 frame_ids[a] = next_id
                 next_id += 1
+            elif frame_ids[a] in last:
+                seen, q = last[frame_ids[a]]
+                vel[frame_ids[a]] = (_centre(p) - _centre(q)) / (f - seen)
             last[frame_ids[a]] = (f, p)
         ids.append(frame_ids)
     return ids

@@ -7,6 +7,7 @@ import pytest
 
 from evaluation.humans import metrics
 from services.humans import reid
+from services.humans.config import TrackerConfig
 from shared.contracts.boxes import Box
 from shared.contracts.keypoints import PersonKeypoints
 
@@ -80,3 +81,11 @@ def test_match_counts_the_no_match_option():
     assert [(m.i, m.j) for m in reid.match(cost, 0.15)] == [(0, 0)]
     assert sorted((m.i, m.j) for m in reid.match(cost, 0.5)) == [(0, 1), (1, 0)]
     assert sorted((m.i, m.j) for m in reid.match(np.array([[0.01, 0.9], [0.9, 0.02], [0.5, 0.5]]), 0.1)) == [(0, 0), (1, 1)]
+
+
+def test_track_shot_with_velocity_follows_a_person_walking_fast():
+    # steps of 20 then 30 px a frame: the last box is too far for IoU and keypoints alone, not once moved forward
+    frames = [[_person(x), _person(600)] for x in (0, 20, 50, 80, 110)]
+    assert len({ids[0] for ids in reid.track_shot(frames)}) > 1
+    ids = reid.track_shot(frames, TrackerConfig(velocity=0.5))
+    assert {i[0] for i in ids} == {0} and {i[1] for i in ids} == {1}
