@@ -15,10 +15,11 @@ import torch
 from services.humans.body.interface import BodyModel, BodyParams
 from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig
-from services.humans.fit.init import rigidly_moved
+from services.humans.fit.config import MonocularConfig
+from services.humans.fit.init import HIPS, is_seated, rigidly_moved, seat_clearance, sole_clearance
 from services.humans.fit.monocular import fit_monocular
 from services.humans.fit.structure import StructureTerm
-from services.humans.fit.support import SupportSurfaces
+from services.humans.fit.support import SupportSurfaces, cameras_up, from_people, with_seats
 from services.humans.identity import ShotChangeFit, nearest_shape
 from shared.contracts.keypoints import PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -53,6 +54,29 @@ def multishot_fits(changes: list[ShotChangeFit]) -> dict[tuple[int, int], Fitted
                     fits[key] = FittedDetection(params, np.asarray(joints, float), pair.height_m, float(px), m.cost, "multishot",
                                                 "shot_change", flipped=flipped)
     return fits
+
+
+def floor_from_fits(model: BodyModel, conf: MonocularConfig, cams: Sequence[Camera],
+                    fits: dict[tuple[int, int], FittedDetection]) -> SupportSurfaces | None:
+    """A floor under the feet of the multi-shot fits (`support.from_people`), gravity from the cameras, for a set
+    whose grid and points give none."""
+    placed = [f.joints for f in fits.values() if f.method == "multishot"]
+    if not placed or not cams:
+        return None
+    up = cameras_up(cams, conf.support.level_floor)
+    return from_people(np.stack(placed), up, sole_clearance(model), conf.support)
+
+
+def support_with_sitters(model: BodyModel, conf: MonocularConfig, support: SupportSurfaces | None,
+                         fits: dict[tuple[int, int], FittedDetection]) -> SupportSurfaces | None:
+    """`support` with a seat under the hips of each multi-shot fit that sits (`support.with_seats`), where the
+    config asks for them."""
+    placed = [f.joints for f in fits.values() if f.method == "multishot"]
+    if support is None or conf.sitter_seat_radius_m is None or not conf.seat or not placed:
+        return support
+    joints = np.stack(placed)
+    sitting = joints[is_seated(joints, support.up)]
+    return with_seats(support, sitting[:, list(HIPS)].mean(1), seat_clearance(model), conf.sitter_seat_radius_m)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -151,6 +151,12 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     # Bodies: the matched detections keep their multi-shot fit, the rest get monocular fits.
     fits = scheduling.multishot_fits(changes)
+    mono = conf.monocular
+    if support is None and scale.source != "assumed" and mono.use_support and mono.use_camera:
+        support = scheduling.floor_from_fits(model, mono, cams, fits)
+        if support is not None:
+            ctx.warn("the floor is under the feet of the people placed at shot changes (none in the set's grid or points)")
+    support = scheduling.support_with_sitters(model, mono, support, fits)
     shapes = identity.track_shapes(changes, local, ids, times)
     todo = (scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
             if conf.monocular_fits else [])

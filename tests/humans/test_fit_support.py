@@ -302,3 +302,40 @@ def test_a_fit_that_missed_its_facing_is_not_mirrored(body):
     checked = fit_monocular(body, [cam], [person], truth.shape, cfg, init=away)
     assert bool(unchecked.flipped[0]) and metrics.mpjpe(unchecked.joints[0], joints) > 0.15
     assert not bool(checked.flipped[0]) and metrics.mpjpe(checked.joints[0], joints) < 0.1
+
+
+def test_a_sitter_placed_from_two_views_marks_the_seat_the_grid_missed():
+    """A floor-only support (the NeRF found no sofa) gets a seat under a multi-shot sitter's hips: the hips' ray
+    of a monocular frame meets it at the hips, the table top the grid did find is kept, and away from the sitter
+    the floor still holds."""
+    table = ((0.6, -0.3, 0.0), (1.4, 0.3, 0.7))
+    cam = look_at([0.0, -3.5, 1.6], [0.0, 0.0, 0.5])
+    s = supports.from_density(_set_grid([table]), supports.cameras_up([cam]), SupportConfig(), [cam])
+    hips = np.array([-1.2, 0.4, 0.56])
+    assert s.seat_point(cam.center, hips - cam.center, 0.11) is None
+    seated = supports.with_seats(s, hips[None], 0.11, 0.3)
+    got = seated.seat_point(cam.center, hips - cam.center, 0.11)
+    assert got is not None and np.linalg.norm(got - hips) < 0.1
+    assert abs(float(seated.below(np.array([[1.0, 0.0, 0.75]]))[0]) - s.below(np.array([[1.0, 0.0, 0.75]]))[0]) < 1e-9
+    assert abs(float(seated.below(np.array([[-1.2, 0.4, 0.5]]))[0]) - 0.45) < 1e-6
+    assert float(seated.below(np.array([[-1.2, 1.2, 0.5]]))[0]) == s.floor
+
+
+def test_a_floor_under_the_people_placed_from_two_views(body):
+    """No floor in the set's grid or points: the feet of the multi-shot fits give it, standing or sitting, the sole
+    `clearance` under their lowest joints; one person is not enough."""
+    from shared.synthetic.sitcom.cast import Cast
+
+    standing = body.zero_params(2)
+    standing.transl = torch.as_tensor([[0.0, 0.0, 0.0], [1.5, 0.5, 0.0]], dtype=body.dtype)
+    sitting = body.zero_params(1)
+    sitting.pose = torch.as_tensor(Cast.base_pose(seated=True)[None], dtype=body.dtype)
+    joints = np.concatenate([body(standing).joints.double().numpy(), body(sitting).joints.double().numpy()])
+    up = np.array([0.0, 0.0, 1.0])
+    clearance = 0.015
+    lowest = (joints @ up).min(1)
+    floor = supports.from_people(joints + np.array([0.0, 0.0, 0.8]), up, clearance)
+    assert floor is not None and floor.source == "people"
+    assert abs(floor.floor - (float(np.median(lowest)) + 0.8 - clearance)) < 1e-9
+    assert abs(floor.floor - (float(lowest[:2].mean()) + 0.8 - clearance)) < 0.05  # the sitter's feet rest there too
+    assert supports.from_people(joints[:1], up, clearance) is None

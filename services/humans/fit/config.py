@@ -102,6 +102,9 @@ class SupportConfig(StrictModel):
     # on a floor, never under it). False: the cameras' mean image up and a plane fitted to the tops (the old rule).
     level_floor: bool = True
     floor_quantile: float = Field(0.1, ge=0.0, le=0.5)
+    # Neither the grid nor the SfM points give a floor: the feet of this many people placed from several views
+    # (multi-shot fits) give it (support.from_people). None: off.
+    people_floor_min: int | None = Field(2, ge=1)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]
@@ -230,6 +233,10 @@ class MonocularConfig(StrictModel):
     # What can be a seat: a raised top this high above the floor (chairs, sofas, stools); a sofa's back or a
     # shelf behind a sitter whose seat the NeRF never saw (the sitter hid it) is not one.
     seat_heights_m: tuple[float, float] = (0.25, 0.8)
+    # A seat the density grid misses (the quick NeRF's sofa: no top found) or that its sitter hid: each sitter placed
+    # by a multi-shot fit marks one under its hips (support.with_seats), within this radius, for the monocular seat
+    # refit of every sitter there. None: off.
+    sitter_seat_radius_m: float | None = Field(0.3, gt=0.0)
     # Left/right: the mirrored labelling (skeleton.FLIP) is fitted too, in one more batch, and kept where
     # its normalised reprojection error is lower by flip_margin. "all" (default) tries it on every
     # person-frame: a swapped front view fits almost as well as it is (a body turned round: synthetic,

@@ -260,3 +260,45 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
             tops[i, j, fill[i, j]] = t
             fill[i, j] += 1
     return dataclasses.replace(floor, tops=tops, origin=origin, cell_m=cfg.cell_m, source="density_grid", **hide)
+
+
+def from_people(joints: np.ndarray, up: np.ndarray, clearance: float, config: SupportConfig | None = None
+                ) -> SupportSurfaces | None:
+    """A floor under people placed from several views (multi-shot fits, world joints [N,23,3]), for a set whose
+    grid and points give none: standing or sitting, a person's lowest joint (a foot's) rests `clearance` above it;
+    the median over them, at least `config.people_floor_min` of them. None: too few."""
+    cfg = config or SupportConfig()
+    pts = np.asarray(joints, float).reshape(-1, 23, 3)
+    if cfg.people_floor_min is None or len(pts) < cfg.people_floor_min:
+        return None
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    lowest = (pts @ up).min(1)
+    return SupportSurfaces(up, float(np.median(lowest)) - clearance, cfg.tolerance_m, source="people")
+
+
+def with_seats(surfaces: SupportSurfaces, hips: np.ndarray, clearance: float, radius_m: float) -> SupportSurfaces:
+    """The surfaces with a seat under each sitter's hips (world [N,3], placed from several views: a multi-shot
+    fit): a raised top `clearance` below them over the cells within `radius_m` of them. A seat the NeRF missed,
+    or hid under its sitter, is then one the sitter's monocular frames can rest on (`seat_point`)."""
+    pts = np.asarray(hips, float).reshape(-1, 3)
+    if not len(pts):
+        return surfaces
+    e1, e2 = _basis(surfaces.up)
+    uv = np.stack([pts @ e1, pts @ e2], -1)
+    cell = surfaces.cell_m
+    reach = int(np.ceil(radius_m / cell))
+    old = surfaces.tops if surfaces.tops is not None else np.full((0, 0, 1), np.nan)
+    origin = surfaces.origin if surfaces.origin is not None else uv.min(0)
+    lo = np.minimum(origin, np.floor((uv.min(0) - origin) / cell - reach) * cell + origin)
+    shift = np.round((origin - lo) / cell).astype(int)
+    hi = np.floor((uv.max(0) - lo) / cell).astype(int) + reach + 1
+    size = np.maximum(hi, shift + old.shape[:2])
+    tops = np.full((size[0], size[1], old.shape[2] + 1), np.nan)
+    tops[shift[0]:shift[0] + old.shape[0], shift[1]:shift[1] + old.shape[1], :old.shape[2]] = old
+    ci, cj = np.meshgrid(np.arange(size[0]), np.arange(size[1]), indexing="ij")
+    centres = lo + (np.stack([ci, cj], -1) + 0.5) * cell  # [X,Y,2]
+    for p, q in zip(pts, uv):
+        near = np.linalg.norm(centres - q, axis=-1) <= radius_m
+        seat = float(p @ surfaces.up) - clearance
+        tops[..., -1] = np.where(near, np.fmax(tops[..., -1], seat), tops[..., -1])
+    return dataclasses.replace(surfaces, tops=tops, origin=lo)
