@@ -334,8 +334,10 @@ def test_a_floor_under_the_people_placed_from_two_views(body):
     up = np.array([0.0, 0.0, 1.0])
     clearance = 0.015
     lowest = (joints @ up).min(1)
-    floor = supports.from_people(joints + np.array([0.0, 0.0, 0.8]), up, clearance)
+    cfg = SupportConfig(people_floor_min=2)
+    assert supports.from_people(joints, up, clearance) is None  # off by default
+    floor = supports.from_people(joints + np.array([0.0, 0.0, 0.8]), up, clearance, cfg)
     assert floor is not None and floor.source == "people"
     assert abs(floor.floor - (float(np.median(lowest)) + 0.8 - clearance)) < 1e-9
     assert abs(floor.floor - (float(lowest[:2].mean()) + 0.8 - clearance)) < 0.05  # the sitter's feet rest there too
-    assert supports.from_people(joints[:1], up, clearance) is None
+    assert supports.from_people(joints[:1], up, clearance, cfg) is None

@@ -102,9 +102,11 @@ class SupportConfig(StrictModel):
     # on a floor, never under it). False: the cameras' mean image up and a plane fitted to the tops (the old rule).
     level_floor: bool = True
     floor_quantile: float = Field(0.1, ge=0.0, le=0.5)
-    # Neither the grid nor the SfM points give a floor: the feet of this many people placed from several views
-    # (multi-shot fits) give it (support.from_people). None: off.
-    people_floor_min: int | None = Field(2, ge=1)
+    # Neither the grid nor the SfM points give a floor: the feet of at least this many people placed from several
+    # views (multi-shot fits) give it (support.from_people). None (default): off. Seed-11 demo (no floor found), on
+    # at 2: monocular pelvis distance error 30.3 -> 25.1 cm and top-down 30.3 -> 25.7 cm, but cross-shot PCK@0.5
+    # 86.7 -> 76.6 % and MPJPE 567 -> 625 mm (PA-MPJPE 110 -> 134): standing and walking fits got worse.
+    people_floor_min: int | None = Field(None, ge=1)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]
