@@ -26,7 +26,8 @@ scheduling.py, documents.py):
 6. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
    from the nearest shot change where the track was matched (free shape when there is none),
    E_structure from the density grid when there is one, and the ground contact on the support surfaces
-   (floor and furniture tops from the density grid, else the floor of the SfM points); E_structure and the
+   (floor and furniture tops from the density grid, else the floor of the SfM points, plus a seat under each
+   multi-shot fit that sits: support.with_seats); E_structure and the
    ground contact on calibrated frames only (an uncalibrated frame's fit is in its own camera frame).
 7. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/scene.glb` (set, cameras and the busiest calibrated frame's people; exports.py),

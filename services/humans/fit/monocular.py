@@ -6,7 +6,8 @@ Context, each piece switchable for the paper's ablations:
 * shape: the track's shape from its nearest shot change, fixed; without it shape is free (priors only);
 * structure: E_structure from the NeRF density grid keeps the body out of furniture (needs the camera);
 * support: the floor and furniture tops (support.py) hold the feet that are seen, as a term and as the
-  initial depth (needs the camera);
+  initial depth (needs the camera); a sitter with no foot held rests its hips on a seat (`_seated_refit`),
+  one the grid found or one a multi-shot sitter marked (support.with_seats);
 * left/right: the mirrored labelling is fitted too where the facing is ambiguous or the fit is poor.
 
 `ablation("no_context")` turns the first four off.
