@@ -26,7 +26,8 @@ scheduling.py, documents.py):
 6. Every other detection gets a contextual monocular fit: the frame's camera, the shape of its track
    from the nearest shot change where the track was matched (free shape when there is none),
    E_structure from the density grid when there is one, and the ground contact on the support surfaces
-   (floor and furniture tops from the density grid, else the floor of the SfM points); E_structure and the
+   (floor and furniture tops from the density grid, else the floor of the SfM points, plus a seat under each
+   multi-shot fit that sits: support.with_seats); E_structure and the
    ground contact on calibrated frames only (an uncalibrated frame's fit is in its own camera frame).
 7. `humans/people.json` (tracks, heights), the sitcoms3D-release exports, GLB (or OBJ) meshes on request,
    `humans/scene.glb` (set, cameras and the busiest calibrated frame's people; exports.py),
@@ -151,6 +152,12 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
 
     # Bodies: the matched detections keep their multi-shot fit, the rest get monocular fits.
     fits = scheduling.multishot_fits(changes)
+    mono = conf.monocular
+    if support is None and scale.source != "assumed" and mono.use_support and mono.use_camera:
+        support = scheduling.floor_from_fits(model, mono, cams, fits)
+        if support is not None:
+            ctx.warn("the floor is under the feet of the people placed at shot changes (none in the set's grid or points)")
+    support = scheduling.support_with_sitters(model, mono, support, fits)
     shapes = identity.track_shapes(changes, local, ids, times)
     todo = (scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)
             if conf.monocular_fits else [])
