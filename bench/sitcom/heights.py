@@ -2,7 +2,7 @@
 both sides of a shot change, from the true 2D (the truth's pixels of its visible joints) or the demo's detected 2D,
 in the true (metric) cameras or the demo's SfM cameras scaled by the measured or the true world scale.
 
-    python -m bench.sitcom.heights DEMO [--out FILE]
+    python -m bench.sitcom.heights DEMO [--rows 0,1] [--humans JSON] [--out FILE]
 
 DEMO is a finished `sitcoms3d demo` output (result/ with humans/, truth/). Each row fits the shot change's pair of one
 actor on its own (no other candidate, so no re-ID error; the stage's multi-shot options, preset included, from demo_report.json; no
@@ -93,13 +93,14 @@ def main() -> None:
     ap.add_argument("--result", type=Path, default=None, help="a rerun's store of the same demo (default DEMO/result)")
     ap.add_argument("--rows", default=",".join(str(k) for k in range(len(ROWS))),
                     help="comma-separated row numbers (0-based, in the order above): each fit is slow on a busy machine")
+    ap.add_argument("--humans", default="{}", help="JSON overrides of the humans stage's options (merged over the demo's)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     truth = SyntheticTruth.model_validate_json((args.demo / "truth" / "truth.json").read_text())
     store = LocalStore(args.result or args.demo / "result")
     options = json.loads((args.demo / "demo_report.json").read_text()).get("options", {})
-    conf = HumansStageConfig.model_validate(deep_merge(HUMANS_PRESETS[options.get("preset", "default")],
-                                                       options.get("humans", {})))
+    conf = HumansStageConfig.model_validate(deep_merge(deep_merge(HUMANS_PRESETS[options.get("preset", "default")],
+                                                                  options.get("humans", {})), json.loads(args.humans)))
     model = build_body_model(conf)
     estimated = store.get_model(keys.CAMERAS, CamerasFile)
     _, sim = score_cameras(estimated, truth)
