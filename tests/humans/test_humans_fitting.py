@@ -196,3 +196,18 @@ def test_the_stage_loads_e_structure_for_either_fit_that_uses_it():
     for mono, multi, loaded in ((True, True, True), (False, True, True), (True, False, True), (False, False, False)):
         conf = HumansStageConfig.model_validate({"monocular": {"use_structure": mono}, "multishot": {"use_structure": multi}})
         assert (inputs.load_structure(conf, grid, SilentContext()) is not None) is loaded, (mono, multi)
+
+
+def test_seated_hips_move_away_from_the_shoulders_by_the_layouts_share_of_the_torso():
+    """BlazePose puts a seated person's hips at the thigh's crease, 0.13 of the 2D torso above the body model's hip
+    joints: the seated fit lowers them by that share where the whole torso is seen, per detection (layout)."""
+    kp = np.zeros((2, skeleton.NUM_JOINTS, 2))
+    kp[:, list(skeleton.SHOULDERS)] = [[90.0, 100.0], [110.0, 100.0]]
+    kp[:, list(skeleton.HIPS)] = [[92.0, 200.0], [108.0, 200.0]]
+    cf = np.ones((2, skeleton.NUM_JOINTS))
+    cf[1, skeleton.SHOULDERS[0]] = 0.0  # a shoulder not seen: no torso to measure by
+    out = multishot.seated_hips(kp, cf, np.array([0.13, 0.13]))
+    assert np.allclose(out[0, list(skeleton.HIPS)], [[92.0, 213.0], [108.0, 213.0]])
+    assert np.allclose(out[1], kp[1]) and np.allclose(np.delete(out[0], list(skeleton.HIPS), 0), np.delete(kp[0], list(skeleton.HIPS), 0))
+    assert multishot.MultiShotConfig().seated_hip_shift == {"blazepose33": 0.13}
+    assert np.allclose(multishot.seated_hips(kp, cf, np.zeros(2)), kp)  # other layouts: as detected

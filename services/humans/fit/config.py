@@ -160,6 +160,19 @@ class MultiShotConfig(StrictModel):
     # With its own prior a hypothesis keeps the legs nobody sees as it started them: where the seen joints fit
     # both alike, the cost differs by noise. The seated fit must be this much cheaper (relative) to be kept.
     seated_margin: float = Field(0.1, ge=0.0, lt=1.0)
+    # The seated fit's 2D hips moved away from the shoulders by this fraction of the 2D torso (multishot.seated_hips),
+    # per keypoint layout (PersonKeypoints.source; others: none): a detector puts a flexed hip at the thigh's crease,
+    # above the joint's centre. BlazePose against the generated episodes' true 2D (bench/sitcom/keypoint_bias.py):
+    # seated hips +0.125 (default demo) and +0.135 (seed 11) torso lengths too high; standing ones +0.07..+0.13 and
+    # -0.04..+0.02 (no steady offset), so the rest-pose fit keeps them as detected.
+    seated_hip_shift: dict[str, float] = Field(default_factory=lambda: {"blazepose33": 0.13})
+
+    @field_validator("seated_hip_shift")
+    @classmethod
+    def _shift_range(cls, v: dict[str, float]) -> dict[str, float]:
+        if any(not 0.0 <= x <= 0.5 for x in v.values()):
+            raise ValueError("seated_hip_shift values must lie in [0, 0.5]")
+        return v
     # Calibrated: E_structure (structure.py; the stage's density grid, where it has a trusted one) in a last stage of
     # structure_iters (FitConfig.refined_with_structure): a seated person's legs, barely seen, are kept out of the
     # sofa and the floor. Off with use_structure False (this fit's own switch; monocular.use_structure is the monocular

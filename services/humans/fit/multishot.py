@@ -202,6 +202,17 @@ def seated_start_pose(model: BodyModel, hip_rad: float, knee_rad: float) -> np.n
     return pose
 
 
+def seated_hips(kp: np.ndarray, cf: np.ndarray, shift: np.ndarray | float) -> np.ndarray:
+    """The 2D keypoints [...,23,2] with each hip moved away from the shoulders by `shift` [...] x the 2D torso
+    (shoulder midpoint to hip midpoint), where all four torso joints are seen (conf [...,23] > 0): where a detector
+    puts the hips of a seated body (the thigh's crease, above the joint's centre) mapped onto the body model's."""
+    axis = kp[..., list(skeleton.SHOULDERS), :].mean(-2) - kp[..., list(skeleton.HIPS), :].mean(-2)
+    seen = (cf[..., list(skeleton.TORSO)] > 0).all(-1)
+    out = kp.copy()
+    out[..., list(skeleton.HIPS), :] -= np.where(seen[..., None], np.asarray(shift)[..., None] * axis, 0.0)[..., None, :]
+    return out
+
+
 def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
                 pairs: tuple[np.ndarray, np.ndarray] | None = None, structure: StructureTerm | None = None
                 ) -> MultiShotResult:
@@ -238,9 +249,11 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     H = len(inits)
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
     rep = lambda a: np.concatenate([a] * H)
+    shift_a, shift_b = (np.array([cfg.seated_hip_shift.get(p.source, 0.0) for p in people]) for people in (people_a, people_b))
+    kps = [kp] if H == 1 else [kp, seated_hips(kp, cf, np.stack([shift_a[ii], shift_b[jj]], 1))]  # the seated fit's hips
     term = structure if cfg.use_structure and cfg.structure_weight > 0 else None
     fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
-    prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), rep(kp), rep(cf), rep(sc), *map(rep, roots),
+    prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), np.concatenate(kps), rep(cf), rep(sc), *map(rep, roots),
                          shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
                          pose_mean=pose if cfg.seated_prior else None, structure=term)
     res = fit(model, prob, fit_cfg, cap=cfg.reproj_cap)
