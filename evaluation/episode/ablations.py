@@ -40,6 +40,7 @@ from evaluation.episode.score import (
     score_people,
     score_reid,
 )
+from services.humans.config import HUMANS_PRESETS, HumansStageConfig
 from services.humans.exports import openpose_body25
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -124,10 +125,17 @@ def _linked_copy(src: Path, dst: Path) -> None:
         (dst / key).unlink(missing_ok=True)  # a fresh run, and a failed one leaves no stale answer
 
 
-def variant_options(base: dict[str, Any], variant: HumansVariant) -> dict[str, Any]:
-    """The demo's pipeline options with the variant's humans overrides and the shared OpenPose keypoints."""
-    humans = deep_merge(variant.humans, {"keypoints": {"source": "openpose", "openpose_layout": "body25"}})
-    return deep_merge(base, {"humans": deep_merge(base.get("humans", {}), humans)})
+def variant_options(base: dict[str, Any], variant: HumansVariant, layout: str | None = None) -> dict[str, Any]:
+    """The demo's pipeline options with the variant's humans overrides and the shared OpenPose keypoints; `layout`:
+    the detections' own keypoint layout, whose per-layout multi-shot settings the OpenPose files' layout (body25)
+    takes, so the variant fits the 2D as the demo's run did."""
+    humans = deep_merge(base.get("humans", {}), variant.humans)
+    if layout is not None:
+        conf = HumansStageConfig.model_validate(deep_merge(HUMANS_PRESETS[base.get("preset", "default")], humans))
+        shift = conf.multishot.seated_hip_shift
+        humans = deep_merge(humans, {"multishot": {"seated_hip_shift": {**shift, "body25": shift.get(layout, 0.0)}}})
+    humans = deep_merge(humans, {"keypoints": {"source": "openpose", "openpose_layout": "body25"}})
+    return deep_merge(base, {"humans": humans})
 
 
 def score_variant(result: Path, variant: HumansVariant, truth: SyntheticTruth) -> dict[str, Any]:
@@ -157,12 +165,14 @@ def run_ablations(demo_dir: Path, out: Path, truth: SyntheticTruth, base_options
     episode = out / "episode"  # the OpenPose files are all the stage reads from the episode folder here
     shutil.rmtree(episode, ignore_errors=True)
     detected = write_openpose(keypoints, episode / "openpose")
+    layouts = {p.source for f in keypoints.frames for p in f.people}
+    layout = layouts.pop() if len(layouts) == 1 else None
     variants = variants if variants is not None else humans_variants(truth.width, truth.height)
     results = []
     for variant in variants:
         result = out / variant.name / "result"
         _linked_copy(demo_dir / "result", result)
-        options = variant_options(base_options, variant)
+        options = variant_options(base_options, variant, layout)
         t0 = time.perf_counter()
         row = {"name": variant.name, "rows": variant.rows, "options": options}
         try:
