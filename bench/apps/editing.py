@@ -60,6 +60,7 @@ from services.editing.episode import (
     person_outlines,
     read_cameras,
     segmented_people,
+    set_points,
     source_views,
 )
 from services.editing.insertion import insert_object
@@ -192,6 +193,7 @@ def run(args) -> dict:
     loaded = load_checkpoint(result / keys.NERF_CHECKPOINT, "cpu")
     body = AnnyBody()
     box = primitive_mesh(PrimitiveObject(shape="box", size=(BOX_M, BOX_M, BOX_M)))
+    points = set_points(store)  # the hole's depth where the NeRF has none (RemovalFill.depth_planes)
     removals, inserts, times = [], [], {"remove": [], "insert": []}
     cpu = {"remove": [], "insert": []}  # process CPU seconds (all threads): less sensitive to a shared machine
     registered = {f.image_name for f in cameras.registered()}
@@ -218,7 +220,7 @@ def run(args) -> dict:
                 sources = source_views(scene, meshes[target][0].mean(0), fill)
                 res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
                                     render_downscale=args.render_downscale, sources=sources, fill=fill,
-                                    outlines=outl, mask_grown_px=scene.mask_dilation_px)
+                                    outlines=outl, mask_grown_px=scene.mask_dilation_px, set_points=points)
                 hole = res.mask.hole
                 telea = telea_baseline(scene.image, hole)
                 rec = {
@@ -236,7 +238,9 @@ def run(args) -> dict:
                     "sources_used": res.sources_used,
                     "from_frames_share": float(res.from_frames[hole].mean()) if hole.any() else 0.0,
                     "psnr_from_frames_db": psnr_inside(res.image, background, hole & res.from_frames),
-                    "psnr_from_nerf_db": psnr_inside(res.image, background, hole & ~res.from_frames),
+                    "psnr_from_nerf_db": psnr_inside(res.image, background, hole & ~res.from_frames & ~res.inpainted),
+                    "inpainted_share": float(res.inpainted[hole].mean()) if hole.any() else 0.0,
+                    "psnr_inpainted_db": psnr_inside(res.image, background, hole & res.inpainted),
                     "low_frequency_share": low_frequency_share(res.image, background, hole)}
                 if row == "nerf only":  # where the NeRF-only fill loses: the split of its error
                     rec.update(removal_diagnosis(scene, meshes, target, render, oracle, background, hole, args,
@@ -293,7 +297,8 @@ def run(args) -> dict:
             remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,
                           render_downscale=args.render_downscale,
                           sources=source_views(big, big_fitted[0][0].mean(0), fill), fill=fill,
-                          outlines=person_outlines(big.people), mask_grown_px=big.mask_dilation_px)
+                          outlines=person_outlines(big.people), mask_grown_px=big.mask_dilation_px,
+                          set_points=set_points(store))
             times["remove"].append(time.perf_counter() - t0)
             cpu["remove"].append(time.process_time() - c0)
         p, yaw = box_behind(tf.people[0], tcam)
@@ -335,6 +340,7 @@ def summary(out: dict) -> dict:
             f"{k}_median": _median(rem, k) for k in (
                 "psnr_db", "telea_psnr_db", "psnr_person_db", "telea_psnr_person_db", "person_px_covered",
                 "person_px_left", "set_px_filled_per_person_px", "other_people_px_filled", "from_frames_share", "psnr_from_frames_db", "psnr_from_nerf_db",
+                "inpainted_share", "psnr_inpainted_db",
                 "low_frequency_share", "sources_used")},
             "psnr_mean_db": float(np.mean([r["psnr_db"] for r in rem if np.isfinite(r["psnr_db"])])) if rem else None})
     diag = [r for r in out["removals"] if "nerf_raw_psnr_db" in r]
@@ -356,13 +362,15 @@ def print_summary(out: dict) -> None:
     sm = out["summary"]
     print(f"\nremoval (medians; PSNR in dB inside the hole unless said)\n{'row':<15} {'n':>4} {'PSNR hole':>9} "
           f"{'Telea':>6} {'PSNR person':>11} {'Telea':>6} {'covered':>8} {'set/px':>6} {'frames %':>8} {'PSNR frames':>11} "
-          f"{'PSNR nerf':>9} {'low-freq':>8} {'sources':>7}")
+          f"{'PSNR nerf':>9} {'inpaint %':>9} {'PSNR inp.':>9} {'low-freq':>8} {'sources':>7}")
     for r in sm["removal"]:
         print(f"{r['row']:<15} {r['removals']:>4} {fmt(r['psnr_db_median']):>9} {fmt(r['telea_psnr_db_median']):>6} "
               f"{fmt(r['psnr_person_db_median']):>11} {fmt(r['telea_psnr_person_db_median']):>6} "
               f"{fmt(r['person_px_covered_median']):>8} {fmt(r['set_px_filled_per_person_px_median']):>6} "
               f"{fmt(None if r['from_frames_share_median'] is None else 100 * r['from_frames_share_median'], 0):>8} "
               f"{fmt(r['psnr_from_frames_db_median']):>11} {fmt(r['psnr_from_nerf_db_median']):>9} "
+              f"{fmt(None if r['inpainted_share_median'] is None else 100 * r['inpainted_share_median'], 0):>9} "
+              f"{fmt(r['psnr_inpainted_db_median']):>9} "
               f"{fmt(r['low_frequency_share_median']):>8} {fmt(r['sources_used_median'], 0):>7}")
     d = sm["removal_diagnosis"]
     print("\nthe NeRF-only fill's error, inside the hole (medians):")

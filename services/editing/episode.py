@@ -16,11 +16,13 @@ from services.editing.meshes import Mesh, body_meshes, object_mesh, posed_object
 from services.editing.removal import (
     PersonOutline,
     SourceView,
+    boxes_mask,
     remove_person,
     viewpoint_order,
 )
 from services.humans.body.interface import BodyModel
 from services.ingest.config import IngestConfig
+from services.sfm.ply import ply_vertices
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CameraFrame, CamerasFile
 from shared.contracts.editing import (
@@ -56,6 +58,7 @@ class FrameScene:
     mask_dilation_px: int  # how far the ingest grew `person_mask` past the people
     store: ObjectStore  # the episode's artifacts: other frames' pixels and masks for a removal
     mask_names: dict[str, str]  # image_name -> its person mask under masks/ (frames.json)
+    humans: HumansFile | None = None  # every frame's fitted people: their boxes, where a source's mask missed one
 
 
 def read_humans(store: ObjectStore) -> HumansFile:
@@ -109,7 +112,7 @@ def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
     return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame),
                       image=rgb, person_mask=person_mask, people=people,
                       world_scale=humans.world_scale, body_model=humans.body_model, mask_dilation_px=dilation,
-                      store=store, mask_names=mask_names)
+                      store=store, mask_names=mask_names, humans=humans)
 
 
 def _read_mask(store: ObjectStore, mask_name: str | None, shape: tuple[int, int]) -> np.ndarray | None:
@@ -132,10 +135,40 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
         f = frames[i]
         key, mask = keys.FRAMES_PREFIX + f.image_name, scene.mask_names[f.image_name]
         shape = (f.height, f.width)
+        boxes = source_boxes(scene.humans, f.image_name) if fill.source_boxes else []
         views.append(SourceView(camera=cameras[i], same_shot=f.shot == scene.frame.shot,
-                                person=lambda mask=mask, shape=shape: _read_mask(scene.store, mask, shape),
+                                person=lambda mask=mask, shape=shape, boxes=boxes: _source_people(
+                                    scene.store, mask, shape, boxes, fill.source_boxes_missed),
                                 image=lambda key=key: _source_image(scene.store, key)))
     return views
+
+
+def source_boxes(humans: HumansFile | None, image_name: str) -> list[tuple[float, float, float, float]]:
+    """The detection boxes of a frame's fitted people (humans.json; none where it has no such frame)."""
+    found = None if humans is None else humans.frame(image_name)
+    return [] if found is None else [(p.box.x0, p.box.y0, p.box.x1, p.box.y1) for p in found.people]
+
+
+def _source_people(store: ObjectStore, mask_name: str, shape: tuple[int, int],
+                   boxes: list[tuple[float, float, float, float]], missed_below: float) -> np.ndarray | None:
+    """A source frame's people: its person mask, and the boxes of its fitted people the mask missed (less than
+    `missed_below` of the box masked: the segmentation found nobody the fitting found); None where the mask does
+    not read."""
+    mask = _read_mask(store, mask_name, shape)
+    if mask is None:
+        return None
+    missed = [b for b in boxes if boxes_mask(shape, [b], margin=0.0)[mask].sum() <
+              missed_below * max(boxes_mask(shape, [b], margin=0.0).sum(), 1)]
+    return mask | boxes_mask(shape, missed)
+
+
+def set_points(store: ObjectStore) -> np.ndarray | None:
+    """The SfM points (world) where the sfm stage made them and they read; None otherwise (the hole's depth then
+    comes from the NeRF's surface around it alone)."""
+    try:
+        return ply_vertices(store.get_bytes(keys.SPARSE_POINTS))[0]
+    except (ObjectNotFound, ValueError, KeyError, StopIteration):
+        return None
 
 
 def _source_image(store: ObjectStore, key: str) -> np.ndarray:
@@ -186,7 +219,8 @@ def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyM
         sources = source_views(scene, meshes[target][0].mean(0), request.fill)
         return remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
                              request.dilate_px, request.feather_px, request.render_downscale, sources,
-                             request.fill, person_outlines(scene.people), scene.mask_dilation_px).image
+                             request.fill, person_outlines(scene.people), scene.mask_dilation_px,
+                             set_points(scene.store) if request.fill.depth_planes else None).image
     assert isinstance(request, InsertObject)
     mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
     return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render,

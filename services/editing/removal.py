@@ -26,6 +26,7 @@ from services.editing.layers import (
     shrink_mask,
 )
 from services.editing.meshes import Mesh
+from services.editing.set_depth import complete_depth
 from services.humans.skeleton import BONES, TORSO
 from services.persons.masker import dilate_mask
 from shared.contracts.editing import RemovalFill
@@ -67,6 +68,7 @@ class RemovalResult:
     mask: RemovalMask
     fill: np.ndarray  # float [H, W] in [0, 1]: weight of the fill in each pixel
     from_frames: np.ndarray  # bool [H, W]: fill pixels taken from other frames (the rest: the NeRF render)
+    inpainted: np.ndarray  # bool [H, W]: fill pixels inpainted (no frame saw the set there, nor the NeRF)
     sources_used: int  # frames that gave pixels
 
 
@@ -76,6 +78,19 @@ class PersonOutline:
 
     box: tuple[float, float, float, float]  # x0, y0, x1, y1, pixels
     keypoints: np.ndarray  # [J, 3] x, y, confidence (0: not seen), pixels
+
+
+def boxes_mask(shape: tuple[int, int], boxes: list[tuple[float, float, float, float]],
+               margin: float = BOX_MARGIN) -> np.ndarray:
+    """bool [H, W]: inside any of the boxes (x0, y0, x1, y1, pixels), each grown by `margin` of its size."""
+    h, w = shape
+    out = np.zeros(shape, bool)
+    for x0, y0, x1, y1 in boxes:
+        mx, my = margin * (x1 - x0), margin * (y1 - y0)
+        c0, r0 = max(int(np.floor(x0 - mx)), 0), max(int(np.floor(y0 - my)), 0)
+        c1, r1 = min(int(np.ceil(x1 + mx)), w), min(int(np.ceil(y1 + my)), h)
+        out[r0:r1, c0:c1] = True
+    return out
 
 
 def outline_cue(shape: tuple[int, int], outline: PersonOutline, body: np.ndarray) -> np.ndarray:
@@ -205,23 +220,26 @@ def _sample(image: np.ndarray, uv: np.ndarray, interpolation: int) -> np.ndarray
     return sample_image(image, uv[:, 0] - 0.5, uv[:, 1] - 0.5, interpolation)
 
 
-def _depth_agrees(render: SetRenderer, source: PinholeCamera, uv: np.ndarray, z: np.ndarray, tolerance: float
-                  ) -> np.ndarray:
-    """Whether the source's own set depth (NeRF, rendered around `uv`) is the warped points' depth `z`."""
+def _depth_agrees(render: SetRenderer, source: PinholeCamera, uv: np.ndarray, z: np.ndarray, tolerance: float,
+                  completed: np.ndarray) -> np.ndarray:
+    """Whether the source's own set depth (NeRF, rendered around `uv`) is the warped points' depth `z`; for a
+    `completed` point (its depth from the set's planes: the NeRF has no surface there) also where the source's
+    NeRF has none either (nothing the NeRF holds stands in front of it there)."""
     lo, hi = np.floor(uv.min(0)).astype(int), np.ceil(uv.max(0)).astype(int) + 1
     window = (max(lo[0], 0), max(lo[1], 0), min(hi[0], source.width), min(hi[1], source.height))
     seen = render_window(render, source, window, SOURCE_DEPTH_DOWNSCALE).depth
     d = _sample(seen, uv - np.array(window[:2]), cv2.INTER_NEAREST)[:, 0]
-    return (d > 0) & (np.abs(d - z) <= tolerance * z)
+    return ((d > 0) & (np.abs(d - z) <= tolerance * z)) | ((d <= 0) & completed)
 
 
 def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, depth: np.ndarray, need: np.ndarray,
-                ring: np.ndarray, sources: list[SourceView], render: SetRenderer, fill: RemovalFill
-                ) -> tuple[np.ndarray, np.ndarray, int]:
+                ring: np.ndarray, sources: list[SourceView], render: SetRenderer, fill: RemovalFill,
+                completed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """The set at the window's `need` pixels from the `sources` (in that order of preference): [h, w, 3] float
     colour (the per-pixel median of the first `fill.samples` sources that see the set there), [h, w] bool where
     any did, and how many sources gave pixels. `depth`: the window's set z-depth; `ring`: the frame's own set
-    pixels the colour is matched to."""
+    pixels the colour is matched to; `completed`: [h, w] bool, pixels whose depth the set's planes gave (no NeRF
+    surface there)."""
     x0, y0, x1, y1 = window
     out = np.zeros((y1 - y0, x1 - x0, 3))
     if not need.any() or not (depth > 0).any() or fill.source_frames == 0:
@@ -230,6 +248,7 @@ def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, de
     used_px = need | ring
     pts = points[used_px]
     at_need, at_ring = need[used_px], ring[used_px]
+    was_completed = np.zeros(len(pts), bool) if completed is None else completed[used_px]
     target_ring = frame_rgb[y0:y1, x0:x1][ring]
     samples: list[np.ndarray] = []
     count = np.zeros(int(at_need.sum()), int)
@@ -258,7 +277,7 @@ def frames_fill(camera: PinholeCamera, frame_rgb: np.ndarray, window: Window, de
             checked += 1
             check = np.zeros_like(ok)  # the wanted pixels only: the ring's colour is matched robustly
             check[np.flatnonzero(at_need)[wanted]] = True
-            ok[check] = _depth_agrees(render, cam, uv[check], z[check], fill.depth_tolerance)
+            ok[check] = _depth_agrees(render, cam, uv[check], z[check], fill.depth_tolerance, was_completed[check])
             wanted = ok[at_need] & (count < fill.samples)
             if not wanted.any():
                 continue
@@ -289,16 +308,19 @@ def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mes
                   render: SetRenderer, person_mask: np.ndarray | None = None, dilate_px: int = 6,
                   feather_px: int = 4, render_downscale: float = 1.0, sources: list[SourceView] = (),
                   fill: RemovalFill | None = None, outlines: list[PersonOutline] | None = None,
-                  mask_grown_px: int = 0) -> RemovalResult:
+                  mask_grown_px: int = 0, set_points: np.ndarray | None = None) -> RemovalResult:
     """The frame with person `target` replaced by the set: from the `sources` (other frames, best first) where
     they saw it, else the NeRF, else (where the NeRF has no surface) inpainted from the set's pixels around; the
     set is rendered only around the hole (at 1/`render_downscale` of the frame's resolution). `outlines`: each
-    fitted person's detection, to tell whose segmented pixels in `person_mask` are whose."""
+    fitted person's detection, to tell whose segmented pixels in `person_mask` are whose. `set_points`: world
+    points of the set (the SfM points) that, with the NeRF's surface around the hole, give the hole a depth where
+    the NeRF has none (`fill.depth_planes`)."""
     fill = fill or RemovalFill()
     mask = removal_mask(camera, meshes, target, person_mask, dilate_px, outlines, mask_grown_px)
     weight = feather_weights(mask.hole, mask.kept, feather_px)
     out = frame_rgb.copy()
     from_frames = np.zeros(weight.shape, bool)
+    inpainted = np.zeros(weight.shape, bool)
     window = mask_window(weight > 0, RING_PX)
     used = 0
     if window is not None:
@@ -310,19 +332,26 @@ def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mes
         colour = view.rgb.astype(float)
         if fill.colour_match and ring.sum() >= MIN_RING_PX:
             colour *= channel_gain(colour[ring], frame[ring])
-        warped, covered, used = frames_fill(camera, frame_rgb, window, view.depth, w > 0, ring, list(sources),
-                                            render, fill)
-        colour[covered] = warped[covered]
         need = w > 0
+        depth, completed = view.depth, None
+        if fill.depth_planes > 0:
+            depth = complete_depth(camera, window, view.depth, need & (view.depth <= 0), ring, set_points,
+                                   max_planes=fill.depth_planes)
+            completed = (depth > 0) & (view.depth <= 0)
+        warped, covered, used = frames_fill(camera, frame_rgb, window, depth, need, ring, list(sources),
+                                            render, fill, completed)
+        colour[covered] = warped[covered]
         # the last resort, where no frame saw the set and the NeRF has no surface there (or `unseen` asks for it)
         last = need & ~covered & ((view.depth <= 0) if fill.unseen == "nerf" else True)
         if last.any():
             colour = np.where(last[..., None], inpaint_from_set(np.where(need[..., None], colour, frame), last,
                                                                 mask.people[y0:y1, x0:x1] & ~need), colour)
         from_frames[y0:y1, x0:x1] = covered
+        inpainted[y0:y1, x0:x1] = last
         out[y0:y1, x0:x1] = np.clip(np.rint(frame * (1 - w[..., None]) + colour * w[..., None]), 0, 255
                                     ).astype(np.uint8)
-    return RemovalResult(image=out, mask=mask, fill=weight, from_frames=from_frames, sources_used=used)
+    return RemovalResult(image=out, mask=mask, fill=weight, from_frames=from_frames, inpainted=inpainted,
+                         sources_used=used)
 
 
 def inpaint_from_set(image: np.ndarray, hole: np.ndarray, people: np.ndarray) -> np.ndarray:

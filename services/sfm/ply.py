@@ -18,7 +18,11 @@ def read_ply_points(path: Path) -> np.ndarray:
 
 def read_ply_vertices(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """Vertex positions [N, 3] and, where the file has red/green/blue, uint8 colours [N, 3]."""
-    data = Path(path).read_bytes()
+    return ply_vertices(Path(path).read_bytes())
+
+
+def ply_vertices(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
+    """`read_ply_vertices` of a PLY file's bytes."""
     end = data.index(b"end_header") + len(b"end_header")
     end = data.index(b"\n", end) + 1
     header = data[:end].decode("ascii", errors="replace").splitlines()

@@ -103,6 +103,15 @@ class RemovalFill(StrictModel):
                             "what other frames gave. Inpainting never takes pixels of people")
     colour_match: bool = Field(True, description="each source's (and the NeRF's) colour scaled per channel to the "
                                                  "frame's own person-free pixels around the hole")
+    source_boxes: bool = Field(False, description="a source frame's pixels inside the detection boxes (humans.json) "
+                                                 "of its fitted people its person mask missed are not used either")
+    source_boxes_missed: float = Field(0.2, ge=0.0, le=1.0, allow_inf_nan=False,
+                                       description="a fitted person counts as missed by the mask where less than "
+                                                   "this share of its box is masked")
+    depth_planes: int = Field(4, ge=0, le=8, description="where the NeRF has no surface in the hole (outside its "
+                                                         "scene box), the set's depth from up to this many planes "
+                                                         "fitted to the SfM points and the NeRF's surface around the "
+                                                         "hole, so that other frames can fill it too (0: none)")
 
 
 class RemovePerson(EditBase):
