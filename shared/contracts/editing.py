@@ -103,7 +103,7 @@ class RemovalFill(StrictModel):
                             "what other frames gave. Inpainting never takes pixels of people")
     colour_match: bool = Field(True, description="each source's (and the NeRF's) colour scaled per channel to the "
                                                  "frame's own person-free pixels around the hole")
-    source_boxes: bool = Field(False, description="a source frame's pixels inside the detection boxes (humans.json) "
+    source_boxes: bool = Field(True, description="a source frame's pixels inside the detection boxes (humans.json) "
                                                  "of its fitted people its person mask missed are not used either")
     source_boxes_missed: float = Field(0.2, ge=0.0, le=1.0, allow_inf_nan=False,
                                        description="a fitted person counts as missed by the mask where less than "
