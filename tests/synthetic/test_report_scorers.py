@@ -164,8 +164,10 @@ def test_variant_options_only_override_the_humans_stage(tmp_path) -> None:
 
 def test_variants_fit_the_shared_openpose_files_with_the_detections_own_layout_settings() -> None:
     """The shared 2D is BlazePose's, parsed back as body25: the variants lower the seated fit's hips as the demo's
-    run did (MultiShotConfig.seated_hip_shift), and a variant's own override of that layout's shift carries over."""
-    plain = HumansVariant(name="ours", rows={"multishot": "ours"}, humans={})
+    run did (MultiShotConfig.seated_hip_shift, here switched on), and a variant's own override of that layout's shift
+    carries over."""
+    on = {"multishot": {"seated_hip_shift": {"blazepose33": 0.13}}}
+    plain = HumansVariant(name="ours", rows={"multishot": "ours"}, humans=on)
     for variant, want in ((plain, 0.13),
                           (plain.model_copy(update={"humans": {"multishot": {"seated_hip_shift": {"blazepose33": 0.0}}}}), 0.0)):
         conf = HumansStageConfig.model_validate(variant_options({"preset": "quick"}, variant, "blazepose33")["humans"])

@@ -169,8 +169,11 @@ class MultiShotConfig(StrictModel):
     # per keypoint layout (PersonKeypoints.source; others: none): a detector puts a flexed hip at the thigh's crease,
     # above the joint's centre. BlazePose against the generated episodes' true 2D (bench/sitcom/keypoint_bias.py):
     # seated hips +0.125 (default demo) and +0.135 (seed 11) torso lengths too high; standing ones +0.07..+0.13 and
-    # -0.04..+0.02 (no steady offset), so the rest-pose fit keeps them as detected.
-    seated_hip_shift: dict[str, float] = Field(default_factory=lambda: {"blazepose33": 0.13})
+    # -0.04..+0.02 (no steady offset), so the rest-pose fit keeps them as detected. Off by default: a constant read
+    # off two generated episodes, and a trade there ({"blazepose33": 0.13}, default demo with the "people" masker:
+    # heights from a shot change 20.8 -> 11.1 cm, multi-shot MPJPE 128 -> 120 mm, but monocular pelvis 18.0 -> 22.7 cm
+    # and monocular MPJPE 401 -> 441 mm).
+    seated_hip_shift: dict[str, float] = Field(default_factory=dict)
 
     @field_validator("seated_hip_shift")
     @classmethod
