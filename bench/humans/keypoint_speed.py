@@ -156,11 +156,11 @@ def stage_path(store: ObjectStore, frames: list[CameraFrame], workers: list[int]
     cpu: dict[int, list[float]] = {w: [] for w in workers}
     found: dict[int, dict] = {}
     stage_timings: dict[int, dict] = {}
-    warm = KeypointsConfig.model_validate({"detector": {"num_threads": 1}, "workers": 1})
+    warm = KeypointsConfig.model_validate({"workers": 1})  # the product's defaults otherwise
     inputs.episode_keypoints(warm, None, store, frames[:1], None, SilentContext())  # imports, first model loads
     for _ in range(rounds):
         for w in workers:
-            conf = KeypointsConfig.model_validate({"detector": {"num_threads": 1}, "workers": w})
+            conf = KeypointsConfig.model_validate({"workers": w})
             t0, c0 = time.perf_counter(), time.process_time()
             out, stage_timings[w] = inputs.episode_keypoints(conf, None, store, frames, None, SilentContext())
             wall[w].append(time.perf_counter() - t0)

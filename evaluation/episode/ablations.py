@@ -172,10 +172,10 @@ def run_ablations(demo_dir: Path, out: Path, truth: SyntheticTruth, base_options
     for variant in variants:
         result = out / variant.name / "result"
         _linked_copy(demo_dir / "result", result)
-        options = variant_options(base_options, variant, layout)
         t0 = time.perf_counter()
-        row = {"name": variant.name, "rows": variant.rows, "options": options}
+        row: dict[str, Any] = {"name": variant.name, "rows": variant.rows, "options": {}}
         try:
+            row["options"] = options = variant_options(base_options, variant, layout)
             run_embedded(episode, result, [Stage.HUMANS], options=options, progress=progress)
             row.update(score_variant(result, variant, truth))
         except Exception as exc:  # noqa: BLE001 - a failed variant is a row saying why; the others still run

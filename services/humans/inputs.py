@@ -5,6 +5,7 @@ camera has one."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import queue
 import time
@@ -200,18 +201,20 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
     laterality = LateralityTrack(conf.laterality)  # in frame order, after the frames are detected on their own
     t0 = time.perf_counter()
     try:
-        for k, found in enumerate(in_order(detect, submitted(), workers)):
-            frame = frames[k]
-            for message in found.warnings:
-                ctx.warn(message)
-            if k and frame.shot != frames[k - 1].shot:
-                laterality.new_sequence()  # the left/right track check compares within a shot only
-            if found.rgb is None:
-                out[frame.image_name] = KeypointFrame(image=frame.image_name)
-                laterality.missed_frame()
-                continue
-            boxes[frame.image_name] = found.boxes
-            out[frame.image_name] = faces.check(found.rgb, laterality.fix(found.frame))
+        # closed before the detectors below: the worker threads stop before the models they may be using
+        with contextlib.closing(in_order(detect, submitted(), workers)) as detected:
+            for k, found in enumerate(detected):
+                frame = frames[k]
+                for message in found.warnings:
+                    ctx.warn(message)
+                if k and frame.shot != frames[k - 1].shot:
+                    laterality.new_sequence()  # the left/right track check compares within a shot only
+                if found.rgb is None:
+                    out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                    laterality.missed_frame()
+                    continue
+                boxes[frame.image_name] = found.boxes
+                out[frame.image_name] = faces.check(found.rgb, laterality.fix(found.frame))
         t_detect = time.perf_counter() - t0
         out, _ = _gaps_filled(conf, out, boxes, frames, detectors[0], faces, outputs, ctx)
         t_gaps = time.perf_counter() - t0 - t_detect

@@ -205,7 +205,8 @@ def _shifted(p: PersonKeypoints, d: np.ndarray) -> PersonKeypoints:
     """The detection moved by `d` pixels, box and keypoints (where a moving track is expected next)."""
     b = p.box
     box = b.model_copy(update={"x0": b.x0 + d[0], "y0": b.y0 + d[1], "x1": b.x1 + d[0], "y1": b.y1 + d[1]})
-    return p.model_copy(update={"box": box, "joints": (p.xy() + d).tolist()})
+    seen = (p.conf() > 0)[:, None]  # unseen joints stay at 0, as PersonKeypoints keeps them
+    return p.model_copy(update={"box": box, "joints": np.where(seen, p.xy() + d, p.xy()).tolist()})
 
 
 def track_shot(frames: Sequence[Sequence[PersonKeypoints]], config: TrackerConfig | None = None) -> list[list[int]]:

@@ -210,4 +210,6 @@ def test_seated_hips_move_away_from_the_shoulders_by_the_layouts_share_of_the_to
     assert np.allclose(out[0, list(skeleton.HIPS)], [[92.0, 213.0], [108.0, 213.0]])
     assert np.allclose(out[1], kp[1]) and np.allclose(np.delete(out[0], list(skeleton.HIPS), 0), np.delete(kp[0], list(skeleton.HIPS), 0))
     assert multishot.MultiShotConfig().seated_hip_shift == {}  # opt-in
+    with pytest.raises(ValueError, match="unknown keypoint layouts"):
+        multishot.MultiShotConfig(seated_hip_shift={"blazepose": 0.13})  # a misspelt layout would do nothing
     assert np.allclose(multishot.seated_hips(kp, cf, np.zeros(2)), kp)  # other layouts: as detected

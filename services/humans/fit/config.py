@@ -8,6 +8,7 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
+from services.humans import skeleton
 from shared.stage_contract import StrictModel, deep_merge
 
 
@@ -178,6 +179,9 @@ class MultiShotConfig(StrictModel):
     @field_validator("seated_hip_shift")
     @classmethod
     def _shift_range(cls, v: dict[str, float]) -> dict[str, float]:
+        unknown = sorted(set(v) - set(skeleton.SOURCE_TABLES))
+        if unknown:
+            raise ValueError(f"seated_hip_shift: unknown keypoint layouts {unknown} (known: {sorted(skeleton.SOURCE_TABLES)})")
         if any(not 0.0 <= x <= 0.5 for x in v.values()):
             raise ValueError("seated_hip_shift values must lie in [0, 0.5]")
         return v

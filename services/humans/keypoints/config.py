@@ -139,8 +139,8 @@ class KeypointsConfig(StrictModel):
     # each process would load the models again). None: the cores this process may use; 1: one frame at a time, in
     # the stage's thread. The keypoints do not depend on it: the left/right track check, the face check and the
     # track-gap pass run in frame order afterwards. Each detector holds its own models (~175 MB resident). On 2
-    # cores, six-people 1920x2160 frames through the stage's step: 0.46 -> 0.27-0.31 s per frame with 2 (3 runs;
-    # 3 workers: 0.27), bench/humans/keypoint_speed.py --stage-path.
+    # cores, quiet, the other settings at their defaults, six-people 1920x2160 frames through the stage's step:
+    # 0.464 -> 0.251 s per frame with 2 (bench/humans/keypoint_speed.py --stage-path).
     workers: int | None = Field(None, ge=1, le=16)
 
     @property
