@@ -11,8 +11,8 @@
 * Object insertion: a 0.5 m box set down behind each visible actor (partly hidden by the actor), placed in the
   truth's world and moved into the SfM world by the camera alignment. IoU of its visible pixels against the truth's
   (the same box ray cast in the true camera with the true set depth and the true actors' meshes). Goal >= 0.9.
-  Rows: "product" (people hide it inside the frame's segmented person mask, at their fitted bodies' depth);
-  "product, meshes" (the fitted bodies' own silhouettes hide it); "true bodies" (the true actors' meshes in the SfM
+  Rows: "product" (the fitted bodies' own silhouettes hide it, people_occlusion "meshes"); "person mask" (people
+  hide it inside the frame's segmented person mask, at their fitted bodies' depth); "true bodies" (the true actors' meshes in the SfM
   world, the NeRF's depth); "fitted people, true set" (the product's people on the true set's depth seen from the
   SfM camera); "true bodies, true set" (what is left is the cameras' error); "projection only" (no occluders on
   either side: the box's own projection).
@@ -267,9 +267,9 @@ def run(args) -> dict:
             # cameras), "true bodies" (the NeRF's depth for the set), "fitted people, true set" (the product's
             # people alone)
             for row, meshes, set_render, mask, truth_px in (
-                    ("product", fitted, render, segmented, want), ("product, meshes", fitted, render, None, want),
+                    ("product", fitted, render, None, want), ("person mask", fitted, render, segmented, want),
                     ("true bodies", true_in_sfm, render, None, want),
-                    ("fitted people, true set", fitted, oracle, segmented, want),
+                    ("fitted people, true set", fitted, oracle, None, want),
                     ("true bodies, true set", true_in_sfm, oracle, None, want),
                     ("projection only", [], None, None, bare)):
                 try:
@@ -325,7 +325,7 @@ def _median(rows: list[dict], key: str, sub: str | None = None) -> float | None:
 
 
 REMOVAL_ROWS = ("product", "frames+inpaint", "body+near mask", "nerf only", "true bodies")
-INSERTION_ROWS = ("product", "product, meshes", "true bodies", "fitted people, true set", "true bodies, true set",
+INSERTION_ROWS = ("product", "person mask", "true bodies", "fitted people, true set", "true bodies, true set",
                   "projection only")
 DIAGNOSIS = (("nerf_raw_psnr_db", None), ("nerf_best_gain_psnr_db", None), ("perfect_nerf_psnr_db", None),
              ("detail_ceiling_psnr_db", None), ("low_frequency_share", None), ("depth", "nearer"),

@@ -132,10 +132,12 @@ class InsertObject(EditBase):
     object: EditObject
     pose: ObjectPose
     colour: Colour = Field((200, 60, 40), description="RGB albedo")
+    # "meshes" by default: on the default and seed-11 demos (bench/apps/editing.py) visible-mask IoU 0.556 / 0.575
+    # against the person mask's 0.458 / 0.576, the mask spilling onto the set between people standing close.
     people_occlusion: Literal["mask", "meshes"] = Field(
-        "mask", description="where the fitted people hide the object: mask: the frame's person mask (the "
-                            "segmentation, its dilation undone), each pixel at the depth of the body nearest it; "
-                            "meshes: the bodies' own silhouettes (also where the frame has no mask)")
+        "meshes", description="where the fitted people hide the object: meshes: the bodies' own silhouettes; mask: "
+                              "the frame's person mask (the segmentation, its dilation undone), each pixel at the "
+                              "depth of the body nearest it")
 
 
 EditRequest = Annotated[RemovePerson | InsertObject, Field(discriminator="kind")]
