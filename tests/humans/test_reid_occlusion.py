@@ -38,13 +38,17 @@ def test_hidden_person_does_not_take_the_visible_ones_match(body):
     assert np.array_equal(off, res.cost)
 
 
-def test_depth_order_leaves_out_joints_hidden_behind_a_nearer_person(body):
-    truth = random_bodies(body, 2, seed=7, spread=0.0)
+def _one_behind_another(body, seed: int, behind: list[float]):
+    """Joints of X at the front and Y at `behind`, and two cameras: a (X in front of Y) and b (from the side)."""
+    truth = random_bodies(body, 2, seed=seed, spread=0.0)
     truth.transl[0] = torch.tensor([0.0, -0.6, 0.95])
-    truth.transl[1] = torch.tensor([0.35, 0.6, 0.95])
+    truth.transl[1] = torch.tensor(behind)
     joints = body(truth).joints.double().numpy()
-    cam_a = look_at([0.0, -5.0, 1.5], [0.0, 0.0, 0.9])
-    cam_b = look_at([5.0, 0.0, 1.5], [0.0, 0.0, 0.9])
+    return joints, look_at([0.0, -5.0, 1.5], [0.0, 0.0, 0.9]), look_at([5.0, 0.0, 1.5], [0.0, 0.0, 0.9])
+
+
+def test_depth_order_leaves_out_joints_hidden_behind_a_nearer_person(body):
+    joints, cam_a, cam_b = _one_behind_another(body, 7, [0.35, 0.6, 0.95])
     x_a = person_from_joints(cam_a, joints[0])
     y_a = person_from_joints(cam_a, joints[1])
     xy = np.asarray(y_a.joints)
@@ -59,12 +63,7 @@ def test_depth_order_leaves_out_joints_hidden_behind_a_nearer_person(body):
 
 def test_a_person_inside_a_nearer_persons_box_keeps_its_true_pair(body):
     # Y stands right behind X: in view a all of Y's detection lies inside X's box, though every keypoint is Y's
-    truth = random_bodies(body, 2, seed=2, spread=0.0)
-    truth.transl[0] = torch.tensor([0.0, -0.6, 0.95])
-    truth.transl[1] = torch.tensor([0.0, 1.2, 0.95])
-    joints = body(truth).joints.double().numpy()
-    cam_a = look_at([0.0, -5.0, 1.5], [0.0, 0.0, 0.9])
-    cam_b = look_at([5.0, 0.0, 1.5], [0.0, 0.0, 0.9])
+    joints, cam_a, cam_b = _one_behind_another(body, 2, [0.0, 1.2, 0.95])
     rng = np.random.default_rng(0)
     people_a = [person_from_joints(cam_a, j, noise_px=1.0, rng=rng) for j in joints]
     people_b = [person_from_joints(cam_b, j, noise_px=1.0, rng=rng) for j in joints]
