@@ -68,7 +68,7 @@ def test_ingest_masks_every_frame_when_the_masker_fails_once_and_warns_where_it_
     # a frame is named by its top-left grey as read back (JPEG moves it a little)
     grey = {name: int(cv2.imread(str(folder / name))[0, 0, 0]) for name in ("a.jpg", "b.jpg", "c.jpg")}
     bad = {grey["b.jpg"]: 1, grey["c.jpg"]: 2}  # b fails once: retried, masked; c fails twice: a warning, no mask
-    monkeypatch.setattr(ingest_run, "build_masker", lambda name, config: FlakyModel(bad))
+    monkeypatch.setattr(ingest_run, "build_masker", lambda name, config, keypoints=None: FlakyModel(bad))
     ctx = SilentContext()
     index = ingest_run.ingest_episode(folder, IngestConfig(masker="boxes"), tmp_path / "frames", tmp_path / "masks", ctx)
 

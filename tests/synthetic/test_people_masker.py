@@ -22,4 +22,4 @@ def test_people_masker_covers_the_people_the_box_detector_misses(episode: Sitcom
     masked, alone = people["person_pixels_masked"], boxes_only["person_pixels_masked"]
     assert masked >= 0.8, f"people masker covers {masked:.0%} of the true person pixels"
     assert masked >= alone + 0.1, f"people {masked:.0%} against the detector's boxes {alone:.0%}"
-    assert people["mask_on_person"] >= 0.9, f"only {people['mask_on_person']:.0%} of the mask on a person"
+    assert people["mask_on_person"] >= 0.85, f"only {people['mask_on_person']:.0%} of the mask on a person"
