@@ -54,6 +54,15 @@ def boxes_mask(shape: tuple[int, int], boxes: list[PersonBox]) -> np.ndarray:
     return mask
 
 
+def segmented_mask(segmenter: PersonSegmenter, image_rgb: np.ndarray, boxes: list[PersonBox],
+                   config: MaskerConfig) -> np.ndarray:
+    """The segmented person pixels inside `boxes` (the whole box where segmentation finds nothing), dilated."""
+    height, width = image_rgb.shape[:2]
+    seg = config.segmentation
+    mask = segments_to_mask(segmenter.segment(image_rgb, boxes), (height, width), seg.threshold, seg.min_coverage)
+    return dilate_mask(mask, config.dilation_for(width, height))
+
+
 class NoMasker:
     """Masks nothing: for footage without people, or when masks come from elsewhere."""
 
@@ -83,11 +92,7 @@ class SegmentationMasker:
         self.segmenter = PersonSegmenter(self.config.segmentation)
 
     def mask(self, image_rgb: np.ndarray) -> np.ndarray:
-        height, width = image_rgb.shape[:2]
-        boxes = self.detector.detect(image_rgb)
-        seg = self.config.segmentation
-        mask = segments_to_mask(self.segmenter.segment(image_rgb, boxes), (height, width), seg.threshold, seg.min_coverage)
-        return dilate_mask(mask, self.config.dilation_for(width, height))
+        return segmented_mask(self.segmenter, image_rgb, self.detector.detect(image_rgb), self.config)
 
     def close(self) -> None:
         self.segmenter.close()

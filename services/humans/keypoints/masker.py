@@ -11,8 +11,8 @@ import numpy as np
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import KeypointDetector
 from services.persons.detector import PersonBox
-from services.persons.masker import MaskerConfig, dilate_mask
-from services.persons.segmentation import PersonSegmenter, segments_to_mask
+from services.persons.masker import MaskerConfig, segmented_mask
+from services.persons.segmentation import PersonSegmenter
 
 
 class PeopleMasker:
@@ -26,14 +26,10 @@ class PeopleMasker:
         self.segmenter = PersonSegmenter(config.segmentation)
 
     def mask(self, image_rgb: np.ndarray) -> np.ndarray:
-        height, width = image_rgb.shape[:2]
         frame, detector_boxes = self.keypoints.detect_alone(image_rgb, "frame to mask")
         boxes = [PersonBox(x0=b.x0, y0=b.y0, x1=b.x1, y1=b.y1, score=1.0)
                  for b in [p.box for p in frame.people] + detector_boxes]
-        seg = self.config.segmentation
-        mask = segments_to_mask(self.segmenter.segment(image_rgb, boxes), (height, width), seg.threshold,
-                                seg.min_coverage)
-        return dilate_mask(mask, self.config.dilation_for(width, height))
+        return segmented_mask(self.segmenter, image_rgb, boxes, self.config)
 
     def close(self) -> None:
         self.keypoints.close()
