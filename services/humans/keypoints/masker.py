@@ -22,8 +22,10 @@ class PeopleMasker:
 
     def __init__(self, config: MaskerConfig, keypoints: KeypointsConfig) -> None:
         self.config = config
-        self.keypoints = KeypointDetector(keypoints.model_copy(update={"source": "detect"}))
         self.segmenter = PersonSegmenter(config.segmentation)
+        # one segmentation model for the front end's person-mask check and the mask, where their settings agree
+        shared = self.segmenter if keypoints.segmentation == config.segmentation else None
+        self.keypoints = KeypointDetector(keypoints, segmenter=shared)
 
     def mask(self, image_rgb: np.ndarray) -> np.ndarray:
         frame, detector_boxes = self.keypoints.detect_alone(image_rgb, "frame to mask")
