@@ -197,10 +197,6 @@ def keypoint_similarity(a: PersonKeypoints, b: PersonKeypoints, kappa: float = 0
     return float(np.exp(-d2 / (2 * (kappa * size) ** 2)).mean())
 
 
-def _centre(p: PersonKeypoints) -> np.ndarray:
-    return np.array([0.5 * (p.box.x0 + p.box.x1), 0.5 * (p.box.y0 + p.box.y1)])
-
-
 def _shifted(p: PersonKeypoints, d: np.ndarray) -> PersonKeypoints:
     """The detection moved by `d` pixels, box and keypoints (where a moving track is expected next)."""
     b = p.box
@@ -236,7 +232,7 @@ def track_shot(frames: Sequence[Sequence[PersonKeypoints]], config: TrackerConfi
                 next_id += 1
             elif frame_ids[a] in last:
                 seen, q = last[frame_ids[a]]
-                vel[frame_ids[a]] = (_centre(p) - _centre(q)) / (f - seen)
+                vel[frame_ids[a]] = (p.box.centre - q.box.centre) / (f - seen)
             last[frame_ids[a]] = (f, p)
         ids.append(frame_ids)
     return ids

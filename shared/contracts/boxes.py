@@ -42,6 +42,10 @@ class Box(BaseModel):
     def diagonal(self) -> float:
         return math.hypot(self.width, self.height)
 
+    @property
+    def centre(self) -> np.ndarray:
+        return np.array([0.5 * (self.x0 + self.x1), 0.5 * (self.y0 + self.y1)])
+
     def as_array(self) -> np.ndarray:
         return np.array([self.x0, self.y0, self.x1, self.y1])
 

@@ -119,5 +119,4 @@ def extent_problem(xy: np.ndarray, conf: np.ndarray, box: Box, min_share: float)
 
 
 def _box_distance(point: np.ndarray, box: Box) -> float:
-    c = np.array([0.5 * (box.x0 + box.x1), 0.5 * (box.y0 + box.y1)])
-    return float(np.linalg.norm(point - c) / max(box.width, box.height, 1.0))
+    return float(np.linalg.norm(point - box.centre) / max(box.width, box.height, 1.0))
