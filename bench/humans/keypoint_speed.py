@@ -109,8 +109,8 @@ class Row:
         return {"frames": len(self.wall), "people": int(sum(self.people)),
                 "wall_s_per_frame": float(np.mean(self.wall)), "wall_s_median": float(np.median(self.wall)),
                 "cpu_s_per_frame": float(np.mean(self.cpu)),
-                "parts_wall_s_per_frame": {**{p: getattr(t, p, float("nan")) / n for p in PARTS},
-                                           "crops_s": (t.pose_s - getattr(t, "peel_s", 0.0) - getattr(t, "mask_check_s", 0.0)) / n,
+                "parts_wall_s_per_frame": {**{p: getattr(t, p) / n for p in PARTS},
+                                           "crops_s": (t.pose_s - t.peel_s - t.mask_check_s) / n,
                                            "face_s": self.faces.seconds / n},
                 "timing": t.model_dump()}
 

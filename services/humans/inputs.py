@@ -19,7 +19,7 @@ from services.humans.config import HumansStageConfig
 from services.humans.fit import support as supports
 from services.humans.fit.structure import StructureTerm
 from services.humans.keypoints.config import KeypointsConfig
-from services.humans.keypoints.gaps import GapFill, fill_track_gaps, refind
+from services.humans.keypoints.gaps import fill_track_gaps, refind
 from services.humans.keypoints.laterality import LateralityTrack
 from services.humans.keypoints.sources import (
     DetectionTiming,
@@ -216,7 +216,7 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
                 boxes[frame.image_name] = found.boxes
                 out[frame.image_name] = faces.check(found.rgb, laterality.fix(found.frame))
         t_detect = time.perf_counter() - t0
-        out, _ = _gaps_filled(conf, out, boxes, frames, detectors[0], faces, outputs, ctx)
+        out = _gaps_filled(conf, out, boxes, frames, detectors[0], faces, outputs, ctx)
         t_gaps = time.perf_counter() - t0 - t_detect
     finally:
         for d in detectors:
@@ -263,7 +263,7 @@ def _stored_rgb(outputs: ObjectStore, name: str, warn: Callable[[str], None]) ->
 def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], boxes: dict[str, list[Box]],
                  frames: Sequence[CameraFrame],
                  detector: FreshOnFailure[KeypointDetector], faces: FaceCheck, outputs: ObjectStore, ctx: StageContext
-                 ) -> tuple[dict[str, KeypointFrame], GapFill]:
+                 ) -> dict[str, KeypointFrame]:
     """The people a frame missed carried in from nearby frames of its shot (`conf.track_gaps`), face-checked."""
     shots: dict[str, list[str]] = {}
     for f in frames:
@@ -288,7 +288,7 @@ def _gaps_filled(conf: KeypointsConfig, found: dict[str, KeypointFrame], boxes: 
     filled, report = fill_track_gaps(list(shots.values()), found, boxes, find, read, conf.track_gaps, check)
     ctx.progress(1.0, f"{report.people} candidate boxes confirmed by the same person in nearby frames of "
                       f"their shot ({report.tries} tries on {report.frames_read} frames)")
-    return filled, report
+    return filled
 
 
 def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: FaceCheck, ctx: StageContext,
@@ -300,16 +300,9 @@ def _face_checked(found: dict[str, KeypointFrame], outputs: ObjectStore, faces: 
     out, missing = {}, 0
     for k, (name, frame) in enumerate(found.items()):
         check(k, name)
-        key = keys.FRAMES_PREFIX + name
-        if not frame.people or not outputs.exists(key):
-            missing += bool(frame.people)
-            out[name] = frame
-            continue
-        try:
-            out[name] = faces.check(decode_rgb(outputs.get_bytes(key), name), frame)
-        except InputError:
-            missing += 1
-            out[name] = frame
+        rgb = _stored_rgb(outputs, name, lambda message: None) if frame.people else None  # counted, not warned each
+        missing += bool(frame.people) and rgb is None
+        out[name] = frame if rgb is None else faces.check(rgb, frame)
     if missing:
         ctx.warn(f"{missing} frame(s) with people are not in the store or do not decode: no face scores there")
     return out

@@ -21,7 +21,7 @@ from services.humans import skeleton
 from services.humans.cameras import Camera, triangulate_dlt
 from services.humans.config import TrackerConfig
 from services.humans.fit.config import OcclusionConfig
-from services.humans.fit.multishot import MultiShotResult, PairFit
+from services.humans.fit.multishot import MultiShotResult
 from shared.contracts.keypoints import PersonKeypoints
 from services.humans.keypoints.io import stack
 
@@ -218,11 +218,11 @@ def track_shot(frames: Sequence[Sequence[PersonKeypoints]], config: TrackerConfi
         frame_ids = [-1] * len(people)
         if live and people:
             sim = np.zeros((len(people), len(live)))
+            expected = {t: _shifted(q, cfg.velocity * vel[t] * (f - seen)) if cfg.velocity > 0 and t in vel else q
+                        for t in live for seen, q in [last[t]]}  # each track's last detection, moved on once
             for a, p in enumerate(people):
                 for b, t in enumerate(live):
-                    seen, q = last[t]
-                    if cfg.velocity > 0 and t in vel:
-                        q = _shifted(q, cfg.velocity * vel[t] * (f - seen))
+                    q = expected[t]
                     sim[a, b] = (1 - cfg.keypoint_weight) * p.box.iou(q.box) + cfg.keypoint_weight * keypoint_similarity(p, q, cfg.oks_kappa)
             for m in match(1.0 - sim, 1.0 - cfg.min_similarity):
                 frame_ids[m.i] = live[m.j]

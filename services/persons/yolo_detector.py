@@ -134,7 +134,7 @@ def is_part_of(box: PersonBox, better: PersonBox, kept: list[PersonBox], config:
         return False
     if any(other is not better and containment(other, better) >= config.contained_threshold for other in kept):
         return False  # `better` holds another person's box: a group's box, not one body's
-    offset = abs(0.5 * (box.x0 + box.x1) - 0.5 * (better.x0 + better.x1))
+    offset = abs(box.centre[0] - better.centre[0])
     return offset <= config.part_max_offset * max(better.x1 - better.x0, 1e-6)
 
 
