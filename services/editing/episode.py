@@ -157,8 +157,8 @@ def _source_people(store: ObjectStore, mask_name: str, shape: tuple[int, int],
     mask = _read_mask(store, mask_name, shape)
     if mask is None:
         return None
-    missed = [b for b in boxes if boxes_mask(shape, [b], margin=0.0)[mask].sum() <
-              missed_below * max(boxes_mask(shape, [b], margin=0.0).sum(), 1)]
+    inside = [boxes_mask(shape, [b], margin=0.0) for b in boxes]
+    missed = [b for b, box in zip(boxes, inside) if box[mask].sum() < missed_below * max(box.sum(), 1)]
     return mask | boxes_mask(shape, missed)
 
 

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from services.editing.layers import people_depths
-from services.editing.removal import SourceView, boxes_mask, remove_person
+from services.editing.removal import SourceView, remove_person
 from services.editing.set_depth import complete_depth, window_rays
 from services.nerf.export import CameraRender
 from shared.contracts.editing import RemovalFill
@@ -114,9 +114,15 @@ def test_other_frames_fill_a_hole_where_the_nerf_has_no_surface():
     assert np.median(np.abs(without.image[hole].astype(float) - background[hole].astype(float))) > 3 * np.median(err)
 
 
-def test_a_person_the_source_mask_missed_is_kept_out_by_its_detection_box():
+def test_a_person_the_source_mask_missed_is_kept_out_by_its_detection_box(tmp_path):
     """The source frame shows another person (green) right where the hole's wall is, and its person mask missed
     them; that person's detection box keeps their pixels out of the fill."""
+    import cv2
+
+    from services.editing.episode import _source_people
+    from shared.contracts import artifacts as keys
+    from shared.store.local import LocalStore
+
     background, source_cam, remove = _aside_scene()
     source = _wall_image(source_cam)
     seen_through = remove(RemovalFill())
@@ -132,7 +138,10 @@ def test_a_person_the_source_mask_missed_is_kept_out_by_its_detection_box():
     green = lambda rgb: (np.abs(rgb.astype(int) - (0, 255, 0)).max(-1) < 40).mean()  # the person's colour
     assert green(background[hole]) == 0.0
     assert green(unmasked.image[hole]) > 0.05  # the mask alone lets them in
-    boxed = remove(RemovalFill(), source_image=source, source_people=boxes_mask((H, W), [box]))
+    store = LocalStore(tmp_path)  # the source's stored mask is empty: it missed the person
+    store.put_bytes(keys.MASKS_PREFIX + "s.png", cv2.imencode(".png", np.zeros((H, W), np.uint8))[1].tobytes())
+    people = _source_people(store, "s.png", (H, W), [box], missed_below=0.2)
+    boxed = remove(RemovalFill(), source_image=source, source_people=people)
     assert green(boxed.image[hole]) == 0.0
 
 
