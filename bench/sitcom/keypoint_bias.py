@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bench.common import write_result
-from evaluation.episode.score import _expected, match_people
+from evaluation.episode.score import truth_matches
 from services.humans import skeleton
 from shared.contracts import artifacts as keys
 from shared.contracts.keypoints import KeypointsFile
@@ -47,13 +47,14 @@ def collect(truth: SyntheticTruth, keypoints: KeypointsFile) -> dict[str, dict[s
     found = {f.image: f.people for f in keypoints.frames}
     rows: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     for frame in truth.frames:
-        people, dets = _expected(frame), found.get(frame.image_name, [])
-        matched = match_people([np.c_[np.asarray(d.joints), np.asarray(d.confidence)] for d in dets], people)
-        for d, t in matched.items():
-            off = torso_offsets(np.asarray(dets[d].joints, float), np.asarray(people[t].joints_px, float))
+        dets = found.get(frame.image_name, [])
+        matched = truth_matches(truth, frame.image_name,
+                                [np.c_[np.asarray(d.joints), np.asarray(d.confidence)] for d in dets])
+        for d, person in matched.items():
+            off = torso_offsets(np.asarray(dets[d].joints, float), np.asarray(person.joints_px, float))
             if off is not None:
-                rows.setdefault(people[t].action, []).append(
-                    (off, np.asarray(people[t].joint_visible, bool), np.asarray(dets[d].confidence, float)))
+                rows.setdefault(person.action, []).append(
+                    (off, np.asarray(person.joint_visible, bool), np.asarray(dets[d].confidence, float)))
     return {a: {"offset": np.array([r[0] for r in v]), "visible": np.array([r[1] for r in v]),
                 "confidence": np.array([r[2] for r in v])} for a, v in rows.items()}
 

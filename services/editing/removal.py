@@ -26,7 +26,7 @@ from services.editing.layers import (
     shrink_mask,
 )
 from services.editing.meshes import Mesh
-from services.editing.set_depth import complete_depth
+from services.editing.set_depth import complete_depth, window_rays
 from services.humans.skeleton import BONES, TORSO
 from services.persons.masker import dilate_mask
 from shared.contracts.editing import RemovalFill
@@ -208,11 +208,8 @@ def viewpoint_order(camera: PinholeCamera, point: np.ndarray, cameras: list[Pinh
 
 def _window_points(camera: PinholeCamera, window: Window, depth: np.ndarray) -> np.ndarray:
     """[h, w, 3] world points of the window's pixel centres at z-depth `depth` (no surface: the median depth)."""
-    x0, y0, x1, y1 = window
-    v, u = np.mgrid[y0:y1, x0:x1] + 0.5
     z = np.where(depth > 0, depth, np.median(depth[depth > 0]))
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(camera.K).T
-    return camera.centre + (rays * z[..., None]) @ camera.camtoworld[:3, :3].T
+    return camera.centre + window_rays(camera, window) * z[..., None]
 
 
 def _sample(image: np.ndarray, uv: np.ndarray, interpolation: int) -> np.ndarray:
