@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bench.common import write_result
-from evaluation.episode.score import _expected, match_people, score_cameras
+from evaluation.episode.score import _expected, score_cameras, truth_matches
 from services.humans import inputs
 from services.humans.cameras import Camera
 from services.humans.config import HUMANS_PRESETS, HumansStageConfig
@@ -129,10 +129,10 @@ def main() -> None:
         fa, fb = truth.frame(change.frame_a), truth.frame(change.frame_b)
         pa, pb = _expected(fa), _expected(fb)
         found = {}
-        for name, people in ((fa.image_name, pa), (fb.image_name, pb)):
+        for name in (fa.image_name, fb.image_name):
             dets = keypoints.get(name, [])
-            m = match_people([np.c_[np.asarray(d.joints), np.asarray(d.confidence)] for d in dets], people)
-            found[name] = {people[t].actor_id: dets[d] for d, t in m.items()}
+            m = truth_matches(truth, name, [np.c_[np.asarray(d.joints), np.asarray(d.confidence)] for d in dets])
+            found[name] = {person.actor_id: dets[d] for d, person in m.items()}
         for a in pa:
             b = next((p for p in pb if p.actor_id == a.actor_id), None)
             if b is None:
