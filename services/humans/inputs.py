@@ -194,8 +194,8 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
             idle.put(detector)
 
     def submitted() -> Iterator[int]:
-        for k, frame in enumerate(frames):
-            check(k, frame.image_name)
+        for k in range(n):
+            raise_if_cancelled(ctx)  # progress is told as frames are consumed: the workers run ahead
             yield k
 
     laterality = LateralityTrack(conf.laterality)  # in frame order, after the frames are detected on their own
@@ -205,6 +205,7 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
         with contextlib.closing(in_order(detect, submitted(), workers)) as detected:
             for k, found in enumerate(detected):
                 frame = frames[k]
+                ctx.progress(k / max(n, 1), f"keypoints of {frame.image_name}")
                 for message in found.warnings:
                     ctx.warn(message)
                 if k and frame.shot != frames[k - 1].shot:

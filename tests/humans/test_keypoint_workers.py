@@ -92,6 +92,30 @@ def test_frames_detected_at_once_give_the_keypoints_of_one_frame_at_a_time(tmp_p
     assert first.xy()[left, 0] > first.xy()[right, 0]
 
 
+class DetectedContext(SilentContext):
+    """Records, with each progress report, the frames the detector has been given so far."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.given: list[set[int]] = []
+
+    def progress(self, fraction: float, message: str) -> None:
+        super().progress(fraction, message)
+        self.given.append(set(SeenDetector.calls))
+
+
+def test_a_frames_progress_is_told_once_it_is_detected_not_when_it_is_handed_to_a_worker(tmp_path, monkeypatch):
+    monkeypatch.setattr(inputs, "KeypointDetector", SeenDetector)
+    monkeypatch.setattr(SeenDetector, "calls", [])
+    store, frames = _store(tmp_path, [9])
+    ctx = DetectedContext()
+    _keypoints(store, frames, 3, ctx)
+    told = [(m, given) for (_, m), given in zip(ctx.events, ctx.given) if m.startswith("keypoints of")]
+    assert [m for m, _ in told] == [f"keypoints of {f.image_name}" for f in frames]
+    for k, (_, given) in enumerate(told):
+        assert k in given, f"frame {k} reported before its detection began"
+
+
 def test_a_frame_failing_in_a_worker_gives_the_warnings_and_errors_of_one_frame_at_a_time(tmp_path, monkeypatch):
     from tests.persons.test_model_recovery import FlakyModel
 
