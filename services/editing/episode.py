@@ -4,6 +4,7 @@ renderer and the body model come from the caller (each caches them its own way).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,6 +42,8 @@ from shared.errors import (
 )
 from shared.store.base import ObjectNotFound, ObjectStore
 from shared.synthetic.render import PinholeCamera
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -164,10 +167,16 @@ def _source_people(store: ObjectStore, mask_name: str, shape: tuple[int, int],
 
 def set_points(store: ObjectStore) -> np.ndarray | None:
     """The SfM points (world) where the sfm stage made them and they read; None otherwise (the hole's depth then
-    comes from the NeRF's surface around it alone)."""
+    comes from the NeRF's surface around it alone; a file that does not read is logged)."""
     try:
-        return ply_vertices(store.get_bytes(keys.SPARSE_POINTS))[0]
-    except (ObjectNotFound, ValueError, KeyError, StopIteration):
+        data = store.get_bytes(keys.SPARSE_POINTS)
+    except ObjectNotFound:
+        return None
+    try:
+        return ply_vertices(data)[0]
+    except (ValueError, KeyError, StopIteration) as exc:
+        log.warning("the SfM points %s do not read (%s): the removal's depth comes from the NeRF alone",
+                    keys.SPARSE_POINTS, exc)
         return None
 
 

@@ -163,3 +163,20 @@ def test_only_the_boxes_of_people_the_source_mask_missed_are_kept_out(tmp_path):
     assert people[35:85, 103:127].all()  # the missed person's box
     assert not people[20:60, 12:18].any()  # beside the found person, inside its box: the mask says free
     assert (people[20:60, 20:40]).all()
+
+
+def test_the_set_points_are_none_when_absent_and_a_file_that_does_not_read_is_logged(tmp_path, caplog):
+    from services.editing.episode import set_points
+    from services.sfm.ply import point_ply_bytes
+    from shared.contracts import artifacts as keys
+    from shared.store.local import LocalStore
+
+    store = LocalStore(tmp_path / "store")
+    assert set_points(store) is None and not caplog.records  # no SfM points: nothing to say
+    store.put_bytes(keys.SPARSE_POINTS, b"ply\nformat ascii 1.0\nelement vertex 3\n")  # cut before end_header
+    with caplog.at_level("WARNING"):
+        assert set_points(store) is None
+    assert "do not read" in caplog.text
+    points = _set_points(5)
+    store.put_bytes(keys.SPARSE_POINTS, point_ply_bytes(points))
+    np.testing.assert_allclose(set_points(store), points, atol=1e-5)
