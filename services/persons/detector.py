@@ -13,7 +13,7 @@ import platformdirs
 from pydantic import Field
 
 from services.persons.ssd_text_graph import SsdGraphSpec, cached_ssd_text_graph
-from shared.contracts.boxes import ScoredBox
+from shared.contracts.boxes import Box, ScoredBox
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.stage_contract import StrictModel
 
@@ -158,7 +158,7 @@ def _cut_by_inner_edge(box: PersonBox, window: tuple[int, int, int, int], width:
     )
 
 
-def containment(inner: PersonBox, outer: PersonBox) -> float:
+def containment(inner: Box, outer: Box) -> float:
     """Fraction of `inner`'s area lying inside `outer`."""
     w = min(inner.x1, outer.x1) - max(inner.x0, outer.x0)
     h = min(inner.y1, outer.y1) - max(inner.y0, outer.y0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from services.humans import skeleton
@@ -10,6 +12,7 @@ from services.humans.keypoints.crops import (
     masked_crop,
     ownership_problem,
     square_window,
+    tile_grid,
 )
 from services.humans.keypoints.laterality import (
     PARTS,
@@ -233,6 +236,45 @@ def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
     assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], right["nose"], atol=1.0)
     t = detector.timing
     assert (t.peel_runs, t.peel_crops, t.peel_people) == (2, 1, 1)
+
+
+def test_blazepose_tiles_find_a_small_person_no_box_covers_but_not_a_figure_small_in_its_tile():
+    """A detector box on the large person (left); the small one (right) has none, and the whole-frame BlazePose run
+    sees the large one only. A tile holding the small person finds it (confirmed on its own crop); a figure under
+    `min_extent_share` of the tile is refused. Off (the default): the small person is not found."""
+    from tests.humans.fake_pose import landmarks, position_frame, shown, standing
+
+    def detect(small_height: float, **settings):
+        large, small = standing(40, 10, 140), standing(200, 70, small_height)
+
+        def answer(crop, x0, y0):  # one person: the large one where its hip is shown, else the small one
+            for body in (large, small):
+                if shown(crop, x0, y0, body["left_hip"]) and shown(crop, x0, y0, body["nose"]):
+                    return landmarks(body)
+            return None
+
+        detector, _ = _keypoint_detector(_Boxes(Box(x0=15, y0=5, x1=65, y1=152)), answer, peel_passes=0, **settings)
+        return detector.detect(position_frame(240, 160), "small"), detector.timing, small
+
+    frame, timing, small = detect(60, blazepose_tiles=0.67)
+    assert len(frame.people) == 2 and timing.tile_people == 1 and timing.tile_runs == len(
+        tile_grid(240, 160, round(0.67 * 160), 0.5))
+    found = max(frame.people, key=lambda p: p.xy()[0, 0])
+    assert found.index == 1  # after the one detector box
+    assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], small["nose"], atol=1.0)
+    assert len(detect(20, blazepose_tiles=0.67)[0].people) == 1  # 20 px in a 107 px tile: a figure in a texture
+    assert len(detect(60)[0].people) == 1
+
+
+def test_tile_grid_covers_the_image_with_overlapping_squares():
+    tiles = tile_grid(640, 360, 240, 0.5)
+    assert {(x1 - x0, y1 - y0) for x0, y0, x1, y1 in tiles} == {(240, 240)}
+    assert (min(t[0] for t in tiles), max(t[2] for t in tiles), min(t[1] for t in tiles), max(t[3] for t in tiles)) == (
+        0, 640, 0, 360)
+    xs = sorted({t[0] for t in tiles})
+    assert all(b - a <= 120 for a, b in itertools.pairwise(xs))  # neighbours overlap by half a side at least
+    # A side larger than the image: its shorter side.
+    assert tile_grid(100, 80, 240, 0.5) == [(0, 0, 80, 80), (20, 0, 100, 80)]
 
 
 def test_a_low_score_box_is_kept_only_when_blazepose_is_confident_in_it():

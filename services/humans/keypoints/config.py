@@ -107,6 +107,15 @@ class KeypointsConfig(StrictModel):
     # (unusual poses); its landmarks' box is added when no detector box covers it.
     blazepose_boxes: bool = True
     box_overlap_iou: float = Field(0.3, ge=0.0, le=1.0)  # a BlazePose box overlapping a detector box this much is the same person
+    # Third source: BlazePose (its own person detector, then the landmarks) on a grid of square tiles, of this share
+    # of the frame's shorter side, overlapping by `blazepose_tile_overlap`, after the boxes' people are found: a
+    # person small in the frame is larger in a tile, and each tile may show another person. A tile's person is kept
+    # where confident (`candidate_min_score`), spanning `blazepose.min_extent_share` of the tile, not on a person
+    # found before (`box_overlap_iou`, or half inside one's box: part of that body) and found again on its own crop
+    # (`peel_min_similarity`). One BlazePose run per tile (10 on a 16:9 frame at 2/3), one more per person kept.
+    # 0: off.
+    blazepose_tiles: float = Field(0.0, ge=0.0, le=1.0)
+    blazepose_tile_overlap: float = Field(0.5, ge=0.0, lt=1.0)
     # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
     # on a crop around them (see bench/humans/keypoints.py for the comparison).
     blazepose_box_keypoints: Literal["whole_frame", "crop"] = "whole_frame"

@@ -35,6 +35,15 @@ def square_window(box: Box, margin: float, w: int, h: int, min_side: float) -> W
     return x0, y0, x1, y1
 
 
+def tile_grid(w: int, h: int, side: int, overlap: float) -> list[Window]:
+    """Square windows of `side` (at most the image's shorter side) covering the image, neighbours overlapping by
+    at least `overlap` of the side."""
+    side = min(side, w, h)
+    step = side * (1 - overlap)
+    starts = [np.linspace(0, n - side, max(1, math.ceil((n - side) / step) + 1)).round().astype(int) for n in (w, h)]
+    return [(int(x), int(y), int(x) + side, int(y) + side) for y in starts[1] for x in starts[0]]
+
+
 def centred_window(box: Box, margin: float, min_side: float) -> Window | None:
     """The square around the box grown by `margin` of its larger side on each side, not clipped to the image (see
     `padded_crop`); None when too small."""

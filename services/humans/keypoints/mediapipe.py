@@ -204,6 +204,16 @@ class BlazePoseEstimator:
             reason = item.reason
         return SkippedDetection(image=image, index=index, reason=reason)
 
+    def estimate_window(self, img: np.ndarray, window: Window, image: str = "", index: int = 0
+                        ) -> PersonKeypoints | None:
+        """The one person BlazePose finds in the window (inside the image), with no ownership check; None where none
+        is found or too few joints are seen inside the window."""
+        found = self._run(img, window, Box.of(window), [])
+        if found is None:
+            return None
+        item = self._person(found[0], found[1], window, Box.of(window), image, index)
+        return item if isinstance(item, PersonKeypoints) else None
+
     def _reach(self, box: Box) -> Box:
         """Where the joints of a body the box holds part of may lie: `own_box_margin` sideways, `regrown_box_margin`
         of the box's larger side above and below."""

@@ -18,11 +18,11 @@ import numpy as np
 from pydantic import BaseModel
 
 from services.humans.keypoints.config import KeypointsConfig
-from services.humans.keypoints.crops import NEUTRAL_GREY
+from services.humans.keypoints.crops import NEUTRAL_GREY, extent_problem, tile_grid
 from services.humans.keypoints.io import parse_coco, parse_openpose, rescaled
 from services.humans.keypoints.laterality import LateralityTrack
 from services.humans.reid import keypoint_similarity
-from services.persons.detector import PersonBox
+from services.persons.detector import PersonBox, containment
 from services.persons.segmentation import BoxSegment, PersonSegmenter
 from shared.contracts.boxes import Box, ScoredBox
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDetection
@@ -133,6 +133,9 @@ def precomputed_keypoints(
     return out
 
 
+PART_OF_BODY = 0.5  # a tile person's box lying this much inside a found person's is part of that body
+
+
 class DetectionTiming(BaseModel):
     frames: int = 0
     boxes_s: float = 0.0
@@ -143,6 +146,9 @@ class DetectionTiming(BaseModel):
     peel_crops: int = 0  # people a peel pass found, checked again on their own crop (estimate_person)
     peel_people: int = 0  # people the peel passes added
     peel_s: float = 0.0  # of pose_s: the peel passes
+    tile_runs: int = 0  # BlazePose runs on the tiles of KeypointsConfig.blazepose_tiles
+    tile_people: int = 0  # people those tiles added
+    tile_s: float = 0.0  # of pose_s: the tiles
     mask_check_s: float = 0.0  # of pose_s: the person-mask check (min_mask_share)
 
     @property
@@ -238,9 +244,9 @@ class KeypointDetector:
         return FrameBoxes(boxes=boxes, n_detector=n_detector, n_confident=len(confident), added=added, whole=whole)
 
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
-        """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first,
-        then the BlazePose box: see `timing`). Every box that yields no kept person has a reason in
-        `skipped`; left/right swaps are fixed (or the detection skipped) as `conf.laterality` says."""
+        """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first, then the
+        BlazePose box, then the tiles' and the peel passes' people: see `timing`). Every box that yields no kept
+        person has a reason in `skipped`; left/right swaps are fixed (or the detection skipped) as `conf.laterality` says."""
         return self.detect_boxed(rgb, image_name)[0]
 
     def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list[Box]]:
@@ -266,11 +272,14 @@ class KeypointDetector:
         frame = _confirm_candidates(frame, found.n_confident, n_detector, self.conf.candidate_min_score)
         frame = dedupe(frame)
         t2 = time.perf_counter()
-        frame = self._peel(rgb, frame, len(boxes), found.whole)
+        frame, tiled = self._tile_people(rgb, frame, len(boxes))
         t3 = time.perf_counter()
+        frame = self._peel(rgb, frame, len(boxes) + tiled, found.whole)
+        t4 = time.perf_counter()
         frame = self.on_person_masks(rgb, frame)
-        self.timing.peel_s += t3 - t2
-        self.timing.mask_check_s += time.perf_counter() - t3
+        self.timing.tile_s += t3 - t2
+        self.timing.peel_s += t4 - t3
+        self.timing.mask_check_s += time.perf_counter() - t4
         self.timing.frames += 1
         self.timing.boxes_s += t1 - t0
         self.timing.pose_s += time.perf_counter() - t1
@@ -293,6 +302,37 @@ class KeypointDetector:
                                                 reason=f"only {100 * share:.0f}% of the keypoints on a person mask"))
         skipped.sort(key=lambda s: s.index)
         return frame.model_copy(update={"people": kept, "skipped": skipped})
+
+    def _tile_people(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int) -> tuple[KeypointFrame, int]:
+        """People on BlazePose's tiles (`conf.blazepose_tiles`), and how many were added: a tile's person is kept when
+        confident, spanning `blazepose.min_extent_share` of the tile (not a small figure in a texture), its box not on
+        a person found so far (overlapping one by `box_overlap_iou` or lying half inside one: part of that body), and
+        found again on its own crop; indices from `first_index`."""
+        if self.conf.blazepose_tiles <= 0:
+            return frame, 0
+        h, w = rgb.shape[:2]
+        people = list(frame.people)
+        taken = [_joint_box(p, self.conf, w, h) for p in people]
+        side = round(self.conf.blazepose_tiles * min(h, w))
+        for window in tile_grid(w, h, side, self.conf.blazepose_tile_overlap):
+            found = self.pose.estimate_window(rgb, window, image=frame.image)
+            self.timing.tile_runs += 1
+            if (found is None or found.score < self.conf.candidate_min_score
+                    or extent_problem(found.xy(), found.conf(), Box.of(window), self.conf.blazepose.min_extent_share)):
+                continue
+            box = _joint_box(found, self.conf, w, h)
+            if box.area <= 0 or any(box.iou(t) >= self.conf.box_overlap_iou or containment(box, t) >= PART_OF_BODY
+                                    for t in taken):
+                continue
+            index = first_index + len(people) - len(frame.people)
+            again = self.pose.estimate_person(rgb, box, taken, image=frame.image, index=index)
+            if (not isinstance(again, PersonKeypoints) or again.score < self.conf.candidate_min_score
+                    or keypoint_similarity(again, found) < self.conf.peel_min_similarity):
+                continue
+            people.append(again)
+            taken.append(_joint_box(again, self.conf, w, h))
+            self.timing.tile_people += 1
+        return frame.model_copy(update={"people": people}), len(people) - len(frame.people)
 
     def _peel(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int,
               whole: list[PersonKeypoints] | None = None) -> KeypointFrame:
