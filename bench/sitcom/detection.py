@@ -45,7 +45,6 @@ ROWS: dict[str, dict] = {
     "defaults": {},
     "no whole-frame or peel passes": {"blazepose_boxes": False, "peel_passes": 0},
     "no track gaps": {"track_gaps": {"enabled": False}},
-    "blazepose tiles": {"blazepose_tiles": 0.67},
     **FRONT_END_ROWS,
 }
 

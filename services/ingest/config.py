@@ -48,7 +48,9 @@ class IngestConfig(StrictModel):
     dilation_fraction: float = Field(0.02, ge=0.0, le=0.5)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
-    keypoints: KeypointsConfig = Field(default_factory=KeypointsConfig)  # the "people" masker's front end
+    # The "people" masker's front end; BlazePose's tiles (humans.keypoints.blazepose_tiles) off: their masks are not
+    # measured, and each tile is one more BlazePose run a frame.
+    keypoints: KeypointsConfig = Field(default_factory=lambda: KeypointsConfig(blazepose_tiles=0.0))
 
     _check_extensions = field_validator("image_extensions", "video_extensions")(_normalise_extensions)
 

@@ -209,7 +209,7 @@ def _keypoint_detector(boxes: _Boxes, answer, **settings):
 def test_a_frame_with_nobody_runs_blazepose_on_the_whole_frame_once():
     from tests.humans.fake_pose import position_frame
 
-    detector, graph = _keypoint_detector(_Boxes(), lambda crop, x0, y0: None)
+    detector, graph = _keypoint_detector(_Boxes(), lambda crop, x0, y0: None, blazepose_tiles=0.0)
     frame = detector.detect(position_frame(200, 120), "empty")
     assert frame.people == []
     # One whole-frame estimate: both crop margins give the whole frame, run once; not repeated by the first peel pass.
@@ -229,7 +229,7 @@ def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
                 return landmarks(body)
         return None
 
-    detector, _ = _keypoint_detector(_Boxes(Box(x0=20, y0=15, x1=82, y1=222)), answer)
+    detector, _ = _keypoint_detector(_Boxes(Box(x0=20, y0=15, x1=82, y1=222)), answer, blazepose_tiles=0.0)
     frame = detector.detect(position_frame(240, 240), "two")
     assert len(frame.people) == 2
     found = max(frame.people, key=lambda p: p.xy()[0, 0])
@@ -241,7 +241,7 @@ def test_peel_passes_find_the_person_no_box_covers_and_are_counted():
 def test_blazepose_tiles_find_a_small_person_no_box_covers_but_not_a_figure_small_in_its_tile():
     """A detector box on the large person (left); the small one (right) has none, and the whole-frame BlazePose run
     sees the large one only. A tile holding the small person finds it (confirmed on its own crop); a figure under
-    `min_extent_share` of the tile is refused. Off (the default): the small person is not found."""
+    `min_extent_share` of the tile is refused. Off: the small person is not found."""
     from tests.humans.fake_pose import landmarks, position_frame, shown, standing
 
     def detect(small_height: float, **settings):
@@ -263,7 +263,7 @@ def test_blazepose_tiles_find_a_small_person_no_box_covers_but_not_a_figure_smal
     assert found.index == 1  # after the one detector box
     assert np.allclose(found.xy()[skeleton.JOINT_INDEX["nose"]], small["nose"], atol=1.0)
     assert len(detect(20, blazepose_tiles=0.67)[0].people) == 1  # 20 px in a 107 px tile: a figure in a texture
-    assert len(detect(60)[0].people) == 1
+    assert len(detect(60, blazepose_tiles=0.0)[0].people) == 1
 
 
 def test_tile_grid_covers_the_image_with_overlapping_squares():

@@ -34,7 +34,7 @@ def _setup(names: list[str], found: set[str], candidates: set[str], unboxed: fro
             score = 0.9 if name in found else 0.3 if name in candidates else None
             return [] if score is None else [ScoredBox(**BODY_BOX.model_dump(), score=score)]
 
-    conf = KeypointsConfig(min_mask_share=0.0, blazepose_boxes=False, peel_passes=0,
+    conf = KeypointsConfig(min_mask_share=0.0, blazepose_boxes=False, peel_passes=0, blazepose_tiles=0.0,
                            track_gaps=TrackGapConfig(**gap_settings))
     kd = KeypointDetector(conf, detector=Boxes(), pose=BlazePoseEstimator(conf.blazepose, graph=FakePoseGraph(answer)))
     image = position_frame(160, 240)

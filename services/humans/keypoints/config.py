@@ -114,7 +114,7 @@ class KeypointsConfig(StrictModel):
     # found before (`box_overlap_iou`, or half inside one's box: part of that body) and found again on its own crop
     # (`peel_min_similarity`). One BlazePose run per tile (10 on a 16:9 frame at 2/3), one more per person kept.
     # 0: off.
-    blazepose_tiles: float = Field(0.0, ge=0.0, le=1.0)
+    blazepose_tiles: float = Field(0.67, ge=0.0, le=1.0)
     blazepose_tile_overlap: float = Field(0.5, ge=0.0, lt=1.0)
     # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
     # on a crop around them (see bench/humans/keypoints.py for the comparison).
