@@ -246,7 +246,8 @@ class KeypointDetector:
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first, then the
         BlazePose box, then the tiles' and the peel passes' people: see `timing`). Every box that yields no kept
-        person has a reason in `skipped`; left/right swaps are fixed (or the detection skipped) as `conf.laterality` says."""
+        person has a reason in `skipped`; left/right swaps are fixed (or the detection skipped) as
+        `conf.laterality` says."""
         return self.detect_boxed(rgb, image_name)[0]
 
     def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list[Box]]:
