@@ -108,11 +108,31 @@ class LossConfig(StrictModel):
     beta_log_offset: float = 3.0  # NeRF-W (nerf_pl) adds 3 so the log β term stays positive: no effect on grads
     coarse_weight: float = Field(1.0, ge=0.0)  # the baseline's coarse render, plain MSE
     distortion_weight: float = Field(0.0, ge=0.0)  # mip-NeRF 360 distortion: turns early fog into surfaces
+    # Sparse depth rays (DS-NeRF style; TrainerConfig.sparse_depth): a camera that saw an SfM point sees it through
+    # free space. free_space: the static weight in front of the point's depth band; surface: the light that passes
+    # the band (the ray should end there). Both 0: no depth rays.
+    depth_free_space_weight: float = Field(0.0, ge=0.0)
+    depth_surface_weight: float = Field(0.0, ge=0.0)
+
+    @property
+    def uses_sparse_depth(self) -> bool:
+        return self.depth_free_space_weight > 0 or self.depth_surface_weight > 0
+
+
+class SparseDepthConfig(StrictModel):
+    """Which SfM observations become depth rays (from a training camera's centre straight through the point)."""
+
+    rays_per_step: int = Field(128, ge=1)
+    band: float = Field(0.05, gt=0.0, lt=1.0)  # half-width of the point's depth band, a share of its depth
+    min_band_steps: float = Field(2.0, ge=0.5)  # and at least this many marching steps
+    min_track_length: int = Field(3, ge=2)  # points seen by fewer images are too loosely triangulated
+    max_error_px: float = Field(2.0, gt=0.0)  # points of larger mean reprojection error are dropped
 
 
 class TrainerConfig(StrictModel):
     model: ModelConfig = Field(default_factory=HashModelConfig)  # a factory: no object default in the JSON schema, which client generators refuse
     loss: LossConfig = LossConfig()
+    sparse_depth: SparseDepthConfig = SparseDepthConfig()  # used when loss.uses_sparse_depth
     # The budget is work, not time: `max_steps` (or an earlier plateau) is the target and the learning-rate schedule
     # runs over it, so a busy machine takes longer for the same set; `time_budget_s` only caps the training time
     # and, when it cuts training short, the stage warns with the steps reached and the PSNR measured.
@@ -151,6 +171,12 @@ class TrainerConfig(StrictModel):
         if isinstance(model, dict) and "kind" not in model:
             data = {**data, "model": {**model, "kind": "nerfw-hash"}}
         return data
+
+    @model_validator(mode="after")
+    def _depth_needs_hash_model(self) -> "TrainerConfig":
+        if self.loss.uses_sparse_depth and not isinstance(self.model, HashModelConfig):
+            raise ValueError("the sparse depth loss (loss.depth_*_weight) needs the nerfw-hash model")
+        return self
 
 
 class DataConfig(StrictModel):

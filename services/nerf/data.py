@@ -10,10 +10,12 @@ import cv2
 import numpy as np
 import torch
 
-from services.nerf.config import DataConfig
+from services.nerf.config import DataConfig, SparseDepthConfig
+from services.sfm.colmap_text import SparseTracks
 from shared.contracts.cameras import CamerasFile
 from shared.contracts.scene import SceneBox
 from shared.errors import InputError, MissingArtifact
+from shared.geometry.conventions import project
 from shared.geometry.distortion import undistort_view
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
@@ -46,6 +48,29 @@ class RayBundle:
             self.origins.to(device), self.dirs.to(device), self.image_idx.to(device),
             None if self.rgb is None else self.rgb.to(device),
         )
+
+
+@dataclass
+class DepthRays:
+    """Rays from a training camera's centre straight through an SfM point it saw (model space, unit directions),
+    and the point's distance along the ray (model units)."""
+
+    origins: torch.Tensor  # [D, 3]
+    dirs: torch.Tensor  # [D, 3]
+    depth: torch.Tensor  # [D]
+
+    def __len__(self) -> int:
+        return int(self.depth.shape[0])
+
+    def select(self, idx: torch.Tensor) -> "DepthRays":
+        return DepthRays(self.origins[idx], self.dirs[idx], self.depth[idx])
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> "DepthRays":
+        pick = torch.randint(len(self), (batch_size,), generator=generator).to(self.depth.device)
+        return self.select(pick)
+
+    def to(self, device: torch.device | str) -> "DepthRays":
+        return DepthRays(self.origins.to(device), self.dirs.to(device), self.depth.to(device))
 
 
 def downscale_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
@@ -169,6 +194,39 @@ class RayDataset:
         m = torch.zeros(h * w, dtype=torch.bool, device=self.device)
         m[sel] = True
         return m.view(h, w)
+
+
+def sparse_depth_rays(dataset: RayDataset, tracks: SparseTracks, config: SparseDepthConfig | None = None) -> DepthRays:
+    """One depth ray per observation of a well-triangulated SfM point by a training image, where the point lies in
+    the scene box, in front of the camera, inside the image and off the person mask (a point on an actor is no
+    surface of the set)."""
+    cfg = config or SparseDepthConfig()
+    good = (tracks.track_lengths() >= cfg.min_track_length) & (tracks.errors <= cfg.max_error_px)
+    lo, hi = dataset.scene_box.model_aabb()
+    model_points = dataset.scene_box.world_to_model(tracks.points)
+    good &= np.all((model_points > lo) & (model_points < hi), axis=1)
+    row_of = {n: i for i, n in enumerate(tracks.image_names)}
+    origins, dirs, depth = [], [], []
+    for i, name in enumerate(dataset.names):
+        row = row_of.get(name)
+        if row is None:
+            continue
+        pts = tracks.points[tracks.obs_point[(tracks.obs_image == row) & good[tracks.obs_point]]]
+        c2w = dataset.c2w[i].cpu().numpy().astype(np.float64)
+        uv, z = project(dataset.K[i].cpu().numpy(), c2w, pts)
+        h, w = dataset.sizes[i]
+        with np.errstate(invalid="ignore"):
+            ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        pts, uv = pts[ok], uv[ok].astype(np.int64)
+        pts = pts[dataset.valid_mask(i).cpu().numpy()[uv[:, 1], uv[:, 0]]]
+        offset = pts - c2w[:3, 3]
+        dist = np.linalg.norm(offset, axis=1)
+        origins.append(np.repeat(dataset.scene_box.world_to_model(c2w[:3, 3])[None], len(pts), axis=0))
+        dirs.append(offset / dist[:, None])
+        depth.append(dist / dataset.scene_box.scale)
+    if not depth:
+        return DepthRays(torch.zeros(0, 3), torch.zeros(0, 3), torch.zeros(0))
+    return DepthRays(*(torch.as_tensor(np.concatenate(a), dtype=torch.float32) for a in (origins, dirs, depth)))
 
 
 def _as_rgb8(im: np.ndarray) -> np.ndarray:

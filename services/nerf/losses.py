@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from services.nerf.config import LossConfig
-from services.nerf.renderer import RenderOutput, distortion_loss
+from services.nerf.renderer import RenderOutput, SampleWeights, distortion_loss, sum_per_ray
 
 
 @dataclass
@@ -44,6 +44,17 @@ def nerfw_loss(out: RenderOutput, target: torch.Tensor, config: LossConfig | Non
     with torch.no_grad():
         mse_static = float((out.rgb_static - target).square().mean().item())
     return LossTerms(total, color, beta_term, transient_term, coarse_term, dist_term, mse_static)
+
+
+def sparse_depth_loss(s: SampleWeights, depth: torch.Tensor, band: torch.Tensor, config: LossConfig) -> torch.Tensor:
+    """Depth rays through SfM points (DS-NeRF's idea, with a band instead of its Gaussian): the static weight in
+    front of depth - band (free space) and the light left past depth + band (the ray should end at the point),
+    each a mean over the rays. `s` holds each ray's samples up to depth + band (`NerfModel.depth_weights`)."""
+    r = s.ray_indices
+    front = sum_per_ray(s.weights * (s.t_mid < depth[r] - band[r]), r, s.num_rays)
+    reached = sum_per_ray(s.weights * (s.t_mid <= depth[r] + band[r]), r, s.num_rays)
+    return (config.depth_free_space_weight * front.mean()
+            + config.depth_surface_weight * (1.0 - reached).clamp_min(0.0).mean())
 
 
 def mse_to_psnr(mse: float) -> float:

@@ -9,11 +9,11 @@ import torch
 from torch import nn
 
 from services.nerf.config import HashModelConfig
-from services.nerf.data import RayBundle
+from services.nerf.data import DepthRays, RayBundle
 from services.nerf.fields import NerfWField
 from services.nerf.occupancy import OccupancyGrid, PackedSamples, march_rays, march_segment
-from services.nerf.renderer import (RenderOutput, StaticSamples, background_color, composite, composite_static,
-                                    exclusive_cumsum_per_ray, sum_per_ray, transmittance)
+from services.nerf.renderer import (RenderOutput, SampleWeights, StaticSamples, background_color, composite,
+                                    composite_static, exclusive_cumsum_per_ray, sum_per_ray, transmittance)
 from services.nerf.scene_box import ray_aabb
 from shared.contracts.scene import SceneBox
 
@@ -53,6 +53,12 @@ class NerfModel(nn.Module):
         raise NotImplementedError
 
     def param_groups(self, lr: float) -> list[dict]:
+        raise NotImplementedError
+
+    def depth_weights(self, rays: DepthRays, band: torch.Tensor, generator: torch.Generator | None = None
+                      ) -> SampleWeights:
+        """Static weights T·α (with gradient) of depth rays up to the far end of each point's band
+        [depth - band, depth + band]; every sample in the band is kept, empty cells or not."""
         raise NotImplementedError
 
     def static_density(self, x_model: torch.Tensor) -> torch.Tensor:
@@ -203,6 +209,17 @@ class NerfWHashModel(NerfModel):
             trans_static=trans_static,
             trans_full=trans_full,
         )
+
+    def depth_weights(self, rays: DepthRays, band: torch.Tensor, generator: torch.Generator | None = None
+                      ) -> SampleWeights:
+        lo, hi = self.box_tensors(rays.origins.device)
+        near, far, _ = ray_aabb(rays.origins, rays.dirs, lo, hi, self.config.near_min)
+        far = torch.minimum(far, rays.depth + band)
+        s = march_rays(rays.origins, rays.dirs, near, far, self.step_size, self.grid, True, generator,
+                       keep_from=rays.depth - band)
+        sd = self.field.static.density(s.positions)[0] * s.deltas
+        weights = transmittance(sd, s.ray_indices, len(rays)) * (1.0 - torch.exp(-sd))
+        return SampleWeights(weights, s.t_mid, s.deltas, s.ray_indices, len(rays))
 
     def _prepass_due(self) -> bool:
         mode = self.config.density_prepass

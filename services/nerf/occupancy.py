@@ -115,8 +115,10 @@ def march_rays(
     perturb: bool = False,
     generator: torch.Generator | None = None,
     max_candidates: int = 1 << 22,
+    keep_from: torch.Tensor | None = None,
 ) -> PackedSamples:
-    """Fixed-step marching in model space; only samples inside occupied cells are kept."""
+    """Fixed-step marching in model space; only samples inside occupied cells are kept, and those at or past
+    `keep_from` ([R], a distance along each ray) whatever the grid says."""
     n_rays = origins.shape[0]
     span = (far - near).clamp_min(0.0)
     n_steps = int(math.ceil(float(span.max().item()) / step_size)) if n_rays > 0 else 0
@@ -127,7 +129,8 @@ def march_rays(
     for start in range(0, n_rays, rays_per_chunk):
         sl = slice(start, start + rays_per_chunk)
         chunks.append(
-            _march_chunk(origins[sl], dirs[sl], near[sl], far[sl], step_size, n_steps, grid, perturb, generator, start)
+            _march_chunk(origins[sl], dirs[sl], near[sl], far[sl], step_size, n_steps, grid, perturb, generator, start,
+                         None if keep_from is None else keep_from[sl])
         )
     return PackedSamples(
         positions=torch.cat([c[0] for c in chunks]),
@@ -165,6 +168,7 @@ def _march_chunk(
     perturb: bool,
     generator: torch.Generator | None,
     ray_offset: int,
+    keep_from: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, ...]:
     device = origins.device
     if perturb:
@@ -179,6 +183,8 @@ def _march_chunk(
     pos = origins[ray_id] + dirs[ray_id] * t_mid[:, None]
     if grid is not None:
         occ = grid.query(pos)
+        if keep_from is not None:
+            occ = occ | (t_mid >= keep_from[ray_id])
         ray_id, t_mid, pos = ray_id[occ], t_mid[occ], pos[occ]
     deltas = torch.full_like(t_mid, step_size)
     return pos, dirs[ray_id], t_mid, deltas, ray_id + ray_offset

@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from services.nerf.config import NerfStageConfig
-from services.nerf.data import load_dataset
+from services.nerf.data import DepthRays, RayDataset, load_dataset, sparse_depth_rays
 from services.nerf.export import (density_grid, gltf_from_world, mesh_surface, orbit_intrinsics, render_orbit_video,
                                   render_views, viewer_mesh_extras, write_mesh)
 from services.nerf.threads import torch_threads
 from services.nerf.trainer import load_model, train
 from services.nerf.views import count_mask_pixels, select_views
+from services.sfm.colmap_text import read_sparse_tracks
 from services.sfm.ply import read_ply_points
 from shared.contracts import artifacts as keys
 from shared.contracts.cameras import CamerasFile
@@ -47,6 +48,7 @@ class NerfSummary(StageSummary):
     heldout_render_seconds: float = 0.0
     orbit_seconds: float = 0.0
     grid_quality: GridQuality
+    depth_rays: int = 0  # sparse depth rays trained on (0: the depth loss is off, or no SfM tracks)
 
 
 class CheckpointSync:
@@ -97,6 +99,23 @@ def _fetch_inputs(store: ObjectStore, tmp: Path) -> tuple[CamerasFile, dict[str,
     return cameras, mask_names, points
 
 
+def _depth_rays(store: ObjectStore, tmp: Path, dataset: RayDataset, conf: NerfStageConfig, ctx: StageContext
+                ) -> DepthRays | None:
+    """Depth rays through the SfM model's points from the training images that saw them, where the loss asks."""
+    if not conf.trainer.loss.uses_sparse_depth:
+        return None
+    files = ("images.txt", "points3D.txt")
+    if not all(store.exists(keys.SFM_MODEL_TEXT + f) for f in files):
+        ctx.warn("no SfM text model (sfm/model/text/): the NeRF trains without its sparse depth loss")
+        return None
+    for f in files:
+        store.get_file(keys.SFM_MODEL_TEXT + f, tmp / "sfm_text" / f)
+    rays = sparse_depth_rays(dataset, read_sparse_tracks(tmp / "sfm_text"), conf.trainer.sparse_depth)
+    if len(rays) == 0:
+        ctx.warn("no SfM point is seen by a training view off the person masks: no sparse depth loss")
+    return rays
+
+
 def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     store, ctx, tmp = run.store, run.ctx, run.work_dir
     ctx.progress(0.0, "fetching frames and cameras")
@@ -114,12 +133,13 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     ctx.progress(0.03, f"loading {len(views)} training views")
     dataset = load_dataset(cameras, tmp / "frames", box, names=views, mask_dir=tmp / "masks",
                            mask_names=mask_names, config=conf.data)
+    depth_rays = _depth_rays(store, tmp, dataset, conf, ctx)
     checkpoint = tmp / "checkpoint.pt"
     if store.exists(keys.NERF_CHECKPOINT):
         store.get_file(keys.NERF_CHECKPOINT, checkpoint)
     sync = CheckpointSync(ctx, checkpoint, store, conf.checkpoint_sync_s)
     try:
-        result = train(conf.trainer, dataset, ScaledContext(sync, 0.05, 0.85), checkpoint)
+        result = train(conf.trainer, dataset, ScaledContext(sync, 0.05, 0.85), checkpoint, depth_rays=depth_rays)
     finally:
         sync.sync(force=True)  # a cancelled or failed run keeps what it learnt
     written = [keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT]
@@ -196,7 +216,8 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
                        train_seconds=result.wall_time_s, final_psnr=result.final_psnr, stopped_by=result.stopped_by,
                        resumed_from_step=result.resumed_from_step, threads=result.extras.get("threads", []),
                        render_seconds=render_seconds, heldout_render_seconds=times.heldout_seconds,
-                       orbit_seconds=times.orbit_seconds, grid_quality=quality, artifacts=sorted(written))
+                       orbit_seconds=times.orbit_seconds, grid_quality=quality,
+                       depth_rays=0 if depth_rays is None else len(depth_rays), artifacts=sorted(written))
 
 
 
@@ -218,7 +239,7 @@ PRESETS = {
 SPEC = StageSpec(
     name=Stage.NERF, config=NerfStageConfig, main=main,
     reads=(keys.CAMERAS, keys.FRAMES_INDEX, keys.FRAMES_PREFIX, keys.MASKS_PREFIX, keys.SPARSE_POINTS,
-           keys.NERF_CHECKPOINT),
+           keys.SFM_MODEL_TEXT, keys.NERF_CHECKPOINT),
     writes=(keys.NERF_VIEWS, keys.NERF_SCENE_BOX, keys.NERF_CHECKPOINT, keys.NERF_TRAINING, keys.NERF_DENSITY_GRID,
             keys.NERF_RENDERS_PREFIX, keys.NERF_VIDEO, keys.NERF_MESH, keys.NERF_MESH_GLB,
             keys.NERF_MESH_GLB_COLMAP),

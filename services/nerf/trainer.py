@@ -14,8 +14,8 @@ import torch
 
 from services.nerf.baseline import NerfWBaseline
 from services.nerf.config import BaselineModelConfig, HashModelConfig, TrainerConfig
-from services.nerf.data import RayBundle, RayDataset
-from services.nerf.losses import mse_to_psnr, nerfw_loss
+from services.nerf.data import DepthRays, RayBundle, RayDataset
+from services.nerf.losses import mse_to_psnr, nerfw_loss, sparse_depth_loss
 from services.nerf.models import NerfModel, NerfWHashModel, evaluating
 from services.nerf.renderer import render_chunked
 from services.nerf.threads import ThreadGovernor, torch_threads
@@ -142,12 +142,14 @@ def train(
     ctx: StageContext,
     checkpoint_path: Path,
     eval_fn: EvalFn | None = None,
+    depth_rays: DepthRays | None = None,
 ) -> TrainResult:
     """Train (or resume from `checkpoint_path`) to max_steps or a plateau, within the time cap; checkpoint on the
-    way. A run the cap cuts short is a job warning, with the steps reached and the PSNR measured."""
+    way. A run the cap cuts short is a job warning, with the steps reached and the PSNR measured. `depth_rays`
+    (through SfM points) add the sparse depth loss where `config.loss` weights it."""
     with flush_denormals(config.flush_denormal), \
             torch_threads(config.threads, config.max_threads, config.threads_check_s, ctx.warn) as governor:
-        result = _train(config, dataset, ctx, Path(checkpoint_path), eval_fn, governor)
+        result = _train(config, dataset, ctx, Path(checkpoint_path), eval_fn, governor, depth_rays)
     if result.stopped_by == "time_budget":
         ctx.warn(f"NeRF training hit its time cap of {config.time_budget_s:.0f} s at step {result.steps} of "
                  f"{config.max_steps} ({100 * result.steps / config.max_steps:.0f} %), PSNR {result.final_psnr:.2f} dB "
@@ -164,9 +166,14 @@ def plateaued(curve: list[TrainingCurvePoint], gain_db: float | None, points: in
 
 
 def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkpoint_path: Path,
-           eval_fn: EvalFn | None, governor: ThreadGovernor | None = None) -> TrainResult:
+           eval_fn: EvalFn | None, governor: ThreadGovernor | None = None,
+           depth_rays: DepthRays | None = None) -> TrainResult:
     device = resolve_device(config.device)
     dataset.to(device)
+    if depth_rays is not None and (len(depth_rays) == 0 or not config.loss.uses_sparse_depth):
+        depth_rays = None
+    if depth_rays is not None:
+        depth_rays = depth_rays.to(device)
     with torch.random.fork_rng(devices=[]):  # the same seed, the same initial weights; the caller's RNG untouched
         torch.manual_seed(config.seed)
         model = build_model(config.model, dataset.num_images, dataset.scene_box).to(device)
@@ -220,14 +227,17 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
         out = model(batch, perturb=True, generator=gen)
         assert batch.rgb is not None
         terms = nerfw_loss(out, batch.rgb, config.loss)
+        total = terms.total
+        if depth_rays is not None:
+            total = total + _depth_term(model, depth_rays, config, gen)
         opt.zero_grad(set_to_none=True)
-        terms.total.backward()
+        total.backward()
         opt.step()
         step += 1
         if device.type == "cuda":
             torch.cuda.synchronize()
         elapsed += time.perf_counter() - t0
-        loss_value = float(terms.total.item())
+        loss_value = float(total.item())
         loss_window.append(loss_value)
         if step % config.log_interval == 0:
             ctx.progress(
@@ -262,6 +272,14 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
         stopped_by=stopped_by,
         extras={"threads": governor.history if governor is not None else [torch.get_num_threads()]},
     )
+
+
+def _depth_term(model: NerfModel, depth_rays: DepthRays, config: TrainerConfig, gen: torch.Generator) -> torch.Tensor:
+    assert isinstance(model, NerfWHashModel)  # TrainerConfig refuses the depth loss for other models
+    cfg = config.sparse_depth
+    rays = depth_rays.sample(cfg.rays_per_step, gen)
+    band = (rays.depth * cfg.band).clamp_min(cfg.min_band_steps * model.step_size)
+    return sparse_depth_loss(model.depth_weights(rays, band, gen), rays.depth, band, config.loss)
 
 
 def _fraction(config: TrainerConfig, step: int, elapsed: float) -> float:
