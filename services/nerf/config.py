@@ -110,7 +110,8 @@ class LossConfig(StrictModel):
     distortion_weight: float = Field(0.0, ge=0.0)  # mip-NeRF 360 distortion: turns early fog into surfaces
     # Sparse depth rays (DS-NeRF style; TrainerConfig.sparse_depth): a camera that saw an SfM point sees it through
     # free space. free_space: the static weight in front of the point's depth band; surface: the light that passes
-    # the band (the ray should end there). Both 0: no depth rays.
+    # the band (the ray should end there). Both 0: no depth rays. Free space alone emptied the demo's set (0.1, no
+    # surface term: PSNR 10.5 dB from step 250): the surface term keeps density where the points are.
     depth_free_space_weight: float = Field(0.0, ge=0.0)
     depth_surface_weight: float = Field(0.0, ge=0.0)
 
@@ -175,7 +176,8 @@ class TrainerConfig(StrictModel):
     @model_validator(mode="after")
     def _depth_needs_hash_model(self) -> "TrainerConfig":
         if self.loss.uses_sparse_depth and not isinstance(self.model, HashModelConfig):
-            raise ValueError("the sparse depth loss (loss.depth_*_weight) needs the nerfw-hash model")
+            raise ValueError("the sparse depth loss needs the nerfw-hash model: set trainer.loss.depth_free_space_weight "
+                             "and depth_surface_weight to 0 for another model (the quick preset sets them)")
         return self
 
 

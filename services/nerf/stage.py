@@ -106,7 +106,10 @@ def _depth_rays(store: ObjectStore, tmp: Path, dataset: RayDataset, conf: NerfSt
         return None
     files = ("images.txt", "points3D.txt")
     if not all(store.exists(keys.SFM_MODEL_TEXT + f) for f in files):
-        ctx.warn("no SfM text model (sfm/model/text/): the NeRF trains without its sparse depth loss")
+        # Known cameras come without points: nothing to say. Points without their tracks are worth a warning.
+        if store.exists(keys.SPARSE_POINTS):
+            ctx.warn("no SfM text model (sfm/model/text/) beside the sparse points: the NeRF trains without its "
+                     "sparse depth loss")
         return None
     for f in files:
         store.get_file(keys.SFM_MODEL_TEXT + f, tmp / "sfm_text" / f)
@@ -229,8 +232,11 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
 PRESETS = {
     # quick's orbit is 80 px wide: a rendered pixel costs under half a trained ray (same field, same marcher), so
     # 12 frames of 160x90 (173k pixels) took a quarter of 1,000 steps x 256 rays; 80x44 keeps the orbit under a tenth.
+    # Its sparse depth loss: on both generated demos the grid went from 20 % and 62 % of the SfM points hidden (seed 11
+    # untrusted) to under 1 %, its median depth error from 2.7 % and 15.7 % to 1.1 % and 1.7 %, training PSNR the same.
     "quick": {"data": {"downscale": 8.0}, "grid_resolution": 64, "heldout_renders": 1, "video_frames": 12,
-              "video_width": 80, "trainer": {"max_steps": 1000, "time_budget_s": 600.0}},
+              "video_width": 80, "trainer": {"max_steps": 1000, "time_budget_s": 600.0,
+                                             "loss": {"depth_free_space_weight": 0.02, "depth_surface_weight": 0.02}}},
     "default": {"data": {"downscale": 4.0}, "trainer": {"max_steps": 5000, "time_budget_s": 3600.0}},
     "quality": {"data": {"downscale": 2.0}, "grid_resolution": 192,
                 "trainer": {"max_steps": 20000, "time_budget_s": 14400.0}},

@@ -13,7 +13,9 @@ from tests.nerf.nerf_testkit import dataset_of, small_trainer_config
 from services.nerf.config import BaselineModelConfig, LossConfig, SparseDepthConfig, TrainerConfig
 from services.nerf.data import DepthRays, sparse_depth_rays
 from services.nerf.losses import sparse_depth_loss
+from services.nerf.config import NerfStageConfig
 from services.nerf.models import NerfWHashModel
+from services.nerf.stage import SPEC
 from services.nerf.occupancy import OccupancyConfig, OccupancyGrid, march_rays
 from services.sfm.colmap_text import SparseTracks, read_sparse_tracks
 from shared.contracts.scene import SceneBox
@@ -125,6 +127,10 @@ def test_sparse_depth_config_is_checked() -> None:
     with pytest.raises(ValidationError, match="nerfw-hash"):
         TrainerConfig(model=BaselineModelConfig(), loss=LossConfig(depth_free_space_weight=0.1))
     TrainerConfig(model=BaselineModelConfig())  # no depth loss: fine
+    quick = SPEC.make_config({}, "quick")
+    assert quick.trainer.loss.uses_sparse_depth and not NerfStageConfig().trainer.loss.uses_sparse_depth
+    with pytest.raises(ValidationError, match="nerfw-hash"):  # the quick preset's depth loss, the baseline model
+        SPEC.make_config({"trainer": {"model": {"kind": "nerfw-baseline"}}}, "quick")
     with pytest.raises(ValidationError):
         LossConfig(depth_surface_weight=-1.0)
     with pytest.raises(ValidationError):
@@ -147,7 +153,6 @@ def _write_text_model(root: Path, names: list[str], points: np.ndarray) -> None:
 
 
 def test_stage_reads_the_sfm_text_model_for_depth_rays_and_warns_without_it(tmp_path: Path, scene, scene_box) -> None:
-    from services.nerf.config import NerfStageConfig
     from services.nerf.stage import _depth_rays
     from shared.contracts import artifacts as keys
     from shared.stage_context import SilentContext
@@ -158,6 +163,8 @@ def test_stage_reads_the_sfm_text_model_for_depth_rays_and_warns_without_it(tmp_
     on = NerfStageConfig.model_validate({"trainer": {"loss": {"depth_free_space_weight": 0.02,
                                                               "depth_surface_weight": 0.02}}})
     ctx = SilentContext()
+    assert _depth_rays(store, tmp_path / "w0", data, on, ctx) is None and not ctx.warnings  # known cameras: no points
+    store.put_bytes(keys.SPARSE_POINTS, b"ply")  # points without their tracks: said
     assert _depth_rays(store, tmp_path / "w0", data, on, ctx) is None and "no SfM text model" in ctx.warnings[0]
     _write_text_model(store.root / keys.SFM_MODEL_TEXT, scene.train_names, scene.points)
     rays = _depth_rays(store, tmp_path / "w1", data, on, ctx)
