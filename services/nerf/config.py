@@ -176,8 +176,8 @@ class TrainerConfig(StrictModel):
     @model_validator(mode="after")
     def _depth_needs_hash_model(self) -> "TrainerConfig":
         if self.loss.uses_sparse_depth and not isinstance(self.model, HashModelConfig):
-            raise ValueError("the sparse depth loss needs the nerfw-hash model: set trainer.loss.depth_free_space_weight "
-                             "and depth_surface_weight to 0 for another model (the quick preset sets them)")
+            raise ValueError("the sparse depth loss (trainer.loss.depth_free_space_weight, depth_surface_weight) needs "
+                             "the nerfw-hash model")
         return self
 
 

@@ -232,11 +232,13 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
 PRESETS = {
     # quick's orbit is 80 px wide: a rendered pixel costs under half a trained ray (same field, same marcher), so
     # 12 frames of 160x90 (173k pixels) took a quarter of 1,000 steps x 256 rays; 80x44 keeps the orbit under a tenth.
-    # Its sparse depth loss: on both generated demos the grid went from 20 % and 62 % of the SfM points hidden (seed 11
-    # untrusted) to under 1 %, its median depth error from 2.7 % and 15.7 % to 1.1 % and 1.7 %, training PSNR the same.
+    # The sparse depth loss stays opt-in ({"trainer": {"loss": {"depth_free_space_weight": 0.02,
+    # "depth_surface_weight": 0.02}}}): on both generated demos it took the grid from 20 % and 62 % of the SfM points
+    # hidden (seed 11 untrusted) to under 1 %, its median depth error from 2.7 % and 15.7 % to 1.1 % and 1.7 %, training
+    # PSNR the same; but the human fitter on those grids placed people worse (seed 11, now trusted: monocular pelvis
+    # 30 -> 54 cm; default demo: multi-shot pelvis 8.5 -> 13.6 cm).
     "quick": {"data": {"downscale": 8.0}, "grid_resolution": 64, "heldout_renders": 1, "video_frames": 12,
-              "video_width": 80, "trainer": {"max_steps": 1000, "time_budget_s": 600.0,
-                                             "loss": {"depth_free_space_weight": 0.02, "depth_surface_weight": 0.02}}},
+              "video_width": 80, "trainer": {"max_steps": 1000, "time_budget_s": 600.0}},
     "default": {"data": {"downscale": 4.0}, "trainer": {"max_steps": 5000, "time_budget_s": 3600.0}},
     "quality": {"data": {"downscale": 2.0}, "grid_resolution": 192,
                 "trainer": {"max_steps": 20000, "time_budget_s": 14400.0}},

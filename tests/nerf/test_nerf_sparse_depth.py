@@ -13,7 +13,6 @@ from tests.nerf.nerf_testkit import dataset_of, small_trainer_config
 from services.nerf.config import BaselineModelConfig, LossConfig, SparseDepthConfig, TrainerConfig
 from services.nerf.data import DepthRays, sparse_depth_rays
 from services.nerf.losses import sparse_depth_loss
-from services.nerf.config import NerfStageConfig
 from services.nerf.models import NerfWHashModel
 from services.nerf.stage import SPEC
 from services.nerf.occupancy import OccupancyConfig, OccupancyGrid, march_rays
@@ -127,10 +126,11 @@ def test_sparse_depth_config_is_checked() -> None:
     with pytest.raises(ValidationError, match="nerfw-hash"):
         TrainerConfig(model=BaselineModelConfig(), loss=LossConfig(depth_free_space_weight=0.1))
     TrainerConfig(model=BaselineModelConfig())  # no depth loss: fine
-    quick = SPEC.make_config({}, "quick")
-    assert quick.trainer.loss.uses_sparse_depth and not NerfStageConfig().trainer.loss.uses_sparse_depth
-    with pytest.raises(ValidationError, match="nerfw-hash"):  # the quick preset's depth loss, the baseline model
-        SPEC.make_config({"trainer": {"model": {"kind": "nerfw-baseline"}}}, "quick")
+    assert not SPEC.make_config({}, "quick").trainer.loss.uses_sparse_depth  # opt-in
+    on = {"trainer": {"loss": {"depth_free_space_weight": 0.02, "depth_surface_weight": 0.02}}}
+    assert SPEC.make_config(on, "quick").trainer.loss.uses_sparse_depth
+    with pytest.raises(ValidationError, match="nerfw-hash"):
+        SPEC.make_config({"trainer": {**on["trainer"], "model": {"kind": "nerfw-baseline"}}}, "quick")
     with pytest.raises(ValidationError):
         LossConfig(depth_surface_weight=-1.0)
     with pytest.raises(ValidationError):
@@ -153,6 +153,7 @@ def _write_text_model(root: Path, names: list[str], points: np.ndarray) -> None:
 
 
 def test_stage_reads_the_sfm_text_model_for_depth_rays_and_warns_without_it(tmp_path: Path, scene, scene_box) -> None:
+    from services.nerf.config import NerfStageConfig
     from services.nerf.stage import _depth_rays
     from shared.contracts import artifacts as keys
     from shared.stage_context import SilentContext
