@@ -190,7 +190,8 @@ class RayDataset:
         """[H, W] True where the pixel is a training ray (not a person)."""
         h, w = self.sizes[index]
         start = int(self.image_start[index])
-        sel = self.valid[(self.valid >= start) & (self.valid < start + h * w)] - start
+        lo, hi = torch.searchsorted(self.valid, torch.tensor([start, start + h * w], device=self.valid.device)).tolist()
+        sel = self.valid[lo:hi] - start  # `valid` ascends: image by image, pixel by pixel
         m = torch.zeros(h * w, dtype=torch.bool, device=self.device)
         m[sel] = True
         return m.view(h, w)

@@ -113,9 +113,15 @@ def _depth_rays(store: ObjectStore, tmp: Path, dataset: RayDataset, conf: NerfSt
         return None
     for f in files:
         store.get_file(keys.SFM_MODEL_TEXT + f, tmp / "sfm_text" / f)
-    rays = sparse_depth_rays(dataset, read_sparse_tracks(tmp / "sfm_text"), conf.trainer.sparse_depth)
+    try:
+        tracks = read_sparse_tracks(tmp / "sfm_text")
+    except InputError as exc:
+        ctx.warn(f"the SfM text model does not read ({exc}): the NeRF trains without its sparse depth loss")
+        return None
+    rays = sparse_depth_rays(dataset, tracks, conf.trainer.sparse_depth)
     if len(rays) == 0:
-        ctx.warn("no SfM point is seen by a training view off the person masks: no sparse depth loss")
+        ctx.warn("no SfM point gives a depth ray (none seen by a training view off the person masks, inside the scene "
+                 "box, with a long enough track and a small enough error): no sparse depth loss")
     return rays
 
 

@@ -26,32 +26,47 @@ class SparseTracks:
         return np.bincount(self.obs_point, minlength=len(self.points))
 
 
-def _data_lines(path: Path) -> list[str]:
+def _data_lines(path: Path, keep_empty: bool = False) -> list[tuple[int, str]]:
+    """(line number, line) of a model file, its `#` header left out (and empty lines, unless `keep_empty`)."""
     if not path.is_file():
         raise InputError(f"COLMAP text model file not found: {path}")
-    return [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
+    return [(n, line) for n, line in enumerate(path.read_text().splitlines(), 1)
+            if not line.startswith("#") and (keep_empty or line.strip())]
+
+
+def _image_names(path: Path) -> dict[int, str]:
+    """Image id -> name from images.txt: two lines per image, the pose line and the POINTS2D line, which is empty
+    for an image with no 2D points (so empty lines count)."""
+    names: dict[int, str] = {}
+    for n, line in _data_lines(path, keep_empty=True)[0::2]:
+        parts = line.split()
+        if len(parts) < 10:
+            raise InputError(f"{path.name} line {n}: a pose line needs 10 fields, got {line[:80]!r}")
+        names[int(parts[0])] = " ".join(parts[9:])
+    return names
 
 
 def read_sparse_tracks(text_dir: Path) -> SparseTracks:
     """`images.txt` (its pose lines: id → name; the 2D points are not needed) and `points3D.txt`
-    (`POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)`)."""
+    (`POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)`). A malformed line is an InputError that
+    names it."""
     text_dir = Path(text_dir)
-    names: dict[int, str] = {}
-    lines = _data_lines(text_dir / "images.txt")
-    for line in lines[0::2]:  # two lines per image; the POINTS2D line may be empty, so count on the pose line
-        parts = line.split()
-        if len(parts) < 10:
-            raise InputError(f"images.txt: a pose line needs 10 fields, got {line[:80]!r}")
-        names[int(parts[0])] = parts[9]
+    names = _image_names(text_dir / "images.txt")
     image_ids = sorted(names)
     row_of = {i: r for r, i in enumerate(image_ids)}
     points, errors, obs_point, obs_image = [], [], [], []
-    for line in _data_lines(text_dir / "points3D.txt"):
+    for n, line in _data_lines(text_dir / "points3D.txt"):
         parts = line.split()
-        track = np.asarray(parts[8:], dtype=np.int64).reshape(-1, 2)[:, 0]
+        if len(parts) < 8 or (len(parts) - 8) % 2:
+            raise InputError(f"points3D.txt line {n}: needs 8 fields and (image, point) pairs, got {line[:80]!r}")
+        try:
+            track = np.asarray(parts[8:], dtype=np.int64).reshape(-1, 2)[:, 0]
+            xyz, error = [float(v) for v in parts[1:4]], float(parts[7])
+        except ValueError as exc:
+            raise InputError(f"points3D.txt line {n}: {exc}") from exc
         p = len(points)
-        points.append([float(v) for v in parts[1:4]])
-        errors.append(float(parts[7]))
+        points.append(xyz)
+        errors.append(error)
         seen = [row_of[i] for i in np.unique(track) if int(i) in row_of]
         obs_point.extend([p] * len(seen))
         obs_image.extend(seen)

@@ -17,6 +17,7 @@ from services.nerf.models import NerfWHashModel
 from services.nerf.stage import SPEC
 from services.nerf.occupancy import OccupancyConfig, OccupancyGrid, march_rays
 from services.sfm.colmap_text import SparseTracks, read_sparse_tracks
+from shared.errors import InputError
 from shared.contracts.scene import SceneBox
 
 
@@ -38,6 +39,26 @@ def test_read_sparse_tracks_maps_tracks_to_image_names(tmp_path: Path) -> None:
     pairs = sorted(zip(t.obs_point.tolist(), t.obs_image.tolist()))
     assert pairs == [(0, 0), (0, 1), (1, 0)]
     assert t.track_lengths().tolist() == [2, 1]
+
+
+def test_read_sparse_tracks_pairs_an_images_empty_points_line_and_names_a_malformed_line(tmp_path: Path) -> None:
+    """COLMAP writes an empty POINTS2D line for an image without 2D points: it is the image's second line."""
+    (tmp_path / "images.txt").write_text(
+        "# Image list\n"
+        "1 1 0 0 0 0 0 0 1 images/a.png\n"
+        "\n"
+        "2 1 0 0 0 0 0 0 1 images/b c.png\n"
+        "1.0 2.0 7\n"
+        "3 1 0 0 0 0 0 0 1 images/d.png\n"
+        "\n")
+    (tmp_path / "points3D.txt").write_text("7 1.5 -2 3 10 20 30 0.25 2 0 3 0\n")
+    t = read_sparse_tracks(tmp_path)
+    assert t.image_names == ["images/a.png", "images/b c.png", "images/d.png"]
+    assert sorted(t.obs_image.tolist()) == [1, 2]
+    for bad in ("7 1.5 -2 3 10 20 30 0.25 2\n", "7 1.5 -2\n", "7 x -2 3 10 20 30 0.25 2 0\n"):
+        (tmp_path / "points3D.txt").write_text("# points\n" + bad)
+        with pytest.raises(InputError, match="points3D.txt line 2"):
+            read_sparse_tracks(tmp_path)
 
 
 def _tracks_seen_by_all(points: np.ndarray, names: list[str], errors: np.ndarray | None = None) -> SparseTracks:
@@ -169,5 +190,8 @@ def test_stage_reads_the_sfm_text_model_for_depth_rays_and_warns_without_it(tmp_
     assert _depth_rays(store, tmp_path / "w0", data, on, ctx) is None and "no SfM text model" in ctx.warnings[0]
     _write_text_model(store.root / keys.SFM_MODEL_TEXT, scene.train_names, scene.points)
     rays = _depth_rays(store, tmp_path / "w1", data, on, ctx)
-    assert rays is not None and len(rays) > 100 and len(ctx.warnings) == 1
+    expected = sparse_depth_rays(data, _tracks_seen_by_all(scene.points, scene.train_names), on.trainer.sparse_depth)
+    assert rays is not None and len(rays) == len(expected) > 100 and len(ctx.warnings) == 1  # every image read
     assert _depth_rays(store, tmp_path / "w2", data, NerfStageConfig(), ctx) is None  # the loss is off: no rays
+    store.put_bytes(keys.SFM_MODEL_TEXT + "points3D.txt", b"7 1.5 -2\n")  # a malformed model: said, trained without
+    assert _depth_rays(store, tmp_path / "w3", data, on, ctx) is None and "does not read" in ctx.warnings[-1]
