@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from services.humans.keypoints.config import KeypointsConfig
+from services.humans.keypoints.config import MaskerKeypointsConfig
 from services.persons.detector import DetectorConfig
 from services.persons.masker import MaskerConfig, MaskerName
 from services.persons.segmentation import SegmentationConfig
@@ -48,9 +48,7 @@ class IngestConfig(StrictModel):
     dilation_fraction: float = Field(0.02, ge=0.0, le=0.5)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
-    # The "people" masker's front end; BlazePose's tiles (humans.keypoints.blazepose_tiles) off: their masks are not
-    # measured, and each tile is one more BlazePose run a frame.
-    keypoints: KeypointsConfig = Field(default_factory=lambda: KeypointsConfig(blazepose_tiles=0.0))
+    keypoints: MaskerKeypointsConfig = Field(default_factory=MaskerKeypointsConfig)  # the "people" masker's front end
 
     _check_extensions = field_validator("image_extensions", "video_extensions")(_normalise_extensions)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 
 from services.humans import skeleton
 from services.humans.keypoints.crops import (
@@ -275,6 +276,26 @@ def test_tile_grid_covers_the_image_with_overlapping_squares():
     assert all(b - a <= 120 for a, b in itertools.pairwise(xs))  # neighbours overlap by half a side at least
     # A side larger than the image: its shorter side.
     assert tile_grid(100, 80, 240, 0.5) == [(0, 0, 80, 80), (20, 0, 100, 80)]
+    # Tiny frames: no window twice, none empty.
+    assert tile_grid(2, 2, 1, 0.5) == [(0, 0, 1, 1), (1, 0, 2, 1), (0, 1, 1, 2), (1, 1, 2, 2)]
+    assert tile_grid(3, 1, 0, 0.5) == []
+
+
+def test_tiles_are_off_or_sized_and_the_ingest_masker_keeps_them_off_under_any_override():
+    from pydantic import ValidationError
+
+    from services.humans.keypoints.config import KeypointsConfig
+    from services.ingest.config import IngestConfig
+
+    for share in (0.001, 0.1):
+        with pytest.raises(ValidationError, match="blazepose_tiles"):
+            KeypointsConfig(blazepose_tiles=share)
+    with pytest.raises(ValidationError):
+        KeypointsConfig(blazepose_tile_overlap=0.99)
+    assert KeypointsConfig().blazepose_tiles == 0.67 and KeypointsConfig(blazepose_tiles=0).blazepose_tiles == 0
+    assert IngestConfig().keypoints.blazepose_tiles == 0.0
+    assert IngestConfig.model_validate({"keypoints": {"min_mask_share": 0.2}}).keypoints.blazepose_tiles == 0.0
+    assert IngestConfig.model_validate({"keypoints": {"blazepose_tiles": 0.5}}).keypoints.blazepose_tiles == 0.5
 
 
 def test_a_low_score_box_is_kept_only_when_blazepose_is_confident_in_it():

@@ -20,6 +20,9 @@ KeypointSource = Literal["detect", "openpose", "coco"]
 OpenPoseLayout = Literal["auto", "body25", "body25b", "openpose_coco18"]
 
 
+
+MIN_TILE_SHARE = 0.2  # blazepose_tiles below this (but above 0) are refused
+
 class ParseConfig(StrictModel):
     min_confidence: float = Field(0.05, ge=0.0, le=1.0)  # joints below count as missing
     min_joints: int = Field(4, ge=1)  # detections with fewer usable joints are skipped
@@ -117,7 +120,7 @@ class KeypointsConfig(StrictModel):
     # F1 0.46 -> 0.75; default demo 114 -> 115 of 141, F1 0.71 unchanged; false people unchanged (bench/sitcom/
     # detection.py --reid). 0: off.
     blazepose_tiles: float = Field(0.67, ge=0.0, le=1.0)
-    blazepose_tile_overlap: float = Field(0.5, ge=0.0, lt=1.0)
+    blazepose_tile_overlap: float = Field(0.5, ge=0.0, le=0.75)  # 0.75: 4x the tiles of no overlap per axis
     # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
     # on a crop around them (see bench/humans/keypoints.py for the comparison).
     blazepose_box_keypoints: Literal["whole_frame", "crop"] = "whole_frame"
@@ -163,3 +166,18 @@ class KeypointsConfig(StrictModel):
     @classmethod
     def _inside_episode(cls, v: str) -> str:
         return _relative(v)
+
+    @field_validator("blazepose_tiles")
+    @classmethod
+    def _tiles_off_or_sized(cls, v: float) -> float:
+        if 0 < v < MIN_TILE_SHARE:
+            raise ValueError(f"blazepose_tiles is 0 (off) or at least {MIN_TILE_SHARE} of the frame's shorter side "
+                             f"(smaller tiles cost hundreds of BlazePose runs a frame)")
+        return v
+
+
+class MaskerKeypointsConfig(KeypointsConfig):
+    """The ingest's "people" masker's front end: BlazePose's tiles off by default (their masks are not measured, and
+    each tile is one more BlazePose run a frame)."""
+
+    blazepose_tiles: float = Field(0.0, ge=0.0, le=1.0)

@@ -39,8 +39,11 @@ def tile_grid(w: int, h: int, side: int, overlap: float) -> list[Window]:
     """Square windows of `side` (at most the image's shorter side) covering the image, neighbours overlapping by
     at least `overlap` of the side."""
     side = min(side, w, h)
-    step = side * (1 - overlap)
-    starts = [np.linspace(0, n - side, max(1, math.ceil((n - side) / step) + 1)).round().astype(int) for n in (w, h)]
+    if side < 1:
+        return []
+    step = max(side * (1 - overlap), 1.0)
+    starts = [np.unique(np.linspace(0, n - side, max(1, math.ceil((n - side) / step) + 1)).round().astype(int))
+              for n in (w, h)]
     return [(int(x), int(y), int(x) + side, int(y) + side) for y in starts[1] for x in starts[0]]
 
 

@@ -315,6 +315,8 @@ class KeypointDetector:
         people = list(frame.people)
         taken = [_joint_box(p, self.conf, w, h) for p in people]
         side = round(self.conf.blazepose_tiles * min(h, w))
+        if side < self.conf.blazepose.min_box_side_px:  # a tile BlazePose is not run on as a box either
+            return frame, 0
         for window in tile_grid(w, h, side, self.conf.blazepose_tile_overlap):
             found = self.pose.estimate_window(rgb, window, image=frame.image)
             self.timing.tile_runs += 1
