@@ -11,6 +11,7 @@ from evaluation.humans.synthetic import look_at_camera as look_at
 from evaluation.humans.synthetic import person_from_joints, random_bodies
 from services.humans import reid, skeleton
 from services.humans.fit import multishot
+from services.humans.keypoints.io import confident
 
 
 @pytest.fixture(scope="module")
@@ -213,3 +214,44 @@ def test_seated_hips_move_away_from_the_shoulders_by_the_layouts_share_of_the_to
     with pytest.raises(ValueError, match="unknown keypoint layouts"):
         multishot.MultiShotConfig(seated_hip_shift={"blazepose": 0.13})  # a misspelt layout would do nothing
     assert np.allclose(multishot.seated_hips(kp, cf, np.zeros(2)), kp)  # other layouts: as detected
+
+
+def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
+    """BlazePose reports feet it cannot see as guesses at a low confidence: under the layout's min_joint_confidence
+    they are left out of the pair fit (the fit is the one without them), a confident joint and other layouts not."""
+    truth = random_bodies(body, 1, seed=3)
+    joints = body(truth).joints[0].double().numpy()
+    feet = list(range(skeleton.JOINT_INDEX["left_ankle"], skeleton.NUM_JOINTS))
+    guess = joints.copy()
+    for side in ("left", "right"):  # guessed halfway up to the knee
+        ks = [k for k in feet if skeleton.JOINT_NAMES[k].startswith(side)]
+        guess[ks] = 0.5 * (joints[ks] + joints[skeleton.JOINT_INDEX[f"{side}_knee"]])
+    conf = np.ones(len(joints))
+    conf[feet] = 0.15
+    cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
+    cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+
+    views = [person_from_joints(cam, guess, conf).model_copy(update={"source": "blazepose33"}) for cam in (cam_a, cam_b)]
+    unseen = [p.model_copy(update={"confidence": np.where(conf < 0.3, 0.0, conf).tolist(),
+                                   "joints": np.where(conf[:, None] < 0.3, 0.0, p.xy()).tolist()}) for p in views]
+
+    def height(people, cfg):
+        return multishot.fit_shot_change(body, cam_a, people[:1], cam_b, people[1:], cfg).pair(0, 0).height_m
+
+    cfg = multishot.MultiShotConfig(min_joint_confidence={"blazepose33": 0.3})
+    without = height(unseen, multishot.MultiShotConfig())
+    assert height(views, cfg) == pytest.approx(without, abs=1e-6)
+    other = [p.model_copy(update={"source": "body25"}) for p in views]
+    assert abs(height(other, cfg) - without) > 0.005  # another layout's low-confidence joints are kept
+    assert multishot.MultiShotConfig().min_joint_confidence == {}
+    with pytest.raises(ValueError, match="unknown keypoint layouts"):
+        multishot.MultiShotConfig(min_joint_confidence={"blazepose": 0.3})
+
+
+def test_confident_drops_the_joints_under_the_threshold():
+    person = person_from_joints(look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9]), np.random.default_rng(0).normal(size=(23, 3)),
+                                np.linspace(0.0, 1.0, 23))
+    kept = confident(person, 0.5)
+    assert np.array_equal(kept.conf() > 0, person.conf() >= 0.5)
+    assert np.all(kept.xy()[kept.conf() == 0] == 0) and np.array_equal(kept.xy()[kept.conf() > 0], person.xy()[person.conf() >= 0.5])
+    assert confident(person, 0.0) is person

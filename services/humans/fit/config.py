@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 
 from services.humans import skeleton
 from shared.stage_contract import StrictModel, deep_merge
@@ -145,6 +145,15 @@ class MultiShotConfig(StrictModel):
     glob_cost_weight: float = Field(1.0, ge=0.0)
     reproj_cap: float = Field(0.5, gt=0.0)  # per-joint error cap (fraction of person size) in the cost
     min_common_joints: int = Field(4, ge=1)  # pairs seeing fewer joints in both views cost inf
+    # Per keypoint layout (PersonKeypoints.source; others: none), joints detected under this confidence are no
+    # evidence in the pair fits (nor in their cost): BlazePose reports the joints it cannot see as guesses at a low
+    # visibility (its confidence is the landmark's probability of being visible; generated episodes: a seated actor's
+    # hidden ankles reported in 80 % of frames at 0.14-0.18), and guessed feet drawn towards the hips shrink the body.
+    # Off by default: a trade. {"blazepose33": 0.5} (MediaPipe's own visibility threshold), humans reruns of the
+    # default / seed-11 demos: heights from a shot change 21.0 -> 13.6 / 16.5 -> 16.0 cm (scale-free 4.6 -> 2.4 /
+    # 5.7 -> 5.8 %), multi-shot pelvis 8.5 -> 6.0 / 9.2 -> 9.0 cm, but multi-shot MPJPE 126 -> 196 / 287 -> 300 mm
+    # (a seated person's knees, seen at 0.26-0.30, go too) and monocular pelvis 24.9 -> 24.3 / 30.2 -> 32.2 cm.
+    min_joint_confidence: dict[str, float] = Field(default_factory=dict)
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
     calibrated_bodies: Literal["glob", "shared"] = "glob"
@@ -176,14 +185,15 @@ class MultiShotConfig(StrictModel):
     # and monocular MPJPE 401 -> 441 mm).
     seated_hip_shift: dict[str, float] = Field(default_factory=dict)
 
-    @field_validator("seated_hip_shift")
+    @field_validator("seated_hip_shift", "min_joint_confidence")
     @classmethod
-    def _shift_range(cls, v: dict[str, float]) -> dict[str, float]:
+    def _per_layout(cls, v: dict[str, float], info: ValidationInfo) -> dict[str, float]:
         unknown = sorted(set(v) - set(skeleton.SOURCE_TABLES))
         if unknown:
-            raise ValueError(f"seated_hip_shift: unknown keypoint layouts {unknown} (known: {sorted(skeleton.SOURCE_TABLES)})")
-        if any(not 0.0 <= x <= 0.5 for x in v.values()):
-            raise ValueError("seated_hip_shift values must lie in [0, 0.5]")
+            raise ValueError(f"{info.field_name}: unknown keypoint layouts {unknown} (known: {sorted(skeleton.SOURCE_TABLES)})")
+        top = 0.5 if info.field_name == "seated_hip_shift" else 1.0
+        if any(not 0.0 <= x <= top for x in v.values()):
+            raise ValueError(f"{info.field_name} values must lie in [0, {top}]")
         return v
     # Calibrated: E_structure (structure.py; the stage's density grid, where it has a trusted one) in a last stage of
     # structure_iters (FitConfig.refined_with_structure): a seated person's legs, barely seen, are kept out of the

@@ -53,7 +53,7 @@ from services.humans.fit.problem import (
 )
 from services.humans.fit.solvers import fit
 from services.humans.fit.structure import StructureTerm
-from services.humans.keypoints.io import stack
+from services.humans.keypoints.io import confident, stack
 from shared.contracts.keypoints import PersonKeypoints
 from shared.geometry.similarity import umeyama
 
@@ -104,6 +104,8 @@ def fit_shot_change(
     empty = MultiShotResult(cfg.mode, np.full((M, N), np.inf), [[None] * N for _ in range(M)], 0.0)
     if M == 0 or N == 0:
         return empty
+    people_a, people_b = ([confident(p, cfg.min_joint_confidence.get(p.source, 0.0)) for p in people]
+                          for people in (people_a, people_b))
     if cfg.mode == "calibrated":
         result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure)
         if cfg.flip:

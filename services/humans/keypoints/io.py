@@ -264,6 +264,16 @@ def stack(people: Iterable[PersonKeypoints]) -> tuple[np.ndarray, np.ndarray, np
     )
 
 
+def confident(person: PersonKeypoints, min_confidence: float) -> PersonKeypoints:
+    """The same detection with its joints under `min_confidence` missing (confidence 0, pixels 0); as it is at 0."""
+    if min_confidence <= 0:
+        return person
+    conf = person.conf()
+    keep = conf >= min_confidence
+    return person.model_copy(update={"joints": np.where(keep[:, None], person.xy(), 0.0).tolist(),
+                                     "confidence": np.where(keep, conf, 0.0).tolist()})
+
+
 def rescaled(person: PersonKeypoints, sx: float, sy: float) -> PersonKeypoints:
     """The same detection in an image resized by (sx, sy)."""
     xy = person.xy() * np.array([sx, sy])
