@@ -152,7 +152,9 @@ class MultiShotConfig(StrictModel):
     # Off by default: a trade. {"blazepose33": 0.5} (MediaPipe's own visibility threshold), humans reruns of the
     # default / seed-11 demos: heights from a shot change 21.0 -> 13.6 / 16.5 -> 16.0 cm (scale-free 4.6 -> 2.4 /
     # 5.7 -> 5.8 %), multi-shot pelvis 8.5 -> 6.0 / 9.2 -> 9.0 cm, but multi-shot MPJPE 126 -> 196 / 287 -> 300 mm
-    # (a seated person's knees, seen at 0.26-0.30, go too) and monocular pelvis 24.9 -> 24.3 / 30.2 -> 32.2 cm.
+    # (a seated person's knees, seen at 0.26-0.30, go too) and monocular pelvis 24.9 -> 24.3 / 30.2 -> 32.2 cm. At 0.2
+    # (the knees kept): heights 21.0 -> 16.2 / 16.5 -> 17.5 cm, multi-shot MPJPE 126 -> 166 / 287 -> 282 mm, monocular
+    # pelvis 24.9 -> 21.0 / 30.2 -> 30.2 cm: the guessed feet, biased as they are, still hold the seated legs' pose.
     min_joint_confidence: dict[str, float] = Field(default_factory=dict)
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
