@@ -248,6 +248,35 @@ def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
         multishot.MultiShotConfig(min_joint_confidence={"blazepose": 0.3})
 
 
+def test_shape_from_the_confident_joints_pose_from_all(body):
+    """With the layout's shape_min_joint_confidence the pair fit's shape (its height) is the one fitted without the
+    guessed feet, and its pose then fits them: the fitted feet lie nearer the guesses than in the fit without them."""
+    truth = random_bodies(body, 1, seed=3)
+    joints = body(truth).joints[0].double().numpy()
+    feet = list(range(skeleton.JOINT_INDEX["left_ankle"], skeleton.NUM_JOINTS))
+    guess = joints.copy()
+    for side in ("left", "right"):  # guessed halfway up to the knee
+        ks = [k for k in feet if skeleton.JOINT_NAMES[k].startswith(side)]
+        guess[ks] = 0.5 * (joints[ks] + joints[skeleton.JOINT_INDEX[f"{side}_knee"]])
+    conf = np.ones(len(joints))
+    conf[feet] = 0.15
+    cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
+    cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+    views = [person_from_joints(cam, guess, conf).model_copy(update={"source": "blazepose33"}) for cam in (cam_a, cam_b)]
+
+    def pair(cfg):
+        return multishot.fit_shot_change(body, cam_a, views[:1], cam_b, views[1:], cfg).pair(0, 0)
+
+    without = pair(multishot.MultiShotConfig(min_joint_confidence={"blazepose33": 0.3}))
+    split = pair(multishot.MultiShotConfig(shape_min_joint_confidence={"blazepose33": 0.3}))
+    assert split.height_m == pytest.approx(without.height_m, abs=1e-6)
+    feet_error = lambda p: float(np.linalg.norm(p.joints_a[feet] - guess[feet], axis=-1).mean())  # noqa: E731
+    assert feet_error(split) < 0.5 * feet_error(without)
+    assert multishot.MultiShotConfig().shape_min_joint_confidence == {}
+    with pytest.raises(ValueError, match="unknown keypoint layouts"):
+        multishot.MultiShotConfig(shape_min_joint_confidence={"blazepose": 0.3})
+
+
 def test_confident_drops_the_joints_under_the_threshold():
     person = person_from_joints(look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9]), np.random.default_rng(0).normal(size=(23, 3)),
                                 np.linspace(0.0, 1.0, 23))

@@ -156,6 +156,11 @@ class MultiShotConfig(StrictModel):
     # (the knees kept): heights 21.0 -> 16.2 / 16.5 -> 17.5 cm, multi-shot MPJPE 126 -> 166 / 287 -> 282 mm, monocular
     # pelvis 24.9 -> 21.0 / 30.2 -> 30.2 cm: the guessed feet, biased as they are, still hold the seated legs' pose.
     min_joint_confidence: dict[str, float] = Field(default_factory=dict)
+    # Per keypoint layout (as min_joint_confidence), calibrated mode: the pair fits' shape (and their start) comes from
+    # the joints detected at this confidence or more; then, the shape frozen, a last root-and-pose stage (the fit's last
+    # stage without "shape") fits all the detected joints, and the pair's cost is theirs: the guessed feet shrink the
+    # body but hold a seated person's legs.
+    shape_min_joint_confidence: dict[str, float] = Field(default_factory=dict)
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
     calibrated_bodies: Literal["glob", "shared"] = "glob"
@@ -187,7 +192,7 @@ class MultiShotConfig(StrictModel):
     # and monocular MPJPE 401 -> 441 mm).
     seated_hip_shift: dict[str, float] = Field(default_factory=dict)
 
-    @field_validator("seated_hip_shift", "min_joint_confidence")
+    @field_validator("seated_hip_shift", "min_joint_confidence", "shape_min_joint_confidence")
     @classmethod
     def _per_layout(cls, v: dict[str, float], info: ValidationInfo) -> dict[str, float]:
         unknown = sorted(set(v) - set(skeleton.SOURCE_TABLES))

@@ -33,8 +33,9 @@ import torch
 
 from services.humans import skeleton
 from services.humans.body.interface import BodyModel, BodyParams
+from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.cameras import Camera, triangulate_dlt
-from services.humans.fit.config import Mode, MultiShotConfig
+from services.humans.fit.config import FitConfig, Mode, MultiShotConfig
 from services.humans.fit.init import (
     RootInit,
     best_heading,
@@ -220,15 +221,19 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
                 ) -> MultiShotResult:
     """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch; with
     `cfg.seated_hypothesis` each pair twice, from the rest pose and from the seated one, the cheaper kept; with
-    `structure` (and `structure_weight`) E_structure in a last stage."""
+    `structure` (and `structure_weight`) E_structure in a last stage; with `shape_min_joint_confidence` the shape
+    from the confident joints, then the pose from all of them (`_shape_frozen`)."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
+    cf_all = cf
+    cf = _pairs_arrays(*([confident(p, cfg.shape_min_joint_confidence.get(p.source, 0.0)) for p in people]
+                         for people in (people_a, people_b)), pairs)[3]
     C = len(ii)
     P = np.stack([cam_a.P, cam_b.P])
     orient = np.zeros((C, 2, 3, 3))
     transl = np.zeros((C, 2, 3))
     heights = np.zeros(C)
-    common = ((cf[:, 0] > 0) & (cf[:, 1] > 0)).sum(-1)
+    common = ((cf_all[:, 0] > 0) & (cf_all[:, 1] > 0)).sum(-1)
     for c in range(C):
         w = cf[c, 0] * cf[c, 1]
         pts = triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), kp[c].transpose(1, 0, 2), cf[c].T)
@@ -252,16 +257,35 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
     rep = lambda a: np.concatenate([a] * H)
     shift_a, shift_b = (np.array([cfg.seated_hip_shift.get(p.source, 0.0) for p in people]) for people in (people_a, people_b))
-    kps = [kp] if H == 1 else [kp, seated_hips(kp, cf, np.stack([shift_a[ii], shift_b[jj]], 1))]  # the seated fit's hips
+    kps = [kp] if H == 1 else [kp, seated_hips(kp, cf_all, np.stack([shift_a[ii], shift_b[jj]], 1))]  # the seated fit's hips
     term = structure if cfg.use_structure and cfg.structure_weight > 0 else None
     fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
     prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), np.concatenate(kps), rep(cf), rep(sc), *map(rep, roots),
                          shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
                          pose_mean=pose if cfg.seated_prior else None, structure=term)
     res = fit(model, prob, fit_cfg, cap=cfg.reproj_cap)
+    if (cf != cf_all).any():
+        res = _shape_frozen(model, prob, res, rep(cf_all), fit_cfg, cfg.reproj_cap)
     agreement = np.zeros(H * C) if shared else res.glob_m[:, 0].numpy()
     return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",
                     seated=np.repeat(np.arange(H) == 1, C))
+
+
+def _shape_frozen(model: BodyModel, prob: Problem, res: FitResult, conf: np.ndarray, fit_cfg: FitConfig,
+                  cap: float) -> FitResult:
+    """`res` (the fit of `prob`) fitted again to the confidences `conf` [C,O,23] in one last stage, `fit_cfg`'s last
+    without "shape": root and pose from all the joints, the shape as `res` has it."""
+    L, C = prob.layout, prob.n_components
+    nb = L.n_bodies
+    assert L.root_of == L.pose_of == tuple(range(nb)) and L.n_shapes == 1, "one root and pose per body, one shape"
+    p = res.params
+    again = dataclasses.replace(
+        prob, conf=torch.as_tensor(conf, dtype=prob.conf.dtype),
+        orient=rotvec_to_rotmat(p.orient).reshape(C, nb, 3, 3).to(prob.orient.dtype),
+        transl=p.transl.reshape(C, nb, 3).to(prob.transl.dtype), pose=p.pose.reshape(C, nb, *p.pose.shape[1:]).to(prob.pose.dtype),
+        shape=p.shape.reshape(C, nb, -1)[:, :1].to(prob.shape.dtype), shape_fixed=True)
+    last = fit_cfg.stages[-1]
+    return fit(model, again, fit_cfg.model_copy(update={"stages": (last.model_copy(update={"free": ("root", "pose")}),)}), cap=cap)
 
 
 def _best_single_roots(model, cams: Sequence[Camera], people: Sequence[PersonKeypoints], cfg: MultiShotConfig):
