@@ -159,7 +159,12 @@ class MultiShotConfig(StrictModel):
     # Per keypoint layout (as min_joint_confidence), calibrated mode: the pair fits' shape (and their start) comes from
     # the joints detected at this confidence or more; then, the shape frozen, a last root-and-pose stage (the fit's last
     # stage without "shape") fits all the detected joints, and the pair's cost is theirs: the guessed feet shrink the
-    # body but hold a seated person's legs.
+    # body but hold a seated person's legs. Off by default: humans reruns, default / seed-11 demo, at {"blazepose33":
+    # 0.5}: heights from a shot change 21.0 -> 13.6 / 16.5 -> 18.7 cm, multi-shot MPJPE 126 -> 169 / 287 -> 307 mm,
+    # monocular pelvis 24.9 -> 30.2 / 30.2 -> 31.3 cm; at 0.2: heights 21.0 -> 11.8 / 16.5 -> 18.8 cm, multi-shot MPJPE
+    # 126 -> 152 / 287 -> 282 mm, monocular pelvis 24.9 -> 22.2 / 30.2 -> 29.0 cm. The taller shape still has to meet
+    # the feet guessed too near the hips, so the legs bend wrongly; and all joints in the cost change which start
+    # (rest or seated) a pair keeps.
     shape_min_joint_confidence: dict[str, float] = Field(default_factory=dict)
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
