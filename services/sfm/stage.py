@@ -116,6 +116,14 @@ def _upload_model(store: ObjectStore, result: ColmapResult) -> list[str]:
     return written + [keys.SPARSE_POINTS]
 
 
+def _drop_reconstruction(store: ObjectStore) -> None:
+    """An earlier reconstruction's model and points live in its own world, not the known cameras': the NeRF's depth
+    rays and the humans stage's support surfaces would read them as this one's."""
+    for prefix in (keys.SFM_MODEL_BINARY, keys.SFM_MODEL_TEXT, keys.EXPORT_SITCOMS3D_COLMAP):
+        store.delete_prefix(prefix)
+    store.delete(keys.SPARSE_POINTS)
+
+
 def load_frame_index(store: ObjectStore) -> FrameIndex:
     if not store.exists(keys.FRAMES_INDEX):
         raise MissingArtifact("the SfM stage needs frames.json: run the ingest stage first")
@@ -132,6 +140,7 @@ def main(conf: SfmConfig, run: StageRun) -> SfmSummary:
     if known is not None:
         cameras = align_known_cameras(known, index, ctx)
         points, colors = np.zeros((0, 3)), None
+        _drop_reconstruction(store)
     else:
         keyframes = [f.image_name for f in index.frames if f.role == FrameRole.KEYFRAME]
         samples = [f.image_name for f in index.frames if f.role == FrameRole.SAMPLE]

@@ -115,7 +115,12 @@ def test_known_cameras_skip_reconstruction(synthetic_episode, tmp_path):
     gt_path = tmp_path / "gt.json"
     gt_path.write_text(synthetic_episode.cameras.to_json())
     out = tmp_path / "out"
+    stale = [out / "sfm" / "model" / "text" / "images.txt", out / "sfm" / "points3d.ply"]  # an earlier reconstruction's
+    for path in stale:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("not of these cameras")
     written = run_embedded(episode, out, ["sfm"], cameras=gt_path, progress=False)
+    assert not any(p.exists() for p in stale)  # its world is not the known cameras': nothing may read it as theirs
     cams = CamerasFile.model_validate_json((out / "cameras.json").read_text())
     assert len(cams.registered()) == len(synthetic_episode.cameras.frames)
     for f in cams.registered():
