@@ -1,6 +1,6 @@
 """Speed of the humans stage's own 2D front end per frame on this CPU: what the stage runs on each decoded frame
 (`KeypointDetector.detect`, then the face check), wall and CPU time (process_time, less sensitive to other
-processes on a shared machine), with its parts (person boxes, BlazePose crops, peel passes, person-mask check,
+processes on a shared machine), with its parts (person boxes, BlazePose crops, tiles, peel passes, person-mask check,
 face check).
 
 Frames: the six-people frames of bench/humans/keypoints.py (two panoptic_5view views of one instant stacked:
@@ -50,10 +50,11 @@ from shared.store.local import LocalStore
 ROWS: dict[str, dict] = {
     "defaults": {},
     "no peel passes": {"peel_passes": 0},
+    "no blazepose tiles": {"blazepose_tiles": 0.0},
     "no whole-frame pass (peel only)": {"blazepose_boxes": False},
     "no person-mask check": {"min_mask_share": 0.0},
 }
-PARTS = ("boxes_s", "peel_s", "mask_check_s")
+PARTS = ("boxes_s", "tile_s", "peel_s", "mask_check_s")
 
 
 def panoptic_frames() -> list[tuple[str, np.ndarray]]:
@@ -110,7 +111,7 @@ class Row:
                 "wall_s_per_frame": float(np.mean(self.wall)), "wall_s_median": float(np.median(self.wall)),
                 "cpu_s_per_frame": float(np.mean(self.cpu)),
                 "parts_wall_s_per_frame": {**{p: getattr(t, p) / n for p in PARTS},
-                                           "crops_s": (t.pose_s - t.peel_s - t.mask_check_s) / n,
+                                           "crops_s": (t.pose_s - t.tile_s - t.peel_s - t.mask_check_s) / n,
                                            "face_s": self.faces.seconds / n},
                 "timing": t.model_dump()}
 
