@@ -228,8 +228,9 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
         assert batch.rgb is not None
         terms = nerfw_loss(out, batch.rgb, config.loss)
         total = terms.total
-        if depth_rays is not None:
-            total = total + _depth_term(model, depth_rays, config, gen)
+        depth_term = None if depth_rays is None else _depth_term(model, depth_rays, config, gen)
+        if depth_term is not None:
+            total = total + depth_term
         opt.zero_grad(set_to_none=True)
         total.backward()
         opt.step()
@@ -243,7 +244,8 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
             ctx.progress(
                 _fraction(config, step, elapsed),
                 f"step {step}/{config.max_steps} loss {loss_value:.4f} psnr {mse_to_psnr(terms.mse_static):.2f}"
-                f" samples/ray {out.num_samples / max(1, len(batch)):.1f}",
+                f" samples/ray {out.num_samples / max(1, len(batch)):.1f}"
+                + ("" if depth_term is None else f" depth {float(depth_term.item()):.4f}"),
             )
         due_time = config.eval_every_s is not None and elapsed - last_eval_t >= config.eval_every_s
         while pending_at and elapsed >= pending_at[0]:

@@ -195,3 +195,25 @@ def test_stage_reads_the_sfm_text_model_for_depth_rays_and_warns_without_it(tmp_
     assert _depth_rays(store, tmp_path / "w2", data, NerfStageConfig(), ctx) is None  # the loss is off: no rays
     store.put_bytes(keys.SFM_MODEL_TEXT + "points3D.txt", b"7 1.5 -2\n")  # a malformed model: said, trained without
     assert _depth_rays(store, tmp_path / "w3", data, on, ctx) is None and "does not read" in ctx.warnings[-1]
+
+
+def test_training_with_depth_rays_ends_them_nearer_their_points_and_reports_the_term(tmp_path: Path, scene,
+                                                                                      scene_box) -> None:
+    """The trainer's depth term end to end: after the same steps, less of the depth rays' light stops in front of
+    their points with the loss than without, and the progress log carries the term only with it."""
+    from services.nerf.trainer import load_model, train
+    from shared.stage_context import SilentContext
+
+    data = dataset_of(scene, scene.train_names, scene_box)
+    rays = sparse_depth_rays(data, _tracks_seen_by_all(scene.points, scene.train_names), SparseDepthConfig())
+    assert len(rays) > 100
+    band = (rays.depth * 0.05).clamp_min(0.02)
+    front = {}
+    for name, loss in (("off", LossConfig()), ("on", LossConfig(depth_free_space_weight=0.05,
+                                                                 depth_surface_weight=0.05))):
+        ctx = SilentContext()
+        config = small_trainer_config(max_steps=120, loss=loss, log_interval=20)
+        assert train(config, data, ctx, tmp_path / f"{name}.pt", depth_rays=rays).steps == 120
+        assert any(" depth " in m for _, m in ctx.events) == (name == "on")
+        front[name] = _band_shares(load_model(tmp_path / f"{name}.pt", "cpu")[0], rays, band)[0]
+    assert front["on"] < 0.6 * front["off"], front  # measured: 0.22 against 0.59 (0.59 with the term's gradient cut)
