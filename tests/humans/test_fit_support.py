@@ -282,6 +282,34 @@ def test_density_floor_under_fog_is_the_floor():
     assert median is not None and median.floor > 0.06  # the fog's median: what a floor through the layer gets
 
 
+def test_density_floor_under_a_thick_fog_slab():
+    """A fuzzy NeRF floor (a few views or SfM points on it, a fog slab up to 45 cm over most of it, as the seed-11
+    demo's depth-supervised grid): the floor is its lowest dense band, not the slab's densest band, and no top inside
+    the slab is a seat; a table above the slab still is."""
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.05)
+    centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
+    world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
+    sigma = np.zeros(grid.sigma.shape, np.float32)
+    sigma[world[..., 2] <= 0.0] = 500.0
+    rng = np.random.default_rng(2)
+    patch = np.floor((world[..., 0, :2] + 2.0) / 0.2).astype(int)  # fog in 20 cm patches
+    n = patch.max() + 1
+    fog_top = np.where(rng.random((n, n)) < 0.85, rng.uniform(0.0, 0.45, (n, n)), -1.0)[patch[..., 0], patch[..., 1]]
+    sigma[world[..., 2] <= fog_top[..., None]] = 500.0
+    table = (np.abs(world[..., 0] - 1.0) < 0.4) & (np.abs(world[..., 1]) < 0.3) & (world[..., 2] > 0.65) & (world[..., 2] <= 0.7)
+    sigma[table] = 500.0
+    grid = DensityGrid.create(sigma, grid.world_to_grid)
+    cams = [look_at([3.0 * np.sin(a), -3.5 * np.cos(a), 1.5], [0.0, 0.5, 0.3]) for a in (-0.7, 0.0, 0.6)]
+    s = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(), cams)
+    assert s is not None and s.up @ [0, 0, 1] > np.cos(np.radians(0.1))
+    assert abs(s.floor) < 0.05
+    fogged = np.argwhere(fog_top > 0.3)
+    fogged = fogged[np.abs(world[fogged[:, 0], 0, 0, 0] - 1.0) > 0.6][:50]
+    over_fog = world[fogged[:, 0], fogged[:, 1], 0] * [1, 1, 0] + [0, 0, 0.5]  # feet just above the fog's tops
+    assert np.allclose(s.below(over_fog), s.floor)
+    assert abs(s.below(np.array([1.0, 0.0, 0.75])) - 0.7) < 0.06
+
+
 
 def test_a_fit_that_missed_its_facing_is_not_mirrored(body):
     """Labels right, the first fit started facing away (as a heading search on the rest pose can): the mirrored

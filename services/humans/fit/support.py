@@ -204,11 +204,14 @@ def _tops(grid: DensityGrid, solid: np.ndarray, up: np.ndarray, cfg: SupportConf
 
 
 def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: float, below: float | None
-                 ) -> float | None:
-    """The floor's height along a trusted gravity `up` from the tops [N,3] of the grid's matter: the band of two
-    voxels (at least `floor_bin_m`) under the cameras holding the most tops (at least `floor_min_fraction`), and
-    its `floor_quantile`: fog over a floor (a NeRF's, where few views constrain it) can only add matter above it,
-    so the floor is the band's lower envelope, a low quantile of its tops rather than their median. None: no band."""
+                 ) -> tuple[float, float] | None:
+    """The floor's height along a trusted gravity `up` from the tops [N,3] of the grid's matter, and the top of the
+    floor's slab: the lowest band of two voxels (at least `floor_bin_m`) under the cameras holding at least
+    `floor_min_fraction` of the tops, and its `floor_quantile`. Fog over a floor (a NeRF's, where few views or SfM
+    points constrain it) can only add matter above it: it thickens the floor into a slab whose densest band lies
+    well above the floor (seed-11 demo, a depth-supervised grid: 40 cm), so the floor is the slab's lower envelope.
+    The slab goes up while its bands hold `floor_slab_fraction` of that count; tops inside it are the fog's, not
+    furniture. None: no band."""
     h = tops @ up
     keep = np.ones(len(h), bool) if below is None else h < below
     if keep.sum() < cfg.min_points:
@@ -216,21 +219,26 @@ def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: 
     band = max(2.0 * voxel_m, cfg.floor_bin_m)
     hs = np.sort(h[keep])
     counts = np.searchsorted(hs, hs + band) - np.arange(len(hs))  # tops in [h, h + band)
-    best = int(counts.argmax())
-    if counts[best] < np.ceil(cfg.floor_min_fraction * len(h)):
+    need = np.ceil(cfg.floor_min_fraction * len(h))
+    dense = np.flatnonzero(counts >= need)
+    if not len(dense):
         return None
+    best = int(dense[0])
     layer = hs[(hs >= hs[best] - voxel_m) & (hs < hs[best] + band)]
-    return float(np.quantile(layer, cfg.floor_quantile))
+    thin = np.flatnonzero(counts[best:] < cfg.floor_slab_fraction * need)
+    slab_top = float(hs[best + thin[0]]) if len(thin) else float(hs[-1])
+    return float(np.quantile(layer, cfg.floor_quantile)), slab_top
 
 
 def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None = None,
                  cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
     """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
     opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
-    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the densest layer of
+    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the lowest dense layer of
     tops under the cameras (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
     the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
-    the cameras). The tops higher than `min_raise_m` above it are raised supports, kept per horizontal cell."""
+    the cameras). The tops higher than `min_raise_m` above it, and above the level floor's slab, are raised
+    supports, kept per horizontal cell."""
     cfg = config or SupportConfig()
     up = np.asarray(up, float) / np.linalg.norm(up)
     opacity = 1.0 - np.exp(-np.maximum(grid.sigma.astype(np.float64), 0.0) * cfg.step_m)
@@ -241,14 +249,15 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
     if level is not None:
         below = min(float(c.center @ level) for c in cameras)
         voxel = float(np.abs(grid.grid_to_world[:3, :3].T @ level).max())
-        height = _level_floor(_tops(grid, solid, level, cfg)[0], level, cfg, voxel, below)
-        floor = None if height is None else SupportSurfaces(level, height, cfg.tolerance_m, source="points")
+        found = _level_floor(_tops(grid, solid, level, cfg)[0], level, cfg, voxel, below)
+        floor = None if found is None else SupportSurfaces(level, found[0], cfg.tolerance_m, source="points")
+        slab_top = -np.inf if found is None else found[1]
     else:
-        floor = from_points(_tops(grid, solid, up, cfg)[0], up, cfg, cameras)
+        floor, slab_top = from_points(_tops(grid, solid, up, cfg)[0], up, cfg, cameras), -np.inf
     if floor is None:
         return None
     _, top_h, top_ij, origin = _tops(grid, solid, floor.up, cfg)
-    raised = top_h > floor.floor + cfg.min_raise_m
+    raised = top_h > max(floor.floor + cfg.min_raise_m, slab_top)
     hide = {"matter": grid, "hide_opacity": cfg.hide_opacity, "hide_margin_m": cfg.hide_margin_m} if cfg.hide_feet else {}
     if not raised.any():
         return dataclasses.replace(floor, source="density_grid", **hide)
