@@ -283,9 +283,9 @@ def test_density_floor_under_fog_is_the_floor():
 
 
 def test_density_floor_under_a_thick_fog_slab():
-    """A fuzzy NeRF floor (a few views or SfM points on it, a fog slab up to 45 cm over most of it, as the seed-11
-    demo's depth-supervised grid): the floor is its lowest dense band, not the slab's densest band, and no top inside
-    the slab is a seat; a table above the slab still is."""
+    """A fuzzy NeRF floor (a fog slab up to 45 cm over most of it, as the seed-11 demo's depth-supervised grid), with
+    `floor_slab_fraction`: the floor is its lowest dense band, not the slab's densest band, and no top inside the
+    slab is a seat; a table above the slab still is."""
     grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.05)
     centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
     world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
@@ -300,7 +300,9 @@ def test_density_floor_under_a_thick_fog_slab():
     sigma[table] = 500.0
     grid = DensityGrid.create(sigma, grid.world_to_grid)
     cams = [look_at([3.0 * np.sin(a), -3.5 * np.cos(a), 1.5], [0.0, 0.5, 0.3]) for a in (-0.7, 0.0, 0.6)]
-    s = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(), cams)
+    old = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(), cams)
+    assert old is not None and old.floor > 0.1  # the default: the slab's densest band
+    s = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(floor_slab_fraction=0.5), cams)
     assert s is not None and s.up @ [0, 0, 1] > np.cos(np.radians(0.1))
     assert abs(s.floor) < 0.05
     fogged = np.argwhere(fog_top > 0.3)

@@ -99,13 +99,16 @@ class SupportConfig(StrictModel):
     hide_opacity: float = Field(0.5, gt=0.0, lt=1.0)
     hide_margin_m: float = Field(0.15, ge=0.0)
     # Gravity from level cameras (conventions.level_camera_up: perpendicular to every camera's right axis) and the
-    # density grid's floor normal to it, at this quantile of its lowest dense layer of tops (support._level_floor: fog lies
+    # density grid's floor normal to it, at this quantile of its densest layer of tops (support._level_floor: fog lies
     # on a floor, never under it). False: the cameras' mean image up and a plane fitted to the tops (the old rule).
     level_floor: bool = True
     floor_quantile: float = Field(0.1, ge=0.0, le=0.5)
-    # The level floor's slab (a fuzzy floor's fog) goes up while its bands hold this fraction of the floor band's
-    # least count: tops inside it are no seats (support._level_floor).
-    floor_slab_fraction: float = Field(0.5, gt=0.0, le=1.0)
+    # A fuzzy floor's fog slab (support._level_floor): set, the floor is the lowest band of tops dense enough, not
+    # the densest, and the slab goes up while its bands hold this fraction of that band's least count: tops inside
+    # it are no seats. None (default): the densest band, raised tops from min_raise_m. Depth-supervised quick grid
+    # (nerf depth loss 0.02/0.02), 0.5: seed-11 floor 40 -> 12 cm above the true one, monocular pelvis 54.3 ->
+    # 35.0 cm, MPJPE 976 -> 472 mm, PA-MPJPE 135 -> 148 mm; default seed monocular pelvis 23.0 -> 26.8 cm: opt-in.
+    floor_slab_fraction: float | None = Field(None, gt=0.0, le=1.0)
     # Neither the grid nor the SfM points give a floor: the feet of at least this many people placed from several
     # views (multi-shot fits) give it (support.from_people). None (default): off. Seed-11 demo (no floor found), on
     # at 2: monocular pelvis distance error 30.3 -> 25.1 cm and top-down 30.3 -> 25.7 cm, but cross-shot PCK@0.5

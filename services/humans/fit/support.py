@@ -205,13 +205,13 @@ def _tops(grid: DensityGrid, solid: np.ndarray, up: np.ndarray, cfg: SupportConf
 
 def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: float, below: float | None
                  ) -> tuple[float, float] | None:
-    """The floor's height along a trusted gravity `up` from the tops [N,3] of the grid's matter, and the top of the
-    floor's slab: the lowest band of two voxels (at least `floor_bin_m`) under the cameras holding at least
-    `floor_min_fraction` of the tops, and its `floor_quantile`. Fog over a floor (a NeRF's, where few views or SfM
-    points constrain it) can only add matter above it: it thickens the floor into a slab whose densest band lies
-    well above the floor (seed-11 demo, a depth-supervised grid: 40 cm), so the floor is the slab's lower envelope.
-    The slab goes up while its bands hold `floor_slab_fraction` of that count; tops inside it are the fog's, not
-    furniture. None: no band."""
+    """The floor's height along a trusted gravity `up` from the tops [N,3] of the grid's matter, and the top of its
+    fog slab (-inf: none): the band of two voxels (at least `floor_bin_m`) under the cameras holding the most tops (at
+    least `floor_min_fraction`), and its `floor_quantile`: fog over a floor (a NeRF's, where few views constrain it)
+    can only add matter above it, so the floor is the band's lower envelope. With `floor_slab_fraction` the band is
+    the lowest one dense enough instead: fog can thicken the floor into a slab whose densest band lies well above
+    it (seed-11 demo, a depth-supervised grid: 40 cm); the slab goes up while its bands hold that fraction of the
+    band's least count, and tops inside it are the fog's, no seats. None: no band."""
     h = tops @ up
     keep = np.ones(len(h), bool) if below is None else h < below
     if keep.sum() < cfg.min_points:
@@ -223,10 +223,12 @@ def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: 
     dense = np.flatnonzero(counts >= need)
     if not len(dense):
         return None
-    best = int(dense[0])
+    best = int(dense[0]) if cfg.floor_slab_fraction is not None else int(counts.argmax())
     layer = hs[(hs >= hs[best] - voxel_m) & (hs < hs[best] + band)]
-    thin = np.flatnonzero(counts[best:] < cfg.floor_slab_fraction * need)
-    slab_top = float(hs[best + thin[0]]) if len(thin) else float(hs[-1])
+    slab_top = -np.inf
+    if cfg.floor_slab_fraction is not None:
+        thin = np.flatnonzero(counts[best:] < cfg.floor_slab_fraction * need)
+        slab_top = float(hs[best + thin[0]]) if len(thin) else float(hs[-1])
     return float(np.quantile(layer, cfg.floor_quantile)), slab_top
 
 
@@ -234,10 +236,10 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
                  cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
     """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
     opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
-    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the lowest dense layer of
+    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the densest layer of
     tops under the cameras (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
     the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
-    the cameras). The tops higher than `min_raise_m` above it, and above the level floor's slab, are raised
+    the cameras). The tops higher than `min_raise_m` above it (and above the level floor's fog slab) are raised
     supports, kept per horizontal cell."""
     cfg = config or SupportConfig()
     up = np.asarray(up, float) / np.linalg.norm(up)
