@@ -154,11 +154,7 @@ def test_swapped_detection_at_a_shot_change_is_fitted_mirrored(body):
 
 def _set_grid(boxes: list[tuple[tuple[float, float, float], tuple[float, float, float]]]) -> DensityGrid:
     """A density grid (5 cm voxels) holding a floor slab (top z = 0) and the given matter boxes (lo, hi)."""
-    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.05)
-    centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
-    world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
-    sigma = np.zeros(grid.sigma.shape, np.float32)
-    sigma[world[..., 2] <= 0.0] = 500.0
+    grid, world, sigma = _solid_floor(0.05)
     for lo, hi in boxes:
         sigma[np.all((world >= np.array(lo)) & (world <= np.array(hi)), -1)] = 500.0
     return DensityGrid.create(sigma, grid.world_to_grid)
@@ -261,14 +257,20 @@ def test_one_up_rule_for_the_support_and_the_analytics_floor():
     assert analytics_up @ mean_up > np.cos(np.radians(1.0))
 
 
-def test_density_floor_under_fog_is_the_floor():
-    """A NeRF floor with fog on parts of it (matter up to 25 cm above the floor) and a pitched camera rig: the floor
-    is level and at its true height, not tilted through the fog nor raised to its median."""
-    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.09)
+def _solid_floor(voxel: float) -> tuple[DensityGrid, np.ndarray, np.ndarray]:
+    """A 4 x 4 x 2.3 m grid of `voxel` with its matter below z = 0: (grid, each voxel's world centre, its sigma)."""
+    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), voxel)
     centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
     world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
     sigma = np.zeros(grid.sigma.shape, np.float32)
     sigma[world[..., 2] <= 0.0] = 500.0
+    return grid, world, sigma
+
+
+def test_density_floor_under_fog_is_the_floor():
+    """A NeRF floor with fog on parts of it (matter up to 25 cm above the floor) and a pitched camera rig: the floor
+    is level and at its true height, not tilted through the fog nor raised to its median."""
+    grid, world, sigma = _solid_floor(0.09)
     rng = np.random.default_rng(1)
     fog_top = np.where(rng.random(world.shape[:2]) < 0.8, rng.uniform(0.0, 0.25, world.shape[:2]), -1.0)
     fog_top += 0.08 * (world[..., 0, 1] + 2.0) / 4.0  # thicker towards the back: a tilted plane fits it best
@@ -286,11 +288,7 @@ def test_density_floor_under_a_thick_fog_slab():
     """A fuzzy NeRF floor (a fog slab up to 45 cm over most of it, as the seed-11 demo's depth-supervised grid), with
     `floor_slab_fraction`: the floor is its lowest dense band, not the slab's densest band, and no top inside the
     slab is a seat; a table above the slab still is."""
-    grid = DensityGrid.from_box(np.array([-2.0, -2.0, -0.3]), np.array([2.0, 2.0, 2.0]), 0.05)
-    centres = np.stack(np.meshgrid(*[np.arange(n) for n in grid.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
-    world = (centres @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]).reshape(*grid.sigma.shape, 3)
-    sigma = np.zeros(grid.sigma.shape, np.float32)
-    sigma[world[..., 2] <= 0.0] = 500.0
+    grid, world, sigma = _solid_floor(0.05)
     rng = np.random.default_rng(2)
     patch = np.floor((world[..., 0, :2] + 2.0) / 0.2).astype(int)  # fog in 20 cm patches
     n = patch.max() + 1

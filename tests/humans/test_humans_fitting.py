@@ -216,9 +216,9 @@ def test_seated_hips_move_away_from_the_shoulders_by_the_layouts_share_of_the_to
     assert np.allclose(multishot.seated_hips(kp, cf, np.zeros(2)), kp)  # other layouts: as detected
 
 
-def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
-    """BlazePose reports feet it cannot see as guesses at a low confidence: under the layout's min_joint_confidence
-    they are left out of the pair fit (the fit is the one without them), a confident joint and other layouts not."""
+def _guessed_feet_pair(body):
+    """A body seen by two cameras whose feet the detector guessed halfway up to the knees at confidence 0.15: (the
+    feet's joint indices, the guessed 3D joints, their confidences, camera a, camera b)."""
     truth = random_bodies(body, 1, seed=3)
     joints = body(truth).joints[0].double().numpy()
     feet = list(range(skeleton.JOINT_INDEX["left_ankle"], skeleton.NUM_JOINTS))
@@ -230,6 +230,13 @@ def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
     conf[feet] = 0.15
     cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
     cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+    return feet, guess, conf, cam_a, cam_b
+
+
+def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
+    """BlazePose reports feet it cannot see as guesses at a low confidence: under the layout's min_joint_confidence
+    they are left out of the pair fit (the fit is the one without them), a confident joint and other layouts not."""
+    feet, guess, conf, cam_a, cam_b = _guessed_feet_pair(body)
 
     views = [person_from_joints(cam, guess, conf).model_copy(update={"source": "blazepose33"}) for cam in (cam_a, cam_b)]
     unseen = [p.model_copy(update={"confidence": np.where(conf < 0.3, 0.0, conf).tolist(),
@@ -251,17 +258,7 @@ def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
 def test_shape_from_the_confident_joints_pose_from_all(body):
     """With the layout's shape_min_joint_confidence the pair fit's shape (its height) is the one fitted without the
     guessed feet, and its pose then fits them: the fitted feet lie nearer the guesses than in the fit without them."""
-    truth = random_bodies(body, 1, seed=3)
-    joints = body(truth).joints[0].double().numpy()
-    feet = list(range(skeleton.JOINT_INDEX["left_ankle"], skeleton.NUM_JOINTS))
-    guess = joints.copy()
-    for side in ("left", "right"):  # guessed halfway up to the knee
-        ks = [k for k in feet if skeleton.JOINT_NAMES[k].startswith(side)]
-        guess[ks] = 0.5 * (joints[ks] + joints[skeleton.JOINT_INDEX[f"{side}_knee"]])
-    conf = np.ones(len(joints))
-    conf[feet] = 0.15
-    cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
-    cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+    feet, guess, conf, cam_a, cam_b = _guessed_feet_pair(body)
     views = [person_from_joints(cam, guess, conf).model_copy(update={"source": "blazepose33"}) for cam in (cam_a, cam_b)]
 
     def pair(cfg):
