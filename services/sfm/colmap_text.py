@@ -39,10 +39,10 @@ def _image_names(path: Path) -> dict[int, str]:
     for an image with no 2D points (so empty lines count)."""
     names: dict[int, str] = {}
     for n, line in _data_lines(path, keep_empty=True)[0::2]:
-        parts = line.split()
-        if len(parts) < 10:
-            raise InputError(f"{path.name} line {n}: a pose line needs 10 fields, got {line[:80]!r}")
-        names[int(parts[0])] = " ".join(parts[9:])
+        parts = line.split(maxsplit=9)  # the name keeps its own spaces
+        if len(parts) < 10 or not parts[0].isdigit():
+            raise InputError(f"{path.name} line {n}: a pose line needs an image id and 10 fields, got {line[:80]!r}")
+        names[int(parts[0])] = parts[9]
     return names
 
 

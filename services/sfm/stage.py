@@ -121,7 +121,8 @@ def _drop_reconstruction(store: ObjectStore) -> None:
     rays and the humans stage's support surfaces would read them as this one's."""
     for prefix in (keys.SFM_MODEL_BINARY, keys.SFM_MODEL_TEXT, keys.EXPORT_SITCOMS3D_COLMAP):
         store.delete_prefix(prefix)
-    store.delete(keys.SPARSE_POINTS)
+    for key in (keys.SPARSE_POINTS, keys.EXPORT_NERFSTUDIO_POINTS):
+        store.delete(key)
 
 
 def load_frame_index(store: ObjectStore) -> FrameIndex:

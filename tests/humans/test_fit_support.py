@@ -369,3 +369,14 @@ def test_a_floor_under_the_people_placed_from_two_views(body):
     assert abs(floor.floor - (float(np.median(lowest)) + 0.8 - clearance)) < 1e-9
     assert abs(floor.floor - (float(lowest[:2].mean()) + 0.8 - clearance)) < 0.05  # the sitter's feet rest there too
     assert supports.from_people(joints[:1], up, clearance, cfg) is None
+
+
+def test_a_small_grids_fog_slab_stops_under_its_seats():
+    """Few tops (20 on the floor, 10 on a seat at 0.45 m): the slab's bar is at least 2 tops, so the gap above the
+    floor ends the slab and the seat stays a seat."""
+    rng = np.random.default_rng(0)
+    tops = np.concatenate([np.c_[rng.uniform(-1, 1, (20, 2)), np.zeros(20)],
+                           np.c_[rng.uniform(-0.2, 0.2, (10, 2)), np.full(10, 0.45)]])
+    floor, slab_top = supports._level_floor(tops, np.array([0.0, 0.0, 1.0]), SupportConfig(floor_slab_fraction=0.5),
+                                            0.05, None)
+    assert abs(floor) < 1e-6 and slab_top < 0.45

@@ -47,14 +47,19 @@ def test_read_sparse_tracks_pairs_an_images_empty_points_line_and_names_a_malfor
         "# Image list\n"
         "1 1 0 0 0 0 0 0 1 images/a.png\n"
         "\n"
-        "2 1 0 0 0 0 0 0 1 images/b c.png\n"
+        "2 1 0 0 0 0 0 0 1 images/b  c.png\n"
         "1.0 2.0 7\n"
         "3 1 0 0 0 0 0 0 1 images/d.png\n"
         "\n")
     (tmp_path / "points3D.txt").write_text("7 1.5 -2 3 10 20 30 0.25 2 0 3 0\n")
     t = read_sparse_tracks(tmp_path)
-    assert t.image_names == ["images/a.png", "images/b c.png", "images/d.png"]
+    assert t.image_names == ["images/a.png", "images/b  c.png", "images/d.png"]
     assert sorted(t.obs_image.tolist()) == [1, 2]
+    good_images = (tmp_path / "images.txt").read_text()
+    (tmp_path / "images.txt").write_text("# Image list\n1.5 2.0 7 3.0 4.0 -1 1 1 1 1 1\n\n")  # a points line as a pose
+    with pytest.raises(InputError, match="images.txt line 2"):
+        read_sparse_tracks(tmp_path)
+    (tmp_path / "images.txt").write_text(good_images)
     for bad in ("7 1.5 -2 3 10 20 30 0.25 2\n", "7 1.5 -2\n", "7 x -2 3 10 20 30 0.25 2 0\n"):
         (tmp_path / "points3D.txt").write_text("# points\n" + bad)
         with pytest.raises(InputError, match="points3D.txt line 2"):

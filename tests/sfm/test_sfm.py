@@ -115,7 +115,8 @@ def test_known_cameras_skip_reconstruction(synthetic_episode, tmp_path):
     gt_path = tmp_path / "gt.json"
     gt_path.write_text(synthetic_episode.cameras.to_json())
     out = tmp_path / "out"
-    stale = [out / "sfm" / "model" / "text" / "images.txt", out / "sfm" / "points3d.ply"]  # an earlier reconstruction's
+    stale = [out / k for k in ("sfm/model/text/images.txt", "sfm/model/binary/points3D.bin", "sfm/points3d.ply",
+                               "exports/sitcoms3d/colmap/sparse/0/images.txt", "exports/nerfstudio/sparse_pc.ply")]
     for path in stale:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("not of these cameras")

@@ -264,7 +264,7 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
                          shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
                          pose_mean=pose if cfg.seated_prior else None, structure=term)
     res = fit(model, prob, fit_cfg, cap=cfg.reproj_cap)
-    if (cf != cf_all).any():
+    if cfg.shape_min_joint_confidence:  # by the option, not by the batch: a mirrored refit's costs stay comparable
         res = _shape_frozen(model, prob, res, rep(cf_all), fit_cfg, cfg.reproj_cap)
     agreement = np.zeros(H * C) if shared else res.glob_m[:, 0].numpy()
     return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",

@@ -211,7 +211,7 @@ def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: 
     can only add matter above it, so the floor is the band's lower envelope. With `floor_slab_fraction` the band is
     the lowest one dense enough instead: fog can thicken the floor into a slab whose densest band lies well above
     it (seed-11 demo, a depth-supervised grid: 40 cm); the slab goes up while its bands hold that fraction of the
-    band's least count, and tops inside it are the fog's, no seats. None: no band."""
+    count a band needs to be dense (at least 2 tops), and tops inside it are the fog's, no seats. None: no band."""
     h = tops @ up
     keep = np.ones(len(h), bool) if below is None else h < below
     if keep.sum() < cfg.min_points:
@@ -227,8 +227,9 @@ def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: 
     layer = hs[(hs >= hs[best] - voxel_m) & (hs < hs[best] + band)]
     slab_top = -np.inf
     if cfg.floor_slab_fraction is not None:
-        thin = np.flatnonzero(counts[best:] < cfg.floor_slab_fraction * need)
-        slab_top = float(hs[best + thin[0]]) if len(thin) else float(hs[-1])
+        # a bar of at least 2 tops: every top counts itself, so a bar of 1 would find no thin band on a small grid
+        thin = np.flatnonzero(counts[best:] < max(cfg.floor_slab_fraction * need, 2.0))
+        slab_top = float(hs[best + thin[0]]) if len(thin) else -np.inf  # no thin band: no slab told apart
     return float(np.quantile(layer, cfg.floor_quantile)), slab_top
 
 
@@ -237,7 +238,7 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
     """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
     opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
     it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the densest layer of
-    tops under the cameras (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
+    tops under the cameras (with `floor_slab_fraction`: the lowest dense one) (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
     the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
     the cameras). The tops higher than `min_raise_m` above it (and above the level floor's fog slab) are raised
     supports, kept per horizontal cell."""
