@@ -56,25 +56,30 @@ def multishot_fits(changes: list[ShotChangeFit]) -> dict[tuple[int, int], Fitted
     return fits
 
 
+def _multishot_joints(fits: dict[tuple[int, int], FittedDetection]) -> np.ndarray | None:
+    """[N, 23, 3] world joints of the people placed from several views (multi-shot fits); None: none."""
+    placed = [f.joints for f in fits.values() if f.method == "multishot"]
+    return np.stack(placed) if placed else None
+
+
 def floor_from_fits(model: BodyModel, conf: MonocularConfig, cams: Sequence[Camera],
                     fits: dict[tuple[int, int], FittedDetection]) -> SupportSurfaces | None:
     """A floor under the feet of the multi-shot fits (`support.from_people`), gravity from the cameras, for a set
     whose grid and points give none."""
-    placed = [f.joints for f in fits.values() if f.method == "multishot"]
-    if not placed or not cams:
+    placed = _multishot_joints(fits)
+    if placed is None or not cams:
         return None
     up = cameras_up(cams, conf.support.level_floor)
-    return from_people(np.stack(placed), up, sole_clearance(model), conf.support)
+    return from_people(placed, up, sole_clearance(model), conf.support)
 
 
 def support_with_sitters(model: BodyModel, conf: MonocularConfig, support: SupportSurfaces | None,
                          fits: dict[tuple[int, int], FittedDetection]) -> SupportSurfaces | None:
     """`support` with a seat under the hips of each multi-shot fit that sits (`support.with_seats`), where the
     config asks for them."""
-    placed = [f.joints for f in fits.values() if f.method == "multishot"]
-    if support is None or conf.sitter_seat_radius_m is None or not conf.seat or not placed:
+    joints = _multishot_joints(fits)
+    if support is None or conf.sitter_seat_radius_m is None or not conf.seat or joints is None:
         return support
-    joints = np.stack(placed)
     sitting = joints[is_seated(joints, support.up)]
     return with_seats(support, sitting[:, list(HIPS)].mean(1), seat_clearance(model), conf.sitter_seat_radius_m)
 

@@ -121,6 +121,13 @@ def fit_shot_change(
     return result
 
 
+def _per_layout(values: dict[str, float], people_a: Sequence[PersonKeypoints], people_b: Sequence[PersonKeypoints],
+                ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+    """[C, 2] each pair's two detections' value from a per-layout setting (PersonKeypoints.source; others: 0)."""
+    a, b = (np.array([values.get(p.source, 0.0) for p in people], float) for people in (people_a, people_b))
+    return np.stack([a[ii], b[jj]], 1)
+
+
 def _pairs_arrays(people_a, people_b, pairs: tuple[np.ndarray, np.ndarray] | None = None):
     """Pair indices (all M x N, or `pairs`) and their stacked keypoints, confidences and sizes."""
     ka, ca, sa = stack(people_a)
@@ -226,8 +233,9 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     cf_all = cf
-    cf = _pairs_arrays(*([confident(p, cfg.shape_min_joint_confidence.get(p.source, 0.0)) for p in people]
-                         for people in (people_a, people_b)), pairs)[3]
+    if cfg.shape_min_joint_confidence:  # the shape's evidence: the joints at the layout's confidence or more
+        least = _per_layout(cfg.shape_min_joint_confidence, people_a, people_b, ii, jj)
+        cf = np.where(cf >= least[..., None], cf, 0.0)
     C = len(ii)
     P = np.stack([cam_a.P, cam_b.P])
     orient = np.zeros((C, 2, 3, 3))
@@ -256,8 +264,8 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     H = len(inits)
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
     rep = lambda a: np.concatenate([a] * H)
-    shift_a, shift_b = (np.array([cfg.seated_hip_shift.get(p.source, 0.0) for p in people]) for people in (people_a, people_b))
-    kps = [kp] if H == 1 else [kp, seated_hips(kp, cf_all, np.stack([shift_a[ii], shift_b[jj]], 1))]  # the seated fit's hips
+    shift = _per_layout(cfg.seated_hip_shift, people_a, people_b, ii, jj)
+    kps = [kp] if H == 1 else [kp, seated_hips(kp, cf_all, shift)]  # the seated fit's hips
     term = structure if cfg.use_structure and cfg.structure_weight > 0 else None
     fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
     prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), np.concatenate(kps), rep(cf), rep(sc), *map(rep, roots),

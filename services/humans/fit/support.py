@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from services.humans import skeleton
 from services.humans.cameras import Camera
 from services.humans.fit.config import SupportConfig
 from shared.errors import InputError
@@ -237,9 +238,9 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
                  cameras: Sequence[Camera] = ()) -> SupportSurfaces | None:
     """Floor and furniture tops from the density grid: a voxel is matter where one `step_m` step is
     opaque beyond `occupied_opacity`; a top is matter with at least `clearance_m` of free space above
-    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the densest layer of
-    tops under the cameras (with `floor_slab_fraction`: the lowest dense one) (`_level_floor`): a plane fitted to a fuzzy voxel layer tilts (generated episode: 7 deg,
-    the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
+    it. With level cameras (`conventions.level_camera_up`) gravity is the floor's normal and its height the densest
+    layer of tops under the cameras (with `floor_slab_fraction`: the lowest dense one; `_level_floor`): a plane
+    fitted to a fuzzy voxel layer tilts (generated episode: 7 deg, the floor 40 cm high where people stand). Else the floor is the plane through most tops (`floor_plane`, under
     the cameras). The tops higher than `min_raise_m` above it (and above the level floor's fog slab) are raised
     supports, kept per horizontal cell."""
     cfg = config or SupportConfig()
@@ -280,7 +281,7 @@ def from_people(joints: np.ndarray, up: np.ndarray, clearance: float, config: Su
     grid and points give none: standing or sitting, a person's lowest joint (a foot's) rests `clearance` above it;
     the median over them, at least `config.people_floor_min` of them. None: too few."""
     cfg = config or SupportConfig()
-    pts = np.asarray(joints, float).reshape(-1, 23, 3)
+    pts = np.asarray(joints, float).reshape(-1, skeleton.NUM_JOINTS, 3)
     if cfg.people_floor_min is None or len(pts) < cfg.people_floor_min:
         return None
     up = np.asarray(up, float) / np.linalg.norm(up)
