@@ -29,6 +29,7 @@ from services.editing.meshes import Mesh
 from services.editing.set_depth import complete_depth, window_rays
 from services.humans.skeleton import BONES, TORSO
 from services.persons.masker import dilate_mask
+from shared.contracts.boxes import Box
 from shared.contracts.editing import RemovalFill
 from shared.synthetic.render import PinholeCamera, sample_image
 
@@ -83,14 +84,18 @@ class PersonOutline:
 def boxes_mask(shape: tuple[int, int], boxes: list[tuple[float, float, float, float]],
                margin: float = BOX_MARGIN) -> np.ndarray:
     """bool [H, W]: inside any of the boxes (x0, y0, x1, y1, pixels), each grown by `margin` of its size."""
-    h, w = shape
     out = np.zeros(shape, bool)
-    for x0, y0, x1, y1 in boxes:
-        mx, my = margin * (x1 - x0), margin * (y1 - y0)
-        c0, r0 = max(int(np.floor(x0 - mx)), 0), max(int(np.floor(y0 - my)), 0)
-        c1, r1 = min(int(np.ceil(x1 + mx)), w), min(int(np.ceil(y1 + my)), h)
+    for box in boxes:
+        c0, r0, c1, r1 = _grown_pixels(box, margin, shape)
         out[r0:r1, c0:c1] = True
     return out
+
+
+def _grown_pixels(box: tuple[float, float, float, float], margin: float, shape: tuple[int, int]
+                  ) -> tuple[int, int, int, int]:
+    """The pixels (x0, y0, x1, y1, x1/y1 exclusive, inside the image) of the box grown by `margin` of its size."""
+    x0, y0, x1, y1 = box
+    return Box(x0=x0, y0=y0, x1=x1, y1=y1).grown(margin, per_axis=True).pixel_bounds(shape[1], shape[0])
 
 
 def outline_cue(shape: tuple[int, int], outline: PersonOutline, body: np.ndarray) -> np.ndarray:
@@ -125,10 +130,7 @@ def mask_owners(segmented: np.ndarray, bodies: np.ndarray, outlines: list[Person
         return owners
     best = np.full((h, w), np.inf, np.float32)
     for p in sorted(range(len(outlines)), key=lambda q: -distances[q]):  # the farthest first
-        x0, y0, x1, y1 = outlines[p].box
-        mx, my = BOX_MARGIN * (x1 - x0), BOX_MARGIN * (y1 - y0)
-        c0, r0 = max(int(np.floor(x0 - mx)), 0), max(int(np.floor(y0 - my)), 0)
-        c1, r1 = min(int(np.ceil(x1 + mx)), w), min(int(np.ceil(y1 + my)), h)
+        c0, r0, c1, r1 = _grown_pixels(outlines[p].box, BOX_MARGIN, (h, w))
         if c0 >= c1 or r0 >= r1:
             continue
         cue = outline_cue((h, w), outlines[p], bodies[..., p])
