@@ -7,7 +7,7 @@ and how often a joint the truth hides is reported anyway (and at what confidence
 
 A steady offset over every action is a definitional one (the detector's joint is not the body model's); one that
 only a pose shows (seated hips) is not. Detections are matched to true people as the demo's scoring does
-(evaluation/episode/score.py `match_people`); person-frames whose true 2D torso is under 5 px are left out.
+(evaluation/episode/score.py `truth_matches`); person-frames whose true 2D torso is under 5 px are left out.
 """
 
 from __future__ import annotations

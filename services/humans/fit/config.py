@@ -105,9 +105,10 @@ class SupportConfig(StrictModel):
     floor_quantile: float = Field(0.1, ge=0.0, le=0.5)
     # A fuzzy floor's fog slab (support._level_floor, level cameras only): set, the floor is the lowest band of tops
     # dense enough, not the densest, and the slab goes up while its bands hold this fraction of the count a band
-    # needs to be dense (floor_min_fraction of all tops; at least 2): tops inside it are no seats. None (default): the densest band, raised tops from min_raise_m. Depth-supervised quick grid
-    # (nerf depth loss 0.02/0.02), 0.5: seed-11 floor 40 -> 12 cm above the true one, monocular pelvis 54.3 ->
-    # 35.0 cm, MPJPE 976 -> 472 mm, PA-MPJPE 135 -> 148 mm; default seed monocular pelvis 23.0 -> 26.8 cm: opt-in.
+    # needs to be dense (floor_min_fraction of all tops; at least 2): tops inside it are no seats. None (default):
+    # the densest band, raised tops from min_raise_m. Depth-supervised quick grid (nerf depth loss 0.02/0.02), 0.5:
+    # seed-11 floor 40 -> 12 cm above the true one, monocular pelvis 54.3 -> 35.0 cm, MPJPE 976 -> 472 mm, PA-MPJPE
+    # 135 -> 148 mm; default seed monocular pelvis 23.0 -> 26.8 cm: opt-in.
     floor_slab_fraction: float | None = Field(None, gt=0.0, le=1.0)
     # Neither the grid nor the SfM points give a floor: the feet of at least this many people placed from several
     # views (multi-shot fits) give it (support.from_people). None (default): off. Seed-11 demo (no floor found), on

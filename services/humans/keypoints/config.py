@@ -20,8 +20,8 @@ KeypointSource = Literal["detect", "openpose", "coco"]
 OpenPoseLayout = Literal["auto", "body25", "body25b", "openpose_coco18"]
 
 
-
 MIN_TILE_SHARE = 0.2  # blazepose_tiles below this (but above 0) are refused
+
 
 class ParseConfig(StrictModel):
     min_confidence: float = Field(0.05, ge=0.0, le=1.0)  # joints below count as missing
@@ -116,9 +116,9 @@ class KeypointsConfig(StrictModel):
     # where confident (`candidate_min_score`), spanning `blazepose.min_extent_share` of the tile, not on a person
     # found before (`box_overlap_iou`, or half inside one's box: part of that body) and found again on its own crop
     # (`peel_min_similarity`). One BlazePose run per tile (10 on a 16:9 frame at 2/3), more per candidate confirmed:
-    # 2-3x the keypoint time of the demos' 640x360 frames (default demo's stage: 21.7 -> 72.6 s CPU, 11 -> 37 s wall). Seed-11 demo 62 -> 79 of 99 people found, re-ID
-    # F1 0.46 -> 0.75; default demo 114 -> 115 of 141, F1 0.71 unchanged; false people unchanged (bench/sitcom/
-    # detection.py --reid). 0: off.
+    # 2-3x the keypoint time of the demos' 640x360 frames (bench/humans/keypoint_speed.py, row "no blazepose
+    # tiles"). Seed-11 demo 62 -> 79 of 99 people found, re-ID F1 0.46 -> 0.75; default demo 114 -> 115 of 141, F1
+    # 0.71 unchanged; false people unchanged (bench/sitcom/detection.py --reid). 0: off.
     blazepose_tiles: float = Field(0.67, ge=0.0, le=1.0)
     blazepose_tile_overlap: float = Field(0.5, ge=0.0, le=0.75)  # 0.75: 4x the tiles of no overlap per axis
     # Keypoints of a person found that way: the whole-frame landmarks themselves, or BlazePose re-run
