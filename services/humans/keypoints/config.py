@@ -116,7 +116,7 @@ class KeypointsConfig(StrictModel):
     # where confident (`candidate_min_score`), spanning `blazepose.min_extent_share` of the tile, not on a person
     # found before (`box_overlap_iou`, or half inside one's box: part of that body) and found again on its own crop
     # (`peel_min_similarity`). One BlazePose run per tile (10 on a 16:9 frame at 2/3), more per candidate confirmed:
-    # 2-3x the keypoint time of the demos' 640x360 frames (bench/humans/keypoint_speed.py, row "no blazepose
+    # about 2x the keypoint CPU time of the demos' 640x360 frames (bench/humans/keypoint_speed.py, row "no blazepose
     # tiles"). Seed-11 demo 62 -> 79 of 99 people found, re-ID F1 0.46 -> 0.75; default demo 114 -> 115 of 141, F1
     # 0.71 unchanged; false people unchanged (bench/sitcom/detection.py --reid). 0: off.
     blazepose_tiles: float = Field(0.67, ge=0.0, le=1.0)
