@@ -40,6 +40,9 @@ class DetectorConfig(StrictModel):
     # A box cut by an inner tile edge and lying mostly inside another box is a fragment: dropped.
     fragment_containment: float = Field(0.7, gt=0.0, le=1.0)
     num_threads: int | None = None  # OpenCV threads; None leaves OpenCV's setting alone
+    # Boxes scoring under this are merged after every box over it, so asking for lower-scoring boxes leaves the others
+    # as they were (a whole-frame box at 0.05 would otherwise drop a tile's 0.9 fragment of the same body). None: one tier.
+    merge_floor: float | None = Field(None, ge=0.0, le=1.0)
 
 
 def find_frozen_graph() -> Path:
@@ -121,8 +124,9 @@ class PersonDetector:
         return out
 
     def _merge(self, candidates: list[tuple[PersonBox, bool]]) -> list[PersonBox]:
-        # Whole boxes before fragments cut by a tile edge, best score first within each group.
-        candidates.sort(key=lambda c: (c[1], -c[0].score))
+        # Whole boxes before fragments cut by a tile edge, best score first within each group (and tier).
+        floor = self.config.merge_floor
+        candidates.sort(key=lambda c: (floor is not None and c[0].score < floor, c[1], -c[0].score))
         kept: list[PersonBox] = []
         for box, is_cut in candidates:
             if any(box.iou(other) > self.config.nms_threshold for other in kept):

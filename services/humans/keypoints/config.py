@@ -42,6 +42,25 @@ class MediapipeConfig(StrictModel):
     # found 2 more of 141 people on the generated episode but put 2 people's keypoints on another's box on
     # panoptic_5view (each margin one), against the goal of keypoints always on their own person.
     landmark_margins: tuple[float, ...] = ()
+    # The same landmark model alone on a detector box reaching the image border (within `border_share` of the image's
+    # shorter side: the detector's boxes stop a few pixels short of it) that yielded
+    # nobody (KeypointDetector's border pass): a close-up cut by the frame shows BlazePose's detector no face, or
+    # part of one, and a crop of the part left gets a whole body fitted into it (the face on the belly), which the
+    # person-mask check refuses; these windows, padded grey past the border, leave room for the body beyond it.
+    # (): no border pass.
+    border_landmark_margins: tuple[float, ...] = (0.5, 0.75)
+    border_share: float = Field(0.02, ge=0.0, le=0.5)
+    # ... and kept only where the model places at least this many of the skeleton's 23 joints past the border: a body
+    # fitted whole inside the frame there is the face on the belly or a figure in a texture.
+    border_min_beyond: int = Field(3, ge=0)
+    # The same landmark model alone, on by default but only for a box reaching the image border (within
+    # `border_px`): a close-up cut by the frame has no face for the detector, or only part of one, and its body
+    # continues past the border, which these windows (grown by each margin, padded grey) leave room for.
+    border_landmark_margins: tuple[float, ...] = (0.5, 0.75)
+    border_share: float = Field(0.02, ge=0.0, le=0.5)
+    # ... and kept only where the model places at least this many of the skeleton's 23 joints past the border: a body
+    # fitted whole inside the frame there is the face on the belly or a figure in a texture.
+    border_min_beyond: int = Field(3, ge=0)
     # When more than this share of BlazePose's landmarks lie outside the crop (a box that covers only
     # the legs, a body cut by the box), it is run again on the box grown to the landmarks' extent.
     regrow_outside_share: float = Field(0.25, ge=0.0, le=1.0)
@@ -129,6 +148,14 @@ class KeypointsConfig(StrictModel):
     # half hidden or small in crowded frames score low. None: no candidates.
     candidate_score_threshold: float | None = Field(0.2, ge=0.0, le=1.0)
     candidate_min_score: float = Field(0.6, ge=0.0, le=1.0)
+    # Detector boxes reaching the image border (`blazepose.border_share`) scoring from this, under the candidates'
+    # bar, go to the border pass alone (`blazepose.border_landmark_margins`): the detector scores a body cut by the
+    # frame low (0.03-0.2 on the generated episode's close-ups). None: no such boxes.
+    border_candidate_score: float | None = Field(0.05, ge=0.0, le=1.0)
+    # The person-mask share a person of the border pass needs (instead of `min_mask_share`): a close-up cut by the frame
+    # is large and segmented whole (>= 0.92 on the two generated demos), the texture figures and misfitted bodies that
+    # pass the other checks less (0.33-0.80). Where `min_mask_share` is 0 (no segmenter), none is checked.
+    border_min_mask_share: float = Field(0.9, ge=0.0, le=1.0)
     # Passes of BlazePose on the whole frame with everyone found so far masked grey: finds people no
     # box covers (behind another, small, cut by the border). Each pass costs one whole-frame BlazePose
     # run, and one that finds someone a check on the person's own crop (up to 2 crop margins x (1 +

@@ -35,6 +35,11 @@ def square_window(box: Box, margin: float, w: int, h: int, min_side: float) -> W
     return x0, y0, x1, y1
 
 
+def at_border(box: Box, w: int, h: int, within: float) -> bool:
+    """Whether the box reaches an edge of the w x h image (to `within` pixels)."""
+    return box.x0 <= within or box.y0 <= within or box.x1 >= w - within or box.y1 >= h - within
+
+
 def tile_grid(w: int, h: int, side: int, overlap: float) -> list[Window]:
     """Square windows of `side` (at most the image's shorter side) covering the image, neighbours overlapping by
     at least `overlap` of the side."""

@@ -34,6 +34,9 @@ from shared.contracts.keypoints import KeypointFrame, PersonKeypoints, SkippedDe
 from shared.errors import InputError, StageNotAvailable
 
 
+_SKELETON_LANDMARKS = [i for i in skeleton.FROM_BLAZEPOSE33 if i >= 0]  # BlazePose's landmarks the skeleton keeps
+
+
 class PoseGraph(Protocol):
     """What is used of `mp.solutions.pose.Pose`: `process(rgb)` gives an object whose `pose_landmarks` is None
     or has 33 `landmark`s with x, y (fractions of the image) and visibility."""
@@ -111,7 +114,7 @@ class BlazePoseEstimator:
             enable_segmentation=False,
             min_detection_confidence=self.config.min_detection_confidence,
         )
-        if landmarks is None and self.config.landmark_margins:
+        if landmarks is None and (self.config.landmark_margins or self.config.border_landmark_margins):
             self._landmarks = LandmarkModelGraph()
 
     def __enter__(self) -> Self:
@@ -188,21 +191,44 @@ class BlazePoseEstimator:
             if isinstance(item, PersonKeypoints):
                 return item
             reason = item.reason
-        for margin in self.config.landmark_margins if one_person and self._landmarks is not None else ():
+        if one_person and self.config.landmark_margins:
+            item = self.landmark_person(img, box, others, self.config.landmark_margins, image=image, index=index)
+            if isinstance(item, PersonKeypoints):
+                return item
+            reason = item.reason if item is not None else reason
+        return SkippedDetection(image=image, index=index, reason=reason)
+
+    def landmark_person(self, img: np.ndarray, box: Box, others: Sequence[Box], margins: Sequence[float],
+                        image: str = "", index: int = 0, min_beyond: int = 0) -> PersonKeypoints | SkippedDetection | None:
+        """The box's own person from the landmark model alone, on a square window around the box grown by each of
+        `margins` in turn (grey past the image border), until the keypoints pass the ownership check and at least
+        `min_beyond` of the skeleton's joints lie past the image border (a body cut by it); None where no window was
+        tried (too small, or no landmark model)."""
+        if self._landmarks is None:  # a given pose graph and no landmark model
+            return None
+        h, w = img.shape[:2]
+        item: PersonKeypoints | SkippedDetection | None = None
+        for margin in margins:
             # No face for BlazePose's detector to find (a back view, a head cut by the frame): the landmark model
             # alone, on a window the box's body may fill only part of (so joints may reach above or below it).
             window = centred_window(box, margin, self.config.min_box_side_px)
-            found = self._run(img, window, box, others, self._landmarks) if window is not None else None
+            if window is None:
+                continue
+            found = self._run(img, window, box, others, self._landmarks)
             if found is None:
-                reason = "BlazePose found no person in the box"
+                item = SkippedDetection(image=image, index=index, reason="BlazePose found no person in the box")
                 continue
             xy, vis, _ = found
+            beyond = int((~Box(x0=0, y0=0, x1=w, y1=h).contains(xy[_SKELETON_LANDMARKS])).sum())
+            if beyond < min_beyond:
+                item = SkippedDetection(image=image, index=index, reason=(
+                    f"a body fitted whole inside the frame ({beyond} joints past the border): not one it cuts"))
+                continue
             inside = Box.of(window).clipped(w, h).pixel_bounds(w, h)
             item = self._owned(self._person(xy, vis, inside, box, image, index), box, self._reach(box), box, others)
             if isinstance(item, PersonKeypoints):
                 return item
-            reason = item.reason
-        return SkippedDetection(image=image, index=index, reason=reason)
+        return item
 
     def estimate_window(self, img: np.ndarray, window: Window, image: str = "", index: int = 0
                         ) -> PersonKeypoints | None:

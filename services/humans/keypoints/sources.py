@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from services.humans.keypoints.config import KeypointsConfig
-from services.humans.keypoints.crops import NEUTRAL_GREY, extent_problem, tile_grid
+from services.humans.keypoints.crops import NEUTRAL_GREY, at_border, extent_problem, tile_grid
 from services.humans.keypoints.io import parse_coco, parse_openpose, rescaled
 from services.humans.keypoints.laterality import LateralityTrack
 from services.humans.reid import keypoint_similarity
@@ -133,6 +133,7 @@ def precomputed_keypoints(
     return out
 
 
+SAME_PERSON = 0.7  # keypoint similarity of two detections of one body (as `dedupe`)
 PART_OF_BODY = 0.5  # a tile person's box lying this much inside a found person's is part of that body
 
 
@@ -150,6 +151,9 @@ class DetectionTiming(BaseModel):
     tile_people: int = 0  # people those tiles added
     tile_s: float = 0.0  # of pose_s: the tiles
     mask_check_s: float = 0.0  # of pose_s: the person-mask check (min_mask_share)
+    border_tries: int = 0  # border boxes tried with the landmark model alone (blazepose.border_landmark_margins)
+    border_people: int = 0  # people those tries added
+    border_s: float = 0.0  # of pose_s: the border pass
 
     @property
     def per_frame_s(self) -> float:
@@ -176,6 +180,7 @@ class FrameBoxes(StrictModel):
     n_confident: int
     added: list[PersonKeypoints]  # the whole-frame BlazePose people behind the boxes after the detector's
     whole: list[PersonKeypoints] | None  # BlazePose's people on the whole frame; None where not run
+    border: list[Box] = []  # detector boxes at the border under the candidates' bar (`border_candidate_score`)
 
 
 class KeypointDetector:
@@ -192,10 +197,9 @@ class KeypointDetector:
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
 
         self.conf = conf
-        low = conf.box_score_threshold
-        if conf.candidate_score_threshold is not None:
-            low = min(low, conf.candidate_score_threshold)
-        self.detector = detector or _box_detector(conf, low)
+        low = min([conf.box_score_threshold] + [t for t in (conf.candidate_score_threshold,) if t is not None])
+        border = self._border_score(conf)
+        self.detector = detector or _box_detector(conf, low if border is None else min(low, border), merge_floor=low)
         self.pose = pose or BlazePoseEstimator(conf.blazepose)
         self.segmenter = segmenter
         if segmenter is None and conf.min_mask_share > 0:
@@ -204,6 +208,11 @@ class KeypointDetector:
             self.segmenter = PersonSegmenter(conf.segmentation)
         self.timing = timing or DetectionTiming()  # shared with a replacement instance (FreshOnFailure)
         self.laterality = LateralityTrack(conf.laterality)
+
+    @staticmethod
+    def _border_score(conf: KeypointsConfig) -> float | None:
+        """The score from which border boxes are tried by the border pass alone; None where there are none."""
+        return conf.border_candidate_score if conf.blazepose.border_landmark_margins else None
 
     def __enter__(self) -> Self:
         return self
@@ -229,7 +238,10 @@ class KeypointDetector:
         h, w = rgb.shape[:2]
         found = self.detector.detect(rgb)
         confident = [Box.of(b) for b in found if b.score >= self.conf.box_score_threshold]
-        candidates = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold]
+        low = self.conf.candidate_score_threshold
+        candidates = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold and (low is None or b.score >= low)]
+        border = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold and (low is None or b.score < low)
+                  and at_border(Box.of(b), w, h, self.conf.blazepose.border_share * min(w, h))]
         boxes: list[Box] = confident + candidates
         n_detector = len(boxes)
         added: list[PersonKeypoints] = []
@@ -241,7 +253,8 @@ class KeypointDetector:
                 if box.area > 0 and all(box.iou(b) < self.conf.box_overlap_iou for b in boxes[: len(confident)]):
                     boxes.append(box)
                     added.append(p.model_copy(update={"box": box, "index": len(boxes) - 1}))
-        return FrameBoxes(boxes=boxes, n_detector=n_detector, n_confident=len(confident), added=added, whole=whole)
+        return FrameBoxes(boxes=boxes, n_detector=n_detector, n_confident=len(confident), added=added, whole=whole,
+                          border=border)
 
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first, then the
@@ -278,9 +291,12 @@ class KeypointDetector:
         frame = self._peel(rgb, frame, len(boxes) + tiled, found.whole)
         t4 = time.perf_counter()
         frame = self.on_person_masks(rgb, frame)
+        t5 = time.perf_counter()
+        frame = self._border_people(rgb, frame, boxes[:n_detector], found.border)
+        self.timing.border_s += time.perf_counter() - t5
         self.timing.tile_s += t3 - t2
         self.timing.peel_s += t4 - t3
-        self.timing.mask_check_s += time.perf_counter() - t4
+        self.timing.mask_check_s += t5 - t4
         self.timing.frames += 1
         self.timing.boxes_s += t1 - t0
         self.timing.pose_s += time.perf_counter() - t1
@@ -288,21 +304,62 @@ class KeypointDetector:
         self.timing.blazepose_boxes += len(boxes) - n_detector
         return frame, boxes[:n_detector]
 
-    def on_person_masks(self, rgb: np.ndarray, frame: KeypointFrame) -> KeypointFrame:
-        """The people whose joints lie on a person mask (`conf.min_mask_share`); the others skipped with the share."""
+    def on_person_masks(self, rgb: np.ndarray, frame: KeypointFrame, min_share: float | None = None) -> KeypointFrame:
+        """The people whose joints lie on a person mask (`min_share`, default `conf.min_mask_share`); the others skipped
+        with the share."""
+        min_share = self.conf.min_mask_share if min_share is None else min_share
         if self.segmenter is None or self.conf.min_mask_share <= 0 or not frame.people:
             return frame
         kept, skipped = [], list(frame.skipped)
         for p in frame.people:
             segments = self.segmenter.segment(rgb, [PersonBox(x0=p.box.x0, y0=p.box.y0, x1=p.box.x1, y1=p.box.y1, score=1.0)])
             share = mask_share(p, segments[0], self.conf.segmentation.threshold) if segments else 0.0
-            if share >= self.conf.min_mask_share:
+            if share >= min_share:
                 kept.append(p)
             else:
                 skipped.append(SkippedDetection(image=frame.image, index=p.index,
                                                 reason=f"only {100 * share:.0f}% of the keypoints on a person mask"))
         skipped.sort(key=lambda s: s.index)
         return frame.model_copy(update={"people": kept, "skipped": skipped})
+
+    def _border_people(self, rgb: np.ndarray, frame: KeypointFrame, boxes: Sequence[Box], low: Sequence[Box] = ()
+                       ) -> KeypointFrame:
+        """The frame's detector `boxes` reaching the image border that yielded nobody, then the `low`-score border
+        boxes no one was looked for in (indices after every other detection's), tried with the landmark model alone
+        on windows padded past the border (`blazepose.border_landmark_margins`); a person found so is kept where
+        confident (`candidate_min_score`), not on a person found before (`box_overlap_iou`, or the same keypoints) and
+        on the person mask (`border_min_mask_share`), with the box's index."""
+        conf = self.conf.blazepose
+        if not conf.border_landmark_margins:
+            return frame
+        h, w = rgb.shape[:2]
+        refused = {s.index for s in frame.skipped} - {p.index for p in frame.people}
+        after = max([len(boxes) - 1] + [p.index for p in frame.people] + [s.index for s in frame.skipped]) + 1
+        tried = [(i, b) for i, b in enumerate(boxes) if i in refused and at_border(b, w, h, conf.border_share * min(w, h))]
+        tried += [(after + k, b) for k, b in enumerate(low)]
+        people, skipped = list(frame.people), list(frame.skipped)
+        for index, box in tried:
+            taken = [_joint_box(p, self.conf, w, h) for p in people]
+            if index >= after and any(box.iou(t) >= self.conf.box_overlap_iou or containment(box, t) >= PART_OF_BODY
+                                      for t in taken):
+                continue  # a low-score box on a person found
+            self.timing.border_tries += 1
+            found = self.pose.landmark_person(rgb, box, [p.box for p in people], conf.border_landmark_margins,
+                                              image=frame.image, index=index, min_beyond=conf.border_min_beyond)
+            if not isinstance(found, PersonKeypoints) or found.score < self.conf.candidate_min_score:
+                continue
+            joints = _joint_box(found, self.conf, w, h)
+            if any(joints.iou(t) >= self.conf.box_overlap_iou for t in taken) or any(
+                    keypoint_similarity(found, p) >= SAME_PERSON for p in people):
+                continue
+            one = self.on_person_masks(rgb, KeypointFrame(image=frame.image, people=[found]), self.conf.border_min_mask_share)
+            if not one.people:
+                continue
+            people.append(one.people[0])
+            skipped = [k for k in skipped if k.index != index]
+            self.timing.border_people += 1
+        people.sort(key=lambda q: q.index)
+        return frame.model_copy(update={"people": people, "skipped": skipped})
 
     def _tile_people(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int) -> tuple[KeypointFrame, int]:
         """People on BlazePose's tiles (`conf.blazepose_tiles`), and how many were added: a tile's person is kept when
@@ -385,15 +442,16 @@ def mask_share(person: PersonKeypoints, segment: BoxSegment, threshold: float) -
     return float(on.mean())
 
 
-def _box_detector(conf: KeypointsConfig, score_threshold: float) -> BoxDetector:
-    """The person-box detector `conf.box_detector` names, keeping boxes from `score_threshold`."""
+def _box_detector(conf: KeypointsConfig, score_threshold: float, merge_floor: float | None = None) -> BoxDetector:
+    """The person-box detector `conf.box_detector` names, keeping boxes from `score_threshold`; the boxes under
+    `merge_floor` never displace one over it (YOLOv8's NMS goes by score already)."""
     if conf.box_detector == "yolov8":
         from services.persons.yolo_detector import YoloPersonDetector
 
         return YoloPersonDetector(conf.yolo.model_copy(update={"score_threshold": score_threshold}))
     from services.persons.detector import PersonDetector
 
-    return PersonDetector(conf.detector.model_copy(update={"score_threshold": score_threshold}))
+    return PersonDetector(conf.detector.model_copy(update={"score_threshold": score_threshold, "merge_floor": merge_floor}))
 
 
 def _joint_box(person: PersonKeypoints, conf: KeypointsConfig, w: int, h: int) -> Box:
@@ -415,7 +473,7 @@ def _confirm_candidates(frame: KeypointFrame, first: int, end: int, min_score: f
     return frame.model_copy(update={"people": kept, "skipped": skipped})
 
 
-def dedupe(frame: KeypointFrame, similarity: float = 0.7) -> KeypointFrame:
+def dedupe(frame: KeypointFrame, similarity: float = SAME_PERSON) -> KeypointFrame:
     """Drop a detection whose keypoints match a higher-scoring one's (two boxes on one body)."""
     kept: list[PersonKeypoints] = []
     skipped = list(frame.skipped)
