@@ -59,6 +59,7 @@ FRONT_END_ROWS: dict[str, dict] = {
     "defaults": {},
     "no person-mask check": {"min_mask_share": 0.0},
     "no blazepose tiles": {"blazepose_tiles": 0.0},
+    "no border pass": {"blazepose": {"border_landmark_margins": []}},
     "YOLOv8 boxes (opt-in)": {"box_detector": "yolov8"},
     "YOLOv8 no whole-frame or peel": {"box_detector": "yolov8", "blazepose_boxes": False, "peel_passes": 0},
     "YOLOv8 + landmark model alone": {"box_detector": "yolov8", "blazepose": {"landmark_margins": [0.125, 0.5]}},
