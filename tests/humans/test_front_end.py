@@ -113,8 +113,9 @@ CUTS = {
     "through the body's left side": (None, None, 0.4),
     "below the shoulders": pytest.param(
         (0.3, None, None), marks=pytest.mark.xfail(strict=True, reason=(
-            "known failure: BlazePose fits a whole body into the part left (the face on the belly, every "
-            "joint 40-80 px off); a crop padded past the image border is the fix to try"))),
+            "known failure: the border pass finds the body (test below) but labels it mirrored (99 px off as "
+            "labelled, 24 mirrored): with the head cut off a front view and a back view look alike to BlazePose, "
+            "and one frame has no track for the left/right check"))),
 }
 
 
@@ -139,6 +140,23 @@ def test_a_person_cut_by_the_image_border_is_found_on_the_part_left(cam01_frame0
     seen[:5] = False
     assert seen.sum() >= 4, "too few body joints on the reference"
     assert _errors(p, shifted)[0] < 0.05 * b.height, "keypoints off the body"
+
+
+def test_a_person_cut_below_the_shoulders_by_the_top_border_is_found_on_the_body(cam01_frame0):
+    """The crop of the part left gets a whole body fitted into it (the face on the belly), which the person-mask
+    check refuses; the border pass (the landmark model alone on a window padded past the top border) finds the body,
+    its joints on the reference's in one labelling or the other (see "below the shoulders" above)."""
+    rgb, ref = cam01_frame0
+    top = int(ref.box.y0 + 0.3 * ref.box.height)
+    xy = ref.xy() - [0, top]
+    shifted = ref.model_copy(update={"joints": xy.tolist(), "confidence": np.where(xy[:, 1] >= 0, ref.conf(), 0.0).tolist()})
+    with _detector() as kd:
+        frame = kd.detect(np.ascontiguousarray(rgb[top:]), "cut")
+        assert kd.timing.border_people == 1
+    p = _main(frame, shifted)
+    assert p is not None, f"nobody found ({[s.reason for s in frame.skipped]})"
+    assert p.conf()[:5].max() == 0  # no face where the frame has none
+    assert min(_errors(p, shifted)) < 0.05 * ref.box.height
 
 
 def test_bad_frames_give_no_people_or_a_reason_per_skipped_detection(panoptic_rgb):

@@ -374,3 +374,83 @@ def test_a_small_person_found_on_the_whole_frame_is_kept():
     frame = detector.detect(position_frame(240, 240), "small")
     assert len(frame.people) == 1, frame.skipped
     assert np.allclose(frame.people[0].xy()[skeleton.JOINT_INDEX["nose"]], body["nose"], atol=1.0)
+
+
+def _border_detector(boxes, answer, **settings):
+    """`_keypoint_detector` with a landmark model alone that answers `answer` too, BlazePose's own pass finding no
+    one (its person detector needs a face) and no whole-frame, tile or peel passes."""
+    from services.humans.keypoints.config import KeypointsConfig
+    from services.humans.keypoints.mediapipe import BlazePoseEstimator
+    from services.humans.keypoints.sources import KeypointDetector
+    from tests.humans.fake_pose import FakePoseGraph
+
+    conf = KeypointsConfig.model_validate({"min_mask_share": 0.0, "blazepose_boxes": False, "peel_passes": 0,
+                                           "blazepose_tiles": 0.0, **settings})
+    alone = FakePoseGraph(answer)
+    pose = BlazePoseEstimator(conf.blazepose, graph=FakePoseGraph(lambda crop, x0, y0: None), landmarks=alone)
+    return KeypointDetector(conf, detector=boxes, pose=pose), alone
+
+
+def test_a_box_cut_by_the_image_border_is_found_by_the_border_pass_and_a_box_inside_is_not_tried():
+    """A close-up cut at the chest by the bottom border: BlazePose's own pass finds no one; the border pass (the
+    landmark model alone on a window padded grey past the border) finds the body and keeps the joints in the frame.
+    The same box away from the border is not tried; without the pass the box yields no one."""
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    frame = position_frame(240, 160)
+    cut = Box(x0=70, y0=20, x1=170, y1=160)  # reaches the bottom: the body (head at 20, 400 px tall) goes on below
+    detector, alone = _border_detector(_Boxes(cut), lambda crop, x0, y0: landmarks(standing(120, 20, 400)))
+    found = detector.detect(frame, "cut")
+    assert [p.index for p in found.people] == [0] and detector.timing.border_people == 1
+    p = found.people[0]
+    assert p.conf()[skeleton.JOINT_INDEX["nose"]] > 0 and p.conf()[skeleton.JOINT_INDEX["left_knee"]] == 0
+    assert (alone.crops[0] == NEUTRAL_GREY).all(-1)[-1].all()  # the window's rows past the border: grey
+
+    inside = Box(x0=70, y0=20, x1=170, y1=140)
+    detector, alone = _border_detector(_Boxes(inside), lambda crop, x0, y0: landmarks(standing(120, 20, 400)))
+    assert detector.detect(frame, "inside").people == [] and alone.crops == []
+    detector, alone = _border_detector(_Boxes(cut), lambda crop, x0, y0: landmarks(standing(120, 20, 400)),
+                                       blazepose={"border_landmark_margins": []})
+    assert detector.detect(frame, "off").people == [] and alone.crops == []
+
+
+def test_the_border_pass_refuses_a_body_fitted_whole_inside_the_frame():
+    """The face on the belly: the landmark model fits a whole body into the part of a cut body left in the frame
+    (every joint inside it), which is no body the border cuts."""
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    cut = Box(x0=70, y0=20, x1=170, y1=160)
+    detector, alone = _border_detector(_Boxes(cut), lambda crop, x0, y0: landmarks(standing(120, 25, 130)))
+    frame = detector.detect(position_frame(240, 160), "whole")
+    assert frame.people == [] and len(alone.crops) == 2  # both margins tried
+    assert detector.timing.border_tries == 1
+
+
+def test_a_low_score_box_at_the_border_goes_to_the_border_pass_only():
+    """A box under the candidates' bar (0.2) but over `border_candidate_score` (0.05) reaching the border is tried by
+    the border pass, with an index after the other detections; the same score inside the frame is dropped."""
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    answer = lambda crop, x0, y0: landmarks(standing(120, 20, 400))  # noqa: E731
+    frame = position_frame(240, 160)
+    for box, kept in ((Box(x0=70, y0=20, x1=170, y1=159), True), (Box(x0=70, y0=20, x1=170, y1=120), False)):
+        boxes = _Boxes()
+        boxes.boxes = [ScoredBox(**box.model_dump(), score=0.1)]
+        detector, _ = _border_detector(boxes, answer)
+        found = detector.detect(frame, "low")
+        assert [p.index for p in found.people] == ([0] if kept else [])
+    boxes.boxes = [ScoredBox(x0=70, y0=20, x1=170, y1=159, score=0.1)]
+    detector, alone = _border_detector(boxes, answer, border_candidate_score=None)
+    assert detector.detect(frame, "none").people == [] and alone.crops == []
+
+
+def test_low_score_boxes_never_displace_the_boxes_over_the_merge_floor():
+    """SSDLite's merge takes whole-frame boxes before tile fragments: a whole-frame box asked for at 0.05 would drop
+    a tile's confident fragment of the same body, unless it lies under `merge_floor`."""
+    from services.persons.detector import DetectorConfig, PersonBox, PersonDetector
+
+    weak, fragment = PersonBox(x0=0, y0=0, x1=100, y1=200, score=0.06), PersonBox(x0=0, y0=10, x1=100, y1=200, score=0.9)
+    merged = PersonDetector(DetectorConfig(score_threshold=0.05))._merge([(weak, False), (fragment, True)])
+    assert merged == [weak]
+    floored = PersonDetector(DetectorConfig(score_threshold=0.05, merge_floor=0.2))._merge([(weak, False), (fragment, True)])
+    assert floored == [fragment]

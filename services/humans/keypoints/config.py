@@ -153,9 +153,10 @@ class KeypointsConfig(StrictModel):
     # frame low (0.03-0.2 on the generated episode's close-ups). None: no such boxes.
     border_candidate_score: float | None = Field(0.05, ge=0.0, le=1.0)
     # The person-mask share a person of the border pass needs (instead of `min_mask_share`): a close-up cut by the frame
-    # is large and segmented whole (>= 0.92 on the two generated demos), the texture figures and misfitted bodies that
-    # pass the other checks less (0.33-0.80). Where `min_mask_share` is 0 (no segmenter), none is checked.
-    border_min_mask_share: float = Field(0.9, ge=0.0, le=1.0)
+    # is large and mostly segmented (>= 0.92 on the two generated demos, 0.60-0.65 on pose2sim cam01 cut below the
+    # shoulders), the texture figures that pass the other checks less (0.33-0.53 on the demos). Where `min_mask_share`
+    # is 0 (no segmenter), none is checked.
+    border_min_mask_share: float = Field(0.6, ge=0.0, le=1.0)
     # Passes of BlazePose on the whole frame with everyone found so far masked grey: finds people no
     # box covers (behind another, small, cut by the border). Each pass costs one whole-frame BlazePose
     # run, and one that finds someone a check on the person's own crop (up to 2 crop margins x (1 +

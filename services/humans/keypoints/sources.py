@@ -240,8 +240,9 @@ class KeypointDetector:
         confident = [Box.of(b) for b in found if b.score >= self.conf.box_score_threshold]
         low = self.conf.candidate_score_threshold
         candidates = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold and (low is None or b.score >= low)]
-        border = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold and (low is None or b.score < low)
-                  and at_border(Box.of(b), w, h, self.conf.blazepose.border_share * min(w, h))]
+        floor = self._border_score(self.conf)
+        border = [Box.of(b) for b in found if floor is not None and floor <= b.score < self.conf.box_score_threshold
+                  and (low is None or b.score < low) and at_border(Box.of(b), w, h, self.conf.blazepose.border_share * min(w, h))]
         boxes: list[Box] = confident + candidates
         n_detector = len(boxes)
         added: list[PersonKeypoints] = []
