@@ -22,7 +22,11 @@ def test_the_box_detector_is_chosen_by_name_and_its_own_threshold_splits_confide
         assert conf.box_score_threshold == confident
         kd = KeypointDetector(conf, pose=BlazePoseEstimator(conf.blazepose, graph=FakePoseGraph(lambda *a: None)))
         assert isinstance(kd.detector, kind)  # built lazily: no model is loaded here
-        assert kd.detector.config.score_threshold == min(confident, conf.candidate_score_threshold)
+        # Down to the border pass's low-score boxes; SSDLite merges those after the rest (its merge floor).
+        assert kd.detector.config.score_threshold == min(confident, conf.candidate_score_threshold,
+                                                         conf.border_candidate_score)
+        if name == "ssdlite":
+            assert kd.detector.config.merge_floor == min(confident, conf.candidate_score_threshold)
 
 
 class _Segmenter:
