@@ -53,14 +53,6 @@ class MediapipeConfig(StrictModel):
     # ... and kept only where the model places at least this many of the skeleton's 23 joints past the border: a body
     # fitted whole inside the frame there is the face on the belly or a figure in a texture.
     border_min_beyond: int = Field(3, ge=0)
-    # The same landmark model alone, on by default but only for a box reaching the image border (within
-    # `border_px`): a close-up cut by the frame has no face for the detector, or only part of one, and its body
-    # continues past the border, which these windows (grown by each margin, padded grey) leave room for.
-    border_landmark_margins: tuple[float, ...] = (0.5, 0.75)
-    border_share: float = Field(0.02, ge=0.0, le=0.5)
-    # ... and kept only where the model places at least this many of the skeleton's 23 joints past the border: a body
-    # fitted whole inside the frame there is the face on the belly or a figure in a texture.
-    border_min_beyond: int = Field(3, ge=0)
     # When more than this share of BlazePose's landmarks lie outside the crop (a box that covers only
     # the legs, a body cut by the box), it is run again on the box grown to the landmarks' extent.
     regrow_outside_share: float = Field(0.25, ge=0.0, le=1.0)
