@@ -109,3 +109,34 @@ def test_params_helpers(body):
     p = BodyParams.cat([body.zero_params(1), body.zero_params(2)])
     assert p.batch_size == 3 and p.index([0, 2]).batch_size == 2
     assert set(p.to_numpy()) == {"pose", "orient", "transl", "shape"}
+
+
+def test_fast_target_readers_match_annys_own(tmp_path):
+    """anny's first build reads its targets through `_fast_target_readers`: the same offsets, bit for bit, as anny's
+    per-line readers, the last line of a repeated vertex id winning."""
+    pytest.importorskip("anny")
+    import gzip
+    from pathlib import Path
+
+    import roma
+    from anny.models import facial_actions, full_model
+
+    from services.humans.body.anny import _fast_target_readers
+
+    world = roma.Linear(0.1 * roma.euler_to_rotmat("X", [90], degrees=True, dtype=torch.float64))[None]
+    targets = sorted((Path(full_model.__file__).parents[1] / "data/mpfb2/targets").rglob("*.target.gz"))
+    repeated = tmp_path / "repeated.target.gz"
+    with gzip.open(repeated, "wt") as fh:
+        fh.write("3 .5 -1e-3 2\n7 0 0 -0\n3 -.25 1 0.125\n")
+    plain = tmp_path / "plain.target"
+    plain.write_text("# a comment\n\n5 1 2 3\n2 -0.5 0 .75\n")
+    old_gz, old_plain = full_model.load_blend_shape, facial_actions.load_plain_target
+    with _fast_target_readers():
+        assert full_model.load_blend_shape is not old_gz and facial_actions.load_plain_target is not old_plain
+        for path in [repeated, *targets[:: max(1, len(targets) // 6)]]:
+            new = full_model.load_blend_shape(path, 19158, world, torch.float64)
+            ref = old_gz(path, 19158, world, torch.float64)
+            assert torch.equal(new, ref) and torch.equal(new.signbit(), ref.signbit()), path
+        new = facial_actions.load_plain_target(plain, 10, world, torch.float64)
+        assert torch.equal(new, old_plain(plain, 10, world, torch.float64))
+    assert full_model.load_blend_shape is old_gz and facial_actions.load_plain_target is old_plain

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import gzip
 import logging
 import os
 import time
@@ -104,8 +105,49 @@ def _build_lock(path: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+def _target_offsets(text: str, vertices_count: int, world_transformation, dtype: torch.dtype) -> torch.Tensor:
+    """A MakeHuman target ("id dx dy dz" lines, decimetres) as a dense [V,3] offset in anny's world frame.
+    What anny's own readers return, bit for bit (the same correctly rounded float parsing, the last line of a
+    repeated id winning, the same per-row transform), parsed in one numpy call instead of a torch tensor per
+    line: those readers were ~80 % of anny's first build."""
+    rows = np.fromstring(text, dtype=np.float64, sep=" ").reshape(-1, 4)
+    ids = rows[:, 0].astype(np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= vertices_count or np.any(ids != rows[:, 0])):
+        raise ValueError(f"a target names vertex ids outside 0..{vertices_count - 1}")
+    last = len(ids) - 1 - np.unique(ids[::-1], return_index=True)[1]
+    offsets = torch.zeros((vertices_count, 3), dtype=dtype)
+    # The transform on the listed rows only (a zero row maps to +0 either way): it was the dense tensor's
+    # batched 3x3 product per vertex, ~15 ms per target.
+    offsets[torch.from_numpy(ids[last])] = world_transformation.apply(torch.from_numpy(rows[last, 1:]).to(dtype))
+    return offsets
+
+
+def _read_gz_target(filename, vertices_count, world_transformation, dtype):
+    with gzip.open(filename, "rt") as fh:
+        return _target_offsets(fh.read(), vertices_count, world_transformation, dtype)
+
+
+def _read_plain_target(filename, vertices_count, world_transformation, dtype):
+    lines = Path(filename).read_text().splitlines()
+    text = "\n".join(line for line in lines if not line.strip().startswith("#"))
+    return _target_offsets(text, vertices_count, world_transformation, dtype)
+
+
+@contextlib.contextmanager
+def _fast_target_readers() -> Iterator[None]:
+    """Swaps anny's per-line target readers for `_target_offsets` while a model is built (restored after)."""
+    from anny.models import facial_actions, full_model
+
+    previous = full_model.load_blend_shape, facial_actions.load_plain_target
+    full_model.load_blend_shape, facial_actions.load_plain_target = _read_gz_target, _read_plain_target
+    try:
+        yield
+    finally:
+        full_model.load_blend_shape, facial_actions.load_plain_target = previous
+
+
 def load_anny_model(cache_dir: Path | None = None):
-    """Build (first time: ~1 min, ~1.8 GB RAM, ~790 MB written to the cache) or load (~0.4 s) anny."""
+    """Build (first time: ~30 s, ~1.8 GB RAM, ~790 MB written to the cache) or load (~0.4 s) anny."""
     try:
         import anny
     except ImportError as exc:  # pragma: no cover - dependency is declared
@@ -113,7 +155,7 @@ def load_anny_model(cache_dir: Path | None = None):
     path = Path(cache_dir) if cache_dir is not None else default_anny_cache_dir()
     path.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with _build_lock(path), _anny_cache(path):
+    with _build_lock(path), _anny_cache(path), _fast_target_readers():
         # Plain-torch LBS: avoids importing warp (CUDA probing, kernel compilation); our own forward
         # never calls anny's skinning anyway.
         model = anny.Anny(skinning_method="lbs")
