@@ -25,7 +25,7 @@ def bodies_at(ctx: FitContext, v: Vars, with_vertices: bool) -> Bodies:
     C = ctx.prob.n_components
     roots, poses, shapes = index_maps(L, C)
     shape_flat = v.shape.reshape(C * L.n_shapes, -1)
-    state = ctx.fixed if ctx.fixed is not None else model.shape_state(shape_flat)
+    state = ctx.shape_state(shape_flat)
     pose_b = v.pose.reshape(C * L.n_poses, *v.pose.shape[2:])[poses]
     state_b = state.index(shapes)
     posed = canonical(model, state_b, pose_b, shape_flat[shapes])

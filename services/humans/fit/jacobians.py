@@ -115,7 +115,10 @@ def structure_rows(ctx: FitContext, v: Vars, free: Sequence[Free], body_energy: 
         e = body_energy(verts.reshape(C, L.n_bodies, *verts.shape[1:]))
         rows_r, rows_j = [], []
         for b in range(L.n_bodies):
-            grads = torch.autograd.grad(e[:, b].sum(), (d_root, d_pose, d_shape), retain_graph=True, allow_unused=True)
+            # No vertex of this body in matter in any component: the energy's gradient is 0 there (GM'(0) = 0),
+            # so the backward pass (most of this row's cost) is skipped.
+            grads = ((None, None, None) if not bool(e[:, b].detach().any()) else
+                     torch.autograd.grad(e[:, b].sum(), (d_root, d_pose, d_shape), retain_graph=True, allow_unused=True))
             g = [torch.zeros_like(x) if gx is None else gx for gx, x in zip(grads, (d_root, d_pose, d_shape))]
             if "root" not in free:
                 g[0] = torch.zeros_like(g[0])

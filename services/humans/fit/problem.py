@@ -201,6 +201,19 @@ class FitContext:
     prob: Problem
     cfg: FitConfig
     fixed: ShapeState | None  # the shape state when the problem's shape is fixed
+    # The last free shape's state (shape, state): a root-only stage, a pose-only one and a rejected step's retry
+    # evaluate the same sliders again, and shape_state is a third of a fit's forward.
+    last_shape: list = dataclasses.field(default_factory=list, compare=False)
+
+    def shape_state(self, shape: torch.Tensor) -> ShapeState:
+        """The model's state for sliders [B,S] (`fixed` when the shape is), reused while the sliders are equal."""
+        if self.fixed is not None:
+            return self.fixed
+        if shape.requires_grad:  # a graph through the sliders (Adam): always fresh
+            return self.model.shape_state(shape)
+        if not (self.last_shape and torch.equal(self.last_shape[0], shape)):
+            self.last_shape[:] = [shape.clone(), self.model.shape_state(shape)]
+        return self.last_shape[1]
 
 
 @dataclasses.dataclass
