@@ -11,8 +11,10 @@ from evaluation.humans.synthetic import person_from_joints, random_bodies
 from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.fit import solvers
 from services.humans.fit.config import FitConfig, FitStage, FitWeights
+from services.humans.fit.jacobians import structure_rows
 from services.humans.fit.problem import SINGLE, FitContext, Problem, Vars
 from services.humans.fit.structure import StructureTerm
+from services.humans.fit.terms import Structure
 from shared.geometry.density_grid import DensityGrid
 
 
@@ -36,7 +38,7 @@ def _floor() -> StructureTerm:
     return StructureTerm(DensityGrid.create(np.where(z < 0.0, 200.0, 0.0).astype(np.float32), grid.world_to_grid))
 
 
-def test_structure_rows_skip_the_backward_pass_only_where_no_vertex_is_in_matter(body, monkeypatch):
+def test_structure_rows_skip_autograd_only_where_no_vertex_is_in_matter(body, monkeypatch):
     cfg = FitConfig(weights=FitWeights(structure=1.0), stages=(FitStage(iters=1),))
     grad = torch.autograd.grad
     calls = []
@@ -51,6 +53,11 @@ def test_structure_rows_skip_the_backward_pass_only_where_no_vertex_is_in_matter
         rows[lift] = (r[:, -1], J[:, -1], len(calls))
     r, J, n = rows[0.5]
     assert n == 0 and not r.any() and not J.any()  # energy 0 and its gradient 0: no backward pass
+    prob = _problem(body, 0.5, _floor())
+    ctx = FitContext(body, prob, cfg, body.shape_state(prob.shape[:, 0]))
+    v = Vars(prob.orient, prob.transl, rotvec_to_rotmat(prob.pose), prob.shape)
+    full_r, full_J = structure_rows(ctx, v, ("root", "pose", "shape"), Structure(ctx).body_energy)
+    assert torch.equal(full_r, r[:, None]) and torch.equal(full_J[:, 0], J)  # the same rows, shapes and dtype
     r, J, n = rows[-0.05]
     assert n == 1 and float(r[0]) > 0 and bool(J.any())
 

@@ -243,6 +243,12 @@ class Structure:
         return self.body_energy(bodies.vertices).sum(-1)
 
     def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
+        assert bodies.vertices is not None
+        with torch.no_grad():
+            clear = not bool(self.body_energy(bodies.vertices).any())
+        if clear:  # no vertex in matter: the rows structure_rows would build are 0 (its forward is skipped too)
+            C, nb = bodies.vertices.shape[:2]
+            return [(v.transl.new_zeros(C, nb), v.transl.new_zeros(C, nb, jac.joints.shape[-1]))]
         return [structure_rows(self.ctx, v, jac.free, self.body_energy)]
 
 
