@@ -173,9 +173,15 @@ class TrainerConfig(StrictModel):
             data = {**data, "model": {**model, "kind": "nerfw-hash"}}
         return data
 
+    @property
+    def uses_sparse_depth(self) -> bool:
+        """The loss weights the depth rays and the model can march them (the baseline trains without: its default)."""
+        return self.loss.uses_sparse_depth and isinstance(self.model, HashModelConfig)
+
     @model_validator(mode="after")
     def _depth_needs_hash_model(self) -> "TrainerConfig":
-        if self.loss.uses_sparse_depth and not isinstance(self.model, HashModelConfig):
+        asked = self.loss.model_fields_set & {"depth_free_space_weight", "depth_surface_weight"}
+        if asked and self.loss.uses_sparse_depth and not isinstance(self.model, HashModelConfig):
             raise ValueError("the sparse depth loss (trainer.loss.depth_free_space_weight, depth_surface_weight) needs "
                              "the nerfw-hash model")
         return self

@@ -28,6 +28,7 @@ from shared.contracts.frames import FrameIndex
 from shared.contracts.jobs import Stage
 from shared.contracts.scene import NerfTraining, RenderTimes, SceneBox, SelectedViews
 from shared.errors import InputError, MissingArtifact, Sitcoms3dError
+from shared.geometry.conventions import camera_up
 from shared.geometry.density_grid import assess_grid
 from shared.geometry.grid_quality import GridQuality
 from shared.stage_context import ScaledContext, StageContext, raise_if_cancelled
@@ -102,7 +103,7 @@ def _fetch_inputs(store: ObjectStore, tmp: Path) -> tuple[CamerasFile, dict[str,
 def _depth_rays(store: ObjectStore, tmp: Path, dataset: RayDataset, conf: NerfStageConfig, ctx: StageContext
                 ) -> DepthRays | None:
     """Depth rays through the SfM model's points from the training images that saw them, where the loss asks."""
-    if not conf.trainer.loss.uses_sparse_depth:
+    if not conf.trainer.uses_sparse_depth:
         return None
     files = ("images.txt", "points3D.txt")
     if not all(store.exists(keys.SFM_MODEL_TEXT + f) for f in files):
@@ -135,7 +136,8 @@ def main(conf: NerfStageConfig, run: StageRun) -> NerfSummary:
     views = select_views(cameras, mask_pixels, conf.views)
     store.put_json(keys.NERF_VIEWS, SelectedViews(views=views, person_pixels={n: mask_pixels[n] for n in views}))
     centres = np.array([f.c2w()[:3, 3] for f in registered])
-    box = SceneBox.from_points(points, centres, conf.scene_box)
+    up = camera_up(np.array([f.c2w() for f in registered])) if conf.scene_box.gravity_aligned else None
+    box = SceneBox.from_points(points, centres, conf.scene_box, up)
     store.put_bytes(keys.NERF_SCENE_BOX, box.to_json().encode())
     raise_if_cancelled(ctx)
 

@@ -170,7 +170,7 @@ def _train(config: TrainerConfig, dataset: RayDataset, ctx: StageContext, checkp
            depth_rays: DepthRays | None = None) -> TrainResult:
     device = resolve_device(config.device)
     dataset.to(device)
-    if depth_rays is not None and (len(depth_rays) == 0 or not config.loss.uses_sparse_depth):
+    if depth_rays is not None and (len(depth_rays) == 0 or not config.uses_sparse_depth):
         depth_rays = None
     if depth_rays is not None:
         depth_rays = depth_rays.to(device)

@@ -11,6 +11,7 @@ from pydantic import BaseModel, Field, field_validator, model_validator
 
 from shared.contracts.cameras import Matrix, check_matrix
 from shared.errors import InputError
+from shared.geometry.conventions import floor_axes
 from shared.stage_contract import StrictModel
 
 SCENE_SCHEMA = "sitcoms3d.scene/v1"
@@ -25,6 +26,15 @@ class SceneBoxConfig(StrictModel):
     percentile_high: float = Field(98.0, ge=50.0, le=100.0)
     margin: float = Field(0.1, ge=0.0)  # fraction of each side added on both ends
     include_cameras: bool = False  # grow the box to hold every camera centre too
+    # gravity_aligned (the NeRF stage passes the cameras' up, conventions.camera_up): the percentile box is taken along
+    # up and two horizontal axes, grown `floor_margin` of its height more below, and the world box holds its corners.
+    # An SfM world tilted from gravity (generated demos: 7 deg) otherwise cuts the floor with the box's bottom face,
+    # and the NeRF piles the floor's colour on that face (seed-11 demo, depth loss on: matter 0.1-0.5 m above the
+    # floor, support floor 28 cm up); SfM finds almost no point on a plain floor (seed 11: 12 of 2,602). Opt-in: inside
+    # the box, the quick NeRF's plain floor sinks instead (27 and 24 cm below the truth on the two demos), though
+    # training PSNR rises (depth loss on, quick: 22.7 -> 27.7 dB seed 11, 18.3 -> 19.8 dB default seed).
+    gravity_aligned: bool = False
+    floor_margin: float = Field(0.15, ge=0.0)
     min_side: float = Field(1e-3, gt=0.0)  # degenerate point sets still get a usable box
 
 
@@ -100,14 +110,21 @@ class SceneBox(BaseModel):
         points: np.ndarray | None,
         camera_centers: np.ndarray | None = None,
         config: SceneBoxConfig | None = None,
+        up: np.ndarray | None = None,
     ) -> "SceneBox":
-        """Percentile box of the sparse points (outliers dropped), grown by a margin."""
+        """Percentile box of the sparse points (outliers dropped), grown by a margin; with gravity's `up` (world),
+        taken along up and two horizontal axes and grown `floor_margin` more below (see SceneBoxConfig), the world
+        box holding its corners."""
         cfg = config or SceneBoxConfig()
         pts = np.zeros((0, 3)) if points is None else np.asarray(points, dtype=float).reshape(-1, 3)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         cams = np.zeros((0, 3)) if camera_centers is None else np.asarray(camera_centers, dtype=float).reshape(-1, 3)
         if len(pts) == 0 and len(cams) == 0:
             raise InputError("scene box needs sparse points or camera centres")
+        if up is not None:
+            up = np.asarray(up, dtype=float) / np.linalg.norm(up)
+        rot = np.eye(3) if up is None else np.stack([*floor_axes(up), up])
+        pts, cams = pts @ rot.T, cams @ rot.T  # rows of `rot`: the box's axes in world coordinates
         if len(pts) > 0:
             lo = np.percentile(pts, cfg.percentile_low, axis=0)
             hi = np.percentile(pts, cfg.percentile_high, axis=0)
@@ -118,6 +135,11 @@ class SceneBox(BaseModel):
         side = np.maximum(hi - lo, cfg.min_side)
         mid = (lo + hi) / 2.0
         lo, hi = mid - side * (0.5 + cfg.margin), mid + side * (0.5 + cfg.margin)
+        if up is not None:
+            lo[2] -= cfg.floor_margin * side[2]
+            corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+            world = corners @ rot  # back to world axes
+            lo, hi = world.min(axis=0), world.max(axis=0)
         return cls(aabb_min=tuple(float(v) for v in lo), aabb_max=tuple(float(v) for v in hi))
 
 

@@ -43,3 +43,22 @@ def test_ray_aabb_near_far() -> None:
     near, far, hit = ray_aabb(o, d, lo, hi)
     assert torch.allclose(near[:2], torch.tensor([2.0, 0.0])) and torch.allclose(far[:2], torch.tensor([4.0, 1.0]))
     assert hit.tolist() == [True, True, False] and far[2] == near[2]
+
+
+def test_gravity_aligned_box_holds_a_tilted_floor() -> None:
+    """A room whose SfM world is tilted 7 deg from gravity, with no point on its floor (z = 0) and furniture from
+    0.25 m: the axis-aligned box's bottom face cuts the floor; the box along the cameras' up holds all of it."""
+    rng = np.random.default_rng(2)
+    pts = np.c_[rng.uniform(0, 6, 3000), rng.uniform(0, 5, 3000), rng.uniform(0.25, 2.4, 3000)]
+    a = np.deg2rad(7.0)
+    tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])  # truth -> SfM world
+    floor = np.c_[rng.uniform(0.3, 5.7, 500), rng.uniform(0.3, 4.7, 500), np.zeros(500)] @ tilt.T
+    up = tilt @ np.array([0.0, 0.0, 1.0])
+
+    def holds(box: SceneBox) -> float:
+        return float(np.all((floor > box.aabb_min) & (floor < box.aabb_max), axis=1).mean())
+
+    assert holds(SceneBox.from_points(pts @ tilt.T)) < 0.9
+    assert holds(SceneBox.from_points(pts @ tilt.T, up=up)) == 1.0
+    off = SceneBox.from_points(pts @ tilt.T, up=np.array([0.0, 0.0, 1.0]), config=SceneBoxConfig(floor_margin=0.0))
+    assert np.allclose(off.aabb_min, SceneBox.from_points(pts @ tilt.T).aabb_min)  # world up, no floor margin: as before
