@@ -211,6 +211,18 @@ def ray_termination_depth(grid: DensityGrid, origins: np.ndarray, dirs: np.ndarr
     return out
 
 
+def _nearest_framing(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, sizes: list[tuple[int, int]]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """[N] bool: world points some camera frames; [N,3]: the centre of the nearest camera that frames each."""
+    dist = np.full(len(points), np.inf)
+    origin = np.zeros((len(points), 3))
+    for k, c, size in zip(K, c2w, sizes):
+        ok, d = _in_view(points, k, c, size)
+        better = ok & (d < dist)
+        dist[better], origin[better] = d[better], c[:3, 3]
+    return np.isfinite(dist), origin
+
+
 def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[tuple[int, int]],
                 points: np.ndarray | None, config: GridQualityConfig | None = None) -> GridQuality:
     """`GridQuality` of `grid` seen by cameras K [N,3,3], c2w [N,4,4] (OpenCV, world), image sizes (w, h), with
@@ -220,27 +232,28 @@ def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[t
     n_vox = grid.sigma.size
     pick = rng.choice(n_vox, size=min(n_vox, cfg.sample_voxels), replace=False)
     centres = grid.index_to_world(np.stack(np.unravel_index(pick, grid.sigma.shape), axis=1))
+    # Seen: framed by a camera and not behind matter from the nearest one that frames it (as the points below). The
+    # volume under a floor or behind a wall is never seen, whatever the NeRF holds there (a box grown below the
+    # floor: seed-11 demo, 46 -> 56 % of the framed volume opaque). Framed voxels none of which is seen lie behind
+    # matter at the cameras: all opaque.
+    framed, origin = _nearest_framing(centres, K, c2w, sizes)
+    rows = np.flatnonzero(framed)
+    rows = rows[rng.choice(len(rows), size=min(len(rows), cfg.sight_voxels), replace=False)] if len(rows) else rows
     seen = np.zeros(len(pick), bool)
-    for k, c, size in zip(K, c2w, sizes):
-        seen |= _in_view(centres, k, c, size)[0]
+    for part in np.array_split(rows, max(1, len(rows) // 4096)):  # a chunk at a time: sight lines are long
+        seen[part] = line_of_sight_opacity(grid, origin[part], centres[part]) <= 0.5
     opaque = grid.sigma.reshape(-1)[pick] >= grid.opacity_level(cfg.voxel_opacity)
-    opaque_seen = float(opaque[seen].mean()) if seen.any() else 0.0
+    opaque_seen = float(opaque[seen].mean()) if seen.any() else float(framed.any())
     hidden, checked = None, 0
     if points is not None and len(points):
         pts = np.asarray(points, float).reshape(-1, 3)
         pts = pts[inside_grid(grid, pts)]
         pts = pts[rng.choice(len(pts), size=min(len(pts), cfg.sample_points), replace=False)] if len(pts) else pts
-        dist = np.full(len(pts), np.inf)
-        origin = np.zeros((len(pts), 3))
-        for k, c, size in zip(K, c2w, sizes):
-            ok, d = _in_view(pts, k, c, size)
-            better = ok & (d < dist)
-            dist[better], origin[better] = d[better], c[:3, 3]
-        framed = np.isfinite(dist)
+        framed, origin = _nearest_framing(pts, K, c2w, sizes)
         checked = int(framed.sum())
         if checked:
             hidden = float((line_of_sight_opacity(grid, origin[framed], pts[framed]) > 0.5).mean())
-    if not seen.any():
+    if not framed.any():
         trusted, reason = False, ("no grid voxel inside any camera's view: wrong intrinsics or image sizes, or the "
                                   "cameras outside the grid or facing away from it")
     elif hidden is not None and checked >= cfg.min_points and hidden > cfg.max_points_hidden:

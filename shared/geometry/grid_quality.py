@@ -17,6 +17,7 @@ class GridQualityConfig(StrictModel):
     voxel_opacity: float = Field(0.1, gt=0.0, lt=1.0)  # a voxel is dense when one voxel of it is this opaque
     min_points: int = Field(50, ge=1)  # fewer checkable sparse points: decided on the opaque share alone
     sample_voxels: int = Field(65536, ge=1)
+    sight_voxels: int = Field(8192, ge=1)  # of the framed ones, whose sight line is checked (seen or behind matter)
     sample_points: int = Field(2000, ge=1)
     seed: int = 0
 
@@ -25,7 +26,8 @@ class GridQuality(StrictModel):
     """Fog and floaters in a density grid. A sparse SfM point was seen by its cameras, so the line of sight from
     the nearest camera that frames it must be clear up to it: `points_hidden` is the share of points for which
     the grid makes that segment (to 95 % of the way) more than 50 % opaque. `opaque_seen` is the share of the
-    voxels inside some camera's view that are dense (one voxel length `voxel_opacity` opaque, 10 %): a set is mostly
+    voxels some camera sees (framed, and the sight line from the nearest such camera at most 50 % opaque, as for the
+    points: the volume behind the floor or a wall is not seen) that are dense (one voxel length `voxel_opacity` opaque, 10 %): a set is mostly
     air, fog is not."""
 
     opaque_seen: float

@@ -50,6 +50,17 @@ def test_a_clear_room_is_trusted_and_fog_is_not() -> None:
     assert not no_points.trusted and no_points.points_hidden is None and no_points.opaque_seen > 0.9
 
 
+def test_matter_under_the_floor_is_not_seen() -> None:
+    """A clear room whose floor (y >= 0.1, the cameras' down) is solid below it: the volume under the floor is framed
+    but never seen, so it is no fog (framed voxels alone: 54 % opaque, over the 50 % bar)."""
+    grid = room()
+    y = grid.voxel_centers_world()[:, 1].reshape(grid.sigma.shape)
+    grid = DensityGrid.create(np.where(y >= 0.1, 200.0, grid.sigma).astype(np.float32), grid.world_to_grid)
+    Ks, c2w, sizes = cameras()
+    quality = assess_grid(grid, Ks, c2w, sizes, None)
+    assert quality.trusted and quality.opaque_seen < 0.3, quality.reason
+
+
 def test_cameras_that_see_no_voxel_give_that_reason_not_fog() -> None:
     Ks, c2w, sizes = cameras()
     away = c2w.copy()
