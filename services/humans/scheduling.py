@@ -19,7 +19,7 @@ from services.humans.fit.config import MonocularConfig
 from services.humans.fit.init import HIPS, is_seated, rigidly_moved, seat_clearance, sole_clearance
 from services.humans.fit.monocular import fit_monocular
 from services.humans.fit.structure import StructureTerm
-from services.humans.fit.support import SupportSurfaces, cameras_up, from_people, with_seats
+from services.humans.fit.support import SupportSurfaces, cameras_up, floor_checked, from_people, with_seats
 from services.humans.identity import ShotChangeFit, nearest_shape
 from shared.contracts.keypoints import PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -71,6 +71,19 @@ def floor_from_fits(model: BodyModel, conf: MonocularConfig, cams: Sequence[Came
         return None
     up = cameras_up(cams, conf.support.level_floor)
     return from_people(placed, up, sole_clearance(model), conf.support)
+
+
+def floor_checked_by_fits(model: BodyModel, conf: MonocularConfig, support: SupportSurfaces | None,
+                          fits: dict[tuple[int, int], FittedDetection]) -> SupportSurfaces | None:
+    """`support` with the floor under the multi-shot fits' feet (`support.from_people`, at least 2 of them) where the
+    density grid's floor lies more than `support.grid_floor_check_m` from it; the raised tops stay as the grid's floor
+    chose them (a fog slab's tops are no seats)."""
+    check = conf.support.grid_floor_check_m
+    placed = _multishot_joints(fits)
+    if support is None or support.source != "density_grid" or check is None or placed is None:
+        return support
+    cfg = conf.support.model_copy(update={"people_floor_min": conf.support.people_floor_min or 2})
+    return floor_checked(support, from_people(placed, support.up, sole_clearance(model), cfg), check)
 
 
 def support_with_sitters(model: BodyModel, conf: MonocularConfig, support: SupportSurfaces | None,

@@ -157,6 +157,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
         support = scheduling.floor_from_fits(model, mono, cams, fits)
         if support is not None:
             ctx.warn("the floor is under the feet of the people placed at shot changes (none in the set's grid or points)")
+    support = scheduling.floor_checked_by_fits(model, mono, support, fits)
     support = scheduling.support_with_sitters(model, mono, support, fits)
     shapes = identity.track_shapes(changes, local, ids, times)
     todo = (scheduling.monocular_todo(conf, people, fits, person_of, shapes, times, ctx, calibrated)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -309,6 +311,27 @@ def test_density_floor_under_a_thick_fog_slab():
     assert np.allclose(s.below(over_fog), s.floor)
     assert abs(s.below(np.array([1.0, 0.0, 0.75])) - 0.7) < 0.06
 
+
+
+def test_a_grid_floor_far_from_the_people_floor_gives_way():
+    """A grid whose floor sits 28 cm up (the seed-11 demo's depth-supervised quick NeRF: its plain floor has no SfM
+    point) with a table: the multi-shot people's floor replaces it, the table stays a raised top; a grid floor within
+    the check, or one from the SfM points, is kept."""
+    grid, world, sigma = _solid_floor(0.05)
+    sigma[world[..., 2] <= 0.28] = 500.0
+    table = (np.abs(world[..., 0] - 1.0) < 0.4) & (np.abs(world[..., 1]) < 0.3) & (world[..., 2] > 0.65) & (world[..., 2] <= 0.7)
+    sigma[table] = 500.0
+    grid = DensityGrid.create(sigma, grid.world_to_grid)
+    cams = [look_at([3.0 * np.sin(a), -3.5 * np.cos(a), 1.5], [0.0, 0.5, 0.3]) for a in (-0.7, 0.0, 0.6)]
+    s = supports.from_density(grid, supports.cameras_up(cams), SupportConfig(), cams)
+    assert s is not None and abs(s.floor - 0.3) < 0.05
+    people = supports.SupportSurfaces(s.up, 0.01, source="people")
+    checked = supports.floor_checked(s, people, 0.15)
+    assert checked.floor == 0.01 and abs(checked.below(np.array([1.0, 0.0, 0.75])) - 0.7) < 0.06
+    assert supports.floor_checked(s, supports.SupportSurfaces(s.up, 0.2, source="people"), 0.15) is s
+    assert supports.floor_checked(s, None, 0.15) is s
+    points = dataclasses.replace(s, source="points")
+    assert supports.floor_checked(points, people, 0.15) is points
 
 
 def test_a_fit_that_missed_its_facing_is_not_mirrored(body):

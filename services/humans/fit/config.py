@@ -115,6 +115,11 @@ class SupportConfig(StrictModel):
     # at 2: monocular pelvis distance error 30.3 -> 25.1 cm and top-down 30.3 -> 25.7 cm, but cross-shot PCK@0.5
     # 86.7 -> 76.6 % and MPJPE 567 -> 625 mm (PA-MPJPE 110 -> 134): standing and walking fits got worse.
     people_floor_min: int | None = Field(None, ge=1)
+    # The density grid's floor is photometric guesswork where SfM found no point on a plain floor (the generated demos'
+    # quick NeRF: it sits on the scene box's bottom face, seed 11 with the depth loss 28 cm above the true floor):
+    # further than this from the floor under the multi-shot fits' feet (support.from_people, at least
+    # people_floor_min or 2 of them), the people's floor replaces it (scheduling.floor_checked_by_fits). None: off.
+    grid_floor_check_m: float | None = Field(0.15, gt=0.0)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]

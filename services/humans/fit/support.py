@@ -289,6 +289,14 @@ def from_people(joints: np.ndarray, up: np.ndarray, clearance: float, config: Su
     return SupportSurfaces(up, float(np.median(lowest)) - clearance, cfg.tolerance_m, source="people")
 
 
+def floor_checked(surfaces: SupportSurfaces, people: SupportSurfaces | None, max_gap_m: float) -> SupportSurfaces:
+    """The density grid's surfaces with the people's floor (`from_people`) where the grid's lies more than `max_gap_m`
+    from it; the raised tops stay those the grid's floor chose (a fog slab's tops are no seats)."""
+    if people is None or surfaces.source != "density_grid" or abs(surfaces.floor - people.floor) <= max_gap_m:
+        return surfaces
+    return dataclasses.replace(surfaces, floor=people.floor)
+
+
 def with_seats(surfaces: SupportSurfaces, hips: np.ndarray, clearance: float, radius_m: float) -> SupportSurfaces:
     """The surfaces with a seat under each sitter's hips (world [N,3], placed from several views: a multi-shot
     fit): a raised top `clearance` below them over the cells within `radius_m` of them. A seat the NeRF missed,
