@@ -118,8 +118,11 @@ class SupportConfig(StrictModel):
     # The density grid's floor is photometric guesswork where SfM found no point on a plain floor (the generated demos'
     # quick NeRF: it sits on the scene box's bottom face, seed 11 with the depth loss 28 cm above the true floor):
     # further than this from the floor under the multi-shot fits' feet (support.from_people, at least
-    # people_floor_min or 2 of them), the people's floor replaces it (scheduling.floor_checked_by_fits). None: off.
-    grid_floor_check_m: float | None = Field(0.15, gt=0.0)
+    # people_floor_min or 2 of them), the people's floor replaces it (scheduling.floor_checked_by_fits). None
+    # (default): off. Depth loss on, 0.15: seed 11 monocular pelvis 47.5 -> 35.2 cm, MPJPE 739 -> 517 mm (loss off:
+    # 24.7 cm, 468 mm); default seed unchanged (not fired); with nerf.scene_box.gravity_aligned (grid floor 27 cm
+    # low) seed 11 29.3 -> 38.5 cm: the people's floor is no better than the grid's while the world scale is off.
+    grid_floor_check_m: float | None = Field(None, gt=0.0)
 
 
 Mode = Literal["calibrated", "partial", "uncalibrated"]
