@@ -197,7 +197,7 @@ def run(args) -> dict:
     removals, inserts, times = [], [], {"remove": [], "insert": []}
     cpu = {"remove": [], "insert": []}  # process CPU seconds (all threads): less sensitive to a shared machine
     registered = {f.image_name for f in cameras.registered()}
-    frames = [f for f in truth.frames if f.image_name in registered and f.people][: args.frames or None]
+    frames = [f for f in truth.frames if f.image_name in registered and f.people][:: args.stride][: args.frames or None]
     for tf in frames:
         scene = frame_scene(store, tf.image_name)
         app = appearance_of(loaded.model, appearance_index(loaded.image_names, cameras, tf.image_name))
@@ -211,12 +211,14 @@ def run(args) -> dict:
         true_in_sfm: list[Mesh] = [(to_sfm(sim, v), f) for v, f in true_meshes]
         bodies = people_depths(scene.camera, fitted)
         outlines = person_outlines(scene.people)
-        for i, person in enumerate(scene.people):
+        for i, person in enumerate(scene.people if "removal" in args.parts else []):
             k = owner(labels, np.isfinite(bodies[..., i]))
             if k is None:
                 continue
             person_px = labels == k + 1
             for row, meshes, target, fill, outl in ROWS(fitted, i, true_in_sfm, k, outlines):
+                if args.removal_rows and row not in args.removal_rows:
+                    continue
                 sources = source_views(scene, meshes[target][0].mean(0), fill)
                 res = remove_person(scene.image, scene.camera, meshes, target, render, scene.person_mask,
                                     render_downscale=args.render_downscale, sources=sources, fill=fill,
@@ -248,7 +250,7 @@ def run(args) -> dict:
                 removals.append(rec)
         tdepth = frame_set_depth(truth_dir, tf)
         segmented = segmented_people(scene)
-        for k, tp in enumerate(tf.people):
+        for k, tp in enumerate(tf.people if "insertion" in args.parts else []):
             if tp.visible_pixels < 200:
                 continue
             p, yaw = box_behind(tp, tcam)
@@ -286,7 +288,7 @@ def run(args) -> dict:
                                     "false_shown_px": int((got & ~truth_px).sum()),
                                     "false_hidden_px": int((truth_px & ~got).sum())})
         print(f"{tf.image_name}: {len(removals)} removals, {len(inserts)} insertions so far", flush=True)
-        if len(times["insert"]) >= args.speed_frames:
+        if len(times["insert"]) >= args.speed_frames or "speed" not in args.parts:
             continue
         # speed: one removal and one insertion at 640x360, NeRF and body model loaded
         big = scaled(scene, *args.speed_size)
@@ -314,7 +316,8 @@ def run(args) -> dict:
     return {"removals": removals, "insertions": inserts, "seconds": times, "cpu_seconds": cpu,
             "loadavg_end": list(os.getloadavg()), "nerf_train_s": train_s,
             "nerf": {"steps": loaded.step, "retrained": (result / "nerf_retrained").read_text().strip()
-                     if (result / "nerf_retrained").exists() else "no: the demo's NeRF"}, "speed_size": list(args.speed_size), "frames": len(frames),
+                     if (result / "nerf_retrained").exists() else "no: the demo's NeRF"}, "speed_size": list(args.speed_size),
+            "frames": len(frames), "stride": args.stride,
             "render_downscale": args.render_downscale}
 
 
@@ -396,6 +399,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nerf-data-downscale", type=float, default=8.0,
                     help="the demo NeRF's training downscale (the quick preset's 8), for the detail ceiling")
     ap.add_argument("--frames", type=int, default=0, help="at most this many frames (0: all with people)")
+    ap.add_argument("--stride", type=int, default=1,
+                    help="every k-th of those frames (before --frames): a few frames spread over the shots")
+    ap.add_argument("--parts", type=lambda t: set(t.split(",")), default={"removal", "insertion", "speed"},
+                    help="what to measure, comma-separated: removal, insertion, speed")
+    ap.add_argument("--removal-rows", type=lambda t: set(t.split(",")), default=set(),
+                    help="only these removal rows, comma-separated (default: all)")
     ap.add_argument("--speed-size", type=lambda t: tuple(int(v) for v in t.split("x")), default=(640, 360))
     ap.add_argument("--speed-frames", type=int, default=3, help="frames timed at --speed-size")
     ap.add_argument("--render-downscale", type=float, default=RENDER_DOWNSCALE,
