@@ -129,8 +129,10 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
     read when a source is tried (`SourceView.person`)."""
     if fill.source_frames == 0:
         return []
+    missed = missed_frames(scene.cameras, scene.humans) if fill.source_missed_frames else set()
     frames = [f for f in scene.cameras.registered()
-              if f.image_name != scene.frame.image_name and f.image_name in scene.mask_names]
+              if f.image_name != scene.frame.image_name and f.image_name in scene.mask_names
+              and f.image_name not in missed]
     cameras = [PinholeCamera.from_frame(f) for f in frames]
     order = viewpoint_order(scene.camera, point, cameras, [f.shot == scene.frame.shot for f in frames])
     views = []
@@ -144,6 +146,17 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
                                     scene.store, mask, shape, boxes, fill.source_boxes_missed),
                                 image=lambda key=key: _source_image(scene.store, key)))
     return views
+
+
+def missed_frames(cameras: CamerasFile, humans: HumansFile | None) -> set[str]:
+    """Frames with no fitted people in a shot where another frame has some: people do not leave a shot for one
+    frame, the detector missed them there (and the person mask, made from the detections, is empty)."""
+    if humans is None:
+        return set()
+    count = {f.image_name: len(f.people) for f in humans.frames}
+    peopled = {f.shot for f in cameras.frames if count.get(f.image_name, 0) > 0}
+    return {f.image_name for f in cameras.frames if f.image_name in count and count[f.image_name] == 0
+            and f.shot is not None and f.shot in peopled}
 
 
 def source_boxes(humans: HumansFile | None, image_name: str) -> list[tuple[float, float, float, float]]:

@@ -108,6 +108,12 @@ class RemovalFill(StrictModel):
     source_boxes_missed: float = Field(0.2, ge=0.0, le=1.0, allow_inf_nan=False,
                                        description="a fitted person counts as missed by the mask where less than "
                                                    "this share of its box is masked")
+    # opt-in: on the default demo's shot003_02 (shot003_00 has nobody detected) removal PSNR 11.81 -> 12.68 dB
+    # (track 11) and 13.71 -> 17.56 dB (track 10); not yet measured on seed 11 or over the bench's frames
+    source_missed_frames: bool = Field(False, description="a source frame where nobody was detected (no fitted "
+                                                          "people) in a shot whose other frames have people is not "
+                                                          "used: its detector missed them, so its empty mask says "
+                                                          "nothing")
     depth_planes: int = Field(4, ge=0, le=8, description="where the NeRF has no surface in the hole (outside its "
                                                          "scene box), the set's depth from up to this many planes "
                                                          "fitted to the SfM points and the NeRF's surface around the "
