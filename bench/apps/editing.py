@@ -277,7 +277,8 @@ def run(args) -> dict:
                 try:
                     got = insert_object(scene.image, scene.camera, sfm_box, COLOUR, meshes, render=set_render,
                                         render_downscale=args.render_downscale if set_render is render else 1.0,
-                                        person_mask=mask).visible
+                                        person_mask=mask,
+                                        set_margin=args.set_margin if set_render is render else 0.0).visible
                 except InputError:  # out of the estimated camera's view: nothing shown
                     got = np.zeros_like(truth_px)
                 if truth_px.any() or got.any():
@@ -405,6 +406,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="what to measure, comma-separated: removal, insertion, speed")
     ap.add_argument("--removal-rows", type=lambda t: set(t.split(",")), default=set(),
                     help="only these removal rows, comma-separated (default: all)")
+    ap.add_argument("--set-margin", type=float, default=0.0,
+                    help="insertion: the NeRF's set depth taken this fraction farther (fog pulls it nearer)")
     ap.add_argument("--speed-size", type=lambda t: tuple(int(v) for v in t.split("x")), default=(640, 360))
     ap.add_argument("--speed-frames", type=int, default=3, help="frames timed at --speed-size")
     ap.add_argument("--render-downscale", type=float, default=RENDER_DOWNSCALE,

@@ -247,7 +247,8 @@ def apply_edit(request: EditRequest, scene: FrameScene, body: Callable[[], BodyM
     mesh: Mesh = posed_object(object_mesh(request.object), request.pose, scene.world_scale)
     return insert_object(scene.image, scene.camera, mesh, request.colour, meshes, render=render,
                          render_downscale=request.render_downscale,
-                         person_mask=segmented_people(scene) if request.people_occlusion == "mask" else None).image
+                         person_mask=segmented_people(scene) if request.people_occlusion == "mask" else None,
+                         set_margin=request.set_depth_margin).image
 
 
 def person_outlines(people: list[PersonFit]) -> list[PersonOutline]:

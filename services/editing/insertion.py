@@ -62,15 +62,17 @@ def masked_people_depth(camera: PinholeCamera, people: list[Mesh], person_mask: 
 
 def occluder_depth(camera: PinholeCamera, window: Window, people: list[Mesh], render: SetRenderer | None = None,
                    set_depth: np.ndarray | None = None, render_downscale: float = 1.0,
-                   person_mask: np.ndarray | None = None) -> np.ndarray:
-    """[H, W] nearest of the set (a full-frame `set_depth`, else `render` inside `window`) and the people (where
-    `person_mask` shows them, else their meshes' silhouettes); inf where neither is."""
+                   person_mask: np.ndarray | None = None, set_margin: float = 0.0) -> np.ndarray:
+    """[H, W] nearest of the set (a full-frame `set_depth`, else `render` inside `window`, its depth taken
+    `set_margin` farther: a NeRF's fog pulls its expected depth nearer) and the people (where `person_mask` shows
+    them, else their meshes' silhouettes); inf where neither is."""
     depth = np.full((camera.height, camera.width), np.inf)
     x0, y0, x1, y1 = window
     if set_depth is not None:
         depth[y0:y1, x0:x1] = surface_depth(set_depth[y0:y1, x0:x1])
     elif render is not None:
-        depth[y0:y1, x0:x1] = surface_depth(render_window(render, camera, window, render_downscale).depth)
+        depth[y0:y1, x0:x1] = surface_depth(render_window(render, camera, window, render_downscale).depth) * (
+            1.0 + set_margin)
     people_depth = people_depths(camera, people).min(axis=-1, initial=np.inf) if person_mask is None else \
         masked_people_depth(camera, people, person_mask)
     return np.minimum(depth, people_depth)
@@ -78,11 +80,11 @@ def occluder_depth(camera: PinholeCamera, window: Window, people: list[Mesh], re
 
 def insert_object(frame_rgb: np.ndarray, camera: PinholeCamera, mesh: Mesh, colour: tuple[int, int, int],
                   people: list[Mesh], render: SetRenderer | None = None, set_depth: np.ndarray | None = None,
-                  supersample: int = 2, render_downscale: float = 1.0, person_mask: np.ndarray | None = None
-                  ) -> InsertionResult:
+                  supersample: int = 2, render_downscale: float = 1.0, person_mask: np.ndarray | None = None,
+                  set_margin: float = 0.0) -> InsertionResult:
     """The frame with the object composited; occluded by the set (`set_depth`, or `render`'s depth) and `people`
     (inside `person_mask` where one is given: the frame's people as segmented, undilated)."""
     window = object_window(camera, mesh)
-    occluders = occluder_depth(camera, window, people, render, set_depth, render_downscale, person_mask)
+    occluders = occluder_depth(camera, window, people, render, set_depth, render_downscale, person_mask, set_margin)
     layer = shaded_layer(camera, [mesh], [colour], occluders, supersample)
     return InsertionResult(image=composite(frame_rgb, layer), visible=layer.labels == 1)

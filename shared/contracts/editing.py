@@ -140,6 +140,12 @@ class InsertObject(EditBase):
     colour: Colour = Field((200, 60, 40), description="RGB albedo")
     # "meshes" by default: on the default and seed-11 demos (bench/apps/editing.py) visible-mask IoU 0.556 / 0.575
     # against the person mask's 0.458 / 0.576, the mask spilling onto the set between people standing close.
+    # opt-in: bench/apps/editing.py --parts insertion --stride 10 --frames 4, visible-mask IoU mean with 0.25
+    # default demo 0.622 -> 0.470 (boxes the true set hides shown), seed 11 0.364 -> 0.525 (its NeRF's fog);
+    # with 0.1: 0.472 / 0.372
+    set_depth_margin: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False,
+                                    description="the NeRF's set depth is taken this fraction farther before it "
+                                                "hides the object (fog pulls a NeRF's expected depth nearer)")
     people_occlusion: Literal["mask", "meshes"] = Field(
         "meshes", description="where the fitted people hide the object: meshes: the bodies' own silhouettes; mask: "
                               "the frame's person mask (the segmentation, its dilation undone), each pixel at the "

@@ -140,3 +140,24 @@ def test_people_drawn_into_a_view_cover_the_pixels_they_cover_in_the_frame(episo
     changed = np.abs(drawn.rgb.astype(int) - view.rgb).max(-1) > 0
     near = cv2.dilate((labels > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     assert changed.any() and not (changed & ~near).any()  # the set is untouched away from the people
+
+
+def test_a_set_depth_margin_shows_an_object_a_foggy_nerf_would_hide(episode):
+    """A stand-in NeRF whose depth is 20 % too near (fog): an object just in front of the true set is hidden by it,
+    and shows once its depth is taken 25 % farther."""
+    ep, _, frame, image = episode
+    camera, labels, render, meshes = _frame_truth(episode)
+    depth = frame_set_depth(ep.truth_path.parent, frame)
+    free = np.argwhere((labels == 0) & np.isfinite(depth) & (depth > 1.0))
+    r, c = free[len(free) // 2]
+    ray = camera.camtoworld[:3, :3] @ np.linalg.solve(camera.K, [c + 0.5, r + 0.5, 1.0])
+    box = posed_object(primitive_mesh(PrimitiveObject(shape="box", size=(0.1, 0.1, 0.1))),
+                       ObjectPose(position=tuple(camera.centre + 0.9 * depth[r, c] * ray)))
+
+    def foggy(K, c2w, width, height):
+        out = render(K, c2w, width, height)
+        return type(out)(rgb=out.rgb, depth=(out.depth * 0.8).astype(np.float32))
+
+    hidden = insert_object(image, camera, box, (255, 0, 0), [], render=foggy)
+    shown = insert_object(image, camera, box, (255, 0, 0), [], render=foggy, set_margin=0.25)
+    assert not hidden.visible[r, c] and shown.visible[r, c]
