@@ -109,7 +109,8 @@ class RemovalFill(StrictModel):
                                        description="a fitted person counts as missed by the mask where less than "
                                                    "this share of its box is masked")
     # opt-in: on the default demo's shot003_02 (shot003_00 has nobody detected) removal PSNR 11.81 -> 12.68 dB
-    # (track 11) and 13.71 -> 17.56 dB (track 10); not yet measured on seed 11 or over the bench's frames
+    # (track 11) and 13.71 -> 17.56 dB (track 10); seed 11 (shot007_04 has nobody detected) shot007_03 track 12
+    # 15.29 -> 15.25 dB; not yet over the bench's frames
     source_missed_frames: bool = Field(False, description="a source frame where nobody was detected (no fitted "
                                                           "people) in a shot whose other frames have people is not "
                                                           "used: its detector missed them, so its empty mask says "
