@@ -108,6 +108,13 @@ class RemovalFill(StrictModel):
     source_boxes_missed: float = Field(0.2, ge=0.0, le=1.0, allow_inf_nan=False,
                                        description="a fitted person counts as missed by the mask where less than "
                                                    "this share of its box is masked")
+    # opt-in: on the default demo's shot003_02 (shot003_00 has nobody detected) removal PSNR 11.81 -> 12.68 dB
+    # (track 11) and 13.71 -> 17.56 dB (track 10); seed 11 (shot007_04 has nobody detected) shot007_03 track 12
+    # 15.29 -> 15.25 dB; not yet over the bench's frames
+    source_missed_frames: bool = Field(False, description="a source frame where nobody was detected (no fitted "
+                                                          "people) in a shot whose other frames have people is not "
+                                                          "used: its detector missed them, so its empty mask says "
+                                                          "nothing")
     depth_planes: int = Field(4, ge=0, le=8, description="where the NeRF has no surface in the hole (outside its "
                                                          "scene box), the set's depth from up to this many planes "
                                                          "fitted to the SfM points and the NeRF's surface around the "
@@ -134,6 +141,12 @@ class InsertObject(EditBase):
     colour: Colour = Field((200, 60, 40), description="RGB albedo")
     # "meshes" by default: on the default and seed-11 demos (bench/apps/editing.py) visible-mask IoU 0.556 / 0.575
     # against the person mask's 0.458 / 0.576, the mask spilling onto the set between people standing close.
+    # opt-in: bench/apps/editing.py --parts insertion --stride 10 --frames 4, visible-mask IoU mean with 0.25
+    # default demo 0.622 -> 0.470 (boxes the true set hides shown), seed 11 0.364 -> 0.525 (its NeRF's fog);
+    # with 0.1: 0.472 / 0.372
+    set_depth_margin: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False,
+                                    description="the NeRF's set depth is taken this fraction farther before it "
+                                                "hides the object (fog pulls a NeRF's expected depth nearer)")
     people_occlusion: Literal["mask", "meshes"] = Field(
         "meshes", description="where the fitted people hide the object: meshes: the bodies' own silhouettes; mask: "
                               "the frame's person mask (the segmentation, its dilation undone), each pixel at the "
