@@ -444,6 +444,20 @@ def test_a_low_score_box_at_the_border_goes_to_the_border_pass_only():
     assert detector.detect(frame, "none").people == [] and alone.crops == []
 
 
+def test_with_no_candidates_a_low_score_border_box_is_tried_once_by_the_border_pass_alone():
+    """candidate_score_threshold None means no candidates: a box at 0.1 reaching the border is not a candidate (not
+    tried by the crop path) and is tried once, by the border pass, with the index after the detections."""
+    from tests.humans.fake_pose import landmarks, position_frame, standing
+
+    boxes = _Boxes()
+    boxes.boxes = [ScoredBox(x0=70, y0=20, x1=170, y1=159, score=0.1)]
+    detector, alone = _border_detector(boxes, lambda crop, x0, y0: landmarks(standing(120, 20, 400)),
+                                       candidate_score_threshold=None)
+    assert detector.boxes(position_frame(240, 160)).boxes == []  # no candidate
+    found = detector.detect(position_frame(240, 160), "no candidates")
+    assert [p.index for p in found.people] == [0] and detector.timing.border_tries == 1
+
+
 def test_low_score_boxes_never_displace_the_boxes_over_the_merge_floor():
     """SSDLite's merge takes whole-frame boxes before tile fragments: a whole-frame box asked for at 0.05 would drop
     a tile's confident fragment of the same body, unless it lies under `merge_floor`."""

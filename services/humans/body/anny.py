@@ -110,7 +110,11 @@ def _target_offsets(text: str, vertices_count: int, world_transformation, dtype:
     What anny's own readers return, bit for bit (the same correctly rounded float parsing, the last line of a
     repeated id winning, the same per-row transform), parsed in one numpy call instead of a torch tensor per
     line: those readers were ~80 % of anny's first build."""
-    rows = np.fromstring(text, dtype=np.float64, sep=" ").reshape(-1, 4)
+    lines = sum(1 for line in text.splitlines() if line.strip())
+    values = np.fromstring(text, dtype=np.float64, sep=" ")
+    if values.size != 4 * lines:  # fromstring stops at text that is not a number; every line is "id dx dy dz"
+        raise ValueError(f"a target's {lines} lines did not read as 'id dx dy dz' ({values.size} numbers)")
+    rows = values.reshape(-1, 4)
     ids = rows[:, 0].astype(np.int64)
     if ids.size and (ids.min() < 0 or ids.max() >= vertices_count or np.any(ids != rows[:, 0])):
         raise ValueError(f"a target names vertex ids outside 0..{vertices_count - 1}")

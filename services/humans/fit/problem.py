@@ -22,6 +22,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import torch.autograd.forward_ad as fwAD
 
 from services.humans.body.interface import BodyModel, BodyParams, ShapeState
 from services.humans.body.so3 import rotvec_to_rotmat
@@ -209,9 +210,10 @@ class FitContext:
         """The model's state for sliders [B,S] (`fixed` when the shape is), reused while the sliders are equal."""
         if self.fixed is not None:
             return self.fixed
-        if shape.requires_grad:  # a graph through the sliders (Adam): always fresh
+        if shape.requires_grad or fwAD.unpack_dual(shape).tangent is not None:  # a graph or tangents through them
             return self.model.shape_state(shape)
-        if not (self.last_shape and torch.equal(self.last_shape[0], shape)):
+        last = self.last_shape[0] if self.last_shape else None
+        if not (last is not None and last.dtype == shape.dtype and last.device == shape.device and torch.equal(last, shape)):
             self.last_shape[:] = [shape.clone(), self.model.shape_state(shape)]
         return self.last_shape[1]
 

@@ -5,9 +5,9 @@ here beyond the person detector's own settings module."""
 from __future__ import annotations
 
 from pathlib import PurePosixPath
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from services.humans.keypoints.laterality import LateralityConfig
 from services.persons.detector import DetectorConfig
@@ -48,11 +48,11 @@ class MediapipeConfig(StrictModel):
     # part of one, and a crop of the part left gets a whole body fitted into it (the face on the belly), which the
     # person-mask check refuses; these windows, padded grey past the border, leave room for the body beyond it.
     # (): no border pass.
-    border_landmark_margins: tuple[float, ...] = (0.5, 0.75)
+    border_landmark_margins: tuple[Annotated[float, Field(gt=0.0, le=4.0)], ...] = (0.5, 0.75)
     border_share: float = Field(0.02, ge=0.0, le=0.5)
-    # ... and kept only where the model places at least this many of the skeleton's 23 joints past the border: a body
-    # fitted whole inside the frame there is the face on the belly or a figure in a texture.
-    border_min_beyond: int = Field(3, ge=0)
+    # ... and kept only where the model places at least this many of the 21 skeleton joints BlazePose gives past the
+    # border: a body fitted whole inside the frame there is the face on the belly or a figure in a texture.
+    border_min_beyond: int = Field(3, ge=0, le=21)
     # When more than this share of BlazePose's landmarks lie outside the crop (a box that covers only
     # the legs, a body cut by the box), it is run again on the box grown to the landmarks' extent.
     regrow_outside_share: float = Field(0.25, ge=0.0, le=1.0)
@@ -186,6 +186,14 @@ class KeypointsConfig(StrictModel):
     @classmethod
     def _inside_episode(cls, v: str) -> str:
         return _relative(v)
+
+    @model_validator(mode="after")
+    def _border_boxes_under_the_candidates(self) -> KeypointsConfig:
+        low = self.candidate_score_threshold
+        if self.border_candidate_score is not None and low is not None and self.border_candidate_score >= low:
+            raise ValueError(f"border_candidate_score ({self.border_candidate_score}) must be under "
+                             f"candidate_score_threshold ({low}): the border pass takes the boxes under the candidates'")
+        return self
 
     @field_validator("blazepose_tiles")
     @classmethod

@@ -16,13 +16,10 @@ import numpy as np
 
 from services.humans.keypoints.config import TrackGapConfig
 from services.humans.keypoints.laterality import fix_laterality
-from services.humans.keypoints.sources import KeypointDetector
+from services.humans.keypoints.sources import SAME_PERSON, KeypointDetector, refused_boxes
 from services.humans.reid import keypoint_similarity
 from shared.contracts.boxes import Box
 from shared.contracts.keypoints import KeypointFrame, PersonKeypoints
-
-SAME_PERSON_SIMILARITY = 0.7  # as `sources.dedupe`: keypoints this similar to a frame's person are that person
-
 
 @dataclass
 class GapFill:
@@ -47,12 +44,6 @@ def carried_boxes(frame: KeypointFrame, nearby: Sequence[KeypointFrame], same_io
     return out
 
 
-def refused_boxes(frame: KeypointFrame, boxes: Sequence[Box]) -> list[tuple[int, Box]]:
-    """The frame's detector boxes (`boxes`, in detection-index order) that yielded nobody, with their index."""
-    refused = {s.index for s in frame.skipped} - {p.index for p in frame.people}
-    return [(i, b) for i, b in enumerate(boxes) if i in refused]
-
-
 def refind(detector: KeypointDetector, rgb: np.ndarray, frame: KeypointFrame, source: PersonKeypoints,
            boxes: Sequence[Box], conf: TrackGapConfig) -> PersonKeypoints | None:
     """The person of `source` (a nearby frame's detection) in this frame, found by BlazePose on the frame's own
@@ -65,7 +56,7 @@ def refind(detector: KeypointDetector, rgb: np.ndarray, frame: KeypointFrame, so
     item = detector.pose.estimate_person(rgb, box, [p.box for p in frame.people], image=frame.image, index=index)
     if not isinstance(item, PersonKeypoints) or item.score < conf.min_score:
         return None
-    if any(keypoint_similarity(item, p) >= SAME_PERSON_SIMILARITY for p in frame.people):
+    if any(keypoint_similarity(item, p) >= SAME_PERSON for p in frame.people):
         return None
     one = detector.on_person_masks(rgb, KeypointFrame(image=frame.image, people=[item]))
     one = fix_laterality(one, [source], detector.conf.laterality)

@@ -133,7 +133,7 @@ def precomputed_keypoints(
     return out
 
 
-SAME_PERSON = 0.7  # keypoint similarity of two detections of one body (as `dedupe`)
+SAME_PERSON = 0.7  # keypoint similarity of two detections of one body (`dedupe`, the border and track-gap passes)
 PART_OF_BODY = 0.5  # a tile person's box lying this much inside a found person's is part of that body
 
 
@@ -239,7 +239,7 @@ class KeypointDetector:
         found = self.detector.detect(rgb)
         confident = [Box.of(b) for b in found if b.score >= self.conf.box_score_threshold]
         low = self.conf.candidate_score_threshold
-        candidates = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold and (low is None or b.score >= low)]
+        candidates = [Box.of(b) for b in found if b.score < self.conf.box_score_threshold and low is not None and b.score >= low]
         floor = self._border_score(self.conf)
         border = [Box.of(b) for b in found if floor is not None and floor <= b.score < self.conf.box_score_threshold
                   and (low is None or b.score < low) and at_border(Box.of(b), w, h, self.conf.blazepose.border_share * min(w, h))]
@@ -259,7 +259,8 @@ class KeypointDetector:
 
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first, then the
-        BlazePose box, then the tiles' and the peel passes' people: see `timing`). Every box that yields no kept
+        BlazePose box, then the tiles', the peel passes' and the border pass's low-score boxes' people: see `timing`).
+        Every box that yields no kept
         person has a reason in `skipped`; left/right swaps are fixed (or the detection skipped) as
         `conf.laterality` says."""
         return self.detect_boxed(rgb, image_name)[0]
@@ -334,9 +335,8 @@ class KeypointDetector:
         if not conf.border_landmark_margins:
             return frame
         h, w = rgb.shape[:2]
-        refused = {s.index for s in frame.skipped} - {p.index for p in frame.people}
         after = max([len(boxes) - 1] + [p.index for p in frame.people] + [s.index for s in frame.skipped]) + 1
-        tried = [(i, b) for i, b in enumerate(boxes) if i in refused and at_border(b, w, h, conf.border_share * min(w, h))]
+        tried = [(i, b) for i, b in refused_boxes(frame, boxes) if at_border(b, w, h, conf.border_share * min(w, h))]
         tried += [(after + k, b) for k, b in enumerate(low)]
         people, skipped = list(frame.people), list(frame.skipped)
         for index, box in tried:
@@ -350,7 +350,7 @@ class KeypointDetector:
             if not isinstance(found, PersonKeypoints) or found.score < self.conf.candidate_min_score:
                 continue
             joints = _joint_box(found, self.conf, w, h)
-            if any(joints.iou(t) >= self.conf.box_overlap_iou for t in taken) or any(
+            if any(joints.iou(t) >= self.conf.box_overlap_iou or containment(joints, t) >= PART_OF_BODY for t in taken) or any(
                     keypoint_similarity(found, p) >= SAME_PERSON for p in people):
                 continue
             one = self.on_person_masks(rgb, KeypointFrame(image=frame.image, people=[found]), self.conf.border_min_mask_share)
@@ -430,6 +430,12 @@ class KeypointDetector:
         return frame.model_copy(update={"people": people})
 
 
+def refused_boxes(frame: KeypointFrame, boxes: Sequence[Box]) -> list[tuple[int, Box]]:
+    """The frame's detector boxes (`boxes`, in detection-index order) that yielded nobody, with their index."""
+    refused = {s.index for s in frame.skipped} - {p.index for p in frame.people}
+    return [(i, b) for i, b in enumerate(boxes) if i in refused]
+
+
 def mask_share(person: PersonKeypoints, segment: BoxSegment, threshold: float) -> float:
     """The share of the person's seen joints lying on the segment's person mask (joints outside its window: off)."""
     seen = person.xy()[person.conf() > 0]
@@ -452,7 +458,8 @@ def _box_detector(conf: KeypointsConfig, score_threshold: float, merge_floor: fl
         return YoloPersonDetector(conf.yolo.model_copy(update={"score_threshold": score_threshold}))
     from services.persons.detector import PersonDetector
 
-    return PersonDetector(conf.detector.model_copy(update={"score_threshold": score_threshold, "merge_floor": merge_floor}))
+    floor = conf.detector.merge_floor if conf.detector.merge_floor is not None else merge_floor
+    return PersonDetector(conf.detector.model_copy(update={"score_threshold": score_threshold, "merge_floor": floor}))
 
 
 def _joint_box(person: PersonKeypoints, conf: KeypointsConfig, w: int, h: int) -> Box:
