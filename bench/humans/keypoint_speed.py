@@ -51,10 +51,11 @@ ROWS: dict[str, dict] = {
     "defaults": {},
     "no peel passes": {"peel_passes": 0},
     "no blazepose tiles": {"blazepose_tiles": 0.0},
+    "no border pass": {"blazepose": {"border_landmark_margins": []}},
     "no whole-frame pass (peel only)": {"blazepose_boxes": False},
     "no person-mask check": {"min_mask_share": 0.0},
 }
-PARTS = ("boxes_s", "tile_s", "peel_s", "mask_check_s")
+PARTS = ("boxes_s", "tile_s", "peel_s", "mask_check_s", "border_s")
 
 
 def panoptic_frames() -> list[tuple[str, np.ndarray]]:
@@ -111,7 +112,7 @@ class Row:
                 "wall_s_per_frame": float(np.mean(self.wall)), "wall_s_median": float(np.median(self.wall)),
                 "cpu_s_per_frame": float(np.mean(self.cpu)),
                 "parts_wall_s_per_frame": {**{p: getattr(t, p) / n for p in PARTS},
-                                           "crops_s": (t.pose_s - t.tile_s - t.peel_s - t.mask_check_s) / n,
+                                           "crops_s": (t.pose_s - t.tile_s - t.peel_s - t.mask_check_s - t.border_s) / n,
                                            "face_s": self.faces.seconds / n},
                 "timing": t.model_dump()}
 
