@@ -180,6 +180,7 @@ class TrainerConfig(StrictModel):
 
     @model_validator(mode="after")
     def _depth_needs_hash_model(self) -> "TrainerConfig":
+        # Refused only where the user set a weight: a default that turns the loss on leaves the baseline training without.
         asked = self.loss.model_fields_set & {"depth_free_space_weight", "depth_surface_weight"}
         if asked and self.loss.uses_sparse_depth and not isinstance(self.model, HashModelConfig):
             raise ValueError("the sparse depth loss (trainer.loss.depth_free_space_weight, depth_surface_weight) needs "

@@ -249,10 +249,10 @@ def assess_grid(grid: DensityGrid, K: np.ndarray, c2w: np.ndarray, sizes: list[t
         pts = np.asarray(points, float).reshape(-1, 3)
         pts = pts[inside_grid(grid, pts)]
         pts = pts[rng.choice(len(pts), size=min(len(pts), cfg.sample_points), replace=False)] if len(pts) else pts
-        framed, origin = _nearest_framing(pts, K, c2w, sizes)
-        checked = int(framed.sum())
+        pts_framed, pts_origin = _nearest_framing(pts, K, c2w, sizes)
+        checked = int(pts_framed.sum())
         if checked:
-            hidden = float((line_of_sight_opacity(grid, origin[framed], pts[framed]) > 0.5).mean())
+            hidden = float((line_of_sight_opacity(grid, pts_origin[pts_framed], pts[pts_framed]) > 0.5).mean())
     if not framed.any():
         trusted, reason = False, ("no grid voxel inside any camera's view: wrong intrinsics or image sizes, or the "
                                   "cameras outside the grid or facing away from it")

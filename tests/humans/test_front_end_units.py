@@ -468,3 +468,16 @@ def test_low_score_boxes_never_displace_the_boxes_over_the_merge_floor():
     assert merged == [weak]
     floored = PersonDetector(DetectorConfig(score_threshold=0.05, merge_floor=0.2))._merge([(weak, False), (fragment, True)])
     assert floored == [fragment]
+
+
+def test_border_options_are_bounded_only_where_the_border_pass_runs():
+    from pydantic import ValidationError
+
+    from services.humans.keypoints.config import KeypointsConfig
+
+    with pytest.raises(ValidationError, match="border_candidate_score"):
+        KeypointsConfig(candidate_score_threshold=0.05)  # the border pass's boxes (from 0.05) would be candidates
+    KeypointsConfig(candidate_score_threshold=0.05, blazepose={"border_landmark_margins": []})  # no border pass
+    for bad in ({"border_min_beyond": 22}, {"border_landmark_margins": [0.0]}):
+        with pytest.raises(ValidationError):
+            KeypointsConfig(blazepose=bad)

@@ -72,6 +72,14 @@ def test_cameras_that_see_no_voxel_give_that_reason_not_fog() -> None:
     assert "no grid voxel inside any camera's view" in quality.reason and "fog" not in quality.reason
 
 
+def test_points_outside_the_grid_leave_the_voxels_decision() -> None:
+    """Sparse points that lie outside the grid (none checkable) do not make the framed volume look unframed: a clear
+    room is still trusted, decided on its opaque share."""
+    Ks, c2w, sizes = cameras()
+    quality = assess_grid(room(), Ks, c2w, sizes, wall_points() + [0.0, 0.0, 10.0])
+    assert quality.trusted and quality.points_checked == 0 and quality.points_hidden is None, quality.reason
+
+
 def test_ray_termination_depth_finds_the_wall() -> None:
     o = np.zeros((2, 3)) + [0.0, 0.0, -1.5]
     d = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])

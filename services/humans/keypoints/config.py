@@ -190,7 +190,8 @@ class KeypointsConfig(StrictModel):
     @model_validator(mode="after")
     def _border_boxes_under_the_candidates(self) -> KeypointsConfig:
         low = self.candidate_score_threshold
-        if self.border_candidate_score is not None and low is not None and self.border_candidate_score >= low:
+        if (self.blazepose.border_landmark_margins and self.border_candidate_score is not None and low is not None
+                and self.border_candidate_score >= low):
             raise ValueError(f"border_candidate_score ({self.border_candidate_score}) must be under "
                              f"candidate_score_threshold ({low}): the border pass takes the boxes under the candidates'")
         return self
