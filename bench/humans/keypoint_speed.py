@@ -37,6 +37,7 @@ from bench.common import write_result
 from services.humans import inputs
 from bench.humans.keypoints import six_people_frames
 from bench.humans.panoptic import CAMERAS, DEMO, INSTANTS
+from bench.humans.panoptic_detection import FRONT_END_ROWS
 from services.humans.keypoints.config import KeypointsConfig
 from services.humans.keypoints.sources import DetectionTiming, KeypointDetector
 from services.persons.face import FaceCheck
@@ -47,13 +48,11 @@ from shared.stage_context import SilentContext
 from shared.store.base import ObjectStore
 from shared.store.local import LocalStore
 
+# The detection benches' rows that take a timed part away (bench/humans/panoptic_detection.py), plus the peel passes.
 ROWS: dict[str, dict] = {
-    "defaults": {},
+    **{name: FRONT_END_ROWS[name] for name in ("defaults", "no blazepose tiles", "no border pass", "no person-mask check")},
     "no peel passes": {"peel_passes": 0},
-    "no blazepose tiles": {"blazepose_tiles": 0.0},
-    "no border pass": {"blazepose": {"border_landmark_margins": []}},
     "no whole-frame pass (peel only)": {"blazepose_boxes": False},
-    "no person-mask check": {"min_mask_share": 0.0},
 }
 PARTS = ("boxes_s", "tile_s", "peel_s", "mask_check_s", "border_s")
 

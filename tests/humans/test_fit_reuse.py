@@ -11,6 +11,7 @@ from evaluation.humans.synthetic import person_from_joints, random_bodies
 from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.fit import solvers
 from services.humans.fit.config import FitConfig, FitStage, FitWeights
+from services.humans.fit.forward import bodies_at
 from services.humans.fit.jacobians import structure_rows
 from services.humans.fit.problem import SINGLE, FitContext, Problem, Vars
 from services.humans.fit.structure import StructureTerm
@@ -58,6 +59,14 @@ def test_structure_rows_skip_autograd_only_where_no_vertex_is_in_matter(body, mo
     v = Vars(prob.orient, prob.transl, rotvec_to_rotmat(prob.pose), prob.shape)
     full_r, full_J = structure_rows(ctx, v, ("root", "pose", "shape"), Structure(ctx).body_energy)
     assert torch.equal(full_r, r[:, None]) and torch.equal(full_J[:, 0], J)  # the same rows, shapes and dtype
+    # The skip is exact: plain autograd through the body model gives a zero gradient above the floor, not sunk in it.
+    for lift, clear in ((0.5, True), (-0.05, False)):
+        prob = _problem(body, lift, _floor())
+        ctx = FitContext(body, prob, cfg, body.shape_state(prob.shape[:, 0]))
+        transl, pose = prob.transl.clone().requires_grad_(True), rotvec_to_rotmat(prob.pose).requires_grad_(True)
+        energy = Structure(ctx).body_energy(bodies_at(ctx, Vars(prob.orient, transl, pose, prob.shape), True).vertices)
+        grads = torch.autograd.grad(energy.sum(), (transl, pose))
+        assert all(bool(g.any()) != clear for g in grads), lift
     r, J, n = rows[-0.05]
     assert n == 1 and float(r[0]) > 0 and bool(J.any())
 

@@ -197,7 +197,8 @@ class KeypointDetector:
         from services.humans.keypoints.mediapipe import BlazePoseEstimator
 
         self.conf = conf
-        low = min([conf.box_score_threshold] + [t for t in (conf.candidate_score_threshold,) if t is not None])
+        low = conf.box_score_threshold if conf.candidate_score_threshold is None else min(
+            conf.box_score_threshold, conf.candidate_score_threshold)
         border = self._border_score(conf)
         self.detector = detector or _box_detector(conf, low if border is None else min(low, border), merge_floor=low)
         self.pose = pose or BlazePoseEstimator(conf.blazepose)
@@ -260,9 +261,8 @@ class KeypointDetector:
     def detect(self, rgb: np.ndarray, image_name: str) -> KeypointFrame:
         """Keypoints of everyone found; a person's `index` is its box's position (detector boxes first, then the
         BlazePose box, then the tiles', the peel passes' and the border pass's low-score boxes' people: see `timing`).
-        Every box that yields no kept
-        person has a reason in `skipped`; left/right swaps are fixed (or the detection skipped) as
-        `conf.laterality` says."""
+        Every box that yields no kept person has a reason in `skipped`; left/right swaps are fixed (or the detection
+        skipped) as `conf.laterality` says."""
         return self.detect_boxed(rgb, image_name)[0]
 
     def detect_boxed(self, rgb: np.ndarray, image_name: str) -> tuple[KeypointFrame, list[Box]]:
@@ -341,8 +341,7 @@ class KeypointDetector:
         people, skipped = list(frame.people), list(frame.skipped)
         for index, box in tried:
             taken = [_joint_box(p, self.conf, w, h) for p in people]
-            if index >= after and any(box.iou(t) >= self.conf.box_overlap_iou or containment(box, t) >= PART_OF_BODY
-                                      for t in taken):
+            if index >= after and self._on_found(box, taken):
                 continue  # a low-score box on a person found
             self.timing.border_tries += 1
             found = self.pose.landmark_person(rgb, box, [p.box for p in people], conf.border_landmark_margins,
@@ -350,8 +349,7 @@ class KeypointDetector:
             if not isinstance(found, PersonKeypoints) or found.score < self.conf.candidate_min_score:
                 continue
             joints = _joint_box(found, self.conf, w, h)
-            if any(joints.iou(t) >= self.conf.box_overlap_iou or containment(joints, t) >= PART_OF_BODY for t in taken) or any(
-                    keypoint_similarity(found, p) >= SAME_PERSON for p in people):
+            if self._on_found(joints, taken) or any(keypoint_similarity(found, p) >= SAME_PERSON for p in people):
                 continue
             one = self.on_person_masks(rgb, KeypointFrame(image=frame.image, people=[found]), self.conf.border_min_mask_share)
             if not one.people:
@@ -361,6 +359,11 @@ class KeypointDetector:
             self.timing.border_people += 1
         people.sort(key=lambda q: q.index)
         return frame.model_copy(update={"people": people, "skipped": skipped})
+
+    def _on_found(self, box: Box, taken: Sequence[Box]) -> bool:
+        """Whether `box` lies on a person found (one of `taken`): overlapping one by `box_overlap_iou`, or lying half
+        inside one (part of that body)."""
+        return any(box.iou(t) >= self.conf.box_overlap_iou or containment(box, t) >= PART_OF_BODY for t in taken)
 
     def _tile_people(self, rgb: np.ndarray, frame: KeypointFrame, first_index: int) -> tuple[KeypointFrame, int]:
         """People on BlazePose's tiles (`conf.blazepose_tiles`), and how many were added: a tile's person is kept when
@@ -382,8 +385,7 @@ class KeypointDetector:
                     or extent_problem(found.xy(), found.conf(), Box.of(window), self.conf.blazepose.min_extent_share)):
                 continue
             box = _joint_box(found, self.conf, w, h)
-            if box.area <= 0 or any(box.iou(t) >= self.conf.box_overlap_iou or containment(box, t) >= PART_OF_BODY
-                                    for t in taken):
+            if box.area <= 0 or self._on_found(box, taken):
                 continue
             index = first_index + len(people) - len(frame.people)
             again = self.pose.estimate_person(rgb, box, taken, image=frame.image, index=index)
