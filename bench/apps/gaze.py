@@ -17,6 +17,7 @@ import argparse
 import json
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +71,8 @@ def person_rows(result: Path, truth: SyntheticTruth) -> list[dict]:
     cameras = CamerasFile.model_validate_json((result / "cameras.json").read_text())
     sim, _ = align_cameras(cameras, truth.cameras)
     estimated, true_cams = cameras.by_name(), truth.cameras.by_name()
-    matches = gaze_matches(gaze, humans, estimated, truth, track_actors(humans, truth, sim))
+    track_actor = track_actors(humans, truth, sim)
+    matches = gaze_matches(gaze, humans, estimated, truth, track_actor)
     rows = []
     for m, person in matches:
         fh = humans.frames[m.frame]
@@ -84,7 +86,9 @@ def person_rows(result: Path, truth: SyntheticTruth) -> list[dict]:
         rows.append({**{k: v for k, v in vars(m).items() if k != "truth_direction_camera"},
                      "shot": fh.shot, "face_detected": _face_detected(fit.keypoints), "face_score": fit.face_score,
                      "truth_target": person.gaze_target.kind, "target": pg.target.kind,
-                     "target_track": pg.target.track_id, "body_error_deg": _angle(body, true_body),
+                     "target_track": pg.target.track_id, "target_offscreen": pg.target.seen_in is not None,
+                     "target_track_actor": None if pg.target.track_id is None else track_actor.get(pg.target.track_id),
+                     "body_error_deg": _angle(body, true_body),
                      "head_turn_error_deg": _angle(turn, true_turn),
                      "truth_head_turn_deg": _angle(true_turn, HEAD_FORWARD),
                      "truth_body_towards_camera": bool(true_body[2] < 0), "body_towards_camera": bool(body[2] < 0)})
@@ -136,7 +140,27 @@ def breakdown(rows: list[dict]) -> list[dict]:
     return out
 
 
-def print_tables(score, groups: list[dict]) -> None:
+def target_outcome(row: dict) -> str:
+    """What became of a true target: right, or which way the pick went wrong (a person looked at but another
+    person picked, on screen or off it, or a track no actor matched: a false or badly placed track)."""
+    if row["hit"]:
+        return "right"
+    if row["target"] != "person":
+        return f"picked {row['target']}"
+    where = "off screen" if row["target_offscreen"] else "on screen"
+    if row["target_track_actor"] is None:
+        return f"picked a track of no actor ({where})"
+    return f"picked another person ({where})" if row["truth_target"] == "person" else f"picked a person ({where})"
+
+
+def target_table(rows: list[dict]) -> list[dict]:
+    """Per face visible or not and true target kind (person or object), the count of each outcome."""
+    counts: Counter = Counter((r["visible_face"], r["truth_target"], target_outcome(r)) for r in rows
+                              if r["hit"] is not None)
+    return [{"visible_face": v, "truth_target": t, "outcome": o, "n": n} for (v, t, o), n in sorted(counts.items())]
+
+
+def print_tables(score, groups: list[dict], targets: list[dict]) -> None:
     print(f"{'gaze':<22} {'PCGD@20':>9} {'mean err':>9} {'looks-at top-1':>16}")
     for label, g in (("all people", score.gaze_all), ("visible face", score.gaze_visible_face)):
         top1 = "-" if g.target_top1 is None else f"{100 * g.target_top1:.1f} % ({g.targets})"
@@ -154,6 +178,10 @@ def print_tables(score, groups: list[dict]) -> None:
               f"{top1:>12}")
     print("(share: of the summed 3D error of all people; body: median error of the fitted root's facing; turn: median "
           "error of the head's turn from the body)")
+    print(f"\n{'targets: face':<14} {'truth':<7} {'outcome':<42} {'n':>4}")
+    for t in targets:
+        print(f"{'visible' if t['visible_face'] else 'not visible':<14} {t['truth_target']:<7} {t['outcome']:<42} "
+              f"{t['n']:>4}")
 
 
 def main() -> None:
@@ -179,10 +207,10 @@ def main() -> None:
     if score is None:
         raise SystemExit(f"{result} has no analytics: run the analytics stage (or pass --rerun)")
     rows = person_rows(result, truth)
-    groups = breakdown(rows)
-    print_tables(score, groups)
+    groups, targets = breakdown(rows), target_table(rows)
+    print_tables(score, groups, targets)
     doc = {"demo": str(args.demo), "result": str(result), "analytics_s": seconds, "analytics": args.analytics,
-           "score": score.model_dump(mode="json"), "groups": groups}
+           "score": score.model_dump(mode="json"), "groups": groups, "targets": targets}
     if args.rows:
         doc["rows"] = rows
     write_result(doc, args.out, "gaze")
