@@ -8,7 +8,9 @@ DEMO is a finished `sitcoms3d demo` output (result/ with humans/, truth/). Each 
 actor on its own (no other candidate, so no re-ID error; the stage's multi-shot options, preset included, from demo_report.json; no
 E_structure: the density grid lives in the SfM world) and reports the fitted height against the actor's: the median
 |error| over the fits and over the actors (each actor's median fit, as people.json takes a track's median), the
-scale-free relative error, the signed median, and the 2D PCK@0.05 of the detections used. The world scale's own
+scale-free relative error, the signed median, the 2D PCK@0.05 of the detections used, and the pair's two bodies
+against the actor's true joints (MPJPE and legs: knees, ankles, feet; in the truth world, the SfM rows through the
+camera alignment; the mean over the fits and their median, one diverged fit being enough to swamp the mean). The world scale's own
 error (the measured metres per unit against the camera alignment's) is printed first: it scales every height of the
 `estimated scale` rows alike. Rows:
 
@@ -16,7 +18,11 @@ error (the measured metres per unit against the camera alignment's) is printed f
 * detected 2D, true cameras: + the detector's 2D;
 * detected 2D, SfM cameras, true scale: + the SfM cameras' error;
 * detected 2D, SfM cameras, measured scale: the product's path (+ the world scale);
-* true 2D, SfM cameras, measured scale: the world scale with perfect 2D.
+* true 2D, SfM cameras, measured scale: the world scale with perfect 2D;
+* detected 2D at the visible joints, true cameras: the detector's pixels and confidences where the truth sees the
+  joint, none elsewhere (what its guesses of hidden joints cost);
+* true 2D at the detected joints, true cameras: the true pixels with the detector's confidences where it reports the
+  joint (what its pixel errors cost, its choice and weighting of joints kept).
 """
 
 from __future__ import annotations
@@ -31,11 +37,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bench.common import write_result
+from bench.sitcom.multishot import LEGS
 from evaluation.episode.score import _expected, score_cameras, truth_matches
 from services.humans import inputs
 from services.humans.cameras import Camera
 from services.humans.config import HUMANS_PRESETS, HumansStageConfig
-from services.humans.fit.multishot import fit_shot_change
+from services.humans.fit.multishot import PairFit, fit_shot_change
 from services.humans.stage import build_body_model
 from services.humans.world_scale import metric_cameras
 from shared.contracts import artifacts as keys
@@ -44,6 +51,7 @@ from shared.contracts.cameras import CamerasFile
 from shared.contracts.humans import PeopleFile
 from shared.contracts.keypoints import KeypointsFile, PersonKeypoints
 from shared.contracts.synthetic_truth import SyntheticTruth, TruthPerson
+from shared.geometry.similarity import Similarity
 from shared.stage_contract import deep_merge
 from shared.store.local import LocalStore
 
@@ -51,7 +59,9 @@ ROWS = (("true 2D, true cameras", "true", "true"),
         ("detected 2D, true cameras", "detected", "true"),
         ("detected 2D, SfM cameras, true scale", "detected", "sfm_true_scale"),
         ("detected 2D, SfM cameras, measured scale", "detected", "sfm_measured_scale"),
-        ("true 2D, SfM cameras, measured scale", "true", "sfm_measured_scale"))
+        ("true 2D, SfM cameras, measured scale", "true", "sfm_measured_scale"),
+        ("detected 2D at the visible joints, true cameras", "detected_visible", "true"),
+        ("true 2D at the detected joints, true cameras", "true_detected", "true"))
 
 
 def true_keypoints(person: TruthPerson) -> PersonKeypoints:
@@ -62,12 +72,34 @@ def true_keypoints(person: TruthPerson) -> PersonKeypoints:
                            box=Box(x0=lo[0], y0=lo[1], x1=hi[0], y1=hi[1]), score=1.0)
 
 
+def mixed_keypoints(det: PersonKeypoints, person: TruthPerson, source: str) -> PersonKeypoints:
+    """`detected_visible`: the detection without the joints the truth does not see; `true_detected`: the true pixels
+    with the detection's confidences (its joints)."""
+    xy, c = np.asarray(det.joints, float), np.asarray(det.confidence, float)
+    if source == "detected_visible":
+        c = np.where(np.asarray(person.joint_visible, bool), c, 0.0)
+    else:
+        xy = np.where((c > 0)[:, None], np.asarray(person.joints_px, float), 0.0)
+    return det.model_copy(update={"joints": xy.tolist(), "confidence": c.tolist()})
+
+
 def pck(det: PersonKeypoints, person: TruthPerson, threshold: float = 0.05) -> tuple[int, int]:
     """(joints within threshold x the true box diagonal, joints both seen and detected)."""
     seen = np.asarray(person.joint_visible, bool) & (np.asarray(det.confidence) > 0)
     err = np.linalg.norm(np.asarray(det.joints)[seen] - np.asarray(person.joints_px)[seen], axis=1)
     box = person.amodal_box or person.box
     return int((err < threshold * box.diagonal).sum()), int(seen.sum())
+
+
+def joint_errors(pair: PairFit, people: tuple[TruthPerson, TruthPerson], to_truth: tuple[Similarity, float] | None
+                 ) -> np.ndarray:
+    """[2,23] the pair's two bodies' joint errors (metres) against the true people; `to_truth`: (the camera
+    alignment, the metres per unit the fit's cameras were scaled by) for a fit in the SfM cameras, None for the true."""
+    out = []
+    for joints, person in zip((pair.joints_a, pair.joints_b), people):
+        j = joints if to_truth is None else to_truth[0].apply(joints / to_truth[1])
+        out.append(np.linalg.norm(j - np.asarray(person.joints_world), axis=1))
+    return np.stack(out)
 
 
 def summary(rows: list[dict]) -> dict:
@@ -84,7 +116,10 @@ def summary(rows: list[dict]) -> dict:
             "median_signed_cm": float(100 * np.median(err)),
             "actors_median_abs_cm": float(100 * np.median(np.abs(list(actor_err.values())))),
             "actor_error_cm": {str(a): round(100 * e, 1) for a, e in sorted(actor_err.items())},
-            "relative_pct": float(100 * np.median(rel))}
+            "relative_pct": float(100 * np.median(rel)),
+            "mpjpe_mm": float(np.mean([r["mpjpe_mm"] for r in rows])),
+            "mpjpe_median_mm": float(np.median([r["mpjpe_mm"] for r in rows])),
+            "legs_mm": float(np.mean([r["legs_mm"] for r in rows]))}
 
 
 def main() -> None:
@@ -120,7 +155,10 @@ def main() -> None:
         f = sfm.get(name)
         if f is None or not f.registered:
             return None
-        return metric_cameras([Camera.from_frame(f)], measured if kind == "sfm_measured_scale" else sim.scale)[0]
+        return metric_cameras([Camera.from_frame(f)], scale_of(kind))[0]
+
+    def scale_of(kind: str) -> float:
+        return measured if kind == "sfm_measured_scale" else sim.scale
 
     rows = [ROWS[int(k)] for k in args.rows.split(",") if k]
     results: dict[str, list[dict]] = {label: [] for label, _, _ in rows}
@@ -145,6 +183,8 @@ def main() -> None:
                     hits[1] += got[1]
             for label, source, kind in rows:
                 ka, kb = (true_keypoints(a), true_keypoints(b)) if source == "true" else detected
+                if source in ("detected_visible", "true_detected") and ka is not None and kb is not None:
+                    ka, kb = mixed_keypoints(ka, a, source), mixed_keypoints(kb, b, source)
                 ca, cb = camera(fa.image_name, kind), camera(fb.image_name, kind)
                 if ka is None or kb is None or ca is None or cb is None:
                     continue
@@ -153,13 +193,16 @@ def main() -> None:
                 pair = fit_shot_change(model, ca, [ka], cb, [kb], conf.multishot).pair(0, 0)
                 if pair is None or not np.isfinite(pair.cost):
                     continue
+                err = joint_errors(pair, (a, b), None if kind == "true" else (sim, scale_of(kind)))
                 results[label].append({"change": f"{change.frame_a} -> {change.frame_b}", "actor": a.actor_id,
                                        "action": a.action, "height_m": pair.height_m,
-                                       "true_height_m": heights[a.actor_id], "seated": pair.seated})
+                                       "true_height_m": heights[a.actor_id], "seated": pair.seated,
+                                       "mpjpe_mm": float(1000 * err.mean()), "legs_mm": float(1000 * err[:, LEGS].mean())})
                 print(f"  {label:<44} actor {a.actor_id} {a.action:<9} {pair.height_m:.3f} (true "
                       f"{heights[a.actor_id]:.3f}) {change.frame_a} -> {change.frame_b}", flush=True)
     print(f"detected 2D used: PCK@0.05 {100 * hits[0] / max(hits[1], 1):.1f} % of {hits[1]} joints")
-    print(f"\n{'row':<44}{'fits':>5}{'|err| cm':>9}{'signed':>8}{'actors':>8}{'rel %':>7}  per actor (cm)")
+    print(f"\n{'row':<44}{'fits':>5}{'|err| cm':>9}{'signed':>8}{'actors':>8}{'rel %':>7}{'MPJPE':>7}{'median':>7}{'legs':>6}"
+          "  per actor (cm)")
     table = {}
     for label, _, _ in rows:
         s = summary(results[label])
@@ -168,11 +211,13 @@ def main() -> None:
             print(f"{label:<44}{0:>5}")
             continue
         print(f"{label:<44}{s['fits']:>5}{s['median_abs_cm']:>9.1f}{s['median_signed_cm']:>8.1f}"
-              f"{s['actors_median_abs_cm']:>8.1f}{s['relative_pct']:>7.1f}  {s['actor_error_cm']}")
-    print(f"\nper fit ({' | '.join(label for label, _, _ in rows)}):")
+              f"{s['actors_median_abs_cm']:>8.1f}{s['relative_pct']:>7.1f}{s['mpjpe_mm']:>7.0f}{s['mpjpe_median_mm']:>7.0f}{s['legs_mm']:>6.0f}"
+              f"  {s['actor_error_cm']}")
+    print(f"\nper fit, height (s: seated start kept) and MPJPE mm ({' | '.join(label for label, _, _ in rows)}):")
     keyed = [{(r["change"], r["actor"]): r for r in results[label]} for label, _, _ in rows]
     for key in sorted(set().union(*keyed), key=lambda k: (k[1], k[0])):
-        cells = [f"{k[key]['height_m']:.3f}{'s' if k[key]['seated'] else ' '}" if key in k else "  -   " for k in keyed]
+        cells = [f"{k[key]['height_m']:.3f}{'s' if k[key]['seated'] else ' '}{k[key]['mpjpe_mm']:>4.0f}" if key in k
+                 else "  -       " for k in keyed]
         r = next(k[key] for k in keyed if key in k)
         print(f"  actor {key[1]} {r['action']:<9} true {r['true_height_m']:.3f}  " + "  ".join(cells) + f"  {key[0]}")
     write_result({"demo": str(args.demo), "world_scale": {"measured": measured, "true": sim.scale},
