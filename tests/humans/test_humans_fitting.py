@@ -255,6 +255,28 @@ def test_joints_under_the_layouts_min_confidence_are_no_evidence(body):
         multishot.MultiShotConfig(min_joint_confidence={"blazepose": 0.3})
 
 
+def test_feet_under_the_layouts_min_foot_confidence_are_no_evidence_a_knee_is(body):
+    """min_foot_confidence leaves the layout's guessed ankles and feet out of the pair fit (the fit is the one without
+    them) and keeps a low-confidence knee, which min_joint_confidence at the same value drops."""
+    feet, guess, conf, cam_a, cam_b = _guessed_feet_pair(body)
+    conf[skeleton.JOINT_INDEX["left_knee"]] = 0.15
+    views = [person_from_joints(cam, guess, conf).model_copy(update={"source": "blazepose33"}) for cam in (cam_a, cam_b)]
+    kept = multishot.feet_confident(views[0], 0.3)
+    assert list(np.flatnonzero(kept.conf() == 0)) == feet and np.all(kept.xy()[feet] == 0)
+    assert multishot.feet_confident(views[0], 0.0) is views[0]
+    unseen = [multishot.feet_confident(p, 0.3) for p in views]
+
+    def height(people, cfg):
+        return multishot.fit_shot_change(body, cam_a, people[:1], cam_b, people[1:], cfg).pair(0, 0).height_m
+
+    without = height(unseen, multishot.MultiShotConfig())
+    assert height(views, multishot.MultiShotConfig(min_foot_confidence={"blazepose33": 0.3})) == pytest.approx(without, abs=1e-6)
+    assert abs(height(views, multishot.MultiShotConfig(min_joint_confidence={"blazepose33": 0.3})) - without) > 1e-4
+    assert multishot.MultiShotConfig().min_foot_confidence == {}
+    with pytest.raises(ValueError, match="unknown keypoint layouts"):
+        multishot.MultiShotConfig(min_foot_confidence={"blazepose": 0.3})
+
+
 def test_shape_from_the_confident_joints_pose_from_all(body):
     """With the layout's shape_min_joint_confidence the pair fit's shape (its height) is the one fitted without the
     guessed feet, and its pose then fits them: the fitted feet lie nearer the guesses than in the fit without them."""

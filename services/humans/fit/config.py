@@ -171,6 +171,14 @@ class MultiShotConfig(StrictModel):
     # (the knees kept): heights 21.0 -> 16.2 / 16.5 -> 17.5 cm, multi-shot MPJPE 126 -> 166 / 287 -> 282 mm, monocular
     # pelvis 24.9 -> 21.0 / 30.2 -> 30.2 cm: the guessed feet, biased as they are, still hold the seated legs' pose.
     min_joint_confidence: dict[str, float] = Field(default_factory=dict)
+    # Per keypoint layout (as min_joint_confidence), the ankles and feet alone (multishot.FOOT_JOINTS) detected under
+    # this confidence are no evidence in the pair fits: BlazePose's ankles and feet under 0.5 lie 0.06-0.12 box
+    # diagonals off whether the truth sees them or not, while its knees under 0.5 are within 0.01-0.04 where seen (the
+    # generated demos, bench/sitcom/heights.py). Off by default: a trade. At 0.5, multi-shot reruns of the default /
+    # seed-11 demo (bench/sitcom/multishot.py --work, whose reruns read the demo's 2D as "body25"): MPJPE 154.3 -> 144.6 /
+    # 302.6 -> 265.0 mm, PA-MPJPE 97.4 -> 98.8 / 145.4 -> 132.0 mm, heights from a shot change 13.7 -> 9.9 / 22.0 -> 22.0
+    # cm, but top-down pelvis 7.5 -> 6.8 / 7.9 -> 10.7 cm and scale-free heights 3.8 -> 6.6 / 11.4 -> 4.5 %.
+    min_foot_confidence: dict[str, float] = Field(default_factory=dict)
     # Per keypoint layout (as min_joint_confidence), calibrated mode: the pair fits' shape (and their start) comes from
     # the joints detected at this confidence or more; then, the shape frozen, a last root-and-pose stage (the fit's last
     # stage without "shape") fits all the detected joints, and the pair's cost is theirs: the guessed feet shrink the
@@ -212,7 +220,7 @@ class MultiShotConfig(StrictModel):
     # and monocular MPJPE 401 -> 441 mm).
     seated_hip_shift: dict[str, float] = Field(default_factory=dict)
 
-    @field_validator("seated_hip_shift", "min_joint_confidence", "shape_min_joint_confidence")
+    @field_validator("seated_hip_shift", "min_joint_confidence", "min_foot_confidence", "shape_min_joint_confidence")
     @classmethod
     def _per_layout(cls, v: dict[str, float], info: ValidationInfo) -> dict[str, float]:
         unknown = sorted(set(v) - set(skeleton.SOURCE_TABLES))

@@ -105,7 +105,8 @@ def fit_shot_change(
     empty = MultiShotResult(cfg.mode, np.full((M, N), np.inf), [[None] * N for _ in range(M)], 0.0)
     if M == 0 or N == 0:
         return empty
-    people_a, people_b = ([confident(p, cfg.min_joint_confidence.get(p.source, 0.0)) for p in people]
+    people_a, people_b = ([feet_confident(confident(p, cfg.min_joint_confidence.get(p.source, 0.0)),
+                                          cfg.min_foot_confidence.get(p.source, 0.0)) for p in people]
                           for people in (people_a, people_b))
     if cfg.mode == "calibrated":
         result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure)
@@ -119,6 +120,21 @@ def fit_shot_change(
                                Camera.heuristic(cam_b.width, cam_b.height, cfg.focal_factor), people_b, cfg)
     result.seconds = time.perf_counter() - t0
     return result
+
+
+FOOT_JOINTS: tuple[int, ...] = tuple(skeleton.joints("left_ankle", "right_ankle")) + skeleton.FEET
+
+
+def feet_confident(person: PersonKeypoints, min_confidence: float) -> PersonKeypoints:
+    """The same detection with its ankles and feet (FOOT_JOINTS) under `min_confidence` missing (confidence 0,
+    pixels 0); the other joints as they are."""
+    if min_confidence <= 0:
+        return person
+    conf = person.conf()
+    drop = np.zeros(len(conf), bool)
+    drop[list(FOOT_JOINTS)] = conf[list(FOOT_JOINTS)] < min_confidence
+    return person.model_copy(update={"joints": np.where(drop[:, None], 0.0, person.xy()).tolist(),
+                                     "confidence": np.where(drop, 0.0, conf).tolist()})
 
 
 def _per_layout(values: dict[str, float], people_a: Sequence[PersonKeypoints], people_b: Sequence[PersonKeypoints],
