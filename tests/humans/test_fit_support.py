@@ -132,7 +132,9 @@ def test_swapped_skeleton_is_fitted_in_the_right_labelling(body):
     shape = truth.shape
     fixed = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False))
     as_is = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False, flip="off"))
+    start_only = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False, flip_keep_mirror=False))
     assert bool(fixed.flipped[0]) and not bool(as_is.flipped[0])
+    assert not bool(start_only.flipped[0])  # a mirror that is a start only is never kept
     assert metrics.mpjpe(fixed.joints[0], joints) < 0.1
     assert metrics.mpjpe(as_is.joints[0], joints) > metrics.mpjpe(fixed.joints[0], joints) + 0.05
 
@@ -351,8 +353,14 @@ def test_a_fit_that_missed_its_facing_is_not_mirrored(body):
     cfg = MonocularConfig(use_structure=False)
     unchecked = fit_monocular(body, [cam], [person], truth.shape, cfg.model_copy(update={"flip_turned_check": False}), init=away)
     checked = fit_monocular(body, [cam], [person], truth.shape, cfg, init=away)
+    off = fit_monocular(body, [cam], [person], truth.shape, cfg.model_copy(update={"flip": "off"}), init=away)
+    restart = fit_monocular(body, [cam], [person], truth.shape, cfg.model_copy(update={"flip_keep_mirror": False}),
+                            init=away)
     assert bool(unchecked.flipped[0]) and metrics.mpjpe(unchecked.joints[0], joints) > 0.15
     assert not bool(checked.flipped[0]) and metrics.mpjpe(checked.joints[0], joints) < 0.1
+    # A mirror kept never but fitted as a start (flip_keep_mirror off) mends the missed facing too.
+    assert metrics.mpjpe(off.joints[0], joints) > 0.12
+    assert not bool(restart.flipped[0]) and metrics.mpjpe(restart.joints[0], joints) < 0.1
 
 
 def test_a_sitter_placed_from_two_views_marks_the_seat_the_grid_missed():

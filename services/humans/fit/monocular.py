@@ -8,7 +8,8 @@ Context, each piece switchable for the paper's ablations:
 * support: the floor and furniture tops (support.py) hold the feet that are seen, as a term and as the
   initial depth (needs the camera); a sitter with no foot held rests its hips on a seat (`_seated_refit`),
   one the grid found or one a multi-shot sitter marked (support.with_seats);
-* left/right: the mirrored labelling is fitted too where the facing is ambiguous or the fit is poor.
+* left/right: the mirrored labelling is fitted too where the facing is ambiguous or the fit is poor (with
+  `flip_keep_mirror` off only as a second start, turned round, for the labels as they are).
 
 `ablation("no_context")` turns the first four off.
 """
@@ -82,11 +83,12 @@ def fit_monocular(
     """Fit N person-frames at once: cameras[n] sees people[n]; shapes [N,S] fixes each body's shape
     (required unless use_shape is off); `init` (e.g. the previous frame's fit, same frame of
     reference) replaces the heading search; `support` (world) holds the seen feet. Where the config
-    says so, the mirrored labelling is fitted too and kept where it reprojects clearly better (`flipped`)."""
+    says so, the mirrored labelling is fitted too and kept where it reprojects clearly better (`flipped`), or
+    (`flip_keep_mirror` off) only used, turned round, as a second start for the labels as they are."""
     cfg = config or MonocularConfig()
     clear = _Clearances(model)
     first = _fit_labelling(model, cameras, people, shapes, cfg, structure, init, support, clear)
-    if cfg.flip == "off" or not len(people):
+    if cfg.flip == "off" or not len(people) or not (cfg.flip_keep_mirror or cfg.flip_turned_check):
         return first
     # Without the face, the mirrored labelling is the same body turned round: as good a fit, no evidence.
     todo = np.flatnonzero([face_seen(p) and (cfg.flip == "all" or side_view(p, cfg.flip_facing_ratio) or float(c) > cfg.flip_cost)
@@ -114,6 +116,7 @@ def fit_monocular(
                                None if shapes is None else shapes[won], cfg, structure, starts, support, clear)
         as_is = np.minimum(first.reproj_norm[won], third.reproj_norm)
         still = second.reproj_norm[better] < (1.0 - cfg.flip_margin) * as_is
+        still &= cfg.flip_keep_mirror
         regained = ~still & (third.reproj_norm < first.reproj_norm[won])
         pick[won[still]] = len(people) + np.flatnonzero(better)[still]
         pick[won[regained]] = len(people) + len(todo) + np.flatnonzero(regained)
