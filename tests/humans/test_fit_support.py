@@ -121,7 +121,9 @@ def test_support_rows_give_the_energy_gradient(body):
     assert abs(float(grad[2] - fd[0])) < 1e-2 * abs(float(fd[0])) and abs(float(grad[0])) < 1e-3 * abs(float(fd[0]))
 
 
-def test_swapped_skeleton_is_fitted_in_the_right_labelling(body):
+def test_swapped_skeleton_is_fitted_in_the_right_labelling_where_mirrors_are_kept(body):
+    """flip_keep_mirror (off by default: on detected 2D the kept mirrors were wrong bodies) mends a swapped
+    detection the front end let through; off, the mirror is a start only and never kept."""
     truth, joints = _standing(body, seed=5, height_slider=0.5)
     truth.orient[:, 2] = 0.3  # roughly facing the camera
     joints = body(truth).joints.double().numpy()[0]
@@ -130,9 +132,9 @@ def test_swapped_skeleton_is_fitted_in_the_right_labelling(body):
     assert np.allclose(np.asarray(swapped.joints)[skeleton.JOINT_INDEX["left_wrist"]],
                        cam.project(joints[skeleton.JOINT_INDEX["right_wrist"]][None])[0])
     shape = truth.shape
-    fixed = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False))
+    fixed = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False, flip_keep_mirror=True))
     as_is = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False, flip="off"))
-    start_only = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False, flip_keep_mirror=False))
+    start_only = fit_monocular(body, [cam], [swapped], shape, MonocularConfig(use_structure=False))
     assert bool(fixed.flipped[0]) and not bool(as_is.flipped[0])
     assert not bool(start_only.flipped[0])  # a mirror that is a start only is never kept
     assert metrics.mpjpe(fixed.joints[0], joints) < 0.1
@@ -350,7 +352,7 @@ def test_a_fit_that_missed_its_facing_is_not_mirrored(body):
     pivot = joints[list(skeleton.HIPS)].mean(0)
     R = np.diag([-1.0, -1.0, 1.0])  # turned round about the vertical
     away = rigidly_moved(body, truth, R, pivot - R @ pivot)
-    cfg = MonocularConfig(use_structure=False)
+    cfg = MonocularConfig(use_structure=False, flip_keep_mirror=True)  # a winning mirror kept: how it is checked
     unchecked = fit_monocular(body, [cam], [person], truth.shape, cfg.model_copy(update={"flip_turned_check": False}), init=away)
     checked = fit_monocular(body, [cam], [person], truth.shape, cfg, init=away)
     off = fit_monocular(body, [cam], [person], truth.shape, cfg.model_copy(update={"flip": "off"}), init=away)

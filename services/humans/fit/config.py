@@ -314,17 +314,17 @@ class MonocularConfig(StrictModel):
     # mirrored labelling is the same body turned round, as good a fit (H36M S1 with its 12 true 2D joints
     # picked it: 96 -> 346 mm).
     flip: Literal["off", "ambiguous", "all"] = "all"
-    # Whether a mirrored labelling that wins is kept (with flip_turned_check: only where it still wins there). False:
-    # the mirrored fit is only a start, turned round, for the labels as they are (flip_turned_check), kept where that
-    # fits better than the first fit. One view barely tells a body from its depth-mirror (the other labelling turned
-    # round), and on detected 2D the mirror wins on the wrong bodies: generated demos (default / seed 11), 17 and 6
-    # kept mirrors, none on a detection whose 2D was swapped, every one turned 90-180 deg off. False, humans +
-    # analytics rerun on linked copies (bench.sitcom.rescore, bench.sitcom.monocular): cross-shot PCK@0.5 81.7 ->
-    # 85.3 / 85.1 -> 91.2 %, monocular MPJPE 298 -> 285 / 487 -> 455 mm, fits turned over 45 deg 23 -> 7 / 10 -> 4,
-    # but pelvis distance error 14.9 -> 15.2 / 25.4 -> 26.7 cm, monocular top-down pelvis 13.9 -> 15.4 / 25.9 -> 27.0
-    # cm and default gaze looks-at 66.0 -> 61.9 %: a trade, so True (as before) by default. H36M monocular bench
-    # unchanged either way (flip "off" instead: S5 detected 343 -> 513 mm; seed 11 91.1 %, 27.8 cm).
-    flip_keep_mirror: bool = True
+    # Whether a mirrored labelling that wins is kept (with flip_turned_check: only where it still wins there). False
+    # (default): the mirrored fit is only a start, turned round, for the labels as they are (flip_turned_check), kept
+    # where that fits better than the first fit. One view barely tells a body from its depth-mirror (the other
+    # labelling turned round), and on detected 2D the mirror wins on the wrong bodies: generated demos (default / seed
+    # 11), 17 and 6 kept mirrors, none on a detection whose 2D was swapped, every one turned 90-180 deg off. False,
+    # humans + analytics rerun on linked copies (bench.sitcom.rescore, bench.sitcom.monocular): cross-shot PCK@0.5 81.7
+    # -> 85.3 / 85.1 -> 91.2 %, monocular MPJPE 298 -> 285 / 487 -> 455 mm, fits turned over 45 deg 23 -> 7 / 10 -> 4,
+    # at a cost: pelvis distance error 14.9 -> 15.2 / 25.4 -> 26.7 cm, monocular top-down pelvis 13.9 -> 15.4 / 25.9 ->
+    # 27.0 cm, default gaze looks-at 66.0 -> 61.9 %. H36M monocular bench unchanged either way (flip "off" instead: S5
+    # detected 343 -> 513 mm; seed 11 91.1 %, 27.8 cm).
+    flip_keep_mirror: bool = False
     flip_margin: float = Field(0.25, ge=0.0, lt=1.0)  # the mirrored fit's normalised error must be this much lower
     flip_facing_ratio: float = Field(0.35, ge=0.0)
     flip_cost: float = Field(0.06, ge=0.0)
