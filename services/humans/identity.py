@@ -10,7 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from services.humans import reid
+from services.humans import reid, skeleton
 from services.humans.body.interface import BodyModel
 from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig, TrackerConfig
@@ -54,12 +54,33 @@ def track_within_segments(segments: list[list[int]], people: list[list[PersonKey
     return local
 
 
+def pelvis_velocities(people: list[list[PersonKeypoints]], local: Local, times: np.ndarray, k: int, other: int) -> np.ndarray:
+    """[n,2] each detection of frame k: its pelvis's image velocity (px/s, forward in time) between it and its own
+    track's detection in frame `other` of the same shot; nan where the track is not there or either pelvis (both
+    hips) is not seen."""
+    def pelvis(p: PersonKeypoints) -> np.ndarray | None:
+        hips = list(skeleton.HIPS)
+        return p.xy()[hips].mean(0) if (p.conf()[hips] > 0).all() else None
+
+    dt = float(times[other] - times[k])
+    there = {local[(other, d)]: p for d, p in enumerate(people[other])}
+    out = np.full((len(people[k]), 2), np.nan)
+    for d, p in enumerate(people[k]):
+        q = there.get(local[(k, d)])
+        a, b = pelvis(p), None if q is None else pelvis(q)
+        if a is not None and b is not None and dt != 0:
+            out[d] = (b - a) / dt
+    return out
+
+
 def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[list[int]], people: list[list[PersonKeypoints]],
                   cams: list[Camera], ctx: StageContext, calibrated: Sequence[bool] | None = None,
-                  structure: StructureTerm | None = None) -> list[ShotChangeFit]:
+                  structure: StructureTerm | None = None, local: Local | None = None,
+                  times: np.ndarray | None = None) -> list[ShotChangeFit]:
     """The fitted and matched shot changes; one where either frame is uncalibrated (`calibrated[k]` False) is
     left out: without both cameras there is no evidence to link the shots' people. `structure`: the set's
-    E_structure for the calibrated fits."""
+    E_structure for the calibrated fits; `local` (the tracks within shots) and `times` (each frame's, s) give each
+    detection's within-shot velocity for `multishot.glob_displacement`."""
     changes = []
     total = max(len(segments) - 1, 1)
     for s in range(len(segments) - 1):
@@ -68,7 +89,14 @@ def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[l
         if calibrated is not None and not (calibrated[ka] and calibrated[kb]):
             continue
         ctx.progress(s / total, f"shot change {s + 1}/{total}: {len(people[ka])} x {len(people[kb])} candidate pairs")
-        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot, structure)
+        moving = conf.multishot.glob_displacement and local is not None and times is not None
+        tracks = {}
+        if moving:
+            sa, sb = segments[s], segments[s + 1]
+            tracks = {"velocities_a": pelvis_velocities(people, local, times, ka, sa[-2]) if len(sa) > 1 else None,
+                      "velocities_b": pelvis_velocities(people, local, times, kb, sb[1]) if len(sb) > 1 else None,
+                      "dt_s": float(times[kb] - times[ka])}
+        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot, structure, **tracks)
         # The matched cost (and the one reid.json stores) is occlusion-aware: one detection per 3D person
         # and view, joints hidden behind a nearer person left out (reid.occlusion_aware_cost).
         res = dataclasses.replace(res, cost=reid.occlusion_aware_cost(

@@ -303,3 +303,97 @@ def test_confident_drops_the_joints_under_the_threshold():
     assert np.array_equal(kept.conf() > 0, person.conf() >= 0.5)
     assert np.all(kept.xy()[kept.conf() == 0] == 0) and np.array_equal(kept.xy()[kept.conf() > 0], person.xy()[person.conf() >= 0.5])
     assert confident(person, 0.0) is person
+
+
+
+def test_a_person_who_moved_between_the_frames_is_fitted_where_each_frame_saw_them(body):
+    """A person walking 25 cm per frame gap: with glob_displacement and their within-shot image velocity, both
+    bodies lie at their own frame's truth; E_glob alone puts both in between. A pair whose bodies disagree by far
+    more than the prior still pays for it in its cost; a person with no track is triangulated as before."""
+    truth = random_bodies(body, 1, seed=3)
+    joints = body(truth).joints[0].double().numpy()
+    step, dt = np.array([0.25, 0.0, 0.0]), 1.0 / 3.0
+    cam_a = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
+    cam_b = look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])
+    pelvis = joints[list(skeleton.HIPS)].mean(0, keepdims=True)
+    # within shot a the pelvis came from one step back; within shot b it goes on one step further
+    vel_a = (cam_a.project(pelvis) - cam_a.project(pelvis - step)) / dt
+    vel_b = (cam_b.project(pelvis + 2 * step) - cam_b.project(pelvis + step)) / dt
+
+    def pair(moved, cfg, velocities=(None, None)):
+        people_a, people_b = [person_from_joints(cam_a, joints)], [person_from_joints(cam_b, joints + moved)]
+        return multishot.fit_shot_change(body, cam_a, people_a, cam_b, people_b, cfg, velocities_a=velocities[0],
+                                         velocities_b=velocities[1], dt_s=dt).pair(0, 0)
+
+    def errors(p, moved):
+        return metrics.mpjpe(p.joints_a, joints), metrics.mpjpe(p.joints_b, joints + moved)
+
+    moving = multishot.MultiShotConfig(glob_displacement=True)
+    fitted = pair(step, moving, (vel_a, vel_b))
+    assert max(errors(fitted, step)) < 0.04  # measured 12 / 34 mm
+    assert max(errors(pair(step, moving, (vel_a, None)), step)) < 0.08  # one track: 53 / 62 mm
+    tied = pair(step, multishot.MultiShotConfig(), (vel_a, vel_b))
+    assert min(errors(tied, step)) > 0.15  # E_glob alone: 211 / 329 mm
+    far = pair(4 * step, moving, (vel_a, vel_b))  # 1 m apart, the tracks say 25 cm: not absorbed, it costs
+    assert far.cost > 4 * fitted.cost
+    assert max(errors(pair(0 * step, moving), 0 * step)) < 0.02  # no track: the small default
+
+
+def test_pelvis_velocities_follow_each_detections_own_track_forward_in_time():
+    """Frame 1 holds two tracks in the other order than frame 0; each detection's velocity is its own track's pelvis
+    move per second, forward in time from either side; a track missing from the other frame has none."""
+    from services.humans import identity
+
+    cam = look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9])
+    base = np.zeros((skeleton.NUM_JOINTS, 3)) + np.linspace(0, 1, skeleton.NUM_JOINTS)[:, None] * [0.2, 0.1, 1.5]
+    one, two = base, base + [1.0, 0.0, 0.0]
+    step = np.array([0.1, 0.0, 0.0])
+    people = [[person_from_joints(cam, one), person_from_joints(cam, two)],
+              [person_from_joints(cam, two + step), person_from_joints(cam, one)]]
+    local = {(0, 0): (0, 0), (0, 1): (0, 1), (1, 0): (0, 1), (1, 1): (0, 0)}
+    times = np.array([2.0, 2.5])
+    pelvis = lambda p: p.xy()[list(skeleton.HIPS)].mean(0)  # noqa: E731
+    later = identity.pelvis_velocities(people, local, times, 1, 0)
+    earlier = identity.pelvis_velocities(people, local, times, 0, 1)
+    expected = (pelvis(people[1][0]) - pelvis(people[0][1])) / 0.5
+    assert np.allclose(later[0], expected) and np.allclose(earlier[1], expected)
+    assert np.allclose(later[1], 0.0) and np.linalg.norm(expected) > 1.0
+    local[(1, 1)] = (0, 2)  # its own track is not in frame 0
+    assert np.isnan(identity.pelvis_velocities(people, local, times, 1, 0)[1]).all()
+
+
+def test_glob_rows_with_a_move_prior_give_the_energy_gradient(body):
+    """E_glob with a displacement prior: its rows' J^T r is half the energy's gradient (finite differences, along the
+    second body's root translation), and the energy is the plain E_glob's where the prior is zero."""
+    from services.humans.body.so3 import rotvec_to_rotmat
+    from services.humans.fit.config import FitConfig, FitStage, FitWeights
+    from services.humans.fit.problem import PAIR_GLOB, FitContext, Problem, Vars
+    from services.humans.fit.solvers import evaluate, linearize
+
+    truth = random_bodies(body, 1, seed=3)
+    cams = [look_at([0.0, -5.0, 1.4], [0.0, 0.0, 0.9]), look_at([4.0, -3.0, 1.6], [0.0, 0.0, 0.9])]
+    weights = FitWeights(reproj=0.0, behind_camera=0.0, pose_l2=0.0, limits=0.0, glob=1.0)
+    cfg = FitConfig(weights=weights, stages=(FitStage(iters=1, free=("root",)),))
+    two = lambda a: np.repeat(np.asarray(a)[:, None], 2, 1)  # noqa: E731
+    zero = np.zeros((1, 2, skeleton.NUM_JOINTS))
+    mean, cov = np.array([[[0.1, -0.05, 0.02]]]), np.array([[[[0.04, 0.01, 0.0], [0.01, 0.02, 0.0], [0, 0, 0.01]]]])
+
+    def at(dx: float, move):
+        transl = two(truth.transl.double().numpy()) + [[0.0, 0.0, 0.0], [dx, 0.03, -0.02]]
+        prob = Problem.build(PAIR_GLOB, [cams], np.zeros((1, 2, skeleton.NUM_JOINTS, 2)), zero, np.ones((1, 2)),
+                             two(rotvec_to_rotmat(truth.orient).double().numpy()), transl,
+                             truth.shape[:, None], body.num_pose, pose=two(truth.pose.double().numpy()),
+                             dtype=body.dtype, shape_fixed=True, glob_move=move)
+        ctx = FitContext(body, prob, cfg, body.shape_state(prob.shape[:, 0]))
+        v = Vars(prob.orient, prob.transl, rotvec_to_rotmat(prob.pose), prob.shape)
+        return ctx, v, evaluate(ctx, v, False)
+
+    ctx, v, ev = at(0.0, (mean, cov))
+    r, J = linearize(ctx, v, cfg.stages[0], ev, False, {})
+    grad = 2 * torch.einsum("cn,cnp->cp", r, J)[0, 9]  # d energy / d the second root's x translation
+    h = 1e-4
+    fd = (at(h, (mean, cov))[2].energy - at(-h, (mean, cov))[2].energy) / (2 * h)
+    assert abs(float(fd[0])) > 1.0 and abs(float(grad - fd[0])) < 1e-2 * abs(float(fd[0]))
+    assert float((r**2).sum()) == pytest.approx(float(ev.energy[0]), rel=1e-4)
+    plain = at(0.0, None)[2].energy
+    assert float(at(0.0, (0 * mean, 0 * cov))[2].energy[0]) == pytest.approx(float(plain[0]), rel=1e-4)

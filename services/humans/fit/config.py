@@ -192,6 +192,19 @@ class MultiShotConfig(StrictModel):
     # calibrated: "glob" fits two bodies tied by E_glob (the paper); "shared" one body seen twice
     # (E_glob's limit: no motion between t and t+1).
     calibrated_bodies: Literal["glob", "shared"] = "glob"
+    # Calibrated "glob": the two bodies of a pair may differ by one shared displacement (the poses tied as before),
+    # with a Gaussian prior from the person's within-shot pelvis velocity in each image (px/s, each detection's track
+    # at the change, at the pair's depth through the camera's focal) times the frames' time apart (their time_s):
+    # each view with a track gives the move across its ray (deviation glob_displacement_default_m + half the move);
+    # along the rays only a size prior (the default + the largest move seen); no track (one-frame shots): mean 0,
+    # deviation glob_displacement_default_m. The pair's cost counts the disagreement less a displacement capped at
+    # glob_displacement_cap_sigmas of the prior, so a wrong person does not become cheap. Off by default (a trade):
+    # multi-shot reruns (bench/sitcom/multishot.py --work), default / seed-11 demo: MPJPE 154.3 -> 157.8 / 302.6 ->
+    # 265.9 mm, top-down pelvis 7.5 -> 6.7 / 7.9 -> 7.0 cm, re-ID F1 0.900 / 0.750 unchanged, the walking actor's frame
+    # before the change 188 -> 127 / 648 -> 305 mm, but heights from a shot change 13.7 -> 13.5 / 22.0 -> 38.1 cm.
+    glob_displacement: bool = False
+    glob_displacement_default_m: float = Field(0.01, gt=0.0, le=1.0)
+    glob_displacement_cap_sigmas: float = Field(2.0, ge=0.0)
     # Calibrated: each detection's cheapest pair, where it costs more than flip_cost, is fitted again with
     # either detection's left/right labels mirrored, the cheaper kept. A swapped synthetic pair cost 0.035
     # (0.0005 mirrored back); true pairs cost <= 0.03 on pose2sim_lab, up to ~0.08 on Panoptic.

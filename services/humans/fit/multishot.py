@@ -14,6 +14,11 @@ A pair's cost = mean over both views of the normalised reprojection error (mean 
 size, each joint capped) + glob_cost_weight * joint disagreement / body height (world distance for
 ``calibrated``, after alignment for ``uncalibrated``, none for ``partial``).
 
+Moving people (calibrated, `glob_displacement`): the frames either side of a change are apart in time, so the
+two bodies may differ by one shared displacement with a Gaussian prior from each detection's within-shot 2D pelvis
+velocity (`velocities_a`, `velocities_b`, px/s) times the frames' time apart (`dt_s`): `displacement_prior`. The
+disagreement in the cost is taken after a displacement capped by that prior (`capped_disagreement`).
+
 Left/right (calibrated): a detection with its sides swapped cannot agree with a correct one in 3D (the
 body would be its mirror image), so its pairs cost more. Pairs costing over `flip_cost` are fitted again,
 in one batch, with either detection's labelling mirrored; the cheapest labelling is kept (`PairFit.flipped`).
@@ -96,9 +101,14 @@ def fit_shot_change(
     people_b: Sequence[PersonKeypoints],
     config: MultiShotConfig | None = None,
     structure: StructureTerm | None = None,
+    velocities_a: np.ndarray | None = None,
+    velocities_b: np.ndarray | None = None,
+    dt_s: float | None = None,
 ) -> MultiShotResult:
     """Fit all M x N candidate pairs between two shots' frames (see module docstring); `structure`: E_structure
-    of the set (calibrated mode, `use_structure`, `structure_weight`)."""
+    of the set (calibrated mode, `use_structure`, `structure_weight`); `velocities_a` [M,2], `velocities_b` [N,2]: each
+    detection's pelvis velocity in its image within its shot (px/s, nan: unknown) and `dt_s` the frames' time apart,
+    read with `glob_displacement`."""
     cfg = config or MultiShotConfig()
     t0 = time.perf_counter()
     M, N = len(people_a), len(people_b)
@@ -109,9 +119,13 @@ def fit_shot_change(
                                           cfg.min_foot_confidence.get(p.source, 0.0)) for p in people]
                           for people in (people_a, people_b))
     if cfg.mode == "calibrated":
-        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure)
+        moves = None
+        if cfg.glob_displacement and cfg.calibrated_bodies == "glob":  # image moves over the frames' time apart
+            moves = tuple(np.full((n, 2), np.nan) if v is None or dt_s is None else np.asarray(v, float).reshape(n, 2) * dt_s
+                          for v, n in ((velocities_a, M), (velocities_b, N)))
+        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure, moves=moves)
         if cfg.flip:
-            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result, structure)
+            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result, structure, moves)
     elif cfg.mode == "partial":
         result = _partial(model, Camera.intrinsics_only(cam_a.K, cam_a.width, cam_a.height), people_a,
                           Camera.intrinsics_only(cam_b.K, cam_b.width, cam_b.height), people_b, cfg)
@@ -178,7 +192,8 @@ def _quick_pick(model: BodyModel, cams: Sequence[Camera], kp: np.ndarray, cf: np
 
 
 def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig, result: MultiShotResult,
-                         structure: StructureTerm | None = None) -> MultiShotResult:
+                         structure: StructureTerm | None = None,
+                         moves: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
     """Each detection's cheapest pair (its row's or column's minimum: the pair it could be matched in),
     where it costs over `flip_cost`, fitted with a's, then b's, labelling mirrored (one batch); the
     cheapest labelling of each pair is kept."""
@@ -193,7 +208,8 @@ def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShot
     both_a = list(people_a) + [mirror(p) for p in people_a]
     both_b = list(people_b) + [mirror(p) for p in people_b]
     pairs = (np.concatenate([ii + M, ii]), np.concatenate([jj, jj + N]))
-    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs, structure)
+    moves = None if moves is None else tuple(np.concatenate([m, m]) for m in moves)
+    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs, structure, moves)
     for i2, j2 in zip(*pairs):
         i, j = i2 % M, j2 % N
         alt = again.pairs[i2][j2]
@@ -239,13 +255,53 @@ def seated_hips(kp: np.ndarray, cf: np.ndarray, shift: np.ndarray | float) -> np
     return out
 
 
+def displacement_prior(moves_px: np.ndarray, transl: np.ndarray, cams: Sequence[Camera],
+                       default_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The Gaussian prior (mean [C,3], covariance [C,3,3], m) of each pair's shared displacement joints a - joints b
+    (the person's move from frame a to frame b, negated). Each view whose detection's within-shot pelvis velocity is
+    known tells the move across its ray: `moves_px` [C,2,2] (that velocity times the frames' time apart; nan: unknown) at
+    the depth of the pair's root `transl` [C,2,3] (world), through the focal, with a deviation of `default_m` plus
+    half its size; along the rays only the size prior: `default_m` plus the largest move seen. Neither known: mean 0,
+    deviation `default_m` (a person standing still is triangulated as without the displacement)."""
+    C = len(transl)
+    info = np.zeros((C, 3, 3))
+    pull = np.zeros((C, 3))
+    largest = np.zeros(C)
+    for v, cam in enumerate(cams):
+        depth = np.abs(cam.to_camera(transl[:, v])[:, 2])
+        move = moves_px[:, v] * depth[:, None] / np.array([cam.K[0, 0], cam.K[1, 1]])[None]  # [C,2] m
+        known = np.isfinite(move).all(1)
+        move = np.where(known[:, None], move, 0.0)
+        size = np.linalg.norm(move, axis=1)
+        sigma = default_m + 0.5 * size
+        across = cam.R[:2]  # world -> the camera's x and y axes
+        info += np.where(known, 1.0 / sigma**2, 0.0)[:, None, None] * (across.T @ across)[None]
+        pull += np.where(known, 1.0 / sigma**2, 0.0)[:, None] * (move @ across)
+        largest = np.maximum(largest, size)
+    info += np.eye(3)[None] / ((default_m + largest) ** 2)[:, None, None]
+    cov = np.linalg.inv(info)
+    return -np.einsum("cij,cj->ci", cov, pull), cov
+
+
+def capped_disagreement(joints: np.ndarray, mean: np.ndarray, cov: np.ndarray, cap_sigmas: float) -> np.ndarray:
+    """[C] mean world distance between the two bodies' joints `joints` [C,2,23,3] after a shared displacement is
+    taken off: their mean difference, moved towards the prior's `mean` [C,3] until within `cap_sigmas` of the prior
+    (Mahalanobis, `cov` [C,3,3]), so a wrong person's disagreement beyond the expected move stays in the cost."""
+    d = joints[:, 0] - joints[:, 1]
+    off = d.mean(1) - mean
+    dist = np.sqrt(np.einsum("ci,cij,cj->c", off, np.linalg.inv(cov), off))
+    shift = mean + off * np.minimum(1.0, cap_sigmas / np.maximum(dist, 1e-12))[:, None]
+    return np.linalg.norm(d - shift[:, None], axis=-1).mean(-1)
+
+
 def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
-                pairs: tuple[np.ndarray, np.ndarray] | None = None, structure: StructureTerm | None = None
-                ) -> MultiShotResult:
+                pairs: tuple[np.ndarray, np.ndarray] | None = None, structure: StructureTerm | None = None,
+                moves: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
     """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch; with
     `cfg.seated_hypothesis` each pair twice, from the rest pose and from the seated one, the cheaper kept; with
     `structure` (and `structure_weight`) E_structure in a last stage; with `shape_min_joint_confidence` the shape
-    from the confident joints, then the pose from all of them (`_shape_frozen`)."""
+    from the confident joints, then the pose from all of them (`_shape_frozen`); with `moves` (each detection's
+    image move [2] over the frames' time apart, px, nan: unknown) a shared displacement per pair (module docstring)."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     cf_all = cf
@@ -271,6 +327,8 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
         transl[c] = init.transl
         heights[c] = init.height
     shape = model.shape_for_height(heights).reshape(C, 1, -1)
+    prior = None if moves is None else displacement_prior(
+        np.stack([moves[0][ii], moves[1][jj]], 1), transl, [cam_a, cam_b], cfg.glob_displacement_default_m)
     shared = cfg.calibrated_bodies == "shared"
     layout = ONE_BODY_TWO_VIEWS if shared else PAIR_GLOB
     roots = (orient[:, :1], transl[:, :1]) if shared else (orient, transl)
@@ -286,11 +344,17 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
     prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), np.concatenate(kps), rep(cf), rep(sc), *map(rep, roots),
                          shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
-                         pose_mean=pose if cfg.seated_prior else None, structure=term)
+                         pose_mean=pose if cfg.seated_prior else None, structure=term,
+                         glob_move=None if prior is None else (rep(prior[0])[:, None], rep(prior[1])[:, None]))
     res = fit(model, prob, fit_cfg, cap=cfg.reproj_cap)
     if cfg.shape_min_joint_confidence:  # by the option, not by the batch: a mirrored refit's costs stay comparable
         res = _shape_frozen(model, prob, res, rep(cf_all), fit_cfg, cfg.reproj_cap)
-    agreement = np.zeros(H * C) if shared else res.glob_m[:, 0].numpy()
+    if shared:
+        agreement = np.zeros(H * C)
+    elif prior is None:
+        agreement = res.glob_m[:, 0].numpy()
+    else:
+        agreement = capped_disagreement(res.joints.double().numpy(), *map(rep, prior), cfg.glob_displacement_cap_sigmas)
     return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",
                     seated=np.repeat(np.arange(H) == 1, C))
 

@@ -9,7 +9,8 @@ maps, which is how constraints are written without special cases:
 * `root_of`, `pose_of`, `shape_of`: the root (orientation + translation), pose and shape rows of
   each body. Two bodies sharing a shape row are one person; sharing the pose row too, with separate
   roots, is one articulation seen from cameras with unknown extrinsics.
-* `glob_pairs`: bodies whose world joints must agree (E_glob, services/humans/fit/terms.py).
+* `glob_pairs`: bodies whose world joints must agree (E_glob, services/humans/fit/terms.py), up to a shared
+  displacement of each pair where the problem has a `glob_move` (a Gaussian prior on the person's move).
 
 The energy terms are in terms.py, the solvers (Levenberg-Marquardt, Adam) in solvers.py, the
 initial roots (heading search) in init.py.
@@ -89,6 +90,9 @@ class Problem:
     seated: torch.Tensor | None = None
     seat_clearance: float = 0.0
     pose_mean: torch.Tensor | None = None  # [C,np,P,3] axis-angles the pose prior pulls towards (None: the rest pose)
+    # Each glob pair's bodies (a, b) may differ by a shared displacement of joints a - joints b with this Gaussian
+    # prior: mean [C,G,3] and covariance [C,G,3,3] (metres; None: no displacement, the joints themselves agree)
+    glob_move: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def n_components(self) -> int:
@@ -115,11 +119,13 @@ class Problem:
         seated: np.ndarray | None = None,
         seat_clearance: float = 0.0,
         pose_mean: np.ndarray | None = None,
+        glob_move: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> "Problem":
         """From numpy: cameras[c][o], keypoints [C,O,23,2], conf [C,O,23], scale [C,O], orient
         [C,nr,3,3], transl [C,nr,3], shape [C,ns,S], pose [C,np,P,3] (zeros if None); contact [C,nb]
         (ones if None) selects the bodies the `support` surfaces hold by their feet; pose_mean [C,np,P,3] the pose
-        prior's centre (a pose hypothesis; None: the rest pose)."""
+        prior's centre (a pose hypothesis; None: the rest pose); glob_move (mean [C,G,3], covariance [C,G,3,3], m) the
+        prior of each glob pair's shared displacement (None: none)."""
         t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype)  # noqa: E731
         C = len(cameras)
         K = t([[cam.K for cam in row] for row in cameras]).reshape(C, layout.n_obs, 3, 3)
@@ -131,7 +137,7 @@ class Problem:
             shape.to(dtype).reshape(C, layout.n_shapes, -1).clone(), shape_fixed, structure, support,
             None if support is None else (torch.ones(C, layout.n_bodies, dtype=dtype) if contact is None else t(contact)),
             clearance, None if support is None or seated is None else t(seated), seat_clearance,
-            None if pose_mean is None else t(pose_mean),
+            None if pose_mean is None else t(pose_mean), None if glob_move is None else tuple(map(t, glob_move)),
         )
 
 

@@ -117,24 +117,51 @@ class BehindCamera:
 
 class Glob:
     """E_glob: glob * mean squared distance / glob_unit_m^2 between the world joints of each pair of
-    bodies in `layout.glob_pairs` (one person seen across a calibrated shot change)."""
+    bodies in `layout.glob_pairs` (one person seen across a calibrated shot change).
+
+    With the problem's `glob_move` (mean mu, covariance S) the bodies may differ by a shared displacement D with
+    the prior (D - mu)' S^-1 (D - mu). D minimised out in closed form: the joints' differences d_k about their mean
+    d_bar as before, plus (d_bar - mu)' (glob_unit_m^2 / glob I + S)^-1 (d_bar - mu) (S = 0, mu = 0: plain E_glob)."""
 
     def __init__(self, ctx: FitContext) -> None:
         self.ctx = ctx
 
+    def _whiten(self, g: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(mu [C,3], L' [C,3,3]) with L L' = (glob_unit_m^2 / glob I + S)^-1, or None without a move prior."""
+        move, w = self.ctx.prob.glob_move, self.ctx.cfg.weights
+        if move is None:
+            return None
+        mu, cov = move[0][:, g].to(like), move[1][:, g].to(like)
+        a = cov + (w.glob_unit_m**2 / max(w.glob, 1e-12)) * torch.eye(3, dtype=like.dtype, device=like.device)
+        return mu, torch.linalg.cholesky(torch.linalg.inv(a)).transpose(-1, -2)
+
     def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
         w, j = self.ctx.cfg.weights, bodies.joints
         total = j.new_zeros(j.shape[0])
-        for a, b in self.ctx.prob.layout.glob_pairs:
-            total = total + w.glob * ((j[:, a] - j[:, b]) ** 2).sum(-1).mean(-1) / w.glob_unit_m**2
+        for g, (a, b) in enumerate(self.ctx.prob.layout.glob_pairs):
+            d, prior = j[:, a] - j[:, b], self._whiten(g, j)
+            if prior is None:
+                total = total + w.glob * (d**2).sum(-1).mean(-1) / w.glob_unit_m**2
+                continue
+            mean = d.mean(-2)
+            r = torch.einsum("cij,cj->ci", prior[1], mean - prior[0])
+            total = total + w.glob * ((d - mean[:, None]) ** 2).sum(-1).mean(-1) / w.glob_unit_m**2 + (r**2).sum(-1)
         return total
 
     def rows(self, bodies: Bodies, v: Vars, jac: Jacobians) -> Rows:
         w, j, dJ = self.ctx.cfg.weights, bodies.joints, jac.joints
         C, n_par = j.shape[0], dJ.shape[-1]
         sg = math.sqrt(w.glob / skeleton.NUM_JOINTS) / w.glob_unit_m
-        return [((sg * (j[:, a] - j[:, b])).reshape(C, -1), (sg * (dJ[:, a] - dJ[:, b])).reshape(C, -1, n_par))
-                for a, b in self.ctx.prob.layout.glob_pairs]
+        rows: Rows = []
+        for g, (a, b) in enumerate(self.ctx.prob.layout.glob_pairs):
+            d, dd, prior = j[:, a] - j[:, b], dJ[:, a] - dJ[:, b], self._whiten(g, j)
+            if prior is None:
+                rows.append(((sg * d).reshape(C, -1), (sg * dd).reshape(C, -1, n_par)))
+                continue
+            mean, dmean = d.mean(-2), dd.mean(-3)
+            rows.append(((sg * (d - mean[:, None])).reshape(C, -1), (sg * (dd - dmean[:, None])).reshape(C, -1, n_par)))
+            rows.append((torch.einsum("cij,cj->ci", prior[1], mean - prior[0]), torch.einsum("cij,cjn->cin", prior[1], dmean)))
+        return rows
 
 
 class PosePrior:
