@@ -47,6 +47,7 @@ from evaluation.episode.editing import (
     low_frequency_share,
     mask_iou,
     psnr_inside,
+    seen_elsewhere,
     sfm_truth_renderer,
     truth_camera,
     truth_people,
@@ -115,16 +116,17 @@ def box_behind(truth_person, camera: PinholeCamera) -> tuple[np.ndarray, float]:
     return p, 30.0
 
 
-def ROWS(fitted: list[Mesh], i: int, true_in_sfm: list[Mesh], k: int, outlines: list[PersonOutline]):
+def ROWS(fitted: list[Mesh], i: int, true_in_sfm: list[Mesh], k: int, outlines: list[PersonOutline],
+         base: RemovalFill):
     """The removal rows: the product (its defaults: the person's segmented pixels by its detection, other frames,
     then the NeRF, then inpainting where the NeRF has no surface), the same inpainting what no frame saw, the hole
     before (the fitted body and the segmentation near it), the NeRF alone (the fill before other frames were
     used), and the true bodies (a convenient input: the hole from the true actors' meshes, no detections)."""
-    return (("product", fitted, i, RemovalFill(), outlines),
-            ("frames+inpaint", fitted, i, RemovalFill(unseen="inpaint"), outlines),
-            ("body+near mask", fitted, i, RemovalFill(), None),
-            ("nerf only", fitted, i, RemovalFill(source_frames=0), outlines),
-            ("true bodies", true_in_sfm, k, RemovalFill(), None))
+    return (("product", fitted, i, base, outlines),
+            ("frames+inpaint", fitted, i, base.model_copy(update={"unseen": "inpaint"}), outlines),
+            ("body+near mask", fitted, i, base, None),
+            ("nerf only", fitted, i, base.model_copy(update={"source_frames": 0}), outlines),
+            ("true bodies", true_in_sfm, k, base, None))
 
 
 def removal_diagnosis(scene: FrameScene, meshes: list[Mesh], target: int, render, oracle, background: np.ndarray,
@@ -216,7 +218,7 @@ def run(args) -> dict:
             if k is None:
                 continue
             person_px = labels == k + 1
-            for row, meshes, target, fill, outl in ROWS(fitted, i, true_in_sfm, k, outlines):
+            for row, meshes, target, fill, outl in ROWS(fitted, i, true_in_sfm, k, outlines, args.fill):
                 if args.removal_rows and row not in args.removal_rows:
                     continue
                 sources = source_views(scene, meshes[target][0].mean(0), fill)
@@ -244,6 +246,8 @@ def run(args) -> dict:
                     "inpainted_share": float(res.inpainted[hole].mean()) if hole.any() else 0.0,
                     "psnr_inpainted_db": psnr_inside(res.image, background, hole & res.inpainted),
                     "low_frequency_share": low_frequency_share(res.image, background, hole)}
+                if row == "product":  # what any fill from the footage could take from other frames at best
+                    rec.update(seen_elsewhere(truth, truth_dir, tf, hole))
                 if row == "nerf only":  # where the NeRF-only fill loses: the split of its error
                     rec.update(removal_diagnosis(scene, meshes, target, render, oracle, background, hole, args,
                                                  nerf_downscale, outl))
@@ -296,7 +300,7 @@ def run(args) -> dict:
         big_fitted = body_meshes(body, big.people, big.world_scale)
         if big.people:  # as apply_edit does it: the other frames chosen and read, then the removal
             t0, c0 = time.perf_counter(), time.process_time()
-            fill = RemovalFill()
+            fill = args.fill
             remove_person(big.image, big.camera, big_fitted, 0, render, big.person_mask,
                           render_downscale=args.render_downscale,
                           sources=source_views(big, big_fitted[0][0].mean(0), fill), fill=fill,
@@ -318,7 +322,7 @@ def run(args) -> dict:
             "loadavg_end": list(os.getloadavg()), "nerf_train_s": train_s,
             "nerf": {"steps": loaded.step, "retrained": (result / "nerf_retrained").read_text().strip()
                      if (result / "nerf_retrained").exists() else "no: the demo's NeRF"}, "speed_size": list(args.speed_size),
-            "frames": len(frames), "stride": args.stride,
+            "frames": len(frames), "stride": args.stride, "fill": args.fill.model_dump(),
             "render_downscale": args.render_downscale}
 
 
@@ -345,7 +349,7 @@ def summary(out: dict) -> dict:
                 "psnr_db", "telea_psnr_db", "psnr_person_db", "telea_psnr_person_db", "person_px_covered",
                 "person_px_left", "set_px_filled_per_person_px", "other_people_px_filled", "from_frames_share", "psnr_from_frames_db", "psnr_from_nerf_db",
                 "inpainted_share", "psnr_inpainted_db",
-                "low_frequency_share", "sources_used")},
+                "low_frequency_share", "sources_used", "seen_share", "seen_same_shot_share")},
             "psnr_mean_db": float(np.mean([r["psnr_db"] for r in rem if np.isfinite(r["psnr_db"])])) if rem else None})
     diag = [r for r in out["removals"] if "nerf_raw_psnr_db" in r]
     diagnosis = {(k if sub is None else f"{k}_{sub}"): _median(diag, k, sub) for k, sub in DIAGNOSIS}
@@ -376,6 +380,10 @@ def print_summary(out: dict) -> None:
               f"{fmt(None if r['inpainted_share_median'] is None else 100 * r['inpainted_share_median'], 0):>9} "
               f"{fmt(r['psnr_inpainted_db_median']):>9} "
               f"{fmt(r['low_frequency_share_median']):>8} {fmt(r['sources_used_median'], 0):>7}")
+    p = sm["removal"][0]
+    if p["seen_share_median"] is not None:
+        print(f"\nthe product's hole pixels another frame saw directly (truth; the ceiling of 'frames %'): "
+              f"{fmt(100 * p['seen_share_median'], 0)} % (same shot {fmt(100 * p['seen_same_shot_share_median'], 0)} %)")
     d = sm["removal_diagnosis"]
     print("\nthe NeRF-only fill's error, inside the hole (medians):")
     print(f"  NeRF render {fmt(d['nerf_raw_psnr_db'])} dB; with the best per-channel gain {fmt(d['nerf_best_gain_psnr_db'])}"
@@ -412,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-frames", type=int, default=3, help="frames timed at --speed-size")
     ap.add_argument("--render-downscale", type=float, default=RENDER_DOWNSCALE,
                     help="NeRF fill / depth rendered at 1/k (the product's default)")
+    ap.add_argument("--fill", type=RemovalFill.model_validate_json, default=RemovalFill(),
+                    help='the removal fill\'s options as JSON, e.g. \'{"checked_frames": 6}\' (default: the product\'s)')
     ap.add_argument("--out", help="JSON path (default bench/results/editing.json)")
     args = ap.parse_args(argv)
     out = run(args)

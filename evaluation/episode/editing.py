@@ -144,3 +144,38 @@ def depth_split(depth: np.ndarray, true_depth: np.ndarray, mask: np.ndarray, tol
     return {"nearer": float(np.mean(rel < -tolerance)), "farther": float(np.mean(rel > tolerance)),
             "missing": float(np.mean(d <= 0)), "median_rel": float(np.nanmedian(np.abs(rel))) if (d > 0).any()
             else float("nan")}
+
+
+def seen_elsewhere(truth: SyntheticTruth, truth_dir: Path, frame: TruthFrame, hole: np.ndarray,
+                   tolerance: float = 0.02) -> dict[str, float]:
+    """The ceiling of a removal's fill from other frames: the share of `hole`'s pixels whose true set point (the
+    frame's true camera and set depth) another frame of the episode saw directly (inside its image, its own true set
+    depth there within `tolerance`, no person over it), over all frames and over those of the same shot. What no
+    frame saw is known to no method that works from the footage."""
+    from services.editing.set_depth import window_rays
+
+    camera = truth_camera(truth, frame.image_name)
+    h, w = hole.shape
+    depth = frame_set_depth(truth_dir, frame)
+    known = hole & (depth > 0)
+    if not known.any():
+        return {"seen_share": 0.0, "seen_same_shot_share": 0.0}
+    points = (camera.centre + window_rays(camera, (0, 0, w, h)) * depth[..., None])[known]
+    seen, same = np.zeros(len(points), bool), np.zeros(len(points), bool)
+    for other in truth.frames:
+        if other.image_name == frame.image_name or other.set_depth is None:
+            continue
+        cam = truth_camera(truth, other.image_name)
+        uv, z = cam.project(points)
+        col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        inside = (z > 0) & (col >= 0) & (row >= 0) & (col < cam.width) & (row < cam.height)
+        if not inside.any():
+            continue
+        d, labels = frame_set_depth(truth_dir, other), frame_labels(truth_dir, other)
+        ok = np.zeros(len(points), bool)
+        r, c = row[inside], col[inside]
+        ok[inside] = (np.abs(d[r, c] - z[inside]) <= tolerance * z[inside]) & (labels[r, c] == 0)
+        seen |= ok
+        if other.shot == frame.shot:
+            same |= ok
+    return {"seen_share": float(seen.mean()), "seen_same_shot_share": float(same.mean())}

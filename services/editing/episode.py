@@ -62,6 +62,7 @@ class FrameScene:
     store: ObjectStore  # the episode's artifacts: other frames' pixels and masks for a removal
     mask_names: dict[str, str]  # image_name -> its person mask under masks/ (frames.json)
     humans: HumansFile | None = None  # every frame's fitted people: their boxes, where a source's mask missed one
+    mask_dilations: dict[str, int] | None = None  # image_name -> how far the ingest grew its mask (frames.json)
 
 
 def read_humans(store: ObjectStore) -> HumansFile:
@@ -109,13 +110,14 @@ def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
     records = store.get_model(keys.FRAMES_INDEX, FrameIndex).frames if store.exists(keys.FRAMES_INDEX) else []
     mask_names = {f.image_name: f.mask_name for f in records if f.mask_name}
     person_mask = _read_mask(store, mask_names.get(image_name), rgb.shape[:2])
-    dilation = next((f.mask_dilation_px for f in records if f.image_name == image_name), None)
+    dilations = {f.image_name: f.mask_dilation_px for f in records if f.mask_dilation_px is not None}
+    dilation = dilations.get(image_name)
     if dilation is None:  # frames.json from before it was recorded: the ingest's default
         dilation = IngestConfig().masker_config().dilation_for(rgb.shape[1], rgb.shape[0])
     return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame),
                       image=rgb, person_mask=person_mask, people=people,
                       world_scale=humans.world_scale, body_model=humans.body_model, mask_dilation_px=dilation,
-                      store=store, mask_names=mask_names, humans=humans)
+                      store=store, mask_names=mask_names, humans=humans, mask_dilations=dilations)
 
 
 def _read_mask(store: ObjectStore, mask_name: str | None, shape: tuple[int, int]) -> np.ndarray | None:
@@ -141,9 +143,10 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
         key, mask = keys.FRAMES_PREFIX + f.image_name, scene.mask_names[f.image_name]
         shape = (f.height, f.width)
         boxes = source_boxes(scene.humans, f.image_name) if fill.source_boxes else []
+        grown = (scene.mask_dilations or {}).get(f.image_name, 0) if fill.source_mask == "segmented" else 0
         views.append(SourceView(camera=cameras[i], same_shot=f.shot == scene.frame.shot,
-                                person=lambda mask=mask, shape=shape, boxes=boxes: _source_people(
-                                    scene.store, mask, shape, boxes, fill.source_boxes_missed),
+                                person=lambda mask=mask, shape=shape, boxes=boxes, grown=grown: _source_people(
+                                    scene.store, mask, shape, boxes, fill.source_boxes_missed, grown),
                                 image=lambda key=key: _source_image(scene.store, key)))
     return views
 
@@ -166,13 +169,15 @@ def source_boxes(humans: HumansFile | None, image_name: str) -> list[tuple[float
 
 
 def _source_people(store: ObjectStore, mask_name: str, shape: tuple[int, int],
-                   boxes: list[tuple[float, float, float, float]], missed_below: float) -> np.ndarray | None:
-    """A source frame's people: its person mask, and the boxes of its fitted people the mask missed (less than
-    `missed_below` of the box masked: the segmentation found nobody the fitting found); None where the mask does
-    not read."""
+                   boxes: list[tuple[float, float, float, float]], missed_below: float, grown_px: int = 0
+                   ) -> np.ndarray | None:
+    """A source frame's people: its person mask (shrunk by `grown_px`, the dilation the ingest grew it by), and the
+    boxes of its fitted people the mask missed (less than `missed_below` of the box masked: the segmentation found
+    nobody the fitting found); None where the mask does not read."""
     mask = _read_mask(store, mask_name, shape)
     if mask is None:
         return None
+    mask = shrink_mask(mask, grown_px)
     inside = [boxes_mask(shape, [b], margin=0.0) for b in boxes]
     missed = [b for b, box in zip(boxes, inside) if box[mask].sum() < missed_below * max(box.sum(), 1)]
     return mask | boxes_mask(shape, missed)

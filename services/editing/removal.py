@@ -194,13 +194,14 @@ def channel_gain(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def viewpoint_order(camera: PinholeCamera, point: np.ndarray, cameras: list[PinholeCamera],
                     same_shot: list[bool]) -> list[int]:
-    """Indices of the `cameras` that see `point` in their image, the smallest parallax with `camera` first (1
-    degree bins), the same shot first within a bin (its light is the frame's)."""
+    """Indices of the `cameras` that have `point` in front of them, the smallest parallax with `camera` first (1
+    degree bins), the same shot first within a bin (its light is the frame's). A camera need not see `point` (the
+    person) itself: the set behind the person lies farther along the ray, and another viewpoint sees it elsewhere."""
     ray = point - camera.centre
     order = []
     for i, cam in enumerate(cameras):
-        uv, z = cam.project(point[None])
-        if z[0] <= NEAR or not (0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height):
+        _, z = cam.project(point[None])
+        if z[0] <= NEAR:
             continue
         other = point - cam.centre
         cos = ray @ other / max(np.linalg.norm(ray) * np.linalg.norm(other), 1e-12)

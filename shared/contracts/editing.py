@@ -88,10 +88,18 @@ class RemovalFill(StrictModel):
                                                             "NeRF render alone)")
     candidate_frames: int = Field(48, ge=0, le=512, description="frames tried in turn, the nearest viewpoints "
                                                                 "first (each one's person mask read when tried)")
-    checked_frames: int = Field(2, ge=0, le=64, description="of those, at most this many from another viewpoint "
+    # 2 -> 8 (bench/apps/editing.py, stride 10, 4 frames): default demo removal PSNR median 18.97 -> 20.29 dB (hole
+    # from other frames 53 -> 73 %), seed 11 19.40 -> 19.40 dB; median time unchanged (2.2 s at 640x360)
+    checked_frames: int = Field(8, ge=0, le=64, description="of those, at most this many from another viewpoint "
                                                            "(each costs a NeRF depth render of its own)")
     samples: int = Field(3, ge=1, le=16, description="per pixel, the median of this many frames' pixels (the "
                                                      "nearest viewpoints first)")
+    # opt-in: default demo 20.29 -> 20.97 dB median (from frames 73 -> 84 %, at 28.5 -> 25.2 dB: the segmentation
+    # misses some of a person's pixels that the dilation covered), seed 11 19.40 -> 19.12 dB (83 -> 99 %)
+    source_mask: Literal["stored", "segmented"] = Field(
+        "stored", description="a source frame's people: stored: its person mask as the ingest stored it (grown by "
+                              "the ingest's dilation); segmented: that mask shrunk back by the dilation (the "
+                              "segmentation's own pixels), grown by `person_margin_px` only")
     person_margin_px: int = Field(4, ge=0, le=64, description="a source pixel this close to a person of its frame "
                                                               "(its mask) is not used")
     depth_tolerance: float = Field(0.05, gt=0.0, le=1.0, allow_inf_nan=False,

@@ -191,3 +191,43 @@ def test_the_person_mask_hides_an_object_where_a_misplaced_body_would_not(episod
     lone = np.zeros_like(labels, bool)
     lone[:10, :10] = True
     assert np.isinf(masked_people_depth(camera, misplaced, lone)).all()
+
+
+def test_a_camera_that_sees_the_set_behind_a_person_but_not_the_person_is_a_source():
+    """The set behind a person lies farther along the ray: a camera turned so the person is just outside its image
+    still sees that set, so it is ordered among the candidates (by parallax); a camera behind the point is not."""
+    from shared.synthetic.render import PinholeCamera
+
+    def looking(centre, target, width=160):
+        z = np.asarray(target, float) - centre
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = np.stack([x, np.cross(z, x), z], 1), centre
+        return PinholeCamera(np.array([[100.0, 0, width / 2], [0, 100.0, 48], [0, 0, 1]]), c2w, width, 96)
+
+    point = np.array([0.0, 3.0, 1.0])
+    frame = looking(np.zeros(3) + [0, 0, 1.0], point)
+    aside = looking(np.array([0.3, 0.0, 1.0]), point + [3.0, 0.0, 0.0])  # the person left of its image
+    assert not (0 <= aside.project(point[None])[0][0, 0] < aside.width)
+    behind = looking(np.array([0.0, 6.0, 1.0]), point + [0.0, 6.0, 0.0])  # the point behind it
+    near = looking(np.array([0.1, 0.0, 1.0]), point)
+    assert viewpoint_order(frame, point, [aside, behind, near], [False, False, False]) == [2, 0]
+
+
+def test_a_source_mask_shrunk_by_its_dilation_frees_the_band_around_its_people(tmp_path):
+    """source_mask "segmented": a source frame's stored mask, grown by the ingest, is shrunk back by that dilation,
+    so the set seen just beside its people can fill a hole; "stored" keeps the band out."""
+    from services.editing.episode import _source_people
+    from shared.store.local import LocalStore
+
+    person = np.zeros((60, 80), bool)
+    person[20:40, 30:45] = True
+    stored = dilate_mask(person, 6) > 0
+    store = LocalStore(tmp_path)
+    store.put_bytes("masks/a.png", cv2.imencode(".png", stored.astype(np.uint8) * 255)[1].tobytes())
+    as_stored = _source_people(store, "a.png", person.shape, [], 0.2)
+    segmented = _source_people(store, "a.png", person.shape, [], 0.2, grown_px=6)
+    assert as_stored.sum() == stored.sum()
+    assert segmented[person].all() and segmented.sum() < 1.2 * person.sum() < as_stored.sum()
