@@ -178,4 +178,5 @@ def seen_elsewhere(truth: SyntheticTruth, truth_dir: Path, frame: TruthFrame, ho
         seen |= ok
         if other.shot == frame.shot:
             same |= ok
-    return {"seen_share": float(seen.mean()), "seen_same_shot_share": float(same.mean())}
+    n = float(hole.sum())  # over the whole hole, as the product's share of it from frames (no true depth: unseen)
+    return {"seen_share": float(seen.sum() / n), "seen_same_shot_share": float(same.sum() / n)}

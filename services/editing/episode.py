@@ -111,13 +111,18 @@ def frame_scene(store: ObjectStore, image_name: str) -> FrameScene:
     mask_names = {f.image_name: f.mask_name for f in records if f.mask_name}
     person_mask = _read_mask(store, mask_names.get(image_name), rgb.shape[:2])
     dilations = {f.image_name: f.mask_dilation_px for f in records if f.mask_dilation_px is not None}
-    dilation = dilations.get(image_name)
-    if dilation is None:  # frames.json from before it was recorded: the ingest's default
-        dilation = IngestConfig().masker_config().dilation_for(rgb.shape[1], rgb.shape[0])
+    dilation = mask_dilation(dilations, image_name, rgb.shape[1], rgb.shape[0])
     return FrameScene(frame=frame, cameras=cameras, camera=PinholeCamera.from_frame(frame),
                       image=rgb, person_mask=person_mask, people=people,
                       world_scale=humans.world_scale, body_model=humans.body_model, mask_dilation_px=dilation,
                       store=store, mask_names=mask_names, humans=humans, mask_dilations=dilations)
+
+
+def mask_dilation(dilations: dict[str, int] | None, image_name: str, width: int, height: int) -> int:
+    """How far the ingest grew a frame's person mask: as frames.json records it, else (a frames.json from before it
+    was recorded) the ingest's default for the frame's size."""
+    found = (dilations or {}).get(image_name)
+    return IngestConfig().masker_config().dilation_for(width, height) if found is None else found
 
 
 def _read_mask(store: ObjectStore, mask_name: str | None, shape: tuple[int, int]) -> np.ndarray | None:
@@ -126,7 +131,7 @@ def _read_mask(store: ObjectStore, mask_name: str | None, shape: tuple[int, int]
 
 
 def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> list[SourceView]:
-    """The other registered frames that see `point` (world), the nearest viewpoints first, at most
+    """The other registered frames that have `point` (world) in front of them, the nearest viewpoints first, at most
     `fill.candidate_frames`; a frame without a person mask is left out (where its people are is unknown). Masks are
     read when a source is tried (`SourceView.person`)."""
     if fill.source_frames == 0:
@@ -143,7 +148,7 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
         key, mask = keys.FRAMES_PREFIX + f.image_name, scene.mask_names[f.image_name]
         shape = (f.height, f.width)
         boxes = source_boxes(scene.humans, f.image_name) if fill.source_boxes else []
-        grown = (scene.mask_dilations or {}).get(f.image_name, 0) if fill.source_mask == "segmented" else 0
+        grown = mask_dilation(scene.mask_dilations, f.image_name, f.width, f.height) if fill.source_mask == "segmented" else 0
         views.append(SourceView(camera=cameras[i], same_shot=f.shot == scene.frame.shot,
                                 person=lambda mask=mask, shape=shape, boxes=boxes, grown=grown: _source_people(
                                     scene.store, mask, shape, boxes, fill.source_boxes_missed, grown),

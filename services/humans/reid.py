@@ -157,10 +157,11 @@ def occlusion_aware_cost(result: MultiShotResult, cam_a: Camera, people_a: Seque
             pair = result.pair(i, j)
             if not finite[i, j] or pair is None:
                 continue
-            body = _pelvis(pair.joints_a)
             errors = list(pair.reproj_norm)
             for cam, people, side in sides:
                 d = (i, j)[side]
+                # each view's own body: they differ by the person's move where the pair fit allows one
+                body = _pelvis(pair.joints_a if side == 0 else pair.joints_b)
                 person = people[d]
                 depth = float(cam.to_camera(body[None])[0, 2])
                 hidden = np.zeros(skeleton.NUM_JOINTS, bool)

@@ -89,7 +89,8 @@ class RemovalFill(StrictModel):
     candidate_frames: int = Field(48, ge=0, le=512, description="frames tried in turn, the nearest viewpoints "
                                                                 "first (each one's person mask read when tried)")
     # 2 -> 8 (bench/apps/editing.py, stride 10, 4 frames): default demo removal PSNR median 18.97 -> 20.29 dB (hole
-    # from other frames 53 -> 73 %), seed 11 19.40 -> 19.40 dB; median time unchanged (2.2 s at 640x360)
+    # from other frames 53 -> 73 %), seed 11 19.40 -> 19.40 dB; time at 640x360 unchanged (seed 11, 3 frames, twice
+    # each: median 2.2-2.3 s, max 8.9-9.3 s at 2 against 9.2-9.7 s at 8)
     checked_frames: int = Field(8, ge=0, le=64, description="of those, at most this many from another viewpoint "
                                                            "(each costs a NeRF depth render of its own)")
     samples: int = Field(3, ge=1, le=16, description="per pixel, the median of this many frames' pixels (the "

@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, Literal
 
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from services.humans import skeleton
 from shared.stage_contract import StrictModel, deep_merge
@@ -202,6 +202,7 @@ class MultiShotConfig(StrictModel):
     # multi-shot reruns (bench/sitcom/multishot.py --work), default / seed-11 demo: MPJPE 154.3 -> 157.8 / 302.6 ->
     # 265.9 mm, top-down pelvis 7.5 -> 6.7 / 7.9 -> 7.0 cm, re-ID F1 0.900 / 0.750 unchanged, the walking actor's frame
     # before the change 188 -> 127 / 648 -> 305 mm, but heights from a shot change 13.7 -> 13.5 / 22.0 -> 38.1 cm.
+    # The image velocity assumes a camera still within the shot (its own pan or dolly is counted as the person's).
     glob_displacement: bool = False
     glob_displacement_default_m: float = Field(0.01, gt=0.0, le=1.0)
     glob_displacement_cap_sigmas: float = Field(2.0, ge=0.0)
@@ -232,6 +233,12 @@ class MultiShotConfig(StrictModel):
     # heights from a shot change 20.8 -> 11.1 cm, multi-shot MPJPE 128 -> 120 mm, but monocular pelvis 18.0 -> 22.7 cm
     # and monocular MPJPE 401 -> 441 mm).
     seated_hip_shift: dict[str, float] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _displacement_needs_two_bodies(self) -> "MultiShotConfig":
+        if self.glob_displacement and self.calibrated_bodies == "shared":
+            raise ValueError("glob_displacement moves one of two bodies: it needs calibrated_bodies 'glob', not 'shared'")
+        return self
 
     @field_validator("seated_hip_shift", "min_joint_confidence", "min_foot_confidence", "shape_min_joint_confidence")
     @classmethod

@@ -142,13 +142,7 @@ FOOT_JOINTS: tuple[int, ...] = tuple(skeleton.joints("left_ankle", "right_ankle"
 def feet_confident(person: PersonKeypoints, min_confidence: float) -> PersonKeypoints:
     """The same detection with its ankles and feet (FOOT_JOINTS) under `min_confidence` missing (confidence 0,
     pixels 0); the other joints as they are."""
-    if min_confidence <= 0:
-        return person
-    conf = person.conf()
-    drop = np.zeros(len(conf), bool)
-    drop[list(FOOT_JOINTS)] = conf[list(FOOT_JOINTS)] < min_confidence
-    return person.model_copy(update={"joints": np.where(drop[:, None], 0.0, person.xy()).tolist(),
-                                     "confidence": np.where(drop, 0.0, conf).tolist()})
+    return confident(person, min_confidence, FOOT_JOINTS)
 
 
 def _per_layout(values: dict[str, float], people_a: Sequence[PersonKeypoints], people_b: Sequence[PersonKeypoints],

@@ -264,12 +264,15 @@ def stack(people: Iterable[PersonKeypoints]) -> tuple[np.ndarray, np.ndarray, np
     )
 
 
-def confident(person: PersonKeypoints, min_confidence: float) -> PersonKeypoints:
-    """The same detection with its joints under `min_confidence` missing (confidence 0, pixels 0); as it is at 0."""
+def confident(person: PersonKeypoints, min_confidence: float, joints: Sequence[int] | None = None) -> PersonKeypoints:
+    """The same detection with its joints (of `joints`; all when None) under `min_confidence` missing (confidence 0,
+    pixels 0); as it is at 0."""
     if min_confidence <= 0:
         return person
     conf = person.conf()
     keep = conf >= min_confidence
+    if joints is not None:
+        keep |= ~np.isin(np.arange(len(conf)), list(joints))
     return person.model_copy(update={"joints": np.where(keep[:, None], person.xy(), 0.0).tolist(),
                                      "confidence": np.where(keep, conf, 0.0).tolist()})
 
