@@ -197,6 +197,7 @@ def run(args) -> dict:
     box = primitive_mesh(PrimitiveObject(shape="box", size=(BOX_M, BOX_M, BOX_M)))
     points = set_points(store)  # the hole's depth where the NeRF has none (RemovalFill.depth_planes)
     removals, inserts, times = [], [], {"remove": [], "insert": []}
+    truth_maps: dict = {}  # the truth frames' set depth and labels, read once (seen_elsewhere)
     cpu = {"remove": [], "insert": []}  # process CPU seconds (all threads): less sensitive to a shared machine
     registered = {f.image_name for f in cameras.registered()}
     frames = [f for f in truth.frames if f.image_name in registered and f.people][:: args.stride][: args.frames or None]
@@ -247,7 +248,7 @@ def run(args) -> dict:
                     "psnr_inpainted_db": psnr_inside(res.image, background, hole & res.inpainted),
                     "low_frequency_share": low_frequency_share(res.image, background, hole)}
                 if row == "product":  # what any fill from the footage could take from other frames at best
-                    rec.update(seen_elsewhere(truth, truth_dir, tf, hole))
+                    rec.update(seen_elsewhere(truth, truth_dir, tf, hole, maps=truth_maps))
                 if row == "nerf only":  # where the NeRF-only fill loses: the split of its error
                     rec.update(removal_diagnosis(scene, meshes, target, render, oracle, background, hole, args,
                                                  nerf_downscale, outl))

@@ -147,11 +147,14 @@ def depth_split(depth: np.ndarray, true_depth: np.ndarray, mask: np.ndarray, tol
 
 
 def seen_elsewhere(truth: SyntheticTruth, truth_dir: Path, frame: TruthFrame, hole: np.ndarray,
-                   tolerance: float = 0.02) -> dict[str, float]:
+                   tolerance: float = 0.02, maps: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+                   ) -> dict[str, float]:
     """The ceiling of a removal's fill from other frames: the share of `hole`'s pixels whose true set point (the
     frame's true camera and set depth) another frame of the episode saw directly (inside its image, its own true set
     depth there within `tolerance`, no person over it), over all frames and over those of the same shot. What no
-    frame saw is known to no method that works from the footage."""
+    frame saw is known to no method that works from the footage. `maps`: the frames' (set depth, labels) read so
+    far, by image name, filled as they are read (one dict over a run's removals reads each frame once)."""
+    maps = {} if maps is None else maps
     from services.editing.set_depth import window_rays
 
     camera = truth_camera(truth, frame.image_name)
@@ -171,7 +174,9 @@ def seen_elsewhere(truth: SyntheticTruth, truth_dir: Path, frame: TruthFrame, ho
         inside = (z > 0) & (col >= 0) & (row >= 0) & (col < cam.width) & (row < cam.height)
         if not inside.any():
             continue
-        d, labels = frame_set_depth(truth_dir, other), frame_labels(truth_dir, other)
+        if other.image_name not in maps:
+            maps[other.image_name] = frame_set_depth(truth_dir, other), frame_labels(truth_dir, other)
+        d, labels = maps[other.image_name]
         ok = np.zeros(len(points), bool)
         r, c = row[inside], col[inside]
         ok[inside] = (np.abs(d[r, c] - z[inside]) <= tolerance * z[inside]) & (labels[r, c] == 0)

@@ -83,13 +83,13 @@ def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[l
     detection's within-shot velocity for `multishot.glob_displacement`."""
     changes = []
     total = max(len(segments) - 1, 1)
+    moving = conf.multishot.glob_displacement and local is not None and times is not None
     for s in range(len(segments) - 1):
         raise_if_cancelled(ctx)
         ka, kb = segments[s][-1], segments[s + 1][0]
         if calibrated is not None and not (calibrated[ka] and calibrated[kb]):
             continue
         ctx.progress(s / total, f"shot change {s + 1}/{total}: {len(people[ka])} x {len(people[kb])} candidate pairs")
-        moving = conf.multishot.glob_displacement and local is not None and times is not None
         tracks = {}
         if moving:
             sa, sb = segments[s], segments[s + 1]
