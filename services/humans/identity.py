@@ -16,6 +16,7 @@ from services.humans.cameras import Camera
 from services.humans.config import HumansStageConfig, TrackerConfig
 from services.humans.fit.multishot import MultiShotResult, fit_shot_change
 from services.humans.fit.structure import StructureTerm
+from services.humans.fit.support import SupportSurfaces
 from shared.contracts.cameras import CameraFrame
 from shared.contracts.keypoints import PersonKeypoints
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -76,11 +77,12 @@ def pelvis_velocities(people: list[list[PersonKeypoints]], local: Local, times: 
 def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[list[int]], people: list[list[PersonKeypoints]],
                   cams: list[Camera], ctx: StageContext, calibrated: Sequence[bool] | None = None,
                   structure: StructureTerm | None = None, local: Local | None = None,
-                  times: np.ndarray | None = None) -> list[ShotChangeFit]:
+                  times: np.ndarray | None = None, support: SupportSurfaces | None = None) -> list[ShotChangeFit]:
     """The fitted and matched shot changes; one where either frame is uncalibrated (`calibrated[k]` False) is
     left out: without both cameras there is no evidence to link the shots' people. `structure`: the set's
     E_structure for the calibrated fits; `local` (the tracks within shots) and `times` (each frame's, s) give each
-    detection's within-shot velocity for `multishot.glob_displacement`."""
+    detection's within-shot velocity for `multishot.glob_displacement`; `support` (the set's floor and seats) judges
+    each pair's standing and seated fits (`multishot.seated_scene_band`)."""
     changes = []
     total = max(len(segments) - 1, 1)
     moving = conf.multishot.glob_displacement and local is not None and times is not None
@@ -96,7 +98,8 @@ def fit_shot_changes(model: BodyModel, conf: HumansStageConfig, segments: list[l
             tracks = {"velocities_a": pelvis_velocities(people, local, times, ka, sa[-2]) if len(sa) > 1 else None,
                       "velocities_b": pelvis_velocities(people, local, times, kb, sb[1]) if len(sb) > 1 else None,
                       "dt_s": float(times[kb] - times[ka])}
-        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot, structure, **tracks)
+        res = fit_shot_change(model, cams[ka], people[ka], cams[kb], people[kb], conf.multishot, structure, **tracks,
+                              support=support)
         # The matched cost (and the one reid.json stores) is occlusion-aware: one detection per 3D person
         # and view, joints hidden behind a nearer person left out (reid.occlusion_aware_cost).
         res = dataclasses.replace(res, cost=reid.occlusion_aware_cost(

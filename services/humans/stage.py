@@ -142,7 +142,7 @@ def _run(conf: HumansStageConfig, run: StageRun, body: BodyModel | None) -> Huma
     times = inputs.frame_times(frames)
     t0 = time.perf_counter()
     changes = identity.fit_shot_changes(model, conf, segments, people, cams, ScaledContext(ctx, 0.32, 0.55), calibrated,
-                                        structure, local, times)
+                                        structure, local, times, support)
     timings["multishot_s"] = time.perf_counter() - t0
     n_pairs = sum(r.result.cost.size for r in changes)
     if n_pairs:

@@ -397,3 +397,65 @@ def test_glob_rows_with_a_move_prior_give_the_energy_gradient(body):
     assert float((r**2).sum()) == pytest.approx(float(ev.energy[0]), rel=1e-4)
     plain = at(0.0, None)[2].energy
     assert float(at(0.0, (0 * mean, 0 * cov))[2].energy[0]) == pytest.approx(float(plain[0]), rel=1e-4)
+
+
+def test_the_set_decides_between_standing_and_seated_fits_whose_costs_are_within_the_band(body, seated):
+    """MultiShotConfig.seated_scene_band: where the set agrees with one of a pair's two fits only (here the seated
+    fit's hips rest on a seat, the standing fit's feet sink below the floor) and their costs lie within the band, the
+    set's fit is kept though the cost alone (a margin the seated fit cannot win by) keeps the standing one; a seat
+    elsewhere in the room, or no band, leaves the cost to decide."""
+    from services.humans.fit import support as supports
+    from services.humans.fit.init import seat_clearance, sole_clearance
+
+    joints, cam_a, a, cam_b, b = seated
+    up = np.array([0.0, 0.0, 1.0])
+    floor = supports.SupportSurfaces(up, float(joints[:, 2].min() - sole_clearance(body)))  # the sitter's feet on it
+    hips = joints[list(skeleton.HIPS)].mean(0)
+    sofa = supports.with_seats(floor, hips[None], seat_clearance(body), 0.3)
+    elsewhere = supports.with_seats(floor, (hips + [2.0, 0.0, 0.0])[None], seat_clearance(body), 0.3)
+    by_cost = {"seated_margin": 0.99, "seated_scene_tolerance_m": 0.05}
+    for room, band, want in ((None, 100.0, False), (sofa, None, False), (elsewhere, 100.0, False), (sofa, 100.0, True),
+                             (sofa, 0.5, False)):
+        cfg = multishot.MultiShotConfig(**by_cost, seated_scene_band=band)
+        pair = multishot.fit_shot_change(body, cam_a, [a], cam_b, [b], cfg, support=room).pair(0, 0)
+        assert pair.seated is want, (room is sofa, band)
+
+
+def test_the_set_agrees_with_a_seated_fit_on_a_seat_and_a_standing_fit_on_the_floor(body):
+    """multishot.scene_agrees: a standing body whose soles touch the floor agrees as a standing fit, not as a seated
+    one (no seat under its hips); a sitter on a seat agrees as a seated fit; a body floating 30 cm up neither."""
+    from services.humans.fit import support as supports
+    from services.humans.fit.init import seat_clearance, sole_clearance
+
+    stand = body.zero_params(1)
+    rest = body(stand, vertices="full")
+    stand.transl = torch.tensor([[0.0, 0.0, -float(rest.vertices[0, :, 2].min())]])
+    standing = body(stand).joints[0].double().numpy()
+    sit = body.zero_params(1)
+    sit.pose = torch.as_tensor(multishot.seated_start_pose(body, 1.5, 1.5)[None], dtype=body.dtype)
+    sit.transl = torch.tensor([[1.5, 0.0, 0.6]])
+    sitting = body(sit).joints[0].double().numpy()
+    up = np.array([0.0, 0.0, 1.0])
+    room = supports.with_seats(supports.SupportSurfaces(up, 0.0), sitting[list(skeleton.HIPS)].mean(0)[None],
+                               seat_clearance(body), 0.3)
+    floating = standing + [0.0, 0.0, 0.3]
+    joints = np.stack([standing, standing, sitting, floating, floating])[:, None].repeat(2, 1)  # [C, 2 bodies, 23, 3]
+    as_seated = np.array([False, True, True, False, True])
+    got = multishot.scene_agrees(room, joints, as_seated, sole_clearance(body), seat_clearance(body), 0.1)
+    assert got.tolist() == [True, False, True, False, False]
+
+
+def test_a_sitters_starting_height_comes_from_the_seated_body_not_the_rest_one(body):
+    """init.init_from_points at the seated start pose (MultiShotConfig.seated_own_start): a 1.9 m sitter's joints,
+    aligned with the rest body, read about 15 cm short; aligned with the seated body, within 5 cm."""
+    from services.humans.fit.init import init_from_points
+
+    pose = multishot.seated_start_pose(body, 1.5, 1.5)
+    truth = body.zero_params(1)
+    truth.shape = body.shape_for_height(torch.tensor([1.9])).reshape(1, -1)
+    truth.pose = torch.as_tensor(pose[None], dtype=body.dtype)
+    joints = body(truth).joints[0].double().numpy()
+    weights = np.ones(len(joints))
+    rest, own = (init_from_points(body, joints, weights, pose=p) for p in (None, pose))
+    assert rest.height < 1.9 - 0.15
+    assert abs(own.height - 1.9) < 0.05

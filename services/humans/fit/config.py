@@ -224,6 +224,15 @@ class MultiShotConfig(StrictModel):
     # With its own prior a hypothesis keeps the legs nobody sees as it started them: where the seen joints fit
     # both alike, the cost differs by noise. The seated fit must be this much cheaper (relative) to be kept.
     seated_margin: float = Field(0.1, ge=0.0, lt=1.0)
+    # The seated fit's root and starting height from the triangulated joints aligned with the seated body (its start
+    # pose), not the rest one's: a sitter's joints lie closer together, so the rest body's scale starts it short.
+    seated_own_start: bool = False
+    # Calibrated, with the set's support surfaces (the stage's: density grid or SfM floor): where the set agrees with
+    # one of a pair's two fits only (the seated fit's hips on a seat at seat height, the standing fit's lowest joint on
+    # the floor, each within seated_scene_tolerance_m: multishot.scene_agrees) and their costs are within this fraction
+    # of the cheaper, that fit is kept (the cost alone is noise there: hidden legs). None: the cost alone.
+    seated_scene_band: float | None = Field(None, ge=0.0)
+    seated_scene_tolerance_m: float = Field(0.1, gt=0.0)
     # The seated fit's 2D hips moved away from the shoulders by this fraction of the 2D torso (multishot.seated_hips),
     # per keypoint layout (PersonKeypoints.source; others: none): a detector puts a flexed hip at the thigh's crease,
     # above the joint's centre. BlazePose against the generated episodes' true 2D (bench/sitcom/keypoint_bias.py):

@@ -42,17 +42,23 @@ class RootInit:
 
 
 def init_from_points(
-    model: BodyModel, points: np.ndarray, weights: np.ndarray, height_range: tuple[float, float] = (1.3, 2.05)
+    model: BodyModel, points: np.ndarray, weights: np.ndarray, height_range: tuple[float, float] = (1.3, 2.05),
+    pose: np.ndarray | None = None,
 ) -> RootInit | None:
     """Root orientation, translation and height from 3D joints [23,3] (NaN = unknown) of one person.
 
-    Aligns the canonical (average-shape) joints with a similarity; its scale gives the height.
-    None when fewer than 4 joints (including at least 3 torso joints) are usable.
+    Aligns the canonical (average-shape) joints, at rest or at `pose` [P,3] (axis-angles: a seated body's joints lie
+    closer together than a standing one's, so the rest body's scale would make a sitter short), with a similarity;
+    its scale gives the (standing) height. None when fewer than 4 joints (including at least 3 torso joints) are usable.
     """
     ok = np.isfinite(points).all(-1) & (weights > 0)
     if ok.sum() < 4 or ok[list(skeleton.TORSO)].sum() < 3:
         return None
-    canon = model.canonical_joints(model.default_shape(1))[0].double().numpy()
+    params = model.zero_params(1)
+    if pose is not None:
+        params.pose = torch.as_tensor(np.asarray(pose)[None], dtype=params.pose.dtype)
+    with torch.no_grad():
+        canon = model.forward(params).joints[0].double().numpy()
     w = weights[ok] * np.where(np.isin(np.flatnonzero(ok), skeleton.TORSO), 3.0, 1.0)
     sim = umeyama(canon[ok], points[ok], w)
     s = sim.scale

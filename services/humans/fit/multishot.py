@@ -47,6 +47,8 @@ from services.humans.fit.init import (
     heading_candidates,
     init_from_points,
     monocular_hypotheses,
+    seat_clearance,
+    sole_clearance,
 )
 from services.humans.fit.labelling import mirror
 from services.humans.fit.problem import (
@@ -59,6 +61,7 @@ from services.humans.fit.problem import (
 )
 from services.humans.fit.solvers import fit
 from services.humans.fit.structure import StructureTerm
+from services.humans.fit.support import SupportSurfaces
 from services.humans.keypoints.io import confident, stack
 from shared.contracts.keypoints import PersonKeypoints
 from shared.geometry.similarity import umeyama
@@ -104,11 +107,13 @@ def fit_shot_change(
     velocities_a: np.ndarray | None = None,
     velocities_b: np.ndarray | None = None,
     dt_s: float | None = None,
+    support: SupportSurfaces | None = None,
 ) -> MultiShotResult:
     """Fit all M x N candidate pairs between two shots' frames (see module docstring); `structure`: E_structure
     of the set (calibrated mode, `use_structure`, `structure_weight`); `velocities_a` [M,2], `velocities_b` [N,2]: each
     detection's pelvis velocity in its image within its shot (px/s, nan: unknown) and `dt_s` the frames' time apart,
-    read with `glob_displacement`."""
+    read with `glob_displacement`; `support`: the set's floor and seats, which decide between a pair's standing and seated
+    fits where their costs are within `seated_scene_band` (calibrated mode, `scene_agrees`)."""
     cfg = config or MultiShotConfig()
     t0 = time.perf_counter()
     M, N = len(people_a), len(people_b)
@@ -123,9 +128,10 @@ def fit_shot_change(
         if cfg.glob_displacement and cfg.calibrated_bodies == "glob":  # image moves over the frames' time apart
             moves = tuple(np.full((n, 2), np.nan) if v is None or dt_s is None else np.asarray(v, float).reshape(n, 2) * dt_s
                           for v, n in ((velocities_a, M), (velocities_b, N)))
-        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure, moves=moves)
+        result = _calibrated(model, cam_a, people_a, cam_b, people_b, cfg, structure=structure, moves=moves,
+                             support=support)
         if cfg.flip:
-            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result, structure, moves)
+            result = _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg, result, structure, moves, support)
     elif cfg.mode == "partial":
         result = _partial(model, Camera.intrinsics_only(cam_a.K, cam_a.width, cam_a.height), people_a,
                           Camera.intrinsics_only(cam_b.K, cam_b.width, cam_b.height), people_b, cfg)
@@ -187,7 +193,8 @@ def _quick_pick(model: BodyModel, cams: Sequence[Camera], kp: np.ndarray, cf: np
 
 def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig, result: MultiShotResult,
                          structure: StructureTerm | None = None,
-                         moves: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
+                         moves: tuple[np.ndarray, np.ndarray] | None = None,
+                         support: SupportSurfaces | None = None) -> MultiShotResult:
     """Each detection's cheapest pair (its row's or column's minimum: the pair it could be matched in),
     where it costs over `flip_cost`, fitted with a's, then b's, labelling mirrored (one batch); the
     cheapest labelling of each pair is kept."""
@@ -203,7 +210,7 @@ def _mirrored_labellings(model, cam_a, people_a, cam_b, people_b, cfg: MultiShot
     both_b = list(people_b) + [mirror(p) for p in people_b]
     pairs = (np.concatenate([ii + M, ii]), np.concatenate([jj, jj + N]))
     moves = None if moves is None else tuple(np.concatenate([m, m]) for m in moves)
-    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs, structure, moves)
+    again = _calibrated(model, cam_a, both_a, cam_b, both_b, cfg, pairs, structure, moves, support)
     for i2, j2 in zip(*pairs):
         i, j = i2 % M, j2 % N
         alt = again.pairs[i2][j2]
@@ -290,12 +297,14 @@ def capped_disagreement(joints: np.ndarray, mean: np.ndarray, cov: np.ndarray, c
 
 def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
                 pairs: tuple[np.ndarray, np.ndarray] | None = None, structure: StructureTerm | None = None,
-                moves: tuple[np.ndarray, np.ndarray] | None = None) -> MultiShotResult:
+                moves: tuple[np.ndarray, np.ndarray] | None = None,
+                support: SupportSurfaces | None = None) -> MultiShotResult:
     """Every candidate pair (or those in `pairs`: indices into people_a, people_b) fitted in one batch; with
     `cfg.seated_hypothesis` each pair twice, from the rest pose and from the seated one, the cheaper kept; with
     `structure` (and `structure_weight`) E_structure in a last stage; with `shape_min_joint_confidence` the shape
     from the confident joints, then the pose from all of them (`_shape_frozen`); with `moves` (each detection's
-    image move [2] over the frames' time apart, px, nan: unknown) a shared displacement per pair (module docstring)."""
+    image move [2] over the frames' time apart, px, nan: unknown) a shared displacement per pair (module docstring);
+    with `support` the set judges each fit's start (`scene_agrees`) for the choice between them (`_collect`)."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     cf_all = cf
@@ -304,40 +313,49 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
         cf = np.where(cf >= least[..., None], cf, 0.0)
     C = len(ii)
     P = np.stack([cam_a.P, cam_b.P])
-    orient = np.zeros((C, 2, 3, 3))
-    transl = np.zeros((C, 2, 3))
-    heights = np.zeros(C)
+    inits = [np.zeros((model.num_pose, 3))]
+    if cfg.seated_hypothesis:
+        inits.append(seated_start_pose(model, cfg.seated_hip_rad, cfg.seated_knee_rad))
+    H = len(inits)
+    # each start's root and height: the triangulated joints against the rest body, or (seated_own_start) the seated one
+    aligned = [None] + [p if cfg.seated_own_start else None for p in inits[1:]]
+    orient = np.zeros((H, C, 2, 3, 3))
+    transl = np.zeros((H, C, 2, 3))
+    heights = np.zeros((H, C))
     common = ((cf_all[:, 0] > 0) & (cf_all[:, 1] > 0)).sum(-1)
     for c in range(C):
         w = cf[c, 0] * cf[c, 1]
         pts = triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), kp[c].transpose(1, 0, 2), cf[c].T)
         in_front = (cam_a.to_camera(np.nan_to_num(pts))[:, 2] > 0) & (cam_b.to_camera(np.nan_to_num(pts))[:, 2] > 0)
-        init = init_from_points(model, np.where(in_front[:, None], pts, np.nan), w)
-        if init is None:
-            o, t = monocular_hypotheses(model, cam_a, kp[c, 0], cf[c, 0], n_yaw=cfg.n_yaw)
-            h = _quick_pick(model, [cam_a, cam_b], kp[c], cf[c], sc[c], o, t)
-            init = RootInit(o[h], t[h], cfg.fit.prior.height_mean_m)
-        orient[c] = init.orient
-        transl[c] = init.transl
-        heights[c] = init.height
-    shape = model.shape_for_height(heights).reshape(C, 1, -1)
+        for h, start in enumerate(aligned):
+            init = None
+            if h == 0 or start is not None:
+                init = init_from_points(model, np.where(in_front[:, None], pts, np.nan), w, pose=start)
+            elif h > 0:  # the rest body's alignment
+                orient[h, c], transl[h, c], heights[h, c] = orient[0, c], transl[0, c], heights[0, c]
+                continue
+            if init is None:
+                o, t = monocular_hypotheses(model, cam_a, kp[c, 0], cf[c, 0], n_yaw=cfg.n_yaw)
+                k = _quick_pick(model, [cam_a, cam_b], kp[c], cf[c], sc[c], o, t)
+                init = RootInit(o[k], t[k], cfg.fit.prior.height_mean_m)
+            orient[h, c] = init.orient
+            transl[h, c] = init.transl
+            heights[h, c] = init.height
+    shape = model.shape_for_height(heights.reshape(-1)).reshape(H * C, 1, -1)
     prior = None if moves is None else displacement_prior(
-        np.stack([moves[0][ii], moves[1][jj]], 1), transl, [cam_a, cam_b], cfg.glob_displacement_default_m)
+        np.stack([moves[0][ii], moves[1][jj]], 1), transl[0], [cam_a, cam_b], cfg.glob_displacement_default_m)
     shared = cfg.calibrated_bodies == "shared"
     layout = ONE_BODY_TWO_VIEWS if shared else PAIR_GLOB
+    orient, transl = orient.reshape(H * C, 2, 3, 3), transl.reshape(H * C, 2, 3)
     roots = (orient[:, :1], transl[:, :1]) if shared else (orient, transl)
-    inits = [np.zeros((model.num_pose, 3))]
-    if cfg.seated_hypothesis:
-        inits.append(seated_start_pose(model, cfg.seated_hip_rad, cfg.seated_knee_rad))
-    H = len(inits)
     pose = np.concatenate([np.broadcast_to(p, (C, layout.n_poses, *p.shape)) for p in inits])
     rep = lambda a: np.concatenate([a] * H)
     shift = _per_layout(cfg.seated_hip_shift, people_a, people_b, ii, jj)
     kps = [kp] if H == 1 else [kp, seated_hips(kp, cf_all, shift)]  # the seated fit's hips
     term = structure if cfg.use_structure and cfg.structure_weight > 0 else None
     fit_cfg = cfg.fit if term is None else cfg.fit.refined_with_structure(cfg.structure_weight, cfg.structure_iters)
-    prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), np.concatenate(kps), rep(cf), rep(sc), *map(rep, roots),
-                         shape.repeat(H, 1, 1), model.num_pose, pose=pose, dtype=model.dtype,
+    prob = Problem.build(layout, [[cam_a, cam_b]] * (H * C), np.concatenate(kps), rep(cf), rep(sc), *roots,
+                         shape, model.num_pose, pose=pose, dtype=model.dtype,
                          pose_mean=pose if cfg.seated_prior else None, structure=term,
                          glob_move=None if prior is None else (rep(prior[0])[:, None], rep(prior[1])[:, None]))
     res = fit(model, prob, fit_cfg, cap=cfg.reproj_cap)
@@ -349,8 +367,26 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
         agreement = res.glob_m[:, 0].numpy()
     else:
         agreement = capped_disagreement(res.joints.double().numpy(), *map(rep, prior), cfg.glob_displacement_cap_sigmas)
+    seated = np.repeat(np.arange(H) == 1, C)
+    scene = None
+    if support is not None and H > 1 and cfg.seated_scene_band is not None:
+        scene = scene_agrees(support, res.joints.double().numpy(), seated, sole_clearance(model), seat_clearance(model),
+                             cfg.seated_scene_tolerance_m)
     return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",
-                    seated=np.repeat(np.arange(H) == 1, C))
+                    seated=seated, scene=scene)
+
+
+def scene_agrees(support: SupportSurfaces, joints: np.ndarray, seated: np.ndarray, sole: float, seat: float,
+                 tolerance_m: float) -> np.ndarray:
+    """[C] whether the set agrees with each fit's start (`seated` [C]): a seated fit's hips rest on a seat (a raised
+    top at seat height under them, `seat` above it: `SupportSurfaces.seated_on`), a standing fit's lowest joint
+    reaches the floor (`sole` above it: `SupportSurfaces.on_floor`); every body of the fit (joints [C,nb,23,3],
+    world), within `tolerance_m`."""
+    hips = joints[..., list(skeleton.HIPS), :].mean(-2)  # [C,nb,3]
+    low = np.take_along_axis(joints, (joints @ support.up).argmin(-1)[..., None, None], -2)[..., 0, :]
+    on_seat = support.seated_on(hips, seat, tolerance_m=tolerance_m).all(-1)
+    on_floor = support.on_floor(low, sole, tolerance_m).all(-1)
+    return np.where(seated, on_seat, on_floor)
 
 
 def _shape_frozen(model: BodyModel, prob: Problem, res: FitResult, conf: np.ndarray, fit_cfg: FitConfig,
@@ -434,10 +470,13 @@ def _uncalibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig)
 
 
 def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConfig, frame,
-             seated: np.ndarray | None = None) -> MultiShotResult:
+             seated: np.ndarray | None = None, scene: np.ndarray | None = None) -> MultiShotResult:
     """The pairs' fits as a cost matrix; a pair fitted more than once (from the rest pose first, then from the
-    seated one: `seated`) keeps its cheapest fit, the seated one only where it is `cfg.seated_margin` cheaper."""
+    seated one: `seated`) keeps its cheapest fit, the seated one only where it is `cfg.seated_margin` cheaper; where
+    the set agrees with one start and not the other (`scene` [C], `scene_agrees`) and their costs are within
+    `cfg.seated_scene_band` of the cheaper, the set's choice."""
     costs = np.full((M, N), np.inf)
+    agrees = np.zeros((M, N), bool)
     pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
     joints = res.joints.double().numpy()
     nb = joints.shape[1]
@@ -449,12 +488,25 @@ def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConf
         if common[c] < cfg.min_common_joints or not np.isfinite(cost):
             cost = np.inf
         margin = cfg.seated_margin if seated is not None and seated[c] else 0.0
-        if pairs[i][j] is not None and not cost < (1.0 - margin) * costs[i, j]:
+        if pairs[i][j] is not None and not _keeps_second(cost, costs[i, j], margin, cfg.seated_scene_band,
+                                                         None if scene is None else (bool(agrees[i, j]), bool(scene[c]))):
             continue
         costs[i, j] = cost
+        agrees[i, j] = scene is not None and scene[c]
         pairs[i][j] = PairFit(
             int(i), int(j), float(cost), (ra, rb), (float(res.reproj_px[c, 0]), float(res.reproj_px[c, 1])),
             float(agreement[c]), height, res.params.index([nb * c]), res.params.index([nb * c + second]),
             joints[c, 0], joints[c, second], frame, seated=bool(seated is not None and seated[c]),
         )
     return MultiShotResult(cfg.mode, costs, pairs, 0.0)
+
+
+def _keeps_second(cost: float, first: float, margin: float, band: float | None,
+                  scene: tuple[bool, bool] | None) -> bool:
+    """Whether a pair's second fit (cost `cost`) replaces its first (`first`): where the set agrees with one of them
+    only (`scene`: the first's, the second's) and the costs are within `band` of the cheaper, the one it agrees with;
+    else the second where it is `margin` cheaper."""
+    if scene is not None and band is not None and scene[0] != scene[1] and np.isfinite(cost) and np.isfinite(first):
+        if abs(cost - first) <= band * min(cost, first):
+            return scene[1]
+    return cost < (1.0 - margin) * first
