@@ -400,30 +400,28 @@ def test_glob_rows_with_a_move_prior_give_the_energy_gradient(body):
 
 
 def test_the_set_decides_between_standing_and_seated_fits_whose_costs_are_within_the_band(body, seated):
-    """MultiShotConfig.seated_scene_band: where the set agrees with one of a pair's two fits only (here the seated
-    fit's hips rest on a seat, the standing fit's feet sink below the floor) and their costs lie within the band, the
-    set's fit is kept though the cost alone (a margin the seated fit cannot win by) keeps the standing one; a seat
-    elsewhere in the room, or no band, leaves the cost to decide."""
+    """MultiShotConfig.seated_scene_band: where a pair's two fits cost within the band and one rests on the set by
+    seated_scene_min_gap_m more (here the seated fit's hips on a seat, or its feet on the floor, while the standing
+    fit's feet sink 10 cm into it), that one is kept though the cost alone (a margin the seated fit cannot win by)
+    keeps the standing one; without the set, without a band, or with costs outside it, the cost decides."""
     from services.humans.fit import support as supports
     from services.humans.fit.init import seat_clearance, sole_clearance
 
     joints, cam_a, a, cam_b, b = seated
     up = np.array([0.0, 0.0, 1.0])
     floor = supports.SupportSurfaces(up, float(joints[:, 2].min() - sole_clearance(body)))  # the sitter's feet on it
-    hips = joints[list(skeleton.HIPS)].mean(0)
-    sofa = supports.with_seats(floor, hips[None], seat_clearance(body), 0.3)
-    elsewhere = supports.with_seats(floor, (hips + [2.0, 0.0, 0.0])[None], seat_clearance(body), 0.3)
-    by_cost = {"seated_margin": 0.99, "seated_scene_tolerance_m": 0.05}
-    for room, band, want in ((None, 100.0, False), (sofa, None, False), (elsewhere, 100.0, False), (sofa, 100.0, True),
+    sofa = supports.with_seats(floor, joints[list(skeleton.HIPS)].mean(0)[None], seat_clearance(body), 0.3)
+    for room, band, want in ((None, 100.0, False), (sofa, None, False), (sofa, 100.0, True), (floor, 100.0, True),
                              (sofa, 0.5, False)):
-        cfg = multishot.MultiShotConfig(**by_cost, seated_scene_band=band)
+        cfg = multishot.MultiShotConfig(seated_margin=0.99, seated_scene_band=band)
         pair = multishot.fit_shot_change(body, cam_a, [a], cam_b, [b], cfg, support=room).pair(0, 0)
-        assert pair.seated is want, (room is sofa, band)
+        assert pair.seated is want, (room is sofa, room is floor, band)
 
 
-def test_the_set_agrees_with_a_seated_fit_on_a_seat_and_a_standing_fit_on_the_floor(body):
-    """multishot.scene_agrees: a standing body whose soles touch the floor agrees as a standing fit, not as a seated
-    one (no seat under its hips); a sitter on a seat agrees as a seated fit; a body floating 30 cm up neither."""
+def test_a_fit_rests_on_the_set_by_its_feet_on_the_floor_or_a_sitters_hips_on_a_seat(body):
+    """multishot.scene_residual: a standing body with its soles on the floor rests there (0); a sitter on a seat with
+    its feet off the floor rests as a seated fit (its hips), not as a standing one (its feet's height); a standing
+    body floating 30 cm up is 30 cm off."""
     from services.humans.fit import support as supports
     from services.humans.fit.init import seat_clearance, sole_clearance
 
@@ -433,16 +431,17 @@ def test_the_set_agrees_with_a_seated_fit_on_a_seat_and_a_standing_fit_on_the_fl
     standing = body(stand).joints[0].double().numpy()
     sit = body.zero_params(1)
     sit.pose = torch.as_tensor(multishot.seated_start_pose(body, 1.5, 1.5)[None], dtype=body.dtype)
-    sit.transl = torch.tensor([[1.5, 0.0, 0.6]])
+    sit.transl = torch.tensor([[1.5, 0.0, 0.9]])
     sitting = body(sit).joints[0].double().numpy()
     up = np.array([0.0, 0.0, 1.0])
     room = supports.with_seats(supports.SupportSurfaces(up, 0.0), sitting[list(skeleton.HIPS)].mean(0)[None],
                                seat_clearance(body), 0.3)
-    floating = standing + [0.0, 0.0, 0.3]
-    joints = np.stack([standing, standing, sitting, floating, floating])[:, None].repeat(2, 1)  # [C, 2 bodies, 23, 3]
-    as_seated = np.array([False, True, True, False, True])
-    got = multishot.scene_agrees(room, joints, as_seated, sole_clearance(body), seat_clearance(body), 0.1)
-    assert got.tolist() == [True, False, True, False, False]
+    joints = np.stack([standing, sitting, sitting, standing + [0.0, 0.0, 0.3]])[:, None].repeat(2, 1)  # [C,2,23,3]
+    got = multishot.scene_residual(room, joints, np.array([False, True, False, False]), sole_clearance(body),
+                                   seat_clearance(body))
+    feet = sitting[:, 2].min() - sole_clearance(body)
+    assert feet > 0.2
+    assert got == pytest.approx([0.0, 0.0, feet, 0.3], abs=0.01)
 
 
 def test_a_sitters_starting_height_comes_from_the_seated_body_not_the_rest_one(body):

@@ -225,14 +225,20 @@ class MultiShotConfig(StrictModel):
     # both alike, the cost differs by noise. The seated fit must be this much cheaper (relative) to be kept.
     seated_margin: float = Field(0.1, ge=0.0, lt=1.0)
     # The seated fit's root and starting height from the triangulated joints aligned with the seated body (its start
-    # pose), not the rest one's: a sitter's joints lie closer together, so the rest body's scale starts it short.
+    # pose), not the rest one's: a sitter's joints lie closer together, so the rest body's scale starts it short (a
+    # 1.9 m sitter's true joints: 1.46 m against the rest body, 1.88 m against the seated one). Off by default: the fits
+    # end near the same heights, and it is a trade: multi-shot reruns (bench/sitcom/multishot.py), default / seed-11
+    # demo: MPJPE 147.5 -> 163.3 / 288.5 -> 260.0 mm, heights from a shot change 17.9 -> 21.9 / 24.6 -> 26.5 cm.
     seated_own_start: bool = False
-    # Calibrated, with the set's support surfaces (the stage's: density grid or SfM floor): where the set agrees with
-    # one of a pair's two fits only (the seated fit's hips on a seat at seat height, the standing fit's lowest joint on
-    # the floor, each within seated_scene_tolerance_m: multishot.scene_agrees) and their costs are within this fraction
-    # of the cheaper, that fit is kept (the cost alone is noise there: hidden legs). None: the cost alone.
-    seated_scene_band: float | None = Field(None, ge=0.0)
-    seated_scene_tolerance_m: float = Field(0.1, gt=0.0)
+    # Calibrated, with the set's support surfaces (the stage's: density grid or SfM floor): where a pair's standing and
+    # seated fits cost within this fraction of the cheaper (hidden legs: the cost is noise there), the one resting on
+    # the set (its lowest joint on the floor, or a seated fit's hips on a seat: multishot.scene_residual) by
+    # seated_scene_min_gap_m more than the other is kept. None: the cost alone. At 0.15, humans + analytics reruns of
+    # the default / seed-11 demos: every figure unchanged (no near tie flipped at the defaults; seed 11 has no
+    # support surfaces); with seated_own_start on, where the default demo's standing actor 2 flips to a seated fit
+    # (160 -> 272 mm), it keeps it standing: multi-shot reruns (bench/sitcom/multishot.py) MPJPE 163.3 -> 150.9 mm.
+    seated_scene_band: float | None = Field(0.15, ge=0.0)
+    seated_scene_min_gap_m: float = Field(0.05, ge=0.0)
     # The seated fit's 2D hips moved away from the shoulders by this fraction of the 2D torso (multishot.seated_hips),
     # per keypoint layout (PersonKeypoints.source; others: none): a detector puts a flexed hip at the thigh's crease,
     # above the joint's centre. BlazePose against the generated episodes' true 2D (bench/sitcom/keypoint_bias.py):

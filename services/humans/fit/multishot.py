@@ -113,7 +113,7 @@ def fit_shot_change(
     of the set (calibrated mode, `use_structure`, `structure_weight`); `velocities_a` [M,2], `velocities_b` [N,2]: each
     detection's pelvis velocity in its image within its shot (px/s, nan: unknown) and `dt_s` the frames' time apart,
     read with `glob_displacement`; `support`: the set's floor and seats, which decide between a pair's standing and seated
-    fits where their costs are within `seated_scene_band` (calibrated mode, `scene_agrees`)."""
+    fits where their costs are within `seated_scene_band` (calibrated mode, `scene_residual`)."""
     cfg = config or MultiShotConfig()
     t0 = time.perf_counter()
     M, N = len(people_a), len(people_b)
@@ -304,7 +304,7 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     `structure` (and `structure_weight`) E_structure in a last stage; with `shape_min_joint_confidence` the shape
     from the confident joints, then the pose from all of them (`_shape_frozen`); with `moves` (each detection's
     image move [2] over the frames' time apart, px, nan: unknown) a shared displacement per pair (module docstring);
-    with `support` the set judges each fit's start (`scene_agrees`) for the choice between them (`_collect`)."""
+    with `support` the set judges each fit's start (`scene_residual`) for the choice between them (`_collect`)."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     cf_all = cf
@@ -370,23 +370,24 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     seated = np.repeat(np.arange(H) == 1, C)
     scene = None
     if support is not None and H > 1 and cfg.seated_scene_band is not None:
-        scene = scene_agrees(support, res.joints.double().numpy(), seated, sole_clearance(model), seat_clearance(model),
-                             cfg.seated_scene_tolerance_m)
+        scene = scene_residual(support, res.joints.double().numpy(), seated, sole_clearance(model), seat_clearance(model))
     return _collect(res, np.tile(ii, H), np.tile(jj, H), M, N, agreement, np.tile(common, H), cfg, "world",
                     seated=seated, scene=scene)
 
 
-def scene_agrees(support: SupportSurfaces, joints: np.ndarray, seated: np.ndarray, sole: float, seat: float,
-                 tolerance_m: float) -> np.ndarray:
-    """[C] whether the set agrees with each fit's start (`seated` [C]): a seated fit's hips rest on a seat (a raised
-    top at seat height under them, `seat` above it: `SupportSurfaces.seated_on`), a standing fit's lowest joint
-    reaches the floor (`sole` above it: `SupportSurfaces.on_floor`); every body of the fit (joints [C,nb,23,3],
-    world), within `tolerance_m`."""
+def scene_residual(support: SupportSurfaces, joints: np.ndarray, seated: np.ndarray, sole: float,
+                   seat: float) -> np.ndarray:
+    """[C] how far each fit (joints [C,nb,23,3], world) is from resting on the set as its start (`seated` [C]) has
+    it, m, the worse of its bodies: a standing fit's lowest joint from `sole` above the floor; a seated fit's the same
+    (a sitter's feet rest on the floor too) or, where a seat lies under its hips (a raised top at seat height:
+    `SupportSurfaces.seated_on`), its hips from `seat` above that seat, the nearer. The set's grid may miss a seat
+    its sitter hid: the generated episodes' quick NeRF has no sofa at all, only the floor."""
     hips = joints[..., list(skeleton.HIPS), :].mean(-2)  # [C,nb,3]
-    low = np.take_along_axis(joints, (joints @ support.up).argmin(-1)[..., None, None], -2)[..., 0, :]
-    on_seat = support.seated_on(hips, seat, tolerance_m=tolerance_m).all(-1)
-    on_floor = support.on_floor(low, sole, tolerance_m).all(-1)
-    return np.where(seated, on_seat, on_floor)
+    low = (joints @ support.up).min(-1)  # [C,nb]
+    on_floor = np.abs(low - support.floor - sole)
+    under = support.below(hips)
+    on_seat = np.where(support.seated_on(hips, seat, tolerance_m=np.inf), np.abs(hips @ support.up - under - seat), np.inf)
+    return np.where(seated[:, None], np.minimum(on_floor, on_seat), on_floor).max(-1)
 
 
 def _shape_frozen(model: BodyModel, prob: Problem, res: FitResult, conf: np.ndarray, fit_cfg: FitConfig,
@@ -473,10 +474,10 @@ def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConf
              seated: np.ndarray | None = None, scene: np.ndarray | None = None) -> MultiShotResult:
     """The pairs' fits as a cost matrix; a pair fitted more than once (from the rest pose first, then from the
     seated one: `seated`) keeps its cheapest fit, the seated one only where it is `cfg.seated_margin` cheaper; where
-    the set agrees with one start and not the other (`scene` [C], `scene_agrees`) and their costs are within
-    `cfg.seated_scene_band` of the cheaper, the set's choice."""
+    their costs are within `cfg.seated_scene_band` of the cheaper, the one resting on the set (`scene` [C], m:
+    `scene_residual`) by `cfg.seated_scene_min_gap_m` more than the other."""
     costs = np.full((M, N), np.inf)
-    agrees = np.zeros((M, N), bool)
+    resting = np.full((M, N), np.inf)
     pairs: list[list[PairFit | None]] = [[None] * N for _ in range(M)]
     joints = res.joints.double().numpy()
     nb = joints.shape[1]
@@ -488,11 +489,12 @@ def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConf
         if common[c] < cfg.min_common_joints or not np.isfinite(cost):
             cost = np.inf
         margin = cfg.seated_margin if seated is not None and seated[c] else 0.0
-        if pairs[i][j] is not None and not _keeps_second(cost, costs[i, j], margin, cfg.seated_scene_band,
-                                                         None if scene is None else (bool(agrees[i, j]), bool(scene[c]))):
+        if pairs[i][j] is not None and not _keeps_second(
+                cost, costs[i, j], margin, cfg.seated_scene_band, cfg.seated_scene_min_gap_m,
+                None if scene is None else (float(resting[i, j]), float(scene[c]))):
             continue
         costs[i, j] = cost
-        agrees[i, j] = scene is not None and scene[c]
+        resting[i, j] = np.inf if scene is None else scene[c]
         pairs[i][j] = PairFit(
             int(i), int(j), float(cost), (ra, rb), (float(res.reproj_px[c, 0]), float(res.reproj_px[c, 1])),
             float(agreement[c]), height, res.params.index([nb * c]), res.params.index([nb * c + second]),
@@ -501,12 +503,12 @@ def _collect(res: FitResult, ii, jj, M, N, agreement, common, cfg: MultiShotConf
     return MultiShotResult(cfg.mode, costs, pairs, 0.0)
 
 
-def _keeps_second(cost: float, first: float, margin: float, band: float | None,
-                  scene: tuple[bool, bool] | None) -> bool:
-    """Whether a pair's second fit (cost `cost`) replaces its first (`first`): where the set agrees with one of them
-    only (`scene`: the first's, the second's) and the costs are within `band` of the cheaper, the one it agrees with;
-    else the second where it is `margin` cheaper."""
-    if scene is not None and band is not None and scene[0] != scene[1] and np.isfinite(cost) and np.isfinite(first):
-        if abs(cost - first) <= band * min(cost, first):
-            return scene[1]
+def _keeps_second(cost: float, first: float, margin: float, band: float | None, min_gap_m: float,
+                  scene: tuple[float, float] | None) -> bool:
+    """Whether a pair's second fit (cost `cost`) replaces its first (`first`): where the costs are within `band` of
+    the cheaper and one fit rests on the set by `min_gap_m` more than the other (`scene`: the first's and the second's
+    `scene_residual`, m), that one; else the second where it is `margin` cheaper."""
+    if scene is not None and band is not None and np.isfinite([cost, first, *scene]).all():
+        if abs(cost - first) <= band * min(cost, first) and abs(scene[0] - scene[1]) >= min_gap_m:
+            return scene[1] < scene[0]
     return cost < (1.0 - margin) * first
