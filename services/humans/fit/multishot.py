@@ -380,13 +380,12 @@ def scene_residual(support: SupportSurfaces, joints: np.ndarray, seated: np.ndar
     """[C] how far each fit (joints [C,nb,23,3], world) is from resting on the set as its start (`seated` [C]) has
     it, m, the worse of its bodies: a standing fit's lowest joint from `sole` above the floor; a seated fit's the same
     (a sitter's feet rest on the floor too) or, where a seat lies under its hips (a raised top at seat height:
-    `SupportSurfaces.seated_on`), its hips from `seat` above that seat, the nearer. The set's grid may miss a seat
+    `SupportSurfaces.seat_under`), its hips from `seat` above that seat, the nearer. The set's grid may miss a seat
     its sitter hid: the generated episodes' quick NeRF has no sofa at all, only the floor."""
     hips = joints[..., list(skeleton.HIPS), :].mean(-2)  # [C,nb,3]
     low = (joints @ support.up).min(-1)  # [C,nb]
     on_floor = np.abs(low - support.floor - sole)
-    under = support.below(hips)
-    on_seat = np.where(support.seated_on(hips, seat, tolerance_m=np.inf), np.abs(hips @ support.up - under - seat), np.inf)
+    on_seat = np.where(support.seat_under(hips), np.abs(support.gap(hips) - seat), np.inf)
     return np.where(seated[:, None], np.minimum(on_floor, on_seat), on_floor).max(-1)
 
 

@@ -116,21 +116,11 @@ class SupportSurfaces:
         hit = np.flatnonzero(seat & (pts @ self.up - under <= clearance))
         return None if not len(hit) else pts[hit[0]]
 
-    def seated_on(self, hips: np.ndarray, clearance: float, heights: tuple[float, float] = (0.25, 0.8),
-                  tolerance_m: float = 0.1) -> np.ndarray:
-        """Whether each hip point [...,3] (a body's hip-joint midpoint) rests on a seat -> [...] bool: the support
-        under it is a raised top `heights` above the floor, and the point lies `clearance` above that top within
-        `tolerance_m`."""
-        pts = np.asarray(hips, dtype=np.float64)
-        under = self.below(pts)
-        raise_m = under - self.floor
-        gap = pts @ self.up - under
-        return (raise_m >= heights[0]) & (raise_m <= heights[1]) & (np.abs(gap - clearance) <= tolerance_m)
-
-    def on_floor(self, lowest: np.ndarray, clearance: float, tolerance_m: float = 0.1) -> np.ndarray:
-        """Whether each point [...,3] (a body's lowest joint) lies `clearance` above the floor within `tolerance_m`
-        -> [...] bool: feet that reach the floor, neither floating above it nor sunk into it."""
-        return np.abs(np.asarray(lowest, dtype=np.float64) @ self.up - self.floor - clearance) <= tolerance_m
+    def seat_under(self, points: np.ndarray, heights: tuple[float, float] = (0.25, 0.8)) -> np.ndarray:
+        """Whether the support under each world point [...,3] (`below`) is a seat -> [...] bool: a raised top
+        `heights` above the floor (as `seat_point` has it)."""
+        raise_m = self.below(points) - self.floor
+        return (raise_m >= heights[0]) & (raise_m <= heights[1])
 
     def hidden(self, centre: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Whether the set's matter hides each world point [N,3] from a camera at `centre` [3] -> [N] bool: the
