@@ -328,12 +328,10 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
         pts = triangulate_dlt(np.broadcast_to(P, (skeleton.NUM_JOINTS, 2, 3, 4)), kp[c].transpose(1, 0, 2), cf[c].T)
         in_front = (cam_a.to_camera(np.nan_to_num(pts))[:, 2] > 0) & (cam_b.to_camera(np.nan_to_num(pts))[:, 2] > 0)
         for h, start in enumerate(aligned):
-            init = None
-            if h == 0 or start is not None:
-                init = init_from_points(model, np.where(in_front[:, None], pts, np.nan), w, pose=start)
-            elif h > 0:  # the rest body's alignment
+            if h > 0 and start is None:  # the rest body's alignment
                 orient[h, c], transl[h, c], heights[h, c] = orient[0, c], transl[0, c], heights[0, c]
                 continue
+            init = init_from_points(model, np.where(in_front[:, None], pts, np.nan), w, pose=start)
             if init is None:
                 o, t = monocular_hypotheses(model, cam_a, kp[c, 0], cf[c, 0], n_yaw=cfg.n_yaw)
                 k = _quick_pick(model, [cam_a, cam_b], kp[c], cf[c], sc[c], o, t)
