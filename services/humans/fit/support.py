@@ -116,6 +116,12 @@ class SupportSurfaces:
         hit = np.flatnonzero(seat & (pts @ self.up - under <= clearance))
         return None if not len(hit) else pts[hit[0]]
 
+    def seat_under(self, points: np.ndarray, heights: tuple[float, float] = (0.25, 0.8)) -> np.ndarray:
+        """Whether the support under each world point [...,3] (`below`) is a seat -> [...] bool: a raised top
+        `heights` above the floor (as `seat_point` has it)."""
+        raise_m = self.below(points) - self.floor
+        return (raise_m >= heights[0]) & (raise_m <= heights[1])
+
     def hidden(self, centre: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Whether the set's matter hides each world point [N,3] from a camera at `centre` [3] -> [N] bool: the
         opacity accumulated along the sight line, stopped `hide_margin_m` short of the point (a NeRF's floor is
