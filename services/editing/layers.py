@@ -21,6 +21,7 @@ SetRenderer = Callable[[np.ndarray, np.ndarray, int, int], CameraRender]
 Window = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1 and y1 exclusive)
 
 PERSON_GREY = (170, 170, 170)
+RENDER_BAND_PX = 16  # render_where's bands: this many rows, each cut into runs of the needed columns
 
 
 def mask_window(mask: np.ndarray, grow: int = 0) -> Window | None:
@@ -54,6 +55,28 @@ def render_window(render: SetRenderer, camera: PinholeCamera, window: Window, do
     small = render(np.diag([sw / w, sh / h, 1.0]) @ K, camera.camtoworld, sw, sh)
     return CameraRender(rgb=cv2.resize(small.rgb, (w, h), interpolation=cv2.INTER_LINEAR),
                         depth=cv2.resize(small.depth, (w, h), interpolation=cv2.INTER_NEAREST))
+
+
+def render_where(render: SetRenderer, camera: PinholeCamera, window: Window, wanted: np.ndarray,
+                 downscale: float = 1.0, band_px: int = RENDER_BAND_PX) -> tuple[CameraRender, np.ndarray]:
+    """The set inside `window` rendered only around its `wanted` pixels ([h, w] bool, window coordinates): in bands
+    of `band_px` rows, each cut into the runs of columns with wanted pixels (gaps under `band_px` bridged), each run
+    rendered as `render_window` does; a person's outline leaves much of its bounding window out. Also [h, w] bool:
+    the pixels rendered (rgb and depth 0 elsewhere)."""
+    x0, y0, x1, y1 = window
+    h, w = y1 - y0, x1 - x0
+    rgb, depth = np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32)
+    done = np.zeros((h, w), bool)
+    for r0 in range(0, h, band_px):
+        r1 = min(r0 + band_px, h)
+        cols = np.flatnonzero(wanted[r0:r1].any(0))
+        if not len(cols):
+            continue
+        cuts = np.flatnonzero(np.diff(cols) > band_px)
+        for c0, c1 in zip(cols[np.r_[0, cuts + 1]], cols[np.r_[cuts, len(cols) - 1]] + 1):
+            part = render_window(render, camera, (x0 + c0, y0 + r0, x0 + c1, y0 + r1), downscale)
+            rgb[r0:r1, c0:c1], depth[r0:r1, c0:c1], done[r0:r1, c0:c1] = part.rgb, part.depth, True
+    return CameraRender(rgb=rgb, depth=depth), done
 
 
 def surface_depth(depth: np.ndarray) -> np.ndarray:

@@ -22,11 +22,12 @@ from services.editing.layers import (
     Window,
     mask_window,
     people_depths,
-    render_window,
+    render_where,
     shrink_mask,
 )
 from services.editing.meshes import Mesh
 from services.editing.set_depth import complete_depth, window_rays
+from services.nerf.export import CameraRender
 from services.humans.skeleton import BONES, TORSO
 from services.persons.masker import dilate_mask
 from shared.contracts.boxes import Box
@@ -43,6 +44,8 @@ RING_PX = 12  # the window is grown by this much around the fill: the frame's ow
 MIN_RING_PX = 30  # fewer matched ring pixels than this: no colour gain can be fitted
 PARALLAX_PX = 1.0  # two viewpoints whose parallax stays under this see the same surfaces: no depth check needed
 SOURCE_DEPTH_DOWNSCALE = 4.0  # a source's set depth (for the agreement check) is rendered at 1/4 resolution
+CORNER_DOWNSCALE = 2.0  # the window away from the fill is rendered this much coarser than the fill
+SOURCE_BAND_PX = 64  # the source depth's bands (16 rendered rows): narrower ones cost more in calls than they save
 NEAR = 0.05
 
 
@@ -227,8 +230,12 @@ def _depth_agrees(render: SetRenderer, source: PinholeCamera, uv: np.ndarray, z:
     NeRF has none either (nothing the NeRF holds stands in front of it there)."""
     lo, hi = np.floor(uv.min(0)).astype(int), np.ceil(uv.max(0)).astype(int) + 1
     window = (max(lo[0], 0), max(lo[1], 0), min(hi[0], source.width), min(hi[1], source.height))
-    seen = render_window(render, source, window, SOURCE_DEPTH_DOWNSCALE).depth
-    d = _sample(seen, uv - np.array(window[:2]), cv2.INTER_NEAREST)[:, 0]
+    local = uv - np.array(window[:2])
+    wanted = np.zeros((window[3] - window[1], window[2] - window[0]), bool)
+    cols = np.clip(np.floor(local[:, 0]).astype(int), 0, wanted.shape[1] - 1)
+    wanted[np.clip(np.floor(local[:, 1]).astype(int), 0, wanted.shape[0] - 1), cols] = True
+    seen = render_where(render, source, window, wanted, SOURCE_DEPTH_DOWNSCALE, SOURCE_BAND_PX)[0].depth
+    d = _sample(seen, local, cv2.INTER_NEAREST)[:, 0]
     return ((d > 0) & (np.abs(d - z) <= tolerance * z)) | ((d <= 0) & completed)
 
 
@@ -325,14 +332,21 @@ def remove_person(frame_rgb: np.ndarray, camera: PinholeCamera, meshes: list[Mes
     used = 0
     if window is not None:
         x0, y0, x1, y1 = window
-        view = render_window(render, camera, window, render_downscale)
+        # the set within RING_PX of the fill at 1/render_downscale, the rest of the window (its colour and surface
+        # only set the colour gain and the depth planes) at half that
+        around = (dilate_mask(weight > 0, RING_PX) > 0)[y0:y1, x0:x1]
+        view, rendered = render_where(render, camera, window, around, render_downscale)
+        if not rendered.all():
+            rest = render_where(render, camera, window, ~rendered, CORNER_DOWNSCALE * render_downscale)[0]
+            view = CameraRender(rgb=np.where(rendered[..., None], view.rgb, rest.rgb),
+                                depth=np.where(rendered, view.depth, rest.depth))
         w = weight[y0:y1, x0:x1]
         ring = (w == 0) & ~mask.people[y0:y1, x0:x1]
+        need = w > 0
         frame = frame_rgb[y0:y1, x0:x1]
         colour = view.rgb.astype(float)
         if fill.colour_match and ring.sum() >= MIN_RING_PX:
             colour *= channel_gain(colour[ring], frame[ring])
-        need = w > 0
         depth, completed = view.depth, None
         if fill.depth_planes > 0:
             depth = complete_depth(camera, window, view.depth, need & (view.depth <= 0), ring, set_points,
