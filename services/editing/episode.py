@@ -148,10 +148,12 @@ def source_views(scene: FrameScene, point: np.ndarray, fill: RemovalFill) -> lis
         key, mask = keys.FRAMES_PREFIX + f.image_name, scene.mask_names[f.image_name]
         shape = (f.height, f.width)
         boxes = source_boxes(scene.humans, f.image_name) if fill.source_boxes else []
+        absent = absent_track_boxes(scene.cameras, scene.humans, f.image_name) if fill.source_absent_tracks else []
         grown = mask_dilation(scene.mask_dilations, f.image_name, f.width, f.height) if fill.source_mask == "segmented" else 0
         views.append(SourceView(camera=cameras[i], same_shot=f.shot == scene.frame.shot,
-                                person=lambda mask=mask, shape=shape, boxes=boxes, grown=grown: _source_people(
-                                    scene.store, mask, shape, boxes, fill.source_boxes_missed, grown),
+                                person=lambda mask=mask, shape=shape, boxes=boxes, grown=grown, absent=absent:
+                                _source_people(scene.store, mask, shape, boxes, fill.source_boxes_missed, grown,
+                                               absent),
                                 image=lambda key=key: _source_image(scene.store, key)))
     return views
 
@@ -167,6 +169,38 @@ def missed_frames(cameras: CamerasFile, humans: HumansFile | None) -> set[str]:
             and f.shot is not None and f.shot in peopled}
 
 
+def absent_track_boxes(cameras: CamerasFile, humans: HumansFile | None, image_name: str
+                       ) -> list[tuple[float, float, float, float]]:
+    """The boxes of the tracks fitted in frames of the frame's shot both before and after it but not in the frame
+    itself (at the shot's first or last frame: in the frame next to it), from the nearest such frame on each side:
+    people do not leave a shot for a frame, the detector missed them there, so the frame's person mask (made from
+    its detections) does not hold them."""
+    by_name = cameras.by_name()
+    shot = by_name[image_name].shot if image_name in by_name else None
+    if humans is None or shot is None:
+        return []
+    frames = [f for f in humans.frames if f.image_name in by_name and by_name[f.image_name].shot == shot]
+    at = next((k for k, f in enumerate(frames) if f.image_name == image_name), None)
+    if at is None:
+        return []
+    here = {p.track_id for p in frames[at].people}
+    nearest: list[dict[int, tuple[float, float, float, float]]] = []
+    for side in (frames[at - 1::-1] if at else [], frames[at + 1:]):
+        found: dict[int, tuple[float, float, float, float]] = {}
+        for f in side:
+            for p in f.people:
+                if p.track_id not in here:
+                    found.setdefault(p.track_id, (p.box.x0, p.box.y0, p.box.x1, p.box.y1))
+        nearest.append(found)
+    before, after = nearest
+    # a track fitted on one side only may have ended or begun there (or be one person split in two tracks); at the
+    # shot's first or last frame, one seen in the frame next to it counts
+    nextdoor = {p.track_id for k in (at - 1, at + 1) if 0 <= k < len(frames) for p in frames[k].people}
+    tracks = set(before) & set(after) if 0 < at < len(frames) - 1 else set(before) | set(after)
+    return [box for t in sorted(tracks) if (t in before and t in after) or t in nextdoor
+            for box in (before.get(t), after.get(t)) if box is not None]
+
+
 def source_boxes(humans: HumansFile | None, image_name: str) -> list[tuple[float, float, float, float]]:
     """The detection boxes of a frame's fitted people (humans.json; none where it has no such frame)."""
     found = None if humans is None else humans.frame(image_name)
@@ -174,18 +208,19 @@ def source_boxes(humans: HumansFile | None, image_name: str) -> list[tuple[float
 
 
 def _source_people(store: ObjectStore, mask_name: str, shape: tuple[int, int],
-                   boxes: list[tuple[float, float, float, float]], missed_below: float, grown_px: int = 0
-                   ) -> np.ndarray | None:
-    """A source frame's people: its person mask (shrunk by `grown_px`, the dilation the ingest grew it by), and the
+                   boxes: list[tuple[float, float, float, float]], missed_below: float, grown_px: int = 0,
+                   absent: list[tuple[float, float, float, float]] = ()) -> np.ndarray | None:
+    """A source frame's people: its person mask (shrunk by `grown_px`, the dilation the ingest grew it by), the
     boxes of its fitted people the mask missed (less than `missed_below` of the box masked: the segmentation found
-    nobody the fitting found); None where the mask does not read."""
+    nobody the fitting found) and the `absent` boxes (people its detector missed); None where the mask does not
+    read."""
     mask = _read_mask(store, mask_name, shape)
     if mask is None:
         return None
     mask = shrink_mask(mask, grown_px)
     inside = [boxes_mask(shape, [b], margin=0.0) for b in boxes]
     missed = [b for b, box in zip(boxes, inside) if box[mask].sum() < missed_below * max(box.sum(), 1)]
-    return mask | boxes_mask(shape, missed)
+    return mask | boxes_mask(shape, missed + list(absent))
 
 
 def set_points(store: ObjectStore) -> np.ndarray | None:

@@ -124,6 +124,14 @@ class RemovalFill(StrictModel):
                                                           "people) in a shot whose other frames have people is not "
                                                           "used: its detector missed them, so its empty mask says "
                                                           "nothing")
+    # opt-in: the cause of seed 11's poor fill from frames (its sources' people the detector missed: with the
+    # sources' true person masks that fill is 19.4 -> 29.5 dB on shot000_00 track 0); bench stride 10, 4 frames:
+    # seed 11 from-frames PSNR median 19.42 -> 26.40 dB but from frames 83 -> 68 %, the NeRF fills the rest, removal
+    # median 19.17 -> 18.79 dB; default demo unchanged (20.57 dB)
+    source_absent_tracks: bool = Field(False, description="a source frame's pixels inside the boxes of the tracks "
+                                                          "fitted in other frames of its shot but not in it (from "
+                                                          "the nearest such frames before and after it) are not used "
+                                                          "either: its detector missed those people")
     depth_planes: int = Field(4, ge=0, le=8, description="where the NeRF has no surface in the hole (outside its "
                                                          "scene box), the set's depth from up to this many planes "
                                                          "fitted to the SfM points and the NeRF's surface around the "
