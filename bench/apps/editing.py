@@ -431,7 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     for kind, ts in out["seconds"].items():
         if ts:
             print(f"{kind} at {out['speed_size'][0]}x{out['speed_size'][1]}: median {np.median(ts):.2f} s, "
-                  f"max {np.max(ts):.2f} s over {len(ts)}; CPU median {np.median(out['cpu_seconds'][kind]):.2f} s "
+                  f"max {np.max(ts):.2f} s over {len(ts)}; CPU median {np.median(out['cpu_seconds'][kind]):.2f} s, "
+                  f"max {np.max(out['cpu_seconds'][kind]):.2f} s "
                   f"(load average at the end {out['loadavg_end'][0]:.1f})")
     write_result(out, args.out, "editing")
     return 0
