@@ -127,7 +127,9 @@ class RemovalFill(StrictModel):
     # opt-in: the cause of seed 11's poor fill from frames (its sources' people the detector missed: with the
     # sources' true person masks that fill is 19.4 -> 29.5 dB on shot000_00 track 0); bench stride 10, 4 frames:
     # seed 11 from-frames PSNR median 19.42 -> 26.40 dB but from frames 83 -> 68 %, the NeRF fills the rest, removal
-    # median 19.17 -> 18.79 dB; default demo unchanged (20.57 dB)
+    # median 19.17 -> 18.79 dB; default demo unchanged (20.57 dB). With source_mask "segmented" as well: default
+    # 20.57 -> 20.81 dB (from frames 72 -> 88 %), seed 11 19.17 -> 19.30 dB (83 -> 82 %), but seed 11's slowest
+    # 640x360 edit 4.3 -> 5.2 s CPU (more source pixels to check): not the default yet
     source_absent_tracks: bool = Field(False, description="a source frame's pixels inside the boxes of the tracks "
                                                           "fitted in other frames of its shot but not in it (from "
                                                           "the nearest such frames before and after it) are not used "
