@@ -76,14 +76,16 @@ def _extraction_options(pycolmap, cfg: SfmConfig):
 
 
 def _ordered_threads(cfg: SfmConfig) -> int:
-    """Threads for COLMAP's steps: each of them (SIFT extraction included) gives results that depend on thread
-    scheduling when it runs on several."""
+    """Threads for COLMAP's extraction and mapping: SIFT extraction numbers the images as its threads finish them,
+    and Ceres's sums follow thread scheduling, when they run on several."""
     return 1 if cfg.deterministic else cfg.num_threads
 
 
 def _matching_options(pycolmap, cfg: SfmConfig):
     opts = pycolmap.FeatureMatchingOptions()
-    opts.num_threads = _ordered_threads(cfg)
+    # Every pair is matched and verified on its own, its RANSAC seeded (_verification_options), and stored by pair
+    # id: the same matches on any number of threads (demo episode: 408 pairs, 1 and 2 threads, the same tables).
+    opts.num_threads = cfg.num_threads
     opts.max_num_matches = cfg.matching.max_num_matches
     opts.sift.max_ratio = cfg.matching.max_ratio
     return opts

@@ -37,9 +37,10 @@ class SfmConfig(StrictModel):
     matching: MatchingConfig = MatchingConfig()
     min_model_size: int = Field(3, ge=2)
     num_threads: int = -1  # -1: all cores
-    # Every COLMAP step on one thread, and every RANSAC seeded with `random_seed`, so the same frames and options
-    # give the same cameras: on several threads SIFT extraction, RANSAC draws and Ceres's sums depend on thread
-    # scheduling (the same 66 film frames registered 13 and then 9). False: `num_threads`, faster, not repeatable.
+    # SIFT extraction and mapping on one thread, and every RANSAC seeded with `random_seed`, so the same frames and
+    # options give the same cameras: on several threads the images' numbering and Ceres's sums depend on thread
+    # scheduling (the same 66 film frames registered 13 and then 9). Matching runs on `num_threads` either way (each
+    # pair on its own, seeded). False: `num_threads` everywhere, faster, not repeatable.
     deterministic: bool = True
     # A frame whose mean reprojection error exceeds this is reported, not dropped.
     max_mean_reprojection_px: float = 4.0

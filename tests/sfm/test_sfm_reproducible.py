@@ -41,3 +41,29 @@ def test_the_same_frames_twice_give_the_same_cameras(fox_frames: Path, tmp_path:
         g = again[f.image_name]
         np.testing.assert_allclose(f.K(), g.K(), rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(f.c2w(), g.c2w(), rtol=1e-9, atol=1e-9)
+
+
+def _matched_tables(frames: Path, work: Path, threads: int) -> list[tuple]:
+    """SIFT on the frames (one thread), then exhaustive matching on `threads`: every match and two-view row."""
+    import sqlite3
+
+    from services.sfm.colmap import ColmapJob, _extract, _match_keyframes, _pycolmap
+    from services.sfm.config import SfmConfig
+
+    pycolmap = _pycolmap()
+    names = sorted(p.relative_to(frames).as_posix() for p in frames.glob("images/*.jpg"))[:6]
+    job = ColmapJob(image_dir=frames, keyframes=names, work_dir=work,
+                    config=SfmConfig(max_image_size=480, max_num_features=1024, num_threads=threads))
+    work.mkdir(parents=True)
+    db = work / "database.db"
+    _extract(pycolmap, db, job, names)
+    _match_keyframes(pycolmap, db, job, "exhaustive")
+    with sqlite3.connect(db) as con:
+        return [row for table in ("matches", "two_view_geometries")
+                for row in con.execute(f"SELECT * FROM {table} ORDER BY pair_id")]
+
+
+def test_matching_on_two_threads_gives_the_one_thread_matches(fox_frames: Path, tmp_path: Path):
+    one = _matched_tables(fox_frames, tmp_path / "one", 1)
+    assert len(one) == 2 * 15 and any(row[1] > 0 for row in one)  # 6 frames: 15 pairs, some of them matched
+    assert _matched_tables(fox_frames, tmp_path / "two", 2) == one
