@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from pydantic import BaseModel
 
 from services.sfm.config import SfmConfig
 from services.sfm.retrieval import sequential_pairs, similarity_matrix, top_k_pairs
+from shared.concurrency import usable_cores
 
 Report = Callable[[float, str], None]
 
@@ -76,8 +78,8 @@ def _extraction_options(pycolmap, cfg: SfmConfig):
 
 
 def _ordered_threads(cfg: SfmConfig) -> int:
-    """Threads for COLMAP's extraction and mapping: SIFT extraction numbers the images as its threads finish them,
-    and Ceres's sums follow thread scheduling, when they run on several."""
+    """Threads for COLMAP's own extraction and mapping: SIFT extraction numbers the images as its threads finish
+    them, and Ceres's sums follow thread scheduling, when they run on several (`_extract` runs threads of its own)."""
     return 1 if cfg.deterministic else cfg.num_threads
 
 
@@ -91,12 +93,46 @@ def _matching_options(pycolmap, cfg: SfmConfig):
     return opts
 
 
-def _extract(pycolmap, db_path: Path, job: ColmapJob, names: list[str]) -> None:
+def _extract_into(pycolmap, db_path: Path, job: ColmapJob, names: list[str], threads: int) -> None:
+    opts = _extraction_options(pycolmap, job.config)
+    opts.num_threads = threads
     pycolmap.extract_features(
         db_path, job.image_dir, image_names=names, camera_mode=pycolmap.CameraMode.PER_IMAGE,
-        reader_options=_reader_options(pycolmap, job), extraction_options=_extraction_options(pycolmap, job.config),
-        device=pycolmap.Device.cpu,
+        reader_options=_reader_options(pycolmap, job), extraction_options=opts, device=pycolmap.Device.cpu,
     )
+
+
+def _extract(pycolmap, db_path: Path, job: ColmapJob, names: list[str]) -> None:
+    """SIFT on `names`, added to the database. Deterministic on several threads: each thread extracts a run of the
+    names into a database of its own on one thread, and the runs are merged in order (Database.merge numbers the
+    cameras and images as its inputs list them). Demo episode, 16 keyframes in 2 runs: the cameras, images, rigs,
+    frames, keypoints and descriptors tables of one extraction on one thread."""
+    threads = min(len(names), usable_cores() if job.config.num_threads <= 0 else job.config.num_threads)
+    if not job.config.deterministic or threads <= 1:
+        _extract_into(pycolmap, db_path, job, names, _ordered_threads(job.config))
+        return
+    bounds = np.linspace(0, len(names), threads + 1).round().astype(int)
+    runs = [db_path.with_name(f"{db_path.stem}.run{k}.db") for k in range(threads)]
+    for run in runs:
+        run.unlink(missing_ok=True)
+    with ThreadPoolExecutor(threads) as pool:  # pycolmap releases the GIL while it extracts
+        list(pool.map(lambda k: _extract_into(pycolmap, runs[k], job, names[bounds[k]:bounds[k + 1]], 1),
+                      range(threads)))
+    merged = db_path if db_path.exists() else runs.pop(0)
+    for k, run in enumerate(runs):
+        out = db_path.with_name(f"{db_path.stem}.merged{k}.db")
+        out.unlink(missing_ok=True)
+        a, b, m = (pycolmap.Database.open(str(path)) for path in (merged, run, out))
+        try:
+            pycolmap.Database.merge(a, b, m)
+        finally:
+            for handle in (a, b, m):
+                handle.close()
+        if merged != db_path:
+            merged.unlink()
+        run.unlink()
+        merged = out
+    merged.replace(db_path)
 
 
 def _descriptors_by_name(pycolmap, db_path: Path) -> dict[str, np.ndarray]:

@@ -37,10 +37,11 @@ class SfmConfig(StrictModel):
     matching: MatchingConfig = MatchingConfig()
     min_model_size: int = Field(3, ge=2)
     num_threads: int = -1  # -1: all cores
-    # SIFT extraction and mapping on one thread, and every RANSAC seeded with `random_seed`, so the same frames and
-    # options give the same cameras: on several threads the images' numbering and Ceres's sums depend on thread
-    # scheduling (the same 66 film frames registered 13 and then 9). Matching runs on `num_threads` either way (each
-    # pair on its own, seeded). False: `num_threads` everywhere, faster, not repeatable.
+    # Mapping on one thread, SIFT extraction in runs of one thread each (merged in order), and every RANSAC seeded
+    # with `random_seed`, so the same frames and options give the same cameras: COLMAP's own threads number the images
+    # and sum Ceres's terms as thread scheduling goes (the same 66 film frames registered 13 and then 9). Matching
+    # runs on `num_threads` either way (each pair on its own, seeded). False: `num_threads` everywhere, faster, not
+    # repeatable.
     deterministic: bool = True
     # A frame whose mean reprojection error exceeds this is reported, not dropped.
     max_mean_reprojection_px: float = 4.0

@@ -43,8 +43,10 @@ def test_the_same_frames_twice_give_the_same_cameras(fox_frames: Path, tmp_path:
         np.testing.assert_allclose(f.c2w(), g.c2w(), rtol=1e-9, atol=1e-9)
 
 
-def _matched_tables(frames: Path, work: Path, threads: int) -> list[tuple]:
-    """SIFT on the frames (one thread), then exhaustive matching on `threads`: every match and two-view row."""
+
+def _database_tables(frames: Path, work: Path, threads: int) -> list[tuple]:
+    """SIFT on 6 frames (two calls: 4 frames, then 2 more, as the stage extracts keyframes then samples) and
+    exhaustive matching, on `threads`: every row of the database's tables."""
     import sqlite3
 
     from services.sfm.colmap import ColmapJob, _extract, _match_keyframes, _pycolmap
@@ -56,14 +58,18 @@ def _matched_tables(frames: Path, work: Path, threads: int) -> list[tuple]:
                     config=SfmConfig(max_image_size=480, max_num_features=1024, num_threads=threads))
     work.mkdir(parents=True)
     db = work / "database.db"
-    _extract(pycolmap, db, job, names)
+    _extract(pycolmap, db, job, names[:4])
+    _extract(pycolmap, db, job, names[4:])
     _match_keyframes(pycolmap, db, job, "exhaustive")
+    assert sorted(p.name for p in work.iterdir()) == ["database.db"]  # the runs' databases merged and removed
     with sqlite3.connect(db) as con:
-        return [row for table in ("matches", "two_view_geometries")
-                for row in con.execute(f"SELECT * FROM {table} ORDER BY pair_id")]
+        return [(table, *row) for table in ("cameras", "rigs", "frames", "images", "keypoints", "descriptors", "matches",
+                                            "two_view_geometries")
+                for row in con.execute(f"SELECT * FROM {table} ORDER BY 1")]
 
 
-def test_matching_on_two_threads_gives_the_one_thread_matches(fox_frames: Path, tmp_path: Path):
-    one = _matched_tables(fox_frames, tmp_path / "one", 1)
-    assert len(one) == 2 * 15 and any(row[1] > 0 for row in one)  # 6 frames: 15 pairs, some of them matched
-    assert _matched_tables(fox_frames, tmp_path / "two", 2) == one
+def test_two_threads_give_the_one_thread_database(fox_frames: Path, tmp_path: Path):
+    one = _database_tables(fox_frames, tmp_path / "one", 1)
+    assert sum(row[0] == "images" for row in one) == 6
+    assert sum(row[0] == "matches" and row[2] > 0 for row in one) > 0  # 15 pairs, some of them matched
+    assert _database_tables(fox_frames, tmp_path / "two", 2) == one
