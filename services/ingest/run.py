@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import queue
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -13,6 +16,7 @@ from services.ingest.scan import EpisodeScan, MediaKind, scan_episode
 from services.ingest.shots import Shot, detect_video_shots, image_shots, video_stems
 from services.persons.masker import Masker, build_masker
 from services.persons.recovery import FreshOnFailure, ModelFailure
+from shared.concurrency import in_order, usable_cores
 from shared.contracts.frames import FrameIndex, FrameRecord
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.stage_context import StageContext, raise_if_cancelled
@@ -117,68 +121,94 @@ def _write_masks(
     report: _Reporter,
 ) -> list[FrameRecord]:
     masker_conf = config.masker_config()
-    masker: FreshOnFailure[Masker] | None = None if config.masker == "none" else FreshOnFailure(
-        lambda: build_masker(config.masker, masker_conf, config.keypoints))
     media = {m.name: m for m in scan.media}
     records = []
-    try:
-        for i, frame in enumerate(frames):
-            raise_if_cancelled(report.ctx)
-            report.progress(_FRAMES_DONE, 1.0, i / len(frames), f"masking people in {frame.image_name}")
-            mask, dilation = None, None
-            manifest_entry = scan.manifest_frames.get(frame.source) if frame.kind == MediaKind.IMAGE else None
-            if manifest_entry is not None and manifest_entry.mask is not None:
-                original = media[frame.source]
-                mask = _load_user_mask(scan.folder / manifest_entry.mask, (original.height, original.width), frame, report)
-                dilation = 0
-            if mask is None and masker is not None:
-                image = cv2.imread(str(frames_dir / frame.image_name), IMREAD_FLAGS)
-                if image is None:
-                    report.warn(f"frame {frame.image_name} could not be read back for masking; it has no mask")
-                else:
-                    mask = _mask_frame(masker, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.image_name, report)
-                    dilation = masker_conf.dilation_for(image.shape[1], image.shape[0])
-            mask_name = None
+    # Each frame is masked on its own (PeopleMasker.mask): the frames go to `keypoints.workers` maskers on as many
+    # threads (the models release the GIL), and every warning is given in frame order. Demo episode: the same masks.
+    workers = 1 if config.masker == "none" else max(1, min(config.keypoints.workers or usable_cores(), len(frames)))
+    maskers = [FreshOnFailure(lambda: build_masker(config.masker, masker_conf, config.keypoints))
+               for _ in range(workers)] if config.masker != "none" else []
+    idle: queue.SimpleQueue[FreshOnFailure[Masker]] = queue.SimpleQueue()
+    for m in maskers:
+        idle.put(m)
+
+    def masked(i: int) -> tuple[np.ndarray | None, int | None, list[str]]:
+        frame, warnings = frames[i], []
+        manifest_entry = scan.manifest_frames.get(frame.source) if frame.kind == MediaKind.IMAGE else None
+        if manifest_entry is not None and manifest_entry.mask is not None:
+            original = media[frame.source]
+            mask = _load_user_mask(scan.folder / manifest_entry.mask, (original.height, original.width), frame,
+                                   warnings.append)
             if mask is not None:
-                mask_name = mask_name_for(frame.image_name)
-                target = masks_dir / mask_name
-                target.parent.mkdir(parents=True, exist_ok=True)
-                if not cv2.imwrite(str(target), mask):
-                    raise OSError(f"could not write mask {target}")
-            records.append(
-                FrameRecord(
-                    image_name=frame.image_name, source=frame.source, time_s=frame.time_s, shot=frame.shot,
-                    role=frame.role, width=frame.width, height=frame.height, mask_name=mask_name,
-                    mask_dilation_px=dilation if mask is not None else None,
+                return mask, 0, warnings
+        if not maskers:
+            return None, None, warnings
+        image = cv2.imread(str(frames_dir / frame.image_name), IMREAD_FLAGS)
+        if image is None:
+            warnings.append(f"frame {frame.image_name} could not be read back for masking; it has no mask")
+            return None, None, warnings
+        masker = idle.get()  # as many maskers as threads: one is always free
+        try:
+            mask = _mask_frame(masker, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.image_name, warnings.append)
+        finally:
+            idle.put(masker)
+        return mask, masker_conf.dilation_for(image.shape[1], image.shape[0]), warnings
+
+    def submitted():
+        for i in range(len(frames)):
+            raise_if_cancelled(report.ctx)  # progress is told as frames are consumed: the workers run ahead
+            yield i
+
+    try:
+        with contextlib.closing(in_order(masked, submitted(), workers)) as done:
+            for i, (mask, dilation, warnings) in enumerate(done):
+                frame = frames[i]
+                report.progress(_FRAMES_DONE, 1.0, i / len(frames), f"masking people in {frame.image_name}")
+                for message in warnings:
+                    report.warn(message)
+                mask_name = None
+                if mask is not None:
+                    mask_name = mask_name_for(frame.image_name)
+                    target = masks_dir / mask_name
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    if not cv2.imwrite(str(target), mask):
+                        raise OSError(f"could not write mask {target}")
+                records.append(
+                    FrameRecord(
+                        image_name=frame.image_name, source=frame.source, time_s=frame.time_s, shot=frame.shot,
+                        role=frame.role, width=frame.width, height=frame.height, mask_name=mask_name,
+                        mask_dilation_px=dilation if mask is not None else None,
+                    )
                 )
-            )
     finally:
-        if masker is not None:
-            masker.close()
+        for m in maskers:
+            m.close()
     return records
 
 
-def _mask_frame(masker: FreshOnFailure[Masker], rgb: np.ndarray, image_name: str, report: _Reporter) -> np.ndarray | None:
+def _mask_frame(masker: FreshOnFailure[Masker], rgb: np.ndarray, image_name: str, warn: Callable[[str], None]
+                ) -> np.ndarray | None:
     """The frame's person mask; a masker model failing on it is restarted and tried again, and failing twice
     leaves the frame unmasked (a warning: its features on people may enter SfM), not the stage failed."""
     def retried(reason: str) -> None:
-        report.warn(f"frame {image_name}: the person masker failed ({reason}); retried on a fresh instance")
+        warn(f"frame {image_name}: the person masker failed ({reason}); retried on a fresh instance")
 
     try:
         return masker.call(lambda m: m.mask(rgb), on_retry=retried)
     except ModelFailure as exc:
-        report.warn(f"frame {image_name}: the person masker failed twice ({exc}); the frame has no person mask")
+        warn(f"frame {image_name}: the person masker failed twice ({exc}); the frame has no person mask")
         return None
 
 
-def _load_user_mask(path: Path, original_shape: tuple[int, int], frame: WrittenFrame, report: _Reporter) -> np.ndarray | None:
+def _load_user_mask(path: Path, original_shape: tuple[int, int], frame: WrittenFrame, warn: Callable[[str], None]
+                    ) -> np.ndarray | None:
     """A manifest mask as uint8 0/255 at the written frame's size; None (with a warning) when unusable."""
     mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if mask is None:
-        report.warn(f"mask {path.name} of {frame.source} cannot be read; computing one instead")
+        warn(f"mask {path.name} of {frame.source} cannot be read; computing one instead")
         return None
     if mask.shape[:2] != original_shape:
-        report.warn(
+        warn(
             f"mask {path.name} is {mask.shape[1]}x{mask.shape[0]} but {frame.source} is "
             f"{original_shape[1]}x{original_shape[0]}; computing one instead"
         )

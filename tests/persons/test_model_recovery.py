@@ -3,6 +3,7 @@ down) is restarted and tried again; failing twice is a warning for that frame, a
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -167,3 +168,47 @@ def test_the_person_segmenter_runs_in_a_thread_that_flushes_denormals():
     assert not flushing_denormals()
     with PersonSegmenter() as segmenter:  # the same image in this thread: the same mask
         np.testing.assert_allclose(segments[0].soft, segmenter.segment(rgb, [box])[0].soft, atol=1e-6)
+
+
+
+class SlowFlakyModel(FlakyModel):
+    """A FlakyModel that takes its time over the inputs in `slow`: a later frame on another thread finishes first."""
+
+    def __init__(self, bad: dict, slow: set) -> None:
+        super().__init__(bad)
+        self.slow = slow
+
+    def mask(self, rgb: np.ndarray) -> np.ndarray:
+        if int(rgb[0, 0, 0]) in self.slow:
+            time.sleep(0.3)
+        return super().mask(rgb)
+
+
+def test_ingest_on_two_maskers_gives_the_one_masker_index_and_warnings_in_frame_order(tmp_path: Path, monkeypatch):
+    folder = tmp_path / "ep"
+    folder.mkdir()
+    greys = (30, 60, 90, 120, 150, 180, 210, 240)
+    for k, grey in enumerate(greys):
+        write_image(folder / f"f{k}.jpg", colour=(grey, grey, grey), size=(64, 48))
+    read = [int(cv2.imread(str(folder / f"f{k}.jpg"))[0, 0, 0]) for k in range(len(greys))]
+    built: list[FlakyModel] = []
+
+    def build(name, config, keypoints=None):
+        built.append(SlowFlakyModel(bad, {read[1]}))
+        return built[-1]
+
+    monkeypatch.setattr(ingest_run, "build_masker", build)
+    runs = []
+    for workers, failing in ((1, (1, 2, 6)), (2, (1, 2, 6)), (2, ())):
+        bad = {read[k]: 2 for k in failing}  # these frames fail twice: a warning each, no mask
+        built.clear()
+        ctx = SilentContext()
+        conf = IngestConfig(masker="boxes", keypoints={"workers": workers})
+        index = ingest_run.ingest_episode(folder, conf, tmp_path / "frames", tmp_path / "masks", ctx)
+        assert all(m.closed for m in built)
+        runs.append((index.model_dump(), ctx.warnings, len(built)))
+    (one, one_warnings, _), (two, two_warnings, _), (_, _, maskers) = runs
+    assert maskers == 2  # no failures: one masker per thread
+    failed = [w.split(":")[0] for w in one_warnings if "failed twice" in w]
+    assert failed == ["frame f1.jpg", "frame f2.jpg", "frame f6.jpg"]
+    assert two == one and two_warnings == one_warnings
