@@ -397,3 +397,19 @@ def test_glob_rows_with_a_move_prior_give_the_energy_gradient(body):
     assert float((r**2).sum()) == pytest.approx(float(ev.energy[0]), rel=1e-4)
     plain = at(0.0, None)[2].energy
     assert float(at(0.0, (0 * mean, 0 * cov))[2].energy[0]) == pytest.approx(float(plain[0]), rel=1e-4)
+
+
+def test_the_capped_disagreement_forgives_a_move_only_up_to_the_cap():
+    """Two bodies the same but for a 50 cm shift: a prior that expects the shift forgives it all; a prior of 0 +- 10 cm
+    capped at 2 deviations forgives 20 cm of it (30 cm stay in the cost); an uncapped prior (large cap) all of it."""
+    rng = np.random.default_rng(0)
+    body = rng.normal(size=(skeleton.NUM_JOINTS, 3))
+    shift = np.array([0.5, 0.0, 0.0])
+    joints = np.stack([body + shift, body])[None]  # joints a - joints b = the shift
+    cov = np.eye(3)[None] * 0.1**2
+    expected = multishot.capped_disagreement(joints, shift[None], cov, cap_sigmas=2.0)
+    capped = multishot.capped_disagreement(joints, np.zeros((1, 3)), cov, cap_sigmas=2.0)
+    free = multishot.capped_disagreement(joints, np.zeros((1, 3)), cov, cap_sigmas=100.0)
+    assert expected[0] == pytest.approx(0.0, abs=1e-9)
+    assert capped[0] == pytest.approx(0.3, abs=1e-6)
+    assert free[0] == pytest.approx(0.0, abs=1e-9)

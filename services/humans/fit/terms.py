@@ -125,15 +125,25 @@ class Glob:
 
     def __init__(self, ctx: FitContext) -> None:
         self.ctx = ctx
+        self._priors = self._whitenings()
 
-    def _whiten(self, g: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """(mu [C,3], L' [C,3,3]) with L L' = (glob_unit_m^2 / glob I + S)^-1, or None without a move prior."""
+    def _whitenings(self) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
+        """Per glob pair g: (mu [C,3], L' [C,3,3]) with L L' = (glob_unit_m^2 / glob I + S)^-1, once per fit and in
+        double precision (a covariance of a few cm^2 beside glob_unit_m^2 / glob loses digits in float32); None
+        without a move prior."""
         move, w = self.ctx.prob.glob_move, self.ctx.cfg.weights
         if move is None:
             return None
-        mu, cov = move[0][:, g].to(like), move[1][:, g].to(like)
-        a = cov + (w.glob_unit_m**2 / max(w.glob, 1e-12)) * torch.eye(3, dtype=like.dtype, device=like.device)
-        return mu, torch.linalg.cholesky(torch.linalg.inv(a)).transpose(-1, -2)
+        eye = (w.glob_unit_m**2 / max(w.glob, 1e-12)) * torch.eye(3, dtype=torch.float64)
+        mu, cov = move[0].double(), move[1].double()
+        whiten = torch.linalg.cholesky(torch.linalg.inv(cov + eye)).transpose(-1, -2)
+        return [(mu[:, g], whiten[:, g]) for g in range(mu.shape[1])]
+
+    def _whiten(self, g: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        if self._priors is None:
+            return None
+        mu, whiten = self._priors[g]
+        return mu.to(like), whiten.to(like)
 
     def energy(self, bodies: Bodies, v: Vars) -> torch.Tensor:
         w, j = self.ctx.cfg.weights, bodies.joints
