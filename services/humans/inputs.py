@@ -148,6 +148,8 @@ def load_support(conf: HumansStageConfig, grid: SetGrid, outputs: ObjectStore, c
         ctx.warn("the density grid is not trusted: support surfaces from the SfM points instead")
     elif grid.grid is not None:
         found = supports.from_density(metric_grid(grid.grid, s), up, mono.support, cams)
+        if found is None:
+            ctx.warn("the density grid holds no floor under the cameras: support surfaces from the SfM points instead")
     if found is None and outputs.exists(keys.SPARSE_POINTS):
         try:
             points = read_ply_points(outputs.get_file(keys.SPARSE_POINTS, work_dir / "points3d.ply"))

@@ -125,3 +125,12 @@ def test_two_different_people_do_not_measure_the_scale(body):
     same = pair_scale(a, person_from_joints(a, joints[0]), b, person_from_joints(b, joints[0]), ref, conf)
     assert same is not None and same[1] == 12
     assert pair_scale(a, person_from_joints(a, joints[0]), b, person_from_joints(b, joints[1]), ref, conf) is None
+
+
+def test_a_trusted_grid_without_a_floor_says_so_before_the_sfm_points_are_used(tmp_path):
+    ctx = SilentContext()
+    empty = DensityGrid.from_box(np.array([-3.0, -3.0, 0.0]), np.array([3.0, 3.0, 3.0]), 0.2)  # no matter at all
+    got = inputs.load_support(HumansStageConfig(), inputs.SetGrid(empty), LocalStore(tmp_path), ctx, tmp_path,
+                              list(CAMS.values()))
+    assert got is None
+    assert any("holds no floor" in w for w in ctx.warnings) and any("no floor found" in w for w in ctx.warnings)
