@@ -413,3 +413,21 @@ def test_a_small_grids_fog_slab_stops_under_its_seats():
     floor, slab_top = supports._level_floor(tops, np.array([0.0, 0.0, 1.0]), SupportConfig(floor_slab_fraction=0.5),
                                             0.05, None)
     assert abs(floor) < 1e-6 and slab_top < 0.45
+
+
+def test_a_thin_faint_floor_and_table_are_found_by_rays_cast_down():
+    """A depth-supervised NeRF's surfaces: thin and of low density (one 5 cm voxel at sigma 15: no 2 cm step is half
+    opaque, yet a ray through it is stopped). The voxel rule finds nothing; rays cast down find the floor and the
+    table top at their heights."""
+    grid, world, sigma = _solid_floor(0.05)
+    sigma[:] = 0.0
+    sigma[np.abs(world[..., 2] + 0.025) < 0.03] = 15.0  # the floor: one layer, top at z = 0
+    table = (np.abs(world[..., 0] - 1.0) < 0.4) & (np.abs(world[..., 1]) < 0.3) & (np.abs(world[..., 2] - 0.675) < 0.03)
+    sigma[table] = 15.0
+    grid = DensityGrid.create(sigma, grid.world_to_grid)
+    cam = look_at([0.0, -3.5, 1.5], [0.0, 0.0, 0.8])
+    assert supports.from_density(grid, supports.cameras_up([cam]), SupportConfig(), [cam]) is None
+    s = supports.from_density(grid, supports.cameras_up([cam]), SupportConfig(tops="rays"), [cam])
+    assert s is not None and s.source == "density_grid" and abs(s.floor) < 0.05
+    h = s.below(np.array([[1.0, 0.0, 0.8], [-1.0, 0.0, 0.8]]))
+    assert abs(h[0] - 0.7) < 0.05 and abs(h[1] - s.floor) < 1e-9  # the table top; beside it, the floor

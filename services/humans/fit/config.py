@@ -90,6 +90,10 @@ class SupportConfig(StrictModel):
     step_m: float = Field(0.02, gt=0.0)  # opacity step (as StructureConfig)
     occupied_opacity: float = Field(0.5, gt=0.0, lt=1.0)
     clearance_m: float = Field(0.5, gt=0.0)  # free space above matter that makes it a top
+    # How tops of matter are found: "voxels", where one step_m step inside a voxel is opaque beyond occupied_opacity
+    # (a density scale a depth-supervised NeRF's thin surfaces do not reach: no floor found on the default demo);
+    # "rays", where a ray cast straight down from the lowest camera's height first reaches occupied_opacity.
+    tops: Literal["voxels", "rays"] = "voxels"
     cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
     min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
     max_tops_per_cell: int = Field(4, ge=1)

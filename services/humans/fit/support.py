@@ -35,7 +35,7 @@ from shared.geometry.conventions import (
     floor_axes,
     level_camera_up,
 )
-from shared.geometry.density_grid import DensityGrid, trilinear
+from shared.geometry.density_grid import DensityGrid, ray_termination_depth, trilinear
 
 
 def c2ws(cameras: Sequence[Camera]) -> np.ndarray:
@@ -204,6 +204,32 @@ def _tops(grid: DensityGrid, solid: np.ndarray, up: np.ndarray, cfg: SupportConf
     return world[top] + half * up, h[top] + half, ij[top], origin
 
 
+def _ray_tops(grid: DensityGrid, up: np.ndarray, cfg: SupportConfig, start: float | None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """As `_tops`, from rays cast straight down: one per voxel-spaced point of the grid's horizontal footprint, from
+    height `start` along `up` (None: the grid's top), each ending where its accumulated opacity reaches
+    `occupied_opacity`; a top has `clearance_m` of free space above it (a ray stopped sooner is a wall's). Unlike a
+    voxel's own opacity this holds for any density scale: a depth-supervised NeRF's sharp, thin surfaces reach an
+    opaque step in few voxels (default demo: 16 voxels, against 6,339 without the depth loss), yet stop rays."""
+    corners = grid.index_to_world(np.array(np.meshgrid(*[[0, n - 1] for n in grid.sigma.shape])).T.reshape(-1, 3))
+    e1, e2 = _basis(up)
+    uv = np.stack([corners @ e1, corners @ e2], -1)
+    h = corners @ up
+    top = float(h.max()) if start is None else min(float(start), float(h.max()))
+    step = float(np.min(grid.voxel_size))
+    a, b = (np.arange(lo, hi + step / 2, step) for lo, hi in zip(uv.min(0), uv.max(0)))
+    ga, gb = (x.reshape(-1) for x in np.meshgrid(a, b, indexing="ij"))
+    origins = ga[:, None] * e1 + gb[:, None] * e2 + top * up
+    depth = ray_termination_depth(grid, origins, np.repeat(-up[None], len(origins), 0),
+                                  np.full(len(origins), top - float(h.min())), cfg.occupied_opacity)
+    keep = np.isfinite(depth) & (depth >= cfg.clearance_m)
+    world = origins[keep] - depth[keep, None] * up
+    pts_uv = np.stack([world @ e1, world @ e2], -1)
+    origin = pts_uv.min(0) if len(pts_uv) else np.zeros(2)
+    ij = np.floor((pts_uv - origin) / cfg.cell_m).astype(int)
+    return world, world @ up, ij, origin
+
+
 def _level_floor(tops: np.ndarray, up: np.ndarray, cfg: SupportConfig, voxel_m: float, below: float | None
                  ) -> tuple[float, float] | None:
     """The floor's height along a trusted gravity `up` from the tops [N,3] of the grid's matter, and the top of its
@@ -245,22 +271,27 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
     supports, kept per horizontal cell."""
     cfg = config or SupportConfig()
     up = np.asarray(up, float) / np.linalg.norm(up)
-    opacity = 1.0 - np.exp(-np.maximum(grid.sigma.astype(np.float64), 0.0) * cfg.step_m)
-    solid = np.argwhere(opacity > cfg.occupied_opacity).astype(float)
-    if len(solid) < cfg.min_points:
-        return None
     level = level_camera_up(c2ws(cameras)) if cfg.level_floor else None
+    if cfg.tops == "rays":
+        lowest = lambda u: min(float(c.center @ u) for c in cameras) if cameras else None  # noqa: E731
+        tops_of = lambda u: _ray_tops(grid, u, cfg, lowest(u))  # noqa: E731
+    else:
+        opacity = 1.0 - np.exp(-np.maximum(grid.sigma.astype(np.float64), 0.0) * cfg.step_m)
+        solid = np.argwhere(opacity > cfg.occupied_opacity).astype(float)
+        if len(solid) < cfg.min_points:
+            return None
+        tops_of = lambda u: _tops(grid, solid, u, cfg)  # noqa: E731
     if level is not None:
         below = min(float(c.center @ level) for c in cameras)
         voxel = float(np.abs(grid.grid_to_world[:3, :3].T @ level).max())
-        found = _level_floor(_tops(grid, solid, level, cfg)[0], level, cfg, voxel, below)
+        found = _level_floor(tops_of(level)[0], level, cfg, voxel, below)
         floor = None if found is None else SupportSurfaces(level, found[0], cfg.tolerance_m, source="points")
         slab_top = -np.inf if found is None else found[1]
     else:
-        floor, slab_top = from_points(_tops(grid, solid, up, cfg)[0], up, cfg, cameras), -np.inf
+        floor, slab_top = from_points(tops_of(up)[0], up, cfg, cameras), -np.inf
     if floor is None:
         return None
-    _, top_h, top_ij, origin = _tops(grid, solid, floor.up, cfg)
+    _, top_h, top_ij, origin = tops_of(floor.up)
     raised = top_h > max(floor.floor + cfg.min_raise_m, slab_top)
     hide = {"matter": grid, "hide_opacity": cfg.hide_opacity, "hide_margin_m": cfg.hide_margin_m} if cfg.hide_feet else {}
     if not raised.any():
