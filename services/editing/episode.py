@@ -5,7 +5,7 @@ renderer and the body model come from the caller (each caches them its own way).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -209,7 +209,7 @@ def source_boxes(humans: HumansFile | None, image_name: str) -> list[tuple[float
 
 def _source_people(store: ObjectStore, mask_name: str, shape: tuple[int, int],
                    boxes: list[tuple[float, float, float, float]], missed_below: float, grown_px: int = 0,
-                   absent: list[tuple[float, float, float, float]] = ()) -> np.ndarray | None:
+                   absent: Sequence[tuple[float, float, float, float]] = ()) -> np.ndarray | None:
     """A source frame's people: its person mask (shrunk by `grown_px`, the dilation the ingest grew it by), the
     boxes of its fitted people the mask missed (less than `missed_below` of the box masked: the segmentation found
     nobody the fitting found) and the `absent` boxes (people its detector missed); None where the mask does not

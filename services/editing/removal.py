@@ -27,8 +27,8 @@ from services.editing.layers import (
 )
 from services.editing.meshes import Mesh
 from services.editing.set_depth import complete_depth, window_rays
-from services.nerf.export import CameraRender
 from services.humans.skeleton import BONES, TORSO
+from services.nerf.export import CameraRender
 from services.persons.masker import dilate_mask
 from shared.contracts.boxes import Box
 from shared.contracts.editing import RemovalFill

@@ -16,7 +16,7 @@ from evaluation.episode.editing import (frame_labels, frame_set_depth, lit_set_i
 from services.editing.insertion import insert_object, masked_people_depth
 from services.editing.layers import shrink_mask
 from services.editing.meshes import posed_object, primitive_mesh
-from services.editing.removal import SourceView, channel_gain, remove_person, viewpoint_order
+from services.editing.removal import SourceView, boxes_mask, channel_gain, remove_person, viewpoint_order
 from services.nerf.export import CameraRender
 from services.persons.masker import dilate_mask
 from shared.contracts.editing import ObjectPose, PrimitiveObject, RemovalFill
@@ -231,3 +231,18 @@ def test_a_source_mask_shrunk_by_its_dilation_frees_the_band_around_its_people(t
     segmented = _source_people(store, "a.png", person.shape, [], 0.2, grown_px=6)
     assert as_stored.sum() == stored.sum()
     assert segmented[person].all() and segmented.sum() < 1.2 * person.sum() < as_stored.sum()
+
+
+def test_a_source_frame_s_missed_people_are_kept_out_of_the_fill(tmp_path):
+    """source_absent_tracks: the boxes of the tracks the source frame's detector missed join its person mask (an
+    empty mask here: nobody detected), so their pixels are no set to copy."""
+    from services.editing.episode import _source_people
+    from shared.store.local import LocalStore
+
+    store = LocalStore(tmp_path)
+    store.put_bytes("masks/a.png", cv2.imencode(".png", np.zeros((60, 80), np.uint8))[1].tobytes())
+    absent = [(30.0, 20.0, 45.0, 40.0)]
+    without = _source_people(store, "a.png", (60, 80), [], 0.2)
+    held = _source_people(store, "a.png", (60, 80), [], 0.2, absent=absent)
+    assert not without.any()
+    assert held[20:40, 30:45].all() and np.array_equal(held, boxes_mask((60, 80), absent))

@@ -92,7 +92,11 @@ class SupportConfig(StrictModel):
     clearance_m: float = Field(0.5, gt=0.0)  # free space above matter that makes it a top
     # How tops of matter are found: "voxels", where one step_m step inside a voxel is opaque beyond occupied_opacity
     # (a density scale a depth-supervised NeRF's thin surfaces do not reach: no floor found on the default demo);
-    # "rays", where a ray cast straight down from the lowest camera's height first reaches occupied_opacity.
+    # "rays", where a ray cast straight down from the lowest camera's height first reaches occupied_opacity: one top
+    # per column (no floor under a table), none within clearance_m under the lowest camera. Default demo with the
+    # NeRF depth loss: floor found 1.35 m under the lowest camera (truth about 1.37), monocular standing pelvis
+    # top-down 16.2 -> 6.5 cm but seated 9.4 -> 43.6 cm; on the grid without the depth loss the floor lands in its
+    # fog (0.93 m under the camera): opt-in.
     tops: Literal["voxels", "rays"] = "voxels"
     cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
     min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
@@ -234,7 +238,8 @@ class MultiShotConfig(StrictModel):
     # end near the same heights, and it is a trade: multi-shot reruns (bench/sitcom/multishot.py), default / seed-11
     # demo: MPJPE 147.5 -> 163.3 / 288.5 -> 260.0 mm, heights from a shot change 17.9 -> 21.9 / 24.6 -> 26.5 cm.
     seated_own_start: bool = False
-    # Calibrated, with the set's support surfaces (the stage's: density grid or SfM floor): where a pair's standing and
+    # Calibrated, with the set's support surfaces (the stage's: density grid or SfM floor, so only where monocular
+    # use_support and use_camera give them, and before floor_checked_by_fits): where a pair's standing and
     # seated fits cost within this fraction of the cheaper (hidden legs: the cost is noise there), the one resting on
     # the set (its lowest joint on the floor, or a seated fit's hips on a seat: multishot.scene_residual) by
     # seated_scene_min_gap_m more than the other is kept. None: the cost alone. At 0.15, humans + analytics reruns of

@@ -304,7 +304,8 @@ def _calibrated(model, cam_a, people_a, cam_b, people_b, cfg: MultiShotConfig,
     `structure` (and `structure_weight`) E_structure in a last stage; with `shape_min_joint_confidence` the shape
     from the confident joints, then the pose from all of them (`_shape_frozen`); with `moves` (each detection's
     image move [2] over the frames' time apart, px, nan: unknown) a shared displacement per pair (module docstring);
-    with `support` the set judges each fit's start (`scene_residual`) for the choice between them (`_collect`)."""
+    with `support` the set judges each hypothesis' fitted joints (`scene_residual`) for the choice between them
+    (`_collect`)."""
     M, N = len(people_a), len(people_b)
     ii, jj, kp, cf, sc = _pairs_arrays(people_a, people_b, pairs)
     cf_all = cf
@@ -505,7 +506,8 @@ def _keeps_second(cost: float, first: float, margin: float, band: float | None, 
     """Whether a pair's second fit (cost `cost`) replaces its first (`first`): where the costs are within `band` of
     the cheaper and one fit rests on the set by `min_gap_m` more than the other (`scene`: the first's and the second's
     `scene_residual`, m), that one; else the second where it is `margin` cheaper."""
-    if scene is not None and band is not None and np.isfinite([cost, first, *scene]).all():
-        if abs(cost - first) <= band * min(cost, first) and abs(scene[0] - scene[1]) >= min_gap_m:
-            return scene[1] < scene[0]
+    tie = scene is not None and band is not None and np.isfinite([cost, first, *scene]).all() \
+        and abs(cost - first) <= band * min(cost, first) and abs(scene[0] - scene[1]) >= min_gap_m
+    if tie:
+        return scene[1] < scene[0]
     return cost < (1.0 - margin) * first

@@ -211,6 +211,9 @@ class FitContext:
     # The last free shape's state (shape, state): a root-only stage, a pose-only one and a rejected step's retry
     # evaluate the same sliders again, and shape_state is a third of a fit's forward.
     last_shape: list = dataclasses.field(default_factory=list, compare=False)
+    # E_glob's move-prior whitening (terms.Glob), made by the first Glob of the fit: energy_terms builds the terms
+    # anew at every evaluation.
+    glob_whitening: list = dataclasses.field(default_factory=list, compare=False)
 
     def shape_state(self, shape: torch.Tensor) -> ShapeState:
         """The model's state for sliders [B,S] (`fixed` when the shape is), reused while the sliders are equal."""

@@ -37,6 +37,7 @@ from shared.geometry.conventions import (
 )
 from shared.geometry.density_grid import DensityGrid, ray_termination_depth, trilinear
 
+SEAT_HEIGHTS_M = (0.25, 0.8)  # what can be a seat: a raised top this high above the floor (chairs, sofas, stools)
 
 def c2ws(cameras: Sequence[Camera]) -> np.ndarray:
     """The cameras' OpenCV camera-to-world matrices [N, 4, 4] (shared.geometry.conventions' form)."""
@@ -100,7 +101,7 @@ class SupportSurfaces:
         return pts @ self.up - self.below(pts)
 
     def seat_point(self, centre: np.ndarray, direction: np.ndarray, clearance: float,
-                   heights: tuple[float, float] = (0.25, 0.8), step_m: float = 0.01, max_m: float = 20.0
+                   heights: tuple[float, float] = SEAT_HEIGHTS_M, step_m: float = 0.01, max_m: float = 20.0
                    ) -> np.ndarray | None:
         """Where a sitter's hips seen along the ray `centre + lam * direction` rest `clearance` above a seat (a
         raised top `heights` above the floor): the first point of the ray at or under that height over a seat,
@@ -116,7 +117,7 @@ class SupportSurfaces:
         hit = np.flatnonzero(seat & (pts @ self.up - under <= clearance))
         return None if not len(hit) else pts[hit[0]]
 
-    def seat_under(self, points: np.ndarray, heights: tuple[float, float] = (0.25, 0.8)) -> np.ndarray:
+    def seat_under(self, points: np.ndarray, heights: tuple[float, float] = SEAT_HEIGHTS_M) -> np.ndarray:
         """Whether the support under each world point [...,3] (`below`) is a seat -> [...] bool: a raised top
         `heights` above the floor (as `seat_point` has it)."""
         raise_m = self.below(points) - self.floor
@@ -279,14 +280,14 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
     up = np.asarray(up, float) / np.linalg.norm(up)
     level = level_camera_up(c2ws(cameras)) if cfg.level_floor else None
     if cfg.tops == "rays":
-        lowest = lambda u: min(float(c.center @ u) for c in cameras) if cameras else None  # noqa: E731
-        tops_of = lambda u: _ray_tops(grid, u, cfg, lowest(u))  # noqa: E731
+        lowest = lambda u: min(float(c.center @ u) for c in cameras) if cameras else None
+        tops_of = lambda u: _ray_tops(grid, u, cfg, lowest(u))
     else:
         opacity = 1.0 - np.exp(-np.maximum(grid.sigma.astype(np.float64), 0.0) * cfg.step_m)
         solid = np.argwhere(opacity > cfg.occupied_opacity).astype(float)
         if len(solid) < cfg.min_points:
             return None
-        tops_of = lambda u: _tops(grid, solid, u, cfg)  # noqa: E731
+        tops_of = lambda u: _tops(grid, solid, u, cfg)
     if level is not None:
         below = min(float(c.center @ level) for c in cameras)
         voxel = float(np.abs(grid.grid_to_world[:3, :3].T @ level).max())

@@ -125,7 +125,9 @@ class Glob:
 
     def __init__(self, ctx: FitContext) -> None:
         self.ctx = ctx
-        self._priors = self._whitenings()
+        if not ctx.glob_whitening:
+            ctx.glob_whitening.append(self._whitenings())
+        self._priors = ctx.glob_whitening[0]
 
     def _whitenings(self) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
         """Per glob pair g: (mu [C,3], L' [C,3,3]) with L L' = (glob_unit_m^2 / glob I + S)^-1, once per fit and in
