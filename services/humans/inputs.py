@@ -5,11 +5,9 @@ camera has one."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import queue
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +30,7 @@ from services.humans.world_scale import metric_grid
 from services.persons.face import FaceCheck
 from services.persons.recovery import FreshOnFailure, ModelFailure
 from services.sfm.ply import read_ply_points
-from shared.concurrency import in_order, usable_cores
+from shared.concurrency import ModelPool, usable_cores
 from shared.contracts import artifacts as keys
 from shared.contracts.boxes import Box
 from shared.contracts.cameras import CameraFrame, CamerasFile
@@ -183,47 +181,33 @@ def episode_keypoints(conf: KeypointsConfig, episode_dir: Path | None, outputs: 
     boxes: dict[str, list[Box]] = {}
     workers = max(1, min(conf.workers or usable_cores(), n))
     timings = [DetectionTiming() for _ in range(workers)]  # one per detector: its threads add to it unlocked
-    detectors = [FreshOnFailure(lambda t=t: KeypointDetector(conf, t)) for t in timings]
-    idle: queue.SimpleQueue[FreshOnFailure[KeypointDetector]] = queue.SimpleQueue()
-    for d in detectors:
-        idle.put(d)
 
     def detect(k: int) -> _Detected:
-        detector = idle.get()  # as many detectors as threads: one is always free
-        try:
+        with detectors.free() as detector:
             return _detect_stored(detector, outputs, frames[k].image_name)
-        finally:
-            idle.put(detector)
-
-    def submitted() -> Iterator[int]:
-        for k in range(n):
-            raise_if_cancelled(ctx)  # progress is told as frames are consumed: the workers run ahead
-            yield k
 
     laterality = LateralityTrack(conf.laterality)  # in frame order, after the frames are detected on their own
     t0 = time.perf_counter()
     try:
-        # closed before the detectors below: the worker threads stop before the models they may be using
-        with contextlib.closing(in_order(detect, submitted(), workers)) as detected:
-            for k, found in enumerate(detected):
-                frame = frames[k]
-                ctx.progress(k / max(n, 1), f"keypoints of {frame.image_name}")
-                for message in found.warnings:
-                    ctx.warn(message)
-                if k and frame.shot != frames[k - 1].shot:
-                    laterality.new_sequence()  # the left/right track check compares within a shot only
-                if found.rgb is None:
-                    out[frame.image_name] = KeypointFrame(image=frame.image_name)
-                    laterality.missed_frame()
-                    continue
-                boxes[frame.image_name] = found.boxes
-                out[frame.image_name] = faces.check(found.rgb, laterality.fix(found.frame))
-        t_detect = time.perf_counter() - t0
-        out = _gaps_filled(conf, out, boxes, frames, detectors[0], faces, outputs, ctx)
-        t_gaps = time.perf_counter() - t0 - t_detect
+        with ModelPool(lambda t: FreshOnFailure(lambda: KeypointDetector(conf, timings[t])), workers) as detectors:
+            with detectors.ordered_map(detect, n, lambda: raise_if_cancelled(ctx)) as detected:
+                for k, found in enumerate(detected):
+                    frame = frames[k]
+                    ctx.progress(k / max(n, 1), f"keypoints of {frame.image_name}")
+                    for message in found.warnings:
+                        ctx.warn(message)
+                    if k and frame.shot != frames[k - 1].shot:
+                        laterality.new_sequence()  # the left/right track check compares within a shot only
+                    if found.rgb is None:
+                        out[frame.image_name] = KeypointFrame(image=frame.image_name)
+                        laterality.missed_frame()
+                        continue
+                    boxes[frame.image_name] = found.boxes
+                    out[frame.image_name] = faces.check(found.rgb, laterality.fix(found.frame))
+            t_detect = time.perf_counter() - t0
+            out = _gaps_filled(conf, out, boxes, frames, detectors.models[0], faces, outputs, ctx)
+            t_gaps = time.perf_counter() - t0 - t_detect
     finally:
-        for d in detectors:
-            d.close()
         faces.close()
     t = DetectionTiming.summed(timings)
     return out, {"keypoints_s": t.boxes_s + t.pose_s, "keypoints_per_frame_s": t.per_frame_s,

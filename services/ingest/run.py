@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import queue
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,13 +14,14 @@ from services.ingest.scan import EpisodeScan, MediaKind, scan_episode
 from services.ingest.shots import Shot, detect_video_shots, image_shots, video_stems
 from services.persons.masker import Masker, build_masker
 from services.persons.recovery import FreshOnFailure, ModelFailure
-from shared.concurrency import in_order, usable_cores
+from shared.concurrency import ModelPool, usable_cores
 from shared.contracts.frames import FrameIndex, FrameRecord
 from shared.errors import ErrorCode, Sitcoms3dError
 from shared.stage_context import StageContext, raise_if_cancelled
 
 # Share of the stage's progress each step ends at.
 _SCANNED, _SHOTS_DONE, _FRAMES_DONE = 0.05, 0.45, 0.7
+_DEFAULT_MASKERS = 2  # maskers where keypoints.workers is None (_maskers)
 
 
 def mask_name_for(image_name: str) -> str:
@@ -123,14 +122,12 @@ def _write_masks(
     masker_conf = config.masker_config()
     media = {m.name: m for m in scan.media}
     records = []
-    # Each frame is masked on its own (PeopleMasker.mask): the frames go to `keypoints.workers` maskers on as many
-    # threads (the models release the GIL), and every warning is given in frame order. Demo episode: the same masks.
-    workers = 1 if config.masker == "none" else max(1, min(config.keypoints.workers or usable_cores(), len(frames)))
-    maskers = [FreshOnFailure(lambda: build_masker(config.masker, masker_conf, config.keypoints))
-               for _ in range(workers)] if config.masker != "none" else []
-    idle: queue.SimpleQueue[FreshOnFailure[Masker]] = queue.SimpleQueue()
-    for m in maskers:
-        idle.put(m)
+    # Each frame is masked on its own (PeopleMasker.mask): the frames go to a few maskers on as many threads (the
+    # models release the GIL), and every warning is given in frame order. Demo episode: the same masks.
+    workers = 1 if config.masker == "none" else max(1, min(_maskers(config), len(frames)))
+
+    def build(_: int) -> FreshOnFailure[Masker]:
+        return FreshOnFailure(lambda: build_masker(config.masker, masker_conf, config.keypoints))
 
     def masked(i: int) -> tuple[np.ndarray | None, int | None, list[str]]:
         frame, warnings = frames[i], []
@@ -141,49 +138,45 @@ def _write_masks(
                                    warnings.append)
             if mask is not None:
                 return mask, 0, warnings
-        if not maskers:
+        if not maskers.models:
             return None, None, warnings
         image = cv2.imread(str(frames_dir / frame.image_name), IMREAD_FLAGS)
         if image is None:
             warnings.append(f"frame {frame.image_name} could not be read back for masking; it has no mask")
             return None, None, warnings
-        masker = idle.get()  # as many maskers as threads: one is always free
-        try:
+        with maskers.free() as masker:
             mask = _mask_frame(masker, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.image_name, warnings.append)
-        finally:
-            idle.put(masker)
         return mask, masker_conf.dilation_for(image.shape[1], image.shape[0]), warnings
 
-    def submitted():
-        for i in range(len(frames)):
-            raise_if_cancelled(report.ctx)  # progress is told as frames are consumed: the workers run ahead
-            yield i
-
-    try:
-        with contextlib.closing(in_order(masked, submitted(), workers)) as done:
-            for i, (mask, dilation, warnings) in enumerate(done):
-                frame = frames[i]
-                report.progress(_FRAMES_DONE, 1.0, i / len(frames), f"masking people in {frame.image_name}")
-                for message in warnings:
-                    report.warn(message)
-                mask_name = None
-                if mask is not None:
-                    mask_name = mask_name_for(frame.image_name)
-                    target = masks_dir / mask_name
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    if not cv2.imwrite(str(target), mask):
-                        raise OSError(f"could not write mask {target}")
-                records.append(
-                    FrameRecord(
-                        image_name=frame.image_name, source=frame.source, time_s=frame.time_s, shot=frame.shot,
-                        role=frame.role, width=frame.width, height=frame.height, mask_name=mask_name,
-                        mask_dilation_px=dilation if mask is not None else None,
-                    )
+    with ModelPool(build, workers, 0 if config.masker == "none" else workers) as maskers, \
+            maskers.ordered_map(masked, len(frames), lambda: raise_if_cancelled(report.ctx)) as done:
+        for i, (mask, dilation, warnings) in enumerate(done):
+            frame = frames[i]
+            report.progress(_FRAMES_DONE, 1.0, i / len(frames), f"masked {frame.image_name}")
+            for message in warnings:
+                report.warn(message)
+            mask_name = None
+            if mask is not None:
+                mask_name = mask_name_for(frame.image_name)
+                target = masks_dir / mask_name
+                target.parent.mkdir(parents=True, exist_ok=True)
+                if not cv2.imwrite(str(target), mask):
+                    raise OSError(f"could not write mask {target}")
+            records.append(
+                FrameRecord(
+                    image_name=frame.image_name, source=frame.source, time_s=frame.time_s, shot=frame.shot,
+                    role=frame.role, width=frame.width, height=frame.height, mask_name=mask_name,
+                    mask_dilation_px=dilation if mask is not None else None,
                 )
-    finally:
-        for m in maskers:
-            m.close()
+            )
     return records
+
+
+def _maskers(config: IngestConfig) -> int:
+    """The ingest's maskers: `keypoints.workers` where set, else at most 2 (each holds a KeypointDetector and a
+    PersonSegmenter, ~175 MB or more, and two decoded frames in flight): a many-core worker's ingest does not grow
+    its memory with its cores."""
+    return config.keypoints.workers or min(usable_cores(), _DEFAULT_MASKERS)
 
 
 def _mask_frame(masker: FreshOnFailure[Masker], rgb: np.ndarray, image_name: str, warn: Callable[[str], None]

@@ -13,7 +13,7 @@ import pytest
 from services.ingest import run as ingest_run
 from services.ingest.config import IngestConfig
 from services.persons.recovery import FreshOnFailure, ModelFailure
-from shared.errors import InputError
+from shared.errors import Cancelled, InputError
 from shared.stage_context import SilentContext
 from tests.ingest.test_ingest import write_image
 
@@ -212,3 +212,56 @@ def test_ingest_on_two_maskers_gives_the_one_masker_index_and_warnings_in_frame_
     failed = [w.split(":")[0] for w in one_warnings if "failed twice" in w]
     assert failed == ["frame f1.jpg", "frame f2.jpg", "frame f6.jpg"]
     assert two == one and two_warnings == one_warnings
+
+
+class CancelledAfter(SilentContext):
+    """Cancelled once the progress has told `message`."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__()
+        self.message = message
+
+    def cancelled(self) -> bool:
+        return any(message == self.message for _, message in self.events)
+
+
+def _grey_episode(folder: Path, count: int) -> None:
+    folder.mkdir()
+    for k in range(count):
+        write_image(folder / f"f{k}.jpg", colour=(20 * k + 30,) * 3, size=(64, 48))
+
+
+def test_ingest_cancelled_on_two_maskers_stops_closes_them_and_writes_no_later_mask(tmp_path: Path, monkeypatch):
+    _grey_episode(tmp_path / "ep", 8)
+    built: list[FlakyModel] = []
+
+    def build(name, config, keypoints=None):
+        built.append(SlowFlakyModel({}, set()))
+        return built[-1]
+
+    monkeypatch.setattr(ingest_run, "build_masker", build)
+    conf = IngestConfig(masker="boxes", keypoints={"workers": 2})
+    with pytest.raises(Cancelled):
+        ingest_run.ingest_episode(tmp_path / "ep", conf, tmp_path / "frames", tmp_path / "masks",
+                                  CancelledAfter("masked f2.jpg"))
+    assert len(built) == 2 and all(m.closed for m in built)
+    written = sorted(p.name for p in (tmp_path / "masks").rglob("*.png"))
+    assert written == ["f0.jpg.png", "f1.jpg.png", "f2.jpg.png"]  # each one whole: written in the stage's thread
+    assert all(cv2.imread(str(tmp_path / "masks" / name), cv2.IMREAD_GRAYSCALE).min() == 255 for name in written)
+
+
+def test_ingest_maskers_default_to_at_most_two_on_many_cores(tmp_path: Path, monkeypatch):
+    _grey_episode(tmp_path / "ep", 8)
+    built: list[FlakyModel] = []
+
+    def build(name, config, keypoints=None):
+        built.append(FlakyModel({}))
+        return built[-1]
+
+    monkeypatch.setattr(ingest_run, "build_masker", build)
+    monkeypatch.setattr(ingest_run, "usable_cores", lambda: 16)
+    for workers, maskers in ((None, 2), (3, 3)):
+        built.clear()
+        ingest_run.ingest_episode(tmp_path / "ep", IngestConfig(masker="boxes", keypoints={"workers": workers}),
+                                  tmp_path / f"frames{workers}", tmp_path / f"masks{workers}", SilentContext())
+        assert len(built) == maskers

@@ -174,7 +174,9 @@ class KeypointsConfig(StrictModel):
     # the stage's thread. The keypoints do not depend on it: the left/right track check, the face check and the
     # track-gap pass run in frame order afterwards. Each detector holds its own models (~175 MB resident). On 2
     # cores, quiet, the other settings at their defaults, six-people 1920x2160 frames through the stage's step:
-    # 0.464 -> 0.251 s per frame with 2 (bench/humans/keypoint_speed.py --stage-path).
+    # 0.464 -> 0.251 s per frame with 2 (bench/humans/keypoint_speed.py --stage-path). The ingest's
+    # `keypoints.workers` sets its people maskers too (each a detector and a person segmenter, frames masked at
+    # once): None there is at most 2 (services/ingest/run.py _maskers), so its memory does not grow with the cores.
     workers: int | None = Field(None, ge=1, le=16)
 
     @property
