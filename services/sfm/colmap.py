@@ -22,6 +22,8 @@ from services.sfm.retrieval import sequential_pairs, similarity_matrix, top_k_pa
 from shared.concurrency import usable_cores
 
 Report = Callable[[float, str], None]
+# Fewest images per extraction run (_extract): below it, a run's database and merge cost more than its thread gains.
+_MIN_RUN_IMAGES = 8
 
 
 class ColmapJob(BaseModel):
@@ -104,35 +106,46 @@ def _extract_into(pycolmap, db_path: Path, job: ColmapJob, names: list[str], thr
 
 def _extract(pycolmap, db_path: Path, job: ColmapJob, names: list[str]) -> None:
     """SIFT on `names`, added to the database. Deterministic on several threads: each thread extracts a run of the
-    names into a database of its own on one thread, and the runs are merged in order (Database.merge numbers the
-    cameras and images as its inputs list them). Demo episode, 16 keyframes in 2 runs: the cameras, images, rigs,
+    names (at least _MIN_RUN_IMAGES) into a database of its own on one thread, the runs are merged in order among
+    themselves, then once into `db_path` (Database.merge numbers the cameras and images as its inputs list them, so
+    the images already there keep their ids). Demo episode, 16 keyframes in 2 runs: the cameras, images, rigs,
     frames, keypoints and descriptors tables of one extraction on one thread."""
-    threads = min(len(names), usable_cores() if job.config.num_threads <= 0 else job.config.num_threads)
+    cores = usable_cores() if job.config.num_threads <= 0 else job.config.num_threads
+    threads = min(cores, len(names) // _MIN_RUN_IMAGES)
     if not job.config.deterministic or threads <= 1:
         _extract_into(pycolmap, db_path, job, names, _ordered_threads(job.config))
         return
     bounds = np.linspace(0, len(names), threads + 1).round().astype(int)
     runs = [db_path.with_name(f"{db_path.stem}.run{k}.db") for k in range(threads)]
-    for run in runs:
-        run.unlink(missing_ok=True)
-    with ThreadPoolExecutor(threads) as pool:  # pycolmap releases the GIL while it extracts
-        list(pool.map(lambda k: _extract_into(pycolmap, runs[k], job, names[bounds[k]:bounds[k + 1]], 1),
-                      range(threads)))
-    merged = db_path if db_path.exists() else runs.pop(0)
-    for k, run in enumerate(runs):
-        out = db_path.with_name(f"{db_path.stem}.merged{k}.db")
-        out.unlink(missing_ok=True)
-        a, b, m = (pycolmap.Database.open(str(path)) for path in (merged, run, out))
-        try:
-            pycolmap.Database.merge(a, b, m)
-        finally:
-            for handle in (a, b, m):
-                handle.close()
-        if merged != db_path:
-            merged.unlink()
-        run.unlink()
-        merged = out
-    merged.replace(db_path)
+    temporary = list(runs)
+    try:
+        for run in runs:
+            run.unlink(missing_ok=True)
+        with ThreadPoolExecutor(threads) as pool:  # pycolmap releases the GIL while it extracts
+            list(pool.map(lambda k: _extract_into(pycolmap, runs[k], job, names[bounds[k]:bounds[k + 1]], 1),
+                          range(threads)))
+        merged = runs[0]
+        for k, run in enumerate(runs[1:]):
+            merged = _merged(pycolmap, merged, run, db_path.with_name(f"{db_path.stem}.merged{k}.db"), temporary)
+        if db_path.exists():  # the database's own tables (keyframes, their matches) are copied once
+            merged = _merged(pycolmap, db_path, merged, db_path.with_name(f"{db_path.stem}.merged.db"), temporary)
+        merged.replace(db_path)
+    finally:
+        for path in temporary:
+            path.unlink(missing_ok=True)
+
+
+def _merged(pycolmap, first: Path, second: Path, out: Path, temporary: list[Path]) -> Path:
+    """`out`: the database of `first` then `second` (Database.merge), listed in `temporary`."""
+    temporary.append(out)
+    out.unlink(missing_ok=True)
+    handles = [pycolmap.Database.open(str(path)) for path in (first, second, out)]
+    try:
+        pycolmap.Database.merge(*handles)
+    finally:
+        for handle in handles:
+            handle.close()
+    return out
 
 
 def _descriptors_by_name(pycolmap, db_path: Path) -> dict[str, np.ndarray]:

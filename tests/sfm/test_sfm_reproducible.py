@@ -43,24 +43,23 @@ def test_the_same_frames_twice_give_the_same_cameras(fox_frames: Path, tmp_path:
         np.testing.assert_allclose(f.c2w(), g.c2w(), rtol=1e-9, atol=1e-9)
 
 
-
 def _database_tables(frames: Path, work: Path, threads: int) -> list[tuple]:
-    """SIFT on 6 frames (two calls: 4 frames, then 2 more, as the stage extracts keyframes then samples) and
-    exhaustive matching, on `threads`: every row of the database's tables."""
+    """SIFT on 4 keyframes, exhaustive matching among them, then SIFT on 4 samples into that database, as the stage
+    does, on `threads` (runs of 2 images, so both extractions are split): every row of the database's tables."""
     import sqlite3
 
     from services.sfm.colmap import ColmapJob, _extract, _match_keyframes, _pycolmap
     from services.sfm.config import SfmConfig
 
     pycolmap = _pycolmap()
-    names = sorted(p.relative_to(frames).as_posix() for p in frames.glob("images/*.jpg"))[:6]
-    job = ColmapJob(image_dir=frames, keyframes=names, work_dir=work,
+    names = sorted(p.relative_to(frames).as_posix() for p in frames.glob("images/*.jpg"))[:8]
+    job = ColmapJob(image_dir=frames, keyframes=names[:4], work_dir=work,
                     config=SfmConfig(max_image_size=480, max_num_features=1024, num_threads=threads))
     work.mkdir(parents=True)
     db = work / "database.db"
     _extract(pycolmap, db, job, names[:4])
-    _extract(pycolmap, db, job, names[4:])
     _match_keyframes(pycolmap, db, job, "exhaustive")
+    _extract(pycolmap, db, job, names[4:])  # merged into a database holding matches and two-view geometries
     assert sorted(p.name for p in work.iterdir()) == ["database.db"]  # the runs' databases merged and removed
     with sqlite3.connect(db) as con:
         return [(table, *row) for table in ("cameras", "rigs", "frames", "images", "keypoints", "descriptors", "matches",
@@ -68,8 +67,29 @@ def _database_tables(frames: Path, work: Path, threads: int) -> list[tuple]:
                 for row in con.execute(f"SELECT * FROM {table} ORDER BY 1")]
 
 
-def test_two_threads_give_the_one_thread_database(fox_frames: Path, tmp_path: Path):
+def test_two_threads_give_the_one_thread_database(fox_frames: Path, tmp_path: Path, monkeypatch):
+    from services.sfm import colmap
+
+    monkeypatch.setattr(colmap, "_MIN_RUN_IMAGES", 2)
     one = _database_tables(fox_frames, tmp_path / "one", 1)
-    assert sum(row[0] == "images" for row in one) == 6
-    assert sum(row[0] == "matches" and row[2] > 0 for row in one) > 0  # 15 pairs, some of them matched
+    assert sum(row[0] == "images" for row in one) == 8
+    assert sum(row[0] == "matches" and row[2] > 0 for row in one) > 0  # 6 keyframe pairs, some of them matched
+    assert sum(row[0] == "two_view_geometries" and row[2] > 0 for row in one) > 0
     assert _database_tables(fox_frames, tmp_path / "two", 2) == one
+
+
+def test_a_failed_split_extraction_leaves_no_run_database(tmp_path: Path, monkeypatch):
+    from services.sfm import colmap
+    from services.sfm.config import SfmConfig
+
+    def extract_into(pycolmap, db_path: Path, job, names: list[str], threads: int) -> None:
+        db_path.write_bytes(b"")  # the run's database exists when its extraction fails
+        if "f9.jpg" in names:
+            raise RuntimeError("extraction failed")
+
+    monkeypatch.setattr(colmap, "_extract_into", extract_into)
+    names = [f"f{k}.jpg" for k in range(16)]
+    job = colmap.ColmapJob(image_dir=tmp_path, keyframes=names, work_dir=tmp_path, config=SfmConfig(num_threads=2))
+    with pytest.raises(RuntimeError, match="extraction failed"):
+        colmap._extract(None, tmp_path / "database.db", job, names)
+    assert list(tmp_path.iterdir()) == []
