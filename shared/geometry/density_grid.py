@@ -84,6 +84,10 @@ class DensityGrid:
         idx = np.asarray(idx, dtype=np.float64)
         return idx @ self.grid_to_world[:3, :3].T + self.grid_to_world[:3, 3]
 
+    def corners_world(self) -> np.ndarray:
+        """[8,3] the world positions of the grid's corner voxel centres."""
+        return self.index_to_world(np.array(np.meshgrid(*[[0, n - 1] for n in self.sigma.shape])).T.reshape(-1, 3))
+
     def voxel_centers_world(self) -> np.ndarray:
         idx = np.stack(np.meshgrid(*[np.arange(n) for n in self.sigma.shape], indexing="ij"), -1).reshape(-1, 3)
         return self.index_to_world(idx)

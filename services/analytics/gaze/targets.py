@@ -80,7 +80,7 @@ def set_hits(grid: DensityGrid, origins: np.ndarray, directions: np.ndarray, opa
     """[N] distance along each ray where the set's opacity first reaches `opacity` (inf: never inside the grid)."""
     if not len(origins):
         return np.zeros(0)
-    corners = grid.index_to_world(np.array(np.meshgrid(*[[0, n - 1] for n in grid.sigma.shape])).T.reshape(-1, 3))
+    corners = grid.corners_world()
     reach = np.linalg.norm(corners[None] - origins[:, None], axis=-1).max(axis=1)  # beyond it the ray left the grid
     return ray_termination_depth(grid, origins, directions, reach, opacity)
 

@@ -94,9 +94,10 @@ class SupportConfig(StrictModel):
     # (a density scale a depth-supervised NeRF's thin surfaces do not reach: no floor found on the default demo);
     # "rays", where a ray cast straight down from the lowest camera's height first reaches occupied_opacity: one top
     # per column (no floor under a table), none within clearance_m under the lowest camera. Default demo with the
-    # NeRF depth loss: floor found 1.35 m under the lowest camera (truth about 1.37), monocular standing pelvis
-    # top-down 16.2 -> 6.5 cm but seated 9.4 -> 43.6 cm; on the grid without the depth loss the floor lands in its
-    # fog (0.93 m under the camera): opt-in.
+    # NeRF depth loss, humans reruns scored by bench/sitcom/rescore.py: no floor found by voxels, monocular pelvis
+    # top-down 15.1 cm; by rays 21.7 cm (the grid without the depth loss, by voxels: 22.2 cm). A one-off split by
+    # the truth's action: standing 16.2 -> 6.5 cm, seated 9.4 -> 43.6 cm; the floor 1.35 m under the lowest camera
+    # (truth about 1.37), on the grid without the depth loss 0.93 m (in its fog): opt-in.
     tops: Literal["voxels", "rays"] = "voxels"
     cell_m: float = Field(0.1, gt=0.0)  # horizontal cell of the raised-top map
     min_raise_m: float = Field(0.1, ge=0.0)  # tops lower than this above the floor are the floor
@@ -179,7 +180,7 @@ class MultiShotConfig(StrictModel):
     # (the knees kept): heights 21.0 -> 16.2 / 16.5 -> 17.5 cm, multi-shot MPJPE 126 -> 166 / 287 -> 282 mm, monocular
     # pelvis 24.9 -> 21.0 / 30.2 -> 30.2 cm: the guessed feet, biased as they are, still hold the seated legs' pose.
     min_joint_confidence: dict[str, float] = Field(default_factory=dict)
-    # Per keypoint layout (as min_joint_confidence), the ankles and feet alone (multishot.FOOT_JOINTS) detected under
+    # Per keypoint layout (as min_joint_confidence), the ankles and feet alone (init.CONTACT_JOINTS) detected under
     # this confidence are no evidence in the pair fits: BlazePose's ankles and feet under 0.5 lie 0.06-0.12 box
     # diagonals off whether the truth sees them or not, while its knees under 0.5 are within 0.01-0.04 where seen (the
     # generated demos, bench/sitcom/heights.py). Off by default: a trade. At 0.5, multi-shot reruns of the default /

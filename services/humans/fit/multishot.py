@@ -42,6 +42,7 @@ from services.humans.body.so3 import rotvec_to_rotmat
 from services.humans.cameras import Camera, triangulate_dlt
 from services.humans.fit.config import FitConfig, Mode, MultiShotConfig
 from services.humans.fit.init import (
+    CONTACT_JOINTS,
     RootInit,
     best_heading,
     heading_candidates,
@@ -142,13 +143,10 @@ def fit_shot_change(
     return result
 
 
-FOOT_JOINTS: tuple[int, ...] = tuple(skeleton.joints("left_ankle", "right_ankle")) + skeleton.FEET
-
-
 def feet_confident(person: PersonKeypoints, min_confidence: float) -> PersonKeypoints:
-    """The same detection with its ankles and feet (FOOT_JOINTS) under `min_confidence` missing (confidence 0,
+    """The same detection with its ankles and feet (init.CONTACT_JOINTS) under `min_confidence` missing (confidence 0,
     pixels 0); the other joints as they are."""
-    return confident(person, min_confidence, FOOT_JOINTS)
+    return confident(person, min_confidence, CONTACT_JOINTS)
 
 
 def _per_layout(values: dict[str, float], people_a: Sequence[PersonKeypoints], people_b: Sequence[PersonKeypoints],

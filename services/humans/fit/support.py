@@ -218,7 +218,7 @@ def _ray_tops(grid: DensityGrid, up: np.ndarray, cfg: SupportConfig, start: floa
     `occupied_opacity`; a top has `clearance_m` of free space above it (a ray stopped sooner is a wall's). Unlike a
     voxel's own opacity this holds for any density scale: a depth-supervised NeRF's sharp, thin surfaces reach an
     opaque step in few voxels (default demo: 16 voxels, against 6,339 without the depth loss), yet stop rays."""
-    corners = grid.index_to_world(np.array(np.meshgrid(*[[0, n - 1] for n in grid.sigma.shape])).T.reshape(-1, 3))
+    corners = grid.corners_world()
     e1, e2 = _basis(up)
     uv = np.stack([corners @ e1, corners @ e2], -1)
     h = corners @ up
@@ -291,14 +291,16 @@ def from_density(grid: DensityGrid, up: np.ndarray, config: SupportConfig | None
     if level is not None:
         below = min(float(c.center @ level) for c in cameras)
         voxel = float(np.abs(grid.grid_to_world[:3, :3].T @ level).max())
-        found = _level_floor(tops_of(level)[0], level, cfg, voxel, below)
+        level_tops = tops_of(level)
+        found = _level_floor(level_tops[0], level, cfg, voxel, below)
         floor = None if found is None else SupportSurfaces(level, found[0], cfg.tolerance_m, source="points")
         slab_top = -np.inf if found is None else found[1]
     else:
         floor, slab_top = from_points(tops_of(up)[0], up, cfg, cameras), -np.inf
     if floor is None:
         return None
-    _, top_h, top_ij, origin = tops_of(floor.up)
+    # the level floor's up is gravity's (its tops are those already found); a fitted plane's is its own normal
+    _, top_h, top_ij, origin = level_tops if level is not None else tops_of(floor.up)
     raised = top_h > max(floor.floor + cfg.min_raise_m, slab_top)
     hide = {"matter": grid, "hide_opacity": cfg.hide_opacity, "hide_margin_m": cfg.hide_margin_m} if cfg.hide_feet else {}
     if not raised.any():
