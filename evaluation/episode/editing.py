@@ -157,9 +157,16 @@ def seen_elsewhere(truth: SyntheticTruth, truth_dir: Path, frame: TruthFrame, ho
     maps = {} if maps is None else maps
     from services.editing.set_depth import window_rays
 
-    camera = truth_camera(truth, frame.image_name)
+    cameras = truth.cameras.by_name()
+
+    def truth_maps(f: TruthFrame) -> tuple[np.ndarray, np.ndarray]:
+        if f.image_name not in maps:
+            maps[f.image_name] = frame_set_depth(truth_dir, f), frame_labels(truth_dir, f)
+        return maps[f.image_name]
+
+    camera = PinholeCamera.from_frame(cameras[frame.image_name])
     h, w = hole.shape
-    depth = frame_set_depth(truth_dir, frame)
+    depth = truth_maps(frame)[0]
     known = hole & (depth > 0)
     if not known.any():
         return {"seen_share": 0.0, "seen_same_shot_share": 0.0}
@@ -168,15 +175,13 @@ def seen_elsewhere(truth: SyntheticTruth, truth_dir: Path, frame: TruthFrame, ho
     for other in truth.frames:
         if other.image_name == frame.image_name or other.set_depth is None:
             continue
-        cam = truth_camera(truth, other.image_name)
+        cam = PinholeCamera.from_frame(cameras[other.image_name])
         uv, z = cam.project(points)
         col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
         inside = (z > 0) & (col >= 0) & (row >= 0) & (col < cam.width) & (row < cam.height)
         if not inside.any():
             continue
-        if other.image_name not in maps:
-            maps[other.image_name] = frame_set_depth(truth_dir, other), frame_labels(truth_dir, other)
-        d, labels = maps[other.image_name]
+        d, labels = truth_maps(other)
         ok = np.zeros(len(points), bool)
         r, c = row[inside], col[inside]
         ok[inside] = (np.abs(d[r, c] - z[inside]) <= tolerance * z[inside]) & (labels[r, c] == 0)
