@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from evaluation.episode.editing import (frame_labels, frame_light, frame_set_depth, mask_iou, psnr_inside,
+from evaluation.episode.editing import (frame_labels, frame_light, frame_set_depth, mask_iou, psnr_inside, seen_elsewhere,
                                         truth_camera, truth_people, truth_set_renderer)
 from services.editing.insertion import insert_object
 from services.editing.meshes import mesh_from_bytes, posed_object, primitive_mesh
@@ -161,3 +161,31 @@ def test_a_set_depth_margin_shows_an_object_a_foggy_nerf_would_hide(episode):
     hidden = insert_object(image, camera, box, (255, 0, 0), [], render=foggy)
     shown = insert_object(image, camera, box, (255, 0, 0), [], render=foggy, set_margin=0.25)
     assert not hidden.visible[r, c] and shown.visible[r, c]
+
+
+def test_the_fill_ceiling_counts_what_another_frame_saw_of_the_hole(episode):
+    """seen_elsewhere: of a hole of the frame's own set pixels, the other frame (another shot, another camera) sees a
+    part; none of it where a person covers that frame, or where its set depth disagrees with the hole's point; the
+    share is over the whole hole (pixels without a true set point count as unseen); the same-shot share
+    counts the same shot's frames only."""
+    ep, _, _, _ = episode
+    truth, truth_dir = ep.truth, ep.truth_path.parent
+    frame = truth.frames[0]
+    others = [f for f in truth.frames if f.image_name != frame.image_name]
+    depth, labels = frame_set_depth(truth_dir, frame), frame_labels(truth_dir, frame)
+    hole = (labels == 0) & (depth > 0)
+    seen = seen_elsewhere(truth, truth_dir, frame, hole)
+    assert 0.05 < seen["seen_share"] < 1.0
+    assert seen["seen_same_shot_share"] == (seen["seen_share"] if any(f.shot == frame.shot for f in others) else 0.0)
+    maps = {f.image_name: (frame_set_depth(truth_dir, f), frame_labels(truth_dir, f)) for f in others}
+    covered = {k: (d, np.ones_like(l)) for k, (d, l) in maps.items()}
+    assert seen_elsewhere(truth, truth_dir, frame, hole, maps=covered)["seen_share"] == 0.0
+    farther = {k: (1.1 * d, l) for k, (d, l) in maps.items()}
+    assert seen_elsewhere(truth, truth_dir, frame, hole, maps=farther)["seen_share"] < 0.05 * seen["seen_share"]
+    assert seen_elsewhere(truth, truth_dir, frame, hole, maps=maps) == seen
+    right = hole.copy()
+    right[:, : hole.shape[1] // 2] = False
+    no_left = dict(maps)
+    no_left[frame.image_name] = (np.where(right, depth, 0.0), labels)  # the hole's left half: no true set point
+    assert seen_elsewhere(truth, truth_dir, frame, hole, maps=no_left)["seen_share"] == pytest.approx(
+        seen_elsewhere(truth, truth_dir, frame, right)["seen_share"] * right.sum() / hole.sum())

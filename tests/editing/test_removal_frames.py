@@ -246,3 +246,4 @@ def test_a_source_frame_s_missed_people_are_kept_out_of_the_fill(tmp_path):
     held = _source_people(store, "a.png", (60, 80), [], 0.2, absent=absent)
     assert not without.any()
     assert held[20:40, 30:45].all() and np.array_equal(held, boxes_mask((60, 80), absent))
+    assert not held[:10].any() and not held[50:].any() and not held[:, :20].any() and not held[:, 55:].any()

@@ -50,3 +50,19 @@ def test_render_where_bridges_small_gaps_only():
     px: list[int] = []
     _, done = render_where(_counting_renderer(px), CAMERA, window, wanted, band_px=16)
     assert len(px) == 2 and done[:16, 10:21].all() and not done[:16, 21:150].any()
+
+
+def test_render_where_at_a_coarser_resolution_stays_within_a_rendered_pixel_of_the_whole_window():
+    """As the removal calls it (1/2 to 1/8 resolution): each band is rendered and upsampled on its own, so at its
+    seams it may differ from the whole window rendered at once, but by no more than the set changes over one
+    rendered pixel (here 4 px: 0.027 in depth and 5.3 in colour per axis)."""
+    window = (20, 10, 180, 110)
+    h, w = window[3] - window[1], window[2] - window[0]
+    wanted = np.zeros((h, w), bool)
+    wanted[:, 5:20] = True
+    wanted[80:, 5:150] = True
+    full = render_window(_counting_renderer([]), CAMERA, window, 4.0)
+    view, done = render_where(_counting_renderer([]), CAMERA, window, wanted, 4.0, band_px=16)
+    assert done[wanted].all() and not done[:60, 60:].any()
+    assert np.abs(view.depth[done] - full.depth[done]).max() <= 2 * 0.027
+    assert np.abs(view.rgb[done].astype(int) - full.rgb[done].astype(int)).max() <= 2 * 5.4
